@@ -1,0 +1,1 @@
+"""Transport, codec and process orchestration: FMU stepping, CAN bus, HIL processes."""
