@@ -127,7 +127,7 @@ def check_value(value: Any, field: Field, source: str, key: str) -> Any:
 
 def _coerce_kind(value: Any, field: Field, source: str, key: str) -> Any:
     kind = field.kind
-    bad = ConfigError(source, key, f"value {value!r} is not a {kind.__name__}", field.allowed())
+    bad = ConfigError(source, key, f"value {value!r} is not {_article(kind)}", field.allowed())
     if kind is bool:
         if not isinstance(value, bool):
             raise bad
@@ -153,6 +153,11 @@ def _coerce_kind(value: Any, field: Field, source: str, key: str) -> Any:
             raise ConfigError(source, key, f"value {value!r} is not a list of numbers", field.allowed())
         return [float(v) for v in value]
     raise TypeError(f"unsupported field kind {kind!r}")
+
+
+def _article(kind: type) -> str:
+    return {int: "an int", float: "a float", bool: "a bool (true/false)", str: "a string"}.get(
+        kind, f"a {kind.__name__}")
 
 
 def _check_range(value: float, field: Field, source: str, key: str) -> None:
@@ -193,7 +198,7 @@ def parse_raw(raw: str, field: Field, source: str, key: str) -> Any:
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
-        raise ConfigError(source, key, f"value {raw!r} is not a {field.kind.__name__}",
+        raise ConfigError(source, key, f"value {raw!r} is not {_article(field.kind)}",
                           field.allowed()) from None
     return check_value(value, field, source, key)
 
