@@ -1,0 +1,106 @@
+"""Schema and loading of the HIL configs ``hil_configs/*.toml`` (bus, timing, watchdog, trace).
+
+The schema is a plain dict of :class:`smc_hil.config.Field` (checked by
+:func:`smc_hil.config.check`); other parts extend it by adding tables to :data:`SCHEMA` (e.g. the
+CiA 402 drive and sensor sections) and plant-side backends to :data:`PROTOCOLS`.
+
+``--set key=value`` items whose first part is a table of :data:`SCHEMA` (``bus.``, ``timing.``,
+``watchdog.``, ``trace.``, ``scenario.``) change the HIL config; every other item is passed to
+the scenario unchanged, as in ``smc-hil simulate``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterable
+
+from smc_hil import CONFIG_DIR
+from smc_hil.config import Field, Schema, apply_overrides, check, load_toml
+from smc_hil.errors import ConfigError
+
+DEFAULT_CONFIG = CONFIG_DIR / "default.toml"
+
+#: Plant-link backends by ``bus.protocol``: name -> (controller-side link "module:Class",
+#: plant-side process module started by ``hil``). The CiA 402 engineer adds "cia402".
+PROTOCOLS: dict[str, tuple[str, str]] = {
+    "smc-dbc": ("bridge.plant_link:DbcPlantLink", "bridge.plant_process"),
+}
+
+SCHEMA: Schema = {
+    "bus": {
+        "protocol": Field(str, choices=tuple(PROTOCOLS), doc="plant-link backend"),
+        "transport": Field(str, choices=("socketcan", "embedded", "virtual")),
+        "channel": Field(str, doc="socketcan interface or virtual channel name"),
+        "host": Field(str, choices=("127.0.0.1",), doc="embedded server host (loopback only)"),
+        "port": Field(int, lo=0, hi=65535, doc="embedded server TCP port, 0 = hil picks one"),
+        "bitrate": Field(int, lo=10_000, hi=1_000_000, unit="bit/s", doc="nominal bit rate"),
+        "data_bitrate": Field(int, lo=10_000, hi=8_000_000, unit="bit/s", doc="CAN FD data"),
+        "fd": Field(bool, doc="send CAN FD frames"),
+        "dbc": Field(str, doc="DBC file, relative to hil_configs/"),
+    },
+    "timing": {
+        "mode": Field(str, choices=("lockstep", "realtime")),
+        "rate_hz": Field(float, lo=1.0, hi=20_000.0, unit="Hz", doc="control and bus cycle rate"),
+        "lockstep_timeout_s": Field(float, lo=0.0, lo_open=True, unit="s",
+                                    doc="lockstep: wait per cycle before a watchdog cycle"),
+        "spin_s": Field(float, lo=0.0, hi=0.01, unit="s",
+                        doc="realtime: busy-wait this long before each deadline"),
+    },
+    "watchdog": {
+        "command_cycles": Field(int, lo=1, doc="plant: cycles without a valid command"),
+        "safe_action": Field(str, choices=("zero", "hold"), doc="plant: u = 0 or last u"),
+        "measurement_cycles": Field(int, lo=1, doc="controller: cycles without measurement"),
+    },
+    "trace": {
+        "format": Field(str, choices=("blf", "asc"), doc="CAN trace written by hil"),
+    },
+    "scenario": {
+        "name": Field(str, doc="scenario name (hil_configs/scenarios/) or path"),
+        "duration_s": Field(float, lo=0.0, lo_open=True, optional=True, unit="s",
+                            doc="overrides the scenario's duration"),
+    },
+}
+
+
+def split_overrides(items: Iterable[str]) -> tuple[list[str], list[str]]:
+    """Split ``--set`` items into (HIL config items, scenario items) by their first key part."""
+    hil, scenario = [], []
+    for item in items:
+        head = item.partition("=")[0].strip().split(".")[0]
+        (hil if head in SCHEMA else scenario).append(item)
+    return hil, scenario
+
+
+def load_hil_config(path: str | Path | None = None, overrides: Iterable[str] = (),
+                    duration_s: float | None = None) -> dict:
+    """Load, override and check a HIL config; returns the resolved dict.
+
+    The result carries ``_source`` (the file) and ``_scenario_overrides`` (the ``--set`` items
+    meant for the scenario).
+    """
+    source = str(path or DEFAULT_CONFIG)
+    hil_items, scenario_items = split_overrides(overrides)
+    data = apply_overrides(load_toml(source), hil_items, SCHEMA)
+    if duration_s is not None:
+        data.setdefault("scenario", {})["duration_s"] = duration_s
+    cfg = check(data, SCHEMA, source)
+    dbc = CONFIG_DIR / cfg["bus"]["dbc"]
+    if not dbc.is_file():
+        raise ConfigError(source, "bus.dbc", f"value {cfg['bus']['dbc']!r}: no such file",
+                          "a DBC file under hil_configs/")
+    cfg["_dbc_path"] = str(dbc)
+    cfg["_source"] = source
+    cfg["_scenario_overrides"] = scenario_items
+    cfg["_hil_overrides"] = hil_items
+    return cfg
+
+
+def child_args(cfg: dict) -> list[str]:
+    """Command-line arguments that make a child process resolve the same config as ``cfg``."""
+    args = ["--config", cfg["_source"]]
+    items = cfg["_hil_overrides"] + cfg["_scenario_overrides"] + [f"bus.port={cfg['bus']['port']}"]
+    if "duration_s" in cfg["scenario"]:
+        items.append(f"scenario.duration_s={cfg['scenario']['duration_s']!r}")
+    for item in items:
+        args += ["--set", item]
+    return args

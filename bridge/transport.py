@@ -1,0 +1,201 @@
+"""CAN transports, constructed explicitly from the ``[bus]`` table of a config (no hidden lookup).
+
+- ``socketcan`` -- a kernel CAN interface (``vcan0`` in tests, ``can0`` on a rig);
+- ``embedded`` -- a python-can-remote server hosting a ``virtual`` bus on 127.0.0.1, started by
+  ``smc-hil hil`` as a child process (:class:`EmbeddedServer`); works without root and across
+  processes;
+- ``virtual`` -- python-can's in-process bus, for unit tests only (a child process sees nothing).
+
+Every transport is a :class:`Transport`: ``send``, ``recv(timeout_s)``, ``close``; python-can
+errors are re-raised as the small tree below.
+"""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import time
+import weakref
+from pathlib import Path
+from typing import Mapping
+
+import can
+
+from smc_hil.errors import SmcHilError, UserError
+
+#: Time the embedded server gets to accept connections [s] (generous: slow VMs).
+SERVER_START_TIMEOUT_S = 30.0
+#: Time the embedded server gets to exit after SIGTERM before it is killed [s].
+SERVER_STOP_TIMEOUT_S = 5.0
+#: Loopback only: these machines allow no other traffic.
+LOOPBACK = "127.0.0.1"
+TRANSPORTS = ("socketcan", "embedded", "virtual")
+
+#: Transports not yet closed (the tests' leak fixture checks it is empty after each test).
+OPEN_TRANSPORTS: "weakref.WeakSet[Transport]" = weakref.WeakSet()
+
+
+class TransportError(SmcHilError):
+    """Base of transport failures."""
+
+
+class TransportOpenError(TransportError, UserError):
+    """The bus could not be opened (no such interface, server not reachable, ...)."""
+
+
+class TransportIOError(TransportError):
+    """Sending or receiving failed on an open bus."""
+
+
+class TransportClosedError(TransportError):
+    """The transport was used after :meth:`Transport.close`."""
+
+
+class Transport:
+    """One open CAN bus. Use as a context manager or call :meth:`close`."""
+
+    def __init__(self, bus: can.BusABC, kind: str, channel: str) -> None:
+        self.bus, self.kind, self.channel = bus, kind, channel
+        self.closed = False
+        OPEN_TRANSPORTS.add(self)
+
+    def send(self, msg: can.Message, timeout_s: float | None = None) -> None:
+        """Send one frame; raise TransportIOError on failure."""
+        self._check_open()
+        try:
+            self.bus.send(msg, timeout=timeout_s)
+        except can.CanError as exc:
+            raise TransportIOError(f"{self.kind} {self.channel}: send failed: {exc}") from exc
+
+    def recv(self, timeout_s: float | None) -> can.Message | None:
+        """Next frame or None after ``timeout_s`` [s]."""
+        self._check_open()
+        try:
+            return self.bus.recv(timeout=timeout_s)
+        except can.CanError as exc:
+            raise TransportIOError(f"{self.kind} {self.channel}: receive failed: {exc}") from exc
+
+    def close(self) -> None:
+        """Shut the bus down (idempotent)."""
+        if not self.closed:
+            self.closed = True
+            OPEN_TRANSPORTS.discard(self)
+            self.bus.shutdown()
+
+    def _check_open(self) -> None:
+        if self.closed:
+            raise TransportClosedError(f"{self.kind} {self.channel}: transport is closed")
+
+    def __enter__(self) -> "Transport":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def open_transport(bus_cfg: Mapping) -> Transport:
+    """Open the transport a checked ``[bus]`` table describes.
+
+    Keys used: ``transport``, ``channel`` (socketcan/virtual), ``host`` and ``port``
+    (embedded; port > 0), ``fd``, ``bitrate`` and ``data_bitrate`` (socketcan ignores bit
+    rates: they are set on the interface with ``ip link``).
+    """
+    kind = bus_cfg["transport"]
+    try:
+        if kind == "virtual":
+            channel = bus_cfg["channel"]
+            bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        elif kind == "embedded":
+            channel = embedded_url(bus_cfg["host"], bus_cfg["port"])
+            bus = can.Bus(interface="remote", channel=channel)
+        elif kind == "socketcan":
+            channel = bus_cfg["channel"]
+            bus = can.Bus(interface="socketcan", channel=channel, fd=bus_cfg["fd"])
+        else:
+            raise TransportOpenError(f"unknown transport {kind!r} (allowed: {', '.join(TRANSPORTS)})")
+    except (can.CanError, OSError, ValueError) as exc:
+        raise TransportOpenError(f"cannot open {kind} bus {bus_cfg.get('channel', '')!s}"
+                                 f"{bus_cfg.get('port', '')!s}: {exc}") from exc
+    return Transport(bus, kind, channel)
+
+
+def embedded_url(host: str, port: int) -> str:
+    """WebSocket URL of an embedded (python-can-remote) server."""
+    if host != LOOPBACK:
+        raise TransportOpenError(f"embedded bus host {host!r}: only {LOOPBACK} is allowed")
+    if port <= 0:
+        raise TransportOpenError("embedded bus port is 0: 'smc-hil hil' picks one; "
+                                 "run the server yourself and pass --set bus.port=N")
+    return f"ws://{host}:{port}/"
+
+
+def free_port(host: str = LOOPBACK) -> int:
+    """A TCP port on ``host`` that is free right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind((host, 0))
+        return sock.getsockname()[1]
+
+
+class EmbeddedServer:
+    """A python-can-remote server child process hosting a virtual bus on 127.0.0.1.
+
+    Parameters
+    ----------
+    port : TCP port (0 = pick a free one)
+    log_path : file for the server's own log (default: discarded)
+    """
+
+    def __init__(self, port: int = 0, log_path: Path | None = None, channel: str = "smc_hil"):
+        self.host, self.port = LOOPBACK, port or free_port()
+        self.channel, self.log_path = channel, log_path
+        self.proc: subprocess.Popen | None = None
+
+    @property
+    def url(self) -> str:
+        return embedded_url(self.host, self.port)
+
+    def start(self) -> "EmbeddedServer":
+        """Start the server and wait until it accepts connections."""
+        log = open(self.log_path, "wb") if self.log_path else subprocess.DEVNULL
+        try:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "can_remote", "-i", "virtual", "-c", self.channel,
+                 "-H", self.host, "-p", str(self.port)],
+                stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        finally:
+            if log is not subprocess.DEVNULL:
+                log.close()
+        self._wait_listening()
+        return self
+
+    def _wait_listening(self) -> None:
+        deadline = time.monotonic() + SERVER_START_TIMEOUT_S
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise TransportOpenError(f"embedded CAN server exited with {self.proc.returncode}")
+            try:
+                with socket.create_connection((self.host, self.port), timeout=0.5):
+                    return
+            except OSError:
+                time.sleep(0.05)
+        self.stop()
+        raise TransportOpenError(f"embedded CAN server on port {self.port} did not start "
+                                 f"within {SERVER_START_TIMEOUT_S} s")
+
+    def stop(self) -> None:
+        """Terminate the server (idempotent)."""
+        if self.proc is None or self.proc.poll() is not None:
+            return
+        self.proc.terminate()
+        try:
+            self.proc.wait(SERVER_STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+    def __enter__(self) -> "EmbeddedServer":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

@@ -1,0 +1,79 @@
+"""E2E profile 5: the receiver rejects and counts each fault kind, and never acts on it."""
+
+from __future__ import annotations
+
+import pytest
+
+from bridge import codec as cc
+from bridge.e2e import E2EReceiver, E2ESender
+
+FID = 0x181
+
+
+def _frame(counter, payload=b"\x00\x00\x00\x11\x22\x33\x44\x55", fid=FID):
+    return E2ESender(fid).protect(payload, counter)
+
+
+@pytest.fixture
+def rx():
+    r = E2EReceiver()
+    assert r.check(FID, _frame(10))
+    return r
+
+
+def test_next_counter_is_accepted(rx):
+    assert rx.check(FID, _frame(11)) and rx.last[FID] == 11
+
+
+def test_counter_wraps_at_256():
+    r = E2EReceiver()
+    assert r.check(FID, _frame(255)) and r.check(FID, _frame(0))
+
+
+@pytest.mark.parametrize("flip_byte", [0, 1, 2, 5, 7])
+def test_corrupted_frame_is_rejected(rx, flip_byte):
+    data = _frame(11)
+    data[flip_byte] ^= 0x04
+    assert not rx.check(FID, data)
+    assert rx.last_reason == "corrupted" and rx.rejected["corrupted"] == 1
+    assert rx.last[FID] == 10  # not acted on
+
+
+def test_frame_of_another_id_fails_the_crc(rx):
+    assert not rx.check(FID, _frame(11, fid=0x182)) and rx.last_reason == "corrupted"
+
+
+def test_repeated_frame_is_rejected(rx):
+    assert not rx.check(FID, _frame(10)) and rx.rejected["repeated"] == 1
+
+
+def test_stale_frame_is_rejected(rx):
+    assert not rx.check(FID, _frame(7)) and rx.rejected["stale"] == 1
+    assert rx.last[FID] == 10
+
+
+def test_out_of_sequence_is_rejected_then_resynchronised(rx):
+    assert not rx.check(FID, _frame(14)) and rx.rejected["out_of_sequence"] == 1
+    assert rx.check(FID, _frame(15))
+
+
+def test_expected_counter_given_by_the_caller(rx):
+    assert not rx.check(FID, _frame(11), expected=12) and rx.last_reason == "stale"
+    assert rx.check(FID, _frame(12), expected=12)
+
+
+def test_codec_counts_rejects_by_reason(codec):
+    msg = codec.encode("HIL_MEAS_POS", {"q1": 1.0}, counter=4)
+    assert codec.decode(msg, expected=4) is not None
+    assert codec.decode(msg, expected=5) is None
+    msg.data[4] ^= 1
+    assert codec.decode(msg) is None
+    assert codec.rejected() == {"corrupted": 1, "repeated": 1, "stale": 0,
+                                "out_of_sequence": 0, "unknown": 0}
+
+
+def test_short_frame_is_corrupted(codec):
+    msg = codec.encode(cc.SYNC, {"cycle_index": 3}, counter=3)
+    msg.data = msg.data[:4]
+    msg.dlc = 4
+    assert codec.decode(msg) is None and codec.rejected()["corrupted"] == 1

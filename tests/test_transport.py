@@ -1,0 +1,91 @@
+"""One send/receive contract suite, run on every transport (vcan inside the QEMU VM)."""
+
+from __future__ import annotations
+
+import can
+import pytest
+
+from bridge.transport import (EmbeddedServer, TransportClosedError, TransportOpenError,
+                              embedded_url, open_transport)
+
+pytestmark = pytest.mark.usefixtures("bridge_leak_check")
+
+
+class TransportContract:
+    """Subclasses provide ``bus_cfg`` (a fixture returning a ``[bus]`` table)."""
+
+    def _pair(self, bus_cfg):
+        return open_transport(bus_cfg), open_transport(bus_cfg)
+
+    def test_frames_arrive_in_order_with_data(self, bus_cfg):
+        a, b = self._pair(bus_cfg)
+        with a, b:
+            for i in range(20):
+                a.send(can.Message(arbitration_id=0x100 + i, data=bytes([i] * 8),
+                                   is_extended_id=False))
+            got = [b.recv(5.0) for _ in range(20)]
+        assert [m.arbitration_id for m in got] == [0x100 + i for i in range(20)]
+        assert bytes(got[7].data) == bytes([7] * 8)
+
+    def test_sender_does_not_receive_its_own_frames(self, bus_cfg):
+        a, b = self._pair(bus_cfg)
+        with a, b:
+            a.send(can.Message(arbitration_id=1, data=b"\x01", is_extended_id=False))
+            assert b.recv(5.0) is not None
+            assert a.recv(0.05) is None
+
+    def test_recv_times_out_with_none(self, bus_cfg):
+        with open_transport(bus_cfg) as a:
+            assert a.recv(0.02) is None
+
+    def test_closed_transport_refuses_use(self, bus_cfg):
+        a = open_transport(bus_cfg)
+        a.close()
+        a.close()  # idempotent
+        with pytest.raises(TransportClosedError):
+            a.send(can.Message(arbitration_id=1, data=b"", is_extended_id=False))
+
+
+class TestVirtual(TransportContract):
+    @pytest.fixture
+    def bus_cfg(self, virtual_bus_cfg):
+        return virtual_bus_cfg
+
+
+class TestEmbedded(TransportContract):
+    @pytest.fixture
+    def bus_cfg(self, embedded_server):
+        return {"transport": "embedded", "host": "127.0.0.1", "port": embedded_server.port,
+                "fd": False, "channel": "smc_hil"}
+
+
+@pytest.mark.vcan
+class TestSocketcan(TransportContract):
+    @pytest.fixture
+    def bus_cfg(self, vcan_channel):
+        return {"transport": "socketcan", "channel": vcan_channel, "fd": False,
+                "host": "127.0.0.1", "port": 0}
+
+
+def test_embedded_refuses_non_loopback_host():
+    with pytest.raises(TransportOpenError, match="only 127.0.0.1"):
+        embedded_url("10.0.0.1", 1234)
+
+
+def test_embedded_without_port_says_what_to_do():
+    with pytest.raises(TransportOpenError, match="picks one"):
+        open_transport({"transport": "embedded", "host": "127.0.0.1", "port": 0, "fd": False})
+
+
+def test_unreachable_embedded_server_is_an_open_error():
+    from bridge.transport import free_port
+    with pytest.raises(TransportOpenError):
+        open_transport({"transport": "embedded", "host": "127.0.0.1", "port": free_port(),
+                        "fd": False})
+
+
+def test_embedded_server_stops_cleanly():
+    server = EmbeddedServer().start()
+    server.stop()
+    assert server.proc.returncode is not None
+    server.stop()
