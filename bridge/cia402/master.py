@@ -1,0 +1,350 @@
+"""Master side: CiA 402 drives and a force sensor as one link for the controller.
+
+Per cycle the master is the SYNC producer (``exchange``): it sends the RPDO of every drive
+(controlword, target torque 0x6071), then one SYNC; each drive applies its RPDO on that SYNC,
+and the drives and the sensor answer with their TPDOs (statusword, torque actual, position,
+velocity; force). State changes go the same way, one SYNC per step of the CiA 402 state
+machine, so bring-up and shutdown are paced by the protocol and run at any speed (the CI VM is
+about 25x slower). canopen's ``BaseNode402`` is the drive proxy (PDO pointers, statusword
+decoding, controlword); the transition table is canopen's ``State402``.
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import canopen
+from canopen.profiles.p402 import BaseNode402, OperationMode, State402
+
+from bridge.cia402 import od as odefs
+from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
+from bridge.cia402.sim_drive import SYNC_COB_ID
+
+log = logging.getLogger(__name__)
+
+MODES = {"cyclic_synchronous_torque": "CYCLIC SYNCHRONOUS TORQUE",
+         "profile_torque": "PROFILED TORQUE"}
+CW_QUICK_STOP = State402.CW_QUICK_STOP
+CW_ENABLE = State402.CW_OPERATION_ENABLED
+
+
+class DriveError(RuntimeError):
+    """A drive did not do what the protocol asked (mode, state, PDO)."""
+
+
+@dataclass
+class LinkEvents:
+    """What went wrong on the bus, for the run's report."""
+
+    emcy: list[str] = field(default_factory=list)
+    faults: list[str] = field(default_factory=list)
+    heartbeat_lost: list[str] = field(default_factory=list)
+    missed_cycles: int = 0
+    fault_resets: int = 0
+
+
+def _load_od(node_id: int, eds: str, default):
+    return canopen.import_od(eds, node_id) if eds else default(node_id)
+
+
+class DriveAxis:
+    """One CiA 402 drive of axis ``name`` (x or y), configured from ``cia402.drives.<name>``."""
+
+    def __init__(self, network: canopen.Network, name: str, cfg: Mapping) -> None:
+        self.name, self.cfg = name, cfg
+        self.scaling = AxisScaling.from_config(cfg)
+        self.node = BaseNode402(cfg["node_id"], _load_od(cfg["node_id"], cfg.get("eds", ""), odefs.drive_od))
+        network.add_node(self.node)
+        self.last_heartbeat = time.monotonic()
+        self.node.nmt.add_heartbeat_callback(self._on_heartbeat)
+
+    def _on_heartbeat(self, state: int) -> None:
+        self.last_heartbeat = time.monotonic()
+
+    def configure(self, mode: str, abort_option: int, heartbeat_ms: int) -> None:
+        """NMT pre-operational, then by SDO: 0x6007, 0x1017, PDO mapping, mode of operation."""
+        node = self.node
+        node.nmt.state = "PRE-OPERATIONAL"
+        node.sdo[0x6007].raw = abort_option
+        node.sdo[0x1017].raw = heartbeat_ms
+        node.tpdo.read()
+        node.rpdo.read()
+        self._map(node.rpdo, 1, (0x6040, 0x6071))
+        self._map(node.tpdo, 1, (0x6041, 0x6077))
+        self._map(node.tpdo, 2, (0x6064, 0x606C))
+        for pdos, used in ((node.rpdo, 1), (node.tpdo, 2)):
+            for number, pdo_map in pdos.map.items():
+                if number > used and pdo_map.enabled:
+                    pdo_map.enabled = False
+                    pdo_map.save()
+        node.setup_pdos(upload=False)  # maps were just saved: subscribe, find 0x6040/0x6041
+        self._set_mode(MODES[mode])
+
+    @staticmethod
+    def _map(pdos, number: int, indices: tuple[int, ...]) -> None:
+        pdo_map = pdos[number]
+        pdo_map.clear()
+        for index in indices:
+            pdo_map.add_variable(index)
+        pdo_map.trans_type = 1  # synchronous: RPDO applied / TPDO sampled on every SYNC
+        pdo_map.enabled = True
+        pdo_map.save()
+
+    def _set_mode(self, mode: str) -> None:
+        if not self.node.is_op_mode_supported(mode):
+            raise DriveError(f"drive {self.name} (node {self.node.id}): mode {mode} not "
+                             f"supported (0x6502 = 0x{self.node.sdo[0x6502].raw:08X})")
+        self.node.sdo[0x6060].raw = OperationMode.NAME2CODE[mode]
+        shown = self.node.sdo[0x6061].raw
+        if shown != OperationMode.NAME2CODE[mode]:
+            raise DriveError(f"drive {self.name}: 0x6061 shows mode {shown} after setting {mode}")
+
+    def set_rpdo(self, controlword: int, permille: int) -> None:
+        self.node.rpdo_pointers[0x6040].raw = controlword
+        self.node.rpdo_pointers[0x6071].raw = permille
+        self.node.rpdo[1].transmit()
+
+    @property
+    def state(self) -> str:
+        return self.node.state
+
+    def next_controlword(self, target: str) -> int | None:
+        """Controlword for the next step toward ``target`` (None when there)."""
+        current = self.state
+        if current == target:
+            return None
+        if current == "FAULT":
+            return State402.CW_SWITCH_ON_DISABLED  # fault reset (rising edge of bit 7)
+        step = target if (current, target) in State402.TRANSITIONTABLE \
+            else State402.next_state_indirect(current)
+        return State402.TRANSITIONTABLE.get((current, step), State402.CW_DISABLE_VOLTAGE)
+
+    def measurement(self) -> dict[str, float]:
+        v = self.node.tpdo_values
+        return {f"{self.name}.position": self.scaling.counts_to_position(v[0x6064]),
+                f"{self.name}.velocity": self.scaling.units_to_velocity(v[0x606C]),
+                f"{self.name}.torque": self.scaling.permille_to_force(v[0x6077])}
+
+
+class ForceSensor:
+    """The force sensor: counts at 0x2000 by TPDO 1 (``mode = "tpdo"``) or a raw frame."""
+
+    def __init__(self, network: canopen.Network, cfg: Mapping) -> None:
+        self.cfg = cfg
+        self.scaling = SensorScaling(cfg["counts_per_N"], cfg["direction"])
+        self.counts = 0
+        self.network = network
+        self.node = None
+        if cfg["mode"] == "tpdo":
+            self.node = canopen.RemoteNode(cfg["node_id"],
+                                           _load_od(cfg["node_id"], cfg.get("eds", ""), odefs.sensor_od))
+            network.add_node(self.node)
+        else:
+            network.subscribe(cfg["frame_cob_id"], self._on_frame)
+
+    def _on_frame(self, can_id: int, data: bytes, timestamp: float) -> None:
+        self.counts = struct.unpack_from("<i", data)[0]
+
+    def configure(self) -> None:
+        if self.node is None:
+            return
+        self.node.nmt.state = "PRE-OPERATIONAL"
+        self.node.tpdo.read()
+        DriveAxis._map(self.node.tpdo, 1, (self.cfg["object_index"],))
+        self.node.tpdo[1].add_callback(self._on_tpdo)
+
+    def _on_tpdo(self, pdo_map) -> None:
+        self.counts = pdo_map[0].raw
+
+    def measurement(self) -> dict[str, float]:
+        return {"sensor.force": self.scaling.counts_to_force(self.counts)}
+
+
+class Cia402Link:
+    """Two drives (x, y) and a force sensor behind one SYNC-paced exchange.
+
+    ``start()`` brings the drives to OPERATION ENABLED and returns the measurement at t0;
+    ``exchange(u)`` commands u1, u2 [N] and returns the measurement one SYNC later;
+    ``stop()`` quick-stops (if asked) and brings the drives down to SWITCH ON DISABLED.
+    """
+
+    def __init__(self, network: canopen.Network, cfg: Mapping) -> None:
+        self.network, self.cfg = network, cfg
+        self.allocation = Allocation(cfg["allocation"]["gamma"])
+        self.drives = {name: DriveAxis(network, name, cfg["drives"][name]) for name in ("x", "y")}
+        self.sensor = ForceSensor(network, cfg["sensor"])
+        self.measure_map = dict(cfg["measurements"])
+        self.events = LinkEvents()
+        self.clamps = 0
+        self.controlword = State402.CW_DISABLE_VOLTAGE
+        self._fresh: set = set()
+        self._expected: set = set()
+        self._cond = threading.Condition()
+        self._last_tau = {"x": 0.0, "y": 0.0}
+        for drive in self.drives.values():
+            drive.node.emcy.add_callback(self._emcy_callback(drive.name))
+
+    # -- set-up ------------------------------------------------------------------------------
+    def configure(self) -> None:
+        """SDO configuration of every node and NMT start; no torque yet."""
+        c = self.cfg
+        for drive in self.drives.values():
+            drive.configure(c["mode"], c["abort_connection_option"], c["heartbeat_ms"])
+        self.sensor.configure()
+        self._watch_tpdos()
+        self.network.nmt.state = "OPERATIONAL"  # broadcast NMT start
+        for drive in self.drives.values():
+            drive.last_heartbeat = time.monotonic()
+
+    def _watch_tpdos(self) -> None:
+        nodes = [d.node for d in self.drives.values()]
+        if self.sensor.node is not None:
+            nodes.append(self.sensor.node)
+        else:
+            self._expected.add(("frame", 0))
+            self.network.subscribe(self.cfg["sensor"]["frame_cob_id"], self._on_sensor_frame)
+        for node in nodes:
+            for number, pdo_map in node.tpdo.map.items():
+                if pdo_map.enabled:
+                    self._expected.add((node.id, number))
+                    pdo_map.add_callback(self._mark((node.id, number)))
+
+    def _mark(self, key):
+        def callback(pdo_map) -> None:
+            with self._cond:
+                self._fresh.add(key)
+                self._cond.notify_all()
+        return callback
+
+    def _on_sensor_frame(self, can_id: int, data: bytes, timestamp: float) -> None:
+        self._mark(("frame", 0))(None)
+
+    def _emcy_callback(self, name: str):
+        def callback(err) -> None:
+            text = f"drive {name}: EMCY 0x{err.code:04X} ({err.get_desc() or 'no description'})"
+            if err.code:
+                log.warning(text)
+                self.events.emcy.append(text)
+        return callback
+
+    # -- one SYNC ------------------------------------------------------------------------------
+    def sync(self, controlwords: Mapping[str, int], permille: Mapping[str, int]) -> bool:
+        """Send the RPDOs and one SYNC; wait for every TPDO. False if one did not come."""
+        with self._cond:
+            self._fresh.clear()
+        for name, drive in self.drives.items():
+            drive.set_rpdo(controlwords[name], permille[name])
+        self.network.send_message(SYNC_COB_ID, b"")
+        deadline = time.monotonic() + self.cfg["tpdo_timeout_s"]
+        with self._cond:
+            while not self._expected <= self._fresh:
+                left = deadline - time.monotonic()
+                if left <= 0 or not self._cond.wait(left):
+                    if not self._expected <= self._fresh:
+                        self.events.missed_cycles += 1
+                        return False
+        return True
+
+    def transition(self, target: str, extra_cw: int = 0) -> None:
+        """Walk every drive to ``target``, one SYNC per step (canopen's State402 table)."""
+        for _ in range(self.cfg["max_state_syncs"]):
+            cws = {n: d.next_controlword(target) for n, d in self.drives.items()}
+            if all(cw is None for cw in cws.values()):
+                return
+            cws = {n: (target_cw(target) if cw is None else cw) | extra_cw for n, cw in cws.items()}
+            self.sync(cws, {n: 0 for n in self.drives})
+        states = ", ".join(f"{n}: {d.state}" for n, d in self.drives.items())
+        raise DriveError(f"drives did not reach {target} within "
+                         f"{self.cfg['max_state_syncs']} SYNCs ({states})")
+
+    def start(self) -> dict[str, float]:
+        """Bring the drives to OPERATION ENABLED; the last SYNC samples the plant at t0."""
+        self.configure()
+        self.transition("SWITCHED ON")
+        self.sync({n: CW_ENABLE for n in self.drives}, {n: 0 for n in self.drives})
+        not_enabled = {n: d.state for n, d in self.drives.items() if d.state != "OPERATION ENABLED"}
+        if not_enabled:
+            raise DriveError(f"drives not in OPERATION ENABLED after enable: {not_enabled}")
+        self.controlword = CW_ENABLE
+        return self.measurement()
+
+    def read_only(self) -> dict[str, float]:
+        """Dry run: one SYNC with the drives left disabled; the measurement it returns."""
+        self.sync({n: State402.CW_DISABLE_VOLTAGE for n in self.drives}, {n: 0 for n in self.drives})
+        return self.measurement()
+
+    def axis_commands(self, command: Mapping[str, float]) -> dict[str, int]:
+        """u1, u2 [N] -> 0x6071 per mille of each axis (allocation (11) and drive scaling)."""
+        tau = self.allocation.forces(command["u1"], command["u2"])
+        out = {}
+        for name, drive in self.drives.items():
+            out[name], clamped = drive.scaling.force_to_permille(tau[name])
+            self.clamps += clamped
+        return out
+
+    def exchange(self, command: Mapping[str, float]) -> dict[str, float] | None:
+        """Apply u1, u2 [N] over the next period; the measurement one SYNC later (None: lost)."""
+        permille = self.axis_commands(command)
+        ok = self.sync({n: self.controlword for n in self.drives}, permille)
+        return self.measurement() if ok else None
+
+    def measurement(self) -> dict[str, float]:
+        raw: dict[str, float] = {}
+        for drive in self.drives.values():
+            raw.update(drive.measurement())
+        raw.update(self.sensor.measurement())
+        raw.update({f"allocation.{k}": v for k, v in self.allocation.inputs(
+            {n: raw[f"{n}.torque"] for n in self.drives}).items()})
+        return {name: raw[source] for name, source in self.measure_map.items()}
+
+    # -- supervision ---------------------------------------------------------------------------
+    def problem(self) -> str | None:
+        """First reason to stop: a drive in FAULT or QUICK STOP, a lost heartbeat, an EMCY."""
+        for name, drive in self.drives.items():
+            if drive.state == "FAULT" or drive.state == "FAULT REACTION ACTIVE":
+                return f"drive {name} in FAULT (0x603F error code by EMCY: {self.events.emcy[-1:]})"
+            if drive.state != "OPERATION ENABLED":
+                return f"drive {name} left OPERATION ENABLED (now {drive.state})"
+            silent = time.monotonic() - drive.last_heartbeat
+            if silent > self.cfg["heartbeat_timeout_s"]:
+                text = f"drive {name}: no heartbeat for {silent:.3f} s"
+                if text not in self.events.heartbeat_lost:
+                    self.events.heartbeat_lost.append(text)
+                return text
+        if self.events.emcy and self.cfg["on_emcy"] == "quick_stop":
+            return self.events.emcy[-1]
+        return None
+
+    def fault_reset(self) -> bool:
+        """Fault reset (bit 7 rising edge) and re-enable; True if every drive is enabled again."""
+        self.events.fault_resets += 1
+        self.events.emcy.clear()
+        try:
+            self.transition("OPERATION ENABLED")
+        except DriveError as exc:
+            log.warning("fault reset failed: %s", exc)
+            return False
+        return True
+
+    def quick_stop(self) -> None:
+        """Quick stop every drive (controlword 0x0002, applied on the next SYNC)."""
+        self.controlword = CW_QUICK_STOP
+        self.sync({n: CW_QUICK_STOP for n in self.drives}, {n: 0 for n in self.drives})
+
+    def stop(self) -> None:
+        """Down to SWITCH ON DISABLED, then NMT pre-operational (no more TPDOs)."""
+        try:
+            self.transition("SWITCH ON DISABLED")
+        finally:
+            self.network.nmt.state = "PRE-OPERATIONAL"
+
+
+def target_cw(state: str) -> int:
+    """The controlword that keeps a drive in ``state``."""
+    return {"OPERATION ENABLED": CW_ENABLE, "SWITCHED ON": State402.CW_SWITCH_ON,
+            "READY TO SWITCH ON": State402.CW_SHUTDOWN}.get(state, State402.CW_DISABLE_VOLTAGE)

@@ -1,0 +1,111 @@
+"""Schema of the ``[cia402]`` and ``[safety]`` sections (built with smc_hil.config.Field).
+
+They are part of the one config schema of hil_configs/*.toml; see docs/deploying.md for the
+meaning of every key. Cross-field rules (a real bus needs ``[safety]``) are in
+:func:`check_cia402`.
+"""
+
+from __future__ import annotations
+
+from smc_hil.config import Field, check
+from smc_hil.errors import ConfigError
+
+SOURCES = ("x.position", "x.velocity", "x.torque", "y.position", "y.velocity", "y.torque",
+           "sensor.force", "allocation.u1", "allocation.u2")
+
+AXIS = {
+    "node_id": Field(int, lo=1, hi=127, doc="CANopen node-ID of the drive"),
+    "eds": Field(str, optional=True, doc="vendor EDS file; absent: the generic 402 dictionary"),
+    "rated_torque_Nm": Field(float, lo=0.0, lo_open=True, unit="N m", doc="0x6076"),
+    "gear_ratio": Field(float, lo=0.0, lo_open=True, unit="1",
+                        doc="motor revolutions per output revolution"),
+    "lead_m": Field(float, lo=0.0, lo_open=True, unit="m", doc="travel per output revolution"),
+    "counts_per_rev": Field(float, lo=1.0, unit="increments", doc="per motor revolution"),
+    "velocity_factor": Field(float, lo=0.0, lo_open=True, unit="1",
+                             doc="0x606C units per increment/s"),
+    "direction": Field(int, choices=(1, -1), doc="motor sense relative to the axis"),
+}
+
+SENSOR = {
+    "mode": Field(str, choices=("tpdo", "frame"), doc="CANopen TPDO 1 or an own frame"),
+    "node_id": Field(int, lo=1, hi=127, doc="CANopen node-ID (tpdo mode)"),
+    "eds": Field(str, optional=True, doc="sensor EDS file; absent: the generic dictionary"),
+    "object_index": Field(int, lo=0x2000, hi=0x9FFF, doc="force object mapped in TPDO 1"),
+    "frame_cob_id": Field(int, lo=0x001, hi=0x7FF, doc="frame mode: INTEGER32 LE in bytes 0-3"),
+    "counts_per_N": Field(float, lo=0.0, lo_open=True, unit="1/N"),
+    "direction": Field(int, choices=(1, -1)),
+}
+
+MEASUREMENTS = {
+    name: Field(str, choices=SOURCES, optional=True, doc=f"source of the controller's {name}")
+    for name in ("q1", "q1_dot", "lambda", "u2", "x1", "x2")
+}
+
+SIM = {
+    "rpdo_timeout_syncs": Field(int, lo=1, doc="SYNCs without RPDO = connection lost (0x6007)"),
+    "fault_kind": Field(str, choices=("none", "fault", "emcy", "heartbeat_loss")),
+    "fault_axis": Field(str, choices=("x", "y")),
+    "fault_at_s": Field(float, lo=0.0, unit="s", doc="simulated time of the injected fault"),
+    "emcy_code": Field(int, lo=0x1000, hi=0xFFFF, doc="EMCY error code of the injected fault"),
+}
+
+CIA402 = {
+    "mode": Field(str, choices=("cyclic_synchronous_torque", "profile_torque"),
+                  doc="0x6060: 10 or 4"),
+    "abort_connection_option": Field(int, choices=(0, 1, 2, 3),
+                                     doc="0x6007: 0 none, 1 fault, 2 disable voltage, 3 quick stop"),
+    "heartbeat_ms": Field(int, lo=1, hi=65535, unit="ms", doc="0x1017 written to every node"),
+    "heartbeat_timeout_s": Field(float, lo=0.0, lo_open=True, unit="s",
+                                 doc="master: drive heartbeat older than this stops the run"),
+    "tpdo_timeout_s": Field(float, lo=0.0, lo_open=True, unit="s",
+                            doc="wait for the TPDOs after each SYNC"),
+    "max_missed_cycles": Field(int, lo=1, doc="consecutive lost cycles before the safe action"),
+    "max_state_syncs": Field(int, lo=4, doc="SYNCs allowed for one state-machine walk"),
+    "on_emcy": Field(str, choices=("quick_stop", "log")),
+    "on_fault": Field(str, choices=("quick_stop", "reset"),
+                      doc="reset: fault reset and re-enable, up to fault_reset_attempts"),
+    "fault_reset_attempts": Field(int, lo=0, hi=10),
+    "dry_run": Field(bool, doc="only read the drives and print what would be commanded"),
+    "dry_run_cycles": Field(int, lo=1, doc="SYNCs read in a dry run"),
+    "allocation": {"gamma": Field(float, unit="1", doc="constraint line q2 = gamma q1, eq. (11)")},
+    "drives": {"x": AXIS, "y": AXIS},
+    "sensor": SENSOR,
+    "measurements": MEASUREMENTS,
+    "sim": SIM,
+}
+
+SAFETY = {
+    "max_abs_u1_N": Field(float, lo=0.0, lo_open=True, optional=True, unit="N"),
+    "max_abs_u2_N": Field(float, lo=0.0, lo_open=True, optional=True, unit="N"),
+    "max_rate_u1_N_per_s": Field(float, lo=0.0, lo_open=True, optional=True, unit="N/s"),
+    "max_rate_u2_N_per_s": Field(float, lo=0.0, lo_open=True, optional=True, unit="N/s"),
+    "q1_min_m": Field(float, optional=True, unit="m", doc="position window, lower end"),
+    "q1_max_m": Field(float, optional=True, unit="m", doc="position window, upper end"),
+}
+
+#: Sections this module adds to the one config schema.
+SECTIONS = {"cia402": CIA402, "safety": SAFETY}
+
+
+def check_cia402(data: dict, source: str) -> dict:
+    """Check the ``cia402`` and ``safety`` tables of a config; return them checked."""
+    out = {name: check(data.get(name, {}), schema, source, name + ".")
+           for name, schema in SECTIONS.items() if name in data or name == "safety"}
+    if "cia402" in out:
+        _cross_checks(out["cia402"], source)
+    return out
+
+
+def _cross_checks(c: dict, source: str) -> None:
+    x, y = c["drives"]["x"]["node_id"], c["drives"]["y"]["node_id"]
+    if x == y:
+        raise ConfigError(source, "cia402.drives.y.node_id", f"value {y} is also drives.x.node_id",
+                          "a node-ID different from every other node")
+    s = c["sensor"]
+    if s["mode"] == "tpdo" and s["node_id"] in (x, y):
+        raise ConfigError(source, "cia402.sensor.node_id", f"value {s['node_id']} is a drive's node-ID",
+                          "a node-ID different from every other node")
+    if c["heartbeat_ms"] / 1000 >= c["heartbeat_timeout_s"]:
+        raise ConfigError(source, "cia402.heartbeat_timeout_s",
+                          f"value {c['heartbeat_timeout_s']!r} is not above heartbeat_ms",
+                          "a timeout longer than the heartbeat period")

@@ -1,0 +1,70 @@
+"""Helpers of the CiA 402 tests: a simulated cell and a master on one in-process virtual bus."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import can
+import canopen
+
+from bridge.cia402.network import open_network
+
+from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
+from bridge.cia402.schema import check_cia402
+from bridge.cia402.sim_drive import SimCell, SimDrive, SimForceSensor
+from smc_hil.config import apply_overrides, load_toml
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM_CONFIG = ROOT / "hil_configs" / "cia402-sim.toml"
+_channels = itertools.count()
+
+
+class MassOnLine:
+    """Test double of the plant (not the physics under test): a mass m [kg] moving along the
+    line q2 = gamma q1 under u1 [N], with lambda = u2 - w [N]. Exact integration of a constant
+    force over each step, so the expected state is known in closed form."""
+
+    def __init__(self, m: float = 2.0, gamma: float = 0.2, w: float = 1.0) -> None:
+        self.m, self.gamma, self.w = m, gamma, w
+        self.q1 = self.v = 0.0
+        self.u2 = 0.0
+        self.steps = []
+
+    def step(self, t, h, inputs):
+        a = inputs["u1"] / self.m
+        self.q1 += self.v * h + 0.5 * a * h * h
+        self.v += a * h
+        self.u2 = inputs["u2"]
+        self.steps.append((t, dict(inputs)))
+        return self.outputs()
+
+    def outputs(self):
+        return {"q1": self.q1, "q2": self.gamma * self.q1, "q1_dot": self.v,
+                "lambda": self.u2 - self.w}
+
+
+def load_cia402(overrides=()) -> dict:
+    from bridge.cia402.schema import SECTIONS
+    data = apply_overrides(load_toml(SIM_CONFIG), overrides, SECTIONS)
+    return check_cia402(data, str(SIM_CONFIG))
+
+
+def make_network(channel: str) -> canopen.Network:
+    return open_network(can.Bus(interface="virtual", channel=channel))
+
+
+def sim_cell(network, cfg, plant, dt_s=1e-3):
+    c = cfg["cia402"]
+    drives = {n: SimDrive(network, c["drives"][n]["node_id"], AxisScaling.from_config(c["drives"][n]),
+                          c["sim"]["rpdo_timeout_syncs"]) for n in ("x", "y")}
+    s = c["sensor"]
+    sensor = SimForceSensor(network, s["node_id"], SensorScaling(s["counts_per_N"], s["direction"]),
+                            None if s["mode"] == "tpdo" else s["frame_cob_id"])
+    faults = {"kind": c["sim"]["fault_kind"], "axis": c["sim"]["fault_axis"],
+              "at_s": c["sim"]["fault_at_s"], "emcy_code": c["sim"]["emcy_code"]}
+    return SimCell(network, plant, Allocation(c["allocation"]["gamma"]), drives, sensor, dt_s, faults)
+
+
+def new_channel() -> str:
+    return f"cia402-test-{next(_channels)}"

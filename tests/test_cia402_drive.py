@@ -1,0 +1,118 @@
+"""CiA 402: drive-side state machine, scaling, and a master bringing simulated drives up over
+an in-process virtual bus (canopen LocalNode drives, BaseNode402 master)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from bridge.cia402 import state402 as sm
+from bridge.cia402.master import Cia402Link
+from bridge.cia402.network import close_network
+from bridge.cia402.scaling import Allocation, AxisScaling
+from cia402_helpers import MassOnLine, load_cia402, make_network, new_channel, sim_cell
+
+
+def test_state_machine_walks_up_and_down():
+    m = sm.DriveStateMachine()
+    m.power_on()
+    assert m.state == sm.DISABLED
+    for cw, state in ((0x06, sm.READY), (0x07, sm.SWITCHED_ON), (0x0F, sm.ENABLED),
+                      (0x02, sm.QUICK_STOP), (0x0F, sm.ENABLED), (0x00, sm.DISABLED)):
+        assert m.apply(cw) == state
+    assert not m.torque_enabled
+
+
+def test_fault_needs_rising_edge_of_reset_bit():
+    m = sm.DriveStateMachine()
+    m.power_on()
+    for cw in (0x06, 0x07, 0x0F):
+        m.apply(cw)
+    m.fault()
+    assert m.apply(0x0F) == sm.FAULT  # FAULT REACTION ACTIVE -> FAULT, enable is ignored
+    assert m.apply(0x80) == sm.DISABLED  # rising edge of bit 7
+    m.fault()
+    m.apply(0x80)
+    assert m.apply(0x80) == sm.FAULT  # bit 7 held high is no new edge
+
+
+@pytest.mark.parametrize("code,state", [(0, sm.ENABLED), (1, sm.FAULT_REACTION),
+                                        (2, sm.DISABLED), (3, sm.QUICK_STOP)])
+def test_abort_connection_option_codes(code, state):
+    m = sm.DriveStateMachine()
+    m.power_on()
+    for cw in (0x06, 0x07, 0x0F):
+        m.apply(cw)
+    m.abort_connection(code)
+    assert m.state == state
+
+
+def test_allocation_is_inverted_exactly():
+    alloc = Allocation(0.2)
+    tau = alloc.forces(3.0, -1.5)
+    back = alloc.inputs(tau)
+    assert back["u1"] == pytest.approx(3.0, abs=1e-12)
+    assert back["u2"] == pytest.approx(-1.5, abs=1e-12)
+    # u2 acts along the normal J' = [-gamma, 1] / k of eq. (11)
+    assert alloc.forces(0.0, 1.0)["x"] == pytest.approx(-0.2 / math.sqrt(1.04))
+
+
+def test_axis_scaling_units():
+    s = AxisScaling(rated_torque_Nm=0.032, gear_ratio=2.0, lead_m=0.02, counts_per_rev=4096,
+                    velocity_factor=1.0, direction=-1)
+    assert s.rated_force_N == pytest.approx(0.032 * 2.0 * 2 * math.pi / 0.02)
+    assert s.force_to_permille(s.rated_force_N / 2) == (-500, False)
+    assert s.force_to_permille(1e6)[1] is True  # beyond INTEGER16: clamped and reported
+    assert s.counts_to_position(s.position_to_counts(0.123)) == pytest.approx(0.123, abs=s.m_per_count)
+    assert s.units_to_velocity(s.velocity_to_units(-0.4)) == pytest.approx(-0.4, abs=s.m_per_count)
+
+
+@pytest.fixture
+def cell_and_link():
+    cfg = load_cia402()
+    channel = new_channel()
+    sim_net, master_net = make_network(channel), make_network(channel)
+    plant = MassOnLine(gamma=cfg["cia402"]["allocation"]["gamma"])
+    cell = sim_cell(sim_net, cfg, plant)
+    link = Cia402Link(master_net, cfg["cia402"])
+    yield cell, link, plant, cfg
+    close_network(master_net)
+    close_network(sim_net)
+
+
+def test_bring_up_reaches_operation_enabled_with_configured_objects(cell_and_link):
+    cell, link, plant, cfg = cell_and_link
+    meas = link.start()
+    assert {n: d.state for n, d in link.drives.items()} == {"x": "OPERATION ENABLED",
+                                                            "y": "OPERATION ENABLED"}
+    for name, drive in cell.drives.items():
+        assert drive.get(0x6061) == 10  # cyclic synchronous torque
+        assert drive.get(0x6007) == cfg["cia402"]["abort_connection_option"]
+        assert drive.get(0x1017) == cfg["cia402"]["heartbeat_ms"]
+        rpdo = [(v.index, v.subindex) for v in drive.node.rpdo[1]]
+        tpdo = [[v.index for v in drive.node.tpdo[n]] for n in (1, 2)]
+        assert rpdo == [(0x6040, 0), (0x6071, 0)]
+        assert tpdo == [[0x6041, 0x6077], [0x6064, 0x606C]]
+        assert drive.node.rpdo[1].trans_type == 1
+    assert cell.released and cell.k == 0  # t0 is the enabling SYNC: no step before it
+    assert meas == {"q1": 0.0, "q1_dot": 0.0, "lambda": -1.0, "u2": 0.0}
+    link.stop()
+    assert {d.machine.state for d in cell.drives.values()} == {sm.DISABLED}
+
+
+def test_constant_command_moves_the_mass_as_predicted(cell_and_link):
+    cell, link, plant, cfg = cell_and_link
+    link.start()
+    for _ in range(500):
+        meas = link.exchange({"u1": 2.0, "u2": 3.0})
+    link.stop()
+    t = 0.5
+    u1 = plant.steps[0][1]["u1"]  # what the drives applied after per-mille quantization
+    assert u1 == pytest.approx(2.0, abs=0.01)
+    assert meas["q1"] == pytest.approx(0.5 * u1 / plant.m * t * t, rel=1e-6)
+    assert meas["q1_dot"] == pytest.approx(u1 / plant.m * t, rel=1e-6)
+    assert meas["lambda"] == pytest.approx(3.0 - 1.0, abs=0.02)
+    assert meas["u2"] == pytest.approx(3.0, abs=0.02)
+    assert [s[0] for s in plant.steps[:3]] == [0.0, 0.001, 0.002]  # t_k = k dt, no drift
+    assert link.events.missed_cycles == 0
