@@ -1,0 +1,271 @@
+"""The plant FMU as a Python object: a thin, fast wrapper over FMPy's FMU2Slave / FMU3Slave.
+
+Value-reference arrays and ctypes buffers are resolved once at construction, and the hot path
+(:meth:`FmuPlant.step`) calls the raw ``fmi2SetReal/fmi2DoStep/fmi2GetReal`` (or the FMI 3
+``Float64`` equivalents) directly, without FMPy's per-call argument logging.
+
+>>> with FmuPlant("ConstrainedRobot", params={"mu": 0.15}) as plant:   # doctest: +SKIP
+...     plant.initialize()
+...     y = plant.step(0.0, 1e-3, {"u1": 3.0, "u2": 0.0})
+"""
+
+from __future__ import annotations
+
+import ctypes
+import shutil
+import tempfile
+import weakref
+from collections.abc import Mapping
+from pathlib import Path
+
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
+from fmpy.fmi2 import fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
+from fmpy.fmi3 import FMU3Slave, fmi3LogMessageCallback
+
+from smc_hil.errors import SmcHilError, UserError
+
+#: Every FmuPlant not yet closed (the test suite's leak check reads this).
+OPEN_PLANTS: "weakref.WeakSet[FmuPlant]" = weakref.WeakSet()
+
+_STATUS = ("OK", "Warning", "Discard", "Error", "Fatal", "Pending")
+_libc = ctypes.CDLL(None)
+
+
+class PlantError(SmcHilError):
+    """An FMU call returned an error status; the message carries the FMU's log lines."""
+
+
+class FmuPlant:
+    """One instance of a plant FMU (see ``docs/interfaces.md``).
+
+    Parameters
+    ----------
+    model : ``"ConstrainedRobot"`` or ``"FrictionDrive1D"``.
+    fmi_version : ``"2.0"`` or ``"3.0"``.
+    params : parameter name -> value in SI units (e.g. ``{"m1": 1.5}`` [kg]); set before
+        initialization, checked by the FMU at exit of initialization mode.
+    fmu_path : use this ``.fmu`` instead of the cached build from ``fmu_src.build.ensure_fmu``.
+    """
+
+    def __init__(self, model: str, fmi_version: str = "2.0", params: Mapping[str, float] = {},
+                 fmu_path: str | Path | None = None) -> None:
+        if fmu_path is None:
+            from fmu_src.build import ensure_fmu
+            fmu_path = ensure_fmu(model, fmi_version)
+        self.model, self.fmi_version = model, fmi_version
+        self.messages: list[str] = []
+        md = read_model_description(str(fmu_path))
+        if md.fmiVersion != fmi_version:
+            raise UserError(f"{fmu_path}: FMI version is {md.fmiVersion}, expected {fmi_version}")
+        variables = {v.name: v for v in md.modelVariables}
+        self._vr = {name: v.valueReference for name, v in variables.items()}
+        self.input_names = tuple(v.name for v in md.modelVariables if v.causality == "input")
+        self.output_names = tuple(v.name for v in md.modelVariables if v.causality == "output")
+        self._params = dict(params)
+        parameters = {v.name for v in md.modelVariables if v.causality == "parameter"}
+        unknown = sorted(set(self._params) - parameters)
+        if unknown:
+            raise UserError(f"{model}: unknown parameter(s) {', '.join(unknown)} "
+                            f"(allowed: {', '.join(sorted(parameters))})")
+        self._in_vr = (ctypes.c_uint * len(self.input_names))(*[self._vr[n] for n in self.input_names])
+        self._in_val = (ctypes.c_double * len(self.input_names))()
+        self._in_index = {n: i for i, n in enumerate(self.input_names)}
+        self._out_vr = (ctypes.c_uint * len(self.output_names))(*[self._vr[n] for n in self.output_names])
+        self._out_val = (ctypes.c_double * len(self.output_names))()
+        self._unzip = tempfile.mkdtemp(prefix="smc_fmu_")
+        extract(str(fmu_path), self._unzip)
+        cls = FMU2Slave if fmi_version == "2.0" else FMU3Slave
+        token = md.guid if fmi_version == "2.0" else md.instantiationToken
+        self._fmu = cls(guid=token, unzipDirectory=self._unzip,
+                        modelIdentifier=md.coSimulation.modelIdentifier, instanceName=model)
+        self._component = None
+        self._initialized = False
+        OPEN_PLANTS.add(self)
+
+    # ---- life cycle ----------------------------------------------------------------------
+
+    def _log2(self, env, name, status, category, message) -> None:
+        self.messages.append(f"[{_STATUS[status] if 0 <= status < 6 else status}] {message.decode(errors='replace')}")
+
+    def _log3(self, env, status, category, message) -> None:
+        self.messages.append(f"[{_STATUS[status] if 0 <= status < 6 else status}] {message.decode(errors='replace')}")
+
+    def initialize(self, start_time: float = 0.0) -> None:
+        """Instantiate the FMU, set the parameters and initialize it at ``start_time`` [s]."""
+        if self._component is not None:
+            raise PlantError(f"{self.model}: initialize() called twice")
+        f = self._fmu
+        if self.fmi_version == "2.0":
+            from fmpy.logging import addLoggerProxy
+            cb = fmi2CallbackFunctions()
+            cb.logger = fmi2CallbackLoggerTYPE(self._log2)
+            cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(_libc.calloc)
+            cb.freeMemory = fmi2CallbackFreeMemoryTYPE(_libc.free)
+            addLoggerProxy(ctypes.byref(cb))
+            self._callbacks = cb
+            self._guarded(lambda: f.instantiate(callbacks=cb))
+            self._component = f.component
+            self._guarded(lambda: f.setupExperiment(startTime=start_time))
+            self._guarded(f.enterInitializationMode)
+        else:
+            self._logger = fmi3LogMessageCallback(self._log3)
+            self._guarded(lambda: f.instantiate(logMessage=self._logger))
+            self._component = f.component
+            self._guarded(lambda: f.enterInitializationMode(startTime=start_time))
+        if self._params:
+            names = list(self._params)
+            self._guarded(lambda: self._set([self._vr[n] for n in names], [float(self._params[n]) for n in names]))
+        self._guarded(f.exitInitializationMode)
+        self._bind_raw()
+        self._initialized = True
+
+    def _set(self, vrs: list[int], values: list[float]) -> None:
+        if self.fmi_version == "2.0":
+            self._fmu.setReal(vrs, values)
+        else:
+            self._fmu.setFloat64(vrs, values)
+
+    def _bind_raw(self) -> None:
+        """Resolve the raw C functions used on the hot path (no FMPy call logging)."""
+        dll, c = self._fmu.dll, ctypes.c_void_p(self._component)
+        self._c = c
+        if self.fmi_version == "2.0":
+            self._raw_set, self._raw_get = dll.fmi2SetReal, dll.fmi2GetReal
+            self._raw_step = dll.fmi2DoStep
+            self._raw_step.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int]
+            for fn in (self._raw_set, self._raw_get):
+                fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p]
+        else:
+            self._raw_set, self._raw_get = dll.fmi3SetFloat64, dll.fmi3GetFloat64
+            for fn in (self._raw_set, self._raw_get):
+                fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p,
+                               ctypes.c_size_t]
+            self._raw_step = dll.fmi3DoStep
+            self._raw_step.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_bool,
+                                       ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+            self._flags = (ctypes.c_bool * 3)()
+            self._last_time = ctypes.c_double()
+        for fn in (self._raw_set, self._raw_get, self._raw_step):
+            fn.restype = ctypes.c_int
+
+    def _guarded(self, call):
+        try:
+            return call()
+        except Exception as exc:   # FMPy raises FMICallException (or plain Exception)
+            raise PlantError(self._describe(str(exc))) from exc
+
+    def _describe(self, what: str) -> str:
+        log = "; ".join(self.messages[-3:]) or "no log message"
+        return f"{self.model} (FMI {self.fmi_version}): {what}: {log}"
+
+    def _check(self, status: int, what: str) -> None:
+        if status > 1:   # Discard, Error, Fatal
+            raise PlantError(self._describe(f"{what} returned {_STATUS[status] if status < 6 else status}"))
+
+    # ---- stepping ------------------------------------------------------------------------
+
+    def _require(self) -> None:
+        if not self._initialized:
+            raise PlantError(f"{self.model}: call initialize() first (or the plant is closed)")
+
+    def step(self, t: float, h: float, inputs: Mapping[str, float]) -> dict[str, float]:
+        """Set ``inputs`` [N], advance from ``t`` to ``t + h`` [s]; return the outputs at ``t + h``.
+
+        Inputs not named keep their previous value (start value 0 N).
+        """
+        self._require()
+        try:
+            for name, value in inputs.items():
+                self._in_val[self._in_index[name]] = value
+        except KeyError as exc:
+            raise UserError(f"{self.model}: unknown input {exc} (allowed: {', '.join(self.input_names)})") from None
+        n = len(self.input_names)
+        if self.fmi_version == "2.0":
+            self._check(self._raw_set(self._c, self._in_vr, n, self._in_val), "fmi2SetReal")
+            self._check(self._raw_step(self._c, t, h, 1), "fmi2DoStep")
+        else:
+            self._check(self._raw_set(self._c, self._in_vr, n, self._in_val, n), "fmi3SetFloat64")
+            fl = self._flags
+            self._check(self._raw_step(self._c, t, h, True, ctypes.byref(fl, 0), ctypes.byref(fl, 1),
+                                       ctypes.byref(fl, 2), ctypes.byref(self._last_time)), "fmi3DoStep")
+        return self.outputs()
+
+    def outputs(self) -> dict[str, float]:
+        """Current outputs (name -> value, SI units)."""
+        self._require()
+        n = len(self.output_names)
+        if self.fmi_version == "2.0":
+            self._check(self._raw_get(self._c, self._out_vr, n, self._out_val), "fmi2GetReal")
+        else:
+            self._check(self._raw_get(self._c, self._out_vr, n, self._out_val, n), "fmi3GetFloat64")
+        return dict(zip(self.output_names, self._out_val))
+
+    # ---- FMU state -----------------------------------------------------------------------
+
+    def get_state(self) -> bytes:
+        """Serialized FMU state (time, integrator state, inputs, parameters) as bytes."""
+        self._require()
+        f = self._fmu
+        state = self._guarded(f.getFMUstate if self.fmi_version == "2.0" else f.getFMUState)
+        try:
+            ser = f.serializeFMUstate(state) if self.fmi_version == "2.0" else f.serializeFMUState(state)
+            return bytes(ser)
+        finally:
+            (f.freeFMUstate if self.fmi_version == "2.0" else f.freeFMUState)(state)
+
+    def set_state(self, state: bytes) -> None:
+        """Restore a state returned by :meth:`get_state` (same model and FMI version)."""
+        self._require()
+        f = self._fmu
+        if self.fmi_version == "2.0":
+            s = self._guarded(lambda: f.deSerializeFMUstate(state))
+            try:
+                self._guarded(lambda: f.setFMUstate(s))
+            finally:
+                f.freeFMUstate(s)
+        else:
+            s = self._guarded(lambda: f.deserializeFMUState(state))
+            try:
+                self._guarded(lambda: f.setFMUState(s))
+            finally:
+                f.freeFMUState(s)
+        # the inputs held in the restored state become the ones the next step() starts from
+        vals = (ctypes.c_double * len(self.input_names))()
+        n = len(self.input_names)
+        if self.fmi_version == "2.0":
+            self._raw_get(self._c, self._in_vr, n, vals)
+        else:
+            self._raw_get(self._c, self._in_vr, n, vals, n)
+        ctypes.memmove(self._in_val, vals, ctypes.sizeof(vals))
+
+    def close(self) -> None:
+        """Terminate and free the instance, unload the library, remove the unzipped files."""
+        if getattr(self, "_fmu", None) is None:
+            return
+        f, self._fmu = self._fmu, None
+        self._initialized = False
+        try:
+            if self._component is not None:
+                try:
+                    f.terminate()
+                except Exception:
+                    pass   # terminate is refused in the Error state; freeing is still right
+                f.freeInstance()
+            else:
+                f.freeLibrary()
+        finally:
+            OPEN_PLANTS.discard(self)
+            shutil.rmtree(self._unzip, ignore_errors=True)
+
+    def __enter__(self) -> "FmuPlant":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:
+            pass

@@ -1,0 +1,127 @@
+"""Build the plant FMUs with gcc against the FMI headers shipped by FMPy.
+
+>>> from fmu_src.build import ensure_fmu
+>>> path = ensure_fmu("ConstrainedRobot", "2.0")     # doctest: +SKIP
+
+Each FMU carries its C sources (FMI 2 ``<SourceFiles>``, FMI 3 ``sources/buildDescription.xml``)
+so ``fmpy compile`` can rebuild it on another platform.  The sources compiled here are exactly
+the files copied into ``sources/``: the generated ``vars.h`` and the model's ``config.h`` are
+written next to the shared C files in a staging directory.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import tempfile
+import zipfile
+from pathlib import Path
+
+import fmpy
+
+from fmu_src import describe
+from fmu_src.variables import FMI_VERSIONS, MODELS
+from smc_hil.errors import UserError
+
+HERE = Path(__file__).resolve().parent
+C_DIR = HERE / "c"
+REPO_ROOT = HERE.parent
+CACHE_DIR = REPO_ROOT / "build" / "fmus"
+FMI_HEADERS = Path(fmpy.__file__).resolve().parent / "c-code"
+COMMON_SOURCES = ["cosim.c", "stickslip.c"]
+HEADERS = ["model.h", "stickslip.h"]
+SHIM = {"2.0": "fmi2_shim.c", "3.0": "fmi3_shim.c"}
+CFLAGS = ["-O2", "-std=c99", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall", "-Wextra"]
+
+
+def _check(model: str, fmi_version: str) -> None:
+    if model not in MODELS:
+        raise UserError(f"unknown model {model!r} (allowed: {', '.join(MODELS)})")
+    if fmi_version not in FMI_VERSIONS:
+        raise UserError(f"unknown FMI version {fmi_version!r} (allowed: {', '.join(FMI_VERSIONS)})")
+
+
+def fmu_name(model: str, fmi_version: str) -> str:
+    """File name of a built FMU, e.g. ``ConstrainedRobot_fmi2.fmu``."""
+    return f"{model}_fmi{fmi_version[0]}.fmu"
+
+
+def source_files(model: str, fmi_version: str) -> list[str]:
+    """The C files compiled into the binary (in the FMU's ``sources/`` folder)."""
+    return [MODELS[model].c_source, *COMMON_SOURCES, SHIM[fmi_version]]
+
+
+def _stage(model: str, fmi_version: str, root: Path) -> Path:
+    """Write the unzipped FMU tree (without binaries) under root; return its sources dir."""
+    m = MODELS[model]
+    src = root / "sources"
+    src.mkdir(parents=True)
+    for name in source_files(model, fmi_version) + HEADERS:
+        shutil.copy2(C_DIR / name, src / name)
+    shutil.copy2(C_DIR / model / "config.h", src / "config.h")
+    (src / "vars.h").write_text(describe.c_header(m))
+    files = source_files(model, fmi_version)
+    if fmi_version == "2.0":
+        xml = describe.fmi2_model_description(m, files)
+    else:
+        h = m.by_name()["h_internal"].start
+        xml = describe.fmi3_model_description(m, h)
+        (src / "buildDescription.xml").write_text(describe.fmi3_build_description(m, files))
+    (root / "modelDescription.xml").write_text(xml)
+    return src
+
+
+def _compile(model: str, fmi_version: str, src: Path, out_so: Path) -> None:
+    out_so.parent.mkdir(parents=True, exist_ok=True)
+    cmd = ["gcc", *CFLAGS, f"-I{src}", f"-I{FMI_HEADERS}",
+           *[str(src / f) for f in source_files(model, fmi_version)], "-o", str(out_so), "-lm"]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    if res.returncode != 0:
+        raise RuntimeError(f"gcc failed for {model} FMI {fmi_version}:\n{res.stderr}")
+
+
+def _zip(root: Path, out: Path) -> None:
+    with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as zf:
+        for path in sorted(root.rglob("*")):
+            if path.is_file():
+                zf.write(path, path.relative_to(root).as_posix())
+
+
+def build_fmu(model: str, fmi_version: str, out_dir: str | os.PathLike) -> Path:
+    """Compile one FMU into ``out_dir`` and return its path.
+
+    The FMU is assembled in a temporary directory next to the target and moved into place with
+    an atomic rename, so concurrent builders never see a half-written file.
+    """
+    _check(model, fmi_version)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    target = out_dir / fmu_name(model, fmi_version)
+    with tempfile.TemporaryDirectory(dir=out_dir, prefix=".build-") as tmp:
+        root = Path(tmp) / "fmu"
+        src = _stage(model, fmi_version, root)
+        _compile(model, fmi_version, src, root / "binaries" / "linux64" / f"{model}.so")
+        staged = Path(tmp) / target.name
+        _zip(root, staged)
+        os.replace(staged, target)
+    return target
+
+
+def build_all(out_dir: str | os.PathLike) -> list[Path]:
+    """Build all four FMUs (both models, both FMI versions) into ``out_dir``."""
+    return [build_fmu(m, v, out_dir) for m in MODELS for v in FMI_VERSIONS]
+
+
+def _newest_source_mtime() -> float:
+    paths = [*C_DIR.rglob("*.[ch]"), *HERE.glob("*.py")]
+    return max(p.stat().st_mtime for p in paths)
+
+
+def ensure_fmu(model: str, fmi_version: str) -> Path:
+    """Return a built FMU from the cache ``build/fmus/``, rebuilding it if any source is newer."""
+    _check(model, fmi_version)
+    target = CACHE_DIR / fmu_name(model, fmi_version)
+    if not target.exists() or target.stat().st_mtime < _newest_source_mtime():
+        build_fmu(model, fmi_version, CACHE_DIR)
+    return target

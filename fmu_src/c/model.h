@@ -1,0 +1,77 @@
+/* Contract between the physics (model_*.c) and the FMI shims (fmi2_shim.c, fmi3_shim.c).
+ *
+ * The instance holds time, a bitmask state and the model data; every model implements the
+ * functions declared at the end.  Model code never sees fmi2/fmi3 types: statuses are the
+ * values shared by both standards (OK=0 ... Fatal=4). */
+#ifndef SMC_MODEL_H
+#define SMC_MODEL_H
+
+#include <stdarg.h>
+#include <stddef.h>
+#include <stdint.h>
+
+typedef enum { OK = 0, Warning = 1, Discard = 2, Error = 3, Fatal = 4 } Status;
+
+/* One bit per FMI state, so each API function can declare the mask of states it accepts. */
+typedef enum {
+    StateInstantiated = 1 << 0,
+    StateInitializationMode = 1 << 1,
+    StateStepMode = 1 << 2,     /* FMI 2 stepComplete, FMI 3 Step Mode */
+    StateTerminated = 1 << 3,
+    StateError = 1 << 4,
+    StateFatal = 1 << 5
+} ModelState;
+
+/* Stick/slip mode of the switch friction model. */
+typedef enum { ModeStick = 0, ModeSlipPos = 1, ModeSlipNeg = -1 } FrictionMode;
+
+#include "config.h"   /* MODEL_IDENTIFIER, INSTANTIATION_TOKEN, ModelData; includes vars.h */
+
+struct ModelInstance;
+typedef void (*LogFunction)(struct ModelInstance *inst, Status status, const char *category,
+                            const char *message);
+
+typedef struct ModelInstance {
+    char *instanceName;
+    LogFunction log;          /* set by the shim; NULL means "no logger" */
+    const void *fmiContext;   /* FMI 2 callback struct or FMI 3 environment (shim owned) */
+    const void *fmiLogger;    /* FMI 3 log callback (shim owned) */
+    int loggingOn;
+    ModelState state;
+    double startTime;         /* t0 of the internal grid */
+    double time;              /* current communication point */
+    uint64_t nSteps;          /* internal grid index: grid time = t0 + nSteps * h_internal */
+    ModelData md;
+} ModelInstance;
+
+/* ---- implemented once in cosim.c ---------------------------------------------------- */
+void logError(ModelInstance *inst, const char *fmt, ...);
+void logInfo(ModelInstance *inst, const char *fmt, ...);
+const char *stateName(ModelState s);
+int checkState(ModelInstance *inst, const char *fname, int allowed);
+ModelInstance *createInstance(const char *name, LogFunction log, const void *context,
+                              const void *logger, int loggingOn);
+void freeInstance(ModelInstance *inst);
+void resetInstance(ModelInstance *inst);
+Status getFloat64(ModelInstance *inst, const unsigned int vr[], size_t n, double values[]);
+Status setFloat64(ModelInstance *inst, const unsigned int vr[], size_t n, const double values[]);
+Status enterInitialization(ModelInstance *inst, double startTime);
+Status exitInitialization(ModelInstance *inst);
+Status doStep(ModelInstance *inst, double currentCommunicationPoint, double step);
+size_t stateSize(void);
+Status saveState(ModelInstance *inst, double *buffer, size_t n);
+Status restoreState(ModelInstance *inst, const double *buffer, size_t n);
+
+/* ---- implemented by every model (model_*.c) ------------------------------------------ */
+/* Check parameter ranges, logging name and value of each bad one; OK or Error. */
+Status modelCheckParameters(ModelInstance *inst);
+/* Load start values of the states (q1_start, ...) into the integrator state. */
+void modelInitialize(ModelData *md);
+/* Advance the physics by dt seconds (0 < dt <= h_internal) with the inputs held. */
+Status modelStep(ModelInstance *inst, double dt);
+/* Recompute the outputs in md->v from the state and inputs. */
+void modelOutputs(ModelData *md);
+/* Internal step size h_internal [s]. */
+double modelStepSize(const ModelData *md);
+
+#endif

@@ -1,0 +1,75 @@
+/* FrictionDrive1D: the one-DOF system of Bartolini & Punta, section 2,
+ *     x1' = x2,  x2' = f(x1, x2) + g(x1) u - C(x2) sign(x2),
+ * with the documented choice of a mass m on a spring k_s with viscous damping b:
+ *     f(x1, x2) = -(k_s x1 + b x2)/m,  g(x1) = 1/m,
+ * and the Stribeck friction force C(x2) = Cc + (Cs - Cc) exp(-(x2/v_s)^2) [N] (the paper's
+ * C is this force divided by m).  Stick/slip is handled by the switch model of stickslip.c
+ * (why: see there): at rest the body stays stuck while |u - k_s x1| <= Cs. */
+#include <math.h>
+#include "model.h"
+
+#define P(name) (md->v[vr_##name])
+
+static double stribeck(const ModelData *md, double v) {
+    double r = v / P(v_s);
+    return P(Cc) + (P(Cs) - P(Cc)) * exp(-r * r);
+}
+
+static int slipAccel(const void *p, double x, double v, int sigma, double *a) {
+    const ModelData *md = p;
+    *a = (-P(k_s) * x - P(b) * v + P(u) - sigma * stribeck(md, v)) / P(m);
+    return 0;
+}
+
+static double appliedForce(const void *p, double x) {
+    const ModelData *md = p;
+    return P(u) - P(k_s) * x;
+}
+
+static double staticLimit(const void *p, double x) {
+    const ModelData *md = p;
+    (void)x;
+    return P(Cs);
+}
+
+static const SwitchPhysics PHYSICS = {slipAccel, appliedForce, staticLimit};
+
+#define REQUIRE(cond, name, text)                                                        \
+    if (!(cond)) {                                                                        \
+        logError(inst, "parameter %s = %.17g out of range: " text, #name, P(name));       \
+        status = Error;                                                                   \
+    }
+
+Status modelCheckParameters(ModelInstance *inst) {
+    const ModelData *md = &inst->md;
+    Status status = OK;
+    REQUIRE(P(m) > 0.0, m, "must be > 0");
+    REQUIRE(P(k_s) >= 0.0, k_s, "must be >= 0");
+    REQUIRE(P(b) >= 0.0, b, "must be >= 0");
+    REQUIRE(P(Cc) >= 0.0, Cc, "must be >= 0");
+    REQUIRE(P(Cs) >= P(Cc), Cs, "must be >= Cc");
+    REQUIRE(P(v_s) > 0.0, v_s, "must be > 0");
+    REQUIRE(P(h_internal) > 0.0 && P(h_internal) <= 1.0, h_internal, "must be in (0, 1] s");
+    return status;
+}
+
+void modelInitialize(ModelData *md) {
+    md->s.x = P(x1_start);
+    md->s.v = P(x2_start);
+    md->s.mode = md->s.v > 0.0 ? ModeSlipPos : (md->s.v < 0.0 ? ModeSlipNeg : ModeStick);
+}
+
+double modelStepSize(const ModelData *md) { return P(h_internal); }
+
+Status modelStep(ModelInstance *inst, double dt) {
+    return switchStep(&PHYSICS, &inst->md, &inst->md.s, dt) ? Error : OK;
+}
+
+void modelOutputs(ModelData *md) {
+    const SwitchState *s = &md->s;
+    P(x1) = s->x;
+    P(x2) = s->v;
+    P(friction) = s->mode == ModeStick ? -appliedForce(md, s->x)
+                                       : -s->mode * stribeck(md, s->v);
+    P(stuck) = s->mode == ModeStick ? 1.0 : 0.0;
+}

@@ -1,0 +1,31 @@
+/* Switch (stick/slip) friction integrator shared by the plant models.
+ *
+ * A one-degree-of-freedom mechanical coordinate (x, v) moves either in stick mode (v == 0.0
+ * exactly, x frozen) or in slip mode with a fixed direction sigma = +1/-1.  The model supplies
+ * three functions of its own physics; this file owns mode switching and event location. */
+#ifndef SMC_STICKSLIP_H
+#define SMC_STICKSLIP_H
+
+typedef struct {
+    /* Acceleration in slip with direction sigma at (x, v); returns 0 on success, nonzero when
+     * the slip equations have no consistent solution (then the step fails). */
+    int (*slipAccel)(const void *md, double x, double v, int sigma, double *a);
+    /* Net non-friction force along the coordinate at rest (x, v = 0) [N]. */
+    double (*appliedForce)(const void *md, double x);
+    /* Static friction limit at rest [N], >= 0 (breakaway when |applied| exceeds it). */
+    double (*staticLimit)(const void *md, double x);
+} SwitchPhysics;
+
+typedef struct {
+    double x;    /* position [m] */
+    double v;    /* velocity [m/s]; exactly 0.0 in stick */
+    int mode;    /* 0 stick, +1 / -1 slip direction */
+} SwitchState;
+
+/* Advance by dt [s] (one internal step or its shortened remainder).  Returns 0 on success. */
+int switchStep(const SwitchPhysics *p, const void *md, SwitchState *s, double dt);
+
+/* Stick test at rest: 1 if the static friction holds the applied force. */
+int switchHolds(const SwitchPhysics *p, const void *md, double x);
+
+#endif
