@@ -1,0 +1,319 @@
+"""Scenarios: ``hil_configs/scenarios/<name>.toml`` checked against a schema, then built into a
+controller object.
+
+The schema carries types, ranges and units only; the values live in the TOML files. Two
+families share the machinery: ``robot`` (ConstrainedRobot: mass, cartesian, cartesian-adaptive)
+and ``drive`` (FrictionDrive1D: friction-1dof); ``scenario.family`` selects the schema.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable
+
+from smc_hil import CONFIG_DIR
+from smc_hil.config import Field, Schema, apply_overrides, check, load_toml
+from smc_hil.errors import ConfigError, UserError
+
+from controller import bounds as _bounds
+from controller.cartesian import Adaptation, CartesianController, RobotModel
+from controller.conditions import ConditionReport, check_conditions
+from controller.friction1d import FrictionController
+from controller.laws import FirstOrderSMC, Limits, PIDLaw, SubOptimalLaw, SuperTwisting
+from controller.references import LambdaRef, PointToPoint, Reversing, Setpoint
+from controller.suboptimal import SubOptimalParams
+
+SCENARIO_DIR = CONFIG_DIR / "scenarios"
+CONTROLLER_KINDS = ("suboptimal", "super-twisting", "smc1", "pid")
+FMU_MODEL = {"robot": "ConstrainedRobot", "drive": "FrictionDrive1D"}
+
+POS = dict(lo=0.0, lo_open=True)
+NONNEG = dict(lo=0.0)
+FRACTION = dict(lo=0.0, hi=1.0, lo_open=True)
+BETA = dict(lo=0.0, hi=1.0, hi_open=True)
+
+RUN = {
+    "family": Field(str, choices=tuple(FMU_MODEL), doc="which schema and FMU model"),
+    "description": Field(str, doc="one line shown in metrics"),
+    "duration_s": Field(float, **POS, unit="s"),
+    "rate_hz": Field(float, lo=1.0, hi=1e6, unit="Hz", doc="control rate = FMU communication rate"),
+    "fmi_version": Field(str, choices=("2.0", "3.0")),
+    "controller": Field(str, choices=CONTROLLER_KINDS, doc="default controller kind"),
+}
+
+
+def _subopt(suffix: str, unit: str) -> Schema:
+    return {f"V_M{suffix}": Field(float, **POS, unit=unit),
+            f"alpha_star{suffix}": Field(float, **FRACTION),
+            f"beta{suffix}": Field(float, **BETA)}
+
+
+ROBOT_SCHEMA: Schema = {
+    "scenario": RUN,
+    "plant": {  # handed to the FMU as parameters
+        "m1": Field(float, **POS, unit="kg"), "m2": Field(float, **POS, unit="kg"),
+        "gamma": Field(float, lo=-10.0, hi=10.0), "mu": Field(float, **NONNEG),
+        "mu_s": Field(float, **NONNEG), "v_s": Field(float, **POS, unit="m/s"),
+        "b": Field(float, **NONNEG, unit="N.s/m"), "g": Field(float, **NONNEG, unit="m/s2"),
+        "q1_start": Field(float, unit="m"), "q1_dot_start": Field(float, unit="m/s"),
+        "h_internal": Field(float, lo=1e-8, hi=1e-2, unit="s"),
+    },
+    "model": {  # what the controller believes (wrong masses for the adaptive scenario)
+        "m1": Field(float, **POS, unit="kg"), "m2": Field(float, **POS, unit="kg"),
+        "gamma": Field(float, lo=-10.0, hi=10.0), "mu": Field(float, **NONNEG),
+        "g": Field(float, **NONNEG, unit="m/s2"),
+    },
+    "reference": {
+        "kind": Field(str, choices=("point-to-point", "reversing")),
+        "q_f": Field(float, unit="m", optional=True, doc="point-to-point target"),
+        "w": Field(float, **POS, unit="1/s", optional=True, doc="point-to-point rate"),
+        "q_0": Field(float, unit="m", optional=True, doc="reversing offset"),
+        "amplitude": Field(float, unit="m", optional=True, doc="reversing amplitude"),
+        "frequency": Field(float, **POS, unit="Hz", optional=True, doc="reversing frequency"),
+    },
+    "force_reference": {
+        "kind": Field(str, choices=("constant", "step", "ramp")),
+        "lambda_d": Field(float, unit="N"),
+        "lambda_end": Field(float, unit="N", optional=True),
+        "t_change": Field(float, **NONNEG, unit="s", optional=True),
+        "rate": Field(float, **POS, unit="N/s", optional=True),
+    },
+    "surfaces": {
+        "c": Field(float, **POS, unit="1/s", doc="s1 = e' + c e"),
+        "decoupling": Field(bool, doc="keep the -mbar (q1' - q1d') term of s2 (15)"),
+        "adaptive": Field(bool, doc="sliding outputs (16) with the adaptation law"),
+    },
+    "adaptation": {"gamma_m": Field(float, **NONNEG, unit="s3/m2"),
+                   "gamma_g": Field(float, **NONNEG, unit="1/s")},
+    "initial": {"u2": Field(float, unit="N", doc="u2(0); u1(0) is gravity compensation g*/k")},
+    "suboptimal": {**_subopt("1", "N/s"), **_subopt("2", "N/s")},
+    "smc1": {"K1": Field(float, **POS, unit="N"), "K2": Field(float, **POS, unit="N")},
+    "super_twisting": {"k1_1": Field(float, **POS, unit="N/(m/s)^0.5"),
+                       "k2_1": Field(float, **POS, unit="N/s"),
+                       "k1_2": Field(float, **POS, unit="N/(N.s)^0.5"),
+                       "k2_2": Field(float, **POS, unit="N/s")},
+    "pid": {"kp1": Field(float, **NONNEG, unit="N/m"), "ki1": Field(float, **NONNEG, unit="N/(m.s)"),
+            "kd1": Field(float, **NONNEG, unit="N.s/m"), "kp2": Field(float, **NONNEG, unit="1"),
+            "ki2": Field(float, **NONNEG, unit="1/s")},
+    "limits": {"u1_min": Field(float, unit="N"), "u1_max": Field(float, unit="N"),
+               "u2_min": Field(float, unit="N"), "u2_max": Field(float, unit="N")},
+    "bounds": {
+        "accel_error": Field(float, **NONNEG, unit="m/s2", doc="bound of |q1'' - q1d''| for F1"),
+        "mass_uncertainty": Field(float, lo=0.0, hi=0.9, doc="relative, for G1, G2"),
+        "lambda_error": Field(float, **NONNEG, unit="N", doc="bound of |lambda - lambda_d| (adaptive F2)"),
+    },
+}
+
+DRIVE_SCHEMA: Schema = {
+    "scenario": RUN,
+    "plant": {
+        "m": Field(float, **POS, unit="kg"), "k_s": Field(float, **NONNEG, unit="N/m"),
+        "b": Field(float, **NONNEG, unit="N.s/m"), "Cc": Field(float, **NONNEG, unit="N"),
+        "Cs": Field(float, **NONNEG, unit="N"), "v_s": Field(float, **POS, unit="m/s"),
+        "x1_start": Field(float, unit="m"), "x2_start": Field(float, unit="m/s"),
+        "h_internal": Field(float, lo=1e-8, hi=1e-2, unit="s"),
+    },
+    "model": {
+        "m": Field(float, **POS, unit="kg"), "k_s": Field(float, **NONNEG, unit="N/m"),
+        "b": Field(float, **NONNEG, unit="N.s/m"), "Cc": Field(float, **NONNEG, unit="N"),
+        "Cs": Field(float, **NONNEG, unit="N"), "v_s": Field(float, **POS, unit="m/s"),
+    },
+    "reference": {"x_ref": Field(float, unit="m", doc="set point of x1")},
+    "surfaces": {"c": Field(float, **POS, unit="1/s", doc="s = x2 + c (x1 - x_ref)")},
+    "initial": {"u": Field(float, unit="N")},
+    "suboptimal": _subopt("", "N/s"),
+    "smc1": {"K": Field(float, **POS, unit="N")},
+    "super_twisting": {"k1": Field(float, **POS, unit="N/(m/s)^0.5"), "k2": Field(float, **POS, unit="N/s")},
+    "pid": {"kp": Field(float, **NONNEG, unit="N/m"), "ki": Field(float, **NONNEG, unit="N/(m.s)"),
+            "kd": Field(float, **NONNEG, unit="N.s/m")},
+    "limits": {"u_min": Field(float, unit="N"), "u_max": Field(float, unit="N")},
+    "bounds": {"x2_max": Field(float, **NONNEG, unit="m/s"), "x3_max": Field(float, **NONNEG, unit="m/s2")},
+}
+
+SCHEMAS = {"robot": ROBOT_SCHEMA, "drive": DRIVE_SCHEMA}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A checked scenario: ``name``, its ``source`` file, ``family`` and the checked ``data``."""
+
+    name: str
+    source: str
+    family: str
+    data: dict
+
+    @property
+    def model(self) -> str:
+        """FMU model name."""
+        return FMU_MODEL[self.family]
+
+    @property
+    def run(self) -> dict:
+        """The [scenario] table: duration_s, rate_hz, fmi_version, controller, ..."""
+        return self.data["scenario"]
+
+    def fmu_params(self) -> dict[str, float]:
+        """The plant parameters handed to the FMU."""
+        return dict(self.data["plant"])
+
+
+def scenario_names() -> list[str]:
+    """Names of the scenario files under hil_configs/scenarios/."""
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def _resolve(name_or_path: str | Path) -> Path:
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.parent != Path("."):
+        return path
+    candidate = SCENARIO_DIR / f"{name_or_path}.toml"
+    if not candidate.is_file():
+        raise UserError(f"unknown scenario {str(name_or_path)!r} "
+                        f"(allowed: {', '.join(scenario_names())}, or a path to a .toml file)")
+    return candidate
+
+
+def load_scenario(name_or_path: str | Path, overrides: Iterable[str] = ()) -> Scenario:
+    """Load, override (``key=value`` items, as ``--set``) and check a scenario.
+
+    Raises ``ConfigError`` naming the file, key, value and what is allowed.
+    """
+    path = _resolve(name_or_path)
+    raw = load_toml(path)
+    family = raw.get("scenario", {}).get("family") if isinstance(raw.get("scenario"), dict) else None
+    if family not in SCHEMAS:
+        raise ConfigError(str(path), "scenario.family", f"value {family!r} is not allowed",
+                          ", ".join(SCHEMAS))
+    schema = SCHEMAS[family]
+    data = check(apply_overrides(raw, overrides, schema), schema, str(path))
+    _check_consistency(data, family, str(path))
+    return Scenario(path.stem, str(path), family, data)
+
+
+def _need(table: dict, keys: tuple[str, ...], source: str, where: str, why: str) -> None:
+    for key in keys:
+        if key not in table:
+            raise ConfigError(source, f"{where}.{key}", f"missing key ({why})")
+
+
+def _check_consistency(d: dict, family: str, source: str) -> None:
+    """Cross-key rules a per-field schema cannot express."""
+    lim = d["limits"]
+    for u in (("u1", "u2") if family == "robot" else ("u",)):
+        if not lim[f"{u}_min"] < lim[f"{u}_max"]:
+            raise ConfigError(source, f"limits.{u}_max", f"value {lim[f'{u}_max']} is not above "
+                              f"limits.{u}_min = {lim[f'{u}_min']}")
+    if family != "robot":
+        return
+    ref = d["reference"]
+    need = ("q_f", "w") if ref["kind"] == "point-to-point" else ("q_0", "amplitude", "frequency")
+    _need(ref, need, source, "reference", f"reference.kind = {ref['kind']!r}")
+    fr = d["force_reference"]
+    need = {"constant": (), "step": ("lambda_end", "t_change"),
+            "ramp": ("lambda_end", "t_change", "rate")}[fr["kind"]]
+    _need(fr, need, source, "force_reference", f"force_reference.kind = {fr['kind']!r}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Building controllers
+
+
+def make_controller(scenario: Scenario, kind: str | None = None):
+    """The controller object of ``scenario`` with the law ``kind`` (default: the scenario's)."""
+    kind = kind or scenario.run["controller"]
+    if kind not in CONTROLLER_KINDS:
+        raise UserError(f"unknown controller {kind!r} (allowed: {', '.join(CONTROLLER_KINDS)})")
+    if scenario.family == "robot":
+        return _robot_controller(scenario.data, kind)
+    return _drive_controller(scenario.data, kind)
+
+
+def _law(d: dict, kind: str, suffix: str, direction: float, limits: Limits):
+    if kind == "suboptimal":
+        p = d["suboptimal"]
+        params = SubOptimalParams(p[f"V_M{suffix}"], p[f"alpha_star{suffix}"], p[f"beta{suffix}"])
+        return SubOptimalLaw(params, direction, limits)
+    if kind == "smc1":
+        return FirstOrderSMC(d["smc1"][f"K{suffix}"], direction, limits)
+    if kind == "super-twisting":
+        p, sep = d["super_twisting"], "_" if suffix else ""
+        return SuperTwisting(p[f"k1{sep}{suffix}"], p[f"k2{sep}{suffix}"], direction, limits)
+    p = d["pid"]
+    return PIDLaw(p[f"kp{suffix}"], p[f"ki{suffix}"], p.get(f"kd{suffix}", 0.0), direction, limits)
+
+
+def robot_model(d: dict) -> RobotModel:
+    """The controller's model of the robot (the [model] table)."""
+    m = d["model"]
+    return RobotModel(m["m1"], m["m2"], m["gamma"], m["mu"], m["g"])
+
+
+def robot_references(d: dict):
+    """(q1d generator, lambda_d generator) of a robot scenario."""
+    r, f = d["reference"], d["force_reference"]
+    q_ref = (PointToPoint(r["q_f"], r["w"]) if r["kind"] == "point-to-point"
+             else Reversing(r["q_0"], r["amplitude"], r["frequency"]))
+    lam_ref = LambdaRef(f["kind"], f["lambda_d"], f.get("lambda_end", 0.0),
+                        f.get("t_change", 0.0), f.get("rate", 1.0))
+    return q_ref, lam_ref
+
+
+def _robot_controller(d: dict, kind: str) -> CartesianController:
+    model = robot_model(d)
+    q_ref, lam_ref = robot_references(d)
+    lim = d["limits"]
+    law1 = _law(d, kind, "1", 1.0, Limits(lim["u1_min"], lim["u1_max"]))
+    law2 = _law(d, kind, "2", -1.0, Limits(lim["u2_min"], lim["u2_max"]))
+    surf = d["surfaces"]
+    adaptation = Adaptation(**d["adaptation"]) if surf["adaptive"] else None
+    u0 = (model.g_star / model.k, d["initial"]["u2"])
+    return CartesianController(model, q_ref, lam_ref, surf["c"], law1, law2, u0,
+                               surf["decoupling"], adaptation)
+
+
+def _drive_controller(d: dict, kind: str) -> FrictionController:
+    lim = d["limits"]
+    law = _law(d, kind, "", 1.0, Limits(lim["u_min"], lim["u_max"]))
+    return FrictionController(Setpoint(d["reference"]["x_ref"]), d["surfaces"]["c"], law,
+                              d["initial"]["u"])
+
+
+# ---------------------------------------------------------------------------------------------
+# Convergence conditions of the sub-optimal channels
+
+
+def channel_conditions(scenario: Scenario) -> dict[str, tuple[_bounds.ChannelBounds, ConditionReport]]:
+    """Per channel (``"1"``, ``"2"`` or ``""``): its bounds and the checker's verdict on the
+    scenario's sub-optimal parameters."""
+    d = scenario.data
+    sub = d["suboptimal"]
+    if scenario.family == "robot":
+        surf, b = d["surfaces"], d["bounds"]
+        q_ref, lam_ref = robot_references(d)
+        adaptation = Adaptation(**d["adaptation"]) if surf["adaptive"] else None
+        chans = dict(zip(("1", "2"), _bounds.robot_bounds(
+            robot_model(d), q_ref, lam_ref, scenario.run["duration_s"], surf["c"], sub["V_M2"],
+            b["accel_error"], b["mass_uncertainty"], adaptation, b["lambda_error"])))
+    else:
+        m, b = d["model"], d["bounds"]
+        chans = {"": _bounds.drive_bounds(m["m"], m["k_s"], m["b"], m["Cc"], m["Cs"], m["v_s"],
+                                          d["surfaces"]["c"], b["x2_max"], b["x3_max"])}
+    return {name: (cb, check_conditions(cb.F, cb.G1, cb.G2, sub[f"V_M{name}"],
+                                        sub[f"alpha_star{name}"], sub[f"beta{name}"]))
+            for name, cb in chans.items()}
+
+
+def conditions_summary(scenario: Scenario) -> dict:
+    """Flat dict for metrics: vm_conditions_ok and per channel F, G1, G2, vm_min."""
+    out: dict = {}
+    ok = True
+    for name, (cb, rep) in channel_conditions(scenario).items():
+        tag = f"ch{name}" if name else "ch"
+        out.update({f"{tag}_F": cb.F, f"{tag}_G1": cb.G1, f"{tag}_G2": cb.G2,
+                    f"{tag}_vm_min": rep.vm_min if math.isfinite(rep.vm_min) else None,
+                    f"{tag}_conditions": rep.reason or "ok"})
+        ok = ok and rep.ok
+    out["vm_conditions_ok"] = ok
+    return out
