@@ -5,8 +5,10 @@ The schema is a plain dict of :class:`smc_hil.config.Field` (checked by
 CiA 402 drive and sensor sections) and plant-side backends to :data:`PROTOCOLS`.
 
 ``--set key=value`` items whose first part is a table of :data:`SCHEMA` (``bus.``, ``timing.``,
-``watchdog.``, ``trace.``, ``scenario.``) change the HIL config; every other item is passed to
-the scenario unchanged, as in ``smc-hil simulate``.
+``watchdog.``, ``trace.``, ``run.``) change the HIL config; every other item is passed to the
+scenario unchanged, as in ``smc-hil simulate``. The scenario's rate is the bus rate
+(``timing.rate_hz``) and ``--duration`` / ``run.duration_s`` its duration: see
+:func:`scenario_overrides`.
 """
 
 from __future__ import annotations
@@ -18,12 +20,15 @@ from smc_hil import CONFIG_DIR
 from smc_hil.config import Field, Schema, apply_overrides, check, load_toml
 from smc_hil.errors import ConfigError
 
+from bridge.cia402.schema import SECTIONS as CIA402_SECTIONS, validate as validate_cia402
+
 DEFAULT_CONFIG = CONFIG_DIR / "default.toml"
 
 #: Plant-link backends by ``bus.protocol``: name -> (controller-side link "module:Class",
 #: plant-side process module started by ``hil``). The CiA 402 engineer adds "cia402".
 PROTOCOLS: dict[str, tuple[str, str]] = {
     "smc-dbc": ("bridge.plant_link:DbcPlantLink", "bridge.plant_process"),
+    "cia402": ("bridge.cia402.link:Cia402PlantLink", "bridge.cia402.sim_process"),
 }
 
 SCHEMA: Schema = {
@@ -54,12 +59,15 @@ SCHEMA: Schema = {
     "trace": {
         "format": Field(str, choices=("blf", "asc"), doc="CAN trace written by hil"),
     },
-    "scenario": {
-        "name": Field(str, doc="scenario name (hil_configs/scenarios/) or path"),
+    "run": {
+        "scenario": Field(str, doc="scenario name (hil_configs/scenarios/) or path"),
         "duration_s": Field(float, lo=0.0, lo_open=True, optional=True, unit="s",
                             doc="overrides the scenario's duration"),
     },
 }
+
+
+SCHEMA.update(CIA402_SECTIONS)  # [cia402] and [safety]: optional tables, bridge/cia402/schema.py
 
 
 def split_overrides(items: Iterable[str]) -> tuple[list[str], list[str]]:
@@ -82,8 +90,9 @@ def load_hil_config(path: str | Path | None = None, overrides: Iterable[str] = (
     hil_items, scenario_items = split_overrides(overrides)
     data = apply_overrides(load_toml(source), hil_items, SCHEMA)
     if duration_s is not None:
-        data.setdefault("scenario", {})["duration_s"] = duration_s
+        data.setdefault("run", {})["duration_s"] = duration_s
     cfg = check(data, SCHEMA, source)
+    validate_cia402(cfg, source)  # cross-section rules: [cia402] for protocol cia402, [safety] on real buses
     dbc = CONFIG_DIR / cfg["bus"]["dbc"]
     if not dbc.is_file():
         raise ConfigError(source, "bus.dbc", f"value {cfg['bus']['dbc']!r}: no such file",
@@ -95,12 +104,21 @@ def load_hil_config(path: str | Path | None = None, overrides: Iterable[str] = (
     return cfg
 
 
+def scenario_overrides(cfg: dict) -> list[str]:
+    """``--set`` items for ``load_scenario``: the user's, then rate (and duration) from the HIL
+    config, which win because the bus fixes the control rate."""
+    items = list(cfg["_scenario_overrides"]) + [f"scenario.rate_hz={cfg['timing']['rate_hz']!r}"]
+    if "duration_s" in cfg["run"]:
+        items.append(f"scenario.duration_s={cfg['run']['duration_s']!r}")
+    return items
+
+
 def child_args(cfg: dict) -> list[str]:
     """Command-line arguments that make a child process resolve the same config as ``cfg``."""
     args = ["--config", cfg["_source"]]
     items = cfg["_hil_overrides"] + cfg["_scenario_overrides"] + [f"bus.port={cfg['bus']['port']}"]
-    if "duration_s" in cfg["scenario"]:
-        items.append(f"scenario.duration_s={cfg['scenario']['duration_s']!r}")
+    if "duration_s" in cfg["run"]:
+        items.append(f"run.duration_s={cfg['run']['duration_s']!r}")
     for item in items:
         args += ["--set", item]
     return args

@@ -1,0 +1,160 @@
+"""``smc-hil controller --config FILE``: run a controller of ``controller/`` unchanged on a bus.
+
+Each cycle: :meth:`PlantLink.wait_cycle` gives y(t_k); ``controller.step(t_k, y, dt)`` gives
+u_k; :meth:`PlantLink.send_command` sends it. The plant side sets the pace (SYNC frames), in
+lockstep and in realtime alike, so this loop never sleeps.
+
+Measurement watchdog: after ``watchdog.measurement_cycles`` cycles without a complete
+measurement (a cycle = ``timing.lockstep_timeout_s`` in lockstep, one period in realtime) the
+controller stops commanding, calls ``controller.hold()`` (integrators frozen), reports HOLD, and
+resumes if measurements come back. After as many cycles again it gives up (exit status 3).
+"""
+
+from __future__ import annotations
+
+import argparse
+import enum
+import time
+from pathlib import Path
+
+from bridge.hil_config import load_hil_config, scenario_overrides
+from bridge.lifecycle import EventLog, Lifecycle, RowLog, StopFlag, percentiles_us, write_json
+from bridge.plant_link import PlantFinished, PlantLink, make_plant_link
+
+#: Time the controller waits for the very first cycle (plant FMU start-up, slow VMs) [s].
+FIRST_CYCLE_TIMEOUT_S = 60.0
+
+
+class ControllerState(enum.Enum):
+    INIT = 0
+    RUNNING = 1
+    HOLD = 2
+    FINISHED = 3
+    FAULT = 4
+
+
+C = ControllerState
+TRANSITIONS = {
+    C.INIT: {C.RUNNING, C.HOLD, C.FINISHED, C.FAULT},
+    C.RUNNING: {C.HOLD, C.FINISHED, C.FAULT},
+    C.HOLD: {C.RUNNING, C.FINISHED, C.FAULT},
+    C.FINISHED: set(),
+    C.FAULT: set(),
+}
+
+
+class ControllerLoop:
+    """The controller side of one run.
+
+    Parameters
+    ----------
+    cfg : resolved HIL config
+    controller : a controller object (docs/interfaces.md, "Controllers")
+    link : an opened :class:`bridge.plant_link.PlantLink`
+    out_dir : where controller.csv, controller_events.jsonl and controller_stats.json go
+    """
+
+    def __init__(self, cfg: dict, controller, link: PlantLink, out_dir: Path) -> None:
+        self.cfg, self.ctrl, self.link = cfg, controller, link
+        self.period_s = 1.0 / cfg["timing"]["rate_hz"]
+        self.realtime = cfg["timing"]["mode"] == "realtime"
+        out_dir.mkdir(parents=True, exist_ok=True)
+        self.out_dir = out_dir
+        self.events = EventLog(out_dir / "controller_events.jsonl")
+        self.state = Lifecycle(TRANSITIONS, C.INIT, self.events)
+        self.rows: RowLog | None = None
+        self.compute_ns: list[int] = []
+        self.cycles = 0
+        self.k = 0
+        self.stop = StopFlag()
+
+    def cycle_timeout_s(self) -> float:
+        if self.state.state is C.INIT:
+            return FIRST_CYCLE_TIMEOUT_S
+        return self.period_s if self.realtime else self.cfg["timing"]["lockstep_timeout_s"]
+
+    def run(self) -> int:
+        """Serve cycles until the plant finishes; returns the exit status."""
+        status, silent = 0, 0
+        limit = self.cfg["watchdog"]["measurement_cycles"]
+        try:
+            while not self.stop:
+                try:
+                    cycle = self.link.wait_cycle(self.cycle_timeout_s())
+                except PlantFinished:
+                    break
+                if cycle is None:
+                    silent += 1
+                    if silent >= limit and self.state.state is not C.HOLD:
+                        self.hold(silent)
+                    if silent >= 2 * limit:
+                        self.events.event("gave_up", k=self.k, silent_cycles=silent)
+                        status = 3
+                        break
+                    continue
+                silent = 0
+                self.serve(cycle)
+            self.state.to(C.FINISHED, k=self.k, stopped_by=self.stop.reason)
+        except Exception as exc:
+            self.state.to(C.FAULT, k=self.k, error=repr(exc))
+            raise
+        finally:
+            self._report_quietly()
+            self.finish()
+        return status
+
+    def serve(self, cycle) -> None:
+        if self.state.state is not C.RUNNING:
+            self.state.to(C.RUNNING, k=cycle.k)
+            self.link.report("RUNNING", cycle.k)
+        t0 = time.perf_counter_ns()
+        cmd = self.ctrl.step(cycle.t_s, cycle.meas, self.period_s)
+        self.link.send_command(cycle.k, cmd)
+        self.compute_ns.append(time.perf_counter_ns() - t0)
+        if self.rows is None:
+            self.rows = RowLog(self.out_dir / "controller.csv",
+                               ["k", "t", *cycle.meas, *cmd, *self.ctrl.signals()])
+        self.rows.row({"k": cycle.k, "t": cycle.t_s, **cycle.meas, **cmd, **self.ctrl.signals()})
+        self.k, self.cycles = cycle.k, self.cycles + 1
+
+    def hold(self, silent: int) -> None:
+        self.ctrl.hold()
+        self.state.to(C.HOLD, k=self.k, reason=f"no measurement for {silent} cycles")
+        self.link.safe_stop("measurements lost")
+
+    def _report_quietly(self) -> None:
+        try:
+            self.link.report(self.state.state.name, self.k)
+        except Exception as exc:  # the bus may be gone with the plant; the log says so
+            self.events.event("report_failed", error=repr(exc))
+
+    def finish(self) -> None:
+        write_json(self.out_dir / "controller_stats.json", {
+            "cycles": self.cycles, "last_k": self.k, "final_state": self.state.state.name,
+            "compute": percentiles_us(self.compute_ns), "stopped_by": self.stop.reason,
+            **self.link.stats()})
+        if self.rows:
+            self.rows.close()
+        self.events.close()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", default=None, help="HIL config (default hil_configs/default.toml)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config or scenario key (repeatable)")
+    parser.add_argument("--duration", type=float, default=None, help="simulated time [s]")
+    parser.add_argument("--out", default="runs/controller", help="folder for controller.csv, logs")
+
+
+def run(args: argparse.Namespace) -> int:
+    from controller.scenario import load_scenario, make_controller
+
+    cfg = load_hil_config(args.config, args.set, args.duration)
+    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
+    ctrl = make_controller(scenario)
+    link = make_plant_link(cfg, ctrl.measurement_names, ctrl.command_names)
+    link.open()
+    try:
+        return ControllerLoop(cfg, ctrl, link, Path(args.out)).run()
+    finally:
+        link.close()

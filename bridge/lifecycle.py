@@ -1,0 +1,150 @@
+"""Shared machinery of the plant and controller processes: explicit life-cycle state tables,
+an append-only event log, stop-on-signal, cycle pacing on a monotonic clock, and statistics.
+
+Realtime late-cycle policy (:class:`Pacer`): each cycle k has the absolute deadline
+start + k * period on ``time.perf_counter_ns``. The process sleeps until ``spin_s`` before it,
+then spins. A cycle that wakes late is counted with its lateness; if whole periods were missed,
+those cycles are skipped (the plant steps them without publishing, the controller never sees
+them) -- never a burst of catch-up frames.
+"""
+
+from __future__ import annotations
+
+import csv
+import ctypes
+import enum
+import json
+import signal
+import time
+from pathlib import Path
+from typing import IO, Iterable, Mapping
+
+import numpy as np
+
+from smc_hil.errors import SmcHilError
+
+#: prctl option to set this thread's timer slack [ns] (Linux); 1 ns makes sleeps wake on time.
+PR_SET_TIMERSLACK = 29
+
+
+class IllegalTransition(SmcHilError):
+    """A life-cycle transition that the state table does not allow (a bug)."""
+
+
+class Lifecycle:
+    """An Enum state plus its allowed transitions; every change is written to the event log."""
+
+    def __init__(self, table: Mapping[enum.Enum, Iterable[enum.Enum]], start: enum.Enum,
+                 log: "EventLog") -> None:
+        self.table = {s: frozenset(t) for s, t in table.items()}
+        self.state, self.log = start, log
+
+    def to(self, new: enum.Enum, **why) -> bool:
+        """Move to ``new``; False if already there; IllegalTransition if not allowed."""
+        if new == self.state:
+            return False
+        if new not in self.table[self.state]:
+            raise IllegalTransition(f"{self.state.name} -> {new.name} is not allowed")
+        self.log.event("state", old=self.state.name, new=new.name, **why)
+        self.state = new
+        return True
+
+
+class EventLog:
+    """JSON lines, flushed per line (nothing lost if the process dies)."""
+
+    def __init__(self, path: Path) -> None:
+        self.fh: IO[str] = open(path, "w", buffering=1)
+
+    def event(self, kind: str, **data) -> None:
+        self.fh.write(json.dumps({"t_wall": time.time(), "event": kind, **data}) + "\n")
+
+    def close(self) -> None:
+        self.fh.close()
+
+
+class RowLog:
+    """CSV rows, flushed per line."""
+
+    def __init__(self, path: Path, columns: Iterable[str]) -> None:
+        self.columns = list(columns)
+        self.fh = open(path, "w", buffering=1, newline="")
+        self.writer = csv.writer(self.fh)
+        self.writer.writerow(self.columns)
+
+    def row(self, values: Mapping[str, float]) -> None:
+        self.writer.writerow([repr(float(values[c])) if c in values else "" for c in self.columns])
+
+    def close(self) -> None:
+        self.fh.close()
+
+
+class StopFlag:
+    """Set by SIGTERM / SIGINT; the loops poll it once per cycle and shut down cleanly."""
+
+    def __init__(self) -> None:
+        self.reason: str | None = None
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, self._handler)
+
+    def _handler(self, signum, _frame) -> None:
+        self.reason = signal.Signals(signum).name
+
+    def __bool__(self) -> bool:
+        return self.reason is not None
+
+
+def reduce_timer_slack() -> bool:
+    """Ask Linux for 1 ns timer slack (tighter sleeps); False where unavailable."""
+    try:
+        return ctypes.CDLL(None, use_errno=True).prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+class Pacer:
+    """Absolute deadlines start_ns + k * period_ns; sleep then spin; lateness recorded."""
+
+    def __init__(self, period_s: float, spin_s: float, start_ns: int | None = None) -> None:
+        self.period_ns = round(period_s * 1e9)
+        self.spin_ns = round(spin_s * 1e9)
+        self.start_ns = time.perf_counter_ns() if start_ns is None else start_ns
+        self.lateness_ns: list[int] = []
+        self.missed = 0
+
+    def deadline(self, k: int) -> int:
+        return self.start_ns + k * self.period_ns
+
+    def remaining_s(self, k: int) -> float:
+        """Time left until deadline k, minus the spin [s] (>= 0)."""
+        return max(self.deadline(k) - self.spin_ns - time.perf_counter_ns(), 0) / 1e9
+
+    def wait(self, k: int) -> int:
+        """Sleep/spin until deadline k; return how many whole later cycles were already missed."""
+        target = self.deadline(k)
+        coarse = target - self.spin_ns - time.perf_counter_ns()
+        if coarse > 0:
+            time.sleep(coarse / 1e9)
+        while (now := time.perf_counter_ns()) < target:
+            pass
+        late = now - target
+        self.lateness_ns.append(late)
+        skipped = late // self.period_ns
+        self.missed += skipped
+        return int(skipped)
+
+
+def percentiles_us(samples_ns: Iterable[int]) -> dict[str, float | None]:
+    """p50, p99 and max of samples [ns], in microseconds (None if there are none)."""
+    arr = np.asarray(list(samples_ns), dtype=float)
+    if arr.size == 0:
+        return {"p50_us": None, "p99_us": None, "max_us": None}
+    return {"p50_us": float(np.percentile(arr, 50)) / 1e3,
+            "p99_us": float(np.percentile(arr, 99)) / 1e3, "max_us": float(arr.max()) / 1e3}
+
+
+def write_json(path: Path, data: Mapping) -> None:
+    """Write ``data`` as indented JSON (replaced atomically)."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    tmp.replace(path)

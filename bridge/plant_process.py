@@ -1,0 +1,259 @@
+"""``smc-hil plant --config FILE``: step the plant FMU and talk the smc-dbc protocol on CAN.
+
+The plant is the cycle master. Cycle k: publish HIL_SYNC(k) and the measurement frames of
+y(t_k); take the command CMD(k) (E2E counter k mod 256); step [t_k, t_k+1) with it.
+
+- lockstep: wait for CMD(k) up to ``timing.lockstep_timeout_s``; a timeout is one missed cycle
+  (the last valid command is held for it);
+- realtime: cycle k+1 starts at its wall-clock deadline (:class:`bridge.lifecycle.Pacer`);
+  whatever command is latest then is applied; whole missed periods are stepped without
+  publishing (skipped, counted).
+
+Command watchdog: after ``watchdog.command_cycles`` consecutive cycles without a valid command the
+plant applies ``watchdog.safe_action`` (``zero``: u = 0; ``hold``: the last valid command),
+reports SAFE_ZERO / SAFE_HOLD in HIL_PLANT_STATUS, and stays safe (latching, as a drive) while it
+runs the remaining cycles without waiting.
+"""
+
+from __future__ import annotations
+
+import argparse
+import enum
+import time
+from pathlib import Path
+from typing import Mapping, Sequence
+
+from bridge import codec as cc
+from bridge.hil_config import load_hil_config, scenario_overrides
+from bridge.lifecycle import (EventLog, Lifecycle, Pacer, RowLog, StopFlag, percentiles_us,
+                              reduce_timer_slack, write_json)
+from bridge.transport import Transport, open_transport
+
+#: Delay between opening the bus and the first realtime deadline (peers settle) [s].
+REALTIME_START_DELAY_S = 0.2
+
+
+class PlantState(enum.Enum):
+    INIT = 0
+    RUNNING = 1
+    SAFE_ZERO = 2
+    SAFE_HOLD = 3
+    FINISHED = 4
+    FAULT = 5
+
+
+S = PlantState
+TRANSITIONS = {
+    S.INIT: {S.RUNNING, S.FINISHED, S.FAULT},
+    S.RUNNING: {S.SAFE_ZERO, S.SAFE_HOLD, S.FINISHED, S.FAULT},
+    S.SAFE_ZERO: {S.FINISHED, S.FAULT},
+    S.SAFE_HOLD: {S.FINISHED, S.FAULT},
+    S.FINISHED: set(),
+    S.FAULT: set(),
+}
+
+
+class PlantLoop:
+    """The plant side of one run, independent of how the plant and the bus were made.
+
+    Parameters
+    ----------
+    cfg : resolved HIL config (:func:`bridge.hil_config.load_hil_config`)
+    plant : object with ``outputs() -> dict`` and ``step(t, h, inputs) -> dict`` (FmuPlant)
+    transport : an open :class:`bridge.transport.Transport`
+    out_dir : where plant.csv, plant_events.jsonl and plant_stats.json are written
+    measurement_names, command_names : what the controller measures and commands
+    initial_command : u held before the first valid command (and by safe_action = hold)
+    n_cycles : cycles to run (duration * rate)
+    """
+
+    def __init__(self, cfg: dict, plant, transport: Transport, out_dir: Path,
+                 measurement_names: Sequence[str], command_names: Sequence[str],
+                 initial_command: Mapping[str, float], n_cycles: int) -> None:
+        self.cfg, self.plant, self.bus = cfg, plant, transport
+        self.codec = cc.Codec(cfg["_dbc_path"], fd=cfg["bus"]["fd"])
+        self.meas_names, self.cmd_names = tuple(measurement_names), tuple(command_names)
+        self.meas_frames = self.codec.data_frames(cc.PLANT, self.meas_names)
+        self.period_s = 1.0 / cfg["timing"]["rate_hz"]
+        self.n_cycles = n_cycles
+        self.realtime = cfg["timing"]["mode"] == "realtime"
+        out_dir.mkdir(parents=True, exist_ok=True)
+        self.out_dir = out_dir
+        self.events = EventLog(out_dir / "plant_events.jsonl")
+        self.state = Lifecycle(TRANSITIONS, S.INIT, self.events)
+        self.applied = {n: float(initial_command.get(n, 0.0)) for n in self.cmd_names}
+        self.fresh: dict[str, float] | None = None
+        self.without_command = 0
+        self.sent_ns = 0
+        self.round_trip_ns: list[int] = []
+        self.late_commands = 0
+        self.controller_states: list[tuple[str, int]] = []
+        self.stop = StopFlag()
+        self.rows: RowLog | None = None
+        self.k = 0
+
+    # -- bus -------------------------------------------------------------------------------
+    def publish(self, k: int, outputs: Mapping[str, float]) -> None:
+        """HIL_SYNC(k) then the measurement frames of y(t_k)."""
+        values = {**outputs, **self.applied}
+        self.sent_ns = time.perf_counter_ns()
+        self.bus.send(self.codec.encode(cc.SYNC, {"cycle_index": k}, counter=k))
+        for frame in self.meas_frames:
+            self.bus.send(self.codec.encode(frame, values, counter=k))
+
+    def report(self, k: int) -> None:
+        self.bus.send(self.codec.encode(cc.PLANT_STATUS, {
+            "state": self.codec.state_code(cc.PLANT_STATUS, self.state.state.name),
+            "cycle_index": k}))
+
+    def receive(self, k: int, timeout_s: float) -> bool:
+        """Handle frames until CMD(k) arrived (True) or ``timeout_s`` [s] passed (False)."""
+        deadline = time.monotonic() + timeout_s
+        while self.fresh is None:
+            msg = self.bus.recv(max(deadline - time.monotonic(), 0.0))
+            if msg is None:
+                return False
+            self._on_frame(msg, k)
+        return True
+
+    def _on_frame(self, msg, k: int) -> None:
+        is_cmd = msg.arbitration_id == self.codec.frame(cc.COMMAND).frame_id
+        decoded = self.codec.decode(msg, k if is_cmd else None)
+        if decoded is None:
+            if is_cmd and self.codec.receiver.last_reason == "stale":
+                self.late_commands += 1
+            return
+        name, values = decoded
+        if name == cc.COMMAND:
+            self.round_trip_ns.append(time.perf_counter_ns() - self.sent_ns)
+            self.fresh = {n: float(values[n]) for n in self.cmd_names}
+        elif name == cc.CTRL_STATUS:
+            state = self.codec.state_name(cc.CTRL_STATUS, values["state"])
+            self.controller_states.append((state, int(values["cycle_index"])))
+            self.events.event("controller_state", state=state, k=int(values["cycle_index"]))
+
+    # -- one cycle -------------------------------------------------------------------------
+    def take_command(self, k: int) -> None:
+        """Apply the fresh command, or count a cycle without one (watchdog)."""
+        if self.state.state is S.RUNNING and self.fresh is not None:
+            self.applied, self.without_command = self.fresh, 0
+        elif self.state.state is S.RUNNING:
+            self.without_command += 1
+            if self.without_command >= self.cfg["watchdog"]["command_cycles"]:
+                self.go_safe(k)
+        self.fresh = None
+
+    def go_safe(self, k: int) -> None:
+        action = self.cfg["watchdog"]["safe_action"]
+        if action == "zero":
+            self.applied = {n: 0.0 for n in self.cmd_names}
+        self.state.to(S.SAFE_ZERO if action == "zero" else S.SAFE_HOLD, k=k,
+                      reason=f"no valid command for {self.without_command} cycles")
+        self.report(k)
+
+    def step(self, k: int, outputs: Mapping[str, float]) -> dict[str, float]:
+        """Log y(t_k) with u_k and step [t_k, t_k+1)."""
+        t = k * self.period_s
+        self.rows.row({"k": k, "t": t, **outputs,
+                       **{f"{n}_applied": v for n, v in self.applied.items()},
+                       "safe": float(self.state.state in (S.SAFE_ZERO, S.SAFE_HOLD))})
+        return self.plant.step(t, self.period_s, self.applied)
+
+    # -- the run ---------------------------------------------------------------------------
+    def run(self) -> int:
+        """Run all cycles; returns the process exit status (0 = all cycles done)."""
+        outputs = dict(self.plant.outputs())
+        self.rows = RowLog(self.out_dir / "plant.csv",
+                           ["k", "t", *outputs, *(f"{n}_applied" for n in self.cmd_names), "safe"])
+        self.state.to(S.RUNNING, k=0)
+        self.report(0)
+        try:
+            outputs = self._lockstep(outputs) if not self.realtime else self._realtime(outputs)
+            if self.stop:
+                self.events.event("stopped", signal=self.stop.reason, k=self.k)
+            self.rows.row({"k": self.k, "t": self.k * self.period_s, **outputs,
+                           **{f"{n}_applied": v for n, v in self.applied.items()}})
+            self.state.to(S.FINISHED, k=self.k)
+        except Exception as exc:
+            self.state.to(S.FAULT, k=self.k, error=repr(exc))
+            raise
+        finally:
+            self.report(self.k)
+            self.finish()
+        return 0 if self.k == self.n_cycles else 3
+
+    def _lockstep(self, outputs):
+        timeout = self.cfg["timing"]["lockstep_timeout_s"]
+        while self.k < self.n_cycles and not self.stop:
+            self.publish(self.k, outputs)
+            if self.state.state is S.RUNNING:
+                self.receive(self.k, timeout)
+            self.take_command(self.k)
+            outputs = self.step(self.k, outputs)
+            self.k += 1
+        return outputs
+
+    def _realtime(self, outputs):
+        reduce_timer_slack()
+        pacer = self.pacer = Pacer(self.period_s, self.cfg["timing"]["spin_s"],
+                                   time.perf_counter_ns() + round(REALTIME_START_DELAY_S * 1e9))
+        pacer.wait(0)
+        while self.k < self.n_cycles and not self.stop:
+            self.publish(self.k, outputs)
+            self.receive(self.k, pacer.remaining_s(self.k + 1))
+            skipped = pacer.wait(self.k + 1)
+            self.take_command(self.k)
+            outputs = self.step(self.k, outputs)
+            self.k += 1
+            for _ in range(min(skipped, self.n_cycles - self.k)):  # skip, never burst
+                self.take_command(self.k)
+                outputs = self.step(self.k, outputs)
+                self.k += 1
+        return outputs
+
+    def finish(self) -> None:
+        pacer = getattr(self, "pacer", None)
+        write_json(self.out_dir / "plant_stats.json", {
+            "cycles": self.k, "cycles_planned": self.n_cycles,
+            "mode": self.cfg["timing"]["mode"], "final_state": self.state.state.name,
+            "deadline_misses": pacer.missed if pacer else 0,
+            "lateness": percentiles_us(pacer.lateness_ns if pacer else []),
+            "round_trip": percentiles_us(self.round_trip_ns),
+            "late_commands": self.late_commands,
+            "frames_rejected": self.codec.rejected(), "clamps": dict(self.codec.clamps),
+            "controller_states": [list(s) for s in self.controller_states],
+            "stopped_by": self.stop.reason})
+        if self.rows:
+            self.rows.close()
+        self.events.close()
+
+
+# -- command line ----------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", default=None, help="HIL config (default hil_configs/default.toml)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config or scenario key (repeatable)")
+    parser.add_argument("--duration", type=float, default=None, help="simulated time [s]")
+    parser.add_argument("--out", default="runs/plant", help="folder for plant.csv and logs")
+
+
+def run(args: argparse.Namespace) -> int:
+    from controller.scenario import load_scenario, make_controller
+
+    cfg = load_hil_config(args.config, args.set, args.duration)
+    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
+    ctrl = make_controller(scenario)
+    n_cycles = round(scenario.run["duration_s"] * cfg["timing"]["rate_hz"])
+    with make_plant(scenario) as plant, open_transport(cfg["bus"]) as bus:
+        loop = PlantLoop(cfg, plant, bus, Path(args.out), ctrl.measurement_names,
+                         ctrl.command_names, ctrl.initial_command(), n_cycles)
+        return loop.run()
+
+
+def make_plant(scenario):
+    """The plant FMU of ``scenario``, initialized (a context manager)."""
+    from bridge.fmu_plant import FmuPlant
+
+    plant = FmuPlant(scenario.model, scenario.run["fmi_version"], scenario.fmu_params())
+    plant.initialize(0.0)
+    return plant
