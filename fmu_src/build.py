@@ -32,7 +32,8 @@ FMI_HEADERS = Path(fmpy.__file__).resolve().parent / "c-code"
 COMMON_SOURCES = ["cosim.c", "stickslip.c"]
 HEADERS = ["model.h", "stickslip.h"]
 SHIM = {"2.0": "fmi2_shim.c", "3.0": "fmi3_shim.c"}
-CFLAGS = ["-O2", "-std=c99", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall", "-Wextra"]
+PLATFORM_DIR = {"2.0": "linux64", "3.0": "x86_64-linux"}   # binaries/<platform> per standard
+CFLAGS = ["-O2", "-std=c99", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall", "-Wextra", "-Wno-unused-parameter"]
 
 
 def _check(model: str, fmi_version: str) -> None:
@@ -101,7 +102,7 @@ def build_fmu(model: str, fmi_version: str, out_dir: str | os.PathLike) -> Path:
     with tempfile.TemporaryDirectory(dir=out_dir, prefix=".build-") as tmp:
         root = Path(tmp) / "fmu"
         src = _stage(model, fmi_version, root)
-        _compile(model, fmi_version, src, root / "binaries" / "linux64" / f"{model}.so")
+        _compile(model, fmi_version, src, root / "binaries" / PLATFORM_DIR[fmi_version] / f"{model}.so")
         staged = Path(tmp) / target.name
         _zip(root, staged)
         os.replace(staged, target)
