@@ -76,6 +76,7 @@ class ControllerLoop:
     def run(self) -> int:
         """Serve cycles until the plant finishes; returns the exit status."""
         status, silent = 0, 0
+        self.events.event("ready")  # bus open: `hil` starts the plant only after this line
         limit = self.cfg["watchdog"]["measurement_cycles"]
         try:
             while not self.stop:

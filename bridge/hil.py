@@ -1,0 +1,262 @@
+"""``smc-hil hil [--config FILE] --out DIR``: plant and controller as separate OS processes on CAN.
+
+Life cycle (:class:`HilState`): start the transport's helper (embedded: the python-can-remote
+server on a free loopback port), open a monitor bus that writes the CAN trace (DIR/trace.blf or
+.asc) and drives the progress bar from HIL_SYNC frames, start the controller, wait until its bus
+is open, start the plant-side process of ``bus.protocol``, wait for both, then collect
+DIR/result.csv, DIR/metrics.json and DIR/figures/. SIGTERM / Ctrl-C: both children get SIGTERM,
+finish their current cycle, write their logs and stats; the trace is flushed; results are
+collected from what was run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import enum
+import importlib
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+from tqdm import tqdm
+
+from bridge import codec as cc
+from bridge.hil_config import PROTOCOLS, child_args, load_hil_config
+from bridge.lifecycle import write_json
+from bridge.transport import EmbeddedServer, open_transport
+from smc_hil.cli import COMMANDS
+from smc_hil.errors import UserError
+
+#: The controller must open its bus within this time [s] (imports, slow VMs).
+CHILD_READY_TIMEOUT_S = 120.0
+#: After SIGTERM a child gets this long to flush before it is killed [s].
+CHILD_STOP_TIMEOUT_S = 15.0
+#: Poll period of the main loop (progress bar, child status) [s].
+POLL_S = 0.1
+
+
+class HilState(enum.Enum):
+    INIT = 0
+    STARTING = 1
+    RUNNING = 2
+    STOPPING = 3
+    COLLECTING = 4
+    DONE = 5
+
+
+def subcommand_of(module: str) -> str:
+    """The ``smc-hil`` subcommand implemented by ``module`` (from the CLI table)."""
+    for name, (mod, _help) in COMMANDS.items():
+        if mod == module:
+            return name
+    raise UserError(f"plant-side module {module} is not a registered smc-hil subcommand")
+
+
+class TraceMonitor(can.Listener):
+    """Receives every frame: writes the trace, remembers the latest cycle index."""
+
+    def __init__(self, path: Path, codec: cc.Codec) -> None:
+        self.writer = can.Logger(str(path))
+        self.sync = codec.frame(cc.SYNC)
+        self.last_k = 0
+        self.frames = 0
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.writer(msg)
+        self.frames += 1
+        if msg.arbitration_id == self.sync.frame_id and len(msg.data) == self.sync.length:
+            self.last_k = int(self.sync.decode(bytes(msg.data))["cycle_index"])
+
+    def stop(self) -> None:
+        self.writer.stop()
+
+
+class HilRun:
+    """One HIL run into ``out``; :meth:`run` returns the exit status."""
+
+    def __init__(self, cfg: dict, out: Path, n_cycles: int) -> None:
+        self.cfg, self.out, self.n_cycles = cfg, out, n_cycles
+        self.state = HilState.INIT
+        self.children: dict[str, subprocess.Popen] = {}
+        self.server: EmbeddedServer | None = None
+        self.signalled: str | None = None
+
+    def _on_signal(self, signum, _frame) -> None:
+        self.signalled = signal.Signals(signum).name
+
+    def run(self) -> int:
+        self.out.mkdir(parents=True, exist_ok=True)
+        old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+        try:
+            self.state = HilState.STARTING
+            if self.cfg["bus"]["transport"] == "embedded":
+                self.server = EmbeddedServer(self.cfg["bus"]["port"],
+                                             self.out / "can_server.log").start()
+                self.cfg["bus"]["port"] = self.server.port
+            status = self._run_with_monitor()
+        finally:
+            self._stop_children()
+            if self.server:
+                self.server.stop()
+            for s, handler in old.items():
+                signal.signal(s, handler)
+        self.state = HilState.COLLECTING
+        collect(self.out, self.cfg)
+        self.state = HilState.DONE
+        if self.signalled:
+            return 128 + signal.Signals[self.signalled].value
+        return status
+
+    def _run_with_monitor(self) -> int:
+        codec = cc.Codec(self.cfg["_dbc_path"])
+        monitor = TraceMonitor(self.out / f"trace.{self.cfg['trace']['format']}", codec)
+        bus = open_transport(self.cfg["bus"])
+        notifier = can.Notifier(bus.bus, [monitor], timeout=0.1)
+        try:
+            self._start("controller", "bridge.controller_process")
+            self._wait_ready()
+            self._start("plant", PROTOCOLS[self.cfg["bus"]["protocol"]][1])
+            self.state = HilState.RUNNING
+            return self._watch(monitor)
+        finally:
+            self._stop_children()
+            time.sleep(POLL_S)  # let the last frames reach the monitor
+            notifier.stop()  # also stops (flushes) the trace writer
+            bus.close()
+
+    def _start(self, role: str, module: str) -> None:
+        cmd = [sys.executable, "-m", "smc_hil.cli", subcommand_of(module), *child_args(self.cfg),
+               "--out", str(self.out)]
+        with open(self.out / f"{role}.log", "wb") as log:
+            self.children[role] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                                   stdin=subprocess.DEVNULL)
+
+    def _wait_ready(self) -> None:
+        events = self.out / "controller_events.jsonl"
+        deadline = time.monotonic() + CHILD_READY_TIMEOUT_S
+        while time.monotonic() < deadline and not self.signalled:
+            if events.is_file() and '"ready"' in events.read_text():
+                return
+            if self.children["controller"].poll() is not None:
+                raise UserError(f"controller exited early, see {self.out / 'controller.log'}")
+            time.sleep(0.02)
+        if not self.signalled:
+            raise UserError(f"controller not ready within {CHILD_READY_TIMEOUT_S} s")
+
+    def _watch(self, monitor: TraceMonitor) -> int:
+        dt = 1.0 / self.cfg["timing"]["rate_hz"]
+        total = self.n_cycles * dt
+        with tqdm(total=round(total, 6), unit="s sim", file=sys.stderr, leave=False,
+                  bar_format="{l_bar}{bar}| {n:.3f}/{total:.3f} s simulated [{elapsed}]") as bar:
+            while any(p.poll() is None for p in self.children.values()):
+                if self.signalled:
+                    self._stop_children()
+                    break
+                bar.n = round(min(monitor.last_k * dt, total), 6)
+                bar.refresh()
+                time.sleep(POLL_S)
+        codes = {r: p.wait() for r, p in self.children.items()}
+        (self.out / "exit_codes.json").write_text(json.dumps(codes) + "\n")
+        return 0 if all(c == 0 for c in codes.values()) else 1
+
+    def _stop_children(self) -> None:
+        for proc in self.children.values():
+            if proc.poll() is None:
+                proc.terminate()
+        for proc in self.children.values():
+            try:
+                proc.wait(CHILD_STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+# -- results ---------------------------------------------------------------------------------
+def _read_rows(path: Path) -> list[dict[str, float]]:
+    if not path.is_file():
+        return []
+    with path.open(newline="") as fh:
+        return [{k: float(v) for k, v in row.items() if v != ""} for row in csv.DictReader(fh)]
+
+
+def merge_rows(plant_rows: list[dict], ctrl_rows: list[dict]) -> list[dict[str, float]]:
+    """One row per plant sample t_k: plant outputs and applied u, controller signals of cycle k."""
+    by_k = {int(r["k"]): r for r in ctrl_rows}
+    merged = []
+    for row in plant_rows:
+        ctrl = by_k.get(int(row["k"]), {})
+        merged.append({**row, **{f"{k}_cmd" if k in ("u1", "u2") else k: v
+                                 for k, v in ctrl.items() if k not in row}})
+    return merged
+
+
+def collect(out: Path, cfg: dict) -> dict:
+    """Write DIR/result.csv and DIR/metrics.json (and figures where bridge.results can)."""
+    rows = merge_rows(_read_rows(out / "plant.csv"), _read_rows(out / "controller.csv"))
+    if rows:
+        columns = list(dict.fromkeys(c for r in rows for c in r))
+        with (out / "result.csv").open("w", newline="") as fh:
+            writer = csv.DictWriter(fh, columns)
+            writer.writeheader()
+            writer.writerows(rows)
+    metrics = {**control_metrics(rows, out, cfg), **timing_metrics(out, cfg)}
+    write_json(out / "metrics.json", metrics)
+    return metrics
+
+
+def _stats(path: Path) -> dict:
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def timing_metrics(out: Path, cfg: dict) -> dict:
+    """Timing and bus-integrity figures of the run (from the children's stats files)."""
+    plant, ctrl = _stats(out / "plant_stats.json"), _stats(out / "controller_stats.json")
+    rejected = {f"plant.{k}": v for k, v in plant.get("frames_rejected", {}).items()}
+    rejected.update({f"controller.{k}": v for k, v in ctrl.get("frames_rejected", {}).items()})
+    return {"timing": {
+        "mode": cfg["timing"]["mode"], "rate_hz": cfg["timing"]["rate_hz"],
+        "transport": cfg["bus"]["transport"],
+        "cycles": plant.get("cycles", 0), "cycles_planned": plant.get("cycles_planned"),
+        "deadline_misses": plant.get("deadline_misses", 0),
+        "lateness_us": plant.get("lateness"), "round_trip_us": plant.get("round_trip"),
+        "controller_compute_us": ctrl.get("compute"),
+        "late_commands": plant.get("late_commands", 0),
+        "frames_rejected": rejected,
+        "clamps": {**plant.get("clamps", {}), **ctrl.get("clamps", {})},
+        "plant_final_state": plant.get("final_state"),
+        "controller_final_state": ctrl.get("final_state"),
+        "stopped_by": plant.get("stopped_by") or ctrl.get("stopped_by")}}
+
+
+def control_metrics(rows: list[dict], out: Path, cfg: dict) -> dict:
+    """The metrics and figures of ``simulate`` (bridge/results.py), when that module exists."""
+    try:
+        results = importlib.import_module("bridge.results")
+    except ModuleNotFoundError:
+        return {"control": "bridge.results not available"}
+    hook = getattr(results, "hil_metrics", None) or getattr(results, "compute_metrics", None)
+    return hook(rows, out) if hook else {"control": "no metrics function in bridge.results"}
+
+
+# -- command line ----------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", default=None, help="HIL config (default hil_configs/default.toml)")
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--duration", type=float, default=None, help="simulated time [s]")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config key (bus., timing., ...) or a scenario key")
+
+
+def run(args: argparse.Namespace) -> int:
+    from bridge.hil_config import scenario_overrides
+    from controller.scenario import load_scenario
+
+    cfg = load_hil_config(args.config, args.set, args.duration)
+    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
+    n_cycles = round(scenario.run["duration_s"] * cfg["timing"]["rate_hz"])
+    return HilRun(cfg, Path(args.out), n_cycles).run()
