@@ -176,7 +176,10 @@ def _resolve(name_or_path: str | Path) -> Path:
 
 
 def load_scenario(name_or_path: str | Path, overrides: Iterable[str] = ()) -> Scenario:
-    """Load, override (``key=value`` items, as ``--set``) and check a scenario.
+    """Load, override and check a scenario.
+
+    ``overrides`` are ``"key=value"`` items (reported as ``--set``) or ``(flag, "key=value")``
+    pairs reported under their own flag (``--rate`` etc.).
 
     Raises ``ConfigError`` naming the file, key, value and what is allowed.
     """
@@ -187,7 +190,10 @@ def load_scenario(name_or_path: str | Path, overrides: Iterable[str] = ()) -> Sc
         raise ConfigError(str(path), "scenario.family", f"value {family!r} is not allowed",
                           ", ".join(SCHEMAS))
     schema = SCHEMAS[family]
-    data = check(apply_overrides(raw, overrides, schema), schema, str(path))
+    for item in overrides:
+        source, text = item if isinstance(item, tuple) else ("--set", item)
+        raw = apply_overrides(raw, [text], schema, source)
+    data = check(raw, schema, str(path))
     _check_consistency(data, family, str(path))
     return Scenario(path.stem, str(path), family, data)
 

@@ -1,0 +1,220 @@
+"""``smc-hil simulate``: the closed loop in one process (FMU stepped by FMPy, controller in Python).
+
+Sample timing (docs/interfaces.md): in cycle k the plant's outputs at t_k = k dt are measured,
+the controller computes u_k, the plant applies u_k over [t_k, t_{k+1}) (zero-order hold) and
+steps. Row k of the result holds t_k, the plant outputs at t_k, u_k and the controller signals
+after step k. Optional hooks pass measurements and commands through a quantizer (the CAN
+codec's), so that a lockstep HIL run can equal this loop sample by sample.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Mapping
+
+import numpy as np
+
+from smc_hil.errors import UserError
+
+Hook = Callable[[Mapping[str, float]], Mapping[str, float]]
+
+#: Columns per scenario family, in CSV order: (plant outputs, commands, controller signals).
+COLUMNS = {
+    "robot": (("q1", "q1_dot", "lambda", "friction", "stuck"), ("u1", "u2"),
+              ("q1_ref", "lambda_ref", "s1", "s2")),
+    "drive": (("x1", "x2", "friction", "stuck"), ("u",), ("x1_ref", "s")),
+}
+CSV_ORDER = {
+    "robot": ("time", "q1", "q1_ref", "q1_dot", "lambda", "lambda_ref", "u1", "u2", "s1", "s2",
+              "stuck", "friction"),
+    "drive": ("time", "x1", "x1_ref", "x2", "u", "s", "stuck", "friction"),
+}
+#: Progress-bar refresh interval [steps]: updating every step would cost more than the loop.
+_PROGRESS_EVERY = 2000
+
+
+class ClosedLoop:
+    """One closed-loop run; ``run()`` fills ``series`` row by row, ``n`` rows are complete.
+
+    Parameters
+    ----------
+    scenario : controller.scenario.Scenario (rate, duration and FMI version are read from it).
+    kind : controller kind (``None``: the scenario's default).
+    quantize_meas, quantize_cmd : optional hooks applied to the measurement dict handed to the
+        controller and to the command dict before it reaches the plant.
+    """
+
+    def __init__(self, scenario, kind: str | None = None, quantize_meas: Hook | None = None,
+                 quantize_cmd: Hook | None = None) -> None:
+        from controller.scenario import make_controller
+        self.scenario = scenario
+        self.kind = kind or scenario.run["controller"]
+        self.controller = make_controller(scenario, self.kind)
+        self.quantize_meas, self.quantize_cmd = quantize_meas, quantize_cmd
+        self.dt = 1.0 / scenario.run["rate_hz"]
+        self.steps = int(round(scenario.run["duration_s"] * scenario.run["rate_hz"]))
+        self.outputs, self.commands, self.signals = COLUMNS[scenario.family]
+        extra = tuple(k for k in self.controller.signals() if k not in self.signals)
+        self.signals = self.signals + extra
+        rows = self.steps + 1
+        self.series = {name: np.full(rows, np.nan)
+                       for name in ("time",) + self.outputs + self.commands + self.signals}
+        self.n = 0
+        self.wall_time_s = 0.0
+
+    def run(self, progress: bool = False) -> dict[str, np.ndarray]:
+        """Run the loop; return the series (also on ``self.series``; ``self.n`` rows valid)."""
+        from bridge.fmu_plant import FmuPlant
+        sc = self.scenario
+        start = time.perf_counter()
+        with FmuPlant(sc.model, sc.run["fmi_version"], sc.fmu_params()) as plant, \
+                _progress(self.steps, progress) as bar:
+            plant.initialize(0.0)
+            self._loop(plant, bar)
+        self.wall_time_s = time.perf_counter() - start
+        return self.series
+
+    def _loop(self, plant, bar) -> None:
+        ctl, dt, n_steps = self.controller, self.dt, self.steps
+        qm, qc = self.quantize_meas, self.quantize_cmd
+        meas_names = ctl.measurement_names
+        cols_out = [(self.series[c], c) for c in self.outputs]
+        cols_cmd = [(self.series[c], c) for c in self.commands]
+        cols_sig = [(self.series[c], c) for c in self.signals]
+        col_t = self.series["time"]
+        applied = dict(ctl.initial_command())
+        y = plant.outputs()
+        for k in range(n_steps + 1):
+            t = k * dt                           # t0 + k dt, never accumulated
+            meas = {n: (y[n] if n in y else applied[n]) for n in meas_names}
+            if qm is not None:
+                meas = qm(meas)
+            cmd = ctl.step(t, meas, dt)
+            if qc is not None:
+                cmd = qc(cmd)
+            applied.update(cmd)
+            sig = ctl.signals()
+            col_t[k] = t
+            for arr, c in cols_out:
+                arr[k] = y[c]
+            for arr, c in cols_cmd:
+                arr[k] = cmd[c]
+            for arr, c in cols_sig:
+                arr[k] = sig[c]
+            self.n = k + 1
+            if k < n_steps:
+                y = plant.step(t, dt, cmd)
+            if bar is not None and k % _PROGRESS_EVERY == 0:
+                bar.update(min(_PROGRESS_EVERY, n_steps - bar.n))
+
+    def valid_series(self) -> dict[str, np.ndarray]:
+        """The completed rows only (all of them after a full run)."""
+        return {k: v[: self.n] for k, v in self.series.items()}
+
+    def metadata(self) -> dict:
+        """Run parameters for metrics.json."""
+        from controller.scenario import conditions_summary
+        from controller.linear import linear_summary
+        sc = self.scenario
+        meta = {"scenario": sc.name, "scenario_file": sc.source, "family": sc.family,
+                "description": sc.run["description"], "controller": self.kind,
+                "rate_hz": sc.run["rate_hz"], "dt_s": self.dt, "duration_s": sc.run["duration_s"],
+                "fmi_version": sc.run["fmi_version"], "steps": self.steps,
+                "completed_rows": self.n, "wall_time_s": round(self.wall_time_s, 3),
+                "V_M_per_step_bound": _vm_per_step(sc, self.kind, self.dt)}
+        meta.update(conditions_summary(sc))
+        meta.update(linear_summary(sc, self.kind))
+        return meta
+
+
+class _NoBar:
+    def __enter__(self):
+        return None
+
+    def __exit__(self, *exc):
+        return False
+
+
+def _progress(total: int, enabled: bool):
+    if not enabled:
+        return _NoBar()
+    from tqdm import tqdm
+    # delay: the bar appears only for runs longer than a second
+    return tqdm(total=total, file=sys.stderr, delay=1.0, unit="step", unit_scale=True,
+                leave=False)
+
+
+def _vm_per_step(scenario, kind: str, dt: float) -> dict | None:
+    """V_M dt per channel: the largest |du| per step the sub-optimal law can make."""
+    if kind != "suboptimal":
+        return None
+    sub = scenario.data["suboptimal"]
+    names = ("1", "2") if scenario.family == "robot" else ("",)
+    return {f"u{n}": sub[f"V_M{n}"] * dt for n in names}
+
+
+def simulate(scenario, kind: str | None = None, quantize_meas: Hook | None = None,
+             quantize_cmd: Hook | None = None, progress: bool = False) -> tuple[dict, dict]:
+    """Run the closed loop of ``scenario``; return (series dict of numpy arrays, metadata)."""
+    loop = ClosedLoop(scenario, kind, quantize_meas, quantize_cmd)
+    loop.run(progress)
+    return loop.valid_series(), loop.metadata()
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``smc-hil simulate``."""
+    parser.add_argument("--scenario", required=True, metavar="NAME",
+                        help="scenario name under hil_configs/scenarios/ or a .toml path")
+    parser.add_argument("--controller", metavar="KIND",
+                        help="suboptimal | super-twisting | smc1 | pid (default: the scenario's)")
+    parser.add_argument("--rate", metavar="HZ", help="control rate (= FMU communication rate)")
+    parser.add_argument("--duration", metavar="S", help="simulated time [s]")
+    parser.add_argument("--fmi", metavar="VERSION", help="FMI version of the plant FMU: 2.0 | 3.0")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a scenario value, e.g. --set suboptimal.V_M1=80 (repeatable)")
+    parser.add_argument("--out", required=True, metavar="DIR",
+                        help="output folder: result.csv, metrics.json, figures/")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+
+
+def _overrides(args: argparse.Namespace) -> list:
+    items: list = list(args.set)
+    for flag, key, value in (("--rate", "scenario.rate_hz", args.rate),
+                             ("--duration", "scenario.duration_s", args.duration),
+                             ("--fmi", "scenario.fmi_version", args.fmi)):
+        if value is not None:
+            items.append((flag, f"{key}={value}"))
+    return items
+
+
+def run(args: argparse.Namespace) -> int:
+    """Validate everything, then run and write DIR/result.csv, metrics.json, figures/."""
+    from bridge.results import write_results
+    from controller.scenario import CONTROLLER_KINDS, load_scenario
+    scenario = load_scenario(args.scenario, _overrides(args))
+    kind = args.controller or scenario.run["controller"]
+    if kind not in CONTROLLER_KINDS:
+        raise UserError(f"--controller: unknown controller {kind!r} "
+                        f"(allowed: {', '.join(CONTROLLER_KINDS)})")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out: {out} exists and is not a directory")
+    loop = ClosedLoop(scenario, kind)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        loop.run(progress=not args.no_progress)
+    finally:
+        # written also after a crash or Ctrl-C: the rows completed so far are kept
+        meta = loop.metadata()
+        meta["overrides"] = [i if isinstance(i, str) else i[1] for i in _overrides(args)]
+        metrics = write_results(out, loop.valid_series(), meta, CSV_ORDER[scenario.family])
+    print(f"wrote {out}/result.csv, metrics.json, figures/ ({loop.n} rows, "
+          f"{loop.wall_time_s:.2f} s wall); vm_conditions_ok={metrics['vm_conditions_ok']}")
+    return 0
