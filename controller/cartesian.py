@@ -1,8 +1,12 @@
 """Force/position controller of the constrained mechanism (paper sections 3.1 and 3.2).
 
 Reduced model (14):  m* q1'' = -g* + k (u1 - mu |lambda| sign q1'),  lambda = mbar q1'' + gbar - u2,
-with m* = m1 + gamma^2 m2, g* = gamma g2, k = sqrt(1 + gamma^2), mbar = gamma (m2 - m1)/(1 + gamma^2),
-gbar = g2 / (1 + gamma^2), g2 = m2 g (gravity along -y).
+with m* = m1 + gamma^2 m2, g* = gamma g2, k = sqrt(1 + gamma^2), g2 = m2 g (gravity along -y) and
+mbar = gamma (m2 - m1) / k, gbar = g2 / k. The paper prints (1 + gamma^2) in these two
+denominators, which holds for the unnormalized normal [-gamma, 1]; with its unit-norm
+J = [-gamma, 1] / k (so that lambda is the normal force and the friction is mu |lambda|) the
+projection on J' gives the denominator k. The plant FMU uses the exact form, so does the
+controller.
 
 Sliding outputs (15), known masses::
 
@@ -58,13 +62,13 @@ class RobotModel:
 
     @property
     def mbar(self) -> float:
-        """mbar = gamma (m2 - m1) / (1 + gamma^2) [kg]."""
-        return self.gamma * (self.m2 - self.m1) / (1.0 + self.gamma ** 2)
+        """mbar = gamma (m2 - m1) / k [kg] (see the module text for the denominator)."""
+        return self.gamma * (self.m2 - self.m1) / self.k
 
     @property
     def gbar(self) -> float:
-        """gbar = (g2 - gamma g1) / (1 + gamma^2) = m2 g / (1 + gamma^2) [N]."""
-        return self.m2 * self.g / (1.0 + self.gamma ** 2)
+        """gbar = (g2 - gamma g1) / k = m2 g / k [N]."""
+        return self.m2 * self.g / self.k
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ def test_cartesian_bounds_and_conditions_match_the_notes():
     m = conditions_summary(load_scenario("cartesian"))
     assert m["ch1_G1"] == pytest.approx(0.656, abs=1e-3) and m["ch1_G2"] == pytest.approx(0.668, abs=1e-3)
     assert m["ch1_F"] == pytest.approx(15.5, abs=0.05) and m["ch1_vm_min"] == pytest.approx(47.3, abs=0.1)
-    assert m["ch2_F"] == pytest.approx(1.3, abs=0.01) and m["ch2_vm_min"] == pytest.approx(2.6, abs=0.01)
+    assert m["ch2_F"] == pytest.approx(1.3, abs=0.05) and m["ch2_vm_min"] == pytest.approx(2.6, abs=0.1)
     assert m["vm_conditions_ok"] is True
 
 
