@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import csv
 import enum
-import importlib
 import json
 import signal
 import subprocess
@@ -23,6 +22,7 @@ import time
 from pathlib import Path
 
 import can
+import numpy as np
 from tqdm import tqdm
 
 from bridge import codec as cc
@@ -184,29 +184,37 @@ def _read_rows(path: Path) -> list[dict[str, float]]:
         return [{k: float(v) for k, v in row.items() if v != ""} for row in csv.DictReader(fh)]
 
 
-def merge_rows(plant_rows: list[dict], ctrl_rows: list[dict]) -> list[dict[str, float]]:
-    """One row per plant sample t_k: plant outputs and applied u, controller signals of cycle k."""
+def hil_series(plant_rows: list[dict], ctrl_rows: list[dict], codec: cc.Codec,
+               dt: float) -> dict[str, np.ndarray]:
+    """simulate's series from the children's logs, one row per plant sample t_k that the
+    controller answered: plant outputs at t_k, u_k as the plant receives it (the controller's
+    command through the codec), the controller's signals, and the plant's applied u and safe
+    flag."""
     by_k = {int(r["k"]): r for r in ctrl_rows}
-    merged = []
-    for row in plant_rows:
-        ctrl = by_k.get(int(row["k"]), {})
-        merged.append({**row, **{f"{k}_cmd" if k in ("u1", "u2") else k: v
-                                 for k, v in ctrl.items() if k not in row}})
-    return merged
+    rows = []
+    for prow in plant_rows:
+        crow = by_k.get(int(prow["k"]))
+        if crow is None:
+            break
+        cmd = codec.quantize_command({n: crow[n] for n in ("u1", "u2", "u") if n in crow})
+        rows.append({**crow, **prow, **cmd, "time": int(prow["k"]) * dt})
+    names = list(dict.fromkeys(c for r in rows for c in r if c not in ("k", "t")))
+    return {n: np.array([r.get(n, np.nan) for r in rows], dtype=float) for n in names}
 
 
 def collect(out: Path, cfg: dict) -> dict:
-    """Write DIR/result.csv and DIR/metrics.json (and figures where bridge.results can)."""
-    rows = merge_rows(_read_rows(out / "plant.csv"), _read_rows(out / "controller.csv"))
-    if rows:
-        columns = list(dict.fromkeys(c for r in rows for c in r))
-        with (out / "result.csv").open("w", newline="") as fh:
-            writer = csv.DictWriter(fh, columns)
-            writer.writeheader()
-            writer.writerows(rows)
-    metrics = {**control_metrics(rows, out, cfg), **timing_metrics(out, cfg)}
-    write_json(out / "metrics.json", metrics)
-    return metrics
+    """Write DIR/result.csv, DIR/metrics.json (simulate's keys plus ``timing``), DIR/figures/."""
+    from bridge.results import write_results
+
+    codec = cc.Codec(cfg["_dbc_path"])
+    series = hil_series(_read_rows(out / "plant.csv"), _read_rows(out / "controller.csv"),
+                        codec, 1.0 / cfg["timing"]["rate_hz"])
+    metadata = {**timing_metrics(out, cfg), "scenario": cfg["run"]["scenario"],
+                "config": cfg["_source"], "rate_hz": cfg["timing"]["rate_hz"]}
+    if "time" not in series:
+        write_json(out / "metrics.json", metadata)
+        return metadata
+    return write_results(out, series, metadata, columns=["time"])
 
 
 def _stats(path: Path) -> dict:
@@ -231,16 +239,6 @@ def timing_metrics(out: Path, cfg: dict) -> dict:
         "plant_final_state": plant.get("final_state"),
         "controller_final_state": ctrl.get("final_state"),
         "stopped_by": plant.get("stopped_by") or ctrl.get("stopped_by")}}
-
-
-def control_metrics(rows: list[dict], out: Path, cfg: dict) -> dict:
-    """The metrics and figures of ``simulate`` (bridge/results.py), when that module exists."""
-    try:
-        results = importlib.import_module("bridge.results")
-    except ModuleNotFoundError:
-        return {"control": "bridge.results not available"}
-    hook = getattr(results, "hil_metrics", None) or getattr(results, "compute_metrics", None)
-    return hook(rows, out) if hook else {"control": "no metrics function in bridge.results"}
 
 
 # -- command line ----------------------------------------------------------------------------

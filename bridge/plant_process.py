@@ -171,6 +171,7 @@ class PlantLoop:
             outputs = self._lockstep(outputs) if not self.realtime else self._realtime(outputs)
             if self.stop:
                 self.events.event("stopped", signal=self.stop.reason, k=self.k)
+            self.publish(self.k, outputs)  # y(t_N): the controller's last row, as in simulate
             self.rows.row({"k": self.k, "t": self.k * self.period_s, **outputs,
                            **{f"{n}_applied": v for n, v in self.applied.items()}})
             self.state.to(S.FINISHED, k=self.k)

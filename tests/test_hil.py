@@ -1,0 +1,173 @@
+"""HIL runs over CAN: lockstep equals the in-process loop sample by sample, trace after SIGTERM,
+watchdogs when the other process is killed. Each test starts real OS processes (kept short)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import cantools
+import numpy as np
+import pytest
+
+from bridge import codec as cc
+from bridge.hil_config import load_hil_config, scenario_overrides
+from bridge.transport import EmbeddedServer
+
+pytestmark = pytest.mark.usefixtures("bridge_leak_check")
+
+SMC_HIL = [sys.executable, "-m", "smc_hil.cli"]
+#: Generous: the same tests run ~25x slower inside the CI VM [s].
+RUN_TIMEOUT_S = 600.0
+
+
+def rows(path: Path) -> list[dict[str, float]]:
+    with path.open(newline="") as fh:
+        return [{k: float(v) for k, v in r.items() if v != ""} for r in csv.DictReader(fh)]
+
+
+def simulate_quantized(config: str | None, duration_s: float) -> dict[str, np.ndarray]:
+    """``smc-hil simulate`` on the same scenario, rate and duration, with the codec's
+    quantization hooks."""
+    from bridge.simulate import simulate
+    from controller.scenario import load_scenario
+
+    cfg = load_hil_config(config, (), duration_s)
+    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
+    codec = cc.Codec(cfg["_dbc_path"])
+    series, _meta = simulate(scenario, quantize_meas=codec.quantize_measurement,
+                             quantize_cmd=codec.quantize_command)
+    return series
+
+
+def run_hil(out: Path, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([*SMC_HIL, "hil", "--out", str(out), *args], capture_output=True,
+                          text=True, timeout=RUN_TIMEOUT_S)
+
+
+def assert_equals_simulate(out: Path, config: str | None, duration_s: float) -> None:
+    """Sample by sample and bit for bit (the children log floats with repr)."""
+    plant, ctrl = rows(out / "plant.csv"), rows(out / "controller.csv")
+    ref = simulate_quantized(config, duration_s)
+    n = round(duration_s * 1000)
+    assert len(plant) == len(ctrl) == len(ref["time"]) == n + 1
+    for name in ("q1", "q1_dot", "lambda"):
+        np.testing.assert_array_equal([r[name] for r in plant], ref[name], name)
+    for name in ("u1", "u2"):  # applied by the plant over [t_k, t_k+1), k < N
+        np.testing.assert_array_equal([r[f"{name}_applied"] for r in plant[:-1]], ref[name][:-1])
+    for name in ("s1", "s2", "q1_ref", "lambda_ref"):
+        np.testing.assert_array_equal([r[name] for r in ctrl], ref[name], name)
+
+
+def assert_converging(out: Path) -> None:
+    result = rows(out / "result.csv")
+    s1 = np.abs([r["s1"] for r in result if "s1" in r])
+    half = len(s1) // 2
+    assert s1[half:].max() < 0.05 * s1[:half].max()
+    assert abs(result[-1]["q1"] - result[-1]["q1_ref"]) < 1e-3
+
+
+def test_lockstep_over_embedded_equals_in_process_loop(tmp_path):
+    proc = run_hil(tmp_path, "--duration", "0.5")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert_equals_simulate(tmp_path, None, 0.5)
+    assert_converging(tmp_path)
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["timing"]["cycles"] == 500 and metrics["timing"]["deadline_misses"] == 0
+    assert sum(metrics["timing"]["frames_rejected"].values()) == 0
+    assert metrics["timing"]["round_trip_us"]["p50_us"] > 0
+
+
+@pytest.mark.vcan
+def test_lockstep_over_socketcan_equals_in_process_loop(tmp_path, vcan_channel):
+    config = str(Path(cc.DEFAULT_DBC).parent / "vcan.toml")
+    proc = run_hil(tmp_path, "--config", config, "--duration", "0.5",
+                   "--set", f"bus.channel={vcan_channel}")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert_equals_simulate(tmp_path, config, 0.5)
+    assert_converging(tmp_path)
+
+
+def _wait_rows(path: Path, n: int, timeout_s: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.is_file() and path.read_text().count("\n") > n:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"{path} did not reach {n} rows")
+
+
+def test_sigterm_stops_both_and_flushes_a_decodable_trace(tmp_path):
+    proc = subprocess.Popen([*SMC_HIL, "hil", "--out", str(tmp_path), "--duration", "5"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _wait_rows(tmp_path / "plant.csv", 200)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(60) == 128 + signal.SIGTERM
+    proc.stderr.close()
+    db = cantools.database.load_file(str(cc.DEFAULT_DBC))
+    frames = list(can.BLFReader(str(tmp_path / "trace.blf")))
+    decoded = [db.decode_message(m.arbitration_id, m.data) for m in frames]
+    syncs = [d["cycle_index"] for f, d in zip(frames, decoded) if f.arbitration_id == 0x80]
+    assert len(syncs) >= 200 and syncs == list(range(len(syncs)))
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["timing"]["stopped_by"] == "SIGTERM"
+    assert 200 <= metrics["timing"]["cycles"] < 5000
+
+
+@pytest.fixture
+def pair(tmp_path):
+    """Embedded server + plant + controller started by hand, so a test can kill one of them."""
+    server = EmbeddedServer().start()
+    args = ["--duration", "1", "--out", str(tmp_path), "--set", f"bus.port={server.port}",
+            "--set", "timing.lockstep_timeout_s=0.2", "--set", "watchdog.command_cycles=3",
+            "--set", "watchdog.measurement_cycles=3"]
+    procs = {}
+    try:
+        procs["controller"] = subprocess.Popen([*SMC_HIL, "controller", *args])
+        _wait_rows(tmp_path / "controller_events.jsonl", 0)
+        procs["plant"] = subprocess.Popen([*SMC_HIL, "plant", *args])
+        yield procs
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+            p.wait()
+        server.stop()
+
+
+def events(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def test_plant_goes_safe_when_the_controller_is_killed(tmp_path, pair):
+    _wait_rows(tmp_path / "plant.csv", 100)
+    pair["controller"].kill()
+    assert pair["plant"].wait(60) == 0
+    safe = [e for e in events(tmp_path / "plant_events.jsonl") if e.get("new") == "SAFE_ZERO"]
+    assert len(safe) == 1
+    plant = rows(tmp_path / "plant.csv")
+    first_safe = next(i for i, r in enumerate(plant) if r.get("safe") == 1.0)
+    # The safe action is applied at most command_cycles cycles after the last command.
+    assert all(plant[i]["safe"] == 0.0 for i in range(first_safe))
+    last_cmd = max(int(r["k"]) for r in rows(tmp_path / "controller.csv"))
+    assert int(plant[first_safe]["k"]) - last_cmd <= 3
+    assert all(r["u1_applied"] == 0.0 and r["u2_applied"] == 0.0 for r in plant[first_safe:])
+    assert len(plant) == 1001  # the plant ran every cycle, safe ones without waiting
+
+
+def test_controller_holds_when_the_plant_is_killed(tmp_path, pair):
+    _wait_rows(tmp_path / "controller.csv", 100)
+    pair["plant"].kill()
+    assert pair["controller"].wait(60) == 3
+    kinds = [(e["event"], e.get("new")) for e in events(tmp_path / "controller_events.jsonl")]
+    assert ("state", "HOLD") in kinds and ("gave_up", None) in kinds
+    assert kinds.index(("state", "HOLD")) < kinds.index(("gave_up", None))
+    stats = json.loads((tmp_path / "controller_stats.json").read_text())
+    assert stats["final_state"] == "FINISHED" and stats["cycles"] >= 100
