@@ -27,6 +27,11 @@ from smc_hil.errors import ConfigError
 Schema = dict[str, Any]
 
 
+class OptionalTable(dict):
+    """A table of a schema that may be absent as a whole (e.g. ``[cia402]``); when present,
+    its keys are checked as in any table."""
+
+
 @dataclass(frozen=True)
 class Field:
     """One leaf of a schema.
@@ -95,6 +100,8 @@ def check(data: dict, schema: Schema, source: str, prefix: str = "") -> dict:
         if isinstance(sub, dict):
             if name in data:
                 result[name] = check(data[name], sub, source, key + ".")
+            elif isinstance(sub, OptionalTable):
+                pass  # an optional table that is absent stays absent
             elif _all_optional(sub):
                 result[name] = {}
             else:

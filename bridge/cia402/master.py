@@ -235,10 +235,18 @@ class Cia402Link:
     # -- one SYNC ------------------------------------------------------------------------------
     def sync(self, controlwords: Mapping[str, int], permille: Mapping[str, int]) -> bool:
         """Send the RPDOs and one SYNC; wait for every TPDO. False if one did not come."""
-        with self._cond:
-            self._fresh.clear()
+        self.send_rpdos(controlwords, permille)
+        return self.sync_wait()
+
+    def send_rpdos(self, controlwords: Mapping[str, int], permille: Mapping[str, int]) -> None:
+        """RPDO 1 of every drive: applied by the drive on the next SYNC."""
         for name, drive in self.drives.items():
             drive.set_rpdo(controlwords[name], permille[name])
+
+    def sync_wait(self) -> bool:
+        """One SYNC; wait for every TPDO it triggers. False if one did not come in time."""
+        with self._cond:
+            self._fresh.clear()
         self.network.send_message(SYNC_COB_ID, b"")
         deadline = time.monotonic() + self.cfg["tpdo_timeout_s"]
         with self._cond:
@@ -250,13 +258,14 @@ class Cia402Link:
                         return False
         return True
 
-    def transition(self, target: str, extra_cw: int = 0) -> None:
-        """Walk every drive to ``target``, one SYNC per step (canopen's State402 table)."""
-        for _ in range(self.cfg["max_state_syncs"]):
+    def transition(self, target: str) -> int:
+        """Walk every drive to ``target``, one SYNC per step (canopen's State402 table);
+        returns the number of SYNCs sent."""
+        for n_syncs in range(self.cfg["max_state_syncs"]):
             cws = {n: d.next_controlword(target) for n, d in self.drives.items()}
             if all(cw is None for cw in cws.values()):
-                return
-            cws = {n: (target_cw(target) if cw is None else cw) | extra_cw for n, cw in cws.items()}
+                return n_syncs
+            cws = {n: target_cw(target) if cw is None else cw for n, cw in cws.items()}
             self.sync(cws, {n: 0 for n in self.drives})
         states = ", ".join(f"{n}: {d.state}" for n, d in self.drives.items())
         raise DriveError(f"drives did not reach {target} within "
@@ -287,11 +296,14 @@ class Cia402Link:
             self.clamps += clamped
         return out
 
+    def command(self, command: Mapping[str, float]) -> None:
+        """u1, u2 [N] to the drives' RPDOs, applied over the period that starts at the next SYNC."""
+        self.send_rpdos({n: self.controlword for n in self.drives}, self.axis_commands(command))
+
     def exchange(self, command: Mapping[str, float]) -> dict[str, float] | None:
         """Apply u1, u2 [N] over the next period; the measurement one SYNC later (None: lost)."""
-        permille = self.axis_commands(command)
-        ok = self.sync({n: self.controlword for n in self.drives}, permille)
-        return self.measurement() if ok else None
+        self.command(command)
+        return self.measurement() if self.sync_wait() else None
 
     def measurement(self) -> dict[str, float]:
         raw: dict[str, float] = {}
@@ -320,16 +332,16 @@ class Cia402Link:
             return self.events.emcy[-1]
         return None
 
-    def fault_reset(self) -> bool:
-        """Fault reset (bit 7 rising edge) and re-enable; True if every drive is enabled again."""
+    def fault_reset(self) -> int | None:
+        """Fault reset (bit 7 rising edge) and re-enable with zero torque; the number of SYNCs
+        it took (each one is a plant period), or None if a drive stays disabled."""
         self.events.fault_resets += 1
         self.events.emcy.clear()
         try:
-            self.transition("OPERATION ENABLED")
+            return self.transition("OPERATION ENABLED")
         except DriveError as exc:
             log.warning("fault reset failed: %s", exc)
-            return False
-        return True
+            return None
 
     def quick_stop(self) -> None:
         """Quick stop every drive (controlword 0x0002, applied on the next SYNC)."""

@@ -1,20 +1,48 @@
-"""A canopen ``Network`` over an already opened python-can bus (any transport of the bridge)."""
+"""A canopen ``Network`` over an already opened python-can bus (any transport of the bridge).
+
+Periodic frames (heartbeat) are sent by python-can's thread-based cyclic task on every
+transport: python-can-remote's own ``send_periodic`` fails ("super() argument 1 must be a type"),
+and one mechanism everywhere keeps the timing behaviour the same on vcan and the embedded bus.
+"""
 
 from __future__ import annotations
 
 import can
 import canopen
+from can.broadcastmanager import ThreadBasedCyclicSendTask
+from canopen.network import PeriodicMessageTask
 
 
-def open_network(bus: can.BusABC) -> canopen.Network:
+class _ThreadedTask(PeriodicMessageTask):
+    def __init__(self, can_id: int, data: bytes, period: float, bus, lock, remote: bool = False):
+        self._lock = lock
+        super().__init__(can_id, data, period, bus, remote)
+
+    def _start(self) -> None:
+        self._task = ThreadBasedCyclicSendTask(self.bus, self._lock, self.msg, self.period)
+
+
+class Network(canopen.Network):
+    """canopen's Network with thread-based periodic transmission (see module doc)."""
+
+    def send_periodic(self, can_id: int, data: bytes, period: float,
+                      remote: bool = False) -> PeriodicMessageTask:
+        return _ThreadedTask(can_id, data, period, self.bus, self.send_lock, remote)
+
+
+def open_network(bus: can.BusABC) -> Network:
     """Attach canopen to ``bus``: one notifier thread dispatches frames to the nodes."""
-    network = canopen.Network(bus)
+    network = Network(bus)
     network.notifier = can.Notifier(bus, network.listeners, 0.1)
     return network
 
 
 def close_network(network: canopen.Network) -> None:
-    """Stop the notifier and shut the bus down (idempotent)."""
+    """Stop periodic tasks, the notifier, and shut the bus down (idempotent)."""
+    for node in list(network.values()):
+        nmt = getattr(node, "nmt", None)
+        if hasattr(nmt, "stop_heartbeat"):
+            nmt.stop_heartbeat()
     if network.notifier is not None:
         network.notifier.stop()
         network.notifier = None

@@ -7,7 +7,7 @@ meaning of every key. Cross-field rules (a real bus needs ``[safety]``) are in
 
 from __future__ import annotations
 
-from smc_hil.config import Field, check
+from smc_hil.config import Field, OptionalTable
 from smc_hil.errors import ConfigError
 
 SOURCES = ("x.position", "x.velocity", "x.torque", "y.position", "y.velocity", "y.torque",
@@ -75,25 +75,43 @@ CIA402 = {
 }
 
 SAFETY = {
-    "max_abs_u1_N": Field(float, lo=0.0, lo_open=True, optional=True, unit="N"),
-    "max_abs_u2_N": Field(float, lo=0.0, lo_open=True, optional=True, unit="N"),
-    "max_rate_u1_N_per_s": Field(float, lo=0.0, lo_open=True, optional=True, unit="N/s"),
-    "max_rate_u2_N_per_s": Field(float, lo=0.0, lo_open=True, optional=True, unit="N/s"),
-    "q1_min_m": Field(float, optional=True, unit="m", doc="position window, lower end"),
-    "q1_max_m": Field(float, optional=True, unit="m", doc="position window, upper end"),
+    "max_abs_u1_N": Field(float, lo=0.0, lo_open=True, unit="N"),
+    "max_abs_u2_N": Field(float, lo=0.0, lo_open=True, unit="N"),
+    "max_rate_u1_N_per_s": Field(float, lo=0.0, lo_open=True, unit="N/s"),
+    "max_rate_u2_N_per_s": Field(float, lo=0.0, lo_open=True, unit="N/s"),
+    "q1_min_m": Field(float, unit="m", doc="position window, lower end"),
+    "q1_max_m": Field(float, unit="m", doc="position window, upper end"),
 }
 
-#: Sections this module adds to the one config schema.
-SECTIONS = {"cia402": CIA402, "safety": SAFETY}
+#: Sections this module adds to the one config schema (bridge.hil_config.SCHEMA); both may be
+#: absent as a whole. [safety] applies to every protocol.
+SECTIONS = {"cia402": OptionalTable(CIA402), "safety": OptionalTable(SAFETY)}
+
+#: python-can/SocketCAN channels that are not real buses.
+VIRTUAL_CHANNEL_PREFIXES = ("vcan",)
 
 
-def check_cia402(data: dict, source: str) -> dict:
-    """Check the ``cia402`` and ``safety`` tables of a config; return them checked."""
-    out = {name: check(data.get(name, {}), schema, source, name + ".")
-           for name, schema in SECTIONS.items() if name in data or name == "safety"}
-    if "cia402" in out:
-        _cross_checks(out["cia402"], source)
-    return out
+def is_real_bus(bus: dict) -> bool:
+    """True for a bus with physical drives on it: SocketCAN other than vcan*."""
+    return bus["transport"] == "socketcan" and not bus["channel"].startswith(VIRTUAL_CHANNEL_PREFIXES)
+
+
+def validate(cfg: dict, source: str) -> None:
+    """Rules across sections of a checked config (raise ConfigError naming key and value)."""
+    bus = cfg["bus"]
+    if is_real_bus(bus) and "safety" not in cfg:
+        raise ConfigError(source, "safety", f"missing table: bus {bus['transport']} "
+                          f"{bus['channel']!r} is a real bus, explicit limits are required",
+                          ", ".join(SAFETY))
+    if bus["protocol"] == "cia402":
+        if "cia402" not in cfg:
+            raise ConfigError(source, "cia402", "missing table: bus.protocol is 'cia402'",
+                              ", ".join(CIA402))
+        _cross_checks(cfg["cia402"], source)
+    if "safety" in cfg and cfg["safety"]["q1_min_m"] >= cfg["safety"]["q1_max_m"]:
+        raise ConfigError(source, "safety.q1_max_m",
+                          f"value {cfg['safety']['q1_max_m']!r} is not above q1_min_m",
+                          "q1_max_m > q1_min_m")
 
 
 def _cross_checks(c: dict, source: str) -> None:

@@ -206,14 +206,17 @@ class SimCell:
         if self.released:
             tau = {axis: d.scaling.permille_to_force(torque[axis]) for axis, d in self.drives.items()}
             inputs = self.allocation.inputs(tau)
-            self.plant.step(self.t, self.dt_s, inputs)
+            outputs = self.plant.step(self.t, self.dt_s, inputs)
             self.k += 1
-            self.rows.append({"t": self.t, **inputs})
+            self.rows.append({"k": self.k, "t": self.t, **outputs,
+                              **{f"{n}_applied": v for n, v in inputs.items()}})
         for d in self.drives.values():
             d.apply_controlword()
         self._inject_faults()
-        if all(d.machine.state == sm.ENABLED for d in self.drives.values()):
-            self.released = True
+        if not self.released and all(d.machine.state == sm.ENABLED for d in self.drives.values()):
+            self.released = True  # brakes open: the plant starts at t0 = 0 on this SYNC
+            self.rows.append({"k": 0, "t": 0.0, **self.plant.outputs(), "u1_applied": 0.0,
+                              "u2_applied": 0.0})
         self._publish(torque)
 
     def _inject_faults(self) -> None:

@@ -1,0 +1,183 @@
+"""The ``cia402`` plant-link backend: the controller process facing CiA 402 drives.
+
+Registered in :data:`bridge.hil_config.PROTOCOLS`; implements :class:`bridge.plant_link.PlantLink`.
+The master is the SYNC producer: ``wait_cycle`` sends the SYNC of cycle k (at the deadline
+t0 + k / rate in ``realtime`` mode, at once in ``lockstep``) and returns the TPDO measurement;
+``send_command(k, u_k)`` writes the RPDOs that the drives apply on SYNC k+1, i.e. over
+[t_k, t_k+1) as in every other mode. Faults, lost heartbeats, EMCY and safety violations quick-stop
+the drives and end the run with :class:`~bridge.plant_link.PlantFinished`; the reason is in
+``stats()["cia402"]["stop_reason"]``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Mapping, Sequence
+
+from bridge.cia402.master import Cia402Link, DriveError
+from bridge.cia402.network import close_network, open_network
+from bridge.cia402.safety import SafetyMonitor
+from bridge.plant_link import Cycle, PlantFinished
+from bridge.transport import open_transport
+from smc_hil.errors import ConfigError, UserError
+
+log = logging.getLogger(__name__)
+
+
+def n_cycles(cfg: dict) -> int:
+    """Cycles of the run: the scenario's duration (or run.duration_s) times timing.rate_hz."""
+    from bridge.hil_config import scenario_overrides
+    from controller.scenario import load_scenario
+
+    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
+    return round(scenario.run["duration_s"] * cfg["timing"]["rate_hz"])
+
+
+class Cia402PlantLink:
+    """Two CiA 402 drives and a force sensor as the controller's plant (see module doc)."""
+
+    def __init__(self, cfg: dict, measurement_names: Sequence[str],
+                 command_names: Sequence[str]) -> None:
+        self.cfg, self.c = cfg, cfg["cia402"]
+        source = cfg.get("_source", "config")
+        for name in measurement_names:
+            if name not in self.c["measurements"]:
+                raise ConfigError(source, f"cia402.measurements.{name}", "missing key: the "
+                                  "controller measures it", "a source such as x.position")
+        if tuple(command_names) != ("u1", "u2"):
+            raise UserError(f"{source}: bus.protocol cia402 drives u1, u2; this controller "
+                            f"commands {', '.join(command_names)}")
+        self.period_s = 1.0 / cfg["timing"]["rate_hz"]
+        self.realtime = cfg["timing"]["mode"] == "realtime"
+        self.safety = SafetyMonitor(cfg.get("safety"), self.period_s)
+        self.transport = self.network = self.link = None
+        self.k = 0
+        self._pending: Cycle | None = None
+        self._missed = 0
+        self.stop_reason: str | None = None
+        self.recoveries: list[str] = []
+        self.enabled = False
+        self.n_cycles = n_cycles(cfg)
+
+    # -- PlantLink ---------------------------------------------------------------------------
+    def open(self) -> None:
+        self.transport = open_transport(self.cfg["bus"])
+        self.network = open_network(self.transport.bus)
+        self.link = Cia402Link(self.network, self.c)
+        try:
+            meas = self.link.start()
+        except DriveError as exc:
+            raise UserError(f"CiA 402 bring-up failed: {exc}") from None
+        self.enabled = True
+        self._t0 = time.monotonic()
+        self._pending = Cycle(0, 0.0, meas, time.perf_counter_ns())
+
+    def wait_cycle(self, timeout_s: float) -> Cycle | None:
+        if self.stop_reason is not None:
+            raise PlantFinished(self.k)
+        if self._pending is not None:
+            cycle, self._pending = self._pending, None
+            return self._checked(cycle)
+        if self.realtime:
+            delay = self._t0 + (self.k + 1) * self.period_s - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        if self.k >= self.n_cycles:
+            raise PlantFinished(self.k)
+        if not self.link.sync_wait():
+            return self._lost()
+        self._missed = 0
+        self.k += 1
+        if self.k >= self.n_cycles:  # u_{n-1} applied, the plant is at t_n: the run is done
+            raise PlantFinished(self.k)
+        problem = self.link.problem()
+        if problem is not None and not self._recovered(problem):
+            self._halt(problem)
+            raise PlantFinished(self.k)
+        return self._checked(Cycle(self.k, self.k * self.period_s, self.link.measurement(),
+                                   time.perf_counter_ns()))
+
+    def send_command(self, k: int, cmd: Mapping[str, float]) -> None:
+        if self.stop_reason is not None:
+            return
+        reason = self.safety.check_command(cmd)
+        if reason is not None:
+            self._halt(reason)
+            return
+        self.link.command(cmd)
+
+    def report(self, state: str, k: int) -> None:
+        log.info("controller state %s at cycle %d", state, k)
+
+    def safe_stop(self, reason: str) -> None:
+        if self.stop_reason is None and self.link is not None:
+            self._halt(reason)
+
+    def stats(self) -> dict:
+        ev = self.link.events if self.link else None
+        return {"cia402": {
+            "stop_reason": self.stop_reason,
+            "cycles": self.k,
+            "drive_states": {n: d.state for n, d in self.link.drives.items()} if self.link else {},
+            "emcy": list(ev.emcy) if ev else [],
+            "heartbeat_lost": list(ev.heartbeat_lost) if ev else [],
+            "missed_cycles": ev.missed_cycles if ev else 0,
+            "fault_resets": ev.fault_resets if ev else 0,
+            "recoveries": list(self.recoveries),
+            "clamps": self.link.clamps if self.link else 0,
+        }}
+
+    def close(self) -> None:
+        try:
+            if self.link is not None and self.enabled:
+                self.enabled = False
+                self.link.stop()
+        except DriveError as exc:
+            log.warning("shutdown: %s", exc)
+        finally:
+            if self.network is not None:
+                close_network(self.network)
+                self.network = None
+            if self.transport is not None:
+                self.transport.closed = True  # the bus was shut down with the network
+                self.transport = None
+
+    # -- reactions ---------------------------------------------------------------------------
+    def _checked(self, cycle: Cycle) -> Cycle:
+        reason = self.safety.check_measurement(cycle.meas)
+        if reason is not None:
+            self._halt(reason)
+            raise PlantFinished(cycle.k)
+        return cycle
+
+    def _lost(self) -> None:
+        self._missed += 1
+        if self._missed >= self.c["max_missed_cycles"]:
+            self._halt(f"no TPDOs for {self._missed} SYNCs (tpdo_timeout_s = {self.c['tpdo_timeout_s']})")
+            raise PlantFinished(self.k)
+        return None
+
+    def _recovered(self, problem: str) -> bool:
+        """on_fault = "reset": fault reset and re-enable, as often as fault_reset_attempts allows."""
+        faulted = any(d.state == "FAULT" for d in self.link.drives.values())
+        if not faulted or self.c["on_fault"] != "reset":
+            return False
+        if self.link.events.fault_resets >= self.c["fault_reset_attempts"]:
+            return False
+        log.warning("%s: fault reset", problem)
+        n_syncs = self.link.fault_reset()
+        if n_syncs is None:
+            return False
+        self.k += n_syncs  # every SYNC of the reset was a plant period (with zero torque)
+        self.recoveries.append(f"{problem}: fault reset, enabled again at cycle {self.k}")
+        return True
+
+    def _halt(self, reason: str) -> None:
+        """Quick stop every drive and remember why (the run then ends)."""
+        self.stop_reason = reason
+        log.error("CiA 402: quick stop: %s", reason)
+        try:
+            self.link.quick_stop()
+        except Exception as exc:  # the bus may be the problem; the report must still be written
+            log.error("quick stop could not be sent: %s", exc)

@@ -1,0 +1,103 @@
+"""Plant side of ``bus.protocol = "cia402"``: the plant FMU behind two simulated CiA 402 drives
+(axes x, y) and a simulated force sensor, on the configured bus.
+
+Started by ``smc-hil hil`` (:data:`bridge.hil_config.PROTOCOLS`) or by hand with the same
+arguments as ``smc-hil plant``. The cell is paced by the master's SYNC frames
+(:class:`bridge.cia402.sim_drive.SimCell`); it serves until the master stops the nodes (NMT
+pre-operational after the run), SIGTERM/SIGINT, or ``IDLE_TIMEOUT_S`` without any SYNC.
+Writes ``plant.csv`` (k, t, outputs, u1_applied, u2_applied) and ``plant_stats.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from bridge.cia402.network import close_network, open_network
+from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
+from bridge.cia402.sim_drive import SimCell, SimDrive, SimForceSensor
+from bridge.hil_config import load_hil_config, scenario_overrides
+from bridge.lifecycle import RowLog, StopFlag, write_json
+from bridge.transport import open_transport
+
+#: Without any SYNC for this long after the start, the master is gone [s] (slow VMs: generous).
+IDLE_TIMEOUT_S = 120.0
+POLL_S = 0.05
+
+
+def build_cell(network, cfg: dict, plant, gamma: float) -> SimCell:
+    """Two drives, the force sensor and the plant on ``network``, as ``cfg['cia402']`` says."""
+    c = cfg["cia402"]
+    drives = {n: SimDrive(network, c["drives"][n]["node_id"], AxisScaling.from_config(c["drives"][n]),
+                          c["sim"]["rpdo_timeout_syncs"]) for n in ("x", "y")}
+    s = c["sensor"]
+    sensor = SimForceSensor(network, s["node_id"], SensorScaling(s["counts_per_N"], s["direction"]),
+                            None if s["mode"] == "tpdo" else s["frame_cob_id"])
+    faults = {"kind": c["sim"]["fault_kind"], "axis": c["sim"]["fault_axis"],
+              "at_s": c["sim"]["fault_at_s"], "emcy_code": c["sim"]["emcy_code"]}
+    dt_s = 1.0 / cfg["timing"]["rate_hz"]
+    # The plant's own constraint line inverts the drives' Cartesian forces (the truth, not the
+    # master's allocation.gamma, which may be wrong on purpose).
+    return SimCell(network, plant, Allocation(gamma), drives, sensor, dt_s, faults)
+
+
+def serve(cell: SimCell, stop: StopFlag) -> str:
+    """Wait while the cell works in the notifier thread; return why serving ended."""
+    started, last_syncs, last_change = False, 0, time.monotonic()
+    while not stop:
+        time.sleep(POLL_S)
+        if cell.syncs != last_syncs:
+            last_syncs, last_change = cell.syncs, time.monotonic()
+        states = {d.node.nmt.state for d in cell.drives.values()}
+        started = started or states == {"OPERATIONAL"}
+        if started and "OPERATIONAL" not in states:
+            return "master stopped the nodes (NMT)"
+        if time.monotonic() - last_change > IDLE_TIMEOUT_S:
+            return f"no SYNC for {IDLE_TIMEOUT_S} s"
+    return f"signal {stop.reason}"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", default=None, help="HIL config with bus.protocol = cia402")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--duration", type=float, default=None, help="simulated time [s]")
+    parser.add_argument("--out", default="runs/plant", help="folder for plant.csv and stats")
+
+
+def run(args: argparse.Namespace) -> int:
+    from bridge.plant_process import make_plant
+    from controller.scenario import load_scenario
+
+    cfg = load_hil_config(args.config, args.set, args.duration)
+    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    stop = StopFlag()
+    with make_plant(scenario) as plant:
+        network = open_network(open_transport(cfg["bus"]).bus)
+        try:
+            cell = build_cell(network, cfg, plant, scenario.fmu_params()["gamma"])
+            why = serve(cell, stop)
+        finally:
+            close_network(network)
+    rows = cell.rows
+    if rows:
+        log = RowLog(out / "plant.csv", list(rows[0]))
+        for row in rows:
+            log.row(row)
+        log.close()
+    write_json(out / "plant_stats.json", {
+        "cycles": cell.k, "syncs": cell.syncs, "ended": why,
+        "drive_states": {n: d.machine.state for n, d in cell.drives.items()}})
+    return 0
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(prog="python -m bridge.cia402.sim_process")
+    add_arguments(parser)
+    return run(parser.parse_args())
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
