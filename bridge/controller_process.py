@@ -7,7 +7,8 @@ lockstep and in realtime alike, so this loop never sleeps.
 Measurement watchdog: after ``watchdog.measurement_cycles`` cycles without a complete
 measurement (a cycle = ``timing.lockstep_timeout_s`` in lockstep, one period in realtime) the
 controller stops commanding, calls ``controller.hold()`` (integrators frozen), reports HOLD, and
-resumes if measurements come back. After as many cycles again it gives up (exit status 3).
+resumes if measurements come back. After as many cycles again (realtime: at least
+REALTIME_GIVE_UP_S) it gives up (exit status 3).
 """
 
 from __future__ import annotations
@@ -23,6 +24,9 @@ from bridge.plant_link import PlantFinished, PlantLink, make_plant_link
 
 #: Time the controller waits for the very first cycle (plant FMU start-up, slow VMs) [s].
 FIRST_CYCLE_TIMEOUT_S = 60.0
+#: Realtime: silence this long ends the run even if 2 * measurement_cycles is shorter [s]
+#: (scheduler hiccups of several ms happen on shared machines; HOLD covers them).
+REALTIME_GIVE_UP_S = 1.0
 
 
 class ControllerState(enum.Enum):
@@ -73,6 +77,11 @@ class ControllerLoop:
             return FIRST_CYCLE_TIMEOUT_S
         return self.period_s if self.realtime else self.cfg["timing"]["lockstep_timeout_s"]
 
+    def give_up_cycles(self, limit: int) -> int:
+        if not self.realtime:
+            return 2 * limit
+        return max(2 * limit, round(REALTIME_GIVE_UP_S / self.period_s))
+
     def run(self) -> int:
         """Serve cycles until the plant finishes; returns the exit status."""
         status, silent = 0, 0
@@ -88,7 +97,7 @@ class ControllerLoop:
                     silent += 1
                     if silent >= limit and self.state.state is not C.HOLD:
                         self.hold(silent)
-                    if silent >= 2 * limit:
+                    if silent >= self.give_up_cycles(limit):
                         self.events.event("gave_up", k=self.k, silent_cycles=silent)
                         status = 3
                         break
