@@ -57,7 +57,7 @@ class Cia402PlantLink:
         self._missed = 0
         self.stop_reason: str | None = None
         self.recoveries: list[str] = []
-        self.enabled = False
+        self.enabled = self._started = False
         self.n_cycles = n_cycles(cfg)
 
     # -- PlantLink ---------------------------------------------------------------------------
@@ -65,17 +65,29 @@ class Cia402PlantLink:
         self.transport = open_transport(self.cfg["bus"])
         self.network = open_network(self.transport.bus)
         self.link = Cia402Link(self.network, self.c)
+
+    def _bring_up(self, timeout_s: float) -> None:
+        """First cycle: wait for the nodes, configure them, enable (or, dry run, only read)."""
+        self._started = True
         try:
-            meas = self.link.start()
+            self.link.wait_for_nodes(timeout_s)
+            if self.c["dry_run"]:
+                self.link.configure()
+                self.n_cycles = min(self.n_cycles, self.c["dry_run_cycles"])
+                meas = self.link.read_only()
+            else:
+                meas = self.link.start()
+                self.enabled = True
         except DriveError as exc:
             raise UserError(f"CiA 402 bring-up failed: {exc}") from None
-        self.enabled = True
         self._t0 = time.monotonic()
         self._pending = Cycle(0, 0.0, meas, time.perf_counter_ns())
 
     def wait_cycle(self, timeout_s: float) -> Cycle | None:
         if self.stop_reason is not None:
             raise PlantFinished(self.k)
+        if not self._started:
+            self._bring_up(timeout_s)
         if self._pending is not None:
             cycle, self._pending = self._pending, None
             return self._checked(cycle)
@@ -85,6 +97,8 @@ class Cia402PlantLink:
                 time.sleep(delay)
         if self.k >= self.n_cycles:
             raise PlantFinished(self.k)
+        if self.c["dry_run"]:
+            return self._dry_cycle()
         if not self.link.sync_wait():
             return self._lost()
         self._missed = 0
@@ -102,10 +116,29 @@ class Cia402PlantLink:
         if self.stop_reason is not None:
             return
         reason = self.safety.check_command(cmd)
+        if self.c["dry_run"]:
+            self._print_dry(k, cmd, reason)
+            return
         if reason is not None:
             self._halt(reason)
             return
         self.link.command(cmd)
+
+    def _dry_cycle(self) -> Cycle:
+        self.k += 1
+        if self.k >= self.n_cycles:
+            raise PlantFinished(self.k)
+        return Cycle(self.k, self.k * self.period_s, self.link.read_only(), time.perf_counter_ns())
+
+    def _print_dry(self, k: int, cmd: Mapping[str, float], reason: str | None) -> None:
+        """Dry run: what would be commanded (the drives stay disabled)."""
+        tau = self.link.allocation.forces(cmd["u1"], cmd["u2"])
+        permille = self.link.axis_commands(cmd)
+        meas = self.link.measurement()
+        print(f"dry-run k={k} meas " + " ".join(f"{n}={v:.6g}" for n, v in meas.items())
+              + f" -> u1={cmd['u1']:.4g} N u2={cmd['u2']:.4g} N"
+              + "".join(f" {n}: {tau[n]:.4g} N = 0x6071 {permille[n]}" for n in tau)
+              + (f" [would stop: {reason}]" if reason else ""), flush=True)
 
     def report(self, state: str, k: int) -> None:
         log.info("controller state %s at cycle %d", state, k)

@@ -20,6 +20,7 @@ from typing import Mapping
 
 import canopen
 from canopen.profiles.p402 import BaseNode402, OperationMode, State402
+from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from bridge.cia402 import od as odefs
 from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
@@ -190,6 +191,22 @@ class Cia402Link:
             drive.node.emcy.add_callback(self._emcy_callback(drive.name))
 
     # -- set-up ------------------------------------------------------------------------------
+    def wait_for_nodes(self, timeout_s: float) -> None:
+        """Until every node answers an SDO read of 0x1000 (device type): drives boot slowly."""
+        nodes = [d.node for d in self.drives.values()]
+        if self.sensor.node is not None:
+            nodes.append(self.sensor.node)
+        deadline = time.monotonic() + timeout_s
+        for node in nodes:
+            while True:
+                try:
+                    node.sdo[0x1000].raw
+                    break
+                except (SdoCommunicationError, SdoAbortedError) as exc:
+                    if time.monotonic() > deadline:
+                        raise DriveError(f"node {node.id} does not answer SDO within "
+                                         f"{timeout_s} s: {exc}") from None
+
     def configure(self) -> None:
         """SDO configuration of every node and NMT start; no torque yet."""
         c = self.cfg
