@@ -11,9 +11,7 @@ import canopen
 from bridge.cia402.network import open_network
 
 from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
-from bridge.cia402.schema import check_cia402
 from bridge.cia402.sim_drive import SimCell, SimDrive, SimForceSensor
-from smc_hil.config import apply_overrides, load_toml
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM_CONFIG = ROOT / "hil_configs" / "cia402-sim.toml"
@@ -45,9 +43,8 @@ class MassOnLine:
 
 
 def load_cia402(overrides=()) -> dict:
-    from bridge.cia402.schema import SECTIONS
-    data = apply_overrides(load_toml(SIM_CONFIG), overrides, SECTIONS)
-    return check_cia402(data, str(SIM_CONFIG))
+    """The resolved cia402-sim config (the bus is not used by the in-process tests)."""
+    return hil_cfg(overrides)
 
 
 def make_network(channel: str) -> canopen.Network:
@@ -68,3 +65,44 @@ def sim_cell(network, cfg, plant, dt_s=1e-3):
 
 def new_channel() -> str:
     return f"cia402-test-{next(_channels)}"
+
+
+def hil_cfg(overrides=(), transport=("virtual", None)) -> dict:
+    """The resolved cia402-sim config on an in-process virtual bus (or a given socketcan channel)."""
+    from bridge.hil_config import load_hil_config
+    kind, channel = transport
+    items = [f"bus.transport={kind}", f"bus.channel={channel or new_channel()}", *overrides]
+    return load_hil_config(SIM_CONFIG, items)
+
+
+def run_link(cfg, command=lambda k: {"u1": 2.0, "u2": 3.0}, plant=None, cycles=None):
+    """Sim cell + Cia402PlantLink on cfg's bus; drive it like the controller process does.
+    Returns (link stats, cell, plant, number of cycles served)."""
+    from bridge.cia402.link import Cia402PlantLink
+    from bridge.cia402.sim_process import build_cell
+    from bridge.plant_link import PlantFinished
+    from bridge.transport import open_transport
+    from bridge.cia402.network import close_network
+
+    plant = plant or MassOnLine(gamma=cfg["cia402"]["allocation"]["gamma"])
+    sim_net = open_network(open_transport(cfg["bus"]).bus)
+    cell = build_cell(sim_net, cfg, plant, cfg["cia402"]["allocation"]["gamma"])
+    link = Cia402PlantLink(cfg, ("q1", "q1_dot", "lambda", "u2"), ("u1", "u2"))
+    if cycles is not None:
+        link.n_cycles = cycles
+    served = 0
+    link.open()
+    try:
+        while True:
+            try:
+                cycle = link.wait_cycle(5.0)
+            except PlantFinished:
+                break
+            if cycle is not None:
+                link.send_command(cycle.k, command(cycle.k))
+                served += 1
+    finally:
+        link.close()
+        stats = link.stats()["cia402"]
+        close_network(sim_net)
+    return stats, cell, plant, served

@@ -15,7 +15,7 @@ import logging
 import time
 from typing import Mapping, Sequence
 
-from bridge.cia402.master import Cia402Link, DriveError
+from bridge.cia402.master import FAULT_STATES, Cia402Link, DriveError
 from bridge.cia402.network import close_network, open_network
 from bridge.cia402.safety import SafetyMonitor
 from bridge.plant_link import Cycle, PlantFinished
@@ -193,7 +193,7 @@ class Cia402PlantLink:
 
     def _recovered(self, problem: str) -> bool:
         """on_fault = "reset": fault reset and re-enable, as often as fault_reset_attempts allows."""
-        faulted = any(d.state == "FAULT" for d in self.link.drives.values())
+        faulted = any(d.state in FAULT_STATES for d in self.link.drives.values())
         if not faulted or self.c["on_fault"] != "reset":
             return False
         if self.link.events.fault_resets >= self.c["fault_reset_attempts"]:

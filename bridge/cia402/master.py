@@ -31,6 +31,7 @@ log = logging.getLogger(__name__)
 MODES = {"cyclic_synchronous_torque": "CYCLIC SYNCHRONOUS TORQUE",
          "profile_torque": "PROFILED TORQUE"}
 CW_QUICK_STOP = State402.CW_QUICK_STOP
+FAULT_STATES = ("FAULT", "FAULT REACTION ACTIVE")
 CW_ENABLE = State402.CW_OPERATION_ENABLED
 
 
@@ -114,12 +115,13 @@ class DriveAxis:
     def state(self) -> str:
         return self.node.state
 
-    def next_controlword(self, target: str) -> int | None:
-        """Controlword for the next step toward ``target`` (None when there)."""
+    def next_controlword(self, target: str, reset_faults: bool = False) -> int | None:
+        """Controlword for the next step toward ``target`` (None when there, or when the drive
+        is in FAULT and ``reset_faults`` is false: a fault is never reset behind the user)."""
         current = self.state
-        if current == target:
+        if current == target or (current in FAULT_STATES and not reset_faults):
             return None
-        if current == "FAULT":
+        if current in FAULT_STATES:
             return State402.CW_SWITCH_ON_DISABLED  # fault reset (rising edge of bit 7)
         step = target if (current, target) in State402.TRANSITIONTABLE \
             else State402.next_state_indirect(current)
@@ -275,11 +277,11 @@ class Cia402Link:
                         return False
         return True
 
-    def transition(self, target: str) -> int:
+    def transition(self, target: str, reset_faults: bool = False) -> int:
         """Walk every drive to ``target``, one SYNC per step (canopen's State402 table);
         returns the number of SYNCs sent."""
         for n_syncs in range(self.cfg["max_state_syncs"]):
-            cws = {n: d.next_controlword(target) for n, d in self.drives.items()}
+            cws = {n: d.next_controlword(target, reset_faults) for n, d in self.drives.items()}
             if all(cw is None for cw in cws.values()):
                 return n_syncs
             cws = {n: target_cw(target) if cw is None else cw for n, cw in cws.items()}
@@ -335,7 +337,7 @@ class Cia402Link:
     def problem(self) -> str | None:
         """First reason to stop: a drive in FAULT or QUICK STOP, a lost heartbeat, an EMCY."""
         for name, drive in self.drives.items():
-            if drive.state == "FAULT" or drive.state == "FAULT REACTION ACTIVE":
+            if drive.state in FAULT_STATES:
                 return f"drive {name} in FAULT (0x603F error code by EMCY: {self.events.emcy[-1:]})"
             if drive.state != "OPERATION ENABLED":
                 return f"drive {name} left OPERATION ENABLED (now {drive.state})"
@@ -355,7 +357,10 @@ class Cia402Link:
         self.events.fault_resets += 1
         self.events.emcy.clear()
         try:
-            return self.transition("OPERATION ENABLED")
+            n_syncs = self.transition("OPERATION ENABLED", reset_faults=True)
+            if any(d.state != "OPERATION ENABLED" for d in self.drives.values()):
+                return None
+            return n_syncs
         except DriveError as exc:
             log.warning("fault reset failed: %s", exc)
             return None

@@ -103,7 +103,7 @@ class SimDrive(_SimNode):
         self.machine.power_on()
         self.rpdo_timeout_syncs = rpdo_timeout_syncs
         self._syncs_without_rpdo = 0
-        self._rpdo_seen = False
+        self._rpdo_seen = self._connection_lost = False
         self.node.add_write_callback(self._on_sdo_write)
         self.put(0x6041, self.machine.statusword)
 
@@ -121,6 +121,7 @@ class SimDrive(_SimNode):
         """Target torque to apply over the coming step [per mille]; checks the connection."""
         if self._rpdo_seen:
             self._syncs_without_rpdo = 0
+            self._connection_lost = False
         elif self.machine.state == sm.ENABLED:
             self._syncs_without_rpdo += 1
             if self._syncs_without_rpdo >= self.rpdo_timeout_syncs:
@@ -131,6 +132,9 @@ class SimDrive(_SimNode):
         return self.get(0x6071) if self.machine.torque_enabled else 0
 
     def abort_connection(self) -> None:
+        # The reaction latches: the stale controlword must not re-enable the drive (QUICK STOP
+        # -> OPERATION ENABLED); only a fresh RPDO is a command again.
+        self._connection_lost = True
         before = self.machine.state
         self.machine.abort_connection(self.get(0x6007))
         if self.machine.state == sm.FAULT_REACTION and before != sm.FAULT_REACTION:
@@ -147,15 +151,17 @@ class SimDrive(_SimNode):
         self.node.emcy.send(code, 0x01)
 
     def apply_controlword(self) -> None:
+        if self._connection_lost:
+            return
         was_fault = self.machine.state in (sm.FAULT, sm.FAULT_REACTION)
         self.machine.apply(self.get(0x6040))
         if was_fault and self.machine.state == sm.DISABLED:
             self.put(0x603F, 0)
             self.put(0x1001, 0)
             self.node.emcy.reset()
-        self.put(0x6041, self.machine.statusword)
 
     def publish(self, position_m: float, velocity_m_s: float, torque_permille: int) -> None:
+        self.put(0x6041, self.machine.statusword)
         self.put(0x6064, self.scaling.position_to_counts(position_m))
         self.put(0x606C, self.scaling.velocity_to_units(velocity_m_s))
         self.put(0x6077, torque_permille)

@@ -1,0 +1,128 @@
+"""CiA 402 faults and safety: each one leads to the configured reaction and a clear report.
+
+The simulated cell and the master link share an in-process virtual bus; the plant is the
+MassOnLine test double (the reactions, not the physics, are under test here)."""
+
+from __future__ import annotations
+
+import pytest
+
+from bridge.cia402 import state402 as sm
+from cia402_helpers import hil_cfg, run_link
+
+FAULT_AT = ["cia402.sim.fault_axis=\"x\"", "cia402.sim.fault_at_s=0.1"]
+
+
+def drive_states(cell):
+    return {n: d.machine.state for n, d in cell.drives.items()}
+
+
+def test_clean_run_serves_every_cycle_and_ends_disabled():
+    stats, cell, plant, served = run_link(hil_cfg(), cycles=300)
+    assert stats["stop_reason"] is None and served == 300
+    # u_299 applied: the plant is at t_300; the shutdown's first SYNC may step once more (zero torque)
+    assert 300 <= cell.k <= 301
+    assert plant.steps[299][0] == pytest.approx(0.299)
+    assert drive_states(cell) == {"x": sm.DISABLED, "y": sm.DISABLED}  # brought down on close
+
+
+def test_drive_fault_quick_stops_the_others_and_names_the_emcy():
+    cfg = hil_cfg(['cia402.sim.fault_kind="fault"', *FAULT_AT])
+    stats, cell, plant, served = run_link(cfg, cycles=1000)
+    assert stats["stop_reason"].startswith("drive x in FAULT")
+    assert "EMCY 0x2310" in stats["stop_reason"]
+    assert 100 <= served <= 103
+    assert stats["drive_states"]["x"] == "FAULT"
+    # y got the quick stop, then the shutdown walk on close
+    assert cell.drives["y"].machine.state == sm.DISABLED
+    assert cell.drives["x"].get(0x603F) == 0x2310
+
+
+def test_fault_reset_recovers_and_the_run_completes():
+    cfg = hil_cfg(['cia402.sim.fault_kind="fault"', *FAULT_AT, 'cia402.on_fault="reset"',
+                   "cia402.fault_reset_attempts=1"])
+    stats, cell, plant, served = run_link(cfg, cycles=400)
+    assert stats["stop_reason"] is None
+    assert stats["fault_resets"] == 1 and len(stats["recoveries"]) == 1
+    assert "fault reset, enabled again" in stats["recoveries"][0]
+    assert 400 <= cell.k <= 401  # the reset's SYNCs are plant periods: master and plant agree
+    assert cell.drives["x"].get(0x603F) == 0  # error code cleared by the reset
+
+
+def test_fault_reset_attempts_are_limited():
+    cfg = hil_cfg(['cia402.sim.fault_kind="fault"', *FAULT_AT, 'cia402.on_fault="reset"',
+                   "cia402.fault_reset_attempts=0"])
+    stats, *_ = run_link(cfg, cycles=400)
+    assert stats["stop_reason"].startswith("drive x in FAULT")
+
+
+@pytest.mark.parametrize("on_emcy", ["quick_stop", "log"])
+def test_emcy_warning_reaction_is_configured(on_emcy):
+    cfg = hil_cfg(['cia402.sim.fault_kind="emcy"', *FAULT_AT, f'cia402.on_emcy="{on_emcy}"'])
+    stats, cell, plant, served = run_link(cfg, cycles=300)
+    assert stats["emcy"] and "EMCY 0x2310" in stats["emcy"][0]
+    if on_emcy == "quick_stop":
+        assert stats["stop_reason"].startswith("drive x: EMCY 0x2310")
+        assert served < 300
+    else:
+        assert stats["stop_reason"] is None and served == 300
+
+
+def test_heartbeat_loss_stops_the_drives():
+    cfg = hil_cfg(['cia402.sim.fault_kind="heartbeat_loss"', *FAULT_AT, "cia402.heartbeat_ms=10",
+                   "cia402.heartbeat_timeout_s=0.1"])
+    stats, cell, plant, served = run_link(cfg, cycles=100_000)
+    assert stats["stop_reason"].startswith("drive x: no heartbeat for")
+    assert stats["heartbeat_lost"]
+    assert served < 100_000
+
+
+def test_drive_applies_abort_connection_option_when_rpdos_stop():
+    cfg = hil_cfg(["cia402.sim.rpdo_timeout_syncs=5", "cia402.abort_connection_option=3"])
+    silent_after = 50
+    # The master keeps sending SYNC but no RPDO: the drive sees a lost connection (0x6007 = 3).
+    from bridge.cia402.link import Cia402PlantLink
+    original = Cia402PlantLink.send_command
+
+    def send_until(self, k, cmd):
+        if k < silent_after:
+            original(self, k, cmd)
+
+    Cia402PlantLink.send_command = send_until
+    try:
+        stats, cell, plant, served = run_link(cfg, cycles=200)
+    finally:
+        Cia402PlantLink.send_command = original
+    assert stats["stop_reason"] == "drive x left OPERATION ENABLED (now QUICK STOP ACTIVE)"
+    assert served == silent_after + 5
+
+
+@pytest.mark.parametrize("command,reason", [
+    (lambda k: {"u1": 25.0, "u2": 0.0}, "safety: |u1| = 25 N > max_abs_u1_N = 20.0"),
+    (lambda k: {"u1": 0.0, "u2": -21.0}, "safety: |u2| = 21 N > max_abs_u2_N = 20.0"),
+    (lambda k: {"u1": 0.0 if k < 10 else 6.0, "u2": 0.0},
+     "safety: |du1/dt| = 6000 N/s > max_rate_u1_N_per_s = 5000.0"),
+])
+def test_command_limit_violation_quick_stops(command, reason):
+    stats, cell, plant, served = run_link(hil_cfg(), command=command, cycles=100)
+    assert stats["stop_reason"] == reason
+    assert served < 100
+
+
+def test_position_window_violation_quick_stops():
+    stats, cell, plant, served = run_link(hil_cfg(["safety.q1_max_m=0.01"]),
+                                          command=lambda k: {"u1": 4.0, "u2": 0.0}, cycles=1000)
+    assert stats["stop_reason"].startswith("safety: q1 = 0.01")
+    assert "outside the window [-0.5, 0.01] m" in stats["stop_reason"]
+    assert 0.01 < plant.q1 < 0.011  # stopped within a cycle or two of leaving the window
+
+
+def test_dry_run_reads_only_and_prints_what_it_would_command(capsys):
+    cfg = hil_cfg(["cia402.dry_run=true", "cia402.dry_run_cycles=5"])
+    stats, cell, plant, served = run_link(cfg, cycles=1000)
+    out = capsys.readouterr().out.splitlines()
+    assert served == 5 and len(out) == 5
+    assert out[0].startswith("dry-run k=0 meas q1=0 q1_dot=0 lambda=-1 u2=0 -> u1=2 N u2=3 N")
+    assert "0x6071" in out[0]
+    assert not cell.released and plant.steps == []  # never enabled: the plant never moved
+    assert drive_states(cell) == {"x": sm.DISABLED, "y": sm.DISABLED}
