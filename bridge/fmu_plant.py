@@ -74,11 +74,15 @@ class FmuPlant:
         self._out_vr = (ctypes.c_uint * len(self.output_names))(*[self._vr[n] for n in self.output_names])
         self._out_val = (ctypes.c_double * len(self.output_names))()
         self._unzip = tempfile.mkdtemp(prefix="smc_fmu_")
-        extract(str(fmu_path), self._unzip)
-        cls = FMU2Slave if fmi_version == "2.0" else FMU3Slave
-        token = md.guid if fmi_version == "2.0" else md.instantiationToken
-        self._fmu = cls(guid=token, unzipDirectory=self._unzip,
-                        modelIdentifier=md.coSimulation.modelIdentifier, instanceName=model)
+        try:
+            extract(str(fmu_path), self._unzip)
+            cls = FMU2Slave if fmi_version == "2.0" else FMU3Slave
+            token = md.guid if fmi_version == "2.0" else md.instantiationToken
+            self._fmu = cls(guid=token, unzipDirectory=self._unzip,
+                            modelIdentifier=md.coSimulation.modelIdentifier, instanceName=model)
+        except Exception as exc:
+            shutil.rmtree(self._unzip, ignore_errors=True)
+            raise PlantError(f"{fmu_path}: cannot load the FMU: {exc}") from exc
         self._component = None
         self._initialized = False
         OPEN_PLANTS.add(self)
