@@ -124,3 +124,10 @@ def test_a_crash_keeps_the_completed_rows():
     valid = loop.valid_series()
     assert 0 < loop.n < loop.steps and len(valid["time"]) == loop.n
     assert not math.isnan(valid["u1"][-1])
+
+
+def test_mass_on_a_line_section_3_1_converges():
+    m = compute_metrics(simulate(load_scenario("mass"))[0])
+    assert abs(m["final_q1"] - PointToPoint(4.0, 1.5).at(5.0)[0]) < 1e-3
+    assert abs(m["final_lambda"] - 6.0) < 1e-2
+    assert m["max_abs_s1_after_1s"] < 1e-4 and m["max_abs_s2_after_1s"] < 1e-4
