@@ -1,0 +1,108 @@
+"""Every invalid CiA 402 config gives its precise error: file, key, value and what is allowed."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from bridge.hil_config import load_hil_config
+from cia402_helpers import ROOT, SIM_CONFIG
+from smc_hil.errors import ConfigError
+
+TEXT = SIM_CONFIG.read_text()
+REAL_BUS = ('transport = "embedded"', 'transport = "socketcan"'), \
+           ('channel = "smc_hil"', 'channel = "can0"')
+SAFETY = TEXT[TEXT.index("\n[safety]\n"):]
+NODE_RULE = "(allowed: a node-ID different from every other node)"
+
+
+def variant(tmp_path: Path, *replacements) -> Path:
+    text = TEXT
+    for old, new in replacements:
+        assert old in text, old
+        text = text.replace(old, new, 1)
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    return path
+
+
+CASES = {
+    "mode": ((('mode = "cyclic_synchronous_torque"', 'mode = "torque"'),),
+             "cia402.mode: value 'torque' is not allowed (allowed: cyclic_synchronous_torque, "
+             "profile_torque)"),
+    "abort option": ((("abort_connection_option = 3", "abort_connection_option = 5"),),
+                     "cia402.abort_connection_option: value 5 is not allowed (allowed: 0, 1, 2, 3)"),
+    "same node id": ((("[cia402.drives.y]\nnode_id = 2", "[cia402.drives.y]\nnode_id = 1"),),
+                     f"cia402.drives.y.node_id: value 1 is also drives.x.node_id {NODE_RULE}"),
+    "sensor on a drive id": ((("node_id = 3", "node_id = 2"),),
+                             f"cia402.sensor.node_id: value 2 is a drive's node-ID {NODE_RULE}"),
+    "node id range": ((("[cia402.drives.x]\nnode_id = 1", "[cia402.drives.x]\nnode_id = 128"),),
+                      "cia402.drives.x.node_id: value 128 is above 127 (allowed: int >= 1 <= 127)"),
+    "heartbeat timeout": ((("heartbeat_timeout_s = 0.5", "heartbeat_timeout_s = 0.05"),),
+                          "cia402.heartbeat_timeout_s: value 0.05 is not above heartbeat_ms "
+                          "(allowed: a timeout longer than the heartbeat period)"),
+    "measurement source": ((('q1 = "x.position"', 'q1 = "x.pos"'),),
+                           "cia402.measurements.q1: value 'x.pos' is not allowed (allowed: "
+                           "x.position, x.velocity, x.torque, y.position, y.velocity, y.torque, "
+                           "sensor.force, allocation.u1, allocation.u2)"),
+    "zero rated torque": ((("rated_torque_Nm = 0.032 ", "rated_torque_Nm = 0.0 "),),
+                          "cia402.drives.x.rated_torque_Nm: value 0.0 is below 0.0 "
+                          "(allowed: float > 0.0 [N m])"),
+    "unknown axis key": ((("gear_ratio = 1.0\nlead_m", "gear = 1.0\ngear_ratio = 1.0\nlead_m"),),
+                         "cia402.drives.x.gear: unknown key (allowed: counts_per_rev, direction, "
+                         "eds, gear_ratio, lead_m, node_id, rated_torque_Nm, velocity_factor)"),
+    "direction": ((("direction = 1\n\n[cia402.drives.y]", "direction = 2\n\n[cia402.drives.y]"),),
+                  "cia402.drives.x.direction: value 2 is not allowed (allowed: 1, -1)"),
+    "sensor mode": ((('mode = "tpdo"', 'mode = "udp"'),),
+                    "cia402.sensor.mode: value 'udp' is not allowed (allowed: tpdo, frame)"),
+    "real bus without safety": ((*REAL_BUS, (SAFETY, "")),
+                                "safety: missing table: bus socketcan 'can0' is a real bus, explicit "
+                                "limits are required (allowed: max_abs_u1_N, max_abs_u2_N, "
+                                "max_rate_u1_N_per_s, max_rate_u2_N_per_s, q1_min_m, q1_max_m)"),
+    "real bus, a limit missing": ((*REAL_BUS, ("max_rate_u2_N_per_s = 5000.0\n", "")),
+                                  "safety.max_rate_u2_N_per_s: missing key (allowed: float > 0.0 [N/s])"),
+    "position window": ((("q1_max_m = 5.0", "q1_max_m = -1.0"),),
+                        "safety.q1_max_m: value -1.0 is not above q1_min_m (allowed: q1_max_m > q1_min_m)"),
+    "negative limit": ((("max_abs_u1_N = 20.0", "max_abs_u1_N = -20.0"),),
+                       "safety.max_abs_u1_N: value -20.0 is below 0.0 (allowed: float > 0.0 [N])"),
+}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_invalid_config_gives_its_precise_error(tmp_path, name):
+    replacements, message = CASES[name]
+    path = variant(tmp_path, *replacements)
+    with pytest.raises(ConfigError) as err:
+        load_hil_config(path)
+    assert str(err.value) == f"{path}: {message}"
+
+
+def test_protocol_cia402_needs_its_table(tmp_path):
+    path = variant(tmp_path, (TEXT[TEXT.index("\n[cia402]\n"):TEXT.index("\n[safety]\n")], ""))
+    with pytest.raises(ConfigError) as err:
+        load_hil_config(path)
+    assert str(err.value).startswith(f"{path}: cia402: missing table: bus.protocol is 'cia402' "
+                                     "(allowed: mode, abort_connection_option,")
+
+
+def test_vcan_is_not_a_real_bus(tmp_path):
+    path = variant(tmp_path, REAL_BUS[0], ('channel = "smc_hil"', 'channel = "vcan0"'), (SAFETY, ""))
+    assert "safety" not in load_hil_config(path)
+
+
+@pytest.mark.parametrize("example", sorted((ROOT / "hil_configs" / "examples").glob("*.toml")))
+def test_examples_load(example):
+    cfg = load_hil_config(example)
+    if cfg["bus"]["transport"] == "socketcan" and not cfg["bus"]["channel"].startswith("vcan"):
+        assert set(cfg["safety"]) >= {"max_abs_u1_N", "q1_max_m"}
+
+
+def test_check_config_exits_2_with_one_line(tmp_path):
+    path = variant(tmp_path, *REAL_BUS, (SAFETY, ""))
+    proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", "check-config", str(path)],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [f"smc-hil: {path}: " + CASES["real bus without safety"][1]]

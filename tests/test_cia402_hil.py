@@ -1,0 +1,60 @@
+"""End to end: `smc-hil hil` runs the controller against two simulated CiA 402 drives and a
+simulated force sensor on the embedded transport, and converges like `simulate`."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import can
+import pytest
+
+from cia402_helpers import SIM_CONFIG, hil_cfg, run_link
+
+DURATION_S = 1.5
+
+
+@pytest.fixture(scope="module")
+def hil_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cia402-hil")
+    proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", "hil", "--config", str(SIM_CONFIG),
+                           "--duration", str(DURATION_S), "--out", str(out)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return out
+
+
+def test_hil_writes_the_outputs_of_any_hil_run(hil_run):
+    for name in ("result.csv", "metrics.json", "trace.blf", "plant.csv", "controller.csv"):
+        assert (hil_run / name).is_file(), name
+    assert any((hil_run / "figures").iterdir())
+    stats = json.loads((hil_run / "controller_stats.json").read_text())["cia402"]
+    assert stats["stop_reason"] is None and stats["missed_cycles"] == 0
+    assert stats["cycles"] == round(DURATION_S * 1000)
+
+
+def test_hil_converges_like_simulate(hil_run):
+    m = json.loads((hil_run / "metrics.json").read_text())
+    # simulate on this scenario ends on the reference (q1 error ~1e-6 m, lambda = 6 N); over
+    # CiA 402 the per-mille torque (0.01 N) and the sensor (1 mN) quantize u and lambda.
+    assert abs(m["final_q1"] - m["final_q1_ref"]) < 1e-4
+    assert abs(m["final_lambda"] - 6.0) < 0.05
+    assert m["max_abs_s1_after_1s"] < 1e-3
+    assert m["max_abs_s2_after_1s"] < 1e-3
+
+
+def test_trace_holds_the_canopen_frames(hil_run):
+    ids = {msg.arbitration_id for msg in can.BLFReader(str(hil_run / "trace.blf"))}
+    # NMT, SYNC, EMCY-free run; TPDO1/2 of drives 1, 2 and TPDO1 of the sensor; RPDO1; SDO
+    assert {0x000, 0x080, 0x181, 0x281, 0x182, 0x282, 0x183, 0x201, 0x202, 0x601, 0x581} <= ids
+
+
+@pytest.mark.vcan
+def test_cia402_over_vcan(vcan_channel):
+    # Short and paced by SYNC: Python in the CI VM is ~25x slower.
+    cfg = hil_cfg(transport=("socketcan", vcan_channel))
+    stats, cell, plant, served = run_link(cfg, cycles=100)
+    assert stats["stop_reason"] is None and served == 100
+    assert stats["drive_states"] == {"x": "SWITCH ON DISABLED", "y": "SWITCH ON DISABLED"}  # after close
+    assert plant.q1 > 0.0
