@@ -65,7 +65,8 @@ def write_csv(path: Path, series: Mapping[str, np.ndarray], columns: Sequence[st
     cols = list(columns or ["time"] + [c for c in series if c != "time"])
     cols += [c for c in series if c not in cols]
     data = np.column_stack([np.asarray(series[c], dtype=float) for c in cols]) if cols else []
-    np.savetxt(path, data, delimiter=",", header=",".join(cols), comments="", fmt="%.10g")
+    # 17 significant digits round-trip every float64: result.csv compares exactly.
+    np.savetxt(path, data, delimiter=",", header=",".join(cols), comments="", fmt="%.17g")
 
 
 def write_results(out: str | Path, series: Mapping[str, np.ndarray], metadata: Mapping,
