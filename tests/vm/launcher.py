@@ -120,7 +120,7 @@ def guest_script(out_dir: Path, files: list[Path], pytest_args: list[str]) -> st
                   f"--junitxml={out_dir / 'vcan.xml'}", "-v", *map(str, files), *pytest_args]
     return (f"date +%s.%N > {q(str(out_dir / 'booted'))}; "
             f"{GUEST_SETUP} && cd {q(str(REPO))} && "
-            f"env SMC_HIL_IN_VM=1 PYTHONDONTWRITEBYTECODE=1 "
+            f"env SMC_HIL_IN_VM=1 PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 "
             f"{' '.join(map(q, pytest_cmd))} > {q(str(out_dir / 'inner.log'))} 2>&1; "
             f"echo $? > {q(str(out_dir / 'inner.rc'))}; date +%s.%N > {q(str(out_dir / 'done'))}")
 
