@@ -52,10 +52,12 @@ def test_reference_exercises_stick_and_slip(robot_reference) -> None:
 
 def libcosim_run(fmu: str, inputs, n: int) -> np.ndarray:
     from libcosimpy.CosimExecution import CosimExecution
+    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
     from libcosimpy.CosimManipulator import CosimManipulator
     from libcosimpy.CosimObserver import CosimObserver
     from libcosimpy.CosimSlave import CosimLocalSlave
 
+    log_output_level(CosimLogLevel.WARNING)  # its default prints every FMI call
     execution = CosimExecution.from_step_size(round(H_S * 1e9))  # libcosim steps in ns
     index = execution.add_local_slave(CosimLocalSlave(fmu_path=fmu, instance_name="robot"))
     refs = {v.name.decode(): v.reference for v in execution.slave_variables(index)}
