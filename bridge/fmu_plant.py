@@ -23,7 +23,7 @@ from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
 from fmpy.fmi2 import fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
 from fmpy.fmi3 import FMU3Slave, fmi3LogMessageCallback
 
-from smc_hil.errors import SmcHilError, UserError
+from smc_hil.errors import ConfigError, SmcHilError, UserError
 
 #: Every FmuPlant not yet closed (the test suite's leak check reads this).
 OPEN_PLANTS: "weakref.WeakSet[FmuPlant]" = weakref.WeakSet()
@@ -273,3 +273,21 @@ class FmuPlant:
             self.close()
         except Exception:
             pass
+
+
+def check_parameters(model: str, fmi_version: str, params: Mapping[str, float],
+                     source: str) -> None:
+    """Initialize a throw-away instance with ``params``; raise ConfigError if the FMU refuses.
+
+    The FMU is the one authority on its parameter ranges (cross-checks such as mu_s >= mu
+    included), so a run validates them this way before it writes anything.
+    """
+    plant = FmuPlant(model, fmi_version, params)
+    try:
+        plant.initialize(0.0)
+    except PlantError:
+        errors = [m for m in plant.messages if "[Error]" in m] or plant.messages[-1:]
+        problem = errors[-1].split("] ", 1)[-1] if errors else "initialization failed"
+        raise ConfigError(source, "plant", f"rejected by the {model} FMU: {problem}") from None
+    finally:
+        plant.close()

@@ -12,12 +12,12 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 from typing import Callable, Mapping
 
 import numpy as np
 
 from smc_hil.errors import UserError
+from smc_hil.paths import prepare_out_dir
 
 Hook = Callable[[Mapping[str, float]], Mapping[str, float]]
 
@@ -196,6 +196,7 @@ def _overrides(args: argparse.Namespace) -> list:
 
 def run(args: argparse.Namespace) -> int:
     """Validate everything, then run and write DIR/result.csv, metrics.json, figures/."""
+    from bridge.fmu_plant import check_parameters
     from bridge.results import write_results
     from controller.scenario import CONTROLLER_KINDS, load_scenario
     scenario = load_scenario(args.scenario, _overrides(args))
@@ -203,11 +204,10 @@ def run(args: argparse.Namespace) -> int:
     if kind not in CONTROLLER_KINDS:
         raise UserError(f"--controller: unknown controller {kind!r} "
                         f"(allowed: {', '.join(CONTROLLER_KINDS)})")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out: {out} exists and is not a directory")
     loop = ClosedLoop(scenario, kind)
-    out.mkdir(parents=True, exist_ok=True)
+    check_parameters(scenario.model, scenario.run["fmi_version"], scenario.fmu_params(),
+                     scenario.source)
+    out = prepare_out_dir(args.out)
     try:
         loop.run(progress=not args.no_progress)
     finally:

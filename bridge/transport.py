@@ -115,9 +115,18 @@ def open_transport(bus_cfg: Mapping) -> Transport:
         else:
             raise TransportOpenError(f"unknown transport {kind!r} (allowed: {', '.join(TRANSPORTS)})")
     except (can.CanError, OSError, ValueError) as exc:
-        raise TransportOpenError(f"cannot open {kind} bus {bus_cfg.get('channel', '')!s}"
-                                 f"{bus_cfg.get('port', '')!s}: {exc}") from exc
+        where = embedded_url(bus_cfg["host"], bus_cfg["port"]) if kind == "embedded" \
+            else bus_cfg.get("channel", "")
+        raise TransportOpenError(f"cannot open {kind} bus {where}: {exc}{_hint(kind, exc)}") from exc
     return Transport(bus, kind, channel)
+
+
+def _hint(kind: str, exc: Exception) -> str:
+    """What to do about the commonest failure: a kernel without SocketCAN (errno 97)."""
+    if kind == "socketcan" and getattr(exc, "errno", None) == 97:
+        return (" (this kernel has no SocketCAN: `modprobe vcan` and `ip link add dev vcan0 type "
+                "vcan` on a kernel that has it, or use bus.transport = \"embedded\")")
+    return ""
 
 
 def embedded_url(host: str, port: int) -> str:

@@ -1,0 +1,51 @@
+"""User mistakes on every subcommand: one line on stderr, exit 2, no traceback, nothing written."""
+
+import pytest
+
+from smc_hil.cli import main
+
+CASES = {
+    "unknown scenario": (["simulate", "--scenario", "nope"], "unknown scenario 'nope'"),
+    "unknown controller": (["simulate", "--scenario", "cartesian", "--controller", "foo"],
+                           "--controller: unknown controller 'foo' (allowed: suboptimal"),
+    "unknown --set key": (["simulate", "--scenario", "cartesian", "--set", "plant.mass=1"],
+                          "--set: plant.mass: unknown key at plant (allowed: "),
+    "wrong type": (["simulate", "--scenario", "cartesian", "--set", "plant.m1=abc"],
+                   "--set: plant.m1: value 'abc' is not a float"),
+    "negative rate": (["simulate", "--scenario", "cartesian", "--rate", "-5"],
+                      "--rate: scenario.rate_hz: value -5.0 is below 1.0"),
+    "parameter the FMU refuses": (
+        ["simulate", "--scenario", "cartesian", "--set", "plant.mu_s=0.01"],
+        "plant: rejected by the ConstrainedRobot FMU: parameter mu_s = 0.01 out of range"),
+    "hil: missing config": (["hil", "--config", "/nonexistent/x.toml"],
+                            "/nonexistent/x.toml: (file): no such file"),
+    "hil: transport not allowed": (["hil", "--set", "bus.transport=udp_multicast"],
+                                   "--set: bus.transport: value 'udp_multicast' is not allowed"),
+    "hil: zero rate": (["hil", "--set", "timing.rate_hz=0"], "--set: timing.rate_hz: value 0.0"),
+    "check-config: a scenario is not a HIL config": (
+        ["check-config", "hil_configs/scenarios/cartesian.toml"], ": unknown key (allowed: bus,"),
+}
+
+
+@pytest.mark.parametrize("argv, message", CASES.values(), ids=CASES.keys())
+def test_user_mistake_is_one_line_exit_2_and_writes_nothing(argv, message, tmp_path, capsys,
+                                                            monkeypatch):
+    from smc_hil import REPO_ROOT
+    monkeypatch.chdir(REPO_ROOT)
+    out = tmp_path / "out"
+    extra = [] if argv[0] == "check-config" else ["--out", str(out)]
+    status = main(argv + extra)
+    err = capsys.readouterr().err
+    assert status == 2
+    assert err.startswith("smc-hil: ") and err.count("\n") == 1, err
+    assert message in err
+    assert "Traceback" not in err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("command", [["simulate", "--scenario", "cartesian"], ["build-fmu"]])
+def test_unwritable_out_dir_is_a_user_error(command, tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert main(command + ["--out", str(blocker / "sub")]) == 2
+    assert "--out: cannot create" in capsys.readouterr().err
