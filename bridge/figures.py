@@ -31,7 +31,10 @@ DRIVE = (
 def plot_all(folder: Path, series: Mapping[str, np.ndarray], metadata: Mapping) -> list[Path]:
     """Write one PNG per panel group into ``folder``; return their paths."""
     spec = ROBOT if "q1" in series else DRIVE
-    label = f"{metadata.get('scenario', '')} / {metadata.get('controller', '')}"
+    timing = metadata.get("timing") or {}
+    parts = (metadata.get("scenario"), metadata.get("controller"),
+             timing.get("transport") and f"over CAN ({timing['transport']}, {timing.get('mode')})")
+    label = " / ".join(str(p) for p in parts if p)
     paths = []
     for stem, title, panels in spec:
         paths.append(_figure(folder / f"{stem}.png", f"{title}\n{label}", series, panels))

@@ -168,8 +168,27 @@ def simulate(scenario, kind: str | None = None, quantize_meas: Hook | None = Non
 # Command line
 
 
+EPILOG = """\
+scenarios (hil_configs/scenarios/NAME.toml; every tunable number is there):
+  friction-1dof        section 2: one-DOF point-to-point with Stribeck friction
+  mass                 section 3.1: mass on the line q2 = gamma q1
+  cartesian            section 3.2: Cartesian robot, sliding outputs (15), Figures 1-3
+  cartesian-adaptive   section 3.2: masses unknown (30 % off), outputs (16), Figures 4-6
+examples:
+  smc-hil simulate --scenario cartesian --out runs/sim
+  smc-hil simulate --scenario friction-1dof --controller pid --out runs/pid
+  smc-hil simulate --scenario cartesian --rate 1000 --set suboptimal.V_M1=80 --out runs/x
+  smc-hil simulate --scenario cartesian --set surfaces.decoupling=false \\
+      --set reference.kind=reversing --out runs/coupled     # the coupling the paper removes
+writes DIR/result.csv (time series), DIR/metrics.json (convergence, conditions on V_M),
+DIR/figures/{q1_lambda,controls,sliding}.png. Timing: row k holds t_k, the plant outputs at t_k
+and the command u_k applied over [t_k, t_k+1).
+"""
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``smc-hil simulate``."""
+    parser.epilog = EPILOG
     parser.add_argument("--scenario", required=True, metavar="NAME",
                         help="scenario name under hil_configs/scenarios/ or a .toml path")
     parser.add_argument("--controller", metavar="KIND",
