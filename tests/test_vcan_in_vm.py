@@ -9,6 +9,7 @@ CI (env ``CI`` set) and is skipped elsewhere with the packages to install.
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import pytest
 from fixtures_vcan import VM_SKIP_REASON, host_has_vcan
@@ -41,3 +42,55 @@ def test_vcan_tests_pass_inside_vm(tmp_path, capsys) -> None:
     assert counts.get("failed", 0) == counts.get("error", 0) == 0, f"inner failures:\n{tail}"
     assert VM_SKIP_REASON not in result.log, f"vcan0 was not usable inside the VM:\n{tail}"
     assert result.exit_status == 0, f"inner pytest exited {result.exit_status}:\n{tail}"
+
+
+# ------------------------------------------------ the harness itself (no VM needed, fast)
+
+JUNIT = """<?xml version="1.0" encoding="utf-8"?><testsuites><testsuite name="pytest">
+<testcase classname="tests.test_a" name="test_ok" time="1.5"/>
+<testcase classname="tests.test_a" name="test_bad" time="0.1"><failure message="x"/></testcase>
+<testcase classname="tests.test_b.TestC" name="test_skip" time="0"><skipped message="s"/></testcase>
+<testcase classname="tests.test_b" name="test_err" time="0"><error message="e"/></testcase>
+</testsuite></testsuites>"""
+
+
+def test_junit_outcomes_and_durations(tmp_path) -> None:
+    path = tmp_path / "j.xml"
+    path.write_text(JUNIT)
+    outcomes, durations = launcher.parse_junit(path)
+    assert outcomes == {"tests.test_a::test_ok": "passed", "tests.test_a::test_bad": "failed",
+                        "tests.test_b.TestC::test_skip": "skipped", "tests.test_b::test_err": "error"}
+    assert durations["tests.test_a::test_ok"] == 1.5
+
+
+def test_results_without_guest_files_mean_the_guest_never_finished(tmp_path) -> None:
+    result = launcher._read_results(tmp_path, 0.0, 3.0)
+    assert result.exit_status is None and result.outcomes == {} and result.total_s == 3.0
+
+
+def test_kernel_choice_needs_vcan_module(tmp_path, monkeypatch) -> None:
+    boot = tmp_path / "boot"
+    boot.mkdir()
+    (boot / "vmlinuz-6.1.0-9-amd64").touch()
+    with pytest.raises(launcher.VmUnavailable, match="linux-image-amd64"):
+        launcher.find_kernel(boot)  # no /lib/modules/6.1.0-9-amd64/.../vcan.ko
+
+
+def test_guest_script_creates_vcan_and_runs_only_vcan_tests(tmp_path) -> None:
+    files = launcher.vcan_test_files()
+    assert launcher.REPO / "tests" / "test_vcan_smoke.py" in files
+    assert launcher.REPO / "tests" / "test_vcan_in_vm.py" not in files  # no recursion
+    script = launcher.guest_script(tmp_path, files, [])
+    assert launcher.GUEST_SETUP in script and "SMC_HIL_IN_VM=1" in script
+    assert "-m vcan" in script and str(tmp_path / "vcan.xml") in script
+
+
+def test_results_dir_under_guest_tmpfs_is_shared(tmp_path) -> None:
+    assert launcher._shared_dirs(Path("/tmp/x"), Path("/work/repo")) == ["--rwdir=/tmp/x"]
+
+
+@pytest.mark.parametrize("ci,expected", [("true", pytest.fail.Exception), ("", pytest.skip.Exception)])
+def test_missing_vm_fails_under_ci_and_skips_elsewhere(monkeypatch, ci, expected) -> None:
+    monkeypatch.setenv("CI", ci)
+    with pytest.raises(expected, match="no qemu"):
+        _vm_unavailable("no qemu")

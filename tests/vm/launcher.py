@@ -45,10 +45,12 @@ class InnerResult:
 
     exit_status: int | None            # None: the guest never got to write it
     outcomes: dict[str, str] = field(default_factory=dict)  # node id -> passed/failed/...
+    durations: dict[str, float] = field(default_factory=dict)  # node id -> guest time [s]
     log: str = ""                      # the inner pytest's stdout + stderr
     boot_s: float = float("nan")       # host start -> guest shell running [s]
     inner_s: float = float("nan")      # inner pytest wall time [s]
     total_s: float = float("nan")      # whole vng run [s]
+    root_mode: str = "?"               # "cached" (fast chroot view) or "uncached" (fallback)
 
     def counts(self) -> dict[str, int]:
         out: dict[str, int] = {}
@@ -57,9 +59,11 @@ class InnerResult:
         return out
 
     def summary(self) -> str:
-        lines = [f"{outcome:8s} {node}" for node, outcome in sorted(self.outcomes.items())]
+        lines = [f"{outcome:8s} {self.durations.get(node, float('nan')):6.1f} s  {node}"
+                 for node, outcome in sorted(self.outcomes.items())]
         lines.append(f"inner pytest exit {self.exit_status}, {self.counts()}; boot {self.boot_s:.1f} s, "
-                     f"inner run {self.inner_s:.1f} s, whole VM {self.total_s:.1f} s")
+                     f"inner run {self.inner_s:.1f} s, whole VM {self.total_s:.1f} s, "
+                     f"{self.root_mode} root")
         return "\n".join(lines)
 
 
@@ -112,17 +116,49 @@ def _shared_dirs(*paths: Path) -> list[str]:
     return opts
 
 
+#: 9p tag of a second, read-only export of the host root that the guest mounts with page
+#: caching (virtme-ng mounts its root uncached: every import then costs several 9p round trips
+#: under TCG, and Python imports in the guest got 3-5x faster with the cached view).
+CACHED_ROOT_TAG = "smc_hostroot"
+QEMU_CACHED_ROOT = (f"-virtfs local,path=/,mount_tag={CACHED_ROOT_TAG},security_model=none,"
+                    "readonly=on,multidevs=remap")
+_GUEST_SH = """\
+OUT={out}; REPO={repo}; VENV={venv}
+date +%s.%N > "$OUT/booted"
+if ! ({setup}) > "$OUT/setup.log" 2>&1; then
+    cp "$OUT/setup.log" "$OUT/inner.log"; echo 97 > "$OUT/inner.rc"; exit 0
+fi
+# The cached read-only view of the host becomes the root; the checkout, the results dir and
+# /tmp stay live (uncached, writable) inside it; the virtualenv is read through the cache.
+ROOT=/
+if mkdir -p /mnt/h && mount -t 9p -o trans=virtio,version=9p2000.L,access=any,msize=524288,cache=loose,ro {tag} /mnt/h; then
+    ROOT=/mnt/h
+    if [ -d "/mnt/h$VENV" ]; then mkdir -p /mnt/venv && mount --bind "/mnt/h$VENV" /mnt/venv; fi
+    mount -t tmpfs tmp /mnt/h/tmp
+    for d in proc sys dev run; do mount --rbind "/$d" "/mnt/h/$d"; done
+    for p in "$REPO" "$OUT"; do mkdir -p "/mnt/h$p" && mount --bind "$p" "/mnt/h$p"; done
+    if [ -d /mnt/venv ]; then mount --bind /mnt/venv "/mnt/h$VENV"; fi
+    echo cached > "$OUT/root-mode"
+else
+    echo uncached > "$OUT/root-mode"
+fi
+chroot "$ROOT" sh -c {inner} > "$OUT/inner.log" 2>&1
+echo $? > "$OUT/inner.rc"
+date +%s.%N > "$OUT/done"
+"""
+
+
 def guest_script(out_dir: Path, files: list[Path], pytest_args: list[str]) -> str:
-    """The shell command run as root in the guest: create vcan0, run pytest, record results."""
+    """The shell script run as root in the guest: create vcan0, run pytest, record results."""
     q = shlex.quote
-    pytest_cmd = [str(REPO / ".venv/bin/python") if (REPO / ".venv/bin/python").exists()
-                  else sys.executable, "-m", "pytest", "-m", "vcan", "-p", "no:cacheprovider",
+    venv = REPO / ".venv"
+    python = str(venv / "bin/python") if (venv / "bin/python").exists() else sys.executable
+    pytest_cmd = [python, "-m", "pytest", "-m", "vcan", "-p", "no:cacheprovider",
                   f"--junitxml={out_dir / 'vcan.xml'}", "-v", *map(str, files), *pytest_args]
-    return (f"date +%s.%N > {q(str(out_dir / 'booted'))}; "
-            f"{GUEST_SETUP} && cd {q(str(REPO))} && "
-            f"env SMC_HIL_IN_VM=1 PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 "
-            f"{' '.join(map(q, pytest_cmd))} > {q(str(out_dir / 'inner.log'))} 2>&1; "
-            f"echo $? > {q(str(out_dir / 'inner.rc'))}; date +%s.%N > {q(str(out_dir / 'done'))}")
+    inner = (f"cd {q(str(REPO))} && exec env SMC_HIL_IN_VM=1 PYTHONUNBUFFERED=1 "
+             f"PYTHONDONTWRITEBYTECODE=1 {' '.join(map(q, pytest_cmd))}")
+    return _GUEST_SH.format(out=q(str(out_dir)), repo=q(str(REPO)), venv=q(str(venv)),
+                            setup=GUEST_SETUP, tag=CACHED_ROOT_TAG, inner=q(inner))
 
 
 def run_in_vm(out_dir: Path, pytest_args: list[str] | None = None,
@@ -136,9 +172,11 @@ def run_in_vm(out_dir: Path, pytest_args: list[str] | None = None,
     out_dir = out_dir.resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     files = vcan_test_files()
+    script = out_dir / "guest.sh"
+    script.write_text(guest_script(out_dir, files, pytest_args or []))
     cmd = ["vng", "--disable-kvm", "--rw", "--memory", VM_MEMORY, "--user", "root",
-           *_shared_dirs(out_dir, REPO, Path(sys.base_prefix)),
-           "--run", str(kernel), "--exec", guest_script(out_dir, files, pytest_args or [])]
+           *_shared_dirs(out_dir, REPO), f"--qemu-opts={QEMU_CACHED_ROOT}",
+           "--run", str(kernel), "--exec", f"sh {shlex.quote(str(script))}"]
     env = dict(os.environ, PATH=_tool_path())
     start = time.time()
     with open(out_dir / "console.log", "wb") as console:
@@ -168,25 +206,30 @@ def _read_results(out_dir: Path, start: float, end: float) -> InnerResult:
     result = InnerResult(exit_status=None if rc is None else int(rc),
                          log=log_path.read_text(errors="replace") if log_path.exists() else "",
                          total_s=end - start)
+    if (out_dir / "root-mode").exists():
+        result.root_mode = (out_dir / "root-mode").read_text().strip()
     booted, done = _read_float(out_dir / "booted"), _read_float(out_dir / "done")
     if booted is not None:
         result.boot_s = booted - start
         if done is not None:
             result.inner_s = done - booted
     if (out_dir / "vcan.xml").exists():
-        result.outcomes = parse_junit(out_dir / "vcan.xml")
+        result.outcomes, result.durations = parse_junit(out_dir / "vcan.xml")
     return result
 
 
-def parse_junit(path: Path) -> dict[str, str]:
-    """Map ``classname::test`` to passed/failed/error/skipped from a pytest junit XML file."""
+def parse_junit(path: Path) -> tuple[dict[str, str], dict[str, float]]:
+    """From a pytest junit XML file: ``classname::test`` -> outcome (passed/failed/error/
+    skipped) and -> duration [s]."""
     outcomes: dict[str, str] = {}
+    durations: dict[str, float] = {}
     for case in ET.parse(path).getroot().iter("testcase"):
         node = f"{case.get('classname')}::{case.get('name')}"
         kinds = {child.tag for child in case}
         outcome = next((k for k in ("failure", "error", "skipped") if k in kinds), "passed")
         outcomes[node] = {"failure": "failed"}.get(outcome, outcome)
-    return outcomes
+        durations[node] = float(case.get("time", "nan"))
+    return outcomes, durations
 
 
 def main(argv: list[str]) -> int:
