@@ -122,10 +122,11 @@ class Codec:
                            is_fd=self.fd, bitrate_switch=self.fd)
 
     # -- decode ----------------------------------------------------------------------------
-    def decode(self, message: can.Message, expected: int | None = None
-               ) -> tuple[str, dict] | None:
+    def decode(self, message: can.Message, expected: int | None = None,
+               newest: int | None = None) -> tuple[str, dict] | None:
         """Check E2E and decode; None for an unknown, corrupted, repeated, stale or out-of-
-        sequence frame (counted in :attr:`receiver` / :attr:`unknown_frames`)."""
+        sequence frame (counted in :attr:`receiver` / :attr:`unknown_frames`). ``expected``
+        and ``newest`` as in :meth:`bridge.e2e.E2EReceiver.check`."""
         msg = self._by_id.get(message.arbitration_id)
         if msg is None or message.is_error_frame or message.is_remote_frame:
             self.unknown_frames += 1
@@ -133,7 +134,7 @@ class Codec:
         if len(message.data) != msg.length:
             self.receiver.rejected["corrupted"] += 1
             return None
-        if not self.receiver.check(msg.frame_id, message.data, expected):
+        if not self.receiver.check(msg.frame_id, message.data, expected, newest):
             return None
         values = msg.decode(bytes(message.data), decode_choices=False)
         return msg.name, {k: v for k, v in values.items() if k not in HEADER}

@@ -19,7 +19,8 @@ import time
 from pathlib import Path
 
 from bridge.hil_config import load_hil_config, scenario_overrides
-from bridge.lifecycle import EventLog, Lifecycle, RowLog, StopFlag, percentiles_us, write_json
+from bridge.lifecycle import (EventLog, Lifecycle, RowLog, StopFlag, percentiles_us,
+                              set_realtime_priority, write_json)
 from bridge.plant_link import PlantFinished, PlantLink, make_plant_link
 
 #: Time the controller waits for the very first cycle (plant FMU start-up, slow VMs) [s].
@@ -85,6 +86,8 @@ class ControllerLoop:
     def run(self) -> int:
         """Serve cycles until the plant finishes; returns the exit status."""
         status, silent = 0, 0
+        if self.realtime and set_realtime_priority(self.cfg["timing"].get("realtime_priority", 0)):
+            self.events.event("sched_fifo", priority=self.cfg["timing"]["realtime_priority"])
         self.events.event("ready")  # bus open: `hil` starts the plant only after this line
         limit = self.cfg["watchdog"]["measurement_cycles"]
         try:

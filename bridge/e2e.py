@@ -1,9 +1,11 @@
 """End-to-end protection of every frame: AUTOSAR E2E profile 5 (CRC-16 + 8-bit alive counter).
 
 Layout (all frames of ``hil_configs/smc_hil.dbc``): bytes 0-1 ``crc`` (CRC-16/AUTOSAR, little
-endian, over bytes 2.. and the data ID), byte 2 ``counter``. The data ID is the frame ID, so a
-payload copied into another frame fails the check. The CRC itself is cantools'
-``cantools.autosar.end_to_end`` profile 5; what a receiver does with the counter is here.
+endian, over bytes 2.. and the data ID, low byte first), byte 2 ``counter``. The data ID is the
+frame ID, so a payload copied into another frame fails the check. The CRC is the one of cantools'
+``cantools.autosar.end_to_end`` profile 5 (a test asserts they agree on every frame ID), computed
+with ``binascii.crc_hqx`` (CRC-16/CCITT-FALSE = CRC-16/AUTOSAR, in C): cantools' pure-Python CRC
+cost about 27 us per frame, a third of a 1 kHz cycle for the five frames of one cycle.
 
 Receiver policy (never act on a rejected frame):
 
@@ -12,6 +14,11 @@ Receiver policy (never act on a rejected frame):
 - ``stale`` -- counter behind the expected one (a late frame of an older cycle);
 - ``out_of_sequence`` -- counter ahead of the expected one (frames were lost). The receiver
   re-synchronises on it, so the next frame in sequence is accepted again.
+
+Windowed check (``newest`` given; the realtime plant's commands): any counter after the last
+accepted one and not after ``newest`` (the newest cycle published) is accepted -- the sender may
+skip cycles; one after ``newest`` is ``out_of_sequence`` (no re-synchronisation: no such cycle
+exists yet), one at or before the last accepted is ``repeated`` / ``stale``.
 
 >>> tx, rx = E2ESender(0x100), E2EReceiver()
 >>> payload = tx.protect(bytes(8), counter=5)
@@ -23,9 +30,8 @@ True
 
 from __future__ import annotations
 
+import binascii
 from collections import Counter
-
-from cantools.autosar.end_to_end import apply_profile5_crc, check_profile5_crc
 
 #: Counter modulus of profile 5 (one byte).
 COUNTER_MOD = 256
@@ -34,6 +40,18 @@ HALF_WINDOW = COUNTER_MOD // 2
 #: Every reason a frame can be rejected for (keys of :attr:`E2EReceiver.rejected`).
 REASONS = ("corrupted", "repeated", "stale", "out_of_sequence")
 COUNTER_BYTE = 2
+#: CRC-16/AUTOSAR start value (profile 5).
+CRC_INIT = 0xFFFF
+
+
+def profile5_crc(payload: bytes, data_id: int) -> int:
+    """CRC-16/AUTOSAR of ``payload[2:]`` then the data ID (low byte, high byte)."""
+    crc = binascii.crc_hqx(payload[COUNTER_BYTE:], CRC_INIT)
+    return binascii.crc_hqx(bytes((data_id & 0xFF, (data_id >> 8) & 0xFF)), crc)
+
+
+def _crc_ok(payload: bytes, data_id: int) -> bool:
+    return payload[0] | (payload[1] << 8) == profile5_crc(payload, data_id)
 
 
 class E2ESender:
@@ -49,7 +67,9 @@ class E2ESender:
             counter, self._next = self._next, (self._next + 1) % COUNTER_MOD
         data = bytearray(payload)
         data[COUNTER_BYTE] = counter % COUNTER_MOD
-        return apply_profile5_crc(bytes(data), self.frame_id)
+        crc = profile5_crc(data, self.frame_id)
+        data[0], data[1] = crc & 0xFF, crc >> 8
+        return data
 
 
 class E2EReceiver:
@@ -64,9 +84,17 @@ class E2EReceiver:
         self.rejected: Counter[str] = Counter({r: 0 for r in REASONS})
         self.last_reason: str | None = None
 
-    def check(self, frame_id: int, payload: bytes, expected: int | None = None) -> bool:
-        """True if the frame may be acted on; otherwise count and remember the reason."""
-        reason = self._classify(frame_id, bytes(payload), expected)
+    def check(self, frame_id: int, payload: bytes, expected: int | None = None,
+              newest: int | None = None) -> bool:
+        """True if the frame may be acted on; otherwise count and remember the reason.
+
+        ``newest`` (optional) switches to the windowed check of the module text.
+        """
+        payload = bytes(payload)
+        if newest is None:
+            reason = self._classify(frame_id, payload, expected)
+        else:
+            reason = self._classify_window(frame_id, payload, newest)
         self.last_reason = reason
         if reason is not None:
             self.rejected[reason] += 1
@@ -75,7 +103,7 @@ class E2EReceiver:
         return True
 
     def _classify(self, frame_id: int, payload: bytes, expected: int | None) -> str | None:
-        if len(payload) <= COUNTER_BYTE or not check_profile5_crc(payload, frame_id):
+        if len(payload) <= COUNTER_BYTE or not _crc_ok(payload, frame_id):
             return "corrupted"
         counter, last = payload[COUNTER_BYTE], self.last.get(frame_id)
         if counter == last:
@@ -92,6 +120,19 @@ class E2EReceiver:
         # Frames were lost: reject this one but re-synchronise on it.
         self.last[frame_id] = counter
         return "out_of_sequence"
+
+    def _classify_window(self, frame_id: int, payload: bytes, newest: int) -> str | None:
+        if len(payload) <= COUNTER_BYTE or not _crc_ok(payload, frame_id):
+            return "corrupted"
+        counter, last = payload[COUNTER_BYTE], self.last.get(frame_id)
+        if (newest - counter) % COUNTER_MOD >= HALF_WINDOW:
+            return "out_of_sequence"
+        if last is None:
+            return None
+        behind = (last - counter) % COUNTER_MOD
+        if behind == 0:
+            return "repeated"
+        return "stale" if behind < HALF_WINDOW else None
 
     def reset(self, frame_id: int | None = None) -> None:
         """Forget the last counter (of one ID, or all): the next frame is accepted as a start."""

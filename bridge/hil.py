@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from bridge import codec as cc
 from bridge.hil_config import PROTOCOLS, child_args, load_hil_config
-from bridge.lifecycle import write_json
+from bridge.lifecycle import set_realtime_priority, write_json
 from bridge.transport import EmbeddedServer, open_transport
 from smc_hil.cli import COMMANDS
 from smc_hil.errors import UserError
@@ -95,9 +95,13 @@ class HilRun:
         try:
             self.state = HilState.STARTING
             if self.cfg["bus"]["transport"] == "embedded":
-                self.server = EmbeddedServer(self.cfg["bus"]["port"],
-                                             self.out / "can_server.log").start()
+                self.server = EmbeddedServer(self.cfg["bus"]["port"], self.out / "can_server.log",
+                                             kind=self.cfg["bus"].get("embedded_server", "hub"))
+                self.server.start()
                 self.cfg["bus"]["port"] = self.server.port
+                if self.cfg["timing"]["mode"] == "realtime":  # before any client connects
+                    set_realtime_priority(self.cfg["timing"].get("realtime_priority", 0),
+                                          self.server.proc.pid)
             status = self._run_with_monitor()
         finally:
             self._stop_children()
@@ -234,6 +238,7 @@ def timing_metrics(out: Path, cfg: dict) -> dict:
         "lateness_us": plant.get("lateness"), "round_trip_us": plant.get("round_trip"),
         "controller_compute_us": ctrl.get("compute"),
         "late_commands": plant.get("late_commands", 0),
+        "commands": plant.get("commands"),  # realtime: on_time, late_applied, dropped_stale
         "frames_rejected": rejected,
         "clamps": {**plant.get("clamps", {}), **ctrl.get("clamps", {})},
         "plant_final_state": plant.get("final_state"),

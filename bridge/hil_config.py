@@ -42,6 +42,8 @@ SCHEMA: Schema = {
         "data_bitrate": Field(int, lo=10_000, hi=8_000_000, unit="bit/s", doc="CAN FD data"),
         "fd": Field(bool, doc="send CAN FD frames"),
         "dbc": Field(str, doc="DBC file, relative to hil_configs/"),
+        "embedded_server": Field(str, choices=("hub", "can-remote"), optional=True,
+                                 doc="embedded transport's server (absent: hub)"),
     },
     "timing": {
         "mode": Field(str, choices=("lockstep", "realtime")),
@@ -50,6 +52,12 @@ SCHEMA: Schema = {
                                     doc="lockstep: wait per cycle before a watchdog cycle"),
         "spin_s": Field(float, lo=0.0, hi=0.01, unit="s",
                         doc="realtime: busy-wait this long before each deadline"),
+        "command_max_age_cycles": Field(int, lo=0, hi=100, optional=True, unit="cycles",
+                                        doc="realtime: a command that missed its boundary is "
+                                            "applied up to this many cycles late (absent: 0)"),
+        "realtime_priority": Field(int, lo=0, hi=99, optional=True,
+                                   doc="realtime: SCHED_FIFO priority of plant, controller and "
+                                       "embedded server (0 or absent: normal scheduling)"),
     },
     "watchdog": {
         "command_cycles": Field(int, lo=1, doc="plant: cycles without a valid command"),

@@ -80,7 +80,7 @@ class DbcPlantLink:
     """The smc-dbc protocol: HIL_SYNC(k) then the measurement frames of cycle k, E2E-checked.
 
     Frames of an incomplete cycle are dropped when the next SYNC arrives (counted as
-    ``incomplete_cycles``).
+    ``incomplete_cycles``). In realtime a SYNC may skip cycles (the plant missed them).
     """
 
     def __init__(self, cfg: dict, measurement_names: Sequence[str],
@@ -92,6 +92,9 @@ class DbcPlantLink:
         self.meas_frames = set(self.codec.data_frames(cc.PLANT, self.meas_names))
         self.codec.data_frames(cc.CONTROLLER, self.cmd_names)  # fails early if not carried
         self.period_s = 1.0 / cfg["timing"]["rate_hz"]
+        self.realtime = cfg["timing"]["mode"] == "realtime"
+        self.meas_ids = frozenset(self.codec.frame(f).frame_id for f in self.meas_frames)
+        self.sync_id = self.codec.frame(cc.SYNC).frame_id
         self.transport: Transport | None = None
         self._pending: _Pending | None = None
         self.incomplete_cycles = 0
@@ -112,9 +115,13 @@ class DbcPlantLink:
                 return cycle
 
     def _on_frame(self, msg) -> Cycle | None:
-        expected = self._pending.k if self._pending else None
-        is_data = msg.arbitration_id in {self.codec.frame(f).frame_id for f in self.meas_frames}
-        decoded = self.codec.decode(msg, expected if is_data else None)
+        is_data = msg.arbitration_id in self.meas_ids
+        expected = self._pending.k if self._pending and is_data else None
+        # Realtime: the plant skips cycles it missed, so a SYNC may jump ahead (any counter
+        # after the last is accepted; repeated and stale ones are still rejected).
+        newest = (self.codec.counter_of(msg)
+                  if self.realtime and msg.arbitration_id == self.sync_id else None)
+        decoded = self.codec.decode(msg, expected, newest)
         if decoded is None:
             return None
         name, values = decoded

@@ -5,9 +5,15 @@ y(t_k); take the command CMD(k) (E2E counter k mod 256); step [t_k, t_k+1) with 
 
 - lockstep: wait for CMD(k) up to ``timing.lockstep_timeout_s``; a timeout is one missed cycle
   (the last valid command is held for it);
-- realtime: cycle k+1 starts at its wall-clock deadline (:class:`bridge.lifecycle.Pacer`);
-  whatever command is latest then is applied; whole missed periods are stepped without
-  publishing (skipped, counted).
+- realtime (as synchronous drives, :mod:`bridge.sync_policy`): at the wall-clock boundary t_k
+  (:class:`bridge.lifecycle.Pacer`) the plant applies CMD(k-1) -- or a late older one, at most
+  ``timing.command_max_age_cycles`` old -- then publishes y(t_k), already computed, then steps
+  [t_k, t_k+1) and reads the bus until the next boundary. CMD(k) thus acts over [t_k+1, t_k+2):
+  one cycle of transport delay, a whole period of controller budget. Whole missed periods are
+  stepped without publishing (skipped, counted). plant.csv then has ``cmd_k``, the cycle whose
+  command was applied (-1: the initial command). The command watchdog arms with the first
+  applied command (a drive holds still until its master first commands it): start-up of the
+  controller is not a fault.
 
 Command watchdog: after ``watchdog.command_cycles`` consecutive cycles without a valid command the
 plant applies ``watchdog.safe_action`` (``zero``: u = 0; ``hold``: the last valid command),
@@ -26,7 +32,8 @@ from typing import Mapping, Sequence
 from bridge import codec as cc
 from bridge.hil_config import load_hil_config, scenario_overrides
 from bridge.lifecycle import (EventLog, Lifecycle, Pacer, RowLog, StopFlag, percentiles_us,
-                              reduce_timer_slack, write_json)
+                              reduce_timer_slack, set_realtime_priority, write_json)
+from bridge.sync_policy import SyncCommandPolicy
 from bridge.transport import Transport, open_transport
 
 #: Delay between opening the bus and the first realtime deadline (peers settle) [s].
@@ -85,6 +92,12 @@ class PlantLoop:
         self.fresh: dict[str, float] | None = None
         self.without_command = 0
         self.sent_ns = 0
+        self.sent_ns_by_counter = [0] * 256  # realtime: publish time of cycle k at k mod 256
+        self.published_k = -1
+        self.applied_k = -1
+        self.armed = False  # realtime: the command watchdog arms with the first command
+        self.policy = SyncCommandPolicy(cfg["timing"].get("command_max_age_cycles", 0))
+        self.cmd_id = self.codec.frame(cc.COMMAND).frame_id
         self.round_trip_ns: list[int] = []
         self.late_commands = 0
         self.controller_states: list[tuple[str, int]] = []
@@ -96,7 +109,8 @@ class PlantLoop:
     def publish(self, k: int, outputs: Mapping[str, float]) -> None:
         """HIL_SYNC(k) then the measurement frames of y(t_k)."""
         values = {**outputs, **self.applied}
-        self.sent_ns = time.perf_counter_ns()
+        self.sent_ns = self.sent_ns_by_counter[k % 256] = time.perf_counter_ns()
+        self.published_k = k
         self.bus.send(self.codec.encode(cc.SYNC, {"cycle_index": k}, counter=k))
         for frame in self.meas_frames:
             self.bus.send(self.codec.encode(frame, values, counter=k))
@@ -128,9 +142,60 @@ class PlantLoop:
             self.round_trip_ns.append(time.perf_counter_ns() - self.sent_ns)
             self.fresh = {n: float(values[n]) for n in self.cmd_names}
         elif name == cc.CTRL_STATUS:
-            state = self.codec.state_name(cc.CTRL_STATUS, values["state"])
-            self.controller_states.append((state, int(values["cycle_index"])))
-            self.events.event("controller_state", state=state, k=int(values["cycle_index"]))
+            self._on_status(values)
+
+    def _on_status(self, values: Mapping[str, float]) -> None:
+        state = self.codec.state_name(cc.CTRL_STATUS, values["state"])
+        self.controller_states.append((state, int(values["cycle_index"])))
+        self.events.event("controller_state", state=state, k=int(values["cycle_index"]))
+
+    # -- realtime reception ----------------------------------------------------------------
+    def _on_frame_realtime(self, msg) -> None:
+        """Commands for any published cycle after the last accepted one are offered to the
+        policy (the controller may skip cycles); nothing newer than y(t_P) can exist."""
+        newest = self.published_k if msg.arbitration_id == self.cmd_id else None
+        decoded = self.codec.decode(msg, newest=newest)
+        if decoded is None:
+            return
+        name, values = decoded
+        if name == cc.COMMAND:
+            p = self.published_k
+            j = p - (p - self.codec.counter_of(msg)) % 256
+            self.round_trip_ns.append(time.perf_counter_ns() - self.sent_ns_by_counter[j % 256])
+            self.policy.offer(j, {n: float(values[n]) for n in self.cmd_names})
+        elif name == cc.CTRL_STATUS:
+            self._on_status(values)
+
+    def poll(self) -> None:
+        """Handle one frame if one is waiting (non-blocking; the pacer's spin calls it)."""
+        msg = self.bus.recv(0.0)
+        if msg is not None:
+            self._on_frame_realtime(msg)
+
+    def receive_until(self, pacer: Pacer, k: int) -> None:
+        """Handle frames until ``spin_s`` before boundary k (the pacer polls the rest)."""
+        while (remaining := pacer.remaining_s(k)) > 0:
+            msg = self.bus.recv(remaining)
+            if msg is not None:
+                self._on_frame_realtime(msg)
+
+    def apply_at_boundary(self, k: int) -> None:
+        """Boundary t_k: the policy's command, or a cycle without one (watchdog)."""
+        if self.state.state is not S.RUNNING:
+            self.policy.discard()
+            return
+        chosen = self.policy.select(k)
+        if chosen is not None:
+            self.applied_k, self.applied = chosen
+            self.without_command, self.armed = 0, True
+            return
+        if self.applied_k < 0 and not self.armed:
+            return  # as a drive its master has not enabled yet: hold u(0), watchdog not armed
+        self.without_command += 1
+        if self.without_command >= self.cfg["watchdog"]["command_cycles"]:
+            self.go_safe(k)
+            if self.cfg["watchdog"]["safe_action"] == "zero":
+                self.applied_k = -1
 
     # -- one cycle -------------------------------------------------------------------------
     def take_command(self, k: int) -> None:
@@ -156,7 +221,8 @@ class PlantLoop:
         t = k * self.period_s
         self.rows.row({"k": k, "t": t, **outputs,
                        **{f"{n}_applied": v for n, v in self.applied.items()},
-                       "safe": float(self.state.state in (S.SAFE_ZERO, S.SAFE_HOLD))})
+                       "safe": float(self.state.state in (S.SAFE_ZERO, S.SAFE_HOLD)),
+                       "cmd_k": self.applied_k})
         return self.plant.step(t, self.period_s, self.applied)
 
     # -- the run ---------------------------------------------------------------------------
@@ -164,7 +230,8 @@ class PlantLoop:
         """Run all cycles; returns the process exit status (0 = all cycles done)."""
         outputs = dict(self.plant.outputs())
         self.rows = RowLog(self.out_dir / "plant.csv",
-                           ["k", "t", *outputs, *(f"{n}_applied" for n in self.cmd_names), "safe"])
+                           ["k", "t", *outputs, *(f"{n}_applied" for n in self.cmd_names), "safe",
+                            *(["cmd_k"] if self.realtime else [])])
         self.state.to(S.RUNNING, k=0)
         self.report(0)
         try:
@@ -196,20 +263,24 @@ class PlantLoop:
 
     def _realtime(self, outputs):
         reduce_timer_slack()
+        if set_realtime_priority(self.cfg["timing"].get("realtime_priority", 0)):
+            self.events.event("sched_fifo", priority=self.cfg["timing"]["realtime_priority"])
         pacer = self.pacer = Pacer(self.period_s, self.cfg["timing"]["spin_s"],
                                    time.perf_counter_ns() + round(REALTIME_START_DELAY_S * 1e9))
-        pacer.wait(0)
         while self.k < self.n_cycles and not self.stop:
-            self.publish(self.k, outputs)
-            self.receive(self.k, pacer.remaining_s(self.k + 1))
-            skipped = pacer.wait(self.k + 1)
-            self.take_command(self.k)
+            self.receive_until(pacer, self.k)
+            skipped = pacer.wait(self.k, self.poll)
+            self.apply_at_boundary(self.k)
+            self.publish(self.k, outputs)  # y(t_k), computed in the previous cycle
             outputs = self.step(self.k, outputs)
             self.k += 1
             for _ in range(min(skipped, self.n_cycles - self.k)):  # skip, never burst
-                self.take_command(self.k)
+                self.apply_at_boundary(self.k)
                 outputs = self.step(self.k, outputs)
                 self.k += 1
+        if not self.stop:
+            self.receive_until(pacer, self.k)
+            pacer.wait(self.k, self.poll)  # y(t_N) at its boundary, as every sample
         return outputs
 
     def finish(self) -> None:
@@ -221,6 +292,7 @@ class PlantLoop:
             "lateness": percentiles_us(pacer.lateness_ns if pacer else []),
             "round_trip": percentiles_us(self.round_trip_ns),
             "late_commands": self.late_commands,
+            "commands": dict(self.policy.counts) if self.realtime else None,
             "frames_rejected": self.codec.rejected(), "clamps": dict(self.codec.clamps),
             "controller_states": [list(s) for s in self.controller_states],
             "stopped_by": self.stop.reason})

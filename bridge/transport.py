@@ -1,9 +1,10 @@
 """CAN transports, constructed explicitly from the ``[bus]`` table of a config (no hidden lookup).
 
 - ``socketcan`` -- a kernel CAN interface (``vcan0`` in tests, ``can0`` on a rig);
-- ``embedded`` -- a python-can-remote server hosting a ``virtual`` bus on 127.0.0.1, started by
-  ``smc-hil hil`` as a child process (:class:`EmbeddedServer`); works without root and across
-  processes;
+- ``embedded`` -- python-can ``remote`` clients of a server on 127.0.0.1 started by
+  ``smc-hil hil`` as a child process (:class:`EmbeddedServer`): the single-threaded hub
+  :mod:`bridge.can_hub` (default), or python-can-remote's own server hosting a ``virtual`` bus
+  (``bus.embedded_server = "can-remote"``); works without root and across processes;
 - ``virtual`` -- python-can's in-process bus, for unit tests only (a child process sees nothing).
 
 Every transport is a :class:`Transport`: ``send``, ``recv(timeout_s)``, ``close``; python-can
@@ -31,6 +32,12 @@ SERVER_STOP_TIMEOUT_S = 5.0
 #: Loopback only: these machines allow no other traffic.
 LOOPBACK = "127.0.0.1"
 TRANSPORTS = ("socketcan", "embedded", "virtual")
+#: Servers of the embedded transport: name -> argv after the Python executable.
+EMBEDDED_SERVERS = {
+    "hub": lambda host, port, channel: ["-m", "bridge.can_hub", "-H", host, "-p", str(port)],
+    "can-remote": lambda host, port, channel: ["-m", "can_remote", "-i", "virtual", "-c", channel,
+                                               "-H", host, "-p", str(port)],
+}
 
 #: Transports not yet closed (the tests' leak fixture checks it is empty after each test).
 OPEN_TRANSPORTS: "weakref.WeakSet[Transport]" = weakref.WeakSet()
@@ -147,17 +154,21 @@ def free_port(host: str = LOOPBACK) -> int:
 
 
 class EmbeddedServer:
-    """A python-can-remote server child process hosting a virtual bus on 127.0.0.1.
+    """The embedded transport's server, a child process listening on 127.0.0.1.
 
     Parameters
     ----------
     port : TCP port (0 = pick a free one)
     log_path : file for the server's own log (default: discarded)
+    kind : a key of :data:`EMBEDDED_SERVERS`
     """
 
-    def __init__(self, port: int = 0, log_path: Path | None = None, channel: str = "smc_hil"):
+    def __init__(self, port: int = 0, log_path: Path | None = None, channel: str = "smc_hil",
+                 kind: str = "hub"):
+        if kind not in EMBEDDED_SERVERS:
+            raise UserError(f"embedded server {kind!r} (allowed: {', '.join(EMBEDDED_SERVERS)})")
         self.host, self.port = LOOPBACK, port or free_port()
-        self.channel, self.log_path = channel, log_path
+        self.channel, self.log_path, self.kind = channel, log_path, kind
         self.proc: subprocess.Popen | None = None
 
     @property
@@ -169,8 +180,7 @@ class EmbeddedServer:
         log = open(self.log_path, "wb") if self.log_path else subprocess.DEVNULL
         try:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "can_remote", "-i", "virtual", "-c", self.channel,
-                 "-H", self.host, "-p", str(self.port)],
+                [sys.executable, *EMBEDDED_SERVERS[self.kind](self.host, self.port, self.channel)],
                 stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         finally:
             if log is not subprocess.DEVNULL:

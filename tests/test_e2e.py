@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from bridge import codec as cc
-from bridge.e2e import E2EReceiver, E2ESender
+from bridge.e2e import E2EReceiver, E2ESender, profile5_crc
 
 FID = 0x181
 
@@ -77,3 +77,36 @@ def test_short_frame_is_corrupted(codec):
     msg.data = msg.data[:4]
     msg.dlc = 4
     assert codec.decode(msg) is None and codec.rejected()["corrupted"] == 1
+
+
+@pytest.mark.parametrize("fid", [m.frame_id for m in cc.Codec().db.messages])
+def test_crc_equals_cantools_profile5(fid):
+    from cantools.autosar.end_to_end import compute_profile5_crc
+
+    rng = __import__("random").Random(fid)
+    for length in (4, 7, 8):
+        payload = bytes(rng.randrange(256) for _ in range(length))
+        assert profile5_crc(payload, fid) == compute_profile5_crc(payload, fid)
+
+
+def test_protected_frame_passes_cantools_check():
+    from cantools.autosar.end_to_end import check_profile5_crc
+
+    assert check_profile5_crc(bytes(_frame(200)), FID)
+
+
+@pytest.mark.parametrize("counter, ok, reason", [
+    (11, True, None), (13, True, None),           # in (last, newest]: cycles may be skipped
+    (14, False, "out_of_sequence"),               # after the newest published cycle
+    (10, False, "repeated"), (9, False, "stale")])
+def test_window_accepts_any_counter_up_to_newest(rx, counter, ok, reason):
+    assert rx.check(FID, _frame(counter), newest=13) is ok
+    assert rx.last_reason == reason
+    assert rx.last[FID] == (counter if ok else 10)  # a reject never moves the window
+
+
+def test_window_wraps_at_256():
+    r = E2EReceiver()
+    assert r.check(FID, _frame(254), newest=254)
+    assert r.check(FID, _frame(1), newest=2) and not r.check(FID, _frame(255), newest=2)
+    assert r.last_reason == "stale"

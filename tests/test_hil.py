@@ -156,8 +156,10 @@ def test_plant_goes_safe_when_the_controller_is_killed(tmp_path, pair):
     first_safe = next(i for i, r in enumerate(plant) if r.get("safe") == 1.0)
     # The safe action is applied at most command_cycles cycles after the last command.
     assert all(plant[i]["safe"] == 0.0 for i in range(first_safe))
+    # The controller logs a row right after sending its command: a kill in between leaves
+    # the last command sent unlogged (+1).
     last_cmd = max(int(r["k"]) for r in rows(tmp_path / "controller.csv"))
-    assert int(plant[first_safe]["k"]) - last_cmd <= 3
+    assert int(plant[first_safe]["k"]) - last_cmd <= 3 + 1
     assert all(r["u1_applied"] == 0.0 and r["u2_applied"] == 0.0 for r in plant[first_safe:])
     assert len(plant) == 1001  # the plant ran every cycle, safe ones without waiting
 

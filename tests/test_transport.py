@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import can
 import pytest
 
@@ -57,6 +59,47 @@ class TestEmbedded(TransportContract):
     def bus_cfg(self, embedded_server):
         return {"transport": "embedded", "host": "127.0.0.1", "port": embedded_server.port,
                 "fd": False, "channel": "smc_hil"}
+
+
+@pytest.fixture(scope="module")
+def can_remote_server():
+    with EmbeddedServer(kind="can-remote") as server:
+        yield server
+
+
+class TestEmbeddedCanRemote(TransportContract):
+    """python-can-remote's own server (``bus.embedded_server = "can-remote"``)."""
+
+    @pytest.fixture
+    def bus_cfg(self, can_remote_server):
+        return {"transport": "embedded", "host": "127.0.0.1", "port": can_remote_server.port,
+                "fd": False, "channel": "smc_hil"}
+
+
+def test_hub_forwards_to_every_other_client_with_a_timestamp(embedded_server):
+    cfg = {"transport": "embedded", "host": "127.0.0.1", "port": embedded_server.port}
+    a, b, c = (open_transport(cfg) for _ in range(3))
+    with a, b, c:
+        before = time.time()
+        a.send(can.Message(arbitration_id=0x181, data=b"\x01\x02", is_extended_id=False))
+        got = [b.recv(5.0), c.recv(5.0)]
+        assert a.recv(0.05) is None
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(0x181, b"\x01\x02")] * 2
+    assert all(before <= m.timestamp <= time.time() for m in got)
+
+
+@pytest.mark.parametrize("size", [0, 5, 125, 126, 300])
+def test_hub_parses_masked_frames_only_when_complete(size):
+    from bridge.can_hub import BINARY, parse_frame
+
+    payload, mask = bytes(range(256)) * 2, b"\x12\x34\x56\x78"
+    payload = payload[:size]
+    masked = bytes(p ^ mask[i % 4] for i, p in enumerate(payload))
+    head = bytes((0x80 | BINARY, 0x80 | min(size, 126)))
+    head += size.to_bytes(2, "big") if size >= 126 else b""
+    wire = bytearray(head + mask + masked + b"next")
+    assert parse_frame(wire[:len(wire) - 5]) is None
+    assert parse_frame(wire) == (BINARY, payload, len(wire) - 4)
 
 
 @pytest.mark.vcan

@@ -1,0 +1,65 @@
+"""Realtime command policy of the plant: what synchronous CAN drives do (CiA 402 cyclic
+synchronous modes), pure and clock-free so it is tested without a bus.
+
+At the wall-clock boundary t_k the plant publishes y(t_k); the controller answers with CMD(k),
+which the plant applies from the *next* boundary t_k+1 on, over [t_k+1, t_k+2). That is a
+one-cycle transport delay (documented in docs/interfaces.md) and gives the controller a whole
+period of budget. At boundary t_k the plant therefore wants CMD(k-1):
+
+- ``on_time`` -- CMD(k-1) arrived before t_k: applied;
+- ``late_applied`` -- only an older CMD(j) arrived (it missed its boundary t_j+1), it is the newest
+  one and its age k-1-j is at most ``max_age_cycles``: applied now;
+- ``dropped_stale`` -- a command never applied: superseded by a newer one before a boundary, or
+  older than ``max_age_cycles`` when its boundary came. The previous command is held and the
+  cycle counts for the plant's command watchdog (hold / safe action);
+- ``ignored_safe`` -- arrived while the plant is latched safe (never applied).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from typing import Mapping
+
+#: Every way a received command ends (keys of :attr:`SyncCommandPolicy.counts`).
+OUTCOMES = ("on_time", "late_applied", "dropped_stale", "ignored_safe")
+
+
+class SyncCommandPolicy:
+    """Picks, at each boundary, the command to apply; counts each command's outcome.
+
+    Parameters
+    ----------
+    max_age_cycles : oldest a late command may be when applied [cycles]; 0 = never apply late
+    """
+
+    def __init__(self, max_age_cycles: int) -> None:
+        self.max_age_cycles = max_age_cycles
+        self.pending: tuple[int, dict[str, float]] | None = None
+        self.counts: Counter[str] = Counter({o: 0 for o in OUTCOMES})
+
+    def offer(self, j: int, cmd: Mapping[str, float]) -> None:
+        """A valid command computed from y(t_j) arrived (E2E-checked: newer than any before)."""
+        if self.pending is not None:
+            self.counts["dropped_stale"] += 1  # superseded before its boundary
+        self.pending = (j, dict(cmd))
+
+    def select(self, k: int) -> tuple[int, dict[str, float]] | None:
+        """At boundary t_k: (j, command) to apply from now on, or None (hold / watchdog)."""
+        if self.pending is None:
+            return None
+        (j, cmd), self.pending = self.pending, None
+        age = k - 1 - j
+        if age <= 0:
+            self.counts["on_time"] += 1
+            return j, cmd
+        if age <= self.max_age_cycles:
+            self.counts["late_applied"] += 1
+            return j, cmd
+        self.counts["dropped_stale"] += 1
+        return None
+
+    def discard(self) -> None:
+        """At a boundary while latched safe: the pending command is not applied."""
+        if self.pending is not None:
+            self.counts["ignored_safe"] += 1
+            self.pending = None
