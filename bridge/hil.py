@@ -190,16 +190,18 @@ def _read_rows(path: Path) -> list[dict[str, float]]:
 
 def hil_series(plant_rows: list[dict], ctrl_rows: list[dict], codec: cc.Codec,
                dt: float) -> dict[str, np.ndarray]:
-    """simulate's series from the children's logs, one row per plant sample t_k that the
-    controller answered: plant outputs at t_k, u_k as the plant receives it (the controller's
+    """simulate's series from the children's logs, one row per plant sample t_k up to the
+    last one the controller answered: plant outputs at t_k, u_k as the plant receives it (the controller's
     command through the codec), the controller's signals, and the plant's applied u and safe
     flag."""
     by_k = {int(r["k"]): r for r in ctrl_rows}
+    last_k = max(by_k, default=-1)
     rows = []
     for prow in plant_rows:
-        crow = by_k.get(int(prow["k"]))
-        if crow is None:
+        if int(prow["k"]) > last_k:
             break
+        # Realtime: a cycle the plant skipped (deadline miss) has no controller row: NaN there.
+        crow = by_k.get(int(prow["k"]), {})
         cmd = codec.quantize_command({n: crow[n] for n in ("u1", "u2", "u") if n in crow})
         rows.append({**crow, **prow, **cmd, "time": int(prow["k"]) * dt})
     names = list(dict.fromkeys(c for r in rows for c in r if c not in ("k", "t")))
