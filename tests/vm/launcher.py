@@ -6,6 +6,12 @@ so the guest runs this checkout with the host's Python and virtualenv. The guest
 directory, a checkout under ``/tmp``) is shared explicitly with ``--rwdir``. ``vng`` echoes the
 guest console with escape codes, so results are read from files, never from its stdout.
 
+virtme-ng's root mount is uncached 9p, on which every Python import costs many emulated round
+trips; the guest script (``guest.sh`` in the results directory) therefore mounts a second,
+read-only, page-cached export of the host root and runs pytest chrooted into it, with the
+checkout, the results directory and ``/tmp`` bound in live and writable (falling back to the
+plain root if that mount fails; ``root-mode`` records which was used).
+
 Run by hand (prints the inner pytest's summary, exit status as pytest's)::
 
     .venv/bin/python tests/vm/launcher.py [extra pytest args]
