@@ -3,13 +3,17 @@ behind), the default codec, and transport configs for the contract suite."""
 
 from __future__ import annotations
 
+import csv
 import itertools
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from bridge import codec as cc
 from bridge.codec import Codec
+from bridge.hil_config import load_hil_config, scenario_overrides
 from bridge.transport import OPEN_TRANSPORTS, EmbeddedServer
 
 __all__ = ["bridge_leak_check", "codec", "embedded_server", "child_pids", "virtual_bus_cfg"]
@@ -63,3 +67,37 @@ def embedded_server():
     """One python-can-remote server per test module (started as a child process)."""
     with EmbeddedServer() as server:
         yield server
+
+
+# -- a HIL run compared with the in-process loop (not fixtures: plain helpers) -------------
+def rows(path: Path) -> list[dict[str, float]]:
+    with path.open(newline="") as fh:
+        return [{k: float(v) for k, v in r.items() if v != ""} for r in csv.DictReader(fh)]
+
+
+def simulate_quantized(config: str | None, duration_s: float) -> dict[str, np.ndarray]:
+    """``smc-hil simulate`` on the same scenario, rate and duration, with the codec's
+    quantization hooks."""
+    from bridge.simulate import simulate
+    from controller.scenario import load_scenario
+
+    cfg = load_hil_config(config, (), duration_s)
+    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
+    codec = cc.Codec(cfg["_dbc_path"])
+    series, _meta = simulate(scenario, quantize_meas=codec.quantize_measurement,
+                             quantize_cmd=codec.quantize_command)
+    return series
+
+
+def assert_equals_simulate(out: Path, config: str | None, duration_s: float) -> None:
+    """Sample by sample and bit for bit (the children log floats with repr)."""
+    plant, ctrl = rows(out / "plant.csv"), rows(out / "controller.csv")
+    ref = simulate_quantized(config, duration_s)
+    n = round(duration_s * 1000)
+    assert len(plant) == len(ctrl) == len(ref["time"]) == n + 1
+    for name in ("q1", "q1_dot", "lambda"):
+        np.testing.assert_array_equal([r[name] for r in plant], ref[name], name)
+    for name in ("u1", "u2"):  # applied by the plant over [t_k, t_k+1), k < N
+        np.testing.assert_array_equal([r[f"{name}_applied"] for r in plant[:-1]], ref[name][:-1])
+    for name in ("s1", "s2", "q1_ref", "lambda_ref"):
+        np.testing.assert_array_equal([r[name] for r in ctrl], ref[name], name)

@@ -3,7 +3,6 @@ watchdogs when the other process is killed. Each test starts real OS processes (
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 import signal
@@ -18,8 +17,8 @@ import numpy as np
 import pytest
 
 from bridge import codec as cc
-from bridge.hil_config import load_hil_config, scenario_overrides
 from bridge.transport import EmbeddedServer
+from fixtures_bridge import assert_equals_simulate, rows
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")
 
@@ -28,42 +27,9 @@ SMC_HIL = [sys.executable, "-m", "smc_hil.cli"]
 RUN_TIMEOUT_S = 600.0
 
 
-def rows(path: Path) -> list[dict[str, float]]:
-    with path.open(newline="") as fh:
-        return [{k: float(v) for k, v in r.items() if v != ""} for r in csv.DictReader(fh)]
-
-
-def simulate_quantized(config: str | None, duration_s: float) -> dict[str, np.ndarray]:
-    """``smc-hil simulate`` on the same scenario, rate and duration, with the codec's
-    quantization hooks."""
-    from bridge.simulate import simulate
-    from controller.scenario import load_scenario
-
-    cfg = load_hil_config(config, (), duration_s)
-    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
-    codec = cc.Codec(cfg["_dbc_path"])
-    series, _meta = simulate(scenario, quantize_meas=codec.quantize_measurement,
-                             quantize_cmd=codec.quantize_command)
-    return series
-
-
 def run_hil(out: Path, *args: str) -> subprocess.CompletedProcess:
     return subprocess.run([*SMC_HIL, "hil", "--out", str(out), *args], capture_output=True,
                           text=True, timeout=RUN_TIMEOUT_S)
-
-
-def assert_equals_simulate(out: Path, config: str | None, duration_s: float) -> None:
-    """Sample by sample and bit for bit (the children log floats with repr)."""
-    plant, ctrl = rows(out / "plant.csv"), rows(out / "controller.csv")
-    ref = simulate_quantized(config, duration_s)
-    n = round(duration_s * 1000)
-    assert len(plant) == len(ctrl) == len(ref["time"]) == n + 1
-    for name in ("q1", "q1_dot", "lambda"):
-        np.testing.assert_array_equal([r[name] for r in plant], ref[name], name)
-    for name in ("u1", "u2"):  # applied by the plant over [t_k, t_k+1), k < N
-        np.testing.assert_array_equal([r[f"{name}_applied"] for r in plant[:-1]], ref[name][:-1])
-    for name in ("s1", "s2", "q1_ref", "lambda_ref"):
-        np.testing.assert_array_equal([r[name] for r in ctrl], ref[name], name)
 
 
 def assert_converging(out: Path) -> None:

@@ -1,0 +1,155 @@
+"""Live fault injection: both real loops run in this process on a virtual bus (lockstep), while a
+test-controlled injector puts corrupted, repeated, stale, out-of-sequence and unknown frames on
+the bus mid-run. Each must be rejected and counted by reason, and the run must still equal the
+in-process loop sample by sample.
+
+Deterministic without sleeps: the injector acts inside the sending loop (a subclass hook), so its
+frames sit in the receiver's queue in a known order relative to the genuine ones (one thread
+sends both; the virtual bus delivers in send order), and lockstep paces the rest by protocol.
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import can
+import pytest
+
+from bridge import codec as cc
+from bridge.controller_process import ControllerLoop
+from bridge.hil_config import load_hil_config, scenario_overrides
+from bridge.plant_link import DbcPlantLink
+from bridge.plant_process import PlantLoop, make_plant
+from bridge.transport import open_transport
+from fixtures_bridge import assert_equals_simulate, rows
+
+pytestmark = pytest.mark.usefixtures("bridge_leak_check")
+
+DURATION_S = 0.2
+#: Cycles at which faults are injected (mid-run, and twice: counts must add up).
+FAULT_CYCLES = (60, 130)
+UNKNOWN_ID = 0x7FF
+
+
+class Injector:
+    """Builds faulty copies of genuine frames and puts them on the bus (its own transport)."""
+
+    def __init__(self, transport, codec: cc.Codec) -> None:
+        self.bus, self.codec = transport, codec
+        self.sent = {"corrupted": 0, "repeated": 0, "stale": 0, "out_of_sequence": 0,
+                     "unknown": 0}
+
+    def frame(self, name: str, values: dict, counter: int) -> can.Message:
+        return self.codec.encode(name, values, counter=counter % 256)
+
+    def before(self, name: str, values: dict, k: int) -> None:
+        """Faults that precede the genuine frame of cycle k (the receiver expects counter k)."""
+        bad = self.frame(name, values, k)
+        bad.data[4] ^= 0x10  # a payload bit flipped after the CRC was computed
+        self._send(bad, "corrupted")
+        self._send(self.frame(name, values, k - 3), "stale")
+        self._send(self.frame(name, values, k + 5), "out_of_sequence")
+        self._send(can.Message(arbitration_id=UNKNOWN_ID, data=bytes(8), is_extended_id=False),
+                   "unknown")
+
+    def after(self, name: str, values: dict, k: int) -> None:
+        """A duplicate of the genuine frame of cycle k, sent right after it."""
+        self._send(self.frame(name, values, k), "repeated")
+
+    def _send(self, msg: can.Message, reason: str) -> None:
+        self.bus.send(msg)
+        self.sent[reason] += 1
+
+
+def _config(channel: str) -> dict:
+    return load_hil_config(None, ["bus.transport=virtual", f"bus.channel={channel}",
+                                  "timing.lockstep_timeout_s=10"], DURATION_S)
+
+
+def _make(cfg: dict):
+    from controller.scenario import load_scenario, make_controller
+
+    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
+    return scenario, make_controller(scenario), round(DURATION_S * cfg["timing"]["rate_hz"])
+
+
+def _run_pair(tmp_path: Path, cfg: dict, plant_cls, link_cls) -> tuple[int, int]:
+    """Plant loop in this (the main) thread, controller loop in a worker thread; both StopFlags
+    are made here, because signal handlers can only be installed by the main thread."""
+    scenario, ctrl, n_cycles = _make(cfg)
+    link = link_cls(cfg, ctrl.measurement_names, ctrl.command_names)
+    link.open()
+    result: dict = {}
+    try:
+        controller = ControllerLoop(cfg, ctrl, link, tmp_path)
+
+        def serve():
+            try:
+                result["controller"] = controller.run()
+            except BaseException as exc:  # re-raised in the main thread
+                result["error"] = exc
+
+        with make_plant(scenario) as plant, open_transport(cfg["bus"]) as bus:
+            plant_loop = plant_cls(cfg, plant, bus, tmp_path, ctrl.measurement_names,
+                                   ctrl.command_names, ctrl.initial_command(), n_cycles)
+            worker = threading.Thread(target=serve)
+            worker.start()
+            try:
+                status = plant_loop.run()
+            finally:
+                worker.join(60)
+    finally:
+        link.close()
+    if "error" in result:
+        raise result["error"]
+    assert not worker.is_alive()
+    return status, result["controller"]
+
+
+@pytest.fixture
+def injector_bus(virtual_bus_cfg):
+    with open_transport(virtual_bus_cfg) as bus:
+        yield virtual_bus_cfg["channel"], bus
+
+
+def test_faulty_commands_are_rejected_by_reason_and_change_nothing(tmp_path, injector_bus):
+    channel, bus = injector_bus
+    injector = Injector(bus, cc.Codec())
+
+    class InjectingLink(DbcPlantLink):
+        def send_command(self, k, cmd):
+            if k in FAULT_CYCLES:
+                injector.before(cc.COMMAND, cmd, k)
+            super().send_command(k, cmd)
+            if k in FAULT_CYCLES:
+                injector.after(cc.COMMAND, cmd, k)
+
+    assert _run_pair(tmp_path, _config(channel), PlantLoop, InjectingLink) == (0, 0)
+    plant = __import__("json").loads((tmp_path / "plant_stats.json").read_text())
+    assert plant["frames_rejected"] == injector.sent
+    assert injector.sent == {r: len(FAULT_CYCLES) for r in injector.sent}
+    assert_equals_simulate(tmp_path, None, DURATION_S)
+
+
+def test_faulty_measurements_are_rejected_by_reason_and_change_nothing(tmp_path, injector_bus):
+    channel, bus = injector_bus
+    injector = Injector(bus, cc.Codec())
+
+    class InjectingPlant(PlantLoop):
+        def publish(self, k, outputs):
+            if k in FAULT_CYCLES:
+                injector.bus.send(self.codec.encode(cc.SYNC, {"cycle_index": k}, counter=k))
+                injector.sent["repeated"] += 1  # an early copy of SYNC(k): the genuine repeats it
+                injector.before("HIL_MEAS_POS", outputs, k)
+            super().publish(k, outputs)
+            if k in FAULT_CYCLES:
+                injector.after("HIL_MEAS_FORCE", outputs, k)
+
+    cfg = _config(channel)
+    assert _run_pair(tmp_path, cfg, InjectingPlant, DbcPlantLink) == (0, 0)
+    ctrl = __import__("json").loads((tmp_path / "controller_stats.json").read_text())
+    assert ctrl["frames_rejected"] == injector.sent
+    assert ctrl["incomplete_cycles"] == 0
+    assert_equals_simulate(tmp_path, None, DURATION_S)
+    assert len(rows(tmp_path / "controller.csv")) == round(DURATION_S * 1000) + 1
