@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import itertools
 import os
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -101,3 +102,45 @@ def assert_equals_simulate(out: Path, config: str | None, duration_s: float) -> 
         np.testing.assert_array_equal([r[f"{name}_applied"] for r in plant[:-1]], ref[name][:-1])
     for name in ("s1", "s2", "q1_ref", "lambda_ref"):
         np.testing.assert_array_equal([r[name] for r in ctrl], ref[name], name)
+
+
+def run_loops_in_process(tmp_path: Path, cfg: dict, plant_cls, link_cls) -> tuple[int, int]:
+    """Both real loops in this process (the bus of ``cfg`` must be ``virtual``): the plant loop
+    (``plant_cls``, e.g. PlantLoop) in this -- the main -- thread, the ControllerLoop over a
+    ``link_cls`` (e.g. DbcPlantLink) in a worker thread; both StopFlags are made here, because
+    only the main thread may install signal handlers. Returns both exit statuses."""
+    from bridge.controller_process import ControllerLoop
+    from bridge.plant_process import make_plant
+    from bridge.transport import open_transport
+    from controller.scenario import load_scenario, make_controller
+
+    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
+    ctrl = make_controller(scenario)
+    n_cycles = round(scenario.run["duration_s"] * cfg["timing"]["rate_hz"])
+    link = link_cls(cfg, ctrl.measurement_names, ctrl.command_names)
+    link.open()
+    result: dict = {}
+    try:
+        controller = ControllerLoop(cfg, ctrl, link, tmp_path)
+
+        def serve():
+            try:
+                result["controller"] = controller.run()
+            except BaseException as exc:  # re-raised in the main thread
+                result["error"] = exc
+
+        with make_plant(scenario) as plant, open_transport(cfg["bus"]) as bus:
+            plant_loop = plant_cls(cfg, plant, bus, tmp_path, ctrl.measurement_names,
+                                   ctrl.command_names, ctrl.initial_command(), n_cycles)
+            worker = threading.Thread(target=serve)
+            worker.start()
+            try:
+                status = plant_loop.run()
+            finally:
+                worker.join(60)
+    finally:
+        link.close()
+    if "error" in result:
+        raise result["error"]
+    assert not worker.is_alive()
+    return status, result["controller"]

@@ -10,19 +10,15 @@ sends both; the virtual bus delivers in send order), and lockstep paces the rest
 
 from __future__ import annotations
 
-import threading
-from pathlib import Path
-
 import can
 import pytest
 
 from bridge import codec as cc
-from bridge.controller_process import ControllerLoop
-from bridge.hil_config import load_hil_config, scenario_overrides
+from bridge.hil_config import load_hil_config
 from bridge.plant_link import DbcPlantLink
-from bridge.plant_process import PlantLoop, make_plant
+from bridge.plant_process import PlantLoop
 from bridge.transport import open_transport
-from fixtures_bridge import assert_equals_simulate, rows
+from fixtures_bridge import assert_equals_simulate, rows, run_loops_in_process
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")
 
@@ -67,46 +63,6 @@ def _config(channel: str) -> dict:
                                   "timing.lockstep_timeout_s=10"], DURATION_S)
 
 
-def _make(cfg: dict):
-    from controller.scenario import load_scenario, make_controller
-
-    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
-    return scenario, make_controller(scenario), round(DURATION_S * cfg["timing"]["rate_hz"])
-
-
-def _run_pair(tmp_path: Path, cfg: dict, plant_cls, link_cls) -> tuple[int, int]:
-    """Plant loop in this (the main) thread, controller loop in a worker thread; both StopFlags
-    are made here, because signal handlers can only be installed by the main thread."""
-    scenario, ctrl, n_cycles = _make(cfg)
-    link = link_cls(cfg, ctrl.measurement_names, ctrl.command_names)
-    link.open()
-    result: dict = {}
-    try:
-        controller = ControllerLoop(cfg, ctrl, link, tmp_path)
-
-        def serve():
-            try:
-                result["controller"] = controller.run()
-            except BaseException as exc:  # re-raised in the main thread
-                result["error"] = exc
-
-        with make_plant(scenario) as plant, open_transport(cfg["bus"]) as bus:
-            plant_loop = plant_cls(cfg, plant, bus, tmp_path, ctrl.measurement_names,
-                                   ctrl.command_names, ctrl.initial_command(), n_cycles)
-            worker = threading.Thread(target=serve)
-            worker.start()
-            try:
-                status = plant_loop.run()
-            finally:
-                worker.join(60)
-    finally:
-        link.close()
-    if "error" in result:
-        raise result["error"]
-    assert not worker.is_alive()
-    return status, result["controller"]
-
-
 @pytest.fixture
 def injector_bus(virtual_bus_cfg):
     with open_transport(virtual_bus_cfg) as bus:
@@ -125,7 +81,7 @@ def test_faulty_commands_are_rejected_by_reason_and_change_nothing(tmp_path, inj
             if k in FAULT_CYCLES:
                 injector.after(cc.COMMAND, cmd, k)
 
-    assert _run_pair(tmp_path, _config(channel), PlantLoop, InjectingLink) == (0, 0)
+    assert run_loops_in_process(tmp_path, _config(channel), PlantLoop, InjectingLink) == (0, 0)
     plant = __import__("json").loads((tmp_path / "plant_stats.json").read_text())
     assert plant["frames_rejected"] == injector.sent
     assert injector.sent == {r: len(FAULT_CYCLES) for r in injector.sent}
@@ -147,7 +103,7 @@ def test_faulty_measurements_are_rejected_by_reason_and_change_nothing(tmp_path,
                 injector.after("HIL_MEAS_FORCE", outputs, k)
 
     cfg = _config(channel)
-    assert _run_pair(tmp_path, cfg, InjectingPlant, DbcPlantLink) == (0, 0)
+    assert run_loops_in_process(tmp_path, cfg, InjectingPlant, DbcPlantLink) == (0, 0)
     ctrl = __import__("json").loads((tmp_path / "controller_stats.json").read_text())
     assert ctrl["frames_rejected"] == injector.sent
     assert ctrl["incomplete_cycles"] == 0
