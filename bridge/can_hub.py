@@ -7,10 +7,11 @@ is answered with ``bus_response``; every binary CAN frame of one client is time-
 order; the sender never receives its own frames.
 
 Why not python-can-remote's own server: it runs two threads per client around a virtual bus,
-so each frame crosses three thread hand-offs (and the GIL) in the server; measured on this
-2-core machine that was most of the controller's round trip (about 0.5 ms per hop at p50, see
-benchmarks/bench_hil_realtime.py). One ``selectors`` loop forwards a frame with one read and
-one write per peer, and a single thread can be given SCHED_FIFO as a whole.
+so each frame crosses thread hand-offs (and the GIL) in the server; measured on this 2-core
+machine its hops were most of the controller's round trip (p50 about 0.35-0.5 ms into the server
+and 0.55-0.9 ms out of it, against 0.1-0.13 ms each with this hub; the realtime benchmark's
+round trip p50 is 1.7x longer with it). One ``selectors`` loop forwards a frame with one read
+and one write per peer, and a single thread can be given SCHED_FIFO as a whole.
 """
 
 from __future__ import annotations

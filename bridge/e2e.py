@@ -4,8 +4,9 @@ Layout (all frames of ``hil_configs/smc_hil.dbc``): bytes 0-1 ``crc`` (CRC-16/AU
 endian, over bytes 2.. and the data ID, low byte first), byte 2 ``counter``. The data ID is the
 frame ID, so a payload copied into another frame fails the check. The CRC is the one of cantools'
 ``cantools.autosar.end_to_end`` profile 5 (a test asserts they agree on every frame ID), computed
-with ``binascii.crc_hqx`` (CRC-16/CCITT-FALSE = CRC-16/AUTOSAR, in C): cantools' pure-Python CRC
-cost about 27 us per frame, a third of a 1 kHz cycle for the five frames of one cycle.
+with ``binascii.crc_hqx`` (CRC-16/CCITT-FALSE = CRC-16/AUTOSAR, in C): 0.3 us per frame against
+8 us for cantools' (crccheck, pure Python), about 80 us of CPU per 1 kHz cycle saved over the
+encodes and decodes of the five frames of one cycle in both processes.
 
 Receiver policy (never act on a rejected frame):
 
