@@ -54,7 +54,10 @@ def main() -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
     from fixtures_vcan import host_has_vcan  # noqa: E402
     if host_has_vcan():
-        runs.append(("vcan", CONFIG_DIR / "vcan.toml", ["--set", "timing.mode=realtime"]))
+        same = ["timing.mode=realtime", "timing.command_max_age_cycles=2",
+                "timing.realtime_priority=10", "watchdog.command_cycles=20",
+                "watchdog.measurement_cycles=20"]  # as realtime.toml
+        runs.append(("vcan", CONFIG_DIR / "vcan.toml", [a for i in same for a in ("--set", i)]))
     else:
         print("vcan: not available on this kernel (skipped)")
     p50 = {}

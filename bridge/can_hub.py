@@ -186,7 +186,11 @@ class Hub:
         if opcode == BINARY and payload[:1] == bytes((BINARY_MESSAGE,)):
             self._forward(client, payload)
         elif opcode == TEXT:
-            self._on_event(client, json.loads(payload))
+            try:
+                event = json.loads(payload)
+            except ValueError:
+                event = None
+            self._on_event(client, event)
         elif opcode == PING:
             self._send(client, frame(PONG, payload))
         elif opcode == CLOSE:
@@ -251,7 +255,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("-H", "--host", default=LOOPBACK, help="listen address (loopback only)")
     parser.add_argument("-p", "--port", type=int, default=0, help="TCP port (0: any free one)")
     args = parser.parse_args(argv)
-    hub = Hub(args.host, args.port)
+    try:
+        hub = Hub(args.host, args.port)
+    except (ValueError, OSError) as exc:
+        print(f"smc-hil hub: {exc}", file=sys.stderr)
+        return 2
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, hub.stop)
     print(f"smc-hil hub listening on ws://{args.host}:{hub.port}/", flush=True)

@@ -88,6 +88,18 @@ def test_hub_forwards_to_every_other_client_with_a_timestamp(embedded_server):
     assert all(before <= m.timestamp <= time.time() for m in got)
 
 
+def test_hub_answers_a_bad_event_with_an_error_and_keeps_serving(embedded_server):
+    from can_remote.protocol import RemoteError
+
+    cfg = {"transport": "embedded", "host": "127.0.0.1", "port": embedded_server.port}
+    with open_transport(cfg) as a, open_transport(cfg) as b:
+        a.bus.remote_protocol._ws.send("not json")
+        with pytest.raises(RemoteError, match="not supported"):
+            a.bus.recv(5.0)
+        a.send(can.Message(arbitration_id=0x80, data=b"\x07", is_extended_id=False))
+        assert bytes(b.recv(5.0).data) == b"\x07"
+
+
 @pytest.mark.parametrize("size", [0, 5, 125, 126, 300])
 def test_hub_parses_masked_frames_only_when_complete(size):
     from bridge.can_hub import BINARY, parse_frame
