@@ -2,9 +2,10 @@
 
 Life cycle (:class:`HilState`): start the transport's helper (embedded: the python-can-remote
 server on a free loopback port), open a monitor bus that writes the CAN trace (DIR/trace.blf or
-.asc) and drives the progress bar from HIL_SYNC frames, start the controller, wait until its bus
+.asc) and drives the progress bar from the protocol's cycle frames (the protocol's
+:class:`RunView`, third entry of ``PROTOCOLS``), start the controller, wait until its bus
 is open, start the plant-side process of ``bus.protocol``, wait for both, then collect
-DIR/result.csv, DIR/metrics.json and DIR/figures/. SIGTERM / Ctrl-C: both children get SIGTERM,
+DIR/result.csv (merged by the same RunView), DIR/metrics.json and DIR/figures/. SIGTERM / Ctrl-C: both children get SIGTERM,
 finish their current cycle, write their logs and stats; the trace is flushed; results are
 collected from what was run.
 """
@@ -14,12 +15,14 @@ from __future__ import annotations
 import argparse
 import csv
 import enum
+import importlib
 import json
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Protocol
 
 import can
 import numpy as np
@@ -57,20 +60,63 @@ def subcommand_of(module: str) -> str:
     raise UserError(f"plant-side module {module} is not a registered smc-hil subcommand")
 
 
-class TraceMonitor(can.Listener):
-    """Receives every frame: writes the trace, remembers the latest cycle index."""
+class RunView(Protocol):
+    """What ``hil`` knows of one protocol (third entry of ``PROTOCOLS``, built from the config).
 
-    def __init__(self, path: Path, codec: cc.Codec) -> None:
+    ``k`` is the latest plant cycle seen on the bus (progress bar), updated by ``on_frame``;
+    ``series`` merges the children's logs into simulate's series: one row per plant sample t_k
+    the controller answered, plant outputs at t_k, the command u_k that acted over
+    [t_k, t_k+1) and the controller's signals.
+    """
+
+    k: int
+
+    def on_frame(self, msg: can.Message) -> None: ...
+
+    def series(self, plant_rows: list[dict], ctrl_rows: list[dict],
+               dt: float) -> dict[str, np.ndarray]: ...
+
+
+def run_view(cfg: dict) -> RunView:
+    """The RunView of ``bus.protocol`` (``PROTOCOLS[name][2]``, "module:Class")."""
+    module, _, cls = PROTOCOLS[cfg["bus"]["protocol"]][2].partition(":")
+    return getattr(importlib.import_module(module), cls)(cfg)
+
+
+class DbcRunView:
+    """smc-dbc: the cycle index is in HIL_SYNC(k); u_k is the controller's command through the
+    codec (what the plant decodes; realtime: ``cmd_k`` in plant.csv says which one acted)."""
+
+    def __init__(self, cfg: dict) -> None:
+        self.codec = cc.Codec(cfg["_dbc_path"])
+        self.sync = self.codec.frame(cc.SYNC)
+        self.k = 0
+
+    def on_frame(self, msg: can.Message) -> None:
+        if msg.arbitration_id == self.sync.frame_id and len(msg.data) == self.sync.length:
+            self.k = int(self.sync.decode(bytes(msg.data))["cycle_index"])
+
+    def series(self, plant_rows: list[dict], ctrl_rows: list[dict],
+               dt: float) -> dict[str, np.ndarray]:
+        return hil_series(plant_rows, ctrl_rows, self.codec, dt)
+
+
+class TraceMonitor(can.Listener):
+    """Receives every frame: writes the trace, passes it to the protocol's view (cycle index)."""
+
+    def __init__(self, path: Path, view: RunView) -> None:
         self.writer = can.Logger(str(path))
-        self.sync = codec.frame(cc.SYNC)
-        self.last_k = 0
+        self.view = view
         self.frames = 0
+
+    @property
+    def last_k(self) -> int:
+        return self.view.k
 
     def on_message_received(self, msg: can.Message) -> None:
         self.writer(msg)
         self.frames += 1
-        if msg.arbitration_id == self.sync.frame_id and len(msg.data) == self.sync.length:
-            self.last_k = int(self.sync.decode(bytes(msg.data))["cycle_index"])
+        self.view.on_frame(msg)
 
     def stop(self) -> None:
         self.writer.stop()
@@ -85,6 +131,7 @@ class HilRun:
         self.children: dict[str, subprocess.Popen] = {}
         self.server: EmbeddedServer | None = None
         self.signalled: str | None = None
+        self.bus_cycles: int | None = None
 
     def _on_signal(self, signum, _frame) -> None:
         self.signalled = signal.Signals(signum).name
@@ -110,15 +157,14 @@ class HilRun:
             for s, handler in old.items():
                 signal.signal(s, handler)
         self.state = HilState.COLLECTING
-        collect(self.out, self.cfg)
+        collect(self.out, self.cfg, self.bus_cycles)
         self.state = HilState.DONE
         if self.signalled:
             return 128 + signal.Signals[self.signalled].value
         return status
 
     def _run_with_monitor(self) -> int:
-        codec = cc.Codec(self.cfg["_dbc_path"])
-        monitor = TraceMonitor(self.out / f"trace.{self.cfg['trace']['format']}", codec)
+        monitor = TraceMonitor(self.out / f"trace.{self.cfg['trace']['format']}", run_view(self.cfg))
         bus = open_transport(self.cfg["bus"])
         notifier = can.Notifier(bus.bus, [monitor], timeout=0.1)
         try:
@@ -132,6 +178,7 @@ class HilRun:
             time.sleep(POLL_S)  # let the last frames reach the monitor
             notifier.stop()  # also stops (flushes) the trace writer
             bus.close()
+            self.bus_cycles = monitor.last_k
 
     def _start(self, role: str, module: str) -> None:
         cmd = [sys.executable, "-m", "smc_hil.cli", subcommand_of(module), *child_args(self.cfg),
@@ -158,8 +205,8 @@ class HilRun:
         with tqdm(total=round(total, 6), unit="s sim", file=sys.stderr, leave=False,
                   bar_format="{l_bar}{bar}| {n:.3f}/{total:.3f} s simulated [{elapsed}]") as bar:
             while any(p.poll() is None for p in self.children.values()):
-                if self.signalled:
-                    self._stop_children()
+                if self.signalled or self._failed_child():
+                    self._stop_children()  # a crashed side must not leave the other waiting
                     break
                 bar.n = round(min(monitor.last_k * dt, total), 6)
                 bar.refresh()
@@ -167,6 +214,10 @@ class HilRun:
         codes = {r: p.wait() for r, p in self.children.items()}
         (self.out / "exit_codes.json").write_text(json.dumps(codes) + "\n")
         return 0 if all(c == 0 for c in codes.values()) else 1
+
+    def _failed_child(self) -> str | None:
+        """Role of a child that already exited with an error status, if any."""
+        return next((r for r, p in self.children.items() if p.poll() not in (None, 0)), None)
 
     def _stop_children(self) -> None:
         for proc in self.children.values():
@@ -208,15 +259,20 @@ def hil_series(plant_rows: list[dict], ctrl_rows: list[dict], codec: cc.Codec,
     return {n: np.array([r.get(n, np.nan) for r in rows], dtype=float) for n in names}
 
 
-def collect(out: Path, cfg: dict) -> dict:
-    """Write DIR/result.csv, DIR/metrics.json (simulate's keys plus ``timing``), DIR/figures/."""
+def collect(out: Path, cfg: dict, bus_cycles: int | None = None) -> dict:
+    """Write DIR/result.csv, DIR/metrics.json (simulate's keys plus ``timing``), DIR/figures/.
+
+    The rows are merged by the protocol's :class:`RunView`; ``bus_cycles`` is the last plant
+    cycle the monitor saw on the bus (what the progress bar showed), kept in ``timing``.
+    """
     from bridge.results import write_results
 
-    codec = cc.Codec(cfg["_dbc_path"])
-    series = hil_series(_read_rows(out / "plant.csv"), _read_rows(out / "controller.csv"),
-                        codec, 1.0 / cfg["timing"]["rate_hz"])
+    series = run_view(cfg).series(_read_rows(out / "plant.csv"),
+                                  _read_rows(out / "controller.csv"),
+                                  1.0 / cfg["timing"]["rate_hz"])
     metadata = {**timing_metrics(out, cfg), "scenario": cfg["run"]["scenario"],
                 "config": cfg["_source"], "rate_hz": cfg["timing"]["rate_hz"]}
+    metadata["timing"]["bus_cycles"] = bus_cycles
     if "time" not in series:
         write_json(out / "metrics.json", metadata)
         return metadata
@@ -258,10 +314,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from bridge.fmu_plant import check_parameters
     from bridge.hil_config import scenario_overrides
     from controller.scenario import load_scenario
+    from smc_hil.paths import prepare_out_dir
 
     cfg = load_hil_config(args.config, args.set, args.duration)
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
+    check_parameters(scenario.model, scenario.run["fmi_version"], scenario.fmu_params(),
+                     scenario.source)
     n_cycles = round(scenario.run["duration_s"] * cfg["timing"]["rate_hz"])
-    return HilRun(cfg, Path(args.out), n_cycles).run()
+    out = prepare_out_dir(args.out)
+    status = HilRun(cfg, out, n_cycles).run()
+    report_failures(out)
+    return status
+
+
+def report_failures(out: Path) -> None:
+    """One line per child that failed, with the last line of its log (the log has the rest)."""
+    path = out / "exit_codes.json"
+    codes = json.loads(path.read_text()) if path.is_file() else {}
+    for role, code in codes.items():
+        if code not in (0, None):
+            log = out / f"{role}.log"
+            lines = log.read_text(errors="replace").strip().splitlines() if log.is_file() else []
+            last = lines[-1] if lines else "no output"
+            print(f"smc-hil: {role} exited with status {code}: {last} (see {log})", file=sys.stderr)
