@@ -76,6 +76,9 @@ class RunView(Protocol):
     def series(self, plant_rows: list[dict], ctrl_rows: list[dict],
                dt: float) -> dict[str, np.ndarray]: ...
 
+    def report(self, plant_stats: dict, ctrl_stats: dict) -> dict:
+        """Protocol-specific keys for metrics.json (e.g. why the drives stopped)."""
+
 
 def run_view(cfg: dict) -> RunView:
     """The RunView of ``bus.protocol`` (``PROTOCOLS[name][2]``, "module:Class")."""
@@ -99,6 +102,9 @@ class DbcRunView:
     def series(self, plant_rows: list[dict], ctrl_rows: list[dict],
                dt: float) -> dict[str, np.ndarray]:
         return hil_series(plant_rows, ctrl_rows, self.codec, dt)
+
+    def report(self, plant_stats: dict, ctrl_stats: dict) -> dict:
+        return {}  # timing_metrics already has the smc-dbc counters
 
 
 class TraceMonitor(can.Listener):
@@ -267,12 +273,14 @@ def collect(out: Path, cfg: dict, bus_cycles: int | None = None) -> dict:
     """
     from bridge.results import write_results
 
-    series = run_view(cfg).series(_read_rows(out / "plant.csv"),
+    view = run_view(cfg)
+    series = view.series(_read_rows(out / "plant.csv"),
                                   _read_rows(out / "controller.csv"),
                                   1.0 / cfg["timing"]["rate_hz"])
     metadata = {**timing_metrics(out, cfg), "scenario": cfg["run"]["scenario"],
                 "config": cfg["_source"], "rate_hz": cfg["timing"]["rate_hz"]}
     metadata["timing"]["bus_cycles"] = bus_cycles
+    metadata.update(view.report(_stats(out / "plant_stats.json"), _stats(out / "controller_stats.json")))
     if "time" not in series:
         write_json(out / "metrics.json", metadata)
         return metadata

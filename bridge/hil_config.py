@@ -25,10 +25,12 @@ from bridge.cia402.schema import SECTIONS as CIA402_SECTIONS, validate as valida
 DEFAULT_CONFIG = CONFIG_DIR / "default.toml"
 
 #: Plant-link backends by ``bus.protocol``: name -> (controller-side link "module:Class",
-#: plant-side process module started by ``hil``). The CiA 402 engineer adds "cia402".
-PROTOCOLS: dict[str, tuple[str, str]] = {
-    "smc-dbc": ("bridge.plant_link:DbcPlantLink", "bridge.plant_process"),
-    "cia402": ("bridge.cia402.link:Cia402PlantLink", "bridge.cia402.sim_process"),
+#: plant-side process module started by ``hil``, ``hil``'s view of the protocol "module:Class":
+#: the cycle counter of the progress bar and the collection of result.csv, see bridge/hil.py).
+PROTOCOLS: dict[str, tuple[str, str, str]] = {
+    "smc-dbc": ("bridge.plant_link:DbcPlantLink", "bridge.plant_process", "bridge.hil:DbcRunView"),
+    "cia402": ("bridge.cia402.link:Cia402PlantLink", "bridge.cia402.sim_process",
+               "bridge.cia402.run_view:Cia402RunView"),
 }
 
 SCHEMA: Schema = {

@@ -116,3 +116,21 @@ def test_constant_command_moves_the_mass_as_predicted(cell_and_link):
     assert meas["u2"] == pytest.approx(3.0, abs=0.02)
     assert [s[0] for s in plant.steps[:3]] == [0.0, 0.001, 0.002]  # t_k = k dt, no drift
     assert link.events.missed_cycles == 0
+
+
+def test_run_view_counts_syncs_once_both_drives_are_enabled():
+    import can
+    from bridge.cia402.run_view import Cia402RunView
+    view = Cia402RunView(load_cia402())
+    sync = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)
+
+    def status(node, sw):
+        return can.Message(arbitration_id=0x180 + node, data=sw.to_bytes(2, "little") + b"\0\0",
+                           is_extended_id=False)
+
+    for msg in (sync, status(1, 0x0237), sync, status(2, 0x0233), sync):
+        view.on_frame(msg)
+    assert view.k == 0  # y only SWITCHED ON: the plant is not released yet
+    for msg in (status(2, 0x0237), sync, status(1, 0x0237), status(2, 0x0237), sync, sync):
+        view.on_frame(msg)
+    assert view.k == 3

@@ -58,3 +58,36 @@ def test_cia402_over_vcan(vcan_channel):
     assert stats["stop_reason"] is None and served == 100
     assert stats["drive_states"] == {"x": "SWITCH ON DISABLED", "y": "SWITCH ON DISABLED"}  # after close
     assert plant.q1 > 0.0
+
+
+def _csv(path):
+    import csv
+    with path.open(newline="") as fh:
+        return [{k: float(v) for k, v in r.items() if v != ""} for r in csv.DictReader(fh)]
+
+
+def test_progress_counts_the_plant_cycles_seen_on_the_bus(hil_run):
+    # The progress bar's counter (SYNCs after both drives report OPERATION ENABLED) ends where
+    # the simulated plant's own step count ends (the shutdown's SYNCs included).
+    m = json.loads((hil_run / "metrics.json").read_text())
+    plant = json.loads((hil_run / "plant_stats.json").read_text())
+    assert m["timing"]["bus_cycles"] == plant["cycles"] >= round(DURATION_S * 1000)
+
+
+def test_result_holds_the_applied_per_mille_torques(hil_run):
+    from bridge.cia402.scaling import Allocation, AxisScaling
+    cfg = hil_cfg()
+    result, plant = _csv(hil_run / "result.csv"), _csv(hil_run / "plant.csv")
+    ctrl = _csv(hil_run / "controller.csv")
+    assert len(result) == len(ctrl) == round(DURATION_S * 1000)
+    for row, prow in zip(result, plant):
+        assert (row["u1"], row["u2"]) == (prow["u1_applied"], prow["u2_applied"])
+    # Applied = whole per-mille steps of each axis (through the allocation), not the command.
+    alloc = Allocation(cfg["cia402"]["allocation"]["gamma"])
+    quantum = {n: AxisScaling.from_config(cfg["cia402"]["drives"][n]).rated_force_N / 1000
+               for n in ("x", "y")}
+    for row in result[::97]:
+        tau = alloc.forces(row["u1"], row["u2"])
+        for n in ("x", "y"):
+            assert tau[n] / quantum[n] == pytest.approx(round(tau[n] / quantum[n]), abs=1e-6)
+    assert any(abs(r["u1"] - c["u1"]) > 1e-6 for r, c in zip(result, ctrl))

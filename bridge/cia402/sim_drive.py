@@ -199,6 +199,7 @@ class SimCell:
         self.released = False
         self.syncs = 0
         self.rows: list[dict[str, float]] = []
+        self.applied = {"u1": 0.0, "u2": 0.0}
         self._fault_done = self._heartbeat_done = False
         network.subscribe(SYNC_COB_ID, self.on_sync)
 
@@ -211,19 +212,25 @@ class SimCell:
         torque = {axis: d.latch() for axis, d in self.drives.items()}
         if self.released:
             tau = {axis: d.scaling.permille_to_force(torque[axis]) for axis, d in self.drives.items()}
-            inputs = self.allocation.inputs(tau)
-            outputs = self.plant.step(self.t, self.dt_s, inputs)
+            self.applied = self.allocation.inputs(tau)
+            # Row k as in every plant.csv: y(t_k) and the u that acts over [t_k, t_k+1).
+            self.rows.append({"k": self.k, "t": self.t, **self.plant.outputs(),
+                              **{f"{n}_applied": v for n, v in self.applied.items()}})
+            self.plant.step(self.t, self.dt_s, self.applied)
             self.k += 1
-            self.rows.append({"k": self.k, "t": self.t, **outputs,
-                              **{f"{n}_applied": v for n, v in inputs.items()}})
         for d in self.drives.values():
             d.apply_controlword()
         self._inject_faults()
         if not self.released and all(d.machine.state == sm.ENABLED for d in self.drives.values()):
             self.released = True  # brakes open: the plant starts at t0 = 0 on this SYNC
-            self.rows.append({"k": 0, "t": 0.0, **self.plant.outputs(), "u1_applied": 0.0,
-                              "u2_applied": 0.0})
         self._publish(torque)
+
+    def final_row(self) -> dict[str, float] | None:
+        """The last row of plant.csv, y(t_n), with the torque still applied (None: never ran)."""
+        if not self.released:
+            return None
+        return {"k": self.k, "t": self.t, **self.plant.outputs(),
+                **{f"{n}_applied": v for n, v in self.applied.items()}}
 
     def _inject_faults(self) -> None:
         kind = self.faults.get("kind", "none")

@@ -5,7 +5,8 @@ Started by ``smc-hil hil`` (:data:`bridge.hil_config.PROTOCOLS`) or by hand with
 arguments as ``smc-hil plant``. The cell is paced by the master's SYNC frames
 (:class:`bridge.cia402.sim_drive.SimCell`); it serves until the master stops the nodes (NMT
 pre-operational after the run), SIGTERM/SIGINT, or ``IDLE_TIMEOUT_S`` without any SYNC.
-Writes ``plant.csv`` (k, t, outputs, u1_applied, u2_applied) and ``plant_stats.json``.
+Writes ``plant.csv`` (k, t, outputs at t_k, u1_applied, u2_applied over [t_k, t_k+1), as the
+smc-dbc plant does) and ``plant_stats.json``.
 """
 
 from __future__ import annotations
@@ -81,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
             why = serve(cell, stop)
         finally:
             close_network(network)
-    rows = cell.rows
+        rows = cell.rows + [r for r in (cell.final_row(),) if r is not None]
     if rows:
         log = RowLog(out / "plant.csv", list(rows[0]))
         for row in rows:
