@@ -106,3 +106,34 @@ def test_check_config_exits_2_with_one_line(tmp_path):
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [f"smc-hil: {path}: " + CASES["real bus without safety"][1]]
+
+
+def test_relative_eds_is_resolved_from_the_config_folder(tmp_path, monkeypatch):
+    import canopen
+    from bridge.cia402 import od
+    from cia402_helpers import run_link
+    rig = tmp_path / "rig"
+    (rig / "drives").mkdir(parents=True)
+    canopen.export_od(od.drive_od(1), str(rig / "drives" / "x.eds"), doc_type="eds")
+    text = TEXT.replace("[cia402.drives.x]\nnode_id = 1\n", '[cia402.drives.x]\nnode_id = 1\neds = "drives/x.eds"\n')
+    (rig / "cell.toml").write_text(text)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)  # the EDS is not under the working directory
+    cfg = load_hil_config("../rig/cell.toml", ["bus.transport=virtual", "bus.channel=eds-cwd"])
+    assert cfg["cia402"]["drives"]["x"]["eds"] == str(rig / "drives" / "x.eds")
+    stats, cell, plant, served = run_link(cfg, cycles=20)  # the master's node x uses that EDS
+    assert stats["stop_reason"] is None and served == 20
+
+
+def test_missing_eds_is_a_one_line_user_error(tmp_path):
+    from bridge.cia402.link import Cia402PlantLink
+    from smc_hil.errors import UserError
+    path = variant(tmp_path, ("[cia402.drives.x]\nnode_id = 1\n", '[cia402.drives.x]\nnode_id = 1\neds = "nope.eds"\n'))
+    cfg = load_hil_config(path, ["bus.transport=virtual", "bus.channel=eds-missing"])
+    link = Cia402PlantLink(cfg, ("q1", "q1_dot", "lambda", "u2"), ("u1", "u2"))
+    with pytest.raises(UserError) as err:
+        link.open()
+    link.close()
+    assert str(err.value) == (f"cia402.drives.x.eds: EDS file {tmp_path / 'nope.eds'} does not exist "
+                              "(a relative path is taken from the config file's folder)")

@@ -16,6 +16,7 @@ import struct
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Mapping
 
 import canopen
@@ -25,6 +26,7 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 from bridge.cia402 import od as odefs
 from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
 from bridge.cia402.sim_drive import SYNC_COB_ID
+from smc_hil.errors import UserError
 
 log = logging.getLogger(__name__)
 
@@ -50,8 +52,17 @@ class LinkEvents:
     fault_resets: int = 0
 
 
-def _load_od(node_id: int, eds: str, default):
-    return canopen.import_od(eds, node_id) if eds else default(node_id)
+def _load_od(node_id: int, eds: str, default, key: str):
+    """The node's dictionary: its EDS (resolved from the config's folder at load) or ``default``."""
+    if not eds:
+        return default(node_id)
+    if not Path(eds).is_file():
+        raise UserError(f"{key}: EDS file {eds} does not exist (a relative path is taken from "
+                        "the config file's folder)")
+    try:
+        return canopen.import_od(eds, node_id)
+    except Exception as exc:  # canopen raises many kinds for a malformed file
+        raise UserError(f"{key}: EDS file {eds} cannot be read: {exc}") from None
 
 
 class DriveAxis:
@@ -60,7 +71,8 @@ class DriveAxis:
     def __init__(self, network: canopen.Network, name: str, cfg: Mapping) -> None:
         self.name, self.cfg = name, cfg
         self.scaling = AxisScaling.from_config(cfg)
-        self.node = BaseNode402(cfg["node_id"], _load_od(cfg["node_id"], cfg.get("eds", ""), odefs.drive_od))
+        od = _load_od(cfg["node_id"], cfg.get("eds", ""), odefs.drive_od, f"cia402.drives.{name}.eds")
+        self.node = BaseNode402(cfg["node_id"], od)
         network.add_node(self.node)
         self.last_heartbeat = time.monotonic()
         self.node.nmt.add_heartbeat_callback(self._on_heartbeat)
@@ -145,7 +157,8 @@ class ForceSensor:
         self.node = None
         if cfg["mode"] == "tpdo":
             self.node = canopen.RemoteNode(cfg["node_id"],
-                                           _load_od(cfg["node_id"], cfg.get("eds", ""), odefs.sensor_od))
+                                           _load_od(cfg["node_id"], cfg.get("eds", ""),
+                                                    odefs.sensor_od, "cia402.sensor.eds"))
             network.add_node(self.node)
         else:
             network.subscribe(cfg["frame_cob_id"], self._on_frame)

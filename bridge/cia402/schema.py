@@ -7,6 +7,8 @@ meaning of every key. Cross-field rules (a real bus needs ``[safety]``) are in
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from smc_hil.config import Field, OptionalTable
 from smc_hil.errors import ConfigError
 
@@ -15,7 +17,8 @@ SOURCES = ("x.position", "x.velocity", "x.torque", "y.position", "y.velocity", "
 
 AXIS = {
     "node_id": Field(int, lo=1, hi=127, doc="CANopen node-ID of the drive"),
-    "eds": Field(str, optional=True, doc="vendor EDS file; absent: the generic 402 dictionary"),
+    "eds": Field(str, optional=True, doc="vendor EDS file, a relative path is from the config "
+                 "file's folder; absent: the generic 402 dictionary"),
     "rated_torque_Nm": Field(float, lo=0.0, lo_open=True, unit="N m", doc="0x6076"),
     "gear_ratio": Field(float, lo=0.0, lo_open=True, unit="1",
                         doc="motor revolutions per output revolution"),
@@ -29,7 +32,8 @@ AXIS = {
 SENSOR = {
     "mode": Field(str, choices=("tpdo", "frame"), doc="CANopen TPDO 1 or an own frame"),
     "node_id": Field(int, lo=1, hi=127, doc="CANopen node-ID (tpdo mode)"),
-    "eds": Field(str, optional=True, doc="sensor EDS file; absent: the generic dictionary"),
+    "eds": Field(str, optional=True, doc="sensor EDS file, a relative path is from the config "
+                 "file's folder; absent: the generic dictionary"),
     "object_index": Field(int, lo=0x2000, hi=0x9FFF, doc="force object mapped in TPDO 1"),
     "frame_cob_id": Field(int, lo=0x001, hi=0x7FF, doc="frame mode: INTEGER32 LE in bytes 0-3"),
     "counts_per_N": Field(float, lo=0.0, lo_open=True, unit="1/N"),
@@ -108,6 +112,7 @@ def validate(cfg: dict, source: str) -> None:
             raise ConfigError(source, "cia402", "missing table: bus.protocol is 'cia402'",
                               ", ".join(CIA402))
         _cross_checks(cfg["cia402"], source)
+        _resolve_eds(cfg["cia402"], source)
     if "safety" in cfg and cfg["safety"]["q1_min_m"] >= cfg["safety"]["q1_max_m"]:
         raise ConfigError(source, "safety.q1_max_m",
                           f"value {cfg['safety']['q1_max_m']!r} is not above q1_min_m",
@@ -127,3 +132,12 @@ def _cross_checks(c: dict, source: str) -> None:
         raise ConfigError(source, "cia402.heartbeat_timeout_s",
                           f"value {c['heartbeat_timeout_s']!r} is not above heartbeat_ms",
                           "a timeout longer than the heartbeat period")
+
+
+def _resolve_eds(c: dict, source: str) -> None:
+    """Relative ``eds`` paths are from the config file's folder, not the working directory
+    (the same config works from any cwd, and in the child processes ``hil`` starts)."""
+    base = Path(source).resolve().parent
+    for table in (c["drives"]["x"], c["drives"]["y"], c["sensor"]):
+        if table.get("eds"):
+            table["eds"] = str(base / Path(table["eds"]).expanduser())
