@@ -114,7 +114,9 @@ def test_position_window_violation_quick_stops():
                                           command=lambda k: {"u1": 4.0, "u2": 0.0}, cycles=1000)
     assert stats["stop_reason"].startswith("safety: q1 = 0.01")
     assert "outside the window [-0.5, 0.01] m" in stats["stop_reason"]
-    assert 0.01 < plant.q1 < 0.011  # stopped within a cycle or two of leaving the window
+    q1_at_stop = float(stats["stop_reason"].split("q1 = ")[1].split(" m")[0])
+    assert 0.01 < q1_at_stop < 0.011  # caught within a cycle or two of leaving the window
+    # (then the torque ramps down, 0x6085, and the frictionless test mass coasts on)
 
 
 def test_dry_run_reads_only_and_prints_what_it_would_command(capsys):
@@ -126,3 +128,48 @@ def test_dry_run_reads_only_and_prints_what_it_would_command(capsys):
     assert "0x6071" in out[0]
     assert not cell.released and plant.steps == []  # never enabled: the plant never moved
     assert drive_states(cell) == {"x": sm.DISABLED, "y": sm.DISABLED}
+
+
+def test_quick_stop_torque_is_a_ramp_that_stops_at_zero():
+    assert [sm.quick_stop_torque(-300, 20_000.0, n * 1e-3, 6) for n in range(0, 17, 4)] == \
+        [-300, -220, -140, -60, 0]
+    assert sm.quick_stop_torque(300, 20_000.0, 0.001, 0) == 0  # option 0: torque off at once
+    m = sm.DriveStateMachine()
+    m.state = sm.QUICK_STOP
+    m.quick_stop_done(6)
+    assert m.state == sm.QUICK_STOP  # 5, 6 stay
+    m.quick_stop_done(2)
+    assert m.state == sm.DISABLED    # 1, 2 end in SWITCH ON DISABLED
+
+
+def _axis_forces(cfg, plant):
+    from bridge.cia402.scaling import Allocation
+    alloc = Allocation(cfg["cia402"]["allocation"]["gamma"])
+    return [alloc.forces(inputs["u1"], inputs["u2"]) for _, inputs in plant.steps]
+
+
+@pytest.mark.parametrize("option", [6, 2, 0])
+def test_quick_stop_ramps_the_torque_down_at_the_configured_slope(option):
+    slope = 50_000  # per mille of rated torque per second: 50 per mille per 1 ms step
+    cfg = hil_cfg([f"cia402.quick_stop_option_code={option}", f"cia402.quick_stop_deceleration={slope}"])
+    halt_at = 40
+    command = lambda k: {"u1": 2.0, "u2": 3.0} if k < halt_at else {"u1": 30.0, "u2": 3.0}
+    stats, cell, plant, served = run_link(cfg, command=command, cycles=200)
+    assert stats["stop_reason"] == "safety: |u1| = 30 N > max_abs_u1_N = 20.0"
+    rated = cell.drives["x"].scaling.rated_force_N
+    x = [f["x"] for f in _axis_forces(cfg, plant)]
+    held = x[halt_at - 1]  # u_39, the last command, is held over the quick stop's own SYNC
+    assert x[halt_at] == pytest.approx(held, abs=1e-9)
+    ramp = x[halt_at + 1:]
+    if option == 0:
+        assert abs(ramp[0]) < 1e-9
+        return
+    step_N = slope / 1000 * rated / 1000 * 1e-3 * 1000  # 50 per mille of rated force per step
+    expected, value = [], abs(held)
+    while value > 1e-9:
+        value = max(0.0, value - step_N)
+        expected.append(value)
+    # whole per mille, rounded toward zero: within one per mille of the exact line
+    got = [abs(v) for v in ramp[:len(expected)]]
+    assert got == pytest.approx(expected, abs=rated / 1000 + 1e-9)
+    assert len(expected) >= 3 and all(abs(v) < 1e-9 for v in ramp[len(expected):])

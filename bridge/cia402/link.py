@@ -1,8 +1,14 @@
 """The ``cia402`` plant-link backend: the controller process facing CiA 402 drives.
 
 Registered in :data:`bridge.hil_config.PROTOCOLS`; implements :class:`bridge.plant_link.PlantLink`.
-The master is the SYNC producer: ``wait_cycle`` sends the SYNC of cycle k (at the deadline
-t0 + k / rate in ``realtime`` mode, at once in ``lockstep``) and returns the TPDO measurement;
+The master is the SYNC producer: ``wait_cycle`` sends the SYNC of cycle k and returns the TPDO
+measurement. ``lockstep``: every SYNC goes out at once (paced by the TPDO answers). ``realtime``:
+every SYNC -- bring-up, cycles, quick-stop ramp, shutdown -- goes out at the next absolute
+deadline start + d / rate (:class:`bridge.lifecycle.Pacer`: sleep, then spin ``timing.spin_s``);
+a SYNC late by whole periods skips those deadlines (counted in ``deadline_misses``, never a
+burst of SYNCs), and the cycle index k counts SYNCs, not deadlines: the simulated plant steps one
+period per SYNC, so t_k = k / rate stays its time (on real drives a skipped deadline stretches
+one period, the drive holding its torque);
 ``send_command(k, u_k)`` writes the RPDOs that the drives apply on SYNC k+1, i.e. over
 [t_k, t_k+1) as in every other mode. Faults, lost heartbeats, EMCY and safety violations quick-stop
 the drives and end the run with :class:`~bridge.plant_link.PlantFinished`; the reason is in
@@ -18,6 +24,7 @@ from typing import Mapping, Sequence
 from bridge.cia402.master import FAULT_STATES, Cia402Link, DriveError
 from bridge.cia402.network import close_network, open_network
 from bridge.cia402.safety import SafetyMonitor
+from bridge.lifecycle import Pacer, percentiles_us
 from bridge.plant_link import Cycle, PlantFinished
 from bridge.transport import open_transport
 from smc_hil.errors import ConfigError, UserError
@@ -59,12 +66,21 @@ class Cia402PlantLink:
         self.recoveries: list[str] = []
         self.enabled = self._started = False
         self.n_cycles = n_cycles(cfg)
+        self.pacer: Pacer | None = None
+        self._deadline = 0
 
     # -- PlantLink ---------------------------------------------------------------------------
     def open(self) -> None:
         self.transport = open_transport(self.cfg["bus"])
         self.network = open_network(self.transport.bus)
-        self.link = Cia402Link(self.network, self.c)
+        self.link = Cia402Link(self.network, self.c, self.period_s,
+                               self._pace if self.realtime else None)
+
+    def _pace(self) -> None:
+        """Realtime: wait for the next SYNC deadline; skip those already missed (module doc)."""
+        if self.pacer is None:  # the first SYNC (after the SDO configuration) is deadline 0
+            self.pacer = Pacer(self.period_s, self.cfg["timing"]["spin_s"])
+        self._deadline += 1 + self.pacer.wait(self._deadline)
 
     def _bring_up(self, timeout_s: float) -> None:
         """First cycle: wait for the nodes, configure them, enable (or, dry run, only read)."""
@@ -80,7 +96,6 @@ class Cia402PlantLink:
                 self.enabled = True
         except DriveError as exc:
             raise UserError(f"CiA 402 bring-up failed: {exc}") from None
-        self._t0 = time.monotonic()
         self._pending = Cycle(0, 0.0, meas, time.perf_counter_ns())
 
     def wait_cycle(self, timeout_s: float) -> Cycle | None:
@@ -91,10 +106,6 @@ class Cia402PlantLink:
         if self._pending is not None:
             cycle, self._pending = self._pending, None
             return self._checked(cycle)
-        if self.realtime:
-            delay = self._t0 + (self.k + 1) * self.period_s - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
         if self.k >= self.n_cycles:
             raise PlantFinished(self.k)
         if self.c["dry_run"]:
@@ -159,6 +170,8 @@ class Cia402PlantLink:
             "fault_resets": ev.fault_resets if ev else 0,
             "recoveries": list(self.recoveries),
             "clamps": self.link.clamps if self.link else 0,
+            "deadline_misses": self.pacer.missed if self.pacer else 0,
+            "sync_lateness_us": percentiles_us(self.pacer.lateness_ns) if self.pacer else None,
         }}
 
     def close(self) -> None:

@@ -12,12 +12,13 @@ decoding, controlword); the transition table is canopen's ``State402``.
 from __future__ import annotations
 
 import logging
+import math
 import struct
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping
+from typing import Callable, Mapping
 
 import canopen
 from canopen.profiles.p402 import BaseNode402, OperationMode, State402
@@ -80,12 +81,15 @@ class DriveAxis:
     def _on_heartbeat(self, state: int) -> None:
         self.last_heartbeat = time.monotonic()
 
-    def configure(self, mode: str, abort_option: int, heartbeat_ms: int) -> None:
-        """NMT pre-operational, then by SDO: 0x6007, 0x1017, PDO mapping, mode of operation."""
+    def configure(self, c: Mapping) -> None:
+        """NMT pre-operational, then by SDO (values from the ``[cia402]`` table ``c``): 0x6007,
+        0x605A, 0x6085, 0x1017, PDO mapping, mode of operation."""
         node = self.node
         node.nmt.state = "PRE-OPERATIONAL"
-        node.sdo[0x6007].raw = abort_option
-        node.sdo[0x1017].raw = heartbeat_ms
+        node.sdo[0x6007].raw = c["abort_connection_option"]
+        node.sdo[0x605A].raw = c["quick_stop_option_code"]
+        node.sdo[0x6085].raw = c["quick_stop_deceleration"]
+        node.sdo[0x1017].raw = c["heartbeat_ms"]
         node.tpdo.read()
         node.rpdo.read()
         self._map(node.rpdo, 1, (0x6040, 0x6071))
@@ -97,7 +101,7 @@ class DriveAxis:
                     pdo_map.enabled = False
                     pdo_map.save()
         node.setup_pdos(upload=False)  # maps were just saved: subscribe, find 0x6040/0x6041
-        self._set_mode(MODES[mode])
+        self._set_mode(MODES[c["mode"]])
 
     @staticmethod
     def _map(pdos, number: int, indices: tuple[int, ...]) -> None:
@@ -138,6 +142,10 @@ class DriveAxis:
         step = target if (current, target) in State402.TRANSITIONTABLE \
             else State402.next_state_indirect(current)
         return State402.TRANSITIONTABLE.get((current, step), State402.CW_DISABLE_VOLTAGE)
+
+    def torque_actual(self) -> int:
+        """0x6077 of the last TPDO [per mille]."""
+        return self.node.tpdo_values[0x6077]
 
     def measurement(self) -> dict[str, float]:
         v = self.node.tpdo_values
@@ -189,8 +197,10 @@ class Cia402Link:
     ``stop()`` quick-stops (if asked) and brings the drives down to SWITCH ON DISABLED.
     """
 
-    def __init__(self, network: canopen.Network, cfg: Mapping) -> None:
-        self.network, self.cfg = network, cfg
+    def __init__(self, network: canopen.Network, cfg: Mapping, period_s: float | None = None,
+                 pace: Callable[[], None] | None = None) -> None:
+        self.network, self.cfg, self.period_s = network, cfg, period_s
+        self.pace = pace  # realtime: waits for the next SYNC deadline (None: SYNC at once)
         self.allocation = Allocation(cfg["allocation"]["gamma"])
         self.drives = {name: DriveAxis(network, name, cfg["drives"][name]) for name in ("x", "y")}
         self.sensor = ForceSensor(network, cfg["sensor"])
@@ -201,7 +211,7 @@ class Cia402Link:
         self._fresh: set = set()
         self._expected: set = set()
         self._cond = threading.Condition()
-        self._last_tau = {"x": 0.0, "y": 0.0}
+        self._last_permille = {n: 0 for n in self.drives}
         for drive in self.drives.values():
             drive.node.emcy.add_callback(self._emcy_callback(drive.name))
 
@@ -226,7 +236,7 @@ class Cia402Link:
         """SDO configuration of every node and NMT start; no torque yet."""
         c = self.cfg
         for drive in self.drives.values():
-            drive.configure(c["mode"], c["abort_connection_option"], c["heartbeat_ms"])
+            drive.configure(c)
         self.sensor.configure()
         self._watch_tpdos()
         self.network.nmt.state = "OPERATIONAL"  # broadcast NMT start
@@ -279,6 +289,8 @@ class Cia402Link:
         """One SYNC; wait for every TPDO it triggers. False if one did not come in time."""
         with self._cond:
             self._fresh.clear()
+        if self.pace is not None:
+            self.pace()
         self.network.send_message(SYNC_COB_ID, b"")
         deadline = time.monotonic() + self.cfg["tpdo_timeout_s"]
         with self._cond:
@@ -330,7 +342,8 @@ class Cia402Link:
 
     def command(self, command: Mapping[str, float]) -> None:
         """u1, u2 [N] to the drives' RPDOs, applied over the period that starts at the next SYNC."""
-        self.send_rpdos({n: self.controlword for n in self.drives}, self.axis_commands(command))
+        self._last_permille = self.axis_commands(command)
+        self.send_rpdos({n: self.controlword for n in self.drives}, self._last_permille)
 
     def exchange(self, command: Mapping[str, float]) -> dict[str, float] | None:
         """Apply u1, u2 [N] over the next period; the measurement one SYNC later (None: lost)."""
@@ -378,10 +391,27 @@ class Cia402Link:
             log.warning("fault reset failed: %s", exc)
             return None
 
-    def quick_stop(self) -> None:
-        """Quick stop every drive (controlword 0x0002, applied on the next SYNC)."""
+    def quick_stop(self) -> int:
+        """Quick stop every drive (controlword 0x0002, applied on the next SYNC), then keep
+        SYNCing while a drive ramps its torque down (0x605A/0x6085): synchronous drives need
+        the SYNCs to go on, and the ramp is over when 0x6077 reads zero. Returns the SYNCs sent."""
         self.controlword = CW_QUICK_STOP
-        self.sync({n: CW_QUICK_STOP for n in self.drives}, {n: 0 for n in self.drives})
+        cws, zero = {n: CW_QUICK_STOP for n in self.drives}, {n: 0 for n in self.drives}
+        # The target stays what it was: the drive ramps from the torque it applies, not from 0.
+        self.sync(cws, dict(self._last_permille))
+        for n_syncs in range(1, self._ramp_syncs() + 1):
+            if not any(d.state == "QUICK STOP ACTIVE" and d.torque_actual() for d in self.drives.values()):
+                return n_syncs
+            self.sync(cws, zero)
+        log.warning("quick stop: torque not zero after %d SYNCs", self._ramp_syncs())
+        return self._ramp_syncs() + 1
+
+    def _ramp_syncs(self) -> int:
+        """Bound of the ramp: rated torque down to zero at 0x6085 [per mille/s], plus margin."""
+        if self.period_s is None:
+            return self.cfg["max_state_syncs"]
+        ramp_s = 1000.0 / self.cfg["quick_stop_deceleration"]
+        return math.ceil(ramp_s / self.period_s) + self.cfg["max_state_syncs"]
 
     def stop(self) -> None:
         """Down to SWITCH ON DISABLED, then NMT pre-operational (no more TPDOs)."""

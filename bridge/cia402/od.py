@@ -21,9 +21,11 @@ REQUIRED_DRIVE_OBJECTS = {
     0x603F: "Error code",
     0x6040: "Controlword",
     0x6041: "Statusword",
+    0x605A: "Quick stop option code",
     0x6060: "Modes of operation",
     0x6061: "Modes of operation display",
     0x6064: "Position actual value",
+    0x6085: "Quick stop deceleration",
     0x606C: "Velocity actual value",
     0x6071: "Target torque",
     0x6077: "Torque actual value",
@@ -93,6 +95,7 @@ def drive_od(node_id: int) -> ObjectDictionary:
         (0x603F, "Error code", U16, "ro"),
         (0x6040, "Controlword", U16, "rw"),
         (0x6041, "Statusword", U16, "ro"),
+        (0x605A, "Quick stop option code", I16, "rw"),
         (0x6060, "Modes of operation", I8, "rw"),
         (0x6061, "Modes of operation display", I8, "ro"),
         (0x6064, "Position actual value", I32, "ro"),
@@ -101,6 +104,7 @@ def drive_od(node_id: int) -> ObjectDictionary:
         (0x6072, "Max torque", U16, "rw"),
         (0x6076, "Motor rated torque", U32, "rw"),
         (0x6077, "Torque actual value", I16, "ro"),
+        (0x6085, "Quick stop deceleration", U32, "rw"),
     ):
         _add_var(od, name, index, dtype, 0, access)
     od[0x6072].default = 1000

@@ -58,6 +58,12 @@ CIA402 = {
                   doc="0x6060: 10 or 4"),
     "abort_connection_option": Field(int, choices=(0, 1, 2, 3),
                                      doc="0x6007: 0 none, 1 fault, 2 disable voltage, 3 quick stop"),
+    "quick_stop_option_code": Field(int, choices=(0, 1, 2, 5, 6),
+                                    doc="0x605A: 0 torque off at once; 1, 2 ramp then SWITCH ON "
+                                        "DISABLED; 5, 6 ramp and stay in QUICK STOP ACTIVE"),
+    "quick_stop_deceleration": Field(int, lo=1, hi=0xFFFFFFFF, unit="drive units",
+                                     doc="0x6085; the simulated torque drive reads it as the "
+                                         "torque ramp in per mille of rated torque per second"),
     "heartbeat_ms": Field(int, lo=1, hi=65535, unit="ms", doc="0x1017 written to every node"),
     "heartbeat_timeout_s": Field(float, lo=0.0, lo_open=True, unit="s",
                                  doc="master: drive heartbeat older than this stops the run"),

@@ -5,7 +5,8 @@ machine (:mod:`bridge.cia402.state402`), RPDOs stored into the object dictionary
 SYNC, EMCY on faults, and the plant stepping. One :class:`SimCell` owns the plant and reacts to
 every SYNC the master sends, so the whole cell is paced by the protocol, not by a clock:
 
-1. latch each drive's controlword and target torque (received by RPDO since the last SYNC);
+1. latch each drive's controlword and target torque (received by RPDO since the last SYNC;
+   in QUICK STOP ACTIVE the torque ramps down as 0x605A/0x6085 say, see ``state402``);
 2. if the brakes are released, step the plant over [t_k, t_k + dt) with the axis forces;
 3. apply the controlwords to the state machines, inject configured faults;
 4. release the brakes once every drive is in OPERATION ENABLED (the plant starts at t0 there);
@@ -104,6 +105,8 @@ class SimDrive(_SimNode):
         self.rpdo_timeout_syncs = rpdo_timeout_syncs
         self._syncs_without_rpdo = 0
         self._rpdo_seen = self._connection_lost = False
+        self.torque = 0  # applied over the current step [per mille]
+        self._quick_stop_from, self._quick_stop_s = 0, 0.0
         self.node.add_write_callback(self._on_sdo_write)
         self.put(0x6041, self.machine.statusword)
 
@@ -117,8 +120,9 @@ class SimDrive(_SimNode):
         super()._store_rpdo(pdo_map)
         self._rpdo_seen = True
 
-    def latch(self) -> int:
-        """Target torque to apply over the coming step [per mille]; checks the connection."""
+    def latch(self, dt_s: float = 0.0) -> int:
+        """Torque to apply over the coming step of ``dt_s`` [s] [per mille]; checks the
+        connection. In QUICK STOP ACTIVE it is the ramp from the torque at the quick stop."""
         if self._rpdo_seen:
             self._syncs_without_rpdo = 0
             self._connection_lost = False
@@ -129,7 +133,26 @@ class SimDrive(_SimNode):
                             self.id, self._syncs_without_rpdo, self.get(0x6007))
                 self.abort_connection()
         self._rpdo_seen = False
-        return self.get(0x6071) if self.machine.torque_enabled else 0
+        if self.machine.state == sm.QUICK_STOP:
+            self.torque = self._ramp(dt_s)
+        else:
+            self.torque = self.get(0x6071) if self.machine.torque_enabled else 0
+        return self.torque
+
+    def _ramp(self, dt_s: float) -> int:
+        option = self.get(0x605A)
+        self._quick_stop_s += dt_s
+        torque = sm.quick_stop_torque(self._quick_stop_from, self.get(0x6085),
+                                      self._quick_stop_s, option)
+        if torque == 0:
+            self.machine.quick_stop_done(option)
+        return torque
+
+    def _track_quick_stop(self, before: str) -> None:
+        """Entering QUICK STOP ACTIVE from OPERATION ENABLED starts the ramp at the torque
+        applied until now."""
+        if before == sm.ENABLED and self.machine.state == sm.QUICK_STOP:
+            self._quick_stop_from, self._quick_stop_s = self.torque, 0.0
 
     def abort_connection(self) -> None:
         # The reaction latches: the stale controlword must not re-enable the drive (QUICK STOP
@@ -137,6 +160,7 @@ class SimDrive(_SimNode):
         self._connection_lost = True
         before = self.machine.state
         self.machine.abort_connection(self.get(0x6007))
+        self._track_quick_stop(before)
         if self.machine.state == sm.FAULT_REACTION and before != sm.FAULT_REACTION:
             self._emcy(0x8130)  # CiA 301: life guard / heartbeat error
 
@@ -153,8 +177,10 @@ class SimDrive(_SimNode):
     def apply_controlword(self) -> None:
         if self._connection_lost:
             return
-        was_fault = self.machine.state in (sm.FAULT, sm.FAULT_REACTION)
+        before = self.machine.state
+        was_fault = before in (sm.FAULT, sm.FAULT_REACTION)
         self.machine.apply(self.get(0x6040))
+        self._track_quick_stop(before)
         if was_fault and self.machine.state == sm.DISABLED:
             self.put(0x603F, 0)
             self.put(0x1001, 0)
@@ -209,7 +235,7 @@ class SimCell:
 
     def on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
         self.syncs += 1
-        torque = {axis: d.latch() for axis, d in self.drives.items()}
+        torque = {axis: d.latch(self.dt_s) for axis, d in self.drives.items()}
         if self.released:
             tau = {axis: d.scaling.permille_to_force(torque[axis]) for axis, d in self.drives.items()}
             self.applied = self.allocation.inputs(tau)

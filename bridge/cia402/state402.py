@@ -7,6 +7,8 @@ controlword goes in, the state and statusword come out.
 
 from __future__ import annotations
 
+import math
+
 NOT_READY = "NOT READY TO SWITCH ON"
 DISABLED = "SWITCH ON DISABLED"
 READY = "READY TO SWITCH ON"
@@ -27,6 +29,26 @@ FAULT_RESET_BIT = 0x0080
 
 #: Abort connection option codes (0x6007) and the state each one leads to.
 ABORT_REACTIONS = {0: None, 1: FAULT, 2: DISABLED, 3: QUICK_STOP}
+
+#: Quick stop option codes (0x605A), simplified for a torque drive: 0 torque off at once, then
+#: SWITCH ON DISABLED; 1, 2 ramp the torque to zero (0x6085), then SWITCH ON DISABLED; 5, 6 ramp
+#: and stay in QUICK STOP ACTIVE. (CiA 402's slow-down ramp of 1 and 5 is the same ramp here.)
+QUICK_STOP_OPTIONS = (0, 1, 2, 5, 6)
+QUICK_STOP_STAYS = (5, 6)
+
+
+def quick_stop_torque(start_permille: int, slope_permille_per_s: float, elapsed_s: float,
+                      option_code: int) -> int:
+    """Torque [per mille] ``elapsed_s`` [s] into a quick stop that began at ``start_permille``.
+
+    The magnitude falls linearly at ``slope_permille_per_s`` (0x6085 read as a torque slope:
+    a torque drive has no deceleration to apply) and stops at zero, never changing sign;
+    option code 0 cuts it at once. Whole per mille, rounded toward zero.
+    """
+    if option_code == 0:
+        return 0
+    left = max(0.0, abs(start_permille) - slope_permille_per_s * elapsed_s)
+    return int(math.copysign(math.floor(left + 1e-9), start_permille))
 
 
 def command(controlword: int) -> str:
@@ -103,6 +125,12 @@ class DriveStateMachine:
             self.state = DISABLED
         elif target == QUICK_STOP and self.state == ENABLED:
             self.state = QUICK_STOP
+
+    def quick_stop_done(self, option_code: int) -> None:
+        """The ramp reached zero: transition 12 to SWITCH ON DISABLED unless the option code
+        keeps the drive in QUICK STOP ACTIVE (5, 6)."""
+        if self.state == QUICK_STOP and option_code not in QUICK_STOP_STAYS:
+            self.state = DISABLED
 
     @property
     def statusword(self) -> int:
