@@ -12,6 +12,8 @@ Value-reference arrays and ctypes buffers are resolved once at construction, and
 from __future__ import annotations
 
 import ctypes
+import hashlib
+import os
 import shutil
 import tempfile
 import weakref
@@ -30,6 +32,62 @@ OPEN_PLANTS: "weakref.WeakSet[FmuPlant]" = weakref.WeakSet()
 
 _STATUS = ("OK", "Warning", "Discard", "Error", "Fatal", "Pending")
 _libc = ctypes.CDLL(None)
+UNZIP_PREFIX = "smc_fmu_"
+
+
+def _namespace_tag() -> str:
+    """Eight hex digits naming this kernel boot and PID namespace.
+
+    The VM harness shares /tmp with the host; a PID is only meaningful inside its own
+    namespace, so the orphan sweep must never judge another namespace's directories.
+    """
+    parts = []
+    for path in ("/proc/sys/kernel/random/boot_id", "/proc/self/ns/pid"):
+        try:
+            parts.append(os.readlink(path) if path.endswith("/pid") else Path(path).read_text())
+        except OSError:
+            parts.append("?")
+    return hashlib.sha1("|".join(parts).encode()).hexdigest()[:8]
+
+
+def unzip_prefix(pid: int | None = None) -> str:
+    """Prefix of the unzipped-FMU directories of process ``pid`` (default: this one)."""
+    return f"{UNZIP_PREFIX}{_namespace_tag()}_{os.getpid() if pid is None else pid}_"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True   # exists, owned by someone else
+    return True
+
+
+def sweep_orphans() -> list[Path]:
+    """Remove unzipped FMUs left by dead processes of this namespace; return what was removed.
+
+    close() and the finalizer cover every exit that runs Python code; a process killed with
+    SIGKILL (``hil`` kills a child that does not stop in time) cannot clean up, so the next
+    FmuPlant does it.
+    """
+    removed = []
+    tag = _namespace_tag()
+    for path in Path(tempfile.gettempdir()).glob(f"{UNZIP_PREFIX}{tag}_*_*"):
+        pid = path.name[len(UNZIP_PREFIX) + len(tag) + 1:].split("_", 1)[0]
+        try:
+            mine = path.is_dir() and path.stat().st_uid == os.getuid()
+        except OSError:
+            continue
+        if mine and pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(path, ignore_errors=True)
+            removed.append(path)
+    return removed
+
+
+def _remove_unzip_dir(path: str) -> None:
+    shutil.rmtree(path, ignore_errors=True)
 
 
 class PlantError(SmcHilError):
@@ -73,15 +131,21 @@ class FmuPlant:
         self._in_index = {n: i for i, n in enumerate(self.input_names)}
         self._out_vr = (ctypes.c_uint * len(self.output_names))(*[self._vr[n] for n in self.output_names])
         self._out_val = (ctypes.c_double * len(self.output_names))()
-        self._unzip = tempfile.mkdtemp(prefix="smc_fmu_")
+        sweep_orphans()
+        self._unzip = tempfile.mkdtemp(prefix=unzip_prefix())
+        # Runs on close(), on garbage collection and at interpreter exit (atexit), whichever
+        # comes first; it holds no reference to self, so an unclosed plant still gets collected.
+        self._remove_unzip = weakref.finalize(self, _remove_unzip_dir, self._unzip)
         try:
             extract(str(fmu_path), self._unzip)
             cls = FMU2Slave if fmi_version == "2.0" else FMU3Slave
             token = md.guid if fmi_version == "2.0" else md.instantiationToken
             self._fmu = cls(guid=token, unzipDirectory=self._unzip,
                             modelIdentifier=md.coSimulation.modelIdentifier, instanceName=model)
-        except Exception as exc:
-            shutil.rmtree(self._unzip, ignore_errors=True)
+        except BaseException as exc:   # KeyboardInterrupt during extract must not leak either
+            self._remove_unzip()
+            if not isinstance(exc, Exception):
+                raise
             raise PlantError(f"{fmu_path}: cannot load the FMU: {exc}") from exc
         self._component = None
         self._initialized = False
@@ -260,7 +324,7 @@ class FmuPlant:
                 f.freeLibrary()
         finally:
             OPEN_PLANTS.discard(self)
-            shutil.rmtree(self._unzip, ignore_errors=True)
+            self._remove_unzip()
 
     def __enter__(self) -> "FmuPlant":
         return self

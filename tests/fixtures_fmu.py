@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import ctypes
 import math
+import tempfile
+from pathlib import Path
 
 import pytest
 
-from bridge.fmu_plant import OPEN_PLANTS
+from bridge.fmu_plant import OPEN_PLANTS, unzip_prefix
 from fmu_src.build import ensure_fmu
 
 MODELS = ("ConstrainedRobot", "FrictionDrive1D")
@@ -15,15 +17,22 @@ VERSIONS = ("2.0", "3.0")
 INPUTS = {"ConstrainedRobot": ("u1", "u2"), "FrictionDrive1D": ("u",)}
 
 
+def unzip_dirs() -> set[Path]:
+    """This process's unzipped FMUs (other engineers' runs share /tmp: their PIDs differ)."""
+    return set(Path(tempfile.gettempdir()).glob(unzip_prefix() + "*"))
+
+
 @pytest.fixture(autouse=True)
 def no_open_fmu_plants():
-    """Fail a test that leaves an FmuPlant open (instance and unzipped files leak)."""
-    before = set(OPEN_PLANTS)
+    """Fail a test that leaves an FmuPlant open or an unzipped FMU directory behind."""
+    before, dirs_before = set(OPEN_PLANTS), unzip_dirs()
     yield
     leaked = [p for p in OPEN_PLANTS if p not in before]
     for p in leaked:
         p.close()
     assert not leaked, f"test left {len(leaked)} FmuPlant instance(s) open"
+    left = unzip_dirs() - dirs_before
+    assert not left, f"test left unzipped FMU directories: {sorted(map(str, left))}"
 
 
 @pytest.fixture(scope="session")
