@@ -104,5 +104,6 @@ def run_link(cfg, command=lambda k: {"u1": 2.0, "u2": 3.0}, plant=None, cycles=N
     finally:
         link.close()
         stats = link.stats()["cia402"]
+        cell.close()
         close_network(sim_net)
     return stats, cell, plant, served

@@ -44,6 +44,14 @@ CASES = {
     "heartbeat timeout": ((("heartbeat_timeout_s = 0.5", "heartbeat_timeout_s = 0.05"),),
                           "cia402.heartbeat_timeout_s: value 0.05 is not above heartbeat_ms "
                           "(allowed: a timeout longer than the heartbeat period)"),
+    "master node id": ((("master_node_id = 127", "master_node_id = 3"),),
+                       "cia402.master_node_id: value 3 is also a drive's or the sensor's node-ID "
+                       f"{NODE_RULE}"),
+    "master heartbeat timeout": ((("master_heartbeat_timeout_ms = 500", "master_heartbeat_timeout_ms = 50"),),
+                                 "cia402.master_heartbeat_timeout_ms: value 50 is not above "
+                                 "master_heartbeat_ms (allowed: a timeout longer than the heartbeat period)"),
+    "quick stop option": ((("quick_stop_option_code = 6", "quick_stop_option_code = 3"),),
+                          "cia402.quick_stop_option_code: value 3 is not allowed (allowed: 0, 1, 2, 5, 6)"),
     "measurement source": ((('q1 = "x.position"', 'q1 = "x.pos"'),),
                            "cia402.measurements.q1: value 'x.pos' is not allowed (allowed: "
                            "x.position, x.velocity, x.torque, y.position, y.velocity, y.torque, "

@@ -77,6 +77,8 @@ def cell_and_link():
     cell = sim_cell(sim_net, cfg, plant)
     link = Cia402Link(master_net, cfg["cia402"])
     yield cell, link, plant, cfg
+    link.stop_heartbeat()
+    cell.close()
     close_network(master_net)
     close_network(sim_net)
 

@@ -173,3 +173,64 @@ def test_quick_stop_ramps_the_torque_down_at_the_configured_slope(option):
     got = [abs(v) for v in ramp[:len(expected)]]
     assert got == pytest.approx(expected, abs=rated / 1000 + 1e-9)
     assert len(expected) >= 3 and all(abs(v) < 1e-9 for v in ramp[len(expected):])
+
+
+def _master_and_cell(overrides):
+    from bridge.cia402.master import Cia402Link
+    from cia402_helpers import MassOnLine, make_network, new_channel, sim_cell
+    cfg = hil_cfg(["cia402.master_heartbeat_ms=10", "cia402.master_heartbeat_timeout_ms=100",
+                   *overrides])
+    channel = new_channel()
+    sim_net, master_net = make_network(channel), make_network(channel)
+    cell = sim_cell(sim_net, cfg, MassOnLine())
+    return cfg, cell, Cia402Link(master_net, cfg["cia402"], 1e-3), (sim_net, master_net)
+
+
+def _wait_for(predicate, timeout_s=3.0):
+    import time
+    deadline = time.monotonic() + timeout_s
+    while not predicate() and time.monotonic() < deadline:
+        time.sleep(0.005)
+    return predicate()
+
+
+@pytest.mark.parametrize("option,state", [(3, sm.QUICK_STOP), (1, sm.FAULT_REACTION),
+                                          (2, sm.DISABLED)])
+def test_drives_react_to_a_lost_master_heartbeat_as_0x6007_says(option, state):
+    from bridge.cia402.network import close_network
+    cfg, cell, link, nets = _master_and_cell([f"cia402.abort_connection_option={option}"])
+    try:
+        link.start()
+        for _ in range(20):
+            link.exchange({"u1": 1.0, "u2": 1.0})
+        assert cell.drives["x"].get(0x1016, 1) == (127 << 16) | 100
+        assert not cell.reactions
+        link.stop_heartbeat()  # the master dies: no heartbeat, no SYNC, no RPDO
+        assert _wait_for(lambda: len(cell.reactions) == 2)
+        assert {d.machine.state for d in cell.drives.values()} == {state}
+        silent = [float(r.split("lost (")[1].split(" s")[0]) for r in cell.reactions]
+        assert all(0.1 < s < 0.1 + 0.1 for s in silent)  # consumer time + poll + scheduling slack
+        assert "0x6007 = %d, OPERATION ENABLED -> %s" % (option, state) in cell.reactions[0]
+        if option == 1:
+            assert cell.drives["x"].get(0x603F) == 0x8130  # EMCY: heartbeat error
+    finally:
+        cell.close()
+        for net in nets:
+            close_network(net)
+
+
+def test_an_orderly_stop_is_no_lost_master():
+    import time
+    from bridge.cia402.network import close_network
+    cfg, cell, link, nets = _master_and_cell([])
+    try:
+        link.start()
+        link.exchange({"u1": 1.0, "u2": 1.0})
+        link.stop()  # NMT pre-operational first, then the heartbeat stops
+        time.sleep(0.3)
+        assert cell.reactions == []
+        assert {d.machine.state for d in cell.drives.values()} == {sm.DISABLED}
+    finally:
+        cell.close()
+        for net in nets:
+            close_network(net)

@@ -91,3 +91,43 @@ def test_result_holds_the_applied_per_mille_torques(hil_run):
         for n in ("x", "y"):
             assert tau[n] / quantum[n] == pytest.approx(round(tau[n] / quantum[n]), abs=1e-6)
     assert any(abs(r["u1"] - c["u1"]) > 1e-6 for r, c in zip(result, ctrl))
+
+
+def test_killed_controller_is_caught_by_the_drives_heartbeat_consumer(tmp_path):
+    """The master process dies mid-run (SIGKILL: no NMT stop, no quick stop): the simulated
+    drives miss its heartbeat for longer than 0x1016, take the 0x6007 reaction (quick stop),
+    and the plant side ends on its own and reports it."""
+    import time
+    from bridge.transport import EmbeddedServer
+    with EmbeddedServer(log_path=tmp_path / "server.log") as server:
+        args = ["--config", str(SIM_CONFIG), "--set", f"bus.port={server.port}",
+                "--set", "cia402.master_heartbeat_timeout_ms=200", "--duration", "60"]
+        cli = [sys.executable, "-m", "smc_hil.cli"]
+        with open(tmp_path / "plant.log", "wb") as plant_log, \
+                open(tmp_path / "controller.log", "wb") as ctrl_log:
+            plant = subprocess.Popen([*cli, "cia402-sim", *args, "--out", str(tmp_path)],
+                                     stdout=plant_log, stderr=subprocess.STDOUT)
+            ctrl = subprocess.Popen([*cli, "controller", *args, "--out", str(tmp_path)],
+                                    stdout=ctrl_log, stderr=subprocess.STDOUT)
+            try:
+                rows = tmp_path / "controller.csv"
+                deadline = time.monotonic() + 120
+                while time.monotonic() < deadline and ctrl.poll() is None:
+                    if rows.is_file() and rows.read_text().count("\n") > 200:
+                        break
+                    time.sleep(0.05)
+                assert ctrl.poll() is None, (tmp_path / "controller.log").read_text()[-2000:]
+                ctrl.kill()
+                ctrl.wait()
+                assert plant.wait(timeout=60) == 0
+            finally:
+                for proc in (plant, ctrl):
+                    if proc.poll() is None:
+                        proc.kill()
+                        proc.wait()
+    stats = json.loads((tmp_path / "plant_stats.json").read_text())
+    assert stats["ended"].startswith("master lost: drive 1: master heartbeat lost")
+    assert stats["drive_states"] == {"x": "QUICK STOP ACTIVE", "y": "QUICK STOP ACTIVE"}
+    assert len(stats["reactions"]) == 2
+    assert all("> 0x1016 200 ms): 0x6007 = 3, OPERATION ENABLED -> QUICK STOP ACTIVE" in r
+               for r in stats["reactions"])

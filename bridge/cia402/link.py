@@ -182,6 +182,8 @@ class Cia402PlantLink:
         except DriveError as exc:
             log.warning("shutdown: %s", exc)
         finally:
+            if self.link is not None:
+                self.link.stop_heartbeat()
             if self.network is not None:
                 close_network(self.network)
                 self.network = None

@@ -26,7 +26,7 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from bridge.cia402 import od as odefs
 from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
-from bridge.cia402.sim_drive import SYNC_COB_ID
+from bridge.cia402.sim_drive import HEARTBEAT_BASE, SYNC_COB_ID
 from smc_hil.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -90,6 +90,8 @@ class DriveAxis:
         node.sdo[0x605A].raw = c["quick_stop_option_code"]
         node.sdo[0x6085].raw = c["quick_stop_deceleration"]
         node.sdo[0x1017].raw = c["heartbeat_ms"]
+        # Consumer heartbeat time: the drive watches the master (node-ID << 16 | time in ms).
+        node.sdo[0x1016][1].raw = (c["master_node_id"] << 16) | c["master_heartbeat_timeout_ms"]
         node.tpdo.read()
         node.rpdo.read()
         self._map(node.rpdo, 1, (0x6040, 0x6071))
@@ -212,6 +214,7 @@ class Cia402Link:
         self._expected: set = set()
         self._cond = threading.Condition()
         self._last_permille = {n: 0 for n in self.drives}
+        self._heartbeat = None
         for drive in self.drives.values():
             drive.node.emcy.add_callback(self._emcy_callback(drive.name))
 
@@ -238,10 +241,24 @@ class Cia402Link:
         for drive in self.drives.values():
             drive.configure(c)
         self.sensor.configure()
+        self._start_heartbeat()
         self._watch_tpdos()
         self.network.nmt.state = "OPERATIONAL"  # broadcast NMT start
         for drive in self.drives.values():
             drive.last_heartbeat = time.monotonic()
+
+    def _start_heartbeat(self) -> None:
+        """The master's own heartbeat (state byte 0x05, operational) every master_heartbeat_ms:
+        what the drives' 0x1016 consumes, so a dead master is detected the standard way."""
+        if self._heartbeat is None:
+            self._heartbeat = self.network.send_periodic(
+                HEARTBEAT_BASE + self.cfg["master_node_id"], bytes([0x05]),
+                self.cfg["master_heartbeat_ms"] / 1000)
+
+    def stop_heartbeat(self) -> None:
+        if self._heartbeat is not None:
+            self._heartbeat.stop()
+            self._heartbeat = None
 
     def _watch_tpdos(self) -> None:
         nodes = [d.node for d in self.drives.values()]
@@ -418,7 +435,8 @@ class Cia402Link:
         try:
             self.transition("SWITCH ON DISABLED")
         finally:
-            self.network.nmt.state = "PRE-OPERATIONAL"
+            self.network.nmt.state = "PRE-OPERATIONAL"  # first: then the drives stop consuming
+            self.stop_heartbeat()
 
 
 def target_cw(state: str) -> int:

@@ -23,11 +23,14 @@ class _ThreadedTask(PeriodicMessageTask):
 
 
 class Network(canopen.Network):
-    """canopen's Network with thread-based periodic transmission (see module doc)."""
+    """canopen's Network with thread-based periodic transmission (see module doc); the tasks
+    are remembered so that :func:`close_network` stops them before the bus goes."""
 
     def send_periodic(self, can_id: int, data: bytes, period: float,
                       remote: bool = False) -> PeriodicMessageTask:
-        return _ThreadedTask(can_id, data, period, self.bus, self.send_lock, remote)
+        task = _ThreadedTask(can_id, data, period, self.bus, self.send_lock, remote)
+        self.__dict__.setdefault("periodic_tasks", []).append(task)
+        return task
 
 
 def open_network(bus: can.BusABC) -> Network:
@@ -43,6 +46,8 @@ def close_network(network: canopen.Network) -> None:
         nmt = getattr(node, "nmt", None)
         if hasattr(nmt, "stop_heartbeat"):
             nmt.stop_heartbeat()
+    for task in network.__dict__.pop("periodic_tasks", []):
+        task.stop()
     if network.notifier is not None:
         network.notifier.stop()
         network.notifier = None

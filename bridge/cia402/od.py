@@ -16,6 +16,7 @@ I8, I16, I32 = odm.INTEGER8, odm.INTEGER16, odm.INTEGER32
 
 #: CiA 402 objects the master uses: index -> name (docs/deploying.md lists them for users).
 REQUIRED_DRIVE_OBJECTS = {
+    0x1016: "Consumer heartbeat time",
     0x1017: "Producer heartbeat time",
     0x6007: "Abort connection option code",
     0x603F: "Error code",
@@ -78,6 +79,10 @@ def _communication_profile(node_id: int, device_type: int) -> ObjectDictionary:
     _add_var(od, "Device type", 0x1000, U32, device_type, "ro")
     _add_var(od, "Error register", 0x1001, U8, 0, "ro")
     _add_var(od, "Producer heartbeat time", 0x1017, U16, 0)
+    rec = ODRecord("Consumer heartbeat time", 0x1016)  # one entry: the master's heartbeat
+    rec.add_member(_var("Highest sub-index supported", 0x1016, 0, U8, 1, "ro"))
+    rec.add_member(_var("Consumer heartbeat time 1", 0x1016, 1, U32, 0))
+    od.add_object(rec)
     _add_pdo_records(od, node_id, 0x1400, 0x1600, 0x200, "RPDO")
     _add_pdo_records(od, node_id, 0x1800, 0x1A00, 0x180, "TPDO")
     return od

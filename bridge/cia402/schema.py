@@ -64,6 +64,13 @@ CIA402 = {
     "quick_stop_deceleration": Field(int, lo=1, hi=0xFFFFFFFF, unit="drive units",
                                      doc="0x6085; the simulated torque drive reads it as the "
                                          "torque ramp in per mille of rated torque per second"),
+    "master_node_id": Field(int, lo=1, hi=127, doc="the master's node-ID (its heartbeat COB-ID "
+                            "0x700 + id); differs from every drive and sensor"),
+    "master_heartbeat_ms": Field(int, lo=1, hi=65535, unit="ms",
+                                 doc="period of the master's own heartbeat (its 0x1017)"),
+    "master_heartbeat_timeout_ms": Field(int, lo=1, hi=65535, unit="ms",
+                                         doc="0x1016 written to every drive: the drives' 0x6007 "
+                                             "reaction after this long without it"),
     "heartbeat_ms": Field(int, lo=1, hi=65535, unit="ms", doc="0x1017 written to every node"),
     "heartbeat_timeout_s": Field(float, lo=0.0, lo_open=True, unit="s",
                                  doc="master: drive heartbeat older than this stops the run"),
@@ -134,6 +141,14 @@ def _cross_checks(c: dict, source: str) -> None:
     if s["mode"] == "tpdo" and s["node_id"] in (x, y):
         raise ConfigError(source, "cia402.sensor.node_id", f"value {s['node_id']} is a drive's node-ID",
                           "a node-ID different from every other node")
+    ids = {x, y} | ({s["node_id"]} if s["mode"] == "tpdo" else set())
+    if c["master_node_id"] in ids:
+        raise ConfigError(source, "cia402.master_node_id", f"value {c['master_node_id']} is "
+                          "also a drive's or the sensor's node-ID", "a node-ID different from every other node")
+    if c["master_heartbeat_ms"] >= c["master_heartbeat_timeout_ms"]:
+        raise ConfigError(source, "cia402.master_heartbeat_timeout_ms",
+                          f"value {c['master_heartbeat_timeout_ms']!r} is not above master_heartbeat_ms",
+                          "a timeout longer than the heartbeat period")
     if c["heartbeat_ms"] / 1000 >= c["heartbeat_timeout_s"]:
         raise ConfigError(source, "cia402.heartbeat_timeout_s",
                           f"value {c['heartbeat_timeout_s']!r} is not above heartbeat_ms",

@@ -11,12 +11,21 @@ every SYNC the master sends, so the whole cell is paced by the protocol, not by 
 3. apply the controlwords to the state machines, inject configured faults;
 4. release the brakes once every drive is in OPERATION ENABLED (the plant starts at t0 there);
 5. write the sampled outputs at t_{k+1} into the dictionaries and send the TPDOs.
+
+Each drive also consumes the master's heartbeat as 0x1016 sub 1 says (producer node-ID << 16 |
+time in ms, written by the master): a watchdog thread of the cell checks it every
+``HEARTBEAT_POLL_S`` while the drive is NMT OPERATIONAL, and a silence longer than the consumer
+time is a lost connection: the 0x6007 reaction (as after ``rpdo_timeout_syncs`` SYNCs without
+RPDO), recorded in ``SimCell.reactions``. A dead master sends no SYNC either, so this is the
+check that catches it.
 """
 
 from __future__ import annotations
 
 import logging
 import struct
+import threading
+import time
 from typing import Mapping, Protocol
 
 import canopen
@@ -30,6 +39,9 @@ log = logging.getLogger(__name__)
 SYNC_COB_ID = 0x80
 NMT_COB_ID = 0x000
 EMCY_GENERIC = 0x1000  # CiA 301 generic error; the injected fault's code comes from config
+HEARTBEAT_BASE = 0x700
+#: Period of the heartbeat-consumer check [s]; a loss is detected within consumer time + this.
+HEARTBEAT_POLL_S = 0.005
 
 
 class Plant(Protocol):
@@ -71,13 +83,15 @@ class _SimNode:
         for var in pdo_map:
             self.node.set_data(var.index, var.subindex, var.get_data())
 
-    def get(self, index: int, subindex: int = 0) -> int:
+    def _entry(self, index: int, subindex: int):
         obj = self.node.object_dictionary[index]
-        return obj.decode_raw(self.node.get_data(index, subindex))
+        return obj[subindex] if hasattr(obj, "subindices") else obj  # record or variable
+
+    def get(self, index: int, subindex: int = 0) -> int:
+        return self._entry(index, subindex).decode_raw(self.node.get_data(index, subindex))
 
     def put(self, index: int, value: int, subindex: int = 0) -> None:
-        obj = self.node.object_dictionary[index]
-        self.node.set_data(index, subindex, obj.encode_raw(value))
+        self.node.set_data(index, subindex, self._entry(index, subindex).encode_raw(value))
 
     def send_tpdos(self) -> None:
         """Send every valid synchronous TPDO whose transmission type divides the SYNC count."""
@@ -109,6 +123,41 @@ class SimDrive(_SimNode):
         self._quick_stop_from, self._quick_stop_s = 0, 0.0
         self.node.add_write_callback(self._on_sdo_write)
         self.put(0x6041, self.machine.statusword)
+        self.consumer_s = 0.0  # 0x1016 consumer time [s], 0: not consuming
+        self._master_seen: float | None = None
+        self.master_lost: str | None = None
+
+    def _on_nmt(self, can_id: int, data: bytes, timestamp: float) -> None:
+        super()._on_nmt(can_id, data, timestamp)
+        if self.node.nmt.state != "OPERATIONAL" or self.consumer_s:
+            return
+        value = self.get(0x1016, 1)
+        producer, time_ms = (value >> 16) & 0x7F, value & 0xFFFF
+        if producer and time_ms:
+            self.consumer_s = time_ms / 1000
+            # Armed by the NMT start, as if the master's heartbeat had just come (CiA 301 arms at
+            # the first heartbeat: a master dying right after the start would go unnoticed).
+            self._master_seen = time.monotonic()
+            self.network.subscribe(HEARTBEAT_BASE + producer, self._on_master_heartbeat)
+
+    def _on_master_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:
+        self._master_seen = time.monotonic()
+
+    def check_master(self, now: float) -> str | None:
+        """The 0x6007 reaction once the master's heartbeat is older than 0x1016 (armed by the
+        NMT start; only while NMT OPERATIONAL: the master stops the nodes before it stops its
+        heartbeat); returns what happened, once."""
+        seen = self._master_seen
+        if (self.master_lost or not self.consumer_s or seen is None
+                or self.node.nmt.state != "OPERATIONAL" or now - seen <= self.consumer_s):
+            return None
+        before = self.machine.state
+        self.abort_connection()
+        self.master_lost = (f"drive {self.id}: master heartbeat lost ({now - seen:.3f} s > 0x1016 "
+                            f"{self.consumer_s * 1000:.0f} ms): 0x6007 = {self.get(0x6007)}, "
+                            f"{before} -> {self.machine.state}")
+        log.warning(self.master_lost)
+        return self.master_lost
 
     def _on_sdo_write(self, index: int, subindex: int, od, data: bytes) -> None:
         if index == 0x6060:  # mode switch: display follows if the mode is a supported one
@@ -227,13 +276,39 @@ class SimCell:
         self.rows: list[dict[str, float]] = []
         self.applied = {"u1": 0.0, "u2": 0.0}
         self._fault_done = self._heartbeat_done = False
+        self.reactions: list[str] = []
+        self.lock = threading.Lock()  # SYNC handling (notifier) vs. heartbeat watchdog thread
+        self._closed = threading.Event()
         network.subscribe(SYNC_COB_ID, self.on_sync)
+        self._watchdog = threading.Thread(target=self._watch_master, daemon=True,
+                                          name="cia402-heartbeat-consumer")
+        self._watchdog.start()
+
+    def _watch_master(self) -> None:
+        while not self._closed.wait(HEARTBEAT_POLL_S):
+            with self.lock:
+                for drive in self.drives.values():
+                    what = drive.check_master(time.monotonic())
+                    if what:
+                        self.reactions.append(what)
+
+    def master_lost(self) -> bool:
+        return any(d.master_lost for d in self.drives.values())
+
+    def close(self) -> None:
+        """Stop the heartbeat watchdog (idempotent)."""
+        self._closed.set()
+        self._watchdog.join()
 
     @property
     def t(self) -> float:
         return self.k * self.dt_s  # never accumulated: no float drift
 
     def on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
+        with self.lock:
+            self._on_sync()
+
+    def _on_sync(self) -> None:
         self.syncs += 1
         torque = {axis: d.latch(self.dt_s) for axis, d in self.drives.items()}
         if self.released:

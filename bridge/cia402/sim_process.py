@@ -50,6 +50,9 @@ def serve(cell: SimCell, stop: StopFlag) -> str:
         time.sleep(POLL_S)
         if cell.syncs != last_syncs:
             last_syncs, last_change = cell.syncs, time.monotonic()
+        if cell.master_lost():
+            time.sleep(POLL_S)  # let every drive's watchdog react, then report them all
+            return "master lost: " + "; ".join(cell.reactions)
         states = {d.node.nmt.state for d in cell.drives.values()}
         started = started or states == {"OPERATIONAL"}
         if started and "OPERATIONAL" not in states:
@@ -77,10 +80,13 @@ def run(args: argparse.Namespace) -> int:
     stop = StopFlag()
     with make_plant(scenario) as plant:
         network = open_network(open_transport(cfg["bus"]).bus)
+        cell = None
         try:
             cell = build_cell(network, cfg, plant, scenario.fmu_params()["gamma"])
             why = serve(cell, stop)
         finally:
+            if cell is not None:
+                cell.close()
             close_network(network)
         rows = cell.rows + [r for r in (cell.final_row(),) if r is not None]
     if rows:
@@ -90,7 +96,8 @@ def run(args: argparse.Namespace) -> int:
         log.close()
     write_json(out / "plant_stats.json", {
         "cycles": cell.k, "syncs": cell.syncs, "ended": why,
-        "drive_states": {n: d.machine.state for n, d in cell.drives.items()}})
+        "drive_states": {n: d.machine.state for n, d in cell.drives.items()},
+        "reactions": cell.reactions})
     return 0
 
 
