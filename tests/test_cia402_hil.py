@@ -131,3 +131,20 @@ def test_killed_controller_is_caught_by_the_drives_heartbeat_consumer(tmp_path):
     assert len(stats["reactions"]) == 2
     assert all("> 0x1016 200 ms): 0x6007 = 3, OPERATION ENABLED -> QUICK STOP ACTIVE" in r
                for r in stats["reactions"])
+
+
+def test_realtime_over_the_embedded_transport(tmp_path):
+    """timing.mode = realtime: every SYNC at an absolute deadline (late ones skip deadlines,
+    never a burst). Loose checks only: the loop converges and the counts add up."""
+    proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", "hil", "--config", str(SIM_CONFIG),
+                           "--set", 'timing.mode="realtime"', "--duration", str(DURATION_S),
+                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    stats = json.loads((tmp_path / "controller_stats.json").read_text())["cia402"]
+    assert stats["stop_reason"] is None
+    assert stats["cycles"] == round(DURATION_S * 1000)
+    assert 0 <= stats["deadline_misses"] < stats["cycles"]
+    assert stats["sync_lateness_us"]["p50_us"] is not None
+    assert abs(m["final_q1"] - m["final_q1_ref"]) < 1e-3
+    assert abs(m["final_lambda"] - 6.0) < 0.1
