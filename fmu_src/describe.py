@@ -62,6 +62,15 @@ def _attrs(v: Var, fmi3: bool) -> tuple[str, str]:
     return common, " ".join(typ)
 
 
+def _dependencies(v: Var, ref) -> str:
+    """ModelStructure attributes of an output: the inputs it depends on directly (``ref`` maps
+    a name to the FMI 2 index or FMI 3 value reference); empty lists say "none", which lets a
+    master break algebraic loops at the outputs that have no direct feedthrough."""
+    deps = " ".join(str(ref(n)) for n in v.depends)
+    kinds = " ".join("dependent" for _ in v.depends)
+    return f' dependencies="{deps}" dependenciesKind="{kinds}"'
+
+
 def fmi2_model_description(model: Model, source_files: list[str]) -> str:
     """The FMI 2.0 co-simulation model description (with SourceFiles)."""
     svs = []
@@ -69,8 +78,11 @@ def fmi2_model_description(model: Model, source_files: list[str]) -> str:
         common, typ = _attrs(v, fmi3=False)
         svs.append(f"    <ScalarVariable {common}>\n      <Real {typ}/>\n    </ScalarVariable>")
     index = {v.vr: i + 1 for i, v in enumerate(model.variables)}
+    by_name = model.by_name()
     outputs = [v for v in model.variables if v.kind == "output"]
-    outs = "\n".join(f'      <Unknown index="{index[v.vr]}"/>' for v in outputs)
+    outs = "\n".join(f'      <Unknown index="{index[v.vr]}"{_dependencies(v, lambda n: index[by_name[n].vr])}/>'
+                     for v in outputs)
+    inits = "\n".join(f'      <Unknown index="{index[v.vr]}"/>' for v in outputs)
     files = "\n".join(f'      <File name="{f}"/>' for f in source_files)
     de = " ".join(f'{k}="{val}"' for k, val in DEFAULT_EXPERIMENT.items())
     return f"""<?xml version="1.0" encoding="UTF-8"?>
@@ -93,7 +105,7 @@ def fmi2_model_description(model: Model, source_files: list[str]) -> str:
 {outs}
     </Outputs>
     <InitialUnknowns>
-{outs}
+{inits}
     </InitialUnknowns>
   </ModelStructure>
 </fmiModelDescription>
@@ -107,8 +119,10 @@ def fmi3_model_description(model: Model, h_internal: float) -> str:
     for v in model.variables:
         common, typ = _attrs(v, fmi3=True)
         svs.append(f"    <Float64 {common} {typ}/>")
+    by_name = model.by_name()
     outputs = [v for v in model.variables if v.kind == "output"]
-    outs = "\n".join(f'    <Output valueReference="{v.vr}"/>' for v in outputs)
+    outs = "\n".join(f'    <Output valueReference="{v.vr}"{_dependencies(v, lambda n: by_name[n].vr)}/>'
+                     for v in outputs)
     inits = "\n".join(f'    <InitialUnknown valueReference="{v.vr}"/>' for v in outputs)
     de = " ".join(f'{k}="{val}"' for k, val in DEFAULT_EXPERIMENT.items())
     return f"""<?xml version="1.0" encoding="UTF-8"?>

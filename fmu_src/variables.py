@@ -21,6 +21,9 @@ class Var:
     start: start value (parameters and inputs; outputs start at their initial value).
     unit: SI unit string, ``""`` for dimensionless.
     lo, hi: declared min/max (``None`` = not declared); the C code checks parameters itself.
+    depends: outputs only -- the inputs it depends on directly (without a doStep in between:
+        after setting an input, reading this output already shows the effect). Declared as
+        ModelStructure dependencies; ``tests/test_fmu_feedthrough.py`` probes them.
     """
 
     name: str
@@ -32,6 +35,7 @@ class Var:
     nominal: float | None = None
     discrete: bool = False
     lo: float | None = None
+    depends: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -62,9 +66,11 @@ CONSTRAINED_ROBOT = Model(
         Var("q1", 3, O, 0.0, "m", "x coordinate of the end effector (independent coordinate)", 1.0),
         Var("q2", 4, O, 0.0, "m", "y coordinate of the end effector, q2 = gamma q1", 1.0),
         Var("q1_dot", 5, O, 0.0, "m/s", "velocity of q1 (exactly 0 while stuck)", 1.0),
-        Var("lambda", 6, O, 0.0, "N", "normal constraint force (Lagrange multiplier, force sensor)", 10.0),
-        Var("friction", 7, O, 0.0, "N", "tangential friction force (static friction while stuck)", 1.0),
-        Var("stuck", 8, O, 0.0, "", "1 while in stick mode, 0 in slip", discrete=True),
+        Var("lambda", 6, O, 0.0, "N", "normal constraint force (Lagrange multiplier, force sensor)", 10.0,
+        depends=("u1", "u2")),
+        Var("friction", 7, O, 0.0, "N", "tangential friction force (static friction while stuck)", 1.0,
+        depends=("u1", "u2")),
+        Var("stuck", 8, O, 0.0, "", "1 while in stick mode, 0 in slip", discrete=True, depends=("u1", "u2")),
         Var("m1", 9, P, 1.5, "kg", "mass along x (M = diag(m1, m2))", 1.0, lo=0.0),
         Var("m2", 10, P, 1.0, "kg", "mass along y", 1.0, lo=0.0),
         Var("gamma", 11, P, 0.2, "", "slope of the constraint line y = gamma x"),
@@ -89,8 +95,9 @@ FRICTION_DRIVE_1D = Model(
         Var("u", 1, I, 0.0, "N", "actuator force", 1.0),
         Var("x1", 2, O, 0.0, "m", "position", 1.0),
         Var("x2", 3, O, 0.0, "m/s", "velocity (exactly 0 while stuck)", 1.0),
-        Var("friction", 4, O, 0.0, "N", "Stribeck friction force -C(x2) sign x2 (static friction while stuck)", 1.0),
-        Var("stuck", 5, O, 0.0, "", "1 while in stick mode, 0 in slip", discrete=True),
+        Var("friction", 4, O, 0.0, "N", "Stribeck friction force -C(x2) sign x2 (static friction while stuck)", 1.0,
+        depends=("u",)),
+        Var("stuck", 5, O, 0.0, "", "1 while in stick mode, 0 in slip", discrete=True, depends=("u",)),
         Var("m", 6, P, 1.0, "kg", "moving mass (g(x1) = 1/m)", 1.0, lo=0.0),
         Var("k_s", 7, P, 0.0, "N/m", "spring stiffness, f(x1, x2) = -(k_s x1 + b x2)/m", 1.0, lo=0.0),
         Var("b", 8, P, 0.0, "N.s/m", "viscous damping coefficient", 1.0, lo=0.0),

@@ -50,7 +50,9 @@ def test_cartesian_sample_timing_row_k_is_t_k(cartesian):
     series, m = cartesian
     assert series["time"][0] == 0.0 and series["time"][-1] == pytest.approx(5.0, abs=1e-12)
     assert len(series["time"]) == m["steps"] + 1 == 50001
-    assert series["q1"][0] == 0.0 and series["stuck"][0] == 1.0   # starts at rest, stuck
+    # starts at rest; row 0 is read before u(0) reaches the FMU, and with u = 0 gravity beats
+    # static friction (the FMU says stuck = 0 for those inputs), so u(0) holds it from row 1
+    assert series["q1"][0] == 0.0 and series["q1_dot"][0] == 0.0 and series["stuck"][1] == 1.0
 
 
 def test_adaptive_with_masses_30_percent_wrong_converges():

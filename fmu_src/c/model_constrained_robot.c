@@ -119,17 +119,18 @@ Status modelStep(ModelInstance *inst, double dt) {
 void modelOutputs(ModelData *md) {
     double k = kOf(md), a = 0.0, lambda, friction;
     const SwitchState *s = &md->s;
-    if (s->mode == ModeStick) {
+    int mode = switchMode(&PHYSICS, md, s);   /* of the current inputs, not of the last step */
+    if (mode == ModeStick) {
         lambda = gBar(md) - P(u2);
         friction = -appliedForce(md, s->x);   /* static friction balances the applied force */
     } else {
-        if (slipSolve(md, s->v, s->mode, &a, &lambda)) lambda = NAN;
-        friction = -s->mode * stribeck(md, k * s->v) * fabs(lambda) - P(b) * k * s->v;
+        if (slipSolve(md, s->v, mode, &a, &lambda)) lambda = NAN;
+        friction = -mode * stribeck(md, k * s->v) * fabs(lambda) - P(b) * k * s->v;
     }
     P(q1) = s->x;
     P(q2) = P(gamma) * s->x;
     P(q1_dot) = s->v;
     P(lambda) = lambda;
     P(friction) = friction;
-    P(stuck) = s->mode == ModeStick ? 1.0 : 0.0;
+    P(stuck) = mode == ModeStick ? 1.0 : 0.0;
 }

@@ -67,9 +67,9 @@ Status modelStep(ModelInstance *inst, double dt) {
 
 void modelOutputs(ModelData *md) {
     const SwitchState *s = &md->s;
+    int mode = switchMode(&PHYSICS, md, s);   /* of the current inputs, not of the last step */
     P(x1) = s->x;
     P(x2) = s->v;
-    P(friction) = s->mode == ModeStick ? -appliedForce(md, s->x)
-                                       : -s->mode * stribeck(md, s->v);
-    P(stuck) = s->mode == ModeStick ? 1.0 : 0.0;
+    P(friction) = mode == ModeStick ? -appliedForce(md, s->x) : -mode * stribeck(md, s->v);
+    P(stuck) = mode == ModeStick ? 1.0 : 0.0;
 }

@@ -40,6 +40,11 @@ int switchHolds(const SwitchPhysics *p, const void *md, double x) {
     return fabs(p->appliedForce(md, x)) <= p->staticLimit(md, x);
 }
 
+int switchMode(const SwitchPhysics *p, const void *md, const SwitchState *s) {
+    if (s->mode != 0 || switchHolds(p, md, s->x)) return s->mode;
+    return p->appliedForce(md, s->x) > 0.0 ? 1 : -1;
+}
+
 /* Locate tau in (0, h] where sigma*v crosses zero on the RK4 solution from (x, v). */
 static int locateCrossing(const SwitchPhysics *p, const void *md, const SwitchState *s,
                           double h, double fHi, double *tau) {
@@ -64,8 +69,8 @@ int switchStep(const SwitchPhysics *p, const void *md, SwitchState *s, double dt
     double remaining = dt;
     for (int event = 0; event < MAX_EVENTS && remaining > 0.0; event++) {
         if (s->mode == 0) {
-            if (switchHolds(p, md, s->x)) return 0;   /* stays exactly stuck */
-            s->mode = p->appliedForce(md, s->x) > 0.0 ? 1 : -1;   /* breakaway */
+            s->mode = switchMode(p, md, s);   /* breakaway, or ... */
+            if (s->mode == 0) return 0;       /* ... stays exactly stuck */
         }
         double xn, vn, tau;
         if (rk4(p, md, s->mode, s->x, s->v, remaining, &xn, &vn)) return 1;

@@ -28,4 +28,9 @@ int switchStep(const SwitchPhysics *p, const void *md, SwitchState *s, double dt
 /* Stick test at rest: 1 if the static friction holds the applied force. */
 int switchHolds(const SwitchPhysics *p, const void *md, double x);
 
+/* The mode for the current inputs: s->mode in slip; in stick 0 while the static friction
+ * holds, else the breakaway direction (the body slips from this instant on).  Outputs use it
+ * so that they reflect inputs set since the last step (direct feedthrough). */
+int switchMode(const SwitchPhysics *p, const void *md, const SwitchState *s);
+
 #endif
