@@ -21,6 +21,7 @@ from smc_hil.config import Field, Schema, apply_overrides, check, load_toml
 from smc_hil.errors import ConfigError
 
 from bridge.cia402.schema import SECTIONS as CIA402_SECTIONS, validate as validate_cia402
+from bridge.transport import TRANSPORTS, check_bus
 
 DEFAULT_CONFIG = CONFIG_DIR / "default.toml"
 
@@ -36,8 +37,11 @@ PROTOCOLS: dict[str, tuple[str, str, str]] = {
 SCHEMA: Schema = {
     "bus": {
         "protocol": Field(str, choices=tuple(PROTOCOLS), doc="plant-link backend"),
-        "transport": Field(str, choices=("socketcan", "embedded", "virtual")),
-        "channel": Field(str, doc="socketcan interface or virtual channel name"),
+        "transport": Field(str, choices=TRANSPORTS,
+                           doc="socketcan | embedded | virtual | a python-can hardware interface "
+                               "(bridge/transport.py HARDWARE)"),
+        "channel": Field(str, doc="socketcan interface, virtual channel name, or the hardware "
+                               "interface's channel (PCAN_USBBUS1, 0, /dev/ttyACM0)"),
         "host": Field(str, choices=("127.0.0.1",), doc="embedded server host (loopback only)"),
         "port": Field(int, lo=0, hi=65535, doc="embedded server TCP port, 0 = hil picks one"),
         "bitrate": Field(int, lo=10_000, hi=1_000_000, unit="bit/s", doc="nominal bit rate"),
@@ -102,6 +106,7 @@ def load_hil_config(path: str | Path | None = None, overrides: Iterable[str] = (
     if duration_s is not None:
         data.setdefault("run", {})["duration_s"] = duration_s
     cfg = check(data, SCHEMA, source)
+    check_bus(cfg["bus"], source)  # hardware interfaces: channel kind, FD
     validate_cia402(cfg, source)  # cross-section rules: [cia402] for protocol cia402, [safety] on real buses
     dbc = CONFIG_DIR / cfg["bus"]["dbc"]
     if not dbc.is_file():

@@ -5,7 +5,9 @@
   ``smc-hil hil`` as a child process (:class:`EmbeddedServer`): the single-threaded hub
   :mod:`bridge.can_hub` (default), or python-can-remote's own server hosting a ``virtual`` bus
   (``bus.embedded_server = "can-remote"``); works without root and across processes;
-- ``virtual`` -- python-can's in-process bus, for unit tests only (a child process sees nothing).
+- ``virtual`` -- python-can's in-process bus, for unit tests only (a child process sees nothing);
+- a python-can real-hardware interface of :data:`HARDWARE` (``pcan``, ``kvaser``, ``ixxat``,
+  ``vector``, ``slcan``, ``gs_usb``): the vendor's driver sets the bit rate from the config.
 
 Every transport is a :class:`Transport`: ``send``, ``recv(timeout_s)``, ``close``; python-can
 errors are re-raised as the small tree below.
@@ -19,11 +21,12 @@ import sys
 import time
 import weakref
 from pathlib import Path
+from dataclasses import dataclass
 from typing import Mapping
 
 import can
 
-from smc_hil.errors import SmcHilError, UserError
+from smc_hil.errors import ConfigError, SmcHilError, UserError
 
 #: Time the embedded server gets to accept connections [s] (generous: slow VMs).
 SERVER_START_TIMEOUT_S = 30.0
@@ -31,7 +34,33 @@ SERVER_START_TIMEOUT_S = 30.0
 SERVER_STOP_TIMEOUT_S = 5.0
 #: Loopback only: these machines allow no other traffic.
 LOOPBACK = "127.0.0.1"
-TRANSPORTS = ("socketcan", "embedded", "virtual")
+
+
+@dataclass(frozen=True)
+class HardwareInterface:
+    """How a python-can hardware interface is built from ``[bus]``: the kind of its channel
+    (``bus.channel`` is a string in the config), whether CAN FD is passed on (``fd=True`` and
+    ``data_bitrate``) and what to install when its driver is absent."""
+
+    channel_kind: type
+    fd: bool
+    install: str
+
+
+#: python-can's real-hardware interfaces: every one is a real bus (explicit limits required).
+HARDWARE: dict[str, HardwareInterface] = {
+    "pcan": HardwareInterface(str, False, "PEAK's PCAN-Basic library (libpcanbasic on Linux, "
+                              "PCANBasic.dll on Windows); on Linux the peak_usb SocketCAN driver "
+                              "is the alternative (transport = \"socketcan\")"),
+    "kvaser": HardwareInterface(int, True, "Kvaser CANlib (linuxcan on Linux, the Kvaser driver "
+                                "on Windows); on Linux kvaser_usb SocketCAN is the alternative"),
+    "ixxat": HardwareInterface(int, True, "the HMS IXXAT VCI driver (Windows) or ECI (Linux)"),
+    "vector": HardwareInterface(int, True, "the Vector XL Driver Library (Windows, vxlapi64.dll)"),
+    "slcan": HardwareInterface(str, False, "pyserial (pip install pyserial) for the serial-line "
+                               "adapter named by bus.channel, e.g. /dev/ttyACM0"),
+    "gs_usb": HardwareInterface(int, False, "pyusb (pip install pyusb) and libusb"),
+}
+TRANSPORTS = ("socketcan", "embedded", "virtual", *HARDWARE)
 #: Servers of the embedded transport: name -> argv after the Python executable.
 EMBEDDED_SERVERS = {
     "hub": lambda host, port, channel: ["-m", "bridge.can_hub", "-H", host, "-p", str(port)],
@@ -119,6 +148,9 @@ def open_transport(bus_cfg: Mapping) -> Transport:
         elif kind == "socketcan":
             channel = bus_cfg["channel"]
             bus = can.Bus(interface="socketcan", channel=channel, fd=bus_cfg["fd"])
+        elif kind in HARDWARE:
+            channel = bus_cfg["channel"]
+            bus = _open_hardware(kind, bus_cfg)
         else:
             raise TransportOpenError(f"unknown transport {kind!r} (allowed: {', '.join(TRANSPORTS)})")
     except (can.CanError, OSError, ValueError) as exc:
@@ -126,6 +158,42 @@ def open_transport(bus_cfg: Mapping) -> Transport:
             else bus_cfg.get("channel", "")
         raise TransportOpenError(f"cannot open {kind} bus {where}: {exc}{_hint(kind, exc)}") from exc
     return Transport(bus, kind, channel)
+
+
+def hardware_kwargs(kind: str, bus_cfg: Mapping) -> dict:
+    """``can.Bus`` keyword arguments of hardware interface ``kind`` from a checked ``[bus]``."""
+    hw = HARDWARE[kind]
+    kwargs = {"interface": kind, "channel": hw.channel_kind(bus_cfg["channel"]),
+              "bitrate": bus_cfg["bitrate"]}
+    if bus_cfg["fd"]:
+        kwargs.update(fd=True, data_bitrate=bus_cfg["data_bitrate"])
+    return kwargs
+
+
+def _open_hardware(kind: str, bus_cfg: Mapping) -> can.BusABC:
+    try:
+        return can.Bus(**hardware_kwargs(kind, bus_cfg))
+    except Exception as exc:  # absent drivers fail as OSError, NameError, ImportError, CanError...
+        text = " ".join(str(exc).split()) or type(exc).__name__
+        raise TransportOpenError(f"cannot open {kind} bus {bus_cfg['channel']}: {text} "
+                                 f"(install {HARDWARE[kind].install})") from None
+
+
+def check_bus(bus: Mapping, source: str) -> None:
+    """Rules of ``[bus]`` beyond the schema: a hardware channel of the right kind, FD only where
+    the table passes it on."""
+    kind = bus["transport"]
+    if kind not in HARDWARE:
+        return
+    hw = HARDWARE[kind]
+    try:
+        hw.channel_kind(bus["channel"])
+    except ValueError:
+        raise ConfigError(source, "bus.channel", f"value {bus['channel']!r} is not a channel "
+                          f"index of {kind}", 'an integer in a string, e.g. "0"') from None
+    if bus["fd"] and not hw.fd:
+        raise ConfigError(source, "bus.fd", f"value True: CAN FD over {kind} is not supported here",
+                          "false, or one of " + ", ".join(n for n, h in HARDWARE.items() if h.fd))
 
 
 def _hint(kind: str, exc: Exception) -> str:

@@ -103,9 +103,10 @@ def test_vcan_is_not_a_real_bus(tmp_path):
 
 @pytest.mark.parametrize("example", sorted((ROOT / "hil_configs" / "examples").glob("*.toml")))
 def test_examples_load(example):
+    from bridge.cia402.schema import is_real_bus
     cfg = load_hil_config(example)
-    if cfg["bus"]["transport"] == "socketcan" and not cfg["bus"]["channel"].startswith("vcan"):
-        assert set(cfg["safety"]) >= {"max_abs_u1_N", "q1_max_m"}
+    assert is_real_bus(cfg["bus"])  # every example is a rig: explicit limits
+    assert set(cfg["safety"]) >= {"max_abs_u1_N", "q1_max_m"}
 
 
 def test_check_config_exits_2_with_one_line(tmp_path):
@@ -145,3 +146,54 @@ def test_missing_eds_is_a_one_line_user_error(tmp_path):
     link.close()
     assert str(err.value) == (f"cia402.drives.x.eds: EDS file {tmp_path / 'nope.eds'} does not exist "
                               "(a relative path is taken from the config file's folder)")
+
+
+HARDWARE_BUS = ('transport = "embedded"', 'transport = "pcan"'), ('channel = "smc_hil"', 'channel = "PCAN_USBBUS1"')
+
+
+def test_a_hardware_interface_is_a_real_bus(tmp_path):
+    path = variant(tmp_path, *HARDWARE_BUS, (SAFETY, ""))
+    with pytest.raises(ConfigError) as err:
+        load_hil_config(path)
+    assert str(err.value).startswith(f"{path}: safety: missing table: bus pcan 'PCAN_USBBUS1' is a real bus")
+
+
+@pytest.mark.parametrize("replacements,message", [
+    ((('transport = "embedded"', 'transport = "kvaser"'),),
+     "bus.channel: value 'smc_hil' is not a channel index of kvaser (allowed: an integer in a string, e.g. \"0\")"),
+    ((*HARDWARE_BUS, ("fd = false", "fd = true")),
+     "bus.fd: value True: CAN FD over pcan is not supported here (allowed: false, or one of kvaser, ixxat, vector)"),
+    ((('transport = "embedded"', 'transport = "peak"'),),
+     "bus.transport: value 'peak' is not allowed (allowed: socketcan, embedded, virtual, pcan, kvaser, "
+     "ixxat, vector, slcan, gs_usb)"),
+])
+def test_hardware_bus_errors_name_key_and_value(tmp_path, replacements, message):
+    path = variant(tmp_path, *replacements)
+    with pytest.raises(ConfigError) as err:
+        load_hil_config(path)
+    assert str(err.value) == f"{path}: {message}"
+
+
+def test_hardware_kwargs_come_from_the_config():
+    from bridge.transport import hardware_kwargs
+    bus = {"channel": "1", "bitrate": 500_000, "data_bitrate": 2_000_000, "fd": True}
+    assert hardware_kwargs("kvaser", bus) == {"interface": "kvaser", "channel": 1, "bitrate": 500_000,
+                                              "fd": True, "data_bitrate": 2_000_000}
+    assert hardware_kwargs("pcan", {**bus, "channel": "PCAN_USBBUS1", "fd": False}) == \
+        {"interface": "pcan", "channel": "PCAN_USBBUS1", "bitrate": 500_000}
+
+
+@pytest.mark.parametrize("example,interface,install", [
+    ("pcan-usb.toml", "pcan", "PEAK's PCAN-Basic"), ("kvaser-usb.toml", "kvaser", "Kvaser CANlib")])
+def test_absent_driver_is_one_line_naming_interface_and_what_to_install(tmp_path, example, interface,
+                                                                        install):
+    # No vendor driver on this machine: opening fails with a one-line UserError, exit 2 in the CLI.
+    proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", "controller", "--config",
+                           str(ROOT / "hil_configs" / "examples" / example), "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    lines = [line for line in proc.stderr.splitlines() if line.startswith("smc-hil:")]
+    assert len(lines) == 1
+    assert lines[-1].startswith(f"smc-hil: cannot open {interface} bus ")
+    assert f"(install {install}" in lines[-1]
+    assert "Traceback" not in proc.stderr

@@ -109,7 +109,11 @@ VIRTUAL_CHANNEL_PREFIXES = ("vcan",)
 
 
 def is_real_bus(bus: dict) -> bool:
-    """True for a bus with physical drives on it: SocketCAN other than vcan*."""
+    """True for a bus with physical drives on it: SocketCAN other than vcan*, and every
+    python-can hardware interface (pcan, kvaser, ...: bridge.transport.HARDWARE)."""
+    from bridge.transport import HARDWARE
+    if bus["transport"] in HARDWARE:
+        return True
     return bus["transport"] == "socketcan" and not bus["channel"].startswith(VIRTUAL_CHANNEL_PREFIXES)
 
 
