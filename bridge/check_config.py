@@ -12,7 +12,21 @@ from smc_hil.config import describe
 CYCLE_FRAMES = (cc.SYNC, cc.COMMAND, "HIL_MEAS_POS", "HIL_MEAS_VEL", "HIL_MEAS_FORCE")
 
 
+EPILOG = """\
+configs:
+{configs}
+examples:
+  smc-hil check-config hil_configs/default.toml
+  smc-hil check-config hil_configs/examples/can0.toml --set cia402.dry_run=true
+prints every key resolved (with units and meaning), the scenario overrides and the smc-dbc bus
+load; a bad file, key or value is one line naming it and what is allowed (exit 2). The schema:
+bridge/hil_config.py SCHEMA, bridge/cia402/schema.py, docs/deploying.md.
+"""
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from bridge.hil_config import config_index
+    parser.epilog = EPILOG.format(configs=config_index())
     parser.add_argument("file", help="a hil_configs/*.toml file")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
 

@@ -151,7 +151,20 @@ class ControllerLoop:
         self.events.close()
 
 
+EPILOG = """\
+any hil_configs/*.toml: bus.protocol smc-dbc faces `smc-hil plant`, cia402 faces CiA 402 drives
+(real ones: hil_configs/examples/*.toml, docs/deploying.md; simulated: `smc-hil cia402-sim`).
+examples:
+  smc-hil controller --config hil_configs/vcan.toml --out runs/c
+  smc-hil controller --config hil_configs/examples/can0.toml --set cia402.dry_run=true --out runs/dry
+writes DIR/controller.csv (k, t, measurement, command, signals), DIR/controller_events.jsonl and
+DIR/controller_stats.json (compute time, final state; cia402: stop reason, drive states, EMCY).
+Exit 3 if the measurements stopped for good.
+"""
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.epilog = EPILOG
     parser.add_argument("--config", default=None, help="HIL config (default hil_configs/default.toml)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config or scenario key (repeatable)")

@@ -313,7 +313,25 @@ def timing_metrics(out: Path, cfg: dict) -> dict:
 
 
 # -- command line ----------------------------------------------------------------------------
+EPILOG = """\
+configs (--config FILE; bus.protocol picks the plant side, see docs/deploying.md):
+{configs}
+examples:
+  smc-hil hil --out runs/hil                                     # smc-dbc, embedded bus, lockstep
+  smc-hil hil --config hil_configs/realtime.toml --out runs/rt   # wall-clock paced, 1 kHz
+  smc-hil hil --config hil_configs/cia402-sim.toml --out runs/c  # two simulated CiA 402 drives
+  smc-hil hil --config hil_configs/cia402-sim.toml --set cia402.sim.fault_kind=fault --out r
+  smc-hil hil --duration 2 --set suboptimal.V_M1=80 --out runs/x # scenario keys pass through
+writes DIR/result.csv (row k: y(t_k), the u_k that acted over [t_k, t_k+1), controller signals),
+DIR/metrics.json (simulate's keys, timing, protocol report), DIR/figures/, DIR/trace.blf (every
+frame), plant.csv, controller.csv, *_stats.json, *.log. Exit 0, 1 if a side failed, 2 on a user
+error.
+"""
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from bridge.hil_config import config_index
+    parser.epilog = EPILOG.format(configs=config_index())
     parser.add_argument("--config", default=None, help="HIL config (default hil_configs/default.toml)")
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--duration", type=float, default=None, help="simulated time [s]")

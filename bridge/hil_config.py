@@ -13,6 +13,7 @@ scenario unchanged, as in ``smc-hil simulate``. The scenario's rate is the bus r
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 from typing import Iterable
 
@@ -82,6 +83,18 @@ SCHEMA: Schema = {
 
 
 SCHEMA.update(CIA402_SECTIONS)  # [cia402] and [safety]: optional tables, bridge/cia402/schema.py
+
+
+def config_index() -> str:
+    """Lines ``  NAME  first comment line`` of hil_configs/*.toml and examples/*.toml, for the
+    ``--help`` epilogs (read from the files, so the list never goes stale)."""
+    lines = []
+    for path in sorted(CONFIG_DIR.glob("*.toml")) + sorted((CONFIG_DIR / "examples").glob("*.toml")):
+        first = next((ln.lstrip("# ").strip() for ln in path.read_text().splitlines()
+                      if ln.startswith("#")), "")
+        name = str(path.relative_to(CONFIG_DIR.parent))
+        lines.append(f"  {name:<44} {textwrap.shorten(first, 52, placeholder=' ...')}")
+    return "\n".join(lines)
 
 
 def split_overrides(items: Iterable[str]) -> tuple[list[str], list[str]]:

@@ -197,3 +197,19 @@ def test_absent_driver_is_one_line_naming_interface_and_what_to_install(tmp_path
     assert lines[-1].startswith(f"smc-hil: cannot open {interface} bus ")
     assert f"(install {install}" in lines[-1]
     assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("command,taught", [
+    ("hil", ["hil_configs/cia402-sim.toml", "hil_configs/examples/pcan-usb.toml", "result.csv", "trace.blf"]),
+    ("check-config", ["hil_configs/examples/can0.toml", "exit 2"]),
+    ("cia402-sim", ["cia402-sim.toml", "plant_stats.json", "0x6007"]),
+    ("plant", ["realtime.toml", "plant.csv"]),
+    ("controller", ["dry_run=true", "controller_stats.json"]),
+])
+def test_help_epilogs_teach_configs_examples_and_outputs(command, taught):
+    proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", command, "--help"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0
+    assert "  smc-hil " + command + " " in proc.stdout.split("\nexamples")[1]
+    for text in taught:
+        assert text in proc.stdout, text

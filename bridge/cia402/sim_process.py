@@ -62,7 +62,21 @@ def serve(cell: SimCell, stop: StopFlag) -> str:
     return f"signal {stop.reason}"
 
 
+EPILOG = """\
+configs with bus.protocol = "cia402": hil_configs/cia402-sim.toml (embedded bus); the
+[cia402.sim] table injects faults (fault_kind = fault | emcy | heartbeat_loss at fault_at_s).
+examples (normally started by `smc-hil hil`, which passes the embedded server's port):
+  smc-hil cia402-sim --config hil_configs/cia402-sim.toml --set bus.port=PORT --out runs/c
+  smc-hil cia402-sim --config my-vcan.toml --out runs/c      # on vcan0; the master on the same bus
+serves until the master stops the nodes (NMT), loses the master's heartbeat (0x1016: the drives
+take their 0x6007 reaction), a signal, or no SYNC for 120 s. Writes DIR/plant.csv (row k: y(t_k),
+u1/u2_applied over [t_k, t_k+1)) and DIR/plant_stats.json (cycles, SYNCs, why it ended, drive
+states, reactions).
+"""
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.epilog = EPILOG
     parser.add_argument("--config", default=None, help="HIL config with bus.protocol = cia402")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--duration", type=float, default=None, help="simulated time [s]")
