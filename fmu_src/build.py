@@ -15,6 +15,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+import time
 import zipfile
 from pathlib import Path
 
@@ -53,7 +54,22 @@ def source_files(model: str, fmi_version: str) -> list[str]:
     return [MODELS[model].c_source, *COMMON_SOURCES, SHIM[fmi_version]]
 
 
-def _stage(model: str, fmi_version: str, root: Path) -> Path:
+def source_date_epoch() -> int:
+    """Build time [s since 1970, UTC] of reproducible builds: ``SOURCE_DATE_EPOCH`` if set
+    (reproducible-builds.org convention), else the newest mtime of the FMU sources."""
+    env = os.environ.get("SOURCE_DATE_EPOCH", "").strip()
+    if env:
+        if not env.isdigit():
+            raise UserError(f"SOURCE_DATE_EPOCH={env!r} is not a whole number of seconds since 1970")
+        return int(env)
+    return int(_newest_source_mtime())
+
+
+def _iso_utc(epoch: int) -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(epoch))
+
+
+def _stage(model: str, fmi_version: str, root: Path, epoch: int | None = None) -> Path:
     """Write the unzipped FMU tree (without binaries) under root; return its sources dir."""
     m = MODELS[model]
     src = root / "sources"
@@ -63,11 +79,12 @@ def _stage(model: str, fmi_version: str, root: Path) -> Path:
     shutil.copy2(C_DIR / model / "config.h", src / "config.h")
     (src / "vars.h").write_text(describe.c_header(m))
     files = source_files(model, fmi_version)
+    stamp = _iso_utc(source_date_epoch() if epoch is None else epoch)
     if fmi_version == "2.0":
-        xml = describe.fmi2_model_description(m, files)
+        xml = describe.fmi2_model_description(m, files, stamp)
     else:
         h = m.by_name()["h_internal"].start
-        xml = describe.fmi3_model_description(m, h)
+        xml = describe.fmi3_model_description(m, h, stamp)
         (src / "buildDescription.xml").write_text(describe.fmi3_build_description(m, files))
     (root / "modelDescription.xml").write_text(xml)
     return src
@@ -75,18 +92,25 @@ def _stage(model: str, fmi_version: str, root: Path) -> Path:
 
 def _compile(model: str, fmi_version: str, src: Path, out_so: Path) -> None:
     out_so.parent.mkdir(parents=True, exist_ok=True)
-    cmd = ["gcc", *CFLAGS, f"-I{src}", f"-I{FMI_HEADERS}",
-           *[str(src / f) for f in source_files(model, fmi_version)], "-o", str(out_so), "-lm"]
-    res = subprocess.run(cmd, capture_output=True, text=True)
+    # Relative source names in the sources dir: the object files then record no build path,
+    # so the binary is the same wherever it is built.
+    cmd = ["gcc", *CFLAGS, "-I.", f"-I{FMI_HEADERS}", *source_files(model, fmi_version),
+           "-o", str(out_so.resolve()), "-lm"]
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=src)
     if res.returncode != 0:
         raise RuntimeError(f"gcc failed for {model} FMI {fmi_version}:\n{res.stderr}")
 
 
-def _zip(root: Path, out: Path) -> None:
+def _zip(root: Path, out: Path, epoch: int) -> None:
+    """Zip root in sorted order with one timestamp and fixed modes (reproducible bytes)."""
+    stamp = time.gmtime(max(epoch, 315532800))[:6]   # zip dates start in 1980
     with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as zf:
         for path in sorted(root.rglob("*")):
             if path.is_file():
-                zf.write(path, path.relative_to(root).as_posix())
+                info = zipfile.ZipInfo(path.relative_to(root).as_posix(), stamp)
+                info.external_attr = (0o755 if path.suffix == ".so" else 0o644) << 16
+                info.compress_type = zipfile.ZIP_DEFLATED
+                zf.writestr(info, path.read_bytes())
 
 
 def build_fmu(model: str, fmi_version: str, out_dir: str | os.PathLike) -> Path:
@@ -99,12 +123,13 @@ def build_fmu(model: str, fmi_version: str, out_dir: str | os.PathLike) -> Path:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     target = out_dir / fmu_name(model, fmi_version)
+    epoch = source_date_epoch()
     with tempfile.TemporaryDirectory(dir=out_dir, prefix=".build-") as tmp:
         root = Path(tmp) / "fmu"
-        src = _stage(model, fmi_version, root)
+        src = _stage(model, fmi_version, root, epoch)
         _compile(model, fmi_version, src, root / "binaries" / PLATFORM_DIR[fmi_version] / f"{model}.so")
         staged = Path(tmp) / target.name
-        _zip(root, staged)
+        _zip(root, staged, epoch)
         os.replace(staged, target)
     return target
 

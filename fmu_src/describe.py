@@ -7,12 +7,21 @@ from xml.sax.saxutils import quoteattr
 
 from fmu_src.variables import Model, Var
 
-#: Unit definitions used by the variables (SI base-unit exponents).
-UNITS: dict[str, dict[str, int]] = {
-    "m": {"m": 1}, "m/s": {"m": 1, "s": -1}, "m/s2": {"m": 1, "s": -2}, "N": {"kg": 1, "m": 1, "s": -2},
-    "kg": {"kg": 1}, "s": {"s": 1}, "N.s/m": {"kg": 1, "s": -1}, "N/m": {"kg": 1, "s": -2},
+#: Unit definitions used by the variables: SI base-unit exponents, and the display units an
+#: engineer reads small lengths, speeds and times in (value_display = factor * value_SI).
+UNITS: dict[str, tuple[dict[str, int], dict[str, float]]] = {
+    "1": ({}, {}),
+    "m": ({"m": 1}, {"mm": 1e3}),
+    "m/s": ({"m": 1, "s": -1}, {"mm/s": 1e3}),
+    "m/s2": ({"m": 1, "s": -2}, {}),
+    "N": ({"kg": 1, "m": 1, "s": -2}, {}),
+    "kg": ({"kg": 1}, {}),
+    "s": ({"s": 1}, {"ms": 1e3}),
+    "N.s/m": ({"kg": 1, "s": -1}, {}),
+    "N/m": ({"kg": 1, "s": -2}, {}),
 }
 DEFAULT_EXPERIMENT = {"startTime": "0", "stopTime": "5", "stepSize": "1e-3"}
+GENERATION_TOOL = "smc-hil fmu_src (fmu_src/describe.py from fmu_src/variables.py)"
 
 
 def c_header(model: Model) -> str:
@@ -35,26 +44,39 @@ def c_header(model: Model) -> str:
     return "\n".join(lines)
 
 
-def _unit_defs(model: Model, fmi3: bool) -> str:
-    used = sorted({v.unit for v in model.variables if v.unit})
+def _unit_defs(model: Model) -> str:
+    """``<UnitDefinitions>`` of the units the model uses (same markup in FMI 2 and 3)."""
     out = ["  <UnitDefinitions>"]
-    for u in used:
-        attrs = " ".join(f'{k}="{e}"' for k, e in UNITS[u].items())
-        out.append(f'    <Unit name="{u}">\n      <BaseUnit {attrs}/>\n    </Unit>')
+    for u in sorted({v.unit for v in model.variables}):
+        base, display = UNITS[u]
+        attrs = "".join(f' {k}="{e}"' for k, e in base.items())
+        out.append(f'    <Unit name="{u}">\n      <BaseUnit{attrs}/>')
+        out += [f'      <DisplayUnit name="{d}" factor="{f!r}"/>' for d, f in display.items()]
+        out.append("    </Unit>")
     out.append("  </UnitDefinitions>")
     return "\n".join(out)
 
 
-def _attrs(v: Var, fmi3: bool) -> tuple[str, str]:
+def _header(model: Model, generated_at: str | None) -> str:
+    """Attributes of ``<fmiModelDescription>`` shared by both versions."""
+    from importlib.metadata import version
+    date = f' generationDateAndTime="{generated_at}"' if generated_at else ""
+    return (f'description={quoteattr(model.description)} version="{version("smc-hil")}"\n'
+            f'  author="smc-hil" generationTool="{GENERATION_TOOL}"{date}\n'
+            '  variableNamingConvention="flat"')
+
+
+def _attrs(v: Var) -> tuple[str, str]:
     """Return (variable attributes, type attributes) for one variable."""
     variability = "fixed" if v.kind == "parameter" else ("discrete" if v.discrete else "continuous")
     common = f'name={quoteattr(v.name)} valueReference="{v.vr}" description={quoteattr(v.description)}' \
              f' causality="{v.kind}" variability="{variability}"'
-    if v.kind == "output":
-        common += ' initial="calculated"' if not fmi3 else ""
-    typ = []
-    if v.unit:
-        typ.append(f'unit="{v.unit}"')
+    # Written out in both versions (the defaults are the same) so both read identically.
+    common += {"output": ' initial="calculated"', "parameter": ' initial="exact"'}.get(v.kind, "")
+    typ = [f'unit="{v.unit}"']
+    if v.display:
+        assert v.display in UNITS[v.unit][1], (v.name, v.display)
+        typ.append(f'displayUnit="{v.display}"')
     if v.nominal is not None:
         typ.append(f'nominal="{v.nominal!r}"')
     if v.kind != "output":
@@ -71,11 +93,14 @@ def _dependencies(v: Var, ref) -> str:
     return f' dependencies="{deps}" dependenciesKind="{kinds}"'
 
 
-def fmi2_model_description(model: Model, source_files: list[str]) -> str:
-    """The FMI 2.0 co-simulation model description (with SourceFiles)."""
+def fmi2_model_description(model: Model, source_files: list[str], generated_at: str | None = None) -> str:
+    """The FMI 2.0 co-simulation model description (with SourceFiles).
+
+    generated_at: ``generationDateAndTime`` (ISO 8601 UTC), ``None`` to leave it out.
+    """
     svs = []
     for v in model.variables:
-        common, typ = _attrs(v, fmi3=False)
+        common, typ = _attrs(v)
         svs.append(f"    <ScalarVariable {common}>\n      <Real {typ}/>\n    </ScalarVariable>")
     index = {v.vr: i + 1 for i, v in enumerate(model.variables)}
     by_name = model.by_name()
@@ -87,15 +112,14 @@ def fmi2_model_description(model: Model, source_files: list[str]) -> str:
     de = " ".join(f'{k}="{val}"' for k, val in DEFAULT_EXPERIMENT.items())
     return f"""<?xml version="1.0" encoding="UTF-8"?>
 <fmiModelDescription fmiVersion="2.0" modelName="{model.name}" guid="{model.token}"
-  description={quoteattr(model.description)} generationTool="smc-hil fmu_src"
-  variableNamingConvention="flat" numberOfEventIndicators="0">
+  {_header(model, generated_at)} numberOfEventIndicators="0">
   <CoSimulation modelIdentifier="{model.name}" canHandleVariableCommunicationStepSize="true"
     canGetAndSetFMUstate="true" canSerializeFMUstate="true" canNotUseMemoryManagementFunctions="true">
     <SourceFiles>
 {files}
     </SourceFiles>
   </CoSimulation>
-{_unit_defs(model, False)}
+{_unit_defs(model)}
   <DefaultExperiment {de}/>
   <ModelVariables>
 {chr(10).join(svs)}
@@ -112,12 +136,12 @@ def fmi2_model_description(model: Model, source_files: list[str]) -> str:
 """
 
 
-def fmi3_model_description(model: Model, h_internal: float) -> str:
-    """The FMI 3.0 co-simulation model description."""
+def fmi3_model_description(model: Model, h_internal: float, generated_at: str | None = None) -> str:
+    """The FMI 3.0 co-simulation model description; h_internal [s] is fixedInternalStepSize."""
     svs = ['    <Float64 name="time" valueReference="0" causality="independent" '
-           'variability="continuous" description="simulation time"/>']
+           'variability="continuous" unit="s" description="simulation time"/>']
     for v in model.variables:
-        common, typ = _attrs(v, fmi3=True)
+        common, typ = _attrs(v)
         svs.append(f"    <Float64 {common} {typ}/>")
     by_name = model.by_name()
     outputs = [v for v in model.variables if v.kind == "output"]
@@ -127,12 +151,11 @@ def fmi3_model_description(model: Model, h_internal: float) -> str:
     de = " ".join(f'{k}="{val}"' for k, val in DEFAULT_EXPERIMENT.items())
     return f"""<?xml version="1.0" encoding="UTF-8"?>
 <fmiModelDescription fmiVersion="3.0" modelName="{model.name}"
-  instantiationToken="{model.token}" description={quoteattr(model.description)}
-  generationTool="smc-hil fmu_src" variableNamingConvention="flat">
+  instantiationToken="{model.token}" {_header(model, generated_at)}>
   <CoSimulation modelIdentifier="{model.name}" canHandleVariableCommunicationStepSize="true"
     canGetAndSetFMUState="true" canSerializeFMUState="true" fixedInternalStepSize="{h_internal!r}"
     hasEventMode="false"/>
-{_unit_defs(model, True)}
+{_unit_defs(model)}
   <DefaultExperiment {de}/>
   <ModelVariables>
 {chr(10).join(svs)}
