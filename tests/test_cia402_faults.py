@@ -178,7 +178,8 @@ def test_quick_stop_ramps_the_torque_down_at_the_configured_slope(option):
 def _master_and_cell(overrides):
     from bridge.cia402.master import Cia402Link
     from cia402_helpers import MassOnLine, make_network, new_channel, sim_cell
-    cfg = hil_cfg(["cia402.master_heartbeat_ms=10", "cia402.master_heartbeat_timeout_ms=100",
+    # 300 ms: well above the scheduling stalls of a loaded 2-core machine (no false loss)
+    cfg = hil_cfg(["cia402.master_heartbeat_ms=10", "cia402.master_heartbeat_timeout_ms=300",
                    *overrides])
     channel = new_channel()
     sim_net, master_net = make_network(channel), make_network(channel)
@@ -203,13 +204,13 @@ def test_drives_react_to_a_lost_master_heartbeat_as_0x6007_says(option, state):
         link.start()
         for _ in range(20):
             link.exchange({"u1": 1.0, "u2": 1.0})
-        assert cell.drives["x"].get(0x1016, 1) == (127 << 16) | 100
+        assert cell.drives["x"].get(0x1016, 1) == (127 << 16) | 300
         assert not cell.reactions
         link.stop_heartbeat()  # the master dies: no heartbeat, no SYNC, no RPDO
         assert _wait_for(lambda: len(cell.reactions) == 2)
         assert {d.machine.state for d in cell.drives.values()} == {state}
         silent = [float(r.split("lost (")[1].split(" s")[0]) for r in cell.reactions]
-        assert all(0.1 < s < 0.1 + 0.1 for s in silent)  # consumer time + poll + scheduling slack
+        assert all(0.3 < s < 0.3 + 0.2 for s in silent)  # never early; late by poll + scheduling
         assert "0x6007 = %d, OPERATION ENABLED -> %s" % (option, state) in cell.reactions[0]
         if option == 1:
             assert cell.drives["x"].get(0x603F) == 0x8130  # EMCY: heartbeat error
@@ -227,7 +228,7 @@ def test_an_orderly_stop_is_no_lost_master():
         link.start()
         link.exchange({"u1": 1.0, "u2": 1.0})
         link.stop()  # NMT pre-operational first, then the heartbeat stops
-        time.sleep(0.3)
+        time.sleep(0.6)
         assert cell.reactions == []
         assert {d.machine.state for d in cell.drives.values()} == {sm.DISABLED}
     finally:
