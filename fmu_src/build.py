@@ -5,8 +5,8 @@
 
 Each FMU carries its C sources (FMI 2 ``<SourceFiles>``, FMI 3 ``sources/buildDescription.xml``)
 so ``fmpy compile`` can rebuild it on another platform.  The sources compiled here are exactly
-the files copied into ``sources/``: the generated ``vars.h`` and the model's ``config.h`` are
-written next to the shared C files in a staging directory.
+the files copied into ``sources/``: the generated ``vars.h`` is written next to the shared C
+files in a staging directory.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ REPO_ROOT = HERE.parent
 CACHE_DIR = REPO_ROOT / "build" / "fmus"
 FMI_HEADERS = Path(fmpy.__file__).resolve().parent / "c-code"
 COMMON_SOURCES = ["cosim.c", "stickslip.c"]
-HEADERS = ["model.h", "stickslip.h"]
+HEADERS = ["model.h", "shim.h", "stickslip.h"]
 SHIM = {"2.0": "fmi2_shim.c", "3.0": "fmi3_shim.c"}
 PLATFORM_DIR = {"2.0": "linux64", "3.0": "x86_64-linux"}   # binaries/<platform> per standard
 CFLAGS = ["-O2", "-std=c99", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall", "-Wextra", "-Wno-unused-parameter"]
@@ -76,7 +76,6 @@ def _stage(model: str, fmi_version: str, root: Path, epoch: int | None = None) -
     src.mkdir(parents=True)
     for name in source_files(model, fmi_version) + HEADERS:
         shutil.copy2(C_DIR / name, src / name)
-    shutil.copy2(C_DIR / model / "config.h", src / "config.h")
     (src / "vars.h").write_text(describe.c_header(m))
     files = source_files(model, fmi_version)
     stamp = _iso_utc(source_date_epoch() if epoch is None else epoch)

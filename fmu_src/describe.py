@@ -57,6 +57,13 @@ def _unit_defs(model: Model) -> str:
     return "\n".join(out)
 
 
+def _units_experiment_variables(model: Model, svs: list[str]) -> str:
+    """The blocks between ``<CoSimulation>`` and ``<ModelStructure>`` (same in FMI 2 and 3)."""
+    de = " ".join(f'{k}="{val}"' for k, val in DEFAULT_EXPERIMENT.items())
+    return "\n".join([_unit_defs(model), f"  <DefaultExperiment {de}/>", "  <ModelVariables>", *svs,
+                      "  </ModelVariables>"])
+
+
 def _header(model: Model, generated_at: str | None) -> str:
     """Attributes of ``<fmiModelDescription>`` shared by both versions."""
     from importlib.metadata import version
@@ -109,7 +116,6 @@ def fmi2_model_description(model: Model, source_files: list[str], generated_at: 
                      for v in outputs)
     inits = "\n".join(f'      <Unknown index="{index[v.vr]}"/>' for v in outputs)
     files = "\n".join(f'      <File name="{f}"/>' for f in source_files)
-    de = " ".join(f'{k}="{val}"' for k, val in DEFAULT_EXPERIMENT.items())
     return f"""<?xml version="1.0" encoding="UTF-8"?>
 <fmiModelDescription fmiVersion="2.0" modelName="{model.name}" guid="{model.token}"
   {_header(model, generated_at)} numberOfEventIndicators="0">
@@ -119,11 +125,7 @@ def fmi2_model_description(model: Model, source_files: list[str], generated_at: 
 {files}
     </SourceFiles>
   </CoSimulation>
-{_unit_defs(model)}
-  <DefaultExperiment {de}/>
-  <ModelVariables>
-{chr(10).join(svs)}
-  </ModelVariables>
+{_units_experiment_variables(model, svs)}
   <ModelStructure>
     <Outputs>
 {outs}
@@ -148,18 +150,13 @@ def fmi3_model_description(model: Model, h_internal: float, generated_at: str | 
     outs = "\n".join(f'    <Output valueReference="{v.vr}"{_dependencies(v, lambda n: by_name[n].vr)}/>'
                      for v in outputs)
     inits = "\n".join(f'    <InitialUnknown valueReference="{v.vr}"/>' for v in outputs)
-    de = " ".join(f'{k}="{val}"' for k, val in DEFAULT_EXPERIMENT.items())
     return f"""<?xml version="1.0" encoding="UTF-8"?>
 <fmiModelDescription fmiVersion="3.0" modelName="{model.name}"
   instantiationToken="{model.token}" {_header(model, generated_at)}>
   <CoSimulation modelIdentifier="{model.name}" canHandleVariableCommunicationStepSize="true"
     canGetAndSetFMUState="true" canSerializeFMUState="true" fixedInternalStepSize="{h_internal!r}"
     hasEventMode="false"/>
-{_unit_defs(model)}
-  <DefaultExperiment {de}/>
-  <ModelVariables>
-{chr(10).join(svs)}
-  </ModelVariables>
+{_units_experiment_variables(model, svs)}
   <ModelStructure>
 {outs}
 {inits}

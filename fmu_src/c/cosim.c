@@ -162,7 +162,10 @@ Status enterInitialization(ModelInstance *inst, double startTime) {
 }
 
 Status exitInitialization(ModelInstance *inst) {
-    if (modelCheckParameters(inst) != OK) {
+    const ModelData *md = &inst->md;
+    Status status = modelCheckParameters(inst);
+    REQUIRE(P(h_internal) > 0.0 && P(h_internal) <= 1.0, h_internal, "must be in (0, 1] s");
+    if (status != OK) {
         inst->state = StateError;
         return Error;
     }
@@ -186,7 +189,7 @@ Status doStep(ModelInstance *inst, double tc, double step) {
                  tc, inst->time);
         return Error;
     }
-    double h = modelStepSize(&inst->md), tEnd = tc + step, t = inst->time;
+    double h = inst->md.v[vr_h_internal], tEnd = tc + step, t = inst->time;
     double tolH = 1e-9 * h;
     while (t < tEnd) {
         double tNext = inst->startTime + (double)(inst->nSteps + 1) * h;
@@ -239,4 +242,73 @@ Status restoreState(ModelInstance *inst, const double *b, size_t n) {
     inst->state = (ModelState)state;
     for (int vr = 0; vr < N_VR; vr++) inst->md.v[vr] = b[STATE_HEADER + vr];
     return OK;
+}
+
+/* ---- FMU-state API shared by the shims: a state is a heap array of stateSize() doubles -- */
+
+Status getFMUState(ModelInstance *inst, const char *fname, void **state) {
+    if (!state) { logError(inst, "%s: NULL pointer", fname); return Error; }
+    if (!*state) *state = calloc(stateSize(), sizeof(double));
+    if (!*state) { logError(inst, "%s: out of memory", fname); return Error; }
+    return saveState(inst, (double *)*state, stateSize());
+}
+
+Status setFMUState(ModelInstance *inst, const char *fname, const void *state) {
+    if (!state) { logError(inst, "%s: NULL state", fname); return Error; }
+    return restoreState(inst, (const double *)state, stateSize());
+}
+
+void freeFMUState(void **state) {
+    if (state) { free(*state); *state = NULL; }
+}
+
+Status serializedFMUStateSize(ModelInstance *inst, const char *fname, size_t *size) {
+    if (!size) { logError(inst, "%s: NULL pointer", fname); return Error; }
+    *size = stateSize() * sizeof(double);
+    return OK;
+}
+
+Status serializeFMUState(ModelInstance *inst, const char *fname, const void *state,
+                         unsigned char bytes[], size_t size) {
+    if (!state || !bytes || size < stateSize() * sizeof(double)) {
+        logError(inst, "%s: NULL state or buffer of %zu bytes (need %zu)", fname, size,
+                 stateSize() * sizeof(double));
+        return Error;
+    }
+    memcpy(bytes, state, stateSize() * sizeof(double));
+    return OK;
+}
+
+Status deserializeFMUState(ModelInstance *inst, const char *fname, const unsigned char bytes[],
+                           size_t size, void **state) {
+    double *buf;
+    if (!bytes || !state || size != stateSize() * sizeof(double)) {
+        logError(inst, "%s: %zu bytes given, %zu expected", fname, size, stateSize() * sizeof(double));
+        return Error;
+    }
+    buf = calloc(stateSize(), sizeof(double));
+    if (!buf) { logError(inst, "%s: out of memory", fname); return Error; }
+    memcpy(buf, bytes, size);
+    if (buf[0] != STATE_MAGIC) {
+        free(buf);
+        logError(inst, "%s: bytes are not a state of this model", fname);
+        return Error;
+    }
+    free(*state);
+    *state = buf;
+    return OK;
+}
+
+/* ---- what the models do not have or do -------------------------------------------------- */
+
+Status noVariables(ModelInstance *inst, const char *type, const unsigned int vr[], size_t n) {
+    if (n == 0) return OK;
+    logError(inst, "unknown value reference %u for type %s (the model has 64-bit real variables only)",
+             vr ? vr[0] : 0u, type);
+    return Error;
+}
+
+Status unsupported(ModelInstance *inst, const char *fname) {
+    if (inst) logError(inst, "%s is not supported by this co-simulation FMU", fname);
+    return Error;
 }

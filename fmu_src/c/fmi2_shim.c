@@ -8,32 +8,10 @@
 #include <stdlib.h>
 #include <string.h>
 #include "fmi2Functions.h"
-#include "model.h"
-
-#define ALL_STATES (StateInstantiated | StateInitializationMode | StateStepMode | \
-                    StateTerminated | StateError)
-#define MASK_GET (StateInitializationMode | StateStepMode | StateTerminated | StateError)
-#define MASK_SET (StateInstantiated | StateInitializationMode | StateStepMode)
-#define MASK_STATE (StateInstantiated | StateInitializationMode | StateStepMode | \
-                    StateTerminated | StateError)
-
-#define BEGIN(fname, mask)                                                   \
-    ModelInstance *inst = (ModelInstance *)c;                                \
-    Status status = OK;                                                      \
-    if (!inst) return fmi2Error;                                             \
-    if (!checkState(inst, #fname, (mask))) return fmi2Error;
-#define CALL(expr)                                                           \
-    do {                                                                     \
-        Status s_ = (expr);                                                  \
-        if (s_ > status) status = s_;                                        \
-        if (status >= Error) goto END;                                       \
-    } while (0)
-#define FINISH goto END; END: return (fmi2Status)status;
-
-static Status unsupported(ModelInstance *inst, const char *fname) {
-    logError(inst, "%s is not supported by this FMU", fname);
-    return Error;
-}
+#define SHIM_HANDLE c
+#define SHIM_ERROR fmi2Error
+#define SHIM_STATUS fmi2Status
+#include "shim.h"
 
 /* FMI 2 loggers take a printf format: pass the message with '%' doubled. */
 static void fmi2Log(ModelInstance *inst, Status status, const char *category, const char *msg) {
@@ -139,14 +117,6 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
 }
 
 /* The models have Real variables only: any reference of another type is unknown. */
-static Status noVariables(ModelInstance *inst, const char *type, const fmi2ValueReference vr[],
-                          size_t nvr) {
-    if (nvr == 0) return OK;
-    logError(inst, "unknown value reference %u for type %s (the model has Real variables only)",
-             vr ? vr[0] : 0u, type);
-    return Error;
-}
-
 #define TYPED_ACCESSORS(NAME, TYPE, MASK, CONST)                                            \
     fmi2Status fmi2##NAME(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,        \
                           CONST TYPE value[]) {                                              \
@@ -165,66 +135,43 @@ TYPED_ACCESSORS(SetString, fmi2String, MASK_SET, const)
 /* ---- FMU state ---------------------------------------------------------------------- */
 
 fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
-    BEGIN(fmi2GetFMUstate, MASK_STATE)
-    if (!FMUstate) { logError(inst, "fmi2GetFMUstate: NULL pointer"); CALL(Error); }
-    if (!*FMUstate) *FMUstate = calloc(stateSize(), sizeof(double));
-    if (!*FMUstate) { logError(inst, "fmi2GetFMUstate: out of memory"); CALL(Error); }
-    CALL(saveState(inst, (double *)*FMUstate, stateSize()));
+    BEGIN(fmi2GetFMUstate, ALL_STATES)
+    CALL(getFMUState(inst, "fmi2GetFMUstate", FMUstate));
     FINISH
 }
 
 fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
-    BEGIN(fmi2SetFMUstate, MASK_STATE)
-    if (!FMUstate) { logError(inst, "fmi2SetFMUstate: NULL state"); CALL(Error); }
-    CALL(restoreState(inst, (const double *)FMUstate, stateSize()));
+    BEGIN(fmi2SetFMUstate, ALL_STATES)
+    CALL(setFMUState(inst, "fmi2SetFMUstate", FMUstate));
     FINISH
 }
 
 fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
-    BEGIN(fmi2FreeFMUstate, MASK_STATE)
-    if (FMUstate) { free(*FMUstate); *FMUstate = NULL; }
+    BEGIN(fmi2FreeFMUstate, ALL_STATES)
+    freeFMUState(FMUstate);
     FINISH
 }
 
 fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate FMUstate, size_t *size) {
-    BEGIN(fmi2SerializedFMUstateSize, MASK_STATE)
+    BEGIN(fmi2SerializedFMUstateSize, ALL_STATES)
     (void)FMUstate;
-    if (!size) { logError(inst, "fmi2SerializedFMUstateSize: NULL pointer"); CALL(Error); }
-    *size = stateSize() * sizeof(double);
+    CALL(serializedFMUStateSize(inst, "fmi2SerializedFMUstateSize", size));
     FINISH
 }
 
 fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate FMUstate, fmi2Byte serializedState[],
                                  size_t size) {
-    BEGIN(fmi2SerializeFMUstate, MASK_STATE)
-    if (!FMUstate || !serializedState || size < stateSize() * sizeof(double)) {
-        logError(inst, "fmi2SerializeFMUstate: NULL state or buffer of %zu bytes (need %zu)", size,
-                 stateSize() * sizeof(double));
-        CALL(Error);
-    }
-    memcpy(serializedState, FMUstate, stateSize() * sizeof(double));
+    BEGIN(fmi2SerializeFMUstate, ALL_STATES)
+    CALL(serializeFMUState(inst, "fmi2SerializeFMUstate", FMUstate,
+                           (unsigned char *)serializedState, size));
     FINISH
 }
 
 fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedState[], size_t size,
                                    fmi2FMUstate *FMUstate) {
-    BEGIN(fmi2DeSerializeFMUstate, MASK_STATE)
-    double *buf = NULL;
-    if (!serializedState || !FMUstate || size != stateSize() * sizeof(double)) {
-        logError(inst, "fmi2DeSerializeFMUstate: %zu bytes given, %zu expected", size,
-                 stateSize() * sizeof(double));
-        CALL(Error);
-    }
-    buf = calloc(stateSize(), sizeof(double));
-    if (!buf) { logError(inst, "fmi2DeSerializeFMUstate: out of memory"); CALL(Error); }
-    memcpy(buf, serializedState, size);
-    if (buf[0] != 0x534d4348) {
-        free(buf);
-        logError(inst, "fmi2DeSerializeFMUstate: bytes are not a state of this model");
-        CALL(Error);
-    }
-    free(*FMUstate);
-    *FMUstate = buf;
+    BEGIN(fmi2DeSerializeFMUstate, ALL_STATES)
+    CALL(deserializeFMUState(inst, "fmi2DeSerializeFMUstate", (const unsigned char *)serializedState,
+                             size, FMUstate));
     FINISH
 }
 
@@ -269,13 +216,7 @@ fmi2Status fmi2CancelStep(fmi2Component c) {
     FINISH
 }
 
-fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Status *value) {
-    BEGIN(fmi2GetStatus, MASK_GET)
-    (void)s; (void)value;
-    status = Discard;   /* no asynchronous doStep: nothing to report */
-    FINISH
-}
-
+/* doStep is synchronous: there is no pending status to report, only the last successful time. */
 fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *value) {
     BEGIN(fmi2GetRealStatus, MASK_GET)
     if (s != fmi2LastSuccessfulTime || !value) { status = Discard; goto END; }
@@ -283,23 +224,14 @@ fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *
     FINISH
 }
 
-fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind s, fmi2Integer *value) {
-    BEGIN(fmi2GetIntegerStatus, MASK_GET)
-    (void)s; (void)value;
-    status = Discard;
-    FINISH
-}
-
-fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boolean *value) {
-    BEGIN(fmi2GetBooleanStatus, MASK_GET)
-    (void)s; (void)value;
-    status = Discard;
-    FINISH
-}
-
-fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind s, fmi2String *value) {
-    BEGIN(fmi2GetStringStatus, MASK_GET)
-    (void)s; (void)value;
-    status = Discard;
-    FINISH
-}
+#define NO_STATUS(NAME, TYPE)                                                          \
+    fmi2Status fmi2Get##NAME(fmi2Component c, const fmi2StatusKind s, TYPE *value) {   \
+        BEGIN(fmi2Get##NAME, MASK_GET)                                                 \
+        (void)s; (void)value;                                                          \
+        status = Discard;                                                              \
+        FINISH                                                                         \
+    }
+NO_STATUS(Status, fmi2Status)
+NO_STATUS(IntegerStatus, fmi2Integer)
+NO_STATUS(BooleanStatus, fmi2Boolean)
+NO_STATUS(StringStatus, fmi2String)

@@ -1,42 +1,22 @@
 /* FMI 3.0 co-simulation API over the model contract (model.h).
  *
- * Same rules as fmi2_shim.c: one mask of allowed states per function checked by BEGIN
- * ("illegal call sequence" with expected and actual states), CALL keeps the worst status and
- * jumps to the single exit.  Every function of fmi3Functions.h is exported (required since
+ * A thin translation like fmi2_shim.c: types and the calling sequence (shim.h) here,
+ * everything else in cosim.c.  Every function of fmi3Functions.h is exported (required since
  * FMI 3.0.1); those this co-simulation FMU does not support return fmi3Error with a log
  * message.  A missing logMessage callback is allowed in FMI 3: the FMU then stays silent. */
 #include <stdlib.h>
 #include <string.h>
 #include "fmi3Functions.h"
-#include "model.h"
-
-#define ALL_STATES (StateInstantiated | StateInitializationMode | StateStepMode | \
-                    StateTerminated | StateError)
-#define MASK_GET (StateInitializationMode | StateStepMode | StateTerminated | StateError)
-#define MASK_SET (StateInstantiated | StateInitializationMode | StateStepMode)
-
-#define BEGIN(fname, mask)                                                   \
-    ModelInstance *inst = (ModelInstance *)instance;                         \
-    Status status = OK;                                                      \
-    if (!inst) return fmi3Error;                                             \
-    if (!checkState(inst, #fname, (mask))) return fmi3Error;
-#define CALL(expr)                                                           \
-    do {                                                                     \
-        Status s_ = (expr);                                                  \
-        if (s_ > status) status = s_;                                        \
-        if (status >= Error) goto END;                                       \
-    } while (0)
-#define FINISH goto END; END: return (fmi3Status)status;
+#define SHIM_HANDLE instance
+#define SHIM_ERROR fmi3Error
+#define SHIM_STATUS fmi3Status
+#include "shim.h"
 
 static void fmi3Log(ModelInstance *inst, Status status, const char *category, const char *msg) {
     fmi3LogMessageCallback cb = (fmi3LogMessageCallback)(uintptr_t)inst->fmiLogger;
     if (cb) cb((fmi3InstanceEnvironment)inst->fmiContext, (fmi3Status)status, category, msg);
 }
 
-static fmi3Status unsupported(fmi3Instance instance, const char *fname) {
-    if (instance) logError((ModelInstance *)instance, "%s is not supported by this co-simulation FMU", fname);
-    return fmi3Error;
-}
 
 /* ---- inquiry, logging, instantiation --------------------------------------------------- */
 
@@ -136,14 +116,19 @@ fmi3Status fmi3Reset(fmi3Instance instance) {
 
 /* ---- values: Float64 only; other types have no variables -------------------------------- */
 
+/* Every variable is a scalar: one value per value reference. */
+static Status scalarsOnly(ModelInstance *inst, const char *fname, size_t nValueReferences,
+                          size_t nValues) {
+    if (nValues == nValueReferences) return OK;
+    logError(inst, "%s: nValues %zu != nValueReferences %zu (scalars only)", fname, nValues,
+             nValueReferences);
+    return Error;
+}
+
 fmi3Status fmi3GetFloat64(fmi3Instance instance, const fmi3ValueReference valueReferences[],
                           size_t nValueReferences, fmi3Float64 values[], size_t nValues) {
     BEGIN(fmi3GetFloat64, MASK_GET)
-    if (nValues != nValueReferences) {
-        logError(inst, "fmi3GetFloat64: nValues %zu != nValueReferences %zu (scalars only)", nValues,
-                 nValueReferences);
-        CALL(Error);
-    }
+    CALL(scalarsOnly(inst, "fmi3GetFloat64", nValueReferences, nValues));
     CALL(getFloat64(inst, valueReferences, nValueReferences, values));
     FINISH
 }
@@ -151,21 +136,11 @@ fmi3Status fmi3GetFloat64(fmi3Instance instance, const fmi3ValueReference valueR
 fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueReference valueReferences[],
                           size_t nValueReferences, const fmi3Float64 values[], size_t nValues) {
     BEGIN(fmi3SetFloat64, MASK_SET)
-    if (nValues != nValueReferences) {
-        logError(inst, "fmi3SetFloat64: nValues %zu != nValueReferences %zu (scalars only)", nValues,
-                 nValueReferences);
-        CALL(Error);
-    }
+    CALL(scalarsOnly(inst, "fmi3SetFloat64", nValueReferences, nValues));
     CALL(setFloat64(inst, valueReferences, nValueReferences, values));
     FINISH
 }
 
-static Status noVariables(ModelInstance *inst, const char *type, const fmi3ValueReference vr[], size_t n) {
-    if (n == 0) return OK;
-    logError(inst, "unknown value reference %u for type %s (the model has Float64 variables only)",
-             vr ? vr[0] : 0u, type);
-    return Error;
-}
 
 #define TYPED_GET(TYPE)                                                                        \
     fmi3Status fmi3Get##TYPE(fmi3Instance instance, const fmi3ValueReference valueReferences[], \
@@ -209,65 +184,40 @@ fmi3Status fmi3SetBinary(fmi3Instance instance, const fmi3ValueReference valueRe
 
 fmi3Status fmi3GetFMUState(fmi3Instance instance, fmi3FMUState *FMUState) {
     BEGIN(fmi3GetFMUState, ALL_STATES)
-    if (!FMUState) { logError(inst, "fmi3GetFMUState: NULL pointer"); CALL(Error); }
-    if (!*FMUState) *FMUState = calloc(stateSize(), sizeof(double));
-    if (!*FMUState) { logError(inst, "fmi3GetFMUState: out of memory"); CALL(Error); }
-    CALL(saveState(inst, (double *)*FMUState, stateSize()));
+    CALL(getFMUState(inst, "fmi3GetFMUState", FMUState));
     FINISH
 }
 
 fmi3Status fmi3SetFMUState(fmi3Instance instance, fmi3FMUState FMUState) {
     BEGIN(fmi3SetFMUState, ALL_STATES)
-    if (!FMUState) { logError(inst, "fmi3SetFMUState: NULL state"); CALL(Error); }
-    CALL(restoreState(inst, (const double *)FMUState, stateSize()));
+    CALL(setFMUState(inst, "fmi3SetFMUState", FMUState));
     FINISH
 }
 
 fmi3Status fmi3FreeFMUState(fmi3Instance instance, fmi3FMUState *FMUState) {
     BEGIN(fmi3FreeFMUState, ALL_STATES)
-    if (FMUState) { free(*FMUState); *FMUState = NULL; }
+    freeFMUState(FMUState);
     FINISH
 }
 
 fmi3Status fmi3SerializedFMUStateSize(fmi3Instance instance, fmi3FMUState FMUState, size_t *size) {
     BEGIN(fmi3SerializedFMUStateSize, ALL_STATES)
     (void)FMUState;
-    if (!size) { logError(inst, "fmi3SerializedFMUStateSize: NULL pointer"); CALL(Error); }
-    *size = stateSize() * sizeof(double);
+    CALL(serializedFMUStateSize(inst, "fmi3SerializedFMUStateSize", size));
     FINISH
 }
 
 fmi3Status fmi3SerializeFMUState(fmi3Instance instance, fmi3FMUState FMUState,
                                  fmi3Byte serializedState[], size_t size) {
     BEGIN(fmi3SerializeFMUState, ALL_STATES)
-    if (!FMUState || !serializedState || size < stateSize() * sizeof(double)) {
-        logError(inst, "fmi3SerializeFMUState: NULL state or buffer of %zu bytes (need %zu)", size,
-                 stateSize() * sizeof(double));
-        CALL(Error);
-    }
-    memcpy(serializedState, FMUState, stateSize() * sizeof(double));
+    CALL(serializeFMUState(inst, "fmi3SerializeFMUState", FMUState, serializedState, size));
     FINISH
 }
 
 fmi3Status fmi3DeserializeFMUState(fmi3Instance instance, const fmi3Byte serializedState[],
                                    size_t size, fmi3FMUState *FMUState) {
     BEGIN(fmi3DeserializeFMUState, ALL_STATES)
-    double *buf = NULL;
-    if (!serializedState || !FMUState || size != stateSize() * sizeof(double)) {
-        logError(inst, "fmi3DeserializeFMUState: %zu bytes given, %zu expected", size,
-                 stateSize() * sizeof(double));
-        CALL(Error);
-    }
-    buf = calloc(stateSize(), sizeof(double));
-    if (!buf) { logError(inst, "fmi3DeserializeFMUState: out of memory"); CALL(Error); }
-    memcpy(buf, serializedState, size);
-    if (buf[0] != 0x534d4348) {
-        free(buf);
-        logError(inst, "fmi3DeserializeFMUState: bytes are not a state of this model");
-        CALL(Error);
-    }
-    free(*FMUState);
-    *FMUState = buf;
+    CALL(deserializeFMUState(inst, "fmi3DeserializeFMUState", serializedState, size, FMUState));
     FINISH
 }
 
@@ -290,9 +240,11 @@ fmi3Status fmi3DoStep(fmi3Instance instance, fmi3Float64 currentCommunicationPoi
 /* ---- not supported by this co-simulation FMU: fmi3Error with a log message ---------------- */
 
 #define UNSUPPORTED(NAME, ...) \
-    fmi3Status NAME(fmi3Instance instance, __VA_ARGS__) { return unsupported(instance, #NAME); }
+    fmi3Status NAME(fmi3Instance instance, __VA_ARGS__) { \
+        return (fmi3Status)unsupported((ModelInstance *)instance, #NAME); }
 #define UNSUPPORTED0(NAME) \
-    fmi3Status NAME(fmi3Instance instance) { return unsupported(instance, #NAME); }
+    fmi3Status NAME(fmi3Instance instance) { \
+        return (fmi3Status)unsupported((ModelInstance *)instance, #NAME); }
 
 UNSUPPORTED0(fmi3EnterEventMode)
 UNSUPPORTED(fmi3GetClock, const fmi3ValueReference vr[], size_t n, fmi3Clock values[])

@@ -25,7 +25,26 @@ typedef enum {
 /* Stick/slip mode of the switch friction model. */
 typedef enum { ModeStick = 0, ModeSlipPos = 1, ModeSlipNeg = -1 } FrictionMode;
 
-#include "config.h"   /* MODEL_IDENTIFIER, INSTANTIATION_TOKEN, ModelData; includes vars.h */
+#include "vars.h"       /* generated: MODEL_IDENTIFIER, INSTANTIATION_TOKEN, vr_*, VARS */
+#include "stickslip.h"
+
+/* The model data of every plant: all variables indexed by value reference (v[0] unused:
+ * time) plus the one stick/slip coordinate. */
+typedef struct {
+    double v[N_VR];
+    SwitchState s;      /* position [m], velocity [m/s], stick/slip mode */
+} ModelData;
+
+/* Variable `name` of the ModelData *md in scope, e.g. P(mu) [SI]. */
+#define P(name) (md->v[vr_##name])
+
+/* In modelCheckParameters (inst and a Status status in scope): log name and value of a
+ * parameter out of range and mark the check failed. */
+#define REQUIRE(cond, name, text)                                                        \
+    if (!(cond)) {                                                                        \
+        logError(inst, "parameter %s = %.17g out of range: " text, #name, P(name));       \
+        status = Error;                                                                   \
+    }
 
 struct ModelInstance;
 typedef void (*LogFunction)(struct ModelInstance *inst, Status status, const char *category,
@@ -61,9 +80,22 @@ Status doStep(ModelInstance *inst, double currentCommunicationPoint, double step
 size_t stateSize(void);
 Status saveState(ModelInstance *inst, double *buffer, size_t n);
 Status restoreState(ModelInstance *inst, const double *buffer, size_t n);
+/* FMU-state API of both shims (fname names the calling FMI function in log messages). */
+Status getFMUState(ModelInstance *inst, const char *fname, void **state);
+Status setFMUState(ModelInstance *inst, const char *fname, const void *state);
+void freeFMUState(void **state);
+Status serializedFMUStateSize(ModelInstance *inst, const char *fname, size_t *size);
+Status serializeFMUState(ModelInstance *inst, const char *fname, const void *state,
+                         unsigned char bytes[], size_t size);
+Status deserializeFMUState(ModelInstance *inst, const char *fname, const unsigned char bytes[],
+                           size_t size, void **state);
+/* Variables of a type the models do not have: OK for none, else unknown value reference. */
+Status noVariables(ModelInstance *inst, const char *type, const unsigned int vr[], size_t n);
+Status unsupported(ModelInstance *inst, const char *fname);
 
 /* ---- implemented by every model (model_*.c) ------------------------------------------ */
-/* Check parameter ranges, logging name and value of each bad one; OK or Error. */
+/* Every model has the parameter h_internal [s] (internal step, checked by cosim.c).
+ * Check the model's own parameter ranges, logging name and value of each bad one. */
 Status modelCheckParameters(ModelInstance *inst);
 /* Load start values of the states (q1_start, ...) into the integrator state. */
 void modelInitialize(ModelData *md);
@@ -71,7 +103,5 @@ void modelInitialize(ModelData *md);
 Status modelStep(ModelInstance *inst, double dt);
 /* Recompute the outputs in md->v from the state and inputs. */
 void modelOutputs(ModelData *md);
-/* Internal step size h_internal [s]. */
-double modelStepSize(const ModelData *md);
 
 #endif

@@ -25,8 +25,6 @@
 #include <math.h>
 #include "model.h"
 
-#define P(name) (md->v[vr_##name])
-
 static double kOf(const ModelData *md) { return sqrt(1.0 + P(gamma) * P(gamma)); }
 static double mStar(const ModelData *md) { return P(m1) + P(gamma) * P(gamma) * P(m2); }
 static double mBar(const ModelData *md) { return P(gamma) * (P(m2) - P(m1)) / kOf(md); }
@@ -74,12 +72,6 @@ static double staticLimit(const void *p, double x) {
 
 static const SwitchPhysics PHYSICS = {slipAccel, appliedForce, staticLimit};
 
-#define REQUIRE(cond, name, text)                                                        \
-    if (!(cond)) {                                                                        \
-        logError(inst, "parameter %s = %.17g out of range: " text, #name, P(name));       \
-        status = Error;                                                                   \
-    }
-
 Status modelCheckParameters(ModelInstance *inst) {
     const ModelData *md = &inst->md;
     Status status = OK;
@@ -90,7 +82,6 @@ Status modelCheckParameters(ModelInstance *inst) {
     REQUIRE(P(mu_s) >= P(mu), mu_s, "must be >= mu");
     REQUIRE(P(v_s) > 0.0, v_s, "must be > 0");
     REQUIRE(P(b) >= 0.0, b, "must be >= 0");
-    REQUIRE(P(h_internal) > 0.0 && P(h_internal) <= 1.0, h_internal, "must be in (0, 1] s");
     if (status == OK && kOf(md) * P(mu_s) * fabs(mBar(md)) >= mStar(md)) {
         logError(inst, "parameters mu_s = %.17g, m1 = %.17g, m2 = %.17g, gamma = %.17g: "
                  "k mu_s |mbar| >= m* (Painleve case, no unique slip solution)",
@@ -100,13 +91,7 @@ Status modelCheckParameters(ModelInstance *inst) {
     return status;
 }
 
-void modelInitialize(ModelData *md) {
-    md->s.x = P(q1_start);
-    md->s.v = P(q1_dot_start);
-    md->s.mode = md->s.v > 0.0 ? ModeSlipPos : (md->s.v < 0.0 ? ModeSlipNeg : ModeStick);
-}
-
-double modelStepSize(const ModelData *md) { return P(h_internal); }
+void modelInitialize(ModelData *md) { switchInit(&md->s, P(q1_start), P(q1_dot_start)); }
 
 Status modelStep(ModelInstance *inst, double dt) {
     if (switchStep(&PHYSICS, &inst->md, &inst->md.s, dt)) {

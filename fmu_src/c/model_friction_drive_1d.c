@@ -8,8 +8,6 @@
 #include <math.h>
 #include "model.h"
 
-#define P(name) (md->v[vr_##name])
-
 static double stribeck(const ModelData *md, double v) {
     double r = v / P(v_s);
     return P(Cc) + (P(Cs) - P(Cc)) * exp(-r * r);
@@ -34,12 +32,6 @@ static double staticLimit(const void *p, double x) {
 
 static const SwitchPhysics PHYSICS = {slipAccel, appliedForce, staticLimit};
 
-#define REQUIRE(cond, name, text)                                                        \
-    if (!(cond)) {                                                                        \
-        logError(inst, "parameter %s = %.17g out of range: " text, #name, P(name));       \
-        status = Error;                                                                   \
-    }
-
 Status modelCheckParameters(ModelInstance *inst) {
     const ModelData *md = &inst->md;
     Status status = OK;
@@ -49,17 +41,10 @@ Status modelCheckParameters(ModelInstance *inst) {
     REQUIRE(P(Cc) >= 0.0, Cc, "must be >= 0");
     REQUIRE(P(Cs) >= P(Cc), Cs, "must be >= Cc");
     REQUIRE(P(v_s) > 0.0, v_s, "must be > 0");
-    REQUIRE(P(h_internal) > 0.0 && P(h_internal) <= 1.0, h_internal, "must be in (0, 1] s");
     return status;
 }
 
-void modelInitialize(ModelData *md) {
-    md->s.x = P(x1_start);
-    md->s.v = P(x2_start);
-    md->s.mode = md->s.v > 0.0 ? ModeSlipPos : (md->s.v < 0.0 ? ModeSlipNeg : ModeStick);
-}
-
-double modelStepSize(const ModelData *md) { return P(h_internal); }
+void modelInitialize(ModelData *md) { switchInit(&md->s, P(x1_start), P(x2_start)); }
 
 Status modelStep(ModelInstance *inst, double dt) {
     return switchStep(&PHYSICS, &inst->md, &inst->md.s, dt) ? Error : OK;

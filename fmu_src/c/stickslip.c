@@ -36,6 +36,12 @@ static int rk4(const SwitchPhysics *p, const void *md, int sigma, double x, doub
     return 0;
 }
 
+void switchInit(SwitchState *s, double x, double v) {
+    s->x = x;
+    s->v = v;
+    s->mode = v > 0.0 ? 1 : (v < 0.0 ? -1 : 0);
+}
+
 int switchHolds(const SwitchPhysics *p, const void *md, double x) {
     return fabs(p->appliedForce(md, x)) <= p->staticLimit(md, x);
 }

@@ -22,6 +22,9 @@ typedef struct {
     int mode;    /* 0 stick, +1 / -1 slip direction */
 } SwitchState;
 
+/* Start at (x [m], v [m/s]): slipping in the direction of v, stuck when v == 0. */
+void switchInit(SwitchState *s, double x, double v);
+
 /* Advance by dt [s] (one internal step or its shortened remainder).  Returns 0 on success. */
 int switchStep(const SwitchPhysics *p, const void *md, SwitchState *s, double dt);
 
