@@ -242,6 +242,17 @@ class FmuPlant:
 
         Inputs not named keep their previous value (start value 0 N).
         """
+        self.set_inputs(inputs)
+        if self.fmi_version == "2.0":
+            self._check(self._raw_step(self._c, t, h, 1), "fmi2DoStep")
+        else:
+            fl = self._flags
+            self._check(self._raw_step(self._c, t, h, True, ctypes.byref(fl, 0), ctypes.byref(fl, 1),
+                                       ctypes.byref(fl, 2), ctypes.byref(self._last_time)), "fmi3DoStep")
+        return self.outputs()
+
+    def set_inputs(self, inputs: Mapping[str, float]) -> None:
+        """Set ``inputs`` [N] now (outputs read next reflect them: lambda feeds through u2)."""
         self._require()
         try:
             for name, value in inputs.items():
@@ -251,13 +262,8 @@ class FmuPlant:
         n = len(self.input_names)
         if self.fmi_version == "2.0":
             self._check(self._raw_set(self._c, self._in_vr, n, self._in_val), "fmi2SetReal")
-            self._check(self._raw_step(self._c, t, h, 1), "fmi2DoStep")
         else:
             self._check(self._raw_set(self._c, self._in_vr, n, self._in_val, n), "fmi3SetFloat64")
-            fl = self._flags
-            self._check(self._raw_step(self._c, t, h, True, ctypes.byref(fl, 0), ctypes.byref(fl, 1),
-                                       ctypes.byref(fl, 2), ctypes.byref(self._last_time)), "fmi3DoStep")
-        return self.outputs()
 
     def outputs(self) -> dict[str, float]:
         """Current outputs (name -> value, SI units)."""

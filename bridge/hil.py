@@ -31,7 +31,7 @@ from tqdm import tqdm
 from bridge import codec as cc
 from bridge.hil_config import PROTOCOLS, child_args, load_hil_config
 from bridge.lifecycle import set_realtime_priority, write_json
-from bridge.transport import EmbeddedServer, open_transport
+from bridge.transport import EmbeddedServer, is_real_bus, open_transport
 from smc_hil.cli import COMMANDS
 from smc_hil.errors import UserError
 
@@ -131,8 +131,9 @@ class TraceMonitor(can.Listener):
 class HilRun:
     """One HIL run into ``out``; :meth:`run` returns the exit status."""
 
-    def __init__(self, cfg: dict, out: Path, n_cycles: int) -> None:
+    def __init__(self, cfg: dict, out: Path, n_cycles: int, metadata: dict | None = None) -> None:
         self.cfg, self.out, self.n_cycles = cfg, out, n_cycles
+        self.metadata = metadata or {}
         self.state = HilState.INIT
         self.children: dict[str, subprocess.Popen] = {}
         self.server: EmbeddedServer | None = None
@@ -163,7 +164,7 @@ class HilRun:
             for s, handler in old.items():
                 signal.signal(s, handler)
         self.state = HilState.COLLECTING
-        collect(self.out, self.cfg, self.bus_cycles)
+        collect(self.out, self.cfg, self.bus_cycles, self.metadata)
         self.state = HilState.DONE
         if self.signalled:
             return 128 + signal.Signals[self.signalled].value
@@ -265,7 +266,8 @@ def hil_series(plant_rows: list[dict], ctrl_rows: list[dict], codec: cc.Codec,
     return {n: np.array([r.get(n, np.nan) for r in rows], dtype=float) for n in names}
 
 
-def collect(out: Path, cfg: dict, bus_cycles: int | None = None) -> dict:
+def collect(out: Path, cfg: dict, bus_cycles: int | None = None,
+            run_metadata: dict | None = None) -> dict:
     """Write DIR/result.csv, DIR/metrics.json (simulate's keys plus ``timing``), DIR/figures/.
 
     The rows are merged by the protocol's :class:`RunView`; ``bus_cycles`` is the last plant
@@ -278,7 +280,8 @@ def collect(out: Path, cfg: dict, bus_cycles: int | None = None) -> dict:
                                   _read_rows(out / "controller.csv"),
                                   1.0 / cfg["timing"]["rate_hz"])
     metadata = {**timing_metrics(out, cfg), "scenario": cfg["run"]["scenario"],
-                "config": cfg["_source"], "rate_hz": cfg["timing"]["rate_hz"]}
+                "config": cfg["_source"], "rate_hz": cfg["timing"]["rate_hz"],
+                **(run_metadata or {})}
     metadata["timing"]["bus_cycles"] = bus_cycles
     metadata.update(view.report(_stats(out / "plant_stats.json"), _stats(out / "controller_stats.json")))
     if "time" not in series:
@@ -346,14 +349,51 @@ def run(args: argparse.Namespace) -> int:
     from smc_hil.paths import prepare_out_dir
 
     cfg = load_hil_config(args.config, args.set, args.duration)
+    if cfg["bus"]["protocol"] == "cia402" and is_real_bus(cfg["bus"]):
+        raise UserError(f"{cfg['_source']}: bus: {cfg['bus']['transport']} "
+                        f"{cfg['bus']['channel']!r} is a real bus and `hil` would put simulated "
+                        "drives on it; against real drives run `smc-hil controller --config "
+                        "FILE` (docs/deploying.md)")
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
     check_parameters(scenario.model, scenario.run["fmi_version"], scenario.fmu_params(),
                      scenario.source)
     n_cycles = round(scenario.run["duration_s"] * cfg["timing"]["rate_hz"])
     out = prepare_out_dir(args.out)
-    status = HilRun(cfg, out, n_cycles).run()
+    run_ = HilRun(cfg, out, n_cycles, scenario_metadata(scenario))
+    status = run_.run()
     report_failures(out)
+    print_summary(out)
     return status
+
+
+def scenario_metadata(scenario) -> dict:
+    """The run parameters simulate also reports: controller, conditions on V_M, duration."""
+    from controller.scenario import conditions_summary
+    return {"controller": scenario.run["controller"], "family": scenario.family,
+            "scenario_file": scenario.source, "duration_s": scenario.run["duration_s"],
+            **conditions_summary(scenario)}
+
+
+def print_summary(out: Path) -> None:
+    """A few lines of metrics.json a person looks at first."""
+    path = out / "metrics.json"
+    if not path.is_file():
+        return
+    m = json.loads(path.read_text())
+    t = m.get("timing", {})
+    keys = ("final_q1", "final_q1_ref", "final_lambda", "final_lambda_ref",
+            "max_abs_s1_after_1s", "max_abs_s2_after_1s", "vm_conditions_ok")
+    lines = [f"wrote {out}/: metrics.json, result.csv, figures/, the CAN trace, process logs",
+             "  " + ", ".join(f"{k} {_short(m[k])}" for k in keys if k in m),
+             f"  {t.get('cycles')} cycles ({t.get('mode')}, {t.get('transport')}), deadline "
+             f"misses {t.get('deadline_misses')}, frames rejected "
+             f"{sum((t.get('frames_rejected') or {}).values())}, clamps "
+             f"{sum((t.get('clamps') or {}).values())}"]
+    print("\n".join(lines))
+
+
+def _short(value) -> str:
+    return f"{value:.6g}" if isinstance(value, float) else str(value)
 
 
 def report_failures(out: Path) -> None:

@@ -228,6 +228,7 @@ class PlantLoop:
     # -- the run ---------------------------------------------------------------------------
     def run(self) -> int:
         """Run all cycles; returns the process exit status (0 = all cycles done)."""
+        self.plant.set_inputs(self.applied)  # as simulate: y(t0) reflects the initial command
         outputs = dict(self.plant.outputs())
         self.rows = RowLog(self.out_dir / "plant.csv",
                            ["k", "t", *outputs, *(f"{n}_applied" for n in self.cmd_names), "safe",

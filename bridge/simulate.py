@@ -86,6 +86,7 @@ class ClosedLoop:
         cols_sig = [(self.series[c], c) for c in self.signals]
         col_t = self.series["time"]
         applied = dict(ctl.initial_command())
+        plant.set_inputs(applied)            # u(0-) acts at t0: y(t0) reflects it (feedthrough)
         y = plant.outputs()
         for k in range(n_steps + 1):
             t = k * dt                           # t0 + k dt, never accumulated

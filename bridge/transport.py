@@ -286,3 +286,15 @@ class EmbeddedServer:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+#: python-can/SocketCAN channels that are not real buses.
+VIRTUAL_CHANNEL_PREFIXES = ("vcan",)
+
+
+def is_real_bus(bus: Mapping) -> bool:
+    """True for a bus that may carry physical nodes: SocketCAN other than vcan*, and every
+    python-can hardware interface (pcan, kvaser, ...: :data:`HARDWARE`)."""
+    if bus["transport"] in HARDWARE:
+        return True
+    return bus["transport"] == "socketcan" and not bus["channel"].startswith(VIRTUAL_CHANNEL_PREFIXES)

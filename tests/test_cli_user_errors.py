@@ -22,6 +22,9 @@ CASES = {
     "hil: transport not allowed": (["hil", "--set", "bus.transport=udp_multicast"],
                                    "--set: bus.transport: value 'udp_multicast' is not allowed"),
     "hil: zero rate": (["hil", "--set", "timing.rate_hz=0"], "--set: timing.rate_hz: value 0.0"),
+    "hil: simulated drives refused on a real bus": (
+        ["hil", "--config", "hil_configs/examples/cia402-two-drives.toml"],
+        "socketcan 'can0' is a real bus and `hil` would put simulated drives on it"),
     "check-config: a scenario is not a HIL config": (
         ["check-config", "hil_configs/scenarios/cartesian.toml"], ": unknown key (allowed: bus,"),
 }

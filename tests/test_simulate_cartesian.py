@@ -50,9 +50,10 @@ def test_cartesian_sample_timing_row_k_is_t_k(cartesian):
     series, m = cartesian
     assert series["time"][0] == 0.0 and series["time"][-1] == pytest.approx(5.0, abs=1e-12)
     assert len(series["time"]) == m["steps"] + 1 == 50001
-    # starts at rest; row 0 is read before u(0) reaches the FMU, and with u = 0 gravity beats
-    # static friction (the FMU says stuck = 0 for those inputs), so u(0) holds it from row 1
-    assert series["q1"][0] == 0.0 and series["q1_dot"][0] == 0.0 and series["stuck"][1] == 1.0
+    # starts at rest, held by u(0) = g*/k (gravity compensation), which the FMU sees before
+    # row 0 is read: stuck from row 0, and lambda(t0) = gbar - u2(0) = m2 g / k
+    assert series["q1"][0] == 0.0 and series["q1_dot"][0] == 0.0 and series["stuck"][0] == 1.0
+    assert series["lambda"][0] == pytest.approx(1.0 * 9.81 / (1 + 0.2 ** 2) ** 0.5, rel=1e-12)
 
 
 def test_adaptive_with_masses_30_percent_wrong_converges():

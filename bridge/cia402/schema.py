@@ -11,6 +11,7 @@ from pathlib import Path
 
 from smc_hil.config import Field, OptionalTable
 from smc_hil.errors import ConfigError
+from bridge.transport import is_real_bus
 
 SOURCES = ("x.position", "x.velocity", "x.torque", "y.position", "y.velocity", "y.torque",
            "sensor.force", "allocation.u1", "allocation.u2")
@@ -103,19 +104,6 @@ SAFETY = {
 #: Sections this module adds to the one config schema (bridge.hil_config.SCHEMA); both may be
 #: absent as a whole. [safety] applies to every protocol.
 SECTIONS = {"cia402": OptionalTable(CIA402), "safety": OptionalTable(SAFETY)}
-
-#: python-can/SocketCAN channels that are not real buses.
-VIRTUAL_CHANNEL_PREFIXES = ("vcan",)
-
-
-def is_real_bus(bus: dict) -> bool:
-    """True for a bus with physical drives on it: SocketCAN other than vcan*, and every
-    python-can hardware interface (pcan, kvaser, ...: bridge.transport.HARDWARE)."""
-    from bridge.transport import HARDWARE
-    if bus["transport"] in HARDWARE:
-        return True
-    return bus["transport"] == "socketcan" and not bus["channel"].startswith(VIRTUAL_CHANNEL_PREFIXES)
-
 
 def validate(cfg: dict, source: str) -> None:
     """Rules across sections of a checked config (raise ConfigError naming key and value)."""
