@@ -52,8 +52,11 @@ def test_trace_holds_the_canopen_frames(hil_run):
 
 @pytest.mark.vcan
 def test_cia402_over_vcan(vcan_channel):
-    # Short and paced by SYNC: Python in the CI VM is ~25x slower.
-    cfg = hil_cfg(transport=("socketcan", vcan_channel))
+    # Short and paced by SYNC: Python in the CI VM is ~25x slower, and its whole VM stalls for
+    # seconds under load (3.4 s seen), so heartbeat supervision gets 60 s here: this test is
+    # about the protocol over a kernel CAN socket, the heartbeat tests run on the host.
+    cfg = hil_cfg(["cia402.heartbeat_timeout_s=60", "cia402.master_heartbeat_timeout_ms=60000"],
+                  transport=("socketcan", vcan_channel))
     stats, cell, plant, served = run_link(cfg, cycles=100)
     assert stats["stop_reason"] is None and served == 100
     assert stats["drive_states"] == {"x": "SWITCH ON DISABLED", "y": "SWITCH ON DISABLED"}  # after close
