@@ -18,10 +18,11 @@ import enum
 import time
 from pathlib import Path
 
-from bridge.hil_config import load_hil_config, scenario_overrides
+from bridge.hil_config import add_run_arguments, load_run
 from bridge.lifecycle import (EventLog, Lifecycle, RowLog, StopFlag, percentiles_us,
                               set_realtime_priority, write_json)
 from bridge.plant_link import PlantFinished, PlantLink, make_plant_link
+from smc_hil.paths import prepare_out_dir
 
 #: Time the controller waits for the very first cycle (plant FMU start-up, slow VMs) [s].
 FIRST_CYCLE_TIMEOUT_S = 60.0
@@ -165,22 +166,17 @@ Exit 3 if the measurements stopped for good.
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.epilog = EPILOG
-    parser.add_argument("--config", default=None, help="HIL config (default hil_configs/default.toml)")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config or scenario key (repeatable)")
-    parser.add_argument("--duration", type=float, default=None, help="simulated time [s]")
-    parser.add_argument("--out", default="runs/controller", help="folder for controller.csv, logs")
+    add_run_arguments(parser, "folder for controller.csv and logs", "runs/controller")
 
 
 def run(args: argparse.Namespace) -> int:
-    from controller.scenario import load_scenario, make_controller
+    from controller.scenario import make_controller
 
-    cfg = load_hil_config(args.config, args.set, args.duration)
-    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
+    cfg, scenario = load_run(args)
     ctrl = make_controller(scenario)
     link = make_plant_link(cfg, ctrl.measurement_names, ctrl.command_names)
     link.open()
     try:
-        return ControllerLoop(cfg, ctrl, link, Path(args.out)).run()
+        return ControllerLoop(cfg, ctrl, link, prepare_out_dir(args.out)).run()
     finally:
         link.close()

@@ -29,7 +29,7 @@ import numpy as np
 from tqdm import tqdm
 
 from bridge import codec as cc
-from bridge.hil_config import PROTOCOLS, child_args, load_hil_config
+from bridge.hil_config import PROTOCOLS, add_run_arguments, child_args, load_run
 from bridge.lifecycle import set_realtime_priority, write_json
 from bridge.transport import EmbeddedServer, is_real_bus, open_transport
 from smc_hil.cli import COMMANDS
@@ -335,26 +335,19 @@ error.
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from bridge.hil_config import config_index
     parser.epilog = EPILOG.format(configs=config_index())
-    parser.add_argument("--config", default=None, help="HIL config (default hil_configs/default.toml)")
-    parser.add_argument("--out", required=True, help="output folder")
-    parser.add_argument("--duration", type=float, default=None, help="simulated time [s]")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config key (bus., timing., ...) or a scenario key")
+    add_run_arguments(parser, "output folder: result.csv, metrics.json, figures/, trace, logs")
 
 
 def run(args: argparse.Namespace) -> int:
     from bridge.fmu_plant import check_parameters
-    from bridge.hil_config import scenario_overrides
-    from controller.scenario import load_scenario
     from smc_hil.paths import prepare_out_dir
 
-    cfg = load_hil_config(args.config, args.set, args.duration)
+    cfg, scenario = load_run(args)
     if cfg["bus"]["protocol"] == "cia402" and is_real_bus(cfg["bus"]):
         raise UserError(f"{cfg['_source']}: bus: {cfg['bus']['transport']} "
                         f"{cfg['bus']['channel']!r} is a real bus and `hil` would put simulated "
                         "drives on it; against real drives run `smc-hil controller --config "
                         "FILE` (docs/deploying.md)")
-    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
     check_parameters(scenario.model, scenario.run["fmi_version"], scenario.fmu_params(),
                      scenario.source)
     n_cycles = round(scenario.run["duration_s"] * cfg["timing"]["rate_hz"])

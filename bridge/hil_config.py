@@ -13,9 +13,10 @@ scenario unchanged, as in ``smc-hil simulate``. The scenario's rate is the bus r
 
 from __future__ import annotations
 
+import argparse
 import textwrap
 from pathlib import Path
-from typing import Iterable
+from typing import Any, Iterable
 
 from smc_hil import CONFIG_DIR
 from smc_hil.config import Field, Schema, apply_overrides, check, load_toml
@@ -150,3 +151,25 @@ def child_args(cfg: dict) -> list[str]:
     for item in items:
         args += ["--set", item]
     return args
+
+
+def add_run_arguments(parser: argparse.ArgumentParser, out_help: str,
+                      out_default: str | None = None) -> None:
+    """The options every HIL-side subcommand takes: --config, --set, --duration, --out."""
+    parser.add_argument("--config", default=None, metavar="FILE",
+                        help="HIL config (default hil_configs/default.toml)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config key (bus., timing., ...) or a scenario key "
+                             "(repeatable)")
+    parser.add_argument("--duration", type=float, default=None, metavar="S",
+                        help="simulated time [s]")
+    parser.add_argument("--out", default=out_default, required=out_default is None,
+                        metavar="DIR", help=out_help)
+
+
+def load_run(args: argparse.Namespace) -> tuple[dict, Any]:
+    """The checked HIL config and its scenario (rate and duration from the config)."""
+    from controller.scenario import load_scenario
+
+    cfg = load_hil_config(args.config, args.set, args.duration)
+    return cfg, load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))

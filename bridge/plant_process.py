@@ -30,11 +30,12 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 from bridge import codec as cc
-from bridge.hil_config import load_hil_config, scenario_overrides
+from bridge.hil_config import add_run_arguments, load_run
 from bridge.lifecycle import (EventLog, Lifecycle, Pacer, RowLog, StopFlag, percentiles_us,
                               reduce_timer_slack, set_realtime_priority, write_json)
 from bridge.sync_policy import SyncCommandPolicy
 from bridge.transport import Transport, open_transport
+from smc_hil.paths import prepare_out_dir
 
 #: Delay between opening the bus and the first realtime deadline (peers settle) [s].
 REALTIME_START_DELAY_S = 0.2
@@ -316,22 +317,17 @@ DIR/plant_events.jsonl and DIR/plant_stats.json (cycles, deadline misses, latene
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.epilog = EPILOG
-    parser.add_argument("--config", default=None, help="HIL config (default hil_configs/default.toml)")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config or scenario key (repeatable)")
-    parser.add_argument("--duration", type=float, default=None, help="simulated time [s]")
-    parser.add_argument("--out", default="runs/plant", help="folder for plant.csv and logs")
+    add_run_arguments(parser, "folder for plant.csv and logs", "runs/plant")
 
 
 def run(args: argparse.Namespace) -> int:
-    from controller.scenario import load_scenario, make_controller
+    from controller.scenario import make_controller
 
-    cfg = load_hil_config(args.config, args.set, args.duration)
-    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
+    cfg, scenario = load_run(args)
     ctrl = make_controller(scenario)
     n_cycles = round(scenario.run["duration_s"] * cfg["timing"]["rate_hz"])
     with make_plant(scenario) as plant, open_transport(cfg["bus"]) as bus:
-        loop = PlantLoop(cfg, plant, bus, Path(args.out), ctrl.measurement_names,
+        loop = PlantLoop(cfg, plant, bus, prepare_out_dir(args.out), ctrl.measurement_names,
                          ctrl.command_names, ctrl.initial_command(), n_cycles)
         return loop.run()
 

@@ -10,8 +10,6 @@ import canopen
 
 from bridge.cia402.network import open_network
 
-from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
-from bridge.cia402.sim_drive import SimCell, SimDrive, SimForceSensor
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM_CONFIG = ROOT / "hil_configs" / "cia402-sim.toml"
@@ -51,16 +49,10 @@ def make_network(channel: str) -> canopen.Network:
     return open_network(can.Bus(interface="virtual", channel=channel))
 
 
-def sim_cell(network, cfg, plant, dt_s=1e-3):
-    c = cfg["cia402"]
-    drives = {n: SimDrive(network, c["drives"][n]["node_id"], AxisScaling.from_config(c["drives"][n]),
-                          c["sim"]["rpdo_timeout_syncs"]) for n in ("x", "y")}
-    s = c["sensor"]
-    sensor = SimForceSensor(network, s["node_id"], SensorScaling(s["counts_per_N"], s["direction"]),
-                            None if s["mode"] == "tpdo" else s["frame_cob_id"])
-    faults = {"kind": c["sim"]["fault_kind"], "axis": c["sim"]["fault_axis"],
-              "at_s": c["sim"]["fault_at_s"], "emcy_code": c["sim"]["emcy_code"]}
-    return SimCell(network, plant, Allocation(c["allocation"]["gamma"]), drives, sensor, dt_s, faults)
+def sim_cell(network, cfg, plant):
+    """The simulated cell as `smc-hil cia402-sim` builds it (the master's allocation gamma)."""
+    from bridge.cia402.sim_process import build_cell
+    return build_cell(network, cfg, plant, cfg["cia402"]["allocation"]["gamma"])
 
 
 def new_channel() -> str:

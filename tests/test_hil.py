@@ -4,7 +4,6 @@ watchdogs when the other process is killed. Each test starts real OS processes (
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys

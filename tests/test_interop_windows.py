@@ -14,7 +14,6 @@ import shutil
 import struct
 import subprocess
 import zipfile
-from pathlib import Path
 
 import pytest
 

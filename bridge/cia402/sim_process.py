@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 from bridge.cia402.network import close_network, open_network
 from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
 from bridge.cia402.sim_drive import SimCell, SimDrive, SimForceSensor
-from bridge.hil_config import load_hil_config, scenario_overrides
+from bridge.hil_config import add_run_arguments, load_run
+from smc_hil.paths import prepare_out_dir
 from bridge.lifecycle import RowLog, StopFlag, write_json
 from bridge.transport import open_transport
 
@@ -77,20 +77,14 @@ states, reactions).
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.epilog = EPILOG
-    parser.add_argument("--config", default=None, help="HIL config with bus.protocol = cia402")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    parser.add_argument("--duration", type=float, default=None, help="simulated time [s]")
-    parser.add_argument("--out", default="runs/plant", help="folder for plant.csv and stats")
+    add_run_arguments(parser, "folder for plant.csv and stats", "runs/plant")
 
 
 def run(args: argparse.Namespace) -> int:
     from bridge.plant_process import make_plant
-    from controller.scenario import load_scenario
 
-    cfg = load_hil_config(args.config, args.set, args.duration)
-    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    cfg, scenario = load_run(args)
+    out = prepare_out_dir(args.out)
     stop = StopFlag()
     with make_plant(scenario) as plant:
         network = open_network(open_transport(cfg["bus"]).bus)
