@@ -135,13 +135,27 @@ def export_all(out: str | Path, config: str | Path = DEFAULT_CONFIG) -> list[Pat
         return [export_model(Path(out), m, v, cfg, Path(tmp)) for m in MODELS for v in FMI_VERSIONS]
 
 
+EPILOG = """\
+writes, for ConstrainedRobot and FrictionDrive1D, FMI 2.0 and 3.0:
+  DIR/fmus/2.0/cs/linux64/smc-hil/<version>/<Model>/       <Model>.fmu, _in.csv, _ref.csv, _ref.opt
+  DIR/fmus/3.0/cs/x86_64-linux/smc-hil/<version>/<Model>/  (the same for FMI 3.0)
+the reference results come from running each FMU with FMPy on the inputs of _in.csv; Windows
+DLLs are added to the FMUs when x86_64-w64-mingw32-gcc is installed.
+example:
+  smc-hil export-fmus --out xc && python -m fmpy.cross_check.validate_vendor_repo xc
+"""
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", required=True, help="root of the cross-check tree (fmus/... below)")
-    parser.add_argument("--config", default=str(DEFAULT_CONFIG),
+    parser.epilog = EPILOG
+    parser.add_argument("--out", required=True, metavar="DIR",
+                        help="root of the cross-check tree (fmus/... below)")
+    parser.add_argument("--config", default=str(DEFAULT_CONFIG), metavar="FILE",
                         help="experiment and input signals (default: hil_configs/export-fmus.toml)")
 
 
 def run(args: argparse.Namespace) -> int:
-    for folder in export_all(args.out, args.config):
+    from smc_hil.paths import prepare_out_dir
+    for folder in export_all(prepare_out_dir(args.out), args.config):
         print(folder)
     return 0

@@ -46,7 +46,8 @@ def test_user_mistake_is_one_line_exit_2_and_writes_nothing(argv, message, tmp_p
     assert not out.exists()
 
 
-@pytest.mark.parametrize("command", [["simulate", "--scenario", "cartesian"], ["build-fmu"]])
+@pytest.mark.parametrize("command", [["simulate", "--scenario", "cartesian"], ["build-fmu"],
+                                     ["export-fmus"], ["hil"]])
 def test_unwritable_out_dir_is_a_user_error(command, tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("")
