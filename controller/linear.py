@@ -14,6 +14,8 @@ import math
 import control
 import numpy as np
 
+from controller.scenario import Scenario, robot_model
+
 
 def manifold_time_constant(c: float) -> float:
     """Time constant [s] of the error dynamics on the sliding manifold s = e' + c e = 0."""
@@ -36,16 +38,15 @@ def pid_margins(kp: float, ki: float, kd: float, num: list[float], den: list[flo
             "closed_loop_stable": bool(np.all(cl_poles.real < 0))}
 
 
-def linear_summary(scenario, kind: str) -> dict:
+def linear_summary(scenario: Scenario, kind: str) -> dict:
     """Metrics entries: manifold time constant, and the PID's margins for kind ``"pid"``."""
     d = scenario.data
     out: dict = {"manifold_time_constant_s": manifold_time_constant(d["surfaces"]["c"])}
     if kind != "pid":
         return out
     if scenario.family == "robot":
-        m = d["model"]
-        k = math.sqrt(1 + m["gamma"] ** 2)
-        num, den = [k / (m["m1"] + m["gamma"] ** 2 * m["m2"])], [1.0, 0.0, 0.0]
+        model = robot_model(d)
+        num, den = [model.k / model.m_star], [1.0, 0.0, 0.0]
         p = d["pid"]
         gains = (p["kp1"], p["ki1"], p["kd1"])
     else:
