@@ -108,7 +108,6 @@ class CartesianController:
         self._integral = 0.0
         self._prev = None  # integrand of s2 at the previous sample (None before the first)
         self._sig = {"s1": 0.0, "s2": 0.0, "q1_ref": 0.0, "lambda_ref": 0.0}
-        self._cmd = {"u1": self.law1.u, "u2": self.law2.u}
 
     def initial_command(self) -> dict[str, float]:
         """u(0): gravity compensation on u1 and the configured u2(0) [N]."""
@@ -133,9 +132,7 @@ class CartesianController:
         u2 = self.law2.step(s2, lam - lam_d, 0.0, dt)
         sig = self._sig
         sig["s1"], sig["s2"], sig["q1_ref"], sig["lambda_ref"] = s1, s2, qd, lam_d
-        cmd = self._cmd
-        cmd["u1"], cmd["u2"] = u1, u2
-        return dict(cmd)
+        return {"u1": u1, "u2": u2}
 
     def _integrate(self, smooth: float, held: float, dt: float) -> float:
         """Integral of (smooth - held) up to now: trapezoid on the smooth part, exact on the
