@@ -256,6 +256,11 @@ def robot_model(d: dict) -> RobotModel:
     return RobotModel(m["m1"], m["m2"], m["gamma"], m["mu"], m["g"])
 
 
+def robot_adaptation(d: dict) -> Adaptation | None:
+    """The adaptation gains of a robot scenario with ``surfaces.adaptive``, else None."""
+    return Adaptation(**d["adaptation"]) if d["surfaces"]["adaptive"] else None
+
+
 def robot_references(d: dict):
     """(q1d generator, lambda_d generator) of a robot scenario."""
     r, f = d["reference"], d["force_reference"]
@@ -273,10 +278,9 @@ def _robot_controller(d: dict, kind: str) -> CartesianController:
     law1 = _law(d, kind, "1", 1.0, Limits(lim["u1_min"], lim["u1_max"]))
     law2 = _law(d, kind, "2", -1.0, Limits(lim["u2_min"], lim["u2_max"]))
     surf = d["surfaces"]
-    adaptation = Adaptation(**d["adaptation"]) if surf["adaptive"] else None
     u0 = (model.g_star / model.k, d["initial"]["u2"])
     return CartesianController(model, q_ref, lam_ref, surf["c"], law1, law2, u0,
-                               surf["decoupling"], adaptation)
+                               surf["decoupling"], robot_adaptation(d))
 
 
 def _drive_controller(d: dict, kind: str) -> FrictionController:
@@ -298,10 +302,9 @@ def channel_conditions(scenario: Scenario) -> dict[str, tuple[_bounds.ChannelBou
     if scenario.family == "robot":
         surf, b = d["surfaces"], d["bounds"]
         q_ref, lam_ref = robot_references(d)
-        adaptation = Adaptation(**d["adaptation"]) if surf["adaptive"] else None
         chans = dict(zip(("1", "2"), _bounds.robot_bounds(
             robot_model(d), q_ref, lam_ref, scenario.run["duration_s"], surf["c"], sub["V_M2"],
-            b["accel_error"], b["mass_uncertainty"], adaptation, b["lambda_error"])))
+            b["accel_error"], b["mass_uncertainty"], robot_adaptation(d), b["lambda_error"])))
     else:
         m, b = d["model"], d["bounds"]
         chans = {"": _bounds.drive_bounds(m["m"], m["k_s"], m["b"], m["Cc"], m["Cs"], m["v_s"],
