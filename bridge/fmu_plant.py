@@ -31,6 +31,11 @@ from smc_hil.errors import ConfigError, SmcHilError, UserError
 OPEN_PLANTS: "weakref.WeakSet[FmuPlant]" = weakref.WeakSet()
 
 _STATUS = ("OK", "Warning", "Discard", "Error", "Fatal", "Pending")
+
+
+def _status_name(status: int) -> str:
+    """``"Error"`` for 3 etc.; an out-of-range status as its number."""
+    return _STATUS[status] if 0 <= status < len(_STATUS) else str(status)
 _libc = ctypes.CDLL(None)
 UNZIP_PREFIX = "smc_fmu_"
 
@@ -153,11 +158,14 @@ class FmuPlant:
 
     # ---- life cycle ----------------------------------------------------------------------
 
+    def _log(self, status: int, message: bytes) -> None:
+        self.messages.append(f"[{_status_name(status)}] {message.decode(errors='replace')}")
+
     def _log2(self, env, name, status, category, message) -> None:
-        self.messages.append(f"[{_STATUS[status] if 0 <= status < 6 else status}] {message.decode(errors='replace')}")
+        self._log(status, message)   # FMI 2 logger signature
 
     def _log3(self, env, status, category, message) -> None:
-        self.messages.append(f"[{_STATUS[status] if 0 <= status < 6 else status}] {message.decode(errors='replace')}")
+        self._log(status, message)   # FMI 3 logMessage signature
 
     def initialize(self, start_time: float = 0.0) -> None:
         """Instantiate the FMU, set the parameters and initialize it at ``start_time`` [s]."""
@@ -229,7 +237,7 @@ class FmuPlant:
 
     def _check(self, status: int, what: str) -> None:
         if status > 1:   # Discard, Error, Fatal
-            raise PlantError(self._describe(f"{what} returned {_STATUS[status] if status < 6 else status}"))
+            raise PlantError(self._describe(f"{what} returned {_status_name(status)}"))
 
     # ---- stepping ------------------------------------------------------------------------
 
