@@ -47,7 +47,6 @@ class LinkEvents:
     """What went wrong on the bus, for the run's report."""
 
     emcy: list[str] = field(default_factory=list)
-    faults: list[str] = field(default_factory=list)
     heartbeat_lost: list[str] = field(default_factory=list)
     missed_cycles: int = 0
     fault_resets: int = 0
@@ -213,19 +212,27 @@ class Cia402Link:
         self._fresh: set = set()
         self._expected: set = set()
         self._cond = threading.Condition()
-        self._last_permille = {n: 0 for n in self.drives}
+        self._last_permille = self._each(0)
         self._heartbeat = None
         for drive in self.drives.values():
             drive.node.emcy.add_callback(self._emcy_callback(drive.name))
 
     # -- set-up ------------------------------------------------------------------------------
-    def wait_for_nodes(self, timeout_s: float) -> None:
-        """Until every node answers an SDO read of 0x1000 (device type): drives boot slowly."""
+    def _nodes(self) -> list:
+        """The CANopen nodes the master talks to: both drives and, in tpdo mode, the sensor."""
         nodes = [d.node for d in self.drives.values()]
         if self.sensor.node is not None:
             nodes.append(self.sensor.node)
+        return nodes
+
+    def _each(self, value: int) -> dict[str, int]:
+        """The same controlword or target torque for every drive."""
+        return {n: value for n in self.drives}
+
+    def wait_for_nodes(self, timeout_s: float) -> None:
+        """Until every node answers an SDO read of 0x1000 (device type): drives boot slowly."""
         deadline = time.monotonic() + timeout_s
-        for node in nodes:
+        for node in self._nodes():
             while True:
                 try:
                     node.sdo[0x1000].raw
@@ -261,13 +268,10 @@ class Cia402Link:
             self._heartbeat = None
 
     def _watch_tpdos(self) -> None:
-        nodes = [d.node for d in self.drives.values()]
-        if self.sensor.node is not None:
-            nodes.append(self.sensor.node)
-        else:
+        if self.sensor.node is None:
             self._expected.add(("frame", 0))
             self.network.subscribe(self.cfg["sensor"]["frame_cob_id"], self._on_sensor_frame)
-        for node in nodes:
+        for node in self._nodes():
             for number, pdo_map in node.tpdo.map.items():
                 if pdo_map.enabled:
                     self._expected.add((node.id, number))
@@ -309,15 +313,12 @@ class Cia402Link:
         if self.pace is not None:
             self.pace()
         self.network.send_message(SYNC_COB_ID, b"")
-        deadline = time.monotonic() + self.cfg["tpdo_timeout_s"]
         with self._cond:
-            while not self._expected <= self._fresh:
-                left = deadline - time.monotonic()
-                if left <= 0 or not self._cond.wait(left):
-                    if not self._expected <= self._fresh:
-                        self.events.missed_cycles += 1
-                        return False
-        return True
+            complete = self._cond.wait_for(lambda: self._expected <= self._fresh,
+                                           self.cfg["tpdo_timeout_s"])
+        if not complete:
+            self.events.missed_cycles += 1
+        return complete
 
     def transition(self, target: str, reset_faults: bool = False) -> int:
         """Walk every drive to ``target``, one SYNC per step (canopen's State402 table);
@@ -327,7 +328,7 @@ class Cia402Link:
             if all(cw is None for cw in cws.values()):
                 return n_syncs
             cws = {n: target_cw(target) if cw is None else cw for n, cw in cws.items()}
-            self.sync(cws, {n: 0 for n in self.drives})
+            self.sync(cws, self._each(0))
         states = ", ".join(f"{n}: {d.state}" for n, d in self.drives.items())
         raise DriveError(f"drives did not reach {target} within "
                          f"{self.cfg['max_state_syncs']} SYNCs ({states})")
@@ -336,7 +337,7 @@ class Cia402Link:
         """Bring the drives to OPERATION ENABLED; the last SYNC samples the plant at t0."""
         self.configure()
         self.transition("SWITCHED ON")
-        self.sync({n: CW_ENABLE for n in self.drives}, {n: 0 for n in self.drives})
+        self.sync(self._each(CW_ENABLE), self._each(0))
         not_enabled = {n: d.state for n, d in self.drives.items() if d.state != "OPERATION ENABLED"}
         if not_enabled:
             raise DriveError(f"drives not in OPERATION ENABLED after enable: {not_enabled}")
@@ -345,7 +346,7 @@ class Cia402Link:
 
     def read_only(self) -> dict[str, float]:
         """Dry run: one SYNC with the drives left disabled; the measurement it returns."""
-        self.sync({n: State402.CW_DISABLE_VOLTAGE for n in self.drives}, {n: 0 for n in self.drives})
+        self.sync(self._each(State402.CW_DISABLE_VOLTAGE), self._each(0))
         return self.measurement()
 
     def axis_commands(self, command: Mapping[str, float]) -> dict[str, int]:
@@ -360,7 +361,7 @@ class Cia402Link:
     def command(self, command: Mapping[str, float]) -> None:
         """u1, u2 [N] to the drives' RPDOs, applied over the period that starts at the next SYNC."""
         self._last_permille = self.axis_commands(command)
-        self.send_rpdos({n: self.controlword for n in self.drives}, self._last_permille)
+        self.send_rpdos(self._each(self.controlword), self._last_permille)
 
     def exchange(self, command: Mapping[str, float]) -> dict[str, float] | None:
         """Apply u1, u2 [N] over the next period; the measurement one SYNC later (None: lost)."""
@@ -413,7 +414,7 @@ class Cia402Link:
         SYNCing while a drive ramps its torque down (0x605A/0x6085): synchronous drives need
         the SYNCs to go on, and the ramp is over when 0x6077 reads zero. Returns the SYNCs sent."""
         self.controlword = CW_QUICK_STOP
-        cws, zero = {n: CW_QUICK_STOP for n in self.drives}, {n: 0 for n in self.drives}
+        cws, zero = self._each(CW_QUICK_STOP), self._each(0)
         # The target stays what it was: the drive ramps from the torque it applies, not from 0.
         self.sync(cws, dict(self._last_permille))
         for n_syncs in range(1, self._ramp_syncs() + 1):
