@@ -92,8 +92,7 @@ class PlantLoop:
         self.applied = {n: float(initial_command.get(n, 0.0)) for n in self.cmd_names}
         self.fresh: dict[str, float] | None = None
         self.without_command = 0
-        self.sent_ns = 0
-        self.sent_ns_by_counter = [0] * 256  # realtime: publish time of cycle k at k mod 256
+        self.sent_ns_by_counter = [0] * 256  # publish time of cycle k at k mod 256 [ns]
         self.published_k = -1
         self.applied_k = -1
         self.armed = False  # realtime: the command watchdog arms with the first command
@@ -110,7 +109,7 @@ class PlantLoop:
     def publish(self, k: int, outputs: Mapping[str, float]) -> None:
         """HIL_SYNC(k) then the measurement frames of y(t_k)."""
         values = {**outputs, **self.applied}
-        self.sent_ns = self.sent_ns_by_counter[k % 256] = time.perf_counter_ns()
+        self.sent_ns_by_counter[k % 256] = time.perf_counter_ns()
         self.published_k = k
         self.bus.send(self.codec.encode(cc.SYNC, {"cycle_index": k}, counter=k))
         for frame in self.meas_frames:
@@ -132,7 +131,7 @@ class PlantLoop:
         return True
 
     def _on_frame(self, msg, k: int) -> None:
-        is_cmd = msg.arbitration_id == self.codec.frame(cc.COMMAND).frame_id
+        is_cmd = msg.arbitration_id == self.cmd_id
         decoded = self.codec.decode(msg, k if is_cmd else None)
         if decoded is None:
             if is_cmd and self.codec.receiver.last_reason == "stale":
@@ -140,7 +139,7 @@ class PlantLoop:
             return
         name, values = decoded
         if name == cc.COMMAND:
-            self.round_trip_ns.append(time.perf_counter_ns() - self.sent_ns)
+            self.round_trip_ns.append(time.perf_counter_ns() - self.sent_ns_by_counter[k % 256])
             self.fresh = {n: float(values[n]) for n in self.cmd_names}
         elif name == cc.CTRL_STATUS:
             self._on_status(values)
@@ -190,13 +189,9 @@ class PlantLoop:
             self.applied_k, self.applied = chosen
             self.without_command, self.armed = 0, True
             return
-        if self.applied_k < 0 and not self.armed:
+        if not self.armed:
             return  # as a drive its master has not enabled yet: hold u(0), watchdog not armed
-        self.without_command += 1
-        if self.without_command >= self.cfg["watchdog"]["command_cycles"]:
-            self.go_safe(k)
-            if self.cfg["watchdog"]["safe_action"] == "zero":
-                self.applied_k = -1
+        self.count_missing_command(k)
 
     # -- one cycle -------------------------------------------------------------------------
     def take_command(self, k: int) -> None:
@@ -204,15 +199,23 @@ class PlantLoop:
         if self.state.state is S.RUNNING and self.fresh is not None:
             self.applied, self.without_command = self.fresh, 0
         elif self.state.state is S.RUNNING:
-            self.without_command += 1
-            if self.without_command >= self.cfg["watchdog"]["command_cycles"]:
-                self.go_safe(k)
+            self.count_missing_command(k)
         self.fresh = None
 
+    def count_missing_command(self, k: int) -> None:
+        """Cycle k had no valid command: after ``watchdog.command_cycles`` such cycles in a
+        row, go safe."""
+        self.without_command += 1
+        if self.without_command >= self.cfg["watchdog"]["command_cycles"]:
+            self.go_safe(k)
+
     def go_safe(self, k: int) -> None:
+        """Latch the watchdog's safe action (zero: u = 0, no controller command acts; hold:
+        the last valid one) and report it."""
         action = self.cfg["watchdog"]["safe_action"]
         if action == "zero":
             self.applied = {n: 0.0 for n in self.cmd_names}
+            self.applied_k = -1
         self.state.to(S.SAFE_ZERO if action == "zero" else S.SAFE_HOLD, k=k,
                       reason=f"no valid command for {self.without_command} cycles")
         self.report(k)
