@@ -17,8 +17,9 @@ import os
 import shutil
 import tempfile
 import weakref
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import NamedTuple
 
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
@@ -93,6 +94,14 @@ def sweep_orphans() -> list[Path]:
 
 def _remove_unzip_dir(path: str) -> None:
     shutil.rmtree(path, ignore_errors=True)
+
+
+class _StateApi(NamedTuple):
+    get: Callable
+    set: Callable
+    free: Callable
+    serialize: Callable
+    deserialize: Callable
 
 
 class PlantError(SmcHilError):
@@ -285,41 +294,40 @@ class FmuPlant:
 
     # ---- FMU state -----------------------------------------------------------------------
 
+    def _state_api(self) -> _StateApi:
+        """FMPy's FMU-state calls of this FMI version (the names differ in case only)."""
+        f = self._fmu
+        if self.fmi_version == "2.0":
+            return _StateApi(f.getFMUstate, f.setFMUstate, f.freeFMUstate, f.serializeFMUstate,
+                             f.deSerializeFMUstate)
+        return _StateApi(f.getFMUState, f.setFMUState, f.freeFMUState, f.serializeFMUState,
+                         f.deserializeFMUState)
+
     def get_state(self) -> bytes:
         """Serialized FMU state (time, integrator state, inputs, parameters) as bytes."""
         self._require()
-        f = self._fmu
-        state = self._guarded(f.getFMUstate if self.fmi_version == "2.0" else f.getFMUState)
+        api = self._state_api()
+        state = self._guarded(api.get)
         try:
-            ser = f.serializeFMUstate(state) if self.fmi_version == "2.0" else f.serializeFMUState(state)
-            return bytes(ser)
+            return bytes(self._guarded(lambda: api.serialize(state)))
         finally:
-            (f.freeFMUstate if self.fmi_version == "2.0" else f.freeFMUState)(state)
+            api.free(state)
 
     def set_state(self, state: bytes) -> None:
         """Restore a state returned by :meth:`get_state` (same model and FMI version)."""
         self._require()
-        f = self._fmu
-        if self.fmi_version == "2.0":
-            s = self._guarded(lambda: f.deSerializeFMUstate(state))
-            try:
-                self._guarded(lambda: f.setFMUstate(s))
-            finally:
-                f.freeFMUstate(s)
-        else:
-            s = self._guarded(lambda: f.deserializeFMUState(state))
-            try:
-                self._guarded(lambda: f.setFMUState(s))
-            finally:
-                f.freeFMUState(s)
+        api = self._state_api()
+        s = self._guarded(lambda: api.deserialize(state))
+        try:
+            self._guarded(lambda: api.set(s))
+        finally:
+            api.free(s)
         # the inputs held in the restored state become the ones the next step() starts from
-        vals = (ctypes.c_double * len(self.input_names))()
         n = len(self.input_names)
         if self.fmi_version == "2.0":
-            self._raw_get(self._c, self._in_vr, n, vals)
+            self._check(self._raw_get(self._c, self._in_vr, n, self._in_val), "fmi2GetReal")
         else:
-            self._raw_get(self._c, self._in_vr, n, vals, n)
-        ctypes.memmove(self._in_val, vals, ctypes.sizeof(vals))
+            self._check(self._raw_get(self._c, self._in_vr, n, self._in_val, n), "fmi3GetFloat64")
 
     def close(self) -> None:
         """Terminate and free the instance, unload the library, remove the unzipped files."""
