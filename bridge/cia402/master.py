@@ -26,7 +26,7 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from bridge.cia402 import od as odefs
 from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
-from bridge.cia402.sim_drive import HEARTBEAT_BASE, SYNC_COB_ID
+from bridge.cia402.od import HEARTBEAT_BASE, SYNC_COB_ID
 from smc_hil.errors import UserError
 
 log = logging.getLogger(__name__)

@@ -39,6 +39,13 @@ SUPPORTED_TORQUE_MODES = 0x0008 | 0x0200
 #: Manufacturer-specific object of the simulated force sensor: force in sensor counts.
 FORCE_OBJECT = 0x2000
 
+#: CiA 301 predefined connection set: COB-IDs (function code, + node-ID where per node).
+NMT_COB_ID = 0x000
+SYNC_COB_ID = 0x080
+TPDO1_BASE = 0x180   # TPDO n: TPDO1_BASE + 0x100 (n - 1) + node-ID
+RPDO1_BASE = 0x200   # RPDO n: RPDO1_BASE + 0x100 (n - 1) + node-ID
+HEARTBEAT_BASE = 0x700
+
 N_PDO = 2  # two RPDOs and two TPDOs are enough for 402 torque control
 
 
@@ -83,8 +90,8 @@ def _communication_profile(node_id: int, device_type: int) -> ObjectDictionary:
     rec.add_member(_var("Highest sub-index supported", 0x1016, 0, U8, 1, "ro"))
     rec.add_member(_var("Consumer heartbeat time 1", 0x1016, 1, U32, 0))
     od.add_object(rec)
-    _add_pdo_records(od, node_id, 0x1400, 0x1600, 0x200, "RPDO")
-    _add_pdo_records(od, node_id, 0x1800, 0x1A00, 0x180, "TPDO")
+    _add_pdo_records(od, node_id, 0x1400, 0x1600, RPDO1_BASE, "RPDO")
+    _add_pdo_records(od, node_id, 0x1800, 0x1A00, TPDO1_BASE, "TPDO")
     return od
 
 

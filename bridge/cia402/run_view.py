@@ -13,11 +13,10 @@ from __future__ import annotations
 import can
 import numpy as np
 
-from bridge.cia402.sim_drive import SYNC_COB_ID
+from bridge.cia402.od import SYNC_COB_ID, TPDO1_BASE
 
 #: Statusword bits 0-3, 5, 6 and the pattern of OPERATION ENABLED (CiA 402 table 30).
 STATE_MASK, ENABLED_PATTERN = 0x6F, 0x27
-TPDO1_BASE = 0x180
 
 
 class Cia402RunView:

@@ -32,14 +32,11 @@ import canopen
 
 from bridge.cia402 import od as odefs
 from bridge.cia402 import state402 as sm
+from bridge.cia402.od import HEARTBEAT_BASE, NMT_COB_ID, SYNC_COB_ID
 from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
 
 log = logging.getLogger(__name__)
 
-SYNC_COB_ID = 0x80
-NMT_COB_ID = 0x000
-EMCY_GENERIC = 0x1000  # CiA 301 generic error; the injected fault's code comes from config
-HEARTBEAT_BASE = 0x700
 #: Period of the heartbeat-consumer check [s]; a loss is detected within consumer time + this.
 HEARTBEAT_POLL_S = 0.005
 
@@ -314,9 +311,7 @@ class SimCell:
         if self.released:
             tau = {axis: d.scaling.permille_to_force(torque[axis]) for axis, d in self.drives.items()}
             self.applied = self.allocation.inputs(tau)
-            # Row k as in every plant.csv: y(t_k) and the u that acts over [t_k, t_k+1).
-            self.rows.append({"k": self.k, "t": self.t, **self.plant.outputs(),
-                              **{f"{n}_applied": v for n, v in self.applied.items()}})
+            self.rows.append(self._row())
             self.plant.step(self.t, self.dt_s, self.applied)
             self.k += 1
         for d in self.drives.values():
@@ -326,12 +321,14 @@ class SimCell:
             self.released = True  # brakes open: the plant starts at t0 = 0 on this SYNC
         self._publish(torque)
 
-    def final_row(self) -> dict[str, float] | None:
-        """The last row of plant.csv, y(t_n), with the torque still applied (None: never ran)."""
-        if not self.released:
-            return None
+    def _row(self) -> dict[str, float]:
+        """Row k as in every plant.csv: y(t_k) and the u1, u2 [N] that act over [t_k, t_k+1)."""
         return {"k": self.k, "t": self.t, **self.plant.outputs(),
                 **{f"{n}_applied": v for n, v in self.applied.items()}}
+
+    def final_row(self) -> dict[str, float] | None:
+        """The last row of plant.csv, y(t_n), with the torque still applied (None: never ran)."""
+        return self._row() if self.released else None
 
     def _inject_faults(self) -> None:
         kind = self.faults.get("kind", "none")
