@@ -113,7 +113,9 @@ class SensorScaling:
     direction: int = 1
 
     def counts_to_force(self, counts: int) -> float:
+        """lambda [N] of a sensor reading in counts."""
         return self.direction * counts / self.counts_per_N
 
     def force_to_counts(self, force_N: float) -> int:
+        """Sensor counts for lambda [N], rounded (used by the simulated sensor)."""
         return round(self.direction * force_N * self.counts_per_N)

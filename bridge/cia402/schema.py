@@ -104,6 +104,9 @@ SAFETY = {
 #: Sections this module adds to the one config schema (bridge.hil_config.SCHEMA); both may be
 #: absent as a whole. [safety] applies to every protocol.
 SECTIONS = {"cia402": OptionalTable(CIA402), "safety": OptionalTable(SAFETY)}
+#: What every node-ID clash is told to use instead.
+UNIQUE_NODE_ID = "a node-ID different from every other node"
+
 
 def validate(cfg: dict, source: str) -> None:
     """Rules across sections of a checked config (raise ConfigError naming key and value)."""
@@ -128,15 +131,15 @@ def _cross_checks(c: dict, source: str) -> None:
     x, y = c["drives"]["x"]["node_id"], c["drives"]["y"]["node_id"]
     if x == y:
         raise ConfigError(source, "cia402.drives.y.node_id", f"value {y} is also drives.x.node_id",
-                          "a node-ID different from every other node")
+                          UNIQUE_NODE_ID)
     s = c["sensor"]
     if s["mode"] == "tpdo" and s["node_id"] in (x, y):
         raise ConfigError(source, "cia402.sensor.node_id", f"value {s['node_id']} is a drive's node-ID",
-                          "a node-ID different from every other node")
+                          UNIQUE_NODE_ID)
     ids = {x, y} | ({s["node_id"]} if s["mode"] == "tpdo" else set())
     if c["master_node_id"] in ids:
         raise ConfigError(source, "cia402.master_node_id", f"value {c['master_node_id']} is "
-                          "also a drive's or the sensor's node-ID", "a node-ID different from every other node")
+                          "also a drive's or the sensor's node-ID", UNIQUE_NODE_ID)
     if c["master_heartbeat_ms"] >= c["master_heartbeat_timeout_ms"]:
         raise ConfigError(source, "cia402.master_heartbeat_timeout_ms",
                           f"value {c['master_heartbeat_timeout_ms']!r} is not above master_heartbeat_ms",
