@@ -29,7 +29,7 @@ import numpy as np
 from tqdm import tqdm
 
 from bridge import codec as cc
-from bridge.hil_config import PROTOCOLS, add_run_arguments, child_args, load_run
+from bridge.hil_config import PROTOCOLS, add_run_arguments, child_args, cycle_count, load_run
 from bridge.lifecycle import set_realtime_priority, write_json
 from bridge.transport import EmbeddedServer, is_real_bus, open_transport
 from smc_hil.cli import COMMANDS
@@ -249,18 +249,19 @@ def _read_rows(path: Path) -> list[dict[str, float]]:
 def hil_series(plant_rows: list[dict], ctrl_rows: list[dict], codec: cc.Codec,
                dt: float) -> dict[str, np.ndarray]:
     """simulate's series from the children's logs, one row per plant sample t_k up to the
-    last one the controller answered: plant outputs at t_k, u_k as the plant receives it (the controller's
-    command through the codec), the controller's signals, and the plant's applied u and safe
-    flag."""
+    last one the controller answered: plant outputs at t_k, u_k as the plant receives it (the
+    controller's command through the codec), the controller's signals, and the plant's applied
+    u and safe flag; ``dt`` is the cycle period [s]."""
     by_k = {int(r["k"]): r for r in ctrl_rows}
     last_k = max(by_k, default=-1)
+    cmd_names = codec.payload_names(cc.COMMAND)  # u1, u2 [N]
     rows = []
     for prow in plant_rows:
         if int(prow["k"]) > last_k:
             break
         # Realtime: a cycle the plant skipped (deadline miss) has no controller row: NaN there.
         crow = by_k.get(int(prow["k"]), {})
-        cmd = codec.quantize_command({n: crow[n] for n in ("u1", "u2", "u") if n in crow})
+        cmd = codec.quantize_command({n: crow[n] for n in cmd_names if n in crow})
         rows.append({**crow, **prow, **cmd, "time": int(prow["k"]) * dt})
     names = list(dict.fromkeys(c for r in rows for c in r if c not in ("k", "t")))
     return {n: np.array([r.get(n, np.nan) for r in rows], dtype=float) for n in names}
@@ -276,9 +277,8 @@ def collect(out: Path, cfg: dict, bus_cycles: int | None = None,
     from bridge.results import write_results
 
     view = run_view(cfg)
-    series = view.series(_read_rows(out / "plant.csv"),
-                                  _read_rows(out / "controller.csv"),
-                                  1.0 / cfg["timing"]["rate_hz"])
+    series = view.series(_read_rows(out / "plant.csv"), _read_rows(out / "controller.csv"),
+                         1.0 / cfg["timing"]["rate_hz"])
     metadata = {**timing_metrics(out, cfg), "scenario": cfg["run"]["scenario"],
                 "config": cfg["_source"], "rate_hz": cfg["timing"]["rate_hz"],
                 **(run_metadata or {})}
@@ -350,7 +350,7 @@ def run(args: argparse.Namespace) -> int:
                         "FILE` (docs/deploying.md)")
     check_parameters(scenario.model, scenario.run["fmi_version"], scenario.fmu_params(),
                      scenario.source)
-    n_cycles = round(scenario.run["duration_s"] * cfg["timing"]["rate_hz"])
+    n_cycles = cycle_count(cfg, scenario)
     out = prepare_out_dir(args.out)
     run_ = HilRun(cfg, out, n_cycles, scenario_metadata(scenario))
     status = run_.run()

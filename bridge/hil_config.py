@@ -142,6 +142,12 @@ def scenario_overrides(cfg: dict) -> list[str]:
     return items
 
 
+def cycle_count(cfg: dict, scenario: Any) -> int:
+    """Cycles of the run: the scenario's duration [s] (set from run.duration_s) times
+    timing.rate_hz [Hz]."""
+    return round(scenario.run["duration_s"] * cfg["timing"]["rate_hz"])
+
+
 def child_args(cfg: dict) -> list[str]:
     """Command-line arguments that make a child process resolve the same config as ``cfg``."""
     args = ["--config", cfg["_source"]]

@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 from bridge import codec as cc
-from bridge.hil_config import add_run_arguments, load_run
+from bridge.hil_config import add_run_arguments, cycle_count, load_run
 from bridge.lifecycle import (EventLog, Lifecycle, Pacer, RowLog, StopFlag, percentiles_us,
                               reduce_timer_slack, set_realtime_priority, write_json)
 from bridge.sync_policy import SyncCommandPolicy
@@ -328,7 +328,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg, scenario = load_run(args)
     ctrl = make_controller(scenario)
-    n_cycles = round(scenario.run["duration_s"] * cfg["timing"]["rate_hz"])
+    n_cycles = cycle_count(cfg, scenario)
     with make_plant(scenario) as plant, open_transport(cfg["bus"]) as bus:
         loop = PlantLoop(cfg, plant, bus, prepare_out_dir(args.out), ctrl.measurement_names,
                          ctrl.command_names, ctrl.initial_command(), n_cycles)

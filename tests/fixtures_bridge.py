@@ -14,7 +14,7 @@ import pytest
 
 from bridge import codec as cc
 from bridge.codec import Codec
-from bridge.hil_config import load_hil_config, scenario_overrides
+from bridge.hil_config import cycle_count, load_hil_config, scenario_overrides
 from bridge.transport import OPEN_TRANSPORTS, EmbeddedServer
 
 __all__ = ["bridge_leak_check", "codec", "embedded_server", "child_pids", "virtual_bus_cfg"]
@@ -116,7 +116,7 @@ def run_loops_in_process(tmp_path: Path, cfg: dict, plant_cls, link_cls) -> tupl
 
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
     ctrl = make_controller(scenario)
-    n_cycles = round(scenario.run["duration_s"] * cfg["timing"]["rate_hz"])
+    n_cycles = cycle_count(cfg, scenario)
     link = link_cls(cfg, ctrl.measurement_names, ctrl.command_names)
     link.open()
     result: dict = {}
