@@ -23,12 +23,13 @@
 
 static int rk4(const SwitchPhysics *p, const void *md, int sigma, double x, double v, double h,
                double *xo, double *vo) {
+    /* stage i: velocity v_i and acceleration a_i = accel(x_i, v_i) */
     double a1, a2, a3, a4;
     if (p->slipAccel(md, x, v, sigma, &a1)) return 1;
-    if (p->slipAccel(md, x + 0.5 * h * v, v + 0.5 * h * a1, sigma, &a2)) return 1;
     double v2 = v + 0.5 * h * a1;
-    if (p->slipAccel(md, x + 0.5 * h * v2, v + 0.5 * h * a2, sigma, &a3)) return 1;
+    if (p->slipAccel(md, x + 0.5 * h * v, v2, sigma, &a2)) return 1;
     double v3 = v + 0.5 * h * a2;
+    if (p->slipAccel(md, x + 0.5 * h * v2, v3, sigma, &a3)) return 1;
     double v4 = v + h * a3;
     if (p->slipAccel(md, x + h * v3, v4, sigma, &a4)) return 1;
     *xo = x + h / 6.0 * (v + 2.0 * v2 + 2.0 * v3 + v4);
