@@ -56,7 +56,7 @@ class Codec:
             self.db = cantools.database.load_file(str(dbc_path))
         except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
             raise ConfigError(str(dbc_path), "(file)", f"cannot load DBC: {exc}") from None
-        self.fd = fd
+        self.dbc_path, self.fd = Path(dbc_path), fd
         self.clamps: Counter[str] = Counter()
         self.quantize_clamps = 0
         self.receiver = E2EReceiver()
@@ -80,7 +80,7 @@ class Codec:
                   and names & {s.name for s in m.signals}]
         missing = names - {s.name for m in frames for s in m.signals}
         if missing:
-            raise ConfigError(str(DEFAULT_DBC.name), sender, f"no frame carries {sorted(missing)}",
+            raise ConfigError(self.dbc_path.name, sender, f"no frame carries {sorted(missing)}",
                               "signals of the DBC")
         return tuple(m.name for m in frames)
 

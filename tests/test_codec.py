@@ -83,6 +83,14 @@ def test_unknown_measurement_name_is_a_config_error(codec):
         codec.data_frames(cc.PLANT, ["x1"])
 
 
+def test_unknown_name_error_names_the_dbc_in_use(tmp_path):
+    from smc_hil.errors import ConfigError
+    other = tmp_path / "rig.dbc"
+    other.write_text(cc.DEFAULT_DBC.read_text())
+    with pytest.raises(ConfigError, match=r"^rig\.dbc: PLANT: no frame carries \['x1'\]"):
+        Codec(other).data_frames(cc.PLANT, ["x1"])
+
+
 def test_unknown_frame_is_counted_not_decoded(codec):
     import can
     assert codec.decode(can.Message(arbitration_id=0x7FF, data=bytes(8))) is None
