@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import itertools
+from contextlib import contextmanager
 from pathlib import Path
 
 import can
 import canopen
 
-from bridge.cia402.network import open_network
+from bridge.cia402.network import close_network, open_network
 
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -40,11 +41,6 @@ class MassOnLine:
                 "lambda": self.u2 - self.w}
 
 
-def load_cia402(overrides=()) -> dict:
-    """The resolved cia402-sim config (the bus is not used by the in-process tests)."""
-    return hil_cfg(overrides)
-
-
 def make_network(channel: str) -> canopen.Network:
     return open_network(can.Bus(interface="virtual", channel=channel))
 
@@ -59,6 +55,25 @@ def new_channel() -> str:
     return f"cia402-test-{next(_channels)}"
 
 
+@contextmanager
+def master_and_cell(cfg, plant=None, period_s=None):
+    """A simulated cell and a bare Cia402Link master on a fresh in-process virtual bus;
+    yields (cell, link, plant) and tears both down, networks last."""
+    from bridge.cia402.master import Cia402Link
+    channel = new_channel()
+    sim_net, master_net = make_network(channel), make_network(channel)
+    plant = plant or MassOnLine(gamma=cfg["cia402"]["allocation"]["gamma"])
+    cell = sim_cell(sim_net, cfg, plant)
+    link = Cia402Link(master_net, cfg["cia402"], period_s)
+    try:
+        yield cell, link, plant
+    finally:
+        link.stop_heartbeat()
+        cell.close()
+        close_network(master_net)
+        close_network(sim_net)
+
+
 def hil_cfg(overrides=(), transport=("virtual", None)) -> dict:
     """The resolved cia402-sim config on an in-process virtual bus (or a given socketcan channel)."""
     from bridge.hil_config import load_hil_config
@@ -71,14 +86,12 @@ def run_link(cfg, command=lambda k: {"u1": 2.0, "u2": 3.0}, plant=None, cycles=N
     """Sim cell + Cia402PlantLink on cfg's bus; drive it like the controller process does.
     Returns (link stats, cell, plant, number of cycles served)."""
     from bridge.cia402.link import Cia402PlantLink
-    from bridge.cia402.sim_process import build_cell
     from bridge.plant_link import PlantFinished
     from bridge.transport import open_transport
-    from bridge.cia402.network import close_network
 
     plant = plant or MassOnLine(gamma=cfg["cia402"]["allocation"]["gamma"])
     sim_net = open_network(open_transport(cfg["bus"]).bus)
-    cell = build_cell(sim_net, cfg, plant, cfg["cia402"]["allocation"]["gamma"])
+    cell = sim_cell(sim_net, cfg, plant)
     link = Cia402PlantLink(cfg, ("q1", "q1_dot", "lambda", "u2"), ("u1", "u2"))
     if cycles is not None:
         link.n_cycles = cycles

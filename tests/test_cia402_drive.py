@@ -8,10 +8,8 @@ import math
 import pytest
 
 from bridge.cia402 import state402 as sm
-from bridge.cia402.master import Cia402Link
-from bridge.cia402.network import close_network
 from bridge.cia402.scaling import Allocation, AxisScaling
-from cia402_helpers import MassOnLine, load_cia402, make_network, new_channel, sim_cell
+from cia402_helpers import hil_cfg, master_and_cell
 
 
 def test_state_machine_walks_up_and_down():
@@ -70,17 +68,9 @@ def test_axis_scaling_units():
 
 @pytest.fixture
 def cell_and_link():
-    cfg = load_cia402()
-    channel = new_channel()
-    sim_net, master_net = make_network(channel), make_network(channel)
-    plant = MassOnLine(gamma=cfg["cia402"]["allocation"]["gamma"])
-    cell = sim_cell(sim_net, cfg, plant)
-    link = Cia402Link(master_net, cfg["cia402"])
-    yield cell, link, plant, cfg
-    link.stop_heartbeat()
-    cell.close()
-    close_network(master_net)
-    close_network(sim_net)
+    cfg = hil_cfg()
+    with master_and_cell(cfg) as (cell, link, plant):
+        yield cell, link, plant, cfg
 
 
 def test_bring_up_reaches_operation_enabled_with_configured_objects(cell_and_link):
@@ -123,7 +113,7 @@ def test_constant_command_moves_the_mass_as_predicted(cell_and_link):
 def test_run_view_counts_syncs_once_both_drives_are_enabled():
     import can
     from bridge.cia402.run_view import Cia402RunView
-    view = Cia402RunView(load_cia402())
+    view = Cia402RunView(hil_cfg())
     sync = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)
 
     def status(node, sw):

@@ -8,7 +8,7 @@ from __future__ import annotations
 import pytest
 
 from bridge.cia402 import state402 as sm
-from cia402_helpers import hil_cfg, run_link
+from cia402_helpers import hil_cfg, master_and_cell, run_link
 
 FAULT_AT = ["cia402.sim.fault_axis=\"x\"", "cia402.sim.fault_at_s=0.1"]
 
@@ -175,16 +175,10 @@ def test_quick_stop_ramps_the_torque_down_at_the_configured_slope(option):
     assert len(expected) >= 3 and all(abs(v) < 1e-9 for v in ramp[len(expected):])
 
 
-def _master_and_cell(overrides):
-    from bridge.cia402.master import Cia402Link
-    from cia402_helpers import MassOnLine, make_network, new_channel, sim_cell
+def _heartbeat_cfg(overrides):
     # 300 ms: well above the scheduling stalls of a loaded 2-core machine (no false loss)
-    cfg = hil_cfg(["cia402.master_heartbeat_ms=10", "cia402.master_heartbeat_timeout_ms=300",
-                   *overrides])
-    channel = new_channel()
-    sim_net, master_net = make_network(channel), make_network(channel)
-    cell = sim_cell(sim_net, cfg, MassOnLine())
-    return cfg, cell, Cia402Link(master_net, cfg["cia402"], 1e-3), (sim_net, master_net)
+    return hil_cfg(["cia402.master_heartbeat_ms=10", "cia402.master_heartbeat_timeout_ms=300",
+                    *overrides])
 
 
 def _wait_for(predicate, timeout_s=3.0):
@@ -198,9 +192,8 @@ def _wait_for(predicate, timeout_s=3.0):
 @pytest.mark.parametrize("option,state", [(3, sm.QUICK_STOP), (1, sm.FAULT_REACTION),
                                           (2, sm.DISABLED)])
 def test_drives_react_to_a_lost_master_heartbeat_as_0x6007_says(option, state):
-    from bridge.cia402.network import close_network
-    cfg, cell, link, nets = _master_and_cell([f"cia402.abort_connection_option={option}"])
-    try:
+    cfg = _heartbeat_cfg([f"cia402.abort_connection_option={option}"])
+    with master_and_cell(cfg, period_s=1e-3) as (cell, link, _):
         link.start()
         for _ in range(20):
             link.exchange({"u1": 1.0, "u2": 1.0})
@@ -216,24 +209,18 @@ def test_drives_react_to_a_lost_master_heartbeat_as_0x6007_says(option, state):
         assert "0x6007 = %d, OPERATION ENABLED -> %s" % (option, state) in cell.reactions[0]
         if option == 1:
             assert cell.drives["x"].get(0x603F) == 0x8130  # EMCY: heartbeat error
-    finally:
-        cell.close()
-        for net in nets:
-            close_network(net)
 
 
 def test_an_orderly_stop_is_no_lost_master():
     import time
-    from bridge.cia402.network import close_network
-    cfg, cell, link, nets = _master_and_cell([])
-    try:
+    cfg = _heartbeat_cfg([])
+    consumer_s = cfg["cia402"]["master_heartbeat_timeout_ms"] / 1000
+    with master_and_cell(cfg, period_s=1e-3) as (cell, link, _):
         link.start()
         link.exchange({"u1": 1.0, "u2": 1.0})
+        assert {d.consumer_s for d in cell.drives.values()} == {consumer_s}  # armed, watching
         link.stop()  # NMT pre-operational first, then the heartbeat stops
-        time.sleep(0.6)
+        # Only an absence can show it: twice the consumer time without a heartbeat.
+        time.sleep(2 * consumer_s)
         assert cell.reactions == []
         assert {d.machine.state for d in cell.drives.values()} == {sm.DISABLED}
-    finally:
-        cell.close()
-        for net in nets:
-            close_network(net)
