@@ -50,6 +50,18 @@ def test_lockstep_over_embedded_equals_in_process_loop(tmp_path):
     assert metrics["timing"]["round_trip_us"]["p50_us"] > 0
 
 
+def test_lockstep_with_can_fd_over_embedded_equals_in_process_loop(tmp_path):
+    """``bus.fd = true``: the DBC's frames go as CAN FD with bit-rate switch (the hub forwards
+    the FD flags), and the run still equals simulate bit for bit."""
+    proc = run_hil(tmp_path, "--duration", "0.2", "--set", "bus.fd=true")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert_equals_simulate(tmp_path, None, 0.2)
+    frames = list(can.BLFReader(str(tmp_path / "trace.blf")))
+    assert len(frames) > 4 * 200 and all(m.is_fd and m.bitrate_switch for m in frames)
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert sum(metrics["timing"]["frames_rejected"].values()) == 0
+
+
 @pytest.mark.vcan
 def test_lockstep_over_socketcan_equals_in_process_loop(tmp_path, vcan_channel):
     config = str(Path(cc.DEFAULT_DBC).parent / "vcan.toml")
