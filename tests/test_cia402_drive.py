@@ -16,9 +16,10 @@ def test_state_machine_walks_up_and_down():
     m = sm.DriveStateMachine()
     m.power_on()
     assert m.state == sm.DISABLED
-    for cw, state in ((0x06, sm.READY), (0x07, sm.SWITCHED_ON), (0x0F, sm.ENABLED),
-                      (0x02, sm.QUICK_STOP), (0x0F, sm.ENABLED), (0x00, sm.DISABLED)):
-        assert m.apply(cw) == state
+    # One sequence (each step starts where the last ended): compared whole, a wrong step shows
+    # the walk around it.
+    walk = [m.apply(cw) for cw in (0x06, 0x07, 0x0F, 0x02, 0x0F, 0x00)]
+    assert walk == [sm.READY, sm.SWITCHED_ON, sm.ENABLED, sm.QUICK_STOP, sm.ENABLED, sm.DISABLED]
     assert not m.torque_enabled
 
 
@@ -78,15 +79,20 @@ def test_bring_up_reaches_operation_enabled_with_configured_objects(cell_and_lin
     meas = link.start()
     assert {n: d.state for n, d in link.drives.items()} == {"x": "OPERATION ENABLED",
                                                             "y": "OPERATION ENABLED"}
-    for name, drive in cell.drives.items():
-        assert drive.get(0x6061) == 10  # cyclic synchronous torque
-        assert drive.get(0x6007) == cfg["cia402"]["abort_connection_option"]
-        assert drive.get(0x1017) == cfg["cia402"]["heartbeat_ms"]
-        rpdo = [(v.index, v.subindex) for v in drive.node.rpdo[1]]
-        tpdo = [[v.index for v in drive.node.tpdo[n]] for n in (1, 2)]
-        assert rpdo == [(0x6040, 0), (0x6071, 0)]
-        assert tpdo == [[0x6041, 0x6077], [0x6064, 0x606C]]
-        assert drive.node.rpdo[1].trans_type == 1
+    # What each simulated drive holds after the SDO configuration, both drives in one compare.
+    configured = {name: {"0x6061": drive.get(0x6061), "0x6007": drive.get(0x6007),
+                         "0x1017": drive.get(0x1017),
+                         "rpdo1": [(v.index, v.subindex) for v in drive.node.rpdo[1]],
+                         "tpdo": [[v.index for v in drive.node.tpdo[n]] for n in (1, 2)],
+                         "rpdo1 trans_type": drive.node.rpdo[1].trans_type}
+                  for name, drive in cell.drives.items()}
+    expected = {"0x6061": 10,  # cyclic synchronous torque
+                "0x6007": cfg["cia402"]["abort_connection_option"],
+                "0x1017": cfg["cia402"]["heartbeat_ms"],
+                "rpdo1": [(0x6040, 0), (0x6071, 0)],
+                "tpdo": [[0x6041, 0x6077], [0x6064, 0x606C]],
+                "rpdo1 trans_type": 1}
+    assert configured == {"x": expected, "y": expected}
     assert cell.released and cell.k == 0  # t0 is the enabling SYNC: no step before it
     assert meas == {"q1": 0.0, "q1_dot": 0.0, "lambda": -1.0, "u2": 0.0}
     link.stop()

@@ -77,7 +77,7 @@ def test_heartbeat_loss_stops_the_drives():
     assert served < 100_000
 
 
-def test_drive_applies_abort_connection_option_when_rpdos_stop():
+def test_drive_applies_abort_connection_option_when_rpdos_stop(monkeypatch):
     cfg = hil_cfg(["cia402.sim.rpdo_timeout_syncs=5", "cia402.abort_connection_option=3"])
     silent_after = 50
     # The master keeps sending SYNC but no RPDO: the drive sees a lost connection (0x6007 = 3).
@@ -88,11 +88,8 @@ def test_drive_applies_abort_connection_option_when_rpdos_stop():
         if k < silent_after:
             original(self, k, cmd)
 
-    Cia402PlantLink.send_command = send_until
-    try:
-        stats, cell, plant, served = run_link(cfg, cycles=200)
-    finally:
-        Cia402PlantLink.send_command = original
+    monkeypatch.setattr(Cia402PlantLink, "send_command", send_until)
+    stats, cell, plant, served = run_link(cfg, cycles=200)
     assert stats["stop_reason"] == "drive x left OPERATION ENABLED (now QUICK STOP ACTIVE)"
     assert served == silent_after + 5
 

@@ -83,16 +83,14 @@ def test_result_holds_the_applied_per_mille_torques(hil_run):
     result, plant = _csv(hil_run / "result.csv"), _csv(hil_run / "plant.csv")
     ctrl = _csv(hil_run / "controller.csv")
     assert len(result) == len(ctrl) == round(DURATION_S * 1000)
-    for row, prow in zip(result, plant):
-        assert (row["u1"], row["u2"]) == (prow["u1_applied"], prow["u2_applied"])
+    assert [(r["u1"], r["u2"]) for r in result] == \
+        [(p["u1_applied"], p["u2_applied"]) for p in plant[:len(result)]]
     # Applied = whole per-mille steps of each axis (through the allocation), not the command.
     alloc = Allocation(cfg["cia402"]["allocation"]["gamma"])
     quantum = {n: AxisScaling.from_config(cfg["cia402"]["drives"][n]).rated_force_N / 1000
                for n in ("x", "y")}
-    for row in result[::97]:
-        tau = alloc.forces(row["u1"], row["u2"])
-        for n in ("x", "y"):
-            assert tau[n] / quantum[n] == pytest.approx(round(tau[n] / quantum[n]), abs=1e-6)
+    per_mille = [alloc.forces(r["u1"], r["u2"])[n] / quantum[n] for r in result[::97] for n in quantum]
+    assert per_mille == pytest.approx([round(p) for p in per_mille], abs=1e-6)
     assert any(abs(r["u1"] - c["u1"]) > 1e-6 for r, c in zip(result, ctrl))
 
 
