@@ -29,7 +29,7 @@ from typing import Iterable, Mapping
 import can
 import cantools
 
-from bridge.e2e import E2EReceiver, E2ESender
+from bridge.e2e import COUNTER_BYTE, E2EReceiver, E2ESender
 from smc_hil import CONFIG_DIR
 from smc_hil.errors import ConfigError
 
@@ -141,7 +141,7 @@ class Codec:
 
     def counter_of(self, message: can.Message) -> int:
         """The alive counter of a (not yet checked) frame."""
-        return message.data[2] if len(message.data) > 2 else -1
+        return message.data[COUNTER_BYTE] if len(message.data) > COUNTER_BYTE else -1
 
     def rejected(self) -> dict[str, int]:
         """Rejected frames by reason (``unknown`` = not in the DBC)."""

@@ -92,7 +92,9 @@ class E2EReceiver:
         ``newest`` (optional) switches to the windowed check of the module text.
         """
         payload = bytes(payload)
-        if newest is None:
+        if len(payload) <= COUNTER_BYTE or not _crc_ok(payload, frame_id):
+            reason = "corrupted"
+        elif newest is None:
             reason = self._classify(frame_id, payload, expected)
         else:
             reason = self._classify_window(frame_id, payload, newest)
@@ -104,8 +106,6 @@ class E2EReceiver:
         return True
 
     def _classify(self, frame_id: int, payload: bytes, expected: int | None) -> str | None:
-        if len(payload) <= COUNTER_BYTE or not _crc_ok(payload, frame_id):
-            return "corrupted"
         counter, last = payload[COUNTER_BYTE], self.last.get(frame_id)
         if counter == last:
             return "repeated"
@@ -123,8 +123,6 @@ class E2EReceiver:
         return "out_of_sequence"
 
     def _classify_window(self, frame_id: int, payload: bytes, newest: int) -> str | None:
-        if len(payload) <= COUNTER_BYTE or not _crc_ok(payload, frame_id):
-            return "corrupted"
         counter, last = payload[COUNTER_BYTE], self.last.get(frame_id)
         if (newest - counter) % COUNTER_MOD >= HALF_WINDOW:
             return "out_of_sequence"
