@@ -33,6 +33,7 @@ from bridge import codec as cc
 from bridge.hil_config import add_run_arguments, cycle_count, load_run
 from bridge.lifecycle import (EventLog, Lifecycle, Pacer, RowLog, StopFlag, percentiles_us,
                               reduce_timer_slack, set_realtime_priority, write_json)
+from bridge.e2e import COUNTER_MOD
 from bridge.sync_policy import SyncCommandPolicy
 from bridge.transport import Transport, open_transport
 from smc_hil.paths import prepare_out_dir
@@ -92,7 +93,7 @@ class PlantLoop:
         self.applied = {n: float(initial_command.get(n, 0.0)) for n in self.cmd_names}
         self.fresh: dict[str, float] | None = None
         self.without_command = 0
-        self.sent_ns_by_counter = [0] * 256  # publish time of cycle k at k mod 256 [ns]
+        self.sent_ns_by_counter = [0] * COUNTER_MOD  # publish time of cycle k at k mod 256 [ns]
         self.published_k = -1
         self.applied_k = -1
         self.armed = False  # realtime: the command watchdog arms with the first command
@@ -109,7 +110,7 @@ class PlantLoop:
     def publish(self, k: int, outputs: Mapping[str, float]) -> None:
         """HIL_SYNC(k) then the measurement frames of y(t_k)."""
         values = {**outputs, **self.applied}
-        self.sent_ns_by_counter[k % 256] = time.perf_counter_ns()
+        self.sent_ns_by_counter[k % COUNTER_MOD] = time.perf_counter_ns()
         self.published_k = k
         self.bus.send(self.codec.encode(cc.SYNC, {"cycle_index": k}, counter=k))
         for frame in self.meas_frames:
@@ -139,10 +140,14 @@ class PlantLoop:
             return
         name, values = decoded
         if name == cc.COMMAND:
-            self.round_trip_ns.append(time.perf_counter_ns() - self.sent_ns_by_counter[k % 256])
+            self.record_round_trip(k)
             self.fresh = {n: float(values[n]) for n in self.cmd_names}
         elif name == cc.CTRL_STATUS:
             self._on_status(values)
+
+    def record_round_trip(self, j: int) -> None:
+        """A command for cycle j arrived: time since y(t_j) was published [ns]."""
+        self.round_trip_ns.append(time.perf_counter_ns() - self.sent_ns_by_counter[j % COUNTER_MOD])
 
     def _on_status(self, values: Mapping[str, float]) -> None:
         state = self.codec.state_name(cc.CTRL_STATUS, values["state"])
@@ -160,8 +165,8 @@ class PlantLoop:
         name, values = decoded
         if name == cc.COMMAND:
             p = self.published_k
-            j = p - (p - self.codec.counter_of(msg)) % 256
-            self.round_trip_ns.append(time.perf_counter_ns() - self.sent_ns_by_counter[j % 256])
+            j = p - (p - self.codec.counter_of(msg)) % COUNTER_MOD
+            self.record_round_trip(j)
             self.policy.offer(j, {n: float(values[n]) for n in self.cmd_names})
         elif name == cc.CTRL_STATUS:
             self._on_status(values)
