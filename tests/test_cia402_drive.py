@@ -116,6 +116,23 @@ def test_constant_command_moves_the_mass_as_predicted(cell_and_link):
     assert link.events.missed_cycles == 0
 
 
+def test_force_sensor_in_frame_mode_measures_lambda_every_cycle():
+    # examples/cia402-two-drives.toml: the sensor sends its own frame, no CANopen node; a
+    # changing u2 gives every cycle its own lambda to decode.
+    cfg = hil_cfg(['cia402.sensor.mode="frame"'])
+    with master_and_cell(cfg) as (cell, link, plant):
+        assert link.sensor.node is None
+        link.start()
+        measured, truth = [], []
+        for k in range(50):
+            measured.append(link.exchange({"u1": 0.0, "u2": 1.0 + 0.1 * k})["lambda"])
+            truth.append(plant.outputs()["lambda"])
+        link.stop()
+    assert link.events.missed_cycles == 0  # the frame completes each SYNC's set, as a TPDO
+    assert measured == pytest.approx(truth, abs=1e-3)  # 1 mN counts
+    assert truth[-1] == pytest.approx(1.0 + 4.9 - 1.0, abs=0.02)
+
+
 def test_run_view_counts_syncs_once_both_drives_are_enabled():
     import can
     from bridge.cia402.run_view import Cia402RunView
