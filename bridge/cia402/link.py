@@ -33,12 +33,12 @@ log = logging.getLogger(__name__)
 
 
 def n_cycles(cfg: dict) -> int:
-    """Cycles of the run: the scenario's duration (or run.duration_s) times timing.rate_hz."""
-    from bridge.hil_config import scenario_overrides
+    """Cycles of the run (:func:`bridge.hil_config.cycle_count` of the config's scenario):
+    the link is built from the config alone (``make_plant_link``), so it loads the scenario."""
+    from bridge.hil_config import cycle_count, scenario_overrides
     from controller.scenario import load_scenario
 
-    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
-    return round(scenario.run["duration_s"] * cfg["timing"]["rate_hz"])
+    return cycle_count(cfg, load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg)))
 
 
 class Cia402PlantLink:
