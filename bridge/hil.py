@@ -252,19 +252,10 @@ def hil_series(plant_rows: list[dict], ctrl_rows: list[dict], codec: cc.Codec,
     last one the controller answered: plant outputs at t_k, u_k as the plant receives it (the
     controller's command through the codec), the controller's signals, and the plant's applied
     u and safe flag; ``dt`` is the cycle period [s]."""
-    by_k = {int(r["k"]): r for r in ctrl_rows}
-    last_k = max(by_k, default=-1)
+    from bridge.results import merge_run_logs
     cmd_names = codec.payload_names(cc.COMMAND)  # u1, u2 [N]
-    rows = []
-    for prow in plant_rows:
-        if int(prow["k"]) > last_k:
-            break
-        # Realtime: a cycle the plant skipped (deadline miss) has no controller row: NaN there.
-        crow = by_k.get(int(prow["k"]), {})
-        cmd = codec.quantize_command({n: crow[n] for n in cmd_names if n in crow})
-        rows.append({**crow, **prow, **cmd, "time": int(prow["k"]) * dt})
-    names = list(dict.fromkeys(c for r in rows for c in r if c not in ("k", "t")))
-    return {n: np.array([r.get(n, np.nan) for r in rows], dtype=float) for n in names}
+    return merge_run_logs(plant_rows, ctrl_rows, dt, lambda _prow, crow: codec.quantize_command(
+        {n: crow[n] for n in cmd_names if n in crow}))
 
 
 def collect(out: Path, cfg: dict, bus_cycles: int | None = None,

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -90,3 +90,28 @@ def _json_default(x):
     if isinstance(x, (np.floating, np.integer)):
         return x.item()
     raise TypeError(f"not JSON serializable: {type(x).__name__}")
+
+
+Row = dict[str, float]
+
+
+def merge_run_logs(plant_rows: Sequence[Row], ctrl_rows: Sequence[Row], dt: float,
+                   command_of: Callable[[Row, Row], Row]) -> dict[str, np.ndarray]:
+    """simulate's series from a HIL run's two logs (rows keyed by the cycle index ``k``).
+
+    One row per plant sample t_k = k ``dt`` [s] up to the last cycle the controller answered:
+    the controller's row k (signals; none where the plant skipped the cycle: NaN), the plant's
+    row k (outputs at t_k, what it applied) and the command u_k that ``command_of(plant_row,
+    controller_row)`` says acted over [t_k, t_k+1) -- which differs per protocol.
+    """
+    by_k = {int(r["k"]): r for r in ctrl_rows}
+    last_k = max(by_k, default=-1)
+    rows = []
+    for prow in plant_rows:
+        k = int(prow["k"])
+        if k > last_k:
+            break
+        crow = by_k.get(k, {})
+        rows.append({**crow, **prow, **command_of(prow, crow), "time": k * dt})
+    names = list(dict.fromkeys(c for r in rows for c in r if c not in ("k", "t")))
+    return {n: np.array([r.get(n, np.nan) for r in rows], dtype=float) for n in names}

@@ -14,6 +14,7 @@ import can
 import numpy as np
 
 from bridge.cia402.od import SYNC_COB_ID, TPDO1_BASE
+from bridge.results import merge_run_logs
 
 #: Statusword bits 0-3, 5, 6 and the pattern of OPERATION ENABLED (CiA 402 table 30).
 STATE_MASK, ENABLED_PATTERN = 0x6F, 0x27
@@ -42,17 +43,7 @@ class Cia402RunView:
                dt: float) -> dict[str, np.ndarray]:
         """Rows k = 0 .. the controller's last cycle: plant row k (outputs at t_k, torque
         applied over [t_k, t_k+1)) with the controller's row k; u1, u2 = the applied ones."""
-        by_k = {int(r["k"]): r for r in ctrl_rows}
-        last_k = max(by_k, default=-1)
-        rows = []
-        for prow in plant_rows:
-            k = int(prow["k"])
-            if k > last_k:
-                break
-            applied = {n: prow[f"{n}_applied"] for n in ("u1", "u2") if f"{n}_applied" in prow}
-            rows.append({**by_k.get(k, {}), **prow, **applied, "time": k * dt})
-        names = list(dict.fromkeys(c for r in rows for c in r if c not in ("k", "t")))
-        return {n: np.array([r.get(n, np.nan) for r in rows], dtype=float) for n in names}
+        return merge_run_logs(plant_rows, ctrl_rows, dt, _applied)
 
     def report(self, plant_stats: dict, ctrl_stats: dict) -> dict:
         """Why the run ended, on both sides: the master's stop reason and the drives' own."""
@@ -64,3 +55,8 @@ class Cia402RunView:
             "drives_ended": plant_stats.get("ended"),
             "drive_reactions": plant_stats.get("reactions", []),
         }}
+
+
+def _applied(prow: dict, _crow: dict) -> dict:
+    """u1, u2 [N] the drives applied over [t_k, t_k+1) (plant.csv's ``*_applied``)."""
+    return {n: prow[f"{n}_applied"] for n in ("u1", "u2") if f"{n}_applied" in prow}
