@@ -382,7 +382,8 @@ class Cia402Link:
         """First reason to stop: a drive in FAULT or QUICK STOP, a lost heartbeat, an EMCY."""
         for name, drive in self.drives.items():
             if drive.state in FAULT_STATES:
-                return f"drive {name} in FAULT (0x603F error code by EMCY: {self.events.emcy[-1:]})"
+                last = self.events.emcy[-1] if self.events.emcy else "no EMCY received"
+                return f"drive {name} in FAULT (last EMCY: {last})"
             if drive.state != "OPERATION ENABLED":
                 return f"drive {name} left OPERATION ENABLED (now {drive.state})"
             silent = time.monotonic() - drive.last_heartbeat
