@@ -45,15 +45,21 @@ class ClosedLoop:
     kind : controller kind (``None``: the scenario's default).
     quantize_meas, quantize_cmd : optional hooks applied to the measurement dict handed to the
         controller and to the command dict before it reaches the plant.
+    channel : optional bus between plant and controller (e.g. ``bridge.fault_channel``), which
+        carries y(t_k) to the controller and its command back and returns the command the plant
+        applies over [t_k, t_k+1): ``exchange(k, meas, control) -> cmd`` (``control(meas)``
+        steps the controller) and ``stats() -> dict`` (metadata ``channel``). None: direct.
+    fmu_path : the plant ``.fmu`` to load (default: the cached build of ``fmu_src.build``).
     """
 
     def __init__(self, scenario, kind: str | None = None, quantize_meas: Hook | None = None,
-                 quantize_cmd: Hook | None = None) -> None:
+                 quantize_cmd: Hook | None = None, channel=None, fmu_path=None) -> None:
         from controller.scenario import make_controller
         self.scenario = scenario
         self.kind = kind or scenario.run["controller"]
         self.controller = make_controller(scenario, self.kind)
         self.quantize_meas, self.quantize_cmd = quantize_meas, quantize_cmd
+        self.channel, self.fmu_path = channel, fmu_path
         self.dt = 1.0 / scenario.run["rate_hz"]
         self.steps = int(round(scenario.run["duration_s"] * scenario.run["rate_hz"]))
         self.outputs, self.commands, self.signals = COLUMNS[scenario.family]
@@ -70,7 +76,7 @@ class ClosedLoop:
         from bridge.fmu_plant import FmuPlant
         sc = self.scenario
         start = time.perf_counter()
-        with FmuPlant(sc.model, sc.run["fmi_version"], sc.fmu_params()) as plant, \
+        with FmuPlant(sc.model, sc.run["fmi_version"], sc.fmu_params(), self.fmu_path) as plant, \
                 _progress(self.steps, progress) as bar:
             plant.initialize(0.0)
             self._loop(plant, bar)
@@ -79,7 +85,7 @@ class ClosedLoop:
 
     def _loop(self, plant, bar) -> None:
         ctl, dt, n_steps = self.controller, self.dt, self.steps
-        qm, qc = self.quantize_meas, self.quantize_cmd
+        qm, qc, ch = self.quantize_meas, self.quantize_cmd, self.channel
         meas_names = ctl.measurement_names
         cols_out = [(self.series[c], c) for c in self.outputs]
         cols_cmd = [(self.series[c], c) for c in self.commands]
@@ -93,7 +99,10 @@ class ClosedLoop:
             meas = {n: (y[n] if n in y else applied[n]) for n in meas_names}
             if qm is not None:
                 meas = qm(meas)
-            cmd = ctl.step(t, meas, dt)
+            if ch is not None:
+                cmd = ch.exchange(k, meas, lambda m: ctl.step(t, m, dt))
+            else:
+                cmd = ctl.step(t, meas, dt)
             if qc is not None:
                 cmd = qc(cmd)
             applied.update(cmd)
@@ -128,6 +137,8 @@ class ClosedLoop:
                 "V_M_per_step_bound": _vm_per_step(sc, self.kind, self.dt)}
         meta.update(conditions_summary(sc))
         meta.update(linear_summary(sc, self.kind))
+        if self.channel is not None:
+            meta["channel"] = self.channel.stats()
         return meta
 
 
