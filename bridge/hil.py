@@ -33,6 +33,7 @@ from bridge.hil_config import PROTOCOLS, add_run_arguments, child_args, cycle_co
 from bridge.lifecycle import set_realtime_priority, write_json
 from bridge.transport import EmbeddedServer, is_real_bus, open_transport
 from smc_hil.cli import COMMANDS
+from smc_hil import exit_codes
 from smc_hil.errors import UserError
 
 #: The controller must open its bus within this time [s] (imports, slow VMs).
@@ -87,8 +88,8 @@ def run_view(cfg: dict) -> RunView:
 
 
 class DbcRunView:
-    """smc-dbc: the cycle index is in HIL_SYNC(k); u_k is the controller's command through the
-    codec (what the plant decodes; realtime: ``cmd_k`` in plant.csv says which one acted)."""
+    """smc-dbc: the cycle index is in HIL_SYNC(k); u_k is what the plant applied (realtime:
+    ``cmd_k`` in plant.csv says which command that was)."""
 
     def __init__(self, cfg: dict) -> None:
         self.codec = cc.Codec(cfg["_dbc_path"])
@@ -101,7 +102,8 @@ class DbcRunView:
 
     def series(self, plant_rows: list[dict], ctrl_rows: list[dict],
                dt: float) -> dict[str, np.ndarray]:
-        return hil_series(plant_rows, ctrl_rows, self.codec, dt)
+        from bridge.results import merge_run_logs
+        return merge_run_logs(plant_rows, ctrl_rows, dt)
 
     def report(self, plant_stats: dict, ctrl_stats: dict) -> dict:
         return {}  # timing_metrics already has the smc-dbc counters
@@ -220,7 +222,7 @@ class HilRun:
                 time.sleep(POLL_S)
         codes = {r: p.wait() for r, p in self.children.items()}
         (self.out / "exit_codes.json").write_text(json.dumps(codes) + "\n")
-        return 0 if all(c == 0 for c in codes.values()) else 1
+        return exit_codes.worst(*codes.values())
 
     def _failed_child(self) -> str | None:
         """Role of a child that already exited with an error status, if any."""
@@ -246,18 +248,6 @@ def _read_rows(path: Path) -> list[dict[str, float]]:
         return [{k: float(v) for k, v in row.items() if v != ""} for row in csv.DictReader(fh)]
 
 
-def hil_series(plant_rows: list[dict], ctrl_rows: list[dict], codec: cc.Codec,
-               dt: float) -> dict[str, np.ndarray]:
-    """simulate's series from the children's logs, one row per plant sample t_k up to the
-    last one the controller answered: plant outputs at t_k, u_k as the plant receives it (the
-    controller's command through the codec), the controller's signals, and the plant's applied
-    u and safe flag; ``dt`` is the cycle period [s]."""
-    from bridge.results import merge_run_logs
-    cmd_names = codec.payload_names(cc.COMMAND)  # u1, u2 [N]
-    return merge_run_logs(plant_rows, ctrl_rows, dt, lambda _prow, crow: codec.quantize_command(
-        {n: crow[n] for n in cmd_names if n in crow}))
-
-
 def collect(out: Path, cfg: dict, bus_cycles: int | None = None,
             run_metadata: dict | None = None) -> dict:
     """Write DIR/result.csv, DIR/metrics.json (simulate's keys plus ``timing``), DIR/figures/.
@@ -272,6 +262,9 @@ def collect(out: Path, cfg: dict, bus_cycles: int | None = None,
                          1.0 / cfg["timing"]["rate_hz"])
     metadata = {**timing_metrics(out, cfg), "scenario": cfg["run"]["scenario"],
                 "config": cfg["_source"], "rate_hz": cfg["timing"]["rate_hz"],
+                # what `smc-hil report` needs to resolve the config again and decode the trace
+                "config_overrides": cfg["_hil_overrides"] + cfg["_scenario_overrides"],
+                "dbc": cfg["bus"]["dbc"],
                 **(run_metadata or {})}
     metadata["timing"]["bus_cycles"] = bus_cycles
     metadata.update(view.report(_stats(out / "plant_stats.json"), _stats(out / "controller_stats.json")))
@@ -318,8 +311,9 @@ examples:
   smc-hil hil --duration 2 --set suboptimal.V_M1=80 --out runs/x # scenario keys pass through
 writes DIR/result.csv (row k: y(t_k), the u_k that acted over [t_k, t_k+1), controller signals),
 DIR/metrics.json (simulate's keys, timing, protocol report), DIR/figures/, DIR/trace.blf (every
-frame), plant.csv, controller.csv, *_stats.json, *.log. Exit 0, 1 if a side failed, 2 on a user
-error.
+frame), plant.csv, controller.csv, *_stats.json, *.log. Exit 0; 1 a side failed; 2 a user
+error; 3 incomplete; 4 went safe (a [safety] limit, a watchdog, a drive fault or quick stop);
+one line on stderr says why (smc_hil/exit_codes.py).
 """
 
 
@@ -347,7 +341,21 @@ def run(args: argparse.Namespace) -> int:
     status = run_.run()
     report_failures(out)
     print_summary(out)
+    if status not in (exit_codes.OK, exit_codes.FAILED):
+        print(f"smc-hil: hil: {exit_codes.NAMES[status]}: {why_not_ok(out)}", file=sys.stderr)
     return status
+
+
+def why_not_ok(out: Path) -> str:
+    """One line: why the run did not end cleanly, from the children's stats."""
+    plant, ctrl = _stats(out / "plant_stats.json"), _stats(out / "controller_stats.json")
+    reasons = [f"controller: {ctrl['stop_reason']}" if ctrl.get("stop_reason") else "",
+               f"plant: {plant['safe_reason']}" if plant.get("safe_reason") else ""]
+    if plant.get("cycles_planned") and plant.get("cycles") != plant.get("cycles_planned"):
+        reasons.append(f"plant ran {plant.get('cycles')} of {plant['cycles_planned']} cycles")
+    if ctrl.get("final_state") not in (None, "FINISHED", "SAFE_STOP"):
+        reasons.append(f"controller ended {ctrl['final_state']}")
+    return "; ".join(r for r in reasons if r) or "see the process logs"
 
 
 def scenario_metadata(scenario) -> dict:

@@ -29,6 +29,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "hil": ("bridge.hil", "HIL run: plant and controller as separate processes over CAN"),
     "check-config": ("bridge.check_config", "validate a hil_configs/*.toml file and print it resolved"),
     "export-fmus": ("fmu_src.export", "write the FMI cross-check layout with reference results"),
+    "export": ("bridge.export", "a run's result.csv and CAN trace as MF4 (asammdf), parquet or csv"),
+    "report": ("bridge.report", "a run as one self-contained HTML report (figures, goals, timing)"),
     "cia402-sim": ("bridge.cia402.sim_process",
                    "simulated CiA 402 drives + force sensor around the plant FMU (used by 'hil')"),
 }
