@@ -104,6 +104,11 @@ ROBOT_SCHEMA: Schema = {
         "mass_uncertainty": Field(float, lo=0.0, hi=0.9, doc="relative, for G1, G2"),
         "lambda_error": Field(float, **NONNEG, unit="N", doc="bound of |lambda - lambda_d| (adaptive F2)"),
     },
+    "goals": {  # convergence of a run: bridge/goals.py evaluate()
+        "window_s": Field(float, **POS, unit="s", doc="the goals must hold over the run's last window_s"),
+        "q1_tol": Field(float, **POS, unit="m", doc="max |q1 - q1d| over the window"),
+        "lambda_tol": Field(float, **POS, unit="N", doc="max |lambda - lambda_d| over the window"),
+    },
 }
 
 DRIVE_SCHEMA: Schema = {
@@ -130,6 +135,11 @@ DRIVE_SCHEMA: Schema = {
             "kd": Field(float, **NONNEG, unit="N.s/m")},
     "limits": {"u_min": Field(float, unit="N"), "u_max": Field(float, unit="N")},
     "bounds": {"x2_max": Field(float, **NONNEG, unit="m/s"), "x3_max": Field(float, **NONNEG, unit="m/s2")},
+    "goals": {  # convergence of a run: bridge/goals.py evaluate()
+        "window_s": Field(float, **POS, unit="s", doc="the goals must hold over the run's last window_s"),
+        "x1_tol": Field(float, **POS, unit="m", doc="max |x1 - x_ref| over the window"),
+        "x2_tol": Field(float, **POS, unit="m/s", doc="max |x2| over the window (at rest)"),
+    },
 }
 
 SCHEMAS = {"robot": ROBOT_SCHEMA, "drive": DRIVE_SCHEMA}
