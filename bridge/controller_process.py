@@ -9,6 +9,15 @@ measurement (a cycle = ``timing.lockstep_timeout_s`` in lockstep, one period in 
 controller stops commanding, calls ``controller.hold()`` (integrators frozen), reports HOLD, and
 resumes if measurements come back. After as many cycles again (realtime: at least
 REALTIME_GIVE_UP_S) it gives up (exit status 3).
+
+Safety: the link applies the one :class:`bridge.safety.SafetyMonitor` of ``[safety]`` (every
+protocol); when the link stopped the run by itself (a limit, a drive fault, a quick stop) the
+controller ends in SAFE_STOP and exits 4 (:mod:`smc_hil.exit_codes`), ``stop_reason`` in
+controller_stats.json.
+
+controller.csv: ``k, t``, the measurement as received (``<name>_meas``, e.g. ``u2_meas``: the
+plant's echo of the u2 that acted over [t_k-1, t_k)), the command sent (``<name>_cmd``) and the
+controller's signals -- distinct names, so a measured value never shadows a commanded one.
 """
 
 from __future__ import annotations
@@ -22,6 +31,7 @@ from bridge.hil_config import add_run_arguments, load_run
 from bridge.lifecycle import (EventLog, Lifecycle, RowLog, StopFlag, percentiles_us,
                               set_realtime_priority, write_json)
 from bridge.plant_link import PlantFinished, PlantLink, make_plant_link
+from smc_hil import exit_codes
 from smc_hil.paths import prepare_out_dir
 
 #: Time the controller waits for the very first cycle (plant FMU start-up, slow VMs) [s].
@@ -37,13 +47,15 @@ class ControllerState(enum.Enum):
     HOLD = 2
     FINISHED = 3
     FAULT = 4
+    SAFE_STOP = 5
 
 
 C = ControllerState
 TRANSITIONS = {
-    C.INIT: {C.RUNNING, C.HOLD, C.FINISHED, C.FAULT},
-    C.RUNNING: {C.HOLD, C.FINISHED, C.FAULT},
-    C.HOLD: {C.RUNNING, C.FINISHED, C.FAULT},
+    C.INIT: {C.RUNNING, C.HOLD, C.FINISHED, C.FAULT, C.SAFE_STOP},
+    C.RUNNING: {C.HOLD, C.FINISHED, C.FAULT, C.SAFE_STOP},
+    C.HOLD: {C.RUNNING, C.FINISHED, C.FAULT, C.SAFE_STOP},
+    C.SAFE_STOP: {C.FAULT},
     C.FINISHED: set(),
     C.FAULT: set(),
 }
@@ -108,7 +120,12 @@ class ControllerLoop:
                     continue
                 silent = 0
                 self.serve(cycle)
-            self.state.to(C.FINISHED, k=self.k, stopped_by=self.stop.reason)
+            reason = getattr(self.link, "stop_reason", None)
+            if reason is not None:
+                self.state.to(C.SAFE_STOP, k=self.k, reason=reason)
+                status = exit_codes.WENT_SAFE
+            else:
+                self.state.to(C.FINISHED, k=self.k, stopped_by=self.stop.reason)
         except Exception as exc:
             self.state.to(C.FAULT, k=self.k, error=repr(exc))
             raise
@@ -125,10 +142,11 @@ class ControllerLoop:
         cmd = self.ctrl.step(cycle.t_s, cycle.meas, self.period_s)
         self.link.send_command(cycle.k, cmd)
         self.compute_ns.append(time.perf_counter_ns() - t0)
+        row = {"k": cycle.k, "t": cycle.t_s, **{f"{n}_meas": v for n, v in cycle.meas.items()},
+               **{f"{n}_cmd": v for n, v in cmd.items()}, **self.ctrl.signals()}
         if self.rows is None:
-            self.rows = RowLog(self.out_dir / "controller.csv",
-                               ["k", "t", *cycle.meas, *cmd, *self.ctrl.signals()])
-        self.rows.row({"k": cycle.k, "t": cycle.t_s, **cycle.meas, **cmd, **self.ctrl.signals()})
+            self.rows = RowLog(self.out_dir / "controller.csv", row)
+        self.rows.row(row)
         self.k, self.cycles = cycle.k, self.cycles + 1
 
     def hold(self, silent: int) -> None:
@@ -146,7 +164,7 @@ class ControllerLoop:
         write_json(self.out_dir / "controller_stats.json", {
             "cycles": self.cycles, "last_k": self.k, "final_state": self.state.state.name,
             "compute": percentiles_us(self.compute_ns), "stopped_by": self.stop.reason,
-            **self.link.stats()})
+            "stop_reason": getattr(self.link, "stop_reason", None), **self.link.stats()})
         if self.rows:
             self.rows.close()
         self.events.close()
@@ -159,8 +177,8 @@ examples:
   smc-hil controller --config hil_configs/vcan.toml --out runs/c
   smc-hil controller --config hil_configs/examples/can0.toml --set cia402.dry_run=true --out runs/dry
 writes DIR/controller.csv (k, t, measurement, command, signals), DIR/controller_events.jsonl and
-DIR/controller_stats.json (compute time, final state; cia402: stop reason, drive states, EMCY).
-Exit 3 if the measurements stopped for good.
+DIR/controller_stats.json (compute time, final state, stop reason; cia402: drive states, EMCY).
+Exit 3 if the measurements stopped for good, 4 if a safety limit or the drives stopped the run.
 """
 
 

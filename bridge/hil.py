@@ -151,8 +151,7 @@ class HilRun:
         try:
             self.state = HilState.STARTING
             if self.cfg["bus"]["transport"] == "embedded":
-                self.server = EmbeddedServer(self.cfg["bus"]["port"], self.out / "can_server.log",
-                                             kind=self.cfg["bus"].get("embedded_server", "hub"))
+                self.server = EmbeddedServer.for_bus(self.cfg["bus"], self.out / "can_server.log")
                 self.server.start()
                 self.cfg["bus"]["port"] = self.server.port
                 if self.cfg["timing"]["mode"] == "realtime":  # before any client connects
@@ -225,8 +224,10 @@ class HilRun:
         return exit_codes.worst(*codes.values())
 
     def _failed_child(self) -> str | None:
-        """Role of a child that already exited with an error status, if any."""
-        return next((r for r, p in self.children.items() if p.poll() not in (None, 0)), None)
+        """Role of a child that already exited with an error status, if any (a side that ended
+    with an outcome -- went safe, incomplete -- is not an error: the other side runs on)."""
+        return next((r for r, p in self.children.items()
+                     if p.poll() not in (None, *exit_codes.OUTCOMES)), None)
 
     def _stop_children(self) -> None:
         for proc in self.children.values():
@@ -294,6 +295,8 @@ def timing_metrics(out: Path, cfg: dict) -> dict:
         "commands": plant.get("commands"),  # realtime: on_time, late_applied, dropped_stale
         "frames_rejected": rejected,
         "clamps": {**plant.get("clamps", {}), **ctrl.get("clamps", {})},
+        "plant_safe_reason": plant.get("safe_reason"),
+        "controller_stop_reason": ctrl.get("stop_reason"),
         "plant_final_state": plant.get("final_state"),
         "controller_final_state": ctrl.get("final_state"),
         "stopped_by": plant.get("stopped_by") or ctrl.get("stopped_by")}}
@@ -393,7 +396,7 @@ def report_failures(out: Path) -> None:
     path = out / "exit_codes.json"
     codes = json.loads(path.read_text()) if path.is_file() else {}
     for role, code in codes.items():
-        if code not in (0, None):
+        if code not in (None, *exit_codes.OUTCOMES):  # an outcome gets its own line (why_not_ok)
             log = out / f"{role}.log"
             lines = log.read_text(errors="replace").strip().splitlines() if log.is_file() else []
             last = lines[-1] if lines else "no output"

@@ -19,6 +19,7 @@ from typing import Mapping, Protocol, Sequence
 
 from bridge import codec as cc
 from bridge.hil_config import PROTOCOLS
+from bridge.safety import SafetyMonitor
 from bridge.transport import Transport, open_transport
 
 
@@ -61,6 +62,9 @@ class PlantLink(Protocol):
     def close(self) -> None:
         """Release the bus (idempotent)."""
 
+    #: Why the link stopped the run by itself (safety limit, drive fault, ...); None: it did not.
+    stop_reason: str | None
+
 
 def make_plant_link(cfg: dict, measurement_names: Sequence[str],
                     command_names: Sequence[str]) -> PlantLink:
@@ -81,6 +85,10 @@ class DbcPlantLink:
 
     Frames of an incomplete cycle are dropped when the next SYNC arrives (counted as
     ``incomplete_cycles``). In realtime a SYNC may skip cycles (the plant missed them).
+
+    ``[safety]`` (:mod:`bridge.safety`): a command or measurement outside the limits is not
+    sent; the link reports SAFE_STOP (the plant latches SAFE_ZERO at once) and ends the run
+    (:class:`PlantFinished` on the next :meth:`wait_cycle`), ``stop_reason`` says why.
     """
 
     def __init__(self, cfg: dict, measurement_names: Sequence[str],
@@ -99,11 +107,16 @@ class DbcPlantLink:
         self._pending: _Pending | None = None
         self.incomplete_cycles = 0
         self.plant_states: list[tuple[str, int]] = []
+        self.safety = SafetyMonitor(cfg.get("safety"), self.period_s)
+        self.stop_reason: str | None = None
+        self._k = 0
 
     def open(self) -> None:
         self.transport = open_transport(self.cfg["bus"])
 
     def wait_cycle(self, timeout_s: float) -> Cycle | None:
+        if self.stop_reason is not None:
+            raise PlantFinished(self._k)
         deadline = time.monotonic() + timeout_s
         while True:
             remaining = deadline - time.monotonic()
@@ -137,6 +150,11 @@ class DbcPlantLink:
                                        if n in self.meas_names})
             if self._pending.frames == self.meas_frames:
                 done, self._pending = self._pending, None
+                self._k = done.k
+                reason = self.safety.check_measurement(done.meas)
+                if reason is not None:
+                    self._halt(reason)
+                    raise PlantFinished(done.k)
                 return Cycle(done.k, done.k * self.period_s, done.meas, time.perf_counter_ns())
         return None
 
@@ -148,7 +166,18 @@ class DbcPlantLink:
         return None
 
     def send_command(self, k: int, cmd: Mapping[str, float]) -> None:
+        if self.stop_reason is not None:
+            return
+        reason = self.safety.check_command(cmd)
+        if reason is not None:
+            self._halt(reason)
+            return
         self.transport.send(self.codec.encode(cc.COMMAND, cmd, counter=k))
+
+    def _halt(self, reason: str) -> None:
+        """Stop commanding for good and tell the plant (it latches SAFE_ZERO)."""
+        self.stop_reason = reason
+        self.report("SAFE_STOP", self._k)
 
     def report(self, state: str, k: int) -> None:
         self.transport.send(self.codec.encode(cc.CTRL_STATUS, {
@@ -160,6 +189,7 @@ class DbcPlantLink:
 
     def stats(self) -> dict:
         return {"frames_rejected": self.codec.rejected(), "clamps": dict(self.codec.clamps),
+                "stop_reason": self.stop_reason,
                 "incomplete_cycles": self.incomplete_cycles,
                 "plant_states": [list(s) for s in self.plant_states]}
 

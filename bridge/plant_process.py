@@ -15,6 +15,14 @@ y(t_k); take the command CMD(k) (E2E counter k mod 256); step [t_k, t_k+1) with 
   applied command (a drive holds still until its master first commands it): start-up of the
   controller is not a fault.
 
+Echo: the measurement frames of y(t_k) carry the command that acted over [t_k-1, t_k) (the one
+the FMU was stepped with), in lockstep and realtime alike -- not the one chosen at t_k.
+
+Safety: a ``[safety]`` table makes the plant check every command it receives with the one
+:class:`bridge.safety.SafetyMonitor`, as a drive checks its limits; a violation, or the
+controller's SAFE_STOP status, latches SAFE_ZERO at once (u = 0). A run in which the plant went
+safe exits 4 (:mod:`smc_hil.exit_codes`), the reason in plant_stats.json's ``safe_reason``.
+
 Command watchdog: after ``watchdog.command_cycles`` consecutive cycles without a valid command the
 plant applies ``watchdog.safe_action`` (``zero``: u = 0; ``hold``: the last valid command),
 reports SAFE_ZERO / SAFE_HOLD in HIL_PLANT_STATUS, and stays safe (latching, as a drive) while it
@@ -34,8 +42,10 @@ from bridge.hil_config import add_run_arguments, cycle_count, load_run
 from bridge.lifecycle import (EventLog, Lifecycle, Pacer, RowLog, StopFlag, percentiles_us,
                               reduce_timer_slack, set_realtime_priority, write_json)
 from bridge.e2e import COUNTER_MOD
+from bridge.safety import SafetyMonitor
 from bridge.sync_policy import SyncCommandPolicy
 from bridge.transport import Transport, open_transport
+from smc_hil import exit_codes
 from smc_hil.paths import prepare_out_dir
 
 #: Delay between opening the bus and the first realtime deadline (peers settle) [s].
@@ -91,6 +101,9 @@ class PlantLoop:
         self.events = EventLog(out_dir / "plant_events.jsonl")
         self.state = Lifecycle(TRANSITIONS, S.INIT, self.events)
         self.applied = {n: float(initial_command.get(n, 0.0)) for n in self.cmd_names}
+        self.echo = dict(self.applied)  # the command that acted over [t_k-1, t_k) (HIL_MEAS_APPLIED)
+        self.safety = SafetyMonitor(cfg.get("safety"), 1.0 / cfg["timing"]["rate_hz"])
+        self.safe_reason: str | None = None
         self.fresh: dict[str, float] | None = None
         self.without_command = 0
         self.sent_ns_by_counter = [0] * COUNTER_MOD  # publish time of cycle k at k mod 256 [ns]
@@ -108,8 +121,9 @@ class PlantLoop:
 
     # -- bus -------------------------------------------------------------------------------
     def publish(self, k: int, outputs: Mapping[str, float]) -> None:
-        """HIL_SYNC(k) then the measurement frames of y(t_k)."""
-        values = {**outputs, **self.applied}
+        """HIL_SYNC(k) then the measurement frames of y(t_k) and of the command that acted
+        over [t_k-1, t_k)."""
+        values = {**outputs, **self.echo}
         self.sent_ns_by_counter[k % COUNTER_MOD] = time.perf_counter_ns()
         self.published_k = k
         self.bus.send(self.codec.encode(cc.SYNC, {"cycle_index": k}, counter=k))
@@ -124,7 +138,7 @@ class PlantLoop:
     def receive(self, k: int, timeout_s: float) -> bool:
         """Handle frames until CMD(k) arrived (True) or ``timeout_s`` [s] passed (False)."""
         deadline = time.monotonic() + timeout_s
-        while self.fresh is None:
+        while self.fresh is None and self.state.state is S.RUNNING:
             msg = self.bus.recv(max(deadline - time.monotonic(), 0.0))
             if msg is None:
                 return False
@@ -141,7 +155,7 @@ class PlantLoop:
         name, values = decoded
         if name == cc.COMMAND:
             self.record_round_trip(k)
-            self.fresh = {n: float(values[n]) for n in self.cmd_names}
+            self.fresh = self._checked({n: float(values[n]) for n in self.cmd_names}, k)
         elif name == cc.CTRL_STATUS:
             self._on_status(values)
 
@@ -153,6 +167,17 @@ class PlantLoop:
         state = self.codec.state_name(cc.CTRL_STATUS, values["state"])
         self.controller_states.append((state, int(values["cycle_index"])))
         self.events.event("controller_state", state=state, k=int(values["cycle_index"]))
+        if state == "SAFE_STOP" and self.state.state is S.RUNNING:
+            self.go_safe(self.k, "controller stopped for safety", action="zero")
+
+    def _checked(self, cmd: dict[str, float], k: int) -> dict[str, float] | None:
+        """``cmd`` if within ``[safety]``; else latch SAFE_ZERO and return None."""
+        reason = self.safety.check_command(cmd)
+        if reason is None:
+            return cmd
+        if self.state.state is S.RUNNING:
+            self.go_safe(k, reason, action="zero")
+        return None
 
     # -- realtime reception ----------------------------------------------------------------
     def _on_frame_realtime(self, msg) -> None:
@@ -167,7 +192,9 @@ class PlantLoop:
             p = self.published_k
             j = p - (p - self.codec.counter_of(msg)) % COUNTER_MOD
             self.record_round_trip(j)
-            self.policy.offer(j, {n: float(values[n]) for n in self.cmd_names})
+            cmd = self._checked({n: float(values[n]) for n in self.cmd_names}, p)
+            if cmd is not None:
+                self.policy.offer(j, cmd)
         elif name == cc.CTRL_STATUS:
             self._on_status(values)
 
@@ -212,17 +239,17 @@ class PlantLoop:
         row, go safe."""
         self.without_command += 1
         if self.without_command >= self.cfg["watchdog"]["command_cycles"]:
-            self.go_safe(k)
+            self.go_safe(k, f"watchdog: no valid command for {self.without_command} cycles")
 
-    def go_safe(self, k: int) -> None:
-        """Latch the watchdog's safe action (zero: u = 0, no controller command acts; hold:
-        the last valid one) and report it."""
-        action = self.cfg["watchdog"]["safe_action"]
+    def go_safe(self, k: int, reason: str, action: str | None = None) -> None:
+        """Latch a safe action (zero: u = 0, no controller command acts; hold: the last valid
+        one; default the watchdog's ``safe_action``) and report it."""
+        action = action or self.cfg["watchdog"]["safe_action"]
         if action == "zero":
             self.applied = {n: 0.0 for n in self.cmd_names}
             self.applied_k = -1
-        self.state.to(S.SAFE_ZERO if action == "zero" else S.SAFE_HOLD, k=k,
-                      reason=f"no valid command for {self.without_command} cycles")
+        self.safe_reason = reason
+        self.state.to(S.SAFE_ZERO if action == "zero" else S.SAFE_HOLD, k=k, reason=reason)
         self.report(k)
 
     def step(self, k: int, outputs: Mapping[str, float]) -> dict[str, float]:
@@ -232,7 +259,9 @@ class PlantLoop:
                        **{f"{n}_applied": v for n, v in self.applied.items()},
                        "safe": float(self.state.state in (S.SAFE_ZERO, S.SAFE_HOLD)),
                        "cmd_k": self.applied_k})
-        return self.plant.step(t, self.period_s, self.applied)
+        outputs = self.plant.step(t, self.period_s, self.applied)
+        self.echo = self.applied  # what acted over [t_k, t_k+1): echoed with y(t_k+1)
+        return outputs
 
     # -- the run ---------------------------------------------------------------------------
     def run(self) -> int:
@@ -256,9 +285,19 @@ class PlantLoop:
             self.state.to(S.FAULT, k=self.k, error=repr(exc))
             raise
         finally:
-            self.report(self.k)
+            self._report_quietly()
             self.finish()
-        return 0 if self.k == self.n_cycles else 3
+        if self.k != self.n_cycles:
+            return exit_codes.INCOMPLETE
+        return exit_codes.WENT_SAFE if self.safe_reason else exit_codes.OK
+
+    def _report_quietly(self) -> None:
+        """The final status frame; a failure to send it (the bus may be what failed) is logged
+        and never masks the exception that ended the run, nor skips :meth:`finish`."""
+        try:
+            self.report(self.k)
+        except Exception as exc:
+            self.events.event("report_failed", error=repr(exc))
 
     def _lockstep(self, outputs):
         timeout = self.cfg["timing"]["lockstep_timeout_s"]
@@ -298,6 +337,7 @@ class PlantLoop:
         write_json(self.out_dir / "plant_stats.json", {
             "cycles": self.k, "cycles_planned": self.n_cycles,
             "mode": self.cfg["timing"]["mode"], "final_state": self.state.state.name,
+            "safe_reason": self.safe_reason,
             "deadline_misses": pacer.missed if pacer else 0,
             "lateness": percentiles_us(pacer.lateness_ns if pacer else []),
             "round_trip": percentiles_us(self.round_trip_ns),

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -94,15 +94,20 @@ def _json_default(x):
 
 Row = dict[str, float]
 
+#: plant.csv's suffix of the command the plant applied over [t_k, t_k+1).
+APPLIED = "_applied"
 
-def merge_run_logs(plant_rows: Sequence[Row], ctrl_rows: Sequence[Row], dt: float,
-                   command_of: Callable[[Row, Row], Row]) -> dict[str, np.ndarray]:
+
+def merge_run_logs(plant_rows: Sequence[Row], ctrl_rows: Sequence[Row],
+                   dt: float) -> dict[str, np.ndarray]:
     """simulate's series from a HIL run's two logs (rows keyed by the cycle index ``k``).
 
     One row per plant sample t_k = k ``dt`` [s] up to the last cycle the controller answered:
-    the controller's row k (signals; none where the plant skipped the cycle: NaN), the plant's
-    row k (outputs at t_k, what it applied) and the command u_k that ``command_of(plant_row,
-    controller_row)`` says acted over [t_k, t_k+1) -- which differs per protocol.
+    the controller's row k (``<name>_meas``, ``<name>_cmd``, signals; NaN where the plant
+    skipped the cycle), the plant's row k (outputs at t_k, ``<name>_applied``) and, as ``u1``,
+    ``u2`` (``u``), the command that acted over [t_k, t_k+1): what the plant applied, on every
+    protocol and in every timing mode (lockstep: the controller's u_k through the codec;
+    realtime: the one ``cmd_k`` names; safe: zero). The last row holds what the plant held.
     """
     by_k = {int(r["k"]): r for r in ctrl_rows}
     last_k = max(by_k, default=-1)
@@ -111,7 +116,7 @@ def merge_run_logs(plant_rows: Sequence[Row], ctrl_rows: Sequence[Row], dt: floa
         k = int(prow["k"])
         if k > last_k:
             break
-        crow = by_k.get(k, {})
-        rows.append({**crow, **prow, **command_of(prow, crow), "time": k * dt})
+        acted = {n[: -len(APPLIED)]: v for n, v in prow.items() if n.endswith(APPLIED)}
+        rows.append({**by_k.get(k, {}), **prow, **acted, "time": k * dt})
     names = list(dict.fromkeys(c for r in rows for c in r if c not in ("k", "t")))
     return {n: np.array([r.get(n, np.nan) for r in rows], dtype=float) for n in names}

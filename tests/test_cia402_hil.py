@@ -91,7 +91,7 @@ def test_result_holds_the_applied_per_mille_torques(hil_run):
                for n in ("x", "y")}
     per_mille = [alloc.forces(r["u1"], r["u2"])[n] / quantum[n] for r in result[::97] for n in quantum]
     assert per_mille == pytest.approx([round(p) for p in per_mille], abs=1e-6)
-    assert any(abs(r["u1"] - c["u1"]) > 1e-6 for r, c in zip(result, ctrl))
+    assert any(abs(r["u1"] - c["u1_cmd"]) > 1e-6 for r, c in zip(result, ctrl))
 
 
 def test_killed_controller_is_caught_by_the_drives_heartbeat_consumer(tmp_path):

@@ -54,7 +54,7 @@ def test_each_command_acts_after_its_sample_and_within_max_age(realtime_run):
 
 def test_applied_values_are_the_commands_sent(realtime_run):
     plant, ctrl, _stats = realtime_run
-    sent = {int(r["k"]): cc.default_codec().quantize_command({"u1": r["u1"], "u2": r["u2"]})
+    sent = {int(r["k"]): cc.default_codec().quantize_command({"u1": r["u1_cmd"], "u2": r["u2_cmd"]})
             for r in ctrl}
     for r in plant:
         if r["cmd_k"] >= 0:

@@ -23,7 +23,7 @@ from typing import Mapping, Sequence
 
 from bridge.cia402.master import FAULT_STATES, Cia402Link, DriveError
 from bridge.cia402.network import close_network, open_network
-from bridge.cia402.safety import SafetyMonitor
+from bridge.safety import SafetyMonitor
 from bridge.lifecycle import Pacer, percentiles_us
 from bridge.plant_link import Cycle, PlantFinished
 from bridge.transport import open_transport
@@ -229,3 +229,4 @@ class Cia402PlantLink:
             self.link.quick_stop()
         except Exception as exc:  # the bus may be the problem; the report must still be written
             log.error("quick stop could not be sent: %s", exc)
+            self.stop_reason = f"{reason}; the quick stop could not be sent: {exc!r}"

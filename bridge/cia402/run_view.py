@@ -43,7 +43,7 @@ class Cia402RunView:
                dt: float) -> dict[str, np.ndarray]:
         """Rows k = 0 .. the controller's last cycle: plant row k (outputs at t_k, torque
         applied over [t_k, t_k+1)) with the controller's row k; u1, u2 = the applied ones."""
-        return merge_run_logs(plant_rows, ctrl_rows, dt, _applied)
+        return merge_run_logs(plant_rows, ctrl_rows, dt)
 
     def report(self, plant_stats: dict, ctrl_stats: dict) -> dict:
         """Why the run ended, on both sides: the master's stop reason and the drives' own."""
@@ -56,7 +56,3 @@ class Cia402RunView:
             "drive_reactions": plant_stats.get("reactions", []),
         }}
 
-
-def _applied(prow: dict, _crow: dict) -> dict:
-    """u1, u2 [N] the drives applied over [t_k, t_k+1) (plant.csv's ``*_applied``)."""
-    return {n: prow[f"{n}_applied"] for n in ("u1", "u2") if f"{n}_applied" in prow}

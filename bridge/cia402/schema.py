@@ -11,6 +11,7 @@ from pathlib import Path
 
 from smc_hil.config import Field, OptionalTable
 from smc_hil.errors import ConfigError
+from bridge.safety import SAFETY
 from bridge.transport import is_real_bus
 
 SOURCES = ("x.position", "x.velocity", "x.torque", "y.position", "y.velocity", "y.torque",
@@ -92,14 +93,6 @@ CIA402 = {
     "sim": SIM,
 }
 
-SAFETY = {
-    "max_abs_u1_N": Field(float, lo=0.0, lo_open=True, unit="N"),
-    "max_abs_u2_N": Field(float, lo=0.0, lo_open=True, unit="N"),
-    "max_rate_u1_N_per_s": Field(float, lo=0.0, lo_open=True, unit="N/s"),
-    "max_rate_u2_N_per_s": Field(float, lo=0.0, lo_open=True, unit="N/s"),
-    "q1_min_m": Field(float, unit="m", doc="position window, lower end"),
-    "q1_max_m": Field(float, unit="m", doc="position window, upper end"),
-}
 
 #: Sections this module adds to the one config schema (bridge.hil_config.SCHEMA); both may be
 #: absent as a whole. [safety] applies to every protocol.
