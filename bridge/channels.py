@@ -27,7 +27,8 @@ CONTROLLER_AND_BRIDGE: dict[str, Channel] = {
     "q1_ref": Channel("m", "position reference q1d(t_k)"),
     "lambda_ref": Channel("N", "normal force reference lambda_d(t_k)"),
     "s1": Channel("m/s", "sliding output s1 = e' + c e, e = q1 - q1d (paper (15)/(16))"),
-    "s2": Channel("N.s", "sliding output s2 = integral(lambda - lambda_d) - mbar (q1' - q1d') (paper (15); (16) adaptive)"),
+    "s2": Channel("N.s", "sliding output s2 = integral(lambda - lambda_d) - mbar (q1' - q1d') "
+                  "(paper (15); (16) when adaptive)"),
     "mbar_hat": Channel("kg", "adaptive estimate of mbar = gamma (m2 - m1)/k"),
     "gbar_hat": Channel("N", "adaptive estimate of gbar = m2 g/k"),
     "x1_ref": Channel("m", "set point of x1"),
@@ -53,6 +54,16 @@ CHANNELS: dict[str, Channel] = {**_fmu_channels(), **CONTROLLER_AND_BRIDGE}
 UNKNOWN = Channel("", "no unit declared (bridge/channels.py)")
 
 
+#: Column suffixes of the HIL logs: the same quantity as seen by one side.
+SUFFIXES = {"_meas": "as the controller measured it", "_cmd": "as the controller commanded it"}
+
+
 def channel(name: str) -> Channel:
     """Unit and meaning of the column ``name`` (``UNKNOWN`` if no table declares it)."""
-    return CHANNELS.get(name, UNKNOWN)
+    if name in CHANNELS:
+        return CHANNELS[name]
+    for suffix, how in SUFFIXES.items():
+        base = CHANNELS.get(name.removesuffix(suffix)) if name.endswith(suffix) else None
+        if base is not None:
+            return Channel(base.unit, f"{base.comment}, {how}")
+    return UNKNOWN

@@ -25,8 +25,18 @@ CASES = {
     "hil: simulated drives refused on a real bus": (
         ["hil", "--config", "hil_configs/examples/cia402-two-drives.toml"],
         "socketcan 'can0' is a real bus and `hil` would put simulated drives on it"),
-    "check-config: a scenario is not a HIL config": (
-        ["check-config", "hil_configs/scenarios/cartesian.toml"], ": unknown key (allowed: bus,"),
+    "check-config: a scenario's goal out of range": (
+        ["check-config", "hil_configs/scenarios/cartesian.toml", "--set", "goals.q1_tol=-1"],
+        "--set: goals.q1_tol: value -1.0 is below 0.0"),
+    "check-config: --set on the FMU export experiment": (
+        ["check-config", "hil_configs/export-fmus.toml", "--set", "experiment.rel_tol=1"],
+        "--set: hil_configs/export-fmus.toml is the FMU export experiment; edit the file"),
+    "export: not a run folder": (["export", "/nonexistent/run"],
+                                 "/nonexistent/run: not a run folder (no such directory)"),
+    "export: no result.csv": (["export", "hil_configs"], "hil_configs: no result.csv"),
+    "export: unknown format": (["export", "hil_configs", "--format", "xls"],
+                               "--format: value 'xls' is not allowed (allowed: mf4, parquet, csv)"),
+    "report: no result.csv": (["report", "hil_configs"], "hil_configs: no result.csv"),
 }
 
 
