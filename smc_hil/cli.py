@@ -33,6 +33,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "report": ("bridge.report", "a run as one self-contained HTML report (figures, goals, timing)"),
     "cia402-sim": ("bridge.cia402.sim_process",
                    "simulated CiA 402 drives + force sensor around the plant FMU (used by 'hil')"),
+    "sweep": ("bridge.sweep.cli", "robustness sweep on Dask: many closed-loop runs to Parquet"),
+    "sweep-plot": ("bridge.sweep.plots", "maps of a sweep: heatmaps, P(converged), accuracy vs tau"),
 }
 
 EPILOG = """\
