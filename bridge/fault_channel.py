@@ -1,0 +1,172 @@
+"""A faulty bus between plant and controller for the in-process loop (``ClosedLoop(channel=)``).
+
+Every value crosses it as a real frame: the plant side encodes y(t_k) into the DBC's measurement
+frames and the controller side its command into HIL_CMD with :class:`bridge.codec.Codec`
+(clamp, strict encode, AUTOSAR E2E profile 5 counter = k and CRC); the receivers decode them
+with their own codec, whose :class:`bridge.e2e.E2EReceiver` rejects and counts. Between the two
+the channel drops, corrupts and delays the frames, seeded:
+
+- ``loss_probability`` -- each frame, either direction, is lost;
+- ``corrupt_probability`` -- each frame gets one random bit flipped after its CRC was computed
+  (the receiver rejects it as ``corrupted``);
+- ``delay_cycles`` -- measurement frames of cycle k arrive in cycle k + d: the controller
+  computes u_k from y(t_k-d) (a transport delay; the E2E check expects the counter k - d, as
+  the delayed SYNC of a lockstep bus would announce);
+- ``command_jitter`` -- a command frame misses its boundary with this probability and arrives
+  one cycle later; the plant's :class:`bridge.sync_policy.SyncCommandPolicy` applies it late if
+  it is still the newest and young enough, otherwise drops it (the realtime plant's policy).
+
+As on the bus, a cycle without a complete measurement sends no command; after
+``measurement_cycles`` of them the controller holds (``controller.hold()``). A cycle without a
+valid command holds the last one; after ``command_cycles`` in a row the plant latches its
+``safe_action`` (zero: u = 0, hold: the last valid command). With every probability 0 and no
+delay the loop equals ``simulate`` with the codec's quantization hooks bit for bit.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass
+from typing import Callable, Mapping
+
+import numpy as np
+
+from bridge import codec as cc
+from bridge.e2e import COUNTER_MOD
+from bridge.sync_policy import SyncCommandPolicy
+
+Command = dict[str, float]
+
+
+@dataclass(frozen=True)
+class Faults:
+    """Fault and watchdog settings of one run (units in the names; probabilities in [0, 1))."""
+
+    loss_probability: float
+    corrupt_probability: float
+    delay_cycles: int
+    command_jitter: float
+    command_cycles: int
+    safe_action: str
+    measurement_cycles: int
+    command_max_age_cycles: int
+
+
+class FaultChannel:
+    """The bus of one run; ``exchange`` is the ``ClosedLoop`` channel hook.
+
+    Parameters
+    ----------
+    faults : what goes wrong, and the watchdogs that react
+    controller : the run's controller (``measurement_names``, ``initial_command()``, ``hold()``)
+    rng : the run's random generator (seeded by the sweep, so a run is reproducible anywhere)
+    dbc_path : the DBC both sides encode with
+    """
+
+    def __init__(self, faults: Faults, controller, rng: np.random.Generator,
+                 dbc_path=cc.DEFAULT_DBC) -> None:
+        self.faults, self.ctl, self.rng = faults, controller, rng
+        self.plant_codec, self.ctl_codec = cc.Codec(dbc_path), cc.Codec(dbc_path)
+        self.meas_names = tuple(controller.measurement_names)
+        self.meas_frames = self.plant_codec.data_frames(cc.PLANT, self.meas_names)
+        self.applied: Command = dict(controller.initial_command())
+        self.cmd_names = tuple(self.applied)
+        self.plant_codec.data_frames(cc.CONTROLLER, self.cmd_names)  # fails early if not carried
+        self.policy = SyncCommandPolicy(faults.command_max_age_cycles)
+        self.in_flight: defaultdict[int, list] = defaultdict(list)   # arrival cycle -> frames
+        self.cmd_in_flight: defaultdict[int, list] = defaultdict(list)
+        self.counts = {"frames_lost": 0, "frames_corrupted": 0, "commands_late": 0,
+                       "cycles_without_measurement": 0, "cycles_without_command": 0}
+        self.silent, self.without_command = 0, 0
+        self.held, self.armed = False, False
+        self.safe_since_k: int | None = None
+
+    # -- the hook ----------------------------------------------------------------------------
+    def exchange(self, k: int, meas: Mapping[str, float],
+                 control: Callable[[Command], Command]) -> Command:
+        """Cycle k: publish y(t_k), let the controller answer what reached it, return the
+        command the plant applies over [t_k, t_k+1)."""
+        values = {**self.applied, **meas}
+        for frame in self.meas_frames:
+            self._send(self.in_flight, k + self.faults.delay_cycles,
+                       self.plant_codec.encode(frame, values, counter=k))
+        received = self._receive_measurement(k)
+        if received is not None:
+            cmd = control(received)
+            late = self.rng.random() < self.faults.command_jitter
+            self.counts["commands_late"] += late
+            self._send(self.cmd_in_flight, k + late, self.ctl_codec.encode(cc.COMMAND, cmd, counter=k))
+        return self._plant_boundary(k)
+
+    # -- the wire ----------------------------------------------------------------------------
+    def _send(self, line: defaultdict, arrival_k: int, msg) -> None:
+        if self.rng.random() < self.faults.loss_probability:
+            self.counts["frames_lost"] += 1
+            return
+        if self.rng.random() < self.faults.corrupt_probability:
+            bit = int(self.rng.integers(8 * len(msg.data)))
+            msg.data[bit // 8] ^= 1 << (bit % 8)
+            self.counts["frames_corrupted"] += 1
+        line[arrival_k].append(msg)
+
+    # -- controller side ---------------------------------------------------------------------
+    def _receive_measurement(self, k: int) -> Command | None:
+        """The complete, E2E-valid measurement of cycle k - d, or None (watchdog counted)."""
+        j = k - self.faults.delay_cycles
+        got: dict[str, float] = {}
+        frames = set()
+        for msg in self.in_flight.pop(k, ()):
+            decoded = self.ctl_codec.decode(msg, expected=j)
+            if decoded is not None:
+                frames.add(decoded[0])
+                got.update(decoded[1])
+        if frames != set(self.meas_frames):
+            self.silent += 1
+            self.counts["cycles_without_measurement"] += 1
+            if self.silent >= self.faults.measurement_cycles and not self.held:
+                self.ctl.hold()
+                self.held = True
+            return None
+        self.silent, self.held = 0, False
+        return {n: float(got[n]) for n in self.meas_names}
+
+    # -- plant side --------------------------------------------------------------------------
+    def _plant_boundary(self, k: int) -> Command:
+        for msg in self.cmd_in_flight.pop(k, ()):
+            decoded = self.plant_codec.decode(msg, newest=k)
+            if decoded is not None:
+                self.policy.offer(self._cycle_of(msg, k), decoded[1])
+        if self.safe_since_k is not None:
+            self.policy.discard()
+            return dict(self.applied)
+        # In process the command of cycle j acts from boundary j (no one-cycle bus delay), so
+        # the policy is asked for boundary k + 1: age = k - j.
+        chosen = self.policy.select(k + 1)
+        if chosen is not None:
+            self.applied = {n: float(chosen[1][n]) for n in self.cmd_names}
+            self.without_command, self.armed = 0, True
+        elif self.armed:
+            self._count_missing_command(k)
+        return dict(self.applied)
+
+    def _cycle_of(self, msg, k: int) -> int:
+        """Cycle index of an accepted command frame from its 8-bit counter (at most one cycle
+        behind k, so the counter resolves it)."""
+        return k - ((k - self.plant_codec.counter_of(msg)) % COUNTER_MOD)
+
+    def _count_missing_command(self, k: int) -> None:
+        self.without_command += 1
+        self.counts["cycles_without_command"] += 1
+        if self.without_command >= self.faults.command_cycles:
+            self.safe_since_k = k
+            if self.faults.safe_action == "zero":
+                self.applied = {n: 0.0 for n in self.cmd_names}
+
+    def stats(self) -> dict:
+        """Flat counts for metrics: losses, corruptions, rejects by side and reason, policy."""
+        out: dict = dict(self.counts)
+        for side, codec in (("controller", self.ctl_codec), ("plant", self.plant_codec)):
+            out.update({f"rejected_{side}_{r}": n for r, n in codec.rejected().items()})
+        out.update({f"commands_{o}": n for o, n in self.policy.counts.items()})
+        out["safe_since_k"] = self.safe_since_k
+        return out

@@ -1,0 +1,304 @@
+"""The sweep on Dask distributed: a LocalCluster by default, any running cluster by address.
+
+Layout of ``--out DIR``::
+
+    DIR/sweep.json               the spec's identity (digest), axes, run count
+    DIR/spec.toml                a copy of the spec
+    DIR/results/part-A-B.parquet the rows of runs A..B, one file per completed task
+    DIR/figures/*.png            the default maps (bridge/sweep/plots.py)
+
+Rows are written on the client as each task completes (to a temporary name, then renamed), so
+an interrupted sweep leaves only whole files: a valid partial dataset. ``--resume`` reads the
+run_ids present and submits only the missing ones. A worker killed mid-task makes Dask retry
+the task on another worker (its result arrives once, so no duplicated rows); a batch that kills
+its workers every time is split into single runs, and a run that still kills its worker
+becomes an error row.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import shutil
+import sys
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator
+
+from smc_hil.errors import UserError
+
+from bridge.sweep.runner import Payload, Task, identity, run_batch
+from bridge.sweep.spec import Spec
+
+RESULTS = "results"
+META = "sweep.json"
+#: Seconds to wait for a running scheduler at --scheduler before giving up.
+CONNECT_TIMEOUT_S = 10.0
+
+
+@dataclass
+class Summary:
+    """What a sweep did: runs in the spec, already present, run now, failed (error rows)."""
+
+    total: int
+    present: int
+    ran: int = 0
+    failed: int = 0
+    wall_s: float = 0.0
+
+
+# ---------------------------------------------------------------------------------------------
+# Results on disk
+
+
+def part_files(out: Path) -> list[Path]:
+    return sorted((out / RESULTS).glob("part-*.parquet"))
+
+
+def read_results(out: str | Path):
+    """All rows written so far as one pyarrow Table (column types unified over the parts)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    tables = [pq.read_table(p) for p in part_files(Path(out))]
+    if not tables:
+        return pa.table({"run_id": pa.array([], pa.int64())})
+    return pa.concat_tables(tables, promote_options="permissive")
+
+
+def done_run_ids(out: Path) -> set[int]:
+    import pyarrow.parquet as pq
+    ids: set[int] = set()
+    for p in part_files(out):
+        ids.update(pq.read_table(p, columns=["run_id"]).column("run_id").to_pylist())
+    return ids
+
+
+def write_part(out: Path, rows: list[dict]) -> Path:
+    """One task's rows as ``results/part-FIRST-LAST.parquet``, atomically."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    columns = list(dict.fromkeys(c for r in rows for c in r))
+    table = pa.table({c: pa.array([r.get(c) for r in rows]) for c in columns})
+    ids = sorted(r["run_id"] for r in rows)
+    path = out / RESULTS / f"part-{ids[0]:09d}-{ids[-1]:09d}.parquet"
+    tmp = path.with_suffix(".tmp")
+    pq.write_table(table, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def _prepare(spec: Spec, out: Path, resume: bool) -> set[int]:
+    """Check DIR against the spec; write sweep.json and spec.toml; return run_ids present."""
+    from smc_hil.paths import prepare_out_dir
+    meta_path = out / META
+    if meta_path.is_file():
+        meta = json.loads(meta_path.read_text())
+        if not resume:
+            raise UserError(f"--out: {out} already holds a sweep ({meta['spec']}); add --resume "
+                            "to continue it or choose a new folder")
+        if meta["digest"] != spec.digest:
+            raise UserError(f"--resume: {out} holds a sweep of another spec (digest "
+                            f"{meta['digest']}, {spec.source} is {spec.digest}); use a new --out")
+    prepare_out_dir(out)
+    (out / RESULTS).mkdir(exist_ok=True)
+    meta = {"spec": spec.source, "digest": spec.digest, "scenario": spec.scenario,
+            "family": spec.family, "n_runs": spec.n_runs, "draws": spec.draws,
+            "axes": [{"key": a.key, "kind": a.kind, "log": a.log, "n": len(a.values)}
+                     for a in spec.axes]}
+    meta_path.write_text(json.dumps(meta, indent=2) + "\n")
+    shutil.copyfile(spec.source, out / "spec.toml")
+    return done_run_ids(out)
+
+
+# ---------------------------------------------------------------------------------------------
+# Tasks
+
+
+def tasks_of(spec: Spec, skip: set[int]) -> list[Task]:
+    """The runs still to do, as worker tasks."""
+    return [Task(r.run_id, r.draw, r.seed, r.values, spec.controller_of(r),
+                 tuple(spec.overrides(r)), spec.faults_of(r))
+            for r in spec.runs() if r.run_id not in skip]
+
+
+def payload_of(spec: Spec) -> Payload:
+    """Base scenario text and every FMU the runs need (each FMI version an axis may pick)."""
+    from controller.scenario import _resolve, load_scenario
+    from fmu_src.build import ensure_fmu
+    base = load_scenario(spec.scenario)
+    versions = {base.run["fmi_version"], spec.fixed.get("scenario.fmi_version", base.run["fmi_version"])}
+    for axis in spec.axes:
+        if axis.key == "scenario.fmi_version":
+            versions = set(axis.values)
+    fmus = {f"{base.model}/{v}": ensure_fmu(base.model, v).read_bytes() for v in sorted(versions)}
+    path = _resolve(spec.scenario)
+    return Payload(path.stem, path.read_text(), fmus)
+
+
+def run_steps(spec: Spec, task: Task, base_run: dict) -> float:
+    """Control steps of a run (duration x rate), from its values without loading it."""
+    def value(key: str) -> float:
+        name = f"scenario.{key}"
+        return float(task.values.get(name, spec.fixed.get(name, base_run[key])))
+    return value("duration_s") * value("rate_hz")
+
+
+def batches(spec: Spec, tasks: list[Task], workers: int) -> list[list[Task]]:
+    """Consecutive runs grouped so that a task's overhead stays below ``max_overhead`` of its
+    run time, yet every worker gets ``min_tasks_per_worker`` tasks."""
+    from controller.scenario import load_scenario
+    eng = spec.engine
+    if "runs_per_task" in eng:
+        n = eng["runs_per_task"]
+        return [tasks[i:i + n] for i in range(0, len(tasks), n)]
+    base = load_scenario(spec.scenario).run
+    cost = [run_steps(spec, t, base) * eng["step_cost_s"] for t in tasks]
+    target = eng["task_overhead_s"] / eng["max_overhead"]
+    target = min(target, sum(cost) / (eng["min_tasks_per_worker"] * max(workers, 1)))
+    out, batch, acc = [], [], 0.0
+    for task, c in zip(tasks, cost):
+        batch.append(task)
+        acc += c
+        if acc >= target:
+            out.append(batch)
+            batch, acc = [], 0.0
+    return out + ([batch] if batch else [])
+
+
+# ---------------------------------------------------------------------------------------------
+# The cluster
+
+
+@contextmanager
+def open_client(scheduler: str | None, workers: int | None) -> Iterator:
+    """A Dask client: of a new LocalCluster on 127.0.0.1 (worker processes, one thread each,
+    ``workers`` or as many as cores), or of the running scheduler at ``scheduler``."""
+    from dask.distributed import Client, LocalCluster
+    if scheduler is None:
+        n = workers or os.cpu_count() or 1
+        with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                          dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
+                Client(cluster) as client:
+            yield client
+        return
+    if workers is not None:
+        raise UserError("--workers: applies to the local cluster only; a running cluster at "
+                        "--scheduler has its own workers")
+    try:
+        client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise UserError(f"--scheduler: cannot connect to {scheduler}: {exc}") from None
+    try:
+        _check_threads(client, scheduler)
+        yield client
+    finally:
+        client.close()
+
+
+def _check_threads(client, scheduler: str) -> None:
+    workers = client.scheduler_info().get("workers", {})
+    if not workers:
+        raise UserError(f"--scheduler: {scheduler} has no workers (start some: dask worker "
+                        f"{scheduler} --nthreads 1)")
+    many = [(addr, w["nthreads"]) for addr, w in workers.items() if w["nthreads"] != 1]
+    if many:
+        raise UserError(f"--scheduler: worker {many[0][0]} has {many[0][1]} threads; FMPy's "
+                        "loader changes the working directory, start workers with --nthreads 1")
+
+
+def worker_count(client) -> int:
+    return sum(w["nthreads"] for w in client.scheduler_info().get("workers", {}).values())
+
+
+# ---------------------------------------------------------------------------------------------
+# The sweep
+
+
+def run_sweep(spec: Spec, out: str | Path, scheduler: str | None = None,
+              workers: int | None = None, resume: bool = False, progress: bool = True,
+              on_batch: Callable[[object, int], None] | None = None) -> Summary:
+    """Run every missing run of ``spec`` and write its rows under ``out``.
+
+    ``on_batch(client, rows_written)`` is called after each completed task (tests use it to
+    kill a worker mid-sweep or to interrupt).
+    """
+    out = Path(out)
+    present = _prepare(spec, out, resume)
+    summary = Summary(spec.n_runs, len(present))
+    todo = tasks_of(spec, present)
+    if not todo:
+        return summary
+    payload = payload_of(spec)
+    start = time.perf_counter()
+    with open_client(scheduler, workers) as client, _bar(len(todo), progress) as bar:
+        try:
+            _drive(client, spec, payload, todo, out, summary, bar, on_batch)
+        except KeyboardInterrupt:
+            print(f"smc-hil: sweep interrupted: {summary.present + summary.ran} of "
+                  f"{summary.total} runs are in {out}; --resume continues", file=sys.stderr)
+            raise
+        finally:
+            summary.wall_s = time.perf_counter() - start
+    return summary
+
+
+def _drive(client, spec: Spec, payload: Payload, todo: list[Task], out: Path, summary: Summary,
+           bar, on_batch) -> None:
+    from dask.distributed import as_completed
+    from distributed.scheduler import KilledWorker
+    shipped = client.scatter(payload, broadcast=True, hash=False)
+    criteria = spec.criteria
+
+    def submit(batch: list[Task]):
+        return client.submit(run_batch, shipped, batch, criteria, pure=False, retries=0)
+
+    pending = {}
+    for batch in batches(spec, todo, worker_count(client)):
+        pending[submit(batch)] = batch
+    queue = as_completed(list(pending))
+    for future in queue:
+        batch = pending.pop(future)
+        try:
+            rows = future.result()
+        except KilledWorker as exc:
+            if len(batch) > 1:       # find the run that kills its worker: one task per run
+                for task in batch:
+                    f = submit([task])
+                    pending[f] = [task]
+                    queue.add(f)
+                continue
+            rows = [_error_row(payload, batch[0], f"worker died running it: {exc}")]
+        write_part(out, rows)
+        summary.ran += len(rows)
+        summary.failed += sum(r["error"] is not None for r in rows)
+        bar.update(len(rows))
+        if on_batch is not None:
+            on_batch(client, summary.ran)
+
+
+def _error_row(payload: Payload, task: Task, error: str) -> dict:
+    row = identity(task, payload.scenario_name)
+    row.update({"error": error, "wall_s": None, "worker": None})
+    return row
+
+
+class _NoBar:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def update(self, n: int) -> None:
+        pass
+
+
+def _bar(total: int, enabled: bool):
+    if not enabled:
+        return _NoBar()
+    from tqdm import tqdm
+    return tqdm(total=total, unit="runs", file=sys.stderr, smoothing=0.1, dynamic_ncols=True)

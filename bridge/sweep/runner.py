@@ -1,0 +1,202 @@
+"""A batch of sweep runs inside one worker process: one row (dict) per run, never an exception.
+
+The client ships a :class:`Payload` (the base scenario's text and the plant FMUs as bytes) to
+every worker once; :func:`run_batch` writes it to files the first time a worker process sees it
+and reuses them for every later run (FmuPlant loads the FMU from there). One thread per worker
+process: FMPy's loader changes the working directory.
+
+A row holds the run's identity and swept values, every figure of ``metrics.json`` under its
+name (nested dicts flattened with dots: ``channel.frames_lost``), and ``converged``,
+``reaching_time_s``, ``chattering_*_N_per_s``, ``wall_s``, ``worker``, ``error``. A run that
+fails (FMU error, divergence, any exception) is a row whose ``error`` holds the text.
+"""
+
+from __future__ import annotations
+
+import atexit
+import hashlib
+import os
+import shutil
+import socket
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from bridge.fault_channel import FaultChannel, Faults
+from bridge.results import SETTLE_S, compute_metrics
+from bridge.simulate import ClosedLoop
+from controller.scenario import load_scenario
+
+#: metrics.json entries that describe the base files, the same in every row.
+NOT_FIGURES = ("scenario_file", "description")
+
+
+@dataclass(frozen=True)
+class Payload:
+    """What every worker needs besides the code: base scenario (name, TOML text) and FMUs
+    (``"Model/fmi_version"`` -> bytes of the .fmu)."""
+
+    scenario_name: str
+    scenario_text: str
+    fmus: dict[str, bytes]
+
+    def digest(self) -> str:
+        h = hashlib.sha256(self.scenario_text.encode())
+        for key in sorted(self.fmus):
+            h.update(key.encode() + self.fmus[key])
+        return h.hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class Task:
+    """One run as the worker sees it (built by the engine from the spec)."""
+
+    run_id: int
+    draw: int
+    seed: int
+    values: dict[str, Any]
+    controller: str
+    overrides: tuple[str, ...]
+    faults: dict[str, Any] | None
+
+
+class Diverged(Exception):
+    """The run left the region the criteria allow."""
+
+
+_FILES: dict[str, tuple[Path, dict[str, Path]]] = {}
+
+
+def _materialize(payload: Payload) -> tuple[Path, dict[str, Path]]:
+    """(scenario file, FMU files) of this payload, written once per worker process."""
+    key = payload.digest()
+    if key not in _FILES:
+        root = Path(tempfile.mkdtemp(prefix=f"smc_sweep_{os.getpid()}_"))
+        atexit.register(shutil.rmtree, root, True)
+        scenario = root / f"{payload.scenario_name}.toml"
+        scenario.write_text(payload.scenario_text)
+        fmus = {}
+        for name, blob in payload.fmus.items():
+            fmus[name] = root / (name.replace("/", "_fmi") + ".fmu")
+            fmus[name].write_bytes(blob)
+        _FILES[key] = (scenario, fmus)
+    return _FILES[key]
+
+
+def run_batch(payload: Payload, tasks: list[Task], criteria: Mapping[str, Any]) -> list[dict]:
+    """Run ``tasks`` one after the other; one row per task (see the module text)."""
+    scenario, fmus = _materialize(payload)
+    return [run_one(scenario, fmus, t, criteria) for t in tasks]
+
+
+def identity(task: Task, scenario_name: str) -> dict:
+    """The columns every row has, failed or not."""
+    return {"run_id": task.run_id, "scenario": scenario_name, "controller": task.controller,
+            "seed": task.seed, "draw": task.draw, **task.values, "error": None,
+            "converged": False, "worker": f"{socket.gethostname()}:{os.getpid()}"}
+
+
+def run_one(scenario_path: Path, fmus: Mapping[str, Path], task: Task,
+            criteria: Mapping[str, Any]) -> dict:
+    """One run: the closed loop of ``simulate`` (with the fault channel if the task has
+    faults), its metrics and convergence figures."""
+    row = identity(task, scenario_path.stem)
+    start = time.perf_counter()
+    try:
+        sc = load_scenario(scenario_path, task.overrides)
+        loop = ClosedLoop(sc, task.controller,
+                          fmu_path=fmus[f"{sc.model}/{sc.run['fmi_version']}"])
+        if task.faults is not None:
+            loop.channel = _channel(task, loop.controller)
+        loop.run()
+        series = loop.valid_series()
+        row.update(flatten({**compute_metrics(series), **loop.metadata()}))
+        row.update(convergence(series, row, criteria, sc.family))
+        check_divergence(series, criteria)
+    except Exception as exc:   # every failure is a row, never a failed sweep
+        row["error"] = f"{type(exc).__name__}: {exc}"
+        row["converged"] = False
+    row["wall_s"] = time.perf_counter() - start
+    return row
+
+
+def _channel(task: Task, controller) -> FaultChannel:
+    return FaultChannel(Faults(**task.faults), controller, np.random.default_rng(task.seed))
+
+
+def flatten(metrics: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """metrics.json entries as columns: nested dicts become dotted names, lists stay lists."""
+    out: dict[str, Any] = {}
+    for key, value in metrics.items():
+        if key in NOT_FIGURES:
+            continue
+        if isinstance(value, Mapping):
+            out.update(flatten(value, f"{prefix}{key}."))
+        else:
+            out[prefix + key] = value
+    return out
+
+
+def _position(series: Mapping[str, np.ndarray]) -> str:
+    return "q1" if "q1" in series else "x1"
+
+
+def check_divergence(series: Mapping[str, np.ndarray], criteria: Mapping[str, Any]) -> None:
+    """Raise :class:`Diverged` if the position is not finite or leaves +-divergence_abs."""
+    pos = _position(series)
+    x, t = np.asarray(series[pos]), np.asarray(series["time"])
+    limit = criteria["divergence_abs"]
+    bad = np.flatnonzero(~np.isfinite(x) | (np.abs(x) > limit))
+    if bad.size:
+        i = bad[0]
+        raise Diverged(f"|{pos}| = {abs(x[i]):.6g} m > criteria.divergence_abs = {limit} m "
+                       f"at t = {t[i]:.6g} s")
+
+
+def convergence(series: Mapping[str, np.ndarray], metrics: Mapping[str, Any],
+                criteria: Mapping[str, Any], family: str) -> dict:
+    """converged, reaching time [s] and chattering [N/s] of one run."""
+    pos = _position(series)
+    errs = [(metrics.get(f"max_abs_{pos}_err_last_1s"), criteria["position_tol_m"])]
+    if family == "robot":
+        errs.append((metrics.get("max_abs_lambda_err_last_1s"), criteria["force_tol_N"]))
+    out = {"converged": all(e is not None and e <= tol for e, tol in errs),
+           "reaching_time_s": reaching_time(series, criteria["reach_tol"])}
+    out.update(chattering(series))
+    return out
+
+
+def reaching_time(series: Mapping[str, np.ndarray], tolerances) -> float | None:
+    """First t after which every sliding output stays within its tolerance; None if the last
+    sample is outside (not reached)."""
+    names = ("s1", "s2") if "s1" in series else ("s",)
+    t = np.asarray(series["time"])
+    bad = np.zeros(t.size, dtype=bool)
+    for name, tol in zip(names, tolerances):
+        s = np.asarray(series[name])
+        bad |= ~(np.abs(s) <= tol)          # NaN counts as outside
+    if not t.size or bad[-1]:
+        return None
+    outside = np.flatnonzero(bad)
+    return float(t[outside[-1] + 1]) if outside.size else float(t[0])
+
+
+def chattering(series: Mapping[str, np.ndarray]) -> dict[str, float | None]:
+    """Total variation of each command over the last SETTLE_S seconds per second [N/s] (a
+    smooth command of a second-order law stays small; a first-order law's switching does
+    not), and their maximum."""
+    t = np.asarray(series["time"])
+    last = t >= t[-1] - SETTLE_S if t.size else t.astype(bool)
+    span = float(t[last][-1] - t[last][0]) if np.count_nonzero(last) > 1 else 0.0
+    cmds = ("u1", "u2") if "u1" in series else ("u",)
+    out: dict[str, float | None] = {}
+    for u in cmds:
+        tv = float(np.sum(np.abs(np.diff(np.asarray(series[u])[last]))))
+        out[f"chattering_{u}_N_per_s"] = tv / span if span > 0 else None
+    values = [v for v in out.values() if v is not None]
+    out["chattering_N_per_s"] = max(values) if values else None
+    return out
