@@ -33,6 +33,39 @@ void logInfo(ModelInstance *inst, const char *fmt, ...) {
     va_end(ap);
 }
 
+/* ---- declared ranges (vars.h, from fmu_src/variables.py) ------------------------------ */
+
+static const char *kindName(char kind) {
+    return kind == 'p' ? "parameter" : (kind == 'i' ? "input" : "output");
+}
+
+/* OK if value is finite and inside the declared [min, max] of variable vr; else log an error
+ * naming the variable, prefixed with `what` (the calling function or check). */
+static Status checkRange(ModelInstance *inst, const char *what, int vr, double value) {
+    const VarInfo *var = &VARS[vr];
+    if (!isfinite(value)) {
+        logError(inst, "%s: %s %s (vr %d) = %g is not a finite number", what, kindName(var->kind),
+                 var->name, vr, value);
+        return Error;
+    }
+    if (value < var->lo || value > var->hi) {
+        logError(inst, "%s: %s %s = %.17g out of range: must be in [%g, %g]", what,
+                 kindName(var->kind), var->name, value, var->lo, var->hi);
+        return Error;
+    }
+    return OK;
+}
+
+/* Every variable of the given kinds ('p', 'i', 'o') of md in range; all violations logged. */
+static Status checkRanges(ModelInstance *inst, const char *what, const ModelData *md,
+                          const char *kinds) {
+    Status status = OK;
+    for (int vr = 1; vr < N_VR; vr++)
+        if (strchr(kinds, VARS[vr].kind) && checkRange(inst, what, vr, md->v[vr]) != OK)
+            status = Error;
+    return status;
+}
+
 /* ---- calling sequence -------------------------------------------------------------- */
 
 const char *stateName(ModelState s) {
@@ -111,6 +144,14 @@ Status getFloat64(ModelInstance *inst, const unsigned int vr[], size_t n, double
             return Error;
         }
         values[i] = inst->md.v[vr[i]];
+        /* Only reachable before initialization ends (parameters not yet checked together,
+         * e.g. a Painleve set): a value is never handed out as valid when it is not a number. */
+        if (!isfinite(values[i])) {
+            logError(inst, "get: %s %s is not finite (%g) with the parameters set so far; they "
+                     "are checked at the end of initialization", kindName(VARS[vr[i]].kind),
+                     VARS[vr[i]].name, values[i]);
+            return Error;
+        }
     }
     return OK;
 }
@@ -138,11 +179,9 @@ Status setFloat64(ModelInstance *inst, const unsigned int vr[], size_t n, const 
                      vr[i], stateName(inst->state));
             return Error;
         }
-        if (!isfinite(values[i])) {
-            logError(inst, "set: variable %s (vr %u) = %g is not a finite number", VARS[vr[i]].name,
-                     vr[i], values[i]);
-            return Error;
-        }
+        /* Inputs are never checked later; parameters again (with their relations) when
+         * initialization ends. */
+        if (checkRange(inst, "set", (int)vr[i], values[i]) != OK) return Error;
     }
     for (size_t i = 0; i < n; i++) inst->md.v[vr[i]] = values[i];
     return OK;
@@ -161,10 +200,20 @@ Status enterInitialization(ModelInstance *inst, double startTime) {
     return OK;
 }
 
-Status exitInitialization(ModelInstance *inst) {
+/* Parameters and inputs of md (in inst) in range, related parameters consistent, the step bound
+ * a whole number; every violation logged. */
+static Status checkParameters(ModelInstance *inst, const char *what) {
     const ModelData *md = &inst->md;
-    Status status = modelCheckParameters(inst);
-    REQUIRE(P(h_internal) > 0.0 && P(h_internal) <= 1.0, h_internal, "must be in (0, 1] s");
+    Status status = checkRanges(inst, what, md, "pi");
+    if (status != OK) return status;   /* the relations assume every factor in range */
+    status = modelCheckParameters(inst);
+    REQUIRE(P(max_internal_steps) == floor(P(max_internal_steps)), max_internal_steps,
+            "must be a whole number");
+    return status;
+}
+
+Status exitInitialization(ModelInstance *inst) {
+    Status status = checkParameters(inst, "exitInitializationMode");
     if (status != OK) {
         inst->state = StateError;
         return Error;
@@ -178,6 +227,54 @@ Status exitInitialization(ModelInstance *inst) {
  * few ulps, so masters that compute t0 + n h (as they should) always match. */
 static double timeTolerance(double t) { return 1e-9 * fmax(1.0, fabs(t)) + 4.0 * DBL_EPSILON * fabs(t); }
 
+/* "u1 = 1, u2 = 2": the inputs held over a refused step, for its log message. */
+static void describeInputs(const ModelData *md, char *buf, size_t size) {
+    size_t len = 0;
+    buf[0] = '\0';
+    for (int vr = 1; vr < N_VR && len + 1 < size; vr++) {
+        if (VARS[vr].kind != 'i') continue;
+        int w = snprintf(buf + len, size - len, "%s%s = %.17g", len ? ", " : "", VARS[vr].name,
+                         md->v[vr]);
+        if (w < 0) break;
+        len += (size_t)w;
+    }
+}
+
+/* Refuse the communication step from tc: put back the state of its start and say why.
+ *
+ * Why Discard (and not Error): the FMU stays valid and at tc, exactly as before the call
+ * (lastSuccessfulTime = tc), and another call can succeed -- another input, a shorter step.
+ * That is the standard's meaning of Discard from doStep (FMI 2: only a subinterval, here of
+ * length 0, was computed, the master may retry; FMI 3: not successful, the FMU is in the state
+ * before the call, the computation can continue).  Error would declare the instance unusable. */
+static Status refuseStep(ModelInstance *inst, const ModelData *saved, uint64_t savedSteps,
+                         double tc, double step, const char *why) {
+    char inputs[512];
+    inst->md = *saved;
+    inst->nSteps = savedSteps;
+    describeInputs(&inst->md, inputs, sizeof inputs);
+    logError(inst, "%s doStep(%.17g, %g) refused (Discard): %s; inputs %s; the state stays at "
+             "t = %.17g", MODEL_IDENTIFIER, tc, step, why, inputs[0] ? inputs : "(none)", tc);
+    return Discard;
+}
+
+/* After a step: every output finite and each declared output bound (positions, velocities)
+ * held; else the first violation in `why`. */
+static int outputsValid(ModelData *md, char *why, size_t size) {
+    modelOutputs(md);
+    for (int vr = 1; vr < N_VR; vr++) {
+        double x = md->v[vr];
+        if (VARS[vr].kind != 'o' || (isfinite(x) && x >= VARS[vr].lo && x <= VARS[vr].hi)) continue;
+        if (isfinite(x))
+            snprintf(why, size, "output %s would be %.17g, outside its range [%g, %g]",
+                     VARS[vr].name, x, VARS[vr].lo, VARS[vr].hi);
+        else
+            snprintf(why, size, "output %s would not be finite (%g)", VARS[vr].name, x);
+        return 0;
+    }
+    return 1;
+}
+
 Status doStep(ModelInstance *inst, double tc, double step) {
     if (!isfinite(tc) || !isfinite(step) || !(step > 0.0)) {
         logError(inst, "doStep: communication point %g and step size %g must be finite, step > 0",
@@ -189,9 +286,20 @@ Status doStep(ModelInstance *inst, double tc, double step) {
                  tc, inst->time);
         return Error;
     }
-    double h = inst->md.v[vr_h_internal], tEnd = tc + step, t = inst->time;
+    ModelData *md = &inst->md;
+    const ModelData saved = *md;
+    const uint64_t savedSteps = inst->nSteps;
+    double h = P(h_internal), tEnd = tc + step, t = inst->time, limit = P(max_internal_steps);
     double tolH = 1e-9 * h;
-    while (t < tEnd) {
+    char why[256];
+    /* +1: a start between grid points adds one shortened sub-step. */
+    if (step / h + 1.0 > limit + 1e-9 * limit) {
+        snprintf(why, sizeof why, "a step of %g s needs about %.0f internal steps of h_internal = %g s, "
+                 "more than max_internal_steps = %.0f (use shorter communication steps or raise "
+                 "max_internal_steps)", step, ceil(step / h), h, limit);
+        return refuseStep(inst, &saved, savedSteps, tc, step, why);
+    }
+    for (double taken = 0.0; t < tEnd; taken += 1.0) {
         double tNext = inst->startTime + (double)(inst->nSteps + 1) * h;
         if (tNext > tEnd - tolH) {
             if (fabs(tNext - tEnd) <= tolH) inst->nSteps++;   /* lands on the grid point */
@@ -199,12 +307,34 @@ Status doStep(ModelInstance *inst, double tc, double step) {
         } else {
             inst->nSteps++;
         }
-        if (tNext > t && modelStep(inst, tNext - t) != OK) {
+        /* The estimate above can only be exceeded when t is so large that h is below its
+         * resolution (no progress per sub-step): never loop on it. */
+        if (taken > limit + 1.0) {
+            snprintf(why, sizeof why, "no progress: h_internal = %g s is below the resolution of "
+                     "t = %.17g", h, t);
+            return refuseStep(inst, &saved, savedSteps, tc, step, why);
+        }
+        SwitchResult r = tNext > t ? modelStep(md, tNext - t) : SwitchOK;
+        if (r == SwitchNoSolution) {
+            logError(inst, "%s: slip equations have no consistent solution at t = %.17g",
+                     MODEL_IDENTIFIER, t);
             inst->state = StateError;
             return Error;
         }
+        if (r == SwitchTooManyEvents) {
+            snprintf(why, sizeof why, "more than %d stick/slip events in the internal step from "
+                     "t = %.17g (h_internal = %g s does not resolve the motion)", SWITCH_MAX_EVENTS,
+                     t, h);
+            return refuseStep(inst, &saved, savedSteps, tc, step, why);
+        }
+        if (!isfinite(md->s.x) || !isfinite(md->s.v)) {
+            snprintf(why, sizeof why, "the state would not be finite after t = %.17g "
+                     "(position %g, velocity %g)", t, md->s.x, md->s.v);
+            return refuseStep(inst, &saved, savedSteps, tc, step, why);
+        }
         t = tNext;
     }
+    if (!outputsValid(md, why, sizeof why)) return refuseStep(inst, &saved, savedSteps, tc, step, why);
     inst->time = tEnd;
     return OK;
 }
@@ -226,21 +356,63 @@ Status saveState(ModelInstance *inst, double *b, size_t n) {
     return OK;
 }
 
-Status restoreState(ModelInstance *inst, const double *b, size_t n) {
+/* A saved state is accepted only if it could have been reached: the same checks as set and
+ * initialization (every parameter and input in range, the parameter relations once initialized)
+ * plus the consistency of the integrator state (finite, in range, v == 0 exactly in stick, the
+ * slip direction that of v) and of time with the internal grid. */
+static Status checkRestored(ModelInstance *tmp, const char *what) {
+    ModelData *md = &tmp->md;
+    const SwitchState *s = &md->s;
+    char why[256];
+    int initialized = tmp->state & (StateStepMode | StateTerminated);
+    Status status = initialized ? checkParameters(tmp, what) : checkRanges(tmp, what, md, "pi");
+    if (status != OK) return status;
+    if (!isfinite(tmp->time) || !isfinite(tmp->startTime) || !isfinite(s->x) || !isfinite(s->v) ||
+        (s->mode == 0 && s->v != 0.0) || s->mode * s->v < 0.0) {
+        logError(tmp, "%s: FMU state is inconsistent (time %g, start %g, position %g, velocity %g, "
+                 "mode %d)", what, tmp->time, tmp->startTime, s->x, s->v, s->mode);
+        return Error;
+    }
+    if (initialized) {
+        double h = P(h_internal), grid = tmp->startTime + (double)tmp->nSteps * h;
+        double tol = 1e-9 * h + timeTolerance(tmp->time);
+        if (!(tmp->time >= grid - tol && tmp->time <= grid + h + tol)) {
+            logError(tmp, "%s: time %.17g is not on the internal grid at step %.0f of %g s from %.17g",
+                     what, tmp->time, (double)tmp->nSteps, h, tmp->startTime);
+            return Error;
+        }
+        if (!outputsValid(md, why, sizeof why)) {
+            logError(tmp, "%s: %s", what, why);
+            return Error;
+        }
+    }
+    return OK;
+}
+
+/* Read the named fields of b into tmp (a copy of the instance) and check them. */
+static Status readState(ModelInstance *tmp, const char *what, const double *b, size_t n) {
     if (n < stateSize() || b[0] != STATE_MAGIC || b[1] != 1 || b[2] != N_VR) {
-        logError(inst, "FMU state was not saved by this model (bad size or header)");
+        logError(tmp, "%s: FMU state was not saved by this model (bad size or header)", what);
         return Error;
     }
     int state = (int)b[9], mode = (int)b[8];
     if ((state != StateInstantiated && state != StateInitializationMode && state != StateStepMode &&
-         state != StateTerminated) || mode < -1 || mode > 1) {
-        logError(inst, "FMU state is corrupt (state %d, mode %d)", state, mode);
+         state != StateTerminated) || b[9] != state || mode < -1 || mode > 1 || b[8] != mode ||
+        !(b[5] >= 0.0 && b[5] <= 9007199254740992.0 && b[5] == floor(b[5]))) {
+        logError(tmp, "%s: FMU state is corrupt (state %g, mode %g, step index %g)", what, b[9], b[8], b[5]);
         return Error;
     }
-    inst->time = b[3]; inst->startTime = b[4]; inst->nSteps = (uint64_t)b[5];
-    inst->md.s.x = b[6]; inst->md.s.v = b[7]; inst->md.s.mode = mode;
-    inst->state = (ModelState)state;
-    for (int vr = 0; vr < N_VR; vr++) inst->md.v[vr] = b[STATE_HEADER + vr];
+    tmp->time = b[3]; tmp->startTime = b[4]; tmp->nSteps = (uint64_t)b[5];
+    tmp->md.s.x = b[6]; tmp->md.s.v = b[7]; tmp->md.s.mode = mode;
+    tmp->state = (ModelState)state;
+    for (int vr = 0; vr < N_VR; vr++) tmp->md.v[vr] = b[STATE_HEADER + vr];
+    return checkRestored(tmp, what);
+}
+
+Status restoreState(ModelInstance *inst, const char *fname, const double *b, size_t n) {
+    ModelInstance tmp = *inst;   /* the instance changes only if the whole state is valid */
+    if (readState(&tmp, fname, b, n) != OK) return Error;
+    *inst = tmp;
     return OK;
 }
 
@@ -255,7 +427,7 @@ Status getFMUState(ModelInstance *inst, const char *fname, void **state) {
 
 Status setFMUState(ModelInstance *inst, const char *fname, const void *state) {
     if (!state) { logError(inst, "%s: NULL state", fname); return Error; }
-    return restoreState(inst, (const double *)state, stateSize());
+    return restoreState(inst, fname, (const double *)state, stateSize());
 }
 
 void freeFMUState(void **state) {
@@ -289,9 +461,9 @@ Status deserializeFMUState(ModelInstance *inst, const char *fname, const unsigne
     buf = calloc(stateSize(), sizeof(double));
     if (!buf) { logError(inst, "%s: out of memory", fname); return Error; }
     memcpy(buf, bytes, size);
-    if (buf[0] != STATE_MAGIC) {
+    ModelInstance tmp = *inst;   /* validated as it would be restored, the instance untouched */
+    if (readState(&tmp, fname, buf, stateSize()) != OK) {
         free(buf);
-        logError(inst, "%s: bytes are not a state of this model", fname);
         return Error;
     }
     free(*state);

@@ -6,6 +6,7 @@
 #ifndef SMC_MODEL_H
 #define SMC_MODEL_H
 
+#include <math.h>       /* INFINITY in vars.h: no declared bound */
 #include <stdarg.h>
 #include <stddef.h>
 #include <stdint.h>
@@ -79,7 +80,8 @@ Status exitInitialization(ModelInstance *inst);
 Status doStep(ModelInstance *inst, double currentCommunicationPoint, double step);
 size_t stateSize(void);
 Status saveState(ModelInstance *inst, double *buffer, size_t n);
-Status restoreState(ModelInstance *inst, const double *buffer, size_t n);
+/* Accept a saved state only if it passes the checks of set, initialization and doStep. */
+Status restoreState(ModelInstance *inst, const char *fname, const double *buffer, size_t n);
 /* FMU-state API of both shims (fname names the calling FMI function in log messages). */
 Status getFMUState(ModelInstance *inst, const char *fname, void **state);
 Status setFMUState(ModelInstance *inst, const char *fname, const void *state);
@@ -94,13 +96,15 @@ Status noVariables(ModelInstance *inst, const char *type, const unsigned int vr[
 Status unsupported(ModelInstance *inst, const char *fname);
 
 /* ---- implemented by every model (model_*.c) ------------------------------------------ */
-/* Every model has the parameter h_internal [s] (internal step, checked by cosim.c).
- * Check the model's own parameter ranges, logging name and value of each bad one. */
+/* Every model has the parameters h_internal [s] (internal step) and max_internal_steps; the
+ * declared range of every variable (vars.h) is checked by cosim.c.  Check what relates
+ * parameters to each other, logging name and value of each bad one. */
 Status modelCheckParameters(ModelInstance *inst);
 /* Load start values of the states (q1_start, ...) into the integrator state. */
 void modelInitialize(ModelData *md);
-/* Advance the physics by dt seconds (0 < dt <= h_internal) with the inputs held. */
-Status modelStep(ModelInstance *inst, double dt);
+/* Advance the physics by dt seconds (0 < dt <= h_internal) with the inputs held; on any result
+ * but SwitchOK the state is undefined (the caller restores it). */
+SwitchResult modelStep(ModelData *md, double dt);
 /* Recompute the outputs in md->v from the state and inputs. */
 void modelOutputs(ModelData *md);
 

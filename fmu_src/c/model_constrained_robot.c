@@ -37,23 +37,43 @@ static double stribeck(const ModelData *md, double vt) {
     return P(mu) + (P(mu_s) - P(mu)) * exp(-r * r);
 }
 
-/* Slip: closed-form solution of the loop, returns q1'' and lambda. */
-static int slipSolve(const ModelData *md, double v, int sigma, double *a, double *lambda) {
-    double k = kOf(md), vt = k * v, C = stribeck(md, vt);
-    double drive = k * P(u1) - gStar(md) - k * P(b) * vt;          /* m* q1'' without Coulomb */
-    double lambda0 = mBar(md) * drive / mStar(md) + gBar(md) - P(u2);
+/* m* q1'' without Coulomb friction at speed v [m/s]: k u1 - g* - k b v_t. */
+static double drive(const ModelData *md, double v) {
+    double k = kOf(md);
+    return k * P(u1) - gStar(md) - k * P(b) * (k * v);
+}
+
+/* Normal force without friction, lambda0 = lambda + c |lambda| (see the top), for the given
+ * drive: it has the sign of lambda, because 1 + c s > 0 for both s (modelCheckParameters
+ * rejects the Painleve case). */
+static double lambdaFree(const ModelData *md, double drv) {
+    return mBar(md) * drv / mStar(md) + gBar(md) - P(u2);
+}
+
+/* Slip: closed-form solution of the loop on the branch s = sign(lambda) (0: the consistent
+ * one, sign(lambda0)); returns q1'' and lambda. */
+static int slipSolve(const ModelData *md, double v, int sigma, int branch, double *a, double *lambda) {
+    double k = kOf(md), C = stribeck(md, k * v), drv = drive(md, v), lambda0 = lambdaFree(md, drv);
     double c = sigma * k * C * mBar(md) / mStar(md);
-    double s = lambda0 >= 0.0 ? 1.0 : -1.0;                        /* the consistent candidate */
+    double s = branch ? branch : (lambda0 >= 0.0 ? 1.0 : -1.0);
     if (1.0 + c * s <= 0.0) return 1;                              /* Painleve: no solution */
     *lambda = lambda0 / (1.0 + c * s);
-    *a = (drive - sigma * k * C * fabs(*lambda)) / mStar(md);
+    *a = (drv - sigma * k * C * s * *lambda) / mStar(md);          /* s lambda = |lambda| */
     return 0;
 }
 
-static int slipAccel(const void *p, double x, double v, int sigma, double *a) {
+static int slipAccel(const void *p, double x, double v, int sigma, int branch, double *a) {
     double lambda;
     (void)x;
-    return slipSolve((const ModelData *)p, v, sigma, a, &lambda);
+    return slipSolve((const ModelData *)p, v, sigma, branch, a, &lambda);
+}
+
+/* Branch indicator: lambda changes sign where lambda0 does (b > 0 and m1 != m2 make it depend
+ * on the speed, so it can change sign during slip). */
+static double normalForce(const void *p, double x, double v, int sigma) {
+    (void)x; (void)sigma;
+    const ModelData *md = p;
+    return lambdaFree(md, drive(md, v));
 }
 
 /* Tangential force of inputs and gravity: t'(tau + G) = u1 - gamma m2 g / k. */
@@ -70,18 +90,13 @@ static double staticLimit(const void *p, double x) {
     return P(mu_s) * fabs(gBar(md) - P(u2));
 }
 
-static const SwitchPhysics PHYSICS = {slipAccel, appliedForce, staticLimit};
+static const SwitchPhysics PHYSICS = {slipAccel, appliedForce, staticLimit, normalForce};
 
 Status modelCheckParameters(ModelInstance *inst) {
     const ModelData *md = &inst->md;
     Status status = OK;
-    REQUIRE(P(m1) > 0.0, m1, "must be > 0");
-    REQUIRE(P(m2) > 0.0, m2, "must be > 0");
-    REQUIRE(fabs(P(gamma)) <= 1e3, gamma, "|gamma| must be <= 1000");
-    REQUIRE(P(mu) >= 0.0, mu, "must be >= 0");
+    /* The declared ranges are checked by cosim.c; here only what relates parameters. */
     REQUIRE(P(mu_s) >= P(mu), mu_s, "must be >= mu");
-    REQUIRE(P(v_s) > 0.0, v_s, "must be > 0");
-    REQUIRE(P(b) >= 0.0, b, "must be >= 0");
     if (status == OK && kOf(md) * P(mu_s) * fabs(mBar(md)) >= mStar(md)) {
         logError(inst, "parameters mu_s = %.17g, m1 = %.17g, m2 = %.17g, gamma = %.17g: "
                  "k mu_s |mbar| >= m* (Painleve case, no unique slip solution)",
@@ -93,13 +108,7 @@ Status modelCheckParameters(ModelInstance *inst) {
 
 void modelInitialize(ModelData *md) { switchInit(&md->s, P(q1_start), P(q1_dot_start)); }
 
-Status modelStep(ModelInstance *inst, double dt) {
-    if (switchStep(&PHYSICS, &inst->md, &inst->md.s, dt)) {
-        logError(inst, "slip equations have no consistent solution at t = %.17g", inst->time);
-        return Error;
-    }
-    return OK;
-}
+SwitchResult modelStep(ModelData *md, double dt) { return switchStep(&PHYSICS, md, &md->s, dt); }
 
 void modelOutputs(ModelData *md) {
     double k = kOf(md), a = 0.0, lambda, friction;
@@ -109,7 +118,7 @@ void modelOutputs(ModelData *md) {
         lambda = gBar(md) - P(u2);
         friction = -appliedForce(md, s->x);   /* static friction balances the applied force */
     } else {
-        if (slipSolve(md, s->v, mode, &a, &lambda)) lambda = NAN;
+        if (slipSolve(md, s->v, mode, 0, &a, &lambda)) lambda = NAN;
         friction = -mode * stribeck(md, k * s->v) * fabs(lambda) - P(b) * k * s->v;
     }
     P(q1) = s->x;

@@ -13,8 +13,9 @@ static double stribeck(const ModelData *md, double v) {
     return P(Cc) + (P(Cs) - P(Cc)) * exp(-r * r);
 }
 
-static int slipAccel(const void *p, double x, double v, int sigma, double *a) {
+static int slipAccel(const void *p, double x, double v, int sigma, int branch, double *a) {
     const ModelData *md = p;
+    (void)branch;   /* smooth in slip: one branch */
     *a = (-P(k_s) * x - P(b) * v + P(u) - sigma * stribeck(md, v)) / P(m);
     return 0;
 }
@@ -30,25 +31,19 @@ static double staticLimit(const void *p, double x) {
     return P(Cs);
 }
 
-static const SwitchPhysics PHYSICS = {slipAccel, appliedForce, staticLimit};
+static const SwitchPhysics PHYSICS = {slipAccel, appliedForce, staticLimit, NULL};
 
+/* The declared ranges are checked by cosim.c; here only what relates two parameters. */
 Status modelCheckParameters(ModelInstance *inst) {
     const ModelData *md = &inst->md;
     Status status = OK;
-    REQUIRE(P(m) > 0.0, m, "must be > 0");
-    REQUIRE(P(k_s) >= 0.0, k_s, "must be >= 0");
-    REQUIRE(P(b) >= 0.0, b, "must be >= 0");
-    REQUIRE(P(Cc) >= 0.0, Cc, "must be >= 0");
     REQUIRE(P(Cs) >= P(Cc), Cs, "must be >= Cc");
-    REQUIRE(P(v_s) > 0.0, v_s, "must be > 0");
     return status;
 }
 
 void modelInitialize(ModelData *md) { switchInit(&md->s, P(x1_start), P(x2_start)); }
 
-Status modelStep(ModelInstance *inst, double dt) {
-    return switchStep(&PHYSICS, &inst->md, &inst->md.s, dt) ? Error : OK;
-}
+SwitchResult modelStep(ModelData *md, double dt) { return switchStep(&PHYSICS, md, &md->s, dt); }
 
 void modelOutputs(ModelData *md) {
     const SwitchState *s = &md->s;
