@@ -41,14 +41,17 @@ class MassOnLine:
                 "lambda": self.u2 - self.w}
 
 
-def make_network(channel: str) -> canopen.Network:
-    return open_network(can.Bus(interface="virtual", channel=channel))
+def make_network(channel: str, notifier: bool = True) -> canopen.Network:
+    return open_network(can.Bus(interface="virtual", channel=channel), notifier)
 
 
 def sim_cell(network, cfg, plant):
-    """The simulated cell as `smc-hil cia402-sim` builds it (the master's allocation gamma)."""
+    """The simulated cell as `smc-hil cia402-sim` builds it (the master's allocation gamma),
+    its loop running in a thread (the network has no notifier: the loop reads the bus)."""
     from bridge.cia402.sim_process import build_cell
-    return build_cell(network, cfg, plant, cfg["cia402"]["allocation"]["gamma"])
+    cell = build_cell(network, cfg, plant, cfg["cia402"]["allocation"]["gamma"])
+    cell.start()
+    return cell
 
 
 def new_channel() -> str:
@@ -61,7 +64,7 @@ def master_and_cell(cfg, plant=None, period_s=None):
     yields (cell, link, plant) and tears both down, networks last."""
     from bridge.cia402.master import Cia402Link
     channel = new_channel()
-    sim_net, master_net = make_network(channel), make_network(channel)
+    sim_net, master_net = make_network(channel, notifier=False), make_network(channel)
     plant = plant or MassOnLine(gamma=cfg["cia402"]["allocation"]["gamma"])
     cell = sim_cell(sim_net, cfg, plant)
     link = Cia402Link(master_net, cfg["cia402"], period_s)
@@ -90,7 +93,7 @@ def run_link(cfg, command=lambda k: {"u1": 2.0, "u2": 3.0}, plant=None, cycles=N
     from bridge.transport import open_transport
 
     plant = plant or MassOnLine(gamma=cfg["cia402"]["allocation"]["gamma"])
-    sim_net = open_network(open_transport(cfg["bus"]).bus)
+    sim_net = open_network(open_transport(cfg["bus"]).bus, notifier=False)
     cell = sim_cell(sim_net, cfg, plant)
     link = Cia402PlantLink(cfg, ("q1", "q1_dot", "lambda", "u2"), ("u1", "u2"))
     if cycles is not None:

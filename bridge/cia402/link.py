@@ -68,6 +68,8 @@ class Cia402PlantLink:
         self.n_cycles = n_cycles(cfg)
         self.pacer: Pacer | None = None
         self._deadline = 0
+        self.sync_misses = 0     # SYNCs sent a whole period or more after their deadline
+        self.skipped_cycles = 0  # deadlines skipped for them (never a burst of SYNCs)
 
     # -- PlantLink ---------------------------------------------------------------------------
     def open(self) -> None:
@@ -80,7 +82,10 @@ class Cia402PlantLink:
         """Realtime: wait for the next SYNC deadline; skip those already missed (module doc)."""
         if self.pacer is None:  # the first SYNC (after the SDO configuration) is deadline 0
             self.pacer = Pacer(self.period_s, self.cfg["timing"]["spin_s"])
-        self._deadline += 1 + self.pacer.wait(self._deadline)
+        skipped = self.pacer.wait(self._deadline)
+        self.sync_misses += skipped > 0
+        self.skipped_cycles += skipped
+        self._deadline += 1 + skipped
 
     def _bring_up(self, timeout_s: float) -> None:
         """First cycle: wait for the nodes, configure them, enable (or, dry run, only read)."""
@@ -170,8 +175,12 @@ class Cia402PlantLink:
             "fault_resets": ev.fault_resets if ev else 0,
             "recoveries": list(self.recoveries),
             "clamps": self.link.clamps if self.link else 0,
-            "deadline_misses": self.pacer.missed if self.pacer else 0,
+            "deadline_misses": self.sync_misses,
+            "skipped_cycles": self.skipped_cycles,
             "sync_lateness_us": percentiles_us(self.pacer.lateness_ns) if self.pacer else None,
+            "syncs": self.link.cyclic.stats.syncs if self.link else 0,
+            "late_tpdos": self.link.cyclic.stats.late_tpdos if self.link else 0,
+            "missing_tpdos": self.link.cyclic.stats.missing_tpdos if self.link else 0,
         }}
 
     def close(self) -> None:

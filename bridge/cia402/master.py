@@ -6,7 +6,9 @@ and the drives and the sensor answer with their TPDOs (statusword, torque actual
 velocity; force). State changes go the same way, one SYNC per step of the CiA 402 state
 machine, so bring-up and shutdown are paced by the protocol and run at any speed (the CI VM is
 about 25x slower). canopen's ``BaseNode402`` is the drive proxy (PDO pointers, statusword
-decoding, controlword); the transition table is canopen's ``State402``.
+decoding, controlword); the transition table is canopen's ``State402``. The cyclic frames
+themselves (RPDO, SYNC, TPDO) are raw bytes on the master's own loop
+(:mod:`bridge.cia402.cyclic`), packed by codecs compiled from the configured PDO maps.
 """
 
 from __future__ import annotations
@@ -14,7 +16,6 @@ from __future__ import annotations
 import logging
 import math
 import struct
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,8 +26,10 @@ from canopen.profiles.p402 import BaseNode402, OperationMode, State402
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from bridge.cia402 import od as odefs
+from bridge.cia402.cyclic import CyclicMaster
+from bridge.cia402.pdo import PdoCodec
 from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
-from bridge.cia402.od import HEARTBEAT_BASE, SYNC_COB_ID
+from bridge.cia402.od import HEARTBEAT_BASE
 from smc_hil.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -40,6 +43,38 @@ CW_ENABLE = State402.CW_OPERATION_ENABLED
 
 class DriveError(RuntimeError):
     """A drive did not do what the protocol asked (mode, state, PDO)."""
+
+
+@dataclass(frozen=True)
+class SyncTiming:
+    """What the SYNC consumers are told (CiA 301): 0x1006 communication cycle period and 0x1007
+    synchronous window length [us] (0: not used), 0x1019 synchronous counter overflow value
+    (0: SYNC without counter)."""
+
+    period_us: int
+    window_us: int
+    counter_overflow: int
+
+
+def sync_window_s(c: Mapping, period_s: float | None, realtime: bool) -> float:
+    """How long after a SYNC its TPDOs are accepted [s]. Lockstep has no clock: the wait bound
+    ``tpdo_timeout_s``; realtime: ``tpdo_window_s``, absent: one period (the next SYNC)."""
+    if not realtime or period_s is None:
+        return c["tpdo_timeout_s"]
+    return c.get("tpdo_window_s") or min(period_s, c["tpdo_timeout_s"])
+
+
+def write_sync_objects(node, timing: SyncTiming, who: str) -> None:
+    """0x1006, 0x1007 (where the dictionary has them) and 0x1019 by SDO; a counter the node
+    cannot take is a user error, not a silent SYNC without identity."""
+    od = node.object_dictionary
+    if timing.counter_overflow and 0x1019 not in od:
+        raise UserError(f"{who} (node {node.id}) has no 0x1019 (synchronous counter overflow) "
+                        "in its dictionary: set cia402.sync_counter_overflow = 0")
+    for index, value in ((0x1006, timing.period_us), (0x1007, timing.window_us),
+                         (0x1019, timing.counter_overflow)):
+        if index in od:
+            node.sdo[index].raw = value
 
 
 @dataclass
@@ -76,15 +111,19 @@ class DriveAxis:
         network.add_node(self.node)
         self.last_heartbeat = time.monotonic()
         self.node.nmt.add_heartbeat_callback(self._on_heartbeat)
+        self.rpdo: PdoCodec | None = None
+        self.tpdos: list[PdoCodec] = []
 
     def _on_heartbeat(self, state: int) -> None:
         self.last_heartbeat = time.monotonic()
 
-    def configure(self, c: Mapping) -> None:
+    def configure(self, c: Mapping, timing: SyncTiming) -> None:
         """NMT pre-operational, then by SDO (values from the ``[cia402]`` table ``c``): 0x6007,
-        0x605A, 0x6085, 0x1017, PDO mapping, mode of operation."""
+        0x605A, 0x6085, 0x1017, 0x1006/0x1007/0x1019, PDO mapping, mode of operation; the raw
+        codecs of RPDO 1 and TPDO 1-2 are compiled from the saved maps."""
         node = self.node
         node.nmt.state = "PRE-OPERATIONAL"
+        write_sync_objects(node, timing, f"drive {self.name}")
         node.sdo[0x6007].raw = c["abort_connection_option"]
         node.sdo[0x605A].raw = c["quick_stop_option_code"]
         node.sdo[0x6085].raw = c["quick_stop_deceleration"]
@@ -101,7 +140,10 @@ class DriveAxis:
                 if number > used and pdo_map.enabled:
                     pdo_map.enabled = False
                     pdo_map.save()
-        node.setup_pdos(upload=False)  # maps were just saved: subscribe, find 0x6040/0x6041
+        self.rpdo = PdoCodec.from_map(node.rpdo[1])
+        self.tpdos = [PdoCodec.from_map(node.tpdo[n]) for n in (1, 2)]
+        for codec in self.tpdos:  # as canopen's setup_pdos: 0 until the first TPDO
+            node.tpdo_values.update(dict.fromkeys(codec.indices, 0))
         self._set_mode(MODES[c["mode"]])
 
     @staticmethod
@@ -123,10 +165,19 @@ class DriveAxis:
         if shown != OperationMode.NAME2CODE[mode]:
             raise DriveError(f"drive {self.name}: 0x6061 shows mode {shown} after setting {mode}")
 
-    def set_rpdo(self, controlword: int, permille: int) -> None:
-        self.node.rpdo_pointers[0x6040].raw = controlword
-        self.node.rpdo_pointers[0x6071].raw = permille
-        self.node.rpdo[1].transmit()
+    def rpdo_frame(self, controlword: int, permille: int) -> bytes:
+        """RPDO 1's data: controlword 0x6040 and target torque 0x6071 [per mille]."""
+        return self.rpdo.pack(*(controlword if i == 0x6040 else permille for i in self.rpdo.indices))
+
+    def store(self, codec: PdoCodec):
+        """Sink of one TPDO: its values into ``tpdo_values``, where canopen's ``BaseNode402``
+        reads the statusword (its 402 state decoding stays canopen's)."""
+        values, indices = self.node.tpdo_values, codec.indices
+
+        def sink(raw: tuple) -> None:
+            for index, value in zip(indices, raw):
+                values[index] = value
+        return sink
 
     @property
     def state(self) -> str:
@@ -164,27 +215,26 @@ class ForceSensor:
         self.counts = 0
         self.network = network
         self.node = None
+        #: frame mode: INTEGER32 little endian in bytes 0-3; tpdo mode: compiled at configure
+        self.codec = PdoCodec(cfg["frame_cob_id"], ((odefs.FORCE_OBJECT, 0),), struct.Struct("<i"))
         if cfg["mode"] == "tpdo":
             self.node = canopen.RemoteNode(cfg["node_id"],
                                            _load_od(cfg["node_id"], cfg.get("eds", ""),
                                                     odefs.sensor_od, "cia402.sensor.eds"))
             network.add_node(self.node)
-        else:
-            network.subscribe(cfg["frame_cob_id"], self._on_frame)
 
-    def _on_frame(self, can_id: int, data: bytes, timestamp: float) -> None:
-        self.counts = struct.unpack_from("<i", data)[0]
-
-    def configure(self) -> None:
+    def configure(self, timing: SyncTiming) -> None:
         if self.node is None:
             return
         self.node.nmt.state = "PRE-OPERATIONAL"
+        write_sync_objects(self.node, timing, "the force sensor")
         self.node.tpdo.read()
         DriveAxis._map(self.node.tpdo, 1, (self.cfg["object_index"],))
-        self.node.tpdo[1].add_callback(self._on_tpdo)
+        self.codec = PdoCodec.from_map(self.node.tpdo[1])
 
-    def _on_tpdo(self, pdo_map) -> None:
-        self.counts = pdo_map[0].raw
+    def store(self, raw: tuple) -> None:
+        """Sink of the sensor's TPDO or frame (one handler for its COB-ID): the counts."""
+        self.counts = raw[0]
 
     def measurement(self) -> dict[str, float]:
         return {"sensor.force": self.scaling.counts_to_force(self.counts)}
@@ -209,9 +259,12 @@ class Cia402Link:
         self.events = LinkEvents()
         self.clamps = 0
         self.controlword = State402.CW_DISABLE_VOLTAGE
-        self._fresh: set = set()
-        self._expected: set = set()
-        self._cond = threading.Condition()
+        realtime = pace is not None
+        window_s = sync_window_s(cfg, period_s, realtime)
+        self.timing = SyncTiming(round(period_s * 1e6) if period_s else 0,
+                                 round(window_s * 1e6) if realtime else 0,
+                                 cfg.get("sync_counter_overflow", 0))
+        self.cyclic = CyclicMaster(network, window_s, cfg.get("sync_counter_overflow", 0))
         self._last_permille = self._each(0)
         self._heartbeat = None
         for drive in self.drives.values():
@@ -246,10 +299,11 @@ class Cia402Link:
         """SDO configuration of every node and NMT start; no torque yet."""
         c = self.cfg
         for drive in self.drives.values():
-            drive.configure(c)
-        self.sensor.configure()
+            drive.configure(c, self.timing)
+        self.sensor.configure(self.timing)
         self._start_heartbeat()
         self._watch_tpdos()
+        self.cyclic.attach()  # SDO done: from here the master's loop alone reads the bus
         self.network.nmt.state = "OPERATIONAL"  # broadcast NMT start
         for drive in self.drives.values():
             drive.last_heartbeat = time.monotonic()
@@ -268,24 +322,11 @@ class Cia402Link:
             self._heartbeat = None
 
     def _watch_tpdos(self) -> None:
-        if self.sensor.node is None:
-            self._expected.add(("frame", 0))
-            self.network.subscribe(self.cfg["sensor"]["frame_cob_id"], self._on_sensor_frame)
-        for node in self._nodes():
-            for number, pdo_map in node.tpdo.map.items():
-                if pdo_map.enabled:
-                    self._expected.add((node.id, number))
-                    pdo_map.add_callback(self._mark((node.id, number)))
-
-    def _mark(self, key):
-        def callback(pdo_map) -> None:
-            with self._cond:
-                self._fresh.add(key)
-                self._cond.notify_all()
-        return callback
-
-    def _on_sensor_frame(self, can_id: int, data: bytes, timestamp: float) -> None:
-        self._mark(("frame", 0))(None)
+        """Every TPDO (and the sensor's frame) as one raw handler of the cyclic exchange."""
+        for drive in self.drives.values():
+            for codec in drive.tpdos:
+                self.cyclic.add_tpdo(codec, drive.store(codec))
+        self.cyclic.add_tpdo(self.sensor.codec, self.sensor.store)
 
     def _emcy_callback(self, name: str):
         def callback(err) -> None:
@@ -304,18 +345,14 @@ class Cia402Link:
     def send_rpdos(self, controlwords: Mapping[str, int], permille: Mapping[str, int]) -> None:
         """RPDO 1 of every drive: applied by the drive on the next SYNC."""
         for name, drive in self.drives.items():
-            drive.set_rpdo(controlwords[name], permille[name])
+            self.cyclic.send(drive.rpdo.cob_id, drive.rpdo_frame(controlwords[name], permille[name]))
 
     def sync_wait(self) -> bool:
-        """One SYNC; wait for every TPDO it triggers. False if one did not come in time."""
-        with self._cond:
-            self._fresh.clear()
+        """One SYNC; every TPDO it triggers, within its window. False if one did not come."""
         if self.pace is not None:
             self.pace()
-        self.network.send_message(SYNC_COB_ID, b"")
-        with self._cond:
-            complete = self._cond.wait_for(lambda: self._expected <= self._fresh,
-                                           self.cfg["tpdo_timeout_s"])
+        self.cyclic.sync()
+        complete = self.cyclic.collect()
         if not complete:
             self.events.missed_cycles += 1
         return complete

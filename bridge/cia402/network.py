@@ -33,10 +33,11 @@ class Network(canopen.Network):
         return task
 
 
-def open_network(bus: can.BusABC) -> Network:
-    """Attach canopen to ``bus``: one notifier thread dispatches frames to the nodes."""
+def open_network(bus: can.BusABC, notifier: bool = True) -> Network:
+    """Attach canopen to ``bus``: one notifier thread dispatches frames to the nodes, or none
+    (``notifier=False``: the caller's loop reads the bus and feeds ``network.notify``)."""
     network = Network(bus)
-    network.notifier = can.Notifier(bus, network.listeners, 0.1)
+    network.notifier = can.Notifier(bus, network.listeners, 0.1) if notifier else None
     return network
 
 

@@ -85,6 +85,9 @@ def _communication_profile(node_id: int, device_type: int) -> ObjectDictionary:
     od.node_id = node_id
     _add_var(od, "Device type", 0x1000, U32, device_type, "ro")
     _add_var(od, "Error register", 0x1001, U8, 0, "ro")
+    _add_var(od, "Communication cycle period", 0x1006, U32, 0)  # [us], 0: not used
+    _add_var(od, "Synchronous window length", 0x1007, U32, 0)   # [us], 0: not used
+    _add_var(od, "Synchronous counter overflow value", 0x1019, U8, 0)
     _add_var(od, "Producer heartbeat time", 0x1017, U16, 0)
     rec = ODRecord("Consumer heartbeat time", 0x1016)  # one entry: the master's heartbeat
     rec.add_member(_var("Highest sub-index supported", 0x1016, 0, U8, 1, "ro"))

@@ -78,6 +78,12 @@ CIA402 = {
                                  doc="master: drive heartbeat older than this stops the run"),
     "tpdo_timeout_s": Field(float, lo=0.0, lo_open=True, unit="s",
                             doc="wait for the TPDOs after each SYNC"),
+    "tpdo_window_s": Field(float, lo=0.0, lo_open=True, unit="s", optional=True,
+                           doc="realtime: a TPDO is accepted only this long after the SYNC it "
+                               "answers (0x1007 of the nodes); absent: one period"),
+    "sync_counter_overflow": Field(int, lo=0, hi=240, optional=True,
+                                   doc="0x1019: SYNC carries a counter 1..value (0 or absent: "
+                                       "none; 1 is reserved)"),
     "max_missed_cycles": Field(int, lo=1, doc="consecutive lost cycles before the safe action"),
     "max_state_syncs": Field(int, lo=4, doc="SYNCs allowed for one state-machine walk"),
     "on_emcy": Field(str, choices=("quick_stop", "log")),
@@ -133,6 +139,9 @@ def _cross_checks(c: dict, source: str) -> None:
     if c["master_node_id"] in ids:
         raise ConfigError(source, "cia402.master_node_id", f"value {c['master_node_id']} is "
                           "also a drive's or the sensor's node-ID", UNIQUE_NODE_ID)
+    if c.get("sync_counter_overflow") == 1:
+        raise ConfigError(source, "cia402.sync_counter_overflow", "value 1 is reserved (CiA 301)",
+                          "0 (no counter) or 2..240")
     if c["master_heartbeat_ms"] >= c["master_heartbeat_timeout_ms"]:
         raise ConfigError(source, "cia402.master_heartbeat_timeout_ms",
                           f"value {c['master_heartbeat_timeout_ms']!r} is not above master_heartbeat_ms",

@@ -3,7 +3,11 @@
 ``LocalNode`` serves SDO, NMT and heartbeat; this module adds what it lacks: the 402 state
 machine (:mod:`bridge.cia402.state402`), RPDOs stored into the object dictionary, TPDOs sent on
 SYNC, EMCY on faults, and the plant stepping. One :class:`SimCell` owns the plant and reacts to
-every SYNC the master sends, so the whole cell is paced by the protocol, not by a clock:
+every SYNC the master sends, so the whole cell is paced by the protocol, not by a clock. The
+cell's own loop (:meth:`SimCell.poll`) is the only reader of its bus: SYNC and the RPDOs are raw
+frames (codecs compiled from the dictionary's PDO maps at the NMT start), everything else (SDO,
+NMT, the master's heartbeat) goes to canopen's listeners in the same thread -- no notifier
+thread, no PDO callbacks. Per SYNC:
 
 1. latch each drive's controlword and target torque (received by RPDO since the last SYNC;
    in QUICK STOP ACTIVE the torque ramps down as 0x605A/0x6085 say, see ``state402``);
@@ -12,12 +16,17 @@ every SYNC the master sends, so the whole cell is paced by the protocol, not by 
 4. release the brakes once every drive is in OPERATION ENABLED (the plant starts at t0 there);
 5. write the sampled outputs at t_{k+1} into the dictionaries and send the TPDOs.
 
+The nodes honour the SYNC objects the master writes (CiA 301): with 0x1019 > 0 every SYNC
+carries a counter, and a gap in it is a lost SYNC (``SimCell.sync_gaps``); a SYNC is answered
+only while it is the newest one (when the loop finds the next SYNC already waiting, the answer
+would pass for that one's) and, with 0x1007 > 0, only within that window after the SYNC's bus
+time. An answer not sent is counted in ``SimCell.withheld`` (the plant steps all the same).
+
 Each drive also consumes the master's heartbeat as 0x1016 sub 1 says (producer node-ID << 16 |
-time in ms, written by the master): a watchdog thread of the cell checks it every
-``HEARTBEAT_POLL_S`` while the drive is NMT OPERATIONAL, and a silence longer than the consumer
-time is a lost connection: the 0x6007 reaction (as after ``rpdo_timeout_syncs`` SYNCs without
-RPDO), recorded in ``SimCell.reactions``. A dead master sends no SYNC either, so this is the
-check that catches it.
+time in ms, written by the master): the cell's loop checks it every ``HEARTBEAT_POLL_S`` while
+the drive is NMT OPERATIONAL, and a silence longer than the consumer time is a lost connection:
+the 0x6007 reaction (as after ``rpdo_timeout_syncs`` SYNCs without RPDO), recorded in
+``SimCell.reactions``. A dead master sends no SYNC either, so this is the check that catches it.
 """
 
 from __future__ import annotations
@@ -30,15 +39,21 @@ from typing import Mapping, Protocol
 
 import canopen
 
+import can
+
 from bridge.cia402 import od as odefs
 from bridge.cia402 import state402 as sm
 from bridge.cia402.od import HEARTBEAT_BASE, NMT_COB_ID, SYNC_COB_ID
+from bridge.cia402.pdo import PdoCodec, host_stamp, next_sync_counter, sync_counter_of
 from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
 
 log = logging.getLogger(__name__)
 
 #: Period of the heartbeat-consumer check [s]; a loss is detected within consumer time + this.
 HEARTBEAT_POLL_S = 0.005
+#: Frames taken off the bus in one go before they are handled (a SYNC is answered only if no
+#: later SYNC is among them).
+MAX_BATCH = 64
 
 
 class Plant(Protocol):
@@ -56,6 +71,8 @@ class _SimNode:
         network.add_node(self.node)
         self.network = network
         self._sync_count = 0
+        self.rpdos: dict[int, PdoCodec] = {}
+        self.tpdos: list[tuple[PdoCodec, int]] = []  # (codec, transmission type)
         network.subscribe(NMT_COB_ID, self._on_nmt)
         self.node.nmt.send_command(0x81)  # reset: boot-up message
         self.node.nmt.send_command(0x80)  # pre-operational, heartbeat per 0x1017
@@ -67,18 +84,23 @@ class _SimNode:
     def _on_nmt(self, can_id: int, data: bytes, timestamp: float) -> None:
         # The master writes the PDO parameters by SDO in PRE-OPERATIONAL; take them over when
         # it starts the node, as a real node does when the PDO becomes valid.
-        if self.node.nmt.state == "OPERATIONAL":
-            for pdo in (self.node.rpdo, self.node.tpdo):
-                for pdo_map in pdo.map.values():
-                    if pdo_map.cob_id in self.network.subscribers:
-                        self.network.unsubscribe(pdo_map.cob_id)
-                pdo.read()
-            for pdo_map in self.node.rpdo.map.values():
-                pdo_map.callbacks = [self._store_rpdo]
+        # Compiled once into raw codecs; canopen's own PDO subscriptions are dropped (the cell's
+        # loop dispatches PDO frames itself).
+        if self.node.nmt.state != "OPERATIONAL":
+            return
+        for pdo in (self.node.rpdo, self.node.tpdo):
+            pdo.read()
+            for pdo_map in pdo.map.values():
+                self.network.subscribers.pop(pdo_map.cob_id & 0x7FF, None)
+        self.rpdos = {c.cob_id: c for c in (PdoCodec.from_map(m) for m in self.node.rpdo.map.values()
+                                            if m.enabled)}
+        self.tpdos = [(PdoCodec.from_map(m), m.trans_type or 0)
+                      for m in self.node.tpdo.map.values() if m.enabled]
 
-    def _store_rpdo(self, pdo_map) -> None:
-        for var in pdo_map:
-            self.node.set_data(var.index, var.subindex, var.get_data())
+    def store_rpdo(self, codec: PdoCodec, data: bytes) -> None:
+        """A received RPDO's bytes into the dictionary, entry by entry."""
+        for index, sub, offset, size in codec.fields:
+            self.node.set_data(index, sub, bytes(data[offset:offset + size]))
 
     def _entry(self, index: int, subindex: int):
         obj = self.node.object_dictionary[index]
@@ -90,18 +112,21 @@ class _SimNode:
     def put(self, index: int, value: int, subindex: int = 0) -> None:
         self.node.set_data(index, subindex, self._entry(index, subindex).encode_raw(value))
 
-    def send_tpdos(self) -> None:
-        """Send every valid synchronous TPDO whose transmission type divides the SYNC count."""
+    def send_tpdos(self, answer: bool = True) -> None:
+        """Send every valid synchronous TPDO whose transmission type divides the SYNC count
+        (``answer`` false: this SYNC's answer is withheld, the count goes on)."""
         if self.node.nmt.state != "OPERATIONAL":
             return
         self._sync_count += 1
-        for pdo_map in self.node.tpdo.map.values():
-            kind = pdo_map.trans_type or 0
-            if not pdo_map.enabled or not 1 <= kind <= 240 or self._sync_count % kind:
+        if not answer:
+            return
+        get = self.node.get_data
+        for codec, kind in self.tpdos:
+            if not 1 <= kind <= 240 or self._sync_count % kind:
                 continue
-            for var in pdo_map:
-                var.set_data(self.node.get_data(var.index, var.subindex))
-            pdo_map.transmit()
+            data = b"".join(get(index, sub) for index, sub in codec.entries)
+            self.network.bus.send(can.Message(arbitration_id=codec.cob_id, data=data,
+                                              is_extended_id=False))
 
 
 class SimDrive(_SimNode):
@@ -162,8 +187,8 @@ class SimDrive(_SimNode):
             if mode in (4, 10):
                 self.put(0x6061, mode)
 
-    def _store_rpdo(self, pdo_map) -> None:
-        super()._store_rpdo(pdo_map)
+    def store_rpdo(self, codec: PdoCodec, data: bytes) -> None:
+        super().store_rpdo(codec, data)
         self._rpdo_seen = True
 
     def latch(self, dt_s: float = 0.0) -> int:
@@ -232,12 +257,13 @@ class SimDrive(_SimNode):
             self.put(0x1001, 0)
             self.node.emcy.reset()
 
-    def publish(self, position_m: float, velocity_m_s: float, torque_permille: int) -> None:
+    def publish(self, position_m: float, velocity_m_s: float, torque_permille: int,
+                answer: bool = True) -> None:
         self.put(0x6041, self.machine.statusword)
         self.put(0x6064, self.scaling.position_to_counts(position_m))
         self.put(0x606C, self.scaling.velocity_to_units(velocity_m_s))
         self.put(0x6077, torque_permille)
-        self.send_tpdos()
+        self.send_tpdos(answer)
 
 
 class SimForceSensor(_SimNode):
@@ -249,13 +275,14 @@ class SimForceSensor(_SimNode):
         self.scaling = scaling
         self.frame_cob_id = frame_cob_id
 
-    def publish(self, force_N: float) -> None:
+    def publish(self, force_N: float, answer: bool = True) -> None:
         counts = self.scaling.force_to_counts(force_N)
         self.put(odefs.FORCE_OBJECT, counts)
         if self.frame_cob_id is None:
-            self.send_tpdos()
-        else:  # own frame: INTEGER32 little endian in bytes 0-3, sent on every SYNC
-            self.network.send_message(self.frame_cob_id, struct.pack("<i", counts))
+            self.send_tpdos(answer)
+        elif answer:  # own frame: INTEGER32 little endian in bytes 0-3, sent on every SYNC
+            self.network.bus.send(can.Message(arbitration_id=self.frame_cob_id,
+                                              data=struct.pack("<i", counts), is_extended_id=False))
 
 
 class SimCell:
@@ -274,39 +301,88 @@ class SimCell:
         self.applied = {"u1": 0.0, "u2": 0.0}
         self._fault_done = self._heartbeat_done = False
         self.reactions: list[str] = []
-        self.lock = threading.Lock()  # SYNC handling (notifier) vs. heartbeat watchdog thread
+        self.sync_gaps = 0   # SYNCs lost on the way (a jump of the 0x1019 counter)
+        self.withheld = 0    # SYNCs not answered: a newer one waited, or 0x1007 had passed
+        self._counter = 0
+        self._next_check = 0.0
         self._closed = threading.Event()
-        network.subscribe(SYNC_COB_ID, self.on_sync)
-        self._watchdog = threading.Thread(target=self._watch_master, daemon=True,
-                                          name="cia402-heartbeat-consumer")
-        self._watchdog.start()
+        self._thread: threading.Thread | None = None
 
-    def _watch_master(self) -> None:
-        while not self._closed.wait(HEARTBEAT_POLL_S):
-            with self.lock:
-                for drive in self.drives.values():
-                    what = drive.check_master(time.monotonic())
-                    if what:
-                        self.reactions.append(what)
+    # -- the cell's loop ---------------------------------------------------------------------
+    def poll(self, timeout_s: float) -> None:
+        """One turn of the loop: wait up to ``timeout_s`` [s] for a frame, take what else is
+        waiting, handle it all in bus order; check the master's heartbeat."""
+        bus = self.network.bus
+        batch: list[can.Message] = []
+        msg = bus.recv(timeout_s)
+        while msg is not None:
+            batch.append(msg)
+            msg = bus.recv(0) if len(batch) < MAX_BATCH else None
+        syncs = [i for i, m in enumerate(batch) if m.arbitration_id == SYNC_COB_ID]
+        for i, m in enumerate(batch):
+            self._dispatch(m, newest=bool(syncs) and i == syncs[-1])
+        now = time.monotonic()
+        if now >= self._next_check:
+            self._next_check = now + HEARTBEAT_POLL_S
+            self._check_master(now)
+
+    def _dispatch(self, msg: can.Message, newest: bool) -> None:
+        cob = msg.arbitration_id
+        if cob == SYNC_COB_ID:
+            if not msg.is_remote_frame:
+                self._on_sync(msg, newest)
+            return
+        for drive in self.drives.values():
+            codec = drive.rpdos.get(cob)
+            if codec is not None:
+                drive.store_rpdo(codec, msg.data)
+                return
+        self.network.notify(cob, msg.data, msg.timestamp)  # SDO, NMT, heartbeat: canopen
+
+    def _check_master(self, now: float) -> None:
+        for drive in self.drives.values():
+            what = drive.check_master(now)
+            if what:
+                self.reactions.append(what)
+
+    def start(self) -> None:
+        """Run the loop in a thread (tests; ``smc-hil cia402-sim`` runs it in its main thread)."""
+        self._thread = threading.Thread(target=self._serve, daemon=True, name="cia402-sim-cell")
+        self._thread.start()
+
+    def _serve(self) -> None:
+        while not self._closed.is_set():
+            self.poll(HEARTBEAT_POLL_S)
 
     def master_lost(self) -> bool:
         return any(d.master_lost for d in self.drives.values())
 
     def close(self) -> None:
-        """Stop the heartbeat watchdog (idempotent)."""
+        """Stop the loop's thread if :meth:`start` made one (idempotent)."""
         self._closed.set()
-        self._watchdog.join()
+        if self._thread is not None:
+            self._thread.join()
 
     @property
     def t(self) -> float:
         return self.k * self.dt_s  # never accumulated: no float drift
 
-    def on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
-        with self.lock:
-            self._on_sync()
+    def _count_sync(self, counter: int) -> None:
+        """0x1019 honoured: a counter that does not follow the last one means lost SYNCs."""
+        overflow = self.drives["x"].get(0x1019)
+        if counter and overflow and self._counter and \
+                counter != next_sync_counter(self._counter, overflow):
+            self.sync_gaps += 1
+        self._counter = counter
 
-    def _on_sync(self) -> None:
+    def _in_window(self, sync: can.Message) -> bool:
+        """0x1007 honoured: is it still within the synchronous window after the SYNC?"""
+        window_us = self.drives["x"].get(0x1007)
+        return not window_us or (time.time() - host_stamp(sync.timestamp)) * 1e6 <= window_us
+
+    def _on_sync(self, sync: can.Message, newest: bool) -> None:
         self.syncs += 1
+        self._count_sync(sync_counter_of(sync.data))
         torque = {axis: d.latch(self.dt_s) for axis, d in self.drives.items()}
         if self.released:
             tau = {axis: d.scaling.permille_to_force(torque[axis]) for axis, d in self.drives.items()}
@@ -319,7 +395,9 @@ class SimCell:
         self._inject_faults()
         if not self.released and all(d.machine.state == sm.ENABLED for d in self.drives.values()):
             self.released = True  # brakes open: the plant starts at t0 = 0 on this SYNC
-        self._publish(torque)
+        answer = newest and self._in_window(sync)
+        self.withheld += not answer
+        self._publish(torque, answer)
 
     def _row(self) -> dict[str, float]:
         """Row k as in every plant.csv: y(t_k) and the u1, u2 [N] that act over [t_k, t_k+1)."""
@@ -345,10 +423,10 @@ class SimCell:
             self._heartbeat_done = True
             drive.node.nmt.stop_heartbeat()
 
-    def _publish(self, torque: Mapping[str, int]) -> None:
+    def _publish(self, torque: Mapping[str, int], answer: bool) -> None:
         # Torque actual 0x6077 is what the drive applied over the step that just ended.
         y = self.plant.outputs()
         gamma = self.allocation.gamma
-        self.drives["x"].publish(y["q1"], y["q1_dot"], torque["x"])
-        self.drives["y"].publish(y["q2"], gamma * y["q1_dot"], torque["y"])
-        self.sensor.publish(y["lambda"])
+        self.drives["x"].publish(y["q1"], y["q1_dot"], torque["x"], answer)
+        self.drives["y"].publish(y["q2"], gamma * y["q1_dot"], torque["y"], answer)
+        self.sensor.publish(y["lambda"], answer)

@@ -3,7 +3,7 @@
 
 Started by ``smc-hil hil`` (:data:`bridge.hil_config.PROTOCOLS`) or by hand with the same
 arguments as ``smc-hil plant``. The cell is paced by the master's SYNC frames
-(:class:`bridge.cia402.sim_drive.SimCell`); it serves until the master stops the nodes (NMT
+(:class:`bridge.cia402.sim_drive.SimCell`, whose loop runs in this process's main thread); it serves until the master stops the nodes (NMT
 pre-operational after the run), SIGTERM/SIGINT, or ``IDLE_TIMEOUT_S`` without any SYNC.
 Writes ``plant.csv`` (k, t, outputs at t_k, u1_applied, u2_applied over [t_k, t_k+1), as the
 smc-dbc plant does) and ``plant_stats.json``.
@@ -16,7 +16,7 @@ import time
 
 from bridge.cia402.network import close_network, open_network
 from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
-from bridge.cia402.sim_drive import SimCell, SimDrive, SimForceSensor
+from bridge.cia402.sim_drive import HEARTBEAT_POLL_S, SimCell, SimDrive, SimForceSensor
 from bridge.hil_config import add_run_arguments, load_run
 from smc_hil.paths import prepare_out_dir
 from bridge.lifecycle import RowLog, StopFlag, write_json
@@ -44,14 +44,17 @@ def build_cell(network, cfg: dict, plant, gamma: float) -> SimCell:
 
 
 def serve(cell: SimCell, stop: StopFlag) -> str:
-    """Wait while the cell works in the notifier thread; return why serving ended."""
+    """Run the cell's loop (this thread is the only reader of the bus) until the master stops
+    the nodes, is lost, or goes silent; return why serving ended."""
     started, last_syncs, last_change = False, 0, time.monotonic()
     while not stop:
-        time.sleep(POLL_S)
+        cell.poll(HEARTBEAT_POLL_S)
         if cell.syncs != last_syncs:
             last_syncs, last_change = cell.syncs, time.monotonic()
         if cell.master_lost():
-            time.sleep(POLL_S)  # let every drive's watchdog react, then report them all
+            until = time.monotonic() + POLL_S  # let every drive react, then report them all
+            while time.monotonic() < until:
+                cell.poll(HEARTBEAT_POLL_S)
             return "master lost: " + "; ".join(cell.reactions)
         states = {d.node.nmt.state for d in cell.drives.values()}
         started = started or states == {"OPERATIONAL"}
@@ -87,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     out = prepare_out_dir(args.out)
     stop = StopFlag()
     with make_plant(scenario) as plant:
-        network = open_network(open_transport(cfg["bus"]).bus)
+        network = open_network(open_transport(cfg["bus"]).bus, notifier=False)
         cell = None
         try:
             cell = build_cell(network, cfg, plant, scenario.fmu_params()["gamma"])
@@ -104,6 +107,7 @@ def run(args: argparse.Namespace) -> int:
         log.close()
     write_json(out / "plant_stats.json", {
         "cycles": cell.k, "syncs": cell.syncs, "ended": why,
+        "sync_gaps": cell.sync_gaps, "tpdos_withheld": cell.withheld,
         "drive_states": {n: d.machine.state for n, d in cell.drives.items()},
         "reactions": cell.reactions})
     return 0

@@ -1,0 +1,140 @@
+"""The master's cyclic exchange as raw frames on its own loop: SYNC, RPDOs, TPDOs.
+
+canopen configures the nodes (SDO, NMT) with its notifier thread; once the nodes are started
+the master's loop is the only reader of the bus (:meth:`CyclicMaster.attach` stops the
+notifier): it sends the RPDOs and the SYNC, reads the TPDOs itself and hands every other frame
+(heartbeat, EMCY, SDO) to canopen's listeners (``network.notify``) in the same thread. No
+python-can Notifier thread and no canopen SYNC thread compete with the cycle.
+
+Cycle identity. A TPDO carries no cycle number, so a late one could pass for the next SYNC's.
+Each SYNC opens an arrival window that closes ``window_s`` later or when the next SYNC goes out;
+a TPDO is accepted only for the SYNC it answers: its bus time stamp (the transport's receive
+time on the host clock: the kernel's for socketcan, the hub's for the embedded bus, the
+sender's for python-can's virtual bus) must lie inside the open window, and only its first
+answer in a window counts. Anything else -- a frame stamped before the SYNC (delivered late, e.g.
+after the master's loop was descheduled), after the window, or a second answer -- is counted in
+``late_tpdos`` and never decoded into the measurement. The drives are told the same window
+(0x1007, synchronous window length) and the SYNC counter (0x1019), so a drive does not send an
+answer it could not send in time (see docs/deploying.md). One handler per COB-ID: the force
+sensor's own frame is a TPDO like the drives', decoded and counted in one place.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import can
+import canopen
+
+from bridge.cia402.od import SYNC_COB_ID
+from bridge.cia402.pdo import PdoCodec, host_stamp, next_sync_counter, sync_payload
+
+Sink = Callable[[tuple], None]
+
+
+@dataclass
+class CyclicStats:
+    """Counts of the cyclic exchange (controller_stats.json ``cia402``)."""
+
+    syncs: int = 0
+    late_tpdos: int = 0      # TPDOs outside the window of the SYNC they answer: discarded
+    missing_tpdos: int = 0   # expected TPDOs that did not come within their window
+
+
+class CyclicMaster:
+    """SYNC producer and TPDO consumer of one master on ``network``'s bus (module doc)."""
+
+    def __init__(self, network: canopen.Network, window_s: float, counter_overflow: int) -> None:
+        self.network = network
+        self.window_s = window_s
+        self.counter_overflow = counter_overflow
+        self.counter = 0
+        self.stats = CyclicStats()
+        self._tpdos: dict[int, tuple[PdoCodec, Sink]] = {}
+        self._fresh: set[int] = set()
+        self._open = False
+        self._opened_at = 0.0          # host clock (time.time) just before the SYNC was sent [s]
+        self._closes_at = 0.0          # monotonic end of the window [s]
+        self._attached = False
+
+    # -- set-up ------------------------------------------------------------------------------
+    def add_tpdo(self, codec: PdoCodec, sink: Sink) -> None:
+        """Expect ``codec``'s frame after every SYNC; accepted values go to ``sink``."""
+        if codec.cob_id in self._tpdos:
+            raise ValueError(f"COB-ID 0x{codec.cob_id:03X} is mapped twice")
+        self._tpdos[codec.cob_id] = (codec, sink)
+
+    @property
+    def expected(self) -> set[int]:
+        return set(self._tpdos)
+
+    def attach(self) -> None:
+        """From now on this loop reads the bus: canopen's notifier thread is stopped (SDO
+        configuration is over; heartbeat and EMCY frames are passed on by :meth:`_dispatch`)."""
+        if self._attached:
+            return
+        if self.network.notifier is not None:
+            self.network.notifier.stop()
+            self.network.notifier = None
+        self._attached = True
+
+    # -- one cycle -----------------------------------------------------------------------------
+    def send(self, cob_id: int, data: bytes) -> None:
+        self.network.bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
+
+    def sync(self) -> None:
+        """Send one SYNC (with the next counter value) and open its arrival window."""
+        self.counter = next_sync_counter(self.counter, self.counter_overflow)
+        self._fresh.clear()
+        self._opened_at = time.time()
+        self._closes_at = time.monotonic() + self.window_s
+        self._open = True
+        self.send(SYNC_COB_ID, sync_payload(self.counter))
+        self.stats.syncs += 1
+
+    def collect(self) -> bool:
+        """Read the bus until every expected TPDO of this SYNC is in or the window closes;
+        False (and the missing ones counted) if one did not come."""
+        expected = self._tpdos.keys()
+        while len(self._fresh) < len(expected):
+            remaining = self._closes_at - time.monotonic()
+            if remaining <= 0:
+                break
+            msg = self.network.bus.recv(remaining)
+            if msg is not None:
+                self._dispatch(msg)
+        self._open = False
+        missing = len(expected) - len(self._fresh)
+        self.stats.missing_tpdos += missing
+        return missing == 0
+
+    def drain(self) -> None:
+        """Handle what is waiting (heartbeats, EMCY, late frames) without blocking."""
+        while (msg := self.network.bus.recv(0)) is not None:
+            self._dispatch(msg)
+
+    def _dispatch(self, msg: can.Message) -> None:
+        cob = msg.arbitration_id
+        entry = self._tpdos.get(cob)
+        if entry is None:
+            self.network.notify(cob, msg.data, msg.timestamp)
+            return
+        if not self._answers_open_sync(msg) or cob in self._fresh:
+            self.stats.late_tpdos += 1
+            return
+        codec, sink = entry
+        try:
+            values = codec.unpack(msg.data)
+        except Exception:  # a short frame is no answer; struct.error
+            self.stats.late_tpdos += 1
+            return
+        self._fresh.add(cob)
+        sink(values)
+
+    def _answers_open_sync(self, msg: can.Message) -> bool:
+        """The frame was on the bus inside the open window (module doc)."""
+        if not self._open or time.monotonic() > self._closes_at:
+            return False
+        return host_stamp(msg.timestamp) >= self._opened_at
