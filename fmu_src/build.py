@@ -24,11 +24,11 @@ import fmpy
 from fmu_src import describe
 from fmu_src.variables import FMI_VERSIONS, MODELS
 from smc_hil.errors import UserError
+from smc_hil.paths import fmu_cache_dir
 
 HERE = Path(__file__).resolve().parent
 C_DIR = HERE / "c"
-REPO_ROOT = HERE.parent
-CACHE_DIR = REPO_ROOT / "build" / "fmus"
+CACHE_DIR = fmu_cache_dir()   # build/fmus/ of a checkout, else the user cache (see fmu_cache_dir)
 FMI_HEADERS = Path(fmpy.__file__).resolve().parent / "c-code"
 COMMON_SOURCES = ["cosim.c", "stickslip.c"]
 HEADERS = ["model.h", "shim.h", "stickslip.h"]
@@ -144,9 +144,14 @@ def _newest_source_mtime() -> float:
 
 
 def ensure_fmu(model: str, fmi_version: str) -> Path:
-    """Return a built FMU from the cache ``build/fmus/``, rebuilding it if any source is newer."""
+    """Return a built FMU from the cache :data:`CACHE_DIR`, rebuilding it if any source is newer."""
     _check(model, fmi_version)
     target = CACHE_DIR / fmu_name(model, fmi_version)
     if not target.exists() or target.stat().st_mtime < _newest_source_mtime():
+        try:
+            CACHE_DIR.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UserError(f"FMU cache {CACHE_DIR}: cannot create it ({exc.strerror or exc}); "
+                            "set XDG_CACHE_HOME to a writable folder") from None
         build_fmu(model, fmi_version, CACHE_DIR)
     return target

@@ -23,12 +23,13 @@ import tempfile
 from importlib.metadata import version as package_version
 from pathlib import Path
 
-from fmu_src.build import REPO_ROOT, build_fmu
+from fmu_src.build import build_fmu
 from fmu_src.variables import FMI_VERSIONS, MODELS
+from smc_hil import CONFIG_DIR
 from smc_hil.config import Field, check, load_toml
 from smc_hil.errors import ConfigError
 
-DEFAULT_CONFIG = REPO_ROOT / "hil_configs" / "export-fmus.toml"
+DEFAULT_CONFIG = CONFIG_DIR / "export-fmus.toml"
 TOOL = "smc-hil"
 PLATFORM = {"2.0": "linux64", "3.0": "x86_64-linux"}  # cross-check platform folder names
 

@@ -1,10 +1,10 @@
 """smc-hil: second-order sliding-mode force/position control with friction, from FMU to CAN drives."""
 
-from pathlib import Path
-
 __version__ = "0.1.0"
 
-#: Repository root (the package is installed editable; configs and FMU sources live beside it).
-REPO_ROOT = Path(__file__).resolve().parents[1]
-#: Folder of bus, timing, scaling, drive and scenario configurations.
-CONFIG_DIR = REPO_ROOT / "hil_configs"
+from smc_hil.paths import PACKAGE_PARENT, config_dir  # noqa: E402  (paths needs no __version__)
+
+#: The folder above the package: the repository root when run from a checkout.
+REPO_ROOT = PACKAGE_PARENT
+#: Folder of bus, timing, scaling, drive and scenario configurations (the hil_configs package).
+CONFIG_DIR = config_dir()

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from smc_hil.errors import ConfigError
+from smc_hil.paths import shipped_path
 
 Schema = dict[str, Any]
 
@@ -68,8 +69,12 @@ class Field:
 
 
 def load_toml(path: str | Path) -> dict:
-    """Read a TOML file; a missing file or a syntax error is a :class:`ConfigError`."""
-    path = Path(path)
+    """Read a TOML file; a missing file or a syntax error is a :class:`ConfigError`.
+
+    A relative ``hil_configs/...`` path that does not exist is read from the shipped configs
+    (:func:`smc_hil.paths.shipped_path`), so the documented commands work from any directory.
+    """
+    path = shipped_path(path)
     try:
         with path.open("rb") as fh:
             return tomllib.load(fh)

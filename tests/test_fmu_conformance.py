@@ -5,6 +5,7 @@ from __future__ import annotations
 import re
 import shutil
 import subprocess
+import sys
 import xml.etree.ElementTree as ET
 import zipfile
 from pathlib import Path
@@ -100,9 +101,9 @@ def test_ensure_fmu_rebuilds_when_a_source_is_newer(tmp_path, monkeypatch):
 
 
 def test_build_fmu_command_prints_four_paths(tmp_path):
-    smc = Path(__file__).resolve().parents[1] / ".venv" / "bin" / "smc-hil"
-    res = subprocess.run([str(smc), "build-fmu", "--out", str(tmp_path)], capture_output=True,
-                         text=True, timeout=300)
+    # the interpreter running the tests, wherever its venv is (not the checkout's .venv)
+    res = subprocess.run([sys.executable, "-m", "smc_hil.cli", "build-fmu", "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     paths = [Path(p) for p in res.stdout.split()]
     assert sorted(p.name for p in paths) == sorted(build.fmu_name(m, v) for m in MODELS for v in VERSIONS)
