@@ -168,5 +168,6 @@ class FaultChannel:
         for side, codec in (("controller", self.ctl_codec), ("plant", self.plant_codec)):
             out.update({f"rejected_{side}_{r}": n for r, n in codec.rejected().items()})
         out.update({f"commands_{o}": n for o, n in self.policy.counts.items()})
+        out["commands_in_flight"] = sum(map(len, self.cmd_in_flight.values()))  # after the end
         out["safe_since_k"] = self.safe_since_k
         return out
