@@ -1,0 +1,168 @@
+"""CiA 402 cyclic exchange: raw PDO codecs, the SYNC counter (0x1019), the TPDO arrival window
+and its accounting (a late TPDO is counted and never used as the next cycle's), one handler
+per COB-ID. In-process virtual bus, the MassOnLine test double as the plant."""
+
+from __future__ import annotations
+
+import can
+import pytest
+
+from cia402_helpers import hil_cfg, master_and_cell, run_link
+
+TPDO1_X = 0x181  # drive x's TPDO 1: statusword 0x6041, torque actual 0x6077
+
+
+class HoldOneFrame:
+    """The master's bus, except that once ``armed``, the next frame of ``cob_id`` is delivered
+    late: only after the following frame of that COB-ID (as to a loop that read it after it had
+    sent the next SYNC). Its time stamp stays the one the bus gave it."""
+
+    def __init__(self, bus: can.BusABC, cob_id: int) -> None:
+        self.bus, self.cob_id = bus, cob_id
+        self.armed = False
+        self.held: can.Message | None = None
+        self.late: list[can.Message] = []
+
+    def __getattr__(self, name):
+        return getattr(self.bus, name)
+
+    def recv(self, timeout=None):
+        if self.late:
+            return self.late.pop()
+        msg = self.bus.recv(timeout)
+        if msg is None or msg.arbitration_id != self.cob_id:
+            return msg
+        if self.armed:
+            self.armed, self.held = False, msg
+            return None
+        if self.held is not None:
+            self.late.append(self.held)  # right after the next cycle's own frame
+            self.held = None
+        return msg
+
+
+def _ramp(k: int) -> dict[str, float]:
+    # every cycle its own torques: 0.2 N steps of u1 are 20 per mille of drive x
+    return {"u1": 0.5 + 0.2 * k, "u2": 1.0 - 0.1 * k}
+
+
+def test_a_tpdo_delivered_after_the_next_sync_is_rejected_and_counted():
+    # Drive x's TPDO 1 of cycle 10 reaches the master only after the next SYNC went out; it
+    # must not pass for cycle 11's (it holds the torque applied one step earlier).
+    cfg = hil_cfg(["cia402.tpdo_timeout_s=0.3"])
+    proxies = []
+    hold = lambda bus: proxies.append(HoldOneFrame(bus, TPDO1_X)) or proxies[0]
+    with master_and_cell(cfg, master_bus=hold) as (cell, link, plant):
+        link.start()
+        measured, applied = [], []
+        for k in range(20):
+            proxies[0].armed = k == 10
+            meas = link.exchange(_ramp(k))
+            measured.append(None if meas is None else meas["u2"])
+            applied.append(plant.steps[-1][1]["u2"])
+        link.stop()
+    lost = [k for k, m in enumerate(measured) if m is None]
+    assert lost == [10]
+    # every other cycle measures the torque applied over the step that just ended
+    assert [m for m in measured if m is not None] == \
+        pytest.approx([a for k, a in enumerate(applied) if k != 10], abs=1e-9)
+    assert link.cyclic.stats.late_tpdos == 1
+    assert link.events.missed_cycles == 1
+
+
+def test_force_sensor_frame_has_one_handler_whatever_the_subscription_order():
+    # Frame mode: the sensor's frame completes the cycle and carries lambda; the result must
+    # not depend on the order in which handlers were registered for its COB-ID.
+    cfg = hil_cfg(['cia402.sensor.mode="frame"'])
+    cob = cfg["cia402"]["sensor"]["frame_cob_id"]
+    results = []
+    for order in (list, lambda handlers: list(reversed(handlers))):
+        with master_and_cell(cfg) as (cell, link, plant):
+            link.start()
+            subscribers = link.network.subscribers
+            for can_id in subscribers:
+                subscribers[can_id] = order(subscribers[can_id])
+            consumers = len(subscribers.get(cob, [])) + (cob in link.cyclic.expected)
+            measured, truth = [], []
+            for k in range(30):
+                measured.append(link.exchange(_ramp(k))["lambda"])
+                truth.append(plant.outputs()["lambda"])
+            link.stop()
+        assert consumers == 1  # one handler decodes the frame and marks it arrived
+        assert measured == pytest.approx(truth, abs=1e-3)
+        results.append(measured)
+    assert results[0] == results[1]
+
+
+def test_pdo_codecs_pack_as_canopen_encodes_the_configured_maps():
+    cfg = hil_cfg()
+    with master_and_cell(cfg) as (cell, link, plant):
+        link.configure()
+        drive = link.drives["x"]
+        pdo_map = drive.node.rpdo[1]
+        for index, value in ((0x6040, 0x000F), (0x6071, -1234)):
+            pdo_map[f"{drive.node.object_dictionary[index].name}"].raw = value
+        assert drive.rpdo_frame(0x000F, -1234) == bytes(pdo_map.data)
+        tpdo2 = drive.tpdos[1]
+        assert tpdo2.cob_id == 0x281 and tpdo2.indices == (0x6064, 0x606C)
+        assert tpdo2.unpack((-5).to_bytes(4, "little", signed=True) + (7).to_bytes(4, "little")) \
+            == (-5, 7)
+        link.stop()
+
+
+def test_sync_counter_counts_one_to_the_overflow_value_and_around():
+    from bridge.cia402.pdo import next_sync_counter, sync_counter_of, sync_payload
+    counters, c = [], 0
+    for _ in range(5):
+        c = next_sync_counter(c, 3)
+        counters.append(sync_counter_of(sync_payload(c)))
+    assert counters == [1, 2, 3, 1, 2]
+    assert sync_payload(next_sync_counter(0, 0)) == b""  # 0x1019 = 0: SYNC without data
+
+
+def test_nodes_get_the_sync_objects_and_every_cycle_is_accounted():
+    cfg = hil_cfg(["cia402.sync_counter_overflow=7"])
+    stats, cell, plant, served = run_link(cfg, cycles=50)
+    assert served == 50 and stats["stop_reason"] is None
+    assert {n: d.get(0x1019) for n, d in cell.drives.items()} == {"x": 7, "y": 7}
+    assert cell.sync_gaps == 0 and cell.withheld == 0
+    # every SYNC of the run answered in its window: none late, none missing
+    assert (stats["late_tpdos"], stats["missing_tpdos"], stats["missed_cycles"]) == (0, 0, 0)
+    assert stats["syncs"] == cell.syncs
+
+
+class ScriptedBus:
+    """A bus that delivers a fixed list of frames, then nothing; records what is sent."""
+
+    def __init__(self, frames) -> None:
+        self.frames, self.sent = list(frames), []
+
+    def recv(self, timeout=None):
+        return self.frames.pop(0) if self.frames else None
+
+    def send(self, msg, timeout=None):
+        self.sent.append(msg)
+
+    def shutdown(self):
+        pass
+
+
+def test_the_simulated_cell_answers_only_the_newest_sync_and_counts_a_counter_gap():
+    # Three SYNCs found waiting at once (counters 1, 2, then 4: SYNC 3 was lost): the plant
+    # steps for each, only the last is answered (an answer to 1 or 2 would pass for a later
+    # SYNC's), and the jump from 2 to 4 is a gap.
+    from bridge.cia402.network import close_network, open_network
+    from bridge.cia402.sim_process import build_cell
+    from cia402_helpers import MassOnLine
+
+    cfg = hil_cfg()
+    syncs = [can.Message(arbitration_id=0x80, data=bytes([c]), is_extended_id=False)
+             for c in (1, 2, 4)]
+    network = open_network(ScriptedBus(syncs), notifier=False)
+    cell = build_cell(network, cfg, MassOnLine(), 0.2)
+    for drive in cell.drives.values():
+        drive.put(0x1019, 240)
+    cell.poll(0.0)
+    network.bus = None  # nothing to shut down
+    close_network(network)
+    assert (cell.syncs, cell.withheld, cell.sync_gaps) == (3, 2, 1)
