@@ -344,7 +344,7 @@ def run(args: argparse.Namespace) -> int:
     status = run_.run()
     report_failures(out)
     print_summary(out)
-    if status not in (exit_codes.OK, exit_codes.FAILED):
+    if status in exit_codes.OUTCOMES and status != exit_codes.OK:
         print(f"smc-hil: hil: {exit_codes.NAMES[status]}: {why_not_ok(out)}", file=sys.stderr)
     return status
 

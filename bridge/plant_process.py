@@ -272,8 +272,8 @@ class PlantLoop:
                            ["k", "t", *outputs, *(f"{n}_applied" for n in self.cmd_names), "safe",
                             *(["cmd_k"] if self.realtime else [])])
         self.state.to(S.RUNNING, k=0)
-        self.report(0)
         try:
+            self.report(0)
             outputs = self._lockstep(outputs) if not self.realtime else self._realtime(outputs)
             if self.stop:
                 self.events.event("stopped", signal=self.stop.reason, k=self.k)

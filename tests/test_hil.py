@@ -17,6 +17,7 @@ import pytest
 
 from bridge import codec as cc
 from bridge.transport import EmbeddedServer
+from smc_hil import exit_codes
 from fixtures_bridge import assert_equals_simulate, rows
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")
@@ -126,9 +127,11 @@ def events(path: Path) -> list[dict]:
 def test_plant_goes_safe_when_the_controller_is_killed(tmp_path, pair):
     _wait_rows(tmp_path / "plant.csv", 100)
     pair["controller"].kill()
-    assert pair["plant"].wait(60) == 0
+    assert pair["plant"].wait(60) == exit_codes.WENT_SAFE  # ran every cycle, but went safe
     safe = [e for e in events(tmp_path / "plant_events.jsonl") if e.get("new") == "SAFE_ZERO"]
     assert len(safe) == 1
+    stats = json.loads((tmp_path / "plant_stats.json").read_text())
+    assert stats["safe_reason"] == "watchdog: no valid command for 3 cycles"
     plant = rows(tmp_path / "plant.csv")
     first_safe = next(i for i, r in enumerate(plant) if r.get("safe") == 1.0)
     # The safe action is applied at most command_cycles cycles after the last command.

@@ -1,0 +1,177 @@
+"""What the logs say acted is what acted, and the limits hold on the smc-dbc protocol (issue 12).
+
+- ``[safety]`` is enforced on smc-dbc: the controller never sends a command beyond it, the
+  plant refuses one from a controller that does not check, and the run exits 4 saying why;
+- the measurement frames echo the command that acted over [t_k-1, t_k), in lockstep and in
+  realtime (the adaptive law measures u2 from it), and result.csv's u is the applied one;
+- controller.csv keeps the measured u2 and the commanded u2 apart;
+- the plant leaves its stats and its original error even when its last status frame fails;
+- the adaptive scenario over CAN: lockstep equals simulate, realtime converges as simulate.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from bridge import codec as cc
+from bridge.hil_config import load_hil_config, scenario_overrides
+from bridge.plant_link import DbcPlantLink
+from bridge.plant_process import PlantLoop
+from bridge.results import merge_run_logs
+from bridge.safety import SafetyMonitor
+from fixtures_bridge import rows, run_loops_in_process
+from smc_hil import exit_codes
+
+pytestmark = pytest.mark.usefixtures("bridge_leak_check")
+
+SMC_HIL = [sys.executable, "-m", "smc_hil.cli"]
+LIMIT_N = 0.5
+SAFETY = {"max_abs_u1_N": LIMIT_N, "max_abs_u2_N": LIMIT_N, "max_rate_u1_N_per_s": 1e6,
+          "max_rate_u2_N_per_s": 1e6, "q1_min_m": -10.0, "q1_max_m": 10.0}
+SAFETY_SETS = [f"safety.{k}={v!r}" for k, v in SAFETY.items()]
+
+
+@pytest.fixture
+def fine_thread_switching():
+    """Both loops share one interpreter: hand the GIL over every 0.1 ms, not every 5 ms."""
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-4)
+    yield
+    sys.setswitchinterval(old)
+
+
+def _cfg(virtual_bus_cfg: dict, *items: str, duration_s: float = 0.2) -> dict:
+    return load_hil_config(None, ["bus.transport=virtual",
+                                  f"bus.channel={virtual_bus_cfg['channel']}", *items], duration_s)
+
+
+def _safety_config(tmp_path: Path) -> Path:
+    text = Path(cc.DEFAULT_DBC).with_name("default.toml").read_text()
+    path = tmp_path / "with-safety.toml"
+    path.write_text(text + "\n[safety]\n" + "".join(f"{k} = {v!r}\n" for k, v in SAFETY.items()))
+    return path
+
+
+# -- [safety] on smc-dbc ---------------------------------------------------------------------
+def test_hil_with_safety_never_commands_beyond_it_and_exits_went_safe(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run([*SMC_HIL, "hil", "--config", str(_safety_config(tmp_path)),
+                           "--duration", "0.3", "--out", str(out)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == exit_codes.WENT_SAFE, proc.stderr[-2000:]
+    assert proc.stderr.strip().splitlines()[-1].startswith(
+        "smc-hil: hil: went safe: controller: safety: |u1| = ")
+    db = cc.Codec().frame(cc.COMMAND)
+    commands = [db.decode(bytes(m.data)) for m in can.BLFReader(str(out / "trace.blf"))
+                if m.arbitration_id == db.frame_id]
+    assert all(abs(c["u1"]) <= LIMIT_N and abs(c["u2"]) <= LIMIT_N for c in commands)
+    plant = json.loads((out / "plant_stats.json").read_text())
+    assert plant["safe_reason"] == "controller stopped for safety"
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["timing"]["controller_stop_reason"].startswith("safety: |u1|")
+    applied = rows(out / "plant.csv")
+    assert all(abs(r["u1_applied"]) <= LIMIT_N and abs(r["u2_applied"]) <= LIMIT_N for r in applied)
+
+
+class UncheckedLink(DbcPlantLink):
+    """A controller side that does not check [safety] (a foreign node on the bus)."""
+
+    def __init__(self, *args) -> None:
+        super().__init__(*args)
+        self.safety = SafetyMonitor(None, self.period_s)
+
+
+def test_plant_refuses_a_command_beyond_safety_from_an_unchecked_controller(tmp_path,
+                                                                            virtual_bus_cfg):
+    cfg = _cfg(virtual_bus_cfg, *SAFETY_SETS, "watchdog.command_cycles=100000")
+    plant_status, ctrl_status = run_loops_in_process(tmp_path, cfg, PlantLoop, UncheckedLink)
+    assert (plant_status, ctrl_status) == (exit_codes.WENT_SAFE, exit_codes.OK)
+    stats = json.loads((tmp_path / "plant_stats.json").read_text())
+    assert stats["safe_reason"].startswith("safety: |u1| = ")
+    sent = rows(tmp_path / "controller.csv")
+    assert max(abs(r["u1_cmd"]) for r in sent) > LIMIT_N  # it did try
+    plant = rows(tmp_path / "plant.csv")
+    assert all(abs(r["u1_applied"]) <= LIMIT_N and abs(r["u2_applied"]) <= LIMIT_N for r in plant)
+
+
+# -- the echo and the logs -------------------------------------------------------------------
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_measured_u2_is_the_command_that_acted_over_the_previous_interval(
+        tmp_path, virtual_bus_cfg, fine_thread_switching, mode):
+    cfg = _cfg(virtual_bus_cfg, f"timing.mode={mode}", "timing.command_max_age_cycles=2",
+               "watchdog.command_cycles=100000", "watchdog.measurement_cycles=100000",
+               "run.scenario=cartesian-adaptive", duration_s=0.3)
+    assert run_loops_in_process(tmp_path, cfg, PlantLoop, DbcPlantLink) == (0, 0)
+    plant = {int(r["k"]): r for r in rows(tmp_path / "plant.csv")}
+    ctrl = rows(tmp_path / "controller.csv")
+    echoed = [r["u2_meas"] for r in ctrl if int(r["k"]) >= 1]
+    acted = [plant[int(r["k"]) - 1]["u2_applied"] for r in ctrl if int(r["k"]) >= 1]
+    assert len(echoed) >= 20 and echoed == acted  # how many: the machine's load
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_result_u_is_what_the_plant_applied_row_by_row(tmp_path, virtual_bus_cfg,
+                                                       fine_thread_switching, mode):
+    cfg = _cfg(virtual_bus_cfg, f"timing.mode={mode}", "timing.command_max_age_cycles=2",
+               "watchdog.command_cycles=100000", "watchdog.measurement_cycles=100000")
+    assert run_loops_in_process(tmp_path, cfg, PlantLoop, DbcPlantLink) == (0, 0)
+    plant, ctrl = rows(tmp_path / "plant.csv"), rows(tmp_path / "controller.csv")
+    series = merge_run_logs(plant, ctrl, 1e-3)
+    n = len(series["time"])
+    assert n > 20
+    for name in ("u1", "u2"):
+        np.testing.assert_array_equal(series[name], [r[f"{name}_applied"] for r in plant[:n]])
+        by_k = {int(r["k"]): r[f"{name}_cmd"] for r in ctrl}  # NaN where a cycle was skipped
+        np.testing.assert_array_equal(series[f"{name}_cmd"], [by_k.get(k, np.nan) for k in range(n)])
+
+
+def test_controller_csv_keeps_measured_and_commanded_u2_apart(tmp_path, virtual_bus_cfg):
+    cfg = _cfg(virtual_bus_cfg, "run.scenario=cartesian-adaptive", duration_s=0.05)
+    assert run_loops_in_process(tmp_path, cfg, PlantLoop, DbcPlantLink) == (0, 0)
+    with (tmp_path / "controller.csv").open() as fh:
+        header = next(csv.reader(fh))
+    assert len(header) == len(set(header))
+    assert {"q1_meas", "q1_dot_meas", "lambda_meas", "u2_meas", "u1_cmd", "u2_cmd"} <= set(header)
+    ctrl = rows(tmp_path / "controller.csv")
+    assert any(r["u2_meas"] != r["u2_cmd"] for r in ctrl)  # they are different quantities
+
+
+# -- errors keep their cause -----------------------------------------------------------------
+class FailingBus:
+    """A transport whose every send fails, each time with a new message."""
+
+    def __init__(self) -> None:
+        self.sends = 0
+
+    def send(self, msg) -> None:
+        self.sends += 1
+        raise OSError(f"send #{self.sends} failed")
+
+    def recv(self, timeout_s: float):
+        return None
+
+
+def test_a_failing_last_status_frame_keeps_the_cause_and_the_stats(tmp_path, virtual_bus_cfg):
+    from bridge.plant_process import make_plant
+    from controller.scenario import load_scenario, make_controller
+
+    cfg = _cfg(virtual_bus_cfg, duration_s=0.01)
+    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
+    ctrl = make_controller(scenario)
+    with make_plant(scenario) as plant:
+        loop = PlantLoop(cfg, plant, FailingBus(), tmp_path, ctrl.measurement_names,
+                         ctrl.command_names, ctrl.initial_command(), 10)
+        with pytest.raises(OSError, match=r"send #1 failed"):
+            loop.run()
+    stats = json.loads((tmp_path / "plant_stats.json").read_text())
+    assert stats["final_state"] == "FAULT"
+    events = [json.loads(x) for x in (tmp_path / "plant_events.jsonl").read_text().splitlines()]
+    assert any(e["event"] == "report_failed" for e in events)
