@@ -10,6 +10,12 @@ over +-100 m/s (40 bit each), lambda 1e-8 N over +-1000 N (40 bit), u1/u2 1e-4 N
 (20 bit). :meth:`Codec.quantize_measurement` and :meth:`Codec.quantize_command` are the exact
 encode/decode round trip, for ``simulate`` to reproduce a lockstep HIL run sample by sample.
 
+Every message is compiled once at start-up (:mod:`bridge.frame_codec`: shifts, masks, a reused
+buffer and Message per frame ID, the E2E CRC in C); cantools stays the reference
+(:meth:`Codec.reference_encode`, :meth:`Codec.reference_decode`), and a test proves both give
+the same bytes, values and clamp counts. The realtime loops use :meth:`Codec.encode_into` and
+:meth:`Codec.decode_into` (no new Message, no new dict per frame).
+
 >>> codec = default_codec()
 >>> msg = codec.encode("HIL_CMD", {"u1": 2.5, "u2": 99.0}, counter=7)
 >>> codec.decode(msg)
@@ -30,6 +36,7 @@ import can
 import cantools
 
 from bridge.e2e import COUNTER_BYTE, E2EReceiver, E2ESender
+from bridge.frame_codec import FrameCodec, compile_message
 from smc_hil import CONFIG_DIR
 from smc_hil.errors import ConfigError
 
@@ -57,12 +64,21 @@ class Codec:
         except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
             raise ConfigError(str(dbc_path), "(file)", f"cannot load DBC: {exc}") from None
         self.dbc_path, self.fd = Path(dbc_path), fd
+        self.reset()
+        self._by_id = {m.frame_id: m for m in self.db.messages}
+        fast = {m.frame_id: compile_message(m, fd, self.dbc_path.name)
+                for m in self.db.messages}
+        #: The compiled codecs by frame ID and by name (messages cantools keeps are absent).
+        self.fast: dict[int, FrameCodec] = {i: f for i, f in fast.items() if f is not None}
+        self._fast_by_name = {f.name: f for f in self.fast.values()}
+
+    def reset(self) -> None:
+        """Forget counts, running counters and E2E state (as a new codec, DBC kept)."""
         self.clamps: Counter[str] = Counter()
         self.quantize_clamps = 0
         self.receiver = E2EReceiver()
         self.unknown_frames = 0
         self._senders = {m.frame_id: E2ESender(m.frame_id) for m in self.db.messages}
-        self._by_id = {m.frame_id: m for m in self.db.messages}
 
     # -- lookup ----------------------------------------------------------------------------
     def frame(self, name: str) -> cantools.database.Message:
@@ -114,7 +130,30 @@ class Codec:
 
     def encode(self, frame_name: str, values: Mapping[str, float],
                counter: int | None = None) -> can.Message:
-        """Clamp, strictly encode and E2E-protect one frame; ``counter`` None = running counter."""
+        """Clamp, strictly encode and E2E-protect one frame; ``counter`` None = running counter.
+
+        A new Message each call (callers may keep it); the loops use :meth:`encode_into`,
+        whose reused Message this also refreshes.
+        """
+        fc = self._fast_by_name.get(frame_name)
+        if fc is None:
+            return self.reference_encode(frame_name, values, counter)
+        msg = self.encode_into(frame_name, values, counter)
+        return can.Message(arbitration_id=msg.arbitration_id, data=bytearray(msg.data),
+                           is_extended_id=False, is_fd=self.fd, bitrate_switch=self.fd)
+
+    def encode_into(self, frame_name: str, values: Mapping[str, float],
+                    counter: int | None = None) -> can.Message:
+        """As :meth:`encode`, into the one Message kept for this frame ID (no allocation of a
+        Message or buffer): send it before encoding this frame again."""
+        fc = self._fast_by_name[frame_name]
+        if fc.has_header:
+            counter = self._senders[fc.frame_id].counter(counter)
+        return fc.encode_into(values, counter if fc.has_header else None, self.clamps)
+
+    def reference_encode(self, frame_name: str, values: Mapping[str, float],
+                         counter: int | None = None) -> can.Message:
+        """:meth:`encode` through cantools (the reference the fast path is tested against)."""
         msg = self.frame(frame_name)
         data = msg.encode({"crc": 0, "counter": 0, **self.clamp(frame_name, values)}, strict=True)
         data = self._senders[msg.frame_id].protect(data, counter)
@@ -127,6 +166,40 @@ class Codec:
         """Check E2E and decode; None for an unknown, corrupted, repeated, stale or out-of-
         sequence frame (counted in :attr:`receiver` / :attr:`unknown_frames`). ``expected``
         and ``newest`` as in :meth:`bridge.e2e.E2EReceiver.check`."""
+        values: dict = {}
+        name = self.decode_into(message, values, expected, newest)
+        return None if name is None else (name, values)
+
+    def decode_into(self, message: can.Message, out: dict, expected: int | None = None,
+                    newest: int | None = None) -> str | None:
+        """As :meth:`decode`, writing the payload values into ``out``; returns the frame name
+        (None: rejected and counted, ``out`` untouched)."""
+        fid = message.arbitration_id
+        fc = self.fast.get(fid)
+        if fc is None or message.is_error_frame or message.is_remote_frame:
+            return self._decode_slow(message, out, expected, newest)
+        data = message.data
+        if len(data) != fc.length:
+            self.receiver.rejected["corrupted"] += 1
+            return None
+        if fc.has_header:
+            ok = fc.crc_ok(data)
+            if not self.receiver.judge(fid, data[COUNTER_BYTE] if ok else -1, ok,
+                                       expected, newest):
+                return None
+        fc.decode_into(data, out)
+        return fc.name
+
+    def _decode_slow(self, message, out, expected, newest) -> str | None:
+        decoded = self.reference_decode(message, expected, newest)
+        if decoded is None:
+            return None
+        out.update(decoded[1])
+        return decoded[0]
+
+    def reference_decode(self, message: can.Message, expected: int | None = None,
+                         newest: int | None = None) -> tuple[str, dict] | None:
+        """:meth:`decode` through cantools and :meth:`bridge.e2e.E2EReceiver.check`."""
         msg = self._by_id.get(message.arbitration_id)
         if msg is None or message.is_error_frame or message.is_remote_frame:
             self.unknown_frames += 1
@@ -151,11 +224,23 @@ class Codec:
     def quantize(self, frame_name: str, values: Mapping[str, float]) -> dict:
         """The value a receiver decodes for ``values`` (clamp, encode, decode); a clamp here
         is counted in :attr:`quantize_clamps`, apart from the bus's :attr:`clamps`."""
+        fc = self._fast_by_name.get(frame_name)
+        if fc is None:
+            return self.reference_quantize(frame_name, values)
+        self._count_quantize_clamps(frame_name, values)
+        return fc.quantize(values)
+
+    def reference_quantize(self, frame_name: str, values: Mapping[str, float]) -> dict:
+        """:meth:`quantize` through cantools."""
         msg = self.frame(frame_name)
-        clamped = self.clamp(frame_name, values, count=False)
-        self.quantize_clamps += sum(clamped[k] != values[k] for k in values if k in clamped)
+        clamped = self._count_quantize_clamps(frame_name, values)
         raw = msg.encode({"crc": 0, "counter": 0, **clamped}, strict=True)
         return {k: v for k, v in msg.decode(raw, decode_choices=False).items() if k not in HEADER}
+
+    def _count_quantize_clamps(self, frame_name: str, values: Mapping[str, float]) -> dict:
+        clamped = self.clamp(frame_name, values, count=False)
+        self.quantize_clamps += sum(clamped[k] != values[k] for k in values if k in clamped)
+        return clamped
 
     def _quantize_named(self, sender: str, values: Mapping[str, float]) -> dict[str, float]:
         out: dict[str, float] = {}

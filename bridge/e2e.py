@@ -45,10 +45,15 @@ COUNTER_BYTE = 2
 CRC_INIT = 0xFFFF
 
 
+def data_id_bytes(data_id: int) -> bytes:
+    """The data ID as the CRC sees it after the payload: low byte, high byte."""
+    return bytes((data_id & 0xFF, (data_id >> 8) & 0xFF))
+
+
 def profile5_crc(payload: bytes, data_id: int) -> int:
     """CRC-16/AUTOSAR of ``payload[2:]`` then the data ID (low byte, high byte)."""
     crc = binascii.crc_hqx(payload[COUNTER_BYTE:], CRC_INIT)
-    return binascii.crc_hqx(bytes((data_id & 0xFF, (data_id >> 8) & 0xFF)), crc)
+    return binascii.crc_hqx(data_id_bytes(data_id), crc)
 
 
 def _crc_ok(payload: bytes, data_id: int) -> bool:
@@ -62,12 +67,16 @@ class E2ESender:
         self.frame_id = frame_id
         self._next = 0
 
-    def protect(self, payload: bytes, counter: int | None = None) -> bytearray:
-        """Return ``payload`` with byte 2 = counter (given, or running) and bytes 0-1 = CRC."""
+    def counter(self, counter: int | None = None) -> int:
+        """``counter`` mod 256, or (None) the running counter, which then advances."""
         if counter is None:
             counter, self._next = self._next, (self._next + 1) % COUNTER_MOD
+        return counter % COUNTER_MOD
+
+    def protect(self, payload: bytes, counter: int | None = None) -> bytearray:
+        """Return ``payload`` with byte 2 = counter (given, or running) and bytes 0-1 = CRC."""
         data = bytearray(payload)
-        data[COUNTER_BYTE] = counter % COUNTER_MOD
+        data[COUNTER_BYTE] = self.counter(counter)
         crc = profile5_crc(data, self.frame_id)
         data[0], data[1] = crc & 0xFF, crc >> 8
         return data
@@ -92,21 +101,29 @@ class E2EReceiver:
         ``newest`` (optional) switches to the windowed check of the module text.
         """
         payload = bytes(payload)
-        if len(payload) <= COUNTER_BYTE or not _crc_ok(payload, frame_id):
+        crc_ok = len(payload) > COUNTER_BYTE and _crc_ok(payload, frame_id)
+        return self.judge(frame_id, payload[COUNTER_BYTE] if crc_ok else -1, crc_ok,
+                          expected, newest)
+
+    def judge(self, frame_id: int, counter: int, crc_ok: bool, expected: int | None = None,
+              newest: int | None = None) -> bool:
+        """:meth:`check` of a frame whose CRC was checked by the caller (the codec's fast
+        path): ``counter`` is its byte 2."""
+        if not crc_ok:
             reason = "corrupted"
         elif newest is None:
-            reason = self._classify(frame_id, payload, expected)
+            reason = self._classify(frame_id, counter, expected)
         else:
-            reason = self._classify_window(frame_id, payload, newest)
+            reason = self._classify_window(frame_id, counter, newest)
         self.last_reason = reason
         if reason is not None:
             self.rejected[reason] += 1
             return False
-        self.last[frame_id] = payload[COUNTER_BYTE]
+        self.last[frame_id] = counter
         return True
 
-    def _classify(self, frame_id: int, payload: bytes, expected: int | None) -> str | None:
-        counter, last = payload[COUNTER_BYTE], self.last.get(frame_id)
+    def _classify(self, frame_id: int, counter: int, expected: int | None) -> str | None:
+        last = self.last.get(frame_id)
         if counter == last:
             return "repeated"
         if expected is None:
@@ -122,8 +139,8 @@ class E2EReceiver:
         self.last[frame_id] = counter
         return "out_of_sequence"
 
-    def _classify_window(self, frame_id: int, payload: bytes, newest: int) -> str | None:
-        counter, last = payload[COUNTER_BYTE], self.last.get(frame_id)
+    def _classify_window(self, frame_id: int, counter: int, newest: int) -> str | None:
+        last = self.last.get(frame_id)
         if (newest - counter) % COUNTER_MOD >= HALF_WINDOW:
             return "out_of_sequence"
         if last is None:
