@@ -30,16 +30,43 @@ bench: $(STAMP)
 fmus: $(STAMP)
 	$(BIN)/smc-hil build-fmu --out build/fmus
 
-## mutation: mutmut score of controller/, sync policy, E2E and codec against their fast unit tests.
-## mutmut 2 rewrites sources in place, so it mutates a copy in $(MUT_DIR), never the checkout;
-## one mutant at a time. Its cache stays there: a rerun re-tests only survivors of unchanged code.
-MUT_DIR ?= /tmp/smc-hil-mutation
-comma   := ,
-MUTMUT  := $(abspath $(BIN))/mutmut
-# $(1) log name, $(2) paths to mutate, $(3) test files; mutmut's exit status is a bit set, 1 = fatal
-MUT_RUN  = $(MUTMUT) run --tests-dir tests/ --paths-to-mutate $(2) \
-           --runner "$(abspath $(BIN))/python -m pytest -x -q -p no:cacheprovider $(3)" \
-           > mutmut-$(1).log; [ $$(( $$? & 1 )) -eq 0 ]
+## mutation: mutmut score of controller/, sync policy, E2E and codec, each file against the fast
+## unit tests that cover it (pytest arguments MUT_ARGS_<group>). mutmut 2 rewrites sources in
+## place, so it mutates a copy in $(MUT_DIR), never the checkout; one mutant at a time. Its cache stays there: a rerun
+## re-tests only the survivors of unchanged lines. scenario.py (540 mutants, mostly schema
+## entries; tested by test_scenario_load.py) is left out unless MUT_GROUPS includes scenario.
+MUT_DIR    ?= /tmp/smc-hil-mutation
+MUT_GROUPS ?= laws suboptimal conditions references linear models sync_policy e2e codec
+# without tests/conftest.py (its fixtures import the whole bridge): 2-3x faster per mutant
+NOCONF := --noconftest
+MUT_PATHS_laws        := controller/laws.py
+MUT_ARGS_laws         := $(NOCONF) tests/test_controller_laws.py tests/test_controller_suboptimal.py \
+                         tests/test_controller_mutants.py
+MUT_PATHS_suboptimal  := controller/suboptimal.py
+MUT_ARGS_suboptimal   := $(NOCONF) tests/test_controller_suboptimal.py tests/test_controller_laws.py \
+                         tests/test_controller_conditions.py tests/test_controller_mutants.py
+MUT_PATHS_conditions  := controller/conditions.py
+MUT_ARGS_conditions   := $(NOCONF) tests/test_controller_conditions.py tests/test_controller_mutants.py
+MUT_PATHS_references  := controller/references.py
+MUT_ARGS_references   := $(NOCONF) tests/test_controller_references.py tests/test_controller_mutants.py
+MUT_PATHS_linear      := controller/linear.py
+MUT_ARGS_linear       := $(NOCONF) tests/test_controller_linear.py
+MUT_PATHS_models      := controller/bounds.py,controller/cartesian.py,controller/friction1d.py
+MUT_ARGS_models       := $(NOCONF) tests/test_scenario_load.py tests/test_controller_mutants.py
+MUT_PATHS_scenario    := controller/scenario.py
+MUT_ARGS_scenario     := $(NOCONF) tests/test_scenario_load.py
+MUT_PATHS_sync_policy := bridge/sync_policy.py
+MUT_ARGS_sync_policy  := $(NOCONF) tests/test_sync_policy.py
+MUT_PATHS_e2e         := bridge/e2e.py
+MUT_ARGS_e2e          := tests/test_e2e.py
+MUT_PATHS_codec       := bridge/codec.py
+MUT_ARGS_codec        := tests/test_codec.py tests/test_e2e.py
+MUTMUT := $(abspath $(BIN))/mutmut
+# $(1) group; mutmut's exit status is a bit set, bit 0 = fatal error (2, 4, 8: survivors etc.)
+MUT_RUN = { $(MUTMUT) run --tests-dir tests/ --paths-to-mutate $(MUT_PATHS_$(1)) \
+            --runner "$(abspath $(BIN))/python -m pytest -x -q -p no:cacheprovider $(MUT_ARGS_$(1))" \
+            > mutmut-$(1).log; \
+            [ $$(( $$? & 1 )) -eq 0 ]; }
 define MUT_SCORE
 import collections, xml.etree.ElementTree as ET
 n, bad = collections.Counter(), collections.Counter()
@@ -56,9 +83,7 @@ mutation: $(STAMP)
 	$(BIN)/python -c "import mutmut" 2>/dev/null || $(BIN)/pip install --quiet 'mutmut>=2.4,<3'
 	mkdir -p $(MUT_DIR) && tar -c --exclude=./.venv --exclude=./.git --exclude=./runs \
 	    --exclude=./build --exclude='__pycache__' . | tar -x -C $(MUT_DIR)
-	cd $(MUT_DIR) && $(call MUT_RUN,controller,controller/,$(wildcard tests/test_controller_*.py) tests/test_scenario_load.py)
-	cd $(MUT_DIR) && $(call MUT_RUN,sync_policy,bridge/sync_policy.py,$(wildcard tests/test_sync_policy*.py))
-	cd $(MUT_DIR) && $(call MUT_RUN,e2e_codec,"bridge/e2e.py$(comma)bridge/codec.py",$(wildcard tests/test_e2e*.py tests/test_codec*.py))
+	cd $(MUT_DIR) && $(foreach g,$(MUT_GROUPS),$(call MUT_RUN,$(g)) &&) true
 	cd $(MUT_DIR) && $(MUTMUT) junitxml > mutmut.xml && $(abspath $(BIN))/python -c "$$MUT_SCORE"
 	@echo "survivors: cd $(MUT_DIR) && $(MUTMUT) results; $(MUTMUT) show ID"
 
