@@ -22,7 +22,7 @@ sensor's own frame is a TPDO like the drives', decoded and counted in one place.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import can
@@ -41,6 +41,8 @@ class CyclicStats:
     syncs: int = 0
     late_tpdos: int = 0      # TPDOs outside the window of the SYNC they answer: discarded
     missing_tpdos: int = 0   # expected TPDOs that did not come within their window
+    #: SYNC sent -> last TPDO of a complete cycle handled [ns], one per complete cycle
+    round_trip_ns: list[int] = field(default_factory=list)
 
 
 class CyclicMaster:
@@ -58,6 +60,7 @@ class CyclicMaster:
         self._opened_at = 0.0          # host clock (time.time) just before the SYNC was sent [s]
         self._closes_at = 0.0          # monotonic end of the window [s]
         self._attached = False
+        self._sent_ns = 0
 
     # -- set-up ------------------------------------------------------------------------------
     def add_tpdo(self, codec: PdoCodec, sink: Sink) -> None:
@@ -84,13 +87,15 @@ class CyclicMaster:
     def send(self, cob_id: int, data: bytes) -> None:
         self.network.bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
 
-    def sync(self) -> None:
-        """Send one SYNC (with the next counter value) and open its arrival window."""
+    def sync(self, window_s: float | None = None) -> None:
+        """Send one SYNC (with the next counter value) and open its arrival window of
+        ``window_s`` [s] (default: the cycle's)."""
         self.counter = next_sync_counter(self.counter, self.counter_overflow)
         self._fresh.clear()
         self._opened_at = time.time()
-        self._closes_at = time.monotonic() + self.window_s
+        self._closes_at = time.monotonic() + (self.window_s if window_s is None else window_s)
         self._open = True
+        self._sent_ns = time.perf_counter_ns()
         self.send(SYNC_COB_ID, sync_payload(self.counter))
         self.stats.syncs += 1
 
@@ -108,6 +113,8 @@ class CyclicMaster:
         self._open = False
         missing = len(expected) - len(self._fresh)
         self.stats.missing_tpdos += missing
+        if not missing:
+            self.stats.round_trip_ns.append(time.perf_counter_ns() - self._sent_ns)
         return missing == 0
 
     def drain(self) -> None:

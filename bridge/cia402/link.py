@@ -115,12 +115,13 @@ class Cia402PlantLink:
             raise PlantFinished(self.k)
         if self.c["dry_run"]:
             return self._dry_cycle()
-        if not self.link.sync_wait():
-            return self._lost()
-        self._missed = 0
-        self.k += 1
+        complete = self.link.sync_wait()
+        self.k += 1  # every SYNC is a plant period, answered or not: t_k stays the plant's time
         if self.k >= self.n_cycles:  # u_{n-1} applied, the plant is at t_n: the run is done
             raise PlantFinished(self.k)
+        if not complete:
+            return self._lost()
+        self._missed = 0
         problem = self.link.problem()
         if problem is not None and not self._recovered(problem):
             self._halt(problem)
@@ -181,6 +182,7 @@ class Cia402PlantLink:
             "syncs": self.link.cyclic.stats.syncs if self.link else 0,
             "late_tpdos": self.link.cyclic.stats.late_tpdos if self.link else 0,
             "missing_tpdos": self.link.cyclic.stats.missing_tpdos if self.link else 0,
+            "round_trip_us": percentiles_us(self.link.cyclic.stats.round_trip_ns) if self.link else None,
         }}
 
     def close(self) -> None:
@@ -211,7 +213,9 @@ class Cia402PlantLink:
     def _lost(self) -> None:
         self._missed += 1
         if self._missed >= self.c["max_missed_cycles"]:
-            self._halt(f"no TPDOs for {self._missed} SYNCs (tpdo_timeout_s = {self.c['tpdo_timeout_s']})")
+            window_ms = self.link.cyclic.window_s * 1e3
+            self._halt(f"no complete TPDOs for {self._missed} SYNCs in a row (each within "
+                       f"{window_ms:.4g} ms of its SYNC)")
             raise PlantFinished(self.k)
         return None
 

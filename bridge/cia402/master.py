@@ -261,9 +261,14 @@ class Cia402Link:
         self.controlword = State402.CW_DISABLE_VOLTAGE
         realtime = pace is not None
         window_s = sync_window_s(cfg, period_s, realtime)
-        self.timing = SyncTiming(round(period_s * 1e6) if period_s else 0,
-                                 round(window_s * 1e6) if realtime else 0,
+        # 0x1007 only when the window is configured: a node's own window would also bind the
+        # state walks, which tolerate slow answers (below).
+        told_us = round(cfg["tpdo_window_s"] * 1e6) if realtime and cfg.get("tpdo_window_s") else 0
+        self.timing = SyncTiming(round(period_s * 1e6) if period_s else 0, told_us,
                                  cfg.get("sync_counter_overflow", 0))
+        #: State walks (bring-up, fault reset, shutdown) wait for their answers as in lockstep:
+        #: a late statusword there only slows the walk, it is never a plant period's measurement.
+        self.state_window_s = cfg["tpdo_timeout_s"]
         self.cyclic = CyclicMaster(network, window_s, cfg.get("sync_counter_overflow", 0))
         self._last_permille = self._each(0)
         self._heartbeat = None
@@ -337,21 +342,23 @@ class Cia402Link:
         return callback
 
     # -- one SYNC ------------------------------------------------------------------------------
-    def sync(self, controlwords: Mapping[str, int], permille: Mapping[str, int]) -> bool:
+    def sync(self, controlwords: Mapping[str, int], permille: Mapping[str, int],
+             window_s: float | None = None) -> bool:
         """Send the RPDOs and one SYNC; wait for every TPDO. False if one did not come."""
         self.send_rpdos(controlwords, permille)
-        return self.sync_wait()
+        return self.sync_wait(window_s)
 
     def send_rpdos(self, controlwords: Mapping[str, int], permille: Mapping[str, int]) -> None:
         """RPDO 1 of every drive: applied by the drive on the next SYNC."""
         for name, drive in self.drives.items():
             self.cyclic.send(drive.rpdo.cob_id, drive.rpdo_frame(controlwords[name], permille[name]))
 
-    def sync_wait(self) -> bool:
-        """One SYNC; every TPDO it triggers, within its window. False if one did not come."""
+    def sync_wait(self, window_s: float | None = None) -> bool:
+        """One SYNC; every TPDO it triggers, within its window (``window_s``, default the
+        cycle's). False if one did not come."""
         if self.pace is not None:
             self.pace()
-        self.cyclic.sync()
+        self.cyclic.sync(window_s)
         complete = self.cyclic.collect()
         if not complete:
             self.events.missed_cycles += 1
@@ -365,7 +372,7 @@ class Cia402Link:
             if all(cw is None for cw in cws.values()):
                 return n_syncs
             cws = {n: target_cw(target) if cw is None else cw for n, cw in cws.items()}
-            self.sync(cws, self._each(0))
+            self.sync(cws, self._each(0), self.state_window_s)
         states = ", ".join(f"{n}: {d.state}" for n, d in self.drives.items())
         raise DriveError(f"drives did not reach {target} within "
                          f"{self.cfg['max_state_syncs']} SYNCs ({states})")
@@ -374,7 +381,7 @@ class Cia402Link:
         """Bring the drives to OPERATION ENABLED; the last SYNC samples the plant at t0."""
         self.configure()
         self.transition("SWITCHED ON")
-        self.sync(self._each(CW_ENABLE), self._each(0))
+        self.sync(self._each(CW_ENABLE), self._each(0), self.state_window_s)
         not_enabled = {n: d.state for n, d in self.drives.items() if d.state != "OPERATION ENABLED"}
         if not_enabled:
             raise DriveError(f"drives not in OPERATION ENABLED after enable: {not_enabled}")

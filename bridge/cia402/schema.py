@@ -11,7 +11,7 @@ from pathlib import Path
 
 from smc_hil.config import Field, OptionalTable
 from smc_hil.errors import ConfigError
-from bridge.safety import SAFETY
+from smc_hil.limits import SAFETY
 from bridge.transport import is_real_bus
 
 SOURCES = ("x.position", "x.velocity", "x.torque", "y.position", "y.velocity", "y.torque",
@@ -80,7 +80,8 @@ CIA402 = {
                             doc="wait for the TPDOs after each SYNC"),
     "tpdo_window_s": Field(float, lo=0.0, lo_open=True, unit="s", optional=True,
                            doc="realtime: a TPDO is accepted only this long after the SYNC it "
-                               "answers (0x1007 of the nodes); absent: one period"),
+                               "answers, also written to the nodes' 0x1007; absent: one period "
+                               "(0x1007 = 0)"),
     "sync_counter_overflow": Field(int, lo=0, hi=240, optional=True,
                                    doc="0x1019: SYNC carries a counter 1..value (0 or absent: "
                                        "none; 1 is reserved)"),
