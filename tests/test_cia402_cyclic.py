@@ -162,6 +162,7 @@ def test_the_simulated_cell_answers_only_the_newest_sync_and_counts_a_counter_ga
     cell = build_cell(network, cfg, MassOnLine(), 0.2)
     for drive in cell.drives.values():
         drive.put(0x1019, 240)
+        drive.take_sync_objects()  # as at the NMT start
     cell.poll(0.0)
     network.bus = None  # nothing to shut down
     close_network(network)

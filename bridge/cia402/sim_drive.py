@@ -64,7 +64,11 @@ class Plant(Protocol):
 
 
 class _SimNode:
-    """A LocalNode that stores RPDO data in its dictionary and sends its TPDOs on SYNC."""
+    """A LocalNode that stores RPDO data and sends its TPDOs on SYNC.
+
+    The PDO-mapped objects live in ``cyclic`` (plain integers, from the NMT start on) instead
+    of canopen's data store, so a SYNC costs dictionary look-ups, not canopen encode/decode per
+    object; SDO access to them still works through a read and a write callback."""
 
     def __init__(self, network: canopen.Network, node_id: int, od) -> None:
         self.node = canopen.LocalNode(node_id, od)
@@ -73,6 +77,10 @@ class _SimNode:
         self._sync_count = 0
         self.rpdos: dict[int, PdoCodec] = {}
         self.tpdos: list[tuple[PdoCodec, int]] = []  # (codec, transmission type)
+        self.cyclic: dict[tuple[int, int], int] = {}
+        self.sync_overflow = self.window_us = 0  # 0x1019, 0x1007 as of the NMT start
+        self.node.add_read_callback(self._read_cyclic)
+        self.node.add_write_callback(self._write_cyclic)
         network.subscribe(NMT_COB_ID, self._on_nmt)
         self.node.nmt.send_command(0x81)  # reset: boot-up message
         self.node.nmt.send_command(0x80)  # pre-operational, heartbeat per 0x1017
@@ -96,20 +104,41 @@ class _SimNode:
                                             if m.enabled)}
         self.tpdos = [(PdoCodec.from_map(m), m.trans_type or 0)
                       for m in self.node.tpdo.map.values() if m.enabled]
+        mapped = {e for c in (*self.rpdos.values(), *(c for c, _ in self.tpdos)) for e in c.entries}
+        self.cyclic = {}
+        self.cyclic = {(i, s): self.get(i, s) for i, s in mapped}
+        self.take_sync_objects()
+
+    def take_sync_objects(self) -> None:
+        """0x1019 and 0x1007 as the master wrote them (read once, not per SYNC)."""
+        self.sync_overflow, self.window_us = self.get(0x1019), self.get(0x1007)
+
+    def _read_cyclic(self, index: int, subindex: int, od) -> int | None:
+        return self.cyclic.get((index, subindex))
+
+    def _write_cyclic(self, index: int, subindex: int, od, data: bytes) -> None:
+        if (index, subindex) in self.cyclic:
+            self.cyclic[index, subindex] = od.decode_raw(data)
 
     def store_rpdo(self, codec: PdoCodec, data: bytes) -> None:
-        """A received RPDO's bytes into the dictionary, entry by entry."""
-        for index, sub, offset, size in codec.fields:
-            self.node.set_data(index, sub, bytes(data[offset:offset + size]))
+        """A received RPDO's values into ``cyclic``."""
+        for entry, value in zip(codec.entries, codec.unpack(data)):
+            self.cyclic[entry] = value
 
     def _entry(self, index: int, subindex: int):
         obj = self.node.object_dictionary[index]
         return obj[subindex] if hasattr(obj, "subindices") else obj  # record or variable
 
     def get(self, index: int, subindex: int = 0) -> int:
+        value = self.cyclic.get((index, subindex))
+        if value is not None:
+            return value
         return self._entry(index, subindex).decode_raw(self.node.get_data(index, subindex))
 
     def put(self, index: int, value: int, subindex: int = 0) -> None:
+        if (index, subindex) in self.cyclic:
+            self.cyclic[index, subindex] = value
+            return
         self.node.set_data(index, subindex, self._entry(index, subindex).encode_raw(value))
 
     def send_tpdos(self, answer: bool = True) -> None:
@@ -120,11 +149,11 @@ class _SimNode:
         self._sync_count += 1
         if not answer:
             return
-        get = self.node.get_data
+        values = self.cyclic
         for codec, kind in self.tpdos:
             if not 1 <= kind <= 240 or self._sync_count % kind:
                 continue
-            data = b"".join(get(index, sub) for index, sub in codec.entries)
+            data = codec.pack(*[values[entry] for entry in codec.entries])
             self.network.bus.send(can.Message(arbitration_id=codec.cob_id, data=data,
                                               is_extended_id=False))
 
@@ -369,7 +398,7 @@ class SimCell:
 
     def _count_sync(self, counter: int) -> None:
         """0x1019 honoured: a counter that does not follow the last one means lost SYNCs."""
-        overflow = self.drives["x"].get(0x1019)
+        overflow = self.drives["x"].sync_overflow
         if counter and overflow and self._counter and \
                 counter != next_sync_counter(self._counter, overflow):
             self.sync_gaps += 1
@@ -377,7 +406,7 @@ class SimCell:
 
     def _in_window(self, sync: can.Message) -> bool:
         """0x1007 honoured: is it still within the synchronous window after the SYNC?"""
-        window_us = self.drives["x"].get(0x1007)
+        window_us = self.drives["x"].window_us
         return not window_us or (time.time() - host_stamp(sync.timestamp)) * 1e6 <= window_us
 
     def _on_sync(self, sync: can.Message, newest: bool) -> None:
