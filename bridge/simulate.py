@@ -16,6 +16,7 @@ from typing import Callable, Mapping
 
 import numpy as np
 
+from smc_hil import exit_codes
 from smc_hil.errors import UserError
 from smc_hil.paths import prepare_out_dir
 
@@ -70,6 +71,9 @@ class ClosedLoop:
                        for name in ("time",) + self.outputs + self.commands + self.signals}
         self.n = 0
         self.wall_time_s = 0.0
+        from bridge.safety import SafetyMonitor
+        self.safety = SafetyMonitor(scenario.data.get("safety"), self.dt)
+        self.safety_stop: dict | None = None  # {"k", "t_s", "reason"} where [safety] ended the run
 
     def run(self, progress: bool = False) -> dict[str, np.ndarray]:
         """Run the loop; return the series (also on ``self.series``; ``self.n`` rows valid)."""
@@ -105,6 +109,8 @@ class ClosedLoop:
                 cmd = ctl.step(t, meas, dt)
             if qc is not None:
                 cmd = qc(cmd)
+            if self.safety and self._unsafe(k, t, y, cmd):
+                break
             applied.update(cmd)
             sig = ctl.signals()
             col_t[k] = t
@@ -120,6 +126,14 @@ class ClosedLoop:
             if bar is not None and k % _PROGRESS_EVERY == 0:
                 bar.update(min(_PROGRESS_EVERY, n_steps - bar.n))
 
+    def _unsafe(self, k: int, t: float, y, cmd) -> bool:
+        """[safety]: True (and ``safety_stop`` set) if y(t_k) or u_k violates a limit; the
+        loop then ends before u_k acts, as the bus's monitor stops it before it is sent."""
+        reason = self.safety.check_measurement(y) or self.safety.check_command(cmd)
+        if reason is not None:
+            self.safety_stop = {"k": k, "t_s": t, "reason": reason}
+        return reason is not None
+
     def valid_series(self) -> dict[str, np.ndarray]:
         """The completed rows only (all of them after a full run)."""
         return {k: v[: self.n] for k, v in self.series.items()}
@@ -134,6 +148,7 @@ class ClosedLoop:
                 "rate_hz": sc.run["rate_hz"], "dt_s": self.dt, "duration_s": sc.run["duration_s"],
                 "fmi_version": sc.run["fmi_version"], "steps": self.steps,
                 "completed_rows": self.n, "wall_time_s": round(self.wall_time_s, 3),
+                "safety_stop": self.safety_stop,
                 "V_M_per_step_bound": _vm_per_step(sc, self.kind, self.dt)}
         meta.update(conditions_summary(sc))
         meta.update(linear_summary(sc, self.kind))
@@ -248,4 +263,9 @@ def run(args: argparse.Namespace) -> int:
         metrics = write_results(out, loop.valid_series(), meta, CSV_ORDER[scenario.family])
     print(f"wrote {out}/result.csv, metrics.json, figures/ ({loop.n} rows, "
           f"{loop.wall_time_s:.2f} s wall); vm_conditions_ok={metrics['vm_conditions_ok']}")
-    return 0
+    if loop.safety_stop is not None:
+        stop = loop.safety_stop
+        print(f"smc-hil: simulate: went safe at t = {stop['t_s']:.6g} s (cycle {stop['k']}): "
+              f"{stop['reason']}", file=sys.stderr)
+        return exit_codes.WENT_SAFE
+    return exit_codes.OK

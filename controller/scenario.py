@@ -14,8 +14,9 @@ from pathlib import Path
 from typing import Iterable
 
 from smc_hil import CONFIG_DIR
-from smc_hil.config import Field, Schema, apply_overrides, check, load_toml
+from smc_hil.config import Field, OptionalTable, Schema, apply_overrides, check, load_toml
 from smc_hil.errors import ConfigError, UserError
+from smc_hil.limits import SAFETY
 
 from controller import bounds as _bounds
 from controller.cartesian import Adaptation, CartesianController, RobotModel
@@ -109,6 +110,9 @@ ROBOT_SCHEMA: Schema = {
         "q1_tol": Field(float, **POS, unit="m", doc="max |q1 - q1d| over the window"),
         "lambda_tol": Field(float, **POS, unit="N", doc="max |lambda - lambda_d| over the window"),
     },
+    # the machine's limits for the in-process loop (optional; bridge/safety.py): a violation ends
+    # the run at that cycle (exit 4), as a HIL run's [safety] table does on the bus
+    "safety": OptionalTable(SAFETY),
 }
 
 DRIVE_SCHEMA: Schema = {

@@ -175,3 +175,71 @@ def test_a_failing_last_status_frame_keeps_the_cause_and_the_stats(tmp_path, vir
     assert stats["final_state"] == "FAULT"
     events = [json.loads(x) for x in (tmp_path / "plant_events.jsonl").read_text().splitlines()]
     assert any(e["event"] == "report_failed" for e in events)
+
+
+# -- [safety] in the in-process loop ---------------------------------------------------------
+def test_simulate_with_a_position_window_stops_at_it_and_exits_went_safe(tmp_path):
+    sets = [f"safety.{k}={v!r}" for k, v in {**SAFETY, "max_abs_u1_N": 50.0, "max_abs_u2_N": 50.0,
+                                              "q1_max_m": 0.5}.items()]
+    proc = subprocess.run([*SMC_HIL, "simulate", "--scenario", "cartesian", "--rate", "1000",
+                           "--duration", "3", "--no-progress", "--out", str(tmp_path),
+                           *[a for s in sets for a in ("--set", s)]],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == exit_codes.WENT_SAFE, proc.stderr
+    assert proc.stderr.strip().splitlines()[-1].startswith(
+        "smc-hil: simulate: went safe at t = ")
+    stop = json.loads((tmp_path / "metrics.json").read_text())["safety_stop"]
+    assert stop["reason"].startswith("safety: q1 = 0.5") and 0 < stop["k"] < 3000
+    result = rows(tmp_path / "result.csv")
+    assert len(result) == stop["k"] and all(r["q1"] <= 0.5 for r in result)
+
+
+# -- the adaptive scenario over CAN ----------------------------------------------------------
+def _hil(out: Path, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([*SMC_HIL, "hil", "--out", str(out), "--set",
+                           "run.scenario=cartesian-adaptive", *args],
+                          capture_output=True, text=True, timeout=900)
+
+
+def _adaptive_reference(config: str | None, duration_s: float):
+    from bridge.simulate import simulate
+    from controller.scenario import load_scenario
+
+    cfg = load_hil_config(config, ["run.scenario=cartesian-adaptive"], duration_s)
+    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
+    codec = cc.Codec(cfg["_dbc_path"])
+    series, _ = simulate(scenario, quantize_meas=codec.quantize_measurement,
+                         quantize_cmd=codec.quantize_command)
+    return series, scenario
+
+
+def _converged(out: Path, scenario) -> "object":
+    from bridge.goals import evaluate
+    result = rows(out / "result.csv")
+    return evaluate({k: np.array([r.get(k, np.nan) for r in result]) for k in result[0]}, scenario)
+
+
+def test_adaptive_scenario_in_lockstep_equals_simulate_and_converges(tmp_path):
+    proc = _hil(tmp_path, "--duration", "5")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    ref, scenario = _adaptive_reference(None, 5.0)
+    plant = rows(tmp_path / "plant.csv")
+    for name in ("q1", "q1_dot", "lambda"):
+        np.testing.assert_array_equal([r[name] for r in plant], ref[name], name)
+    outcome = _converged(tmp_path, scenario)
+    assert outcome.converged, outcome.reasons
+
+
+def test_adaptive_scenario_in_realtime_converges(tmp_path):
+    """Realtime adds one cycle of transport delay (u_k acts from t_k+1): the loop's delay is
+    2 tau instead of tau, so the O(tau^2) accuracy of the sub-optimal algorithm allows about 4x
+    simulate's lambda error (measured: 0.13 N against 0.038 N); q1 meets its goal as is."""
+    config = str(Path(cc.DEFAULT_DBC).with_name("realtime.toml"))
+    proc = _hil(tmp_path, "--config", config, "--duration", "5")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    ref, scenario = _adaptive_reference(config, 5.0)
+    checks = {c.name: c for c in _converged(tmp_path, scenario).checks}
+    assert checks["q1_tol"].ok, checks["q1_tol"].text
+    window = ref["time"] >= ref["time"][-1] - scenario.data["goals"]["window_s"]
+    simulate_error = np.max(np.abs(ref["lambda"] - ref["lambda_ref"])[window])
+    assert checks["lambda_tol"].value <= 4 * 1.5 * simulate_error, checks["lambda_tol"].text
