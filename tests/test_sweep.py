@@ -1,0 +1,196 @@
+"""Sweeps on a real multi-process Dask LocalCluster with 2 workers (no in-process harness).
+
+One cluster per module, reached by its address (the ``--scheduler`` path); the smoke spec runs
+through ``smc-hil sweep`` with its own LocalCluster (the default path).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bridge.simulate import ClosedLoop
+from bridge.sweep import runner
+from bridge.sweep.engine import part_files, payload_of, read_results, run_sweep, tasks_of
+from bridge.sweep.spec import SWEEP_DIR, load_spec
+from bridge.results import compute_metrics
+from controller.scenario import load_scenario
+from smc_hil.cli import main
+from smc_hil.errors import UserError
+
+SMALL = """
+[sweep]
+scenario = "cartesian"
+seed = 5
+draws = {draws}
+[fixed.scenario]
+duration_s = {duration}
+rate_hz = 1000.0
+[axes."suboptimal.V_M1"]
+linspace = [40.0, 90.0, {n}]
+[engine]
+runs_per_task = 1
+[criteria]
+position_tol_m = 1e-3
+force_tol_N = 0.1
+reach_tol = [1e-2, 1e-2]
+divergence_abs = 100.0
+"""
+FAULTS = """
+[faults]
+loss_probability = 0.05
+corrupt_probability = 0.02
+delay_cycles = 1
+command_jitter = 0.1
+command_cycles = 5
+safe_action = "hold"
+measurement_cycles = 5
+command_max_age_cycles = 1
+[axes."plant.m1"]
+uniform = [0.9, 2.1]
+"""
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    from dask.distributed import Client, LocalCluster
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None, silence_logs=logging.ERROR) as c, Client(c) as client:
+        yield c.scheduler_address, client
+
+
+def spec_file(tmp_path: Path, text: str, name: str = "spec.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def rows_by_id(out: Path) -> dict[int, dict]:
+    table = read_results(out).to_pylist()
+    ids = [r["run_id"] for r in table]
+    assert len(ids) == len(set(ids)), f"duplicated rows: {sorted(ids)}"
+    return {r["run_id"]: r for r in table}
+
+
+def test_smoke_sweep_on_a_local_cluster_equals_simulate_bit_for_bit(tmp_path):
+    out = tmp_path / "smoke"
+    spec_path = SWEEP_DIR / "smoke.toml"
+    assert main(["sweep", "--spec", str(spec_path), "--out", str(out), "--workers", "2",
+                 "--no-progress"]) == 0
+    spec = load_spec(spec_path)
+    rows = rows_by_id(out)
+    assert sorted(rows) == list(range(spec.n_runs)) and spec.n_runs == 12
+    assert len({r["worker"] for r in rows.values()}) == 2          # both worker processes ran
+    assert all(r["error"] is None for r in rows.values())
+    assert {p.name for p in (out / "figures").iterdir()} >= {"converged.png", "accuracy_vs_tau.png"}
+    for run in list(spec.runs())[1::5]:                            # three points, all controllers
+        sc = load_scenario(spec.scenario, spec.overrides(run))
+        loop = ClosedLoop(sc, spec.controller_of(run))
+        loop.run()
+        expected = runner.flatten({**compute_metrics(loop.valid_series()), **loop.metadata()})
+        got = rows[run.run_id]
+        assert got["controller"] == spec.controller_of(run)
+        assert got["scenario.rate_hz"] == run.values["scenario.rate_hz"]
+        figures = {k: v for k, v in expected.items() if k != "wall_time_s"}
+        assert {k: got[k] for k in figures} == figures
+
+
+def test_faulted_runs_are_the_same_on_the_cluster_and_in_process(tmp_path, cluster):
+    address, _ = cluster
+    text = SMALL.format(draws=2, duration=0.3, n=2) + FAULTS
+    spec = load_spec(spec_file(tmp_path, text))
+    run_sweep(spec, tmp_path / "out", scheduler=address, progress=False)
+    rows = rows_by_id(tmp_path / "out")
+    local = runner.run_batch(payload_of(spec), tasks_of(spec, set()), spec.criteria)
+    assert len(rows) == len(local) == 4
+    for row in local:
+        got = rows[row["run_id"]]
+        assert got["channel.frames_lost"] > 0 or got["channel.frames_corrupted"] > 0
+        same = {k: v for k, v in row.items() if k not in ("wall_s", "wall_time_s", "worker")}
+        assert {k: got[k] for k in same} == same
+
+
+def test_a_worker_killed_mid_sweep_leaves_a_complete_dataset(tmp_path, cluster):
+    address, client = cluster
+    spec = load_spec(spec_file(tmp_path, SMALL.format(draws=1, duration=2.0, n=6)))
+    killed = []
+
+    def kill_a_busy_worker(client, written):
+        if killed:
+            return
+        busy = [w for w, keys in client.processing().items() if keys]
+        pids = client.run(os.getpid, workers=busy[:1])
+        pid = next(iter(pids.values()))
+        os.kill(pid, signal.SIGKILL)
+        killed.append(pid)
+
+    summary = run_sweep(spec, tmp_path / "out", scheduler=address, progress=False,
+                        on_batch=kill_a_busy_worker)
+    assert killed
+    rows = rows_by_id(tmp_path / "out")
+    assert sorted(rows) == list(range(6)) and summary.ran == 6
+    assert [r["error"] for r in rows.values() if r["error"]] == []
+    client.wait_for_workers(2, timeout=60)        # the nanny restarted it for the next test
+
+
+class Interrupt(KeyboardInterrupt):
+    pass
+
+
+def test_resume_runs_only_what_an_interrupted_sweep_left(tmp_path, cluster):
+    address, client = cluster
+    client.wait_for_workers(2, timeout=60)
+    spec = load_spec(spec_file(tmp_path, SMALL.format(draws=1, duration=0.3, n=8)))
+    out = tmp_path / "out"
+
+    def ctrl_c(client, written):
+        if written >= 3:
+            raise Interrupt
+
+    with pytest.raises(Interrupt):
+        run_sweep(spec, out, scheduler=address, progress=False, on_batch=ctrl_c)
+    first = rows_by_id(out)                                  # a valid partial dataset
+    assert 3 <= len(first) < 8
+    assert not list((out / "results").glob("*.tmp"))
+    with pytest.raises(UserError, match="already holds a sweep.*--resume"):
+        run_sweep(spec, out, scheduler=address, progress=False)
+    parts_before = set(part_files(out))
+    summary = run_sweep(spec, out, scheduler=address, progress=False, resume=True)
+    assert (summary.present, summary.ran) == (len(first), 8 - len(first))
+    new_ids = set(read_ids(set(part_files(out)) - parts_before))
+    assert new_ids == set(range(8)) - set(first)
+    assert sorted(rows_by_id(out)) == list(range(8))
+    again = run_sweep(spec, out, scheduler=address, progress=False, resume=True)
+    assert again.ran == 0 and again.present == 8
+
+
+def read_ids(paths) -> list[int]:
+    import pyarrow.parquet as pq
+    return [i for p in paths for i in pq.read_table(p, columns=["run_id"]).column("run_id").to_pylist()]
+
+
+def test_resume_refuses_another_spec(tmp_path, cluster):
+    address, _ = cluster
+    out = tmp_path / "out"
+    run_sweep(load_spec(spec_file(tmp_path, SMALL.format(draws=1, duration=0.1, n=1), "a.toml")),
+              out, scheduler=address, progress=False)
+    other = load_spec(spec_file(tmp_path, SMALL.format(draws=1, duration=0.1, n=2), "b.toml"))
+    with pytest.raises(UserError, match="holds a sweep of another spec"):
+        run_sweep(other, out, scheduler=address, progress=False, resume=True)
+
+
+def test_sweep_plot_draws_a_heatmap_with_log_axes(tmp_path, cluster):
+    address, _ = cluster
+    text = SMALL.format(draws=1, duration=0.1, n=2) + '[axes."plant.h_internal"]\nlogspace = [1e-5, 1e-4, 2]\n'
+    run_sweep(load_spec(spec_file(tmp_path, text)), tmp_path / "o", scheduler=address, progress=False)
+    png = tmp_path / "map.png"
+    assert main(["sweep-plot", str(tmp_path / "o"), "--x", "suboptimal.V_M1", "--y",
+                 "plant.h_internal", "--metric", "final_q1", "--out", str(png)]) == 0
+    assert png.stat().st_size > 10_000
+    assert main(["sweep-plot", str(tmp_path / "o"), "--x", "suboptimal.V_M1", "--y",
+                 "plant.nope", "--metric", "final_q1"]) == 2
