@@ -7,6 +7,7 @@ controller/laws.py and controller/suboptimal.py, the paper's sub-optimal algorit
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -60,3 +61,122 @@ def test_super_twisting_reset_clips_w_and_u_to_the_limits():
     law.reset(5.0)
     assert (law.w, law.u) == (2.0, 2.0)
     assert law.step(0.0, 0.0, 0.0, DT) == 2.0   # s = 0: neither term acts
+
+
+def test_limits_and_parameters_are_frozen():
+    # shared by several laws and channels: nobody may retune one in place
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        Limits(-1.0, 1.0).hi = 2.0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        SubOptimalParams(V_M=1.0, alpha_star=0.5).V_M = 2.0
+
+
+# --- sub-optimal law: u = integral of v, |v| = alpha V_M -----------------------------------------
+
+def test_suboptimal_law_reset_restarts_the_extremum_detector():
+    law = SubOptimalLaw(SubOptimalParams(V_M=10.0, alpha_star=0.5))
+    law.reset(0.0)
+    for s in (1.0, 2.0, 3.0):
+        law.step(s, 0.0, 0.0, DT)
+    law.reset(2.0)
+    # a fresh detector takes y1M = y1(0) = -1 (a kept one would see the reversal 3 -> -1 and
+    # take y1M = 3); sigma = -1 + 0.5 = -0.5 < 0 and alpha = 1, so v = +V_M
+    assert law.step(-1.0, 0.0, 0.0, DT) == pytest.approx(2.0 + 10.0 * DT)
+    assert law.algo.y1M == -1.0
+
+
+def test_suboptimal_law_starts_from_zero_before_any_reset():
+    law = SubOptimalLaw(SubOptimalParams(V_M=10.0, alpha_star=0.5))
+    assert (law.u, law.v) == (0.0, 0.0)
+    assert law.step(-1.0, 0.0, 0.0, DT) == pytest.approx(10.0 * DT)   # 0 + V_M dt
+
+
+def test_suboptimal_law_reset_clears_v():
+    law = SubOptimalLaw(SubOptimalParams(V_M=10.0, alpha_star=0.5))
+    law.reset(0.0)
+    law.step(-1.0, 0.0, 0.0, DT)
+    law.reset(0.5)
+    assert (law.u, law.v) == (0.5, 0.0)
+
+
+# --- first-order SMC and PID ----------------------------------------------------------------------
+
+def test_first_order_smc_direction_and_limits():
+    law = FirstOrderSMC(K=2.0, direction=-1.0, limits=Limits(-10.0, 4.0))
+    law.reset(3.0)
+    # u = u0 - direction K sign(s) = 3 + 2 sign(s), clipped to hi = 4
+    assert [law.step(s, 0, 0, DT) for s in (1.0, -1.0)] == [4.0, 1.0]
+
+
+def test_pid_terms_and_direction():
+    # u = u0 - direction (kp e + ki I + kd e'), I = sum of e dt over the samples before this one
+    law = PIDLaw(kp=2.0, ki=3.0, kd=0.5, direction=-1.0)
+    law.reset(1.0)
+    assert law.step(0.0, 0.5, 0.2, 0.1) == pytest.approx(1.0 + (1.0 + 0.0 + 0.1))
+    assert law.step(0.0, 0.5, 0.0, 0.1) == pytest.approx(1.0 + (1.0 + 3.0 * 0.05))
+    assert law.integral == pytest.approx(0.1)
+
+
+def test_pid_freezes_the_integral_at_the_low_limit_and_not_when_e_pulls_back():
+    law = PIDLaw(kp=1.0, ki=1.0, kd=0.0, limits=Limits(-1.0, 1.0))
+    law.reset(0.0)
+    for _ in range(10):
+        law.step(0.0, 5.0, 0.0, 0.1)       # u = -5 - I: saturated low, e pushes further out
+    assert law.u == -1.0 and law.integral == 0.0
+    law.step(0.0, -0.5, 0.0, 0.1)          # e < 0 pulls u back in: integrates
+    assert law.integral == pytest.approx(-0.05)
+
+
+def test_pid_integrates_while_saturated_if_e_pulls_back():
+    # saturated high by the kd term while e = 0.2 > 0 asks for less u: the integral goes on
+    # (only an e that pushes u further out freezes it)
+    law = PIDLaw(kp=1.0, ki=1.0, kd=10.0, limits=Limits(-1.0, 1.0))
+    law.reset(0.0)
+    assert law.step(0.0, 0.2, -1.0, 0.1) == 1.0   # raw = -(0.2 - 10) = 9.8: saturated high
+    assert law.integral == pytest.approx(0.02)
+
+
+def test_pid_reset_clears_the_integral():
+    law = PIDLaw(kp=1.0, ki=1.0, kd=0.0)
+    law.reset(0.0)
+    law.step(0.0, 1.0, 0.0, 0.1)
+    law.reset(2.0)
+    assert (law.u, law.integral) == (2.0, 0.0)
+    assert law.step(0.0, 0.0, 0.0, 0.1) == 2.0
+
+
+# --- the sub-optimal algorithm: v = -alpha V_M sign(y1 - beta y1M) ------------------------------
+
+def test_v_is_zero_exactly_on_beta_y1M():
+    algo = SubOptimal(SubOptimalParams(V_M=10.0, alpha_star=0.5, beta=0.5))
+    algo.step(1.0)
+    algo.step(2.0)
+    assert algo.step(1.0) == 0.0    # y1M = 2 detected, sigma = 1 - 0.5 * 2 = 0
+
+
+def test_alpha_star_on_the_way_down_from_a_negative_extremum():
+    algo = SubOptimal(SubOptimalParams(V_M=10.0, alpha_star=0.25, beta=0.5))
+    algo.step(-1.0)
+    algo.step(-2.0)
+    # y1M = -2; y1 = -1.5: sigma = -1.5 + 1 = -0.5 < 0, (sigma)(y1M - y1) = (-0.5)(-0.5) > 0
+    assert algo.step(-1.5) == pytest.approx(+0.25 * 10.0)
+    assert algo.last_alpha == 0.25
+
+
+@pytest.mark.parametrize("ok", [dict(V_M=1e-9, alpha_star=1.0), dict(V_M=1.0, alpha_star=1e-9),
+                                dict(V_M=1.0, alpha_star=0.5, beta=0.0)])
+def test_params_at_the_edges_of_their_ranges_are_accepted(ok):
+    assert SubOptimalParams(**ok).V_M == ok["V_M"]
+
+
+@pytest.mark.parametrize("bad", [dict(V_M=-1.0, alpha_star=0.5), dict(V_M=1.0, alpha_star=0.0),
+                                 dict(V_M=1.0, alpha_star=0.5, beta=-0.1)])
+def test_params_out_of_range_are_refused(bad):
+    with pytest.raises(ValueError, match="invalid sub-optimal parameters"):
+        SubOptimalParams(**bad)
+
+
+def test_extremum_detector_after_a_fall():
+    det = ExtremumDetector()
+    # falls to -1, rises: y1M = -1 once the rise is seen; a flat step, then a fall: the plateau
+    assert [det.update(y) for y in (0.0, -1.0, 0.5, 0.5, 0.0)] == [0.0, 0.0, -1.0, -1.0, 0.5]
