@@ -28,8 +28,8 @@ import time
 from pathlib import Path
 
 from bridge.hil_config import add_run_arguments, load_run
-from bridge.lifecycle import (EventLog, Lifecycle, RowLog, StopFlag, percentiles_us,
-                              set_realtime_priority, write_json)
+from bridge.cycle_engine import CycleEngine, RealtimeSettings, RowRing, apply_settings
+from bridge.lifecycle import EventLog, Lifecycle, RowLog, StopFlag, percentiles_us, write_json
 from bridge.plant_link import PlantFinished, PlantLink, make_plant_link
 from smc_hil import exit_codes
 from smc_hil.paths import prepare_out_dir
@@ -85,6 +85,7 @@ class ControllerLoop:
         self.cycles = 0
         self.k = 0
         self.stop = StopFlag()
+        self.engine: CycleEngine | None = None
 
     def cycle_timeout_s(self) -> float:
         if self.state.state is C.INIT:
@@ -99,8 +100,11 @@ class ControllerLoop:
     def run(self) -> int:
         """Serve cycles until the plant finishes; returns the exit status."""
         status, silent = 0, 0
-        if self.realtime and set_realtime_priority(self.cfg["timing"].get("realtime_priority", 0)):
-            self.events.event("sched_fifo", priority=self.cfg["timing"]["realtime_priority"])
+        if self.realtime:  # paced by the plant's frames; the engine gives the process its
+            # realtime settings and keeps the collector out of the cycle
+            apply_settings(RealtimeSettings.from_timing(self.cfg["timing"]), self.events.event)
+            self.engine = CycleEngine.from_config(self.cfg, 1)
+            self.engine.start()
         self.events.event("ready")  # bus open: `hil` starts the plant only after this line
         limit = self.cfg["watchdog"]["measurement_cycles"]
         try:
@@ -130,6 +134,8 @@ class ControllerLoop:
             self.state.to(C.FAULT, k=self.k, error=repr(exc))
             raise
         finally:
+            if self.engine is not None:
+                self.engine.stop()
             self._report_quietly()
             self.finish()
         return status
@@ -144,9 +150,11 @@ class ControllerLoop:
         self.compute_ns.append(time.perf_counter_ns() - t0)
         row = {"k": cycle.k, "t": cycle.t_s, **{f"{n}_meas": v for n, v in cycle.meas.items()},
                **{f"{n}_cmd": v for n, v in cmd.items()}, **self.ctrl.signals()}
-        if self.rows is None:
-            self.rows = RowLog(self.out_dir / "controller.csv", row)
+        if self.rows is None:  # realtime: rows stored in the cycle, written in its slack
+            self.rows = (RowRing if self.realtime else RowLog)(self.out_dir / "controller.csv", row)
         self.rows.row(row)
+        if self.engine is not None:
+            self.engine.slack(self.rows)
         self.k, self.cycles = cycle.k, self.cycles + 1
 
     def hold(self, silent: int) -> None:
@@ -161,12 +169,12 @@ class ControllerLoop:
             self.events.event("report_failed", error=repr(exc))
 
     def finish(self) -> None:
+        if self.rows:
+            self.rows.close()  # first: a realtime ring drains its last rows
         write_json(self.out_dir / "controller_stats.json", {
             "cycles": self.cycles, "last_k": self.k, "final_state": self.state.state.name,
             "compute": percentiles_us(self.compute_ns), "stopped_by": self.stop.reason,
             "stop_reason": getattr(self.link, "stop_reason", None), **self.link.stats()})
-        if self.rows:
-            self.rows.close()
         self.events.close()
 
 

@@ -66,6 +66,16 @@ SCHEMA: Schema = {
         "realtime_priority": Field(int, lo=0, hi=99, optional=True,
                                    doc="realtime: SCHED_FIFO priority of plant, controller and "
                                        "embedded server (0 or absent: normal scheduling)"),
+        "cpu_affinity": Field(list, optional=True, doc="realtime: CPUs each realtime process may "
+                              "run on, e.g. [1] (absent: any; bridge/cycle_engine.py)"),
+        "lock_memory": Field(bool, optional=True, doc="realtime: mlockall, no page faults in the "
+                             "cycle (absent: false; needs CAP_IPC_LOCK or a large RLIMIT_MEMLOCK)"),
+        "late_after_s": Field(float, lo=0.0, optional=True, unit="s",
+                              doc="realtime: a cycle waking later than this is late (absent: "
+                                  "half a period)"),
+        "max_miss_fraction": Field(float, lo=0.0, hi=1.0, optional=True,
+                                   doc="realtime: deadline misses (late + skipped cycles) "
+                                       "allowed per cycle before the run exits 5 (absent: 0.001)"),
     },
     "watchdog": {
         "command_cycles": Field(int, lo=1, doc="plant: cycles without a valid command"),
