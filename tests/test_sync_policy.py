@@ -56,3 +56,33 @@ def test_commands_while_safe_are_ignored_and_counted(policy):
     policy.offer(4, CMD)
     policy.discard()
     assert policy.select(5) is None and policy.counts["ignored_safe"] == 1
+
+
+
+def test_outcomes_accumulate_over_a_run(policy):
+    """Sixteen boundaries of a run, each outcome counted by hand (max_age_cycles = 2); every
+    outcome happens more than once, drops of both kinds interleaved."""
+    applied = []
+    for k in (1, 2, 3):                   # CMD(k-1) arrives before boundary k: on time
+        policy.offer(k - 1, CMD)
+        applied.append(policy.select(k))
+    applied.append(policy.select(4))      # CMD(3) is late: hold
+    policy.offer(3, CMD)
+    applied.append(policy.select(5))      # age 5-1-3 = 1: late, applied
+    policy.offer(4, CMD)
+    applied.append(policy.select(6))      # age 1: late, applied
+    applied.append(policy.select(7))      # hold
+    policy.offer(6, CMD)
+    applied.append(policy.select(10))     # age 10-1-6 = 3 > 2: dropped (1)
+    policy.offer(10, CMD)
+    policy.offer(11, CMD)                 # CMD(10) superseded: dropped (2)
+    applied.append(policy.select(12))     # CMD(11) on time
+    applied.append(policy.select(13))     # hold
+    policy.offer(12, CMD)
+    applied.append(policy.select(16))     # age 3: dropped (3)
+    for j in (16, 17):                    # latched safe: never applied
+        policy.offer(j, CMD)
+        policy.discard()
+    assert [a and a[0] for a in applied] == [0, 1, 2, None, 3, 4, None, None, 11, None, None]
+    assert policy.counts == {"on_time": 4, "late_applied": 2, "dropped_stale": 3,
+                             "ignored_safe": 2}
