@@ -194,3 +194,15 @@ def test_sweep_plot_draws_a_heatmap_with_log_axes(tmp_path, cluster):
     assert png.stat().st_size > 10_000
     assert main(["sweep-plot", str(tmp_path / "o"), "--x", "suboptimal.V_M1", "--y",
                  "plant.nope", "--metric", "final_q1"]) == 2
+
+
+def test_failed_runs_are_rows_and_any_parquet_reader_reads_the_dataset(tmp_path, cluster):
+    import pandas as pd
+    address, _ = cluster
+    text = SMALL.format(draws=1, duration=0.1, n=1) + '[axes."plant.mu"]\nvalues = [0.3, 0.1]\n'
+    summary = run_sweep(load_spec(spec_file(tmp_path, text)), tmp_path / "o", scheduler=address,
+                        progress=False)
+    assert (summary.ran, summary.failed) == (2, 1)
+    df = pd.read_parquet(tmp_path / "o" / "results").sort_values("run_id")  # one part per run
+    assert df["error"].iloc[0].startswith("PlantError") and pd.isna(df["error"].iloc[1])
+    assert pd.isna(df["final_q1"].iloc[0]) and df["final_q1"].iloc[1] > 0

@@ -8,7 +8,8 @@ Layout of ``--out DIR``::
     DIR/figures/*.png            the default maps (bridge/sweep/plots.py)
 
 Rows are written on the client as each task completes (to a temporary name, then renamed), so
-an interrupted sweep leaves only whole files: a valid partial dataset. ``--resume`` reads the
+an interrupted sweep leaves only whole files: a valid partial dataset (:func:`read_results`
+reads it; at the end the parts get one schema, so any Parquet reader reads DIR/results/). ``--resume`` reads the
 run_ids present and submits only the missing ones. A worker killed mid-task makes Dask retry
 the task on another worker (its result arrives once, so no duplicated rows); a batch that kills
 its workers every time is split into single runs, and a run that still kills its worker
@@ -67,6 +68,31 @@ def read_results(out: str | Path):
     if not tables:
         return pa.table({"run_id": pa.array([], pa.int64())})
     return pa.concat_tables(tables, promote_options="permissive")
+
+
+def unify_parts(out: Path) -> int:
+    """Rewrite the parts whose schema differs from the union of all parts (a column a task
+    never filled, one all None), so that any Parquet reader (pandas, polars, DuckDB, Spark)
+    reads DIR/results/ as one dataset; returns how many were rewritten."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    paths = part_files(out)
+    schemas = [pq.read_schema(p) for p in paths]
+    if not schemas:
+        return 0
+    union = pa.unify_schemas(schemas, promote_options="permissive")
+    rewritten = 0
+    for path, schema in zip(paths, schemas):
+        if schema.equals(union):
+            continue
+        table = pq.read_table(path)
+        columns = [table.column(f.name).cast(f.type) if f.name in table.column_names
+                   else pa.nulls(table.num_rows, f.type) for f in union]
+        tmp = path.with_suffix(".tmp")
+        pq.write_table(pa.table(columns, schema=union), tmp)
+        os.replace(tmp, path)
+        rewritten += 1
+    return rewritten
 
 
 def done_run_ids(out: Path) -> set[int]:
@@ -243,6 +269,7 @@ def run_sweep(spec: Spec, out: str | Path, scheduler: str | None = None,
             raise
         finally:
             summary.wall_s = time.perf_counter() - start
+            unify_parts(out)
     return summary
 
 

@@ -4,6 +4,8 @@
   (a flag such as ``converged`` becomes the probability of convergence over the draws), log
   axes where the spec says so, with the checker's ``vm_conditions_ok`` boundary (the 0.5
   contour of its mean) drawn over it;
+- the Monte Carlo draws as points over two drawn keys, coloured by convergence, one panel per
+  value of the first grid key (default figure ``converged_draws.png``);
 - with ``--x`` only: the metric against one key, one line per controller; against
   ``scenario.rate_hz`` the x axis is the sampling period tau = 1/rate on log-log axes with the
   fitted slope of each controller (Levant: about 1 for first-order, 2 for second-order SMC).
@@ -78,8 +80,9 @@ def heatmap(df, meta: dict, x: str, y: str, metric: str, path: Path, label: str 
     if BOUNDARY in df.columns and metric != BOUNDARY:
         _, _, ok = grid_mean(df, x, y, BOUNDARY)
         if np.nanmin(ok) < 0.5 < np.nanmax(ok):
-            cs = ax.contour(xs, ys, ok, levels=[0.5], colors="white", linewidths=2)
-            ax.clabel(cs, fmt={0.5: "vm_conditions_ok"}, fontsize=8)
+            ax.contour(xs, ys, ok, levels=[0.5], colors="white", linewidths=2, linestyles="--")
+            ax.plot([], [], "w--", lw=2, label="checker: vm_conditions_ok boundary")
+            ax.legend(loc="lower right", facecolor="0.5", labelcolor="white", fontsize=8)
         else:
             title += f"\nchecker: vm_conditions_ok = {bool(np.nanmax(ok) >= 0.5)} everywhere"
     _axes(ax, meta, x, y)
@@ -114,6 +117,25 @@ def line_plot(df, meta: dict, x: str, metric: str, path: Path, tau: bool = False
     return _save(fig, path)
 
 
+def draw_scatter(df, meta: dict, x: str, y: str, metric: str, by: str | None, path: Path) -> Path:
+    """The Monte Carlo draws as points over two drawn keys, coloured by ``metric`` (e.g.
+    converged), one panel per value of the grid key ``by``, each titled with P(metric)."""
+    _column(df, x, "--x"), _column(df, y, "--y"), _column(df, metric, "--metric")
+    groups = list(df.groupby(by)) if by else [(None, df)]
+    fig, axes = plt.subplots(1, len(groups), figsize=(5 * len(groups), 4.5), squeeze=False,
+                             sharey=True)
+    for ax, (value, group) in zip(axes[0], groups):
+        v = _numeric(group[metric])
+        pts = ax.scatter(group[x], group[y], c=v, cmap="RdYlGn", vmin=0, vmax=1 if
+                         group[metric].dtype.kind == "b" else None, s=14)
+        head = f"{by} = {value}: " if by else ""
+        ax.set_title(f"{head}mean {metric} = {np.nanmean(v):.2f} over {len(group)} draws",
+                     fontsize=9)
+        _axes(ax, meta, x, y)
+    fig.colorbar(pts, ax=axes[0].tolist(), label=metric)
+    return _save(fig, path, tight=False)
+
+
 def fitted_slope(x: np.ndarray, y: np.ndarray) -> float:
     """Least-squares slope of log10 y against log10 x over the finite, positive points."""
     ok = np.isfinite(x) & np.isfinite(y) & (x > 0) & (y > 0)
@@ -141,9 +163,10 @@ def _axes(ax, meta: dict, x: str, y: str) -> None:
         ax.set_yscale("log")
 
 
-def _save(fig, path: Path) -> Path:
+def _save(fig, path: Path, tight: bool = True) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
+    if tight:
+        fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
@@ -165,6 +188,10 @@ def default_figures(out: str | Path) -> list[Path]:
             paths.append(heatmap(df, meta, grid[0], grid[1], metric, folder / f"{metric}.png", label))
         elif grid:
             paths.append(line_plot(df, meta, grid[0], metric, folder / f"{metric}.png"))
+    drawn = [a["key"] for a in meta["axes"] if a["kind"] in ("uniform", "normal", "lognormal")]
+    if len(drawn) >= 2 and "converged" in df.columns:
+        paths.append(draw_scatter(df, meta, drawn[-1], drawn[0], "converged",
+                                  grid[0] if grid else None, folder / "converged_draws.png"))
     if RATE_KEY in grid and ACCURACY_METRIC in df_ok.columns:
         paths.append(line_plot(df_ok, meta, RATE_KEY, ACCURACY_METRIC,
                                folder / "accuracy_vs_tau.png", tau=True))
@@ -177,7 +204,7 @@ def default_figures(out: str | Path) -> list[Path]:
 EPILOG = """\
 examples:
   smc-hil sweep-plot runs/vm1 --x suboptimal.V_M1 --y scenario.rate_hz --metric converged
-  smc-hil sweep-plot runs/mc --x plant.mu --y surfaces.adaptive --metric reaching_time_s
+  smc-hil sweep-plot runs/mc --x plant.mu --y plant.m1 --by surfaces.adaptive --metric converged
   smc-hil sweep-plot runs/smoke --x scenario.rate_hz --metric max_abs_s1_after_1s  # vs tau
 writes --out FILE (default DIR/figures/<metric>[_<x>_<y>].png). Columns: the swept keys, the
 metrics.json names, converged, reaching_time_s, chattering_N_per_s, wall_s.
@@ -191,6 +218,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--x", required=True, metavar="KEY", help="swept key on the x axis")
     parser.add_argument("--y", metavar="KEY", help="swept key on the y axis (heatmap)")
     parser.add_argument("--metric", required=True, metavar="NAME", help="column to map")
+    parser.add_argument("--by", metavar="KEY",
+                        help="over drawn keys: one panel per value of this grid key")
     parser.add_argument("--out", metavar="FILE", help="PNG to write")
 
 
@@ -198,7 +227,10 @@ def run(args: argparse.Namespace) -> int:
     df, meta = load_frame(args.dir)
     stem = "_".join(p for p in (args.metric, args.x, args.y) if p).replace(".", "-")
     path = Path(args.out) if args.out else Path(args.dir) / "figures" / f"{stem}.png"
-    if args.y:
+    drawn = {a["key"] for a in meta["axes"] if a["kind"] in ("uniform", "normal", "lognormal")}
+    if args.y and {args.x, args.y} & drawn:
+        draw_scatter(df, meta, args.x, args.y, args.metric, args.by, path)
+    elif args.y:
         heatmap(df, meta, args.x, args.y, args.metric, path)
     else:
         line_plot(df, meta, args.x, args.metric, path, tau=args.x == RATE_KEY)
