@@ -74,6 +74,13 @@ CASES = {
                                   "safety.max_rate_u2_N_per_s: missing key (allowed: float > 0.0 [N/s])"),
     "position window": ((("q1_max_m = 5.0", "q1_max_m = -1.0"),),
                         "safety.q1_max_m: value -1.0 is not above q1_min_m (allowed: q1_max_m > q1_min_m)"),
+    "bcm off socketcan": ((("max_missed_cycles = 3\n", 'max_missed_cycles = 3\nsync_producer = "bcm"\n'),),
+                          "cia402.sync_producer: value 'bcm' needs bus.transport = \"socketcan\" and "
+                          "timing.mode = \"realtime\" (the kernel's broadcast manager paces the "
+                          "SYNCs) (allowed: loop, or bcm on a realtime socketcan bus)"),
+    "sync counter 1": ((("sync_counter_overflow = 240", "sync_counter_overflow = 1"),),
+                       "cia402.sync_counter_overflow: value 1 is reserved (CiA 301) "
+                       "(allowed: 0 (no counter) or 2..240)"),
     "negative limit": ((("max_abs_u1_N = 20.0", "max_abs_u1_N = -20.0"),),
                        "safety.max_abs_u1_N: value -20.0 is below 0.0 (allowed: float > 0.0 [N])"),
 }

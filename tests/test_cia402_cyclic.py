@@ -167,3 +167,106 @@ def test_the_simulated_cell_answers_only_the_newest_sync_and_counts_a_counter_ga
     network.bus = None  # nothing to shut down
     close_network(network)
     assert (cell.syncs, cell.withheld, cell.sync_gaps) == (3, 2, 1)
+
+
+def _serve_recording(cfg, cycles, monkeypatch, master_bus=None):
+    """Sim cell + Cia402PlantLink as the controller process drives them; returns (stats,
+    cell, {k: measured q1}). ``master_bus(channel)`` builds the master's bus instead of the
+    config's (a test's proxy)."""
+    from bridge.cia402 import link as link_module
+    from bridge.cia402.network import close_network, open_network
+    from bridge.plant_link import PlantFinished
+    from bridge.transport import Transport, open_transport
+    from cia402_helpers import MassOnLine, sim_cell
+
+    if master_bus is not None:
+        channel = cfg["bus"]["channel"]
+        monkeypatch.setattr(link_module, "open_transport",
+                            lambda bus: Transport(master_bus(channel), "virtual", channel))
+    sim_net = open_network(open_transport(cfg["bus"]).bus, notifier=False)
+    cell = sim_cell(sim_net, cfg, MassOnLine(gamma=cfg["cia402"]["allocation"]["gamma"]))
+    link = link_module.Cia402PlantLink(cfg, ("q1", "q1_dot", "lambda", "u2"), ("u1", "u2"))
+    link.n_cycles = cycles
+    measured = {}
+    link.open()
+    try:
+        while True:
+            try:
+                cycle = link.wait_cycle(5.0)
+            except PlantFinished:
+                break
+            if cycle is not None:
+                measured[cycle.k] = cycle.meas["q1"]
+                link.send_command(cycle.k, _ramp(cycle.k % 10))
+    finally:
+        link.close()
+        stats = link.stats()["cia402"]
+        cell.close()
+        close_network(sim_net)
+    return stats, cell, measured
+
+
+def _plant_q1(cell, measured):
+    """The plant's own q1 at t_k of every k the master measured (plant.csv's rows)."""
+    rows = {int(r["k"]): r["q1"] for r in cell.rows}
+    return {k: rows.get(k) for k in measured}
+
+
+def test_bcm_sync_producer_every_cycle_is_the_plant_period_it_says(monkeypatch):
+    # The kernel's broadcast manager stands in as python-can's periodic task on the virtual
+    # bus, whose frames come back to the master as the BCM's do to a socketcan raw socket.
+    # Whatever SYNCs the loop passes over (counted), the measurement of cycle k is the plant's
+    # state at t_k.
+    cfg = hil_cfg(["timing.mode=\"realtime\"", "timing.rate_hz=500.0"])
+    cfg["cia402"]["sync_producer"] = "bcm"  # schema: socketcan only; the logic is the same
+    own_echo = lambda channel: can.Bus(interface="virtual", channel=channel,
+                                       receive_own_messages=True)
+    stats, cell, measured = _serve_recording(cfg, 150, monkeypatch, own_echo)
+    assert stats["stop_reason"] is None and stats["sync_producer"] == "bcm"
+    assert len(measured) + stats["deadline_misses"] + stats["missed_cycles"] >= 150
+    assert measured == pytest.approx(_plant_q1(cell, measured), abs=1e-7)  # 20-bit counts
+    assert stats["syncs"] <= cell.syncs  # every SYNC the loop saw was one the cell stepped on
+    assert stats["sync_lateness_us"]["p50_us"] is not None  # the BCM's phase is recorded
+
+
+class DropFrames:
+    """The master's bus, except that the listed frames of one COB-ID (1 = its first after
+    ``armed``) never arrive."""
+
+    def __init__(self, bus, cob_id, drop) -> None:
+        self.bus, self.cob_id, self.drop = bus, cob_id, set(drop)
+        self.seen = 0
+        self.armed = False
+
+    def __getattr__(self, name):
+        return getattr(self.bus, name)
+
+    def recv(self, timeout=None):
+        msg = self.bus.recv(timeout)
+        if self.armed and msg is not None and msg.arbitration_id == self.cob_id:
+            self.seen += 1
+            if self.seen in self.drop:
+                return None
+        return msg
+
+
+def test_lost_cycles_are_counted_and_k_stays_the_plants_time(monkeypatch):
+    # Drive x's position TPDO never arrives in 3 cycles (two in a row): those cycles are lost
+    # and counted, and every cycle that is measured is the plant's state at its own t_k.
+    cfg = hil_cfg(["cia402.tpdo_timeout_s=0.2"])
+    proxies = []
+
+    def dropping(channel):
+        proxies.append(DropFrames(can.Bus(interface="virtual", channel=channel), 0x281,
+                                  drop=(20, 21, 40)))
+        return proxies[-1]
+
+    from bridge.cia402 import master
+    original = master.Cia402Link.start
+    monkeypatch.setattr(master.Cia402Link, "start",
+                        lambda self: (original(self), setattr(proxies[0], "armed", True))[0])
+    stats, cell, measured = _serve_recording(cfg, 60, monkeypatch, dropping)
+    assert stats["stop_reason"] is None
+    assert sorted(set(range(60)) - set(measured)) == [20, 21, 40]
+    assert (stats["missed_cycles"], stats["missing_tpdos"]) == (3, 3)
+    assert measured == pytest.approx(_plant_q1(cell, measured), abs=1e-7)

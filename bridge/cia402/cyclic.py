@@ -17,6 +17,14 @@ after the master's loop was descheduled), after the window, or a second answer -
 (0x1007, synchronous window length) and the SYNC counter (0x1019), so a drive does not send an
 answer it could not send in time (see docs/deploying.md). One handler per COB-ID: the force
 sensor's own frame is a TPDO like the drives', decoded and counted in one place.
+
+SYNC producer. ``"loop"``: this loop sends every SYNC (paced by the caller). ``"bcm"``
+(socketcan): the kernel's broadcast manager sends them (python-can ``send_periodic``, one task
+holding the SYNC of every counter value, one frame per period); the frames come back to this
+loop's raw socket (CAN loopback) and each one opens its window at its kernel time stamp. When
+several are found waiting, the newest counts and the others were passed over (the plant stepped
+on them all). The kernel re-arms its timer relative to when its handler ran, so the SYNC phase
+drifts against the ideal grid; ``sync_phase_ns`` records it.
 """
 
 from __future__ import annotations
@@ -38,20 +46,32 @@ Sink = Callable[[tuple], None]
 class CyclicStats:
     """Counts of the cyclic exchange (controller_stats.json ``cia402``)."""
 
-    syncs: int = 0
+    syncs: int = 0           # SYNCs on the bus (sent by this loop, or seen from the BCM)
+    passed_over: int = 0     # bcm: SYNCs the loop was too late to serve
     late_tpdos: int = 0      # TPDOs outside the window of the SYNC they answer: discarded
     missing_tpdos: int = 0   # expected TPDOs that did not come within their window
     #: SYNC sent -> last TPDO of a complete cycle handled [ns], one per complete cycle
     round_trip_ns: list[int] = field(default_factory=list)
+    #: bcm: kernel time stamp of each SYNC minus first + n periods [ns] (the BCM's drift)
+    sync_phase_ns: list[int] = field(default_factory=list)
+
+
+class CyclicError(RuntimeError):
+    """The cyclic exchange cannot go on (no SYNC from the broadcast manager)."""
 
 
 class CyclicMaster:
     """SYNC producer and TPDO consumer of one master on ``network``'s bus (module doc)."""
 
-    def __init__(self, network: canopen.Network, window_s: float, counter_overflow: int) -> None:
+    def __init__(self, network: canopen.Network, window_s: float, counter_overflow: int,
+                 producer: str = "loop", period_s: float | None = None) -> None:
         self.network = network
         self.window_s = window_s
         self.counter_overflow = counter_overflow
+        self.producer, self.period_s = producer, period_s
+        self._bcm_task = None
+        self._bcm_origin: float | None = None
+        self._waiting: list[can.Message] = []  # bcm: SYNCs read while a window was open
         self.counter = 0
         self.stats = CyclicStats()
         self._tpdos: dict[int, tuple[PdoCodec, Sink]] = {}
@@ -88,22 +108,80 @@ class CyclicMaster:
         self.network.bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
 
     def sync(self, window_s: float | None = None) -> None:
-        """Send one SYNC (with the next counter value) and open its arrival window of
-        ``window_s`` [s] (default: the cycle's)."""
+        """Send one SYNC (with the next counter value) -- or, bcm, wait for the kernel's next
+        one -- and open its arrival window of ``window_s`` [s] (default: the cycle's)."""
+        window = self.window_s if window_s is None else window_s
+        if self.producer == "bcm":
+            self._await_bcm_sync(window)
+            return
         self.counter = next_sync_counter(self.counter, self.counter_overflow)
-        self._fresh.clear()
-        self._opened_at = time.time()
-        self._closes_at = time.monotonic() + (self.window_s if window_s is None else window_s)
-        self._open = True
-        self._sent_ns = time.perf_counter_ns()
+        self._open_window(time.time(), window)
         self.send(SYNC_COB_ID, sync_payload(self.counter))
         self.stats.syncs += 1
+
+    def _open_window(self, stamp: float, window_s: float) -> None:
+        """The window of the SYNC put on the bus at host time ``stamp`` [s]."""
+        age_s = max(0.0, time.time() - stamp)
+        self._fresh.clear()
+        self._opened_at = stamp
+        self._closes_at = time.monotonic() - age_s + window_s
+        self._sent_ns = time.perf_counter_ns() - round(age_s * 1e9)
+        self._open = True
+
+    # -- bcm -----------------------------------------------------------------------------------
+    def _start_bcm(self) -> None:
+        counters = range(1, self.counter_overflow + 1) if self.counter_overflow else (0,)
+        frames = [can.Message(arbitration_id=SYNC_COB_ID, data=sync_payload(c),
+                              is_extended_id=False) for c in counters]
+        self._bcm_task = self.network.bus.send_periodic(frames, self.period_s)
+
+    def stop_producer(self) -> None:
+        if self._bcm_task is not None:
+            self._bcm_task.stop()
+            self._bcm_task = None
+
+    def _await_bcm_sync(self, window_s: float) -> None:
+        """Until a SYNC of the broadcast manager is in; then take what else waits (a newer
+        SYNC replaces it: the older one was passed over)."""
+        if self._bcm_task is None:
+            self._start_bcm()
+        wait_s = max(window_s, 10 * self.period_s)
+        give_up = time.monotonic() + wait_s
+        seen = False
+        for msg in self._waiting:
+            self.stats.passed_over += seen
+            seen = True
+            self._bcm_sync_seen(host_stamp(msg.timestamp), window_s)
+        self._waiting.clear()
+        while True:
+            msg = self.network.bus.recv(0 if seen else max(0.0, give_up - time.monotonic()))
+            if msg is None:
+                if seen:
+                    return
+                if time.monotonic() >= give_up:
+                    raise CyclicError("no SYNC from the kernel's broadcast manager within "
+                                      f"{wait_s:.3g} s")
+                continue
+            if msg.arbitration_id != SYNC_COB_ID or msg.is_remote_frame:
+                self._dispatch(msg)
+                continue
+            self.stats.passed_over += seen  # a newer SYNC waits: the loop was late for this one
+            seen = True
+            self._bcm_sync_seen(host_stamp(msg.timestamp), window_s)
+
+    def _bcm_sync_seen(self, stamp: float, window_s: float) -> None:
+        if self._bcm_origin is None:
+            self._bcm_origin = stamp
+        ideal = self._bcm_origin + self.stats.syncs * self.period_s
+        self.stats.sync_phase_ns.append(round((stamp - ideal) * 1e9))
+        self.stats.syncs += 1
+        self._open_window(stamp, window_s)
 
     def collect(self) -> bool:
         """Read the bus until every expected TPDO of this SYNC is in or the window closes;
         False (and the missing ones counted) if one did not come."""
         expected = self._tpdos.keys()
-        while len(self._fresh) < len(expected):
+        while self._open and len(self._fresh) < len(expected):
             remaining = self._closes_at - time.monotonic()
             if remaining <= 0:
                 break
@@ -125,6 +203,10 @@ class CyclicMaster:
     def _dispatch(self, msg: can.Message) -> None:
         cob = msg.arbitration_id
         entry = self._tpdos.get(cob)
+        if cob == SYNC_COB_ID and self.producer == "bcm" and not msg.is_remote_frame:
+            self._waiting.append(msg)  # the next SYNC closes this window
+            self._open = False
+            return
         if entry is None:
             self.network.notify(cob, msg.data, msg.timestamp)
             return

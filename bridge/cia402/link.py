@@ -21,6 +21,7 @@ import logging
 import time
 from typing import Mapping, Sequence
 
+from bridge.cia402.cyclic import CyclicError
 from bridge.cia402.master import FAULT_STATES, Cia402Link, DriveError
 from bridge.cia402.network import close_network, open_network
 from bridge.safety import SafetyMonitor
@@ -57,6 +58,7 @@ class Cia402PlantLink:
                             f"commands {', '.join(command_names)}")
         self.period_s = 1.0 / cfg["timing"]["rate_hz"]
         self.realtime = cfg["timing"]["mode"] == "realtime"
+        self.bcm = self.c.get("sync_producer", "loop") == "bcm"  # the kernel paces the SYNCs
         self.safety = SafetyMonitor(cfg.get("safety"), self.period_s)
         self.transport = self.network = self.link = None
         self.k = 0
@@ -76,7 +78,7 @@ class Cia402PlantLink:
         self.transport = open_transport(self.cfg["bus"])
         self.network = open_network(self.transport.bus)
         self.link = Cia402Link(self.network, self.c, self.period_s,
-                               self._pace if self.realtime else None)
+                               self._pace if self.realtime and not self.bcm else None)
 
     def _pace(self) -> None:
         """Realtime: wait for the next SYNC deadline; skip those already missed (module doc)."""
@@ -99,7 +101,7 @@ class Cia402PlantLink:
             else:
                 meas = self.link.start()
                 self.enabled = True
-        except DriveError as exc:
+        except (DriveError, CyclicError) as exc:
             raise UserError(f"CiA 402 bring-up failed: {exc}") from None
         self._pending = Cycle(0, 0.0, meas, time.perf_counter_ns())
 
@@ -115,8 +117,15 @@ class Cia402PlantLink:
             raise PlantFinished(self.k)
         if self.c["dry_run"]:
             return self._dry_cycle()
-        complete = self.link.sync_wait()
-        self.k += 1  # every SYNC is a plant period, answered or not: t_k stays the plant's time
+        syncs_before = self.link.cyclic.stats.syncs
+        try:
+            complete = self.link.sync_wait()
+        except CyclicError as exc:
+            self._halt(str(exc))
+            raise PlantFinished(self.k) from None
+        # Every SYNC is a plant period, answered or not (bcm: also those the loop passed over):
+        # t_k stays the plant's time.
+        self.k += self.link.cyclic.stats.syncs - syncs_before
         if self.k >= self.n_cycles:  # u_{n-1} applied, the plant is at t_n: the run is done
             raise PlantFinished(self.k)
         if not complete:
@@ -176,14 +185,26 @@ class Cia402PlantLink:
             "fault_resets": ev.fault_resets if ev else 0,
             "recoveries": list(self.recoveries),
             "clamps": self.link.clamps if self.link else 0,
-            "deadline_misses": self.sync_misses,
-            "skipped_cycles": self.skipped_cycles,
-            "sync_lateness_us": percentiles_us(self.pacer.lateness_ns) if self.pacer else None,
+            **self._sync_timing(),
             "syncs": self.link.cyclic.stats.syncs if self.link else 0,
             "late_tpdos": self.link.cyclic.stats.late_tpdos if self.link else 0,
             "missing_tpdos": self.link.cyclic.stats.missing_tpdos if self.link else 0,
             "round_trip_us": percentiles_us(self.link.cyclic.stats.round_trip_ns) if self.link else None,
         }}
+
+    def _sync_timing(self) -> dict:
+        """loop: the SYNCs' lateness against their deadlines, SYNCs a period or more late and
+        the deadlines they skipped; bcm: the kernel SYNC's phase against the ideal grid and the
+        SYNCs this loop passed over."""
+        if self.bcm:
+            stats = self.link.cyclic.stats if self.link else None
+            return {"sync_producer": "bcm",
+                    "deadline_misses": stats.passed_over if stats else 0,
+                    "skipped_cycles": stats.passed_over if stats else 0,
+                    "sync_lateness_us": percentiles_us(stats.sync_phase_ns if stats else [])}
+        return {"sync_producer": "loop", "deadline_misses": self.sync_misses,
+                "skipped_cycles": self.skipped_cycles,
+                "sync_lateness_us": percentiles_us(self.pacer.lateness_ns) if self.pacer else None}
 
     def close(self) -> None:
         try:
@@ -227,10 +248,12 @@ class Cia402PlantLink:
         if self.link.events.fault_resets >= self.c["fault_reset_attempts"]:
             return False
         log.warning("%s: fault reset", problem)
+        syncs_before = self.link.cyclic.stats.syncs
         n_syncs = self.link.fault_reset()
         if n_syncs is None:
             return False
-        self.k += n_syncs  # every SYNC of the reset was a plant period (with zero torque)
+        # every SYNC of the reset was a plant period (with zero torque)
+        self.k += self.link.cyclic.stats.syncs - syncs_before
         self.recoveries.append(f"{problem}: fault reset, enabled again at cycle {self.k}")
         return True
 

@@ -259,7 +259,8 @@ class Cia402Link:
         self.events = LinkEvents()
         self.clamps = 0
         self.controlword = State402.CW_DISABLE_VOLTAGE
-        realtime = pace is not None
+        producer = cfg.get("sync_producer", "loop")
+        realtime = pace is not None or producer == "bcm"
         window_s = sync_window_s(cfg, period_s, realtime)
         # 0x1007 only when the window is configured: a node's own window would also bind the
         # state walks, which tolerate slow answers (below).
@@ -269,7 +270,8 @@ class Cia402Link:
         #: State walks (bring-up, fault reset, shutdown) wait for their answers as in lockstep:
         #: a late statusword there only slows the walk, it is never a plant period's measurement.
         self.state_window_s = cfg["tpdo_timeout_s"]
-        self.cyclic = CyclicMaster(network, window_s, cfg.get("sync_counter_overflow", 0))
+        self.cyclic = CyclicMaster(network, window_s, cfg.get("sync_counter_overflow", 0),
+                                   producer, period_s)
         self._last_permille = self._each(0)
         self._heartbeat = None
         for drive in self.drives.values():
@@ -483,6 +485,7 @@ class Cia402Link:
         finally:
             self.network.nmt.state = "PRE-OPERATIONAL"  # first: then the drives stop consuming
             self.stop_heartbeat()
+            self.cyclic.stop_producer()
 
 
 def target_cw(state: str) -> int:

@@ -82,6 +82,9 @@ CIA402 = {
                            doc="realtime: a TPDO is accepted only this long after the SYNC it "
                                "answers, also written to the nodes' 0x1007; absent: one period "
                                "(0x1007 = 0)"),
+    "sync_producer": Field(str, choices=("loop", "bcm"), optional=True,
+                           doc="who sends SYNC in realtime: the master's loop (absent) or, on "
+                               "socketcan, the kernel's broadcast manager"),
     "sync_counter_overflow": Field(int, lo=0, hi=240, optional=True,
                                    doc="0x1019: SYNC carries a counter 1..value (0 or absent: "
                                        "none; 1 is reserved)"),
@@ -120,11 +123,22 @@ def validate(cfg: dict, source: str) -> None:
             raise ConfigError(source, "cia402", "missing table: bus.protocol is 'cia402'",
                               ", ".join(CIA402))
         _cross_checks(cfg["cia402"], source)
+        _check_producer(cfg, source)
         _resolve_eds(cfg["cia402"], source)
     if "safety" in cfg and cfg["safety"]["q1_min_m"] >= cfg["safety"]["q1_max_m"]:
         raise ConfigError(source, "safety.q1_max_m",
                           f"value {cfg['safety']['q1_max_m']!r} is not above q1_min_m",
                           "q1_max_m > q1_min_m")
+
+
+def _check_producer(cfg: dict, source: str) -> None:
+    """The kernel's broadcast manager exists on socketcan only, and paces a realtime run."""
+    bus, c = cfg["bus"], cfg["cia402"]
+    if c.get("sync_producer") == "bcm" and (bus["transport"] != "socketcan"
+                                            or cfg["timing"]["mode"] != "realtime"):
+        raise ConfigError(source, "cia402.sync_producer", "value 'bcm' needs bus.transport = "
+                          "\"socketcan\" and timing.mode = \"realtime\" (the kernel's broadcast "
+                          "manager paces the SYNCs)", "loop, or bcm on a realtime socketcan bus")
 
 
 def _cross_checks(c: dict, source: str) -> None:
