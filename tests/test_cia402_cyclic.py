@@ -270,3 +270,17 @@ def test_lost_cycles_are_counted_and_k_stays_the_plants_time(monkeypatch):
     assert sorted(set(range(60)) - set(measured)) == [20, 21, 40]
     assert (stats["missed_cycles"], stats["missing_tpdos"]) == (3, 3)
     assert measured == pytest.approx(_plant_q1(cell, measured), abs=1e-7)
+
+
+@pytest.mark.vcan
+def test_bcm_sync_producer_over_vcan(vcan_channel, monkeypatch):
+    # The real thing: the kernel's broadcast manager sends SYNC on vcan, the master's raw socket
+    # gets it back by CAN loopback. Slow VM: 100 Hz, generous heartbeat and RPDO supervision.
+    cfg = hil_cfg(["timing.mode=\"realtime\"", "timing.rate_hz=100.0",
+                   'cia402.sync_producer="bcm"', "cia402.heartbeat_timeout_s=60",
+                   "cia402.master_heartbeat_timeout_ms=60000", "cia402.sim.rpdo_timeout_syncs=1000"],
+                  transport=("socketcan", vcan_channel))
+    stats, cell, measured = _serve_recording(cfg, 100, monkeypatch)
+    assert stats["stop_reason"] is None and stats["sync_producer"] == "bcm"
+    assert measured == pytest.approx(_plant_q1(cell, measured), abs=1e-7)
+    assert stats["syncs"] <= cell.syncs
