@@ -22,6 +22,7 @@ from bridge.results import compute_metrics
 from controller.scenario import load_scenario
 from smc_hil.cli import main
 from smc_hil.errors import UserError
+from sweep_specs import CRITERIA, faults_table
 
 SMALL = """
 [sweep]
@@ -35,22 +36,9 @@ rate_hz = 1000.0
 linspace = [40.0, 90.0, {n}]
 [engine]
 runs_per_task = 1
-[criteria]
-position_tol_m = 1e-3
-force_tol_N = 0.1
-reach_tol = [1e-2, 1e-2]
-divergence_abs = 100.0
-"""
-FAULTS = """
-[faults]
-loss_probability = 0.05
-corrupt_probability = 0.02
-delay_cycles = 1
-command_jitter = 0.1
-command_cycles = 5
-safe_action = "hold"
-measurement_cycles = 5
-command_max_age_cycles = 1
+""" + CRITERIA
+FAULTS = faults_table(loss_probability=0.05, corrupt_probability=0.02, delay_cycles=1,
+                      command_jitter=0.1) + """
 [axes."plant.m1"]
 uniform = [0.9, 2.1]
 """

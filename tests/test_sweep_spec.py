@@ -16,27 +16,10 @@ from bridge.sweep.engine import payload_of, tasks_of
 from bridge.sweep.spec import load_spec
 from controller.scenario import load_scenario
 from smc_hil.cli import main
+from sweep_specs import CRITERIA, FAULTS, faults_table
 
 pytestmark = pytest.mark.usefixtures("no_open_fmu_plants")
 
-CRITERIA = """
-[criteria]
-position_tol_m = 1e-3
-force_tol_N = 0.1
-reach_tol = [1e-2, 1e-2]
-divergence_abs = 100.0
-"""
-FAULTS = """
-[faults]
-loss_probability = 0.0
-corrupt_probability = 0.0
-delay_cycles = 0
-command_jitter = 0.0
-command_cycles = 5
-safe_action = "hold"
-measurement_cycles = 5
-command_max_age_cycles = 1
-"""
 MC = """
 [sweep]
 scenario = "cartesian"
@@ -130,17 +113,14 @@ def test_draws_without_anything_random_is_refused(tmp_path, capsys):
 
 def test_faults_on_a_drive_scenario_is_refused(tmp_path, capsys):
     text = BASE.replace('"cartesian"', '"friction-1dof"').replace("[1e-2, 1e-2]", "[1e-2]")
-    spec = write(tmp_path, text + FAULTS)
+    spec = write(tmp_path, text + faults_table())
     assert main(["sweep", "--spec", str(spec), "--out", str(tmp_path / "o")]) == 2
     assert "faults: the DBC carries the robot's frames only" in capsys.readouterr().err
 
 
 # -- the fault channel -----------------------------------------------------------------------
 def faults(**kw) -> Faults:
-    base = dict(loss_probability=0.0, corrupt_probability=0.0, delay_cycles=0, command_jitter=0.0,
-                command_cycles=5, safe_action="hold", measurement_cycles=5,
-                command_max_age_cycles=1)
-    return Faults(**{**base, **kw})
+    return Faults(**{**FAULTS, **kw})
 
 
 def channel_run(scenario_name: str, seed: int = 3, **kw):

@@ -146,8 +146,7 @@ def _prepare(spec: Spec, out: Path, resume: bool) -> set[int]:
 
 def tasks_of(spec: Spec, skip: set[int]) -> list[Task]:
     """The runs still to do, as worker tasks."""
-    return [Task(r.run_id, r.draw, r.seed, r.values, spec.controller_of(r),
-                 tuple(spec.overrides(r)), spec.faults_of(r))
+    return [Task(r, spec.controller_of(r), tuple(spec.overrides(r)), spec.faults_of(r))
             for r in spec.runs() if r.run_id not in skip]
 
 
@@ -169,7 +168,7 @@ def run_steps(spec: Spec, task: Task, base_run: dict) -> float:
     """Control steps of a run (duration x rate), from its values without loading it."""
     def value(key: str) -> float:
         name = f"scenario.{key}"
-        return float(task.values.get(name, spec.fixed.get(name, base_run[key])))
+        return float(task.run.values.get(name, spec.fixed.get(name, base_run[key])))
     return value("duration_s") * value("rate_hz")
 
 
@@ -313,19 +312,8 @@ def _error_row(payload: Payload, task: Task, error: str) -> dict:
     return row
 
 
-class _NoBar:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
-
-    def update(self, n: int) -> None:
-        pass
-
-
 def _bar(total: int, enabled: bool):
-    if not enabled:
-        return _NoBar()
+    """Runs done, runs/s and ETA on stderr (a disabled bar's update does nothing)."""
     from tqdm import tqdm
-    return tqdm(total=total, unit="runs", file=sys.stderr, smoothing=0.1, dynamic_ncols=True)
+    return tqdm(total=total, unit="runs", file=sys.stderr, smoothing=0.1, dynamic_ncols=True,
+                disable=not enabled)

@@ -73,8 +73,10 @@ def heatmap(df, meta: dict, x: str, y: str, metric: str, path: Path, label: str 
     _column(df, x, "--x"), _column(df, y, "--y"), _column(df, metric, "--metric")
     xs, ys, z = grid_mean(df, x, y, metric)
     fig, ax = plt.subplots(figsize=(7, 5))
+    prob = df[metric].dtype.kind == "b"        # a flag: its mean is a probability in [0, 1]
     mesh = ax.pcolormesh(_edges(xs, _log_of(meta, x)), _edges(ys, _log_of(meta, y)),
-                         np.ma.masked_invalid(z), shading="flat", cmap="viridis")
+                         np.ma.masked_invalid(z), shading="flat", cmap="viridis",
+                         vmin=0.0 if prob else None, vmax=1.0 if prob else None)
     fig.colorbar(mesh, ax=ax, label=label or metric)
     title = f"{metric} over {len(df)} runs ({meta['scenario']})"
     if BOUNDARY in df.columns and metric != BOUNDARY:

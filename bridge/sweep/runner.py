@@ -29,6 +29,7 @@ import numpy as np
 from bridge.fault_channel import FaultChannel, Faults
 from bridge.results import SETTLE_S, compute_metrics
 from bridge.simulate import ClosedLoop
+from bridge.sweep.spec import Run
 from controller.scenario import load_scenario
 
 #: metrics.json entries that describe the base files, the same in every row.
@@ -53,12 +54,10 @@ class Payload:
 
 @dataclass(frozen=True)
 class Task:
-    """One run as the worker sees it (built by the engine from the spec)."""
+    """One run as the worker sees it (built by the engine from the spec): the run, its
+    controller, its ``--set`` items and its [faults] (None: no channel)."""
 
-    run_id: int
-    draw: int
-    seed: int
-    values: dict[str, Any]
+    run: Run
     controller: str
     overrides: tuple[str, ...]
     faults: dict[str, Any] | None
@@ -95,8 +94,9 @@ def run_batch(payload: Payload, tasks: list[Task], criteria: Mapping[str, Any]) 
 
 def identity(task: Task, scenario_name: str) -> dict:
     """The columns every row has, failed or not."""
-    return {"run_id": task.run_id, "scenario": scenario_name, "controller": task.controller,
-            "seed": task.seed, "draw": task.draw, **task.values, "error": None,
+    run = task.run
+    return {"run_id": run.run_id, "scenario": scenario_name, "controller": task.controller,
+            "seed": run.seed, "draw": run.draw, **run.values, "error": None,
             "converged": False, "worker": f"{socket.gethostname()}:{os.getpid()}"}
 
 
@@ -125,7 +125,7 @@ def run_one(scenario_path: Path, fmus: Mapping[str, Path], task: Task,
 
 
 def _channel(task: Task, controller) -> FaultChannel:
-    return FaultChannel(Faults(**task.faults), controller, np.random.default_rng(task.seed))
+    return FaultChannel(Faults(**task.faults), controller, np.random.default_rng(task.run.seed))
 
 
 def flatten(metrics: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
