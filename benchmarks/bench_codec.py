@@ -2,7 +2,7 @@
 
 One cycle = the plant encodes its per-cycle frames (E2E counter and CRC included), the
 controller decodes and E2E-checks them, encodes the command, the plant decodes it -- every frame
-of ``smc-hil check-config``'s bus-load line, classic and FD layout. Both paths run interleaved in
+of ``smc-hil check-config``'s bus-load line, classic (3 frames) and FD (2 frames) layout. Both paths run interleaved in
 one process, best of several rounds; the ratio is what counts (this machine is shared).
 
 Run: .venv/bin/python benchmarks/bench_codec.py [--cycles N] [--rounds R]
@@ -14,7 +14,6 @@ import argparse
 import time
 
 from bridge import codec as cc
-from bridge.check_config import CYCLE_FRAMES
 
 #: Plausible values of every payload signal (mid-range, not clamped).
 VALUES = {"q1": 1.2345678, "q1_dot": -0.3456789, "lambda": 6.0123456, "u1": 2.5, "u2": -1.25,
@@ -23,22 +22,24 @@ VALUES = {"q1": 1.2345678, "q1_dot": -0.3456789, "lambda": 6.0123456, "u1": 2.5,
 
 def one_path(codec: cc.Codec, frames: list[str], cycles: int, fast: bool) -> float:
     """Mean cost of one cycle [us]: encode every frame, then decode it (expected counter k)."""
-    encode = codec.encode_into if fast else codec.reference_encode
+    heads = [n for n in frames if n not in codec._extension_names()]
     out: dict = {}
     start = time.perf_counter_ns()
     for k in range(cycles):
-        for name in frames:
-            msg = encode(name, VALUES, k)
+        for name in heads:
             if fast:
-                assert codec.decode_into(msg, out, k) == name
+                for msg in codec.encode_pdu(name, VALUES, k):
+                    got = codec.decode_into(msg, out, k)
             else:
-                assert codec.reference_decode(msg, k)[0] == name
+                for msg in codec.reference_encode_pdu(name, VALUES, k):
+                    got = (codec.reference_decode(msg, k) or ("",))[0]
+            assert got == name
     return (time.perf_counter_ns() - start) / cycles / 1e3
 
 
 def bench(fd: bool, cycles: int, rounds: int) -> None:
     codec = cc.Codec(fd=fd)
-    frames = list(CYCLE_FRAMES)
+    frames = list(codec.cycle_frames())
     best = {True: float("inf"), False: float("inf")}
     for _ in range(rounds):
         for fast in (False, True):

@@ -12,10 +12,10 @@ import argparse
 from bridge import codec as cc
 from bridge.hil_config import SCHEMA, load_hil_config
 from smc_hil.config import describe, load_toml
-from smc_hil.errors import UserError
+from smc_hil.errors import ConfigError, UserError
 
-#: Frames sent once per cycle by the smc-dbc protocol (for the bus-load line).
-CYCLE_FRAMES = (cc.SYNC, cc.COMMAND, "HIL_MEAS_POS", "HIL_MEAS_VEL", "HIL_MEAS_FORCE")
+#: Frames sent once per cycle by the smc-dbc protocol on a classic bus (the DBC's layout).
+CYCLE_FRAMES = cc.Codec().cycle_frames()
 
 
 EPILOG = """\
@@ -28,7 +28,10 @@ examples:
   smc-hil check-config hil_configs/export-fmus.toml
 a HIL config, a scenario ([scenario] table) or the FMU export experiment ([experiment]);
 prints every key resolved (with units and meaning), for a HIL config the scenario overrides and
-the smc-dbc bus load, for a scenario the conditions on V_M; a bad file, key or value is one line naming it and what is allowed (exit 2). The schema:
+the smc-dbc bus load (FD frames with FD bit counts at bus.bitrate / bus.data_bitrate; a realtime
+config whose frames do not fit one period at those rates with worst-case stuffing is refused),
+for a scenario the conditions on V_M; a bad file, key or value is one line naming it and what is
+allowed (exit 2). The schema:
 bridge/hil_config.py SCHEMA, bridge/cia402/schema.py, docs/deploying.md.
 """
 
@@ -80,12 +83,35 @@ def _hil(args: argparse.Namespace) -> None:
         print(line)
     if cfg["_scenario_overrides"]:
         print(f"# scenario overrides: {' '.join(cfg['_scenario_overrides'])}")
-    codec = cc.Codec(cfg["_dbc_path"])
-    rate, bitrate = cfg["timing"]["rate_hz"], cfg["bus"]["bitrate"]
-    lo = cc.cycle_load(codec, CYCLE_FRAMES, rate, bitrate, stuffed=False)
-    hi = cc.cycle_load(codec, CYCLE_FRAMES, rate, bitrate)
-    print(f"# bus load of {len(CYCLE_FRAMES)} frames/cycle at {rate:g} Hz, {bitrate} bit/s: "
-          f"{lo:.0%} (no stuffing) .. {hi:.0%} (worst-case stuffing)")
+    print(bus_load_line(cfg))
+
+
+def cycle_frames(codec: cc.Codec) -> tuple[str, ...]:
+    """The smc-dbc frames of one cycle on ``codec``'s layout (classic or FD)."""
+    return codec.cycle_frames()
+
+
+def bus_load_line(cfg: dict) -> str:
+    """One line: frames per cycle and their share of the period at the configured bit rates.
+
+    Raises ConfigError for a realtime config whose frames (worst-case stuffing) do not fit the
+    period: the bus could not carry them, whatever the transport.
+    """
+    bus, rate = cfg["bus"], cfg["timing"]["rate_hz"]
+    codec = cc.Codec(cfg["_dbc_path"], fd=bus["fd"])
+    frames = cycle_frames(codec)
+    data_rate = bus["data_bitrate"] if bus["fd"] else 0
+    lo, hi = (cc.cycle_time_s(codec, frames, bus["bitrate"], data_rate, s) for s in (False, True))
+    rates = f"{bus['bitrate']}/{data_rate} bit/s FD" if bus["fd"] else f"{bus['bitrate']} bit/s"
+    if cfg["timing"]["mode"] == "realtime" and hi * rate > 1.0:
+        raise ConfigError(cfg["_source"], "timing.rate_hz",
+                          f"{rate:g} Hz: the {len(frames)} frames of a cycle need "
+                          f"{lo * 1e6:.0f}-{hi * 1e6:.0f} us at {rates}, more than the "
+                          f"{1e6 / rate:.0f} us period", f"at most {1.0 / hi:.0f} Hz, or a "
+                          "faster bus.bitrate / bus.data_bitrate")
+    return (f"# bus load of {len(frames)} frames/cycle ({', '.join(frames)}) at {rate:g} Hz, "
+            f"{rates}: {lo * 1e6:.0f}-{hi * 1e6:.0f} us = {lo * rate:.0%} (no stuffing) .. "
+            f"{hi * rate:.0%} (worst-case stuffing)")
 
 
 #: Config kinds by a top-level table only that kind has -> its checker (prints the resolved

@@ -35,6 +35,7 @@ from typing import Iterable, Mapping
 import can
 import cantools
 
+from bridge import wire_time
 from bridge.e2e import COUNTER_BYTE, E2EReceiver, E2ESender
 from bridge.frame_codec import FrameCodec, compile_message
 from smc_hil import CONFIG_DIR
@@ -42,11 +43,16 @@ from smc_hil.errors import ConfigError
 
 DEFAULT_DBC = CONFIG_DIR / "smc_hil.dbc"
 PLANT, CONTROLLER = "PLANT", "CONTROLLER"
-SYNC, COMMAND = "HIL_SYNC", "HIL_CMD"
+COMMAND = "HIL_CMD"
 PLANT_STATUS, CTRL_STATUS = "HIL_PLANT_STATUS", "HIL_CTRL_STATUS"
 #: Signals of the E2E header, written by :mod:`bridge.e2e`, not by callers.
 HEADER = ("crc", "counter")
+#: Signals of a measurement PDU naming the command that acted over [t_k-1, t_k) by identity.
+ECHO_CODE, ECHO_COUNTER = "echo_code", "echo_counter"
 STATUS_FRAMES = (PLANT_STATUS, CTRL_STATUS)
+#: DBC message attributes of the protocol: which bus a frame belongs to ("any", "classic",
+#: "fd"), and the frame without header a head frame's E2E CRC covers after its own bytes.
+LAYOUT_ATTR, EXTENSION_ATTR, CYCLE_ATTR = "HilLayout", "E2EPduExtension", "GenMsgCycleTime"
 
 
 class Codec:
@@ -55,7 +61,8 @@ class Codec:
     Parameters
     ----------
     dbc_path : path of the DBC (default ``hil_configs/smc_hil.dbc``)
-    fd : send CAN FD frames (same layout, bit-rate switch on)
+    fd : the CAN FD layout (frames with ``HilLayout`` "fd" or "any", bit-rate switch on);
+        otherwise the classic one ("classic" or "any")
     """
 
     def __init__(self, dbc_path: str | Path = DEFAULT_DBC, fd: bool = False) -> None:
@@ -71,6 +78,12 @@ class Codec:
         #: The compiled codecs by frame ID and by name (messages cantools keeps are absent).
         self.fast: dict[int, FrameCodec] = {i: f for i, f in fast.items() if f is not None}
         self._fast_by_name = {f.name: f for f in self.fast.values()}
+        self.layout = "fd" if fd else "classic"
+        #: Head frame of the PDU by the frame ID of its extension.
+        self._extension_of: dict[int, FrameCodec] = {}
+        for m in self.db.messages:
+            if self._attribute(m, EXTENSION_ATTR):
+                self._link_extension(m)
 
     def reset(self) -> None:
         """Forget counts, running counters and E2E state (as a new codec, DBC kept)."""
@@ -78,7 +91,55 @@ class Codec:
         self.quantize_clamps = 0
         self.receiver = E2EReceiver()
         self.unknown_frames = 0
+        #: Head frames that came without their extension since the last head (a frame lost).
+        self.incomplete_pdus = 0
         self._senders = {m.frame_id: E2ESender(m.frame_id) for m in self.db.messages}
+
+    def _attribute(self, message, name: str):
+        attr = message.dbc.attributes.get(name) if message.dbc else None
+        if attr is None:
+            definition = self.db.dbc.attribute_definitions.get(name)
+            return definition.default_value if definition else None
+        if attr.definition.type_name == "ENUM" and isinstance(attr.value, int):
+            return attr.definition.choices[attr.value]
+        return attr.value
+
+    def _link_extension(self, message) -> None:
+        ext_id = int(self._attribute(message, EXTENSION_ATTR))
+        head, ext = self.fast.get(message.frame_id), self.fast.get(ext_id)
+        if head is None or ext is None or ext.has_header or not head.has_header:
+            raise ConfigError(self.dbc_path.name, f"{message.name}.{EXTENSION_ATTR}",
+                              f"{ext_id} is not a compiled frame without E2E header",
+                              "the ID of a frame without crc/counter")
+        head.extend(ext)
+        self._extension_of[ext_id] = head
+
+    def layout_of(self, frame_name: str) -> str:
+        """"any", "classic" or "fd": the bus layout a frame belongs to (DBC ``HilLayout``)."""
+        return str(self._attribute(self.frame(frame_name), LAYOUT_ATTR) or "any")
+
+    def cycle_frames(self) -> tuple[str, ...]:
+        """Frames sent once per cycle on this codec's layout, in send order: the plant's
+        (a PDU's extension before its head), then the controller's."""
+        frames = [m for m in self.db.messages if self._attribute(m, CYCLE_ATTR)
+                  and self.layout_of(m.name) in ("any", self.layout)]
+        order = {PLANT: 0, CONTROLLER: 1}
+        frames.sort(key=lambda m: (min(order.get(s, 2) for s in m.senders), m.frame_id))
+        return tuple(m.name for m in frames)
+
+    @property
+    def measurement_pdu(self) -> str:
+        """The head frame of the plant's per-cycle measurement PDU on this layout."""
+        return next(n for n in self.cycle_frames()
+                    if PLANT in self.frame(n).senders and self._fast_by_name[n].has_header)
+
+    def pdu_frames(self, head: str) -> tuple[str, ...]:
+        """The frames of the PDU of ``head`` in send order (extension first)."""
+        ext = self._fast_by_name[head].extension
+        return (ext.name, head) if ext is not None else (head,)
+
+    def _pdu_signals(self, frame_name: str) -> set[str]:
+        return {s.name for n in self.pdu_frames(frame_name) for s in self.frame(n).signals}
 
     # -- lookup ----------------------------------------------------------------------------
     def frame(self, name: str) -> cantools.database.Message:
@@ -86,23 +147,46 @@ class Codec:
         return self.db.get_message_by_name(name)
 
     def data_frames(self, sender: str, names: Iterable[str]) -> tuple[str, ...]:
-        """Per-cycle frames sent by ``sender`` that carry at least one of ``names``.
+        """Head frames of the per-cycle PDUs ``sender`` sends on this layout that carry at least
+        one of ``names`` (a PDU: the head and its extension; the plant's echo carries the
+        command names by identity).
 
         Raises ConfigError if a name is carried by no frame of that sender.
         """
         names = set(names)
-        frames = [m for m in self.db.messages if sender in m.senders
-                  and m.name not in STATUS_FRAMES and m.name != SYNC
-                  and names & {s.name for s in m.signals}]
-        missing = names - {s.name for m in frames for s in m.signals}
+        frames, carried = [], set()
+        for name in self.cycle_frames():
+            if sender not in self.frame(name).senders or name in self._extension_names():
+                continue
+            signals = self._pdu_signals(name)
+            if ECHO_CODE in signals:
+                signals |= set(self.payload_names(COMMAND))
+            if names & signals:
+                frames.append(name)
+                carried |= signals
+        missing = names - carried
         if missing:
             raise ConfigError(self.dbc_path.name, sender, f"no frame carries {sorted(missing)}",
                               "signals of the DBC")
-        return tuple(m.name for m in frames)
+        return tuple(frames)
+
+    def _extension_names(self) -> set[str]:
+        return {self.fast[i].name for i in self._extension_of}
 
     def payload_names(self, frame_name: str) -> tuple[str, ...]:
-        """Signal names of a frame without the E2E header."""
-        return tuple(s.name for s in self.frame(frame_name).signals if s.name not in HEADER)
+        """Signal names of a frame's PDU (with its extension) without the E2E header."""
+        return tuple(s.name for n in self.pdu_frames(frame_name)
+                     for s in self.frame(n).signals if s.name not in HEADER)
+
+    def echo_name(self, code: int) -> str:
+        """Name of an ``echo_code`` value (COMMAND, INITIAL, SAFE_ZERO, SAFE_HOLD)."""
+        head = self.frame(self.measurement_pdu)
+        return str(head.get_signal_by_name(ECHO_CODE).choices[int(code)])
+
+    def echo_code(self, name: str) -> int:
+        """Value of the ``echo_code`` choice ``name``."""
+        choices = self.frame(self.measurement_pdu).get_signal_by_name(ECHO_CODE).choices
+        return next(int(c) for c, text in choices.items() if str(text) == name)
 
     def state_code(self, frame_name: str, state: str) -> int:
         """Numeric value of a ``state`` choice of a status frame (VAL_ table of the DBC)."""
@@ -151,14 +235,47 @@ class Codec:
             counter = self._senders[fc.frame_id].counter(counter)
         return fc.encode_into(values, counter if fc.has_header else None, self.clamps)
 
+    def encode_pdu(self, head: str, values: Mapping[str, float],
+                   counter: int | None = None) -> tuple[can.Message, ...]:
+        """The frames of the PDU of ``head`` (:meth:`encode_into`, reused), in send order."""
+        msg = self.encode_into(head, values, counter)
+        ext = self._fast_by_name[head].extension
+        return (ext.message, msg) if ext is not None else (msg,)
+
     def reference_encode(self, frame_name: str, values: Mapping[str, float],
                          counter: int | None = None) -> can.Message:
-        """:meth:`encode` through cantools (the reference the fast path is tested against)."""
+        """:meth:`encode` through cantools (the reference the fast path is tested against);
+        a head's CRC covers its extension's bytes, encoded here from the same ``values``."""
+        fc = self._fast_by_name.get(frame_name)
+        if fc is not None and fc.extension is not None:
+            return self.reference_encode_pdu(frame_name, values, counter)[-1]
         msg = self.frame(frame_name)
-        data = msg.encode({"crc": 0, "counter": 0, **self.clamp(frame_name, values)}, strict=True)
-        data = self._senders[msg.frame_id].protect(data, counter)
-        return can.Message(arbitration_id=msg.frame_id, data=data, is_extended_id=False,
+        data = self._cantools_encode(frame_name, values, count=True)
+        if "counter" in {s.name for s in msg.signals}:
+            data = self._senders[msg.frame_id].protect(data, counter)
+        return self._message(msg.frame_id, data)
+
+    def reference_encode_pdu(self, head: str, values: Mapping[str, float],
+                             counter: int | None = None) -> tuple[can.Message, ...]:
+        """:meth:`encode_pdu` through cantools (each frame encoded once)."""
+        frames = self.pdu_frames(head)
+        if len(frames) == 1:
+            return (self.reference_encode(head, values, counter),)
+        ext = self._cantools_encode(frames[0], values, count=True)
+        data = self._cantools_encode(head, values, count=True)
+        msg = self.frame(head)
+        data = self._senders[msg.frame_id].protect(data + ext, counter)[:msg.length]
+        return self._message(self.frame(frames[0]).frame_id, ext), self._message(msg.frame_id, data)
+
+    def _message(self, frame_id: int, data: bytes) -> can.Message:
+        return can.Message(arbitration_id=frame_id, data=bytearray(data), is_extended_id=False,
                            is_fd=self.fd, bitrate_switch=self.fd)
+
+    def _cantools_encode(self, frame_name: str, values: Mapping[str, float],
+                         count: bool) -> bytes:
+        msg = self.frame(frame_name)
+        header = {h: 0 for h in HEADER if h in {s.name for s in msg.signals}}
+        return msg.encode({**header, **self.clamp(frame_name, values, count)}, strict=True)
 
     # -- decode ----------------------------------------------------------------------------
     def decode(self, message: can.Message, expected: int | None = None,
@@ -182,13 +299,27 @@ class Codec:
         if len(data) != fc.length:
             self.receiver.rejected["corrupted"] += 1
             return None
+        if fid in self._extension_of:
+            self._keep_extension(fid, data)
+            return None
+        if fc.extension is not None and not fc.extension_fresh:
+            self.incomplete_pdus += 1
+            return None
         if fc.has_header:
             ok = fc.crc_ok(data)
             if not self.receiver.judge(fid, data[COUNTER_BYTE] if ok else -1, ok,
                                        expected, newest):
+                fc.extension_fresh = False
                 return None
         fc.decode_into(data, out)
+        fc.extension_fresh = False
         return fc.name
+
+    def _keep_extension(self, ext_id: int, data) -> None:
+        """An extension frame: its bytes wait for the head frame that covers them."""
+        head = self._extension_of[ext_id]
+        head.received_extension[:] = data
+        head.extension_fresh = True
 
     def _decode_slow(self, message, out, expected, newest) -> str | None:
         decoded = self.reference_decode(message, expected, newest)
@@ -207,9 +338,24 @@ class Codec:
         if len(message.data) != msg.length:
             self.receiver.rejected["corrupted"] += 1
             return None
-        if not self.receiver.check(msg.frame_id, message.data, expected, newest):
+        if msg.frame_id in self._extension_of:
+            self._keep_extension(msg.frame_id, message.data)
             return None
-        values = msg.decode(bytes(message.data), decode_choices=False)
+        fc = self._fast_by_name.get(msg.name)
+        ext = fc.extension if fc is not None else None
+        payload, values = bytes(message.data), {}
+        if ext is not None:
+            fresh, fc.extension_fresh = fc.extension_fresh, False
+            if not fresh:
+                self.incomplete_pdus += 1
+                return None
+            payload += bytes(fc.received_extension)
+            values = self.frame(ext.name).decode(bytes(fc.received_extension),
+                                                 decode_choices=False)
+        if "counter" in {s.name for s in msg.signals} and \
+                not self.receiver.check(msg.frame_id, payload, expected, newest):
+            return None
+        values.update(msg.decode(bytes(message.data), decode_choices=False))
         return msg.name, {k: v for k, v in values.items() if k not in HEADER}
 
     def counter_of(self, message: can.Message) -> int:
@@ -217,8 +363,10 @@ class Codec:
         return message.data[COUNTER_BYTE] if len(message.data) > COUNTER_BYTE else -1
 
     def rejected(self) -> dict[str, int]:
-        """Rejected frames by reason (``unknown`` = not in the DBC)."""
-        return {**self.receiver.rejected, "unknown": self.unknown_frames}
+        """Rejected frames by reason (``unknown`` = not in the DBC; ``incomplete`` = a PDU's
+        head without its extension)."""
+        return {**self.receiver.rejected, "unknown": self.unknown_frames,
+                "incomplete": self.incomplete_pdus}
 
     # -- quantization hooks ----------------------------------------------------------------
     def quantize(self, frame_name: str, values: Mapping[str, float]) -> dict:
@@ -227,15 +375,19 @@ class Codec:
         fc = self._fast_by_name.get(frame_name)
         if fc is None:
             return self.reference_quantize(frame_name, values)
-        self._count_quantize_clamps(frame_name, values)
+        for name in self.pdu_frames(frame_name):
+            self._count_quantize_clamps(name, values)
         return fc.quantize(values)
 
     def reference_quantize(self, frame_name: str, values: Mapping[str, float]) -> dict:
-        """:meth:`quantize` through cantools."""
-        msg = self.frame(frame_name)
-        clamped = self._count_quantize_clamps(frame_name, values)
-        raw = msg.encode({"crc": 0, "counter": 0, **clamped}, strict=True)
-        return {k: v for k, v in msg.decode(raw, decode_choices=False).items() if k not in HEADER}
+        """:meth:`quantize` through cantools (the PDU: head and extension)."""
+        out: dict = {}
+        for name in (self.pdu_frames(frame_name) if frame_name in self._fast_by_name
+                     else (frame_name,)):
+            self._count_quantize_clamps(name, values)
+            raw = self._cantools_encode(name, values, count=False)
+            out.update(self.frame(name).decode(raw, decode_choices=False))
+        return {k: v for k, v in out.items() if k not in HEADER}
 
     def _count_quantize_clamps(self, frame_name: str, values: Mapping[str, float]) -> dict:
         clamped = self.clamp(frame_name, values, count=False)
@@ -250,8 +402,14 @@ class Codec:
         return out
 
     def quantize_measurement(self, meas: Mapping[str, float]) -> dict[str, float]:
-        """Measurement as the controller receives it over the bus (names as in ``meas``)."""
-        return self._quantize_named(PLANT, meas)
+        """Measurement as the controller receives it over the bus (names as in ``meas``); a
+        measured command (u2 of the adaptive law) comes by identity, so as it was commanded
+        (through the command frame)."""
+        out = self._quantize_named(PLANT, meas)
+        echoed = {k: v for k, v in meas.items() if k not in out}
+        if echoed:
+            out.update(self.quantize_command(echoed))
+        return {k: out[k] for k in meas}
 
     def quantize_command(self, cmd: Mapping[str, float]) -> dict[str, float]:
         """Command as the plant receives it over the bus (names as in ``cmd``)."""
@@ -274,19 +432,21 @@ def quantize_command(cmd: Mapping[str, float]) -> dict[str, float]:
     return default_codec().quantize_command(cmd)
 
 
-# -- bus physics ---------------------------------------------------------------------------
+# -- bus physics (bridge/wire_time.py) --------------------------------------------------------
 def frame_bits(length: int, stuffed: bool = True) -> int:
-    """Bits on the wire of a classic CAN frame, 11-bit ID, ``length`` data bytes, incl. IFS.
+    """Bits on the wire of a classic CAN frame (:func:`bridge.wire_time.classic_frame_bits`)."""
+    return wire_time.classic_frame_bits(length, stuffed)
 
-    47 fixed bits + 8 per byte; worst-case stuffing adds one bit per 4 over the 34 + 8n bits
-    from SOF to the end of the CRC (8 bytes: 111 unstuffed, 135 stuffed).
-    """
-    bits = 47 + 8 * length
-    return bits + ((34 + 8 * length - 1) // 4 if stuffed else 0)
+
+def cycle_time_s(codec: Codec, frames: Iterable[str], bitrate: float, data_bitrate: float = 0.0,
+                 stuffed: bool = True) -> float:
+    """Time [s] ``frames`` hold the bus once: classic frames at ``bitrate`` [bit/s]; on an FD
+    codec, FD frames with bit-rate switch to ``data_bitrate`` [bit/s]."""
+    return sum(wire_time.frame_time_s(codec.frame(name).length, bitrate, codec.fd, data_bitrate,
+                                      stuffed) for name in frames)
 
 
 def cycle_load(codec: Codec, frames: Iterable[str], rate_hz: float, bitrate: float,
-               stuffed: bool = True) -> float:
-    """Bus load (fraction of ``bitrate`` [bit/s]) of sending ``frames`` once per cycle."""
-    bits = sum(frame_bits(codec.frame(name).length, stuffed) for name in frames)
-    return bits * rate_hz / bitrate
+               stuffed: bool = True, data_bitrate: float = 0.0) -> float:
+    """Bus load (fraction of the period 1/``rate_hz``) of sending ``frames`` once per cycle."""
+    return cycle_time_s(codec, frames, bitrate, data_bitrate, stuffed) * rate_hz

@@ -132,6 +132,17 @@ class FrameCodec:
         self._data = self.message.data
         self._tail = memoryview(self._data)[COUNTER_BYTE:]
         self._pack64 = self.length == 8
+        #: A frame without header whose bytes this frame's CRC covers after its own (one PDU
+        #: in two classic frames, DBC attribute E2EPduExtension); set by the codec.
+        self.extension: FrameCodec | None = None
+        #: The extension's bytes as last received, and whether they came after the last head.
+        self.received_extension = bytearray()
+        self.extension_fresh = False
+
+    def extend(self, extension: "FrameCodec") -> None:
+        """Make ``extension`` (a frame without header) part of this frame's E2E PDU."""
+        self.extension = extension
+        self.received_extension = bytearray(extension.length)
 
     # -- encode ----------------------------------------------------------------------------
     def raw_payload(self, values: Mapping[str, float], clamps) -> int:
@@ -165,24 +176,36 @@ class FrameCodec:
         else:
             data[:] = raw.to_bytes(self.length, "little")
         if counter is not None:
-            crc = binascii.crc_hqx(self.id_bytes, binascii.crc_hqx(self._tail, CRC_INIT))
+            ext = self.extension._data if self.extension is not None else b""
+            crc = binascii.crc_hqx(self.id_bytes, binascii.crc_hqx(
+                ext, binascii.crc_hqx(self._tail, CRC_INIT)))
             data[0], data[1] = crc & 0xFF, crc >> 8
 
     def encode_into(self, values: Mapping[str, float], counter: int | None, clamps) -> can.Message:
-        """Fill and return this frame's one reused Message (send it before the next call)."""
+        """Fill and return this frame's one reused Message (send it before the next call);
+        with an extension, that frame's Message is filled first (its bytes are under the CRC)."""
+        if self.extension is not None:
+            self.extension.encode_into(values, None, clamps)
         self.write(self.raw_payload(values, clamps), counter)
         return self.message
 
     # -- decode ----------------------------------------------------------------------------
     def crc_ok(self, data) -> bool:
-        """Profile 5 CRC of a received payload of the right length."""
-        crc = binascii.crc_hqx(self.id_bytes,
-                               binascii.crc_hqx(memoryview(data)[COUNTER_BYTE:], CRC_INIT))
-        return data[0] | (data[1] << 8) == crc
+        """Profile 5 CRC of a received payload of the right length (with an extension: over
+        the extension's bytes as last received too; the codec checks they are fresh)."""
+        crc = binascii.crc_hqx(memoryview(data)[COUNTER_BYTE:], CRC_INIT)
+        if self.extension is not None:
+            crc = binascii.crc_hqx(self.received_extension, crc)
+        return data[0] | (data[1] << 8) == binascii.crc_hqx(self.id_bytes, crc)
 
     def decode_into(self, data, out: dict) -> dict:
-        """Payload signals of ``data`` into ``out`` (by name); returns ``out``."""
-        whole = int.from_bytes(data, "little")
+        """Payload signals of ``data`` (and of the received extension) into ``out`` (by name);
+        returns ``out``."""
+        if self.extension is not None:
+            self.extension.decode_into(self.received_extension, out)
+        return self._unpack(int.from_bytes(data, "little"), out)
+
+    def _unpack(self, whole: int, out: dict) -> dict:
         for name, start, mask, sign_bit, span, scale, offset, identity in self._dec:
             raw = (whole >> start) & mask
             if raw & sign_bit:
@@ -191,9 +214,9 @@ class FrameCodec:
         return out
 
     def quantize(self, values: Mapping[str, float]) -> dict:
-        """What a receiver decodes for ``values`` (clamped, not counted)."""
-        return self.decode_into(self.raw_payload(values, None).to_bytes(self.length, "little"),
-                                {})
+        """What a receiver decodes for ``values`` (clamped, not counted; with the extension)."""
+        out = self.extension.quantize(values) if self.extension is not None else {}
+        return self._unpack(self.raw_payload(values, None), out)
 
 
 def compile_message(message: cantools.database.Message, fd: bool,

@@ -29,6 +29,7 @@ import numpy as np
 from tqdm import tqdm
 
 from bridge import codec as cc
+from bridge.e2e import COUNTER_MOD
 from bridge.hil_config import PROTOCOLS, add_run_arguments, child_args, cycle_count, load_run
 from bridge.lifecycle import set_realtime_priority, write_json
 from bridge.transport import EmbeddedServer, is_real_bus, open_transport
@@ -88,17 +89,19 @@ def run_view(cfg: dict) -> RunView:
 
 
 class DbcRunView:
-    """smc-dbc: the cycle index is in HIL_SYNC(k); u_k is what the plant applied (realtime:
-    ``cmd_k`` in plant.csv says which command that was)."""
+    """smc-dbc: the cycle index k is unwrapped from the E2E counter (k mod 256) of the
+    measurement PDU's head frame (no SYNC); u_k is what the plant applied (realtime: ``cmd_k`` in
+    plant.csv says which command that was)."""
 
     def __init__(self, cfg: dict) -> None:
-        self.codec = cc.Codec(cfg["_dbc_path"])
-        self.sync = self.codec.frame(cc.SYNC)
-        self.k = 0
+        self.codec = cc.Codec(cfg["_dbc_path"], fd=cfg["bus"]["fd"])
+        self.head = self.codec.frame(self.codec.measurement_pdu)
+        self.k, self._seen = 0, False
 
     def on_frame(self, msg: can.Message) -> None:
-        if msg.arbitration_id == self.sync.frame_id and len(msg.data) == self.sync.length:
-            self.k = int(self.sync.decode(bytes(msg.data))["cycle_index"])
+        if msg.arbitration_id == self.head.frame_id and len(msg.data) == self.head.length:
+            step = (self.codec.counter_of(msg) - self.k) % COUNTER_MOD
+            self.k, self._seen = (self.k + step if self._seen else step), True
 
     def series(self, plant_rows: list[dict], ctrl_rows: list[dict],
                dt: float) -> dict[str, np.ndarray]:

@@ -14,10 +14,11 @@ from __future__ import annotations
 
 import importlib
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Mapping, Protocol, Sequence
 
 from bridge import codec as cc
+from bridge.e2e import COUNTER_MOD
 from bridge.hil_config import PROTOCOLS
 from bridge.safety import SafetyMonitor
 from bridge.transport import Transport, open_transport
@@ -73,18 +74,16 @@ def make_plant_link(cfg: dict, measurement_names: Sequence[str],
     return getattr(importlib.import_module(module), cls)(cfg, measurement_names, command_names)
 
 
-@dataclass
-class _Pending:
-    k: int
-    meas: dict[str, float] = field(default_factory=dict)
-    frames: set[str] = field(default_factory=set)
-
-
 class DbcPlantLink:
-    """The smc-dbc protocol: HIL_SYNC(k) then the measurement frames of cycle k, E2E-checked.
+    """The smc-dbc protocol: the measurement PDU of cycle k (E2E-checked; its counter = k mod
+    256 is the cycle identity, no SYNC frame) starts the controller's cycle k.
 
-    Frames of an incomplete cycle are dropped when the next SYNC arrives (counted as
-    ``incomplete_cycles``). In realtime a SYNC may skip cycles (the plant missed them).
+    k is unwrapped from the counter (the last k plus the counter's step forward); in realtime
+    the plant may skip cycles, so any counter after the last is accepted. A PDU whose classic
+    extension frame was lost is dropped (``incomplete_cycles``). The plant's echo names the
+    command that acted over [t_k-1, t_k) by identity; a measured command name (u2 of the adaptive
+    law) gets the value this link sent for that cycle (a ring of the last 256 commands, as the
+    plant decoded them), the initial command's, zero, or the one the plant holds.
 
     ``[safety]`` (:mod:`bridge.safety`): a command or measurement outside the limits is not
     sent; the link reports SAFE_STOP (the plant latches SAFE_ZERO at once) and ends the run
@@ -97,26 +96,32 @@ class DbcPlantLink:
         self.codec = cc.Codec(cfg["_dbc_path"], fd=cfg["bus"]["fd"])
         self.meas_names = tuple(measurement_names)
         self.cmd_names = tuple(command_names)
-        self.meas_frames = set(self.codec.data_frames(cc.PLANT, self.meas_names))
-        self.codec.data_frames(cc.CONTROLLER, self.cmd_names)  # fails early if not carried
+        self.codec.data_frames(cc.PLANT, self.meas_names)  # fail early if not carried
+        self.codec.data_frames(cc.CONTROLLER, self.cmd_names)
+        self.pdu = self.codec.measurement_pdu
+        carried = set(self.codec.payload_names(self.pdu))
+        self.echoed = tuple(n for n in self.meas_names if n not in carried)  # by identity
         self.period_s = 1.0 / cfg["timing"]["rate_hz"]
         self.realtime = cfg["timing"]["mode"] == "realtime"
-        self.meas_ids = frozenset(self.codec.frame(f).frame_id for f in self.meas_frames)
-        self.sync_id = self.codec.frame(cc.SYNC).frame_id
+        self.pdu_id = self.codec.frame(self.pdu).frame_id
         self.transport: Transport | None = None
-        self._pending: _Pending | None = None
-        self.incomplete_cycles = 0
         self.plant_states: list[tuple[str, int]] = []
         self.safety = SafetyMonitor(cfg.get("safety"), self.period_s)
         self.stop_reason: str | None = None
-        self._k = 0
+        self._k = -1  # the last cycle received
+        self._values: dict = {}
+        zero = {n: 0.0 for n in self.cmd_names}
+        self._sent = [dict(zero) for _ in range(COUNTER_MOD)]  # command of cycle j at j mod 256
+        self._echo = {"INITIAL": self.codec.quantize_command(_initial_command(cfg)),
+                      "SAFE_ZERO": zero}
+        self._held: dict[str, float] | None = None
 
     def open(self) -> None:
         self.transport = open_transport(self.cfg["bus"])
 
     def wait_cycle(self, timeout_s: float) -> Cycle | None:
         if self.stop_reason is not None:
-            raise PlantFinished(self._k)
+            raise PlantFinished(max(self._k, 0))
         deadline = time.monotonic() + timeout_s
         while True:
             remaining = deadline - time.monotonic()
@@ -128,35 +133,44 @@ class DbcPlantLink:
                 return cycle
 
     def _on_frame(self, msg) -> Cycle | None:
-        is_data = msg.arbitration_id in self.meas_ids
-        expected = self._pending.k if self._pending and is_data else None
-        # Realtime: the plant skips cycles it missed, so a SYNC may jump ahead (any counter
-        # after the last is accepted; repeated and stale ones are still rejected).
-        newest = (self.codec.counter_of(msg)
-                  if self.realtime and msg.arbitration_id == self.sync_id else None)
-        decoded = self.codec.decode(msg, expected, newest)
-        if decoded is None:
-            return None
-        name, values = decoded
-        if name == cc.SYNC:
-            if self._pending is not None:
-                self.incomplete_cycles += 1
-            self._pending = _Pending(int(values["cycle_index"]))
-        elif name == cc.PLANT_STATUS:
+        # Realtime: the plant skips cycles it missed, so the counter may jump ahead (any after
+        # the last is accepted; repeated and stale ones are still rejected).
+        # Lockstep: the next cycle must come next (a frame ahead of it is out of sequence).
+        newest = expected = None
+        if msg.arbitration_id == self.pdu_id:
+            if self.realtime:
+                newest = self.codec.counter_of(msg)
+            else:
+                expected = (self._k + 1) % COUNTER_MOD
+        values = self._values
+        name = self.codec.decode_into(msg, values, expected, newest)
+        if name == self.pdu:
+            return self._on_measurement(values, self.codec.counter_of(msg))
+        if name == cc.PLANT_STATUS:
             return self._on_status(values)
-        elif name in self.meas_frames and self._pending is not None:
-            self._pending.frames.add(name)
-            self._pending.meas.update({n: float(v) for n, v in values.items()
-                                       if n in self.meas_names})
-            if self._pending.frames == self.meas_frames:
-                done, self._pending = self._pending, None
-                self._k = done.k
-                reason = self.safety.check_measurement(done.meas)
-                if reason is not None:
-                    self._halt(reason)
-                    raise PlantFinished(done.k)
-                return Cycle(done.k, done.k * self.period_s, done.meas, time.perf_counter_ns())
         return None
+
+    def _on_measurement(self, values: dict, counter: int) -> Cycle:
+        k = self._k + 1 + (counter - self._k - 1) % COUNTER_MOD  # the next k with this counter
+        self._k = k
+        meas = {n: float(values[n]) for n in self.meas_names if n not in self.echoed}
+        if self.echoed:
+            acted = self._acted(self.codec.echo_name(values[cc.ECHO_CODE]),
+                                int(values[cc.ECHO_COUNTER]))
+            meas.update({n: acted[n] for n in self.echoed})
+        reason = self.safety.check_measurement(meas)
+        if reason is not None:
+            self._halt(reason)
+            raise PlantFinished(k)
+        return Cycle(k, k * self.period_s, meas, time.perf_counter_ns())
+
+    def _acted(self, code: str, counter: int) -> dict[str, float]:
+        """The values of the command the plant's echo names."""
+        if code == "SAFE_HOLD":  # held for good: the ring may wrap meanwhile
+            if self._held is None:
+                self._held = dict(self._sent[counter])
+            return self._held
+        return self._echo[code] if code in self._echo else self._sent[counter]
 
     def _on_status(self, values: dict) -> None:
         state = self.codec.state_name(cc.PLANT_STATUS, values["state"])
@@ -172,12 +186,14 @@ class DbcPlantLink:
         if reason is not None:
             self._halt(reason)
             return
-        self.transport.send(self.codec.encode(cc.COMMAND, cmd, counter=k))
+        msg = self.codec.encode_into(cc.COMMAND, cmd, counter=k)
+        self.codec.fast[msg.arbitration_id].decode_into(msg.data, self._sent[k % COUNTER_MOD])
+        self.transport.send(msg)
 
     def _halt(self, reason: str) -> None:
         """Stop commanding for good and tell the plant (it latches SAFE_ZERO)."""
         self.stop_reason = reason
-        self.report("SAFE_STOP", self._k)
+        self.report("SAFE_STOP", max(self._k, 0))
 
     def report(self, state: str, k: int) -> None:
         self.transport.send(self.codec.encode(cc.CTRL_STATUS, {
@@ -185,15 +201,24 @@ class DbcPlantLink:
 
     def safe_stop(self, reason: str) -> None:
         # The plant's command watchdog makes it safe; we only announce that we stopped.
-        self.report("HOLD", self._pending.k if self._pending else 0)
+        self.report("HOLD", max(self._k, 0))
 
     def stats(self) -> dict:
         return {"frames_rejected": self.codec.rejected(), "clamps": dict(self.codec.clamps),
                 "stop_reason": self.stop_reason,
-                "incomplete_cycles": self.incomplete_cycles,
+                "incomplete_cycles": self.codec.incomplete_pdus,
                 "plant_states": [list(s) for s in self.plant_states]}
 
     def close(self) -> None:
         if self.transport is not None:
             self.transport.close()
 
+
+def _initial_command(cfg: dict) -> dict[str, float]:
+    """u(0) of the run's controller: the link is built from the config alone
+    (``make_plant_link``), so it loads the scenario as the plant process does."""
+    from bridge.hil_config import scenario_overrides
+    from controller.scenario import load_scenario, make_controller
+
+    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
+    return make_controller(scenario).initial_command()

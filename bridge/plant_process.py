@@ -1,7 +1,8 @@
 """``smc-hil plant --config FILE``: step the plant FMU and talk the smc-dbc protocol on CAN.
 
-The plant is the cycle master. Cycle k: publish HIL_SYNC(k) and the measurement frames of
-y(t_k); take the command CMD(k) (E2E counter k mod 256); step [t_k, t_k+1) with it.
+The plant is the cycle master. Cycle k: publish the measurement PDU of y(t_k) (its E2E counter
+k mod 256 is the cycle identity, no SYNC frame; classic CAN: HIL_MEAS_EXT then HIL_MEAS, FD:
+HIL_MEAS_FD); take the command CMD(k) (counter k mod 256); step [t_k, t_k+1) with it.
 
 - lockstep: wait for CMD(k) up to ``timing.lockstep_timeout_s``; a timeout is one missed cycle
   (the last valid command is held for it);
@@ -15,8 +16,10 @@ y(t_k); take the command CMD(k) (E2E counter k mod 256); step [t_k, t_k+1) with 
   applied command (a drive holds still until its master first commands it): start-up of the
   controller is not a fault.
 
-Echo: the measurement frames of y(t_k) carry the command that acted over [t_k-1, t_k) (the one
-the FMU was stepped with), in lockstep and realtime alike -- not the one chosen at t_k.
+Echo: the measurement PDU of y(t_k) names the command that acted over [t_k-1, t_k) (the one
+the FMU was stepped with), in lockstep and realtime alike -- not the one chosen at t_k -- by
+identity: ``echo_code`` COMMAND / SAFE_HOLD with ``echo_counter`` = its cycle mod 256, INITIAL
+or SAFE_ZERO; the controller's link maps it to the values it sent.
 
 Safety: a ``[safety]`` table makes the plant check every command it receives with the one
 :class:`bridge.safety.SafetyMonitor`, as a drive checks its limits; a violation, or the
@@ -92,7 +95,8 @@ class PlantLoop:
         self.cfg, self.plant, self.bus = cfg, plant, transport
         self.codec = cc.Codec(cfg["_dbc_path"], fd=cfg["bus"]["fd"])
         self.meas_names, self.cmd_names = tuple(measurement_names), tuple(command_names)
-        self.meas_frames = self.codec.data_frames(cc.PLANT, self.meas_names)
+        self.codec.data_frames(cc.PLANT, self.meas_names)  # fails early if not carried
+        self.pdu = self.codec.measurement_pdu
         self.period_s = 1.0 / cfg["timing"]["rate_hz"]
         self.n_cycles = n_cycles
         self.realtime = cfg["timing"]["mode"] == "realtime"
@@ -101,7 +105,8 @@ class PlantLoop:
         self.events = EventLog(out_dir / "plant_events.jsonl")
         self.state = Lifecycle(TRANSITIONS, S.INIT, self.events)
         self.applied = {n: float(initial_command.get(n, 0.0)) for n in self.cmd_names}
-        self.echo = dict(self.applied)  # the command that acted over [t_k-1, t_k) (HIL_MEAS_APPLIED)
+        # the command that acted over [t_k-1, t_k), by identity (echo_code, echo_counter)
+        self.echo = {cc.ECHO_CODE: self.codec.echo_code("INITIAL"), cc.ECHO_COUNTER: 0}
         self.safety = SafetyMonitor(cfg.get("safety"), 1.0 / cfg["timing"]["rate_hz"])
         self.safe_reason: str | None = None
         self.fresh: dict[str, float] | None = None
@@ -121,14 +126,13 @@ class PlantLoop:
 
     # -- bus -------------------------------------------------------------------------------
     def publish(self, k: int, outputs: Mapping[str, float]) -> None:
-        """HIL_SYNC(k) then the measurement frames of y(t_k) and of the command that acted
-        over [t_k-1, t_k)."""
+        """The measurement PDU of cycle k: y(t_k) and the command that acted over
+        [t_k-1, t_k) by identity (its counter k mod 256 triggers the controller's cycle)."""
         values = {**outputs, **self.echo}
         self.sent_ns_by_counter[k % COUNTER_MOD] = time.perf_counter_ns()
         self.published_k = k
-        self.bus.send(self.codec.encode(cc.SYNC, {"cycle_index": k}, counter=k))
-        for frame in self.meas_frames:
-            self.bus.send(self.codec.encode(frame, values, counter=k))
+        for msg in self.codec.encode_pdu(self.pdu, values, counter=k):
+            self.bus.send(msg)
 
     def report(self, k: int) -> None:
         self.bus.send(self.codec.encode(cc.PLANT_STATUS, {
@@ -229,7 +233,7 @@ class PlantLoop:
     def take_command(self, k: int) -> None:
         """Apply the fresh command, or count a cycle without one (watchdog)."""
         if self.state.state is S.RUNNING and self.fresh is not None:
-            self.applied, self.without_command = self.fresh, 0
+            self.applied, self.applied_k, self.without_command = self.fresh, k, 0
         elif self.state.state is S.RUNNING:
             self.count_missing_command(k)
         self.fresh = None
@@ -260,8 +264,17 @@ class PlantLoop:
                        "safe": float(self.state.state in (S.SAFE_ZERO, S.SAFE_HOLD)),
                        "cmd_k": self.applied_k})
         outputs = self.plant.step(t, self.period_s, self.applied)
-        self.echo = self.applied  # what acted over [t_k, t_k+1): echoed with y(t_k+1)
+        self.echo = self.echo_identity()  # what acted over [t_k, t_k+1): echoed with y(t_k+1)
         return outputs
+
+    def echo_identity(self) -> dict[str, int]:
+        """The applied command by identity: SAFE_ZERO, INITIAL, or the cycle it answered
+        (COMMAND; SAFE_HOLD once the watchdog holds it)."""
+        state = self.state.state
+        code = ("SAFE_ZERO" if state is S.SAFE_ZERO else "INITIAL" if self.applied_k < 0
+                else "SAFE_HOLD" if state is S.SAFE_HOLD else "COMMAND")
+        return {cc.ECHO_CODE: self.codec.echo_code(code),
+                cc.ECHO_COUNTER: max(self.applied_k, 0) % COUNTER_MOD}
 
     # -- the run ---------------------------------------------------------------------------
     def run(self) -> int:

@@ -110,8 +110,9 @@ def protocol_ids(cfg: dict) -> tuple[int, set[int]]:
     if cfg["bus"]["protocol"] == "cia402":
         from bridge.cia402.od import RPDO1_BASE, SYNC_COB_ID
         return SYNC_COB_ID, set(range(RPDO1_BASE + 1, RPDO1_BASE + 0x80))
-    codec = cc.Codec(cfg["_dbc_path"])
-    return codec.frame(cc.SYNC).frame_id, {codec.frame(cc.COMMAND).frame_id}
+    # smc-dbc has no SYNC: the measurement PDU's head frame (counter k mod 256) starts cycle k
+    codec = cc.Codec(cfg["_dbc_path"], fd=cfg["bus"]["fd"])
+    return codec.frame(codec.measurement_pdu).frame_id, {codec.frame(cc.COMMAND).frame_id}
 
 
 def cycle_times_us(times: np.ndarray, ids: np.ndarray, sync_id: int,

@@ -32,7 +32,7 @@ def test_check_config_accepts_shipped_file(path, capsys, monkeypatch):
 @pytest.mark.parametrize("path, kind_line", [
     ("hil_configs/scenarios/friction-1dof.toml", "# vm_conditions_ok = True"),
     ("hil_configs/export-fmus.toml", "experiment.step_size_s = 0.001  # s"),
-    ("hil_configs/default.toml", "# bus load of 5 frames/cycle"),
+    ("hil_configs/default.toml", "# bus load of 3 frames/cycle"),
 ])
 def test_each_kind_is_checked_against_its_own_schema(path, kind_line, capsys, monkeypatch):
     monkeypatch.chdir(REPO_ROOT)

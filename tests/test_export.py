@@ -19,8 +19,8 @@ from smc_hil.cli import main
 
 DBC = CONFIG_DIR / "smc_hil.dbc"
 #: Signals compared between asammdf's decoding of bus.mf4 and cantools' decoding of trace.blf.
-BUS_SIGNALS = [("HIL_SYNC", "cycle_index"), ("HIL_CMD", "u1"), ("HIL_CMD", "u2"),
-               ("HIL_MEAS_POS", "q1"), ("HIL_MEAS_VEL", "q1_dot"), ("HIL_MEAS_FORCE", "lambda")]
+BUS_SIGNALS = [("HIL_MEAS", "counter"), ("HIL_CMD", "u1"), ("HIL_CMD", "u2"),
+               ("HIL_MEAS_EXT", "q1"), ("HIL_MEAS_EXT", "q1_dot"), ("HIL_MEAS", "lambda")]
 
 
 def export(run, fmt, tmp_path):
@@ -89,7 +89,7 @@ def test_parquet_keeps_values_and_units(hil_run, tmp_path):
         assert table.schema.field(name).metadata[b"unit"].decode() == channel(name).unit
     bus = pq.read_table(out / "bus_signals.parquet").to_pydict()
     q1 = [v for f, s, v in zip(bus["frame"], bus["signal"], bus["value"]) if s == "q1"]
-    assert q1 == list(cantools_decoded(hil_run / "trace.blf", "HIL_MEAS_POS", "q1")[1])
+    assert q1 == list(cantools_decoded(hil_run / "trace.blf", "HIL_MEAS_EXT", "q1")[1])
 
 
 def test_csv_has_a_unit_row_and_exact_values(sim_run, tmp_path):

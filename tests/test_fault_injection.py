@@ -34,27 +34,33 @@ class Injector:
     def __init__(self, transport, codec: cc.Codec) -> None:
         self.bus, self.codec = transport, codec
         self.sent = {"corrupted": 0, "repeated": 0, "stale": 0, "out_of_sequence": 0,
-                     "unknown": 0}
+                     "unknown": 0, "incomplete": 0}
 
-    def frame(self, name: str, values: dict, counter: int) -> can.Message:
-        return self.codec.encode(name, values, counter=counter % 256)
+    def frames(self, name: str, values: dict, counter: int) -> list[can.Message]:
+        """Copies of the frames of a PDU (a classic measurement: extension, then head)."""
+        return [can.Message(arbitration_id=m.arbitration_id, data=bytearray(m.data),
+                            is_extended_id=False)
+                for m in self.codec.encode_pdu(name, values, counter=counter % 256)]
 
     def before(self, name: str, values: dict, k: int) -> None:
         """Faults that precede the genuine frame of cycle k (the receiver expects counter k)."""
-        bad = self.frame(name, values, k)
+        *ext, bad = self.frames(name, values, k)
         bad.data[4] ^= 0x10  # a payload bit flipped after the CRC was computed
-        self._send(bad, "corrupted")
-        self._send(self.frame(name, values, k - 3), "stale")
-        self._send(self.frame(name, values, k + 5), "out_of_sequence")
-        self._send(can.Message(arbitration_id=UNKNOWN_ID, data=bytes(8), is_extended_id=False),
+        self._send(ext + [bad], "corrupted")
+        self._send(self.frames(name, values, k - 3), "stale")
+        self._send(self.frames(name, values, k + 5), "out_of_sequence")
+        if ext:  # a head whose extension was lost
+            self._send(self.frames(name, values, k)[-1:], "incomplete")
+        self._send([can.Message(arbitration_id=UNKNOWN_ID, data=bytes(8), is_extended_id=False)],
                    "unknown")
 
     def after(self, name: str, values: dict, k: int) -> None:
         """A duplicate of the genuine frame of cycle k, sent right after it."""
-        self._send(self.frame(name, values, k), "repeated")
+        self._send(self.frames(name, values, k), "repeated")
 
-    def _send(self, msg: can.Message, reason: str) -> None:
-        self.bus.send(msg)
+    def _send(self, msgs: list[can.Message], reason: str) -> None:
+        for msg in msgs:
+            self.bus.send(msg)
         self.sent[reason] += 1
 
 
@@ -84,7 +90,7 @@ def test_faulty_commands_are_rejected_by_reason_and_change_nothing(tmp_path, inj
     assert run_loops_in_process(tmp_path, _config(channel), PlantLoop, InjectingLink) == (0, 0)
     plant = __import__("json").loads((tmp_path / "plant_stats.json").read_text())
     assert plant["frames_rejected"] == injector.sent
-    assert injector.sent == {r: len(FAULT_CYCLES) for r in injector.sent}
+    assert injector.sent == {r: len(FAULT_CYCLES) * (r != "incomplete") for r in injector.sent}
     assert_equals_simulate(tmp_path, None, DURATION_S)
 
 
@@ -95,17 +101,16 @@ def test_faulty_measurements_are_rejected_by_reason_and_change_nothing(tmp_path,
     class InjectingPlant(PlantLoop):
         def publish(self, k, outputs):
             if k in FAULT_CYCLES:
-                injector.bus.send(self.codec.encode(cc.SYNC, {"cycle_index": k}, counter=k))
-                injector.sent["repeated"] += 1  # an early copy of SYNC(k): the genuine repeats it
-                injector.before("HIL_MEAS_POS", outputs, k)
+                injector.before(self.pdu, {**outputs, **self.echo}, k)
             super().publish(k, outputs)
             if k in FAULT_CYCLES:
-                injector.after("HIL_MEAS_FORCE", outputs, k)
+                injector.after(self.pdu, {**outputs, **self.echo}, k)
 
     cfg = _config(channel)
     assert run_loops_in_process(tmp_path, cfg, InjectingPlant, DbcPlantLink) == (0, 0)
     ctrl = __import__("json").loads((tmp_path / "controller_stats.json").read_text())
     assert ctrl["frames_rejected"] == injector.sent
-    assert ctrl["incomplete_cycles"] == 0
+    assert injector.sent == {r: len(FAULT_CYCLES) for r in injector.sent}
+    assert ctrl["incomplete_cycles"] == len(FAULT_CYCLES)
     assert_equals_simulate(tmp_path, None, DURATION_S)
     assert len(rows(tmp_path / "controller.csv")) == round(DURATION_S * 1000) + 1

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+import can
 import cantools
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -84,20 +85,32 @@ def test_encode_equals_cantools_and_counts_the_same_clamps(name, data, counter):
     assert bytes(again.data) == bytes(want.data) or counter is None  # running counter moved
 
 
+def _frame(name: str, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=DB.get_message_by_name(name).frame_id,
+                       data=bytearray(data), is_extended_id=False)
+
+
 @pytest.mark.parametrize("name", FRAMES)
 @SETTINGS
 @given(data=st.data(), counter=st.integers(0, 255), broken=st.booleans())
 def test_decode_of_any_payload_equals_cantools(name, data, counter, broken):
     msg = DB.get_message_by_name(name)
     raw = data.draw(st.binary(min_size=msg.length, max_size=msg.length))
-    payload = E2ESender(msg.frame_id).protect(raw, counter)
+    ext = FAST.pdu_frames(name)[:-1] if name in FAST.pdu_frames(name) else ()
+    ext_raw = b"".join(data.draw(st.binary(min_size=8, max_size=8)) for _ in ext)
+    fast, ref = _pair()
+    if ext:  # the extension arrives first; the head's CRC covers it
+        assert fast.decode(_frame(ext[0], ext_raw)) is None
+        assert ref.reference_decode(_frame(ext[0], ext_raw)) is None
+    payload = E2ESender(msg.frame_id).protect(raw + ext_raw, counter)[:msg.length] \
+        if "counter" in [s.name for s in msg.signals] else bytearray(raw)
     if broken:
         payload[data.draw(st.integers(0, msg.length - 1))] ^= 1 << data.draw(st.integers(0, 7))
-    frame = REF.reference_encode(name, {}, 0)
-    frame.data = payload
-    fast, ref = _pair()
+    frame = _frame(name, payload)
     got, want = fast.decode(frame), ref.reference_decode(frame)
     assert (got is None) == (want is None)
+    if name not in FAST._extension_names():  # an extension waits for its head: always None
+        assert (want is None) == broken
     if want is not None:
         assert got[0] == want[0] and _same(got[1], want[1])
     assert fast.rejected() == ref.rejected()
@@ -124,9 +137,33 @@ def test_encode_into_reuses_one_message_per_frame(codec):
 
 def test_fast_frames_pass_cantools_profile5_check(codec):
     from cantools.autosar.end_to_end import check_profile5_crc
-    for fc in codec.fast.values():
-        msg = codec.encode(fc.name, {}, counter=77)
-        assert check_profile5_crc(bytes(msg.data), fc.frame_id), fc.name
+    heads = [fc for fc in codec.fast.values() if fc.has_header]
+    assert len(heads) == 5
+    for fc in heads:
+        *ext, head = codec.encode_pdu(fc.name, {"q1": 1.5, "lambda": -2.0}, counter=77)
+        pdu = bytes(head.data) + b"".join(bytes(m.data) for m in ext)
+        assert check_profile5_crc(pdu, fc.frame_id), fc.name
+
+
+def _classic_pdu(codec, k):
+    return [can.Message(arbitration_id=m.arbitration_id, data=bytearray(m.data))
+            for m in codec.encode_pdu("HIL_MEAS", {"q1": 0.001 * k, "lambda": 6.0}, counter=k)]
+
+
+def test_head_without_its_extension_is_incomplete_not_acted_on(codec):
+    rx = cc.Codec()
+    ext, head = _classic_pdu(codec, 1)
+    assert rx.decode(head) is None and rx.rejected()["incomplete"] == 1
+    assert rx.decode(ext) is None and rx.decode(head)[1]["q1"] == 0.001
+    assert rx.decode(head) is None and rx.rejected()["incomplete"] == 2  # extension used up
+
+
+def test_extension_of_another_cycle_fails_the_crc(codec):
+    rx = cc.Codec()
+    ext1, _ = _classic_pdu(codec, 1)
+    _, head2 = _classic_pdu(codec, 2)
+    rx.decode(ext1)
+    assert rx.decode(head2) is None and rx.rejected()["corrupted"] == 1
 
 
 def _dbc_with(tmp_path, old, new):

@@ -3,6 +3,7 @@ watchdogs when the other process is killed. Each test starts real OS processes (
 
 from __future__ import annotations
 
+import collections
 import json
 import signal
 import subprocess
@@ -58,7 +59,14 @@ def test_lockstep_with_can_fd_over_embedded_equals_in_process_loop(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert_equals_simulate(tmp_path, None, 0.2)
     frames = list(can.BLFReader(str(tmp_path / "trace.blf")))
-    assert len(frames) > 4 * 200 and all(m.is_fd and m.bitrate_switch for m in frames)
+    assert all(m.is_fd and m.bitrate_switch for m in frames)
+    codec = cc.Codec(fd=True)
+    ids = collections.Counter(m.arbitration_id for m in frames)
+    per_cycle = {codec.frame(n).frame_id: n for n in codec.cycle_frames()}
+    # two frames per cycle: y(t_0) .. y(t_200) and the commands answering each
+    assert {per_cycle[i]: n for i, n in ids.items() if i in per_cycle} == \
+        {"HIL_MEAS_FD": 201, "HIL_CMD": 201}
+    assert set(ids) - set(per_cycle) <= {codec.frame(n).frame_id for n in cc.STATUS_FRAMES}
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert sum(metrics["timing"]["frames_rejected"].values()) == 0
 
@@ -91,9 +99,10 @@ def test_sigterm_stops_both_and_flushes_a_decodable_trace(tmp_path):
     proc.stderr.close()
     db = cantools.database.load_file(str(cc.DEFAULT_DBC))
     frames = list(can.BLFReader(str(tmp_path / "trace.blf")))
-    decoded = [db.decode_message(m.arbitration_id, m.data) for m in frames]
-    syncs = [d["cycle_index"] for f, d in zip(frames, decoded) if f.arbitration_id == 0x80]
-    assert len(syncs) >= 200 and syncs == list(range(len(syncs)))
+    head = db.get_message_by_name(cc.Codec().measurement_pdu)
+    counters = [db.decode_message(m.arbitration_id, m.data)["counter"] for m in frames
+                if m.arbitration_id == head.frame_id]  # the cycle identity, k mod 256
+    assert len(counters) >= 200 and counters == [k % 256 for k in range(len(counters))]
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["timing"]["stopped_by"] == "SIGTERM"
     assert 200 <= metrics["timing"]["cycles"] < 5000
