@@ -40,11 +40,9 @@ MUT_GROUPS ?= laws suboptimal conditions references linear models sync_policy e2
 # without tests/conftest.py (its fixtures import the whole bridge): 2-3x faster per mutant
 NOCONF := --noconftest
 MUT_PATHS_laws        := controller/laws.py
-MUT_ARGS_laws         := $(NOCONF) tests/test_controller_laws.py tests/test_controller_suboptimal.py \
-                         tests/test_controller_mutants.py
+MUT_ARGS_laws         := $(NOCONF) tests/test_controller_laws.py tests/test_controller_mutants.py
 MUT_PATHS_suboptimal  := controller/suboptimal.py
-MUT_ARGS_suboptimal   := $(NOCONF) tests/test_controller_suboptimal.py tests/test_controller_laws.py \
-                         tests/test_controller_conditions.py tests/test_controller_mutants.py
+MUT_ARGS_suboptimal   := $(NOCONF) tests/test_controller_suboptimal.py tests/test_controller_mutants.py
 MUT_PATHS_conditions  := controller/conditions.py
 MUT_ARGS_conditions   := $(NOCONF) tests/test_controller_conditions.py tests/test_controller_mutants.py
 MUT_PATHS_references  := controller/references.py
@@ -60,7 +58,7 @@ MUT_ARGS_sync_policy  := $(NOCONF) tests/test_sync_policy.py
 MUT_PATHS_e2e         := bridge/e2e.py
 MUT_ARGS_e2e          := tests/test_e2e.py
 MUT_PATHS_codec       := bridge/codec.py
-MUT_ARGS_codec        := tests/test_codec.py tests/test_e2e.py
+MUT_ARGS_codec        := tests/test_codec.py tests/test_e2e.py tests/test_codec_mutants.py
 MUTMUT := $(abspath $(BIN))/mutmut
 # $(1) group; mutmut's exit status is a bit set, bit 0 = fatal error (2, 4, 8: survivors etc.)
 MUT_RUN = { $(MUTMUT) run --tests-dir tests/ --paths-to-mutate $(MUT_PATHS_$(1)) \
