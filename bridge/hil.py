@@ -168,11 +168,11 @@ class HilRun:
             for s, handler in old.items():
                 signal.signal(s, handler)
         self.state = HilState.COLLECTING
-        collect(self.out, self.cfg, self.bus_cycles, self.metadata)
+        metrics = collect(self.out, self.cfg, self.bus_cycles, self.metadata)
         self.state = HilState.DONE
         if self.signalled:
             return 128 + signal.Signals[self.signalled].value
-        return status
+        return exit_codes.worst(status, metrics["outcome"]["exit_code"])
 
     def _run_with_monitor(self) -> int:
         monitor = TraceMonitor(self.out / f"trace.{self.cfg['trace']['format']}", run_view(self.cfg))
@@ -271,11 +271,33 @@ def collect(out: Path, cfg: dict, bus_cycles: int | None = None,
                 "dbc": cfg["bus"]["dbc"],
                 **(run_metadata or {})}
     metadata["timing"]["bus_cycles"] = bus_cycles
-    metadata.update(view.report(_stats(out / "plant_stats.json"), _stats(out / "controller_stats.json")))
+    plant, ctrl = _stats(out / "plant_stats.json"), _stats(out / "controller_stats.json")
+    metadata.update(view.report(plant, ctrl))
+    metadata["outcome"] = run_outcome(series, cfg, plant, ctrl, metadata["timing"]).as_dict()
     if "time" not in series:
         write_json(out / "metrics.json", metadata)
         return metadata
     return write_results(out, series, metadata, columns=["time"])
+
+
+def run_outcome(series: dict, cfg: dict, plant: dict, ctrl: dict, timing: dict):
+    """The run's :class:`bridge.outcome.RunOutcome` from the children's stats (both protocols)."""
+    from bridge.hil_config import scenario_overrides
+    from bridge.outcome import DEFAULT_MAX_MISS_FRACTION, Deadlines, judge
+    from controller.scenario import load_scenario
+
+    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
+    safe = [f"{side}: {why}" for side, why in (("controller", ctrl.get("stop_reason")),
+                                               ("plant", plant.get("safe_reason"))) if why]
+    planned, ran = plant.get("cycles_planned"), plant.get("cycles")
+    short = [f"plant ran {ran} of {planned} cycles"] if planned and ran != planned else []
+    if ctrl.get("final_state") in ("FAULT", "HOLD"):
+        short.append(f"controller ended {ctrl['final_state']}")
+    deadlines = [Deadlines(side, n, timing["cycles_by_side"][side])
+                 for side, n in timing["deadline_misses_by_side"].items()]
+    allowed = cfg["timing"].get("max_miss_fraction", DEFAULT_MAX_MISS_FRACTION)
+    return judge(series, scenario, went_safe=safe, incomplete=short, deadlines=deadlines,
+                 max_miss_fraction=allowed)
 
 
 def _stats(path: Path) -> dict:
@@ -287,12 +309,16 @@ def timing_metrics(out: Path, cfg: dict) -> dict:
     plant, ctrl = _stats(out / "plant_stats.json"), _stats(out / "controller_stats.json")
     rejected = {f"plant.{k}": v for k, v in plant.get("frames_rejected", {}).items()}
     rejected.update({f"controller.{k}": v for k, v in ctrl.get("frames_rejected", {}).items()})
+    misses, cycles = _deadlines_by_side(cfg, plant, ctrl)
     return {"timing": {
         "mode": cfg["timing"]["mode"], "rate_hz": cfg["timing"]["rate_hz"],
         "transport": cfg["bus"]["transport"],
         "cycles": plant.get("cycles", 0), "cycles_planned": plant.get("cycles_planned"),
-        "deadline_misses": plant.get("deadline_misses", 0),
+        "deadline_misses": sum(misses.values()),  # every side's late + skipped cycles
+        "deadline_misses_by_side": misses, "cycles_by_side": cycles,
+        "plant_cycle_accounting": plant.get("cycle_accounting"),
         "lateness_us": plant.get("lateness"), "round_trip_us": plant.get("round_trip"),
+        "cia402_sync": _cia402_sync(ctrl),
         "controller_compute_us": ctrl.get("compute"),
         "late_commands": plant.get("late_commands", 0),
         "commands": plant.get("commands"),  # realtime: on_time, late_applied, dropped_stale
@@ -303,6 +329,32 @@ def timing_metrics(out: Path, cfg: dict) -> dict:
         "plant_final_state": plant.get("final_state"),
         "controller_final_state": ctrl.get("final_state"),
         "stopped_by": plant.get("stopped_by") or ctrl.get("stopped_by")}}
+
+
+def _deadlines_by_side(cfg: dict, plant: dict, ctrl: dict) -> tuple[dict, dict]:
+    """({side: deadline misses}, {side: cycles}) of a realtime run; lockstep has no deadlines.
+    smc-dbc: the plant is the cycle master; cia402: the master's SYNC loop (controller side)
+    and the simulated drives' loop, where it reports one."""
+    if cfg["timing"]["mode"] != "realtime":
+        return {}, {}
+    misses, cycles = {}, {}
+    if "deadline_misses" in plant:
+        misses["plant"], cycles["plant"] = plant["deadline_misses"], plant.get("cycles", 0)
+    master = ctrl.get("cia402") or {}
+    if "deadline_misses" in master:
+        misses["controller"] = master["deadline_misses"]
+        cycles["controller"] = master.get("syncs") or master.get("cycles", 0)
+    return misses, cycles
+
+
+def _cia402_sync(ctrl: dict) -> dict | None:
+    """The CiA 402 master's SYNC timing (None on smc-dbc)."""
+    master = ctrl.get("cia402")
+    if not master:
+        return None
+    keys = ("sync_producer", "deadline_misses", "skipped_cycles", "sync_lateness_us", "syncs",
+            "late_tpdos", "missing_tpdos", "round_trip_us")
+    return {k: master.get(k) for k in keys}
 
 
 # -- command line ----------------------------------------------------------------------------
@@ -317,9 +369,10 @@ examples:
   smc-hil hil --duration 2 --set suboptimal.V_M1=80 --out runs/x # scenario keys pass through
 writes DIR/result.csv (row k: y(t_k), the u_k that acted over [t_k, t_k+1), controller signals),
 DIR/metrics.json (simulate's keys, timing, protocol report), DIR/figures/, DIR/trace.blf (every
-frame), plant.csv, controller.csv, *_stats.json, *.log. Exit 0; 1 a side failed; 2 a user
+frame), plant.csv, controller.csv, *_stats.json, *.log. Exit 0 ok; 1 a side failed; 2 a user
 error; 3 incomplete; 4 went safe (a [safety] limit, a watchdog, a drive fault or quick stop);
-one line on stderr says why (smc_hil/exit_codes.py).
+5 realtime deadlines missed beyond timing.max_miss_fraction; 6 did not reach the scenario's
+[goals]; one line on stderr says why (smc_hil/exit_codes.py, metrics.json "outcome").
 """
 
 
@@ -347,21 +400,11 @@ def run(args: argparse.Namespace) -> int:
     status = run_.run()
     report_failures(out)
     print_summary(out)
+    outcome = _stats(out / "metrics.json").get("outcome", {})
     if status in exit_codes.OUTCOMES and status != exit_codes.OK:
-        print(f"smc-hil: hil: {exit_codes.NAMES[status]}: {why_not_ok(out)}", file=sys.stderr)
+        why = "; ".join(outcome.get("reasons") or []) or "see the process logs"
+        print(f"smc-hil: hil: {exit_codes.NAMES[status]}: {why}", file=sys.stderr)
     return status
-
-
-def why_not_ok(out: Path) -> str:
-    """One line: why the run did not end cleanly, from the children's stats."""
-    plant, ctrl = _stats(out / "plant_stats.json"), _stats(out / "controller_stats.json")
-    reasons = [f"controller: {ctrl['stop_reason']}" if ctrl.get("stop_reason") else "",
-               f"plant: {plant['safe_reason']}" if plant.get("safe_reason") else ""]
-    if plant.get("cycles_planned") and plant.get("cycles") != plant.get("cycles_planned"):
-        reasons.append(f"plant ran {plant.get('cycles')} of {plant['cycles_planned']} cycles")
-    if ctrl.get("final_state") not in (None, "FINISHED", "SAFE_STOP"):
-        reasons.append(f"controller ended {ctrl['final_state']}")
-    return "; ".join(r for r in reasons if r) or "see the process logs"
 
 
 def scenario_metadata(scenario) -> dict:
@@ -384,10 +427,29 @@ def print_summary(out: Path) -> None:
     lines = [f"wrote {out}/: metrics.json, result.csv, figures/, the CAN trace, process logs",
              "  " + ", ".join(f"{k} {_short(m[k])}" for k in keys if k in m),
              f"  {t.get('cycles')} cycles ({t.get('mode')}, {t.get('transport')}), deadline "
-             f"misses {t.get('deadline_misses')}, frames rejected "
+             f"misses {_by_side(t.get('deadline_misses_by_side'))}, frames rejected "
              f"{sum((t.get('frames_rejected') or {}).values())}, clamps "
              f"{sum((t.get('clamps') or {}).values())}"]
+    if t.get("mode") == "realtime":
+        lines.append(f"  lateness p99 {_us(t.get('lateness_us'))}, round trip p50/p99 "
+                     f"{_us(t.get('round_trip_us'), 'p50_us')}/{_us(t.get('round_trip_us'))}"
+                     + (f", SYNC lateness p99 {_us(t['cia402_sync'].get('sync_lateness_us'))}"
+                        if t.get("cia402_sync") else ""))
+    o = m.get("outcome", {})
+    lines.append(f"  outcome: {o.get('status')}" + (f" ({'; '.join(o['reasons'])})"
+                                                     if o.get("reasons") else ""))
     print("\n".join(lines))
+
+
+def _by_side(misses: dict | None) -> str:
+    if not misses:
+        return "0 (lockstep: no deadlines)"
+    return ", ".join(f"{side} {n}" for side, n in misses.items())
+
+
+def _us(p: dict | None, key: str = "p99_us") -> str:
+    value = (p or {}).get(key)
+    return "-" if value is None else f"{value:.0f} us"
 
 
 def _short(value) -> str:

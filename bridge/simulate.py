@@ -134,6 +134,14 @@ class ClosedLoop:
             self.safety_stop = {"k": k, "t_s": t, "reason": reason}
         return reason is not None
 
+    def outcome(self):
+        """The run's :class:`bridge.outcome.RunOutcome` (went safe, incomplete, converged)."""
+        from bridge.outcome import judge
+        stop = self.safety_stop
+        safe = [f"at t = {stop['t_s']:.6g} s (cycle {stop['k']}): {stop['reason']}"] if stop else []
+        short = [f"{self.n} of {self.steps + 1} samples"] if self.n < self.steps + 1 else []
+        return judge(self.valid_series(), self.scenario, went_safe=safe, incomplete=short)
+
     def valid_series(self) -> dict[str, np.ndarray]:
         """The completed rows only (all of them after a full run)."""
         return {k: v[: self.n] for k, v in self.series.items()}
@@ -260,12 +268,12 @@ def run(args: argparse.Namespace) -> int:
         # written also after a crash or Ctrl-C: the rows completed so far are kept
         meta = loop.metadata()
         meta["overrides"] = [i if isinstance(i, str) else i[1] for i in _overrides(args)]
+        outcome = loop.outcome()
+        meta["outcome"] = outcome.as_dict()
         metrics = write_results(out, loop.valid_series(), meta, CSV_ORDER[scenario.family])
     print(f"wrote {out}/result.csv, metrics.json, figures/ ({loop.n} rows, "
-          f"{loop.wall_time_s:.2f} s wall); vm_conditions_ok={metrics['vm_conditions_ok']}")
-    if loop.safety_stop is not None:
-        stop = loop.safety_stop
-        print(f"smc-hil: simulate: went safe at t = {stop['t_s']:.6g} s (cycle {stop['k']}): "
-              f"{stop['reason']}", file=sys.stderr)
-        return exit_codes.WENT_SAFE
-    return exit_codes.OK
+          f"{loop.wall_time_s:.2f} s wall); vm_conditions_ok={metrics['vm_conditions_ok']}; "
+          f"{outcome.status}")
+    if outcome.code != exit_codes.OK:
+        print(outcome.line("simulate"), file=sys.stderr)
+    return outcome.code

@@ -3,7 +3,7 @@ the real commands, short durations. Import the fixtures in the test module that 
 
 import pytest
 
-from smc_hil import REPO_ROOT
+from smc_hil import REPO_ROOT, exit_codes
 from smc_hil.cli import main
 
 #: (subcommand arguments) of each kind of run folder the readers must handle.
@@ -11,6 +11,8 @@ RUNS = {
     "simulate": ["simulate", "--scenario", "cartesian", "--duration", "1.5", "--no-progress"],
     "hil": ["hil", "--duration", "0.5"],
 }
+#: Their exit statuses: 0.5 s of HIL is all transient, and the run says so.
+EXPECTED = {"simulate": exit_codes.OK, "hil": exit_codes.NOT_CONVERGED}
 
 
 def make_run(tmp_path_factory, kind: str):
@@ -18,7 +20,7 @@ def make_run(tmp_path_factory, kind: str):
     out = tmp_path_factory.mktemp(kind)
     with pytest.MonkeyPatch.context() as mp:
         mp.chdir(REPO_ROOT)
-        assert main([*RUNS[kind], "--out", str(out)]) == 0
+        assert main([*RUNS[kind], "--out", str(out)]) == EXPECTED[kind]
     return out
 
 

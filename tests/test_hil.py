@@ -43,7 +43,8 @@ def assert_converging(out: Path) -> None:
 
 def test_lockstep_over_embedded_equals_in_process_loop(tmp_path):
     proc = run_hil(tmp_path, "--duration", "0.5")
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    # 0.5 s is all transient: the run says so (exit 6), the lockstep equality is the subject
+    assert proc.returncode == exit_codes.NOT_CONVERGED, proc.stderr[-2000:]
     assert_equals_simulate(tmp_path, None, 0.5)
     assert_converging(tmp_path)
     metrics = json.loads((tmp_path / "metrics.json").read_text())
@@ -56,7 +57,7 @@ def test_lockstep_with_can_fd_over_embedded_equals_in_process_loop(tmp_path):
     """``bus.fd = true``: the DBC's frames go as CAN FD with bit-rate switch (the hub forwards
     the FD flags), and the run still equals simulate bit for bit."""
     proc = run_hil(tmp_path, "--duration", "0.2", "--set", "bus.fd=true")
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.returncode == exit_codes.NOT_CONVERGED, proc.stderr[-2000:]
     assert_equals_simulate(tmp_path, None, 0.2)
     frames = list(can.BLFReader(str(tmp_path / "trace.blf")))
     assert all(m.is_fd and m.bitrate_switch for m in frames)
@@ -76,7 +77,7 @@ def test_lockstep_over_socketcan_equals_in_process_loop(tmp_path, vcan_channel):
     config = str(Path(cc.DEFAULT_DBC).parent / "vcan.toml")
     proc = run_hil(tmp_path, "--config", config, "--duration", "0.5",
                    "--set", f"bus.channel={vcan_channel}")
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.returncode == exit_codes.NOT_CONVERGED, proc.stderr[-2000:]  # 0.5 s: transient
     assert_equals_simulate(tmp_path, config, 0.5)
     assert_converging(tmp_path)
 

@@ -4,6 +4,7 @@ import json
 
 import pytest
 
+from smc_hil import exit_codes
 from smc_hil.cli import main
 
 
@@ -33,7 +34,7 @@ def test_short_run_writes_csv_metrics_and_figures(tmp_path, capsys):
     out = tmp_path / "run"
     argv = ["simulate", "--scenario", "cartesian", "--duration", "0.2", "--rate", "2000",
             "--set", "suboptimal.V_M1=70", "--out", str(out), "--no-progress"]
-    assert main(argv) == 0
+    assert main(argv) == exit_codes.NOT_CONVERGED  # 0.2 s: the goals' window is all transient
     header = (out / "result.csv").read_text().splitlines()[0].split(",")
     assert header[:11] == ["time", "q1", "q1_ref", "q1_dot", "lambda", "lambda_ref", "u1", "u2",
                            "s1", "s2", "stuck"]
@@ -52,7 +53,7 @@ def test_short_run_writes_csv_metrics_and_figures(tmp_path, capsys):
 def test_drive_scenario_uses_its_own_column_names(tmp_path):
     out = tmp_path / "d"
     assert main(["simulate", "--scenario", "friction-1dof", "--controller", "smc1",
-                 "--duration", "0.1", "--out", str(out), "--no-progress"]) == 0
+                 "--duration", "0.1", "--out", str(out), "--no-progress"]) == exit_codes.NOT_CONVERGED
     header = (out / "result.csv").read_text().splitlines()[0]
     assert header.startswith("time,x1,x1_ref,x2,u,s,stuck")
     assert json.loads((out / "metrics.json").read_text())["controller"] == "smc1"
