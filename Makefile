@@ -66,14 +66,20 @@ MUT_RUN = { $(MUTMUT) run --tests-dir tests/ --paths-to-mutate $(MUT_PATHS_$(1))
             > mutmut-$(1).log; \
             [ $$(( $$? & 1 )) -eq 0 ]; }
 define MUT_SCORE
-import collections, xml.etree.ElementTree as ET
-n, bad = collections.Counter(), collections.Counter()
-for case in ET.parse("mutmut.xml").iter("testcase"):
-    n[case.get("file")] += 1
-    bad[case.get("file")] += case.find("failure") is not None or case.find("error") is not None
-for f in sorted(n) + ["total"]:
-    t, b = (sum(n.values()), sum(bad.values())) if f == "total" else (n[f], bad[f])
-    print(f"{f:28} killed {t - b:4d} of {t:4d}  score {100 * (t - b) / t:5.1f} %")
+# score = killed / tested per file; a timeout counts as a survivor (under load it may be one)
+import collections, sqlite3
+rows = sqlite3.connect(".mutmut-cache").execute(
+    "select f.filename, m.status from Mutant m join Line l on m.line = l.id"
+    " join SourceFile f on l.sourcefile = f.id")
+n = collections.defaultdict(collections.Counter)
+for name, status in rows:
+    n[name][status] += 1
+    n["total"][status] += 1
+for name in sorted(n, key=lambda k: (k == "total", k)):
+    c = n[name]
+    killed, tested = c["ok_killed"] + c["ok_suspicious"], sum(c.values()) - c["untested"]
+    print(f"{name:26} killed {killed:4d} of {tested:4d} tested  score {100 * killed / max(tested, 1):5.1f} %"
+          f"  survived {c['bad_survived']}  timeout {c['bad_timeout']}  untested {c['untested']}")
 endef
 export MUT_SCORE
 
@@ -82,7 +88,7 @@ mutation: $(STAMP)
 	mkdir -p $(MUT_DIR) && tar -c --exclude=./.venv --exclude=./.git --exclude=./runs \
 	    --exclude=./build --exclude='__pycache__' . | tar -x -C $(MUT_DIR)
 	cd $(MUT_DIR) && $(foreach g,$(MUT_GROUPS),$(call MUT_RUN,$(g)) &&) true
-	cd $(MUT_DIR) && $(MUTMUT) junitxml > mutmut.xml && $(abspath $(BIN))/python -c "$$MUT_SCORE"
+	cd $(MUT_DIR) && $(abspath $(BIN))/python -c "$$MUT_SCORE"
 	@echo "survivors: cd $(MUT_DIR) && $(MUTMUT) results; $(MUTMUT) show ID"
 
 clean:
