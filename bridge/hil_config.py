@@ -85,6 +85,16 @@ SCHEMA: Schema = {
     "trace": {
         "format": Field(str, choices=("blf", "asc"), doc="CAN trace written by hil"),
     },
+    "monitor": {  # smc-hil monitor / hil --monitor (bridge/monitor.py): every key optional
+        "refresh_hz": Field(float, lo=10.0, hi=60.0, optional=True, unit="Hz",
+                            doc="page updates per second (absent: 20)"),
+        "window_s": Field(float, lo=0.5, hi=600.0, optional=True, unit="s",
+                          doc="simulated time the plots show (absent: 10)"),
+        "load_window_s": Field(float, lo=0.01, hi=10.0, optional=True, unit="s",
+                               doc="bus load measured per window (absent: 0.1)"),
+        "nice": Field(int, lo=0, hi=19, optional=True,
+                      doc="nice increment of the monitor process (absent: 10)"),
+    },
     "run": {
         "scenario": Field(str, doc="scenario name (hil_configs/scenarios/) or path"),
         "duration_s": Field(float, lo=0.0, lo_open=True, optional=True, unit="s",
