@@ -31,6 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export-fmus": ("fmu_src.export", "write the FMI cross-check layout with reference results"),
     "export": ("bridge.export", "a run's result.csv and CAN trace as MF4 (asammdf), parquet or csv"),
     "report": ("bridge.report", "a run as one self-contained HTML report (figures, goals, timing)"),
+    "monitor": ("bridge.monitor", "live page on 127.0.0.1 of a bus: decoded plots, lateness, load"),
     "cia402-sim": ("bridge.cia402.sim_process",
                    "simulated CiA 402 drives + force sensor around the plant FMU (used by 'hil')"),
     "sweep": ("bridge.sweep.cli", "robustness sweep on Dask: many closed-loop runs to Parquet"),
