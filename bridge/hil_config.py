@@ -44,7 +44,11 @@ SCHEMA: Schema = {
                                "(bridge/transport.py HARDWARE)"),
         "channel": Field(str, doc="socketcan interface, virtual channel name, or the hardware "
                                "interface's channel (PCAN_USBBUS1, 0, /dev/ttyACM0)"),
-        "host": Field(str, choices=("127.0.0.1",), doc="embedded server host (loopback only)"),
+        "host": Field(str, doc="embedded server host: a loopback address unless "
+                               "bus.allow_non_loopback"),
+        "allow_non_loopback": Field(bool, optional=True,
+                                    doc="embedded server may listen on a non-loopback bus.host "
+                                        "(absent: false)"),
         "port": Field(int, lo=0, hi=65535, doc="embedded server TCP port, 0 = hil picks one"),
         "bitrate": Field(int, lo=10_000, hi=1_000_000, unit="bit/s", doc="nominal bit rate"),
         "data_bitrate": Field(int, lo=10_000, hi=8_000_000, unit="bit/s", doc="CAN FD data"),

@@ -15,6 +15,7 @@ errors are re-raised as the small tree below.
 
 from __future__ import annotations
 
+import ipaddress
 import socket
 import subprocess
 import sys
@@ -26,6 +27,7 @@ from typing import Mapping
 
 import can
 
+from bridge.can_hub import is_loopback
 from smc_hil.errors import ConfigError, SmcHilError, UserError
 
 #: Time the embedded server gets to accept connections [s] (generous: slow VMs).
@@ -143,8 +145,9 @@ def open_transport(bus_cfg: Mapping) -> Transport:
             channel = bus_cfg["channel"]
             bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
         elif kind == "embedded":
-            channel = embedded_url(bus_cfg["host"], bus_cfg["port"])
-            bus = can.Bus(interface="remote", channel=channel)
+            channel = embedded_url(bus_cfg["host"], bus_cfg["port"],
+                                   bus_cfg.get("allow_non_loopback", False))
+            bus = _join_embedded(channel)
         elif kind == "socketcan":
             channel = bus_cfg["channel"]
             bus = can.Bus(interface="socketcan", channel=channel, fd=bus_cfg["fd"])
@@ -154,10 +157,21 @@ def open_transport(bus_cfg: Mapping) -> Transport:
         else:
             raise TransportOpenError(f"unknown transport {kind!r} (allowed: {', '.join(TRANSPORTS)})")
     except (can.CanError, OSError, ValueError) as exc:
-        where = embedded_url(bus_cfg["host"], bus_cfg["port"]) if kind == "embedded" \
-            else bus_cfg.get("channel", "")
+        where = bus_cfg.get("channel", "")
         raise TransportOpenError(f"cannot open {kind} bus {where}: {exc}{_hint(kind, exc)}") from exc
     return Transport(bus, kind, channel)
+
+
+def _join_embedded(url: str) -> can.BusABC:
+    """A python-can ``remote`` client joined to the embedded bus at ``url``. Every failure to
+    join (refused connection, a server that is not a CAN hub, a join refused by the hub) is one
+    TransportOpenError naming the URL: python-can-remote's client raises assorted exceptions."""
+    try:
+        return can.Bus(interface="remote", channel=url)
+    except Exception as exc:  # noqa: BLE001 -- AssertionError, AttributeError, WebsocketClosed...
+        text = " ".join(str(exc).split())
+        raise TransportOpenError(f"cannot join embedded bus {url}: {type(exc).__name__}"
+                                 f"{': ' + text if text else ''}") from None
 
 
 def hardware_kwargs(kind: str, bus_cfg: Mapping) -> dict:
@@ -180,8 +194,9 @@ def _open_hardware(kind: str, bus_cfg: Mapping) -> can.BusABC:
 
 
 def check_bus(bus: Mapping, source: str) -> None:
-    """Rules of ``[bus]`` beyond the schema: a hardware channel of the right kind, FD only where
-    the table passes it on."""
+    """Rules of ``[bus]`` beyond the schema: a loopback host unless allowed otherwise, a hardware
+    channel of the right kind, FD only where the table passes it on."""
+    check_host(bus, source)
     kind = bus["transport"]
     if kind not in HARDWARE:
         return
@@ -196,6 +211,21 @@ def check_bus(bus: Mapping, source: str) -> None:
                           "false, or one of " + ", ".join(n for n, h in HARDWARE.items() if h.fd))
 
 
+def check_host(bus: Mapping, source: str) -> None:
+    """``bus.host`` (where the embedded server listens) is a loopback address unless
+    ``bus.allow_non_loopback = true``: these machines, and a HIL bench, allow no other traffic
+    by default."""
+    if bus.get("allow_non_loopback", False):
+        try:
+            ipaddress.ip_address(bus["host"])
+        except ValueError:
+            raise ConfigError(source, "bus.host", f"value {bus['host']!r} is not an IP address",
+                              "an IPv4 or IPv6 address, e.g. 127.0.0.1") from None
+    elif not is_loopback(bus["host"]):
+        raise ConfigError(source, "bus.host", f"value {bus['host']!r} is not a loopback address",
+                          f"{LOOPBACK}, or another address with bus.allow_non_loopback = true")
+
+
 def _hint(kind: str, exc: Exception) -> str:
     """What to do about the commonest failure: a kernel without SocketCAN (errno 97)."""
     if kind == "socketcan" and getattr(exc, "errno", None) == 97:
@@ -204,10 +234,11 @@ def _hint(kind: str, exc: Exception) -> str:
     return ""
 
 
-def embedded_url(host: str, port: int) -> str:
+def embedded_url(host: str, port: int, allow_non_loopback: bool = False) -> str:
     """WebSocket URL of an embedded (python-can-remote) server."""
-    if host != LOOPBACK:
-        raise TransportOpenError(f"embedded bus host {host!r}: only {LOOPBACK} is allowed")
+    if not (allow_non_loopback or is_loopback(host)):
+        raise TransportOpenError(f"embedded bus host {host!r}: only {LOOPBACK} is allowed "
+                                 "(or loopback; another address needs bus.allow_non_loopback)")
     if port <= 0:
         raise TransportOpenError("embedded bus port is 0: 'smc-hil hil' picks one; "
                                  "run the server yourself and pass --set bus.port=N")
@@ -232,23 +263,33 @@ class EmbeddedServer:
     """
 
     def __init__(self, port: int = 0, log_path: Path | None = None, channel: str = "smc_hil",
-                 kind: str = "hub"):
+                 kind: str = "hub", host: str = LOOPBACK, hub_args: tuple[str, ...] = ()):
         if kind not in EMBEDDED_SERVERS:
             raise UserError(f"embedded server {kind!r} (allowed: {', '.join(EMBEDDED_SERVERS)})")
-        self.host, self.port = LOOPBACK, port or free_port()
+        self.host, self.port = host, port or free_port(host)
         self.channel, self.log_path, self.kind = channel, log_path, kind
+        self.hub_args = hub_args if kind == "hub" else ()
         self.proc: subprocess.Popen | None = None
+
+    @classmethod
+    def for_bus(cls, bus_cfg: Mapping, log_path: Path | None = None) -> "EmbeddedServer":
+        """The server a checked ``[bus]`` table asks for (host, port, kind, hub options)."""
+        allow = bus_cfg.get("allow_non_loopback", False)
+        return cls(bus_cfg["port"], log_path, bus_cfg.get("channel", "smc_hil"),
+                   bus_cfg.get("embedded_server", "hub"), bus_cfg["host"],
+                   ("--allow-non-loopback",) if allow else ())
 
     @property
     def url(self) -> str:
-        return embedded_url(self.host, self.port)
+        return embedded_url(self.host, self.port, allow_non_loopback=True)  # checked at start
 
     def start(self) -> "EmbeddedServer":
         """Start the server and wait until it accepts connections."""
         log = open(self.log_path, "wb") if self.log_path else subprocess.DEVNULL
         try:
             self.proc = subprocess.Popen(
-                [sys.executable, *EMBEDDED_SERVERS[self.kind](self.host, self.port, self.channel)],
+                [sys.executable, *EMBEDDED_SERVERS[self.kind](self.host, self.port, self.channel),
+                 *self.hub_args],
                 stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         finally:
             if log is not subprocess.DEVNULL:
