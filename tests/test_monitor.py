@@ -1,0 +1,347 @@
+"""`smc-hil monitor`: decoding (scripted frame transcripts and a real run's trace), the shadow
+controller's s1/s2 against the controller's own, lateness, bus load, E2E rejects, the cia402
+PDOs, the HTTP endpoint, user errors; and the page in headless Chromium against a running
+`hil --monitor` (its latest q1 equals the trace's q1 of that cycle, >= 10 updates/s)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import can
+import pytest
+from fixtures_runs import hil_run  # noqa: F401  (fixture)
+
+from bridge import codec as cc
+from bridge import wire_time
+from bridge.cia402 import od
+from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
+from bridge.e2e import COUNTER_MOD
+from bridge.hil_config import load_hil_config, scenario_overrides
+from bridge.monitor import CYCLE_COLUMNS, Monitor, Store, make_server, page_html, monitor_settings
+from controller.scenario import load_scenario
+from smc_hil import REPO_ROOT
+from smc_hil.cli import main
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+PERIOD_S = 1e-3
+#: Half a step of the DBC's resolutions: a decoded value is the plant's within this.
+HALF_STEP = {"q1": 0.5e-9, "lambda": 1e-7, "u1": 0.5e-4, "u2": 0.5e-4}
+
+
+def monitor_for(config: str | None = None, overrides=()) -> Monitor:
+    cfg = load_hil_config(config, list(overrides))
+    m = Monitor(cfg, load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg)))
+    m.store.cycles = type(m.store.cycles)(maxlen=100_000)  # keep every row of a test
+    return m
+
+
+def rows_of(m: Monitor) -> list[dict]:
+    return [dict(zip(CYCLE_COLUMNS, r)) for r in m.store.cycles]
+
+
+def meas(k: int) -> dict[str, float]:
+    return {"q1": 1e-3 * k, "q1_dot": 0.01, "lambda": 6.0 + 1e-3 * k,
+            "echo_code": 0, "echo_counter": (k - 1) % COUNTER_MOD}
+
+
+def cycle_frames(codec: cc.Codec, k: int, t0: float = 0.0, late_s: float = 0.0,
+                 resp_s: float = 2e-4) -> list[can.Message]:
+    """The frames of cycle k as a plant and controller send them, stamped on the grid."""
+    stamp = t0 + k * PERIOD_S + late_s
+    frames = list(codec.reference_encode_pdu(codec.measurement_pdu, meas(k), counter=k))
+    frames.append(codec.encode(cc.COMMAND, {"u1": 0.5 + 1e-3 * k, "u2": -0.25}, counter=k))
+    for msg, dt in zip(frames, (-1e-5, 0.0, resp_s)):  # the head frame on the grid
+        msg.timestamp = stamp + dt
+    return frames
+
+
+def transcript(n: int, **kw) -> list[can.Message]:
+    codec = cc.Codec()
+    return [f for k in range(n) for f in cycle_frames(codec, k, **kw)]
+
+
+# -- smc-dbc decoding --------------------------------------------------------------------------
+def test_cycle_index_unwraps_past_the_counter():
+    m = monitor_for()
+    m.feed_all(transcript(600))
+    rows = rows_of(m)
+    assert [r["k"] for r in rows] == list(range(600))
+    assert rows[513]["t"] == pytest.approx(0.513, abs=1e-12)
+    assert rows[513]["q1"] == pytest.approx(0.513, abs=HALF_STEP["q1"])
+    assert rows[513]["u1"] == pytest.approx(1.013, abs=HALF_STEP["u1"])
+
+
+def test_corrupted_pdu_is_rejected_counted_and_missing():
+    frames = transcript(300)
+    frames[3 * 7 + 1].data[4] ^= 0x10  # cycle 7's head frame (after its extension)
+    m = monitor_for()
+    m.feed_all(frames)
+    ks = [r["k"] for r in rows_of(m)]
+    assert 7 not in ks and ks[:7] == list(range(7)) and ks[7:9] == [8, 9]
+    assert m.decoder.rejected()["corrupted"] == 1
+    assert m.store.windows[-1][2] == 1  # the rejects plot's running total
+
+
+def test_lateness_against_the_grid_and_command_response():
+    frames = transcript(50, resp_s=3e-4)
+    for msg in frames[3 * 20:3 * 21]:
+        msg.timestamp += 150e-6  # cycle 20 arrives 150 us late
+    m = monitor_for("hil_configs/realtime.toml")
+    m.feed_all(frames)
+    rows = rows_of(m)
+    late = [r["late_us"] for r in rows]
+    assert late[20] == pytest.approx(150.0, abs=1e-3)
+    assert max(abs(v) for i, v in enumerate(late) if i != 20) < 1e-3
+    assert all(r["resp_us"] == pytest.approx(300.0, abs=1e-3) for r in rows)
+
+
+def test_lockstep_has_no_lateness():
+    m = monitor_for()
+    m.feed_all(transcript(5))
+    assert {r["late_us"] for r in rows_of(m)} == {None}
+
+
+def test_bus_load_is_wire_time_over_elapsed_time():
+    m = monitor_for()
+    m.feed_all(transcript(400))  # 0.4 s, 3 classic 8-byte frames per 1 ms
+    loads = [w[1] for w in m.store.windows]
+    expected = 3 * wire_time.frame_time_s(8, 1_000_000) / PERIOD_S
+    assert len(loads) == 3  # windows of 0.1 s closed by the frames after them
+    assert loads == pytest.approx([expected] * 3, rel=0.02)
+    assert m.store.status["rates"]["0x182"] == pytest.approx(1000.0, rel=0.02)
+
+
+def test_row_waits_for_the_command_of_its_cycle():
+    m = monitor_for()
+    codec = cc.Codec()
+    frames = cycle_frames(codec, 0)
+    for msg in frames[:2]:
+        m.feed(msg)
+    assert rows_of(m) == []  # cycle 0's command not seen yet
+    m.feed(frames[2])
+    m.idle()
+    assert rows_of(m)[0]["u1"] == pytest.approx(0.5, abs=HALF_STEP["u1"])
+
+
+def test_monitor_decodes_a_hil_trace_and_its_shadow_equals_the_controller(hil_run):
+    """The real run's trace.blf: q1, lambda within half a codec step of the plant's outputs
+    (result.csv), u1 and s1, s2, q1_ref, lambda_ref as the controller logged them."""
+    m = monitor_for(None, ["run.duration_s=0.5"])
+    m.feed_all(can.BLFReader(str(hil_run / "trace.blf")))
+    rows = {r["k"]: r for r in rows_of(m)}
+    with (hil_run / "result.csv").open() as fh:
+        result = {round(float(r["time"]) / PERIOD_S): r for r in csv.DictReader(fh)}
+    with (hil_run / "controller.csv").open() as fh:
+        ctrl = {int(float(r["k"])): r for r in csv.DictReader(fh)}
+    assert len(rows) >= 500 and set(rows) <= set(ctrl)
+    for k in (0, 1, 137, 256, 499):
+        r = rows[k]
+        assert r["q1"] == pytest.approx(float(result[k]["q1"]), abs=HALF_STEP["q1"])
+        assert r["lambda"] == pytest.approx(float(result[k]["lambda"]), abs=HALF_STEP["lambda"])
+        assert r["u1"] == pytest.approx(float(ctrl[k]["u1_cmd"]), abs=HALF_STEP["u1"])
+        for name in ("s1", "s2", "q1_ref", "lambda_ref"):
+            assert r[name] == float(ctrl[k][name]), (k, name)
+
+
+# -- cia402 ---------------------------------------------------------------------------------------
+def test_cia402_pdos_scaled_by_the_config():
+    m = monitor_for("hil_configs/cia402-sim.toml")
+    cfg = load_hil_config("hil_configs/cia402-sim.toml")
+    c = cfg["cia402"]
+    axes = {n: AxisScaling.from_config(c["drives"][n]) for n in ("x", "y")}
+    alloc, sensor = Allocation(c["allocation"]["gamma"]), SensorScaling(
+        c["sensor"]["counts_per_N"], c["sensor"]["direction"])
+    x, v = 0.0123, 0.004
+    tau = alloc.forces(1.5, -0.7)
+
+    def frame(cob, data, stamp):
+        return can.Message(arbitration_id=cob, data=data, timestamp=stamp, is_extended_id=False)
+
+    frames = []
+    for k in range(3):
+        stamp = k * PERIOD_S
+        frames.append(frame(od.SYNC_COB_ID, bytes([k + 1]), stamp))
+        for name, pos in (("x", x), ("y", 0.2 * x)):
+            nid = c["drives"][name]["node_id"]
+            torque, _ = axes[name].force_to_permille(tau[name])
+            frames.append(frame(od.TPDO1_BASE + nid, (0x27).to_bytes(2, "little") +
+                                torque.to_bytes(2, "little", signed=True), stamp + 1e-4))
+            frames.append(frame(od.TPDO1_BASE + 0x100 + nid,
+                                axes[name].position_to_counts(pos).to_bytes(4, "little", signed=True)
+                                + axes[name].velocity_to_units(v).to_bytes(4, "little", signed=True),
+                                stamp + 1e-4))
+            frames.append(frame(od.RPDO1_BASE + nid, (0x0F).to_bytes(2, "little") +
+                                torque.to_bytes(2, "little", signed=True), stamp + 4e-4))
+        frames.append(frame(od.TPDO1_BASE + c["sensor"]["node_id"],
+                            sensor.force_to_counts(6.0).to_bytes(4, "little", signed=True),
+                            stamp + 1e-4))
+    frames.append(frame(od.TPDO1_BASE + 1, b"\x27", 3e-3))  # a short PDO
+    m.feed_all(frames)
+    rows = rows_of(m)
+    assert [r["k"] for r in rows] == [0, 1]  # row k is complete at SYNC k+1; SYNC 0 releases
+    r = rows[1]
+    assert r["q1"] == pytest.approx(x, abs=2 * axes["x"].m_per_count)
+    assert r["lambda"] == pytest.approx(6.0, abs=1 / c["sensor"]["counts_per_N"])
+    assert (r["u1"], r["u2"]) == pytest.approx((1.5, -0.7), abs=0.02)  # per mille of 10 N
+    assert r["resp_us"] == pytest.approx(400.0, abs=1e-3)
+    assert m.decoder.rejected() == {"short_pdo": 1}
+
+
+# -- the page and its endpoint ------------------------------------------------------------------
+def get(url: str) -> tuple[int, str, bytes]:
+    with urllib.request.urlopen(url, timeout=5) as r:
+        return r.status, r.headers["Content-Type"], r.read()
+
+
+@pytest.fixture
+def served():
+    m = monitor_for()
+    m.feed_all(transcript(30))
+    server = make_server(m.store, page_html(monitor_settings({})), 0)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    yield m, f"http://127.0.0.1:{server.server_address[1]}"
+    server.shutdown()
+    server.server_close()
+
+
+def test_endpoint_returns_only_new_rows(served):
+    m, url = served
+    assert server_host(url) == "127.0.0.1"
+    status, kind, body = get(url + "/data?c=0&w=0")
+    d = json.loads(body)
+    assert (status, kind) == (200, "application/json")
+    assert d["c"] == 30 and [r[0] for r in d["cycles"]] == list(range(30))
+    assert d["latest"]["k"] == 29 and d["latest"]["q1"] == m.store.cycles[-1][2]
+    assert json.loads(get(url + "/data?c=25&w=0")[2])["cycles"][0][0] == 25
+    assert json.loads(get(url + "/data?c=30&w=0")[2])["cycles"] == []
+
+
+def server_host(url: str) -> str:
+    return url.split("//")[1].split(":")[0]
+
+
+def test_page_is_served_and_references_nothing_outside(served):
+    _, url = served
+    status, kind, body = get(url + "/")
+    text = body.decode()
+    assert status == 200 and kind.startswith("text/html")
+    assert '"refresh_hz": 20.0' in text  # settings inlined
+    assert not re.search(r"""(src|href)=["'](?!data:)""", text)
+    assert "http://" not in text and "https://" not in text
+    with pytest.raises(urllib.error.HTTPError, match="404"):
+        get(url + "/other")
+
+
+def test_store_keeps_the_window():
+    store = Store(max_cycles=3, max_windows=2, info={})
+    for k in range(5):
+        store.add_cycle((k,))
+    d = store.since(0, 0)
+    assert d["c"] == 5 and d["cycles"] == [[2], [3], [4]]
+
+
+# -- user errors ----------------------------------------------------------------------------------
+@pytest.mark.parametrize("argv, message", [
+    (["--port", "70000"], "--port 70000: allowed 0 (pick one) to 65535"),
+    ([], "embedded bus port is 0"),
+    (["--set", "monitor.refresh_hz=5"], "monitor.refresh_hz"),
+])
+def test_user_errors_are_one_line(argv, message, capsys):
+    assert main(["monitor", "--config", "hil_configs/default.toml", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+
+
+# -- in a browser, against a running hil --------------------------------------------------------
+@pytest.fixture(scope="module")
+def browser():
+    if not Path(CHROMIUM).exists():
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"{CHROMIUM} missing under CI (.ci/run installs chromium)")
+        pytest.skip(f"{CHROMIUM} missing: apt-get install chromium")
+    from playwright.sync_api import sync_playwright
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+def wait_for_url(err: Path, proc: subprocess.Popen, timeout_s: float = 120.0) -> str:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        found = re.search(r"live monitor at (http://127\.0\.0\.1:\d+/)", err.read_text())
+        if found:
+            return found.group(1)
+        assert proc.poll() is None, err.read_text()
+        time.sleep(0.1)
+    raise AssertionError("hil --monitor printed no URL")
+
+
+def trace_values(trace: Path, k_wanted: int) -> dict:
+    """q1 of cycle ``k_wanted`` and u1 of its command, decoded from the trace (k unwrapped)."""
+    codec = cc.Codec()
+    head, cmd = codec.frame(codec.measurement_pdu).frame_id, codec.frame(cc.COMMAND).frame_id
+    k, out = -1, {}
+    for msg in can.BLFReader(str(trace)):
+        decoded = codec.decode(msg, newest=codec.counter_of(msg))
+        if decoded and msg.arbitration_id == head:
+            k = k + 1 + (codec.counter_of(msg) - k - 1) % COUNTER_MOD
+            if k == k_wanted:
+                out["q1"] = decoded[1]["q1"]
+        elif decoded and msg.arbitration_id == cmd and k == k_wanted:
+            out["u1"] = decoded[1]["u1"]
+        if len(out) == 2 or k > k_wanted:
+            return out
+    return out
+
+
+@pytest.mark.slow
+def test_page_shows_the_running_hil(browser, tmp_path, bridge_leak_check):
+    out, err = tmp_path / "run", tmp_path / "hil.err"
+    with err.open("wb") as fh:
+        proc = subprocess.Popen([sys.executable, "-m", "smc_hil.cli", "hil", "--monitor",
+                                 "--duration", "60", "--out", str(out)], cwd=REPO_ROOT,
+                                stdout=subprocess.DEVNULL, stderr=fh, stdin=subprocess.DEVNULL)
+    try:
+        url = wait_for_url(err, proc)
+        page = browser.new_page(viewport={"width": 1140, "height": 1100})
+        errors, requests = [], []
+        page.on("console", lambda msg: errors.append(msg.text) if msg.type == "error" else None)
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.on("request", lambda r: requests.append(r.url))
+        page.goto(url, wait_until="load")
+        page.wait_for_function("document.getElementById('v-k').textContent !== '-'",
+                               timeout=90_000)
+        before = page.evaluate("window.monitorUpdates")
+        page.wait_for_timeout(2000)
+        updates = page.evaluate("window.monitorUpdates") - before
+        shown = page.evaluate("({k: +document.getElementById('v-k').textContent,"
+                              " q1: +document.getElementById('v-q1').textContent,"
+                              " u1: document.getElementById('v-u1').textContent})")
+        page.screenshot(path=str(tmp_path / "monitor.png"), full_page=True)
+        page.close()
+        assert errors == []
+        assert {r.split("/data")[0].rstrip("/") for r in requests} == {url.rstrip("/")}
+        assert updates >= 20, f"{updates} page updates in 2 s"  # >= 10 Hz
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(120)
+    assert (tmp_path / "monitor.png").stat().st_size > 20_000
+    decoded = trace_values(out / "trace.blf", shown["k"])
+    assert shown["q1"] == pytest.approx(decoded["q1"], abs=HALF_STEP["q1"])
+    if shown["u1"] != "-":
+        assert float(shown["u1"]) == pytest.approx(decoded["u1"], abs=HALF_STEP["u1"])
