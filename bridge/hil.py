@@ -136,7 +136,8 @@ class TraceMonitor(can.Listener):
 class HilRun:
     """One HIL run into ``out``; :meth:`run` returns the exit status."""
 
-    def __init__(self, cfg: dict, out: Path, n_cycles: int, metadata: dict | None = None) -> None:
+    def __init__(self, cfg: dict, out: Path, n_cycles: int, metadata: dict | None = None,
+                 monitor: bool = False) -> None:
         self.cfg, self.out, self.n_cycles = cfg, out, n_cycles
         self.metadata = metadata or {}
         self.state = HilState.INIT
@@ -144,6 +145,7 @@ class HilRun:
         self.server: EmbeddedServer | None = None
         self.signalled: str | None = None
         self.bus_cycles: int | None = None
+        self.monitor, self.monitor_child = monitor, None  # bridge.monitor.MonitorChild
 
     def _on_signal(self, signum, _frame) -> None:
         self.signalled = signal.Signals(signum).name
@@ -160,9 +162,15 @@ class HilRun:
                 if self.cfg["timing"]["mode"] == "realtime":  # before any client connects
                     set_realtime_priority(self.cfg["timing"].get("realtime_priority", 0),
                                           self.server.proc.pid)
+            if self.monitor:  # its own process, a passive listener: `smc-hil monitor`
+                from bridge.monitor import MonitorChild
+                self.monitor_child = MonitorChild.start(self.cfg, self.out)
+                print(f"smc-hil: hil: live monitor at {self.monitor_child.url}", file=sys.stderr)
             status = self._run_with_monitor()
         finally:
             self._stop_children()
+            if self.monitor_child:
+                self.monitor_child.stop()
             if self.server:
                 self.server.stop()
             for s, handler in old.items():
@@ -380,10 +388,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from bridge.hil_config import config_index
     parser.epilog = EPILOG.format(configs=config_index())
     add_run_arguments(parser, "output folder: result.csv, metrics.json, figures/, trace, logs")
+    parser.add_argument("--monitor", action="store_true",
+                        help="also start `smc-hil monitor` on the run's bus (prints its URL)")
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge.fmu_plant import check_parameters
+    from bridge.plant_map import check_plant
     from smc_hil.paths import prepare_out_dir
 
     cfg, scenario = load_run(args)
@@ -392,11 +402,10 @@ def run(args: argparse.Namespace) -> int:
                         f"{cfg['bus']['channel']!r} is a real bus and `hil` would put simulated "
                         "drives on it; against real drives run `smc-hil controller --config "
                         "FILE` (docs/deploying.md)")
-    check_parameters(scenario.model, scenario.run["fmi_version"], scenario.fmu_params(),
-                     scenario.source)
+    check_plant(scenario)
     n_cycles = cycle_count(cfg, scenario)
     out = prepare_out_dir(args.out)
-    run_ = HilRun(cfg, out, n_cycles, scenario_metadata(scenario))
+    run_ = HilRun(cfg, out, n_cycles, scenario_metadata(scenario), monitor=args.monitor)
     status = run_.run()
     report_failures(out)
     print_summary(out)
