@@ -60,11 +60,12 @@ MUT_ARGS_e2e          := tests/test_e2e.py
 MUT_PATHS_codec       := bridge/codec.py
 MUT_ARGS_codec        := tests/test_codec.py tests/test_e2e.py tests/test_codec_mutants.py
 MUTMUT := $(abspath $(BIN))/mutmut
-# $(1) group; mutmut's exit status is a bit set, bit 0 = fatal error (2, 4, 8: survivors etc.)
+# $(1) group. mutmut 2 counts only runner status 1 as "killed": pytest's 2 (a mutant that breaks
+# the import) would pass for a survivor, hence "|| exit 1". mutmut's own exit status is a bit
+# set, bit 0 = fatal error (2, 4, 8: survivors, timeouts, suspicious).
 MUT_RUN = { $(MUTMUT) run --tests-dir tests/ --paths-to-mutate $(MUT_PATHS_$(1)) \
-            --runner "$(abspath $(BIN))/python -m pytest -x -q -p no:cacheprovider $(MUT_ARGS_$(1))" \
-            > mutmut-$(1).log; \
-            [ $$(( $$? & 1 )) -eq 0 ]; }
+            --runner "sh -c '$(abspath $(BIN))/python -m pytest -x -q -p no:cacheprovider \
+            $(MUT_ARGS_$(1)) || exit 1'" > mutmut-$(1).log; [ $$(( $$? & 1 )) -eq 0 ]; }
 define MUT_SCORE
 # score = killed / tested per file; a timeout counts as a survivor (under load it may be one)
 import collections, sqlite3
