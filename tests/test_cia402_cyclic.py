@@ -217,7 +217,10 @@ def test_bcm_sync_producer_every_cycle_is_the_plant_period_it_says(monkeypatch):
     # bus, whose frames come back to the master as the BCM's do to a socketcan raw socket.
     # Whatever SYNCs the loop passes over (counted), the measurement of cycle k is the plant's
     # state at t_k.
-    cfg = hil_cfg(["timing.mode=\"realtime\"", "timing.rate_hz=500.0"])
+    # One process runs master, cell and sender (whose thread catches up in bursts after a
+    # stall): supervision is loosened, a GIL stall must not pass for a lost master.
+    cfg = hil_cfg(["timing.mode=\"realtime\"", "timing.rate_hz=500.0",
+                   "cia402.sim.rpdo_timeout_syncs=1000", "cia402.max_missed_cycles=1000"])
     cfg["cia402"]["sync_producer"] = "bcm"  # schema: socketcan only; the logic is the same
     own_echo = lambda channel: can.Bus(interface="virtual", channel=channel,
                                        receive_own_messages=True)

@@ -136,10 +136,13 @@ def test_killed_controller_is_caught_by_the_drives_heartbeat_consumer(tmp_path):
 
 def test_realtime_over_the_embedded_transport(tmp_path):
     """timing.mode = realtime: every SYNC at an absolute deadline (late ones skip deadlines,
-    never a burst). Loose checks only: the loop converges and the counts add up."""
+    never a burst). Loose checks only: the loop converges and the counts add up. Any share of
+    missed deadlines is allowed here (a shared 2-core machine misses many; hil would exit 5):
+    the timing figures belong to the benchmark, not to a test."""
     proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", "hil", "--config", str(SIM_CONFIG),
-                           "--set", 'timing.mode="realtime"', "--duration", str(DURATION_S),
-                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
+                           "--set", 'timing.mode="realtime"', "--set", "timing.max_miss_fraction=1.0",
+                           "--duration", str(DURATION_S), "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     m = json.loads((tmp_path / "metrics.json").read_text())
     stats = json.loads((tmp_path / "controller_stats.json").read_text())["cia402"]
@@ -147,5 +150,10 @@ def test_realtime_over_the_embedded_transport(tmp_path):
     assert stats["cycles"] == round(DURATION_S * 1000)
     assert 0 <= stats["deadline_misses"] < stats["cycles"]
     assert stats["sync_lateness_us"]["p50_us"] is not None
+    # every SYNC the master counted is one the simulated cell saw (the shutdown walk's SYNCs
+    # come after the master's report: at most max_state_syncs more)
+    plant = json.loads((tmp_path / "plant_stats.json").read_text())
+    assert 0 <= plant["syncs"] - stats["syncs"] <= hil_cfg()["cia402"]["max_state_syncs"]
+    assert stats["missing_tpdos"] >= stats["missed_cycles"]
     assert abs(m["final_q1"] - m["final_q1_ref"]) < 1e-3
     assert abs(m["final_lambda"] - 6.0) < 0.1

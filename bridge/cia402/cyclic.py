@@ -19,7 +19,9 @@ answer it could not send in time (see docs/deploying.md). One handler per COB-ID
 sensor's own frame is a TPDO like the drives', decoded and counted in one place.
 
 SYNC producer. ``"loop"``: this loop sends every SYNC (paced by the caller). ``"bcm"``
-(socketcan): the kernel's broadcast manager sends them (python-can ``send_periodic``, one task
+(socketcan), from :meth:`CyclicMaster.use_bcm` on (the control cycles; the state walks keep
+loop SYNCs, so that the SYNC that enabled the drives -- t0 -- is known exactly): the kernel's
+broadcast manager sends them (python-can ``send_periodic``, one task
 holding the SYNC of every counter value, one frame per period); the frames come back to this
 loop's raw socket (CAN loopback) and each one opens its window at its kernel time stamp. When
 several are found waiting, the newest counts and the others were passed over (the plant stepped
@@ -64,11 +66,11 @@ class CyclicMaster:
     """SYNC producer and TPDO consumer of one master on ``network``'s bus (module doc)."""
 
     def __init__(self, network: canopen.Network, window_s: float, counter_overflow: int,
-                 producer: str = "loop", period_s: float | None = None) -> None:
+                 period_s: float | None = None) -> None:
         self.network = network
         self.window_s = window_s
         self.counter_overflow = counter_overflow
-        self.producer, self.period_s = producer, period_s
+        self.producer, self.period_s = "loop", period_s
         self._bcm_task = None
         self._bcm_origin: float | None = None
         self._waiting: list[can.Message] = []  # bcm: SYNCs read while a window was open
@@ -135,7 +137,13 @@ class CyclicMaster:
                               is_extended_id=False) for c in counters]
         self._bcm_task = self.network.bus.send_periodic(frames, self.period_s)
 
+    def use_bcm(self) -> None:
+        """From the next SYNC on, the kernel's broadcast manager sends them (module doc)."""
+        self.producer = "bcm"
+
     def stop_producer(self) -> None:
+        """Back to loop SYNCs (the shutdown walk): the broadcast manager's task stops."""
+        self.producer = "loop"
         if self._bcm_task is not None:
             self._bcm_task.stop()
             self._bcm_task = None

@@ -4,7 +4,8 @@ Registered in :data:`bridge.hil_config.PROTOCOLS`; implements :class:`bridge.pla
 The master is the SYNC producer: ``wait_cycle`` sends the SYNC of cycle k and returns the TPDO
 measurement. ``lockstep``: every SYNC goes out at once (paced by the TPDO answers). ``realtime``:
 every SYNC -- bring-up, cycles, quick-stop ramp, shutdown -- goes out at the next absolute
-deadline start + d / rate (:class:`bridge.lifecycle.Pacer`: sleep, then spin ``timing.spin_s``);
+deadline start + d / rate (:class:`bridge.cycle_engine.CycleEngine`: sleep, then spin
+``timing.spin_s``; with ``cia402.sync_producer = "bcm"`` the kernel sends them instead);
 a SYNC late by whole periods skips those deadlines (counted in ``deadline_misses``, never a
 burst of SYNCs), and the cycle index k counts SYNCs, not deadlines: the simulated plant steps one
 period per SYNC, so t_k = k / rate stays its time (on real drives a skipped deadline stretches
@@ -25,12 +26,16 @@ from bridge.cia402.cyclic import CyclicError
 from bridge.cia402.master import FAULT_STATES, Cia402Link, DriveError
 from bridge.cia402.network import close_network, open_network
 from bridge.safety import SafetyMonitor
-from bridge.lifecycle import Pacer, percentiles_us
+from bridge.cycle_engine import CycleEngine
+from bridge.lifecycle import percentiles_us
 from bridge.plant_link import Cycle, PlantFinished
 from bridge.transport import open_transport
 from smc_hil.errors import ConfigError, UserError
 
 log = logging.getLogger(__name__)
+
+#: SYNCs beyond the run's cycles whose lateness is kept: bring-up, quick-stop ramp, shutdown.
+SYNC_MARGIN = 2000
 
 
 def n_cycles(cfg: dict) -> int:
@@ -68,10 +73,10 @@ class Cia402PlantLink:
         self.recoveries: list[str] = []
         self.enabled = self._started = False
         self.n_cycles = n_cycles(cfg)
-        self.pacer: Pacer | None = None
+        self.engine: CycleEngine | None = None  # realtime, loop producer: the SYNC deadlines
+        self._cycles_from: tuple[int, ...] | None = None
+        self._cycles_to: tuple[int, ...] | None = None
         self._deadline = 0
-        self.sync_misses = 0     # SYNCs sent a whole period or more after their deadline
-        self.skipped_cycles = 0  # deadlines skipped for them (never a burst of SYNCs)
 
     # -- PlantLink ---------------------------------------------------------------------------
     def open(self) -> None:
@@ -82,12 +87,10 @@ class Cia402PlantLink:
 
     def _pace(self) -> None:
         """Realtime: wait for the next SYNC deadline; skip those already missed (module doc)."""
-        if self.pacer is None:  # the first SYNC (after the SDO configuration) is deadline 0
-            self.pacer = Pacer(self.period_s, self.cfg["timing"]["spin_s"])
-        skipped = self.pacer.wait(self._deadline)
-        self.sync_misses += skipped > 0
-        self.skipped_cycles += skipped
-        self._deadline += 1 + skipped
+        if self.engine is None:  # the first SYNC (after the SDO configuration) is deadline 0
+            self.engine = CycleEngine.from_config(self.cfg, self.n_cycles + SYNC_MARGIN)
+            self.engine.start()
+        self._deadline += 1 + self.engine.wait(self._deadline)
 
     def _bring_up(self, timeout_s: float) -> None:
         """First cycle: wait for the nodes, configure them, enable (or, dry run, only read)."""
@@ -104,6 +107,7 @@ class Cia402PlantLink:
         except (DriveError, CyclicError) as exc:
             raise UserError(f"CiA 402 bring-up failed: {exc}") from None
         self._pending = Cycle(0, 0.0, meas, time.perf_counter_ns())
+        self._cycles_from = self._counts()  # the timing report covers the control cycles only
 
     def wait_cycle(self, timeout_s: float) -> Cycle | None:
         if self.stop_reason is not None:
@@ -127,6 +131,7 @@ class Cia402PlantLink:
         # t_k stays the plant's time.
         self.k += self.link.cyclic.stats.syncs - syncs_before
         if self.k >= self.n_cycles:  # u_{n-1} applied, the plant is at t_n: the run is done
+            self._end_cycles()
             raise PlantFinished(self.k)
         if not complete:
             return self._lost()
@@ -192,21 +197,41 @@ class Cia402PlantLink:
             "round_trip_us": percentiles_us(self.link.cyclic.stats.round_trip_ns) if self.link else None,
         }}
 
+    def _counts(self) -> tuple[int, ...]:
+        """SYNC accounting so far: the engine's on_time, late, skipped, lateness samples; the
+        bcm SYNCs passed over and phase samples."""
+        e, st = self.engine, self.link.cyclic.stats
+        return ((e.on_time, e.late, e.skipped, e.n_woken) if e else (0, 0, 0, 0)) + \
+            (st.passed_over, len(st.sync_phase_ns))
+
+    def _end_cycles(self) -> None:
+        """The control cycles are over (done, halted, closing): freeze their SYNC accounting
+        (quick-stop ramp and shutdown SYNCs are not control deadlines)."""
+        if self._cycles_from is not None and self._cycles_to is None:
+            self._cycles_to = self._counts()
+
     def _sync_timing(self) -> dict:
-        """loop: the SYNCs' lateness against their deadlines, SYNCs a period or more late and
-        the deadlines they skipped; bcm: the kernel SYNC's phase against the ideal grid and the
-        SYNCs this loop passed over."""
+        """Over the control cycles (bring-up and shutdown excluded). loop: the SYNCs' lateness
+        against their deadlines and the deadline misses of the cycle engine (late SYNCs plus
+        skipped deadlines) of ``deadlines`` in all; bcm: the kernel SYNC's phase against the
+        ideal grid, the SYNCs this loop passed over."""
+        if self._cycles_from is None:
+            return {"sync_producer": "bcm" if self.bcm else "loop", "deadline_misses": 0,
+                    "skipped_cycles": 0, "deadlines": 0, "sync_lateness_us": percentiles_us([])}
+        a, b = self._cycles_from, self._cycles_to or self._counts()
+        on_time, late, skipped = (b[i] - a[i] for i in range(3))
         if self.bcm:
-            stats = self.link.cyclic.stats if self.link else None
-            return {"sync_producer": "bcm",
-                    "deadline_misses": stats.passed_over if stats else 0,
-                    "skipped_cycles": stats.passed_over if stats else 0,
-                    "sync_lateness_us": percentiles_us(stats.sync_phase_ns if stats else [])}
-        return {"sync_producer": "loop", "deadline_misses": self.sync_misses,
-                "skipped_cycles": self.skipped_cycles,
-                "sync_lateness_us": percentiles_us(self.pacer.lateness_ns) if self.pacer else None}
+            phase = self.link.cyclic.stats.sync_phase_ns[a[5]:b[5]]
+            return {"sync_producer": "bcm", "deadline_misses": b[4] - a[4],
+                    "skipped_cycles": b[4] - a[4], "deadlines": b[5] - a[5],
+                    "sync_lateness_us": percentiles_us(phase)}
+        lateness = self.engine.lateness_ns()[a[3]:b[3]] if self.engine else []
+        return {"sync_producer": "loop", "deadline_misses": late + skipped, "sync_late": late,
+                "skipped_cycles": skipped, "deadlines": on_time + late + skipped,
+                "sync_lateness_us": percentiles_us(lateness)}
 
     def close(self) -> None:
+        self._end_cycles()
         try:
             if self.link is not None and self.enabled:
                 self.enabled = False
@@ -214,7 +239,10 @@ class Cia402PlantLink:
         except DriveError as exc:
             log.warning("shutdown: %s", exc)
         finally:
+            if self.engine is not None:
+                self.engine.stop()  # the collector as it was before the first SYNC
             if self.link is not None:
+                self.link.cyclic.stop_producer()
                 self.link.stop_heartbeat()
             if self.network is not None:
                 close_network(self.network)
@@ -260,6 +288,7 @@ class Cia402PlantLink:
     def _halt(self, reason: str) -> None:
         """Quick stop every drive and remember why (the run then ends)."""
         self.stop_reason = reason
+        self._end_cycles()
         log.error("CiA 402: quick stop: %s", reason)
         try:
             self.link.quick_stop()

@@ -259,8 +259,8 @@ class Cia402Link:
         self.events = LinkEvents()
         self.clamps = 0
         self.controlword = State402.CW_DISABLE_VOLTAGE
-        producer = cfg.get("sync_producer", "loop")
-        realtime = pace is not None or producer == "bcm"
+        self.bcm = cfg.get("sync_producer", "loop") == "bcm"
+        realtime = pace is not None or self.bcm
         window_s = sync_window_s(cfg, period_s, realtime)
         # 0x1007 only when the window is configured: a node's own window would also bind the
         # state walks, which tolerate slow answers (below).
@@ -271,7 +271,7 @@ class Cia402Link:
         #: a late statusword there only slows the walk, it is never a plant period's measurement.
         self.state_window_s = cfg["tpdo_timeout_s"]
         self.cyclic = CyclicMaster(network, window_s, cfg.get("sync_counter_overflow", 0),
-                                   producer, period_s)
+                                   period_s)
         self._last_permille = self._each(0)
         self._heartbeat = None
         for drive in self.drives.values():
@@ -388,6 +388,8 @@ class Cia402Link:
         if not_enabled:
             raise DriveError(f"drives not in OPERATION ENABLED after enable: {not_enabled}")
         self.controlword = CW_ENABLE
+        if self.bcm:  # t0 known: from here the kernel sends the SYNCs
+            self.cyclic.use_bcm()
         return self.measurement()
 
     def read_only(self) -> dict[str, float]:
@@ -480,12 +482,12 @@ class Cia402Link:
 
     def stop(self) -> None:
         """Down to SWITCH ON DISABLED, then NMT pre-operational (no more TPDOs)."""
+        self.cyclic.stop_producer()  # the shutdown walk on loop SYNCs, as the bring-up
         try:
             self.transition("SWITCH ON DISABLED")
         finally:
             self.network.nmt.state = "PRE-OPERATIONAL"  # first: then the drives stop consuming
             self.stop_heartbeat()
-            self.cyclic.stop_producer()
 
 
 def target_cw(state: str) -> int:

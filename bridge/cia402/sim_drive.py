@@ -35,7 +35,7 @@ import logging
 import struct
 import threading
 import time
-from typing import Mapping, Protocol
+from typing import Callable, Mapping, Protocol
 
 import canopen
 
@@ -141,21 +141,15 @@ class _SimNode:
             return
         self.node.set_data(index, subindex, self._entry(index, subindex).encode_raw(value))
 
-    def send_tpdos(self, answer: bool = True) -> None:
-        """Send every valid synchronous TPDO whose transmission type divides the SYNC count
-        (``answer`` false: this SYNC's answer is withheld, the count goes on)."""
+    def tpdo_frames(self) -> list[tuple[int, bytes]]:
+        """(COB-ID, data) of every valid synchronous TPDO whose transmission type divides the
+        SYNC count; the cell sends them (or withholds them)."""
         if self.node.nmt.state != "OPERATIONAL":
-            return
+            return []
         self._sync_count += 1
-        if not answer:
-            return
         values = self.cyclic
-        for codec, kind in self.tpdos:
-            if not 1 <= kind <= 240 or self._sync_count % kind:
-                continue
-            data = codec.pack(*[values[entry] for entry in codec.entries])
-            self.network.bus.send(can.Message(arbitration_id=codec.cob_id, data=data,
-                                              is_extended_id=False))
+        return [(codec.cob_id, codec.pack(*[values[entry] for entry in codec.entries]))
+                for codec, kind in self.tpdos if 1 <= kind <= 240 and not self._sync_count % kind]
 
 
 class SimDrive(_SimNode):
@@ -286,13 +280,14 @@ class SimDrive(_SimNode):
             self.put(0x1001, 0)
             self.node.emcy.reset()
 
-    def publish(self, position_m: float, velocity_m_s: float, torque_permille: int,
-                answer: bool = True) -> None:
+    def publish(self, position_m: float, velocity_m_s: float,
+                torque_permille: int) -> list[tuple[int, bytes]]:
+        """The sampled values into the dictionary; the TPDO frames that carry them."""
         self.put(0x6041, self.machine.statusword)
         self.put(0x6064, self.scaling.position_to_counts(position_m))
         self.put(0x606C, self.scaling.velocity_to_units(velocity_m_s))
         self.put(0x6077, torque_permille)
-        self.send_tpdos(answer)
+        return self.tpdo_frames()
 
 
 class SimForceSensor(_SimNode):
@@ -304,14 +299,13 @@ class SimForceSensor(_SimNode):
         self.scaling = scaling
         self.frame_cob_id = frame_cob_id
 
-    def publish(self, force_N: float, answer: bool = True) -> None:
+    def publish(self, force_N: float) -> list[tuple[int, bytes]]:
         counts = self.scaling.force_to_counts(force_N)
         self.put(odefs.FORCE_OBJECT, counts)
         if self.frame_cob_id is None:
-            self.send_tpdos(answer)
-        elif answer:  # own frame: INTEGER32 little endian in bytes 0-3, sent on every SYNC
-            self.network.bus.send(can.Message(arbitration_id=self.frame_cob_id,
-                                              data=struct.pack("<i", counts), is_extended_id=False))
+            return self.tpdo_frames()
+        # own frame: INTEGER32 little endian in bytes 0-3, sent on every SYNC
+        return [(self.frame_cob_id, struct.pack("<i", counts))]
 
 
 class SimCell:
@@ -336,20 +330,25 @@ class SimCell:
         self._next_check = 0.0
         self._closed = threading.Event()
         self._thread: threading.Thread | None = None
+        self._backlog: list[can.Message] = []  # frames read while answering, handled next
+        #: called once the SYNCs of a batch are answered (realtime: the cycle engine's slack)
+        self.slack: Callable[[], None] | None = None
 
     # -- the cell's loop ---------------------------------------------------------------------
     def poll(self, timeout_s: float) -> None:
         """One turn of the loop: wait up to ``timeout_s`` [s] for a frame, take what else is
         waiting, handle it all in bus order; check the master's heartbeat."""
         bus = self.network.bus
-        batch: list[can.Message] = []
-        msg = bus.recv(timeout_s)
+        batch, self._backlog = self._backlog, []
+        msg = bus.recv(0 if batch else timeout_s)
         while msg is not None:
             batch.append(msg)
             msg = bus.recv(0) if len(batch) < MAX_BATCH else None
         syncs = [i for i, m in enumerate(batch) if m.arbitration_id == SYNC_COB_ID]
         for i, m in enumerate(batch):
             self._dispatch(m, newest=bool(syncs) and i == syncs[-1])
+        if syncs and self.slack is not None:
+            self.slack()
         now = time.monotonic()
         if now >= self._next_check:
             self._next_check = now + HEARTBEAT_POLL_S
@@ -424,9 +423,7 @@ class SimCell:
         self._inject_faults()
         if not self.released and all(d.machine.state == sm.ENABLED for d in self.drives.values()):
             self.released = True  # brakes open: the plant starts at t0 = 0 on this SYNC
-        answer = newest and self._in_window(sync)
-        self.withheld += not answer
-        self._publish(torque, answer)
+        self._publish(torque, newest and self._in_window(sync))
 
     def _row(self) -> dict[str, float]:
         """Row k as in every plant.csv: y(t_k) and the u1, u2 [N] that act over [t_k, t_k+1)."""
@@ -456,6 +453,22 @@ class SimCell:
         # Torque actual 0x6077 is what the drive applied over the step that just ended.
         y = self.plant.outputs()
         gamma = self.allocation.gamma
-        self.drives["x"].publish(y["q1"], y["q1_dot"], torque["x"], answer)
-        self.drives["y"].publish(y["q2"], gamma * y["q1_dot"], torque["y"], answer)
-        self.sensor.publish(y["lambda"], answer)
+        frames = [*self.drives["x"].publish(y["q1"], y["q1_dot"], torque["x"]),
+                  *self.drives["y"].publish(y["q2"], gamma * y["q1_dot"], torque["y"]),
+                  *self.sensor.publish(y["lambda"])]
+        if not answer:
+            self.withheld += 1
+            return
+        for cob_id, data in frames:
+            if self._newer_sync_waiting():  # the rest would pass for the newer SYNC's answer
+                self.withheld += 1
+                return
+            self.network.bus.send(can.Message(arbitration_id=cob_id, data=data,
+                                              is_extended_id=False))
+
+    def _newer_sync_waiting(self) -> bool:
+        """Take what has arrived since the batch (handled next, in order): a SYNC among it?"""
+        bus, backlog = self.network.bus, self._backlog
+        while len(backlog) < MAX_BATCH and (msg := bus.recv(0)) is not None:
+            backlog.append(msg)
+        return any(m.arbitration_id == SYNC_COB_ID for m in backlog)

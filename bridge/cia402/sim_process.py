@@ -17,6 +17,7 @@ import time
 from bridge.cia402.network import close_network, open_network
 from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
 from bridge.cia402.sim_drive import HEARTBEAT_POLL_S, SimCell, SimDrive, SimForceSensor
+from bridge.cycle_engine import CycleEngine, RealtimeSettings, apply_settings
 from bridge.hil_config import add_run_arguments, load_run
 from smc_hil.paths import prepare_out_dir
 from bridge.lifecycle import RowLog, StopFlag, write_json
@@ -91,11 +92,15 @@ def run(args: argparse.Namespace) -> int:
     stop = StopFlag()
     with make_plant(scenario) as plant:
         network = open_network(open_transport(cfg["bus"]).bus, notifier=False)
-        cell = None
+        cell, engine, realtime = None, None, []
         try:
             cell = build_cell(network, cfg, plant, scenario.fmu_params()["gamma"])
+            if cfg["timing"]["mode"] == "realtime":
+                engine = _realtime(cfg, cell, realtime)
             why = serve(cell, stop)
         finally:
+            if engine is not None:
+                engine.stop()
             if cell is not None:
                 cell.close()
             close_network(network)
@@ -107,10 +112,22 @@ def run(args: argparse.Namespace) -> int:
         log.close()
     write_json(out / "plant_stats.json", {
         "cycles": cell.k, "syncs": cell.syncs, "ended": why,
-        "sync_gaps": cell.sync_gaps, "tpdos_withheld": cell.withheld,
+        "sync_gaps": cell.sync_gaps, "tpdos_withheld": cell.withheld, "realtime": realtime,
         "drive_states": {n: d.machine.state for n, d in cell.drives.items()},
         "reactions": cell.reactions})
     return 0
+
+
+def _realtime(cfg: dict, cell: SimCell, record: list) -> CycleEngine:
+    """Realtime: the process's settings from ``[timing]`` (SCHED_FIFO, mlockall, affinity; each
+    falls back with an entry in ``record``) and the cycle engine's collector policy: frozen
+    after set-up, off in the loop, the young generation collected once a SYNC is answered."""
+    apply_settings(RealtimeSettings.from_timing(cfg["timing"]),
+                   lambda kind, **data: record.append({"event": kind, **data}))
+    engine = CycleEngine.from_config(cfg, 1)  # paced by SYNC: only the collector policy
+    engine.start()
+    cell.slack = engine.slack
+    return engine
 
 
 def main() -> int:
