@@ -55,14 +55,27 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _scenario(args: argparse.Namespace) -> None:
-    from controller.scenario import SCHEMAS, conditions_summary, load_scenario
+    from controller.scenario import conditions_summary, load_scenario
     sc = load_scenario(args.file, args.set)
     print(f"# {sc.source} (scenario, resolved)")
-    for line in describe(sc.data, SCHEMAS[sc.family]):
+    for line in describe(sc.data, sc.schema):
         print(line)
+    if sc.plant_fmu is not None:
+        print(_plant_fmu_note(sc))
     cond = conditions_summary(sc)
     print(f"# vm_conditions_ok = {cond['vm_conditions_ok']} (" + ", ".join(
         f"{k} {v:.4g}" for k, v in cond.items() if k.endswith("vm_min") and v is not None) + ")")
+
+
+def _plant_fmu_note(sc) -> str:
+    """The [plant_fmu] map checked against its FMU, or why it cannot be yet (not built)."""
+    from bridge.plant_map import check_map
+    path = sc.plant_fmu_file()
+    if not path.is_file():
+        return f"# plant_fmu: {path} does not exist yet: its map is checked when a run loads it"
+    names = check_map(sc, path)
+    return f"# plant_fmu: {path}: map ok (" + ", ".join(
+        f"{c} = {f}" for c, f in names.items() if f is not None) + ")"
 
 
 def _export_fmus(args: argparse.Namespace) -> None:
@@ -94,8 +107,8 @@ def cycle_frames(codec: cc.Codec) -> tuple[str, ...]:
 def bus_load_line(cfg: dict) -> str:
     """One line: frames per cycle and their share of the period at the configured bit rates.
 
-    Raises ConfigError for a realtime config whose frames (worst-case stuffing) do not fit the
-    period: the bus could not carry them, whatever the transport.
+    Raises ConfigError for a realtime smc-dbc config whose frames (worst-case stuffing) do not
+    fit the period: the bus could not carry them, whatever the transport.
     """
     bus, rate = cfg["bus"], cfg["timing"]["rate_hz"]
     codec = cc.Codec(cfg["_dbc_path"], fd=bus["fd"])
@@ -103,7 +116,8 @@ def bus_load_line(cfg: dict) -> str:
     data_rate = bus["data_bitrate"] if bus["fd"] else 0
     lo, hi = (cc.cycle_time_s(codec, frames, bus["bitrate"], data_rate, s) for s in (False, True))
     rates = f"{bus['bitrate']}/{data_rate} bit/s FD" if bus["fd"] else f"{bus['bitrate']} bit/s"
-    if cfg["timing"]["mode"] == "realtime" and hi * rate > 1.0:
+    realtime_dbc = cfg["timing"]["mode"] == "realtime" and bus["protocol"] == "smc-dbc"
+    if realtime_dbc and hi * rate > 1.0:
         raise ConfigError(cfg["_source"], "timing.rate_hz",
                           f"{rate:g} Hz: the {len(frames)} frames of a cycle need "
                           f"{lo * 1e6:.0f}-{hi * 1e6:.0f} us at {rates}, more than the "
