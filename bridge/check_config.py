@@ -55,14 +55,27 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _scenario(args: argparse.Namespace) -> None:
-    from controller.scenario import SCHEMAS, conditions_summary, load_scenario
+    from controller.scenario import conditions_summary, load_scenario
     sc = load_scenario(args.file, args.set)
     print(f"# {sc.source} (scenario, resolved)")
-    for line in describe(sc.data, SCHEMAS[sc.family]):
+    for line in describe(sc.data, sc.schema):
         print(line)
+    if sc.plant_fmu is not None:
+        print(_plant_fmu_note(sc))
     cond = conditions_summary(sc)
     print(f"# vm_conditions_ok = {cond['vm_conditions_ok']} (" + ", ".join(
         f"{k} {v:.4g}" for k, v in cond.items() if k.endswith("vm_min") and v is not None) + ")")
+
+
+def _plant_fmu_note(sc) -> str:
+    """The [plant_fmu] map checked against its FMU, or why it cannot be yet (not built)."""
+    from bridge.plant_map import check_map
+    path = sc.plant_fmu_file()
+    if not path.is_file():
+        return f"# plant_fmu: {path} does not exist yet: its map is checked when a run loads it"
+    names = check_map(sc, path)
+    return f"# plant_fmu: {path}: map ok (" + ", ".join(
+        f"{c} = {f}" for c, f in names.items() if f is not None) + ")"
 
 
 def _export_fmus(args: argparse.Namespace) -> None:

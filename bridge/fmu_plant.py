@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import math
 import os
 import shutil
 import tempfile
@@ -39,6 +40,8 @@ def _status_name(status: int) -> str:
     return _STATUS[status] if 0 <= status < len(_STATUS) else str(status)
 _libc = ctypes.CDLL(None)
 UNZIP_PREFIX = "smc_fmu_"
+#: Log lines an instance keeps (a chatty FMU with logging on must not grow memory without end).
+MAX_MESSAGES = 1000
 
 
 def _namespace_tag() -> str:
@@ -118,10 +121,16 @@ class FmuPlant:
     params : parameter name -> value in SI units (e.g. ``{"m1": 1.5}`` [kg]); set before
         initialization, checked by the FMU at exit of initialization mode.
     fmu_path : use this ``.fmu`` instead of the cached build from ``fmu_src.build.ensure_fmu``.
+    names : the controller's names of the FMU's variables (controller name -> FMU variable
+        name, ``None``: the FMU has none, the output reads NaN); inputs, outputs and the dicts
+        of :meth:`step`/:meth:`outputs` then use the controller's names, and only the mapped
+        variables. Default: the FMU's own names, all its inputs and outputs.
+    logging_on : instantiate with logging on (FMUs that log nothing otherwise, even errors).
     """
 
     def __init__(self, model: str, fmi_version: str = "2.0", params: Mapping[str, float] = {},
-                 fmu_path: str | Path | None = None) -> None:
+                 fmu_path: str | Path | None = None, names: Mapping[str, str | None] | None = None,
+                 logging_on: bool = False) -> None:
         if fmu_path is None:
             from fmu_src.build import ensure_fmu
             fmu_path = ensure_fmu(model, fmi_version)
@@ -132,19 +141,19 @@ class FmuPlant:
             raise UserError(f"{fmu_path}: FMI version is {md.fmiVersion}, expected {fmi_version}")
         variables = {v.name: v for v in md.modelVariables}
         self._vr = {name: v.valueReference for name, v in variables.items()}
-        self.input_names = tuple(v.name for v in md.modelVariables if v.causality == "input")
-        self.output_names = tuple(v.name for v in md.modelVariables if v.causality == "output")
+        self._logging_on = logging_on
+        in_vars, out_vars = self._bind_names(md, names)
         self._params = dict(params)
         parameters = {v.name for v in md.modelVariables if v.causality == "parameter"}
         unknown = sorted(set(self._params) - parameters)
         if unknown:
             raise UserError(f"{model}: unknown parameter(s) {', '.join(unknown)} "
                             f"(allowed: {', '.join(sorted(parameters))})")
-        self._in_vr = (ctypes.c_uint * len(self.input_names))(*[self._vr[n] for n in self.input_names])
-        self._in_val = (ctypes.c_double * len(self.input_names))()
+        self._in_vr = (ctypes.c_uint * len(in_vars))(*[self._vr[n] for n in in_vars])
+        self._in_val = (ctypes.c_double * len(in_vars))()
         self._in_index = {n: i for i, n in enumerate(self.input_names)}
-        self._out_vr = (ctypes.c_uint * len(self.output_names))(*[self._vr[n] for n in self.output_names])
-        self._out_val = (ctypes.c_double * len(self.output_names))()
+        self._out_vr = (ctypes.c_uint * len(out_vars))(*[self._vr[n] for n in out_vars])
+        self._out_val = (ctypes.c_double * len(out_vars))()
         sweep_orphans()
         self._unzip = tempfile.mkdtemp(prefix=unzip_prefix())
         # Runs on close(), on garbage collection and at interpreter exit (atexit), whichever
@@ -165,9 +174,26 @@ class FmuPlant:
         self._initialized = False
         OPEN_PLANTS.add(self)
 
+    def _bind_names(self, md, names: Mapping[str, str | None] | None) -> tuple[list[str], list[str]]:
+        """Set input_names/output_names (and the NaN outputs); return the FMU variables of the
+        inputs and of the read outputs, in that order."""
+        fmu_in = [v.name for v in md.modelVariables if v.causality == "input"]
+        fmu_out = [v.name for v in md.modelVariables if v.causality == "output"]
+        if names is None:
+            self.input_names, self._out_keys, self._absent = tuple(fmu_in), tuple(fmu_out), {}
+            self.output_names = self._out_keys
+            return fmu_in, fmu_out
+        self.input_names = tuple(n for n, v in names.items() if v in fmu_in)
+        self._out_keys = tuple(n for n, v in names.items() if v in fmu_out)
+        self._absent = {n: math.nan for n, v in names.items() if v is None}
+        self.output_names = self._out_keys + tuple(self._absent)
+        return [names[n] for n in self.input_names], [names[n] for n in self._out_keys]
+
     # ---- life cycle ----------------------------------------------------------------------
 
     def _log(self, status: int, message: bytes) -> None:
+        if len(self.messages) >= MAX_MESSAGES:
+            del self.messages[: MAX_MESSAGES // 2]
         self.messages.append(f"[{_status_name(status)}] {message.decode(errors='replace')}")
 
     def _log2(self, env, name, status, category, message) -> None:
@@ -189,13 +215,13 @@ class FmuPlant:
             cb.freeMemory = fmi2CallbackFreeMemoryTYPE(_libc.free)
             addLoggerProxy(ctypes.byref(cb))
             self._callbacks = cb
-            self._guarded(lambda: f.instantiate(callbacks=cb))
+            self._guarded(lambda: f.instantiate(callbacks=cb, loggingOn=self._logging_on))
             self._component = f.component
             self._guarded(lambda: f.setupExperiment(startTime=start_time))
             self._guarded(f.enterInitializationMode)
         else:
             self._logger = fmi3LogMessageCallback(self._log3)
-            self._guarded(lambda: f.instantiate(logMessage=self._logger))
+            self._guarded(lambda: f.instantiate(loggingOn=self._logging_on, logMessage=self._logger))
             self._component = f.component
             self._guarded(lambda: f.enterInitializationMode(startTime=start_time))
         if self._params:
@@ -285,12 +311,15 @@ class FmuPlant:
     def outputs(self) -> dict[str, float]:
         """Current outputs (name -> value, SI units)."""
         self._require()
-        n = len(self.output_names)
+        n = len(self._out_keys)
         if self.fmi_version == "2.0":
             self._check(self._raw_get(self._c, self._out_vr, n, self._out_val), "fmi2GetReal")
         else:
             self._check(self._raw_get(self._c, self._out_vr, n, self._out_val, n), "fmi3GetFloat64")
-        return dict(zip(self.output_names, self._out_val))
+        out = dict(zip(self._out_keys, self._out_val))
+        if self._absent:
+            out.update(self._absent)
+        return out
 
     # ---- FMU state -----------------------------------------------------------------------
 
@@ -368,12 +397,18 @@ def check_parameters(model: str, fmi_version: str, params: Mapping[str, float],
     The FMU is the one authority on its parameter ranges (cross-checks such as mu_s >= mu
     included), so a run validates them this way before it writes anything.
     """
-    plant = FmuPlant(model, fmi_version, params)
+    check_initializes(FmuPlant(model, fmi_version, params), source, "plant")
+
+
+def check_initializes(plant: FmuPlant, source: str, key: str) -> None:
+    """Initialize ``plant`` (not yet initialized) and close it; if the FMU refuses, raise
+    ConfigError naming ``source``, ``key`` and the FMU's last error on one line."""
     try:
         plant.initialize(0.0)
     except PlantError:
-        errors = [m for m in plant.messages if "[Error]" in m] or plant.messages[-1:]
+        errors = [m for m in plant.messages if "[Error]" in m or "[Fatal]" in m] or plant.messages[-1:]
         problem = errors[-1].split("] ", 1)[-1] if errors else "initialization failed"
-        raise ConfigError(source, "plant", f"rejected by the {model} FMU: {problem}") from None
+        problem = " ".join(problem.split())   # an FMU's message may span lines
+        raise ConfigError(source, key, f"rejected by the {plant.model} FMU: {problem}") from None
     finally:
         plant.close()

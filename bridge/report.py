@@ -211,7 +211,6 @@ def figures_section(run: Run) -> str:
 
 def config_section(run: Run) -> str:
     from bridge.hil_config import SCHEMA
-    from controller.scenario import SCHEMAS
     from smc_hil.config import describe
     if run.resolve_error:
         return section("Resolved configuration", f"<p class='fail'>{esc(run.resolve_error)}</p>",
@@ -222,7 +221,7 @@ def config_section(run: Run) -> str:
                      + esc("\n".join(describe(run.cfg, SCHEMA))) + "</pre>")
     sc = run.scenario
     parts.append(f"<h3>scenario {esc(sc.source)}</h3><pre>"
-                 + esc("\n".join(describe(sc.data, SCHEMAS[sc.family]))) + "</pre>")
+                 + esc("\n".join(describe(sc.data, sc.schema))) + "</pre>")
     note = "<p>resolved again from these files with the run's overrides</p>"
     return section("Resolved configuration", note + "".join(parts), "config")
 

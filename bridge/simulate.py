@@ -77,10 +77,9 @@ class ClosedLoop:
 
     def run(self, progress: bool = False) -> dict[str, np.ndarray]:
         """Run the loop; return the series (also on ``self.series``; ``self.n`` rows valid)."""
-        from bridge.fmu_plant import FmuPlant
-        sc = self.scenario
+        from bridge.plant_map import open_plant
         start = time.perf_counter()
-        with FmuPlant(sc.model, sc.run["fmi_version"], sc.fmu_params(), self.fmu_path) as plant, \
+        with open_plant(self.scenario, self.fmu_path) as plant, \
                 _progress(self.steps, progress) as bar:
             plant.initialize(0.0)
             self._loop(plant, bar)
@@ -154,7 +153,8 @@ class ClosedLoop:
         meta = {"scenario": sc.name, "scenario_file": sc.source, "family": sc.family,
                 "description": sc.run["description"], "controller": self.kind,
                 "rate_hz": sc.run["rate_hz"], "dt_s": self.dt, "duration_s": sc.run["duration_s"],
-                "fmi_version": sc.run["fmi_version"], "steps": self.steps,
+                "fmi_version": sc.run["fmi_version"], "plant_model": sc.model,
+                "plant_fmu": sc.plant_fmu["path"] if sc.plant_fmu else None, "steps": self.steps,
                 "completed_rows": self.n, "wall_time_s": round(self.wall_time_s, 3),
                 "safety_stop": self.safety_stop,
                 "V_M_per_step_bound": _vm_per_step(sc, self.kind, self.dt)}
@@ -250,7 +250,7 @@ def _overrides(args: argparse.Namespace) -> list:
 
 def run(args: argparse.Namespace) -> int:
     """Validate everything, then run and write DIR/result.csv, metrics.json, figures/."""
-    from bridge.fmu_plant import check_parameters
+    from bridge.plant_map import check_plant
     from bridge.results import write_results
     from controller.scenario import CONTROLLER_KINDS, load_scenario
     scenario = load_scenario(args.scenario, _overrides(args))
@@ -259,8 +259,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--controller: unknown controller {kind!r} "
                         f"(allowed: {', '.join(CONTROLLER_KINDS)})")
     loop = ClosedLoop(scenario, kind)
-    check_parameters(scenario.model, scenario.run["fmi_version"], scenario.fmu_params(),
-                     scenario.source)
+    check_plant(scenario)
     out = prepare_out_dir(args.out)
     try:
         loop.run(progress=not args.no_progress)

@@ -9,7 +9,7 @@ and ``drive`` (FrictionDrive1D: friction-1dof); ``scenario.family`` selects the 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable
 
@@ -17,6 +17,7 @@ from smc_hil import CONFIG_DIR
 from smc_hil.config import Field, OptionalTable, Schema, apply_overrides, check, load_toml
 from smc_hil.errors import ConfigError, UserError
 from smc_hil.limits import SAFETY
+from smc_hil.paths import shipped_path
 
 from controller import bounds as _bounds
 from controller.cartesian import Adaptation, CartesianController, RobotModel
@@ -148,20 +149,74 @@ DRIVE_SCHEMA: Schema = {
 
 SCHEMAS = {"robot": ROBOT_SCHEMA, "drive": DRIVE_SCHEMA}
 
+#: The controller's side of a [plant_fmu] map per family: (inputs, outputs, optional outputs).
+#: Each names an FMU variable; the optional ones (result.csv's friction and stuck) are NaN
+#: when the FMU has no such output.
+PLANT_FMU_SIGNALS = {"robot": (("u1", "u2"), ("q1", "q1_dot", "lambda"), ("friction", "stuck")),
+                     "drive": (("u",), ("x1", "x2"), ("friction", "stuck"))}
+
+
+def plant_fmu_schema(family: str, parameters: Iterable[str]) -> Schema:
+    """Schema of a [plant_fmu] table: a user's co-simulation FMU in place of the built-in one,
+    its variables mapped onto the controller's (``inputs``, ``outputs``: controller name ->
+    FMU variable name) and its ``parameters`` by FMU variable name (the ones given)."""
+    ins, outs, optional = PLANT_FMU_SIGNALS[family]
+    var = "FMU variable name"
+    return {
+        "path": Field(str, doc="the .fmu file (FMI 2.0/3.0 co-simulation), relative to the scenario file"),
+        "inputs": {n: Field(str, doc=f"{var} of input {n}") for n in ins},
+        "outputs": {**{n: Field(str, doc=f"{var} of output {n}") for n in outs},
+                    **{n: Field(str, optional=True, doc=f"{var} of output {n}") for n in optional}},
+        "parameters": {n: Field(float, doc="FMU parameter (SI)") for n in sorted(parameters)},
+    }
+
+
+def scenario_schema(family: str, raw: dict, overrides: Iterable = ()) -> Schema:
+    """The schema a scenario file is checked against: its family's, or with a [plant_fmu]
+    table that one in place of [plant] (FMU parameters: those in the file and in ``--set
+    plant_fmu.parameters.NAME=...``; the FMU itself checks they exist)."""
+    if "plant_fmu" not in raw:
+        return SCHEMAS[family]
+    table = raw["plant_fmu"].get("parameters", {}) if isinstance(raw["plant_fmu"], dict) else {}
+    names = set(table) if isinstance(table, dict) else set()
+    prefix = "plant_fmu.parameters."
+    for item in overrides:
+        key = (item[1] if isinstance(item, tuple) else item).partition("=")[0].strip()
+        if key.startswith(prefix):
+            names.add(key[len(prefix):])
+    schema = {k: v for k, v in SCHEMAS[family].items() if k != "plant"}
+    return {**schema, "plant_fmu": plant_fmu_schema(family, names)}
+
 
 @dataclass(frozen=True)
 class Scenario:
-    """A checked scenario: ``name``, its ``source`` file, ``family`` and the checked ``data``."""
+    """A checked scenario: ``name``, its ``source`` file, ``family``, the checked ``data`` and
+    the ``schema`` it was checked against."""
 
     name: str
     source: str
     family: str
     data: dict
+    schema: Schema = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def model(self) -> str:
-        """FMU model name."""
-        return FMU_MODEL[self.family]
+        """FMU model name: the built-in model of the family, or the [plant_fmu] file's stem."""
+        pf = self.plant_fmu
+        return Path(pf["path"]).stem if pf else FMU_MODEL[self.family]
+
+    @property
+    def plant_fmu(self) -> dict | None:
+        """The [plant_fmu] table (a user's FMU and its variable map); None: the built-in FMU."""
+        return self.data.get("plant_fmu")
+
+    def plant_fmu_file(self) -> Path | None:
+        """The [plant_fmu] FMU file (``path`` relative to the scenario file), None if none."""
+        pf = self.plant_fmu
+        if pf is None:
+            return None
+        path = Path(pf["path"])
+        return path if path.is_absolute() else shipped_path(self.source).parent / path
 
     @property
     def run(self) -> dict:
@@ -169,8 +224,9 @@ class Scenario:
         return self.data["scenario"]
 
     def fmu_params(self) -> dict[str, float]:
-        """The plant parameters handed to the FMU."""
-        return dict(self.data["plant"])
+        """The plant parameters handed to the FMU (by FMU variable name)."""
+        pf = self.plant_fmu
+        return dict(pf["parameters"]) if pf else dict(self.data["plant"])
 
 
 def scenario_names() -> list[str]:
@@ -203,13 +259,17 @@ def load_scenario(name_or_path: str | Path, overrides: Iterable[str] = ()) -> Sc
     if family not in SCHEMAS:
         raise ConfigError(str(path), "scenario.family", f"value {family!r} is not allowed",
                           ", ".join(SCHEMAS))
-    schema = SCHEMAS[family]
+    if "plant_fmu" in raw and "plant" in raw:
+        raise ConfigError(str(path), "plant", "not used with [plant_fmu] (give the FMU's "
+                          "parameters by name in plant_fmu.parameters)")
+    overrides = list(overrides)
+    schema = scenario_schema(family, raw, overrides)
     for item in overrides:
         source, text = item if isinstance(item, tuple) else ("--set", item)
         raw = apply_overrides(raw, [text], schema, source)
     data = check(raw, schema, str(path))
     _check_consistency(data, family, str(path))
-    return Scenario(path.stem, str(path), family, data)
+    return Scenario(path.stem, str(path), family, data, schema)
 
 
 def _need(table: dict, keys: tuple[str, ...], source: str, where: str, why: str) -> None:
@@ -323,6 +383,12 @@ def channel_conditions(scenario: Scenario) -> dict[str, tuple[_bounds.ChannelBou
         m, b = d["model"], d["bounds"]
         chans = {"": _bounds.drive_bounds(m["m"], m["k_s"], m["b"], m["Cc"], m["Cs"], m["v_s"],
                                           d["surfaces"]["c"], b["x2_max"], b["x3_max"])}
+    for name, cb in chans.items():
+        if not (cb.F >= 0 and 0 < cb.G1 <= cb.G2):  # the scenario's assumptions contradict
+            raise ConfigError(scenario.source, "bounds", f"channel {name or 's'}: the model, "
+                              f"references and bounds give F = {cb.F:.4g}, G1 = {cb.G1:.4g}, "
+                              f"G2 = {cb.G2:.4g}, not valid bounds of the sliding dynamics",
+                              "F >= 0 and 0 < G1 <= G2 (e.g. a smaller bounds.mass_uncertainty)")
     return {name: (cb, check_conditions(cb.F, cb.G1, cb.G2, sub[f"V_M{name}"],
                                         sub[f"alpha_star{name}"], sub[f"beta{name}"]))
             for name, cb in chans.items()}

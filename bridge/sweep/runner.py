@@ -27,6 +27,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from bridge.fault_channel import FaultChannel, Faults
+from bridge.plant_map import fmu_key
 from bridge.results import SETTLE_S, compute_metrics
 from bridge.simulate import ClosedLoop
 from bridge.sweep.spec import Run
@@ -39,7 +40,8 @@ NOT_FIGURES = ("scenario_file", "description")
 @dataclass(frozen=True)
 class Payload:
     """What every worker needs besides the code: base scenario (name, TOML text) and FMUs
-    (``"Model/fmi_version"`` -> bytes of the .fmu)."""
+    (``bridge.plant_map.fmu_key`` ``"Model/fmi_version"`` -> bytes of the .fmu: built-in or
+    the scenario's [plant_fmu] file)."""
 
     scenario_name: str
     scenario_text: str
@@ -108,8 +110,7 @@ def run_one(scenario_path: Path, fmus: Mapping[str, Path], task: Task,
     start = time.perf_counter()
     try:
         sc = load_scenario(scenario_path, task.overrides)
-        loop = ClosedLoop(sc, task.controller,
-                          fmu_path=fmus[f"{sc.model}/{sc.run['fmi_version']}"])
+        loop = ClosedLoop(sc, task.controller, fmu_path=fmus[fmu_key(sc)])
         if task.faults is not None:
             loop.channel = _channel(task, loop.controller)
         loop.run()

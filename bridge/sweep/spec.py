@@ -208,7 +208,7 @@ def set_item(key: str, value: Any) -> str:
 def load_spec(path: str | Path) -> Spec:
     """Read and check a sweep spec; any mistake is one :class:`ConfigError` (file, key, value,
     what is allowed), raised before anything runs."""
-    from controller.scenario import CONTROLLER_KINDS, SCHEMAS, load_scenario
+    from controller.scenario import CONTROLLER_KINDS, load_scenario
     source = str(path)
     raw = load_toml(path)
     _no_unknown(raw, TOP, source, "")
@@ -220,7 +220,7 @@ def load_spec(path: str | Path) -> Spec:
     check_value(controller, Field(str, choices=CONTROLLER_KINDS), source, "sweep.controller")
     faults = _faults(raw, base.family, source)
     fields = {CONTROLLER_KEY: Field(str, choices=CONTROLLER_KINDS)}
-    axes = tuple(_axis(key, table, sweep, SCHEMAS[base.family], fields, faults, source)
+    axes = tuple(_axis(key, table, sweep, base.schema, fields, faults, source)
                  for key, table in _table(raw, "axes", source).items())
     criteria = check(raw.get("criteria", {}), CRITERIA, source, "criteria.")
     n_sliding = 2 if base.family == "robot" else 1
