@@ -394,9 +394,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def make_plant(scenario):
-    """The plant FMU of ``scenario``, initialized (a context manager)."""
-    from bridge.fmu_plant import FmuPlant
+    """The plant FMU of ``scenario`` (built-in or its [plant_fmu]), initialized (a context
+    manager)."""
+    from bridge.plant_map import open_plant
 
-    plant = FmuPlant(scenario.model, scenario.run["fmi_version"], scenario.fmu_params())
+    plant = open_plant(scenario)
     plant.initialize(0.0)
     return plant

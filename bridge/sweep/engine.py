@@ -153,13 +153,13 @@ def tasks_of(spec: Spec, skip: set[int]) -> list[Task]:
 def payload_of(spec: Spec) -> Payload:
     """Base scenario text and every FMU the runs need (each FMI version an axis may pick)."""
     from controller.scenario import _resolve, load_scenario
-    from fmu_src.build import ensure_fmu
+    from bridge.plant_map import fmu_files
     base = load_scenario(spec.scenario)
     versions = {base.run["fmi_version"], spec.fixed.get("scenario.fmi_version", base.run["fmi_version"])}
     for axis in spec.axes:
         if axis.key == "scenario.fmi_version":
             versions = set(axis.values)
-    fmus = {f"{base.model}/{v}": ensure_fmu(base.model, v).read_bytes() for v in sorted(versions)}
+    fmus = {key: path.read_bytes() for key, path in fmu_files(base, versions).items()}
     path = _resolve(spec.scenario)
     return Payload(path.stem, path.read_text(), fmus)
 
