@@ -13,7 +13,8 @@ to it over every signal's full range); this module only makes the per-cycle work
 
 The CRC is ``binascii.crc_hqx`` (C, driven by its static precomputed CRC-16/CCITT table) over a
 view of bytes 2.. that exists for the life of the frame, then over the frame's data ID bytes,
-precomputed here. A Python table loop would cost ~1 us per byte; ``crc_hqx`` ~0.1 us per frame.
+precomputed here: a Python loop over a precomputed table took 17 us for a 16-byte PDU and its
+data ID, ``crc_hqx`` 0.75 us (measured side by side with timeit on this shared machine).
 
 Only little-endian integer signals are compiled (every signal of ``smc_hil.dbc``); a message with
 another kind of signal (big-endian, IEEE float, multiplexed) is not compiled and
@@ -79,12 +80,6 @@ class SignalCodec:
             return round(quotient if remainder == 0 else raw / self.scale)
         return round((value - self.offset) / self.scale)
 
-    def from_raw(self, raw: int) -> float:
-        """Physical value of a raw field (sign-extended here), as cantools computes it."""
-        if self.signed and raw >> (self.length - 1):
-            raw -= 1 << self.length
-        return raw if self.kind == "identity" else raw * self.scale + self.offset
-
 
 def _signal_codec(source: str, message_name: str, sig) -> SignalCodec | None:
     if sig.byte_order != "little_endian" or sig.is_float or sig.is_multiplexer \
@@ -110,7 +105,7 @@ class FrameCodec:
 
     The hot loops run over plain tuples built here from the :class:`SignalCodec` objects (an
     attribute lookup per field would cost as much as the packing); the tuples do exactly what
-    :meth:`SignalCodec.clamp`, :meth:`~SignalCodec.to_raw` and :meth:`~SignalCodec.from_raw` do.
+    :meth:`SignalCodec.clamp` and :meth:`~SignalCodec.to_raw` do, and decode as cantools does.
     """
 
     def __init__(self, message: cantools.database.Message, signals: tuple[SignalCodec, ...],
