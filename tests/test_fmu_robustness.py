@@ -144,7 +144,7 @@ def test_one_doStep_of_1000_s_is_refused_by_the_internal_step_bound(binaries, mo
     assert "internal steps of h_internal = 1e-05 s, more than max_internal_steps = 1000000" in out["messages"]
 
 
-@pytest.mark.parametrize("limit,status", [(2e5, OK), (5e4, DISCARD)])
+@pytest.mark.parametrize("limit,status", [(1e5, OK), (99999.0, DISCARD)])   # 1 s = 1e5 steps of 1e-5 s
 def test_max_internal_steps_sets_the_bound(binaries, limit, status):
     model, version = "FrictionDrive1D", "2.0"
     calls = [["setup", 0.0], ["enter"], ["set", vr(model, "max_internal_steps"), limit], ["exit"], ["step", 1.0]]

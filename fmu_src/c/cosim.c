@@ -292,11 +292,13 @@ Status doStep(ModelInstance *inst, double tc, double step) {
     double h = P(h_internal), tEnd = tc + step, t = inst->time, limit = P(max_internal_steps);
     double tolH = 1e-9 * h;
     char why[256];
-    /* +1: a start between grid points adds one shortened sub-step. */
-    if (step / h + 1.0 > limit + 1e-9 * limit) {
+    /* Sub-steps to take: up to the first grid point at or after tEnd (within the grid
+     * tolerance), counted from the last grid point passed. */
+    double need = ceil((tEnd - inst->startTime) / h - 1e-9) - (double)inst->nSteps;
+    if (need > limit) {
         snprintf(why, sizeof why, "a step of %g s needs about %.0f internal steps of h_internal = %g s, "
                  "more than max_internal_steps = %.0f (use shorter communication steps or raise "
-                 "max_internal_steps)", step, ceil(step / h), h, limit);
+                 "max_internal_steps)", step, need, h, limit);
         return refuseStep(inst, &saved, savedSteps, tc, step, why);
     }
     for (double taken = 0.0; t < tEnd; taken += 1.0) {
