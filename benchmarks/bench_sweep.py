@@ -4,12 +4,15 @@ process, measured in one run (ratios, so a shared machine's speed cancels out as
   bare       200 x ``bridge.simulate.simulate`` of the same points, serially in this process
   serial     the same 200 runs through the sweep's run code (``runner.run_batch``: scenario
              with overrides, closed loop, metrics, row), serially in this process
-  parallel   ``run_sweep`` on a LocalCluster with ``--workers`` processes (started before the
-             clock starts; its start-up is printed apart), Parquet parts written as tasks complete
+  parallel   ``run_sweep`` on a LocalCluster with ``--workers`` processes (started, and warmed
+             up by one short run in each worker, before the clock starts; printed apart), Parquet parts written as tasks complete
 
-Prints: parallel efficiency = serial / (workers x parallel) (aim >= 90 % on 2 cores), the per-run
-overhead of the sweep against a bare simulate = workers x parallel / bare - 1 (aim < 5 %), and
-the sweep code's own share = serial / bare - 1, and the measured Dask cost per task.
+Prints, from wall-clock times: parallel efficiency = serial / (workers x parallel) (aim >= 90 %
+on 2 cores), the per-run overhead of the sweep against a bare simulate = workers x parallel /
+bare - 1 (aim < 5 %) and the Dask cost per task. On a shared machine other processes take
+cores away from one phase more than from another, so the same figures are also printed from
+CPU time (this process and every cluster process, scheduler and nannies included), which
+others' load barely changes, with the load average before and after.
 
 Run: .venv/bin/python benchmarks/bench_sweep.py [--runs 200] [--workers 2] [--duration 2] [--rate 5000]
 """
@@ -18,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import tempfile
 import time
@@ -50,37 +54,58 @@ divergence_abs = 100.0
 """
 
 
-def bare(spec) -> float:
+def cpu_s() -> float:
+    """CPU time [s] of this process and all its live descendants (the cluster's processes)."""
+    import psutil
+    me = psutil.Process()
+    total = sum(me.cpu_times()[:2])
+    for child in me.children(recursive=True):
+        try:
+            total += sum(child.cpu_times()[:2])
+        except psutil.NoSuchProcess:
+            pass
+    return total
+
+
+def warm_up() -> None:
+    """One short closed loop: imports, first FMU load (a process's one-time cost, paid once
+    per worker, not per run) before any clock starts."""
+    simulate(load_scenario("cartesian", ["scenario.duration_s=0.05"]))
+
+
+def bare(spec) -> tuple[float, float]:
     scenarios = [(load_scenario(spec.scenario, spec.overrides(r)), spec.controller_of(r))
                  for r in spec.runs()]
-    t0 = time.perf_counter()
+    warm_up()
+    t0, c0 = time.perf_counter(), cpu_s()
     for sc, kind in scenarios:
         simulate(sc, kind)
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, cpu_s() - c0
 
 
-def serial(spec) -> float:
+def serial(spec) -> tuple[float, float]:
     payload, tasks = payload_of(spec), tasks_of(spec, set())
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), cpu_s()
     rows = runner.run_batch(payload, tasks, spec.criteria)
-    elapsed = time.perf_counter() - t0
+    elapsed, cpu = time.perf_counter() - t0, cpu_s() - c0
     assert not [r["error"] for r in rows if r["error"]]
-    return elapsed
+    return elapsed, cpu
 
 
-def parallel(spec, workers: int, out: Path) -> tuple[float, float, int]:
+def parallel(spec, workers: int, out: Path) -> tuple[float, float, float, int]:
     from dask.distributed import Client, LocalCluster
     t0 = time.perf_counter()
     with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                       dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
             Client(cluster) as client:
         client.wait_for_workers(workers)
+        client.run(warm_up)
         startup = time.perf_counter() - t0
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), cpu_s()
         summary = run_sweep(spec, out, scheduler=cluster.scheduler_address, progress=False)
-        elapsed = time.perf_counter() - t1
+        elapsed, cpu = time.perf_counter() - t1, cpu_s() - c1
     assert summary.ran == spec.n_runs and summary.failed == 0
-    return elapsed, startup, len(batches(spec, tasks_of(spec, set()), workers))
+    return elapsed, cpu, startup, len(batches(spec, tasks_of(spec, set()), workers))
 
 
 def main() -> None:
@@ -94,9 +119,11 @@ def main() -> None:
         path = Path(tmp) / "bench.toml"
         path.write_text(SPEC.format(duration=args.duration, rate=args.rate, runs=args.runs))
         spec = load_spec(path)
-        t_bare = bare(spec)
-        t_serial = serial(spec)
-        t_par, startup, n_tasks = parallel(spec, args.workers, Path(tmp) / "out")
+        load0 = os.getloadavg()[0]
+        t_bare, c_bare = bare(spec)
+        t_serial, c_serial = serial(spec)
+        t_par, c_par, startup, n_tasks = parallel(spec, args.workers, Path(tmp) / "out")
+        load1 = os.getloadavg()[0]
     n, w = spec.n_runs, args.workers
     print(f"{n} runs of {args.duration} s at {args.rate:g} Hz, {w} workers, {n_tasks} tasks")
     print(f"  bare simulate, serial   {t_bare:8.2f} s   {t_bare / n * 1e3:7.1f} ms/run")
@@ -107,6 +134,13 @@ def main() -> None:
     print(f"overhead vs bare simulate {w * t_par / t_bare - 1:8.1%}   (aim < 5 %; sweep code "
           f"alone {t_serial / t_bare - 1:.1%})")
     print(f"Dask cost per task        {(w * t_par - t_serial) / n_tasks * 1e3:8.1f} ms")
+    print(f"CPU time: bare {c_bare:.2f} s, sweep code {c_serial:.2f} s, cluster sweep {c_par:.2f} s"
+          f" (all processes); load average {load0:.1f} before, {load1:.1f} after, "
+          f"{os.cpu_count()} cores")
+    print(f"  CPU overhead vs bare simulate {c_par / c_bare - 1:8.1%}   (sweep code alone "
+          f"{c_serial / c_bare - 1:.1%})")
+    print(f"  CPU efficiency (run work / cluster CPU) {c_serial / c_par:8.1%}   Dask CPU per task "
+          f"{(c_par - c_serial) / n_tasks * 1e3:.1f} ms")
 
 
 if __name__ == "__main__":

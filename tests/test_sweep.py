@@ -11,7 +11,6 @@ import os
 import signal
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from bridge.simulate import ClosedLoop

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import shutil
 import sys
@@ -152,7 +151,7 @@ def tasks_of(spec: Spec, skip: set[int]) -> list[Task]:
 
 def payload_of(spec: Spec) -> Payload:
     """Base scenario text and every FMU the runs need (each FMI version an axis may pick)."""
-    from controller.scenario import _resolve, load_scenario
+    from controller.scenario import load_scenario
     from bridge.plant_map import fmu_files
     base = load_scenario(spec.scenario)
     versions = {base.run["fmi_version"], spec.fixed.get("scenario.fmi_version", base.run["fmi_version"])}
@@ -160,7 +159,7 @@ def payload_of(spec: Spec) -> Payload:
         if axis.key == "scenario.fmi_version":
             versions = set(axis.values)
     fmus = {key: path.read_bytes() for key, path in fmu_files(base, versions).items()}
-    path = _resolve(spec.scenario)
+    path = Path(base.source)
     return Payload(path.stem, path.read_text(), fmus)
 
 
