@@ -340,6 +340,8 @@ class Hub:
         self.sel.register(self.listener, selectors.EVENT_READ, None)
         self.accept_paused_until_s: float | None = None
         self.clients: dict[socket.socket, Client] = {}
+        self.joined: list[Client] = []  # receivers of frames, in join order
+        self.closing: set[Client] = set()
         self.timers: list[tuple[float, int, PeriodicTask]] = []  # heap by deadline
         self._seq = itertools.count()
         self.running = True
@@ -347,7 +349,8 @@ class Hub:
     # -- loop ------------------------------------------------------------------------------
     def serve_forever(self) -> None:
         while self.running:
-            for key, events in self.sel.select(timeout=self._timeout_s()):
+            timed = self.timers or self.closing or self.accept_paused_until_s is not None
+            for key, events in self.sel.select(self._timeout_s() if timed else SELECT_TIMEOUT_S):
                 if key.data is None:
                     self._accept()
                     continue
@@ -356,7 +359,8 @@ class Hub:
                     self._on_readable(client)
                 if events & selectors.EVENT_WRITE and client.sock in self.clients:
                     self._flush(client)
-            self._on_time(time.monotonic())
+            if self.timers or self.closing or self.accept_paused_until_s is not None:
+                self._on_time(time.monotonic())
         for client in list(self.clients.values()):
             self._drop(client)
         self.sel.close()
@@ -366,7 +370,7 @@ class Hub:
         """Sleep until the next periodic deadline, accept resumption or close timeout."""
         wake = [t[0] for t in self.timers[:1]]
         wake += [self.accept_paused_until_s] if self.accept_paused_until_s else []
-        wake += [c.close_by_s for c in self.clients.values() if c.state is State.CLOSING]
+        wake += [c.close_by_s for c in self.closing]
         return max(0.0, min([SELECT_TIMEOUT_S, *(w - time.monotonic() for w in wake)]))
 
     def _on_time(self, now_s: float) -> None:
@@ -376,7 +380,7 @@ class Hub:
         while self.timers and self.timers[0][0] <= now_s:
             _deadline, _seq, task = heapq.heappop(self.timers)
             self._fire(task, now_s)
-        for client in [c for c in self.clients.values() if c.close_by_s <= now_s]:
+        for client in [c for c in self.closing if c.close_by_s <= now_s]:
             self._drop(client)
 
     def _accept(self) -> None:
@@ -506,7 +510,9 @@ class Hub:
             self._close(client, POLICY, "bus_request refused")
             return
         self._event(client, "bus_response", {"channel_info": CHANNEL_INFO})
-        client.state = State.JOINED  # frames only after its bus_response (issue 12)
+        if client.sock in self.clients:  # frames only after its bus_response (issue 12)
+            client.state = State.JOINED
+            self.joined.append(client)
 
     def _on_message(self, client: Client, payload) -> None:
         self._transmit(client, frame_of_json(payload))
@@ -555,14 +561,13 @@ class Hub:
 
     def _deliver(self, sender: Client, payload: bytes) -> None:
         """Stamp a frame and queue it to every joined client that takes it."""
-        stamped = bytearray(payload)
-        STAMP.pack_into(stamped, 1, time.time())
+        stamped = payload[:1] + STAMP.pack(time.time()) + payload[9:]
         _kind, _stamp, arb_id, _dlc, flags = HEADER.unpack_from(stamped)
-        binary_out = frame(BINARY, bytes(stamped))
+        binary_out = frame(BINARY, stamped)
         text_out = None
-        for client in list(self.clients.values()):
-            if client.state is not State.JOINED or (client is sender and not client.receive_own) \
-                    or not accepts(client.filters, arb_id, bool(flags & FLAG_EXTENDED)):
+        for client in list(self.joined):  # a copy: _send may drop a client
+            if (client is sender and not client.receive_own) or (
+                    client.filters and not accepts(client.filters, arb_id, bool(flags & FLAG_EXTENDED))):
                 continue
             if client.binary:
                 self._send(client, binary_out)
@@ -609,20 +614,27 @@ class Hub:
     def _begin_close(self, client: Client) -> None:
         if client.sock not in self.clients:
             return
-        for task in client.tasks.values():
-            task.active = False
-        client.tasks.clear()
-        client.state, client.close_by_s = State.CLOSING, time.monotonic() + CLOSE_TIMEOUT_S
+        self._leave(client)
+        client.close_by_s = time.monotonic() + CLOSE_TIMEOUT_S
+        self.closing.add(client)
         self._flush(client)
 
     def _drop(self, client: Client) -> None:
         if self.clients.pop(client.sock, None) is None:
             return
-        for task in client.tasks.values():
-            task.active = False
-        client.state = State.CLOSING
+        self._leave(client)
+        self.closing.discard(client)
         self.sel.unregister(client.sock)
         client.sock.close()
+
+    def _leave(self, client: Client) -> None:
+        """The client receives and sends no more frames; its periodic tasks end."""
+        for task in client.tasks.values():
+            task.active = False
+        client.tasks.clear()
+        if client.state is State.JOINED:
+            self.joined.remove(client)
+        client.state = State.CLOSING
 
     def stop(self, *_args) -> None:
         """Leave :meth:`serve_forever` at its next wake-up (signal-safe)."""
