@@ -67,6 +67,12 @@ CYCLE_COLUMNS = ("k", "t", "q1", "q1_ref", "lambda", "lambda_ref", "u1", "u2", "
                  "late_us", "resp_us")
 #: One row per bus-load window: t of the latest cycle [s], load [1], E2E rejects so far.
 WINDOW_COLUMNS = ("t", "bus_load", "rejects")
+#: Rows one poll returns at most (a page opened late gets the newest ones first; they are JSON
+#: for the page, so this bounds one answer to about 1 MB).
+MAX_ROWS_PER_POLL = 4000
+#: GIL switch interval of the monitor [s]: the HTTP thread answers within about this while the
+#: reader thread decodes a backlog (Python's default is 5 ms).
+SWITCH_INTERVAL_S = 0.0005
 #: Receive timeout of the reader: a pending row is published after this long without frames [s].
 RECV_TIMEOUT_S = 0.1
 #: The child started by ``hil --monitor`` must serve its page within this time [s].
@@ -115,13 +121,16 @@ class Store:
             return {"c": self.n_cycles, "w": self.n_windows,
                     "cycles": _tail(self.cycles, self.n_cycles - cycle_seq),
                     "windows": _tail(self.windows, self.n_windows - window_seq),
-                    "latest": dict(zip(CYCLE_COLUMNS, self.cycles[-1])) if self.cycles else None,
+                    "latest": (dict(zip(CYCLE_COLUMNS, map(_json_number, self.cycles[-1])))
+                               if self.cycles else None),
                     "info": self.info, "status": dict(self.status)}
 
 
 def _tail(rows: deque, n: int) -> list:
-    n = min(max(n, 0), len(rows))
-    return [list(r) for r in list(rows)[len(rows) - n:]] if n else []
+    """The last ``n`` rows (at most :data:`MAX_ROWS_PER_POLL`), indexed from the right end
+    (cheap on a deque): a poll costs what is new, not the whole window."""
+    n = min(max(n, 0), len(rows), MAX_ROWS_PER_POLL)
+    return [[_json_number(v) for v in rows[i]] for i in range(-n, 0)]
 
 
 # -- bus load -----------------------------------------------------------------------------------
@@ -137,6 +146,7 @@ class BusLoad:
         self.busy_s = 0.0
         self.ids: Counter[int] = Counter()
         self.frames = 0
+        self._wire: dict[tuple, float] = {}  # wire time [s] by (length, FD, bit-rate switch)
 
     def on_frame(self, stamp: float, msg: can.Message) -> dict | None:
         """Count one frame at bus time ``stamp`` [s]; at the end of a window (the first frame
@@ -146,8 +156,13 @@ class BusLoad:
             self.start = stamp
         elif stamp - self.start >= self.window_s:
             out = self._close(stamp)
-        self.busy_s += wire_time.frame_time_s(len(msg.data), self.bitrate, self.fd and msg.is_fd,
-                                              self.data_bitrate if msg.bitrate_switch else 0.0)
+        shape = (len(msg.data), msg.is_fd, msg.bitrate_switch)
+        busy = self._wire.get(shape)
+        if busy is None:
+            busy = self._wire[shape] = wire_time.frame_time_s(
+                shape[0], self.bitrate, self.fd and msg.is_fd,
+                self.data_bitrate if msg.bitrate_switch else 0.0)
+        self.busy_s += busy
         self.ids[msg.arbitration_id] += 1
         self.frames += 1
         return out
@@ -438,7 +453,7 @@ class Monitor:
     def _publish(self, row: list | None) -> None:
         if row is not None:
             self.last_t = row[1]
-            self.store.add_cycle(tuple(_json_number(v) for v in row))
+            self.store.add_cycle(tuple(row))
 
     def feed_all(self, frames: Iterable[can.Message]) -> None:
         for msg in frames:
@@ -447,7 +462,6 @@ class Monitor:
 
     def read(self, transport, stop: threading.Event) -> None:
         """Reader thread: frames from ``transport`` until ``stop`` or the bus closes."""
-        from bridge.cia402.pdo import host_stamp
         self.store.set_status(bus="listening")
         try:
             while not stop.is_set():
@@ -455,7 +469,7 @@ class Monitor:
                 if msg is None:
                     self.idle()
                 else:
-                    self.feed(msg, host_stamp(msg.timestamp))
+                    self.feed(msg, msg.timestamp or time.time())  # the transport's clock
         except Exception as exc:  # noqa: BLE001 -- any end of the bus (hub gone, interface down)
             self.store.set_status(bus=f"closed: {type(exc).__name__}: {exc}")
         self.idle()
@@ -615,6 +629,7 @@ def _lower_priority(nice: int) -> None:
 
 def _serve(monitor: Monitor, server: ThreadingHTTPServer, transport) -> int:
     stop = threading.Event()
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
     reader = threading.Thread(target=monitor.read, args=(transport, stop), name="bus-reader")
     web = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2},
