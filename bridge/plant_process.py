@@ -7,7 +7,7 @@ HIL_MEAS_FD); take the command CMD(k) (counter k mod 256); step [t_k, t_k+1) wit
 - lockstep: wait for CMD(k) up to ``timing.lockstep_timeout_s``; a timeout is one missed cycle
   (the last valid command is held for it);
 - realtime (as synchronous drives, :mod:`bridge.sync_policy`): at the wall-clock boundary t_k
-  (:class:`bridge.lifecycle.Pacer`) the plant applies CMD(k-1) -- or a late older one, at most
+  (:class:`bridge.cycle_engine.CycleEngine`) the plant applies CMD(k-1) -- or a late older one, at most
   ``timing.command_max_age_cycles`` old -- then publishes y(t_k), already computed, then steps
   [t_k, t_k+1) and reads the bus until the next boundary. CMD(k) thus acts over [t_k+1, t_k+2):
   one cycle of transport delay, a whole period of controller budget. Whole missed periods are
@@ -42,8 +42,8 @@ from typing import Mapping, Sequence
 
 from bridge import codec as cc
 from bridge.hil_config import add_run_arguments, cycle_count, load_run
-from bridge.lifecycle import (EventLog, Lifecycle, Pacer, RowLog, StopFlag, percentiles_us,
-                              reduce_timer_slack, set_realtime_priority, write_json)
+from bridge.cycle_engine import CycleEngine, RealtimeSettings, RowRing, apply_settings
+from bridge.lifecycle import EventLog, Lifecycle, RowLog, StopFlag, percentiles_us, write_json
 from bridge.e2e import COUNTER_MOD
 from bridge.safety import SafetyMonitor
 from bridge.sync_policy import SyncCommandPolicy
@@ -208,7 +208,7 @@ class PlantLoop:
         if msg is not None:
             self._on_frame_realtime(msg)
 
-    def receive_until(self, pacer: Pacer, k: int) -> None:
+    def receive_until(self, pacer: CycleEngine, k: int) -> None:
         """Handle frames until ``spin_s`` before boundary k (the pacer polls the rest)."""
         while (remaining := pacer.remaining_s(k)) > 0:
             msg = self.bus.recv(remaining)
@@ -281,9 +281,10 @@ class PlantLoop:
         """Run all cycles; returns the process exit status (0 = all cycles done)."""
         self.plant.set_inputs(self.applied)  # as simulate: y(t0) reflects the initial command
         outputs = dict(self.plant.outputs())
-        self.rows = RowLog(self.out_dir / "plant.csv",
-                           ["k", "t", *outputs, *(f"{n}_applied" for n in self.cmd_names), "safe",
-                            *(["cmd_k"] if self.realtime else [])])
+        log = RowRing if self.realtime else RowLog  # realtime: no file I/O inside the cycle
+        self.rows = log(self.out_dir / "plant.csv",
+                        ["k", "t", *outputs, *(f"{n}_applied" for n in self.cmd_names), "safe",
+                         *(["cmd_k"] if self.realtime else [])])
         self.state.to(S.RUNNING, k=0)
         try:
             self.report(0)
@@ -324,43 +325,47 @@ class PlantLoop:
         return outputs
 
     def _realtime(self, outputs):
-        reduce_timer_slack()
-        if set_realtime_priority(self.cfg["timing"].get("realtime_priority", 0)):
-            self.events.event("sched_fifo", priority=self.cfg["timing"]["realtime_priority"])
-        pacer = self.pacer = Pacer(self.period_s, self.cfg["timing"]["spin_s"],
-                                   time.perf_counter_ns() + round(REALTIME_START_DELAY_S * 1e9))
-        while self.k < self.n_cycles and not self.stop:
-            self.receive_until(pacer, self.k)
-            skipped = pacer.wait(self.k, self.poll)
-            self.apply_at_boundary(self.k)
-            self.publish(self.k, outputs)  # y(t_k), computed in the previous cycle
-            outputs = self.step(self.k, outputs)
-            self.k += 1
-            for _ in range(min(skipped, self.n_cycles - self.k)):  # skip, never burst
+        """The cycle engine paces; whole missed periods are stepped without publishing."""
+        apply_settings(RealtimeSettings.from_timing(self.cfg["timing"]), self.events.event)
+        engine = self.pacer = CycleEngine.from_config(self.cfg, self.n_cycles + 1)
+        engine.start(time.perf_counter_ns() + round(REALTIME_START_DELAY_S * 1e9))
+        try:
+            while self.k < self.n_cycles and not self.stop:
+                self.receive_until(engine, self.k)
+                skipped = engine.wait(self.k, self.poll)
                 self.apply_at_boundary(self.k)
+                self.publish(self.k, outputs)  # y(t_k), computed in the previous cycle
                 outputs = self.step(self.k, outputs)
                 self.k += 1
-        if not self.stop:
-            self.receive_until(pacer, self.k)
-            pacer.wait(self.k, self.poll)  # y(t_N) at its boundary, as every sample
+                for _ in range(min(skipped, self.n_cycles - self.k)):  # skip, never burst
+                    self.apply_at_boundary(self.k)
+                    outputs = self.step(self.k, outputs)
+                    self.k += 1
+                engine.slack(self.rows)
+            if not self.stop:
+                self.receive_until(engine, self.k)
+                engine.wait(self.k, self.poll)  # y(t_N) at its boundary, as every sample
+        finally:
+            engine.stop()
         return outputs
 
     def finish(self) -> None:
         pacer = getattr(self, "pacer", None)
+        if self.rows:
+            self.rows.close()  # first: a realtime ring drains its last rows
         write_json(self.out_dir / "plant_stats.json", {
             "cycles": self.k, "cycles_planned": self.n_cycles,
             "mode": self.cfg["timing"]["mode"], "final_state": self.state.state.name,
             "safe_reason": self.safe_reason,
             "deadline_misses": pacer.missed if pacer else 0,
-            "lateness": percentiles_us(pacer.lateness_ns if pacer else []),
+            "lateness": percentiles_us(pacer.lateness_ns() if pacer else []),
+            "cycle_accounting": pacer.stats() if pacer else None,
             "round_trip": percentiles_us(self.round_trip_ns),
             "late_commands": self.late_commands,
             "commands": dict(self.policy.counts) if self.realtime else None,
             "frames_rejected": self.codec.rejected(), "clamps": dict(self.codec.clamps),
             "controller_states": [list(s) for s in self.controller_states],
             "stopped_by": self.stop.reason})
-        if self.rows:
-            self.rows.close()
         self.events.close()
 
 
