@@ -1,12 +1,17 @@
 """A faulty bus between plant and controller for the in-process loop (``ClosedLoop(channel=)``).
 
-Every value crosses it as a real frame: the plant side encodes y(t_k) into the DBC's measurement
-frames and the controller side its command into HIL_CMD with :class:`bridge.codec.Codec`
-(clamp, strict encode, AUTOSAR E2E profile 5 counter = k and CRC); the receivers decode them
-with their own codec, whose :class:`bridge.e2e.E2EReceiver` rejects and counts. Between the two
+Every value crosses it as a real frame of the smc-dbc protocol: the plant side encodes y(t_k)
+into the measurement PDU (classic layout: extension and head frame, the head's E2E CRC covering
+both; counter = k mod 256) with the identity of the command that acted over [t_k-1, t_k) (echo
+code and counter), the controller side its command into HIL_CMD, each with
+:class:`bridge.codec.Codec`; the receivers decode them with their own codec, whose
+:class:`bridge.e2e.E2EReceiver` rejects and counts. A measured command (u2 of the adaptive law)
+comes back by identity, as in :class:`bridge.plant_link.DbcPlantLink`: the controller looks up
+what it sent. Between the two
 the channel drops, corrupts and delays the frames, seeded:
 
-- ``loss_probability`` -- each frame, either direction, is lost;
+- ``loss_probability`` -- each frame, either direction, is lost (a head without its extension
+  is rejected as incomplete);
 - ``corrupt_probability`` -- each frame gets one random bit flipped after its CRC was computed
   (the receiver rejects it as ``corrupted``);
 - ``delay_cycles`` -- measurement frames of cycle k arrive in cycle k + d: the controller
@@ -29,6 +34,7 @@ from collections import defaultdict
 from dataclasses import dataclass
 from typing import Callable, Mapping
 
+import can
 import numpy as np
 
 from bridge import codec as cc
@@ -68,14 +74,23 @@ class FaultChannel:
         self.faults, self.ctl, self.rng = faults, controller, rng
         self.plant_codec, self.ctl_codec = cc.Codec(dbc_path), cc.Codec(dbc_path)
         self.meas_names = tuple(controller.measurement_names)
-        self.meas_frames = self.plant_codec.data_frames(cc.PLANT, self.meas_names)
+        self.plant_codec.data_frames(cc.PLANT, self.meas_names)   # fails early if not carried
+        self.pdu = self.plant_codec.measurement_pdu
+        carried = set(self.plant_codec.payload_names(self.pdu))
+        self.echoed = tuple(n for n in self.meas_names if n not in carried)  # by identity
         self.applied: Command = dict(controller.initial_command())
         self.cmd_names = tuple(self.applied)
-        self.plant_codec.data_frames(cc.CONTROLLER, self.cmd_names)  # fails early if not carried
+        self.plant_codec.data_frames(cc.CONTROLLER, self.cmd_names)
+        self.acted_k = -1            # cycle of the command acting now (-1: the initial one)
+        zero = {n: 0.0 for n in self.cmd_names}
+        self.sent = [dict(zero) for _ in range(COUNTER_MOD)]   # controller: command j at j mod 256
+        self.echo_values = {"INITIAL": self.ctl_codec.quantize_command(self.applied),
+                            "SAFE_ZERO": zero}
         self.policy = SyncCommandPolicy(faults.command_max_age_cycles)
         self.in_flight: defaultdict[int, list] = defaultdict(list)   # arrival cycle -> frames
         self.cmd_in_flight: defaultdict[int, list] = defaultdict(list)
-        self.counts = {"frames_lost": 0, "frames_corrupted": 0, "commands_late": 0,
+        self.counts = {"frames_lost": 0, "frames_corrupted": 0, "messages_corrupted": 0,
+                       "commands_late": 0,
                        "cycles_without_measurement": 0, "cycles_without_command": 0}
         self.silent, self.without_command = 0, 0
         self.held, self.armed = False, False
@@ -86,41 +101,55 @@ class FaultChannel:
                  control: Callable[[Command], Command]) -> Command:
         """Cycle k: publish y(t_k), let the controller answer what reached it, return the
         command the plant applies over [t_k, t_k+1)."""
-        values = {**self.applied, **meas}
-        for frame in self.meas_frames:
-            self._send(self.in_flight, k + self.faults.delay_cycles,
-                       self.plant_codec.encode(frame, values, counter=k))
+        values = {**meas, **self._echo_identity()}
+        frames = self.plant_codec.encode_pdu(self.pdu, values, counter=k)
+        self._count_message([self._send(self.in_flight, k + self.faults.delay_cycles, _copy(m))
+                             for m in frames])
         received = self._receive_measurement(k)
         if received is not None:
             cmd = control(received)
+            msg = self.ctl_codec.encode(cc.COMMAND, cmd, counter=k)
+            self.sent[k % COUNTER_MOD] = self.ctl_codec.quantize_command(cmd)
             late = self.rng.random() < self.faults.command_jitter
             self.counts["commands_late"] += late
-            self._send(self.cmd_in_flight, k + late, self.ctl_codec.encode(cc.COMMAND, cmd, counter=k))
+            self._count_message([self._send(self.cmd_in_flight, k + late, msg)])
         return self._plant_boundary(k)
 
+    def _echo_identity(self) -> dict[str, int]:
+        """The command that acted over [t_k-1, t_k), by identity (as the plant process)."""
+        code = ("SAFE_ZERO" if self.safe_since_k is not None and self.faults.safe_action == "zero"
+                else "INITIAL" if self.acted_k < 0
+                else "SAFE_HOLD" if self.safe_since_k is not None else "COMMAND")
+        return {cc.ECHO_CODE: self.plant_codec.echo_code(code),
+                cc.ECHO_COUNTER: max(self.acted_k, 0) % COUNTER_MOD}
+
     # -- the wire ----------------------------------------------------------------------------
-    def _send(self, line: defaultdict, arrival_k: int, msg) -> None:
+    def _send(self, line: defaultdict, arrival_k: int, msg) -> bool:
+        """Lose, corrupt or queue one frame; True if it was corrupted."""
         if self.rng.random() < self.faults.loss_probability:
             self.counts["frames_lost"] += 1
-            return
-        if self.rng.random() < self.faults.corrupt_probability:
+            return False
+        corrupted = self.rng.random() < self.faults.corrupt_probability
+        if corrupted:
             bit = int(self.rng.integers(8 * len(msg.data)))
             msg.data[bit // 8] ^= 1 << (bit % 8)
             self.counts["frames_corrupted"] += 1
         line[arrival_k].append(msg)
+        return corrupted
+
+    def _count_message(self, corrupted: list[bool]) -> None:
+        # a PDU is judged as one (its head's CRC covers the extension): one reject per message
+        self.counts["messages_corrupted"] += any(corrupted)
 
     # -- controller side ---------------------------------------------------------------------
     def _receive_measurement(self, k: int) -> Command | None:
         """The complete, E2E-valid measurement of cycle k - d, or None (watchdog counted)."""
         j = k - self.faults.delay_cycles
         got: dict[str, float] = {}
-        frames = set()
+        complete = False
         for msg in self.in_flight.pop(k, ()):
-            decoded = self.ctl_codec.decode(msg, expected=j)
-            if decoded is not None:
-                frames.add(decoded[0])
-                got.update(decoded[1])
-        if frames != set(self.meas_frames):
+            complete |= self.ctl_codec.decode_into(msg, got, expected=j % COUNTER_MOD) == self.pdu
+        if not complete:
             self.silent += 1
             self.counts["cycles_without_measurement"] += 1
             if self.silent >= self.faults.measurement_cycles and not self.held:
@@ -128,7 +157,12 @@ class FaultChannel:
                 self.held = True
             return None
         self.silent, self.held = 0, False
-        return {n: float(got[n]) for n in self.meas_names}
+        meas = {n: float(got[n]) for n in self.meas_names if n not in self.echoed}
+        if self.echoed:
+            code = self.ctl_codec.echo_name(got[cc.ECHO_CODE])
+            acted = self.echo_values.get(code) or self.sent[int(got[cc.ECHO_COUNTER])]
+            meas.update({n: acted[n] for n in self.echoed})
+        return {n: meas[n] for n in self.meas_names}
 
     # -- plant side --------------------------------------------------------------------------
     def _plant_boundary(self, k: int) -> Command:
@@ -144,6 +178,7 @@ class FaultChannel:
         chosen = self.policy.select(k + 1)
         if chosen is not None:
             self.applied = {n: float(chosen[1][n]) for n in self.cmd_names}
+            self.acted_k = chosen[0]
             self.without_command, self.armed = 0, True
         elif self.armed:
             self._count_missing_command(k)
@@ -171,3 +206,10 @@ class FaultChannel:
         out["commands_in_flight"] = sum(map(len, self.cmd_in_flight.values()))  # after the end
         out["safe_since_k"] = self.safe_since_k
         return out
+
+
+def _copy(msg: can.Message) -> can.Message:
+    """A frame of its own: the codec reuses one Message per frame ID, a frame in flight must
+    not change when the next cycle is encoded."""
+    return can.Message(arbitration_id=msg.arbitration_id, data=bytearray(msg.data),
+                       is_extended_id=False, is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch)

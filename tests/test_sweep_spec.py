@@ -144,12 +144,19 @@ def test_channel_without_faults_equals_simulate_with_codec_quantization(scenario
 
 
 def test_corrupted_frames_are_all_caught_by_the_e2e_check():
-    series, stats = channel_run("cartesian", corrupt_probability=0.05, loss_probability=0.05)
+    series, stats = channel_run("cartesian", corrupt_probability=0.05)
     rejected = stats["rejected_controller_corrupted"] + stats["rejected_plant_corrupted"]
-    assert stats["frames_corrupted"] > 10 and rejected == stats["frames_corrupted"]
-    assert stats["frames_lost"] > 10 and stats["cycles_without_measurement"] > 0
+    assert stats["frames_corrupted"] > 10 and rejected == stats["messages_corrupted"]
+    assert stats["cycles_without_measurement"] > 0
     clean, _ = channel_run("cartesian")
     assert not np.array_equal(series["u1"], clean["u1"])
+
+
+def test_lost_frames_leave_cycles_without_measurement_or_command():
+    _, stats = channel_run("cartesian", loss_probability=0.05)
+    assert stats["frames_lost"] > 10
+    assert stats["rejected_controller_incomplete"] > 0      # a head without its extension
+    assert stats["cycles_without_measurement"] > 0 and stats["cycles_without_command"] > 0
 
 
 def test_same_seed_same_faults_other_seed_other_faults():
