@@ -245,7 +245,7 @@ def test_lambda_sign_change_in_slip_is_located(version):
 
 EXTREMES = [0.0, -0.0, 5e-324, -5e-324, 1e-300, 1e-9, 1e-5, 1e-3, 0.5, 1.0, 2.0, 1e3, 1e6 + 1, 1e9 + 1,
             1e12, HUGE, -1e-3, -1.0, -1e9, -HUGE, math.nan, math.inf, -math.inf]
-STEPS = [1e-3, 1e-5, 0.1, 1.0, 1000.0, 5e-324, 0.0, -1e-3, math.nan, math.inf, HUGE]
+STEPS = [1e-3, 1e-3, 1e-3, 1e-5, 0.1, 1.0, 1000.0, 5e-324, 0.0, -1e-3, math.nan, math.inf, HUGE]
 
 
 def _calls(model: str) -> st.SearchStrategy:
@@ -263,15 +263,16 @@ def _calls(model: str) -> st.SearchStrategy:
     set_call = st.tuples(refs, values).map(
         lambda a: ["set", a[0], 1e9 + 1 if a[0] == limit and 1e7 < a[1] <= 1e9 else a[1]])
     step = st.sampled_from(STEPS).map(lambda h: ["step", h])
+    edit = st.tuples(st.integers(0, STATE_HEADER + n_vr), values).map(
+        lambda a: [["save"], ["edit_state", *a], ["restore"]])
     other = st.one_of(
-        step, step, set_call, set_call,
-        st.sampled_from([["enter"], ["exit"], ["get"], ["terminate"], ["reset"], ["save"], ["restore"]]),
-        st.tuples(st.sampled_from([0.0, 1e-3, 0.5, -1.0]), st.sampled_from(STEPS)).map(lambda a: ["step_at", *a]),
-        st.sampled_from([-1.0, 0.0, 1e9, HUGE]).map(lambda t: ["setup", t]),
-        st.tuples(st.integers(0, STATE_HEADER + n_vr), values).map(lambda a: ["edit_state", *a]))
+        *[step.map(lambda c: [c])] * 6, *[set_call.map(lambda c: [c])] * 3, edit,
+        st.sampled_from([["enter"], ["exit"], ["get"], ["terminate"], ["reset"], ["save"], ["restore"],
+                         ["setup", -1.0], ["setup", 1e9], ["setup", HUGE]]).map(lambda c: [c]),
+        st.tuples(st.sampled_from([0.0, 1e-3, 0.5, -1.0]), st.sampled_from(STEPS)).map(lambda a: [["step_at", *a]]))
     happy = st.lists(set_call, max_size=4).map(lambda sets: [["setup", 0.0], ["enter"], *sets, ["exit"]])
-    return st.tuples(st.one_of(happy, happy, st.just([])), st.lists(other, min_size=1, max_size=10)).map(
-        lambda a: a[0] + a[1])
+    return st.tuples(st.one_of(*[happy] * 5, st.just([])), st.lists(other, min_size=1, max_size=12)).map(
+        lambda a: a[0] + [c for group in a[1] for c in group])
 
 
 def check_sequence(out: dict, calls: list[list]) -> None:
@@ -288,7 +289,7 @@ def check_sequence(out: dict, calls: list[list]) -> None:
 @EACH
 @BOTH
 def test_random_call_sequences_never_crash_hang_or_report_non_finite_outputs(binaries, model, version):
-    @settings(max_examples=25, deadline=None, derandomize=True, database=None,
+    @settings(max_examples=30, deadline=None, derandomize=True, database=None,
               suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
     @given(_calls(model))
     def case(calls):
