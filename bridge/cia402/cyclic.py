@@ -203,11 +203,6 @@ class CyclicMaster:
             self.stats.round_trip_ns.append(time.perf_counter_ns() - self._sent_ns)
         return missing == 0
 
-    def drain(self) -> None:
-        """Handle what is waiting (heartbeats, EMCY, late frames) without blocking."""
-        while (msg := self.network.bus.recv(0)) is not None:
-            self._dispatch(msg)
-
     def _dispatch(self, msg: can.Message) -> None:
         cob = msg.arbitration_id
         entry = self._tpdos.get(cob)

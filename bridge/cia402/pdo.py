@@ -46,16 +46,6 @@ class PdoCodec:
     def indices(self) -> tuple[int, ...]:
         return tuple(index for index, _ in self.entries)
 
-    @property
-    def fields(self) -> tuple[tuple[int, int, int, int], ...]:
-        """(index, subindex, byte offset, size) of every mapped entry, in frame order."""
-        out, offset = [], 0
-        for (index, sub), fmt in zip(self.entries, self.layout.format.lstrip("<")):
-            size = struct.calcsize("<" + fmt)
-            out.append((index, sub, offset, size))
-            offset += size
-        return tuple(out)
-
     def pack(self, *values: int) -> bytes:
         return self.layout.pack(*values)
 
