@@ -8,6 +8,9 @@ answered with ``bus_response``; only then does it receive frames. Every CAN fram
 bus does) and forwarded, in order, to every joined client whose ``can_filters`` accept it -- the
 sender too if it joined with ``receive_own_messages``. Periodic tasks (``periodic_start`` /
 ``periodic_stop``, python-can's ``send_periodic``) are run by the hub on absolute deadlines.
+With ``--emulate-timing BITRATE DATA_BITRATE`` (``bus.emulate_timing``) each frame is held on a
+virtual wire for its bit time (:mod:`bridge.virtual_wire`, :mod:`bridge.wire_time`: worst-case
+stuffing), one at a time, arbitration by identifier, and stamped when it ends.
 Other ``bus_request`` config keys, other events and broken frames are refused with an ``error``
 event or by closing that one connection: one bad client never costs the bus or another client's
 frames, and memory per client is bounded (:data:`MAX_REQUEST`, :data:`MAX_FRAME_BYTES`,
@@ -44,6 +47,9 @@ from dataclasses import dataclass, field
 import can
 from can_remote.websocket import get_accept_key as remote_accept_key
 
+from bridge import wire_time
+from bridge.virtual_wire import VirtualWire
+
 BINARY_SUBPROTOCOL, JSON_SUBPROTOCOL = "can.binary+json.v1", "can.json.v1"
 SUBPROTOCOL = BINARY_SUBPROTOCOL
 CONTINUATION, TEXT, BINARY, CLOSE, PING, PONG = 0x0, 0x1, 0x2, 0x8, 0x9, 0xA
@@ -75,6 +81,8 @@ CLOSE_TIMEOUT_S = 1.0
 ACCEPT_PAUSE_S = 0.1
 #: Longest sleep of the loop [s] (how soon :meth:`Hub.stop` takes effect).
 SELECT_TIMEOUT_S = 0.5
+#: epoll waits in whole milliseconds: a wire deadline nearer than this is slept for instead.
+EPOLL_RESOLUTION_S = 1e-3
 #: ``bus_request`` config keys the hub accepts but does not use: the bus's bit timing is the
 #: hub's own (python-can's own test client passes ``bitrate``; CAN_BITRATE sets it too).
 IGNORED_CONFIG = frozenset(("bitrate", "data_bitrate", "fd"))
@@ -225,6 +233,43 @@ def json_of_frame(payload: bytes) -> dict:
     return fields
 
 
+@dataclass(frozen=True)
+class WireTiming:
+    """Bit rates of the emulated wire (``bus.emulate_timing``): ``bitrate`` [bit/s] nominal,
+    ``data_bitrate`` [bit/s] the data phase of FD frames with bit-rate switch."""
+
+    bitrate: float
+    data_bitrate: float
+
+    def __post_init__(self) -> None:
+        if not (self.bitrate > 0 and self.data_bitrate > 0):
+            raise ValueError(f"emulated bit rates {self.bitrate}, {self.data_bitrate}: "
+                             "both must be > 0 bit/s")
+
+    def frame_time_s(self, payload: bytes) -> float:
+        """Time [s] a checked binary CAN frame holds the wire, worst-case bit stuffing
+        (:mod:`bridge.wire_time`); an error frame is not modelled (0 s)."""
+        _kind, _stamp, _arb_id, _dlc, flags = HEADER.unpack_from(payload)
+        if flags & FLAG_ERROR:
+            return 0.0
+        length = 0 if flags & FLAG_REMOTE else len(payload) - HEADER.size
+        return wire_time.frame_time_s(length, self.bitrate, bool(flags & FLAG_FD),
+                                      self.data_bitrate if flags & FLAG_BRS else 0.0,
+                                      extended=bool(flags & FLAG_EXTENDED))
+
+
+def arbitration_key(payload: bytes) -> tuple[int, int, int, int, int]:
+    """Order in which CAN arbitration lets frames win (dominant 0 wins, bit by bit): base ID,
+    then RTR (classic data frame) or SRR (recessive, extended), IDE, the 18 extension bits, RTR.
+    A base data frame beats a base remote frame, which beats every extended frame of the same
+    base ID; FD frames have no remote form (RRS dominant)."""
+    _kind, _stamp, arb_id, _dlc, flags = HEADER.unpack_from(payload)
+    rtr = 1 if flags & FLAG_REMOTE and not flags & FLAG_FD else 0
+    if flags & FLAG_EXTENDED:
+        return arb_id >> 18, 1, 1, arb_id & 0x3FFFF, rtr
+    return arb_id, rtr, 0, 0, 0
+
+
 # -- what a client asked for when it joined --------------------------------------------------
 Filter = tuple[int, int, "bool | None"]  # can_id, can_mask, extended (None: either)
 
@@ -328,7 +373,7 @@ class Hub:
     """The forwarding loop. ``port`` 0 picks a free one (see :attr:`port`)."""
 
     def __init__(self, host: str = LOOPBACK, port: int = 0, allow_non_loopback: bool = False,
-                 max_output_bytes: int = MAX_OUTPUT_BYTES) -> None:
+                 max_output_bytes: int = MAX_OUTPUT_BYTES, timing: WireTiming | None = None) -> None:
         if not (allow_non_loopback or is_loopback(host)):
             raise ValueError(f"hub host {host!r} is not a loopback address "
                              "(another address only with --allow-non-loopback)")
@@ -344,13 +389,24 @@ class Hub:
         self.closing: set[Client] = set()
         self.timers: list[tuple[float, int, PeriodicTask]] = []  # heap by deadline
         self._seq = itertools.count()
+        self.timing = timing
+        self.wire = VirtualWire() if timing else None  # None: frames pass at once
+        self.epoch_s = time.time() - time.monotonic()  # wire times (monotonic) to stamps
         self.running = True
+
+    def _timed(self) -> bool:
+        """Anything to do at a time rather than on I/O?"""
+        return bool(self.timers or self.closing or self.accept_paused_until_s is not None
+                    or (self.wire and self.wire.current))
 
     # -- loop ------------------------------------------------------------------------------
     def serve_forever(self) -> None:
         while self.running:
-            timed = self.timers or self.closing or self.accept_paused_until_s is not None
-            for key, events in self.sel.select(self._timeout_s() if timed else SELECT_TIMEOUT_S):
+            timeout = self._timeout_s() if self._timed() else SELECT_TIMEOUT_S
+            if 0.0 < timeout < EPOLL_RESOLUTION_S:  # a frame ends sooner than epoll can wake
+                time.sleep(timeout)
+                timeout = 0.0
+            for key, events in self.sel.select(timeout):
                 if key.data is None:
                     self._accept()
                     continue
@@ -359,7 +415,7 @@ class Hub:
                     self._on_readable(client)
                 if events & selectors.EVENT_WRITE and client.sock in self.clients:
                     self._flush(client)
-            if self.timers or self.closing or self.accept_paused_until_s is not None:
+            if self._timed():
                 self._on_time(time.monotonic())
         for client in list(self.clients.values()):
             self._drop(client)
@@ -371,6 +427,7 @@ class Hub:
         wake = [t[0] for t in self.timers[:1]]
         wake += [self.accept_paused_until_s] if self.accept_paused_until_s else []
         wake += [c.close_by_s for c in self.closing]
+        wake += [self.wire.due_s()] if self.wire and self.wire.current else []
         return max(0.0, min([SELECT_TIMEOUT_S, *(w - time.monotonic() for w in wake)]))
 
     def _on_time(self, now_s: float) -> None:
@@ -382,6 +439,9 @@ class Hub:
             self._fire(task, now_s)
         for client in [c for c in self.closing if c.close_by_s <= now_s]:
             self._drop(client)
+        if self.wire is not None:
+            for sender, payload, end_s in self.wire.pop_due(now_s):
+                self._deliver(sender, payload, self.epoch_s + end_s)
 
     def _accept(self) -> None:
         try:
@@ -556,12 +616,22 @@ class Hub:
 
     # -- the bus ---------------------------------------------------------------------------
     def _transmit(self, sender: Client, payload: bytes) -> None:
-        """Put one checked CAN frame of ``sender`` on the bus."""
-        self._deliver(sender, payload)
+        """Put one checked CAN frame of ``sender`` on the bus: at once, or on the virtual wire
+        (delivered when its wire time is over, see :meth:`_on_time`)."""
+        if self.wire is None:
+            self._deliver(sender, payload)
+            return
+        offered = self.wire.offer(sender, arbitration_key(payload),
+                                  self.timing.frame_time_s(payload), payload, time.monotonic())
+        if not offered:  # as a full CAN transmit queue (ENOBUFS): this frame is not sent
+            self._error(sender, f"transmit queue full ({self.wire.max_queued} frames waiting "
+                                "for the emulated wire): frame dropped")
 
-    def _deliver(self, sender: Client, payload: bytes) -> None:
-        """Stamp a frame and queue it to every joined client that takes it."""
-        stamped = payload[:1] + STAMP.pack(time.time()) + payload[9:]
+    def _deliver(self, sender: Client, payload: bytes, stamp_s: float | None = None) -> None:
+        """Stamp a frame (now, or the end of its wire time) and queue it to every joined client
+        that takes it."""
+        stamp = time.time() if stamp_s is None else stamp_s
+        stamped = payload[:1] + STAMP.pack(stamp) + payload[9:]
         _kind, _stamp, arb_id, _dlc, flags = HEADER.unpack_from(stamped)
         binary_out = frame(BINARY, stamped)
         text_out = None
@@ -632,6 +702,8 @@ class Hub:
         for task in client.tasks.values():
             task.active = False
         client.tasks.clear()
+        if self.wire is not None:
+            self.wire.forget(client)
         if client.state is State.JOINED:
             self.joined.remove(client)
         client.state = State.CLOSING
@@ -656,9 +728,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("-p", "--port", type=int, default=0, help="TCP port (0: any free one)")
     parser.add_argument("--allow-non-loopback", action="store_true",
                         help="allow a listen address other than loopback (bus.allow_non_loopback)")
+    parser.add_argument("--emulate-timing", nargs=2, type=float, metavar=("BITRATE", "DATA_BITRATE"),
+                        help="hold each frame for its wire time at these bit rates [bit/s] "
+                             "(bus.emulate_timing)")
     args = parser.parse_args(argv)
     try:
-        hub = Hub(args.host, args.port, args.allow_non_loopback)
+        timing = WireTiming(*args.emulate_timing) if args.emulate_timing else None
+        hub = Hub(args.host, args.port, args.allow_non_loopback, timing=timing)
     except (ValueError, OSError) as exc:
         print(f"smc-hil hub: {exc}", file=sys.stderr)
         return 2

@@ -49,6 +49,10 @@ SCHEMA: Schema = {
         "allow_non_loopback": Field(bool, optional=True,
                                     doc="embedded server may listen on a non-loopback bus.host "
                                         "(absent: false)"),
+        "emulate_timing": Field(bool, optional=True,
+                                doc="embedded hub holds each frame for its wire time at bitrate "
+                                    "(FD data phase: data_bitrate), one at a time, arbitration "
+                                    "by ID (absent: false)"),
         "port": Field(int, lo=0, hi=65535, doc="embedded server TCP port, 0 = hil picks one"),
         "bitrate": Field(int, lo=10_000, hi=1_000_000, unit="bit/s", doc="nominal bit rate"),
         "data_bitrate": Field(int, lo=10_000, hi=8_000_000, unit="bit/s", doc="CAN FD data"),

@@ -196,7 +196,7 @@ def _open_hardware(kind: str, bus_cfg: Mapping) -> can.BusABC:
 def check_bus(bus: Mapping, source: str) -> None:
     """Rules of ``[bus]`` beyond the schema: a loopback host unless allowed otherwise, a hardware
     channel of the right kind, FD only where the table passes it on."""
-    check_host(bus, source)
+    check_embedded(bus, source)
     kind = bus["transport"]
     if kind not in HARDWARE:
         return
@@ -211,10 +211,10 @@ def check_bus(bus: Mapping, source: str) -> None:
                           "false, or one of " + ", ".join(n for n, h in HARDWARE.items() if h.fd))
 
 
-def check_host(bus: Mapping, source: str) -> None:
+def check_embedded(bus: Mapping, source: str) -> None:
     """``bus.host`` (where the embedded server listens) is a loopback address unless
-    ``bus.allow_non_loopback = true``: these machines, and a HIL bench, allow no other traffic
-    by default."""
+    ``bus.allow_non_loopback = true`` (these machines, and a HIL bench, allow no other traffic
+    by default); ``bus.emulate_timing`` only with the embedded hub."""
     if bus.get("allow_non_loopback", False):
         try:
             ipaddress.ip_address(bus["host"])
@@ -224,6 +224,11 @@ def check_host(bus: Mapping, source: str) -> None:
     elif not is_loopback(bus["host"]):
         raise ConfigError(source, "bus.host", f"value {bus['host']!r} is not a loopback address",
                           f"{LOOPBACK}, or another address with bus.allow_non_loopback = true")
+    if bus.get("emulate_timing", False) and (bus["transport"], bus.get("embedded_server", "hub")) \
+            != ("embedded", "hub"):
+        raise ConfigError(source, "bus.emulate_timing", "value True: only the embedded transport's "
+                          "hub emulates wire time", 'false, or bus.transport = "embedded" with '
+                          'the hub (bus.embedded_server absent or "hub")')
 
 
 def _hint(kind: str, exc: Exception) -> str:
@@ -274,10 +279,11 @@ class EmbeddedServer:
     @classmethod
     def for_bus(cls, bus_cfg: Mapping, log_path: Path | None = None) -> "EmbeddedServer":
         """The server a checked ``[bus]`` table asks for (host, port, kind, hub options)."""
-        allow = bus_cfg.get("allow_non_loopback", False)
+        args = ("--allow-non-loopback",) if bus_cfg.get("allow_non_loopback", False) else ()
+        if bus_cfg.get("emulate_timing", False):
+            args += ("--emulate-timing", str(bus_cfg["bitrate"]), str(bus_cfg["data_bitrate"]))
         return cls(bus_cfg["port"], log_path, bus_cfg.get("channel", "smc_hil"),
-                   bus_cfg.get("embedded_server", "hub"), bus_cfg["host"],
-                   ("--allow-non-loopback",) if allow else ())
+                   bus_cfg.get("embedded_server", "hub"), bus_cfg["host"], args)
 
     @property
     def url(self) -> str:

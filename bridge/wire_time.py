@@ -11,6 +11,10 @@ Base format (11-bit identifier) frames, counted from SOF to the end of the 3-bit
   bit rate when the bit-rate switch is on. Dynamic stuffing (worst case one bit per 4 from SOF to
   the end of the data) splits between the phases. 16 data bytes at 1/5 Mbit/s: 61.2-71.8 us.
 
+Extended format (29-bit identifier) adds :data:`EXTENDED_EXTRA_BITS` (all stuffable, at the
+nominal rate): 20 in classic CAN (SRR, 18 identifier bits, r1), 19 in FD (SRR, 18 identifier
+bits); a remote frame carries no data bits whatever its DLC.
+
 The data length of an FD frame is one of :data:`FD_LENGTHS`; others are padded up.
 """
 
@@ -19,12 +23,16 @@ from __future__ import annotations
 #: Data lengths a CAN FD frame can have [bytes].
 FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 _FD_ARBITRATION, _FD_TRAILER = 17, 12
+#: Bits an extended identifier adds, by FD: classic 20 (SRR, 18 ID bits, r1), FD 19 (SRR and
+#: 18 ID bits: IDE, RRS, FDF, res and BRS are in both formats).
+EXTENDED_EXTRA_BITS = {False: 20, True: 19}
 
 
-def classic_frame_bits(length: int, stuffed: bool = True) -> int:
+def classic_frame_bits(length: int, stuffed: bool = True, extended: bool = False) -> int:
     """Bits of a classic frame with ``length`` (0-8) data bytes, incl. the intermission."""
-    bits = 47 + 8 * length
-    return bits + ((34 + 8 * length - 1) // 4 if stuffed else 0)
+    extra = EXTENDED_EXTRA_BITS[False] if extended else 0
+    bits = 47 + extra + 8 * length
+    return bits + ((34 + extra + 8 * length - 1) // 4 if stuffed else 0)
 
 
 def fd_length(length: int) -> int:
@@ -32,25 +40,26 @@ def fd_length(length: int) -> int:
     return next(n for n in FD_LENGTHS if n >= length)
 
 
-def fd_frame_bits(length: int, stuffed: bool = True) -> tuple[int, int]:
+def fd_frame_bits(length: int, stuffed: bool = True, extended: bool = False) -> tuple[int, int]:
     """(bits at the nominal rate, bits at the data rate) of an FD frame with bit-rate switch."""
     n = fd_length(length)
     crc = 17 if n <= 16 else 21
     fixed_stuff = 1 + (4 + crc) // 4
-    nominal = _FD_ARBITRATION + _FD_TRAILER
+    arbitration = _FD_ARBITRATION + (EXTENDED_EXTRA_BITS[True] if extended else 0)
+    nominal = arbitration + _FD_TRAILER
     data = 5 + 8 * n + 4 + crc + fixed_stuff + 1
     if stuffed:
-        dynamic = (_FD_ARBITRATION + 5 + 8 * n - 1) // 4
-        in_arbitration = (_FD_ARBITRATION - 1) // 4
+        dynamic = (arbitration + 5 + 8 * n - 1) // 4
+        in_arbitration = (arbitration - 1) // 4
         nominal, data = nominal + in_arbitration, data + dynamic - in_arbitration
     return nominal, data
 
 
 def frame_time_s(length: int, bitrate: float, fd: bool = False, data_bitrate: float = 0.0,
-                 stuffed: bool = True) -> float:
+                 stuffed: bool = True, extended: bool = False) -> float:
     """Time [s] one frame holds the bus: classic at ``bitrate`` [bit/s], or FD with bit-rate
     switch (data phase at ``data_bitrate`` [bit/s]; 0: no switch, all at ``bitrate``)."""
     if not fd:
-        return classic_frame_bits(length, stuffed) / bitrate
-    nominal, data = fd_frame_bits(length, stuffed)
+        return classic_frame_bits(length, stuffed, extended) / bitrate
+    nominal, data = fd_frame_bits(length, stuffed, extended)
     return nominal / bitrate + data / (data_bitrate or bitrate)

@@ -1,0 +1,178 @@
+"""``bus.emulate_timing`` (issue 9 item 5): the embedded hub holds each frame on a virtual wire
+for its bit time (worst-case stuffing), one at a time, arbitration by identifier. The wire
+(bridge/virtual_wire.py) is tested on its own with given times; through the hub, a trace's frame
+spacing is compared with the computed wire time. Hub stamps are epoch floats of about 1.8e9 s,
+resolved to 0.24 us: spacings are compared within 1 us."""
+
+from __future__ import annotations
+
+import struct
+import subprocess
+import sys
+
+import can
+import pytest
+
+from bridge import wire_time
+from bridge.can_hub import WireTiming, arbitration_key
+from bridge.hil_config import load_hil_config
+from bridge.transport import EmbeddedServer
+from bridge.virtual_wire import VirtualWire
+from can_hub_helpers import BINARY, WAIT_S, RawClient, binary_can, masked, remote_bus, running_hub
+from smc_hil.errors import ConfigError
+
+pytestmark = pytest.mark.usefixtures("bridge_leak_check")
+
+#: Float resolution of an epoch stamp, and then some [s].
+STAMP_TOL_S = 1e-6
+FD, BRS, EXT, RTR = 0x8, 0x10, 0x1, 0x2
+
+
+# -- the wire on its own -----------------------------------------------------------------------
+def test_back_to_back_frames_follow_each_other_exactly():
+    wire = VirtualWire()
+    for i, d in enumerate([1e-4, 2e-4, 5e-5]):
+        wire.offer("a", (0x100 + i,), d, bytes([i]), now_s=10.0)
+    assert wire.pop_due(10.0001 - 1e-9) == []  # the first one holds the wire until 10.0001
+    done = wire.pop_due(11.0)
+    assert [p for _s, p, _e in done] == [b"\x00", b"\x01", b"\x02"]
+    assert [e for _s, _p, e in done] == pytest.approx([10.0001, 10.0003, 10.00035], abs=1e-12)
+
+
+def test_arbitration_lowest_id_wins_among_waiting_each_sender_in_order():
+    wire = VirtualWire()
+    wire.offer("a", (0x700,), 1.0, b"blocker", 0.0)
+    wire.offer("a", (0x500,), 1.0, b"a 0x500", 0.1)
+    wire.offer("b", (0x100,), 1.0, b"b 0x100", 0.2)
+    wire.offer("b", (0x050,), 1.0, b"b 0x050", 0.3)  # behind b's own 0x100
+    wire.offer("c", (0x600,), 1.0, b"c 0x600", 0.4)
+    assert [p for _s, p, _e in wire.pop_due(99.0)] == \
+        [b"blocker", b"b 0x100", b"b 0x050", b"a 0x500", b"c 0x600"]
+
+
+def test_an_idle_wire_takes_a_frame_when_it_is_offered():
+    wire = VirtualWire()
+    wire.offer("a", (1,), 1.0, b"x", 0.0)
+    assert wire.pop_due(5.0)[0][2] == 1.0
+    wire.offer("a", (1,), 1.0, b"y", 7.0)  # the wire was idle from 1 to 7
+    assert wire.due_s() == 8.0
+
+
+def test_a_full_transmit_queue_refuses_the_frame():
+    wire = VirtualWire(max_queued=2)
+    assert [wire.offer("a", (1,), 1.0, b"", 0.0) for _ in range(4)] == [True, True, True, False]
+
+
+def test_a_departed_sender_has_its_waiting_frames_dropped():
+    wire = VirtualWire()
+    for sender in "aab":
+        wire.offer(sender, (1,), 1.0, sender.encode(), 0.0)
+    wire.forget("a")
+    assert [p for _s, p, _e in wire.pop_due(9.0)] == [b"a", b"b"]  # the first was on the wire
+
+
+def test_arbitration_key_orders_as_the_bits_on_the_wire():
+    frames = {"ext 0x100<<18": binary_can(0x100 << 18, bytes(8), EXT),
+              "base remote 0x100": binary_can(0x100, b"", RTR, dlc=8),
+              "base data 0x100": binary_can(0x100, bytes(8)),
+              "base data 0x0FF": binary_can(0x0FF, bytes(8)),
+              "ext 0x0FF<<18 | 1": binary_can((0x0FF << 18) | 1, bytes(8), EXT)}
+    assert sorted(frames, key=lambda k: arbitration_key(frames[k])) == [
+        "base data 0x0FF", "ext 0x0FF<<18 | 1", "base data 0x100", "base remote 0x100",
+        "ext 0x100<<18"]
+
+
+@pytest.mark.parametrize("payload, bits", [
+    (binary_can(0x100, bytes(8)), 135),  # classic 8 bytes worst case (docs: 135 us at 1 Mbit/s)
+    (binary_can(0x100, b""), 55),
+    (binary_can(0x100, b"", RTR, dlc=8), 55),  # a remote frame carries no data
+    (binary_can(0x1ABCDEF, bytes(8), EXT), 160)])
+def test_classic_wire_times(payload, bits):
+    assert WireTiming(1e6, 5e6).frame_time_s(payload) == pytest.approx(bits * 1e-6, abs=1e-12)
+
+
+def test_fd_wire_time_switches_to_the_data_rate_only_with_brs():
+    fd64 = binary_can(0x100, bytes(64), FD)
+    nominal, data = wire_time.fd_frame_bits(64)
+    timing = WireTiming(1e6, 5e6)
+    assert timing.frame_time_s(fd64) == pytest.approx((nominal + data) / 1e6, abs=1e-12)
+    assert timing.frame_time_s(binary_can(0x100, bytes(64), FD | BRS)) == \
+        pytest.approx(nominal / 1e6 + data / 5e6, abs=1e-12)
+
+
+# -- through the hub ---------------------------------------------------------------------------
+BURST = [binary_can(0x100, bytes(8)), binary_can(0x101, b""), binary_can(0x1ABCDEF, bytes(8), EXT),
+         binary_can(0x102, bytes(64), FD | BRS), binary_can(0x103, bytes(12), FD),
+         binary_can(0x104, b"", RTR, dlc=8), binary_can(0x105, bytes(3))]
+
+
+def received(bus: can.BusABC, n: int) -> list[can.Message]:
+    got = [bus.recv(WAIT_S) for _ in range(n)]
+    assert None not in got
+    return got
+
+
+def test_a_burst_is_spaced_by_each_frames_wire_time():
+    timing = WireTiming(1e6, 5e6)
+    with running_hub(timing=timing) as hub:
+        rx = remote_bus(hub.port)
+        try:
+            with RawClient(hub.port) as tx:
+                tx.join()
+                tx.send(b"".join(masked(BINARY, p) for p in BURST))  # all waiting at once
+                got = received(rx, len(BURST))
+        finally:
+            rx.shutdown()
+    spacing = [b.timestamp - a.timestamp for a, b in zip(got, got[1:])]
+    assert [m.arbitration_id for m in got] == [HEADER_ID(p) for p in BURST]
+    assert spacing == pytest.approx([timing.frame_time_s(p) for p in BURST[1:]], abs=STAMP_TOL_S)
+
+
+def HEADER_ID(payload: bytes) -> int:  # noqa: N802 -- reads like the field it is
+    return struct.unpack_from(">I", payload, 9)[0]
+
+
+def test_frames_of_two_senders_waiting_for_the_wire_go_by_identifier():
+    """At 10 kbit/s a 64-byte FD frame without bit-rate switch holds the wire 71 ms: both
+    senders' frames are waiting when it ends."""
+    timing = WireTiming(10_000, 10_000)
+    with running_hub(timing=timing) as hub:
+        rx = remote_bus(hub.port)
+        try:
+            with RawClient(hub.port) as a, RawClient(hub.port) as b:
+                a.join(), b.join()
+                a.send(masked(BINARY, binary_can(0x700, bytes(64), FD))
+                       + masked(BINARY, binary_can(0x500, b"a")))
+                b.send(masked(BINARY, binary_can(0x100, b"b")) + masked(BINARY, binary_can(0x050, b"b")))
+                got = received(rx, 4)
+        finally:
+            rx.shutdown()
+    assert [m.arbitration_id for m in got] == [0x700, 0x100, 0x050, 0x500]
+    spacing = [y.timestamp - x.timestamp for x, y in zip(got, got[1:])]
+    assert spacing == pytest.approx([wire_time.frame_time_s(1, 10_000)] * 3, abs=STAMP_TOL_S)
+
+
+def test_emulation_is_off_by_default():
+    cfg = load_hil_config(None)["bus"]
+    assert "--emulate-timing" not in EmbeddedServer.for_bus(cfg).hub_args
+    with running_hub() as hub:
+        assert hub.wire is None
+
+
+def test_config_passes_the_bit_rates_to_the_hub():
+    cfg = load_hil_config(None, ["bus.emulate_timing=true", "bus.bitrate=500000",
+                                 "bus.data_bitrate=4000000", "bus.port=5"])["bus"]
+    assert EmbeddedServer.for_bus(cfg).hub_args == ("--emulate-timing", "500000", "4000000")
+
+
+@pytest.mark.parametrize("items", [["bus.transport=virtual"],
+                                   ["bus.embedded_server=can-remote"]])
+def test_config_refuses_emulation_where_no_hub_emulates(items):
+    with pytest.raises(ConfigError, match="bus.emulate_timing: value True: only the embedded"):
+        load_hil_config(None, ["bus.emulate_timing=true", *items])
+
+
+def test_hub_command_line_refuses_a_zero_bit_rate():
+    proc = subprocess.run([sys.executable, "-m", "bridge.can_hub", "--emulate-timing", "0", "1"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "must be > 0" in proc.stderr
