@@ -140,7 +140,10 @@ SwitchResult switchStep(const SwitchPhysics *p, const void *md, SwitchState *s, 
         double xn, vn, tauStop = INFINITY, tauBranch = INFINITY;
         if (rk4(&pc, remaining, &xn, &vn)) return SwitchNoSolution;
         double fStop = velocityEvent(&pc, xn, vn), fBranch = pc.branch ? branchEvent(&pc, xn, vn) : 0.0;
-        if (fStop > 0.0 && !(fBranch < 0.0)) { s->x = xn; s->v = vn; return SwitchOK; }
+        if (!(fStop <= 0.0) && !(fBranch < 0.0)) {   /* no event (or NaN: the caller checks) */
+            s->x = xn; s->v = vn;
+            return SwitchOK;
+        }
         if (fStop <= 0.0 && s->v == 0.0) {
             double a0;
             if (p->slipAccel(md, s->x, 0.0, s->mode, pc.branch, &a0)) return SwitchNoSolution;
