@@ -2,8 +2,8 @@
 
 The monitor joins the bus of ``[bus]`` (socketcan, the embedded bus of a running ``hil`` --
 ``--set bus.port=PORT``, a hardware interface), sends nothing, decodes every frame and serves
-one page (``bridge/monitor_page.html``: a small inline canvas script, no network) that polls a
-JSON endpoint ``monitor.refresh_hz`` times a second. It is its own process (``smc-hil hil
+one page (``bridge/monitor_page.html``: a small inline canvas script, no network) that an
+event stream (SSE) updates ``monitor.refresh_hz`` times a second. It is its own process (``smc-hil hil
 --monitor`` starts it as a child, :class:`MonitorChild`), so it costs the control loop only
 what one more receiver of the bus costs (the embedded hub forwards every frame once more) and
 CPU time at ``monitor.nice``.
@@ -70,9 +70,6 @@ WINDOW_COLUMNS = ("t", "bus_load", "rejects")
 #: Rows one poll returns at most (a page opened late gets the newest ones first; they are JSON
 #: for the page, so this bounds one answer to about 1 MB).
 MAX_ROWS_PER_POLL = 4000
-#: GIL switch interval of the monitor [s]: the HTTP thread answers within about this while the
-#: reader thread decodes a backlog (Python's default is 5 ms).
-SWITCH_INTERVAL_S = 0.0005
 #: Receive timeout of the reader: a pending row is published after this long without frames [s].
 RECV_TIMEOUT_S = 0.1
 #: The child started by ``hil --monitor`` must serve its page within this time [s].
@@ -482,22 +479,27 @@ def _json_number(v):
 
 # -- HTTP ---------------------------------------------------------------------------------------
 def page_html(settings: Mapping) -> bytes:
-    """The page with its settings inlined (no request but the JSON endpoint)."""
+    """The page with its settings inlined (no request but the event stream)."""
     config = json.dumps({k: settings[k] for k in ("refresh_hz", "window_s")})
     return PAGE.read_text().replace("/*MONITOR_CONFIG*/{}", config).encode()
 
 
-def make_server(store: Store, page: bytes, port: int) -> ThreadingHTTPServer:
-    """An HTTP server on 127.0.0.1:``port`` (0 = pick) serving ``/`` (the page) and
-    ``/data?c=N&w=M`` (:meth:`Store.since` as JSON)."""
+def make_server(store: Store, page: bytes, port: int, refresh_hz: float,
+                stop: threading.Event) -> ThreadingHTTPServer:
+    """An HTTP server on 127.0.0.1:``port`` (0 = pick) serving ``/`` (the page),
+    ``/events?c=N&w=M`` (server-sent events: :meth:`Store.since` as JSON ``refresh_hz`` times a
+    second until ``stop``; one wake-up per update, where a poll would cost a connection, a
+    thread and a request parse each time) and ``/data?c=N&w=M`` (one snapshot, for tools)."""
 
     class Handler(BaseHTTPRequestHandler):
         def do_GET(self) -> None:  # noqa: N802 -- http.server's name
             url = urlparse(self.path)
+            q = parse_qs(url.query)
             if url.path == "/":
                 self._send(200, "text/html; charset=utf-8", page)
+            elif url.path == "/events":
+                self._stream(*_resume(self.headers.get("Last-Event-ID"), q))
             elif url.path == "/data":
-                q = parse_qs(url.query)
                 body = json.dumps(store.since(_int(q, "c"), _int(q, "w")), allow_nan=False)
                 self._send(200, "application/json", body.encode())
             elif url.path == "/favicon.ico":
@@ -513,7 +515,27 @@ def make_server(store: Store, page: bytes, port: int) -> ThreadingHTTPServer:
             self.end_headers()
             self.wfile.write(body)
 
-        def log_message(self, *args) -> None:  # no line per poll on stderr
+        def _stream(self, c: int, w: int) -> None:
+            self.send_response(200)
+            self.send_header("Content-Type", "text/event-stream")
+            self.send_header("Cache-Control", "no-store")
+            self.end_headers()
+            period, due = 1.0 / refresh_hz, time.monotonic()
+            try:
+                while True:
+                    d = store.since(c, w)
+                    c, w = d["c"], d["w"]
+                    self.wfile.write(f"id: {c},{w}\ndata: {json.dumps(d, allow_nan=False)}"
+                                     "\n\n".encode())
+                    self.wfile.flush()
+                    # absolute deadlines: a slow send delays one update, not the rate
+                    due = max(due + period, time.monotonic())
+                    if stop.wait(due - time.monotonic()):
+                        return
+            except (BrokenPipeError, ConnectionResetError):
+                return  # the page went away
+
+        def log_message(self, *args) -> None:  # no line per request on stderr
             pass
 
     try:
@@ -529,6 +551,16 @@ def _int(query: dict, key: str) -> int:
         return int(query.get(key, ["0"])[0])
     except ValueError:
         return 0
+
+
+def _resume(last_event_id: str | None, query: dict) -> tuple[int, int]:
+    """Where a stream starts: after the rows of the ``Last-Event-ID`` a reconnecting page
+    sends ("c,w"), else from the query."""
+    try:
+        c, w = (int(x) for x in (last_event_id or "").split(","))
+        return c, w
+    except ValueError:
+        return _int(query, "c"), _int(query, "w")
 
 
 # -- started by hil --------------------------------------------------------------------------------
@@ -613,10 +645,12 @@ def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
     settings = monitor_settings(cfg)
     monitor = Monitor(cfg, scenario)
-    server = make_server(monitor.store, page_html(settings), args.port)
+    stop = threading.Event()
+    server = make_server(monitor.store, page_html(settings), args.port, settings["refresh_hz"],
+                         stop)
     transport = open_transport(cfg["bus"])
     _lower_priority(settings["nice"])
-    return _serve(monitor, server, transport)
+    return _serve(monitor, server, transport, stop)
 
 
 def _lower_priority(nice: int) -> None:
@@ -627,9 +661,8 @@ def _lower_priority(nice: int) -> None:
         pass
 
 
-def _serve(monitor: Monitor, server: ThreadingHTTPServer, transport) -> int:
-    stop = threading.Event()
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
+def _serve(monitor: Monitor, server: ThreadingHTTPServer, transport,
+           stop: threading.Event) -> int:
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM, signal.SIGINT)}
     reader = threading.Thread(target=monitor.read, args=(transport, stop), name="bus-reader")
     web = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2},

@@ -210,10 +210,12 @@ def get(url: str) -> tuple[int, str, bytes]:
 def served():
     m = monitor_for()
     m.feed_all(transcript(30))
-    server = make_server(m.store, page_html(monitor_settings({})), 0)
+    stop = threading.Event()
+    server = make_server(m.store, page_html(monitor_settings({})), 0, 50.0, stop)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
     yield m, f"http://127.0.0.1:{server.server_address[1]}"
+    stop.set()
     server.shutdown()
     server.server_close()
 
@@ -228,6 +230,40 @@ def test_endpoint_returns_only_new_rows(served):
     assert d["latest"]["k"] == 29 and d["latest"]["q1"] == m.store.cycles[-1][2]
     assert json.loads(get(url + "/data?c=25&w=0")[2])["cycles"][0][0] == 25
     assert json.loads(get(url + "/data?c=30&w=0")[2])["cycles"] == []
+
+
+def events(response, n: int) -> list[tuple[str, dict]]:
+    """The first ``n`` server-sent events of a stream: (id, data)."""
+    out, fields = [], {}
+    for line in response:
+        line = line.decode().rstrip("\n")
+        if not line:
+            out.append((fields["id"], json.loads(fields["data"])))
+            fields = {}
+            if len(out) == n:
+                return out
+        else:
+            key, _, value = line.partition(": ")
+            fields[key] = value
+    return out
+
+
+def test_event_stream_sends_new_rows_and_resumes_after_the_last_event(served):
+    m, url = served
+    with urllib.request.urlopen(url + "/events?c=0&w=0", timeout=5) as r:
+        assert r.headers["Content-Type"] == "text/event-stream"
+        first, second = events(r, 2)
+        m.store.add_cycle((30, 0.03) + (None,) * 10)
+        third = events(r, 1)[0]
+        while not third[1]["cycles"]:
+            third = events(r, 1)[0]
+    assert first[0] == "30,0" and len(first[1]["cycles"]) == 30
+    assert second[1]["cycles"] == []  # nothing new
+    assert [row[0] for row in third[1]["cycles"]] == [30]
+    request = urllib.request.Request(url + "/events?c=0&w=0", headers={"Last-Event-ID": "29,0"})
+    with urllib.request.urlopen(request, timeout=5) as r:
+        resumed = events(r, 1)[0]
+    assert [row[0] for row in resumed[1]["cycles"]] == [29, 30]
 
 
 def server_host(url: str) -> str:
@@ -302,9 +338,10 @@ def trace_values(trace: Path, k_wanted: int) -> dict:
             k = k + 1 + (codec.counter_of(msg) - k - 1) % COUNTER_MOD
             if k == k_wanted:
                 out["q1"] = decoded[1]["q1"]
-        elif decoded and msg.arbitration_id == cmd and k == k_wanted:
+        elif decoded and msg.arbitration_id == cmd and "q1" in out and "u1" not in out \
+                and codec.counter_of(msg) == k_wanted % COUNTER_MOD:
             out["u1"] = decoded[1]["u1"]
-        if len(out) == 2 or k > k_wanted:
+        if len(out) == 2:
             return out
     return out
 
@@ -314,7 +351,8 @@ def test_page_shows_the_running_hil(browser, tmp_path, bridge_leak_check):
     out, err = tmp_path / "run", tmp_path / "hil.err"
     with err.open("wb") as fh:
         proc = subprocess.Popen([sys.executable, "-m", "smc_hil.cli", "hil", "--monitor",
-                                 "--duration", "60", "--out", str(out)], cwd=REPO_ROOT,
+                                 "--config", "hil_configs/realtime.toml", "--duration", "60",
+                                 "--out", str(out)], cwd=REPO_ROOT,
                                 stdout=subprocess.DEVNULL, stderr=fh, stdin=subprocess.DEVNULL)
     try:
         url = wait_for_url(err, proc)
@@ -324,24 +362,23 @@ def test_page_shows_the_running_hil(browser, tmp_path, bridge_leak_check):
         page.on("pageerror", lambda e: errors.append(str(e)))
         page.on("request", lambda r: requests.append(r.url))
         page.goto(url, wait_until="load")
-        page.wait_for_function("document.getElementById('v-k').textContent !== '-'",
+        page.wait_for_function("document.getElementById('v-u1').dataset.value",
                                timeout=90_000)
         before = page.evaluate("window.monitorUpdates")
         page.wait_for_timeout(2000)
         updates = page.evaluate("window.monitorUpdates") - before
-        shown = page.evaluate("({k: +document.getElementById('v-k').textContent,"
-                              " q1: +document.getElementById('v-q1').textContent,"
-                              " u1: document.getElementById('v-u1').textContent})")
+        shown = page.evaluate("Object.fromEntries(['k', 'q1', 'u1'].map(n => [n,"
+                              " document.getElementById('v-' + n).dataset.value || null]))")
         page.screenshot(path=str(tmp_path / "monitor.png"), full_page=True)
         page.close()
         assert errors == []
-        assert {r.split("/data")[0].rstrip("/") for r in requests} == {url.rstrip("/")}
+        assert {r.split("/events")[0].rstrip("/") for r in requests} == {url.rstrip("/")}
         assert updates >= 20, f"{updates} page updates in 2 s"  # >= 10 Hz
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(120)
     assert (tmp_path / "monitor.png").stat().st_size > 20_000
-    decoded = trace_values(out / "trace.blf", shown["k"])
-    assert shown["q1"] == pytest.approx(decoded["q1"], abs=HALF_STEP["q1"])
-    if shown["u1"] != "-":
+    decoded = trace_values(out / "trace.blf", int(shown["k"]))
+    assert float(shown["q1"]) == pytest.approx(decoded["q1"], abs=HALF_STEP["q1"])
+    if shown["u1"] is not None:  # realtime: a command that came after the next cycle is not shown
         assert float(shown["u1"]) == pytest.approx(decoded["u1"], abs=HALF_STEP["u1"])
