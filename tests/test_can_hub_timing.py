@@ -176,3 +176,27 @@ def test_hub_command_line_refuses_a_zero_bit_rate():
     proc = subprocess.run([sys.executable, "-m", "bridge.can_hub", "--emulate-timing", "0", "1"],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "must be > 0" in proc.stderr
+
+
+def test_hil_trace_on_the_emulated_wire_has_no_overlapping_frames(tmp_path):
+    """A lockstep HIL run with bus.emulate_timing: in its CAN trace no frame starts before the
+    previous one ended (spacing >= the later frame's wire time, 1 Mbit/s, worst-case
+    stuffing), and lockstep still equals simulate bit for bit."""
+    from fixtures_bridge import assert_equals_simulate
+
+    proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", "hil", "--out", str(tmp_path),
+                           "--duration", "0.2", "--set", "bus.emulate_timing=true"],
+                          capture_output=True, text=True, timeout=600)
+    assert "frames rejected 0" in proc.stdout, proc.stderr[-2000:]
+    msgs = list(can.BLFReader(str(tmp_path / "trace.blf")))
+    timing = WireTiming(1e6, 2e6)
+    short = [(hex(b.arbitration_id), b.timestamp - a.timestamp) for a, b in zip(msgs, msgs[1:])
+             if b.timestamp - a.timestamp < timing.frame_time_s(_payload(b)) - STAMP_TOL_S]
+    assert len(msgs) > 600 and short == []
+    assert_equals_simulate(tmp_path, None, 0.2)
+
+
+def _payload(msg: can.Message) -> bytes:
+    flags = (EXT if msg.is_extended_id else 0) | (FD if msg.is_fd else 0) \
+        | (BRS if msg.bitrate_switch else 0) | (RTR if msg.is_remote_frame else 0)
+    return binary_can(msg.arbitration_id, bytes(msg.data), flags, dlc=msg.dlc)
