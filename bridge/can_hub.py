@@ -30,7 +30,6 @@ import argparse
 import base64
 import binascii
 import enum
-import errno
 import heapq
 import ipaddress
 import itertools
@@ -446,16 +445,18 @@ class Hub:
     def _accept(self) -> None:
         try:
             sock, _addr = self.listener.accept()
-            sock.setblocking(False)
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # frames are tiny
         except (BlockingIOError, InterruptedError, ConnectionError):
             return
-        except OSError as exc:  # EMFILE, ENFILE, ENOBUFS: leave the backlog waiting a while
-            if exc.errno not in (errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM):
-                raise
+        except OSError as exc:  # EMFILE, ENFILE, ENOBUFS...: leave the backlog waiting a while
             print(f"smc-hil hub: accept paused for {ACCEPT_PAUSE_S} s: {exc}", file=sys.stderr)
             self.sel.unregister(self.listener)
             self.accept_paused_until_s = time.monotonic() + ACCEPT_PAUSE_S
+            return
+        try:
+            sock.setblocking(False)
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # frames are tiny
+        except OSError:  # reset by the peer already
+            sock.close()
             return
         client = Client(sock)
         self.clients[sock] = client
