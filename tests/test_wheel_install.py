@@ -30,6 +30,10 @@ pytestmark = pytest.mark.slow   # about 25 s: one wheel build, three runs
 
 CHECKOUT = Path(__file__).resolve().parents[1]
 TIMEOUT_S = 300
+# A 0.2 s run is too short for the scenario's [goals] (0.5 s window: exit 6, not converged);
+# these loose goals let it be judged, so exit 0 means every part of the run worked.
+SMOKE_GOALS = ["--set", "goals.window_s=0.1", "--set", "goals.q1_tol=0.1",
+               "--set", "goals.lambda_tol=5.0"]
 
 
 @dataclass(frozen=True)
@@ -110,7 +114,8 @@ def test_installed_code_and_configs_come_from_the_venv(installed):
 
 
 def test_simulate_cartesian_runs_from_the_wheel(installed):
-    res = installed.smc_hil("simulate", "--scenario", "cartesian", "--duration", "0.2", "--out", "sim")
+    res = installed.smc_hil("simulate", "--scenario", "cartesian", "--duration", "0.2", "--out", "sim",
+                            *SMOKE_GOALS)
     assert res.returncode == 0, res.stderr
     metrics = json.loads((installed.cwd / "sim" / "metrics.json").read_text())
     assert Path(metrics["scenario_file"]) == installed.purelib / "hil_configs/scenarios/cartesian.toml"
@@ -122,7 +127,7 @@ def test_simulate_cartesian_runs_from_the_wheel(installed):
 
 
 def test_hil_runs_from_the_wheel(installed):
-    res = installed.smc_hil("hil", "--duration", "0.2", "--out", "hil")
+    res = installed.smc_hil("hil", "--duration", "0.2", "--out", "hil", *SMOKE_GOALS)
     assert res.returncode == 0, res.stderr
     out = installed.cwd / "hil"
     metrics = json.loads((out / "metrics.json").read_text())
