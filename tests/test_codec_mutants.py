@@ -114,5 +114,9 @@ def test_fd_codec_sends_fd_frames_with_bit_rate_switch():
 
 def test_data_frames_are_the_per_cycle_frames_not_the_status_frames(codec):
     assert codec.data_frames(cc.CONTROLLER, ["u1", "u2"]) == (cc.COMMAND,)
+    # whatever the layout, only frames that carry a wanted name
+    for name in ("q1", "lambda"):
+        frames = codec.data_frames(cc.PLANT, [name])
+        assert frames and all(name in codec.payload_names(f) for f in frames), (name, frames)
     with pytest.raises(ConfigError, match="cycle_index"):   # only status frames carry it
         codec.data_frames(cc.CONTROLLER, ["cycle_index"])
