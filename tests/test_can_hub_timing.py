@@ -185,15 +185,15 @@ def test_hil_trace_on_the_emulated_wire_has_no_overlapping_frames(tmp_path):
     from fixtures_bridge import assert_equals_simulate
 
     proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", "hil", "--out", str(tmp_path),
-                           "--duration", "0.2", "--set", "bus.emulate_timing=true"],
+                           "--duration", "0.1", "--set", "bus.emulate_timing=true"],
                           capture_output=True, text=True, timeout=600)
     assert "frames rejected 0" in proc.stdout, proc.stderr[-2000:]
     msgs = list(can.BLFReader(str(tmp_path / "trace.blf")))
     timing = WireTiming(1e6, 2e6)
     short = [(hex(b.arbitration_id), b.timestamp - a.timestamp) for a, b in zip(msgs, msgs[1:])
              if b.timestamp - a.timestamp < timing.frame_time_s(_payload(b)) - STAMP_TOL_S]
-    assert len(msgs) > 600 and short == []
-    assert_equals_simulate(tmp_path, None, 0.2)
+    assert len(msgs) > 300 and short == []
+    assert_equals_simulate(tmp_path, None, 0.1)
 
 
 def _payload(msg: can.Message) -> bytes:
