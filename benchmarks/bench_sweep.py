@@ -20,7 +20,6 @@ Run: .venv/bin/python benchmarks/bench_sweep.py [--runs 200] [--workers 2] [--du
 from __future__ import annotations
 
 import argparse
-import logging
 import os
 import sys
 import tempfile
@@ -31,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bridge.simulate import simulate  # noqa: E402
 from bridge.sweep import runner  # noqa: E402
-from bridge.sweep.engine import batches, payload_of, run_sweep, tasks_of  # noqa: E402
+from bridge.sweep.engine import batches, open_client, payload_of, run_sweep, tasks_of  # noqa: E402
 from bridge.sweep.spec import load_spec  # noqa: E402
 from controller.scenario import load_scenario  # noqa: E402
 
@@ -93,16 +92,13 @@ def serial(spec) -> tuple[float, float]:
 
 
 def parallel(spec, workers: int, out: Path) -> tuple[float, float, float, int]:
-    from dask.distributed import Client, LocalCluster
     t0 = time.perf_counter()
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
-            Client(cluster) as client:
+    with open_client(None, workers) as client:     # the local cluster `smc-hil sweep` starts
         client.wait_for_workers(workers)
         client.run(warm_up)
         startup = time.perf_counter() - t0
         t1, c1 = time.perf_counter(), cpu_s()
-        summary = run_sweep(spec, out, scheduler=cluster.scheduler_address, progress=False)
+        summary = run_sweep(spec, out, scheduler=client.scheduler.address, progress=False)
         elapsed, cpu = time.perf_counter() - t1, cpu_s() - c1
     assert summary.ran == spec.n_runs and summary.failed == 0
     return elapsed, cpu, startup, len(batches(spec, tasks_of(spec, set()), workers))

@@ -6,7 +6,6 @@ through ``smc-hil sweep`` with its own LocalCluster (the default path).
 
 from __future__ import annotations
 
-import logging
 import os
 import signal
 from pathlib import Path
@@ -15,7 +14,8 @@ import pytest
 
 from bridge.simulate import ClosedLoop
 from bridge.sweep import runner
-from bridge.sweep.engine import part_files, payload_of, read_results, run_sweep, tasks_of
+from bridge.sweep.engine import (local_cluster, part_files, payload_of, read_results,
+                                 run_sweep, tasks_of)
 from bridge.sweep.spec import SWEEP_DIR, load_spec
 from bridge.results import compute_metrics
 from controller.scenario import load_scenario
@@ -45,10 +45,15 @@ uniform = [0.9, 2.1]
 
 @pytest.fixture(scope="module")
 def cluster():
-    from dask.distributed import Client, LocalCluster
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address=None, silence_logs=logging.ERROR) as c, Client(c) as client:
-        yield c.scheduler_address, client
+    """The LocalCluster `smc-hil sweep` starts, 2 workers, reached by its address."""
+    with local_cluster(2) as c:
+        yield c.scheduler_address
+
+
+def wait_for_two_workers(address: str) -> None:
+    from dask.distributed import Client
+    with Client(address) as client:
+        client.wait_for_workers(2, timeout=60)
 
 
 def spec_file(tmp_path: Path, text: str, name: str = "spec.toml") -> Path:
@@ -88,7 +93,7 @@ def test_smoke_sweep_on_a_local_cluster_equals_simulate_bit_for_bit(tmp_path):
 
 
 def test_faulted_runs_are_the_same_on_the_cluster_and_in_process(tmp_path, cluster):
-    address, _ = cluster
+    address = cluster
     text = SMALL.format(draws=2, duration=0.3, n=2) + FAULTS
     spec = load_spec(spec_file(tmp_path, text))
     run_sweep(spec, tmp_path / "out", scheduler=address, progress=False)
@@ -103,7 +108,7 @@ def test_faulted_runs_are_the_same_on_the_cluster_and_in_process(tmp_path, clust
 
 
 def test_a_worker_killed_mid_sweep_leaves_a_complete_dataset(tmp_path, cluster):
-    address, client = cluster
+    address = cluster
     spec = load_spec(spec_file(tmp_path, SMALL.format(draws=1, duration=2.0, n=6)))
     killed = []
 
@@ -122,7 +127,7 @@ def test_a_worker_killed_mid_sweep_leaves_a_complete_dataset(tmp_path, cluster):
     rows = rows_by_id(tmp_path / "out")
     assert sorted(rows) == list(range(6)) and summary.ran == 6
     assert [r["error"] for r in rows.values() if r["error"]] == []
-    client.wait_for_workers(2, timeout=60)        # the nanny restarted it for the next test
+    wait_for_two_workers(address)                 # the nanny restarted it for the next test
 
 
 class Interrupt(KeyboardInterrupt):
@@ -130,8 +135,8 @@ class Interrupt(KeyboardInterrupt):
 
 
 def test_resume_runs_only_what_an_interrupted_sweep_left(tmp_path, cluster):
-    address, client = cluster
-    client.wait_for_workers(2, timeout=60)
+    address = cluster
+    wait_for_two_workers(address)
     spec = load_spec(spec_file(tmp_path, SMALL.format(draws=1, duration=0.3, n=8)))
     out = tmp_path / "out"
 
@@ -162,7 +167,7 @@ def read_ids(paths) -> list[int]:
 
 
 def test_resume_refuses_another_spec(tmp_path, cluster):
-    address, _ = cluster
+    address = cluster
     out = tmp_path / "out"
     run_sweep(load_spec(spec_file(tmp_path, SMALL.format(draws=1, duration=0.1, n=1), "a.toml")),
               out, scheduler=address, progress=False)
@@ -172,7 +177,7 @@ def test_resume_refuses_another_spec(tmp_path, cluster):
 
 
 def test_sweep_plot_draws_a_heatmap_with_log_axes(tmp_path, cluster):
-    address, _ = cluster
+    address = cluster
     text = SMALL.format(draws=1, duration=0.1, n=2) + '[axes."plant.h_internal"]\nlogspace = [1e-5, 1e-4, 2]\n'
     run_sweep(load_spec(spec_file(tmp_path, text)), tmp_path / "o", scheduler=address, progress=False)
     png = tmp_path / "map.png"
@@ -185,7 +190,7 @@ def test_sweep_plot_draws_a_heatmap_with_log_axes(tmp_path, cluster):
 
 def test_failed_runs_are_rows_and_any_parquet_reader_reads_the_dataset(tmp_path, cluster):
     import pandas as pd
-    address, _ = cluster
+    address = cluster
     text = SMALL.format(draws=1, duration=0.1, n=1) + '[axes."plant.mu"]\nvalues = [0.3, 0.1]\n'
     summary = run_sweep(load_spec(spec_file(tmp_path, text)), tmp_path / "o", scheduler=address,
                         progress=False)

@@ -198,15 +198,25 @@ def batches(spec: Spec, tasks: list[Task], workers: int) -> list[list[Task]]:
 
 
 @contextmanager
+def local_cluster(workers: int | None = None) -> Iterator:
+    """A LocalCluster on 127.0.0.1 only: ``workers`` worker processes (default: as many as
+    cores) with one thread each, the [dask] settings of engine.toml, no dashboard."""
+    import dask
+    from dask.distributed import LocalCluster
+    n = workers or os.cpu_count() or 1
+    with dask.config.set(local_dask_config()), \
+            LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                         dashboard_address=None, silence_logs=logging.ERROR) as cluster:
+        yield cluster
+
+
+@contextmanager
 def open_client(scheduler: str | None, workers: int | None) -> Iterator:
-    """A Dask client: of a new LocalCluster on 127.0.0.1 (worker processes, one thread each,
-    ``workers`` or as many as cores), or of the running scheduler at ``scheduler``."""
-    from dask.distributed import Client, LocalCluster
+    """A Dask client: of a new :func:`local_cluster`, or of the running scheduler at
+    ``scheduler``."""
+    from dask.distributed import Client
     if scheduler is None:
-        n = workers or os.cpu_count() or 1
-        with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                          dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
-                Client(cluster) as client:
+        with local_cluster(workers) as cluster, Client(cluster) as client:
             yield client
         return
     if workers is not None:
@@ -221,6 +231,18 @@ def open_client(scheduler: str | None, workers: int | None) -> Iterator:
         yield client
     finally:
         client.close()
+
+
+def local_dask_config() -> dict:
+    """The [dask] table of hil_configs/sweeps/engine.toml (dask.config keys -> values)."""
+    from smc_hil.config import load_toml
+    from bridge.sweep.spec import ENGINE_DEFAULTS
+    table = load_toml(ENGINE_DEFAULTS).get("dask", {})
+    for key, value in table.items():
+        if not key.startswith("distributed.") or isinstance(value, (dict, list)):
+            raise UserError(f"{ENGINE_DEFAULTS}: dask.{key}: expected a distributed.* key with "
+                            "a plain value")
+    return table
 
 
 def _check_threads(client, scheduler: str) -> None:

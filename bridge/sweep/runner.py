@@ -115,7 +115,8 @@ def run_one(scenario_path: Path, fmus: Mapping[str, Path], task: Task,
             loop.channel = _channel(task, loop.controller)
         loop.run()
         series = loop.valid_series()
-        row.update(flatten({**compute_metrics(series), **loop.metadata()}))
+        row.update(flatten({**compute_metrics(series), **loop.metadata(),
+                            "outcome": loop.outcome().as_dict()}))
         row.update(convergence(series, row, criteria, sc.family))
         check_divergence(series, criteria)
     except Exception as exc:   # every failure is a row, never a failed sweep
