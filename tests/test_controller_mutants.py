@@ -180,3 +180,15 @@ def test_extremum_detector_after_a_fall():
     det = ExtremumDetector()
     # falls to -1, rises: y1M = -1 once the rise is seen; a flat step, then a fall: the plateau
     assert [det.update(y) for y in (0.0, -1.0, 0.5, 0.5, 0.0)] == [0.0, 0.0, -1.0, -1.0, 0.5]
+
+
+@pytest.mark.parametrize("law, u_first", [
+    (SubOptimalLaw(SubOptimalParams(V_M=10.0, alpha_star=0.5)), 10.0 * DT),   # 0 + V_M dt
+    (FirstOrderSMC(K=2.0), 2.0),                                             # 0 - K sign(-1)
+    (SuperTwisting(k1=2.0, k2=500.0), 2.0 * 2.0),                            # 0 + k1 sqrt(4)
+    (PIDLaw(kp=2.0, ki=3.0, kd=0.0), -2.0 * 0.5),                            # 0 - kp e - ki 0
+])
+def test_a_law_stepped_before_any_reset_starts_from_u_0_and_direction_1(law, u_first):
+    # s = -4 (sliding laws) and e = 0.5 (PID): u from u0 = w = I = 0 with direction +1
+    s = -1.0 if isinstance(law, (SubOptimalLaw, FirstOrderSMC)) else -4.0
+    assert law.step(s, 0.5, 0.0, DT) == pytest.approx(u_first)
