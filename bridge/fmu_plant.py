@@ -31,8 +31,11 @@ from smc_hil.errors import ConfigError, SmcHilError, UserError
 
 #: Every FmuPlant not yet closed (the test suite's leak check reads this).
 OPEN_PLANTS: "weakref.WeakSet[FmuPlant]" = weakref.WeakSet()
+#: FMU instances left after a Fatal status (never freed: see FmuPlant.close).
+_ABANDONED: list = []
 
 _STATUS = ("OK", "Warning", "Discard", "Error", "Fatal", "Pending")
+FATAL = 4   # fmi2Fatal = fmi3Fatal
 
 
 def _status_name(status: int) -> str:
@@ -172,6 +175,7 @@ class FmuPlant:
             raise PlantError(f"{fmu_path}: cannot load the FMU: {exc}") from exc
         self._component = None
         self._initialized = False
+        self._fatal = False   # an FMI call returned Fatal: no FMI call may follow
         OPEN_PLANTS.add(self)
 
     def _bind_names(self, md, names: Mapping[str, str | None] | None) -> tuple[list[str], list[str]]:
@@ -264,6 +268,7 @@ class FmuPlant:
         try:
             return call()
         except Exception as exc:   # FMPy raises FMICallException (or plain Exception)
+            self._fatal = self._fatal or getattr(exc, "status", None) == FATAL
             raise PlantError(self._describe(str(exc))) from exc
 
     def _describe(self, what: str) -> str:
@@ -272,6 +277,7 @@ class FmuPlant:
 
     def _check(self, status: int, what: str) -> None:
         if status > 1:   # Discard, Error, Fatal
+            self._fatal = self._fatal or status == FATAL
             raise PlantError(self._describe(f"{what} returned {_status_name(status)}"))
 
     # ---- stepping ------------------------------------------------------------------------
@@ -359,13 +365,21 @@ class FmuPlant:
             self._check(self._raw_get(self._c, self._in_vr, n, self._in_val, n), "fmi3GetFloat64")
 
     def close(self) -> None:
-        """Terminate and free the instance, unload the library, remove the unzipped files."""
+        """Terminate and free the instance, unload the library, remove the unzipped files.
+
+        After a Fatal status the FMI standard allows no further call, fmiFreeInstance included
+        ("computations irreparably corrupted"): the instance and its library are then left as
+        they are (pythonfmu's, freed after a Python exception in the model, corrupt the
+        interpreter's reference counts and crash this process later).
+        """
         if getattr(self, "_fmu", None) is None:
             return
         f, self._fmu = self._fmu, None
         self._initialized = False
         try:
-            if self._component is not None:
+            if self._fatal:
+                _ABANDONED.append(f)   # keeps the library loaded for as long as the process
+            elif self._component is not None:
                 try:
                     f.terminate()
                 except Exception:
