@@ -367,11 +367,12 @@ def test_page_shows_the_running_hil(browser, tmp_path, bridge_leak_check):
         before = page.evaluate("window.monitorUpdates")
         page.wait_for_timeout(2000)
         updates = page.evaluate("window.monitorUpdates") - before
+        stream_errors = page.evaluate("window.monitorStreamErrors")
         shown = page.evaluate("Object.fromEntries(['k', 'q1', 'u1'].map(n => [n,"
                               " document.getElementById('v-' + n).dataset.value || null]))")
         page.screenshot(path=str(tmp_path / "monitor.png"), full_page=True)
         page.close()
-        assert errors == []
+        assert errors == [] and stream_errors == 0
         assert {r.split("/events")[0].rstrip("/") for r in requests} == {url.rstrip("/")}
         assert updates >= 20, f"{updates} page updates in 2 s"  # >= 10 Hz
     finally:
