@@ -102,6 +102,10 @@ def _remove_unzip_dir(path: str) -> None:
     shutil.rmtree(path, ignore_errors=True)
 
 
+def _keep_dir(path: str) -> None:
+    """An unzipped FMU handed in by the caller stays (it is the caller's)."""
+
+
 class _StateApi(NamedTuple):
     get: Callable
     set: Callable
@@ -123,7 +127,8 @@ class FmuPlant:
     fmi_version : ``"2.0"`` or ``"3.0"``.
     params : parameter name -> value in SI units (e.g. ``{"m1": 1.5}`` [kg]); set before
         initialization, checked by the FMU at exit of initialization mode.
-    fmu_path : use this ``.fmu`` instead of the cached build from ``fmu_src.build.ensure_fmu``.
+    fmu_path : use this ``.fmu`` (or this already unzipped FMU directory, used in place) instead
+        of the cached build from ``fmu_src.build.ensure_fmu``.
     names : the controller's names of the FMU's variables (controller name -> FMU variable
         name, ``None``: the FMU has none, the output reads NaN); inputs, outputs and the dicts
         of :meth:`step`/:meth:`outputs` then use the controller's names, and only the mapped
@@ -158,12 +163,17 @@ class FmuPlant:
         self._out_vr = (ctypes.c_uint * len(out_vars))(*[self._vr[n] for n in out_vars])
         self._out_val = (ctypes.c_double * len(out_vars))()
         sweep_orphans()
-        self._unzip = tempfile.mkdtemp(prefix=unzip_prefix())
+        # An already unzipped FMU (a sweep worker's copy, unzipped once per process) is used
+        # in place and kept; a .fmu is unzipped into a directory of this instance.
+        unzipped = Path(fmu_path).is_dir()
+        self._unzip = str(fmu_path) if unzipped else tempfile.mkdtemp(prefix=unzip_prefix())
         # Runs on close(), on garbage collection and at interpreter exit (atexit), whichever
         # comes first; it holds no reference to self, so an unclosed plant still gets collected.
-        self._remove_unzip = weakref.finalize(self, _remove_unzip_dir, self._unzip)
+        self._remove_unzip = weakref.finalize(self, _keep_dir if unzipped else _remove_unzip_dir,
+                                              self._unzip)
         try:
-            extract(str(fmu_path), self._unzip)
+            if not unzipped:
+                extract(str(fmu_path), self._unzip)
             cls = FMU2Slave if fmi_version == "2.0" else FMU3Slave
             token = md.guid if fmi_version == "2.0" else md.instantiationToken
             self._fmu = cls(guid=token, unzipDirectory=self._unzip,

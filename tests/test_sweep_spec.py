@@ -3,6 +3,7 @@ tests are in test_sweep.py)."""
 
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -215,3 +216,18 @@ def test_reaching_time_and_chattering_on_known_series():
     assert runner.reaching_time(series, [1e-3]) == pytest.approx(0.5)
     assert runner.reaching_time({**series, "s": np.where(t < 1.99, 0.0, 1.0)}, [1e-3]) is None
     assert runner.chattering(series)["chattering_N_per_s"] == pytest.approx(200.0)
+
+
+def test_a_worker_unzips_each_fmu_once_and_every_run_loads_it_in_place(tmp_path):
+    from bridge.fmu_plant import FmuPlant, unzip_prefix
+    spec = load_spec(write(tmp_path, BASE))
+    scenario_file, fmus = runner._materialize(payload_of(spec))
+    assert runner._materialize(payload_of(spec)) == (scenario_file, fmus)   # once per process
+    unzipped = fmus["ConstrainedRobot/2.0"]
+    assert (unzipped / "modelDescription.xml").is_file()
+    before = set(Path(tempfile.gettempdir()).glob(unzip_prefix() + "*"))
+    with FmuPlant("ConstrainedRobot", "2.0", {}, unzipped) as plant:
+        plant.initialize(0.0)
+        assert plant.step(0.0, 1e-2, {"u1": 20.0, "u2": 0.0})["q1"] > 0
+    assert set(Path(tempfile.gettempdir()).glob(unzip_prefix() + "*")) == before   # no new copy
+    assert (unzipped / "modelDescription.xml").is_file()                         # and kept

@@ -1,8 +1,8 @@
 """A batch of sweep runs inside one worker process: one row (dict) per run, never an exception.
 
 The client ships a :class:`Payload` (the base scenario's text and the plant FMUs as bytes) to
-every worker once; :func:`run_batch` writes it to files the first time a worker process sees it
-and reuses them for every later run (FmuPlant loads the FMU from there). One thread per worker
+every worker once; :func:`run_batch` writes it to files and unzips the FMUs the first time a
+worker process sees it, and every later run loads the unzipped FMU in place. One thread per worker
 process: FMPy's loader changes the working directory.
 
 A row holds the run's identity and swept values, every figure of ``metrics.json`` under its
@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
+from fmpy import extract
 
 from bridge.fault_channel import FaultChannel, Faults
 from bridge.plant_map import fmu_key
@@ -81,9 +82,10 @@ def _materialize(payload: Payload) -> tuple[Path, dict[str, Path]]:
         scenario = root / f"{payload.scenario_name}.toml"
         scenario.write_text(payload.scenario_text)
         fmus = {}
-        for name, blob in payload.fmus.items():
-            fmus[name] = root / (name.replace("/", "_fmi") + ".fmu")
-            fmus[name].write_bytes(blob)
+        for name, blob in payload.fmus.items():   # unzipped once; every run loads it in place
+            fmu = root / (name.replace("/", "_fmi") + ".fmu")
+            fmu.write_bytes(blob)
+            fmus[name] = Path(extract(str(fmu), str(root / fmu.stem)))
         _FILES[key] = (scenario, fmus)
     return _FILES[key]
 
