@@ -118,11 +118,12 @@ def check_map(scenario, path: Path) -> dict[str, str | None]:
 
 
 def read_description(path: Path, source: str):
-    """FMPy's model description of ``path``; a missing file, a file that is no FMU or a
-    model-exchange-only FMU is a ConfigError at ``plant_fmu.path``."""
+    """FMPy's model description of ``path`` (a .fmu or an unzipped FMU directory); a missing
+    file, a file that is no FMU or a model-exchange-only FMU is a ConfigError at
+    ``plant_fmu.path``."""
     from fmpy import read_model_description
     key = "plant_fmu.path"
-    if not path.is_file():
+    if not (path.is_file() or (path / "modelDescription.xml").is_file()):
         raise ConfigError(source, key, f"no such file {path}", "an FMI 2.0/3.0 co-simulation .fmu")
     try:
         md = read_model_description(str(path))
