@@ -53,6 +53,8 @@ def test_clamps_accumulate_per_signal_and_clamp_can_leave_them_uncounted(codec):
         codec.encode(cc.COMMAND, {"u1": u1, "u2": 1.0})
     assert codec.clamp(cc.COMMAND, {"u1": 99.0}, count=False) == {"u1": 50.0, "u2": 0.0}
     assert dict(codec.clamps) == {"HIL_CMD.u1": 2}
+    assert codec.clamp(cc.COMMAND, {"u2": -99.0}) == {"u1": 0.0, "u2": -50.0}   # counts by default
+    assert dict(codec.clamps) == {"HIL_CMD.u1": 2, "HIL_CMD.u2": 1}
 
 
 def test_quantize_counts_its_clamps_apart_from_the_bus(codec):
@@ -118,5 +120,5 @@ def test_data_frames_are_the_per_cycle_frames_not_the_status_frames(codec):
     for name in ("q1", "lambda"):
         frames = codec.data_frames(cc.PLANT, [name])
         assert frames and all(name in codec.payload_names(f) for f in frames), (name, frames)
-    with pytest.raises(ConfigError, match="cycle_index"):   # only status frames carry it
+    with pytest.raises(ConfigError, match=r"cycle_index.*\(allowed: signals of the DBC\)"):
         codec.data_frames(cc.CONTROLLER, ["cycle_index"])
