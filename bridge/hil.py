@@ -351,7 +351,8 @@ def _deadlines_by_side(cfg: dict, plant: dict, ctrl: dict) -> tuple[dict, dict]:
     master = ctrl.get("cia402") or {}
     if "deadline_misses" in master:
         misses["controller"] = master["deadline_misses"]
-        cycles["controller"] = master.get("syncs") or master.get("cycles", 0)
+        # the control cycles' deadlines only (not the SYNCs of the bring-up and shutdown walks)
+        cycles["controller"] = master.get("deadlines") or master.get("cycles", 0)
     return misses, cycles
 
 
@@ -404,8 +405,9 @@ def run(args: argparse.Namespace) -> int:
                         "FILE` (docs/deploying.md)")
     check_plant(scenario)
     n_cycles = cycle_count(cfg, scenario)
+    metadata = scenario_metadata(scenario)  # contradictory bounds are refused before any output
     out = prepare_out_dir(args.out)
-    run_ = HilRun(cfg, out, n_cycles, scenario_metadata(scenario), monitor=args.monitor)
+    run_ = HilRun(cfg, out, n_cycles, metadata, monitor=args.monitor)
     status = run_.run()
     report_failures(out)
     print_summary(out)

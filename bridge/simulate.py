@@ -260,6 +260,7 @@ def run(args: argparse.Namespace) -> int:
                         f"(allowed: {', '.join(CONTROLLER_KINDS)})")
     loop = ClosedLoop(scenario, kind)
     check_plant(scenario)
+    loop.metadata()  # the convergence conditions: contradictory bounds are refused here
     out = prepare_out_dir(args.out)
     try:
         loop.run(progress=not args.no_progress)

@@ -256,7 +256,7 @@ def load_scenario(name_or_path: str | Path, overrides: Iterable[str] = ()) -> Sc
     path = _resolve(name_or_path)
     raw = load_toml(path)
     family = raw.get("scenario", {}).get("family") if isinstance(raw.get("scenario"), dict) else None
-    if family not in SCHEMAS:
+    if not isinstance(family, str) or family not in SCHEMAS:
         raise ConfigError(str(path), "scenario.family", f"value {family!r} is not allowed",
                           ", ".join(SCHEMAS))
     if "plant_fmu" in raw and "plant" in raw:

@@ -47,16 +47,24 @@ typical use:
 """
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors as one-line user errors (no usage block, exit 2)."""
+
+    def error(self, message: str):
+        where = self.prog.removeprefix("smc-hil").strip()
+        raise UserError(f"{where + ': ' if where else ''}{message} (see {self.prog} --help)")
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """Build the top-level parser; import only the module of ``only`` (or none)."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="smc-hil",
         description="Second-order sliding-mode force/position control of a constrained "
         "mechanism with friction (Bartolini & Punta): plant FMUs, controller, CAN HIL bridge.",
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    sub = parser.add_subparsers(dest="command", metavar="<subcommand>")
+    sub = parser.add_subparsers(dest="command", metavar="<subcommand>", parser_class=_Parser)
     for name, (module, text) in COMMANDS.items():
         sp = sub.add_parser(name, help=text, description=text,
                             formatter_class=argparse.RawDescriptionHelpFormatter)
