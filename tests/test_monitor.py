@@ -200,6 +200,35 @@ def test_cia402_pdos_scaled_by_the_config():
     assert m.decoder.rejected() == {"short_pdo": 1}
 
 
+@pytest.fixture(scope="module")
+def cia402_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cia402")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(REPO_ROOT)
+        main(["hil", "--config", "hil_configs/cia402-sim.toml", "--duration", "0.3",
+              "--out", str(out)])  # too short to judge convergence: only its trace is used
+    return out
+
+
+@pytest.mark.slow
+def test_cia402_trace_decodes_to_what_master_and_drives_logged(cia402_run):
+    """A simulated CiA 402 run's trace: the measurements exactly as the master scaled them
+    (controller.csv), u1 as the drives applied it (plant.csv), s1/s2 as the controller's."""
+    m = monitor_for("hil_configs/cia402-sim.toml", ["run.duration_s=0.3"])
+    m.feed_all(can.BLFReader(str(cia402_run / "trace.blf")))
+    rows = {r["k"]: r for r in rows_of(m)}
+    with (cia402_run / "controller.csv").open() as fh:
+        ctrl = {int(float(r["k"])): r for r in csv.DictReader(fh)}
+    with (cia402_run / "plant.csv").open() as fh:
+        plant = {int(float(r["k"])): r for r in csv.DictReader(fh)}
+    assert set(ctrl) <= set(rows)
+    for k in (1, 150, 299):
+        r = rows[k]
+        assert (r["q1"], r["lambda"]) == (float(ctrl[k]["q1_meas"]), float(ctrl[k]["lambda_meas"]))
+        assert r["u1"] == pytest.approx(float(plant[k]["u1_applied"]), rel=1e-12)
+        assert (r["s1"], r["s2"]) == (float(ctrl[k]["s1"]), float(ctrl[k]["s2"]))
+
+
 # -- the page and its endpoint ------------------------------------------------------------------
 def get(url: str) -> tuple[int, str, bytes]:
     with urllib.request.urlopen(url, timeout=5) as r:
