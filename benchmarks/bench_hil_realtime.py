@@ -80,7 +80,7 @@ def line(name: str, t: dict) -> str:
     return (f"{name}: cycles {t.get('cycles')}, deadline misses {t.get('deadline_misses_by_side')}, "
             f"{'SYNC ' if sync else ''}lateness p99 {fmt(_p(lat, 'p99_us'))} us, round trip p50/p99 "
             f"{fmt(_p(t.get('round_trip_us'), 'p50_us'))}/{fmt(_p(t.get('round_trip_us'), 'p99_us'))} us, "
-            f"controller compute p50 {fmt(_p(t.get('controller_compute_us'), 'p50_us'))} us, "
+            f"controller cycle CPU p50 {fmt(_p(t.get('controller_cycle_cpu_us'), 'p50_us'))} us, "
             f"outcome {t['outcome'].get('status')} (exit {t['exit']})")
 
 
@@ -144,7 +144,7 @@ def _targets(f: dict, results: dict) -> None:
     if "error" in c:
         return
     lat, rt = c.get("lateness_us") or {}, c.get("round_trip_us") or {}
-    comp = c.get("controller_compute_us") or {}
+    comp = c.get("controller_cycle_cpu_us") or {}
     n = c.get("cycles") or 1
     misses = sum((c.get("deadline_misses_by_side") or {}).values())
     cia = (results.get("cia402 (loop SYNC)", {}).get("cia402_sync") or {})

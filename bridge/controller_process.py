@@ -82,6 +82,7 @@ class ControllerLoop:
         self.state = Lifecycle(TRANSITIONS, C.INIT, self.events)
         self.rows: RowLog | None = None
         self.compute_ns: list[int] = []
+        self.cycle_cpu_ns: list[int] = []  # CPU of a whole cycle: receive, decode, law, encode, send
         self.cycles = 0
         self.k = 0
         self.stop = StopFlag()
@@ -110,6 +111,7 @@ class ControllerLoop:
         try:
             while not self.stop:
                 try:
+                    cpu0 = time.thread_time_ns()
                     cycle = self.link.wait_cycle(self.cycle_timeout_s())
                 except PlantFinished:
                     break
@@ -124,6 +126,7 @@ class ControllerLoop:
                     continue
                 silent = 0
                 self.serve(cycle)
+                self.cycle_cpu_ns.append(time.thread_time_ns() - cpu0)
             reason = getattr(self.link, "stop_reason", None)
             if reason is not None:
                 self.state.to(C.SAFE_STOP, k=self.k, reason=reason)
@@ -173,7 +176,8 @@ class ControllerLoop:
             self.rows.close()  # first: a realtime ring drains its last rows
         write_json(self.out_dir / "controller_stats.json", {
             "cycles": self.cycles, "last_k": self.k, "final_state": self.state.state.name,
-            "compute": percentiles_us(self.compute_ns), "stopped_by": self.stop.reason,
+            "compute": percentiles_us(self.compute_ns),
+            "cycle_cpu": percentiles_us(self.cycle_cpu_ns), "stopped_by": self.stop.reason,
             "stop_reason": getattr(self.link, "stop_reason", None), **self.link.stats()})
         self.events.close()
 

@@ -40,6 +40,9 @@ PR_SET_TIMERSLACK = 29
 MCL_CURRENT, MCL_FUTURE = 1, 2
 #: Rows written per slack point at most (a burst of late rows must not eat a cycle).
 DRAIN_ROWS = 64
+#: Rows kept before a slack point writes them (one write and flush per this many cycles; a
+#: crash loses at most these) and cycles between two young-generation collections.
+DRAIN_BATCH, GC_EVERY = 16, 64
 
 
 @dataclass(frozen=True)
@@ -122,6 +125,7 @@ class CycleEngine:
         self.start_ns = 0
         self.lateness = np.zeros(max(capacity, 1), dtype=np.int64)  # [ns], cycles that ran
         self.n_woken = 0
+        self.n_slack = 0
         self.on_time = self.late = self.skipped = 0
         self._gc_was_enabled = gc.isenabled()
 
@@ -182,9 +186,12 @@ class CycleEngine:
         return int(skipped)
 
     def slack(self, rows: "RowRing | None" = None) -> None:
-        """The cycle's work is sent: collect the young generation, drain some rows."""
-        gc.collect(0)
-        if rows is not None:
+        """The cycle's work is sent: now and then collect the young generation; write the
+        stored rows once a batch is full (one syscall per batch, not per row)."""
+        self.n_slack += 1
+        if self.n_slack % GC_EVERY == 0:
+            gc.collect(0)
+        if rows is not None and rows.pending() >= DRAIN_BATCH:
             rows.drain(DRAIN_ROWS)
 
     # -- report ----------------------------------------------------------------------------
@@ -239,6 +246,10 @@ class RowRing:
         if self.stored - self.written > len(self.data):
             self.written += 1
             self.overwritten += 1
+
+    def pending(self) -> int:
+        """Rows stored and not yet written."""
+        return self.stored - self.written
 
     def drain(self, max_rows: int | None = None) -> int:
         """Write up to ``max_rows`` stored rows (all if None); returns how many."""

@@ -327,7 +327,8 @@ def timing_metrics(out: Path, cfg: dict) -> dict:
         "plant_cycle_accounting": plant.get("cycle_accounting"),
         "lateness_us": plant.get("lateness"), "round_trip_us": plant.get("round_trip"),
         "cia402_sync": _cia402_sync(ctrl),
-        "controller_compute_us": ctrl.get("compute"),
+        "controller_compute_us": ctrl.get("compute"),  # wall time of law + encode + send
+        "controller_cycle_cpu_us": ctrl.get("cycle_cpu"),  # CPU of receive .. send, per cycle
         "late_commands": plant.get("late_commands", 0),
         "commands": plant.get("commands"),  # realtime: on_time, late_applied, dropped_stale
         "frames_rejected": rejected,
