@@ -84,6 +84,19 @@ def test_cycle_index_unwraps_past_the_counter():
     assert rows[513]["u1"] == pytest.approx(1.013, abs=HALF_STEP["u1"])
 
 
+def test_joining_late_knows_the_cycle_modulo_256_only():
+    late = monitor_for()
+    late.feed_all(transcript(300)[3 * 290:])
+    assert [r["k"] for r in rows_of(late)][:2] == [290 % COUNTER_MOD, 290 % COUNTER_MOD + 1]
+    assert late.decoder.k_exact is False
+    codec, start = cc.Codec(), monitor_for()
+    start.feed(codec.encode(cc.PLANT_STATUS, {"state": codec.state_code(cc.PLANT_STATUS,
+                                                                         "RUNNING"),
+                                              "cycle_index": 0}))
+    start.feed_all(transcript(3))
+    assert start.decoder.k_exact is True
+
+
 def test_corrupted_pdu_is_rejected_counted_and_missing():
     frames = transcript(300)
     frames[3 * 7 + 1].data[4] ^= 0x10  # cycle 7's head frame (after its extension)
