@@ -215,6 +215,29 @@ def test_simulate_writes_the_controllers_names_with_the_fmus_values(compliant_fm
         np.testing.assert_array_equal(series[column][1:], [r[variable] for r in y[1:]], column)
 
 
+@pytest.mark.parametrize("version", ["2.0", "3.0"])
+def test_the_built_in_fmu_behind_plant_fmu_runs_bit_for_bit_as_built_in(version, tmp_path):
+    """The map layer is transparent: ConstrainedRobot named by [plant_fmu] (identity map, its
+    parameters by name) gives the built-in scenario's run exactly, FMI 2.0 and 3.0."""
+    from fmu_src.build import ensure_fmu
+    text = (CONFIG_DIR / "scenarios" / "cartesian.toml").read_text()
+    table = (f'[plant_fmu]\npath = "{ensure_fmu("ConstrainedRobot", version)}"\n'
+             'inputs = {u1 = "u1", u2 = "u2"}\n'
+             'outputs = {q1 = "q1", q1_dot = "q1_dot", lambda = "lambda", friction = "friction", '
+             'stuck = "stuck"}\n[plant_fmu.parameters]')
+    mapped = tmp_path / "mapped.toml"
+    mapped.write_text(text.replace("[plant] ", table + " ", 1))
+    overrides = ["scenario.duration_s=0.2", f"scenario.fmi_version={version!r}".replace("'", '"')]
+    series = []
+    for scenario in ("cartesian", mapped):
+        loop = ClosedLoop(load_scenario(scenario, overrides))
+        loop.run()
+        series.append(loop.valid_series())
+    assert load_scenario(mapped, overrides).plant_fmu is not None
+    for name in series[0]:
+        np.testing.assert_array_equal(series[1][name], series[0][name], name)
+
+
 def lag_run(scenario: Path, tau_u: float) -> dict:
     sc = load_scenario(scenario, [f"plant_fmu.parameters.tau_u={tau_u}"])
     loop = ClosedLoop(sc)
