@@ -192,3 +192,18 @@ def test_a_law_stepped_before_any_reset_starts_from_u_0_and_direction_1(law, u_f
     # s = -4 (sliding laws) and e = 0.5 (PID): u from u0 = w = I = 0 with direction +1
     s = -1.0 if isinstance(law, (SubOptimalLaw, FirstOrderSMC)) else -4.0
     assert law.step(s, 0.5, 0.0, DT) == pytest.approx(u_first)
+
+
+def test_pid_a_small_error_pushing_into_the_limit_still_freezes_the_integral():
+    # u = -(10 e) = 2 > hi for e = -0.2: saturated high and e pushes further: no integration
+    law = PIDLaw(kp=10.0, ki=1.0, kd=0.0, limits=Limits(-1.0, 1.0))
+    law.reset(0.0)
+    assert law.step(0.0, -0.2, 0.0, 0.1) == 1.0 and law.integral == 0.0
+
+
+def test_pid_a_small_error_pulling_back_from_the_low_limit_integrates():
+    # saturated low by the kd term (u = -(e + 10 e') = -9.8), e = -0.2 asks for more u: integrate
+    law = PIDLaw(kp=1.0, ki=1.0, kd=10.0, limits=Limits(-1.0, 1.0))
+    law.reset(0.0)
+    assert law.step(0.0, -0.2, 1.0, 0.1) == -1.0
+    assert law.integral == pytest.approx(-0.02)
