@@ -429,7 +429,10 @@ class Monitor:
                 "notes": ["q1_ref, lambda_ref, s1, s2 are not on the bus: a shadow copy of the "
                           "scenario's controller computes them from the decoded measurements",
                           "lateness: bus time stamp of each cycle against the ideal grid "
-                          "(realtime only; lockstep has no deadlines)"]}
+                          "(realtime only; lockstep has no deadlines)",
+                          "bus load: wire time of the frames seen at bus.bitrate over the time "
+                          "they took (lockstep runs at its own pace, so above 100 % when it is "
+                          "faster than the bus could carry)"]}
 
     def feed(self, msg: can.Message, stamp: float | None = None) -> None:
         """Decode one frame received at bus time ``stamp`` [s] (default: its time stamp)."""
