@@ -31,6 +31,7 @@ from bridge.hil_config import add_run_arguments, load_run
 from bridge.cycle_engine import CycleEngine, RealtimeSettings, RowRing, apply_settings
 from bridge.lifecycle import EventLog, Lifecycle, RowLog, StopFlag, percentiles_us, write_json
 from bridge.plant_link import PlantFinished, PlantLink, make_plant_link
+from bridge.transport import TransportIOError
 from smc_hil import exit_codes
 from smc_hil.paths import prepare_out_dir
 
@@ -133,6 +134,8 @@ class ControllerLoop:
                 status = exit_codes.WENT_SAFE
             else:
                 self.state.to(C.FINISHED, k=self.k, stopped_by=self.stop.reason)
+        except TransportIOError as exc:
+            status = self.bus_lost(exc)
         except Exception as exc:
             self.state.to(C.FAULT, k=self.k, error=repr(exc))
             raise
@@ -164,6 +167,14 @@ class ControllerLoop:
         self.ctrl.hold()
         self.state.to(C.HOLD, k=self.k, reason=f"no measurement for {silent} cycles")
         self.link.safe_stop("measurements lost")
+
+    def bus_lost(self, exc: TransportIOError) -> int:
+        """The bus failed (the embedded server died, the interface went away): hold the
+        integrators at once, as after lost measurements, and end the run (no frame can go out)."""
+        self.ctrl.hold()
+        self.state.to(C.HOLD, k=self.k, reason=f"bus lost: {exc}")
+        self.state.to(C.FINISHED, k=self.k, reason="bus lost")
+        return exit_codes.INCOMPLETE
 
     def _report_quietly(self) -> None:
         try:

@@ -43,6 +43,16 @@ CHILD_READY_TIMEOUT_S = 120.0
 CHILD_STOP_TIMEOUT_S = 15.0
 #: Poll period of the main loop (progress bar, child status) [s].
 POLL_S = 0.1
+#: The trace is flushed to the OS this often when ``trace.flush_s`` is absent [s].
+TRACE_FLUSH_S = 0.5
+#: A side that survives a dead one gets its watchdog's time plus this (a loaded machine) to
+#: reach its safe state before it is stopped [s]; a side already safe is stopped at once.
+SURVIVOR_MARGIN_S = 5.0
+#: Role of the embedded bus's server among the processes ``hil`` watches (its log: DIR/<role>.log).
+SERVER_ROLE = "can_server"
+#: Life-cycle states in which a side has reached its safe state (plant: u = 0 or held; the
+#: controller: integrators held, no commands; the CiA 402 master: drives quick-stopped).
+SAFE_STATES = ("SAFE_ZERO", "SAFE_HOLD", "HOLD", "SAFE_STOP")
 
 
 class HilState(enum.Enum):
@@ -113,12 +123,31 @@ class DbcRunView:
 
 
 class TraceMonitor(can.Listener):
-    """Receives every frame: writes the trace, passes it to the protocol's view (cycle index)."""
+    """Receives every frame: writes the trace, passes it to the protocol's view (cycle index).
 
-    def __init__(self, path: Path, view: RunView) -> None:
+    Whole objects reach the file at least every ``flush_s`` [s] of traffic, so a trace cut short
+    (``hil`` killed) stays readable up to its last flush: python-can's BLFWriter writes a
+    container only when 128 KiB are buffered (about 0.9 s of a 1 kHz smc-dbc bus) and at stop,
+    and has no public flush.
+    """
+
+    def __init__(self, path: Path, view: RunView, flush_s: float = TRACE_FLUSH_S) -> None:
         self.writer = can.Logger(str(path))
         self.view = view
         self.frames = 0
+        self.flush_ns = round(flush_s * 1e9)
+        self.error: str | None = None  # why the bus stopped delivering frames, if it did
+        self.flush()  # the file header on disk at once
+
+    def flush(self) -> None:
+        """The buffered frames to the OS as whole objects (BLF: one closed container)."""
+        getattr(self.writer, "_flush", lambda: None)()
+        self.writer.file.flush()
+        self._flushed_ns = time.monotonic_ns()
+
+    def on_error(self, exc: Exception) -> None:
+        """The bus failed (the embedded server died): the notifier stops; the run says why."""
+        self.error = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
 
     @property
     def last_k(self) -> int:
@@ -128,6 +157,8 @@ class TraceMonitor(can.Listener):
         self.writer(msg)
         self.frames += 1
         self.view.on_frame(msg)
+        if time.monotonic_ns() - self._flushed_ns >= self.flush_ns:
+            self.flush()
 
     def stop(self) -> None:
         self.writer.stop()
@@ -175,6 +206,7 @@ class HilRun:
                 self.server.stop()
             for s, handler in old.items():
                 signal.signal(s, handler)
+            _remove_orphan_fmus()
         self.state = HilState.COLLECTING
         metrics = collect(self.out, self.cfg, self.bus_cycles, self.metadata)
         self.state = HilState.DONE
@@ -183,7 +215,8 @@ class HilRun:
         return exit_codes.worst(status, metrics["outcome"]["exit_code"])
 
     def _run_with_monitor(self) -> int:
-        monitor = TraceMonitor(self.out / f"trace.{self.cfg['trace']['format']}", run_view(self.cfg))
+        monitor = TraceMonitor(self.out / f"trace.{self.cfg['trace']['format']}", run_view(self.cfg),
+                               self.cfg["trace"].get("flush_s", TRACE_FLUSH_S))
         bus = open_transport(self.cfg["bus"])
         notifier = can.Notifier(bus.bus, [monitor], timeout=0.1)
         try:
@@ -224,21 +257,43 @@ class HilRun:
         with tqdm(total=round(total, 6), unit="s sim", file=sys.stderr, leave=False,
                   bar_format="{l_bar}{bar}| {n:.3f}/{total:.3f} s simulated [{elapsed}]") as bar:
             while any(p.poll() is None for p in self.children.values()):
-                if self.signalled or self._failed_child():
+                failed = self._failed_child()
+                if failed:  # the survivors' own watchdogs act first, then they are stopped
+                    self._let_survivors_go_safe()
+                if self.signalled or failed:
                     self._stop_children()  # a crashed side must not leave the other waiting
                     break
                 bar.n = round(min(monitor.last_k * dt, total), 6)
                 bar.refresh()
                 time.sleep(POLL_S)
         codes = {r: p.wait() for r, p in self.children.items()}
+        if self._server_died():
+            codes[SERVER_ROLE] = self.server.proc.returncode
         (self.out / "exit_codes.json").write_text(json.dumps(codes) + "\n")
-        return exit_codes.worst(*codes.values())
+        return exit_codes.worst(*codes.values(), *([exit_codes.FAILED] if self._server_died() else []))
+
+    def _server_died(self) -> bool:
+        """The embedded bus's server exited before ``hil`` stopped it (any status is a failure)."""
+        return bool(self.server and self.server.proc and self.server.proc.poll() is not None)
 
     def _failed_child(self) -> str | None:
-        """Role of a child that already exited with an error status, if any (a side that ended
-    with an outcome -- went safe, incomplete -- is not an error: the other side runs on)."""
+        """Role of a child that already exited with an error status, or of the embedded bus's
+        server if it exited at all (a side that ended with an outcome -- went safe, incomplete --
+        is not an error: the other side runs on)."""
+        if self._server_died():
+            return SERVER_ROLE
         return next((r for r, p in self.children.items()
                      if p.poll() not in (None, *exit_codes.OUTCOMES)), None)
+
+    def _let_survivors_go_safe(self) -> None:
+        """A process died: each side still running gets its watchdog's time
+        (:func:`watchdog_grace_s`) to reach its safe state or end by itself."""
+        deadline = time.monotonic() + watchdog_grace_s(self.cfg)
+        while time.monotonic() < deadline and not self.signalled:
+            alive = [r for r, p in self.children.items() if p.poll() is None]
+            if all(safe_and_serving(self.out / f"{r}_events.jsonl") for r in alive):
+                return  # (one that is finishing by itself is left to exit: no SIGTERM mid-exit)
+            time.sleep(POLL_S)
 
     def _stop_children(self) -> None:
         for proc in self.children.values():
@@ -250,6 +305,41 @@ class HilRun:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+
+
+def watchdog_grace_s(cfg: dict) -> float:
+    """Longest time a surviving side's watchdog may take to act [s]: its cycles times the wait
+    per cycle (lockstep: ``lockstep_timeout_s``; realtime: one period), the CiA 402 heartbeat
+    and TPDO timeouts, plus :data:`SURVIVOR_MARGIN_S`."""
+    t, w = cfg["timing"], cfg["watchdog"]
+    per_cycle = t["lockstep_timeout_s"] if t["mode"] == "lockstep" else 1.0 / t["rate_hz"]
+    budget = max(w["command_cycles"], w["measurement_cycles"]) * per_cycle
+    c = cfg.get("cia402")
+    if cfg["bus"]["protocol"] == "cia402" and c:
+        budget = max(budget, c["heartbeat_timeout_s"], c["master_heartbeat_timeout_ms"] / 1e3,
+                     c["tpdo_timeout_s"] * c["max_missed_cycles"])
+    return budget + SURVIVOR_MARGIN_S
+
+
+def safe_and_serving(events: Path) -> bool:
+    """True if a process's event log (``*_events.jsonl``) records a move to a safe state and
+    the process has not ended its run (no FINISHED or FAULT after it)."""
+    states = []
+    if events.is_file():
+        for line in events.read_text(errors="replace").splitlines():
+            try:
+                event = json.loads(line)
+            except ValueError:  # the line being written
+                continue
+            if event.get("event") == "state":
+                states.append(event.get("new"))
+    return any(s in SAFE_STATES for s in states) and states[-1] not in ("FINISHED", "FAULT")
+
+
+def _remove_orphan_fmus() -> None:
+    """Unzipped FMUs of children that could not clean up (killed with SIGKILL)."""
+    from bridge.fmu_plant import sweep_orphans
+    sweep_orphans()
 
 
 # -- results ---------------------------------------------------------------------------------
@@ -468,13 +558,20 @@ def _short(value) -> str:
     return f"{value:.6g}" if isinstance(value, float) else str(value)
 
 
+#: How report_failures names a process that is not a side of the loop.
+PROCESS_NAMES = {SERVER_ROLE: "embedded CAN bus (bridge.can_hub)"}
+
+
 def report_failures(out: Path) -> None:
-    """One line per child that failed, with the last line of its log (the log has the rest)."""
+    """One line per process that failed (a child with an error status, the embedded bus's server
+    that exited mid-run), with the signal that killed it or the last line of its log."""
     path = out / "exit_codes.json"
     codes = json.loads(path.read_text()) if path.is_file() else {}
     for role, code in codes.items():
-        if code not in (None, *exit_codes.OUTCOMES):  # an outcome gets its own line (why_not_ok)
-            log = out / f"{role}.log"
+        if role == SERVER_ROLE or code not in (None, *exit_codes.OUTCOMES):  # an outcome gets
+            log = out / f"{role}.log"  # its own line (the outcome's reasons)
             lines = log.read_text(errors="replace").strip().splitlines() if log.is_file() else []
-            last = lines[-1] if lines else "no output"
-            print(f"smc-hil: {role} exited with status {code}: {last} (see {log})", file=sys.stderr)
+            why = (f"killed by {signal.Signals(-code).name}" if isinstance(code, int) and code < 0
+                   and -code in signal.valid_signals() else lines[-1] if lines else "no output")
+            print(f"smc-hil: {PROCESS_NAMES.get(role, role)} exited with status {code}: {why} "
+                  f"(see {log})", file=sys.stderr)

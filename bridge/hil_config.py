@@ -92,6 +92,9 @@ SCHEMA: Schema = {
     },
     "trace": {
         "format": Field(str, choices=("blf", "asc"), doc="CAN trace written by hil"),
+        "flush_s": Field(float, lo=0.0, lo_open=True, optional=True, unit="s",
+                         doc="hil writes the trace to disk at least this often (whole objects: "
+                             "a trace cut short stays readable; absent: 0.5)"),
     },
     "monitor": {  # smc-hil monitor / hil --monitor (bridge/monitor.py): every key optional
         "refresh_hz": Field(float, lo=10.0, hi=60.0, optional=True, unit="Hz",

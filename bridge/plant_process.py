@@ -47,7 +47,7 @@ from bridge.lifecycle import EventLog, Lifecycle, RowLog, StopFlag, percentiles_
 from bridge.e2e import COUNTER_MOD
 from bridge.safety import SafetyMonitor
 from bridge.sync_policy import SyncCommandPolicy
-from bridge.transport import Transport, open_transport
+from bridge.transport import Transport, TransportIOError, open_transport
 from smc_hil import exit_codes
 from smc_hil.paths import prepare_out_dir
 
@@ -245,16 +245,18 @@ class PlantLoop:
         if self.without_command >= self.cfg["watchdog"]["command_cycles"]:
             self.go_safe(k, f"watchdog: no valid command for {self.without_command} cycles")
 
-    def go_safe(self, k: int, reason: str, action: str | None = None) -> None:
+    def go_safe(self, k: int, reason: str, action: str | None = None,
+                report: bool = True) -> None:
         """Latch a safe action (zero: u = 0, no controller command acts; hold: the last valid
-        one; default the watchdog's ``safe_action``) and report it."""
+        one; default the watchdog's ``safe_action``) and report it (unless the bus is gone)."""
         action = action or self.cfg["watchdog"]["safe_action"]
         if action == "zero":
             self.applied = {n: 0.0 for n in self.cmd_names}
             self.applied_k = -1
         self.safe_reason = reason
         self.state.to(S.SAFE_ZERO if action == "zero" else S.SAFE_HOLD, k=k, reason=reason)
-        self.report(k)
+        if report:
+            self.report(k)
 
     def step(self, k: int, outputs: Mapping[str, float]) -> dict[str, float]:
         """Log y(t_k) with u_k and step [t_k, t_k+1)."""
@@ -287,14 +289,9 @@ class PlantLoop:
                          *(["cmd_k"] if self.realtime else [])])
         self.state.to(S.RUNNING, k=0)
         try:
-            self.report(0)
-            outputs = self._lockstep(outputs) if not self.realtime else self._realtime(outputs)
-            if self.stop:
-                self.events.event("stopped", signal=self.stop.reason, k=self.k)
-            self.publish(self.k, outputs)  # y(t_N): the controller's last row, as in simulate
-            self.rows.row({"k": self.k, "t": self.k * self.period_s, **outputs,
-                           **{f"{n}_applied": v for n, v in self.applied.items()}})
-            self.state.to(S.FINISHED, k=self.k)
+            self._serve(outputs)
+        except TransportIOError as exc:
+            self.bus_lost(exc)
         except Exception as exc:
             self.state.to(S.FAULT, k=self.k, error=repr(exc))
             raise
@@ -304,6 +301,24 @@ class PlantLoop:
         if self.k != self.n_cycles:
             return exit_codes.INCOMPLETE
         return exit_codes.WENT_SAFE if self.safe_reason else exit_codes.OK
+
+    def _serve(self, outputs: dict[str, float]) -> None:
+        """All cycles, then y(t_N) (the controller's last row, as in simulate)."""
+        self.report(0)
+        outputs = self._lockstep(outputs) if not self.realtime else self._realtime(outputs)
+        if self.stop:
+            self.events.event("stopped", signal=self.stop.reason, k=self.k)
+        self.publish(self.k, outputs)
+        self.rows.row({"k": self.k, "t": self.k * self.period_s, **outputs,
+                       **{f"{n}_applied": v for n, v in self.applied.items()}})
+        self.state.to(S.FINISHED, k=self.k)
+
+    def bus_lost(self, exc: TransportIOError) -> None:
+        """The bus failed (the embedded server died, the interface went away): as a drive on
+        bus-off, latch SAFE_ZERO at once -- no command can arrive any more -- and end the run."""
+        if self.state.state is S.RUNNING:
+            self.go_safe(self.k, f"bus lost: {exc}", action="zero", report=False)
+        self.state.to(S.FINISHED, k=self.k, reason="bus lost")
 
     def _report_quietly(self) -> None:
         """The final status frame; a failure to send it (the bus may be what failed) is logged

@@ -70,6 +70,14 @@ EMBEDDED_SERVERS = {
                                                "-H", host, "-p", str(port)],
 }
 
+try:  # python-can-remote's client raises its own exception when the server's socket closes
+    from can_remote.websocket import WebsocketClosed
+except ImportError:  # pragma: no cover -- python-can-remote is a dependency
+    WebsocketClosed = ConnectionError
+#: What a bus raises when its link fails: python-can's errors and, for the embedded transport's
+#: remote client, the socket's (the server died: reset, broken pipe, closed WebSocket).
+LINK_ERRORS = (can.CanError, OSError, WebsocketClosed)
+
 #: Transports not yet closed (the tests' leak fixture checks it is empty after each test).
 OPEN_TRANSPORTS: "weakref.WeakSet[Transport]" = weakref.WeakSet()
 
@@ -103,23 +111,27 @@ class Transport:
         self._check_open()
         try:
             self.bus.send(msg, timeout=timeout_s)
-        except can.CanError as exc:
-            raise TransportIOError(f"{self.kind} {self.channel}: send failed: {exc}") from exc
+        except LINK_ERRORS as exc:
+            raise TransportIOError(f"{self.kind} {self.channel}: send failed: {_why(exc)}") from exc
 
     def recv(self, timeout_s: float | None) -> can.Message | None:
         """Next frame or None after ``timeout_s`` [s]."""
         self._check_open()
         try:
             return self.bus.recv(timeout=timeout_s)
-        except can.CanError as exc:
-            raise TransportIOError(f"{self.kind} {self.channel}: receive failed: {exc}") from exc
+        except LINK_ERRORS as exc:
+            raise TransportIOError(f"{self.kind} {self.channel}: receive failed: {_why(exc)}") \
+                from exc
 
     def close(self) -> None:
         """Shut the bus down (idempotent)."""
         if not self.closed:
             self.closed = True
             OPEN_TRANSPORTS.discard(self)
-            self.bus.shutdown()
+            try:
+                self.bus.shutdown()
+            except LINK_ERRORS:  # the peer is gone (the embedded server died): nothing to close
+                can.BusABC.shutdown(self.bus)  # politely; marked shut down, no retry at exit
 
     def _check_open(self) -> None:
         if self.closed:
@@ -130,6 +142,12 @@ class Transport:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _why(exc: BaseException) -> str:
+    """``Type: text`` of a link failure on one line."""
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}{': ' + text if text else ''}"
 
 
 def open_transport(bus_cfg: Mapping) -> Transport:

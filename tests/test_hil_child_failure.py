@@ -33,7 +33,10 @@ def _rows(path: Path) -> int:
 
 def test_killed_plant_stops_the_run_with_a_clear_report(tmp_path):
     out = tmp_path / "run"
+    # hil gives the surviving controller its watchdog's time (3 cycles of 0.2 s) to hold
     hil = subprocess.Popen([sys.executable, "-m", "smc_hil.cli", "hil", "--duration", "60",
+                            "--set", "timing.lockstep_timeout_s=0.2",
+                            "--set", "watchdog.measurement_cycles=3",
                             "--out", str(out)], cwd=REPO_ROOT, stdout=subprocess.PIPE,
                            stderr=subprocess.PIPE, text=True)
     try:
