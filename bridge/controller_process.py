@@ -31,6 +31,7 @@ from bridge.hil_config import add_run_arguments, load_run
 from bridge.cycle_engine import CycleEngine, RealtimeSettings, RowRing, apply_settings
 from bridge.lifecycle import EventLog, Lifecycle, RowLog, StopFlag, percentiles_us, write_json
 from bridge.plant_link import PlantFinished, PlantLink, make_plant_link
+from bridge.bus_faults import attach_fault_log
 from bridge.transport import TransportIOError
 from smc_hil import exit_codes
 from smc_hil.paths import prepare_out_dir
@@ -81,6 +82,7 @@ class ControllerLoop:
         self.out_dir = out_dir
         self.events = EventLog(out_dir / "controller_events.jsonl")
         self.state = Lifecycle(TRANSITIONS, C.INIT, self.events)
+        attach_fault_log(getattr(link, "transport", None), self.events.event)  # [faults]
         self.rows: RowLog | None = None
         self.compute_ns: list[int] = []
         self.cycle_cpu_ns: list[int] = []  # CPU of a whole cycle: receive, decode, law, encode, send

@@ -34,10 +34,10 @@ from collections import defaultdict
 from dataclasses import dataclass
 from typing import Callable, Mapping
 
-import can
 import numpy as np
 
 from bridge import codec as cc
+from bridge.bus_faults import copy_frame, flip_bits
 from bridge.e2e import COUNTER_MOD
 from bridge.sync_policy import SyncCommandPolicy
 
@@ -103,8 +103,8 @@ class FaultChannel:
         command the plant applies over [t_k, t_k+1)."""
         values = {**meas, **self._echo_identity()}
         frames = self.plant_codec.encode_pdu(self.pdu, values, counter=k)
-        self._count_message([self._send(self.in_flight, k + self.faults.delay_cycles, _copy(m))
-                             for m in frames])
+        self._count_message([self._send(self.in_flight, k + self.faults.delay_cycles,
+                                        copy_frame(m)) for m in frames])
         received = self._receive_measurement(k)
         if received is not None:
             cmd = control(received)
@@ -131,8 +131,7 @@ class FaultChannel:
             return False
         corrupted = self.rng.random() < self.faults.corrupt_probability
         if corrupted:
-            bit = int(self.rng.integers(8 * len(msg.data)))
-            msg.data[bit // 8] ^= 1 << (bit % 8)
+            flip_bits(msg.data, self.rng)
             self.counts["frames_corrupted"] += 1
         line[arrival_k].append(msg)
         return corrupted
@@ -207,9 +206,3 @@ class FaultChannel:
         out["safe_since_k"] = self.safe_since_k
         return out
 
-
-def _copy(msg: can.Message) -> can.Message:
-    """A frame of its own: the codec reuses one Message per frame ID, a frame in flight must
-    not change when the next cycle is encoded."""
-    return can.Message(arbitration_id=msg.arbitration_id, data=bytearray(msg.data),
-                       is_extended_id=False, is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch)

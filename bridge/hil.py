@@ -422,12 +422,22 @@ def timing_metrics(out: Path, cfg: dict) -> dict:
         "late_commands": plant.get("late_commands", 0),
         "commands": plant.get("commands"),  # realtime: on_time, late_applied, dropped_stale
         "frames_rejected": rejected,
+        "faults": _faults_by_side(plant, ctrl),  # injected by [faults], bridge/bus_faults.py
         "clamps": {**plant.get("clamps", {}), **ctrl.get("clamps", {})},
         "plant_safe_reason": plant.get("safe_reason"),
         "controller_stop_reason": ctrl.get("stop_reason"),
         "plant_final_state": plant.get("final_state"),
         "controller_final_state": ctrl.get("final_state"),
         "stopped_by": plant.get("stopped_by") or ctrl.get("stopped_by")}}
+
+
+def _faults_by_side(plant: dict, ctrl: dict) -> dict[str, int]:
+    """Faults injected on each side's send path, ``side.kind`` -> count (as frames_rejected)."""
+    out: dict[str, int] = {}
+    for side, stats in (("plant", plant), ("controller", ctrl)):
+        injected = (stats.get("faults") or {}).get("injected", {})
+        out.update({f"{side}.{kind}": n for kind, n in injected.items()})
+    return out
 
 
 def _deadlines_by_side(cfg: dict, plant: dict, ctrl: dict) -> tuple[dict, dict]:

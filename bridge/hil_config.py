@@ -19,11 +19,12 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from smc_hil import CONFIG_DIR
-from smc_hil.config import Field, Schema, apply_overrides, check, load_toml
+from smc_hil.config import Field, OptionalTable, Schema, apply_overrides, check, load_toml
 from smc_hil.errors import ConfigError
 
 from bridge.cia402.schema import SECTIONS as CIA402_SECTIONS, validate as validate_cia402
 from bridge.transport import TRANSPORTS, check_bus
+from bridge.bus_faults import FAULTS, check_faults
 
 DEFAULT_CONFIG = CONFIG_DIR / "default.toml"
 
@@ -115,6 +116,7 @@ SCHEMA: Schema = {
 
 
 SCHEMA.update(CIA402_SECTIONS)  # [cia402] and [safety]: optional tables, bridge/cia402/schema.py
+SCHEMA["faults"] = OptionalTable(FAULTS)  # faults on a side's send path, bridge/bus_faults.py
 
 
 def config_index() -> str:
@@ -158,6 +160,7 @@ def load_hil_config(path: str | Path | None = None, overrides: Iterable[str] = (
         raise ConfigError(source, "bus.dbc", f"value {cfg['bus']['dbc']!r}: no such file",
                           "a DBC file under hil_configs/")
     cfg["_dbc_path"] = str(dbc)
+    check_faults(cfg, source)
     cfg["_source"] = source
     cfg["_scenario_overrides"] = scenario_items
     cfg["_hil_overrides"] = hil_items

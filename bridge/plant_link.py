@@ -21,7 +21,8 @@ from bridge import codec as cc
 from bridge.e2e import COUNTER_MOD
 from bridge.hil_config import PROTOCOLS
 from bridge.safety import SafetyMonitor
-from bridge.transport import Transport, open_transport
+from bridge.bus_faults import fault_stats, open_side_transport
+from bridge.transport import Transport
 
 
 @dataclass(frozen=True)
@@ -109,6 +110,7 @@ class DbcPlantLink:
         self.safety = SafetyMonitor(cfg.get("safety"), self.period_s)
         self.stop_reason: str | None = None
         self._k = -1  # the last cycle received
+        self.cycles_missing = 0  # cycles between received ones that never arrived intact
         self._values: dict = {}
         zero = {n: 0.0 for n in self.cmd_names}
         self._sent = [dict(zero) for _ in range(COUNTER_MOD)]  # command of cycle j at j mod 256
@@ -117,7 +119,7 @@ class DbcPlantLink:
         self._held: dict[str, float] | None = None
 
     def open(self) -> None:
-        self.transport = open_transport(self.cfg["bus"])
+        self.transport = open_side_transport(self.cfg, "controller")
 
     def wait_cycle(self, timeout_s: float) -> Cycle | None:
         if self.stop_reason is not None:
@@ -141,7 +143,7 @@ class DbcPlantLink:
             if self.realtime:
                 newest = self.codec.counter_of(msg)
             else:
-                expected = (self._k + 1) % COUNTER_MOD
+                expected = self._lockstep_expected(self.codec.counter_of(msg))
         values = self._values
         name = self.codec.decode_into(msg, values, expected, newest)
         if name == self.pdu:
@@ -150,8 +152,20 @@ class DbcPlantLink:
             return self._on_status(values)
         return None
 
+    def _lockstep_expected(self, counter: int) -> int:
+        """The counter a lockstep PDU must carry: the one after the last cycle received, or --
+        after lost frames, when the receiver re-synchronised on a PDU ahead (rejected as out of
+        sequence) -- the one after that PDU, if this frame claims it (a fixed k + 1 would reject
+        every PDU after a lost one; a stray frame ahead does not derail the sequence either)."""
+        resync = self.codec.receiver.last.get(self.pdu_id)
+        if resync is not None and resync != self._k % COUNTER_MOD \
+                and counter == (resync + 1) % COUNTER_MOD:
+            return counter
+        return (self._k + 1) % COUNTER_MOD
+
     def _on_measurement(self, values: dict, counter: int) -> Cycle:
         k = self._k + 1 + (counter - self._k - 1) % COUNTER_MOD  # the next k with this counter
+        self.cycles_missing += k - self._k - 1
         self._k = k
         meas = {n: float(values[n]) for n in self.meas_names if n not in self.echoed}
         if self.echoed:
@@ -207,6 +221,7 @@ class DbcPlantLink:
         return {"frames_rejected": self.codec.rejected(), "clamps": dict(self.codec.clamps),
                 "stop_reason": self.stop_reason,
                 "incomplete_cycles": self.codec.incomplete_pdus,
+                "cycles_missing": self.cycles_missing, "faults": fault_stats(self.transport),
                 "plant_states": [list(s) for s in self.plant_states]}
 
     def close(self) -> None:

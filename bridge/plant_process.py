@@ -47,6 +47,7 @@ from bridge.lifecycle import EventLog, Lifecycle, RowLog, StopFlag, percentiles_
 from bridge.e2e import COUNTER_MOD
 from bridge.safety import SafetyMonitor
 from bridge.sync_policy import SyncCommandPolicy
+from bridge.bus_faults import attach_fault_log, fault_stats, open_side_transport
 from bridge.transport import Transport, TransportIOError, open_transport
 from smc_hil import exit_codes
 from smc_hil.paths import prepare_out_dir
@@ -104,6 +105,7 @@ class PlantLoop:
         self.out_dir = out_dir
         self.events = EventLog(out_dir / "plant_events.jsonl")
         self.state = Lifecycle(TRANSITIONS, S.INIT, self.events)
+        attach_fault_log(transport, self.events.event)  # [faults]: every injected fault
         self.applied = {n: float(initial_command.get(n, 0.0)) for n in self.cmd_names}
         # the command that acted over [t_k-1, t_k), by identity (echo_code, echo_counter)
         self.echo = {cc.ECHO_CODE: self.codec.echo_code("INITIAL"), cc.ECHO_COUNTER: 0}
@@ -379,6 +381,7 @@ class PlantLoop:
             "late_commands": self.late_commands,
             "commands": dict(self.policy.counts) if self.realtime else None,
             "frames_rejected": self.codec.rejected(), "clamps": dict(self.codec.clamps),
+            "faults": fault_stats(self.bus),
             "controller_states": [list(s) for s in self.controller_states],
             "stopped_by": self.stop.reason})
         self.events.close()
@@ -407,7 +410,7 @@ def run(args: argparse.Namespace) -> int:
     cfg, scenario = load_run(args)
     ctrl = make_controller(scenario)
     n_cycles = cycle_count(cfg, scenario)
-    with make_plant(scenario) as plant, open_transport(cfg["bus"]) as bus:
+    with make_plant(scenario) as plant, open_side_transport(cfg, "plant") as bus:
         loop = PlantLoop(cfg, plant, bus, prepare_out_dir(args.out), ctrl.measurement_names,
                          ctrl.command_names, ctrl.initial_command(), n_cycles)
         return loop.run()

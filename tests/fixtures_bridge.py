@@ -111,7 +111,7 @@ def run_loops_in_process(tmp_path: Path, cfg: dict, plant_cls, link_cls) -> tupl
     only the main thread may install signal handlers. Returns both exit statuses."""
     from bridge.controller_process import ControllerLoop
     from bridge.plant_process import make_plant
-    from bridge.transport import open_transport
+    from bridge.bus_faults import open_side_transport
     from controller.scenario import load_scenario, make_controller
 
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
@@ -129,7 +129,7 @@ def run_loops_in_process(tmp_path: Path, cfg: dict, plant_cls, link_cls) -> tupl
             except BaseException as exc:  # re-raised in the main thread
                 result["error"] = exc
 
-        with make_plant(scenario) as plant, open_transport(cfg["bus"]) as bus:
+        with make_plant(scenario) as plant, open_side_transport(cfg, "plant") as bus:
             plant_loop = plant_cls(cfg, plant, bus, tmp_path, ctrl.measurement_names,
                                    ctrl.command_names, ctrl.initial_command(), n_cycles)
             worker = threading.Thread(target=serve)
