@@ -89,6 +89,35 @@ def _export_fmus(args: argparse.Namespace) -> None:
         print(line)
 
 
+def _sweep(args: argparse.Namespace) -> None:
+    """A sweep spec: checked as `smc-hil sweep` checks it (axes, draws, corners), not run."""
+    from bridge.sweep.spec import load_spec
+    if args.set:
+        raise UserError(f"--set: {args.file} is a sweep spec; its axes and [fixed] tables say "
+                        "what changes")
+    spec = load_spec(args.file)
+    runs = list(spec.runs())
+    print(f"# {spec.source} (sweep spec, resolved): scenario {spec.scenario}, {len(runs)} runs, "
+          f"seed {spec.seed}, draws {spec.draws}")
+    for axis in spec.axes:
+        print(f"# axis {axis.key}: {len(axis.values)} value(s)")
+
+
+def _sweep_engine(args: argparse.Namespace) -> None:
+    """hil_configs/sweeps/engine.toml: the task sizing every spec starts from."""
+    from bridge.sweep.spec import ENGINE
+    from smc_hil.config import check
+    if args.set:
+        raise UserError(f"--set: {args.file} holds the sweeps' engine defaults; edit the file")
+    raw = load_toml(args.file)
+    engine = check(raw.get("engine", {}), ENGINE, args.file, "engine.")
+    print(f"# {args.file} (sweep engine defaults, resolved)")
+    for key, value in engine.items():
+        print(f"engine.{key} = {value!r}")
+    for key, value in raw.get("dask", {}).items():
+        print(f"dask.{key} = {value!r}")
+
+
 def _hil(args: argparse.Namespace) -> None:
     cfg = load_hil_config(args.file, args.set)
     print(f"# {cfg['_source']} (resolved)")
@@ -130,4 +159,5 @@ def bus_load_line(cfg: dict) -> str:
 
 #: Config kinds by a top-level table only that kind has -> its checker (prints the resolved
 #: file or raises a UserError). A new kind of shipped config adds its entry here.
-KINDS = {"scenario": _scenario, "experiment": _export_fmus, "hil": _hil}
+KINDS = {"scenario": _scenario, "experiment": _export_fmus, "sweep": _sweep,
+         "engine": _sweep_engine, "hil": _hil}

@@ -1,5 +1,6 @@
 """`smc-hil check-config` accepts every config file the project ships: HIL configs and their
-examples, the scenarios and the FMU export experiment (each kind against its own schema)."""
+examples, the scenarios, the FMU export experiment, the sweep specs and the sweep engine's
+defaults (each kind against its own schema)."""
 
 import pytest
 
@@ -7,12 +8,7 @@ from smc_hil import CONFIG_DIR, REPO_ROOT
 from smc_hil.cli import main
 
 SHIPPED = sorted(str(p.relative_to(REPO_ROOT)) for p in CONFIG_DIR.glob("**/*.toml"))
-#: Shipped folders whose kind check-config does not know yet: the sweep specs and the sweep
-#: engine's [engine] table (`smc-hil sweep`, in progress) need their entry in
-#: bridge/check_config.py KINDS; then this goes.
-PENDING = ("hil_configs/sweeps/",)
-CASES = [pytest.param(p, marks=pytest.mark.xfail(reason="sweep configs: no KINDS entry yet"))
-         if p.startswith(PENDING) else p for p in SHIPPED]
+CASES = SHIPPED
 
 
 def test_every_kind_of_config_is_shipped():

@@ -26,7 +26,7 @@ from smc_hil.cli import main
 from smc_hil.errors import ConfigError
 from fixtures_bridge import assert_equals_simulate, rows
 
-EXAMPLE = CONFIG_DIR / "examples" / "cartesian-lag.toml"
+EXAMPLE = CONFIG_DIR / "examples" / "plants" / "cartesian-lag.toml"
 SOURCE = CONFIG_DIR / "examples" / "plants" / "compliant_robot.py"
 SMC_HIL = [sys.executable, "-m", "smc_hil.cli"]
 
@@ -42,7 +42,7 @@ def compliant_fmu(tmp_path_factory) -> Path:
 
 def scenario_file(tmp_path: Path, fmu: Path, *edits: tuple[str, str], name="lag.toml") -> Path:
     """The example scenario with its FMU at ``fmu`` and each (old, new) text edit applied."""
-    text = EXAMPLE.read_text().replace('path = "plants/CompliantRobot.fmu"', f'path = "{fmu}"')
+    text = EXAMPLE.read_text().replace('path = "CompliantRobot.fmu"', f'path = "{fmu}"')
     for old, new in edits:
         assert old in text, old
         text = text.replace(old, new)
