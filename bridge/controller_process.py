@@ -32,7 +32,7 @@ from bridge.cycle_engine import CycleEngine, RealtimeSettings, RowRing, apply_se
 from bridge.lifecycle import EventLog, Lifecycle, RowLog, StopFlag, percentiles_us, write_json
 from bridge.plant_link import PlantFinished, PlantLink, make_plant_link
 from bridge.bus_faults import attach_fault_log
-from bridge.transport import TransportIOError
+from bridge.transport import BUS_LOST_ERRORS
 from smc_hil import exit_codes
 from smc_hil.paths import prepare_out_dir
 
@@ -136,7 +136,7 @@ class ControllerLoop:
                 status = exit_codes.WENT_SAFE
             else:
                 self.state.to(C.FINISHED, k=self.k, stopped_by=self.stop.reason)
-        except TransportIOError as exc:
+        except BUS_LOST_ERRORS as exc:  # also the raw errors of a canopen network's bus
             status = self.bus_lost(exc)
         except Exception as exc:
             self.state.to(C.FAULT, k=self.k, error=repr(exc))
@@ -170,11 +170,11 @@ class ControllerLoop:
         self.state.to(C.HOLD, k=self.k, reason=f"no measurement for {silent} cycles")
         self.link.safe_stop("measurements lost")
 
-    def bus_lost(self, exc: TransportIOError) -> int:
+    def bus_lost(self, exc: BaseException) -> int:
         """The bus failed (the embedded server died, the interface went away): hold the
         integrators at once, as after lost measurements, and end the run (no frame can go out)."""
         self.ctrl.hold()
-        self.state.to(C.HOLD, k=self.k, reason=f"bus lost: {exc}")
+        self.state.to(C.HOLD, k=self.k, reason=f"bus lost: {type(exc).__name__}: {exc}")
         self.state.to(C.FINISHED, k=self.k, reason="bus lost")
         return exit_codes.INCOMPLETE
 

@@ -98,6 +98,20 @@ class TransportClosedError(TransportError):
     """The transport was used after :meth:`Transport.close`."""
 
 
+#: A bus that is gone, as code that uses a python-can bus directly (canopen) sees it: the
+#: Transport's error, or the remote client's socket reset / broken pipe / closed WebSocket.
+BUS_LOST_ERRORS = (TransportIOError, ConnectionError, WebsocketClosed)
+
+
+def shutdown_quietly(bus: can.BusABC) -> None:
+    """Shut a python-can bus down; if its peer is gone (the embedded server died) there is
+    nothing to close politely: it is only marked shut down (no retry, no warning at exit)."""
+    try:
+        bus.shutdown()
+    except LINK_ERRORS:
+        can.BusABC.shutdown(bus)
+
+
 class Transport:
     """One open CAN bus. Use as a context manager or call :meth:`close`."""
 
@@ -128,10 +142,7 @@ class Transport:
         if not self.closed:
             self.closed = True
             OPEN_TRANSPORTS.discard(self)
-            try:
-                self.bus.shutdown()
-            except LINK_ERRORS:  # the peer is gone (the embedded server died): nothing to close
-                can.BusABC.shutdown(self.bus)  # politely; marked shut down, no retry at exit
+            shutdown_quietly(self.bus)
 
     def _check_open(self) -> None:
         if self.closed:

@@ -29,7 +29,7 @@ from bridge.safety import SafetyMonitor
 from bridge.cycle_engine import CycleEngine
 from bridge.lifecycle import percentiles_us
 from bridge.plant_link import Cycle, PlantFinished
-from bridge.transport import open_transport
+from bridge.transport import BUS_LOST_ERRORS, open_transport
 from smc_hil.errors import ConfigError, UserError
 
 log = logging.getLogger(__name__)
@@ -236,7 +236,7 @@ class Cia402PlantLink:
             if self.link is not None and self.enabled:
                 self.enabled = False
                 self.link.stop()
-        except DriveError as exc:
+        except (DriveError, *BUS_LOST_ERRORS) as exc:  # a lost bus: no walk down is possible
             log.warning("shutdown: %s", exc)
         finally:
             if self.engine is not None:

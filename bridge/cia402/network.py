@@ -12,6 +12,8 @@ import canopen
 from can.broadcastmanager import ThreadBasedCyclicSendTask
 from canopen.network import PeriodicMessageTask
 
+from bridge.transport import shutdown_quietly
+
 
 class _ThreadedTask(PeriodicMessageTask):
     def __init__(self, can_id: int, data: bytes, period: float, bus, lock, remote: bool = False):
@@ -53,5 +55,5 @@ def close_network(network: canopen.Network) -> None:
         network.notifier.stop()
         network.notifier = None
     if network.bus is not None:
-        network.bus.shutdown()
+        shutdown_quietly(network.bus)  # the embedded server may be gone
         network.bus = None

@@ -13,15 +13,16 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 from bridge.cia402.network import close_network, open_network
 from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
 from bridge.cia402.sim_drive import HEARTBEAT_POLL_S, SimCell, SimDrive, SimForceSensor
-from bridge.cycle_engine import CycleEngine, RealtimeSettings, apply_settings
+from bridge.cycle_engine import DRAIN_ROWS, CycleEngine, RealtimeSettings, apply_settings
 from bridge.hil_config import add_run_arguments, load_run
 from smc_hil.paths import prepare_out_dir
 from bridge.lifecycle import RowLog, StopFlag, write_json
-from bridge.transport import open_transport
+from bridge.transport import BUS_LOST_ERRORS, open_transport
 
 #: Without any SYNC for this long after the start, the master is gone [s] (slow VMs: generous).
 IDLE_TIMEOUT_S = 120.0
@@ -44,12 +45,39 @@ def build_cell(network, cfg: dict, plant, gamma: float) -> SimCell:
     return SimCell(network, plant, Allocation(gamma), drives, sensor, dt_s, faults)
 
 
-def serve(cell: SimCell, stop: StopFlag) -> str:
+class PlantRows:
+    """plant.csv, written while the cell runs (every ``DRAIN_ROWS`` rows, in the loop's own
+    thread, between polls): a cell killed mid-run leaves the rows of all but its last cycles."""
+
+    def __init__(self, path: Path) -> None:
+        self.path, self.log, self.written = path, None, 0
+
+    def drain(self, rows: list[dict], at_least: int = DRAIN_ROWS) -> None:
+        if len(rows) - self.written < at_least:
+            return
+        for row in rows[self.written:]:
+            if self.log is None:
+                self.log = RowLog(self.path, list(row))
+            self.log.row(row)
+        self.written = len(rows)
+
+    def close(self, rows: list[dict]) -> None:
+        self.drain(rows, at_least=1)
+        if self.log is not None:
+            self.log.close()
+
+
+def serve(cell: SimCell, stop: StopFlag, rows: PlantRows | None = None) -> str:
     """Run the cell's loop (this thread is the only reader of the bus) until the master stops
     the nodes, is lost, or goes silent; return why serving ended."""
     started, last_syncs, last_change = False, 0, time.monotonic()
     while not stop:
-        cell.poll(HEARTBEAT_POLL_S)
+        try:
+            cell.poll(HEARTBEAT_POLL_S)
+        except BUS_LOST_ERRORS as exc:
+            return bus_lost(cell, exc)
+        if rows is not None:
+            rows.drain(cell.rows)
         if cell.syncs != last_syncs:
             last_syncs, last_change = cell.syncs, time.monotonic()
         if cell.master_lost():
@@ -64,6 +92,17 @@ def serve(cell: SimCell, stop: StopFlag) -> str:
         if time.monotonic() - last_change > IDLE_TIMEOUT_S:
             return f"no SYNC for {IDLE_TIMEOUT_S} s"
     return f"signal {stop.reason}"
+
+
+def bus_lost(cell: SimCell, exc: BaseException) -> str:
+    """The bus is gone (the embedded server died): as on bus-off, every drive takes its
+    0x6007 abort-connection reaction at once (recorded in ``cell.reactions``)."""
+    for drive in cell.drives.values():
+        before = drive.machine.state
+        drive.abort_connection()
+        cell.reactions.append(f"drive {drive.id}: bus lost: 0x6007 = {drive.get(0x6007)}, "
+                              f"{before} -> {drive.machine.state}")
+    return f"bus lost: {type(exc).__name__}: {' '.join(str(exc).split())}"
 
 
 EPILOG = """\
@@ -97,19 +136,14 @@ def run(args: argparse.Namespace) -> int:
             cell = build_cell(network, cfg, plant, scenario.fmu_params()["gamma"])
             if cfg["timing"]["mode"] == "realtime":
                 engine = _realtime(cfg, cell, realtime)
-            why = serve(cell, stop)
+            why = serve(cell, stop, rows := PlantRows(out / "plant.csv"))
         finally:
             if engine is not None:
                 engine.stop()
             if cell is not None:
                 cell.close()
             close_network(network)
-        rows = cell.rows + [r for r in (cell.final_row(),) if r is not None]
-    if rows:
-        log = RowLog(out / "plant.csv", list(rows[0]))
-        for row in rows:
-            log.row(row)
-        log.close()
+        rows.close(cell.rows + [r for r in (cell.final_row(),) if r is not None])
     write_json(out / "plant_stats.json", {
         "cycles": cell.k, "syncs": cell.syncs, "ended": why,
         "sync_gaps": cell.sync_gaps, "tpdos_withheld": cell.withheld, "realtime": realtime,
