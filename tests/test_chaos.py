@@ -293,3 +293,33 @@ def _cycles_since_kill(r: Outcome, side: str, state: str) -> float:
     """Lockstep timeouts between the kill and ``side`` entering ``state`` (for the report)."""
     event = next(s for s in _states(r.out / f"{side}_events.jsonl") if s["new"] == state)
     return (event["t_wall"] - r.t_kill) / TIMEOUT_S
+
+
+# -- the trace writer: what is on disk is always a readable BLF file ---------------------------
+class _NoView:
+    k = 0
+
+    def on_frame(self, msg: can.Message) -> None:
+        pass
+
+
+def test_trace_on_disk_is_readable_up_to_its_last_flush(tmp_path):
+    """A kill of hil leaves trace.blf as the OS has it: after every frame, the bytes on disk
+    are a BLF file that python-can's BLFReader reads without error, holding every frame up to
+    the last flush (flush_s = 0: every frame)."""
+    from bridge.hil import TraceMonitor
+
+    path, copy = tmp_path / "trace.blf", tmp_path / "on_disk.blf"
+    monitor = TraceMonitor(path, _NoView(), flush_s=0.0)
+    sent = [can.Message(timestamp=1000.0 + i * 1e-3, arbitration_id=0x100 + i % 3,
+                        data=bytes([i % 256] * 8), is_extended_id=False) for i in range(300)]
+    try:
+        for i, msg in enumerate(sent, 1):
+            monitor.on_message_received(msg)
+            copy.write_bytes(path.read_bytes())  # what a SIGKILL would leave
+            frames = list(can.BLFReader(str(copy)))
+            assert [(m.arbitration_id, bytes(m.data)) for m in frames] == \
+                [(m.arbitration_id, bytes(m.data)) for m in sent[:i]]
+    finally:
+        monitor.stop()
+    assert len(list(can.BLFReader(str(path)))) == len(sent)
