@@ -6,7 +6,7 @@ import pytest
 from bridge.goals import evaluate
 from controller.scenario import load_scenario
 
-ROBOT = load_scenario("cartesian")  # goals: window_s 0.5, q1_tol 1e-4 m, lambda_tol 0.05 N
+ROBOT = load_scenario("cartesian")  # goals: window_s 0.5, q1_tol 1e-4 m, lambda_tol 0.1 N
 
 
 def series(t_end=2.0, q1_err=0.0, lam_err=0.0, at=1.9):
@@ -17,12 +17,12 @@ def series(t_end=2.0, q1_err=0.0, lam_err=0.0, at=1.9):
 
 
 def test_within_tolerances_converges():
-    out = evaluate(series(q1_err=0.9e-4, lam_err=-0.049), ROBOT)
+    out = evaluate(series(q1_err=0.9e-4, lam_err=-0.099), ROBOT)
     assert out.converged and [c.ok for c in out.checks] == [True, True]
 
 
 @pytest.mark.parametrize("kw, failed", [({"q1_err": 1.1e-4}, "q1_tol"),
-                                        ({"lam_err": -0.06}, "lambda_tol")])
+                                        ({"lam_err": -0.11}, "lambda_tol")])
 def test_one_goal_missed_is_not_converged_and_named_first(kw, failed):
     out = evaluate(series(**kw), ROBOT)
     assert not out.converged

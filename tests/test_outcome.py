@@ -29,7 +29,7 @@ def test_not_converged_names_each_failed_goal():
     out = judge(series(lambda_err=0.2), SCENARIO)
     assert out.code == exit_codes.NOT_CONVERGED and out.converged is False
     assert out.reasons == ["lambda: max |lambda - lambda_ref| over the last 0.5 s is 0.2 N > "
-                           "lambda_tol 0.05 N"]
+                           "lambda_tol 0.1 N"]
     assert out.line("hil") == "smc-hil: hil: did not converge: " + out.reasons[0]
 
 
