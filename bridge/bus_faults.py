@@ -5,8 +5,8 @@ controller (``faults.sides``) in a :class:`FaultyTransport` between the codec an
 works on the side's cyclic PDUs -- the plant's measurement PDU (classic: HIL_MEAS_EXT +
 HIL_MEAS, FD: HIL_MEAS_FD), the controller's HIL_CMD -- after they were encoded and E2E-protected,
 so the *receiver's* real E2E check sees each fault. Status frames pass untouched (the life cycle
-is not under test). Each PDU of the window ``[from_cycle, until_cycle)`` (counted in the side's
-own PDUs) gets at most one fault, drawn once with the side's seeded generator (one uniform draw
+is not under test). Each PDU of the cycles ``[from_cycle, until_cycle)`` (the cycle k its E2E
+counter k mod 256 names, unwrapped) gets at most one fault, drawn once with the side's seeded generator (one uniform draw
 against the cumulative rates; ``guard_cycles`` PDUs after a fault stay clean):
 
 ===========  ======================================  ============================================
@@ -44,7 +44,7 @@ import can
 import numpy as np
 
 from bridge import codec as cc
-from bridge.e2e import COUNTER_BYTE, HALF_WINDOW
+from bridge.e2e import COUNTER_BYTE, COUNTER_MOD, HALF_WINDOW
 from bridge.transport import OPEN_TRANSPORTS, Transport, open_transport
 from smc_hil.config import Field
 from smc_hil.errors import ConfigError
@@ -59,10 +59,10 @@ _RATE = dict(lo=0.0, hi=1.0, optional=True)
 FAULTS = {
     "seed": Field(int, lo=0, doc="seed of the fault draws (each side its own stream)"),
     "sides": Field(str, choices=tuple(SIDES), doc="whose send path is faulty"),
-    "from_cycle": Field(int, lo=0, optional=True, unit="PDUs",
-                        doc="first PDU of the side that may be faulted (absent: 0)"),
-    "until_cycle": Field(int, lo=0, optional=True, unit="PDUs",
-                         doc="PDUs from here on are clean (absent: the whole run)"),
+    "from_cycle": Field(int, lo=0, optional=True, unit="cycles",
+                        doc="first cycle whose PDUs may be faulted (absent: 0)"),
+    "until_cycle": Field(int, lo=0, optional=True, unit="cycles",
+                         doc="PDUs of this cycle on are clean (absent: the whole run)"),
     "guard_cycles": Field(int, lo=0, hi=1000, optional=True, unit="PDUs",
                           doc="clean PDUs after each fault (absent: 0)"),
     **{f"{kind}_rate": Field(float, **_RATE, doc=f"probability of a {kind} per PDU (absent: 0)")
@@ -158,6 +158,7 @@ class FaultyTransport(Transport):
         self.pending: list[can.Message] = []
         self.held: list[tuple[int, list[can.Message]]] = []   # (release after PDU, frames)
         self.index = 0                # PDUs seen so far
+        self.cycle = -1               # the cycle k of the last PDU (its counter, unwrapped)
         self.burst_left = 0
         self.clean_until = 0          # guard: PDUs before this index are not faulted
         self.log: Callable[..., None] | None = None
@@ -175,10 +176,11 @@ class FaultyTransport(Transport):
 
     def _on_pdu(self, frames: list[can.Message], timeout_s: float | None) -> None:
         i = self.index
-        kind = self._draw(i)
         counter = frames[-1].data[COUNTER_BYTE]
+        self.cycle += 1 + (counter - self.cycle - 1) % COUNTER_MOD
+        kind = self._draw(i)
         if kind is not None:
-            self._record(kind, i, counter)
+            self._record(kind, i)
         if kind in ("drop", "burst") or self.burst_left:
             self.frames_lost += 1
             self.burst_left = max(self.burst_left - 1, 0)
@@ -191,16 +193,17 @@ class FaultyTransport(Transport):
             if kind == "duplicate":
                 self._put(frames, timeout_s)
         self._release(i, timeout_s)
-        if self.in_window(i) and self.rng.random() < self.plan.babble_rate:
+        if self.in_window() and self.rng.random() < self.plan.babble_rate:
             self._babble(i, timeout_s)
 
-    def in_window(self, i: int) -> bool:
+    def in_window(self) -> bool:
+        """Is the current PDU's cycle in ``[from_cycle, until_cycle)``?"""
         until = self.plan.until_cycle
-        return i >= self.plan.from_cycle and (until is None or i < until)
+        return self.cycle >= self.plan.from_cycle and (until is None or self.cycle < until)
 
     def _draw(self, i: int) -> str | None:
         """The fault of PDU i, or None (one uniform draw per PDU of the window)."""
-        if self.burst_left or not self.in_window(i) or i < self.clean_until:
+        if self.burst_left or not self.in_window() or i < self.clean_until:
             return None
         u = self.rng.random()
         pick = int(np.searchsorted(self.cumulative, u, side="right"))
@@ -234,15 +237,15 @@ class FaultyTransport(Transport):
             data = bytes(self.rng.integers(0, 256, 8, dtype=np.uint8))
             self.inner.send(can.Message(arbitration_id=self.plan.babble_id, data=data,
                                         is_extended_id=False), timeout_s)
-        self._record("babble", i, None, frames=self.plan.babble_frames)
+        self._record("babble", i, frames=self.plan.babble_frames)
 
     def _put(self, frames: list[can.Message], timeout_s: float | None) -> None:
         for f in frames:
             self.inner.send(f, timeout_s)
 
-    def _record(self, kind: str, i: int, counter: int | None, **extra) -> None:
+    def _record(self, kind: str, i: int, **extra) -> None:
         self.counts[kind] += 1
-        event = {"side": self.side, "fault": kind, "pdu": i, "counter": counter, **extra}
+        event = {"side": self.side, "fault": kind, "k": self.cycle, "pdu": i, **extra}
         if self.log is None:
             self._early.append(("fault", event))
         else:
