@@ -29,7 +29,8 @@ from pathlib import Path
 
 from bridge.hil_config import add_run_arguments, load_run
 from bridge.cycle_engine import CycleEngine, RealtimeSettings, RowRing, apply_settings
-from bridge.lifecycle import EventLog, Lifecycle, RowLog, StopFlag, percentiles_us, write_json
+from bridge.lifecycle import (DurationLog, EventLog, Lifecycle, RowLog, StopFlag, percentiles_us,
+                              write_json)
 from bridge.plant_link import PlantFinished, PlantLink, make_plant_link
 from bridge.bus_faults import attach_fault_log
 from bridge.transport import BUS_LOST_ERRORS
@@ -84,8 +85,8 @@ class ControllerLoop:
         self.state = Lifecycle(TRANSITIONS, C.INIT, self.events)
         attach_fault_log(getattr(link, "transport", None), self.events.event)  # [faults]
         self.rows: RowLog | None = None
-        self.compute_ns: list[int] = []
-        self.cycle_cpu_ns: list[int] = []  # CPU of a whole cycle: receive, decode, law, encode, send
+        self.compute_ns = DurationLog()  # [ns]; constant memory over hours of cycles
+        self.cycle_cpu_ns = DurationLog()  # CPU of a whole cycle: receive, decode, law, encode, send
         self.cycles = 0
         self.k = 0
         self.stop = StopFlag()

@@ -157,8 +157,53 @@ class Pacer:
         return int(skipped)
 
 
-def percentiles_us(samples_ns: Iterable[int]) -> dict[str, float | None]:
+class DurationLog:
+    """Per-cycle durations [ns] in constant memory, appended like a list: counts in bins of
+    1/64 of an octave (the top 7 bits of the value: integer operations only, 64 bins per
+    power of two up to 2^64 ns) and the exact max.
+
+    A list of Python ints costs 40 B per sample: 144 MB per hour at 1 kHz for each timing
+    series of a run. :func:`percentiles_us` of this gives p50 and p99 within 0.8 % (the
+    middle of their bin) and the exact max.
+    """
+
+    def __init__(self) -> None:
+        self.counts = [0] * (65 * _SUB_BINS)  # row: bit length 0-64, column: the next 6 bits
+        self.n, self.max_ns = 0, 0
+
+    def append(self, ns: int) -> None:
+        ns = max(int(ns), 0)
+        bits = ns.bit_length()
+        self.counts[(bits << 6) | (((ns << 7) >> bits) & 63) if bits else 0] += 1
+        self.n += 1
+        if ns > self.max_ns:
+            self.max_ns = ns
+
+    def __len__(self) -> int:
+        return self.n
+
+    def quantile_ns(self, q: float) -> float:
+        """The sample at fraction ``q`` (0-1) of the sorted samples, to its bin's middle."""
+        rank, seen = q * (self.n - 1), 0
+        for i, count in enumerate(self.counts):
+            seen += count
+            if seen > rank:
+                bits, sub = divmod(i, _SUB_BINS)
+                return 0.0 if bits == 0 else min((64 + sub + 0.5) * 2.0 ** (bits - 7),
+                                                 float(self.max_ns))
+        return float(self.max_ns)
+
+
+_SUB_BINS = 64
+
+
+def percentiles_us(samples_ns: Iterable[int] | DurationLog) -> dict[str, float | None]:
     """p50, p99 and max of samples [ns], in microseconds (None if there are none)."""
+    if isinstance(samples_ns, DurationLog):
+        if not samples_ns.n:
+            return {"p50_us": None, "p99_us": None, "max_us": None}
+        return {"p50_us": samples_ns.quantile_ns(0.5) / 1e3,
+                "p99_us": samples_ns.quantile_ns(0.99) / 1e3, "max_us": samples_ns.max_ns / 1e3}
     arr = np.asarray(list(samples_ns), dtype=float)
     if arr.size == 0:
         return {"p50_us": None, "p99_us": None, "max_us": None}

@@ -43,7 +43,8 @@ from typing import Mapping, Sequence
 from bridge import codec as cc
 from bridge.hil_config import add_run_arguments, cycle_count, load_run
 from bridge.cycle_engine import CycleEngine, RealtimeSettings, RowRing, apply_settings
-from bridge.lifecycle import EventLog, Lifecycle, RowLog, StopFlag, percentiles_us, write_json
+from bridge.lifecycle import (DurationLog, EventLog, Lifecycle, RowLog, StopFlag, percentiles_us,
+                              write_json)
 from bridge.e2e import COUNTER_MOD
 from bridge.safety import SafetyMonitor
 from bridge.sync_policy import SyncCommandPolicy
@@ -119,7 +120,7 @@ class PlantLoop:
         self.armed = False  # realtime: the command watchdog arms with the first command
         self.policy = SyncCommandPolicy(cfg["timing"].get("command_max_age_cycles", 0))
         self.cmd_id = self.codec.frame(cc.COMMAND).frame_id
-        self.round_trip_ns: list[int] = []
+        self.round_trip_ns = DurationLog()  # [ns] constant memory over hours of cycles
         self.late_commands = 0
         self.controller_states: list[tuple[str, int]] = []
         self.stop = StopFlag()

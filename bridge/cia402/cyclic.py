@@ -39,6 +39,7 @@ import can
 import canopen
 
 from bridge.cia402.od import SYNC_COB_ID
+from bridge.lifecycle import DurationLog
 from bridge.cia402.pdo import PdoCodec, host_stamp, next_sync_counter, sync_payload
 
 Sink = Callable[[tuple], None]
@@ -53,7 +54,7 @@ class CyclicStats:
     late_tpdos: int = 0      # TPDOs outside the window of the SYNC they answer: discarded
     missing_tpdos: int = 0   # expected TPDOs that did not come within their window
     #: SYNC sent -> last TPDO of a complete cycle handled [ns], one per complete cycle
-    round_trip_ns: list[int] = field(default_factory=list)
+    round_trip_ns: DurationLog = field(default_factory=DurationLog)  # constant memory
     #: bcm: kernel time stamp of each SYNC minus first + n periods [ns] (the BCM's drift)
     sync_phase_ns: list[int] = field(default_factory=list)
 
