@@ -17,7 +17,7 @@ drop         the PDU is not sent                     nothing: a missing cycle (n
 corrupt      ``corrupt_bits`` (1-3) bits flipped     ``corrupted`` (CRC-16/AUTOSAR has Hamming
              in its frames, after the CRC            distance 4 here: every 1-3 bit error found)
 duplicate    sent twice                              ``repeated`` (the copy)
-delay        held, sent after the PDU               ``stale`` (a newer PDU was accepted first)
+delay        held, sent after the PDU                ``stale`` (a newer PDU was accepted first)
              ``delay_cycles`` later
 reorder      held, sent after the next PDU           ``stale``
 burst        ``burst_cycles`` PDUs in a row dropped  nothing: missing cycles
@@ -26,12 +26,18 @@ babble       ``babble_frames`` frames of the         ``unknown`` (one per frame)
 ===========  ======================================  ============================================
 
 Lockstep, measurement side: the controller expects the next counter; the first PDU after one
-that never arrived intact (drop, burst, corrupt, delay, reorder) is ``out_of_sequence`` (the
-receiver re-synchronises on it), one per fault when ``guard_cycles`` >= 1. Lockstep, command
-side: the plant expects its own cycle's counter, a dropped command is a cycle without command.
-With ``guard_cycles`` >= ``delay_cycles`` the PDU a held one is sent after is intact, so every
-delayed or reordered PDU is ``stale``. A PDU still held when the side closes is counted in
-``undelivered``. Every fault is one event in the side's events jsonl and one count per kind in
+that never arrived intact (drop, burst, corrupt, delay) is ``out_of_sequence`` (the receiver
+re-synchronises on it), one per fault when ``guard_cycles`` >= 1; a PDU sent one PDU late
+(reorder, or delay with ``delay_cycles`` = 1) is still the one the controller expects: accepted
+late between two ``out_of_sequence`` PDUs, and the late command answering it is ``stale`` at
+the plant. Lockstep, command side: the plant expects its own cycle's counter, a dropped command
+is a cycle without command. With ``guard_cycles`` >= ``delay_cycles`` the PDU a held one is sent
+after is intact, so every delayed or reordered PDU is ``stale`` as the table says (but for that
+lockstep case). A PDU still held when the side closes is counted in
+``undelivered``. ``latency_cycles`` delays every measurement PDU (after the faults), as a
+transport delay: in order, so no E2E reject -- the controller answers y(t_k-N) (realtime: the
+command is N cycles old at the plant; lockstep: stale, the plant expects its own cycle's).
+Every fault is one event in the side's events jsonl and one count per kind in
 its stats (``faults``), metrics.json ``timing.faults``.
 """
 
@@ -72,6 +78,9 @@ FAULTS = {
                           doc="a delayed PDU is sent after this many of the side's PDUs (absent: 1)"),
     "burst_cycles": Field(int, lo=1, hi=1000, optional=True, unit="PDUs",
                           doc="PDUs lost in a row by one burst (absent: 5)"),
+    "latency_cycles": Field(int, lo=0, hi=HALF_WINDOW - 1, optional=True, unit="PDUs",
+                            doc="plant side: every measurement PDU is sent this many PDUs late, "
+                                "after the faults (a transport delay; absent: 0)"),
     "babble_rate": Field(float, **_RATE, doc="probability per PDU that the babbling node sends "
                          "(absent: 0)"),
     "babble_frames": Field(int, lo=1, hi=100, optional=True, doc="frames per babble (absent: 1)"),
@@ -93,6 +102,7 @@ class FaultPlan:
     corrupt_bits: int = 1
     delay_cycles: int = 1
     burst_cycles: int = 5
+    latency_cycles: int = 0
     babble_rate: float = 0.0
     babble_frames: int = 1
     babble_id: int = 0x7FF
@@ -100,7 +110,7 @@ class FaultPlan:
     @classmethod
     def from_table(cls, table: Mapping) -> "FaultPlan":
         optional = ("from_cycle", "until_cycle", "guard_cycles", "corrupt_bits", "delay_cycles",
-                    "burst_cycles", "babble_rate", "babble_frames", "babble_id")
+                    "burst_cycles", "latency_cycles", "babble_rate", "babble_frames", "babble_id")
         return cls(table["seed"], SIDES[table["sides"]],
                    tuple(table.get(f"{k}_rate", 0.0) for k in PDU_KINDS),
                    **{k: table[k] for k in optional if k in table})
@@ -119,6 +129,10 @@ def check_faults(cfg: Mapping, source: str) -> None:
     if total > 1.0:
         raise ConfigError(source, "faults", f"the rates of {', '.join(PDU_KINDS)} add up to "
                           f"{total:g}", "a sum <= 1 (one fault per PDU at most)")
+    if table.get("latency_cycles", 0) and "plant" not in SIDES[table["sides"]]:
+        raise ConfigError(source, "faults.latency_cycles", f"value {table['latency_cycles']} "
+                          f"with faults.sides = {table['sides']!r}: it delays measurements",
+                          'faults.sides = "plant" or "both" (or latency_cycles = 0)')
     babble_id = table.get("babble_id", 0x7FF)
     if babble_id in {m.frame_id for m in cc.Codec(cfg["_dbc_path"]).db.messages}:
         raise ConfigError(source, "faults.babble_id", f"value {babble_id:#x} is a frame of the "
@@ -157,6 +171,8 @@ class FaultyTransport(Transport):
         self.frames_lost = 0          # PDUs not sent: drops and every PDU of a burst
         self.pending: list[can.Message] = []
         self.held: list[tuple[int, list[can.Message]]] = []   # (release after PDU, frames)
+        self.latency = plan.latency_cycles if side == "plant" else 0
+        self.line: list[tuple[int, list[can.Message]]] = []   # the transport delay, in order
         self.index = 0                # PDUs seen so far
         self.cycle = -1               # the cycle k of the last PDU (its counter, unwrapped)
         self.burst_left = 0
@@ -193,6 +209,7 @@ class FaultyTransport(Transport):
             if kind == "duplicate":
                 self._put(frames, timeout_s)
         self._release(i, timeout_s)
+        self._drain_line(i, timeout_s)
         if self.in_window() and self.rng.random() < self.plan.babble_rate:
             self._babble(i, timeout_s)
 
@@ -240,8 +257,17 @@ class FaultyTransport(Transport):
         self._record("babble", i, frames=self.plan.babble_frames)
 
     def _put(self, frames: list[can.Message], timeout_s: float | None) -> None:
+        if self.latency:
+            self.line.append((self.index + self.latency, frames))
+            return
         for f in frames:
             self.inner.send(f, timeout_s)
+
+    def _drain_line(self, i: int, timeout_s: float | None) -> None:
+        """Send what the transport delay holds for PDU i or earlier, in order."""
+        while self.line and self.line[0][0] <= i:
+            for f in self.line.pop(0)[1]:
+                self.inner.send(f, timeout_s)
 
     def _record(self, kind: str, i: int, **extra) -> None:
         self.counts[kind] += 1
@@ -266,7 +292,8 @@ class FaultyTransport(Transport):
         held PDUs never sent (the run ended first)."""
         return {"injected": dict(self.counts), "pdus_lost": self.frames_lost,
                 "babble_frames": self.counts["babble"] * self.plan.babble_frames,
-                "undelivered": len(self.held), "pdus": self.index}
+                "undelivered": len(self.held), "pdus": self.index,
+                "in_transport_delay": len(self.line)}
 
 
 def pdu_ids_of(codec: cc.Codec, side: str) -> tuple[int, ...]:

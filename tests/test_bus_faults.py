@@ -212,6 +212,27 @@ def test_one_kind_at_a_time(kind, virtual_bus_cfg):
     assert len(accepted) == PDUS - lost and tx.stats()["undelivered"] == 0
 
 
+def test_latency_delays_every_measurement_pdu_in_order(virtual_bus_cfg):
+    """``latency_cycles``: a transport delay, not a fault -- PDU j leaves with PDU j + N, in
+    order, extension and head together, so the receiver rejects nothing."""
+    plan = FaultPlan(seed=1, sides=("plant",), rates=(0.0,) * len(PDU_KINDS), latency_cycles=2)
+    tx_codec, rx_codec = cc.Codec(), cc.Codec()
+    pdu = tx_codec.measurement_pdu
+    with open_transport(virtual_bus_cfg) as rx, \
+            FaultyTransport(open_transport(virtual_bus_cfg), plan, "plant",
+                            pdu_ids_of(tx_codec, "plant")) as tx:
+        arrived = []
+        for k in range(10):
+            for msg in tx_codec.encode_pdu(pdu, {"q1": 1e-3 * k}, counter=k):
+                tx.send(msg)
+            while (msg := rx.recv(0.05)) is not None:
+                if rx_codec.decode(msg) is not None:
+                    arrived.append((k, rx_codec.counter_of(msg)))
+        assert tx.stats()["in_transport_delay"] == 2
+    assert arrived == [(k, k - 2) for k in range(2, 10)]
+    assert not any(rx_codec.rejected().values())
+
+
 def test_flip_bits_flips_distinct_bits_and_keeps_the_fault_channels_draw():
     rng, data = np.random.default_rng(3), bytearray(16)
     for n in (1, 2, 3):
@@ -230,6 +251,8 @@ def test_flip_bits_flips_distinct_bits_and_keeps_the_fault_channels_draw():
     (["faults.delay_cycles=128"], r"faults.delay_cycles: value 128 is above 127"),
     (["faults.corrupt_bits=4"], r"faults.corrupt_bits: value 4 is above 3"),
     (["faults.sides=bus"], r"faults.sides: value 'bus' is not allowed"),
+    (["faults.sides=controller", "faults.latency_cycles=1"],
+     r"faults.latency_cycles: value 1 with faults.sides = 'controller'"),
 ])
 def test_config_mistakes_are_one_line(items, match):
     with pytest.raises(ConfigError, match=match) as err:
