@@ -169,22 +169,27 @@ class DurationLog:
 
     def __init__(self) -> None:
         self.counts = [0] * (65 * _SUB_BINS)  # row: bit length 0-64, column: the next 6 bits
-        self.n, self.max_ns = 0, 0
+        self.max_ns = 0
 
     def append(self, ns: int) -> None:
-        ns = max(int(ns), 0)
+        """Count one duration ``ns`` >= 0 [ns] (an int; about 0.3 us, in the cycle)."""
         bits = ns.bit_length()
-        self.counts[(bits << 6) | (((ns << 7) >> bits) & 63) if bits else 0] += 1
-        self.n += 1
+        self.counts[(bits << 6) | (((ns << 7) >> bits) & 63)] += 1  # 0 ns: bin 0
         if ns > self.max_ns:
             self.max_ns = ns
+
+    @property
+    def n(self) -> int:
+        """Samples counted."""
+        return sum(self.counts)
 
     def __len__(self) -> int:
         return self.n
 
     def quantile_ns(self, q: float) -> float:
         """The sample at fraction ``q`` (0-1) of the sorted samples, to its bin's middle."""
-        rank, seen = q * (self.n - 1), 0
+        n = self.n
+        rank, seen = q * (n - 1), 0
         for i, count in enumerate(self.counts):
             seen += count
             if seen > rank:
