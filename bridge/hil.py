@@ -38,7 +38,7 @@ from smc_hil import exit_codes
 from smc_hil.errors import UserError
 
 #: The controller must open its bus within this time [s] (imports, slow VMs).
-CHILD_READY_TIMEOUT_S = 120.0
+CHILD_READY_TIMEOUT_S = 300.0
 #: After SIGTERM a child gets this long to flush before it is killed [s].
 CHILD_STOP_TIMEOUT_S = 15.0
 #: Poll period of the main loop (progress bar, child status) [s].

@@ -278,12 +278,13 @@ def test_lost_cycles_are_counted_and_k_stays_the_plants_time(monkeypatch):
 @pytest.mark.vcan
 def test_bcm_sync_producer_over_vcan(vcan_channel, monkeypatch):
     # The real thing: the kernel's broadcast manager sends SYNC on vcan, the master's raw socket
-    # gets it back by CAN loopback. Slow VM: 100 Hz, generous heartbeat and RPDO supervision.
-    cfg = hil_cfg(["timing.mode=\"realtime\"", "timing.rate_hz=100.0",
+    # gets it back by CAN loopback. Slow VM (TCG, Python ~25x slower: the simulated cell needs
+    # more than 10 ms to answer a SYNC there): 10 Hz, generous heartbeat and RPDO supervision.
+    cfg = hil_cfg(["timing.mode=\"realtime\"", "timing.rate_hz=10.0", "cia402.tpdo_window_s=0.09",
                    'cia402.sync_producer="bcm"', "cia402.heartbeat_timeout_s=60",
                    "cia402.master_heartbeat_timeout_ms=60000", "cia402.sim.rpdo_timeout_syncs=1000"],
                   transport=("socketcan", vcan_channel))
-    stats, cell, measured = _serve_recording(cfg, 100, monkeypatch)
+    stats, cell, measured = _serve_recording(cfg, 30, monkeypatch)
     assert stats["stop_reason"] is None and stats["sync_producer"] == "bcm"
     assert measured == pytest.approx(_plant_q1(cell, measured), abs=1e-7)
     assert stats["syncs"] <= cell.syncs
