@@ -23,9 +23,10 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
-## bench: the benchmarks quoted in the issue notes
+## bench: the benchmarks quoted in the issue notes (not the 30-minute soak: bench_soak.py)
 bench: $(STAMP)
-	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done
+	for b in $(filter-out benchmarks/bench_soak.py,$(wildcard benchmarks/bench_*.py)); do \
+		$(BIN)/python $$b || exit 1; done
 
 fmus: $(STAMP)
 	$(BIN)/smc-hil build-fmu --out build/fmus
