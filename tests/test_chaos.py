@@ -35,18 +35,19 @@ from bridge.fmu_plant import unzip_prefix
 from smc_hil import CONFIG_DIR, REPO_ROOT, exit_codes
 
 SEED = 13
-#: Lockstep wait per cycle [s] and watchdog cycles of every chaos run.
-TIMEOUT_S, WATCHDOG_CYCLES = 0.1, 3
+#: Lockstep wait per cycle [s] and watchdog cycles of every chaos run (3 runs at a time on
+#: the shared machine stall for a few 100 ms now and then: shorter ones trip before the kill).
+TIMEOUT_S, WATCHDOG_CYCLES = 0.2, 3
 #: CiA 402: the drives' 0x1016 consumer time of the master's heartbeat [ms], the master's TPDO
 #: window [s] (max_missed_cycles of them in a row quick-stop the drives).
-MASTER_HEARTBEAT_TIMEOUT_MS, TPDO_TIMEOUT_S = 200, 0.1
+MASTER_HEARTBEAT_TIMEOUT_MS, TPDO_TIMEOUT_S = 1000, 0.5
 COMMON = ["--duration", "30", "--set", f"timing.lockstep_timeout_s={TIMEOUT_S}",
           "--set", f"watchdog.command_cycles={WATCHDOG_CYCLES}",
           "--set", f"watchdog.measurement_cycles={WATCHDOG_CYCLES}"]
 CIA402 = ["--config", str(CONFIG_DIR / "cia402-sim.toml"),
           "--set", f"cia402.tpdo_timeout_s={TPDO_TIMEOUT_S}",
           "--set", f"cia402.master_heartbeat_timeout_ms={MASTER_HEARTBEAT_TIMEOUT_MS}",
-          "--set", "cia402.heartbeat_timeout_s=0.3"]
+          "--set", "cia402.heartbeat_timeout_s=1.0"]
 #: Which process a victim names: (the argv element that marks it, hil's name for it).
 VICTIMS = {"plant": (b"plant", "plant"), "cia402-sim": (b"cia402-sim", "plant"),
            "controller": (b"controller", "controller"),
@@ -88,6 +89,7 @@ class Outcome:
     descendants: dict[int, bytes] = field(default_factory=dict)  # pid -> /proc start time
     killed_pid: int = 0
     t_kill: float = 0.0  # time.time() of the SIGKILL (the event logs' clock)
+    unzipped_left: list[Path] = field(default_factory=list)  # FMU folders of its processes
 
 
 def _children(pid: int) -> dict[int, list[bytes]]:
@@ -139,6 +141,10 @@ def _chaos_run(kill: Kill, root: Path) -> Outcome:
             os.kill(victim, signal.SIGKILL)
         _, result.stderr = hil.communicate(timeout=RUN_TIMEOUT_S)
         result.returncode = hil.returncode
+        # at once: the next FmuPlant anywhere (another run's start) would sweep them
+        tmp = Path(tempfile.gettempdir())
+        result.unzipped_left = [p for pid in result.descendants
+                                for p in tmp.glob(unzip_prefix(pid) + "*")]
     finally:
         if hil.poll() is None:
             hil.kill()
@@ -205,9 +211,7 @@ def test_no_process_or_unzipped_fmu_is_left(run):
     _kill, r = run
     alive = [pid for pid, started in r.descendants.items() if _start_time(pid) == started]
     assert alive == []
-    tmp = Path(tempfile.gettempdir())
-    left = [p for pid in r.descendants for p in tmp.glob(unzip_prefix(pid) + "*")]
-    assert left == []
+    assert r.unzipped_left == []
 
 
 def test_trace_and_every_csv_row_stay_readable(run):
@@ -268,7 +272,8 @@ def _master_quick_stop(r: Outcome) -> None:
     """A drive died: the master quick-stops after max_missed_cycles SYNCs without its TPDOs."""
     stop = next(s for s in _states(r.out / "controller_events.jsonl") if s["new"] == "SAFE_STOP")
     print(f"master SAFE_STOP: {stop['reason']}")
-    assert stop["reason"].startswith("no complete TPDOs for 3 SYNCs in a row")
+    assert stop["reason"].startswith("no complete TPDOs for 3 SYNCs in a row (each within "
+                                     f"{TPDO_TIMEOUT_S * 1000:.0f} ms")
 
 
 def _drives_quick_stop(r: Outcome) -> None:
