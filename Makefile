@@ -54,11 +54,11 @@ MUT_PATHS_models      := controller/bounds.py,controller/cartesian.py,controller
 MUT_ARGS_models       := $(NOCONF) tests/test_scenario_load.py tests/test_controller_mutants.py
 MUT_PATHS_scenario    := controller/scenario.py
 MUT_ARGS_scenario     := $(NOCONF) tests/test_scenario_load.py
-MUT_PATHS_sync_policy := bridge/sync_policy.py
+MUT_PATHS_sync_policy := bridge/hil/sync_policy.py
 MUT_ARGS_sync_policy  := $(NOCONF) tests/test_sync_policy.py
-MUT_PATHS_e2e         := bridge/e2e.py
+MUT_PATHS_e2e         := bridge/can/e2e.py
 MUT_ARGS_e2e          := tests/test_e2e.py
-MUT_PATHS_codec       := bridge/codec.py
+MUT_PATHS_codec       := bridge/can/codec.py
 MUT_ARGS_codec        := tests/test_codec.py tests/test_e2e.py tests/test_codec_mutants.py
 MUTMUT := $(abspath $(BIN))/mutmut
 # $(1) group. mutmut 2 counts only runner status 1 as "killed": pytest's 2 (a mutant that breaks

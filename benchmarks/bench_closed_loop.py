@@ -1,7 +1,7 @@
 """In-process closed-loop speed: ``cartesian`` at 10 kHz over 5 s (50 000 control steps).
 
 Measured in one run, best of ``--repeat``:
-  ours        bridge.simulate.ClosedLoop (FmuPlant + controller + logging), FMU load included;
+  ours        bridge.sim.simulate.ClosedLoop (FmuPlant + controller + logging), FMU load included;
   fmpy-raw    FMPy's public FMU2Slave API driving the same FMU over the same grid with the input
               precomputed (u1, u2 taken from our run): setReal, doStep, getReal per step;
   fmpy-sim    fmpy.simulate_fmu with that input as a structured array, output_interval = dt.
@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 from fmpy import extract, read_model_description, simulate_fmu  # noqa: E402
 from fmpy.fmi2 import FMU2Slave  # noqa: E402
 
-from bridge.simulate import ClosedLoop  # noqa: E402
+from bridge.sim.simulate import ClosedLoop  # noqa: E402
 from controller.scenario import load_scenario  # noqa: E402
 from fmu_src.build import ensure_fmu  # noqa: E402
 

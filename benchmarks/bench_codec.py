@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from bridge import codec as cc
+from bridge.can import codec as cc
 
 #: Plausible values of every payload signal (mid-range, not clamped).
 VALUES = {"q1": 1.2345678, "q1_dot": -0.3456789, "lambda": 6.0123456, "u1": 2.5, "u2": -1.25,

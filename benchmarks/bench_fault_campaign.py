@@ -1,18 +1,18 @@
 """Fault campaign (issue 13; not a test): frame loss 0-50 % x measurement delay 0-3 cycles ->
 convergence of real HIL loops, lockstep and realtime.
 
-Each run is both real loops -- :class:`bridge.plant_process.PlantLoop` (the plant FMU) and
-:class:`bridge.controller_process.ControllerLoop` over :class:`bridge.plant_link.DbcPlantLink`
+Each run is both real loops -- :class:`bridge.hil.plant_process.PlantLoop` (the plant FMU) and
+:class:`bridge.hil.controller_process.ControllerLoop` over :class:`bridge.hil.plant_link.DbcPlantLink`
 -- in one process on a virtual bus (``tests/fixtures_bridge.run_loops_in_process``; ``smc-hil
 hil`` costs 20-30 s of process start-up per run on the shared machine), with ``[faults]``
-(bridge/bus_faults.py) on both sides' send paths: ``drop_rate`` = the loss (each PDU, either
+(bridge/can/bus_faults.py) on both sides' send paths: ``drop_rate`` = the loss (each PDU, either
 direction), ``latency_cycles`` = the delay (every measurement PDU), one seed per run. Base
 configs: ``hil_configs/default.toml`` (lockstep: command watchdog 5 cycles, safe action zero)
 and ``realtime.toml`` (SCHED_FIFO 10, watchdogs 20 cycles, ``command_max_age_cycles`` 2),
 scenario ``cartesian`` for ``--duration`` s at 1 kHz.
 
-Per run: the status ``smc-hil hil`` would exit with (:func:`bridge.hil.run_outcome`) and the
-tracking verdict of :func:`bridge.goals.evaluate` over the last ``goals.window_s``, with the
+Per run: the status ``smc-hil hil`` would exit with (:func:`bridge.hil.run.run_outcome`) and the
+tracking verdict of :func:`bridge.analysis.goals.evaluate` over the last ``goals.window_s``, with the
 references q1d(t), lambda_d(t) -- functions of time -- filled in where the controller never got
 the cycle (goals.py counts such samples as missing, so any loss in the window would fail it).
 Lockstep: a lost cycle costs ``--lockstep-timeout`` of wall time (a spurious timeout of a
@@ -36,10 +36,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-from bridge.hil import DbcRunView, _read_rows, _stats, run_outcome, timing_metrics  # noqa: E402
-from bridge.hil_config import load_hil_config, scenario_overrides  # noqa: E402
-from bridge.plant_link import DbcPlantLink  # noqa: E402
-from bridge.plant_process import PlantLoop  # noqa: E402
+from bridge.hil.run import DbcRunView, _read_rows, _stats, run_outcome, timing_metrics  # noqa: E402
+from bridge.hil.hil_config import load_hil_config, scenario_overrides  # noqa: E402
+from bridge.hil.plant_link import DbcPlantLink  # noqa: E402
+from bridge.hil.plant_process import PlantLoop  # noqa: E402
 from fixtures_bridge import run_loops_in_process  # noqa: E402
 from smc_hil import CONFIG_DIR  # noqa: E402
 
@@ -75,7 +75,7 @@ def run_one(mode: str, loss: float, delay: int, seed: int, duration_s: float,
 
 def judge(cfg: dict, out: Path) -> dict:
     """The run's outcome as ``hil`` reports it, and the tracking verdict with filled references."""
-    from bridge.goals import evaluate
+    from bridge.analysis.goals import evaluate
     from controller.scenario import load_scenario
 
     series = DbcRunView(cfg).series(_read_rows(out / "plant.csv"),

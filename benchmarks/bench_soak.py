@@ -30,7 +30,7 @@ from smc_hil import CONFIG_DIR
 
 REALTIME = CONFIG_DIR / "realtime.toml"
 #: Processes sampled: role -> the argv element that marks it among hil's children.
-ROLES = {"plant": b"plant", "controller": b"controller", "hub": b"bridge.can_hub"}
+ROLES = {"plant": b"plant", "controller": b"controller", "hub": b"bridge.can.can_hub"}
 
 
 def children(pid: int) -> dict[str, int]:

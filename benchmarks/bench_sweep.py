@@ -1,7 +1,7 @@
 """Sweep engine cost: a 200-run sweep on a 2-worker LocalCluster against the same runs in one
 process, measured in one run (ratios, so a shared machine's speed cancels out as far as it can).
 
-  bare       200 x ``bridge.simulate.simulate`` of the same points, serially in this process
+  bare       200 x ``bridge.sim.simulate.simulate`` of the same points, serially in this process
   serial     the same 200 runs through the sweep's run code (``runner.run_batch``: scenario
              with overrides, closed loop, metrics, row), serially in this process
   parallel   ``run_sweep`` on a LocalCluster with ``--workers`` processes (started, and warmed
@@ -28,7 +28,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bridge.simulate import simulate  # noqa: E402
+from bridge.sim.simulate import simulate  # noqa: E402
 from bridge.sweep import runner  # noqa: E402
 from bridge.sweep.engine import batches, open_client, payload_of, run_sweep, tasks_of  # noqa: E402
 from bridge.sweep.spec import load_spec  # noqa: E402

@@ -10,7 +10,7 @@ For each model and FMI version it writes::
 
 The inputs and the experiment come from ``hil_configs/export-fmus.toml``. The reference is
 produced by running the exported FMU itself with ``fmpy.simulate_fmu``; the tests check it
-against an independent stepping loop (``bridge.fmu_plant.FmuPlant``) and a re-simulation
+against an independent stepping loop (``bridge.sim.fmu_plant.FmuPlant``) and a re-simulation
 from the written ``_in.csv``.
 """
 

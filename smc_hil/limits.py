@@ -1,5 +1,5 @@
 """Schema of the ``[safety]`` table, shared by the HIL configs (every protocol) and the
-scenarios (the in-process loop): the machine's limits, checked by :mod:`bridge.safety`."""
+scenarios (the in-process loop): the machine's limits, checked by :mod:`bridge.hil.safety`."""
 
 from __future__ import annotations
 

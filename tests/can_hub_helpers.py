@@ -15,8 +15,8 @@ from typing import Iterator
 
 import can
 
-from bridge.can_hub import BINARY, CLOSE, TEXT, Hub
-from bridge.transport import open_transport
+from bridge.can.can_hub import BINARY, CLOSE, TEXT, Hub
+from bridge.can.transport import open_transport
 
 #: How long a test waits for the hub's answer [s] (generous: 2 shared cores).
 WAIT_S = 5.0

@@ -81,7 +81,7 @@ def master_and_cell(cfg, plant=None, period_s=None, master_bus=lambda bus: bus):
 
 def hil_cfg(overrides=(), transport=("virtual", None)) -> dict:
     """The resolved cia402-sim config on an in-process virtual bus (or a given socketcan channel)."""
-    from bridge.hil_config import load_hil_config
+    from bridge.hil.hil_config import load_hil_config
     kind, channel = transport
     items = [f"bus.transport={kind}", f"bus.channel={channel or new_channel()}", *overrides]
     return load_hil_config(SIM_CONFIG, items)
@@ -91,8 +91,8 @@ def run_link(cfg, command=lambda k: {"u1": 2.0, "u2": 3.0}, plant=None, cycles=N
     """Sim cell + Cia402PlantLink on cfg's bus; drive it like the controller process does.
     Returns (link stats, cell, plant, number of cycles served)."""
     from bridge.cia402.link import Cia402PlantLink
-    from bridge.plant_link import PlantFinished
-    from bridge.transport import open_transport
+    from bridge.hil.plant_link import PlantFinished
+    from bridge.can.transport import open_transport
 
     plant = plant or MassOnLine(gamma=cfg["cia402"]["allocation"]["gamma"])
     sim_net = open_network(open_transport(cfg["bus"]).bus, notifier=False)

@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bridge import codec as cc
-from bridge.codec import Codec
-from bridge.hil_config import cycle_count, load_hil_config, scenario_overrides
-from bridge.transport import OPEN_TRANSPORTS, EmbeddedServer
+from bridge.can import codec as cc
+from bridge.can.codec import Codec
+from bridge.hil.hil_config import cycle_count, load_hil_config, scenario_overrides
+from bridge.can.transport import OPEN_TRANSPORTS, EmbeddedServer
 
 __all__ = ["bridge_leak_check", "codec", "embedded_server", "child_pids", "virtual_bus_cfg"]
 
@@ -79,7 +79,7 @@ def rows(path: Path) -> list[dict[str, float]]:
 def simulate_quantized(config: str | None, duration_s: float) -> dict[str, np.ndarray]:
     """``smc-hil simulate`` on the same scenario, rate and duration, with the codec's
     quantization hooks."""
-    from bridge.simulate import simulate
+    from bridge.sim.simulate import simulate
     from controller.scenario import load_scenario
 
     cfg = load_hil_config(config, (), duration_s)
@@ -109,9 +109,9 @@ def run_loops_in_process(tmp_path: Path, cfg: dict, plant_cls, link_cls) -> tupl
     (``plant_cls``, e.g. PlantLoop) in this -- the main -- thread, the ControllerLoop over a
     ``link_cls`` (e.g. DbcPlantLink) in a worker thread; both StopFlags are made here, because
     only the main thread may install signal handlers. Returns both exit statuses."""
-    from bridge.controller_process import ControllerLoop
-    from bridge.plant_process import make_plant
-    from bridge.bus_faults import open_side_transport
+    from bridge.hil.controller_process import ControllerLoop
+    from bridge.hil.plant_process import make_plant
+    from bridge.can.bus_faults import open_side_transport
     from controller.scenario import load_scenario, make_controller
 
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))

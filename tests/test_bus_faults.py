@@ -1,4 +1,4 @@
-"""Bus faults in real HIL runs (``[faults]``, bridge/bus_faults.py): each injected fault is
+"""Bus faults in real HIL runs (``[faults]``, bridge/can/bus_faults.py): each injected fault is
 detected by the receiver's real E2E check as the reason its kind maps to, kind by kind, over
 runs with thousands of faults -- both real loops in this process on a virtual bus, realtime
 (wall-clock paced) and lockstep; every fault is an event in the side's jsonl and a count in its
@@ -14,13 +14,13 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from bridge import codec as cc
-from bridge.bus_faults import PDU_KINDS, FaultPlan, FaultyTransport, flip_bits, pdu_ids_of
-from bridge.hil import timing_metrics
-from bridge.hil_config import load_hil_config
-from bridge.plant_link import DbcPlantLink
-from bridge.plant_process import PlantLoop
-from bridge.transport import open_transport
+from bridge.can import codec as cc
+from bridge.can.bus_faults import PDU_KINDS, FaultPlan, FaultyTransport, flip_bits, pdu_ids_of
+from bridge.hil.run import timing_metrics
+from bridge.hil.hil_config import load_hil_config
+from bridge.hil.plant_link import DbcPlantLink
+from bridge.hil.plant_process import PlantLoop
+from bridge.can.transport import open_transport
 from fixtures_bridge import run_loops_in_process
 from smc_hil.errors import ConfigError
 

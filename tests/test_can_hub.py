@@ -1,4 +1,4 @@
-"""The embedded hub (bridge/can_hub.py) against clients it did not write (issues 12 and 13):
+"""The embedded hub (bridge/can/can_hub.py) against clients it did not write (issues 12 and 13):
 joining a busy bus, broken frames and headers, floods, running out of file descriptors, and the
 protocol features python-can's ``remote`` client has (own messages, filters, periodic tasks,
 the JSON subprotocol)."""
@@ -17,9 +17,9 @@ import pytest
 from can_remote.protocol import RemoteError
 from can_remote.websocket import get_accept_key
 
-from bridge.can_hub import INVALID_DATA, POLICY, TOO_BIG, Hub, main
-from bridge.hil_config import load_hil_config
-from bridge.transport import EmbeddedServer, TransportOpenError, embedded_url, free_port
+from bridge.can.can_hub import INVALID_DATA, POLICY, TOO_BIG, Hub, main
+from bridge.hil.hil_config import load_hil_config
+from bridge.can.transport import EmbeddedServer, TransportOpenError, embedded_url, free_port
 import can_hub_helpers
 from can_hub_helpers import (BINARY, TEXT, WAIT_S, RawClient, binary_can, bus_cfg, exchange,
                              masked, open_transport, remote_bus, running_hub)
@@ -244,7 +244,7 @@ def test_running_out_of_file_descriptors_pauses_accepting_only(tmp_path):
     def low_fd_limit():
         resource.setrlimit(resource.RLIMIT_NOFILE, (24, 24))
 
-    proc = subprocess.Popen([sys.executable, "-m", "bridge.can_hub", "-p", str(port)],
+    proc = subprocess.Popen([sys.executable, "-m", "bridge.can.can_hub", "-p", str(port)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, preexec_fn=low_fd_limit)
     try:
         assert proc.stdout.readline().startswith(b"smc-hil hub listening")

@@ -11,8 +11,8 @@ import can
 import pytest
 from can_remote.protocol import RemoteError
 
-from bridge.can_hub import CHANNEL_INFO
-from bridge.transport import EmbeddedServer
+from bridge.can.can_hub import CHANNEL_INFO
+from bridge.can.transport import EmbeddedServer
 from can_hub_helpers import WAIT_S, RawClient, remote_bus
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")

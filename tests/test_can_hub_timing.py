@@ -1,6 +1,6 @@
 """``bus.emulate_timing`` (issue 9 item 5): the embedded hub holds each frame on a virtual wire
 for its bit time (worst-case stuffing), one at a time, arbitration by identifier. The wire
-(bridge/virtual_wire.py) is tested on its own with given times; through the hub, a trace's frame
+(bridge/can/virtual_wire.py) is tested on its own with given times; through the hub, a trace's frame
 spacing is compared with the computed wire time. Hub stamps are epoch floats of about 1.8e9 s,
 resolved to 0.24 us: spacings are compared within 1 us."""
 
@@ -13,11 +13,11 @@ import sys
 import can
 import pytest
 
-from bridge import wire_time
-from bridge.can_hub import WireTiming, arbitration_key
-from bridge.hil_config import load_hil_config
-from bridge.transport import EmbeddedServer
-from bridge.virtual_wire import VirtualWire
+from bridge.can import wire_time
+from bridge.can.can_hub import WireTiming, arbitration_key
+from bridge.hil.hil_config import load_hil_config
+from bridge.can.transport import EmbeddedServer
+from bridge.can.virtual_wire import VirtualWire
 from can_hub_helpers import BINARY, WAIT_S, RawClient, binary_can, masked, remote_bus, running_hub
 from smc_hil.errors import ConfigError
 
@@ -173,7 +173,7 @@ def test_config_refuses_emulation_where_no_hub_emulates(items):
 
 
 def test_hub_command_line_refuses_a_zero_bit_rate():
-    proc = subprocess.run([sys.executable, "-m", "bridge.can_hub", "--emulate-timing", "0", "1"],
+    proc = subprocess.run([sys.executable, "-m", "bridge.can.can_hub", "--emulate-timing", "0", "1"],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "must be > 0" in proc.stderr
 

@@ -29,9 +29,9 @@ from pathlib import Path
 import can
 import pytest
 
-from bridge import codec as cc
-from bridge.e2e import COUNTER_MOD
-from bridge.fmu_plant import unzip_prefix
+from bridge.can import codec as cc
+from bridge.can.e2e import COUNTER_MOD
+from bridge.sim.fmu_plant import unzip_prefix
 from smc_hil import CONFIG_DIR, REPO_ROOT, exit_codes
 
 SEED = 13
@@ -51,7 +51,7 @@ CIA402 = ["--config", str(CONFIG_DIR / "cia402-sim.toml"),
 #: Which process a victim names: (the argv element that marks it, hil's name for it).
 VICTIMS = {"plant": (b"plant", "plant"), "cia402-sim": (b"cia402-sim", "plant"),
            "controller": (b"controller", "controller"),
-           "hub": (b"bridge.can_hub", "embedded CAN bus (bridge.can_hub)")}
+           "hub": (b"bridge.can.can_hub", "embedded CAN bus (bridge.can.can_hub)")}
 START_TIMEOUT_S, RUN_TIMEOUT_S = 120.0, 180.0
 
 
@@ -312,7 +312,7 @@ def test_trace_on_disk_is_readable_up_to_its_last_flush(tmp_path):
     """A kill of hil leaves trace.blf as the OS has it: after every frame, the bytes on disk
     are a BLF file that python-can's BLFReader reads without error, holding every frame up to
     the last flush (flush_s = 0: every frame)."""
-    from bridge.hil import TraceMonitor
+    from bridge.hil.run import TraceMonitor
 
     path, copy = tmp_path / "trace.blf", tmp_path / "on_disk.blf"
     monitor = TraceMonitor(path, _NoView(), flush_s=0.0)

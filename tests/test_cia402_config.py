@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from bridge.hil_config import load_hil_config
+from bridge.hil.hil_config import load_hil_config
 from cia402_helpers import ROOT, SIM_CONFIG
 from smc_hil.errors import ConfigError
 
@@ -110,7 +110,7 @@ def test_vcan_is_not_a_real_bus(tmp_path):
 
 @pytest.mark.parametrize("example", sorted((ROOT / "hil_configs" / "examples").glob("*.toml")))
 def test_examples_load(example):
-    from bridge.transport import is_real_bus
+    from bridge.can.transport import is_real_bus
     cfg = load_hil_config(example)
     assert is_real_bus(cfg["bus"])  # every example is a rig: explicit limits
     assert set(cfg["safety"]) >= {"max_abs_u1_N", "q1_max_m"}
@@ -182,7 +182,7 @@ def test_hardware_bus_errors_name_key_and_value(tmp_path, replacements, message)
 
 
 def test_hardware_kwargs_come_from_the_config():
-    from bridge.transport import hardware_kwargs
+    from bridge.can.transport import hardware_kwargs
     bus = {"channel": "1", "bitrate": 500_000, "data_bitrate": 2_000_000, "fd": True}
     assert hardware_kwargs("kvaser", bus) == {"interface": "kvaser", "channel": 1, "bitrate": 500_000,
                                               "fd": True, "data_bitrate": 2_000_000}

@@ -175,8 +175,8 @@ def _serve_recording(cfg, cycles, monkeypatch, master_bus=None):
     config's (a test's proxy)."""
     from bridge.cia402 import link as link_module
     from bridge.cia402.network import close_network, open_network
-    from bridge.plant_link import PlantFinished
-    from bridge.transport import Transport, open_transport
+    from bridge.hil.plant_link import PlantFinished
+    from bridge.can.transport import Transport, open_transport
     from cia402_helpers import MassOnLine, sim_cell
 
     if master_bus is not None:

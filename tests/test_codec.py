@@ -5,8 +5,8 @@ from __future__ import annotations
 import cantools
 import pytest
 
-from bridge import codec as cc
-from bridge.codec import Codec, cycle_load, frame_bits
+from bridge.can import codec as cc
+from bridge.can.codec import Codec, cycle_load, frame_bits
 
 DB = cantools.database.load_file(str(cc.DEFAULT_DBC))
 FRAMES = [m.name for m in DB.messages]

@@ -11,9 +11,9 @@ from __future__ import annotations
 import can
 import pytest
 
-from bridge import codec as cc
-from bridge.codec import Codec
-from bridge.e2e import COUNTER_BYTE, E2ESender
+from bridge.can import codec as cc
+from bridge.can.codec import Codec
+from bridge.can.e2e import COUNTER_BYTE, E2ESender
 from smc_hil.errors import ConfigError
 
 

@@ -148,7 +148,7 @@ def test_arbitrary_text_is_refused_in_one_line(text, tmp_path, capsys):
 
 
 def _schema_keys() -> list[str]:
-    from bridge.hil_config import SCHEMA
+    from bridge.hil.hil_config import SCHEMA
 
     def walk(node, prefix=""):
         for k, v in node.items():

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from bridge import codec as cc
-from bridge.e2e import E2EReceiver, E2ESender, profile5_crc
+from bridge.can import codec as cc
+from bridge.can.e2e import E2EReceiver, E2ESender, profile5_crc
 
 FID = 0x181
 

@@ -13,11 +13,11 @@ from __future__ import annotations
 import can
 import pytest
 
-from bridge import codec as cc
-from bridge.hil_config import load_hil_config
-from bridge.plant_link import DbcPlantLink
-from bridge.plant_process import PlantLoop
-from bridge.transport import open_transport
+from bridge.can import codec as cc
+from bridge.hil.hil_config import load_hil_config
+from bridge.hil.plant_link import DbcPlantLink
+from bridge.hil.plant_process import PlantLoop
+from bridge.can.transport import open_transport
 from fixtures_bridge import assert_equals_simulate, rows, run_loops_in_process
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")

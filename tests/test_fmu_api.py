@@ -11,7 +11,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from bridge.fmu_plant import FmuPlant, PlantError
+from bridge.sim.fmu_plant import FmuPlant, PlantError
 from fixtures_fmu import INPUTS, MODELS, VERSIONS, RawFmu
 from fmu_src.variables import MODELS as TABLE
 

@@ -15,7 +15,7 @@ from fmpy import extract
 from fmpy.build import build_platform_binary
 from fmpy.validation import validate_fmu
 
-from bridge.fmu_plant import FmuPlant
+from bridge.sim.fmu_plant import FmuPlant
 from fixtures_fmu import MODELS, VERSIONS
 from fmu_src import build
 from fmu_src.variables import MODELS as TABLE

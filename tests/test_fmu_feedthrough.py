@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 from fmpy import read_model_description
 
-from bridge.fmu_plant import FmuPlant
+from bridge.sim.fmu_plant import FmuPlant
 from fixtures_fmu import MODELS, VERSIONS, RawFmu
 
 CASES = [(m, v) for m in MODELS for v in VERSIONS]

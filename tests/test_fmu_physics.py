@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from bridge.fmu_plant import FmuPlant
+from bridge.sim.fmu_plant import FmuPlant
 from fixtures_fmu import VERSIONS
 from reference_models import Robot, drive_switch, robot_kkt, robot_slip, robot_switch, simulate_switch
 

@@ -22,7 +22,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
-from bridge.fmu_plant import FmuPlant, PlantError
+from bridge.sim.fmu_plant import FmuPlant, PlantError
 from fixtures_fmu import MODELS, VERSIONS
 from fmu_src.build import PLATFORM_DIR
 from fmu_src.variables import MODELS as TABLE

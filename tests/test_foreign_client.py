@@ -17,8 +17,8 @@ from pathlib import Path
 
 import can
 
-from bridge import codec as cc
-from bridge.e2e import COUNTER_MOD
+from bridge.can import codec as cc
+from bridge.can.e2e import COUNTER_MOD
 from smc_hil import CONFIG_DIR, REPO_ROOT, exit_codes
 
 #: Values no controller of the scenario commands: any row applying them is the attack acting.

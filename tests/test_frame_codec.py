@@ -1,4 +1,4 @@
-"""The codec's fast path equals its reference (cantools + bridge/e2e.py) byte for byte.
+"""The codec's fast path equals its reference (cantools + bridge/can/e2e.py) byte for byte.
 
 Randomized over every payload signal of every frame: representable values over the full raw
 range, values beyond the range (clamped), non-finite values, missing signals; arbitrary received
@@ -15,8 +15,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bridge import codec as cc
-from bridge.e2e import E2ESender
+from bridge.can import codec as cc
+from bridge.can.e2e import E2ESender
 from smc_hil.errors import ConfigError
 
 DB = cantools.database.load_file(str(cc.DEFAULT_DBC))

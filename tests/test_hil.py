@@ -16,8 +16,8 @@ import cantools
 import numpy as np
 import pytest
 
-from bridge import codec as cc
-from bridge.transport import EmbeddedServer
+from bridge.can import codec as cc
+from bridge.can.transport import EmbeddedServer
 from smc_hil import exit_codes
 from fixtures_bridge import assert_equals_simulate, rows
 

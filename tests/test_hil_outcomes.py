@@ -21,12 +21,12 @@ import can
 import numpy as np
 import pytest
 
-from bridge import codec as cc
-from bridge.hil_config import load_hil_config, scenario_overrides
-from bridge.plant_link import DbcPlantLink
-from bridge.plant_process import PlantLoop
-from bridge.results import merge_run_logs
-from bridge.safety import SafetyMonitor
+from bridge.can import codec as cc
+from bridge.hil.hil_config import load_hil_config, scenario_overrides
+from bridge.hil.plant_link import DbcPlantLink
+from bridge.hil.plant_process import PlantLoop
+from bridge.analysis.results import merge_run_logs
+from bridge.hil.safety import SafetyMonitor
 from fixtures_bridge import rows, run_loops_in_process
 from smc_hil import exit_codes
 
@@ -160,7 +160,7 @@ class FailingBus:
 
 
 def test_a_failing_last_status_frame_keeps_the_cause_and_the_stats(tmp_path, virtual_bus_cfg):
-    from bridge.plant_process import make_plant
+    from bridge.hil.plant_process import make_plant
     from controller.scenario import load_scenario, make_controller
 
     cfg = _cfg(virtual_bus_cfg, duration_s=0.01)
@@ -202,7 +202,7 @@ def _hil(out: Path, *args: str) -> subprocess.CompletedProcess:
 
 
 def _adaptive_reference(config: str | None, duration_s: float):
-    from bridge.simulate import simulate
+    from bridge.sim.simulate import simulate
     from controller.scenario import load_scenario
 
     cfg = load_hil_config(config, ["run.scenario=cartesian-adaptive"], duration_s)
@@ -214,7 +214,7 @@ def _adaptive_reference(config: str | None, duration_s: float):
 
 
 def _converged(out: Path, scenario) -> "object":
-    from bridge.goals import evaluate
+    from bridge.analysis.goals import evaluate
     result = rows(out / "result.csv")
     return evaluate({k: np.array([r.get(k, np.nan) for r in result]) for k in result[0]}, scenario)
 

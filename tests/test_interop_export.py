@@ -11,7 +11,7 @@ from fmpy.cross_check import validate_result
 from fmpy.cross_check.validate_vendor_repo import validate_repo, validate_test_fmu
 from fmpy.util import read_csv, read_ref_opt_file
 
-from bridge.fmu_plant import FmuPlant
+from bridge.sim.fmu_plant import FmuPlant
 from fmu_src import export
 from fmu_src.variables import FMI_VERSIONS, MODELS
 from smc_hil.cli import main

@@ -1,4 +1,4 @@
-"""The one decision of a run's outcome (bridge/outcome.py): precedence of the statuses, the
+"""The one decision of a run's outcome (bridge/hil/outcome.py): precedence of the statuses, the
 deadline allowance, and the reasons that the summary line and metrics.json share."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bridge.outcome import Deadlines, judge
+from bridge.hil.outcome import Deadlines, judge
 from controller.scenario import load_scenario
 from smc_hil import exit_codes
 

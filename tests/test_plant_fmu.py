@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bridge.export import read_series
-from bridge.fmu_plant import FmuPlant
-from bridge.goals import evaluate
-from bridge.plant_map import plant_spec
-from bridge.simulate import ClosedLoop
+from bridge.analysis.export import read_series
+from bridge.sim.fmu_plant import FmuPlant
+from bridge.analysis.goals import evaluate
+from bridge.sim.plant_map import plant_spec
+from bridge.sim.simulate import ClosedLoop
 from controller.scenario import load_scenario
 from smc_hil import CONFIG_DIR, REPO_ROOT, exit_codes
 from smc_hil.cli import main
@@ -164,7 +164,7 @@ def test_parameters_by_fmu_name_can_be_set_and_unknown_ones_are_refused(complian
 
 FATAL_AGAIN = """
 import gc, sys
-from bridge.plant_map import check_plant, open_plant
+from bridge.sim.plant_map import check_plant, open_plant
 from controller.scenario import load_scenario
 from smc_hil.errors import ConfigError
 bad = load_scenario(sys.argv[1], ["plant_fmu.parameters.mu_s=0.01"])
@@ -284,7 +284,7 @@ def test_lockstep_hil_with_the_pythonfmu_plant_equals_simulate(compliant_fmu, tm
 
 @pytest.mark.slow
 def test_a_sweep_over_the_lag_runs_the_pythonfmu_plant_on_dask_workers(compliant_fmu, tmp_path):
-    from bridge.results import compute_metrics
+    from bridge.analysis.results import compute_metrics
     from bridge.sweep.engine import read_results
     from bridge.sweep.runner import flatten
     scenario = scenario_file(tmp_path, compliant_fmu)

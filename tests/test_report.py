@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 from fixtures_runs import any_run, hil_run, sim_run  # noqa: F401  (fixtures)
 
-from bridge.export import read_series
-from bridge.goals import evaluate
+from bridge.analysis.export import read_series
+from bridge.analysis.goals import evaluate
 from controller.scenario import load_scenario
 from smc_hil.cli import main
 

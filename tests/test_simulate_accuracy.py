@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from bridge.results import compute_metrics
-from bridge.simulate import simulate
+from bridge.analysis.results import compute_metrics
+from bridge.sim.simulate import simulate
 from controller.scenario import load_scenario
 
 RATES_HZ = (1000.0, 2000.0, 4000.0, 8000.0)

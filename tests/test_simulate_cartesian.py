@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from bridge.results import compute_metrics
-from bridge.simulate import ClosedLoop, simulate
+from bridge.analysis.results import compute_metrics
+from bridge.sim.simulate import ClosedLoop, simulate
 from controller.cartesian import RobotModel
 from controller.references import PointToPoint, Reversing
 from controller.scenario import load_scenario, robot_model

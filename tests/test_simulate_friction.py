@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from bridge.results import compute_metrics, trapping_points
-from bridge.simulate import simulate
+from bridge.analysis.results import compute_metrics, trapping_points
+from bridge.sim.simulate import simulate
 from controller.scenario import load_scenario
 
 

@@ -7,7 +7,7 @@ import time
 import can
 import pytest
 
-from bridge.transport import (EmbeddedServer, TransportClosedError, TransportOpenError,
+from bridge.can.transport import (EmbeddedServer, TransportClosedError, TransportOpenError,
                               embedded_url, open_transport)
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")
@@ -102,7 +102,7 @@ def test_hub_answers_a_bad_event_with_an_error_and_keeps_serving(embedded_server
 
 @pytest.mark.parametrize("size", [0, 5, 125, 126, 300])
 def test_hub_parses_masked_frames_only_when_complete(size):
-    from bridge.can_hub import BINARY, parse_frame
+    from bridge.can.can_hub import BINARY, parse_frame
 
     payload, mask = bytes(range(256)) * 2, b"\x12\x34\x56\x78"
     payload = payload[:size]
@@ -133,7 +133,7 @@ def test_embedded_without_port_says_what_to_do():
 
 
 def test_unreachable_embedded_server_is_an_open_error():
-    from bridge.transport import free_port
+    from bridge.can.transport import free_port
     with pytest.raises(TransportOpenError):
         open_transport({"transport": "embedded", "host": "127.0.0.1", "port": free_port(),
                         "fd": False})

@@ -7,9 +7,9 @@ import sys
 
 import pytest
 
-from bridge import wire_time as wt
-from bridge.check_config import bus_load_line
-from bridge.hil_config import load_hil_config
+from bridge.can import wire_time as wt
+from bridge.hil.check_config import bus_load_line
+from bridge.hil.hil_config import load_hil_config
 from smc_hil import CONFIG_DIR
 from smc_hil.errors import ConfigError
 

@@ -39,7 +39,7 @@ import can
 import canopen
 
 from bridge.cia402.od import SYNC_COB_ID
-from bridge.lifecycle import DurationLog
+from bridge.hil.lifecycle import DurationLog
 from bridge.cia402.pdo import PdoCodec, host_stamp, next_sync_counter, sync_payload
 
 Sink = Callable[[tuple], None]

@@ -1,10 +1,10 @@
 """The ``cia402`` plant-link backend: the controller process facing CiA 402 drives.
 
-Registered in :data:`bridge.hil_config.PROTOCOLS`; implements :class:`bridge.plant_link.PlantLink`.
+Registered in :data:`bridge.hil.hil_config.PROTOCOLS`; implements :class:`bridge.hil.plant_link.PlantLink`.
 The master is the SYNC producer: ``wait_cycle`` sends the SYNC of cycle k and returns the TPDO
 measurement. ``lockstep``: every SYNC goes out at once (paced by the TPDO answers). ``realtime``:
 every SYNC -- bring-up, cycles, quick-stop ramp, shutdown -- goes out at the next absolute
-deadline start + d / rate (:class:`bridge.cycle_engine.CycleEngine`: sleep, then spin
+deadline start + d / rate (:class:`bridge.hil.cycle_engine.CycleEngine`: sleep, then spin
 ``timing.spin_s``; with ``cia402.sync_producer = "bcm"`` the kernel sends them instead);
 a SYNC late by whole periods skips those deadlines (counted in ``deadline_misses``, never a
 burst of SYNCs), and the cycle index k counts SYNCs, not deadlines: the simulated plant steps one
@@ -12,7 +12,7 @@ period per SYNC, so t_k = k / rate stays its time (on real drives a skipped dead
 one period, the drive holding its torque);
 ``send_command(k, u_k)`` writes the RPDOs that the drives apply on SYNC k+1, i.e. over
 [t_k, t_k+1) as in every other mode. Faults, lost heartbeats, EMCY and safety violations quick-stop
-the drives and end the run with :class:`~bridge.plant_link.PlantFinished`; the reason is in
+the drives and end the run with :class:`~bridge.hil.plant_link.PlantFinished`; the reason is in
 ``stats()["cia402"]["stop_reason"]``.
 """
 
@@ -25,11 +25,11 @@ from typing import Mapping, Sequence
 from bridge.cia402.cyclic import CyclicError
 from bridge.cia402.master import FAULT_STATES, Cia402Link, DriveError
 from bridge.cia402.network import close_network, open_network
-from bridge.safety import SafetyMonitor
-from bridge.cycle_engine import CycleEngine
-from bridge.lifecycle import percentiles_us
-from bridge.plant_link import Cycle, PlantFinished
-from bridge.transport import BUS_LOST_ERRORS, open_transport
+from bridge.hil.safety import SafetyMonitor
+from bridge.hil.cycle_engine import CycleEngine
+from bridge.hil.lifecycle import percentiles_us
+from bridge.hil.plant_link import Cycle, PlantFinished
+from bridge.can.transport import BUS_LOST_ERRORS, open_transport
 from smc_hil.errors import ConfigError, UserError
 
 log = logging.getLogger(__name__)
@@ -39,9 +39,9 @@ SYNC_MARGIN = 2000
 
 
 def n_cycles(cfg: dict) -> int:
-    """Cycles of the run (:func:`bridge.hil_config.cycle_count` of the config's scenario):
+    """Cycles of the run (:func:`bridge.hil.hil_config.cycle_count` of the config's scenario):
     the link is built from the config alone (``make_plant_link``), so it loads the scenario."""
-    from bridge.hil_config import cycle_count, scenario_overrides
+    from bridge.hil.hil_config import cycle_count, scenario_overrides
     from controller.scenario import load_scenario
 
     return cycle_count(cfg, load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg)))

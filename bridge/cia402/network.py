@@ -12,7 +12,7 @@ import canopen
 from can.broadcastmanager import ThreadBasedCyclicSendTask
 from canopen.network import PeriodicMessageTask
 
-from bridge.transport import shutdown_quietly
+from bridge.can.transport import shutdown_quietly
 
 
 class _ThreadedTask(PeriodicMessageTask):

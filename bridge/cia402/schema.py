@@ -12,7 +12,7 @@ from pathlib import Path
 from smc_hil.config import Field, OptionalTable
 from smc_hil.errors import ConfigError
 from smc_hil.limits import SAFETY
-from bridge.transport import is_real_bus
+from bridge.can.transport import is_real_bus
 
 SOURCES = ("x.position", "x.velocity", "x.torque", "y.position", "y.velocity", "y.torque",
            "sensor.force", "allocation.u1", "allocation.u2")
@@ -104,7 +104,7 @@ CIA402 = {
 }
 
 
-#: Sections this module adds to the one config schema (bridge.hil_config.SCHEMA); both may be
+#: Sections this module adds to the one config schema (bridge.hil.hil_config.SCHEMA); both may be
 #: absent as a whole. [safety] applies to every protocol.
 SECTIONS = {"cia402": OptionalTable(CIA402), "safety": OptionalTable(SAFETY)}
 #: What every node-ID clash is told to use instead.

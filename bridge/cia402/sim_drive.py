@@ -57,7 +57,7 @@ MAX_BATCH = 64
 
 
 class Plant(Protocol):
-    """What the cell needs of a plant (``bridge.fmu_plant.FmuPlant`` has it)."""
+    """What the cell needs of a plant (``bridge.sim.fmu_plant.FmuPlant`` has it)."""
 
     def step(self, t: float, h: float, inputs: Mapping[str, float]) -> dict[str, float]: ...
     def outputs(self) -> dict[str, float]: ...

@@ -1,7 +1,7 @@
 """Plant side of ``bus.protocol = "cia402"``: the plant FMU behind two simulated CiA 402 drives
 (axes x, y) and a simulated force sensor, on the configured bus.
 
-Started by ``smc-hil hil`` (:data:`bridge.hil_config.PROTOCOLS`) or by hand with the same
+Started by ``smc-hil hil`` (:data:`bridge.hil.hil_config.PROTOCOLS`) or by hand with the same
 arguments as ``smc-hil plant``. The cell is paced by the master's SYNC frames
 (:class:`bridge.cia402.sim_drive.SimCell`, whose loop runs in this process's main thread); it serves until the master stops the nodes (NMT
 pre-operational after the run), SIGTERM/SIGINT, or ``IDLE_TIMEOUT_S`` without any SYNC.
@@ -18,11 +18,11 @@ from pathlib import Path
 from bridge.cia402.network import close_network, open_network
 from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
 from bridge.cia402.sim_drive import HEARTBEAT_POLL_S, SimCell, SimDrive, SimForceSensor
-from bridge.cycle_engine import DRAIN_ROWS, CycleEngine, RealtimeSettings, apply_settings
-from bridge.hil_config import add_run_arguments, load_run
+from bridge.hil.cycle_engine import DRAIN_ROWS, CycleEngine, RealtimeSettings, apply_settings
+from bridge.hil.hil_config import add_run_arguments, load_run
 from smc_hil.paths import prepare_out_dir
-from bridge.lifecycle import RowLog, StopFlag, write_json
-from bridge.transport import BUS_LOST_ERRORS, open_transport
+from bridge.hil.lifecycle import RowLog, StopFlag, write_json
+from bridge.can.transport import BUS_LOST_ERRORS, open_transport
 
 #: Without any SYNC for this long after the start, the master is gone [s] (slow VMs: generous).
 IDLE_TIMEOUT_S = 120.0
@@ -124,7 +124,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge.plant_process import make_plant
+    from bridge.hil.plant_process import make_plant
 
     cfg, scenario = load_run(args)
     out = prepare_out_dir(args.out)

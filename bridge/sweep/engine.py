@@ -152,7 +152,7 @@ def tasks_of(spec: Spec, skip: set[int]) -> list[Task]:
 def payload_of(spec: Spec) -> Payload:
     """Base scenario text and every FMU the runs need (each FMI version an axis may pick)."""
     from controller.scenario import load_scenario
-    from bridge.plant_map import fmu_files
+    from bridge.sim.plant_map import fmu_files
     base = load_scenario(spec.scenario)
     versions = {base.run["fmi_version"], spec.fixed.get("scenario.fmi_version", base.run["fmi_version"])}
     for axis in spec.axes:

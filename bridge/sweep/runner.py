@@ -27,10 +27,10 @@ from typing import Any, Mapping
 import numpy as np
 from fmpy import extract
 
-from bridge.fault_channel import FaultChannel, Faults
-from bridge.plant_map import fmu_key
-from bridge.results import SETTLE_S, compute_metrics
-from bridge.simulate import ClosedLoop
+from bridge.can.fault_channel import FaultChannel, Faults
+from bridge.sim.plant_map import fmu_key
+from bridge.analysis.results import SETTLE_S, compute_metrics
+from bridge.sim.simulate import ClosedLoop
 from bridge.sweep.spec import Run
 from controller.scenario import load_scenario
 
@@ -41,7 +41,7 @@ NOT_FIGURES = ("scenario_file", "description")
 @dataclass(frozen=True)
 class Payload:
     """What every worker needs besides the code: base scenario (name, TOML text) and FMUs
-    (``bridge.plant_map.fmu_key`` ``"Model/fmi_version"`` -> bytes of the .fmu: built-in or
+    (``bridge.sim.plant_map.fmu_key`` ``"Model/fmi_version"`` -> bytes of the .fmu: built-in or
     the scenario's [plant_fmu] file)."""
 
     scenario_name: str

@@ -18,7 +18,7 @@ Tables of a spec::
                 lognormal) and ``also = ["KEY2", ...]`` (the same value also set on these keys,
                 e.g. plant.mu_s with plant.mu)
     [criteria]  what counts as converged (tolerances, divergence limit)
-    [faults]    optional: the bus between plant and controller (bridge/fault_channel.py);
+    [faults]    optional: the bus between plant and controller (bridge/can/fault_channel.py);
                 without it a run is exactly ``smc-hil simulate`` at the same values
     [engine]    optional: overrides of hil_configs/sweeps/engine.toml (task sizing)
 
@@ -85,7 +85,7 @@ TOP = ("sweep", "fixed", "axes", "criteria", "faults", "engine")
 
 def fault_schema() -> dict[str, Field]:
     """The [faults] table: fault probabilities and the watchdogs of the HIL config's schema."""
-    from bridge.hil_config import SCHEMA as HIL
+    from bridge.hil.hil_config import SCHEMA as HIL
     prob = dict(lo=0.0, hi=1.0, hi_open=True)
     return {
         "loss_probability": Field(float, **prob, doc="each frame is lost"),

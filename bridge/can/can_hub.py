@@ -1,6 +1,6 @@
 """The embedded CAN bus: a single-threaded hub that python-can's ``remote`` clients connect to.
 
-``python -m bridge.can_hub -p PORT`` listens on 127.0.0.1 (another address only with
+``python -m bridge.can.can_hub -p PORT`` listens on 127.0.0.1 (another address only with
 ``--allow-non-loopback``) and speaks python-can-remote's protocol: a WebSocket with subprotocol
 ``can.binary+json.v1`` (or ``can.json.v1``). A client joins with a ``bus_request`` event and is
 answered with ``bus_response``; only then does it receive frames. Every CAN frame of one client
@@ -9,7 +9,7 @@ bus does) and forwarded, in order, to every joined client whose ``can_filters`` 
 sender too if it joined with ``receive_own_messages``. Periodic tasks (``periodic_start`` /
 ``periodic_stop``, python-can's ``send_periodic``) are run by the hub on absolute deadlines.
 With ``--emulate-timing BITRATE DATA_BITRATE`` (``bus.emulate_timing``) each frame is held on a
-virtual wire for its bit time (:mod:`bridge.virtual_wire`, :mod:`bridge.wire_time`: worst-case
+virtual wire for its bit time (:mod:`bridge.can.virtual_wire`, :mod:`bridge.can.wire_time`: worst-case
 stuffing), one at a time, arbitration by identifier, and stamped when it ends.
 Other ``bus_request`` config keys, other events and broken frames are refused with an ``error``
 event or by closing that one connection: one bad client never costs the bus or another client's
@@ -46,8 +46,8 @@ from dataclasses import dataclass, field
 import can
 from can_remote.websocket import get_accept_key as remote_accept_key
 
-from bridge import wire_time
-from bridge.virtual_wire import VirtualWire
+from bridge.can import wire_time
+from bridge.can.virtual_wire import VirtualWire
 
 BINARY_SUBPROTOCOL, JSON_SUBPROTOCOL = "can.binary+json.v1", "can.json.v1"
 SUBPROTOCOL = BINARY_SUBPROTOCOL
@@ -247,7 +247,7 @@ class WireTiming:
 
     def frame_time_s(self, payload: bytes) -> float:
         """Time [s] a checked binary CAN frame holds the wire, worst-case bit stuffing
-        (:mod:`bridge.wire_time`); an error frame is not modelled (0 s)."""
+        (:mod:`bridge.can.wire_time`); an error frame is not modelled (0 s)."""
         _kind, _stamp, _arb_id, _dlc, flags = HEADER.unpack_from(payload)
         if flags & FLAG_ERROR:
             return 0.0
@@ -723,7 +723,7 @@ def _valid_key(key: bytes) -> bool:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bridge.can_hub", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m bridge.can.can_hub", description=__doc__)
     parser.add_argument("-H", "--host", default=LOOPBACK, help="listen address (loopback unless "
                                                                 "--allow-non-loopback)")
     parser.add_argument("-p", "--port", type=int, default=0, help="TCP port (0: any free one)")

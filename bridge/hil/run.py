@@ -28,11 +28,11 @@ import can
 import numpy as np
 from tqdm import tqdm
 
-from bridge import codec as cc
-from bridge.e2e import COUNTER_MOD
-from bridge.hil_config import PROTOCOLS, add_run_arguments, child_args, cycle_count, load_run
-from bridge.lifecycle import set_realtime_priority, write_json
-from bridge.transport import EmbeddedServer, is_real_bus, open_transport
+from bridge.can import codec as cc
+from bridge.can.e2e import COUNTER_MOD
+from bridge.hil.hil_config import PROTOCOLS, add_run_arguments, child_args, cycle_count, load_run
+from bridge.hil.lifecycle import set_realtime_priority, write_json
+from bridge.can.transport import EmbeddedServer, is_real_bus, open_transport
 from smc_hil.cli import COMMANDS
 from smc_hil import exit_codes
 from smc_hil.errors import UserError
@@ -115,7 +115,7 @@ class DbcRunView:
 
     def series(self, plant_rows: list[dict], ctrl_rows: list[dict],
                dt: float) -> dict[str, np.ndarray]:
-        from bridge.results import merge_run_logs
+        from bridge.analysis.results import merge_run_logs
         return merge_run_logs(plant_rows, ctrl_rows, dt)
 
     def report(self, plant_stats: dict, ctrl_stats: dict) -> dict:
@@ -176,7 +176,7 @@ class HilRun:
         self.server: EmbeddedServer | None = None
         self.signalled: str | None = None
         self.bus_cycles: int | None = None
-        self.monitor, self.monitor_child = monitor, None  # bridge.monitor.MonitorChild
+        self.monitor, self.monitor_child = monitor, None  # bridge.analysis.monitor.MonitorChild
 
     def _on_signal(self, signum, _frame) -> None:
         self.signalled = signal.Signals(signum).name
@@ -194,7 +194,7 @@ class HilRun:
                     set_realtime_priority(self.cfg["timing"].get("realtime_priority", 0),
                                           self.server.proc.pid)
             if self.monitor:  # its own process, a passive listener: `smc-hil monitor`
-                from bridge.monitor import MonitorChild
+                from bridge.analysis.monitor import MonitorChild
                 self.monitor_child = MonitorChild.start(self.cfg, self.out)
                 print(f"smc-hil: hil: live monitor at {self.monitor_child.url}", file=sys.stderr)
             status = self._run_with_monitor()
@@ -220,7 +220,7 @@ class HilRun:
         bus = open_transport(self.cfg["bus"])
         notifier = can.Notifier(bus.bus, [monitor], timeout=0.1)
         try:
-            self._start("controller", "bridge.controller_process")
+            self._start("controller", "bridge.hil.controller_process")
             self._wait_ready()
             self._start("plant", PROTOCOLS[self.cfg["bus"]["protocol"]][1])
             self.state = HilState.RUNNING
@@ -338,7 +338,7 @@ def safe_and_serving(events: Path) -> bool:
 
 def _remove_orphan_fmus() -> None:
     """Unzipped FMUs of children that could not clean up (killed with SIGKILL)."""
-    from bridge.fmu_plant import sweep_orphans
+    from bridge.sim.fmu_plant import sweep_orphans
     sweep_orphans()
 
 
@@ -357,7 +357,7 @@ def collect(out: Path, cfg: dict, bus_cycles: int | None = None,
     The rows are merged by the protocol's :class:`RunView`; ``bus_cycles`` is the last plant
     cycle the monitor saw on the bus (what the progress bar showed), kept in ``timing``.
     """
-    from bridge.results import write_results
+    from bridge.analysis.results import write_results
 
     view = run_view(cfg)
     series = view.series(_read_rows(out / "plant.csv"), _read_rows(out / "controller.csv"),
@@ -379,9 +379,9 @@ def collect(out: Path, cfg: dict, bus_cycles: int | None = None,
 
 
 def run_outcome(series: dict, cfg: dict, plant: dict, ctrl: dict, timing: dict):
-    """The run's :class:`bridge.outcome.RunOutcome` from the children's stats (both protocols)."""
-    from bridge.hil_config import scenario_overrides
-    from bridge.outcome import DEFAULT_MAX_MISS_FRACTION, Deadlines, judge
+    """The run's :class:`bridge.hil.outcome.RunOutcome` from the children's stats (both protocols)."""
+    from bridge.hil.hil_config import scenario_overrides
+    from bridge.hil.outcome import DEFAULT_MAX_MISS_FRACTION, Deadlines, judge
     from controller.scenario import load_scenario
 
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
@@ -422,7 +422,7 @@ def timing_metrics(out: Path, cfg: dict) -> dict:
         "late_commands": plant.get("late_commands", 0),
         "commands": plant.get("commands"),  # realtime: on_time, late_applied, dropped_stale
         "frames_rejected": rejected,
-        "faults": _faults_by_side(plant, ctrl),  # injected by [faults], bridge/bus_faults.py
+        "faults": _faults_by_side(plant, ctrl),  # injected by [faults], bridge/can/bus_faults.py
         "clamps": {**plant.get("clamps", {}), **ctrl.get("clamps", {})},
         "plant_safe_reason": plant.get("safe_reason"),
         "controller_stop_reason": ctrl.get("stop_reason"),
@@ -487,7 +487,7 @@ error; 3 incomplete; 4 went safe (a [safety] limit, a watchdog, a drive fault or
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from bridge.hil_config import config_index
+    from bridge.hil.hil_config import config_index
     parser.epilog = EPILOG.format(configs=config_index())
     add_run_arguments(parser, "output folder: result.csv, metrics.json, figures/, trace, logs")
     parser.add_argument("--monitor", action="store_true",
@@ -495,7 +495,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge.plant_map import check_plant
+    from bridge.sim.plant_map import check_plant
     from smc_hil.paths import prepare_out_dir
 
     cfg, scenario = load_run(args)
@@ -569,7 +569,7 @@ def _short(value) -> str:
 
 
 #: How report_failures names a process that is not a side of the loop.
-PROCESS_NAMES = {SERVER_ROLE: "embedded CAN bus (bridge.can_hub)"}
+PROCESS_NAMES = {SERVER_ROLE: "embedded CAN bus (bridge.can.can_hub)"}
 
 
 def report_failures(out: Path) -> None:

@@ -49,9 +49,9 @@ from typing import Callable, Mapping
 import can
 import numpy as np
 
-from bridge import codec as cc
-from bridge.e2e import COUNTER_BYTE, COUNTER_MOD, HALF_WINDOW
-from bridge.transport import OPEN_TRANSPORTS, Transport, open_transport
+from bridge.can import codec as cc
+from bridge.can.e2e import COUNTER_BYTE, COUNTER_MOD, HALF_WINDOW
+from bridge.can.transport import OPEN_TRANSPORTS, Transport, open_transport
 from smc_hil.config import Field
 from smc_hil.errors import ConfigError
 
@@ -61,7 +61,7 @@ KINDS = (*PDU_KINDS, "babble")
 SIDES = {"plant": ("plant",), "controller": ("controller",), "both": ("plant", "controller")}
 
 _RATE = dict(lo=0.0, hi=1.0, optional=True)
-#: The ``[faults]`` table of a HIL config (optional as a whole; bridge/hil_config.py SCHEMA).
+#: The ``[faults]`` table of a HIL config (optional as a whole; bridge/hil/hil_config.py SCHEMA).
 FAULTS = {
     "seed": Field(int, lo=0, doc="seed of the fault draws (each side its own stream)"),
     "sides": Field(str, choices=tuple(SIDES), doc="whose send path is faulty"),

@@ -51,7 +51,7 @@ def _fmu_channels() -> dict[str, Channel]:
 
 
 CHANNELS: dict[str, Channel] = {**_fmu_channels(), **CONTROLLER_AND_BRIDGE}
-UNKNOWN = Channel("", "no unit declared (bridge/channels.py)")
+UNKNOWN = Channel("", "no unit declared (bridge/analysis/channels.py)")
 
 
 #: Column suffixes of the HIL logs: the same quantity as seen by one side.

@@ -23,16 +23,16 @@ from smc_hil.config import Field, OptionalTable, Schema, apply_overrides, check,
 from smc_hil.errors import ConfigError
 
 from bridge.cia402.schema import SECTIONS as CIA402_SECTIONS, validate as validate_cia402
-from bridge.transport import TRANSPORTS, check_bus
-from bridge.bus_faults import FAULTS, check_faults
+from bridge.can.transport import TRANSPORTS, check_bus
+from bridge.can.bus_faults import FAULTS, check_faults
 
 DEFAULT_CONFIG = CONFIG_DIR / "default.toml"
 
 #: Plant-link backends by ``bus.protocol``: name -> (controller-side link "module:Class",
 #: plant-side process module started by ``hil``, ``hil``'s view of the protocol "module:Class":
-#: the cycle counter of the progress bar and the collection of result.csv, see bridge/hil.py).
+#: the cycle counter of the progress bar and the collection of result.csv, see bridge/hil/run.py).
 PROTOCOLS: dict[str, tuple[str, str, str]] = {
-    "smc-dbc": ("bridge.plant_link:DbcPlantLink", "bridge.plant_process", "bridge.hil:DbcRunView"),
+    "smc-dbc": ("bridge.hil.plant_link:DbcPlantLink", "bridge.hil.plant_process", "bridge.hil.run:DbcRunView"),
     "cia402": ("bridge.cia402.link:Cia402PlantLink", "bridge.cia402.sim_process",
                "bridge.cia402.run_view:Cia402RunView"),
 }
@@ -42,7 +42,7 @@ SCHEMA: Schema = {
         "protocol": Field(str, choices=tuple(PROTOCOLS), doc="plant-link backend"),
         "transport": Field(str, choices=TRANSPORTS,
                            doc="socketcan | embedded | virtual | a python-can hardware interface "
-                               "(bridge/transport.py HARDWARE)"),
+                               "(bridge/can/transport.py HARDWARE)"),
         "channel": Field(str, doc="socketcan interface, virtual channel name, or the hardware "
                                "interface's channel (PCAN_USBBUS1, 0, /dev/ttyACM0)"),
         "host": Field(str, doc="embedded server host: a loopback address unless "
@@ -76,7 +76,7 @@ SCHEMA: Schema = {
                                    doc="realtime: SCHED_FIFO priority of plant, controller and "
                                        "embedded server (0 or absent: normal scheduling)"),
         "cpu_affinity": Field(list, optional=True, doc="realtime: CPUs each realtime process may "
-                              "run on, e.g. [1] (absent: any; bridge/cycle_engine.py)"),
+                              "run on, e.g. [1] (absent: any; bridge/hil/cycle_engine.py)"),
         "lock_memory": Field(bool, optional=True, doc="realtime: mlockall, no page faults in the "
                              "cycle (absent: false; needs CAP_IPC_LOCK or a large RLIMIT_MEMLOCK)"),
         "late_after_s": Field(float, lo=0.0, optional=True, unit="s",
@@ -97,7 +97,7 @@ SCHEMA: Schema = {
                          doc="hil writes the trace to disk at least this often (whole objects: "
                              "a trace cut short stays readable; absent: 0.5)"),
     },
-    "monitor": {  # smc-hil monitor / hil --monitor (bridge/monitor.py): every key optional
+    "monitor": {  # smc-hil monitor / hil --monitor (bridge/analysis/monitor.py): every key optional
         "refresh_hz": Field(float, lo=10.0, hi=60.0, optional=True, unit="Hz",
                             doc="page updates per second (absent: 20)"),
         "window_s": Field(float, lo=0.5, hi=600.0, optional=True, unit="s",
@@ -116,7 +116,7 @@ SCHEMA: Schema = {
 
 
 SCHEMA.update(CIA402_SECTIONS)  # [cia402] and [safety]: optional tables, bridge/cia402/schema.py
-SCHEMA["faults"] = OptionalTable(FAULTS)  # faults on a side's send path, bridge/bus_faults.py
+SCHEMA["faults"] = OptionalTable(FAULTS)  # faults on a side's send path, bridge/can/bus_faults.py
 
 
 def config_index() -> str:

@@ -46,7 +46,7 @@ class ClosedLoop:
     kind : controller kind (``None``: the scenario's default).
     quantize_meas, quantize_cmd : optional hooks applied to the measurement dict handed to the
         controller and to the command dict before it reaches the plant.
-    channel : optional bus between plant and controller (e.g. ``bridge.fault_channel``), which
+    channel : optional bus between plant and controller (e.g. ``bridge.can.fault_channel``), which
         carries y(t_k) to the controller and its command back and returns the command the plant
         applies over [t_k, t_k+1): ``exchange(k, meas, control) -> cmd`` (``control(meas)``
         steps the controller) and ``stats() -> dict`` (metadata ``channel``). None: direct.
@@ -71,13 +71,13 @@ class ClosedLoop:
                        for name in ("time",) + self.outputs + self.commands + self.signals}
         self.n = 0
         self.wall_time_s = 0.0
-        from bridge.safety import SafetyMonitor
+        from bridge.hil.safety import SafetyMonitor
         self.safety = SafetyMonitor(scenario.data.get("safety"), self.dt)
         self.safety_stop: dict | None = None  # {"k", "t_s", "reason"} where [safety] ended the run
 
     def run(self, progress: bool = False) -> dict[str, np.ndarray]:
         """Run the loop; return the series (also on ``self.series``; ``self.n`` rows valid)."""
-        from bridge.plant_map import open_plant
+        from bridge.sim.plant_map import open_plant
         start = time.perf_counter()
         with open_plant(self.scenario, self.fmu_path) as plant, \
                 _progress(self.steps, progress) as bar:
@@ -134,8 +134,8 @@ class ClosedLoop:
         return reason is not None
 
     def outcome(self):
-        """The run's :class:`bridge.outcome.RunOutcome` (went safe, incomplete, converged)."""
-        from bridge.outcome import judge
+        """The run's :class:`bridge.hil.outcome.RunOutcome` (went safe, incomplete, converged)."""
+        from bridge.hil.outcome import judge
         stop = self.safety_stop
         safe = [f"at t = {stop['t_s']:.6g} s (cycle {stop['k']}): {stop['reason']}"] if stop else []
         short = [f"{self.n} of {self.steps + 1} samples"] if self.n < self.steps + 1 else []
@@ -250,8 +250,8 @@ def _overrides(args: argparse.Namespace) -> list:
 
 def run(args: argparse.Namespace) -> int:
     """Validate everything, then run and write DIR/result.csv, metrics.json, figures/."""
-    from bridge.plant_map import check_plant
-    from bridge.results import write_results
+    from bridge.sim.plant_map import check_plant
+    from bridge.analysis.results import write_results
     from controller.scenario import CONTROLLER_KINDS, load_scenario
     scenario = load_scenario(args.scenario, _overrides(args))
     kind = args.controller or scenario.run["controller"]

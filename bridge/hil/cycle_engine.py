@@ -206,7 +206,7 @@ class CycleEngine:
 
     def stats(self) -> dict:
         """Cycle accounting for *_stats.json: counts and lateness percentiles [us]."""
-        from bridge.lifecycle import percentiles_us
+        from bridge.hil.lifecycle import percentiles_us
         return {"on_time": self.on_time, "late": self.late, "skipped": self.skipped,
                 "deadline_misses": self.missed, "late_after_us": self.late_after_ns / 1e3,
                 "lateness": percentiles_us(self.lateness_ns())}

@@ -6,7 +6,7 @@ start + k * period on ``time.perf_counter_ns``. The process sleeps until ``spin_
 then spins (polling the bus, if asked). A cycle that wakes late is counted with its lateness;
 if whole periods were missed, those cycles are skipped (the plant steps them without publishing,
 the controller never sees them) -- never a burst of catch-up frames. What a late *command* does
-is :mod:`bridge.sync_policy`.
+is :mod:`bridge.hil.sync_policy`.
 """
 
 from __future__ import annotations

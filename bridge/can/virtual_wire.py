@@ -4,7 +4,7 @@ Pure scheduling, no I/O and no clock of its own (times are passed in, monotonic 
 frame offered by a sender waits in that sender's transmit queue (first in, first out, as a
 SocketCAN or python-can queue sends); when the wire is free, the frame that could start first
 takes it -- among frames already waiting, the one that wins CAN arbitration (the lowest
-:func:`bridge.can_hub.arbitration_key`) -- and holds it for its wire time; it is delivered
+:func:`bridge.can.can_hub.arbitration_key`) -- and holds it for its wire time; it is delivered
 when it ends. Back-to-back frames follow each other exactly: the next one starts at the end of
 the previous one in virtual time, however late the hub gets to it.
 

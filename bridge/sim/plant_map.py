@@ -10,7 +10,7 @@ lambda, ...), so result.csv does too.
 A map is checked against the FMU's modelDescription before anything runs: the file exists and
 is an FMI 2.0/3.0 co-simulation FMU of the scenario's ``fmi_version``; each mapped variable
 exists, has the causality of its role (input, output, parameter) and a Real/Float64 type; the
-inputs' and outputs' units are the controller's (``bridge.channels``: u1, u2, lambda N; q1 m;
+inputs' and outputs' units are the controller's (``bridge.analysis.channels``: u1, u2, lambda N; q1 m;
 q1_dot m/s; ...), compared by name or, for another name, by its SI base units with factor 1
 and offset 0. Any mistake is one :class:`ConfigError` naming the scenario file and the key.
 """
@@ -30,7 +30,7 @@ REAL_TYPES = ("Real", "Float64")
 
 @dataclass(frozen=True)
 class PlantSpec:
-    """What :class:`bridge.fmu_plant.FmuPlant` needs: the FMU file, its FMI version, the
+    """What :class:`bridge.sim.fmu_plant.FmuPlant` needs: the FMU file, its FMI version, the
     parameters by FMU name and the name map (``None``: the built-in FMU, its own names)."""
 
     model: str
@@ -41,7 +41,7 @@ class PlantSpec:
 
     def open(self):
         """A new, not yet initialized FmuPlant of this spec."""
-        from bridge.fmu_plant import FmuPlant
+        from bridge.sim.fmu_plant import FmuPlant
         return FmuPlant(self.model, self.fmi_version, self.params, self.fmu_path, self.names,
                         logging_on=self.names is not None)
 
@@ -70,7 +70,7 @@ def open_plant(scenario, fmu_path: str | Path | None = None):
 def check_plant(scenario, fmu_path: str | Path | None = None) -> None:
     """Check the map and the parameters (a throw-away instance is initialized with them: the
     FMU is the one authority on their ranges); raise ConfigError before anything is written."""
-    from bridge.fmu_plant import check_initializes
+    from bridge.sim.fmu_plant import check_initializes
     key = "plant_fmu.parameters" if scenario.plant_fmu is not None else "plant"
     check_initializes(plant_spec(scenario, fmu_path).open(), scenario.source, key)
 
@@ -155,7 +155,7 @@ def _variable(variables: Mapping, name: str, part: str, key: str, source: str, p
 
 def _check_unit(var, ctrl: str, units: Mapping, key: str, source: str) -> None:
     """The FMU variable's unit must be the controller's unit of ``ctrl`` (no conversion)."""
-    from bridge.channels import channel
+    from bridge.analysis.channels import channel
     expected = channel(ctrl).unit
     unit = var.unit or (var.declaredType.unit if var.declaredType is not None else None)
     if unit == expected or _same_si(units.get(unit), expected):

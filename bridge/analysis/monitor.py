@@ -2,7 +2,7 @@
 
 The monitor joins the bus of ``[bus]`` (socketcan, the embedded bus of a running ``hil`` --
 ``--set bus.port=PORT``, a hardware interface), sends nothing, decodes every frame and serves
-one page (``bridge/monitor_page.html``: a small inline canvas script, no network) that an
+one page (``bridge/analysis/monitor_page.html``: a small inline canvas script, no network) that an
 event stream (SSE) updates ``monitor.refresh_hz`` times a second. It is its own process (``smc-hil hil
 --monitor`` starts it as a child, :class:`MonitorChild`), so it costs the control loop only
 what one more receiver of the bus costs (the embedded hub forwards every frame once more) and
@@ -10,7 +10,7 @@ CPU time at ``monitor.nice``.
 
 What is shown per cycle k (x axis: t_k = k / rate [s]):
 
-- smc-dbc (``bridge.codec.Codec``): q1, lambda from the measurement PDU (its E2E counter =
+- smc-dbc (``bridge.can.codec.Codec``): q1, lambda from the measurement PDU (its E2E counter =
   k mod 256 is the cycle identity; k is unwrapped as the controller does), u1, u2 from the
   command answering it. Cycle lateness (realtime): the PDU's bus time stamp against the ideal
   grid k / rate, anchored at the earliest phase seen; response: command stamp - PDU stamp.
@@ -25,7 +25,7 @@ What is shown per cycle k (x axis: t_k = k / rate [s]):
   the decoded measurements at t_k with the period as dt, as the controller process steps; its
   commands are discarded. With every cycle seen (lockstep, or a realtime run without losses) its
   s1, s2 equal the controller's; a cycle the monitor lost is a gap in s2's integral.
-- Bus load per ``monitor.load_window_s``: wire time of the frames seen (``bridge.wire_time``,
+- Bus load per ``monitor.load_window_s``: wire time of the frames seen (``bridge.can.wire_time``,
   worst-case stuffing) over the elapsed time, at ``bus.bitrate``; frame rates by ID.
 
 A monitor that joins after the start of a smc-dbc run knows k only modulo 256 (the plant's
@@ -53,9 +53,9 @@ from urllib.parse import parse_qs, urlparse
 
 import can
 
-from bridge import codec as cc
-from bridge import wire_time
-from bridge.e2e import COUNTER_MOD
+from bridge.can import codec as cc
+from bridge.can import wire_time
+from bridge.can.e2e import COUNTER_MOD
 from smc_hil.errors import UserError
 
 PAGE = Path(__file__).with_name("monitor_page.html")
@@ -577,8 +577,8 @@ class MonitorChild:
 
     @classmethod
     def start(cls, cfg: dict, out: Path) -> "MonitorChild":
-        from bridge.hil_config import child_args
-        from bridge.transport import free_port
+        from bridge.hil.hil_config import child_args
+        from bridge.can.transport import free_port
         port = free_port(LOOPBACK)
         cmd = [sys.executable, "-m", "smc_hil.cli", "monitor", *child_args(cfg),
                "--port", str(port)]
@@ -638,8 +638,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge.hil_config import load_hil_config, scenario_overrides
-    from bridge.transport import open_transport
+    from bridge.hil.hil_config import load_hil_config, scenario_overrides
+    from bridge.can.transport import open_transport
     from controller.scenario import load_scenario
 
     if not 0 <= args.port <= 65535:

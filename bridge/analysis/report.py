@@ -3,7 +3,7 @@
 ``DIR/report.html`` (or ``--out FILE``) holds everything inline -- figures as base64 PNG, no
 script, no link to anything outside the file -- so it can be mailed or archived as is:
 
-- the verdict against the scenario's ``[goals]`` (:func:`bridge.goals.evaluate`) and why;
+- the verdict against the scenario's ``[goals]`` (:func:`bridge.analysis.goals.evaluate`) and why;
 - the run's metrics (final values, V_M conditions) and the paper's figures (``DIR/figures``);
 - the resolved scenario and HIL config (resolved again from the files named in metrics.json,
   with the run's overrides);
@@ -25,8 +25,8 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from bridge import codec as cc
-from bridge.export import read_frames, read_series, run_dir, trace_path
+from bridge.can import codec as cc
+from bridge.analysis.export import read_frames, read_series, run_dir, trace_path
 from smc_hil import REPO_ROOT
 from smc_hil.errors import UserError
 
@@ -67,7 +67,7 @@ class Run:
         return "config" in self.metrics
 
     def _resolve(self) -> None:
-        from bridge.hil_config import load_hil_config, scenario_overrides
+        from bridge.hil.hil_config import load_hil_config, scenario_overrides
         from controller.scenario import load_scenario
         m = self.metrics
         if self.is_hil:
@@ -132,7 +132,7 @@ def cycle_times_us(times: np.ndarray, ids: np.ndarray, sync_id: int,
 def bus_load(times: np.ndarray, lengths: np.ndarray, bitrate: float,
              window_s: float = BUS_LOAD_WINDOW_S) -> tuple[np.ndarray, np.ndarray]:
     """(window start [s], load as a fraction of ``bitrate`` [bit/s]) per window, classic-frame
-    bits with worst-case stuffing (:func:`bridge.codec.frame_bits`)."""
+    bits with worst-case stuffing (:func:`bridge.can.codec.frame_bits`)."""
     if times.size == 0:
         return np.zeros(0), np.zeros(0)
     bits = np.array([cc.frame_bits(int(n)) for n in lengths], dtype=float)
@@ -167,7 +167,7 @@ def png(data: bytes, alt: str) -> str:
 
 def figure_png(draw, alt: str, size=(8, 2.8)) -> str:
     """``draw(ax)`` on a new matplotlib figure, embedded as base64 PNG."""
-    from bridge.figures import plt
+    from bridge.analysis.figures import plt
     fig, ax = plt.subplots(figsize=size)
     draw(ax)
     ax.grid(True, alpha=0.3)
@@ -184,7 +184,7 @@ def section(title: str, body: str, anchor: str) -> str:
 
 # -- sections --------------------------------------------------------------------------------
 def verdict_section(run: Run) -> str:
-    from bridge.goals import evaluate
+    from bridge.analysis.goals import evaluate
     if run.scenario is None:
         return section("Goals", f'<p class="fail">not judged: {esc(run.resolve_error)}</p>', "goals")
     out = evaluate(run.series, run.scenario)
@@ -210,7 +210,7 @@ def figures_section(run: Run) -> str:
 
 
 def config_section(run: Run) -> str:
-    from bridge.hil_config import SCHEMA
+    from bridge.hil.hil_config import SCHEMA
     from smc_hil.config import describe
     if run.resolve_error:
         return section("Resolved configuration", f"<p class='fail'>{esc(run.resolve_error)}</p>",

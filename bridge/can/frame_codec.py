@@ -4,10 +4,10 @@ cantools stays the reference (``tests/test_frame_codec.py`` proves the fast path
 to it over every signal's full range); this module only makes the per-cycle work small:
 
 - encode: clamp each payload signal to its DBC ``[min, max]`` exactly as
-  :meth:`bridge.codec.Codec.clamp` does (non-finite -> 0, every clamp counted), convert to raw
+  :meth:`bridge.can.codec.Codec.clamp` does (non-finite -> 0, every clamp counted), convert to raw
   exactly as cantools' conversions do (``round((v - offset) / scale)``), OR the raw values into
   one integer, write it into a buffer reused for every frame, then the E2E profile 5 counter and
-  CRC (:mod:`bridge.e2e`) into the same buffer;
+  CRC (:mod:`bridge.can.e2e`) into the same buffer;
 - decode: one ``int.from_bytes``, then per signal a shift, a mask, a sign extension and
   ``raw * scale + offset`` (cantools' expression, so the float is the same bit for bit).
 
@@ -33,10 +33,10 @@ import can
 import cantools
 from cantools.database.conversion import LinearIntegerConversion
 
-from bridge.e2e import COUNTER_BYTE, CRC_INIT, data_id_bytes
+from bridge.can.e2e import COUNTER_BYTE, CRC_INIT, data_id_bytes
 from smc_hil.errors import ConfigError
 
-#: Signals of the E2E header and where :mod:`bridge.e2e` puts them: (start bit, length).
+#: Signals of the E2E header and where :mod:`bridge.can.e2e` puts them: (start bit, length).
 HEADER_LAYOUT = {"crc": (0, 16), "counter": (8 * COUNTER_BYTE, 8)}
 _U64 = struct.Struct("<Q")
 #: Conversion kinds of :class:`SignalCodec`, by the code the hot loop tests.
@@ -218,7 +218,7 @@ def compile_message(message: cantools.database.Message, fd: bool,
                     source: str = "DBC") -> FrameCodec | None:
     """The fast codec of ``message``, or None if it has a signal the fast path does not pack.
 
-    Raises ConfigError (naming ``source``, the DBC file) if an E2E header signal is not where :mod:`bridge.e2e` writes it, or a
+    Raises ConfigError (naming ``source``, the DBC file) if an E2E header signal is not where :mod:`bridge.can.e2e` writes it, or a
     signal's range does not fit its bits.
     """
     signals = []

@@ -10,7 +10,7 @@ over +-100 m/s (40 bit each), lambda 1e-8 N over +-1000 N (40 bit), u1/u2 1e-4 N
 (20 bit). :meth:`Codec.quantize_measurement` and :meth:`Codec.quantize_command` are the exact
 encode/decode round trip, for ``simulate`` to reproduce a lockstep HIL run sample by sample.
 
-Every message is compiled once at start-up (:mod:`bridge.frame_codec`: shifts, masks, a reused
+Every message is compiled once at start-up (:mod:`bridge.can.frame_codec`: shifts, masks, a reused
 buffer and Message per frame ID, the E2E CRC in C); cantools stays the reference
 (:meth:`Codec.reference_encode`, :meth:`Codec.reference_decode`), and a test proves both give
 the same bytes, values and clamp counts. The realtime loops use :meth:`Codec.encode_into` and
@@ -35,9 +35,9 @@ from typing import Iterable, Mapping
 import can
 import cantools
 
-from bridge import wire_time
-from bridge.e2e import COUNTER_BYTE, E2EReceiver, E2ESender
-from bridge.frame_codec import FrameCodec, compile_message
+from bridge.can import wire_time
+from bridge.can.e2e import COUNTER_BYTE, E2EReceiver, E2ESender
+from bridge.can.frame_codec import FrameCodec, compile_message
 from smc_hil import CONFIG_DIR
 from smc_hil.errors import ConfigError
 
@@ -45,7 +45,7 @@ DEFAULT_DBC = CONFIG_DIR / "smc_hil.dbc"
 PLANT, CONTROLLER = "PLANT", "CONTROLLER"
 COMMAND = "HIL_CMD"
 PLANT_STATUS, CTRL_STATUS = "HIL_PLANT_STATUS", "HIL_CTRL_STATUS"
-#: Signals of the E2E header, written by :mod:`bridge.e2e`, not by callers.
+#: Signals of the E2E header, written by :mod:`bridge.can.e2e`, not by callers.
 HEADER = ("crc", "counter")
 #: Signals of a measurement PDU naming the command that acted over [t_k-1, t_k) by identity.
 ECHO_CODE, ECHO_COUNTER = "echo_code", "echo_counter"
@@ -282,7 +282,7 @@ class Codec:
                newest: int | None = None) -> tuple[str, dict] | None:
         """Check E2E and decode; None for an unknown, corrupted, repeated, stale or out-of-
         sequence frame (counted in :attr:`receiver` / :attr:`unknown_frames`). ``expected``
-        and ``newest`` as in :meth:`bridge.e2e.E2EReceiver.check`."""
+        and ``newest`` as in :meth:`bridge.can.e2e.E2EReceiver.check`."""
         values: dict = {}
         name = self.decode_into(message, values, expected, newest)
         return None if name is None else (name, values)
@@ -330,7 +330,7 @@ class Codec:
 
     def reference_decode(self, message: can.Message, expected: int | None = None,
                          newest: int | None = None) -> tuple[str, dict] | None:
-        """:meth:`decode` through cantools and :meth:`bridge.e2e.E2EReceiver.check`."""
+        """:meth:`decode` through cantools and :meth:`bridge.can.e2e.E2EReceiver.check`."""
         msg = self._by_id.get(message.arbitration_id)
         if msg is None or message.is_error_frame or message.is_remote_frame:
             self.unknown_frames += 1
@@ -432,9 +432,9 @@ def quantize_command(cmd: Mapping[str, float]) -> dict[str, float]:
     return default_codec().quantize_command(cmd)
 
 
-# -- bus physics (bridge/wire_time.py) --------------------------------------------------------
+# -- bus physics (bridge/can/wire_time.py) --------------------------------------------------------
 def frame_bits(length: int, stuffed: bool = True) -> int:
-    """Bits on the wire of a classic CAN frame (:func:`bridge.wire_time.classic_frame_bits`)."""
+    """Bits on the wire of a classic CAN frame (:func:`bridge.can.wire_time.classic_frame_bits`)."""
     return wire_time.classic_frame_bits(length, stuffed)
 
 

@@ -3,7 +3,7 @@
 From a ``simulate`` or ``hil`` run folder it writes into ``DIR/export/`` (or ``--out``):
 
 - ``mf4``: ``result.mf4``, the time series of result.csv as ASAM MDF 4 (one channel group, master
-  = ``time`` [s], every channel with its unit and meaning from :mod:`bridge.channels`), and, when
+  = ``time`` [s], every channel with its unit and meaning from :mod:`bridge.analysis.channels`), and, when
   the run has a CAN trace, ``bus.mf4``: every data frame of ``trace.blf``/``trace.asc`` as an MDF 4
   bus-logging file (a ``CAN_DataFrame`` channel group with bus-event flags, the layout python-can's
   MF4Writer and asammdf use) with the run's DBC attached, so asammdf (``MDF.extract_bus_logging``)
@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge.channels import channel
+from bridge.analysis.channels import channel
 from smc_hil import CONFIG_DIR
 from smc_hil.errors import UserError
 from smc_hil.paths import prepare_out_dir

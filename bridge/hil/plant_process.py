@@ -6,8 +6,8 @@ HIL_MEAS_FD); take the command CMD(k) (counter k mod 256); step [t_k, t_k+1) wit
 
 - lockstep: wait for CMD(k) up to ``timing.lockstep_timeout_s``; a timeout is one missed cycle
   (the last valid command is held for it);
-- realtime (as synchronous drives, :mod:`bridge.sync_policy`): at the wall-clock boundary t_k
-  (:class:`bridge.cycle_engine.CycleEngine`) the plant applies CMD(k-1) -- or a late older one, at most
+- realtime (as synchronous drives, :mod:`bridge.hil.sync_policy`): at the wall-clock boundary t_k
+  (:class:`bridge.hil.cycle_engine.CycleEngine`) the plant applies CMD(k-1) -- or a late older one, at most
   ``timing.command_max_age_cycles`` old -- then publishes y(t_k), already computed, then steps
   [t_k, t_k+1) and reads the bus until the next boundary. CMD(k) thus acts over [t_k+1, t_k+2):
   one cycle of transport delay, a whole period of controller budget. Whole missed periods are
@@ -22,7 +22,7 @@ identity: ``echo_code`` COMMAND / SAFE_HOLD with ``echo_counter`` = its cycle mo
 or SAFE_ZERO; the controller's link maps it to the values it sent.
 
 Safety: a ``[safety]`` table makes the plant check every command it receives with the one
-:class:`bridge.safety.SafetyMonitor`, as a drive checks its limits; a violation, or the
+:class:`bridge.hil.safety.SafetyMonitor`, as a drive checks its limits; a violation, or the
 controller's SAFE_STOP status, latches SAFE_ZERO at once (u = 0). A run in which the plant went
 safe exits 4 (:mod:`smc_hil.exit_codes`), the reason in plant_stats.json's ``safe_reason``.
 
@@ -40,16 +40,16 @@ import time
 from pathlib import Path
 from typing import Mapping, Sequence
 
-from bridge import codec as cc
-from bridge.hil_config import add_run_arguments, cycle_count, load_run
-from bridge.cycle_engine import CycleEngine, RealtimeSettings, RowRing, apply_settings
-from bridge.lifecycle import (DurationLog, EventLog, Lifecycle, RowLog, StopFlag, percentiles_us,
+from bridge.can import codec as cc
+from bridge.hil.hil_config import add_run_arguments, cycle_count, load_run
+from bridge.hil.cycle_engine import CycleEngine, RealtimeSettings, RowRing, apply_settings
+from bridge.hil.lifecycle import (DurationLog, EventLog, Lifecycle, RowLog, StopFlag, percentiles_us,
                               write_json)
-from bridge.e2e import COUNTER_MOD
-from bridge.safety import SafetyMonitor
-from bridge.sync_policy import SyncCommandPolicy
-from bridge.bus_faults import attach_fault_log, fault_stats, open_side_transport
-from bridge.transport import Transport, TransportIOError, open_transport
+from bridge.can.e2e import COUNTER_MOD
+from bridge.hil.safety import SafetyMonitor
+from bridge.hil.sync_policy import SyncCommandPolicy
+from bridge.can.bus_faults import attach_fault_log, fault_stats, open_side_transport
+from bridge.can.transport import Transport, TransportIOError, open_transport
 from smc_hil import exit_codes
 from smc_hil.paths import prepare_out_dir
 
@@ -82,9 +82,9 @@ class PlantLoop:
 
     Parameters
     ----------
-    cfg : resolved HIL config (:func:`bridge.hil_config.load_hil_config`)
+    cfg : resolved HIL config (:func:`bridge.hil.hil_config.load_hil_config`)
     plant : object with ``outputs() -> dict`` and ``step(t, h, inputs) -> dict`` (FmuPlant)
-    transport : an open :class:`bridge.transport.Transport`
+    transport : an open :class:`bridge.can.transport.Transport`
     out_dir : where plant.csv, plant_events.jsonl and plant_stats.json are written
     measurement_names, command_names : what the controller measures and commands
     initial_command : u held before the first valid command (and by safe_action = hold)
@@ -420,7 +420,7 @@ def run(args: argparse.Namespace) -> int:
 def make_plant(scenario):
     """The plant FMU of ``scenario`` (built-in or its [plant_fmu]), initialized (a context
     manager)."""
-    from bridge.plant_map import open_plant
+    from bridge.sim.plant_map import open_plant
 
     plant = open_plant(scenario)
     plant.initialize(0.0)

@@ -1,7 +1,7 @@
 """The controller process's view of the plant side: a small backend interface, one per protocol.
 
 ``bus.protocol`` in the HIL config picks the backend from
-:data:`bridge.hil_config.PROTOCOLS` (``"smc-dbc"`` = :class:`DbcPlantLink`, this module; the
+:data:`bridge.hil.hil_config.PROTOCOLS` (``"smc-dbc"`` = :class:`DbcPlantLink`, this module; the
 CiA 402 backend adds ``"cia402"``). The controller process only ever calls the methods of
 :class:`PlantLink`, so the same process can face the simulated plant or real drives.
 
@@ -17,12 +17,12 @@ import time
 from dataclasses import dataclass
 from typing import Mapping, Protocol, Sequence
 
-from bridge import codec as cc
-from bridge.e2e import COUNTER_MOD
-from bridge.hil_config import PROTOCOLS
-from bridge.safety import SafetyMonitor
-from bridge.bus_faults import fault_stats, open_side_transport
-from bridge.transport import Transport
+from bridge.can import codec as cc
+from bridge.can.e2e import COUNTER_MOD
+from bridge.hil.hil_config import PROTOCOLS
+from bridge.hil.safety import SafetyMonitor
+from bridge.can.bus_faults import fault_stats, open_side_transport
+from bridge.can.transport import Transport
 
 
 @dataclass(frozen=True)
@@ -86,7 +86,7 @@ class DbcPlantLink:
     law) gets the value this link sent for that cycle (a ring of the last 256 commands, as the
     plant decoded them), the initial command's, zero, or the one the plant holds.
 
-    ``[safety]`` (:mod:`bridge.safety`): a command or measurement outside the limits is not
+    ``[safety]`` (:mod:`bridge.hil.safety`): a command or measurement outside the limits is not
     sent; the link reports SAFE_STOP (the plant latches SAFE_ZERO at once) and ends the run
     (:class:`PlantFinished` on the next :meth:`wait_cycle`), ``stop_reason`` says why.
     """
@@ -232,7 +232,7 @@ class DbcPlantLink:
 def _initial_command(cfg: dict) -> dict[str, float]:
     """u(0) of the run's controller: the link is built from the config alone
     (``make_plant_link``), so it loads the scenario as the plant process does."""
-    from bridge.hil_config import scenario_overrides
+    from bridge.hil.hil_config import scenario_overrides
     from controller.scenario import load_scenario, make_controller
 
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))

@@ -10,7 +10,7 @@ controller stops commanding, calls ``controller.hold()`` (integrators frozen), r
 resumes if measurements come back. After as many cycles again (realtime: at least
 REALTIME_GIVE_UP_S) it gives up (exit status 3).
 
-Safety: the link applies the one :class:`bridge.safety.SafetyMonitor` of ``[safety]`` (every
+Safety: the link applies the one :class:`bridge.hil.safety.SafetyMonitor` of ``[safety]`` (every
 protocol); when the link stopped the run by itself (a limit, a drive fault, a quick stop) the
 controller ends in SAFE_STOP and exits 4 (:mod:`smc_hil.exit_codes`), ``stop_reason`` in
 controller_stats.json.
@@ -27,13 +27,13 @@ import enum
 import time
 from pathlib import Path
 
-from bridge.hil_config import add_run_arguments, load_run
-from bridge.cycle_engine import CycleEngine, RealtimeSettings, RowRing, apply_settings
-from bridge.lifecycle import (DurationLog, EventLog, Lifecycle, RowLog, StopFlag, percentiles_us,
+from bridge.hil.hil_config import add_run_arguments, load_run
+from bridge.hil.cycle_engine import CycleEngine, RealtimeSettings, RowRing, apply_settings
+from bridge.hil.lifecycle import (DurationLog, EventLog, Lifecycle, RowLog, StopFlag, percentiles_us,
                               write_json)
-from bridge.plant_link import PlantFinished, PlantLink, make_plant_link
-from bridge.bus_faults import attach_fault_log
-from bridge.transport import BUS_LOST_ERRORS
+from bridge.hil.plant_link import PlantFinished, PlantLink, make_plant_link
+from bridge.can.bus_faults import attach_fault_log
+from bridge.can.transport import BUS_LOST_ERRORS
 from smc_hil import exit_codes
 from smc_hil.paths import prepare_out_dir
 
@@ -71,7 +71,7 @@ class ControllerLoop:
     ----------
     cfg : resolved HIL config
     controller : a controller object (docs/interfaces.md, "Controllers")
-    link : an opened :class:`bridge.plant_link.PlantLink`
+    link : an opened :class:`bridge.hil.plant_link.PlantLink`
     out_dir : where controller.csv, controller_events.jsonl and controller_stats.json go
     """
 

@@ -4,9 +4,9 @@ Every value crosses it as a real frame of the smc-dbc protocol: the plant side e
 into the measurement PDU (classic layout: extension and head frame, the head's E2E CRC covering
 both; counter = k mod 256) with the identity of the command that acted over [t_k-1, t_k) (echo
 code and counter), the controller side its command into HIL_CMD, each with
-:class:`bridge.codec.Codec`; the receivers decode them with their own codec, whose
-:class:`bridge.e2e.E2EReceiver` rejects and counts. A measured command (u2 of the adaptive law)
-comes back by identity, as in :class:`bridge.plant_link.DbcPlantLink`: the controller looks up
+:class:`bridge.can.codec.Codec`; the receivers decode them with their own codec, whose
+:class:`bridge.can.e2e.E2EReceiver` rejects and counts. A measured command (u2 of the adaptive law)
+comes back by identity, as in :class:`bridge.hil.plant_link.DbcPlantLink`: the controller looks up
 what it sent. Between the two
 the channel drops, corrupts and delays the frames, seeded:
 
@@ -18,7 +18,7 @@ the channel drops, corrupts and delays the frames, seeded:
   computes u_k from y(t_k-d) (a transport delay; the E2E check expects the counter k - d, as
   the delayed SYNC of a lockstep bus would announce);
 - ``command_jitter`` -- a command frame misses its boundary with this probability and arrives
-  one cycle later; the plant's :class:`bridge.sync_policy.SyncCommandPolicy` applies it late if
+  one cycle later; the plant's :class:`bridge.hil.sync_policy.SyncCommandPolicy` applies it late if
   it is still the newest and young enough, otherwise drops it (the realtime plant's policy).
 
 As on the bus, a cycle without a complete measurement sends no command; after
@@ -36,10 +36,10 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from bridge import codec as cc
-from bridge.bus_faults import copy_frame, flip_bits
-from bridge.e2e import COUNTER_MOD
-from bridge.sync_policy import SyncCommandPolicy
+from bridge.can import codec as cc
+from bridge.can.bus_faults import copy_frame, flip_bits
+from bridge.can.e2e import COUNTER_MOD
+from bridge.hil.sync_policy import SyncCommandPolicy
 
 Command = dict[str, float]
 

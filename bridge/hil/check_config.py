@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import argparse
 
-from bridge import codec as cc
-from bridge.hil_config import SCHEMA, load_hil_config
+from bridge.can import codec as cc
+from bridge.hil.hil_config import SCHEMA, load_hil_config
 from smc_hil.config import describe, load_toml
 from smc_hil.errors import ConfigError, UserError
 
@@ -32,12 +32,12 @@ the smc-dbc bus load (FD frames with FD bit counts at bus.bitrate / bus.data_bit
 config whose frames do not fit one period at those rates with worst-case stuffing is refused),
 for a scenario the conditions on V_M; a bad file, key or value is one line naming it and what is
 allowed (exit 2). The schema:
-bridge/hil_config.py SCHEMA, bridge/cia402/schema.py, docs/deploying.md.
+bridge/hil/hil_config.py SCHEMA, bridge/cia402/schema.py, docs/deploying.md.
 """
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from bridge.hil_config import config_index
+    from bridge.hil.hil_config import config_index
     parser.epilog = EPILOG.format(configs=config_index())
     parser.add_argument("file", help="a hil_configs/*.toml file")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
@@ -69,7 +69,7 @@ def _scenario(args: argparse.Namespace) -> None:
 
 def _plant_fmu_note(sc) -> str:
     """The [plant_fmu] map checked against its FMU, or why it cannot be yet (not built)."""
-    from bridge.plant_map import check_map
+    from bridge.sim.plant_map import check_map
     path = sc.plant_fmu_file()
     if not path.is_file():
         return f"# plant_fmu: {path} does not exist yet: its map is checked when a run loads it"

@@ -3,7 +3,7 @@
 - ``socketcan`` -- a kernel CAN interface (``vcan0`` in tests, ``can0`` on a rig);
 - ``embedded`` -- python-can ``remote`` clients of a server on 127.0.0.1 started by
   ``smc-hil hil`` as a child process (:class:`EmbeddedServer`): the single-threaded hub
-  :mod:`bridge.can_hub` (default), or python-can-remote's own server hosting a ``virtual`` bus
+  :mod:`bridge.can.can_hub` (default), or python-can-remote's own server hosting a ``virtual`` bus
   (``bus.embedded_server = "can-remote"``); works without root and across processes;
 - ``virtual`` -- python-can's in-process bus, for unit tests only (a child process sees nothing);
 - a python-can real-hardware interface of :data:`HARDWARE` (``pcan``, ``kvaser``, ``ixxat``,
@@ -27,7 +27,7 @@ from typing import Mapping
 
 import can
 
-from bridge.can_hub import is_loopback
+from bridge.can.can_hub import is_loopback
 from smc_hil.errors import ConfigError, SmcHilError, UserError
 
 #: Time the embedded server gets to accept connections [s] (generous: slow VMs).
@@ -65,7 +65,7 @@ HARDWARE: dict[str, HardwareInterface] = {
 TRANSPORTS = ("socketcan", "embedded", "virtual", *HARDWARE)
 #: Servers of the embedded transport: name -> argv after the Python executable.
 EMBEDDED_SERVERS = {
-    "hub": lambda host, port, channel: ["-m", "bridge.can_hub", "-H", host, "-p", str(port)],
+    "hub": lambda host, port, channel: ["-m", "bridge.can.can_hub", "-H", host, "-p", str(port)],
     "can-remote": lambda host, port, channel: ["-m", "can_remote", "-i", "virtual", "-c", channel,
                                                "-H", host, "-p", str(port)],
 }

@@ -1,0 +1,1 @@
+"""results of a run: series, metrics, figures, export, report, goals, live monitor."""

@@ -1,0 +1,1 @@
+"""the in-process closed loop and the plant FMU wrapper."""
