@@ -106,12 +106,12 @@ ROBOT_SCHEMA: Schema = {
         "mass_uncertainty": Field(float, lo=0.0, hi=0.9, doc="relative, for G1, G2"),
         "lambda_error": Field(float, **NONNEG, unit="N", doc="bound of |lambda - lambda_d| (adaptive F2)"),
     },
-    "goals": {  # convergence of a run: bridge/goals.py evaluate()
+    "goals": {  # convergence of a run: bridge/analysis/goals.py evaluate()
         "window_s": Field(float, **POS, unit="s", doc="the goals must hold over the run's last window_s"),
         "q1_tol": Field(float, **POS, unit="m", doc="max |q1 - q1d| over the window"),
         "lambda_tol": Field(float, **POS, unit="N", doc="max |lambda - lambda_d| over the window"),
     },
-    # the machine's limits for the in-process loop (optional; bridge/safety.py): a violation ends
+    # the machine's limits for the in-process loop (optional; bridge/hil/safety.py): a violation ends
     # the run at that cycle (exit 4), as a HIL run's [safety] table does on the bus
     "safety": OptionalTable(SAFETY),
 }
@@ -140,7 +140,7 @@ DRIVE_SCHEMA: Schema = {
             "kd": Field(float, **NONNEG, unit="N.s/m")},
     "limits": {"u_min": Field(float, unit="N"), "u_max": Field(float, unit="N")},
     "bounds": {"x2_max": Field(float, **NONNEG, unit="m/s"), "x3_max": Field(float, **NONNEG, unit="m/s2")},
-    "goals": {  # convergence of a run: bridge/goals.py evaluate()
+    "goals": {  # convergence of a run: bridge/analysis/goals.py evaluate()
         "window_s": Field(float, **POS, unit="s", doc="the goals must hold over the run's last window_s"),
         "x1_tol": Field(float, **POS, unit="m", doc="max |x1 - x_ref| over the window"),
         "x2_tol": Field(float, **POS, unit="m/s", doc="max |x2| over the window (at rest)"),
