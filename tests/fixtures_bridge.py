@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import itertools
 import os
+import sys
 import threading
 from pathlib import Path
 
@@ -17,7 +18,7 @@ from bridge.can.codec import Codec
 from bridge.hil.hil_config import cycle_count, load_hil_config, scenario_overrides
 from bridge.can.transport import OPEN_TRANSPORTS, EmbeddedServer
 
-__all__ = ["bridge_leak_check", "codec", "embedded_server", "child_pids", "virtual_bus_cfg"]
+__all__ = ["fine_thread_switching", "bridge_leak_check", "codec", "embedded_server", "child_pids", "virtual_bus_cfg"]
 
 _channel_ids = itertools.count()
 
@@ -48,6 +49,16 @@ def bridge_leak_check():
         t.close()
     assert not leaked, f"test left transports open: {leaked}"
     assert child_pids() <= before, f"test left child processes: {child_pids() - before}"
+
+
+@pytest.fixture
+def fine_thread_switching():
+    """Both loops of an in-process realtime run share one interpreter: hand the GIL over every
+    0.1 ms, not every 5 ms."""
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-4)
+    yield
+    sys.setswitchinterval(old)
 
 
 @pytest.fixture

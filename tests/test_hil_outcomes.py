@@ -39,13 +39,6 @@ SAFETY = {"max_abs_u1_N": LIMIT_N, "max_abs_u2_N": LIMIT_N, "max_rate_u1_N_per_s
 SAFETY_SETS = [f"safety.{k}={v!r}" for k, v in SAFETY.items()]
 
 
-@pytest.fixture
-def fine_thread_switching():
-    """Both loops share one interpreter: hand the GIL over every 0.1 ms, not every 5 ms."""
-    old = sys.getswitchinterval()
-    sys.setswitchinterval(1e-4)
-    yield
-    sys.setswitchinterval(old)
 
 
 def _cfg(virtual_bus_cfg: dict, *items: str, duration_s: float = 0.2) -> dict:

@@ -33,9 +33,6 @@ from controller.scenario import load_scenario
 from smc_hil import REPO_ROOT
 from smc_hil.cli import main
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run"]
 PERIOD_S = 1e-3
 #: Half a step of the DBC's resolutions: a decoded value is the plant's within this.
 HALF_STEP = {"q1": 0.5e-9, "lambda": 1e-7, "u1": 0.5e-4, "u2": 0.5e-4}
@@ -345,17 +342,6 @@ def test_user_errors_are_one_line(argv, message, capsys):
 
 
 # -- in a browser, against a running hil --------------------------------------------------------
-@pytest.fixture(scope="module")
-def browser():
-    if not Path(CHROMIUM).exists():
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"{CHROMIUM} missing under CI (.ci/run installs chromium)")
-        pytest.skip(f"{CHROMIUM} missing: apt-get install chromium")
-    from playwright.sync_api import sync_playwright
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        yield b
-        b.close()
 
 
 def wait_for_url(err: Path, proc: subprocess.Popen, timeout_s: float = 120.0) -> str:

@@ -22,13 +22,6 @@ pytestmark = pytest.mark.usefixtures("bridge_leak_check")
 MAX_AGE = 2
 
 
-@pytest.fixture
-def fine_thread_switching():
-    """Both loops share one interpreter: hand the GIL over every 0.1 ms, not every 5 ms."""
-    old = sys.getswitchinterval()
-    sys.setswitchinterval(1e-4)
-    yield
-    sys.setswitchinterval(old)
 
 
 @pytest.fixture

@@ -15,9 +15,6 @@ from bridge.analysis.goals import evaluate
 from controller.scenario import load_scenario
 from smc_hil.cli import main
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run"]
 SECTIONS = ("goals", "metrics", "figures", "timing", "integrity", "events", "config")
 
 
@@ -27,17 +24,6 @@ def report(run, tmp_path) -> Path:
     return out
 
 
-@pytest.fixture(scope="module")
-def browser():
-    if not Path(CHROMIUM).exists():
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"{CHROMIUM} missing under CI (.ci/run installs chromium)")
-        pytest.skip(f"{CHROMIUM} missing: apt-get install chromium")
-    from playwright.sync_api import sync_playwright
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        yield b
-        b.close()
 
 
 def load(browser, html: Path):
