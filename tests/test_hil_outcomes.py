@@ -257,3 +257,22 @@ def test_a_short_run_says_it_did_not_converge_in_one_line_and_in_metrics(tmp_pat
     line = proc.stderr.strip().splitlines()[-1]
     assert line == "smc-hil: hil: did not converge: " + "; ".join(outcome["reasons"])
     assert "lambda: max |lambda - lambda_ref| over the last 0.5 s is" in line
+
+
+def test_commands_that_always_come_too_late_make_the_plant_go_safe(tmp_path, virtual_bus_cfg):
+    """Realtime: every command three cycles old (max age 2) is dropped; after command_cycles
+    such boundaries the plant latches SAFE_ZERO instead of holding u(0) for ever."""
+    from bridge.hil.plant_process import PlantState
+    cfg = _cfg(virtual_bus_cfg, "timing.mode=realtime", "timing.command_max_age_cycles=2",
+               "watchdog.command_cycles=5")
+    loop = PlantLoop(cfg, None, None, tmp_path, ("q1", "q1_dot", "lambda", "u2"), ("u1", "u2"),
+                     {"u1": 0.0, "u2": 0.0}, 100)
+    loop.state.to(PlantState.RUNNING, k=0)
+    loop.report = lambda k: None  # no bus in this test
+    for k in range(4, 20):
+        loop.offer(k - 4, {"u1": 1.0, "u2": 1.0})  # computed from y(t_k-4): 3 cycles too old
+        loop.apply_at_boundary(k)
+    assert loop.state.state is PlantState.SAFE_ZERO
+    assert loop.safe_reason == "watchdog: no valid command for 5 cycles"
+    assert loop.policy.counts["dropped_stale"] >= 5 and loop.policy.counts["on_time"] == 0
+    loop.events.close()

@@ -117,7 +117,7 @@ class PlantLoop:
         self.sent_ns_by_counter = [0] * COUNTER_MOD  # publish time of cycle k at k mod 256 [ns]
         self.published_k = -1
         self.applied_k = -1
-        self.armed = False  # realtime: the command watchdog arms with the first command
+        self.armed = False  # realtime: the command watchdog arms with the first command received
         self.policy = SyncCommandPolicy(cfg["timing"].get("command_max_age_cycles", 0))
         self.cmd_id = self.codec.frame(cc.COMMAND).frame_id
         self.round_trip_ns = DurationLog()  # [ns] constant memory over hours of cycles
@@ -201,9 +201,16 @@ class PlantLoop:
             self.record_round_trip(j)
             cmd = self._checked({n: float(values[n]) for n in self.cmd_names}, p)
             if cmd is not None:
-                self.policy.offer(j, cmd)
+                self.offer(j, cmd)
         elif name == cc.CTRL_STATUS:
             self._on_status(values)
+
+    def offer(self, j: int, cmd: dict[str, float]) -> None:
+        """A valid command computed from y(t_j) arrived. It arms the command watchdog even if
+        it turns out too old to apply: a controller whose every command comes too late is as
+        good as none, and the plant must go safe, not sit at u(0) for ever."""
+        self.armed = True
+        self.policy.offer(j, cmd)
 
     def poll(self) -> None:
         """Handle one frame if one is waiting (non-blocking; the pacer's spin calls it)."""
