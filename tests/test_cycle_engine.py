@@ -113,7 +113,7 @@ def test_row_ring_counts_rows_it_had_to_overwrite(tmp_path):
 
 
 def test_settings_fall_back_with_an_event(monkeypatch):
-    monkeypatch.setattr(ce, "_sched_fifo", lambda p: False)
+    monkeypatch.setattr(ce, "set_realtime_priority", lambda p: False)
     monkeypatch.setattr(ce, "_mlockall", lambda: False)
     events = []
     done = ce.apply_settings(ce.RealtimeSettings(priority=10, lock_memory=True),

@@ -65,7 +65,7 @@ def apply_settings(settings: RealtimeSettings, event: Callable[..., None]) -> di
     Returns {setting: applied}."""
     done = {"timer_slack": _timer_slack_1ns()}
     if settings.priority > 0:
-        done["sched_fifo"] = _sched_fifo(settings.priority)
+        done["sched_fifo"] = set_realtime_priority(settings.priority)
     if settings.lock_memory:
         done["mlockall"] = _mlockall()
     if settings.cpu_affinity:
@@ -84,9 +84,17 @@ def _timer_slack_1ns() -> bool:
         return False
 
 
-def _sched_fifo(priority: int) -> bool:
+def set_realtime_priority(priority: int, pid: int = 0) -> bool:
+    """SCHED_FIFO at ``priority`` (1-99) for process ``pid`` (0 = this one; threads it starts
+    later inherit it); 0 = leave the normal scheduler. False where not permitted.
+
+    On a shared machine a CFS process waits milliseconds for a core; a FIFO one preempts it.
+    The loops sleep most of each period and the kernel's RT throttling (95 %) bounds the rest.
+    """
+    if priority <= 0:
+        return False
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(priority))
     except (OSError, AttributeError):
         return False
     return True

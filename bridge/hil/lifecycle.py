@@ -1,33 +1,22 @@
 """Shared machinery of the plant and controller processes: explicit life-cycle state tables,
-an append-only event log, stop-on-signal, cycle pacing on a monotonic clock, and statistics.
-
-Realtime late-cycle policy (:class:`Pacer`): each cycle k has the absolute deadline
-start + k * period on ``time.perf_counter_ns``. The process sleeps until ``spin_s`` before it,
-then spins (polling the bus, if asked). A cycle that wakes late is counted with its lateness;
-if whole periods were missed, those cycles are skipped (the plant steps them without publishing,
-the controller never sees them) -- never a burst of catch-up frames. What a late *command* does
-is :mod:`bridge.hil.sync_policy`.
+an append-only event log, stop-on-signal and statistics. Realtime pacing and the OS settings
+of a realtime process are :mod:`bridge.hil.cycle_engine`; what a late *command* does is
+:mod:`bridge.hil.sync_policy`.
 """
 
 from __future__ import annotations
 
 import csv
-import ctypes
 import enum
 import json
-import os
 import signal
 import time
 from pathlib import Path
-from typing import IO, Callable, Iterable, Mapping
+from typing import IO, Iterable, Mapping
 
 import numpy as np
 
 from smc_hil.errors import SmcHilError
-
-#: prctl option to set this thread's timer slack [ns] (Linux); 1 ns makes sleeps wake on time.
-PR_SET_TIMERSLACK = 29
-
 
 class IllegalTransition(SmcHilError):
     """A life-cycle transition that the state table does not allow (a bug)."""
@@ -94,67 +83,6 @@ class StopFlag:
 
     def __bool__(self) -> bool:
         return self.reason is not None
-
-
-def reduce_timer_slack() -> bool:
-    """Ask Linux for 1 ns timer slack (tighter sleeps); False where unavailable."""
-    try:
-        return ctypes.CDLL(None, use_errno=True).prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0
-    except (OSError, AttributeError):
-        return False
-
-
-def set_realtime_priority(priority: int, pid: int = 0) -> bool:
-    """SCHED_FIFO at ``priority`` (1-99) for process ``pid`` (0 = this one; threads it starts
-    later inherit it); 0 = leave the normal scheduler. False where not permitted.
-
-    On a shared machine a CFS process waits milliseconds for a core; a FIFO one preempts it.
-    The loops sleep most of each period and the kernel's RT throttling (95 %) bounds the rest.
-    """
-    if priority <= 0:
-        return False
-    try:
-        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(priority))
-    except (OSError, AttributeError):
-        return False
-    return True
-
-
-class Pacer:
-    """Absolute deadlines start_ns + k * period_ns; sleep then spin; lateness recorded."""
-
-    def __init__(self, period_s: float, spin_s: float, start_ns: int | None = None) -> None:
-        self.period_ns = round(period_s * 1e9)
-        self.spin_ns = round(spin_s * 1e9)
-        self.start_ns = time.perf_counter_ns() if start_ns is None else start_ns
-        self.lateness_ns: list[int] = []
-        self.missed = 0
-
-    def deadline(self, k: int) -> int:
-        return self.start_ns + k * self.period_ns
-
-    def remaining_s(self, k: int) -> float:
-        """Time left until deadline k, minus the spin [s] (>= 0)."""
-        return max(self.deadline(k) - self.spin_ns - time.perf_counter_ns(), 0) / 1e9
-
-    def wait(self, k: int, poll: Callable[[], object] | None = None) -> int:
-        """Sleep/spin until deadline k; return how many whole later cycles were already missed.
-
-        ``poll`` (optional) is called over and over while spinning (e.g. a non-blocking bus
-        read), so a frame arriving in the last ``spin_s`` before the deadline is not missed.
-        """
-        target = self.deadline(k)
-        coarse = target - self.spin_ns - time.perf_counter_ns()
-        if coarse > 0:
-            time.sleep(coarse / 1e9)
-        while (now := time.perf_counter_ns()) < target:
-            if poll is not None:
-                poll()
-        late = now - target
-        self.lateness_ns.append(late)
-        skipped = late // self.period_ns
-        self.missed += skipped
-        return int(skipped)
 
 
 class DurationLog:

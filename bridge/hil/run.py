@@ -31,7 +31,8 @@ from tqdm import tqdm
 from bridge.can import codec as cc
 from bridge.can.e2e import COUNTER_MOD
 from bridge.hil.hil_config import PROTOCOLS, add_run_arguments, child_args, cycle_count, load_run
-from bridge.hil.lifecycle import set_realtime_priority, write_json
+from bridge.hil.cycle_engine import set_realtime_priority
+from bridge.hil.lifecycle import write_json
 from bridge.can.transport import EmbeddedServer, is_real_bus, open_transport
 from smc_hil.cli import COMMANDS
 from smc_hil import exit_codes
