@@ -173,10 +173,15 @@ def _article(kind: type) -> str:
 
 
 def _check_range(value: float, field: Field, source: str, key: str) -> None:
-    if field.lo is not None and (value < field.lo or (field.lo_open and value == field.lo)):
+    # an open bound equal to the value is "not above", never "below" (0.0 is not below 0.0)
+    if field.lo is not None and value < field.lo:
         raise ConfigError(source, key, f"value {value!r} is below {field.lo}", field.allowed())
-    if field.hi is not None and (value > field.hi or (field.hi_open and value == field.hi)):
+    if field.lo is not None and field.lo_open and value == field.lo:
+        raise ConfigError(source, key, f"value {value!r} is not above {field.lo}", field.allowed())
+    if field.hi is not None and value > field.hi:
         raise ConfigError(source, key, f"value {value!r} is above {field.hi}", field.allowed())
+    if field.hi is not None and field.hi_open and value == field.hi:
+        raise ConfigError(source, key, f"value {value!r} is not below {field.hi}", field.allowed())
 
 
 def parse_override(item: str) -> tuple[str, str]:

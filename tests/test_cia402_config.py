@@ -57,7 +57,7 @@ CASES = {
                            "x.position, x.velocity, x.torque, y.position, y.velocity, y.torque, "
                            "sensor.force, allocation.u1, allocation.u2)"),
     "zero rated torque": ((("rated_torque_Nm = 0.032 ", "rated_torque_Nm = 0.0 "),),
-                          "cia402.drives.x.rated_torque_Nm: value 0.0 is below 0.0 "
+                          "cia402.drives.x.rated_torque_Nm: value 0.0 is not above 0.0 "
                           "(allowed: float > 0.0 [N m])"),
     "unknown axis key": ((("gear_ratio = 1.0\nlead_m", "gear = 1.0\ngear_ratio = 1.0\nlead_m"),),
                          "cia402.drives.x.gear: unknown key (allowed: counts_per_rev, direction, "

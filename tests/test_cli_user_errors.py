@@ -22,6 +22,13 @@ CASES = {
     "hil: transport not allowed": (["hil", "--set", "bus.transport=udp_multicast"],
                                    "--set: bus.transport: value 'udp_multicast' is not allowed"),
     "hil: zero rate": (["hil", "--set", "timing.rate_hz=0"], "--set: timing.rate_hz: value 0.0"),
+    # an open bound is named as such ("not above"), and the flag, not the config file, is blamed
+    "zero duration": (["simulate", "--scenario", "cartesian", "--duration", "0"],
+                      "--duration: scenario.duration_s: value 0.0 is not above 0.0 (allowed: float > 0.0"),
+    "hil: negative duration": (["hil", "--duration", "-1"],
+                               "smc-hil: --duration: run.duration_s: value -1.0 is below 0.0"),
+    "hil: zero duration": (["hil", "--duration", "0"],
+                           "smc-hil: --duration: run.duration_s: value 0.0 is not above 0.0"),
     "hil: simulated drives refused on a real bus": (
         ["hil", "--config", "hil_configs/examples/cia402-two-drives.toml"],
         "socketcan 'can0' is a real bus and `hil` would put simulated drives on it"),

@@ -19,7 +19,8 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from smc_hil import CONFIG_DIR
-from smc_hil.config import Field, OptionalTable, Schema, apply_overrides, check, load_toml
+from smc_hil.config import (Field, OptionalTable, Schema, apply_overrides, check, check_value,
+                            load_toml, lookup_field)
 from smc_hil.errors import ConfigError
 
 from bridge.cia402.schema import SECTIONS as CIA402_SECTIONS, validate as validate_cia402
@@ -150,8 +151,10 @@ def load_hil_config(path: str | Path | None = None, overrides: Iterable[str] = (
     source = str(path or DEFAULT_CONFIG)
     hil_items, scenario_items = split_overrides(overrides)
     data = apply_overrides(load_toml(source), hil_items, SCHEMA)
-    if duration_s is not None:
-        data.setdefault("run", {})["duration_s"] = duration_s
+    if duration_s is not None:  # checked here so that an error names the flag, not the file
+        field = lookup_field(SCHEMA, "run.duration_s")
+        data.setdefault("run", {})["duration_s"] = check_value(duration_s, field, "--duration",
+                                                               "run.duration_s")
     cfg = check(data, SCHEMA, source)
     check_bus(cfg["bus"], source)  # hardware interfaces: channel kind, FD
     validate_cia402(cfg, source)  # cross-section rules: [cia402] for protocol cia402, [safety] on real buses
