@@ -57,3 +57,12 @@ def test_drive_scenario_uses_its_own_column_names(tmp_path):
     header = (out / "result.csv").read_text().splitlines()[0]
     assert header.startswith("time,x1,x1_ref,x2,u,s,stuck")
     assert json.loads((out / "metrics.json").read_text())["controller"] == "smc1"
+
+
+@pytest.mark.parametrize("kind, shown", [("suboptimal", True), ("pid", False), ("smc1", False)])
+def test_summary_line_names_the_vm_conditions_only_for_the_suboptimal_law(tmp_path, capsys,
+                                                                            kind, shown):
+    """The V_M conditions are the sub-optimal algorithm's; printed for PID they mean nothing."""
+    main(["simulate", "--scenario", "cartesian", "--controller", kind, "--duration", "0.05",
+          "--out", str(tmp_path / kind), "--no-progress"])
+    assert ("vm_conditions_ok=" in capsys.readouterr().out) is shown

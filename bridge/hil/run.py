@@ -536,7 +536,9 @@ def print_summary(out: Path) -> None:
     m = json.loads(path.read_text())
     t = m.get("timing", {})
     keys = ("final_q1", "final_q1_ref", "final_lambda", "final_lambda_ref",
-            "max_abs_s1_after_1s", "max_abs_s2_after_1s", "vm_conditions_ok")
+            "max_abs_s1_after_1s", "max_abs_s2_after_1s")
+    if m.get("controller") == "suboptimal":  # the V_M conditions are that algorithm's only
+        keys += ("vm_conditions_ok",)
     lines = [f"wrote {out}/: metrics.json, result.csv, figures/, the CAN trace, process logs",
              "  " + ", ".join(f"{k} {_short(m[k])}" for k in keys if k in m),
              f"  {t.get('cycles')} cycles ({t.get('mode')}, {t.get('transport')}), deadline "

@@ -271,9 +271,10 @@ def run(args: argparse.Namespace) -> int:
         outcome = loop.outcome()
         meta["outcome"] = outcome.as_dict()
         metrics = write_results(out, loop.valid_series(), meta, CSV_ORDER[scenario.family])
+    # the V_M conditions are the sub-optimal algorithm's: for another law they mean nothing
+    vm = (f"vm_conditions_ok={metrics['vm_conditions_ok']}; " if kind == "suboptimal" else "")
     print(f"wrote {out}/result.csv, metrics.json, figures/ ({loop.n} rows, "
-          f"{loop.wall_time_s:.2f} s wall); vm_conditions_ok={metrics['vm_conditions_ok']}; "
-          f"{outcome.status}")
+          f"{loop.wall_time_s:.2f} s wall); {vm}{outcome.status}")
     if outcome.code != exit_codes.OK:
         print(outcome.line("simulate"), file=sys.stderr)
     return outcome.code
