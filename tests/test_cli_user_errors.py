@@ -29,6 +29,11 @@ CASES = {
                                "smc-hil: --duration: run.duration_s: value -1.0 is below 0.0"),
     "hil: zero duration": (["hil", "--duration", "0"],
                            "smc-hil: --duration: run.duration_s: value 0.0 is not above 0.0"),
+    # the bus is opened once before --out is created: no trace.blf left behind (a name no
+    # kernel has, so the test means the same with and without vcan)
+    "hil: socketcan bus that cannot be opened": (
+        ["hil", "--config", "hil_configs/vcan.toml", "--set", "bus.channel=vcan_absent9"],
+        "smc-hil: cannot open socketcan bus vcan_absent9: "),
     "hil: simulated drives refused on a real bus": (
         ["hil", "--config", "hil_configs/examples/cia402-two-drives.toml"],
         "socketcan 'can0' is a real bus and `hil` would put simulated drives on it"),

@@ -508,6 +508,7 @@ def run(args: argparse.Namespace) -> int:
     check_plant(scenario)
     n_cycles = cycle_count(cfg, scenario)
     metadata = scenario_metadata(scenario)  # contradictory bounds are refused before any output
+    _check_bus_opens(cfg["bus"])
     out = prepare_out_dir(args.out)
     run_ = HilRun(cfg, out, n_cycles, metadata, monitor=args.monitor)
     status = run_.run()
@@ -518,6 +519,14 @@ def run(args: argparse.Namespace) -> int:
         why = "; ".join(outcome.get("reasons") or []) or "see the process logs"
         print(f"smc-hil: hil: {exit_codes.NAMES[status]}: {why}", file=sys.stderr)
     return status
+
+
+def _check_bus_opens(bus_cfg: dict) -> None:
+    """Open and close a bus that exists without ``hil`` (socketcan, hardware) once before
+    anything is written: a missing vcan0 or driver is a user error with nothing on disk (the
+    trace file is created before the run opens its own bus). The embedded bus is ``hil``'s own."""
+    if bus_cfg["transport"] != "embedded":
+        open_transport(bus_cfg).close()
 
 
 def scenario_metadata(scenario) -> dict:
