@@ -576,11 +576,11 @@ class MonitorChild:
         self.url = f"http://{LOOPBACK}:{port}/"
 
     @classmethod
-    def start(cls, cfg: dict, out: Path) -> "MonitorChild":
+    def start(cls, run_toml: Path, out: Path) -> "MonitorChild":
         from bridge.hil.hil_config import child_args
         from bridge.can.transport import free_port
         port = free_port(LOOPBACK)
-        cmd = [sys.executable, "-m", "smc_hil.cli", "monitor", *child_args(cfg),
+        cmd = [sys.executable, "-m", "smc_hil.cli", "monitor", *child_args(run_toml),
                "--port", str(port)]
         with open(out / "monitor.log", "wb") as log:
             proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
@@ -638,14 +638,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge.hil.hil_config import load_hil_config, scenario_overrides
+    from bridge.hil.hil_config import load_hil_config, load_run_scenario
     from bridge.can.transport import open_transport
-    from controller.scenario import load_scenario
 
     if not 0 <= args.port <= 65535:
         raise UserError(f"--port {args.port}: allowed 0 (pick one) to 65535")
     cfg = load_hil_config(args.config, args.set)
-    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
+    scenario = load_run_scenario(cfg)
     settings = monitor_settings(cfg)
     monitor = Monitor(cfg, scenario)
     stop = threading.Event()

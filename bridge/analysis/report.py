@@ -67,13 +67,17 @@ class Run:
         return "config" in self.metrics
 
     def _resolve(self) -> None:
-        from bridge.hil.hil_config import load_hil_config, scenario_overrides
+        from bridge.hil.hil_config import load_hil_config, load_run_scenario
+        from bridge.hil.run_config import RUN_CONFIG
         from controller.scenario import load_scenario
         m = self.metrics
-        if self.is_hil:
+        if self.is_hil and (self.dir / RUN_CONFIG).is_file():  # the run's exact config
+            self.cfg = load_hil_config(self.dir / RUN_CONFIG)
+            self.scenario = load_run_scenario(self.cfg)
+        elif self.is_hil:  # a run folder from before run.toml: resolved again from metrics.json
             self.cfg = load_hil_config(_existing(m["config"]), m.get("config_overrides", []),
                                        m.get("duration_s"))
-            self.scenario = load_scenario(self.cfg["run"]["scenario"], scenario_overrides(self.cfg))
+            self.scenario = load_run_scenario(self.cfg)
         elif "scenario_file" in m:
             self.scenario = load_scenario(_existing(m["scenario_file"]), m.get("overrides", []))
         else:

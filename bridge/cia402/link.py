@@ -39,12 +39,14 @@ SYNC_MARGIN = 2000
 
 
 def n_cycles(cfg: dict) -> int:
-    """Cycles of the run (:func:`bridge.hil.hil_config.cycle_count` of the config's scenario):
-    the link is built from the config alone (``make_plant_link``), so it loads the scenario."""
-    from bridge.hil.hil_config import cycle_count, scenario_overrides
-    from controller.scenario import load_scenario
+    """Cycles of the run (:func:`bridge.hil.hil_config.cycle_count`): the link is built from
+    the config alone (``make_plant_link``); a run.toml fixes run.duration_s, a user's config
+    may leave it to the scenario, which is then loaded."""
+    from bridge.hil.hil_config import cycle_count, load_run_scenario
 
-    return cycle_count(cfg, load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg)))
+    if "duration_s" in cfg["run"]:
+        return round(cfg["run"]["duration_s"] * cfg["timing"]["rate_hz"])
+    return cycle_count(cfg, load_run_scenario(cfg))
 
 
 class Cia402PlantLink:

@@ -26,6 +26,7 @@ from smc_hil.errors import ConfigError
 from bridge.cia402.schema import SECTIONS as CIA402_SECTIONS, validate as validate_cia402
 from bridge.can.transport import TRANSPORTS, check_bus
 from bridge.can.bus_faults import FAULTS, check_faults
+from bridge.hil.run_config import ControllerInterface
 
 DEFAULT_CONFIG = CONFIG_DIR / "default.toml"
 
@@ -150,7 +151,9 @@ def load_hil_config(path: str | Path | None = None, overrides: Iterable[str] = (
     """
     source = str(path or DEFAULT_CONFIG)
     hil_items, scenario_items = split_overrides(overrides)
-    data = apply_overrides(load_toml(source), hil_items, SCHEMA)
+    raw = load_toml(source)
+    interface = raw.pop("interface", None)  # a run.toml's [interface]: bridge/hil/run_config.py
+    data = apply_overrides(raw, hil_items, SCHEMA)
     if duration_s is not None:  # checked here so that an error names the flag, not the file
         field = lookup_field(SCHEMA, "run.duration_s")
         data.setdefault("run", {})["duration_s"] = check_value(duration_s, field, "--duration",
@@ -167,7 +170,50 @@ def load_hil_config(path: str | Path | None = None, overrides: Iterable[str] = (
     cfg["_source"] = source
     cfg["_scenario_overrides"] = scenario_items
     cfg["_hil_overrides"] = hil_items
+    if interface is not None:
+        cfg["interface"] = ControllerInterface.from_table(interface, source).to_table()
     return cfg
+
+
+def scenario_ref(cfg: dict) -> str:
+    """``run.scenario`` resolved: a relative ``.toml`` path next to the config file (a run
+    folder's scenario.toml) is taken from there; anything else as given (a name or a path)."""
+    ref = cfg["run"]["scenario"]
+    beside = Path(cfg["_source"]).parent / ref
+    if ref.endswith(".toml") and not Path(ref).is_absolute() and beside.is_file():
+        return str(beside)
+    return ref
+
+
+def load_run_scenario(cfg: dict):
+    """The scenario of a resolved config (rate and duration from the config)."""
+    from controller.scenario import load_scenario
+
+    return load_scenario(scenario_ref(cfg), scenario_overrides(cfg))
+
+
+def derive_interface(cfg: dict, scenario: Any) -> ControllerInterface:
+    """The interface of the scenario's controller, built once in the parent; a config that
+    states another [interface] (an edited run.toml) is refused, naming both."""
+    from controller.scenario import make_controller
+
+    derived = ControllerInterface.of(make_controller(scenario))
+    if "interface" in cfg and cfg["interface"] != derived.to_table():
+        raise ConfigError(cfg["_source"], "interface", f"value {cfg['interface']!r} does not "
+                          "match the scenario's controller", str(derived.to_table()))
+    return derived
+
+
+def controller_interface(cfg: dict, scenario: Any = None,
+                         controller: Any = None) -> ControllerInterface:
+    """What the run's controller measures and commands and its u(0): from the config's
+    [interface] (a run.toml), else from ``controller``, else from a controller of ``scenario``."""
+    if "interface" in cfg:
+        return ControllerInterface.from_table(cfg["interface"], cfg["_source"])
+    if controller is None:
+        from controller.scenario import make_controller
+        controller = make_controller(scenario if scenario is not None else load_run_scenario(cfg))
+    return ControllerInterface.of(controller)
 
 
 def scenario_overrides(cfg: dict) -> list[str]:
@@ -185,15 +231,10 @@ def cycle_count(cfg: dict, scenario: Any) -> int:
     return round(scenario.run["duration_s"] * cfg["timing"]["rate_hz"])
 
 
-def child_args(cfg: dict) -> list[str]:
-    """Command-line arguments that make a child process resolve the same config as ``cfg``."""
-    args = ["--config", cfg["_source"]]
-    items = cfg["_hil_overrides"] + cfg["_scenario_overrides"] + [f"bus.port={cfg['bus']['port']}"]
-    if "duration_s" in cfg["run"]:
-        items.append(f"run.duration_s={cfg['run']['duration_s']!r}")
-    for item in items:
-        args += ["--set", item]
-    return args
+def child_args(run_toml: str | Path) -> list[str]:
+    """Command-line arguments that hand a child process the run's resolved config: the run
+    folder's run.toml, nothing else (bridge/hil/run_config.py)."""
+    return ["--config", str(run_toml)]
 
 
 def add_run_arguments(parser: argparse.ArgumentParser, out_help: str,
@@ -212,7 +253,5 @@ def add_run_arguments(parser: argparse.ArgumentParser, out_help: str,
 
 def load_run(args: argparse.Namespace) -> tuple[dict, Any]:
     """The checked HIL config and its scenario (rate and duration from the config)."""
-    from controller.scenario import load_scenario
-
     cfg = load_hil_config(args.config, args.set, args.duration)
-    return cfg, load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
+    return cfg, load_run_scenario(cfg)

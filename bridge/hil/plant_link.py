@@ -231,9 +231,7 @@ class DbcPlantLink:
 
 def _initial_command(cfg: dict) -> dict[str, float]:
     """u(0) of the run's controller: the link is built from the config alone
-    (``make_plant_link``), so it loads the scenario as the plant process does."""
-    from bridge.hil.hil_config import scenario_overrides
-    from controller.scenario import load_scenario, make_controller
+    (``make_plant_link``): run.toml's [interface], else the scenario's controller."""
+    from bridge.hil.hil_config import controller_interface
 
-    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
-    return make_controller(scenario).initial_command()
+    return dict(controller_interface(cfg).initial_command)

@@ -41,7 +41,7 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 from bridge.can import codec as cc
-from bridge.hil.hil_config import add_run_arguments, cycle_count, load_run
+from bridge.hil.hil_config import add_run_arguments, controller_interface, cycle_count, load_run
 from bridge.hil.cycle_engine import CycleEngine, RealtimeSettings, RowRing, apply_settings
 from bridge.hil.lifecycle import (DurationLog, EventLog, Lifecycle, RowLog, StopFlag, percentiles_us,
                               write_json)
@@ -413,14 +413,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from controller.scenario import make_controller
-
     cfg, scenario = load_run(args)
-    ctrl = make_controller(scenario)
+    iface = controller_interface(cfg, scenario)  # run.toml's [interface]: no controller built
     n_cycles = cycle_count(cfg, scenario)
     with make_plant(scenario) as plant, open_side_transport(cfg, "plant") as bus:
-        loop = PlantLoop(cfg, plant, bus, prepare_out_dir(args.out), ctrl.measurement_names,
-                         ctrl.command_names, ctrl.initial_command(), n_cycles)
+        loop = PlantLoop(cfg, plant, bus, prepare_out_dir(args.out), iface.measurement_names,
+                         iface.command_names, dict(iface.initial_command), n_cycles)
         return loop.run()
 
 

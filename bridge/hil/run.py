@@ -31,7 +31,7 @@ from tqdm import tqdm
 from bridge.can import codec as cc
 from bridge.can.e2e import COUNTER_MOD
 from bridge.hil.hil_config import (PROTOCOLS, add_run_arguments, child_args, controller_interface,
-                                   cycle_count, load_run, load_run_scenario)
+                                   cycle_count, derive_interface, load_run, load_run_scenario)
 from bridge.hil.run_config import ControllerInterface, write_run_files
 from bridge.hil.cycle_engine import set_realtime_priority
 from bridge.hil.lifecycle import write_json
@@ -519,7 +519,7 @@ def run(args: argparse.Namespace) -> int:
     _check_bus_opens(cfg["bus"])
     out = prepare_out_dir(args.out)
     run_ = HilRun(cfg, out, n_cycles, metadata, monitor=args.monitor, scenario=scenario,
-                  interface=controller_interface(cfg, scenario))
+                  interface=derive_interface(cfg, scenario))
     status = run_.run()
     report_failures(out)
     print_summary(out)

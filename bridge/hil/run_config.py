@@ -1,0 +1,204 @@
+"""The resolved run config: checked once in the parent, written once into the run folder.
+
+``smc-hil hil`` resolves its HIL config (TOML plus ``--set`` and ``--duration``) and the
+scenario once, then writes the exact config of the run into the run folder:
+
+- ``DIR/scenario.toml`` -- the scenario as checked, with every override applied;
+- ``DIR/run.toml`` -- the HIL config as checked, ``run.scenario = "scenario.toml"``,
+  ``run.duration_s``, the embedded bus's port, and ``[interface]``: what the controller measures
+  and commands and its initial command u(0).
+
+Each child process is handed that one file (``--config DIR/run.toml``): it never re-parses the
+parent's flags and never builds a controller only to learn signal names. The same file makes a
+run reproducible: ``smc-hil hil --config runs/x/run.toml --out runs/y``.
+
+The typed, frozen views (:class:`Timing`, :class:`Watchdog`, :class:`ControllerInterface`,
+:class:`RunConfig`) are what code reads instead of string lookups into the checked dict.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any, Mapping
+
+import tomli_w
+
+from smc_hil.errors import ConfigError
+
+#: File names inside a run folder.
+RUN_CONFIG = "run.toml"
+RUN_SCENARIO = "scenario.toml"
+#: Deadline misses allowed per cycle when ``timing.max_miss_fraction`` is absent.
+DEFAULT_MAX_MISS_FRACTION = 0.001
+#: Tables of the checked dict that are not written to run.toml (resolved elsewhere).
+_PRIVATE_PREFIX = "_"
+
+
+@dataclass(frozen=True)
+class Timing:
+    """``[timing]``: the cycle of the run. ``rate_hz`` [Hz]; ``period_s`` = 1 / rate_hz [s]."""
+
+    mode: str
+    rate_hz: float
+    lockstep_timeout_s: float
+    spin_s: float
+    command_max_age_cycles: int = 0
+    realtime_priority: int = 0
+    late_after_s: float | None = None
+    max_miss_fraction: float = DEFAULT_MAX_MISS_FRACTION
+
+    @property
+    def period_s(self) -> float:
+        """The control and bus period [s]."""
+        return 1.0 / self.rate_hz
+
+    @property
+    def realtime(self) -> bool:
+        return self.mode == "realtime"
+
+    @classmethod
+    def from_table(cls, t: Mapping[str, Any]) -> Timing:
+        return cls(mode=t["mode"], rate_hz=float(t["rate_hz"]),
+                   lockstep_timeout_s=float(t["lockstep_timeout_s"]), spin_s=float(t["spin_s"]),
+                   command_max_age_cycles=int(t.get("command_max_age_cycles", 0)),
+                   realtime_priority=int(t.get("realtime_priority", 0)),
+                   late_after_s=t.get("late_after_s"),
+                   max_miss_fraction=float(t.get("max_miss_fraction",
+                                                 DEFAULT_MAX_MISS_FRACTION)))
+
+
+@dataclass(frozen=True)
+class Watchdog:
+    """``[watchdog]``: the plant's command watchdog and the controller's measurement watchdog
+    [cycles], and what the plant does when its watchdog trips (``zero`` | ``hold``)."""
+
+    command_cycles: int
+    safe_action: str
+    measurement_cycles: int
+
+    @classmethod
+    def from_table(cls, t: Mapping[str, Any]) -> Watchdog:
+        return cls(int(t["command_cycles"]), t["safe_action"], int(t["measurement_cycles"]))
+
+
+@dataclass(frozen=True)
+class ControllerInterface:
+    """What the run's controller measures and commands, and u(0), applied before the first
+    measurement (names as in ``controller/``; u(0) in the command's SI unit, e.g. [N])."""
+
+    measurement_names: tuple[str, ...]
+    command_names: tuple[str, ...]
+    initial_command: Mapping[str, float] = field(default_factory=dict)
+
+    @classmethod
+    def of(cls, controller: Any) -> ControllerInterface:
+        """The interface of a controller object (``controller.scenario.make_controller``)."""
+        return cls(tuple(controller.measurement_names), tuple(controller.command_names),
+                   MappingProxyType({k: float(v) for k, v in
+                                     controller.initial_command().items()}))
+
+    @classmethod
+    def from_table(cls, t: Any, source: str) -> ControllerInterface:
+        """``[interface]`` of a run.toml; a malformed table is a ConfigError naming the key."""
+        if not isinstance(t, Mapping):
+            raise ConfigError(source, "interface", "must be a table",
+                              "measurement_names, command_names, initial_command")
+        names = {}
+        for key in ("measurement_names", "command_names"):
+            value = t.get(key)
+            if not isinstance(value, list) or not value \
+                    or not all(isinstance(n, str) and n for n in value):
+                raise ConfigError(source, f"interface.{key}", f"value {value!r} is not allowed",
+                                  "a non-empty list of signal names")
+            names[key] = tuple(value)
+        u0 = t.get("initial_command")
+        if not isinstance(u0, Mapping) or set(u0) != set(names["command_names"]) \
+                or not all(isinstance(v, (int, float)) and math.isfinite(v)
+                           for v in u0.values()):
+            raise ConfigError(source, "interface.initial_command", f"value {u0!r} is not allowed",
+                              "a table of a finite number per command name "
+                              f"({', '.join(names['command_names'])})")
+        extra = set(t) - {"measurement_names", "command_names", "initial_command"}
+        if extra:
+            raise ConfigError(source, f"interface.{sorted(extra)[0]}", "unknown key",
+                              "measurement_names, command_names, initial_command")
+        return cls(names["measurement_names"], names["command_names"],
+                   MappingProxyType({k: float(v) for k, v in u0.items()}))
+
+    def to_table(self) -> dict[str, Any]:
+        return {"measurement_names": list(self.measurement_names),
+                "command_names": list(self.command_names),
+                "initial_command": dict(self.initial_command)}
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """The typed view of a resolved HIL config (``bridge.hil.hil_config.load_hil_config``).
+
+    ``source`` is the file it came from, ``dbc_path`` the DBC resolved under hil_configs/,
+    ``duration_s`` [s] the run's duration when the config fixes it (run.toml always does).
+    """
+
+    source: str
+    dbc_path: str
+    protocol: str
+    transport: str
+    timing: Timing
+    watchdog: Watchdog
+    interface: ControllerInterface | None
+    duration_s: float | None
+
+    @classmethod
+    def of(cls, cfg: Mapping[str, Any]) -> RunConfig:
+        iface = cfg.get("interface")
+        return cls(source=cfg["_source"], dbc_path=cfg["_dbc_path"],
+                   protocol=cfg["bus"]["protocol"], transport=cfg["bus"]["transport"],
+                   timing=Timing.from_table(cfg["timing"]),
+                   watchdog=Watchdog.from_table(cfg["watchdog"]),
+                   interface=iface if isinstance(iface, ControllerInterface) else None,
+                   duration_s=cfg["run"].get("duration_s"))
+
+    @property
+    def n_cycles(self) -> int:
+        """Cycles of the run: duration [s] times rate [Hz] (needs ``duration_s``)."""
+        if self.duration_s is None:
+            raise ValueError(f"{self.source}: run.duration_s is not resolved")
+        return round(self.duration_s * self.timing.rate_hz)
+
+
+def scenario_table(scenario: Any) -> dict[str, Any]:
+    """The checked data of a scenario as TOML tables, every relative path made absolute
+    (the file is written into the run folder, away from the original)."""
+    data = {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in scenario.data.items()}
+    fmu_file = scenario.plant_fmu_file()
+    if fmu_file is not None:
+        data["plant_fmu"] = {**data["plant_fmu"], "path": str(Path(fmu_file).resolve())}
+    return data
+
+
+def run_tables(cfg: Mapping[str, Any], interface: ControllerInterface,
+               duration_s: float) -> dict[str, Any]:
+    """The public tables of a resolved config, as written to run.toml."""
+    tables = {k: v for k, v in cfg.items()
+              if not k.startswith(_PRIVATE_PREFIX) and k != "interface"}
+    tables["run"] = {**tables.get("run", {}), "scenario": RUN_SCENARIO, "duration_s": duration_s}
+    tables["interface"] = interface.to_table()
+    return tables
+
+
+def write_run_files(cfg: Mapping[str, Any], scenario: Any, interface: ControllerInterface,
+                    out: Path) -> Path:
+    """Write DIR/scenario.toml and DIR/run.toml (see the module doc); returns run.toml's path."""
+    header = (f"# The exact config of this run, resolved by smc-hil from {cfg['_source']}\n"
+              f"# (overrides: {' '.join(cfg.get('_hil_overrides', []) + cfg.get('_scenario_overrides', [])) or 'none'}).\n"
+              "# Rerun it: smc-hil hil --config THIS_FILE --out DIR\n")
+    (out / RUN_SCENARIO).write_text(f"# The scenario of this run, every override applied "
+                                    f"(from {scenario.source}).\n"
+                                    + tomli_w.dumps(scenario_table(scenario)))
+    path = out / RUN_CONFIG
+    path.write_text(header + tomli_w.dumps(run_tables(cfg, interface,
+                                                      scenario.run["duration_s"])))
+    return path
