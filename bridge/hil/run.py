@@ -30,7 +30,9 @@ from tqdm import tqdm
 
 from bridge.can import codec as cc
 from bridge.can.e2e import COUNTER_MOD
-from bridge.hil.hil_config import PROTOCOLS, add_run_arguments, child_args, cycle_count, load_run
+from bridge.hil.hil_config import (PROTOCOLS, add_run_arguments, child_args, controller_interface,
+                                   cycle_count, derive_interface, load_run, load_run_scenario)
+from bridge.hil.run_config import ControllerInterface, write_run_files
 from bridge.hil.cycle_engine import set_realtime_priority
 from bridge.hil.lifecycle import write_json
 from bridge.can.transport import EmbeddedServer, is_real_bus, open_transport
@@ -169,8 +171,12 @@ class HilRun:
     """One HIL run into ``out``; :meth:`run` returns the exit status."""
 
     def __init__(self, cfg: dict, out: Path, n_cycles: int, metadata: dict | None = None,
-                 monitor: bool = False) -> None:
+                 monitor: bool = False, scenario=None,
+                 interface: ControllerInterface | None = None) -> None:
         self.cfg, self.out, self.n_cycles = cfg, out, n_cycles
+        self.scenario = scenario if scenario is not None else load_run_scenario(cfg)
+        self.interface = interface or controller_interface(cfg, self.scenario)
+        self.run_toml: Path | None = None  # DIR/run.toml, every child's one config file
         self.metadata = metadata or {}
         self.state = HilState.INIT
         self.children: dict[str, subprocess.Popen] = {}
@@ -194,9 +200,11 @@ class HilRun:
                 if self.cfg["timing"]["mode"] == "realtime":  # before any client connects
                     set_realtime_priority(self.cfg["timing"].get("realtime_priority", 0),
                                           self.server.proc.pid)
+            # the exact config of the run, once the bus is known: what each child is handed
+            self.run_toml = write_run_files(self.cfg, self.scenario, self.interface, self.out)
             if self.monitor:  # its own process, a passive listener: `smc-hil monitor`
                 from bridge.analysis.monitor import MonitorChild
-                self.monitor_child = MonitorChild.start(self.cfg, self.out)
+                self.monitor_child = MonitorChild.start(self.run_toml, self.out)
                 print(f"smc-hil: hil: live monitor at {self.monitor_child.url}", file=sys.stderr)
             status = self._run_with_monitor()
         finally:
@@ -209,7 +217,7 @@ class HilRun:
                 signal.signal(s, handler)
             _remove_orphan_fmus()
         self.state = HilState.COLLECTING
-        metrics = collect(self.out, self.cfg, self.bus_cycles, self.metadata)
+        metrics = collect(self.out, self.cfg, self.bus_cycles, self.metadata, self.scenario)
         self.state = HilState.DONE
         if self.signalled:
             return 128 + signal.Signals[self.signalled].value
@@ -234,7 +242,7 @@ class HilRun:
             self.bus_cycles = monitor.last_k
 
     def _start(self, role: str, module: str) -> None:
-        cmd = [sys.executable, "-m", "smc_hil.cli", subcommand_of(module), *child_args(self.cfg),
+        cmd = [sys.executable, "-m", "smc_hil.cli", subcommand_of(module), *child_args(self.run_toml),
                "--out", str(self.out)]
         with open(self.out / f"{role}.log", "wb") as log:
             self.children[role] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
@@ -352,7 +360,7 @@ def _read_rows(path: Path) -> list[dict[str, float]]:
 
 
 def collect(out: Path, cfg: dict, bus_cycles: int | None = None,
-            run_metadata: dict | None = None) -> dict:
+            run_metadata: dict | None = None, scenario=None) -> dict:
     """Write DIR/result.csv, DIR/metrics.json (simulate's keys plus ``timing``), DIR/figures/.
 
     The rows are merged by the protocol's :class:`RunView`; ``bus_cycles`` is the last plant
@@ -372,20 +380,20 @@ def collect(out: Path, cfg: dict, bus_cycles: int | None = None,
     metadata["timing"]["bus_cycles"] = bus_cycles
     plant, ctrl = _stats(out / "plant_stats.json"), _stats(out / "controller_stats.json")
     metadata.update(view.report(plant, ctrl))
-    metadata["outcome"] = run_outcome(series, cfg, plant, ctrl, metadata["timing"]).as_dict()
+    metadata["outcome"] = run_outcome(series, cfg, plant, ctrl, metadata["timing"],
+                                      scenario).as_dict()
     if "time" not in series:
         write_json(out / "metrics.json", metadata)
         return metadata
     return write_results(out, series, metadata, columns=["time"])
 
 
-def run_outcome(series: dict, cfg: dict, plant: dict, ctrl: dict, timing: dict):
+def run_outcome(series: dict, cfg: dict, plant: dict, ctrl: dict, timing: dict, scenario=None):
     """The run's :class:`bridge.hil.outcome.RunOutcome` from the children's stats (both protocols)."""
-    from bridge.hil.hil_config import scenario_overrides
     from bridge.hil.outcome import DEFAULT_MAX_MISS_FRACTION, Deadlines, judge
-    from controller.scenario import load_scenario
 
-    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
+    if scenario is None:
+        scenario = load_run_scenario(cfg)
     safe = [f"{side}: {why}" for side, why in (("controller", ctrl.get("stop_reason")),
                                                ("plant", plant.get("safe_reason"))) if why]
     planned, ran = plant.get("cycles_planned"), plant.get("cycles")
@@ -510,7 +518,8 @@ def run(args: argparse.Namespace) -> int:
     metadata = scenario_metadata(scenario)  # contradictory bounds are refused before any output
     _check_bus_opens(cfg["bus"])
     out = prepare_out_dir(args.out)
-    run_ = HilRun(cfg, out, n_cycles, metadata, monitor=args.monitor)
+    run_ = HilRun(cfg, out, n_cycles, metadata, monitor=args.monitor, scenario=scenario,
+                  interface=derive_interface(cfg, scenario))
     status = run_.run()
     report_failures(out)
     print_summary(out)
