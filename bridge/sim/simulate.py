@@ -5,6 +5,15 @@ the controller computes u_k, the plant applies u_k over [t_k, t_{k+1}) (zero-ord
 steps. Row k of the result holds t_k, the plant outputs at t_k, u_k and the controller signals
 after step k. Optional hooks pass measurements and commands through a quantizer (the CAN
 codec's), so that a lockstep HIL run can equal this loop sample by sample.
+
+Coupling (``COUPLINGS``): ``sequential`` is the order above (controller, then plant: a
+Gauss-Seidel step). ``parallel`` is the Jacobi step of co-simulation masters (libcosim, FMPy's
+SSP simulation and container FMU): plant and controller step at once from the values of the
+last exchange, so the plant applies over [t_k, t_k+1) the command u_{k-1} computed from
+y(t_k-1) (u_{-1} = the initial command) -- one control period more delay, the timing of a
+realtime HIL run without jitter. Row k then holds the command that acted over [t_k, t_k+1)
+(u_{k-1}) and the controller signals computed from y(t_k); a measured command (the adaptive
+law's u2) is, in both couplings, the one that acted over [t_k-1, t_k).
 """
 
 from __future__ import annotations
@@ -33,6 +42,8 @@ CSV_ORDER = {
               "stuck", "friction"),
     "drive": ("time", "x1", "x1_ref", "x2", "u", "s", "stuck", "friction"),
 }
+#: How plant and controller are stepped (module text): controller-then-plant, or Jacobi.
+COUPLINGS = ("sequential", "parallel")
 #: Progress-bar refresh interval [steps]: updating every step would cost more than the loop.
 _PROGRESS_EVERY = 2000
 
@@ -51,11 +62,19 @@ class ClosedLoop:
         applies over [t_k, t_k+1): ``exchange(k, meas, control) -> cmd`` (``control(meas)``
         steps the controller) and ``stats() -> dict`` (metadata ``channel``). None: direct.
     fmu_path : the plant ``.fmu`` to load (default: the cached build of ``fmu_src.build``).
+    coupling : ``"sequential"`` (default) or ``"parallel"`` (``COUPLINGS``, module text).
     """
 
     def __init__(self, scenario, kind: str | None = None, quantize_meas: Hook | None = None,
-                 quantize_cmd: Hook | None = None, channel=None, fmu_path=None) -> None:
+                 quantize_cmd: Hook | None = None, channel=None, fmu_path=None,
+                 coupling: str = "sequential") -> None:
         from controller.scenario import make_controller
+        if coupling not in COUPLINGS:
+            raise UserError(f"coupling: {coupling!r} is not allowed (allowed: {', '.join(COUPLINGS)})")
+        if coupling == "parallel" and channel is not None:
+            # a channel decides itself which command acts when: the two would stack delays
+            raise UserError("coupling 'parallel' cannot be combined with a bus channel ([faults])")
+        self.coupling = coupling
         self.scenario = scenario
         self.kind = kind or scenario.run["controller"]
         self.controller = make_controller(scenario, self.kind)
@@ -97,6 +116,8 @@ class ClosedLoop:
         applied = dict(ctl.initial_command())
         plant.set_inputs(applied)            # u(0-) acts at t0: y(t0) reflects it (feedthrough)
         y = plant.outputs()
+        parallel = self.coupling == "parallel"
+        pending = dict(applied)              # parallel: the command of the last exchange
         for k in range(n_steps + 1):
             t = k * dt                           # t0 + k dt, never accumulated
             meas = {n: (y[n] if n in y else applied[n]) for n in meas_names}
@@ -110,6 +131,8 @@ class ClosedLoop:
                 cmd = qc(cmd)
             if self.safety and self._unsafe(k, t, y, cmd):
                 break
+            if parallel:                         # u_k acts one period later (Jacobi step)
+                cmd, pending = pending, cmd
             applied.update(cmd)
             sig = ctl.signals()
             col_t[k] = t
@@ -156,7 +179,7 @@ class ClosedLoop:
                 "fmi_version": sc.run["fmi_version"], "plant_model": sc.model,
                 "plant_fmu": sc.plant_fmu["path"] if sc.plant_fmu else None, "steps": self.steps,
                 "completed_rows": self.n, "wall_time_s": round(self.wall_time_s, 3),
-                "safety_stop": self.safety_stop,
+                "safety_stop": self.safety_stop, "coupling": self.coupling,
                 "V_M_per_step_bound": _vm_per_step(sc, self.kind, self.dt)}
         meta.update(conditions_summary(sc))
         meta.update(linear_summary(sc, self.kind))
@@ -192,9 +215,10 @@ def _vm_per_step(scenario, kind: str, dt: float) -> dict | None:
 
 
 def simulate(scenario, kind: str | None = None, quantize_meas: Hook | None = None,
-             quantize_cmd: Hook | None = None, progress: bool = False) -> tuple[dict, dict]:
+             quantize_cmd: Hook | None = None, progress: bool = False,
+             coupling: str = "sequential") -> tuple[dict, dict]:
     """Run the closed loop of ``scenario``; return (series dict of numpy arrays, metadata)."""
-    loop = ClosedLoop(scenario, kind, quantize_meas, quantize_cmd)
+    loop = ClosedLoop(scenario, kind, quantize_meas, quantize_cmd, coupling=coupling)
     loop.run(progress)
     return loop.valid_series(), loop.metadata()
 
@@ -217,7 +241,10 @@ examples:
       --set reference.kind=reversing --out runs/coupled     # the coupling the paper removes
 writes DIR/result.csv (time series), DIR/metrics.json (convergence, conditions on V_M),
 DIR/figures/{q1_lambda,controls,sliding}.png. Timing: row k holds t_k, the plant outputs at t_k
-and the command u_k applied over [t_k, t_k+1).
+and the command applied over [t_k, t_k+1): u_k with --coupling sequential (the default: the
+controller, then the plant), u_{k-1} with --coupling parallel (the Jacobi step of co-simulation
+masters such as libcosim and FMPy's SSP simulation: one control period more delay; it equals
+`smc-hil export-ssp` run there).
 """
 
 
@@ -235,6 +262,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="override a scenario value, e.g. --set suboptimal.V_M1=80 (repeatable)")
     parser.add_argument("--out", required=True, metavar="DIR",
                         help="output folder: result.csv, metrics.json, figures/")
+    parser.add_argument("--coupling", choices=COUPLINGS, default="sequential",
+                        help="sequential: controller then plant, u_k acts over [t_k, t_k+1) "
+                        "(default); parallel: both step from the last exchange, u_k acts over "
+                        "[t_k+1, t_k+2) (co-simulation masters, SSP)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
@@ -258,7 +289,7 @@ def run(args: argparse.Namespace) -> int:
     if kind not in CONTROLLER_KINDS:
         raise UserError(f"--controller: unknown controller {kind!r} "
                         f"(allowed: {', '.join(CONTROLLER_KINDS)})")
-    loop = ClosedLoop(scenario, kind)
+    loop = ClosedLoop(scenario, kind, coupling=args.coupling)
     check_plant(scenario)
     loop.metadata()  # the convergence conditions: contradictory bounds are refused here
     out = prepare_out_dir(args.out)

@@ -1,0 +1,90 @@
+"""``simulate --coupling``: the controller-then-plant step and the Jacobi step of co-simulation
+masters, each against a plain restatement of its timing (module text of bridge/sim/simulate.py).
+
+The reference loop below is written from the definitions, not from ClosedLoop: y(t_k) is
+measured, u_k computed; sequential applies u_k over [t_k, t_k+1), parallel applies u_{k-1}
+(u_{-1} = the initial command); a measured command (u2 of the adaptive law) is the one that
+acted over [t_k-1, t_k). Equality is bit for bit: the same arithmetic in the same order.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from bridge.sim.plant_map import open_plant
+from bridge.sim.simulate import ClosedLoop
+from controller.scenario import load_scenario, make_controller
+from smc_hil.cli import main
+
+SHORT = ["scenario.duration_s=0.3", "scenario.rate_hz=1000"]
+
+
+def reference_loop(scenario, coupling: str) -> dict[str, list[float]]:
+    """The closed loop from the definitions; columns time, outputs, the acting command, s."""
+    ctl = make_controller(scenario)
+    dt = 1.0 / scenario.run["rate_hz"]
+    n = int(round(scenario.run["duration_s"] * scenario.run["rate_hz"]))
+    acted = dict(ctl.initial_command())          # acted over [t_-1, t_0)
+    computed_last = dict(acted)
+    rows: dict[str, list[float]] = {}
+    with open_plant(scenario) as plant:
+        plant.initialize(0.0)
+        plant.set_inputs(acted)
+        y = plant.outputs()
+        for k in range(n + 1):
+            meas = {m: y[m] if m in y else acted[m] for m in ctl.measurement_names}
+            computed = ctl.step(k * dt, meas, dt)
+            acting = computed if coupling == "sequential" else computed_last
+            computed_last = computed
+            row = {"time": k * dt, **{c: y[c] for c in ctl.measurement_names if c in y},
+                   **acting, **ctl.signals()}
+            for key, value in row.items():
+                rows.setdefault(key, []).append(value)
+            if k < n:
+                y = plant.step(k * dt, dt, acting)
+            acted = dict(acting)
+    return rows
+
+
+@pytest.mark.parametrize("coupling", ["sequential", "parallel"])
+@pytest.mark.parametrize("name", ["cartesian", "cartesian-adaptive", "friction-1dof"])
+def test_closed_loop_equals_the_definition(name: str, coupling: str) -> None:
+    sc = load_scenario(name, SHORT)
+    series = ClosedLoop(sc, coupling=coupling).run()
+    ref = reference_loop(sc, coupling)
+    for column, values in ref.items():
+        np.testing.assert_array_equal(series[column], np.array(values), err_msg=column)
+
+
+def test_parallel_acts_one_period_later() -> None:
+    """Row 0 of parallel applies u(0); row 1 applies the u_0 that sequential computed (and
+    applied) at row 0 from the same y(t_0)."""
+    sc = load_scenario("cartesian", SHORT)
+    seq = ClosedLoop(sc).run()
+    par = ClosedLoop(sc, coupling="parallel").run()
+    u0 = make_controller(sc).initial_command()
+    assert (par["u1"][0], par["u2"][0]) == (u0["u1"], u0["u2"])
+    assert par["u1"][1] == seq["u1"][0] and par["u2"][1] == seq["u2"][0]
+    assert not np.array_equal(par["q1"], seq["q1"])  # the delay changes the trajectory
+
+
+def test_parallel_refuses_a_bus_channel() -> None:
+    from smc_hil.errors import UserError
+    with pytest.raises(UserError, match="parallel"):
+        ClosedLoop(load_scenario("cartesian", SHORT), coupling="parallel", channel=object())
+
+
+def test_cli_coupling_recorded_and_checked(tmp_path, capsys) -> None:
+    out = tmp_path / "run"
+    assert main(["simulate", "--scenario", "cartesian", "--duration", "0.05", "--rate", "1000",
+                 "--coupling", "parallel", "--no-progress", "--out", str(out)]) in (0, 6)
+    assert json.loads((out / "metrics.json").read_text())["coupling"] == "parallel"
+    capsys.readouterr()
+    assert main(["simulate", "--scenario", "cartesian", "--coupling", "jacobi",
+                 "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--coupling" in err[0] and "parallel" in err[0]
+    assert not (tmp_path / "x").exists()
