@@ -68,8 +68,9 @@ def test_codec_counts_rejects_by_reason(codec):
     assert codec.decode(msg, expected=5) is None
     msg.data[4] ^= 1
     assert codec.decode(msg) is None
-    assert codec.rejected() == {"corrupted": 1, "repeated": 1, "stale": 0,
-                                "out_of_sequence": 0, "unknown": 0, "incomplete": 0}
+    assert codec.rejected() == {"corrupted": 1, "repeated": 1, "masquerade": 0, "stale": 0,
+                                "out_of_sequence": 0, "unknown": 0, "incomplete": 0,
+                                "out_of_range": 0}
 
 
 def test_short_frame_is_corrupted(codec):
@@ -121,7 +122,8 @@ def test_half_window_splits_lost_frames_from_late_ones(rx, counter, reason):
 def test_rejects_of_one_reason_accumulate(rx):
     for counter in (7, 8, 10):
         rx.check(FID, _frame(counter))
-    assert rx.rejected == {"corrupted": 0, "repeated": 1, "stale": 2, "out_of_sequence": 0}
+    assert rx.rejected == {"corrupted": 0, "repeated": 1, "masquerade": 0, "stale": 2,
+                           "out_of_sequence": 0}
 
 
 def test_last_reason_is_cleared_by_an_accepted_frame(rx):

@@ -97,10 +97,12 @@ def test_foreign_frames_with_wrong_e2e_are_rejected_counted_and_never_applied(tm
                and _is_injected(codec.db.decode_message(cmd_id, bytes(m.data)))]
     assert len(foreign) == sum(sent.values()) == 3 * PER_KIND
     # ... rejected by the plant, each by its kind (a replayed counter reads as stale once the
-    # plant has moved on to the next cycle), none acted on
+    # plant has moved on to the next cycle, as a masquerade while it is the current one: same
+    # counter, other content), none acted on
     rejected = json.loads((out / "plant_stats.json").read_text())["frames_rejected"]
     assert rejected["corrupted"] == sent["bad_crc"]
-    assert rejected["stale"] + rejected["repeated"] == sent["stale"] + sent["replay"]
+    assert rejected["stale"] + rejected["repeated"] + rejected["masquerade"] \
+        == sent["stale"] + sent["replay"]
     assert rejected["out_of_sequence"] == 0
     applied = [line.split(",") for line in (out / "plant.csv").read_text().splitlines()]
     header = applied[0]

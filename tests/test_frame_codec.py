@@ -90,6 +90,17 @@ def _frame(name: str, data: bytes) -> can.Message:
                        data=bytearray(data), is_extended_id=False)
 
 
+def _outside_dbc_range(name, payload, ext, ext_raw) -> bool:
+    """Some signal of the PDU decodes (cantools) outside its DBC [min, max]."""
+    frames = [(name, bytes(payload))] + [(e, ext_raw) for e in ext]
+    for frame, data in frames:
+        msg = DB.get_message_by_name(frame)
+        values = msg.decode(data, decode_choices=False, scaling=True)
+        if any(not sig.minimum <= values[sig.name] <= sig.maximum for sig in msg.signals):
+            return True
+    return False
+
+
 @pytest.mark.parametrize("name", FRAMES)
 @SETTINGS
 @given(data=st.data(), counter=st.integers(0, 255), broken=st.booleans())
@@ -110,7 +121,7 @@ def test_decode_of_any_payload_equals_cantools(name, data, counter, broken):
     got, want = fast.decode(frame), ref.reference_decode(frame)
     assert (got is None) == (want is None)
     if name not in FAST._extension_names():  # an extension waits for its head: always None
-        assert (want is None) == broken
+        assert (want is None) == (broken or _outside_dbc_range(name, payload, ext, ext_raw))
     if want is not None:
         assert got[0] == want[0] and _same(got[1], want[1])
     assert fast.rejected() == ref.rejected()

@@ -5,9 +5,13 @@ this module packs bytes. cantools never saturates, so every value is first clamp
 signal's ``[min, max]`` of the DBC; each clamp is counted in :attr:`Codec.clamps` (reported in
 ``metrics.json``), never silent.
 
-Resolutions and ranges (``hil_configs/smc_hil.dbc``): q1 1e-9 m over +-100 m, q1_dot 1e-9 m/s
-over +-100 m/s (40 bit each), lambda 1e-8 N over +-1000 N (40 bit), u1/u2 1e-4 N over +-50 N
-(20 bit). :meth:`Codec.quantize_measurement` and :meth:`Codec.quantize_command` are the exact
+Resolutions and ranges are the DBC's (``hil_configs/smc_hil.dbc``; the tables of
+docs/protocol.md are checked against it by a test): q1 1e-9 m over +-8.5 m (34 bit), q1_dot
+4e-9 m/s over +-2.1 m/s (30 bit), lambda 2e-7 N over +-100 N (30 bit), u1/u2 1e-4 N over +-50 N
+(20 bit). The raw bits reach a little beyond each range (34 bits of 1e-9 m span +-8.59 m), so a
+receiver checks every decoded value against its ``[min, max]`` too: a frame with a value outside
+it (or not finite) is rejected and counted as ``out_of_range``, never applied.
+:meth:`Codec.quantize_measurement` and :meth:`Codec.quantize_command` are the exact
 encode/decode round trip, for ``simulate`` to reproduce a lockstep HIL run sample by sample.
 
 Every message is compiled once at start-up (:mod:`bridge.can.frame_codec`: shifts, masks, a reused
@@ -36,7 +40,7 @@ import can
 import cantools
 
 from bridge.can import wire_time
-from bridge.can.e2e import COUNTER_BYTE, E2EReceiver, E2ESender
+from bridge.can.e2e import COUNTER_BYTE, E2EReceiver, E2ESender, profile5_crc
 from bridge.can.frame_codec import FrameCodec, compile_message
 from smc_hil import CONFIG_DIR
 from smc_hil.errors import ConfigError
@@ -93,6 +97,9 @@ class Codec:
         self.unknown_frames = 0
         #: Head frames that came without their extension since the last head (a frame lost).
         self.incomplete_pdus = 0
+        #: Frames with a value outside its DBC range (or not finite), and the last such signal.
+        self.out_of_range = 0
+        self.last_out_of_range: str | None = None
         self._senders = {m.frame_id: E2ESender(m.frame_id) for m in self.db.messages}
 
     def _attribute(self, message, name: str):
@@ -279,22 +286,23 @@ class Codec:
 
     # -- decode ----------------------------------------------------------------------------
     def decode(self, message: can.Message, expected: int | None = None,
-               newest: int | None = None) -> tuple[str, dict] | None:
-        """Check E2E and decode; None for an unknown, corrupted, repeated, stale or out-of-
-        sequence frame (counted in :attr:`receiver` / :attr:`unknown_frames`). ``expected``
-        and ``newest`` as in :meth:`bridge.can.e2e.E2EReceiver.check`."""
+               newest: int | None = None, replace: bool = False) -> tuple[str, dict] | None:
+        """Check E2E and the DBC ranges, and decode; None for an unknown, corrupted,
+        repeated, masquerading, stale, out-of-sequence, incomplete or out-of-range frame
+        (counted: :meth:`rejected`). ``expected``, ``newest`` and ``replace`` as in
+        :meth:`bridge.can.e2e.E2EReceiver.check`."""
         values: dict = {}
-        name = self.decode_into(message, values, expected, newest)
+        name = self.decode_into(message, values, expected, newest, replace)
         return None if name is None else (name, values)
 
     def decode_into(self, message: can.Message, out: dict, expected: int | None = None,
-                    newest: int | None = None) -> str | None:
+                    newest: int | None = None, replace: bool = False) -> str | None:
         """As :meth:`decode`, writing the payload values into ``out``; returns the frame name
         (None: rejected and counted, ``out`` untouched)."""
         fid = message.arbitration_id
         fc = self.fast.get(fid)
         if fc is None or message.is_error_frame or message.is_remote_frame:
-            return self._decode_slow(message, out, expected, newest)
+            return self._decode_slow(message, out, expected, newest, replace)
         data = message.data
         if len(data) != fc.length:
             self.receiver.rejected["corrupted"] += 1
@@ -307,13 +315,25 @@ class Codec:
             return None
         if fc.has_header:
             ok = fc.crc_ok(data)
-            if not self.receiver.judge(fid, data[COUNTER_BYTE] if ok else -1, ok,
-                                       expected, newest):
+            if ok and self._refused(fc.out_of_range(data)) or not self.receiver.judge(
+                    fid, data[COUNTER_BYTE] if ok else -1, ok, expected, newest,
+                    data[0] | (data[1] << 8), replace):
                 fc.extension_fresh = False
                 return None
+        elif self._refused(fc.out_of_range(data)):
+            return None
         fc.decode_into(data, out)
         fc.extension_fresh = False
         return fc.name
+
+    def _refused(self, signal: str | None) -> bool:
+        """Count a frame whose ``signal`` decodes outside its DBC range (None: none does):
+        never acted on, and its counter is not consumed (the genuine PDU may still come)."""
+        if signal is None:
+            return False
+        self.out_of_range += 1
+        self.last_out_of_range = signal
+        return True
 
     def _keep_extension(self, ext_id: int, data) -> None:
         """An extension frame: its bytes wait for the head frame that covers them."""
@@ -321,15 +341,16 @@ class Codec:
         head.received_extension[:] = data
         head.extension_fresh = True
 
-    def _decode_slow(self, message, out, expected, newest) -> str | None:
-        decoded = self.reference_decode(message, expected, newest)
+    def _decode_slow(self, message, out, expected, newest, replace) -> str | None:
+        decoded = self.reference_decode(message, expected, newest, replace)
         if decoded is None:
             return None
         out.update(decoded[1])
         return decoded[0]
 
     def reference_decode(self, message: can.Message, expected: int | None = None,
-                         newest: int | None = None) -> tuple[str, dict] | None:
+                         newest: int | None = None,
+                         replace: bool = False) -> tuple[str, dict] | None:
         """:meth:`decode` through cantools and :meth:`bridge.can.e2e.E2EReceiver.check`."""
         msg = self._by_id.get(message.arbitration_id)
         if msg is None or message.is_error_frame or message.is_remote_frame:
@@ -352,11 +373,23 @@ class Codec:
             payload += bytes(fc.received_extension)
             values = self.frame(ext.name).decode(bytes(fc.received_extension),
                                                  decode_choices=False)
-        if "counter" in {s.name for s in msg.signals} and \
-                not self.receiver.check(msg.frame_id, payload, expected, newest):
-            return None
         values.update(msg.decode(bytes(message.data), decode_choices=False))
+        checked = "counter" in {s.name for s in msg.signals}
+        crc_ok = checked and profile5_crc(payload, msg.frame_id) == payload[0] | payload[1] << 8
+        if (crc_ok or not checked) and self._refused(self._reference_out_of_range(msg, values)):
+            return None
+        if checked and not self.receiver.check(msg.frame_id, payload, expected, newest, replace):
+            return None
         return msg.name, {k: v for k, v in values.items() if k not in HEADER}
+
+    def _reference_out_of_range(self, msg, values: dict) -> str | None:
+        """The first signal of ``values`` outside its DBC range or not finite (cantools)."""
+        for name in self.pdu_frames(msg.name) if msg.name in self._fast_by_name else (msg.name,):
+            for sig in self.frame(name).signals:
+                value = values[sig.name]
+                if not (math.isfinite(value) and sig.minimum <= value <= sig.maximum):
+                    return f"{name}.{sig.name}"
+        return None
 
     def counter_of(self, message: can.Message) -> int:
         """The alive counter of a (not yet checked) frame."""
@@ -364,9 +397,9 @@ class Codec:
 
     def rejected(self) -> dict[str, int]:
         """Rejected frames by reason (``unknown`` = not in the DBC; ``incomplete`` = a PDU's
-        head without its extension)."""
+        head without its extension; ``out_of_range`` = a value outside its DBC range)."""
         return {**self.receiver.rejected, "unknown": self.unknown_frames,
-                "incomplete": self.incomplete_pdus}
+                "incomplete": self.incomplete_pdus, "out_of_range": self.out_of_range}
 
     # -- quantization hooks ----------------------------------------------------------------
     def quantize(self, frame_name: str, values: Mapping[str, float]) -> dict:

@@ -39,7 +39,7 @@ COUNTER_MOD = 256
 #: Counter deltas at or beyond this are "behind" (stale), below it "ahead" (frames lost).
 HALF_WINDOW = COUNTER_MOD // 2
 #: Every reason a frame can be rejected for (keys of :attr:`E2EReceiver.rejected`).
-REASONS = ("corrupted", "repeated", "stale", "out_of_sequence")
+REASONS = ("corrupted", "repeated", "masquerade", "stale", "out_of_sequence")
 COUNTER_BYTE = 2
 #: CRC-16/AUTOSAR start value (profile 5).
 CRC_INIT = 0xFFFF
@@ -93,9 +93,14 @@ class E2EReceiver:
         self.last: dict[int, int] = {}
         self.rejected: Counter[str] = Counter({r: 0 for r in REASONS})
         self.last_reason: str | None = None
+        #: The last :meth:`judge` accepted a genuine PDU in place of a replayed one.
+        self.replaced = False
+        # Per frame ID, by counter: the CRC last accepted with it, and the one a wrap before.
+        self._crc_now: dict[int, list[int]] = {}
+        self._crc_before: dict[int, list[int]] = {}
 
     def check(self, frame_id: int, payload: bytes, expected: int | None = None,
-              newest: int | None = None) -> bool:
+              newest: int | None = None, replace: bool = False) -> bool:
         """True if the frame may be acted on; otherwise count and remember the reason.
 
         ``newest`` (optional) switches to the windowed check of the module text.
@@ -103,26 +108,52 @@ class E2EReceiver:
         payload = bytes(payload)
         crc_ok = len(payload) > COUNTER_BYTE and _crc_ok(payload, frame_id)
         return self.judge(frame_id, payload[COUNTER_BYTE] if crc_ok else -1, crc_ok,
-                          expected, newest)
+                          expected, newest, payload[0] | (payload[1] << 8) if crc_ok else -1,
+                          replace)
 
     def judge(self, frame_id: int, counter: int, crc_ok: bool, expected: int | None = None,
-              newest: int | None = None) -> bool:
+              newest: int | None = None, crc: int = -1, replace: bool = False) -> bool:
         """:meth:`check` of a frame whose CRC was checked by the caller (the codec's fast
-        path): ``counter`` is its byte 2."""
+        path): ``counter`` is its byte 2, ``crc`` its bytes 0-1 (the content's fingerprint)."""
+        self.replaced = False
         if not crc_ok:
             reason = "corrupted"
+        elif counter == self.last.get(frame_id):
+            reason = self._same_counter(frame_id, counter, crc, replace)
         elif newest is None:
-            reason = self._classify(frame_id, counter, expected)
+            reason = self._classify(frame_id, counter, expected, crc)
         else:
             reason = self._classify_window(frame_id, counter, newest)
         self.last_reason = reason
         if reason is not None:
             self.rejected[reason] += 1
             return False
-        self.last[frame_id] = counter
+        self._remember(frame_id, counter, crc)
         return True
 
-    def _classify(self, frame_id: int, counter: int, expected: int | None) -> str | None:
+    def _remember(self, frame_id: int, counter: int, crc: int) -> None:
+        self.last[frame_id] = counter
+        now = self._crc_now.setdefault(frame_id, [-1] * COUNTER_MOD)
+        before = self._crc_before.setdefault(frame_id, [-1] * COUNTER_MOD)
+        if not self.replaced:
+            before[counter] = now[counter]
+        now[counter] = crc
+
+    def _same_counter(self, frame_id: int, counter: int, crc: int, replace: bool) -> str | None:
+        """A second PDU with the last accepted counter: a duplicate, or a masquerade -- and
+        where the accepted one was a copy of the PDU of one wrap earlier, the genuine one."""
+        accepted = self._crc_now.get(frame_id, [-1] * COUNTER_MOD)[counter]
+        if crc == accepted:
+            return "repeated"
+        before = self._crc_before.get(frame_id, [-1] * COUNTER_MOD)[counter]
+        if replace and accepted == before != -1 and crc != before:
+            self.replaced = True  # the accepted one was the replay: counted, this one accepted
+            self.rejected["masquerade"] += 1
+            return None
+        return "masquerade"
+
+    def _classify(self, frame_id: int, counter: int, expected: int | None,
+                  crc: int = -1) -> str | None:
         last = self.last.get(frame_id)
         if counter == last:
             return "repeated"
@@ -136,7 +167,7 @@ class E2EReceiver:
         if delta >= HALF_WINDOW:
             return "stale"
         # Frames were lost: reject this one but re-synchronise on it.
-        self.last[frame_id] = counter
+        self._remember(frame_id, counter, crc)
         return "out_of_sequence"
 
     def _classify_window(self, frame_id: int, counter: int, newest: int) -> str | None:

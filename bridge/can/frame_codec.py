@@ -120,6 +120,8 @@ class FrameCodec:
         self._dec = tuple((s.name, s.start, s.mask, (1 << (s.length - 1)) if s.signed else 0,
                            1 << s.length, s.scale, s.offset, s.kind == "identity")
                           for s in self.signals)
+        self._ranges = tuple((s.name, s.minimum, s.maximum) for s in self.signals)
+        self._scratch: dict = {}
         self.id_bytes = data_id_bytes(self.frame_id)
         #: The one Message :meth:`encode_into` fills and returns for this frame ID.
         self.message = can.Message(arbitration_id=self.frame_id, data=bytearray(self.length),
@@ -199,6 +201,21 @@ class FrameCodec:
         if self.extension is not None:
             self.extension.decode_into(self.received_extension, out)
         return self._unpack(int.from_bytes(data, "little"), out)
+
+    def out_of_range(self, data) -> str | None:
+        """``frame.signal`` of the first payload signal of ``data`` (then of the received
+        extension) whose decoded value lies outside its DBC ``[min, max]`` or is not finite
+        (the raw bits of most signals reach beyond the range: q1's 34 bits span +-8.59 m of a
+        +-8.5 m range); None if every value is in range."""
+        if self.extension is not None:
+            bad = self.extension.out_of_range(self.received_extension)
+            if bad is not None:
+                return bad
+        values = self._unpack(int.from_bytes(data, "little"), self._scratch)
+        for name, lo, hi in self._ranges:
+            if not lo <= values[name] <= hi:  # NaN fails too
+                return f"{self.name}.{name}"
+        return None
 
     def _unpack(self, whole: int, out: dict) -> dict:
         for name, start, mask, sign_bit, span, scale, offset, identity in self._dec:
