@@ -14,6 +14,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from bridge.core.cycle import cycle_time_s
+
 #: Window of the "after transient" metrics and of the "last second" metrics [s].
 SETTLE_S = 1.0
 
@@ -102,7 +104,8 @@ def merge_run_logs(plant_rows: Sequence[Row], ctrl_rows: Sequence[Row],
                    dt: float) -> dict[str, np.ndarray]:
     """simulate's series from a HIL run's two logs (rows keyed by the cycle index ``k``).
 
-    One row per plant sample t_k = k ``dt`` [s] up to the last cycle the controller answered:
+    One row per plant sample t_k (``dt`` [s], the schedule of :mod:`bridge.core.cycle`) up to
+    the last cycle the controller answered:
     the controller's row k (``<name>_meas``, ``<name>_cmd``, signals; NaN where the plant
     skipped the cycle), the plant's row k (outputs at t_k, ``<name>_applied``) and, as ``u1``,
     ``u2`` (``u``), the command that acted over [t_k, t_k+1): what the plant applied, on every
@@ -117,6 +120,6 @@ def merge_run_logs(plant_rows: Sequence[Row], ctrl_rows: Sequence[Row],
         if k > last_k:
             break
         acted = {n[: -len(APPLIED)]: v for n, v in prow.items() if n.endswith(APPLIED)}
-        rows.append({**by_k.get(k, {}), **prow, **acted, "time": k * dt})
+        rows.append({**by_k.get(k, {}), **prow, **acted, "time": cycle_time_s(k, dt)})
     names = list(dict.fromkeys(c for r in rows for c in r if c not in ("k", "t")))
     return {n: np.array([r.get(n, np.nan) for r in rows], dtype=float) for n in names}

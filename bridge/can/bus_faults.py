@@ -5,8 +5,8 @@ controller (``faults.sides``) in a :class:`FaultyTransport` between the codec an
 works on the side's cyclic PDUs -- the plant's measurement PDU (classic: HIL_MEAS_EXT +
 HIL_MEAS, FD: HIL_MEAS_FD), the controller's HIL_CMD -- after they were encoded and E2E-protected,
 so the *receiver's* real E2E check sees each fault. Status frames pass untouched (the life cycle
-is not under test). Each PDU of the cycles ``[from_cycle, until_cycle)`` (the cycle k its E2E
-counter k mod 256 names, unwrapped) gets at most one fault, drawn once with the side's seeded generator (one uniform draw
+is not under test). Each PDU of the cycles ``[from_cycle, until_cycle)`` (its cycle k unwrapped
+from its counter by :mod:`bridge.core.cycle`) gets at most one fault, drawn once with the side's seeded generator (one uniform draw
 against the cumulative rates; ``guard_cycles`` PDUs after a fault stay clean):
 
 ===========  ======================================  ============================================
@@ -50,7 +50,8 @@ import can
 import numpy as np
 
 from bridge.can import codec as cc
-from bridge.can.e2e import COUNTER_BYTE, COUNTER_MOD, HALF_WINDOW
+from bridge.can.e2e import COUNTER_BYTE
+from bridge.core.cycle import HALF_WINDOW, unwrap_next
 from bridge.can.transport import OPEN_TRANSPORTS, Transport, open_transport
 from smc_hil.config import Field
 from smc_hil.errors import ConfigError
@@ -193,7 +194,7 @@ class FaultyTransport(Transport):
     def _on_pdu(self, frames: list[can.Message], timeout_s: float | None) -> None:
         i = self.index
         counter = frames[-1].data[COUNTER_BYTE]
-        self.cycle += 1 + (counter - self.cycle - 1) % COUNTER_MOD
+        self.cycle = unwrap_next(counter, self.cycle)
         kind = self._draw(i)
         if kind is not None:
             self._record(kind, i)

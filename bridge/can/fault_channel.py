@@ -2,13 +2,11 @@
 
 Every value crosses it as a real frame of the smc-dbc protocol: the plant side encodes y(t_k)
 into the measurement PDU (classic layout: extension and head frame, the head's E2E CRC covering
-both; counter = k mod 256) with the identity of the command that acted over [t_k-1, t_k) (echo
-code and counter), the controller side its command into HIL_CMD, each with
-:class:`bridge.can.codec.Codec`; the receivers decode them with their own codec, whose
-:class:`bridge.can.e2e.E2EReceiver` rejects and counts. A measured command (u2 of the adaptive law)
-comes back by identity, as in :class:`bridge.hil.plant_link.DbcPlantLink`: the controller looks up
-what it sent. Between the two
-the channel drops, corrupts and delays the frames, seeded:
+both), the controller side its command into HIL_CMD, each with :class:`bridge.can.codec.Codec`;
+the receivers decode them with their own codec, whose :class:`bridge.can.e2e.E2EReceiver` rejects
+and counts. Counters, the echo identity and its lookup, and the watchdogs are the cycle contract
+of :mod:`bridge.core.cycle`, as on the bus. Between the two the channel drops, corrupts and
+delays the frames, seeded:
 
 - ``loss_probability`` -- each frame, either direction, is lost (a head without its extension
   is rejected as incomplete);
@@ -21,10 +19,10 @@ the channel drops, corrupts and delays the frames, seeded:
   one cycle later; the plant's :class:`bridge.hil.sync_policy.SyncCommandPolicy` applies it late if
   it is still the newest and young enough, otherwise drops it (the realtime plant's policy).
 
-As on the bus, a cycle without a complete measurement sends no command; after
-``measurement_cycles`` of them the controller holds (``controller.hold()``). A cycle without a
-valid command holds the last one; after ``command_cycles`` in a row the plant latches its
-``safe_action`` (zero: u = 0, hold: the last valid command). With every probability 0 and no
+As on the bus, a cycle without a complete measurement sends no command and counts for the
+controller's measurement watchdog (``measurement_cycles``: ``controller.hold()``); a cycle without
+a valid command holds the last one and counts for the plant's command watchdog (``command_cycles``:
+its ``safe_action``, zero: u = 0, hold: the last valid command). With every probability 0 and no
 delay the loop equals ``simulate`` with the codec's quantization hooks bit for bit.
 """
 
@@ -38,7 +36,7 @@ import numpy as np
 
 from bridge.can import codec as cc
 from bridge.can.bus_faults import copy_frame, flip_bits
-from bridge.can.e2e import COUNTER_MOD
+from bridge.core.cycle import CommandRing, Watchdog, counter_of, echo_identity, unwrap_latest
 from bridge.hil.sync_policy import SyncCommandPolicy
 
 Command = dict[str, float]
@@ -82,18 +80,15 @@ class FaultChannel:
         self.cmd_names = tuple(self.applied)
         self.plant_codec.data_frames(cc.CONTROLLER, self.cmd_names)
         self.acted_k = -1            # cycle of the command acting now (-1: the initial one)
-        zero = {n: 0.0 for n in self.cmd_names}
-        self.sent = [dict(zero) for _ in range(COUNTER_MOD)]   # controller: command j at j mod 256
-        self.echo_values = {"INITIAL": self.ctl_codec.quantize_command(self.applied),
-                            "SAFE_ZERO": zero}
+        self.sent = CommandRing(self.cmd_names, self.ctl_codec.quantize_command(self.applied))
         self.policy = SyncCommandPolicy(faults.command_max_age_cycles)
         self.in_flight: defaultdict[int, list] = defaultdict(list)   # arrival cycle -> frames
         self.cmd_in_flight: defaultdict[int, list] = defaultdict(list)
         self.counts = {"frames_lost": 0, "frames_corrupted": 0, "messages_corrupted": 0,
                        "commands_late": 0,
                        "cycles_without_measurement": 0, "cycles_without_command": 0}
-        self.silent, self.without_command = 0, 0
-        self.held, self.armed = False, False
+        self.measurement_watchdog = Watchdog(faults.measurement_cycles)
+        self.command_watchdog = Watchdog(faults.command_cycles, armed=False)
         self.safe_since_k: int | None = None
 
     # -- the hook ----------------------------------------------------------------------------
@@ -109,7 +104,7 @@ class FaultChannel:
         if received is not None:
             cmd = control(received)
             msg = self.ctl_codec.encode(cc.COMMAND, cmd, counter=k)
-            self.sent[k % COUNTER_MOD] = self.ctl_codec.quantize_command(cmd)
+            self.sent.record(k, self.ctl_codec.quantize_command(cmd))
             late = self.rng.random() < self.faults.command_jitter
             self.counts["commands_late"] += late
             self._count_message([self._send(self.cmd_in_flight, k + late, msg)])
@@ -117,11 +112,9 @@ class FaultChannel:
 
     def _echo_identity(self) -> dict[str, int]:
         """The command that acted over [t_k-1, t_k), by identity (as the plant process)."""
-        code = ("SAFE_ZERO" if self.safe_since_k is not None and self.faults.safe_action == "zero"
-                else "INITIAL" if self.acted_k < 0
-                else "SAFE_HOLD" if self.safe_since_k is not None else "COMMAND")
-        return {cc.ECHO_CODE: self.plant_codec.echo_code(code),
-                cc.ECHO_COUNTER: max(self.acted_k, 0) % COUNTER_MOD}
+        echo = echo_identity(self.acted_k,
+                             None if self.safe_since_k is None else self.faults.safe_action)
+        return {cc.ECHO_CODE: self.plant_codec.echo_code(echo.code), cc.ECHO_COUNTER: echo.counter}
 
     # -- the wire ----------------------------------------------------------------------------
     def _send(self, line: defaultdict, arrival_k: int, msg) -> bool:
@@ -147,19 +140,17 @@ class FaultChannel:
         got: dict[str, float] = {}
         complete = False
         for msg in self.in_flight.pop(k, ()):
-            complete |= self.ctl_codec.decode_into(msg, got, expected=j % COUNTER_MOD) == self.pdu
+            complete |= self.ctl_codec.decode_into(msg, got, expected=counter_of(j)) == self.pdu
         if not complete:
-            self.silent += 1
             self.counts["cycles_without_measurement"] += 1
-            if self.silent >= self.faults.measurement_cycles and not self.held:
+            if self.measurement_watchdog.miss():
                 self.ctl.hold()
-                self.held = True
             return None
-        self.silent, self.held = 0, False
+        self.measurement_watchdog.valid()
         meas = {n: float(got[n]) for n in self.meas_names if n not in self.echoed}
         if self.echoed:
-            code = self.ctl_codec.echo_name(got[cc.ECHO_CODE])
-            acted = self.echo_values.get(code) or self.sent[int(got[cc.ECHO_COUNTER])]
+            acted = self.sent.acted(self.ctl_codec.echo_name(got[cc.ECHO_CODE]),
+                                    int(got[cc.ECHO_COUNTER]))
             meas.update({n: acted[n] for n in self.echoed})
         return {n: meas[n] for n in self.meas_names}
 
@@ -178,20 +169,19 @@ class FaultChannel:
         if chosen is not None:
             self.applied = {n: float(chosen[1][n]) for n in self.cmd_names}
             self.acted_k = chosen[0]
-            self.without_command, self.armed = 0, True
-        elif self.armed:
+            self.command_watchdog.valid()
+        elif self.command_watchdog.armed:
             self._count_missing_command(k)
         return dict(self.applied)
 
     def _cycle_of(self, msg, k: int) -> int:
         """Cycle index of an accepted command frame from its 8-bit counter (at most one cycle
         behind k, so the counter resolves it)."""
-        return k - ((k - self.plant_codec.counter_of(msg)) % COUNTER_MOD)
+        return unwrap_latest(self.plant_codec.counter_of(msg), k)
 
     def _count_missing_command(self, k: int) -> None:
-        self.without_command += 1
         self.counts["cycles_without_command"] += 1
-        if self.without_command >= self.faults.command_cycles:
+        if self.command_watchdog.miss():
             self.safe_since_k = k
             if self.faults.safe_action == "zero":
                 self.applied = {n: 0.0 for n in self.cmd_names}

@@ -4,11 +4,11 @@ Each cycle: :meth:`PlantLink.wait_cycle` gives y(t_k); ``controller.step(t_k, y,
 u_k; :meth:`PlantLink.send_command` sends it. The plant side sets the pace (SYNC frames), in
 lockstep and in realtime alike, so this loop never sleeps.
 
-Measurement watchdog: after ``watchdog.measurement_cycles`` cycles without a complete
-measurement (a cycle = ``timing.lockstep_timeout_s`` in lockstep, one period in realtime) the
-controller stops commanding, calls ``controller.hold()`` (integrators frozen), reports HOLD, and
-resumes if measurements come back. After as many cycles again (realtime: at least
-REALTIME_GIVE_UP_S) it gives up (exit status 3).
+Measurement watchdog (the rule of :class:`bridge.core.cycle.Watchdog`, ``watchdog.
+measurement_cycles``; a cycle without a measurement = ``timing.lockstep_timeout_s`` in lockstep,
+one period in realtime): when it trips the controller stops commanding, calls
+``controller.hold()`` (integrators frozen), reports HOLD, and resumes if measurements come back.
+After as many cycles again (realtime: at least REALTIME_GIVE_UP_S) it gives up (exit status 3).
 
 Safety: the link applies the one :class:`bridge.hil.safety.SafetyMonitor` of ``[safety]`` (every
 protocol); when the link stopped the run by itself (a limit, a drive fault, a quick stop) the
@@ -27,6 +27,7 @@ import enum
 import time
 from pathlib import Path
 
+from bridge.core.cycle import Watchdog, period_s
 from bridge.hil.hil_config import add_run_arguments, load_run
 from bridge.hil.cycle_engine import CycleEngine, RealtimeSettings, RowRing, apply_settings
 from bridge.hil.lifecycle import (DurationLog, EventLog, Lifecycle, RowLog, StopFlag, percentiles_us,
@@ -77,8 +78,9 @@ class ControllerLoop:
 
     def __init__(self, cfg: dict, controller, link: PlantLink, out_dir: Path) -> None:
         self.cfg, self.ctrl, self.link = cfg, controller, link
-        self.period_s = 1.0 / cfg["timing"]["rate_hz"]
+        self.period_s = period_s(cfg["timing"]["rate_hz"])
         self.realtime = cfg["timing"]["mode"] == "realtime"
+        self.watchdog = Watchdog(cfg["watchdog"]["measurement_cycles"])
         out_dir.mkdir(parents=True, exist_ok=True)
         self.out_dir = out_dir
         self.events = EventLog(out_dir / "controller_events.jsonl")
@@ -104,14 +106,14 @@ class ControllerLoop:
 
     def run(self) -> int:
         """Serve cycles until the plant finishes; returns the exit status."""
-        status, silent = 0, 0
+        status = 0
         if self.realtime:  # paced by the plant's frames; the engine gives the process its
             # realtime settings and keeps the collector out of the cycle
             apply_settings(RealtimeSettings.from_timing(self.cfg["timing"]), self.events.event)
             self.engine = CycleEngine.from_config(self.cfg, 1)
             self.engine.start()
         self.events.event("ready")  # bus open: `hil` starts the plant only after this line
-        limit = self.cfg["watchdog"]["measurement_cycles"]
+        give_up = self.give_up_cycles(self.watchdog.limit_cycles)
         try:
             while not self.stop:
                 try:
@@ -120,15 +122,14 @@ class ControllerLoop:
                 except PlantFinished:
                     break
                 if cycle is None:
-                    silent += 1
-                    if silent >= limit and self.state.state is not C.HOLD:
-                        self.hold(silent)
-                    if silent >= self.give_up_cycles(limit):
-                        self.events.event("gave_up", k=self.k, silent_cycles=silent)
+                    if self.watchdog.miss():
+                        self.hold(self.watchdog.missed)
+                    if self.watchdog.missed >= give_up:
+                        self.events.event("gave_up", k=self.k, silent_cycles=self.watchdog.missed)
                         status = 3
                         break
                     continue
-                silent = 0
+                self.watchdog.valid()
                 self.serve(cycle)
                 self.cycle_cpu_ns.append(time.thread_time_ns() - cpu0)
             reason = getattr(self.link, "stop_reason", None)

@@ -34,6 +34,8 @@ from typing import Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from bridge.core.cycle import period_s
+
 #: prctl option to set this thread's timer slack [ns] (Linux); 1 ns makes sleeps wake on time.
 PR_SET_TIMERSLACK = 29
 #: mlockall flags (Linux <sys/mman.h>): current and future pages.
@@ -141,7 +143,7 @@ class CycleEngine:
     def from_config(cls, cfg: Mapping, capacity: int) -> "CycleEngine":
         """From the resolved HIL config's ``[timing]``."""
         t = cfg["timing"]
-        period = 1.0 / t["rate_hz"]
+        period = period_s(t["rate_hz"])
         return cls(period, t["spin_s"], t.get("late_after_s", period / 2), capacity)
 
     # -- life cycle ----------------------------------------------------------------------------

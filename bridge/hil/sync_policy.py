@@ -1,10 +1,10 @@
 """Realtime command policy of the plant: what synchronous CAN drives do (CiA 402 cyclic
 synchronous modes), pure and clock-free so it is tested without a bus.
 
-At the wall-clock boundary t_k the plant publishes y(t_k); the controller answers with CMD(k),
-which the plant applies from the *next* boundary t_k+1 on, over [t_k+1, t_k+2). That is a
-one-cycle transport delay (documented in docs/interfaces.md) and gives the controller a whole
-period of budget. At boundary t_k the plant therefore wants CMD(k-1):
+What acts when is the realtime schedule of :mod:`bridge.core.cycle` (CMD(k) acts from boundary
+t_k+1 on: one cycle of transport delay, a whole period of controller budget); at boundary t_k
+the plant therefore wants CMD(k-1), and a command's age is :func:`bridge.core.cycle.
+command_age_cycles`:
 
 - ``on_time`` -- CMD(k-1) arrived before t_k: applied;
 - ``late_applied`` -- only an older CMD(j) arrived (it missed its boundary t_j+1), it is the newest
@@ -19,6 +19,8 @@ from __future__ import annotations
 
 from collections import Counter
 from typing import Mapping
+
+from bridge.core.cycle import command_age_cycles
 
 #: Every way a received command ends (keys of :attr:`SyncCommandPolicy.counts`).
 OUTCOMES = ("on_time", "late_applied", "dropped_stale", "ignored_safe")
@@ -48,7 +50,7 @@ class SyncCommandPolicy:
         if self.pending is None:
             return None
         (j, cmd), self.pending = self.pending, None
-        age = k - 1 - j
+        age = command_age_cycles(k, j)
         if age <= 0:
             self.counts["on_time"] += 1
             return j, cmd

@@ -1,7 +1,7 @@
 """``smc-hil simulate``: the closed loop in one process (FMU stepped by FMPy, controller in Python).
 
-Sample timing (docs/interfaces.md): in cycle k the plant's outputs at t_k = k dt are measured,
-the controller computes u_k, the plant applies u_k over [t_k, t_{k+1}) (zero-order hold) and
+Sample timing (the schedule of :mod:`bridge.core.cycle`): in cycle k the plant's outputs at t_k
+are measured, the controller computes u_k, the plant applies u_k over [t_k, t_{k+1}) (zero-order hold) and
 steps. Row k of the result holds t_k, the plant outputs at t_k, u_k and the controller signals
 after step k. Optional hooks pass measurements and commands through a quantizer (the CAN
 codec's), so that a lockstep HIL run can equal this loop sample by sample.
@@ -25,6 +25,7 @@ from typing import Callable, Mapping
 
 import numpy as np
 
+from bridge.core.cycle import cycle_count, cycle_time_s, period_s
 from smc_hil import exit_codes
 from smc_hil.errors import UserError
 from smc_hil.paths import prepare_out_dir
@@ -80,8 +81,8 @@ class ClosedLoop:
         self.controller = make_controller(scenario, self.kind)
         self.quantize_meas, self.quantize_cmd = quantize_meas, quantize_cmd
         self.channel, self.fmu_path = channel, fmu_path
-        self.dt = 1.0 / scenario.run["rate_hz"]
-        self.steps = int(round(scenario.run["duration_s"] * scenario.run["rate_hz"]))
+        self.dt = period_s(scenario.run["rate_hz"])
+        self.steps = cycle_count(scenario.run["duration_s"], scenario.run["rate_hz"])
         self.outputs, self.commands, self.signals = COLUMNS[scenario.family]
         extra = tuple(k for k in self.controller.signals() if k not in self.signals)
         self.signals = self.signals + extra
@@ -119,7 +120,7 @@ class ClosedLoop:
         parallel = self.coupling == "parallel"
         pending = dict(applied)              # parallel: the command of the last exchange
         for k in range(n_steps + 1):
-            t = k * dt                           # t0 + k dt, never accumulated
+            t = cycle_time_s(k, dt)
             meas = {n: (y[n] if n in y else applied[n]) for n in meas_names}
             if qm is not None:
                 meas = qm(meas)
