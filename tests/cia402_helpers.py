@@ -95,7 +95,8 @@ def run_link(cfg, command=lambda k: {"u1": 2.0, "u2": 3.0}, plant=None, cycles=N
     from bridge.can.transport import open_transport
 
     plant = plant or MassOnLine(gamma=cfg["cia402"]["allocation"]["gamma"])
-    sim_net = open_network(open_transport(cfg["bus"]).bus, notifier=False)
+    sim_transport = open_transport(cfg["bus"])  # kept: its bus lives as long as it does
+    sim_net = open_network(sim_transport.bus, notifier=False)
     cell = sim_cell(sim_net, cfg, plant)
     link = Cia402PlantLink(cfg, ("q1", "q1_dot", "lambda", "u2"), ("u1", "u2"))
     if cycles is not None:
@@ -116,4 +117,5 @@ def run_link(cfg, command=lambda k: {"u1": 2.0, "u2": 3.0}, plant=None, cycles=N
         stats = link.stats()["cia402"]
         cell.close()
         close_network(sim_net)
+        sim_transport.closed = True  # its bus was shut down with the network
     return stats, cell, plant, served

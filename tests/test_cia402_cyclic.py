@@ -183,7 +183,8 @@ def _serve_recording(cfg, cycles, monkeypatch, master_bus=None):
         channel = cfg["bus"]["channel"]
         monkeypatch.setattr(link_module, "open_transport",
                             lambda bus: Transport(master_bus(channel), "virtual", channel))
-    sim_net = open_network(open_transport(cfg["bus"]).bus, notifier=False)
+    sim_transport = open_transport(cfg["bus"])  # kept: its bus lives as long as it does
+    sim_net = open_network(sim_transport.bus, notifier=False)
     cell = sim_cell(sim_net, cfg, MassOnLine(gamma=cfg["cia402"]["allocation"]["gamma"]))
     link = link_module.Cia402PlantLink(cfg, ("q1", "q1_dot", "lambda", "u2"), ("u1", "u2"))
     link.n_cycles = cycles
@@ -203,6 +204,7 @@ def _serve_recording(cfg, cycles, monkeypatch, master_bus=None):
         stats = link.stats()["cia402"]
         cell.close()
         close_network(sim_net)
+        sim_transport.closed = True
     return stats, cell, measured
 
 

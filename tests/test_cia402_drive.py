@@ -105,8 +105,11 @@ def test_constant_command_moves_the_mass_as_predicted(cell_and_link):
     for _ in range(500):
         meas = link.exchange({"u1": 2.0, "u2": 3.0})
     link.stop()
-    t = 0.5
-    u1 = plant.steps[0][1]["u1"]  # what the drives applied after per-mille quantization
+    # Cyclic synchronous: the torque latched at the enable SYNC (zero) acts over [t0, t1), the
+    # first command from t1 on; 500 SYNCs later the mass has been pushed for 0.499 s.
+    t = 0.499
+    assert plant.steps[0][1]["u1"] == 0.0
+    u1 = plant.steps[1][1]["u1"]  # what the drives applied after per-mille quantization
     assert u1 == pytest.approx(2.0, abs=0.01)
     assert meas["q1"] == pytest.approx(0.5 * u1 / plant.m * t * t, rel=1e-6)
     assert meas["q1_dot"] == pytest.approx(u1 / plant.m * t, rel=1e-6)
@@ -130,7 +133,8 @@ def test_force_sensor_in_frame_mode_measures_lambda_every_cycle():
         link.stop()
     assert link.events.missed_cycles == 0  # the frame completes each SYNC's set, as a TPDO
     assert measured == pytest.approx(truth, abs=1e-3)  # 1 mN counts
-    assert truth[-1] == pytest.approx(1.0 + 4.9 - 1.0, abs=0.02)
+    # u2 of cycle 48 acts over the last period (cycle 49's is latched, acting from t50)
+    assert truth[-1] == pytest.approx(1.0 + 4.8 - 1.0, abs=0.02)
 
 
 def test_run_view_counts_syncs_once_both_drives_are_enabled():

@@ -20,8 +20,9 @@ def drive_states(cell):
 def test_clean_run_serves_every_cycle_and_ends_disabled():
     stats, cell, plant, served = run_link(hil_cfg(), cycles=300)
     assert stats["stop_reason"] is None and served == 300
-    # u_299 applied: the plant is at t_300; the shutdown's first SYNC may step once more (zero torque)
-    assert 300 <= cell.k <= 301
+    # u_299 latched: the plant is at t_300; the normal stop's quick-stop ramp and disable walk
+    # step it further (docs/protocol-cia402.md, "Stop")
+    assert cell.k >= 300
     assert plant.steps[299][0] == pytest.approx(0.299)
     assert drive_states(cell) == {"x": sm.DISABLED, "y": sm.DISABLED}  # brought down on close
 
@@ -45,7 +46,9 @@ def test_fault_reset_recovers_and_the_run_completes():
     assert stats["stop_reason"] is None
     assert stats["fault_resets"] == 1 and len(stats["recoveries"]) == 1
     assert "fault reset, enabled again" in stats["recoveries"][0]
-    assert 400 <= cell.k <= 401  # the reset's SYNCs are plant periods: master and plant agree
+    # the reset's SYNCs are plant periods: master and plant agree at the last cycle (the
+    # normal stop's ramp steps the plant further)
+    assert stats["cycles"] == 400 and cell.k >= 400
     assert cell.drives["x"].get(0x603F) == 0  # error code cleared by the reset
 
 
@@ -158,8 +161,8 @@ def test_quick_stop_ramps_the_torque_down_at_the_configured_slope(option):
     held = x[halt_at - 1]  # u_39, the last command, is held over the quick stop's own SYNC
     assert x[halt_at] == pytest.approx(held, abs=1e-9)
     ramp = x[halt_at + 1:]
-    if option == 0:
-        assert abs(ramp[0]) < 1e-9
+    if option == 0:  # torque off at the quick stop's SYNC: zero from the next period on
+        assert cell.drives["x"].torque == 0 and all(abs(v) < 1e-9 for v in ramp)
         return
     step_N = slope / 1000 * rated / 1000 * 1e-3 * 1000  # 50 per mille of rated force per step
     expected, value = [], abs(held)

@@ -55,9 +55,11 @@ def test_realtime_config_whose_frames_do_not_fit_is_refused():
     assert "2 frames/cycle" in bus_load_line(_cfg("timing.rate_hz=3000", "bus.fd=true",
                                                   "bus.data_bitrate=5000000"))
     assert "405%" in bus_load_line(_cfg("timing.rate_hz=10000", "timing.mode=lockstep"))
+    # cia402 has its own frames (SYNC + 2 RPDO + 5 TPDO: tests/test_cia402_setup.py)
     cia402 = load_hil_config(str(CONFIG_DIR / "cia402-sim.toml"),
                              ["timing.mode=realtime", "timing.rate_hz=3000"])
-    assert bus_load_line(cia402).startswith("# bus load")  # cia402 has its own frames: no refusal
+    with pytest.raises(ConfigError, match=r"the 8 CiA 402 frames of a cycle"):
+        bus_load_line(cia402)
 
 
 def test_check_config_refusal_is_one_line_exit_2():

@@ -13,7 +13,18 @@ time on the host clock: the kernel's for socketcan, the hub's for the embedded b
 sender's for python-can's virtual bus) must lie inside the open window, and only its first
 answer in a window counts. Anything else -- a frame stamped before the SYNC (delivered late, e.g.
 after the master's loop was descheduled), after the window, or a second answer -- is counted in
-``late_tpdos`` and never decoded into the measurement. The drives are told the same window
+``late_tpdos`` and never decoded into the measurement.
+
+An answer sent after the next SYNC is stamped inside that SYNC's window, and a TPDO carries no
+counter. A drive answers every SYNC once and in order (transmission type 1), so a COB-ID whose
+answer was missing at the end of the last window is *owed*: in the next window its first frame
+may be the stale answer. It is held, not taken: a second frame of that COB-ID in the window is
+the fresh answer (the held one is counted in ``late_tpdos``); a frame stamped before the window
+(the stale one, delivered late) settles the debt and the held frame is taken; at the close of
+the window a lone held frame is taken (a drive that skipped the last SYNC sends one frame; a
+stale frame whose fresh successor comes only after the window cannot be told from it). The
+cycle after a miss thus waits for its window to close unless both frames come. The drives are
+told the same window
 (0x1007, synchronous window length) and the SYNC counter (0x1019), so a drive does not send an
 answer it could not send in time (see docs/deploying.md). One handler per COB-ID: the force
 sensor's own frame is a TPDO like the drives', decoded and counted in one place.
@@ -79,6 +90,8 @@ class CyclicMaster:
         self.stats = CyclicStats()
         self._tpdos: dict[int, tuple[PdoCodec, Sink]] = {}
         self._fresh: set[int] = set()
+        self._owed: set[int] = set()                 # missing at the end of the last window
+        self._held: dict[int, tuple] = {}            # owed COB-ID -> its first frame's values
         self._open = False
         self._opened_at = 0.0          # host clock (time.time) just before the SYNC was sent [s]
         self._closes_at = 0.0          # monotonic end of the window [s]
@@ -126,6 +139,7 @@ class CyclicMaster:
         """The window of the SYNC put on the bus at host time ``stamp`` [s]."""
         age_s = max(0.0, time.time() - stamp)
         self._fresh.clear()
+        self._held.clear()
         self._opened_at = stamp
         self._closes_at = time.monotonic() - age_s + window_s
         self._sent_ns = time.perf_counter_ns() - round(age_s * 1e9)
@@ -198,6 +212,9 @@ class CyclicMaster:
             if msg is not None:
                 self._dispatch(msg)
         self._open = False
+        for cob in list(self._held):  # a lone frame of an owed COB-ID (module doc)
+            self._take(cob, self._held.pop(cob))
+        self._owed = set(expected) - self._fresh
         missing = len(expected) - len(self._fresh)
         self.stats.missing_tpdos += missing
         if not missing:
@@ -216,6 +233,7 @@ class CyclicMaster:
             return
         if not self._answers_open_sync(msg) or cob in self._fresh:
             self.stats.late_tpdos += 1
+            self._settled(cob)
             return
         codec, sink = entry
         try:
@@ -223,8 +241,26 @@ class CyclicMaster:
         except Exception:  # a short frame is no answer; struct.error
             self.stats.late_tpdos += 1
             return
+        if cob in self._owed:
+            if cob not in self._held:  # the stale answer or the fresh one: wait and see
+                self._held[cob] = values
+                return
+            del self._held[cob]  # a second frame: the held one answered the last SYNC
+            self.stats.late_tpdos += 1
+        self._take(cob, values)
+
+    def _take(self, cob: int, values: tuple) -> None:
+        """The answer of ``cob`` to the open SYNC: into its sink."""
+        self._owed.discard(cob)
         self._fresh.add(cob)
-        sink(values)
+        self._tpdos[cob][1](values)
+
+    def _settled(self, cob: int) -> None:
+        """A stale frame of an owed COB-ID came: the debt is paid, a held frame is fresh."""
+        if cob in self._owed:
+            self._owed.discard(cob)
+            if cob in self._held:
+                self._take(cob, self._held.pop(cob))
 
     def _answers_open_sync(self, msg: can.Message) -> bool:
         """The frame was on the bus inside the open window (module doc)."""

@@ -106,7 +106,11 @@ class Cia402PlantLink:
             else:
                 meas = self.link.start()
                 self.enabled = True
+        except UserError as exc:  # a node refused the configuration (SdoRefused) or 0x6076
+            self.stop_reason = f"set-up refused: {exc}"
+            raise UserError(f"{self.cfg.get('_source', 'config')}: {exc}") from None
         except (DriveError, CyclicError) as exc:
+            self.stop_reason = f"bring-up failed: {exc}"
             raise UserError(f"CiA 402 bring-up failed: {exc}") from None
         self._pending = Cycle(0, 0.0, meas, time.perf_counter_ns())
         self._cycles_from = self._counts()  # the timing report covers the control cycles only
@@ -185,7 +189,9 @@ class Cia402PlantLink:
         return {"cia402": {
             "stop_reason": self.stop_reason,
             "cycles": self.k,
-            "drive_states": {n: d.state for n, d in self.link.drives.items()} if self.link else {},
+            # as the statuswords reported them (None: no TPDO came, nothing to report)
+            "drive_states": {n: d.reported_state for n, d in self.link.drives.items()}
+            if self.link else {},
             "emcy": list(ev.emcy) if ev else [],
             "heartbeat_lost": list(ev.heartbeat_lost) if ev else [],
             "missed_cycles": ev.missed_cycles if ev else 0,

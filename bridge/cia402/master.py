@@ -65,16 +65,73 @@ def sync_window_s(c: Mapping, period_s: float | None, realtime: bool) -> float:
 
 
 def write_sync_objects(node, timing: SyncTiming, who: str) -> None:
-    """0x1006, 0x1007 (where the dictionary has them) and 0x1019 by SDO; a counter the node
+    """0x1006, 0x1007 (where the dictionary has them) and 0x1019 by SDO, in the order CiA 301
+    requires: 0x1019 may be written only while 0x1006 is 0 (else abort 0x08000022), so 0x1006
+    goes to 0 first, then 0x1019 and 0x1007, then 0x1006 gets the period. A counter the node
     cannot take is a user error, not a silent SYNC without identity."""
     od = node.object_dictionary
     if timing.counter_overflow and 0x1019 not in od:
         raise UserError(f"{who} (node {node.id}) has no 0x1019 (synchronous counter overflow) "
                         "in its dictionary: set cia402.sync_counter_overflow = 0")
-    for index, value in ((0x1006, timing.period_us), (0x1007, timing.window_us),
-                         (0x1019, timing.counter_overflow)):
+    for index, value in ((0x1006, 0), (0x1019, timing.counter_overflow),
+                         (0x1007, timing.window_us), (0x1006, timing.period_us)):
         if index in od:
             node.sdo[index].raw = value
+
+
+class SdoRefused(UserError):
+    """A node aborted an SDO access of the set-up: the configuration does not fit the node
+    (exit 2). The message names the node, the object and the abort code's CiA 301 meaning."""
+
+
+def abort_meaning(code: int) -> str:
+    """``0x08000022 (Data can not be ...)``: the code in hex with canopen's CiA 301 text."""
+    return f"0x{code:08X} ({SdoAbortedError.CODES.get(code, 'not a CiA 301 abort code')})"
+
+
+def _object_name(node, index: int, subindex: int, data: bytes | None = None) -> str:
+    """``0x1019:00 (Synchronous counter overflow value)``, `` = value`` for a write."""
+    var = node.object_dictionary.get_variable(index, subindex)
+    text = f"0x{index:04X}:{subindex:02X} ({var.name if var is not None else 'not in the EDS'})"
+    if data is not None and var is not None:
+        try:
+            text += f" = {var.decode_raw(data)}"
+        except Exception:  # a value the dictionary cannot decode: the bytes say it
+            text += f" = 0x{bytes(data).hex()}"
+    return text
+
+
+def guard_sdo(node, who: str) -> None:
+    """From now on every SDO access of ``node`` that fails raises one line: a refusal
+    (abort) as :class:`SdoRefused`, no answer as :class:`DriveError`, each naming ``who``
+    (e.g. "drive x"), the node-ID and the object. Wraps the client's upload/download, through
+    which canopen's variables and PDO maps make every access."""
+    sdo = node.sdo
+    upload, download = sdo.upload, sdo.download
+
+    def failed(exc: Exception, verb: str, obj: str) -> Exception:
+        where = f"{who} (node {node.id}): SDO {verb} of {obj}"
+        if isinstance(exc, SdoAbortedError):
+            return SdoRefused(f"{where} refused: abort {abort_meaning(exc.code)}")
+        return DriveError(f"{where} failed: {exc}")
+
+    def guarded_upload(index: int, subindex: int) -> bytes:
+        try:
+            return upload(index, subindex)
+        except (SdoAbortedError, SdoCommunicationError) as exc:
+            raise failed(exc, "read", _object_name(node, index, subindex)) from None
+
+    def guarded_download(index: int, subindex: int, data: bytes, force_segment: bool = False):
+        try:
+            return download(index, subindex, data, force_segment)
+        except (SdoAbortedError, SdoCommunicationError) as exc:
+            raise failed(exc, "write", _object_name(node, index, subindex, data)) from None
+
+    sdo.upload, sdo.download = guarded_upload, guarded_download
+
+
+#: 0x6076 (motor rated torque) is in mN m (CiA 402).
+RATED_TORQUE_UNIT_NM = 1e-3
 
 
 @dataclass
@@ -109,21 +166,20 @@ class DriveAxis:
         od = _load_od(cfg["node_id"], cfg.get("eds", ""), odefs.drive_od, f"cia402.drives.{name}.eds")
         self.node = BaseNode402(cfg["node_id"], od)
         network.add_node(self.node)
-        self.last_heartbeat = time.monotonic()
-        self.node.nmt.add_heartbeat_callback(self._on_heartbeat)
+        self.who = f"drive {name}"
         self.rpdo: PdoCodec | None = None
         self.tpdos: list[PdoCodec] = []
-
-    def _on_heartbeat(self, state: int) -> None:
-        self.last_heartbeat = time.monotonic()
+        self.statusword_seen = False  # a TPDO with 0x6041 came: ``state`` is the drive's
 
     def configure(self, c: Mapping, timing: SyncTiming) -> None:
         """NMT pre-operational, then by SDO (values from the ``[cia402]`` table ``c``): 0x6007,
         0x605A, 0x6085, 0x1017, 0x1006/0x1007/0x1019, PDO mapping, mode of operation; the raw
         codecs of RPDO 1 and TPDO 1-2 are compiled from the saved maps."""
         node = self.node
+        guard_sdo(node, self.who)
         node.nmt.state = "PRE-OPERATIONAL"
-        write_sync_objects(node, timing, f"drive {self.name}")
+        write_sync_objects(node, timing, self.who)
+        self.check_rated_torque()
         node.sdo[0x6007].raw = c["abort_connection_option"]
         node.sdo[0x605A].raw = c["quick_stop_option_code"]
         node.sdo[0x6085].raw = c["quick_stop_deceleration"]
@@ -145,6 +201,26 @@ class DriveAxis:
         for codec in self.tpdos:  # as canopen's setup_pdos: 0 until the first TPDO
             node.tpdo_values.update(dict.fromkeys(codec.indices, 0))
         self._set_mode(MODES[c["mode"]])
+
+    def check_rated_torque(self) -> None:
+        """0x6076 [mN m] against ``rated_torque_Nm``: 0x6071 and 0x6077 are per mille of it, so
+        a mismatch scales every force. Written first where ``write_rated_torque`` says so (and
+        the drive takes it); a mismatch left is a user error before any torque."""
+        want = round(self.cfg["rated_torque_Nm"] / RATED_TORQUE_UNIT_NM)
+        key = f"cia402.drives.{self.name}.rated_torque_Nm"
+        if 0x6076 not in self.node.object_dictionary:
+            raise UserError(f"{key}: {self.who} (node {self.node.id}) has no 0x6076 (motor rated "
+                            "torque) in its dictionary: the per-mille torques cannot be checked")
+        if self.cfg.get("write_rated_torque") and self.node.sdo[0x6076].raw != want:
+            self.node.sdo[0x6076].raw = want
+        have = self.node.sdo[0x6076].raw
+        if have != want:
+            raise UserError(
+                f"{key}: value {self.cfg['rated_torque_Nm']:g} N m, but {self.who} (node "
+                f"{self.node.id}) has 0x6076 (motor rated torque) = {have} mN m: every torque "
+                f"would be off by {have / want:.3g}x (allowed: {have * RATED_TORQUE_UNIT_NM:g}, "
+                f"or cia402.drives.{self.name}.write_rated_torque = true where the drive "
+                "takes 0x6076)")
 
     @staticmethod
     def _map(pdos, number: int, indices: tuple[int, ...]) -> None:
@@ -173,15 +249,23 @@ class DriveAxis:
         """Sink of one TPDO: its values into ``tpdo_values``, where canopen's ``BaseNode402``
         reads the statusword (its 402 state decoding stays canopen's)."""
         values, indices = self.node.tpdo_values, codec.indices
+        has_status = 0x6041 in indices
 
         def sink(raw: tuple) -> None:
             for index, value in zip(indices, raw):
                 values[index] = value
+            self.statusword_seen |= has_status
         return sink
 
     @property
     def state(self) -> str:
         return self.node.state
+
+    @property
+    def reported_state(self) -> str | None:
+        """The state the drive's statusword last reported; None before its first TPDO (the
+        stats say what the drive said, never a state assumed for it)."""
+        return self.node.state if self.statusword_seen else None
 
     def next_controlword(self, target: str, reset_faults: bool = False) -> int | None:
         """Controlword for the next step toward ``target`` (None when there, or when the drive
@@ -223,11 +307,16 @@ class ForceSensor:
                                                     odefs.sensor_od, "cia402.sensor.eds"))
             network.add_node(self.node)
 
-    def configure(self, timing: SyncTiming) -> None:
+    who = "force sensor"
+
+    def configure(self, timing: SyncTiming, heartbeat_ms: int) -> None:
+        """tpdo mode: SYNC objects, 0x1017 (its heartbeat, watched like the drives'), TPDO 1."""
         if self.node is None:
             return
+        guard_sdo(self.node, self.who)
         self.node.nmt.state = "PRE-OPERATIONAL"
-        write_sync_objects(self.node, timing, "the force sensor")
+        write_sync_objects(self.node, timing, self.who)
+        self.node.sdo[0x1017].raw = heartbeat_ms
         self.node.tpdo.read()
         DriveAxis._map(self.node.tpdo, 1, (self.cfg["object_index"],))
         self.codec = PdoCodec.from_map(self.node.tpdo[1])
@@ -238,6 +327,36 @@ class ForceSensor:
 
     def measurement(self) -> dict[str, float]:
         return {"sensor.force": self.scaling.counts_to_force(self.counts)}
+
+
+class HeartbeatWatch:
+    """The master's heartbeat consumer (its 0x1016 entries): every CANopen node of the config
+    -- both drives and, in tpdo mode, the force sensor -- by name."""
+
+    def __init__(self, nodes: Mapping[str, canopen.RemoteNode]) -> None:
+        self.last = dict.fromkeys(nodes, time.monotonic())
+        for who, node in nodes.items():
+            node.nmt.add_heartbeat_callback(self._seen(who))
+        self._reported: set[str] = set()
+
+    def _seen(self, who: str) -> Callable[[int], None]:
+        def callback(state: int) -> None:
+            self.last[who] = time.monotonic()
+        return callback
+
+    def arm(self) -> None:
+        """From the NMT start on: every node was just heard of (its 0x1017 is running)."""
+        now = time.monotonic()
+        self.last = dict.fromkeys(self.last, now)
+
+    def silent(self, timeout_s: float) -> list[tuple[str, float]]:
+        """(name, silence [s]) of every node not heard for longer than ``timeout_s``, each
+        reported once."""
+        now = time.monotonic()
+        out = [(who, now - t) for who, t in self.last.items()
+               if now - t > timeout_s and who not in self._reported]
+        self._reported.update(who for who, _ in out)
+        return out
 
 
 class Cia402Link:
@@ -274,6 +393,9 @@ class Cia402Link:
                                    period_s)
         self._last_permille = self._each(0)
         self._heartbeat = None
+        self.heartbeats = HeartbeatWatch({d.who: d.node for d in self.drives.values()}
+                                         | ({self.sensor.who: self.sensor.node}
+                                            if self.sensor.node is not None else {}))
         for drive in self.drives.values():
             drive.node.emcy.add_callback(self._emcy_callback(drive.name))
 
@@ -307,13 +429,12 @@ class Cia402Link:
         c = self.cfg
         for drive in self.drives.values():
             drive.configure(c, self.timing)
-        self.sensor.configure(self.timing)
+        self.sensor.configure(self.timing, c["heartbeat_ms"])
         self._start_heartbeat()
         self._watch_tpdos()
         self.cyclic.attach()  # SDO done: from here the master's loop alone reads the bus
         self.network.nmt.state = "OPERATIONAL"  # broadcast NMT start
-        for drive in self.drives.values():
-            drive.last_heartbeat = time.monotonic()
+        self.heartbeats.arm()
 
     def _start_heartbeat(self) -> None:
         """The master's own heartbeat (state byte 0x05, operational) every master_heartbeat_ms:
@@ -434,12 +555,10 @@ class Cia402Link:
                 return f"drive {name} in FAULT (last EMCY: {last})"
             if drive.state != "OPERATION ENABLED":
                 return f"drive {name} left OPERATION ENABLED (now {drive.state})"
-            silent = time.monotonic() - drive.last_heartbeat
-            if silent > self.cfg["heartbeat_timeout_s"]:
-                text = f"drive {name}: no heartbeat for {silent:.3f} s"
-                if text not in self.events.heartbeat_lost:
-                    self.events.heartbeat_lost.append(text)
-                return text
+        for who, silent in self.heartbeats.silent(self.cfg["heartbeat_timeout_s"]):
+            text = f"{who}: no heartbeat for {silent:.3f} s"
+            self.events.heartbeat_lost.append(text)
+            return text
         if self.events.emcy and self.cfg["on_emcy"] == "quick_stop":
             return self.events.emcy[-1]
         return None
@@ -481,9 +600,13 @@ class Cia402Link:
         return math.ceil(ramp_s / self.period_s) + self.cfg["max_state_syncs"]
 
     def stop(self) -> None:
-        """Down to SWITCH ON DISABLED, then NMT pre-operational (no more TPDOs)."""
+        """A normal stop: quick stop (the torque ramps down as 0x605A/0x6085 say, never cut
+        from OPERATION ENABLED), then disable voltage down to SWITCH ON DISABLED, then NMT
+        pre-operational (no more TPDOs)."""
         self.cyclic.stop_producer()  # the shutdown walk on loop SYNCs, as the bring-up
         try:
+            if any(d.state == "OPERATION ENABLED" for d in self.drives.values()):
+                self.quick_stop()
             self.transition("SWITCH ON DISABLED")
         finally:
             self.network.nmt.state = "PRE-OPERATIONAL"  # first: then the drives stop consuming

@@ -29,6 +29,9 @@ AXIS = {
     "velocity_factor": Field(float, lo=0.0, lo_open=True, unit="1",
                              doc="0x606C units per increment/s"),
     "direction": Field(int, choices=(1, -1), doc="motor sense relative to the axis"),
+    "write_rated_torque": Field(bool, optional=True,
+                                doc="write rated_torque_Nm to 0x6076 at set-up (where the drive "
+                                    "takes it); absent/false: 0x6076 is read and must match"),
 }
 
 SENSOR = {
@@ -53,6 +56,10 @@ SIM = {
     "fault_axis": Field(str, choices=("x", "y")),
     "fault_at_s": Field(float, lo=0.0, unit="s", doc="simulated time of the injected fault"),
     "emcy_code": Field(int, lo=0x1000, hi=0xFFFF, doc="EMCY error code of the injected fault"),
+    "torque_timing": Field(str, choices=("cyclic_synchronous", "zero_delay"), optional=True,
+                           doc="when a latched torque acts: from its SYNC over the next period "
+                               "(absent: cyclic_synchronous, as a CST drive), or zero_delay "
+                               "(simulate's convention, to compare cycle for cycle)"),
 }
 
 CIA402 = {

@@ -7,14 +7,22 @@ every SYNC the master sends, so the whole cell is paced by the protocol, not by 
 cell's own loop (:meth:`SimCell.poll`) is the only reader of its bus: SYNC and the RPDOs are raw
 frames (codecs compiled from the dictionary's PDO maps at the NMT start), everything else (SDO,
 NMT, the master's heartbeat) goes to canopen's listeners in the same thread -- no notifier
-thread, no PDO callbacks. Per SYNC:
+thread, no PDO callbacks. Per SYNC k+1 (time t_k+1), as a cyclic-synchronous drive does
+(``torque_timing = "cyclic_synchronous"``, the default; docs/protocol-cia402.md):
 
-1. latch each drive's controlword and target torque (received by RPDO since the last SYNC;
-   in QUICK STOP ACTIVE the torque ramps down as 0x605A/0x6085 say, see ``state402``);
-2. if the brakes are released, step the plant over [t_k, t_k + dt) with the axis forces;
-3. apply the controlwords to the state machines, inject configured faults;
+1. if the brakes are released, step the plant over [t_k, t_k+1) with the torque each drive
+   latched at SYNC k (the RPDO data in force since then);
+2. apply the controlwords received since SYNC k to the state machines, inject faults;
+3. latch each drive's target torque (RPDO data received since SYNC k): it acts over
+   [t_k+1, t_k+2); in QUICK STOP ACTIVE the ramp of 0x605A/0x6085 instead (``state402``);
 4. release the brakes once every drive is in OPERATION ENABLED (the plant starts at t0 there);
-5. write the sampled outputs at t_{k+1} into the dictionaries and send the TPDOs.
+5. write the sampled outputs at t_k+1 (0x6077: the torque of step 1) and send the TPDOs.
+
+So a command computed from y(t_k) and sent before SYNC k+1 acts over [t_k+1, t_k+2): one
+period of transport delay, as in a realtime smc-dbc run. ``torque_timing = "zero_delay"`` is
+the convention of ``simulate`` (u_k over [t_k, t_k+1)): the RPDO is latched at SYNC k+1 and
+the plant then steps over the period that just ended with it -- no real drive can do this; it
+is kept to compare a CiA 402 run with ``simulate`` cycle for cycle.
 
 The nodes honour the SYNC objects the master writes (CiA 301): with 0x1019 > 0 every SYNC
 carries a counter, and a gap in it is a lost SYNC (``SimCell.sync_gaps``); a SYNC is answered
@@ -38,6 +46,7 @@ import time
 from typing import Callable, Mapping, Protocol
 
 import canopen
+from canopen.sdo import SdoAbortedError
 
 import can
 
@@ -48,6 +57,11 @@ from bridge.cia402.pdo import PdoCodec, host_stamp, next_sync_counter, sync_coun
 from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
 
 log = logging.getLogger(__name__)
+
+#: CiA 301 SDO abort: data cannot be stored because of the present device state.
+ABORT_DEVICE_STATE = 0x08000022
+#: When the latched torque acts (module doc).
+TORQUE_TIMINGS = ("cyclic_synchronous", "zero_delay")
 
 #: Period of the heartbeat-consumer check [s]; a loss is detected within consumer time + this.
 HEARTBEAT_POLL_S = 0.005
@@ -80,6 +94,7 @@ class _SimNode:
         self.cyclic: dict[tuple[int, int], int] = {}
         self.sync_overflow = self.window_us = 0  # 0x1019, 0x1007 as of the NMT start
         self.node.add_read_callback(self._read_cyclic)
+        self.node.add_write_callback(self._check_sync_write)
         self.node.add_write_callback(self._write_cyclic)
         network.subscribe(NMT_COB_ID, self._on_nmt)
         self.node.nmt.send_command(0x81)  # reset: boot-up message
@@ -112,6 +127,11 @@ class _SimNode:
     def take_sync_objects(self) -> None:
         """0x1019 and 0x1007 as the master wrote them (read once, not per SYNC)."""
         self.sync_overflow, self.window_us = self.get(0x1019), self.get(0x1007)
+
+    def _check_sync_write(self, index: int, subindex: int, od, data: bytes) -> None:
+        """CiA 301: 0x1019 may be written only while 0x1006 is 0 (abort 0x08000022 else)."""
+        if index == 0x1019 and self.get(0x1006):
+            raise SdoAbortedError(ABORT_DEVICE_STATE)
 
     def _read_cyclic(self, index: int, subindex: int, od) -> int | None:
         return self.cyclic.get((index, subindex))
@@ -168,6 +188,7 @@ class SimDrive(_SimNode):
         self._quick_stop_from, self._quick_stop_s = 0, 0.0
         self.node.add_write_callback(self._on_sdo_write)
         self.put(0x6041, self.machine.statusword)
+        self.put(0x6076, round(scaling.rated_torque_Nm * 1000))  # [mN m]: the motor's
         self.consumer_s = 0.0  # 0x1016 consumer time [s], 0: not consuming
         self._master_seen: float | None = None
         self.master_lost: str | None = None
@@ -313,7 +334,10 @@ class SimCell:
 
     def __init__(self, network: canopen.Network, plant: Plant, allocation: Allocation,
                  drives: Mapping[str, SimDrive], sensor: SimForceSensor, dt_s: float,
-                 faults: Mapping | None = None) -> None:
+                 faults: Mapping | None = None, torque_timing: str = "cyclic_synchronous") -> None:
+        if torque_timing not in TORQUE_TIMINGS:
+            raise ValueError(f"torque_timing {torque_timing!r}: one of {TORQUE_TIMINGS}")
+        self.torque_timing = torque_timing
         self.network, self.plant, self.allocation = network, plant, allocation
         self.drives, self.sensor, self.dt_s = dict(drives), sensor, dt_s
         self.faults = dict(faults or {})
@@ -411,19 +435,34 @@ class SimCell:
     def _on_sync(self, sync: can.Message, newest: bool) -> None:
         self.syncs += 1
         self._count_sync(sync_counter_of(sync.data))
-        torque = {axis: d.latch(self.dt_s) for axis, d in self.drives.items()}
-        if self.released:
-            tau = {axis: d.scaling.permille_to_force(torque[axis]) for axis, d in self.drives.items()}
-            self.applied = self.allocation.inputs(tau)
-            self.rows.append(self._row())
-            self.plant.step(self.t, self.dt_s, self.applied)
-            self.k += 1
+        if self.torque_timing == "zero_delay":
+            acting = {axis: d.latch(self.dt_s) for axis, d in self.drives.items()}
+            self._step(acting)
+            self._apply_controlwords()
+        else:  # latched at the last SYNC, acting until this one; then the next one latched
+            acting = {axis: d.torque for axis, d in self.drives.items()}
+            self._step(acting)
+            self._apply_controlwords()
+            for d in self.drives.values():
+                d.latch(self.dt_s)
+        if not self.released and all(d.machine.state == sm.ENABLED for d in self.drives.values()):
+            self.released = True  # brakes open: the plant starts at t0 = 0 on this SYNC
+        self._publish(acting, newest and self._in_window(sync))
+
+    def _step(self, torque: Mapping[str, int]) -> None:
+        """Released: the plant over [t_k, t_k+1) with the drives' ``torque`` [per mille]."""
+        if not self.released:
+            return
+        tau = {axis: d.scaling.permille_to_force(torque[axis]) for axis, d in self.drives.items()}
+        self.applied = self.allocation.inputs(tau)
+        self.rows.append(self._row())
+        self.plant.step(self.t, self.dt_s, self.applied)
+        self.k += 1
+
+    def _apply_controlwords(self) -> None:
         for d in self.drives.values():
             d.apply_controlword()
         self._inject_faults()
-        if not self.released and all(d.machine.state == sm.ENABLED for d in self.drives.values()):
-            self.released = True  # brakes open: the plant starts at t0 = 0 on this SYNC
-        self._publish(torque, newest and self._in_window(sync))
 
     def _row(self) -> dict[str, float]:
         """Row k as in every plant.csv: y(t_k) and the u1, u2 [N] that act over [t_k, t_k+1)."""

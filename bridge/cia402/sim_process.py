@@ -42,7 +42,8 @@ def build_cell(network, cfg: dict, plant, gamma: float) -> SimCell:
     dt_s = 1.0 / cfg["timing"]["rate_hz"]
     # The plant's own constraint line inverts the drives' Cartesian forces (the truth, not the
     # master's allocation.gamma, which may be wrong on purpose).
-    return SimCell(network, plant, Allocation(gamma), drives, sensor, dt_s, faults)
+    return SimCell(network, plant, Allocation(gamma), drives, sensor, dt_s, faults,
+                   c["sim"].get("torque_timing", "cyclic_synchronous"))
 
 
 class PlantRows:
@@ -130,7 +131,8 @@ def run(args: argparse.Namespace) -> int:
     out = prepare_out_dir(args.out)
     stop = StopFlag()
     with make_plant(scenario) as plant:
-        network = open_network(open_transport(cfg["bus"]).bus, notifier=False)
+        transport = open_transport(cfg["bus"])  # kept: its bus lives as long as it does
+        network = open_network(transport.bus, notifier=False)
         cell, engine, realtime = None, None, []
         try:
             cell = build_cell(network, cfg, plant, scenario.fmu_params()["gamma"])
@@ -143,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
             if cell is not None:
                 cell.close()
             close_network(network)
+            transport.closed = True  # its bus was shut down with the network
         rows.close(cell.rows + [r for r in (cell.final_row(),) if r is not None])
     write_json(out / "plant_stats.json", {
         "cycles": cell.k, "syncs": cell.syncs, "ended": why,

@@ -28,8 +28,9 @@ examples:
   smc-hil check-config hil_configs/export-fmus.toml
 a HIL config, a scenario ([scenario] table) or the FMU export experiment ([experiment]);
 prints every key resolved (with units and meaning), for a HIL config the scenario overrides and
-the smc-dbc bus load (FD frames with FD bit counts at bus.bitrate / bus.data_bitrate; a realtime
-config whose frames do not fit one period at those rates with worst-case stuffing is refused),
+the bus load of a cycle (smc-dbc: FD frames with FD bit counts at bus.bitrate /
+bus.data_bitrate; cia402: SYNC + RPDOs + TPDOs at bus.bitrate; a realtime config whose frames
+do not fit one period at those rates with worst-case stuffing is refused),
 for a scenario the conditions on V_M; a bad file, key or value is one line naming it and what is
 allowed (exit 2). The schema:
 bridge/hil/hil_config.py SCHEMA, bridge/cia402/schema.py, docs/deploying.md.
@@ -140,6 +141,8 @@ def bus_load_line(cfg: dict) -> str:
     fit the period: the bus could not carry them, whatever the transport.
     """
     bus, rate = cfg["bus"], cfg["timing"]["rate_hz"]
+    if bus["protocol"] == "cia402":
+        return cia402_load_line(cfg)
     codec = cc.Codec(cfg["_dbc_path"], fd=bus["fd"])
     frames = cycle_frames(codec)
     data_rate = bus["data_bitrate"] if bus["fd"] else 0
@@ -155,6 +158,25 @@ def bus_load_line(cfg: dict) -> str:
     return (f"# bus load of {len(frames)} frames/cycle ({', '.join(frames)}) at {rate:g} Hz, "
             f"{rates}: {lo * 1e6:.0f}-{hi * 1e6:.0f} us = {lo * rate:.0%} (no stuffing) .. "
             f"{hi * rate:.0%} (worst-case stuffing)")
+
+
+def cia402_load_line(cfg: dict) -> str:
+    """The CiA 402 cycle's own load (SYNC, RPDOs, TPDOs: :mod:`bridge.cia402.bus_load`);
+    a realtime config whose frames (worst-case stuffing) do not fit one period is refused."""
+    from bridge.cia402.bus_load import cycle_frames as cia402_frames, cycle_time_s
+    bitrate, rate = cfg["bus"]["bitrate"], cfg["timing"]["rate_hz"]
+    frames = cia402_frames(cfg["cia402"])
+    lo, hi = (cycle_time_s(frames, bitrate, s) for s in (False, True))
+    if cfg["timing"]["mode"] == "realtime" and hi * rate > 1.0:
+        raise ConfigError(cfg["_source"], "timing.rate_hz",
+                          f"{rate:g} Hz: the {len(frames)} CiA 402 frames of a cycle (SYNC, "
+                          f"RPDOs, TPDOs) need {lo * 1e6:.0f}-{hi * 1e6:.0f} us at {bitrate} "
+                          f"bit/s, more than the {1e6 / rate:.0f} us period",
+                          f"at most {1.0 / hi:.0f} Hz, or a faster bus.bitrate")
+    names = ", ".join(f"{n} {b} B" for n, b in frames)
+    return (f"# CiA 402 bus load of {len(frames)} frames/cycle ({names}) at {rate:g} Hz, "
+            f"{bitrate} bit/s: {lo * 1e6:.0f}-{hi * 1e6:.0f} us = {lo * rate:.0%} (no stuffing) "
+            f".. {hi * rate:.0%} (worst-case stuffing); heartbeats, EMCY, SDO not counted")
 
 
 #: Config kinds by a top-level table only that kind has -> its checker (prints the resolved
