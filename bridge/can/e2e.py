@@ -8,18 +8,11 @@ with ``binascii.crc_hqx`` (CRC-16/CCITT-FALSE = CRC-16/AUTOSAR, in C): 0.3 us pe
 8 us for cantools' (crccheck, pure Python), about 80 us of CPU per 1 kHz cycle saved over the
 encodes and decodes of the five frames of one cycle in both processes.
 
-Receiver policy (never act on a rejected frame):
-
-- ``corrupted`` -- CRC mismatch (or frame too short);
-- ``repeated`` -- counter equal to the last accepted one (a duplicate);
-- ``stale`` -- counter behind the expected one (a late frame of an older cycle);
-- ``out_of_sequence`` -- counter ahead of the expected one (frames were lost). The receiver
-  re-synchronises on it, so the next frame in sequence is accepted again.
-
-Windowed check (``newest`` given; the realtime plant's commands): any counter after the last
-accepted one and not after ``newest`` (the newest cycle published) is accepted -- the sender may
-skip cycles; one after ``newest`` is ``out_of_sequence`` (no re-synchronisation: no such cycle
-exists yet), one at or before the last accepted is ``repeated`` / ``stale``.
+Receiver policy (never act on a rejected frame): ``corrupted`` -- CRC mismatch (or frame too
+short); the last accepted counter again is ``repeated`` with the same CRC, ``masquerade`` with
+other content; otherwise the sequence rules of :mod:`bridge.core.cycle` (``stale``,
+``out_of_sequence``): lockstep with ``expected`` (re-synchronising on a frame ahead), windowed
+with ``newest`` (the realtime receivers).
 
 >>> tx, rx = E2ESender(0x100), E2EReceiver()
 >>> payload = tx.protect(bytes(8), counter=5)
@@ -34,10 +27,10 @@ from __future__ import annotations
 import binascii
 from collections import Counter
 
-#: Counter modulus of profile 5 (one byte).
-COUNTER_MOD = 256
-#: Counter deltas at or beyond this are "behind" (stale), below it "ahead" (frames lost).
-HALF_WINDOW = COUNTER_MOD // 2
+# The counter's modulus and window are the cycle contract's (re-exported: COUNTER_MOD).
+from bridge.core.cycle import (COUNTER_MOD, OUT_OF_SEQUENCE, counter_of, next_counter,
+                               sequence_verdict, window_verdict)
+
 #: Every reason a frame can be rejected for (keys of :attr:`E2EReceiver.rejected`).
 REASONS = ("corrupted", "repeated", "masquerade", "stale", "out_of_sequence")
 COUNTER_BYTE = 2
@@ -70,8 +63,8 @@ class E2ESender:
     def counter(self, counter: int | None = None) -> int:
         """``counter`` mod 256, or (None) the running counter, which then advances."""
         if counter is None:
-            counter, self._next = self._next, (self._next + 1) % COUNTER_MOD
-        return counter % COUNTER_MOD
+            counter, self._next = self._next, next_counter(self._next)
+        return counter_of(counter)
 
     def protect(self, payload: bytes, counter: int | None = None) -> bytearray:
         """Return ``payload`` with byte 2 = counter (given, or running) and bytes 0-1 = CRC."""
@@ -154,32 +147,13 @@ class E2EReceiver:
 
     def _classify(self, frame_id: int, counter: int, expected: int | None,
                   crc: int = -1) -> str | None:
-        last = self.last.get(frame_id)
-        if counter == last:
-            return "repeated"
-        if expected is None:
-            if last is None:
-                return None
-            expected = (last + 1) % COUNTER_MOD
-        delta = (counter - expected % COUNTER_MOD) % COUNTER_MOD
-        if delta == 0:
-            return None
-        if delta >= HALF_WINDOW:
-            return "stale"
-        # Frames were lost: reject this one but re-synchronise on it.
-        self._remember(frame_id, counter, crc)
-        return "out_of_sequence"
+        reason = sequence_verdict(counter, self.last.get(frame_id), expected)
+        if reason == OUT_OF_SEQUENCE:  # frames were lost: re-synchronise on this one
+            self._remember(frame_id, counter, crc)
+        return reason
 
     def _classify_window(self, frame_id: int, counter: int, newest: int) -> str | None:
-        last = self.last.get(frame_id)
-        if (newest - counter) % COUNTER_MOD >= HALF_WINDOW:
-            return "out_of_sequence"
-        if last is None:
-            return None
-        behind = (last - counter) % COUNTER_MOD
-        if behind == 0:
-            return "repeated"
-        return "stale" if behind < HALF_WINDOW else None
+        return window_verdict(counter, self.last.get(frame_id), newest)
 
     def reset(self, frame_id: int | None = None) -> None:
         """Forget the last counter (of one ID, or all): the next frame is accepted as a start."""
