@@ -4,7 +4,10 @@ masters, each against a plain restatement of its timing (module text of bridge/s
 The reference loop below is written from the definitions, not from ClosedLoop: y(t_k) is
 measured, u_k computed; sequential applies u_k over [t_k, t_k+1), parallel applies u_{k-1}
 (u_{-1} = the initial command); a measured command (u2 of the adaptive law) is the one that
-acted over [t_k-1, t_k). Equality is bit for bit: the same arithmetic in the same order.
+acted over [t_k-1, t_k) in sequential, the controller's previous command in parallel (what a
+master's wire from the controller's u2 output back to its u2_applied input carries). With the
+zero first exchange (FMPy's simulate_ssp) the plant applies 0 over [t_0, t_1) and the first
+measurement is all zeros. Equality is bit for bit: the same arithmetic in the same order.
 """
 
 from __future__ import annotations
@@ -22,12 +25,14 @@ from smc_hil.cli import main
 SHORT = ["scenario.duration_s=0.3", "scenario.rate_hz=1000"]
 
 
-def reference_loop(scenario, coupling: str) -> dict[str, list[float]]:
+def reference_loop(scenario, coupling: str, zero: bool = False) -> dict[str, list[float]]:
     """The closed loop from the definitions; columns time, outputs, the acting command, s."""
     ctl = make_controller(scenario)
     dt = 1.0 / scenario.run["rate_hz"]
     n = int(round(scenario.run["duration_s"] * scenario.run["rate_hz"]))
     acted = dict(ctl.initial_command())          # acted over [t_-1, t_0)
+    if zero:
+        acted = {name: 0.0 for name in acted}
     computed_last = dict(acted)
     rows: dict[str, list[float]] = {}
     with open_plant(scenario) as plant:
@@ -35,7 +40,9 @@ def reference_loop(scenario, coupling: str) -> dict[str, list[float]]:
         plant.set_inputs(acted)
         y = plant.outputs()
         for k in range(n + 1):
-            meas = {m: y[m] if m in y else acted[m] for m in ctl.measurement_names}
+            echo = acted if coupling == "sequential" else computed_last
+            seen = {name: 0.0 for name in y} if zero and k == 0 else y
+            meas = {m: seen[m] if m in seen else echo[m] for m in ctl.measurement_names}
             computed = ctl.step(k * dt, meas, dt)
             acting = computed if coupling == "sequential" else computed_last
             computed_last = computed
@@ -57,6 +64,22 @@ def test_closed_loop_equals_the_definition(name: str, coupling: str) -> None:
     ref = reference_loop(sc, coupling)
     for column, values in ref.items():
         np.testing.assert_array_equal(series[column], np.array(values), err_msg=column)
+
+
+@pytest.mark.parametrize("name", ["cartesian-adaptive", "friction-1dof"])
+def test_zero_first_exchange_equals_the_definition(name: str) -> None:
+    sc = load_scenario(name, SHORT)
+    series = ClosedLoop(sc, coupling="parallel", first_exchange="zero").run()
+    ref = reference_loop(sc, "parallel", zero=True)
+    for column, values in ref.items():
+        np.testing.assert_array_equal(series[column], np.array(values), err_msg=column)
+    assert series[ClosedLoop(sc).commands[0]][0] == 0.0
+
+
+def test_zero_first_exchange_needs_parallel() -> None:
+    from smc_hil.errors import UserError
+    with pytest.raises(UserError, match="zero with parallel only"):
+        ClosedLoop(load_scenario("cartesian", SHORT), first_exchange="zero")
 
 
 def test_parallel_acts_one_period_later() -> None:

@@ -12,8 +12,14 @@ SSP simulation and container FMU): plant and controller step at once from the va
 last exchange, so the plant applies over [t_k, t_k+1) the command u_{k-1} computed from
 y(t_k-1) (u_{-1} = the initial command) -- one control period more delay, the timing of a
 realtime HIL run without jitter. Row k then holds the command that acted over [t_k, t_k+1)
-(u_{k-1}) and the controller signals computed from y(t_k); a measured command (the adaptive
-law's u2) is, in both couplings, the one that acted over [t_k-1, t_k).
+(u_{k-1}) and the controller signals computed from y(t_k). A measured command (the adaptive
+law's u2) is in sequential the one that acted over [t_k-1, t_k); in parallel it is the
+controller's previous command u_{k-1}, as a master carries it (the SSP wires the controller
+FMU's u2 output back to its u2_applied input: the plant FMU has no output of its applied u2),
+one period newer than the u2 that acted. ``first_exchange = "zero"`` (parallel only) starts
+the loop as FMPy's ``simulate_ssp`` does, which sets every connected input to 0.0 before the
+first step: the plant applies 0 over [t_0, t_1) and the controller's first measurement is all
+zeros (default ``"outputs"``: u(0) and y(t_0), as libcosim and the container FMU pass them).
 """
 
 from __future__ import annotations
@@ -45,6 +51,8 @@ CSV_ORDER = {
 }
 #: How plant and controller are stepped (module text): controller-then-plant, or Jacobi.
 COUPLINGS = ("sequential", "parallel")
+#: What the first exchange of a parallel loop carries (module text).
+FIRST_EXCHANGES = ("outputs", "zero")
 #: Progress-bar refresh interval [steps]: updating every step would cost more than the loop.
 _PROGRESS_EVERY = 2000
 
@@ -64,14 +72,19 @@ class ClosedLoop:
         steps the controller) and ``stats() -> dict`` (metadata ``channel``). None: direct.
     fmu_path : the plant ``.fmu`` to load (default: the cached build of ``fmu_src.build``).
     coupling : ``"sequential"`` (default) or ``"parallel"`` (``COUPLINGS``, module text).
+    first_exchange : ``"outputs"`` (default) or ``"zero"`` (parallel only; module text).
     """
 
     def __init__(self, scenario, kind: str | None = None, quantize_meas: Hook | None = None,
                  quantize_cmd: Hook | None = None, channel=None, fmu_path=None,
-                 coupling: str = "sequential") -> None:
+                 coupling: str = "sequential", first_exchange: str = "outputs") -> None:
         from controller.scenario import make_controller
         if coupling not in COUPLINGS:
             raise UserError(f"coupling: {coupling!r} is not allowed (allowed: {', '.join(COUPLINGS)})")
+        if first_exchange not in FIRST_EXCHANGES or (first_exchange == "zero" and coupling != "parallel"):
+            raise UserError(f"first exchange: {first_exchange!r} is not allowed with coupling "
+                            f"{coupling!r} (allowed: zero with parallel only, or outputs)")
+        self.first_exchange = first_exchange
         if coupling == "parallel" and channel is not None:
             # a channel decides itself which command acts when: the two would stack delays
             raise UserError("coupling 'parallel' cannot be combined with a bus channel ([faults])")
@@ -115,13 +128,18 @@ class ClosedLoop:
         cols_sig = [(self.series[c], c) for c in self.signals]
         col_t = self.series["time"]
         applied = dict(ctl.initial_command())
+        zero = self.first_exchange == "zero"
+        if zero:                             # FMPy's simulate_ssp: connected inputs start at 0.0
+            applied = dict.fromkeys(applied, 0.0)
         plant.set_inputs(applied)            # u(0-) acts at t0: y(t0) reflects it (feedthrough)
         y = plant.outputs()
         parallel = self.coupling == "parallel"
         pending = dict(applied)              # parallel: the command of the last exchange
+        echo = pending if parallel else applied   # the measured command (module text)
         for k in range(n_steps + 1):
             t = cycle_time_s(k, dt)
-            meas = {n: (y[n] if n in y else applied[n]) for n in meas_names}
+            seen = dict.fromkeys(y, 0.0) if zero and k == 0 else y
+            meas = {n: (seen[n] if n in seen else echo[n]) for n in meas_names}
             if qm is not None:
                 meas = qm(meas)
             if ch is not None:
@@ -133,7 +151,9 @@ class ClosedLoop:
             if self.safety and self._unsafe(k, t, y, cmd):
                 break
             if parallel:                         # u_k acts one period later (Jacobi step)
-                cmd, pending = pending, cmd
+                acting = dict(pending)
+                pending.update(cmd)              # the echo of the next cycle (module text)
+                cmd = acting
             applied.update(cmd)
             sig = ctl.signals()
             col_t[k] = t
@@ -181,6 +201,7 @@ class ClosedLoop:
                 "plant_fmu": sc.plant_fmu["path"] if sc.plant_fmu else None, "steps": self.steps,
                 "completed_rows": self.n, "wall_time_s": round(self.wall_time_s, 3),
                 "safety_stop": self.safety_stop, "coupling": self.coupling,
+                "first_exchange": self.first_exchange,
                 "V_M_per_step_bound": _vm_per_step(sc, self.kind, self.dt)}
         meta.update(conditions_summary(sc))
         meta.update(linear_summary(sc, self.kind))
@@ -245,7 +266,8 @@ DIR/figures/{q1_lambda,controls,sliding}.png. Timing: row k holds t_k, the plant
 and the command applied over [t_k, t_k+1): u_k with --coupling sequential (the default: the
 controller, then the plant), u_{k-1} with --coupling parallel (the Jacobi step of co-simulation
 masters such as libcosim and FMPy's SSP simulation: one control period more delay; it equals
-`smc-hil export-ssp` run there).
+`smc-hil export-ssp` run in libcosim; FMPy's simulate_ssp starts the connected inputs at 0.0:
+add --first-exchange zero).
 """
 
 
@@ -267,6 +289,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="sequential: controller then plant, u_k acts over [t_k, t_k+1) "
                         "(default); parallel: both step from the last exchange, u_k acts over "
                         "[t_k+1, t_k+2) (co-simulation masters, SSP)")
+    parser.add_argument("--first-exchange", choices=FIRST_EXCHANGES, default="outputs",
+                        help="parallel only: outputs = u(0) and y(t_0) (libcosim, container FMU; "
+                        "default); zero = every connected input 0.0 before the first step "
+                        "(FMPy's simulate_ssp)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
@@ -290,7 +316,7 @@ def run(args: argparse.Namespace) -> int:
     if kind not in CONTROLLER_KINDS:
         raise UserError(f"--controller: unknown controller {kind!r} "
                         f"(allowed: {', '.join(CONTROLLER_KINDS)})")
-    loop = ClosedLoop(scenario, kind, coupling=args.coupling)
+    loop = ClosedLoop(scenario, kind, coupling=args.coupling, first_exchange=args.first_exchange)
     check_plant(scenario)
     loop.metadata()  # the convergence conditions: contradictory bounds are refused here
     out = prepare_out_dir(args.out)
