@@ -22,7 +22,7 @@ from pathlib import Path
 import fmpy
 
 from fmu_src import describe
-from fmu_src.variables import FMI_VERSIONS, MODELS
+from fmu_src.variables import ALL_MODELS, FMI_VERSIONS, MODELS
 from smc_hil.errors import UserError
 from smc_hil.paths import fmu_cache_dir
 
@@ -30,16 +30,16 @@ HERE = Path(__file__).resolve().parent
 C_DIR = HERE / "c"
 CACHE_DIR = fmu_cache_dir()   # build/fmus/ of a checkout, else the user cache (see fmu_cache_dir)
 FMI_HEADERS = Path(fmpy.__file__).resolve().parent / "c-code"
-COMMON_SOURCES = ["cosim.c", "stickslip.c"]
-HEADERS = ["model.h", "shim.h", "stickslip.h"]
+COMMON_SOURCES = ["cosim.c", "plant_cosim.c", "stickslip.c"]   # of the plants (bench driver)
+HEADERS = {"plant": ["model.h", "shim.h", "stickslip.h"], "controller": ["model.h", "shim.h", "law.h"]}
 SHIM = {"2.0": "fmi2_shim.c", "3.0": "fmi3_shim.c"}
 PLATFORM_DIR = {"2.0": "linux64", "3.0": "x86_64-linux"}   # binaries/<platform> per standard
 CFLAGS = ["-O2", "-std=c99", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall", "-Wextra", "-Wno-unused-parameter"]
 
 
 def _check(model: str, fmi_version: str) -> None:
-    if model not in MODELS:
-        raise UserError(f"unknown model {model!r} (allowed: {', '.join(MODELS)})")
+    if model not in ALL_MODELS:
+        raise UserError(f"unknown model {model!r} (allowed: {', '.join(ALL_MODELS)})")
     if fmi_version not in FMI_VERSIONS:
         raise UserError(f"unknown FMI version {fmi_version!r} (allowed: {', '.join(FMI_VERSIONS)})")
 
@@ -51,7 +51,8 @@ def fmu_name(model: str, fmi_version: str) -> str:
 
 def source_files(model: str, fmi_version: str) -> list[str]:
     """The C files compiled into the binary (in the FMU's ``sources/`` folder)."""
-    return [MODELS[model].c_source, *COMMON_SOURCES, SHIM[fmi_version]]
+    m = ALL_MODELS[model]
+    return [m.c_source, "cosim.c", *m.support_sources, SHIM[fmi_version]]
 
 
 def source_date_epoch() -> int:
@@ -71,10 +72,10 @@ def _iso_utc(epoch: int) -> str:
 
 def _stage(model: str, fmi_version: str, root: Path, epoch: int | None = None) -> Path:
     """Write the unzipped FMU tree (without binaries) under root; return its sources dir."""
-    m = MODELS[model]
+    m = ALL_MODELS[model]
     src = root / "sources"
     src.mkdir(parents=True)
-    for name in source_files(model, fmi_version) + HEADERS:
+    for name in source_files(model, fmi_version) + HEADERS[m.family]:
         shutil.copy2(C_DIR / name, src / name)
     (src / "vars.h").write_text(describe.c_header(m))
     files = source_files(model, fmi_version)
@@ -82,7 +83,7 @@ def _stage(model: str, fmi_version: str, root: Path, epoch: int | None = None) -
     if fmi_version == "2.0":
         xml = describe.fmi2_model_description(m, files, stamp)
     else:
-        h = m.by_name()["h_internal"].start
+        h = m.by_name()["h_internal"].start if "h_internal" in m.by_name() else None
         xml = describe.fmi3_model_description(m, h, stamp)
         (src / "buildDescription.xml").write_text(describe.fmi3_build_description(m, files))
     (root / "modelDescription.xml").write_text(xml)

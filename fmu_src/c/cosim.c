@@ -1,5 +1,7 @@
 /* FMI-version-independent part of the co-simulation FMUs: instance life cycle, logging,
- * get/set by value reference, the fixed-step doStep loop and FMU state (de)serialization.
+ * get/set by value reference, the checks around doStep and FMU state (de)serialization.
+ * What a step is belongs to the model's family (plant_cosim.c: the fixed internal grid of the
+ * plants; the controller: one law step), reached through the family* hooks of model.h.
  * The shims (fmi2_shim.c, fmi3_shim.c) translate types and check the calling sequence. */
 #include <float.h>
 #include <math.h>
@@ -57,8 +59,8 @@ static Status checkRange(ModelInstance *inst, const char *what, int vr, double v
 }
 
 /* Every variable of the given kinds ('p', 'i', 'o') of md in range; all violations logged. */
-static Status checkRanges(ModelInstance *inst, const char *what, const ModelData *md,
-                          const char *kinds) {
+Status checkRanges(ModelInstance *inst, const char *what, const ModelData *md,
+                   const char *kinds) {
     Status status = OK;
     for (int vr = 1; vr < N_VR; vr++)
         if (strchr(kinds, VARS[vr].kind) && checkRange(inst, what, vr, md->v[vr]) != OK)
@@ -200,15 +202,19 @@ Status enterInitialization(ModelInstance *inst, double startTime) {
     return OK;
 }
 
-/* Parameters and inputs of md (in inst) in range, related parameters consistent, the step bound
- * a whole number; every violation logged. */
-static Status checkParameters(ModelInstance *inst, const char *what) {
+/* Parameters and inputs of md (in inst) in range, related parameters consistent, the ones
+ * declared whole (a step bound, a selector) whole numbers; every violation logged. */
+Status checkParameters(ModelInstance *inst, const char *what) {
     const ModelData *md = &inst->md;
     Status status = checkRanges(inst, what, md, "pi");
     if (status != OK) return status;   /* the relations assume every factor in range */
     status = modelCheckParameters(inst);
-    REQUIRE(P(max_internal_steps) == floor(P(max_internal_steps)), max_internal_steps,
-            "must be a whole number");
+    for (int vr = 1; vr < N_VR; vr++)
+        if (VARS[vr].whole && md->v[vr] != floor(md->v[vr])) {
+            logError(inst, "parameter %s = %.17g out of range: must be a whole number",
+                     VARS[vr].name, md->v[vr]);
+            status = Error;
+        }
     return status;
 }
 
@@ -225,7 +231,7 @@ Status exitInitialization(ModelInstance *inst) {
 
 /* Tolerance for matching currentCommunicationPoint with the FMU's time: relative 1e-9 plus a
  * few ulps, so masters that compute t0 + n h (as they should) always match. */
-static double timeTolerance(double t) { return 1e-9 * fmax(1.0, fabs(t)) + 4.0 * DBL_EPSILON * fabs(t); }
+double timeTolerance(double t) { return 1e-9 * fmax(1.0, fabs(t)) + 4.0 * DBL_EPSILON * fabs(t); }
 
 /* "u1 = 1, u2 = 2": the inputs held over a refused step, for its log message. */
 static void describeInputs(const ModelData *md, char *buf, size_t size) {
@@ -260,7 +266,7 @@ static Status refuseStep(ModelInstance *inst, const ModelData *saved, uint64_t s
 
 /* After a step: every output finite and each declared output bound (positions, velocities)
  * held; else the first violation in `why`. */
-static int outputsValid(ModelData *md, char *why, size_t size) {
+int outputsValid(ModelData *md, char *why, size_t size) {
     modelOutputs(md);
     for (int vr = 1; vr < N_VR; vr++) {
         double x = md->v[vr];
@@ -286,66 +292,26 @@ Status doStep(ModelInstance *inst, double tc, double step) {
                  tc, inst->time);
         return Error;
     }
-    ModelData *md = &inst->md;
-    const ModelData saved = *md;
+    const ModelData saved = inst->md;
     const uint64_t savedSteps = inst->nSteps;
-    double h = P(h_internal), tEnd = tc + step, t = inst->time, limit = P(max_internal_steps);
-    double tolH = 1e-9 * h;
     char why[256];
-    /* Sub-steps to take: up to the first grid point at or after tEnd (within the grid
-     * tolerance), counted from the last grid point passed. */
-    double need = ceil((tEnd - inst->startTime) / h - 1e-9) - (double)inst->nSteps;
-    if (need > limit) {
-        snprintf(why, sizeof why, "a step of %g s needs about %.0f internal steps of h_internal = %g s, "
-                 "more than max_internal_steps = %.0f (use shorter communication steps or raise "
-                 "max_internal_steps)", step, need, h, limit);
+    Status status = familyStep(inst, tc, step, why, sizeof why);
+    if (status == Error) {
+        inst->state = StateError;
+        return Error;
+    }
+    if (status == Discard || !outputsValid(&inst->md, why, sizeof why))
         return refuseStep(inst, &saved, savedSteps, tc, step, why);
-    }
-    for (double taken = 0.0; t < tEnd; taken += 1.0) {
-        double tNext = inst->startTime + (double)(inst->nSteps + 1) * h;
-        if (tNext > tEnd - tolH) {
-            if (fabs(tNext - tEnd) <= tolH) inst->nSteps++;   /* lands on the grid point */
-            tNext = tEnd;                                    /* else: shortened last sub-step */
-        } else {
-            inst->nSteps++;
-        }
-        /* The estimate above can only be exceeded when t is so large that h is below its
-         * resolution (no progress per sub-step): never loop on it. */
-        if (taken > limit + 1.0) {
-            snprintf(why, sizeof why, "no progress: h_internal = %g s is below the resolution of "
-                     "t = %.17g", h, t);
-            return refuseStep(inst, &saved, savedSteps, tc, step, why);
-        }
-        SwitchResult r = tNext > t ? modelStep(md, tNext - t) : SwitchOK;
-        if (r == SwitchNoSolution) {
-            logError(inst, "%s: slip equations have no consistent solution at t = %.17g",
-                     MODEL_IDENTIFIER, t);
-            inst->state = StateError;
-            return Error;
-        }
-        if (r == SwitchTooManyEvents) {
-            snprintf(why, sizeof why, "more than %d stick/slip events in the internal step from "
-                     "t = %.17g (h_internal = %g s does not resolve the motion)", SWITCH_MAX_EVENTS,
-                     t, h);
-            return refuseStep(inst, &saved, savedSteps, tc, step, why);
-        }
-        if (!isfinite(md->s.x) || !isfinite(md->s.v)) {
-            snprintf(why, sizeof why, "the state would not be finite after t = %.17g "
-                     "(position %g, velocity %g)", t, md->s.x, md->s.v);
-            return refuseStep(inst, &saved, savedSteps, tc, step, why);
-        }
-        t = tNext;
-    }
-    if (!outputsValid(md, why, sizeof why)) return refuseStep(inst, &saved, savedSteps, tc, step, why);
-    inst->time = tEnd;
+    inst->time = tc + step;
     return OK;
 }
 
 /* ---- FMU state: named fields in a flat array of doubles ----------------------------- */
-/* Layout: magic, layout version, N_VR, time, startTime, nSteps, x, v, mode, state,
- * then every variable by value reference. */
+/* Layout: magic, layout version, N_VR, time, startTime, nSteps, the family's fields
+ * (familySaveState), state, then every variable by value reference. */
 #define STATE_MAGIC 0x534d4348   /* "SMCH" */
-#define STATE_HEADER 10
+#define STATE_FAMILY 6           /* index of the family's first field */
+#define STATE_HEADER (STATE_FAMILY + familyStateSize() + 1)
 
 size_t stateSize(void) { return STATE_HEADER + N_VR; }
 
@@ -353,40 +319,30 @@ Status saveState(ModelInstance *inst, double *b, size_t n) {
     if (n < stateSize()) { logError(inst, "FMU state buffer too small"); return Error; }
     b[0] = STATE_MAGIC; b[1] = 1; b[2] = N_VR;
     b[3] = inst->time; b[4] = inst->startTime; b[5] = (double)inst->nSteps;
-    b[6] = inst->md.s.x; b[7] = inst->md.s.v; b[8] = inst->md.s.mode; b[9] = inst->state;
+    familySaveState(inst, b + STATE_FAMILY);
+    b[STATE_HEADER - 1] = inst->state;
     for (int vr = 0; vr < N_VR; vr++) b[STATE_HEADER + vr] = inst->md.v[vr];
     return OK;
 }
 
 /* A saved state is accepted only if it could have been reached: the same checks as set and
  * initialization (every parameter and input in range, the parameter relations once initialized)
- * plus the consistency of the integrator state (finite, in range, v == 0 exactly in stick, the
- * slip direction that of v) and of time with the internal grid. */
+ * plus the family's consistency checks (familyStateValid) and, once initialized, outputs that a
+ * step could have produced. */
 static Status checkRestored(ModelInstance *tmp, const char *what) {
-    ModelData *md = &tmp->md;
-    const SwitchState *s = &md->s;
     char why[256];
     int initialized = tmp->state & (StateStepMode | StateTerminated);
-    Status status = initialized ? checkParameters(tmp, what) : checkRanges(tmp, what, md, "pi");
+    Status status = initialized ? checkParameters(tmp, what) : checkRanges(tmp, what, &tmp->md, "pi");
     if (status != OK) return status;
-    if (!isfinite(tmp->time) || !isfinite(tmp->startTime) || !isfinite(s->x) || !isfinite(s->v) ||
-        (s->mode == 0 && s->v != 0.0) || s->mode * s->v < 0.0) {
-        logError(tmp, "%s: FMU state is inconsistent (time %g, start %g, position %g, velocity %g, "
-                 "mode %d)", what, tmp->time, tmp->startTime, s->x, s->v, s->mode);
+    if (!isfinite(tmp->time) || !isfinite(tmp->startTime)) {
+        logError(tmp, "%s: FMU state is inconsistent (time %g, start %g)", what, tmp->time,
+                 tmp->startTime);
         return Error;
     }
-    if (initialized) {
-        double h = P(h_internal), grid = tmp->startTime + (double)tmp->nSteps * h;
-        double tol = 1e-9 * h + timeTolerance(tmp->time);
-        if (!(tmp->time >= grid - tol && tmp->time <= grid + h + tol)) {
-            logError(tmp, "%s: time %.17g is not on the internal grid at step %.0f of %g s from %.17g",
-                     what, tmp->time, (double)tmp->nSteps, h, tmp->startTime);
-            return Error;
-        }
-        if (!outputsValid(md, why, sizeof why)) {
-            logError(tmp, "%s: %s", what, why);
-            return Error;
-        }
+    if (familyStateValid(tmp, what) != OK) return Error;
+    if (initialized && !outputsValid(&tmp->md, why, sizeof why)) {
+        logError(tmp, "%s: %s", what, why);
+        return Error;
     }
     return OK;
 }
@@ -397,15 +353,17 @@ static Status readState(ModelInstance *tmp, const char *what, const double *b, s
         logError(tmp, "%s: FMU state was not saved by this model (bad size or header)", what);
         return Error;
     }
-    int state = (int)b[9], mode = (int)b[8];
+    double st = b[STATE_HEADER - 1];
+    int state = (int)st;
     if ((state != StateInstantiated && state != StateInitializationMode && state != StateStepMode &&
-         state != StateTerminated) || b[9] != state || mode < -1 || mode > 1 || b[8] != mode ||
-        !(b[5] >= 0.0 && b[5] <= 9007199254740992.0 && b[5] == floor(b[5]))) {
-        logError(tmp, "%s: FMU state is corrupt (state %g, mode %g, step index %g)", what, b[9], b[8], b[5]);
+         state != StateTerminated) || st != state ||
+        !(b[5] >= 0.0 && b[5] <= 9007199254740992.0 && b[5] == floor(b[5])) ||
+        !familyLoadState(tmp, b + STATE_FAMILY)) {
+        logError(tmp, "%s: FMU state is corrupt (state %g, step index %g, or a mode of the "
+                 "model's own state out of its set)", what, st, b[5]);
         return Error;
     }
     tmp->time = b[3]; tmp->startTime = b[4]; tmp->nSteps = (uint64_t)b[5];
-    tmp->md.s.x = b[6]; tmp->md.s.v = b[7]; tmp->md.s.mode = mode;
     tmp->state = (ModelState)state;
     for (int vr = 0; vr < N_VR; vr++) tmp->md.v[vr] = b[STATE_HEADER + vr];
     return checkRestored(tmp, what);

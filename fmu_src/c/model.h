@@ -27,14 +27,23 @@ typedef enum {
 typedef enum { ModeStick = 0, ModeSlipPos = 1, ModeSlipNeg = -1 } FrictionMode;
 
 #include "vars.h"       /* generated: MODEL_IDENTIFIER, INSTANTIATION_TOKEN, vr_*, VARS */
-#include "stickslip.h"
 
-/* The model data of every plant: all variables indexed by value reference (v[0] unused:
- * time) plus the one stick/slip coordinate. */
+/* The model data: all variables indexed by value reference (v[0] unused: time) plus the
+ * family's own state -- a plant's stick/slip coordinate, a controller's law memory (vars.h
+ * says which family the model is). */
+#ifdef MODEL_IS_CONTROLLER
+#include "law.h"
+typedef struct {
+    double v[N_VR];
+    LawState s;         /* integrators, extremum detectors, last command (law.h) */
+} ModelData;
+#else
+#include "stickslip.h"
 typedef struct {
     double v[N_VR];
     SwitchState s;      /* position [m], velocity [m/s], stick/slip mode */
 } ModelData;
+#endif
 
 /* Variable `name` of the ModelData *md in scope, e.g. P(mu) [SI]. */
 #define P(name) (md->v[vr_##name])
@@ -95,16 +104,43 @@ Status deserializeFMUState(ModelInstance *inst, const char *fname, const unsigne
 Status noVariables(ModelInstance *inst, const char *type, const unsigned int vr[], size_t n);
 Status unsupported(ModelInstance *inst, const char *fname);
 
+/* Parameters and inputs in range (and whole where declared so), related parameters
+ * consistent; every violation logged, prefixed with `what`. */
+Status checkParameters(ModelInstance *inst, const char *what);
+/* Variables of the given kinds ('p', 'i', 'o') of md in their declared ranges; all logged. */
+Status checkRanges(ModelInstance *inst, const char *what, const ModelData *md, const char *kinds);
+/* Tolerance [s] for matching a communication point with the FMU's time. */
+double timeTolerance(double t);
+/* After a step: every output finite and inside its declared range; else why (0 returned). */
+int outputsValid(ModelData *md, char *why, size_t size);
+
+/* ---- implemented once per family (plant_cosim.c: plants; the controller's model file) -- */
+/* Advance inst from tc by step > 0 (arguments and time already checked): OK, or Discard with
+ * the reason in `why` (cosim.c then puts back the state of tc and logs it), or Error (logged,
+ * instance unusable).  cosim.c checks the outputs afterwards and sets inst->time. */
+Status familyStep(ModelInstance *inst, double tc, double step, char *why, size_t size);
+/* The family's own state in a saved FMU state: FAMILY_STATE_SIZE doubles (familyStateSize),
+ * written and read field by field; familyLoadState returns 0 (nothing changed) if the fields
+ * cannot be a state of the family (a mode out of its set, ...). */
+size_t familyStateSize(void);
+void familySaveState(const ModelInstance *inst, double *b);
+int familyLoadState(ModelInstance *inst, const double *b);
+/* A restored state (parameters already checked) the family could have reached: finite,
+ * consistent with time; logs the first violation, prefixed with `what`. */
+Status familyStateValid(ModelInstance *inst, const char *what);
+
 /* ---- implemented by every model (model_*.c) ------------------------------------------ */
-/* Every model has the parameters h_internal [s] (internal step) and max_internal_steps; the
- * declared range of every variable (vars.h) is checked by cosim.c.  Check what relates
+/* The declared range of every variable (vars.h) is checked by cosim.c.  Check what relates
  * parameters to each other, logging name and value of each bad one. */
 Status modelCheckParameters(ModelInstance *inst);
 /* Load start values of the states (q1_start, ...) into the integrator state. */
 void modelInitialize(ModelData *md);
-/* Advance the physics by dt seconds (0 < dt <= h_internal) with the inputs held; on any result
- * but SwitchOK the state is undefined (the caller restores it). */
+#ifndef MODEL_IS_CONTROLLER
+/* Plants (every one has the parameters h_internal [s] and max_internal_steps): advance the
+ * physics by dt seconds (0 < dt <= h_internal) with the inputs held; on any result but
+ * SwitchOK the state is undefined (the caller restores it). */
 SwitchResult modelStep(ModelData *md, double dt);
+#endif
 /* Recompute the outputs in md->v from the state and inputs. */
 void modelOutputs(ModelData *md);
 
