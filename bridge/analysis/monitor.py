@@ -8,12 +8,12 @@ event stream (SSE) updates ``monitor.refresh_hz`` times a second. It is its own 
 what one more receiver of the bus costs (the embedded hub forwards every frame once more) and
 CPU time at ``monitor.nice``.
 
-What is shown per cycle k (x axis: t_k = k / rate [s]):
+What is shown per cycle k (x axis: t_k; cycle, counter and echo as :mod:`bridge.core.cycle`
+says, as the controller reads them):
 
-- smc-dbc (``bridge.can.codec.Codec``): q1, lambda from the measurement PDU (its E2E counter =
-  k mod 256 is the cycle identity; k is unwrapped as the controller does), u1, u2 from the
+- smc-dbc (``bridge.can.codec.Codec``): q1, lambda from the measurement PDU, u1, u2 from the
   command answering it. Cycle lateness (realtime): the PDU's bus time stamp against the ideal
-  grid k / rate, anchored at the earliest phase seen; response: command stamp - PDU stamp.
+  grid t_k, anchored at the earliest phase seen; response: command stamp - PDU stamp.
   E2E rejects: the monitor's own profile 5 check (windowed, as the realtime controller).
 - cia402: cycles counted by SYNC as ``hil`` does (:class:`bridge.cia402.run_view.Cia402RunView`);
   TPDO 1/2 of both drives and the force sensor scaled by ``[cia402]`` (:mod:`bridge.cia402.
@@ -55,7 +55,7 @@ import can
 
 from bridge.can import codec as cc
 from bridge.can import wire_time
-from bridge.can.e2e import COUNTER_MOD
+from bridge.core.cycle import CommandRing, counter_of, cycle_time_s, period_s, unwrap_next
 from smc_hil.errors import UserError
 
 PAGE = Path(__file__).with_name("monitor_page.html")
@@ -207,7 +207,7 @@ class Lateness:
     def of(self, k: int, stamp: float) -> float | None:
         if not self.realtime:
             return None
-        phase = stamp - k * self.period_s
+        phase = stamp - cycle_time_s(k, self.period_s)
         self.anchor = min(self.anchor, phase)
         return (phase - self.anchor) * 1e6
 
@@ -222,16 +222,17 @@ class DbcDecoder:
         self.pdu = self.codec.measurement_pdu
         self.head_id = self.codec.frame(self.pdu).frame_id
         self.cmd_id = self.codec.frame(cc.COMMAND).frame_id
-        self.period_s = 1.0 / cfg["timing"]["rate_hz"]
+        self.period_s = period_s(cfg["timing"]["rate_hz"])
         self.lateness = Lateness(self.period_s, cfg["timing"]["mode"] == "realtime")
         self.shadow = Shadow(scenario)
         carried = set(self.codec.payload_names(self.pdu))
         self.echoed = tuple(n for n in self.shadow.names if n not in carried)
         cmd_names = self.codec.payload_names(cc.COMMAND)
-        self.sent: list[dict | None] = [None] * COUNTER_MOD  # commands seen, by counter
-        self.by_echo = {"INITIAL": self.codec.quantize_command(
-            {n: self.shadow.initial.get(n, 0.0) for n in cmd_names}),
-            "SAFE_ZERO": dict.fromkeys(cmd_names, 0.0)}
+        initial = self.codec.quantize_command(
+            {n: self.shadow.initial.get(n, 0.0) for n in cmd_names})
+        # commands seen, by counter; one not seen is the initial one, so that a monitor
+        # joining late does not poison the shadow's integrals
+        self.sent = CommandRing(cmd_names, initial, unseen=initial)
         self.k = -1
         self.k_exact = False  # saw the plant's RUNNING status at cycle 0 before measurements
         self.pending: list | None = None
@@ -261,31 +262,27 @@ class DbcDecoder:
         return row
 
     def _measurement(self, values: dict, counter: int, stamp: float) -> list | None:
-        k = counter if self.k < 0 else self.k + 1 + (counter - self.k - 1) % COUNTER_MOD
+        k = unwrap_next(counter, self.k)  # the first PDU seen (self.k = -1): k = its counter
         self.k = k
         meas = {n: float(values[n]) for n in self.shadow.names if n not in self.echoed}
         if self.echoed:
-            acted = self._acted(self.codec.echo_name(values[cc.ECHO_CODE]),
-                                int(values[cc.ECHO_COUNTER]))
+            acted = self.sent.acted(self.codec.echo_name(values[cc.ECHO_CODE]),
+                                    int(values[cc.ECHO_COUNTER]))
             meas.update({n: acted[n] for n in self.echoed})
         meas.setdefault("lambda", float(values.get("lambda", math.nan)))
-        sig = self.shadow.step(k * self.period_s, meas, self.period_s)
+        t = cycle_time_s(k, self.period_s)
+        sig = self.shadow.step(t, meas, self.period_s)
         row = self.flush()
-        self.pending = _cycle_row(k, k * self.period_s, meas, sig, None,
+        self.pending = _cycle_row(k, t, meas, sig, None,
                                   self.lateness.of(k, stamp), None)
         self.pending_stamp = stamp
         return row
 
-    def _acted(self, code: str, counter: int) -> dict:
-        """The command the plant's echo names (one not seen: the initial one, so that a
-        monitor joining late does not poison the shadow's integrals)."""
-        return self.by_echo.get(code) or self.sent[counter] or self.by_echo["INITIAL"]
-
     def _command(self, values: dict, counter: int, stamp: float) -> None:
         cmd = {n: float(v) for n, v in values.items()}
-        self.sent[counter] = cmd
+        self.sent.record(counter, cmd)
         row = self.pending
-        if row is not None and row[0] % COUNTER_MOD == counter and row[6] is None:
+        if row is not None and counter_of(row[0]) == counter and row[6] is None:
             row[6], row[7] = cmd.get("u1"), cmd.get("u2")
             row[11] = (stamp - self.pending_stamp) * 1e6
 
@@ -302,7 +299,7 @@ class Cia402Decoder:
 
         c = cfg["cia402"]
         self.view = Cia402RunView(cfg)
-        self.period_s = 1.0 / cfg["timing"]["rate_hz"]
+        self.period_s = period_s(cfg["timing"]["rate_hz"])
         self.lateness = Lateness(self.period_s, cfg["timing"]["mode"] == "realtime")
         self.shadow = Shadow(scenario)
         self.allocation = Allocation(c["allocation"]["gamma"])
@@ -377,12 +374,13 @@ class Cia402Decoder:
         meas = {n: raw[src] for n, src in self.measure_map.items() if src in raw}
         if not set(self.shadow.names) <= meas.keys():
             return None  # not every measurement seen yet
-        sig = self.shadow.step(k * self.period_s, meas, self.period_s)
+        t = cycle_time_s(k, self.period_s)
+        sig = self.shadow.step(t, meas, self.period_s)
         cmd = (self.allocation.inputs(self.torque_cmd) if len(self.torque_cmd) == 2 else None)
         resp = (None if self.rpdo_stamp is None or self.sync_stamp is None
                 else (self.rpdo_stamp - self.sync_stamp) * 1e6)
         late = self.lateness.of(k, self.sync_stamp) if self.sync_stamp is not None else None
-        return _cycle_row(k, k * self.period_s, meas, sig, cmd, late, resp)
+        return _cycle_row(k, t, meas, sig, cmd, late, resp)
 
 
 def _struct_of(var) -> struct.Struct:

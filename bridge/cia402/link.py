@@ -10,8 +10,9 @@ a SYNC late by whole periods skips those deadlines (counted in ``deadline_misses
 burst of SYNCs), and the cycle index k counts SYNCs, not deadlines: the simulated plant steps one
 period per SYNC, so t_k = k / rate stays its time (on real drives a skipped deadline stretches
 one period, the drive holding its torque);
-``send_command(k, u_k)`` writes the RPDOs that the drives apply on SYNC k+1, i.e. over
-[t_k, t_k+1) as in every other mode. Faults, lost heartbeats, EMCY and safety violations quick-stop
+``send_command(k, u_k)`` writes the RPDOs that the drives latch at SYNC k+1 and apply over
+[t_k+1, t_k+2), as cyclic-synchronous drives do (one period of transport delay, as a realtime
+smc-dbc run; docs/protocol-cia402.md). Faults, lost heartbeats, EMCY and safety violations quick-stop
 the drives and end the run with :class:`~bridge.hil.plant_link.PlantFinished`; the reason is in
 ``stats()["cia402"]["stop_reason"]``.
 """
@@ -204,6 +205,15 @@ class Cia402PlantLink:
             "missing_tpdos": self.link.cyclic.stats.missing_tpdos if self.link else 0,
             "round_trip_us": percentiles_us(self.link.cyclic.stats.round_trip_ns) if self.link else None,
         }}
+
+    def deadlines(self) -> list:
+        """Realtime: the master's SYNC deadlines over the control cycles, for the run's exit
+        status (:func:`bridge.hil.outcome.judge`); lockstep has none."""
+        from bridge.hil.outcome import Deadlines
+        if not self.realtime or self._cycles_from is None:
+            return []
+        timing = self._sync_timing()
+        return [Deadlines("controller (SYNC)", timing["deadline_misses"], timing["deadlines"])]
 
     def _counts(self) -> tuple[int, ...]:
         """SYNC accounting so far: the engine's on_time, late, skipped, lateness samples; the

@@ -43,6 +43,7 @@ import logging
 import struct
 import threading
 import time
+from dataclasses import replace
 from typing import Callable, Mapping, Protocol
 
 import canopen
@@ -226,6 +227,8 @@ class SimDrive(_SimNode):
         return self.master_lost
 
     def _on_sdo_write(self, index: int, subindex: int, od, data: bytes) -> None:
+        if index == 0x6076:  # rated torque [mN m]: the per mille of 0x6071/0x6077 follow it
+            self.scaling = replace(self.scaling, rated_torque_Nm=od.decode_raw(data) / 1000)
         if index == 0x6060:  # mode switch: display follows if the mode is a supported one
             mode = od.decode_raw(data)
             if mode in (4, 10):

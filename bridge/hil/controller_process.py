@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import enum
+import sys
 import time
 from pathlib import Path
 
@@ -76,8 +77,10 @@ class ControllerLoop:
     out_dir : where controller.csv, controller_events.jsonl and controller_stats.json go
     """
 
-    def __init__(self, cfg: dict, controller, link: PlantLink, out_dir: Path) -> None:
+    def __init__(self, cfg: dict, controller, link: PlantLink, out_dir: Path,
+                 scenario=None) -> None:
         self.cfg, self.ctrl, self.link = cfg, controller, link
+        self.scenario = scenario  # for the goals of judged(); None: not judged
         self.period_s = period_s(cfg["timing"]["rate_hz"])
         self.realtime = cfg["timing"]["mode"] == "realtime"
         self.watchdog = Watchdog(cfg["watchdog"]["measurement_cycles"])
@@ -133,9 +136,14 @@ class ControllerLoop:
                 self.serve(cycle)
                 self.cycle_cpu_ns.append(time.thread_time_ns() - cpu0)
             reason = getattr(self.link, "stop_reason", None)
-            if reason is not None:
+            if reason is not None and getattr(self.link, "plant_went_safe", False):
+                self.ctrl.hold()  # the plant no longer applies commands: hold, command nothing
+                self.state.to(C.HOLD, k=self.k, reason=reason)
+            elif reason is not None:
                 self.state.to(C.SAFE_STOP, k=self.k, reason=reason)
+            if reason is not None:
                 status = exit_codes.WENT_SAFE
+                print(f"smc-hil: controller: went safe: {reason}", file=sys.stderr)
             else:
                 self.state.to(C.FINISHED, k=self.k, stopped_by=self.stop.reason)
         except BUS_LOST_ERRORS as exc:  # also the raw errors of a canopen network's bus
@@ -148,7 +156,23 @@ class ControllerLoop:
                 self.engine.stop()
             self._report_quietly()
             self.finish()
-        return status
+        return self.judged(status)
+
+    def judged(self, status: int) -> int:
+        """On a link that accounts its own realtime deadlines (``deadlines()``: the cia402
+        master's SYNCs) the exit status follows `hil`'s table (:func:`bridge.hil.outcome.judge`):
+        went safe, incomplete, missed deadlines, then the scenario's goals on what the
+        controller measured (``<name>_meas`` against its references); one line says why."""
+        deadlines = getattr(self.link, "deadlines", None)
+        if deadlines is None or self.scenario is None or status != exit_codes.OK:
+            return status
+        from bridge.hil.outcome import DEFAULT_MAX_MISS_FRACTION, judge
+        out = judge(measured_series(self.out_dir / "controller.csv"), self.scenario,
+                    deadlines=deadlines(), max_miss_fraction=self.cfg["timing"].get(
+                        "max_miss_fraction", DEFAULT_MAX_MISS_FRACTION))
+        if out.code != exit_codes.OK:
+            print(out.line("controller"), file=sys.stderr)
+        return out.code
 
     def serve(self, cycle) -> None:
         if self.state.state is not C.RUNNING:
@@ -197,6 +221,22 @@ class ControllerLoop:
         self.events.close()
 
 
+def measured_series(path: Path) -> dict:
+    """controller.csv as the series the goals read: ``time``, each ``<name>_meas`` as
+    ``<name>`` and the controller's signals (references) as they are."""
+    import numpy as np
+    if not path.is_file():
+        return {}
+    data = np.genfromtxt(path, delimiter=",", names=True)
+    if data.size < 2:
+        return {}
+    series = {"time": data["t"]}
+    for name in data.dtype.names:
+        if not name.endswith("_cmd") and name not in ("k", "t"):
+            series[name.removesuffix("_meas")] = data[name]
+    return series
+
+
 EPILOG = """\
 any hil_configs/*.toml: bus.protocol smc-dbc faces `smc-hil plant`, cia402 faces CiA 402 drives
 (real ones: hil_configs/examples/*.toml, docs/deploying.md; simulated: `smc-hil cia402-sim`).
@@ -205,7 +245,9 @@ examples:
   smc-hil controller --config hil_configs/examples/can0.toml --set cia402.dry_run=true --out runs/dry
 writes DIR/controller.csv (k, t, measurement, command, signals), DIR/controller_events.jsonl and
 DIR/controller_stats.json (compute time, final state, stop reason; cia402: drive states, EMCY).
-Exit 3 if the measurements stopped for good, 4 if a safety limit or the drives stopped the run.
+Exit 3 if the measurements stopped for good, 4 if a safety limit or the drives stopped the run;
+cia402 follows hil's whole table (smc_hil/exit_codes.py): also 5 realtime SYNC deadlines missed
+beyond timing.max_miss_fraction, 6 the scenario's goals not met by the measured q1, lambda.
 """
 
 
@@ -222,6 +264,6 @@ def run(args: argparse.Namespace) -> int:
     link = make_plant_link(cfg, ctrl.measurement_names, ctrl.command_names)
     link.open()
     try:
-        return ControllerLoop(cfg, ctrl, link, prepare_out_dir(args.out)).run()
+        return ControllerLoop(cfg, ctrl, link, prepare_out_dir(args.out), scenario).run()
     finally:
         link.close()

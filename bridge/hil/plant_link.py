@@ -5,9 +5,8 @@
 CiA 402 backend adds ``"cia402"``). The controller process only ever calls the methods of
 :class:`PlantLink`, so the same process can face the simulated plant or real drives.
 
-Cycle contract (docs/interfaces.md, "Sample timing"): :meth:`PlantLink.wait_cycle` returns the
-measurement y(t_k) of cycle k; the controller answers with :meth:`PlantLink.send_command` (k, u_k),
-which the plant applies over [t_k, t_k+1).
+Cycle contract (:mod:`bridge.core.cycle`): :meth:`PlantLink.wait_cycle` returns the
+measurement y(t_k) of cycle k; the controller answers with :meth:`PlantLink.send_command` (k, u_k).
 """
 
 from __future__ import annotations
@@ -18,7 +17,7 @@ from dataclasses import dataclass
 from typing import Mapping, Protocol, Sequence
 
 from bridge.can import codec as cc
-from bridge.can.e2e import COUNTER_MOD
+from bridge.core.cycle import CommandRing, cycle_time_s, lockstep_expected, period_s, unwrap_next
 from bridge.hil.hil_config import PROTOCOLS
 from bridge.hil.safety import SafetyMonitor
 from bridge.can.bus_faults import fault_stats, open_side_transport
@@ -76,15 +75,13 @@ def make_plant_link(cfg: dict, measurement_names: Sequence[str],
 
 
 class DbcPlantLink:
-    """The smc-dbc protocol: the measurement PDU of cycle k (E2E-checked; its counter = k mod
-    256 is the cycle identity, no SYNC frame) starts the controller's cycle k.
+    """The smc-dbc protocol: the measurement PDU of cycle k (E2E-checked, no SYNC frame)
+    starts the controller's cycle k.
 
-    k is unwrapped from the counter (the last k plus the counter's step forward); in realtime
-    the plant may skip cycles, so any counter after the last is accepted. A PDU whose classic
-    extension frame was lost is dropped (``incomplete_cycles``). The plant's echo names the
-    command that acted over [t_k-1, t_k) by identity; a measured command name (u2 of the adaptive
-    law) gets the value this link sent for that cycle (a ring of the last 256 commands, as the
-    plant decoded them), the initial command's, zero, or the one the plant holds.
+    k, the sequence rules (lockstep: the next cycle; realtime: any after the last) and the echo
+    lookup of a measured command name (u2 of the adaptive law) are the cycle contract of
+    :mod:`bridge.core.cycle`. A PDU whose classic extension frame was lost is dropped
+    (``incomplete_cycles``).
 
     ``[safety]`` (:mod:`bridge.hil.safety`): a command or measurement outside the limits is not
     sent; the link reports SAFE_STOP (the plant latches SAFE_ZERO at once) and ends the run
@@ -102,7 +99,7 @@ class DbcPlantLink:
         self.pdu = self.codec.measurement_pdu
         carried = set(self.codec.payload_names(self.pdu))
         self.echoed = tuple(n for n in self.meas_names if n not in carried)  # by identity
-        self.period_s = 1.0 / cfg["timing"]["rate_hz"]
+        self.period_s = period_s(cfg["timing"]["rate_hz"])
         self.realtime = cfg["timing"]["mode"] == "realtime"
         self.pdu_id = self.codec.frame(self.pdu).frame_id
         self.transport: Transport | None = None
@@ -112,11 +109,9 @@ class DbcPlantLink:
         self._k = -1  # the last cycle received
         self.cycles_missing = 0  # cycles between received ones that never arrived intact
         self._values: dict = {}
-        zero = {n: 0.0 for n in self.cmd_names}
-        self._sent = [dict(zero) for _ in range(COUNTER_MOD)]  # command of cycle j at j mod 256
-        self._echo = {"INITIAL": self.codec.quantize_command(_initial_command(cfg)),
-                      "SAFE_ZERO": zero}
-        self._held: dict[str, float] | None = None
+        # what was sent, as the plant decoded it: the plant's echo names one of these
+        self._sent = CommandRing(self.cmd_names,
+                                 self.codec.quantize_command(_initial_command(cfg)))
 
     def open(self) -> None:
         self.transport = open_side_transport(self.cfg, "controller")
@@ -153,38 +148,23 @@ class DbcPlantLink:
         return None
 
     def _lockstep_expected(self, counter: int) -> int:
-        """The counter a lockstep PDU must carry: the one after the last cycle received, or --
-        after lost frames, when the receiver re-synchronised on a PDU ahead (rejected as out of
-        sequence) -- the one after that PDU, if this frame claims it (a fixed k + 1 would reject
-        every PDU after a lost one; a stray frame ahead does not derail the sequence either)."""
-        resync = self.codec.receiver.last.get(self.pdu_id)
-        if resync is not None and resync != self._k % COUNTER_MOD \
-                and counter == (resync + 1) % COUNTER_MOD:
-            return counter
-        return (self._k + 1) % COUNTER_MOD
+        """The counter a lockstep PDU must carry (:func:`bridge.core.cycle.lockstep_expected`)."""
+        return lockstep_expected(self._k, self.codec.receiver.last.get(self.pdu_id), counter)
 
     def _on_measurement(self, values: dict, counter: int) -> Cycle:
-        k = self._k + 1 + (counter - self._k - 1) % COUNTER_MOD  # the next k with this counter
+        k = unwrap_next(counter, self._k)
         self.cycles_missing += k - self._k - 1
         self._k = k
         meas = {n: float(values[n]) for n in self.meas_names if n not in self.echoed}
         if self.echoed:
-            acted = self._acted(self.codec.echo_name(values[cc.ECHO_CODE]),
-                                int(values[cc.ECHO_COUNTER]))
+            acted = self._sent.acted(self.codec.echo_name(values[cc.ECHO_CODE]),
+                                     int(values[cc.ECHO_COUNTER]))
             meas.update({n: acted[n] for n in self.echoed})
         reason = self.safety.check_measurement(meas)
         if reason is not None:
             self._halt(reason)
             raise PlantFinished(k)
-        return Cycle(k, k * self.period_s, meas, time.perf_counter_ns())
-
-    def _acted(self, code: str, counter: int) -> dict[str, float]:
-        """The values of the command the plant's echo names."""
-        if code == "SAFE_HOLD":  # held for good: the ring may wrap meanwhile
-            if self._held is None:
-                self._held = dict(self._sent[counter])
-            return self._held
-        return self._echo[code] if code in self._echo else self._sent[counter]
+        return Cycle(k, cycle_time_s(k, self.period_s), meas, time.perf_counter_ns())
 
     def _on_status(self, values: dict) -> None:
         state = self.codec.state_name(cc.PLANT_STATUS, values["state"])
@@ -201,7 +181,7 @@ class DbcPlantLink:
             self._halt(reason)
             return
         msg = self.codec.encode_into(cc.COMMAND, cmd, counter=k)
-        self.codec.fast[msg.arbitration_id].decode_into(msg.data, self._sent[k % COUNTER_MOD])
+        self.codec.fast[msg.arbitration_id].decode_into(msg.data, self._sent.slot(k))
         self.transport.send(msg)
 
     def _halt(self, reason: str) -> None:

@@ -29,7 +29,7 @@ import numpy as np
 from tqdm import tqdm
 
 from bridge.can import codec as cc
-from bridge.can.e2e import COUNTER_MOD
+from bridge.core.cycle import cycle_time_s, period_s, unwrap_next
 from bridge.hil.hil_config import (PROTOCOLS, add_run_arguments, child_args, controller_interface,
                                    cycle_count, derive_interface, load_run, load_run_scenario)
 from bridge.hil.run_config import ControllerInterface, write_run_files
@@ -102,19 +102,19 @@ def run_view(cfg: dict) -> RunView:
 
 
 class DbcRunView:
-    """smc-dbc: the cycle index k is unwrapped from the E2E counter (k mod 256) of the
-    measurement PDU's head frame (no SYNC); u_k is what the plant applied (realtime: ``cmd_k`` in
+    """smc-dbc: the cycle index k is unwrapped (:mod:`bridge.core.cycle`) from the E2E counter
+    of the measurement PDU's head frame (no SYNC); u_k is what the plant applied (realtime: ``cmd_k`` in
     plant.csv says which command that was)."""
 
     def __init__(self, cfg: dict) -> None:
         self.codec = cc.Codec(cfg["_dbc_path"], fd=cfg["bus"]["fd"])
         self.head = self.codec.frame(self.codec.measurement_pdu)
-        self.k, self._seen = 0, False
+        self.k = 0
 
     def on_frame(self, msg: can.Message) -> None:
         if msg.arbitration_id == self.head.frame_id and len(msg.data) == self.head.length:
-            step = (self.codec.counter_of(msg) - self.k) % COUNTER_MOD
-            self.k, self._seen = (self.k + step if self._seen else step), True
+            # the first cycle not before the latest seen (the bus shows a PDU more than once)
+            self.k = unwrap_next(self.codec.counter_of(msg), self.k - 1)
 
     def series(self, plant_rows: list[dict], ctrl_rows: list[dict],
                dt: float) -> dict[str, np.ndarray]:
@@ -261,8 +261,8 @@ class HilRun:
             raise UserError(f"controller not ready within {CHILD_READY_TIMEOUT_S} s")
 
     def _watch(self, monitor: TraceMonitor) -> int:
-        dt = 1.0 / self.cfg["timing"]["rate_hz"]
-        total = self.n_cycles * dt
+        dt = period_s(self.cfg["timing"]["rate_hz"])
+        total = cycle_time_s(self.n_cycles, dt)
         with tqdm(total=round(total, 6), unit="s sim", file=sys.stderr, leave=False,
                   bar_format="{l_bar}{bar}| {n:.3f}/{total:.3f} s simulated [{elapsed}]") as bar:
             while any(p.poll() is None for p in self.children.values()):
@@ -272,7 +272,7 @@ class HilRun:
                 if self.signalled or failed:
                     self._stop_children()  # a crashed side must not leave the other waiting
                     break
-                bar.n = round(min(monitor.last_k * dt, total), 6)
+                bar.n = round(min(cycle_time_s(monitor.last_k, dt), total), 6)
                 bar.refresh()
                 time.sleep(POLL_S)
         codes = {r: p.wait() for r, p in self.children.items()}
@@ -321,7 +321,7 @@ def watchdog_grace_s(cfg: dict) -> float:
     per cycle (lockstep: ``lockstep_timeout_s``; realtime: one period), the CiA 402 heartbeat
     and TPDO timeouts, plus :data:`SURVIVOR_MARGIN_S`."""
     t, w = cfg["timing"], cfg["watchdog"]
-    per_cycle = t["lockstep_timeout_s"] if t["mode"] == "lockstep" else 1.0 / t["rate_hz"]
+    per_cycle = t["lockstep_timeout_s"] if t["mode"] == "lockstep" else period_s(t["rate_hz"])
     budget = max(w["command_cycles"], w["measurement_cycles"]) * per_cycle
     c = cfg.get("cia402")
     if cfg["bus"]["protocol"] == "cia402" and c:
@@ -370,7 +370,7 @@ def collect(out: Path, cfg: dict, bus_cycles: int | None = None,
 
     view = run_view(cfg)
     series = view.series(_read_rows(out / "plant.csv"), _read_rows(out / "controller.csv"),
-                         1.0 / cfg["timing"]["rate_hz"])
+                         period_s(cfg["timing"]["rate_hz"]))
     metadata = {**timing_metrics(out, cfg), "scenario": cfg["run"]["scenario"],
                 "config": cfg["_source"], "rate_hz": cfg["timing"]["rate_hz"],
                 # what `smc-hil report` needs to resolve the config again and decode the trace
