@@ -1,0 +1,327 @@
+"""The embedded CAN bus without a hub: a python-can interface over AF_UNIX datagram sockets.
+
+``can.Bus(interface="unix_dgram", channel=DIR)`` (registered through the ``can.interface`` entry
+point, so any python-can program -- canopen's ``Network`` included -- can join) makes this
+process one *node* of the bus whose channel is the directory DIR:
+
+- DIR is created 0700 if absent and refused if anybody but its owner may enter it: a path socket
+  in it is reachable by its owner only (an abstract-namespace socket would be reachable by every
+  local process);
+- each node binds one ``SOCK_DGRAM`` socket ``DIR/<pid>-<random>.node`` and sends every frame to
+  every other node, one datagram each (:data:`DATAGRAM`): a Linux ``struct canfd_frame`` (72
+  bytes, ``can_id`` with ``CAN_EFF_FLAG``/``CAN_RTR_FLAG``/``CAN_ERR_FLAG`` as SocketCAN encodes
+  them, ``len``, ``flags`` ``CANFD_BRS``/``CANFD_ESI``/``CANFD_FDF``, classic frames in the same
+  layout without ``CANFD_FDF``) followed by the sender's stamp (epoch seconds, as SocketCAN's
+  software stamps), its node id and its frame sequence number;
+- joining without a race: a node binds its socket *first*, then bumps the bus's generation
+  counter (8 bytes of ``DIR/.generation``, shared by ``mmap``); a sender compares the counter
+  with the one it last saw before every frame (a memory read, no system call) and rescans DIR
+  when it moved. A frame sent after a node's constructor returned therefore reaches that node;
+- a sender never blocks: a peer whose receive queue is full (Linux bounds it at
+  ``net.unix.max_dgram_qlen`` datagrams, 10 by default, whatever SO_RCVBUF says) misses that
+  frame, counted in :attr:`UnixDatagramBus.tx_dropped`; a receiver counts the frames it missed
+  from the gaps in each sender's sequence (:attr:`UnixDatagramBus.rx_lost`);
+- a peer that died (its socket refuses, ``ECONNREFUSED``, or its file is gone, ``ENOENT``) is
+  removed and its stale file unlinked; a node that shuts down unlinks its own and bumps the
+  counter;
+- with a *wire node* (``DIR/wire.node``, :mod:`bridge.can.unix_wire`, ``bus.emulate_timing``)
+  every node sends to the wire only, which holds each frame for its bit time, arbitrates by
+  identifier and forwards it to every node, the sender too (a node drops its own frames unless
+  it asked for ``receive_own_messages``), stamped when the frame left the wire.
+
+Filtering (``can_filters``) is python-can's, in :class:`can.BusABC`.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import mmap
+import os
+import secrets
+import socket
+import stat
+import struct
+import time
+from collections import Counter
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+import can
+
+#: python-can interface name (pyproject.toml ``[project.entry-points."can.interface"]``).
+INTERFACE = "unix_dgram"
+CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
+CAN_EFF_MASK, CAN_SFF_MASK = 0x1FFFFFFF, 0x7FF
+CANFD_BRS, CANFD_ESI, CANFD_FDF = 0x01, 0x02, 0x04
+#: ``struct canfd_frame`` (72 bytes), then the sender's stamp [s], node id and sequence number.
+CANFD_FRAME = struct.Struct("=IBBBB64s")
+TRAILER = struct.Struct("=dII")
+DATAGRAM = struct.Struct("=IBBBB64sdII")
+NODE_SUFFIX = ".node"
+#: File name of the wire node (``bus.emulate_timing``): when present, nodes send to it only.
+WIRE_NODE = "wire" + NODE_SUFFIX
+GENERATION_FILE = ".generation"
+_GENERATION = struct.Struct("=Q")
+#: Send buffer of a node [bytes]: the frames it has queued at its peers are charged to it.
+SEND_BUFFER_BYTES = 1 << 20
+
+
+class BusDirectoryError(can.CanInitializationError):
+    """The bus directory cannot be used (not a directory, not ours, reachable by others)."""
+
+
+def prepare_directory(channel: str | os.PathLike) -> Path:
+    """The bus directory ``channel``, created 0700 if absent; refused (BusDirectoryError) if it
+    is not a directory of this user that only this user may enter."""
+    directory = Path(channel)
+    if not str(channel):
+        raise BusDirectoryError("unix_dgram bus: channel is empty (a directory is needed)")
+    try:
+        directory.mkdir(mode=0o700)
+    except FileExistsError:
+        pass
+    except OSError as exc:
+        raise BusDirectoryError(f"unix_dgram bus {directory}: cannot create it: {exc}") from exc
+    info = directory.lstat()
+    if not stat.S_ISDIR(info.st_mode):
+        raise BusDirectoryError(f"unix_dgram bus {directory}: not a directory")
+    if info.st_uid != os.getuid() or info.st_mode & 0o077:
+        raise BusDirectoryError(
+            f"unix_dgram bus {directory}: mode {stat.filemode(info.st_mode)} owner uid "
+            f"{info.st_uid}: the bus directory must be this user's (uid {os.getuid()}) and 0700 "
+            "(any other local user could reach its nodes)")
+    return directory
+
+
+class Generation:
+    """The bus's join/leave counter: 8 bytes of ``DIR/.generation`` mapped into every node."""
+
+    def __init__(self, dir_fd: int) -> None:
+        fd = os.open(GENERATION_FILE, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600, dir_fd=dir_fd)
+        try:
+            with _locked(fd):
+                if os.fstat(fd).st_size < _GENERATION.size:
+                    os.ftruncate(fd, _GENERATION.size)
+            self._map = mmap.mmap(fd, _GENERATION.size)
+        finally:
+            os.close(fd)
+        self._fd_dir = dir_fd
+
+    def value(self) -> int:
+        return _GENERATION.unpack_from(self._map)[0]
+
+    def bump(self) -> None:
+        """Tell every sender to rescan (increments under a lock: joins may race)."""
+        fd = os.open(GENERATION_FILE, os.O_RDWR | os.O_CLOEXEC, dir_fd=self._fd_dir)
+        try:
+            with _locked(fd):
+                _GENERATION.pack_into(self._map, 0, self.value() + 1)
+        finally:
+            os.close(fd)
+
+    def close(self) -> None:
+        self._map.close()
+
+
+@contextmanager
+def _locked(fd: int) -> Iterator[None]:
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    try:
+        yield
+    finally:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+
+
+# -- frames ----------------------------------------------------------------------------------
+def pack_frame(msg: can.Message) -> bytes:
+    """``struct canfd_frame`` of a python-can message (SocketCAN's encoding of the flags)."""
+    can_id = msg.arbitration_id
+    if msg.is_extended_id:
+        can_id = (can_id & CAN_EFF_MASK) | CAN_EFF_FLAG
+    if msg.is_remote_frame:
+        can_id |= CAN_RTR_FLAG
+    if msg.is_error_frame:
+        can_id |= CAN_ERR_FLAG
+    flags = CANFD_FDF if msg.is_fd else 0
+    if msg.bitrate_switch:
+        flags |= CANFD_BRS
+    if msg.error_state_indicator:
+        flags |= CANFD_ESI
+    length = msg.dlc if msg.is_remote_frame else len(msg.data)
+    return CANFD_FRAME.pack(can_id, length, flags, 0, 0, bytes(msg.data))
+
+
+def unpack_datagram(data: bytes) -> tuple[can.Message, int, int]:
+    """(message, sender node id, sequence number) of one bus datagram."""
+    can_id, length, flags, _res0, _res1, payload, stamp, origin, seq = DATAGRAM.unpack(data)
+    extended, remote = bool(can_id & CAN_EFF_FLAG), bool(can_id & CAN_RTR_FLAG)
+    msg = can.Message(
+        timestamp=stamp, arbitration_id=can_id & (CAN_EFF_MASK if extended else CAN_SFF_MASK),
+        is_extended_id=extended, is_remote_frame=remote, is_error_frame=bool(can_id & CAN_ERR_FLAG),
+        is_fd=bool(flags & CANFD_FDF), bitrate_switch=bool(flags & CANFD_BRS),
+        error_state_indicator=bool(flags & CANFD_ESI),
+        dlc=length, data=b"" if remote else payload[:length],
+        check=False)
+    return msg, origin, seq
+
+
+def frame_fields(data: bytes) -> tuple[int, int, int]:
+    """(can_id with flags, len, flags) of a datagram, for the wire node (no Message built)."""
+    can_id, length, flags = struct.unpack_from("=IBB", data)
+    return can_id, length, flags
+
+
+# -- the bus ---------------------------------------------------------------------------------
+class UnixDatagramBus(can.BusABC):
+    """One node of the AF_UNIX datagram bus in directory ``channel`` (see the module docstring).
+
+    Parameters
+    ----------
+    channel : the bus directory (created 0700 if absent)
+    can_filters : python-can filters (applied by :class:`can.BusABC`)
+    receive_own_messages : also receive this node's own frames
+    fd : report the CAN FD protocol (frames of both kinds pass either way)
+    node_name : file name of this node's socket (default ``<pid>-<random>.node``;
+        :data:`WIRE_NODE` for the wire)
+    """
+
+    def __init__(self, channel: str, can_filters=None, receive_own_messages: bool = False,
+                 fd: bool = True, node_name: str | None = None, **kwargs) -> None:
+        directory = prepare_directory(channel)
+        self.directory = self.channel = str(directory.resolve())
+        self.receive_own_messages = receive_own_messages
+        self.node_id = secrets.randbits(32)
+        self.name = node_name or f"{os.getpid()}-{secrets.token_hex(4)}{NODE_SUFFIX}"
+        self.is_wire = self.name == WIRE_NODE
+        self._dir_fd = os.open(self.directory, os.O_PATH | os.O_DIRECTORY | os.O_CLOEXEC)
+        self._prefix = f"/proc/self/fd/{self._dir_fd}/"  # short socket paths in any directory
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
+        try:
+            self._sock.bind(self._prefix + self.name)  # bound first: then announced
+        except OSError as exc:
+            self._close_fds()
+            raise can.CanInitializationError(f"unix_dgram bus {self.directory}: cannot bind "
+                                             f"{self.name}: {exc}") from exc
+        self._generation = Generation(self._dir_fd)
+        self._generation.bump()
+        self._seen_generation = -1
+        self._targets: list[str] = []
+        self._seq = 0
+        self._last_seq: dict[int, int] = {}
+        #: Frames a full peer queue refused, by peer file name.
+        self.tx_dropped: Counter[str] = Counter()
+        #: Frames this node missed, by sender node id (gaps in its sequence numbers).
+        self.rx_lost: Counter[int] = Counter()
+        self.channel_info = f"unix_dgram {self.directory}"
+        self._can_protocol = can.CanProtocol.CAN_FD if fd else can.CanProtocol.CAN_20
+        super().__init__(channel, can_filters, **kwargs)
+
+    # -- sending -----------------------------------------------------------------------------
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Put ``msg`` on the bus: one datagram to every other node (or to the wire node);
+        never blocks (``timeout`` is accepted and unused: a full peer misses the frame)."""
+        self._seq = (self._seq + 1) & 0xFFFFFFFF
+        self.send_datagram(pack_frame(msg) + TRAILER.pack(time.time(), self.node_id, self._seq))
+
+    def send_datagram(self, data: bytes) -> None:
+        """Send one ready datagram to the current targets (the wire node's: every other node)."""
+        generation = self._generation.value()
+        if generation != self._seen_generation:
+            self._rescan(generation)
+        for name in self._targets:
+            try:
+                self._sock.sendto(data, socket.MSG_DONTWAIT, self._prefix + name)
+            except BlockingIOError:
+                self.tx_dropped[name] += 1
+            except (ConnectionRefusedError, FileNotFoundError):
+                self._remove_dead(name)
+
+    def _rescan(self, generation: int) -> None:
+        self._seen_generation = generation
+        names = sorted(n for n in os.listdir(self.directory) if n.endswith(NODE_SUFFIX))
+        if WIRE_NODE in names and not self.is_wire:
+            self._targets = [WIRE_NODE]
+        elif self.is_wire:
+            self._targets = [n for n in names if n != WIRE_NODE]
+        else:
+            self._targets = [n for n in names if n != self.name or self.receive_own_messages]
+
+    def _remove_dead(self, name: str) -> None:
+        """A peer that refused (died without unlinking) or vanished: no more frames to it."""
+        self._targets.remove(name)
+        try:
+            os.unlink(name, dir_fd=self._dir_fd)
+        except FileNotFoundError:
+            pass
+
+    # -- receiving ---------------------------------------------------------------------------
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            data = self.recv_datagram(None if deadline is None
+                                      else max(0.0, deadline - time.monotonic()))
+            if data is None:
+                return None, False
+            msg, origin, seq = unpack_datagram(data)
+            self._count_gap(origin, seq)
+            if origin != self.node_id or self.receive_own_messages:
+                msg.channel = self.channel
+                return msg, False
+
+    def recv_datagram(self, timeout: float | None) -> bytes | None:
+        """The next raw datagram, or None after ``timeout`` [s]."""
+        self._sock.settimeout(timeout)
+        try:
+            data = self._sock.recv(DATAGRAM.size + 1)
+        except (TimeoutError, BlockingIOError):
+            return None
+        except OSError as exc:
+            if self._is_shutdown:
+                return None
+            raise can.CanOperationError(f"unix_dgram bus {self.directory}: {exc}",
+                                        exc.errno) from exc
+        if len(data) != DATAGRAM.size:
+            raise can.CanOperationError(f"unix_dgram bus {self.directory}: a datagram of "
+                                        f"{len(data)} bytes (not {DATAGRAM.size}): not a bus node")
+        return data
+
+    def _count_gap(self, origin: int, seq: int) -> None:
+        last = self._last_seq.get(origin)
+        if last is not None:
+            gap = (seq - last - 1) & 0xFFFFFFFF
+            if gap < 0x80000000:
+                self.rx_lost[origin] += gap
+        self._last_seq[origin] = seq
+
+    def fileno(self) -> int:
+        return self._sock.fileno()
+
+    # -- leaving -----------------------------------------------------------------------------
+    def shutdown(self) -> None:
+        """Leave the bus: the socket file is removed and every sender told to rescan."""
+        if self._is_shutdown:
+            return
+        super().shutdown()
+        try:
+            os.unlink(self.name, dir_fd=self._dir_fd)
+            self._generation.bump()
+        except FileNotFoundError:  # removed as dead by a peer, or the directory is gone
+            pass
+        self._generation.close()
+        self._close_fds()
+
+    def _close_fds(self) -> None:
+        self._sock.close()
+        os.close(self._dir_fd)
+
+    def stats(self) -> dict:
+        """What this node lost: frames peers refused (full queue) and frames it missed."""
+        return {"tx_dropped": sum(self.tx_dropped.values()),
+                "rx_lost": sum(self.rx_lost.values())}
+
+
+def node_names(directory: str | os.PathLike) -> list[str]:
+    """Socket files of the bus in ``directory`` (the nodes that joined and have not left)."""
+    return sorted(n for n in os.listdir(directory) if n.endswith(NODE_SUFFIX))
