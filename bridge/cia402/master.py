@@ -79,9 +79,18 @@ def write_sync_objects(node, timing: SyncTiming, who: str) -> None:
             node.sdo[index].raw = value
 
 
-class SdoRefused(UserError):
+class SdoRefused(UserError, SdoAbortedError):
     """A node aborted an SDO access of the set-up: the configuration does not fit the node
-    (exit 2). The message names the node, the object and the abort code's CiA 301 meaning."""
+    (exit 2). The message names the node, the object and the abort code's CiA 301 meaning.
+    Still an ``SdoAbortedError`` with its ``code``: canopen's own handling of particular
+    aborts (a PDO map of fixed length) keeps working through the guard."""
+
+    def __init__(self, message: str, code: int) -> None:
+        UserError.__init__(self, message)
+        self.code = code
+
+    def __str__(self) -> str:
+        return self.args[0]
 
 
 def abort_meaning(code: int) -> str:
@@ -112,7 +121,7 @@ def guard_sdo(node, who: str) -> None:
     def failed(exc: Exception, verb: str, obj: str) -> Exception:
         where = f"{who} (node {node.id}): SDO {verb} of {obj}"
         if isinstance(exc, SdoAbortedError):
-            return SdoRefused(f"{where} refused: abort {abort_meaning(exc.code)}")
+            return SdoRefused(f"{where} refused: abort {abort_meaning(exc.code)}", exc.code)
         return DriveError(f"{where} failed: {exc}")
 
     def guarded_upload(index: int, subindex: int) -> bytes:
