@@ -29,6 +29,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "hil": ("bridge.hil.run", "HIL run: plant and controller as separate processes over CAN"),
     "check-config": ("bridge.hil.check_config", "validate a hil_configs/*.toml file and print it resolved"),
     "export-fmus": ("fmu_src.export", "write the FMI cross-check layout with reference results"),
+    "export-ssp": ("bridge.sim.ssp", "the closed loop (plant + controller FMU) as an SSP 1.0 archive"),
+    "export-container": ("bridge.sim.container", "the closed loop as one container FMU (FMPy's)"),
     "export": ("bridge.analysis.export", "a run's result.csv and CAN trace as MF4 (asammdf), parquet or csv"),
     "report": ("bridge.analysis.report", "a run as one self-contained HTML report (figures, goals, timing)"),
     "monitor": ("bridge.analysis.monitor", "live page on 127.0.0.1 of a bus: decoded plots, lateness, load"),

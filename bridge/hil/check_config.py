@@ -26,6 +26,7 @@ examples:
   smc-hil check-config hil_configs/examples/can0.toml --set cia402.dry_run=true
   smc-hil check-config hil_configs/scenarios/cartesian.toml --set suboptimal.V_M1=80
   smc-hil check-config hil_configs/export-fmus.toml
+  smc-hil check-config cartesian.ssp       # an SSP of export-ssp: wiring, parameter sets, ranges
 a HIL config, a scenario ([scenario] table) or the FMU export experiment ([experiment]);
 prints every key resolved (with units and meaning), for a HIL config the scenario overrides and
 the bus load of a cycle (smc-dbc: FD frames with FD bit counts at bus.bitrate /
@@ -51,6 +52,9 @@ def file_kind(path: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.file.endswith((".ssp", ".ssv")):   # an SSP archive or parameter set (export-ssp)
+        from bridge.sim.ssp import check_cli
+        return check_cli(args.file)
     KINDS[file_kind(args.file)](args)
     return 0
 
