@@ -11,6 +11,7 @@ import struct
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -143,6 +144,35 @@ def test_a_full_peer_is_counted_not_waited_for(nodes):
     assert deaf.recv(WAIT_S).arbitration_id == 2
     assert deaf.rx_lost[a.node_id] == 200 - queued  # the receiver counts what it missed
     assert deaf.stats() == {"tx_dropped": 0, "rx_lost": 200 - queued}
+
+
+def test_a_sender_with_a_send_timeout_waits_for_a_slow_reader(nodes):
+    """Lockstep's setting: a listener that falls behind (the trace) slows the sender down
+    instead of missing frames."""
+    a, slow = nodes(send_timeout=WAIT_S), nodes()
+    got = []
+    reader = threading.Thread(target=lambda: (time.sleep(0.2), got.extend(
+        slow.recv(WAIT_S) for _ in range(100))))
+    reader.start()
+    for i in range(100):
+        a.send(can.Message(arbitration_id=1, data=struct.pack("<I", i), is_extended_id=False))
+    reader.join()
+    assert [struct.unpack("<I", m.data)[0] for m in got] == list(range(100))
+    assert a.tx_dropped == {} and slow.rx_lost == {}
+
+
+def test_a_peer_that_never_reads_costs_one_send_timeout_then_none(nodes):
+    a, deaf = nodes(send_timeout=0.3), nodes()
+    t0 = time.monotonic()
+    for i in range(50):
+        a.send(can.Message(arbitration_id=1, is_extended_id=False))
+    elapsed = time.monotonic() - t0
+    assert 0.3 <= elapsed < 0.6 + 0.3  # one wait of 0.3 s; slack for a loaded machine
+    assert 0 < a.tx_dropped[deaf.name] < 50
+    while deaf.recv(0) is not None:  # it reads again: the next frame waits for it again
+        pass
+    a.send(can.Message(arbitration_id=2, is_extended_id=False))
+    assert deaf.recv(WAIT_S).arbitration_id == 2 and deaf.name not in a._lagging
 
 
 # -- peers that die and peers that join -------------------------------------------------------

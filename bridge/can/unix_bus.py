@@ -17,10 +17,14 @@ process one *node* of the bus whose channel is the directory DIR:
   counter (8 bytes of ``DIR/.generation``, shared by ``mmap``); a sender compares the counter
   with the one it last saw before every frame (a memory read, no system call) and rescans DIR
   when it moved. A frame sent after a node's constructor returned therefore reaches that node;
-- a sender never blocks: a peer whose receive queue is full (Linux bounds it at
-  ``net.unix.max_dgram_qlen`` datagrams, 10 by default, whatever SO_RCVBUF says) misses that
-  frame, counted in :attr:`UnixDatagramBus.tx_dropped`; a receiver counts the frames it missed
-  from the gaps in each sender's sequence (:attr:`UnixDatagramBus.rx_lost`);
+- a peer's receive queue is short: Linux bounds it at ``net.unix.max_dgram_qlen`` datagrams
+  (10 by default; SO_RCVBUF does not apply to AF_UNIX datagrams, and only root may raise it). A
+  sender waits at most ``send_timeout`` [s] for a full peer (default 0: never -- a realtime
+  cycle must not wait for a slow listener; lockstep runs give it time, so that the trace keeps
+  every frame); then that peer misses the frame, counted in
+  :attr:`UnixDatagramBus.tx_dropped`, and is sent to without waiting until it takes a frame
+  again. A receiver counts the frames it missed from the gaps in each sender's sequence
+  (:attr:`UnixDatagramBus.rx_lost`);
 - a peer that died (its socket refuses, ``ECONNREFUSED``, or its file is gone, ``ENOENT``) is
   removed and its stale file unlinked; a node that shuts down unlinks its own and bumps the
   counter;
@@ -65,6 +69,17 @@ GENERATION_FILE = ".generation"
 _GENERATION = struct.Struct("=Q")
 #: Send buffer of a node [bytes]: the frames it has queued at its peers are charged to it.
 SEND_BUFFER_BYTES = 1 << 20
+
+
+def _sender_socket(send_timeout: float) -> socket.socket:
+    """The unbound socket a node sends from (its frames name their sender themselves)."""
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
+    if send_timeout > 0:
+        seconds = int(send_timeout)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO,
+                        struct.pack("ll", seconds, int((send_timeout - seconds) * 1e6)))
+    return sock
 
 
 class BusDirectoryError(can.CanInitializationError):
@@ -184,10 +199,12 @@ class UnixDatagramBus(can.BusABC):
     fd : report the CAN FD protocol (frames of both kinds pass either way)
     node_name : file name of this node's socket (default ``<pid>-<random>.node``;
         :data:`WIRE_NODE` for the wire)
+    send_timeout : longest wait for a peer whose receive queue is full [s] (0: none)
     """
 
     def __init__(self, channel: str, can_filters=None, receive_own_messages: bool = False,
-                 fd: bool = True, node_name: str | None = None, **kwargs) -> None:
+                 fd: bool = True, node_name: str | None = None, send_timeout: float = 0.0,
+                 **kwargs) -> None:
         directory = prepare_directory(channel)
         self.directory = self.channel = str(directory.resolve())
         self.receive_own_messages = receive_own_messages
@@ -197,7 +214,9 @@ class UnixDatagramBus(can.BusABC):
         self._dir_fd = os.open(self.directory, os.O_PATH | os.O_DIRECTORY | os.O_CLOEXEC)
         self._prefix = f"/proc/self/fd/{self._dir_fd}/"  # short socket paths in any directory
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
-        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
+        self._tx = _sender_socket(send_timeout)  # blocking with SO_SNDTIMEO: the kernel waits
+        self.send_timeout = send_timeout
+        self._lagging: set[str] = set()  # peers that made this node wait in vain
         try:
             self._sock.bind(self._prefix + self.name)  # bound first: then announced
         except OSError as exc:
@@ -231,10 +250,14 @@ class UnixDatagramBus(can.BusABC):
         if generation != self._seen_generation:
             self._rescan(generation)
         for name in self._targets:
+            wait = self.send_timeout and name not in self._lagging
             try:
-                self._sock.sendto(data, socket.MSG_DONTWAIT, self._prefix + name)
-            except BlockingIOError:
+                self._tx.sendto(data, 0 if wait else socket.MSG_DONTWAIT, self._prefix + name)
+                self._lagging.discard(name)
+            except BlockingIOError:  # its queue stayed full (send_timeout) or was full
                 self.tx_dropped[name] += 1
+                if self.send_timeout:
+                    self._lagging.add(name)
             except (ConnectionRefusedError, FileNotFoundError):
                 self._remove_dead(name)
 
@@ -291,7 +314,7 @@ class UnixDatagramBus(can.BusABC):
         last = self._last_seq.get(origin)
         if last is not None:
             gap = (seq - last - 1) & 0xFFFFFFFF
-            if gap < 0x80000000:
+            if 0 < gap < 0x80000000:
                 self.rx_lost[origin] += gap
         self._last_seq[origin] = seq
 
@@ -314,6 +337,7 @@ class UnixDatagramBus(can.BusABC):
 
     def _close_fds(self) -> None:
         self._sock.close()
+        self._tx.close()
         os.close(self._dir_fd)
 
     def stats(self) -> dict:
