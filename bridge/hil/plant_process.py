@@ -1,33 +1,27 @@
 """``smc-hil plant --config FILE``: step the plant FMU and talk the smc-dbc protocol on CAN.
 
-The plant is the cycle master. Cycle k: publish the measurement PDU of y(t_k) (its E2E counter
-k mod 256 is the cycle identity, no SYNC frame; classic CAN: HIL_MEAS_EXT then HIL_MEAS, FD:
-HIL_MEAS_FD); take the command CMD(k) (counter k mod 256); step [t_k, t_k+1) with it.
+The plant is the cycle master; what acts when, the counters, the echo identity, the sequence
+rules and the command watchdog are the cycle contract of :mod:`bridge.core.cycle`. Cycle k:
+publish the measurement PDU of y(t_k) (no SYNC frame; classic CAN: HIL_MEAS_EXT then HIL_MEAS,
+FD: HIL_MEAS_FD); take the command CMD(k); step [t_k, t_k+1) with it.
 
 - lockstep: wait for CMD(k) up to ``timing.lockstep_timeout_s``; a timeout is one missed cycle
   (the last valid command is held for it);
 - realtime (as synchronous drives, :mod:`bridge.hil.sync_policy`): at the wall-clock boundary t_k
   (:class:`bridge.hil.cycle_engine.CycleEngine`) the plant applies CMD(k-1) -- or a late older one, at most
   ``timing.command_max_age_cycles`` old -- then publishes y(t_k), already computed, then steps
-  [t_k, t_k+1) and reads the bus until the next boundary. CMD(k) thus acts over [t_k+1, t_k+2):
-  one cycle of transport delay, a whole period of controller budget. Whole missed periods are
-  stepped without publishing (skipped, counted). plant.csv then has ``cmd_k``, the cycle whose
-  command was applied (-1: the initial command). The command watchdog arms with the first
-  applied command (a drive holds still until its master first commands it): start-up of the
-  controller is not a fault.
-
-Echo: the measurement PDU of y(t_k) names the command that acted over [t_k-1, t_k) (the one
-the FMU was stepped with), in lockstep and realtime alike -- not the one chosen at t_k -- by
-identity: ``echo_code`` COMMAND / SAFE_HOLD with ``echo_counter`` = its cycle mod 256, INITIAL
-or SAFE_ZERO; the controller's link maps it to the values it sent.
+  [t_k, t_k+1) and reads the bus until the next boundary. Whole missed periods are stepped
+  without publishing (skipped, counted). plant.csv then has ``cmd_k``, the cycle whose command
+  was applied (-1: the initial command). The command watchdog arms with the first valid command
+  received: start-up of the controller is not a fault.
 
 Safety: a ``[safety]`` table makes the plant check every command it receives with the one
 :class:`bridge.hil.safety.SafetyMonitor`, as a drive checks its limits; a violation, or the
 controller's SAFE_STOP status, latches SAFE_ZERO at once (u = 0). A run in which the plant went
 safe exits 4 (:mod:`smc_hil.exit_codes`), the reason in plant_stats.json's ``safe_reason``.
 
-Command watchdog: after ``watchdog.command_cycles`` consecutive cycles without a valid command the
-plant applies ``watchdog.safe_action`` (``zero``: u = 0; ``hold``: the last valid command),
+Command watchdog: when it trips (``watchdog.command_cycles``) the plant applies
+``watchdog.safe_action`` (``zero``: u = 0; ``hold``: the last valid command),
 reports SAFE_ZERO / SAFE_HOLD in HIL_PLANT_STATUS, and stays safe (latching, as a drive) while it
 runs the remaining cycles without waiting.
 """
@@ -45,7 +39,8 @@ from bridge.hil.hil_config import add_run_arguments, controller_interface, cycle
 from bridge.hil.cycle_engine import CycleEngine, RealtimeSettings, RowRing, apply_settings
 from bridge.hil.lifecycle import (DurationLog, EventLog, Lifecycle, RowLog, StopFlag, percentiles_us,
                               write_json)
-from bridge.can.e2e import COUNTER_MOD
+from bridge.core.cycle import (COUNTER_MOD, Echo, Watchdog, counter_of, cycle_time_s,
+                               echo_identity, period_s, unwrap_latest)
 from bridge.hil.safety import SafetyMonitor
 from bridge.hil.sync_policy import SyncCommandPolicy
 from bridge.can.bus_faults import attach_fault_log, fault_stats, open_side_transport
@@ -99,7 +94,7 @@ class PlantLoop:
         self.meas_names, self.cmd_names = tuple(measurement_names), tuple(command_names)
         self.codec.data_frames(cc.PLANT, self.meas_names)  # fails early if not carried
         self.pdu = self.codec.measurement_pdu
-        self.period_s = 1.0 / cfg["timing"]["rate_hz"]
+        self.period_s = period_s(cfg["timing"]["rate_hz"])
         self.n_cycles = n_cycles
         self.realtime = cfg["timing"]["mode"] == "realtime"
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -109,15 +104,15 @@ class PlantLoop:
         attach_fault_log(transport, self.events.event)  # [faults]: every injected fault
         self.applied = {n: float(initial_command.get(n, 0.0)) for n in self.cmd_names}
         # the command that acted over [t_k-1, t_k), by identity (echo_code, echo_counter)
-        self.echo = {cc.ECHO_CODE: self.codec.echo_code("INITIAL"), cc.ECHO_COUNTER: 0}
-        self.safety = SafetyMonitor(cfg.get("safety"), 1.0 / cfg["timing"]["rate_hz"])
+        self.echo = {cc.ECHO_CODE: self.codec.echo_code(Echo.INITIAL), cc.ECHO_COUNTER: 0}
+        self.safety = SafetyMonitor(cfg.get("safety"), self.period_s)
         self.safe_reason: str | None = None
         self.fresh: dict[str, float] | None = None
-        self.without_command = 0
+        # realtime: armed by the first valid command received; lockstep: from the start
+        self.watchdog = Watchdog(cfg["watchdog"]["command_cycles"], armed=not self.realtime)
         self.sent_ns_by_counter = [0] * COUNTER_MOD  # publish time of cycle k at k mod 256 [ns]
         self.published_k = -1
         self.applied_k = -1
-        self.armed = False  # realtime: the command watchdog arms with the first command received
         self.policy = SyncCommandPolicy(cfg["timing"].get("command_max_age_cycles", 0))
         self.cmd_id = self.codec.frame(cc.COMMAND).frame_id
         self.round_trip_ns = DurationLog()  # [ns] constant memory over hours of cycles
@@ -132,7 +127,7 @@ class PlantLoop:
         """The measurement PDU of cycle k: y(t_k) and the command that acted over
         [t_k-1, t_k) by identity (its counter k mod 256 triggers the controller's cycle)."""
         values = {**outputs, **self.echo}
-        self.sent_ns_by_counter[k % COUNTER_MOD] = time.perf_counter_ns()
+        self.sent_ns_by_counter[counter_of(k)] = time.perf_counter_ns()
         self.published_k = k
         for msg in self.codec.encode_pdu(self.pdu, values, counter=k):
             self.bus.send(msg)
@@ -168,7 +163,7 @@ class PlantLoop:
 
     def record_round_trip(self, j: int) -> None:
         """A command for cycle j arrived: time since y(t_j) was published [ns]."""
-        self.round_trip_ns.append(time.perf_counter_ns() - self.sent_ns_by_counter[j % COUNTER_MOD])
+        self.round_trip_ns.append(time.perf_counter_ns() - self.sent_ns_by_counter[counter_of(j)])
 
     def _on_status(self, values: Mapping[str, float]) -> None:
         state = self.codec.state_name(cc.CTRL_STATUS, values["state"])
@@ -197,7 +192,7 @@ class PlantLoop:
         name, values = decoded
         if name == cc.COMMAND:
             p = self.published_k
-            j = p - (p - self.codec.counter_of(msg)) % COUNTER_MOD
+            j = unwrap_latest(self.codec.counter_of(msg), p)
             self.record_round_trip(j)
             cmd = self._checked({n: float(values[n]) for n in self.cmd_names}, p)
             if cmd is not None:
@@ -209,7 +204,7 @@ class PlantLoop:
         """A valid command computed from y(t_j) arrived. It arms the command watchdog even if
         it turns out too old to apply: a controller whose every command comes too late is as
         good as none, and the plant must go safe, not sit at u(0) for ever."""
-        self.armed = True
+        self.watchdog.arm()
         self.policy.offer(j, cmd)
 
     def poll(self) -> None:
@@ -233,27 +228,24 @@ class PlantLoop:
         chosen = self.policy.select(k)
         if chosen is not None:
             self.applied_k, self.applied = chosen
-            self.without_command, self.armed = 0, True
+            self.watchdog.valid()
             return
-        if not self.armed:
-            return  # as a drive its master has not enabled yet: hold u(0), watchdog not armed
-        self.count_missing_command(k)
+        self.count_missing_command(k)  # not armed yet: hold u(0), as a drive not yet enabled
 
     # -- one cycle -------------------------------------------------------------------------
     def take_command(self, k: int) -> None:
         """Apply the fresh command, or count a cycle without one (watchdog)."""
         if self.state.state is S.RUNNING and self.fresh is not None:
-            self.applied, self.applied_k, self.without_command = self.fresh, k, 0
+            self.applied, self.applied_k = self.fresh, k
+            self.watchdog.valid()
         elif self.state.state is S.RUNNING:
             self.count_missing_command(k)
         self.fresh = None
 
     def count_missing_command(self, k: int) -> None:
-        """Cycle k had no valid command: after ``watchdog.command_cycles`` such cycles in a
-        row, go safe."""
-        self.without_command += 1
-        if self.without_command >= self.cfg["watchdog"]["command_cycles"]:
-            self.go_safe(k, f"watchdog: no valid command for {self.without_command} cycles")
+        """Cycle k had no valid command: go safe when the command watchdog trips."""
+        if self.watchdog.miss():
+            self.go_safe(k, f"watchdog: no valid command for {self.watchdog.missed} cycles")
 
     def go_safe(self, k: int, reason: str, action: str | None = None,
                 report: bool = True) -> None:
@@ -270,7 +262,7 @@ class PlantLoop:
 
     def step(self, k: int, outputs: Mapping[str, float]) -> dict[str, float]:
         """Log y(t_k) with u_k and step [t_k, t_k+1)."""
-        t = k * self.period_s
+        t = cycle_time_s(k, self.period_s)
         self.rows.row({"k": k, "t": t, **outputs,
                        **{f"{n}_applied": v for n, v in self.applied.items()},
                        "safe": float(self.state.state in (S.SAFE_ZERO, S.SAFE_HOLD)),
@@ -280,13 +272,11 @@ class PlantLoop:
         return outputs
 
     def echo_identity(self) -> dict[str, int]:
-        """The applied command by identity: SAFE_ZERO, INITIAL, or the cycle it answered
-        (COMMAND; SAFE_HOLD once the watchdog holds it)."""
+        """The applied command by identity (:func:`bridge.core.cycle.echo_identity`)."""
         state = self.state.state
-        code = ("SAFE_ZERO" if state is S.SAFE_ZERO else "INITIAL" if self.applied_k < 0
-                else "SAFE_HOLD" if state is S.SAFE_HOLD else "COMMAND")
-        return {cc.ECHO_CODE: self.codec.echo_code(code),
-                cc.ECHO_COUNTER: max(self.applied_k, 0) % COUNTER_MOD}
+        echo = echo_identity(self.applied_k, "zero" if state is S.SAFE_ZERO
+                             else "hold" if state is S.SAFE_HOLD else None)
+        return {cc.ECHO_CODE: self.codec.echo_code(echo.code), cc.ECHO_COUNTER: echo.counter}
 
     # -- the run ---------------------------------------------------------------------------
     def run(self) -> int:
@@ -319,7 +309,7 @@ class PlantLoop:
         if self.stop:
             self.events.event("stopped", signal=self.stop.reason, k=self.k)
         self.publish(self.k, outputs)
-        self.rows.row({"k": self.k, "t": self.k * self.period_s, **outputs,
+        self.rows.row({"k": self.k, "t": cycle_time_s(self.k, self.period_s), **outputs,
                        **{f"{n}_applied": v for n, v in self.applied.items()}})
         self.state.to(S.FINISHED, k=self.k)
 
