@@ -223,29 +223,28 @@ def test_adaptive_scenario_in_lockstep_equals_simulate_and_converges(tmp_path):
     assert outcome.converged, outcome.reasons
 
 
-def test_adaptive_scenario_in_realtime_converges(tmp_path):
-    """Realtime adds one cycle of transport delay (u_k acts from t_k+1): the loop's delay is
-    2 tau instead of tau, so the O(tau^2) accuracy of the sub-optimal algorithm allows about 4x
-    simulate's lambda error (measured: 0.13 N against 0.038 N); q1 meets its goal as is."""
+def test_adaptive_scenario_converges_with_realtimes_one_cycle_of_delay():
+    """Realtime HIL applies u_k from t_k+1 (one cycle of transport delay, docs/interfaces.md);
+    simulate's parallel coupling applies u_{k-1} over [t_k, t_k+1): the same delay, on the
+    simulated clock, so the claim is tested without the machine's load in it. The loop's delay
+    is 2 tau instead of tau, so the O(tau^2) accuracy of the sub-optimal algorithm allows about
+    4x the sequential loop's lambda error; q1 and lambda still meet the goals. Whether a realtime
+    run holds its deadlines on a machine is benchmarks/bench_hil_realtime.py's figure."""
+    from bridge.analysis.goals import evaluate
+    from bridge.sim.simulate import simulate
+    from controller.scenario import load_scenario
+
     config = str(Path(cc.DEFAULT_DBC).with_name("realtime.toml"))
-    # a shared machine stalls for tens of ms now and then: the watchdogs and the deadline
-    # allowance are widened so that the outcome is about convergence, not about the machine
-    proc = _hil(tmp_path, "--config", config, "--duration", "5",
-                "--set", "watchdog.command_cycles=500", "--set", "watchdog.measurement_cycles=500",
-                "--set", "timing.max_miss_fraction=1.0")
-    ref, scenario = _adaptive_reference(config, 5.0)
-    verdict = _converged(tmp_path, scenario)
-    outcome = json.loads((tmp_path / "metrics.json").read_text())["outcome"]
-    # the exit status, metrics.json and the goals say the same (a missed deadline or two on a
-    # loaded machine is within timing.max_miss_fraction)
-    assert proc.returncode == outcome["exit_code"] == (
-        exit_codes.OK if verdict.converged else exit_codes.NOT_CONVERGED), proc.stderr[-2000:]
-    assert outcome["converged"] == verdict.converged
-    checks = {c.name: c for c in verdict.checks}
-    assert checks["q1_tol"].ok, checks["q1_tol"].text
+    cfg = load_hil_config(config, ["run.scenario=cartesian-adaptive"], 5.0)
+    scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
+    delayed, _ = simulate(scenario, coupling="parallel")
+    verdict = evaluate(delayed, scenario)
+    assert verdict.converged, verdict.reasons
+    ref, _ = simulate(scenario)
     window = ref["time"] >= ref["time"][-1] - scenario.data["goals"]["window_s"]
-    simulate_error = np.max(np.abs(ref["lambda"] - ref["lambda_ref"])[window])
-    assert checks["lambda_tol"].value <= 4 * 1.5 * simulate_error, checks["lambda_tol"].text
+    sequential_error = np.max(np.abs(ref["lambda"] - ref["lambda_ref"])[window])
+    checks = {c.name: c for c in verdict.checks}
+    assert checks["lambda_tol"].value <= 4 * 1.5 * sequential_error, checks["lambda_tol"].text
 
 
 def test_a_short_run_says_it_did_not_converge_in_one_line_and_in_metrics(tmp_path):
