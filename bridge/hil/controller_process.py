@@ -257,13 +257,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from controller.scenario import make_controller
+    from bridge.hil.controller_choice import close_controller, make_run_controller
 
     cfg, scenario = load_run(args)
-    ctrl = make_controller(scenario)
-    link = make_plant_link(cfg, ctrl.measurement_names, ctrl.command_names)
-    link.open()
+    ctrl = make_run_controller(cfg, scenario)  # Python's, or the C FMU's with [controller] fmu
     try:
-        return ControllerLoop(cfg, ctrl, link, prepare_out_dir(args.out), scenario).run()
+        link = make_plant_link(cfg, ctrl.measurement_names, ctrl.command_names)
+        link.open()
+        try:
+            return ControllerLoop(cfg, ctrl, link, prepare_out_dir(args.out), scenario).run()
+        finally:
+            link.close()
     finally:
-        link.close()
+        close_controller(ctrl)

@@ -22,11 +22,13 @@ from smc_hil import CONFIG_DIR
 from smc_hil.config import (Field, OptionalTable, Schema, apply_overrides, check, check_value,
                             load_toml, lookup_field)
 from smc_hil.errors import ConfigError
+from bridge.core import cycle
 
 from bridge.cia402.schema import SECTIONS as CIA402_SECTIONS, validate as validate_cia402
 from bridge.can.transport import TRANSPORTS, check_bus
 from bridge.can.bus_faults import FAULTS, check_faults
 from bridge.hil.run_config import ControllerInterface
+from bridge.hil.controller_choice import SCHEMA as CONTROLLER_TABLE, resolve as resolve_controller
 
 DEFAULT_CONFIG = CONFIG_DIR / "default.toml"
 
@@ -45,24 +47,34 @@ SCHEMA: Schema = {
         "transport": Field(str, choices=TRANSPORTS,
                            doc="socketcan | embedded | virtual | a python-can hardware interface "
                                "(bridge/can/transport.py HARDWARE)"),
-        "channel": Field(str, doc="socketcan interface, virtual channel name, or the hardware "
-                               "interface's channel (PCAN_USBBUS1, 0, /dev/ttyACM0)"),
+        "channel": Field(str, doc="socketcan interface, virtual channel name, the unix bus's "
+                               "directory, or the hardware interface's channel (PCAN_USBBUS1, "
+                               "0, /dev/ttyACM0)"),
         "host": Field(str, doc="embedded server host: a loopback address unless "
                                "bus.allow_non_loopback"),
         "allow_non_loopback": Field(bool, optional=True,
                                     doc="embedded server may listen on a non-loopback bus.host "
                                         "(absent: false)"),
         "emulate_timing": Field(bool, optional=True,
-                                doc="embedded hub holds each frame for its wire time at bitrate "
-                                    "(FD data phase: data_bitrate), one at a time, arbitration "
-                                    "by ID (absent: false)"),
+                                doc="embedded hub or unix bus wire holds each frame for its "
+                                    "wire time at bitrate (FD data phase: data_bitrate), one at "
+                                    "a time, arbitration by ID (absent: false)"),
         "port": Field(int, lo=0, hi=65535, doc="embedded server TCP port, 0 = hil picks one"),
         "bitrate": Field(int, lo=10_000, hi=1_000_000, unit="bit/s", doc="nominal bit rate"),
         "data_bitrate": Field(int, lo=10_000, hi=8_000_000, unit="bit/s", doc="CAN FD data"),
         "fd": Field(bool, doc="send CAN FD frames"),
         "dbc": Field(str, doc="DBC file, relative to hil_configs/"),
-        "embedded_server": Field(str, choices=("hub", "can-remote"), optional=True,
-                                 doc="embedded transport's server (absent: hub)"),
+        "embedded_server": Field(str, choices=("unix", "hub", "can-remote"), optional=True,
+                                 doc="embedded transport: unix (AF_UNIX datagram nodes in the "
+                                     "directory bus.channel, \"\": hil makes one; no server), "
+                                     "or the server of python-can remote clients (absent: hub)"),
+        "remote_port": Field(int, lo=0, hi=65535, optional=True,
+                             doc="unix bus: python-can-remote's server for foreign clients on "
+                                 "this TCP port of bus.host (0 or absent: none)"),
+        "send_timeout_s": Field(float, lo=0.0, hi=10.0, optional=True, unit="s",
+                                doc="unix bus: a sender waits this long for a node whose receive "
+                                    "queue is full, then that node misses the frame (absent: 0, "
+                                    "never waits: realtime)"),
     },
     "timing": {
         "mode": Field(str, choices=("lockstep", "realtime")),
@@ -84,6 +96,9 @@ SCHEMA: Schema = {
         "late_after_s": Field(float, lo=0.0, optional=True, unit="s",
                               doc="realtime: a cycle waking later than this is late (absent: "
                                   "half a period)"),
+        "ready_timeout_s": Field(float, lo=0.0, lo_open=True, optional=True, unit="s",
+                                 doc="smc-dbc plant: wait this long for the controller's READY "
+                                     "before y(t_0) (absent: 60)"),
         "max_miss_fraction": Field(float, lo=0.0, hi=1.0, optional=True,
                                    doc="realtime: deadline misses (late + skipped cycles) "
                                        "allowed per cycle before the run exits 5 (absent: 0.001)"),
@@ -119,6 +134,7 @@ SCHEMA: Schema = {
 
 SCHEMA.update(CIA402_SECTIONS)  # [cia402] and [safety]: optional tables, bridge/cia402/schema.py
 SCHEMA["faults"] = OptionalTable(FAULTS)  # faults on a side's send path, bridge/can/bus_faults.py
+SCHEMA["controller"] = CONTROLLER_TABLE  # [controller] fmu: the C law, bridge/hil/controller_choice.py
 
 
 def config_index() -> str:
@@ -167,6 +183,7 @@ def load_hil_config(path: str | Path | None = None, overrides: Iterable[str] = (
                           "a DBC file under hil_configs/")
     cfg["_dbc_path"] = str(dbc)
     check_faults(cfg, source)
+    resolve_controller(cfg, source)
     cfg["_source"] = source
     cfg["_scenario_overrides"] = scenario_items
     cfg["_hil_overrides"] = hil_items
@@ -228,7 +245,7 @@ def scenario_overrides(cfg: dict) -> list[str]:
 def cycle_count(cfg: dict, scenario: Any) -> int:
     """Cycles of the run: the scenario's duration [s] (set from run.duration_s) times
     timing.rate_hz [Hz]."""
-    return round(scenario.run["duration_s"] * cfg["timing"]["rate_hz"])
+    return cycle.cycle_count(scenario.run["duration_s"], cfg["timing"]["rate_hz"])
 
 
 def child_args(run_toml: str | Path) -> list[str]:
