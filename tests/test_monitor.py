@@ -66,8 +66,14 @@ def cycle_frames(codec: cc.Codec, k: int, t0: float = 0.0, late_s: float = 0.0,
 
 
 def transcript(n: int, **kw) -> list[can.Message]:
+    """n cycles from the start, after the plant's RUNNING status at cycle 0 (as hil sends it)."""
     codec = cc.Codec()
-    return [f for k in range(n) for f in cycle_frames(codec, k, **kw)]
+    return [running_status(codec)] + [f for k in range(n) for f in cycle_frames(codec, k, **kw)]
+
+
+def running_status(codec: cc.Codec) -> can.Message:
+    return codec.encode(cc.PLANT_STATUS, {"state": codec.state_code(cc.PLANT_STATUS, "RUNNING"),
+                                          "cycle_index": 0})
 
 
 # -- smc-dbc decoding --------------------------------------------------------------------------
@@ -81,22 +87,29 @@ def test_cycle_index_unwraps_past_the_counter():
     assert rows[513]["u1"] == pytest.approx(1.013, abs=HALF_STEP["u1"])
 
 
-def test_joining_late_knows_the_cycle_modulo_256_only():
+def test_joining_late_shows_k_t_references_and_s_as_unknown_never_wrong():
+    """Issue 22: a monitor joined at cycle 290 knows k modulo 256 only; it once showed k = 34,
+    t = 0.034 and the references of that t. Now k and what needs t_k are null, t counts from the
+    join, and the measured values are still shown."""
     late = monitor_for()
-    late.feed_all(transcript(300)[3 * 290:])
-    assert [r["k"] for r in rows_of(late)][:2] == [290 % COUNTER_MOD, 290 % COUNTER_MOD + 1]
+    late.feed_all(transcript(300)[1 + 3 * 290:])
+    rows = rows_of(late)
     assert late.decoder.k_exact is False
-    codec, start = cc.Codec(), monitor_for()
-    start.feed(codec.encode(cc.PLANT_STATUS, {"state": codec.state_code(cc.PLANT_STATUS,
-                                                                         "RUNNING"),
-                                              "cycle_index": 0}))
+    assert [r["k"] for r in rows] == [None] * 10
+    assert [round(r["t"], 9) for r in rows[:3]] == [0.0, 0.001, 0.002]  # since the join
+    assert {r["q1_ref"] for r in rows} == {r["lambda_ref"] for r in rows} == {None}
+    assert {r["s1"] for r in rows} == {r["s2"] for r in rows} == {None}
+    assert rows[0]["q1"] == pytest.approx(0.290, abs=HALF_STEP["q1"])  # measured: shown
+    assert rows[0]["u1"] == pytest.approx(0.790, abs=HALF_STEP["u1"])  # its command: shown
+    start = monitor_for()
     start.feed_all(transcript(3))
-    assert start.decoder.k_exact is True
+    assert start.decoder.k_exact is True and [r["k"] for r in rows_of(start)] == [0, 1, 2]
+    assert rows_of(start)[1]["q1_ref"] is not None
 
 
 def test_corrupted_pdu_is_rejected_counted_and_missing():
     frames = transcript(300)
-    frames[3 * 7 + 1].data[4] ^= 0x10  # cycle 7's head frame (after its extension)
+    frames[1 + 3 * 7 + 1].data[4] ^= 0x10  # cycle 7's head frame (after the status, its extension)
     m = monitor_for()
     m.feed_all(frames)
     ks = [r["k"] for r in rows_of(m)]
@@ -107,7 +120,7 @@ def test_corrupted_pdu_is_rejected_counted_and_missing():
 
 def test_lateness_against_the_grid_and_command_response():
     frames = transcript(50, resp_s=3e-4)
-    for msg in frames[3 * 20:3 * 21]:
+    for msg in frames[1 + 3 * 20:1 + 3 * 21]:  # after the status frame
         msg.timestamp += 150e-6  # cycle 20 arrives 150 us late
     m = monitor_for("hil_configs/realtime.toml")
     m.feed_all(frames)

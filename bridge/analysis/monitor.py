@@ -28,8 +28,11 @@ says, as the controller reads them):
 - Bus load per ``monitor.load_window_s``: wire time of the frames seen (``bridge.can.wire_time``,
   worst-case stuffing) over the elapsed time, at ``bus.bitrate``; frame rates by ID.
 
-A monitor that joins after the start of a smc-dbc run knows k only modulo 256 (the plant's
-RUNNING status frame, cycle_index 0, fixes it): the page says so.
+A monitor that joins after the start of a smc-dbc run knows k only modulo 256 (the E2E counter;
+the plant's RUNNING status frame, cycle_index 0, seen before the first measurement fixes it):
+then k, t_k and what needs t_k -- the references and s1, s2 -- are unknown and sent as null,
+never computed from a wrong t; the plots' t is the time since the monitor joined, and the page
+says so.
 """
 
 from __future__ import annotations
@@ -55,7 +58,7 @@ import can
 
 from bridge.can import codec as cc
 from bridge.can import wire_time
-from bridge.core.cycle import CommandRing, counter_of, cycle_time_s, period_s, unwrap_next
+from bridge.core.cycle import CommandRing, cycle_time_s, period_s, unwrap_next
 from smc_hil.errors import UserError
 
 PAGE = Path(__file__).with_name("monitor_page.html")
@@ -235,7 +238,9 @@ class DbcDecoder:
         self.sent = CommandRing(cmd_names, initial, unseen=initial)
         self.k = -1
         self.k_exact = False  # saw the plant's RUNNING status at cycle 0 before measurements
+        self.k_joined: int | None = None  # not exact: the first (counter-valued) k seen
         self.pending: list | None = None
+        self.pending_counter = -1  # E2E counter of the pending row's cycle
         self.pending_stamp = 0.0
         self._values: dict = {}
 
@@ -270,19 +275,23 @@ class DbcDecoder:
                                     int(values[cc.ECHO_COUNTER]))
             meas.update({n: acted[n] for n in self.echoed})
         meas.setdefault("lambda", float(values.get("lambda", math.nan)))
-        t = cycle_time_s(k, self.period_s)
-        sig = self.shadow.step(t, meas, self.period_s)
+        if self.k_exact:
+            shown_k, t = k, cycle_time_s(k, self.period_s)
+            sig = self.shadow.step(t, meas, self.period_s)
+        else:  # joined late: t_k unknown, so no references and no s (never a wrong value)
+            self.k_joined = k if self.k_joined is None else self.k_joined
+            shown_k, t, sig = None, cycle_time_s(k - self.k_joined, self.period_s), {}
         row = self.flush()
-        self.pending = _cycle_row(k, t, meas, sig, None,
+        self.pending = _cycle_row(shown_k, t, meas, sig, None,
                                   self.lateness.of(k, stamp), None)
-        self.pending_stamp = stamp
+        self.pending_counter, self.pending_stamp = counter, stamp
         return row
 
     def _command(self, values: dict, counter: int, stamp: float) -> None:
         cmd = {n: float(v) for n, v in values.items()}
         self.sent.record(counter, cmd)
         row = self.pending
-        if row is not None and counter_of(row[0]) == counter and row[6] is None:
+        if row is not None and self.pending_counter == counter and row[6] is None:
             row[6], row[7] = cmd.get("u1"), cmd.get("u2")
             row[11] = (stamp - self.pending_stamp) * 1e6
 
