@@ -1,4 +1,4 @@
-"""``smc-hil export-fmus --out DIR``: the plant FMUs in the FMI cross-check layout.
+"""``smc-hil export-fmus --out DIR``: the plant and controller FMUs in the FMI cross-check layout.
 
 For each model and FMI version it writes::
 
@@ -24,7 +24,7 @@ from importlib.metadata import version as package_version
 from pathlib import Path
 
 from fmu_src.build import build_fmu
-from fmu_src.variables import FMI_VERSIONS, MODELS
+from fmu_src.variables import ALL_MODELS, FMI_VERSIONS
 from smc_hil import CONFIG_DIR
 from smc_hil.config import Field, check, load_toml
 from smc_hil.errors import ConfigError
@@ -43,7 +43,7 @@ SCHEMA = {
         "rel_tol": Field(float, lo=0.0, lo_open=True, hi=1.0),
     },
     "inputs": {m.name: {v.name: _SINE for v in m.variables if v.kind == "input"}
-               for m in MODELS.values()},
+               for m in ALL_MODELS.values()},
 }
 
 
@@ -133,11 +133,12 @@ def export_all(out: str | Path, config: str | Path = DEFAULT_CONFIG) -> list[Pat
     """Export every model in both FMI versions under ``out``; return the model folders."""
     cfg = load_config(config)
     with tempfile.TemporaryDirectory(prefix="smc_export_") as tmp:
-        return [export_model(Path(out), m, v, cfg, Path(tmp)) for m in MODELS for v in FMI_VERSIONS]
+        return [export_model(Path(out), m, v, cfg, Path(tmp)) for m in ALL_MODELS for v in FMI_VERSIONS]
 
 
 EPILOG = """\
-writes, for ConstrainedRobot and FrictionDrive1D, FMI 2.0 and 3.0:
+writes, for ConstrainedRobot, FrictionDrive1D (plants) and SmcController (the controller, its
+start values: the cartesian scenario's sub-optimal law), FMI 2.0 and 3.0:
   DIR/fmus/2.0/cs/linux64/smc-hil/<version>/<Model>/       <Model>.fmu, _in.csv, _ref.csv, _ref.opt
   DIR/fmus/3.0/cs/x86_64-linux/smc-hil/<version>/<Model>/  (the same for FMI 3.0)
 the reference results come from running each FMU with FMPy on the inputs of _in.csv; Windows

@@ -13,14 +13,14 @@ from fmpy.util import read_csv, read_ref_opt_file
 
 from bridge.sim.fmu_plant import FmuPlant
 from fmu_src import export
-from fmu_src.variables import FMI_VERSIONS, MODELS
+from fmu_src.variables import ALL_MODELS, FMI_VERSIONS, MODELS
 from smc_hil.cli import main
 from smc_hil.errors import ConfigError
 
 # FMPy's validator imports a deprecated SciPy namespace; not ours to fix.
 pytestmark = pytest.mark.filterwarnings("ignore:Please import .*scipy.ndimage:DeprecationWarning")
 
-CASES = [(m, v) for m in MODELS for v in FMI_VERSIONS]
+CASES = [(m, v) for m in ALL_MODELS for v in FMI_VERSIONS]   # plants and the controller
 #: States need no input at t0, so even row 0 of an independent stepping loop must agree [SI].
 STATE_ATOL = 1e-9
 
@@ -47,11 +47,11 @@ def test_layout_has_every_file(exported, model, fmi_version) -> None:
 
 def test_fmi2_tree_passes_fmpy_vendor_repo_validator(exported) -> None:
     fmu_count, result_count, problems = validate_repo(str(exported))
-    assert (fmu_count, problems) == (len(MODELS) * 2, [])  # validate_repo walks both versions,
+    assert (fmu_count, problems) == (len(ALL_MODELS) * 2, [])  # validate_repo walks both versions,
     # but checks only FMI 1/2 folders; FMI 3 gets the same per-folder check below
 
 
-@pytest.mark.parametrize("model", list(MODELS))
+@pytest.mark.parametrize("model", list(ALL_MODELS))
 def test_fmi3_folder_passes_the_same_checks(exported, model) -> None:
     assert validate_test_fmu(str(export.model_dir(exported, model, "3.0"))) == []
 
@@ -82,7 +82,8 @@ def test_ref_csv_agrees_with_independent_stepping(exported, model, fmi_version) 
             got.append([y[n] for n in out_names])
     expected = np.array([[row[n] for n in out_names] for row in ref[1:]])
     np.testing.assert_allclose(np.array(got), expected, rtol=0, atol=STATE_ATOL)
-    states = {"ConstrainedRobot": ("q1", "q2", "q1_dot"), "FrictionDrive1D": ("x1", "x2")}[model]
+    states = {"ConstrainedRobot": ("q1", "q2", "q1_dot"), "FrictionDrive1D": ("x1", "x2"),
+              "SmcController": ("u1", "u2")}[model]   # the controller: u(0) before its first step
     for name in states:
         assert first[name] == pytest.approx(float(ref[name][0]), abs=STATE_ATOL)
 
@@ -116,3 +117,10 @@ def test_cli_reports_config_error_in_one_line(tmp_path, capsys) -> None:
     assert main(["export-fmus", "--out", str(tmp_path / "o"), "--config", str(bad)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("smc-hil: ") and "extra: unknown key" in err and err.count("\n") == 1
+
+
+def test_controller_reference_moves_both_channels(exported) -> None:
+    """The controller's reference is no flat line: both commands and both sliding outputs vary."""
+    ref = read_csv(str(files_of(exported, "SmcController", "2.0")["_ref.csv"]))
+    for name in ("u1", "u2", "s1", "s2"):
+        assert np.ptp(ref[name]) > 0.1, name
