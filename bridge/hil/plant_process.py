@@ -117,6 +117,7 @@ class PlantLoop:
         self.cmd_id = self.codec.frame(cc.COMMAND).frame_id
         self.round_trip_ns = DurationLog()  # [ns] constant memory over hours of cycles
         self.late_commands = 0
+        self.command_lost = False  # lockstep: this cycle's command came and was rejected
         self.controller_states: list[tuple[str, int]] = []
         self.stop = StopFlag()
         self.rows: RowLog | None = None
@@ -140,19 +141,28 @@ class PlantLoop:
     def receive(self, k: int, timeout_s: float) -> bool:
         """Handle frames until CMD(k) arrived (True) or ``timeout_s`` [s] passed (False)."""
         deadline = time.monotonic() + timeout_s
+        self.command_lost = False
         while self.fresh is None and self.state.state is S.RUNNING:
             msg = self.bus.recv(max(deadline - time.monotonic(), 0.0))
             if msg is None:
                 return False
             self._on_frame(msg, k)
+            if self.command_lost:  # no second one comes: a missed cycle now, not after timeout_s
+                return False
         return True
 
     def _on_frame(self, msg, k: int) -> None:
         is_cmd = msg.arbitration_id == self.cmd_id
+        corrupted = self.codec.receiver.rejected["corrupted"]
         decoded = self.codec.decode(msg, k if is_cmd else None)
         if decoded is None:
             if is_cmd and self.codec.receiver.last_reason == "stale":
                 self.late_commands += 1
+            elif is_cmd and self.codec.receiver.rejected["corrupted"] > corrupted:
+                # lockstep: the controller answers y(t_k) with one command; a corrupted frame of
+                # the command ID while waiting is that answer, lost (an older one arrives with a
+                # valid CRC: stale or repeated)
+                self.command_lost = not self.realtime
             return
         name, values = decoded
         if name == cc.COMMAND:
