@@ -429,3 +429,15 @@ def test_a_corrupt_state_is_refused_and_changes_nothing(version, unzipped, index
         with pytest.raises(PlantError):
             fmu.set_state(_corrupt(state, index, value))
         assert fmu.get_state() == after
+
+
+def test_docs_variable_table_is_the_table():
+    text = (Path(__file__).resolve().parents[1] / "docs" / "controller-fmu.md").read_text()
+    section = text.split("### SmcController variables\n", 1)[1].strip().split("\n\n", 1)[0]
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in section.splitlines()[2:]]
+
+    def bound(x):
+        return "" if x is None else repr(x)
+
+    assert rows == [[f"`{v.name}`", str(v.vr), v.kind, v.unit, "" if v.kind == "output" else repr(v.start),
+                     bound(v.lo), bound(v.hi), v.description] for v in SMC_CONTROLLER.variables]
