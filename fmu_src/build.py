@@ -135,8 +135,8 @@ def build_fmu(model: str, fmi_version: str, out_dir: str | os.PathLike) -> Path:
 
 
 def build_all(out_dir: str | os.PathLike) -> list[Path]:
-    """Build all four FMUs (both models, both FMI versions) into ``out_dir``."""
-    return [build_fmu(m, v, out_dir) for m in MODELS for v in FMI_VERSIONS]
+    """Build all six FMUs (the two plants and the controller, both FMI versions) into ``out_dir``."""
+    return [build_fmu(m, v, out_dir) for m in ALL_MODELS for v in FMI_VERSIONS]
 
 
 def _newest_source_mtime() -> float:

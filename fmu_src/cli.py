@@ -1,4 +1,4 @@
-"""``smc-hil build-fmu --out DIR``: compile the four plant FMUs and print their paths."""
+"""``smc-hil build-fmu --out DIR``: compile the plant and controller FMUs and print their paths."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ EPILOG = """\
 builds, with gcc against the FMI headers that the installed FMPy ships:
   DIR/ConstrainedRobot_fmi2.fmu  DIR/ConstrainedRobot_fmi3.fmu   (paper section 3: robot on y = gamma x)
   DIR/FrictionDrive1D_fmi2.fmu   DIR/FrictionDrive1D_fmi3.fmu    (paper section 2: 1-DOF with Stribeck)
+  DIR/SmcController_fmi2.fmu     DIR/SmcController_fmi3.fmu      (the controllers; docs/controller-fmu.md)
 each with its C sources inside, so `fmpy compile X.fmu` rebuilds it on another platform.
 example:
   smc-hil build-fmu --out build/fmus && fmpy info build/fmus/ConstrainedRobot_fmi2.fmu

@@ -441,3 +441,68 @@ def test_docs_variable_table_is_the_table():
 
     assert rows == [[f"`{v.name}`", str(v.vr), v.kind, v.unit, "" if v.kind == "output" else repr(v.start),
                      bound(v.lo), bound(v.hi), v.description] for v in SMC_CONTROLLER.variables]
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+def test_value_references_agree_between_c_and_the_xml(version):
+    import re
+    import xml.etree.ElementTree as ET
+    import zipfile
+    with zipfile.ZipFile(ensure_fmu("SmcController", version)) as zf:
+        enum = dict(re.findall(r"vr_(\w+) = (\d+),", zf.read("sources/vars.h").decode()))
+        xml = ET.fromstring(zf.read("modelDescription.xml"))
+    declared = {e.get("name"): e.get("valueReference")
+                for e in xml.iter("ScalarVariable" if version == "2.0" else "Float64")}
+    declared.pop("time", None)
+    enum.pop("time")
+    assert declared == enum == {v.name: str(v.vr) for v in SMC_CONTROLLER.variables}
+
+
+def test_fmi3_binary_exports_every_header_function_and_nothing_else(tmp_path):
+    import re
+    import subprocess
+    from fmu_src.build import FMI_HEADERS
+    wanted = set(re.findall(r"#define (fmi3\w+)\s+fmi3FullName", (Path(FMI_HEADERS) / "fmi3Functions.h").read_text()))
+    extract(str(ensure_fmu("SmcController", "3.0")), str(tmp_path))
+    nm = subprocess.run(["nm", "-D", "--defined-only", str(tmp_path / "binaries" / "x86_64-linux" / "SmcController.so")],
+                        capture_output=True, text=True, check=True)
+    assert set(re.findall(r" T (fmi3\w+)", nm.stdout)) == wanted
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("version", VERSIONS)
+def test_fmpy_compile_rebuilds_the_controller_from_its_sources(version, tmp_path):
+    """Delete the binary, rebuild it from sources/ with FMPy (cmake): the same commands."""
+    import zipfile
+    from fmpy.build import build_platform_binary
+    unzip = tmp_path / "fmu"
+    extract(str(ensure_fmu("SmcController", version)), str(unzip))
+    shutil.rmtree(unzip / "binaries")
+    (tmp_path / "cmake").mkdir()
+    build_platform_binary(str(unzip), build_dir=str(tmp_path / "cmake"))
+    rebuilt = tmp_path / "rebuilt.fmu"
+    with zipfile.ZipFile(rebuilt, "w") as zf:
+        for p in sorted(unzip.rglob("*")):
+            if p.is_file():
+                zf.write(p, p.relative_to(unzip).as_posix())
+    sc = load_scenario("cartesian-adaptive")
+    samples = random_samples(("q1", "q1_dot", "lambda", "u2"), 300, 11)
+    results = []
+    for path in (rebuilt, ensure_fmu("SmcController", version)):
+        with FmuController(sc, None, version, fmu_path=path) as c:
+            results.append([bits(c.step(k * 1e-4, m, 1e-4)) for k, m in enumerate(samples)])
+    assert results[0] == results[1]
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+def test_outputs_do_not_feed_through_and_reset_returns_to_u0(version, unzipped):
+    with initialized(version, unzipped[version]) as fmu:
+        u0 = fmu.outputs()
+        fmu.set_inputs({"q1": 1.0, "lambda": 3.0})
+        assert fmu.outputs() == u0                          # no doStep: the command is held
+        fmu.step(0.0, 1e-3, {})
+        assert fmu.outputs() != u0
+        raw = RawFmu(fmu)
+        assert raw.call("fmi2Reset", "fmi3Reset") == 0
+        assert raw.do_step(0.0, 1e-3) == 3                  # reset: initialize again first
+        assert any("illegal call sequence" in m for m in fmu.messages), fmu.messages

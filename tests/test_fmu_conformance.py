@@ -18,7 +18,7 @@ from fmpy.validation import validate_fmu
 from bridge.sim.fmu_plant import FmuPlant
 from fixtures_fmu import MODELS, VERSIONS
 from fmu_src import build
-from fmu_src.variables import MODELS as TABLE
+from fmu_src.variables import ALL_MODELS, MODELS as TABLE
 
 ALL = pytest.mark.parametrize("model,version", [(m, v) for m in MODELS for v in VERSIONS])
 HEADER = Path(build.FMI_HEADERS) / "fmi3Functions.h"
@@ -100,13 +100,13 @@ def test_ensure_fmu_rebuilds_when_a_source_is_newer(tmp_path, monkeypatch):
     assert not list(tmp_path.glob(".build-*"))   # no temp dirs left behind
 
 
-def test_build_fmu_command_prints_four_paths(tmp_path):
+def test_build_fmu_command_prints_six_paths(tmp_path):
     # the interpreter running the tests, wherever its venv is (not the checkout's .venv)
     res = subprocess.run([sys.executable, "-m", "smc_hil.cli", "build-fmu", "--out", str(tmp_path)],
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     paths = [Path(p) for p in res.stdout.split()]
-    assert sorted(p.name for p in paths) == sorted(build.fmu_name(m, v) for m in MODELS for v in VERSIONS)
+    assert sorted(p.name for p in paths) == sorted(build.fmu_name(m, v) for m in ALL_MODELS for v in VERSIONS)
     assert all(p.is_file() for p in paths)
 
 

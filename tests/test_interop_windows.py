@@ -19,7 +19,7 @@ import pytest
 
 from fmu_src import build_windows
 from fmu_src.build import FMI_HEADERS, build_fmu
-from fmu_src.variables import FMI_VERSIONS, MODELS
+from fmu_src.variables import ALL_MODELS, FMI_VERSIONS
 
 #: DLLs every 64-bit Windows has; the FMU may import nothing else.
 SYSTEM_DLLS = {"kernel32.dll", "msvcrt.dll"}
@@ -95,7 +95,7 @@ def dlls(tmp_path_factory) -> dict[tuple[str, str], bytes]:
     _require_cross_compiler()
     out = tmp_path_factory.mktemp("win")
     found = {}
-    for model in MODELS:
+    for model in ALL_MODELS:   # the plants and the controller
         for version in FMI_VERSIONS:
             fmu = build_fmu(model, version, out)
             assert build_windows.add_windows_binaries(fmu, model, version)
@@ -106,7 +106,7 @@ def dlls(tmp_path_factory) -> dict[tuple[str, str], bytes]:
     return found
 
 
-CASES = [(m, v) for m in MODELS for v in FMI_VERSIONS]
+CASES = [(m, v) for m in ALL_MODELS for v in FMI_VERSIONS]
 
 
 @pytest.mark.parametrize("model,fmi_version", CASES)

@@ -25,6 +25,7 @@ import pytest
 
 from fixtures_fmu import MODELS, VERSIONS
 from fmu_src.build import fmu_name
+from fmu_src.variables import ALL_MODELS
 
 pytestmark = pytest.mark.slow   # about 25 s: one wheel build, three runs
 
@@ -140,7 +141,7 @@ def test_build_fmu_runs_from_the_wheel(installed):
     res = installed.smc_hil("build-fmu", "--out", "fmus")
     assert res.returncode == 0, res.stderr
     paths = [installed.cwd / p for p in res.stdout.split()]
-    assert sorted(p.name for p in paths) == sorted(fmu_name(m, v) for m in MODELS for v in VERSIONS)
+    assert sorted(p.name for p in paths) == sorted(fmu_name(m, v) for m in ALL_MODELS for v in VERSIONS)
     assert all(zipfile.is_zipfile(p) for p in paths)
 
 
