@@ -61,7 +61,8 @@ CASES = {
                           "(allowed: float > 0.0 [N m])"),
     "unknown axis key": ((("gear_ratio = 1.0\nlead_m", "gear = 1.0\ngear_ratio = 1.0\nlead_m"),),
                          "cia402.drives.x.gear: unknown key (allowed: counts_per_rev, direction, "
-                         "eds, gear_ratio, lead_m, node_id, rated_torque_Nm, velocity_factor)"),
+                         "eds, gear_ratio, lead_m, node_id, rated_torque_Nm, velocity_factor, "
+                         "write_rated_torque)"),
     "direction": ((("direction = 1\n\n[cia402.drives.y]", "direction = 2\n\n[cia402.drives.y]"),),
                   "cia402.drives.x.direction: value 2 is not allowed (allowed: 1, -1)"),
     "sensor mode": ((('mode = "tpdo"', 'mode = "udp"'),),

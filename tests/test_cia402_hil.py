@@ -150,10 +150,13 @@ def test_realtime_over_the_embedded_transport(tmp_path):
     assert stats["cycles"] == round(DURATION_S * 1000)
     assert 0 <= stats["deadline_misses"] < stats["cycles"]
     assert stats["sync_lateness_us"]["p50_us"] is not None
-    # every SYNC the master counted is one the simulated cell saw (the shutdown walk's SYNCs
-    # come after the master's report: at most max_state_syncs more)
+    # every SYNC the master counted is one the simulated cell saw (the normal stop's SYNCs come
+    # after the master's report: the quick-stop ramp, at most 1000 / 0x6085 s of SYNCs plus
+    # max_state_syncs, then the disable walk, at most max_state_syncs)
     plant = json.loads((tmp_path / "plant_stats.json").read_text())
-    assert 0 <= plant["syncs"] - stats["syncs"] <= hil_cfg()["cia402"]["max_state_syncs"]
+    c = hil_cfg()["cia402"]
+    stop_syncs = round(1000 / c["quick_stop_deceleration"] * 1000) + 2 * c["max_state_syncs"]
+    assert 0 <= plant["syncs"] - stats["syncs"] <= stop_syncs
     assert stats["missing_tpdos"] >= stats["missed_cycles"]
     assert abs(m["final_q1"] - m["final_q1_ref"]) < 1e-3
     assert abs(m["final_lambda"] - 6.0) < 0.1
