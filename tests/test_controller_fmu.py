@@ -506,3 +506,18 @@ def test_outputs_do_not_feed_through_and_reset_returns_to_u0(version, unzipped):
         assert raw.call("fmi2Reset", "fmi3Reset") == 0
         assert raw.do_step(0.0, 1e-3) == 3                  # reset: initialize again first
         assert any("illegal call sequence" in m for m in fmu.messages), fmu.messages
+
+
+def test_a_missed_sample_is_filled_with_the_last_measurement(unzipped):
+    """Realtime HIL after a lost measurement: step(t) later than the FMU's time fills the gap by
+    one step with the last measurement, then samples at t -- what a Python controller stepped at
+    both instants with that measurement gives."""
+    sc = load_scenario("cartesian")
+    m0, m1 = {"q1": 0.1, "q1_dot": 0.2, "lambda": 5.0}, {"q1": 0.3, "q1_dot": -0.1, "lambda": 7.0}
+    py = make_controller(sc)
+    py.step(0.0, m0, 1e-3)
+    py.step(1e-3, m0, 2e-3)          # the gap [1 ms, 3 ms) with the last measurement
+    want = py.step(3e-3, m1, 1e-3)
+    with FmuController(sc, None, "2.0", fmu_path=unzipped["2.0"]) as c:
+        c.step(0.0, m0, 1e-3)
+        assert bits(c.step(3e-3, m1, 1e-3)) == bits(want)
