@@ -26,6 +26,8 @@ from typing import Mapping, Sequence
 from bridge.cia402.cyclic import CyclicError
 from bridge.cia402.master import FAULT_STATES, Cia402Link, DriveError
 from bridge.cia402.network import close_network, open_network
+from bridge.core.cycle import Watchdog, cycle_time_s, period_s
+from bridge.core.cycle import cycle_count as count_cycles  # hil_config's takes a scenario
 from bridge.hil.safety import SafetyMonitor
 from bridge.hil.cycle_engine import CycleEngine
 from bridge.hil.lifecycle import percentiles_us
@@ -46,7 +48,7 @@ def n_cycles(cfg: dict) -> int:
     from bridge.hil.hil_config import cycle_count, load_run_scenario
 
     if "duration_s" in cfg["run"]:
-        return round(cfg["run"]["duration_s"] * cfg["timing"]["rate_hz"])
+        return count_cycles(cfg["run"]["duration_s"], cfg["timing"]["rate_hz"])
     return cycle_count(cfg, load_run_scenario(cfg))
 
 
@@ -64,14 +66,14 @@ class Cia402PlantLink:
         if tuple(command_names) != ("u1", "u2"):
             raise UserError(f"{source}: bus.protocol cia402 drives u1, u2; this controller "
                             f"commands {', '.join(command_names)}")
-        self.period_s = 1.0 / cfg["timing"]["rate_hz"]
+        self.period_s = period_s(cfg["timing"]["rate_hz"])
         self.realtime = cfg["timing"]["mode"] == "realtime"
         self.bcm = self.c.get("sync_producer", "loop") == "bcm"  # the kernel paces the SYNCs
         self.safety = SafetyMonitor(cfg.get("safety"), self.period_s)
         self.transport = self.network = self.link = None
         self.k = 0
         self._pending: Cycle | None = None
-        self._missed = 0
+        self.tpdo_watchdog = Watchdog(self.c["max_missed_cycles"])  # the master's measurements
         self.stop_reason: str | None = None
         self.recoveries: list[str] = []
         self.enabled = self._started = False
@@ -142,13 +144,13 @@ class Cia402PlantLink:
             raise PlantFinished(self.k)
         if not complete:
             return self._lost()
-        self._missed = 0
+        self.tpdo_watchdog.valid()
         problem = self.link.problem()
         if problem is not None and not self._recovered(problem):
             self._halt(problem)
             raise PlantFinished(self.k)
-        return self._checked(Cycle(self.k, self.k * self.period_s, self.link.measurement(),
-                                   time.perf_counter_ns()))
+        return self._checked(Cycle(self.k, cycle_time_s(self.k, self.period_s),
+                                   self.link.measurement(), time.perf_counter_ns()))
 
     def send_command(self, k: int, cmd: Mapping[str, float]) -> None:
         if self.stop_reason is not None:
@@ -166,7 +168,8 @@ class Cia402PlantLink:
         self.k += 1
         if self.k >= self.n_cycles:
             raise PlantFinished(self.k)
-        return Cycle(self.k, self.k * self.period_s, self.link.read_only(), time.perf_counter_ns())
+        return Cycle(self.k, cycle_time_s(self.k, self.period_s), self.link.read_only(),
+                     time.perf_counter_ns())
 
     def _print_dry(self, k: int, cmd: Mapping[str, float], reason: str | None) -> None:
         """Dry run: what would be commanded (the drives stay disabled)."""
@@ -278,10 +281,9 @@ class Cia402PlantLink:
         return cycle
 
     def _lost(self) -> None:
-        self._missed += 1
-        if self._missed >= self.c["max_missed_cycles"]:
-            window_ms = self.link.cyclic.window_s * 1e3
-            self._halt(f"no complete TPDOs for {self._missed} SYNCs in a row (each within "
+        if self.tpdo_watchdog.miss():
+            window_ms, missed = self.link.cyclic.window_s * 1e3, self.tpdo_watchdog.missed
+            self._halt(f"no complete TPDOs for {missed} SYNCs in a row (each within "
                        f"{window_ms:.4g} ms of its SYNC)")
             raise PlantFinished(self.k)
         return None

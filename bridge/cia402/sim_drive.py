@@ -56,6 +56,7 @@ from bridge.cia402 import state402 as sm
 from bridge.cia402.od import HEARTBEAT_BASE, NMT_COB_ID, SYNC_COB_ID
 from bridge.cia402.pdo import PdoCodec, host_stamp, next_sync_counter, sync_counter_of
 from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
+from bridge.core.cycle import cycle_time_s
 
 log = logging.getLogger(__name__)
 
@@ -420,7 +421,7 @@ class SimCell:
 
     @property
     def t(self) -> float:
-        return self.k * self.dt_s  # never accumulated: no float drift
+        return cycle_time_s(self.k, self.dt_s)
 
     def _count_sync(self, counter: int) -> None:
         """0x1019 honoured: a counter that does not follow the last one means lost SYNCs."""

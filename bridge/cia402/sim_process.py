@@ -18,6 +18,7 @@ from pathlib import Path
 from bridge.cia402.network import close_network, open_network
 from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
 from bridge.cia402.sim_drive import HEARTBEAT_POLL_S, SimCell, SimDrive, SimForceSensor
+from bridge.core.cycle import period_s
 from bridge.hil.cycle_engine import DRAIN_ROWS, CycleEngine, RealtimeSettings, apply_settings
 from bridge.hil.hil_config import add_run_arguments, load_run
 from smc_hil.paths import prepare_out_dir
@@ -39,7 +40,7 @@ def build_cell(network, cfg: dict, plant, gamma: float) -> SimCell:
                             None if s["mode"] == "tpdo" else s["frame_cob_id"])
     faults = {"kind": c["sim"]["fault_kind"], "axis": c["sim"]["fault_axis"],
               "at_s": c["sim"]["fault_at_s"], "emcy_code": c["sim"]["emcy_code"]}
-    dt_s = 1.0 / cfg["timing"]["rate_hz"]
+    dt_s = period_s(cfg["timing"]["rate_hz"])
     # The plant's own constraint line inverts the drives' Cartesian forces (the truth, not the
     # master's allocation.gamma, which may be wrong on purpose).
     return SimCell(network, plant, Allocation(gamma), drives, sensor, dt_s, faults,

@@ -26,6 +26,7 @@ from typing import Any, Mapping
 
 import tomli_w
 
+from bridge.core import cycle
 from smc_hil.errors import ConfigError
 
 #: File names inside a run folder.
@@ -53,7 +54,7 @@ class Timing:
     @property
     def period_s(self) -> float:
         """The control and bus period [s]."""
-        return 1.0 / self.rate_hz
+        return cycle.period_s(self.rate_hz)
 
     @property
     def realtime(self) -> bool:
@@ -166,7 +167,7 @@ class RunConfig:
         """Cycles of the run: duration [s] times rate [Hz] (needs ``duration_s``)."""
         if self.duration_s is None:
             raise ValueError(f"{self.source}: run.duration_s is not resolved")
-        return round(self.duration_s * self.timing.rate_hz)
+        return cycle.cycle_count(self.duration_s, self.timing.rate_hz)
 
 
 def scenario_table(scenario: Any) -> dict[str, Any]:
