@@ -129,11 +129,42 @@ def export_model(out: Path, model: str, fmi_version: str, cfg: dict, build_dir: 
     return folder
 
 
+#: The scenario whose closed loop is exported as one container FMU (its law: the scenario's).
+CONTAINER_SCENARIO = "cartesian"
+
+
+def export_container(out: Path, cfg: dict) -> Path:
+    """The closed loop of ``CONTAINER_SCENARIO`` as one container FMU (``bridge.sim.container``:
+    plant and controller FMU inside, FMI 3.0) at the experiment's step, from t = 0 over the
+    experiment's length, with its reference results (FMPy's ``simulate_fmu`` of the written
+    FMU; no ``_in.csv``: it has no inputs); return its folder."""
+    from bridge.sim.container import CONTAINER_FMI, run_fmpy, write_container
+    from bridge.sim.ssp import system_of
+    from controller.scenario import load_scenario
+    exp = cfg["experiment"]
+    length = exp["stop_time_s"] - exp["start_time_s"]
+    scenario = load_scenario(CONTAINER_SCENARIO, [f"scenario.rate_hz={1.0 / exp['step_size_s']!r}",
+                                                  f"scenario.duration_s={length!r}"])
+    system = system_of(scenario, None, CONTAINER_FMI)
+    name = f"SmcClosedLoop_{scenario.name}"
+    folder = model_dir(out, name, CONTAINER_FMI)
+    folder.mkdir(parents=True, exist_ok=True)
+    fmu = write_container(system, folder / f"{name}.fmu")
+    rows = run_fmpy(fmu, system)
+    names = [n for n in rows if n != "time"]
+    write_csv(folder / f"{name}_ref.csv", names,
+              [[float(rows[n][i]) for n in ["time", *names]] for i in range(len(rows["time"]))])
+    write_opt(folder / f"{name}_ref.opt", {**exp, "start_time_s": 0.0, "stop_time_s": length})
+    return folder
+
+
 def export_all(out: str | Path, config: str | Path = DEFAULT_CONFIG) -> list[Path]:
-    """Export every model in both FMI versions under ``out``; return the model folders."""
+    """Export every model in both FMI versions, and the closed-loop container, under ``out``;
+    return the model folders."""
     cfg = load_config(config)
     with tempfile.TemporaryDirectory(prefix="smc_export_") as tmp:
-        return [export_model(Path(out), m, v, cfg, Path(tmp)) for m in ALL_MODELS for v in FMI_VERSIONS]
+        folders = [export_model(Path(out), m, v, cfg, Path(tmp)) for m in ALL_MODELS for v in FMI_VERSIONS]
+    return folders + [export_container(Path(out), cfg)]
 
 
 EPILOG = """\
@@ -141,6 +172,8 @@ writes, for ConstrainedRobot, FrictionDrive1D (plants) and SmcController (the co
 start values: the cartesian scenario's sub-optimal law), FMI 2.0 and 3.0:
   DIR/fmus/2.0/cs/linux64/smc-hil/<version>/<Model>/       <Model>.fmu, _in.csv, _ref.csv, _ref.opt
   DIR/fmus/3.0/cs/x86_64-linux/smc-hil/<version>/<Model>/  (the same for FMI 3.0)
+  DIR/fmus/3.0/cs/x86_64-linux/smc-hil/<version>/SmcClosedLoop_cartesian/   the closed loop
+      (plant + controller FMU) as one container FMU, _ref.csv, _ref.opt (no inputs, no _in.csv)
 the reference results come from running each FMU with FMPy on the inputs of _in.csv; Windows
 DLLs are added to the FMUs when x86_64-w64-mingw32-gcc is installed.
 example:

@@ -121,3 +121,27 @@ def test_cli_export_container(tmp_path, capsys) -> None:
     assert main(["export-container", "--scenario", "cartesian", "--out", str(tmp_path / "c.ssp")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "allowed: FILE.fmu" in err[0]
+
+
+def test_cross_check_entry(tmp_path) -> None:
+    """export-fmus's container folder passes FMPy's per-folder check, and its _ref.csv is the
+    closed loop of simulate --coupling parallel at the experiment's step."""
+    from fmpy.cross_check.validate_vendor_repo import validate_test_fmu
+    from fmpy.util import read_csv, read_ref_opt_file
+    from fmu_src import export
+    cfg = export.load_config()
+    cfg["experiment"] = {**cfg["experiment"], "stop_time_s": 0.3}   # short: the claim is the same
+    folder = export.export_container(tmp_path, cfg)
+    name = folder.name
+    assert folder.relative_to(tmp_path).parts[:4] == ("fmus", "3.0", "cs", "x86_64-linux")
+    assert validate_test_fmu(str(folder)) == []
+    assert read_ref_opt_file(str(folder / f"{name}_ref.opt"))["StopTime"] == 0.3
+    ref = read_csv(str(folder / f"{name}_ref.csv"))
+    sc = load_scenario(export.CONTAINER_SCENARIO, ["scenario.rate_hz=1000.0",
+                                                   "scenario.duration_s=0.3"])
+    series = ClosedLoop(sc, coupling="parallel").run()
+    for col, sim in (("controller.u1", "u1"), ("controller.u2", "u2"), ("plant.q1", "q1"),
+                     ("controller.lambda", "lambda")):
+        values = ref[col][1:] if col == "controller.lambda" else ref[col]
+        target = series[sim][1:] if col == "controller.lambda" else series[sim]
+        assert np.max(np.abs(values - target)) <= TOL, col

@@ -1,6 +1,7 @@
 """Live fault injection: both real loops run in this process on a virtual bus (lockstep), while a
-test-controlled injector puts corrupted, repeated, stale, out-of-sequence and unknown frames on
-the bus mid-run. Each must be rejected and counted by reason, and the run must still equal the
+test-controlled injector puts corrupted, repeated, masquerading (a counter repeated with other
+content), out-of-range (a value beyond the DBC range under a valid CRC), stale, out-of-sequence and
+unknown frames on the bus mid-run. Each must be rejected and counted by reason, and the run must still equal the
 in-process loop sample by sample.
 
 Deterministic without sleeps: the injector acts inside the sending loop (a subclass hook), so its
@@ -14,6 +15,7 @@ import can
 import pytest
 
 from bridge.can import codec as cc
+from bridge.can.e2e import profile5_crc
 from bridge.hil.hil_config import load_hil_config
 from bridge.hil.plant_link import DbcPlantLink
 from bridge.hil.plant_process import PlantLoop
@@ -33,8 +35,8 @@ class Injector:
 
     def __init__(self, transport, codec: cc.Codec) -> None:
         self.bus, self.codec = transport, codec
-        self.sent = {"corrupted": 0, "repeated": 0, "stale": 0, "out_of_sequence": 0,
-                     "unknown": 0, "incomplete": 0}
+        self.sent = {"corrupted": 0, "repeated": 0, "masquerade": 0, "stale": 0,
+                     "out_of_sequence": 0, "unknown": 0, "incomplete": 0, "out_of_range": 0}
 
     def frames(self, name: str, values: dict, counter: int) -> list[can.Message]:
         """Copies of the frames of a PDU (a classic measurement: extension, then head)."""
@@ -53,10 +55,26 @@ class Injector:
             self._send(self.frames(name, values, k)[-1:], "incomplete")
         self._send([can.Message(arbitration_id=UNKNOWN_ID, data=bytes(8), is_extended_id=False)],
                    "unknown")
+        self._send(self.out_of_range(name, values, k), "out_of_range")
+
+    def out_of_range(self, name: str, values: dict, k: int) -> list[can.Message]:
+        """The PDU of cycle k with the head's last signal at its largest raw value (beyond the
+        DBC's max: the raw bits span more than the range) and a CRC made to match."""
+        *ext, head = self.frames(name, values, k)
+        sig = max(self.codec.frame(name).signals, key=lambda s: s.start)
+        whole = int.from_bytes(head.data, "little") & ~(((1 << sig.length) - 1) << sig.start)
+        head.data[:] = (whole | ((1 << (sig.length - 1)) - 1) << sig.start).to_bytes(8, "little")
+        crc = profile5_crc(bytes(head.data) + b"".join(bytes(e.data) for e in ext),
+                           head.arbitration_id)
+        head.data[0], head.data[1] = crc & 0xFF, crc >> 8
+        return ext + [head]
 
     def after(self, name: str, values: dict, k: int) -> None:
-        """A duplicate of the genuine frame of cycle k, sent right after it."""
+        """A duplicate of the genuine frame of cycle k, sent right after it, then a frame with
+        its counter and other content (a replay from 256 cycles back would look so)."""
         self._send(self.frames(name, values, k), "repeated")
+        other = {n: v + 1e-3 if n in ("u1", "q1") else v for n, v in values.items()}
+        self._send(self.frames(name, other, k), "masquerade")
 
     def _send(self, msgs: list[can.Message], reason: str) -> None:
         for msg in msgs:

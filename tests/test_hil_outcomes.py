@@ -86,7 +86,8 @@ def test_plant_refuses_a_command_beyond_safety_from_an_unchecked_controller(tmp_
                                                                             virtual_bus_cfg):
     cfg = _cfg(virtual_bus_cfg, *SAFETY_SETS, "watchdog.command_cycles=100000")
     plant_status, ctrl_status = run_loops_in_process(tmp_path, cfg, PlantLoop, UncheckedLink)
-    assert (plant_status, ctrl_status) == (exit_codes.WENT_SAFE, exit_codes.OK)
+    # the controller honours the plant's SAFE_ZERO (issue 20): it holds and exits 4 as well
+    assert (plant_status, ctrl_status) == (exit_codes.WENT_SAFE, exit_codes.WENT_SAFE)
     stats = json.loads((tmp_path / "plant_stats.json").read_text())
     assert stats["safe_reason"].startswith("safety: |u1| = ")
     sent = rows(tmp_path / "controller.csv")

@@ -47,8 +47,9 @@ def test_layout_has_every_file(exported, model, fmi_version) -> None:
 
 def test_fmi2_tree_passes_fmpy_vendor_repo_validator(exported) -> None:
     fmu_count, result_count, problems = validate_repo(str(exported))
-    assert (fmu_count, problems) == (len(ALL_MODELS) * 2, [])  # validate_repo walks both versions,
-    # but checks only FMI 1/2 folders; FMI 3 gets the same per-folder check below
+    assert (fmu_count, problems) == (len(ALL_MODELS) * 2 + 1, [])  # validate_repo walks both
+    # versions (+1: the closed-loop container, FMI 3.0) but checks only FMI 1/2 folders; FMI 3
+    # gets the same per-folder check below (the container's: tests/test_container_fmu.py)
 
 
 @pytest.mark.parametrize("model", list(ALL_MODELS))

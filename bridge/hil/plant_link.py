@@ -23,6 +23,12 @@ from bridge.hil.safety import SafetyMonitor
 from bridge.can.bus_faults import fault_stats, open_side_transport
 from bridge.can.transport import Transport
 
+#: Start handshake (docs/protocol.md): the controller repeats HIL_CTRL_STATUS READY this often
+#: until its first measurement is accepted, so a plant that joins later still sees one [s].
+READY_REPEAT_S = 0.1
+#: Plant states after which the controller stops commanding and ends the run (exit 4).
+PLANT_SAFE_STATES = ("SAFE_ZERO", "SAFE_HOLD", "FAULT")
+
 
 @dataclass(frozen=True)
 class Cycle:
@@ -86,6 +92,13 @@ class DbcPlantLink:
     ``[safety]`` (:mod:`bridge.hil.safety`): a command or measurement outside the limits is not
     sent; the link reports SAFE_STOP (the plant latches SAFE_ZERO at once) and ends the run
     (:class:`PlantFinished` on the next :meth:`wait_cycle`), ``stop_reason`` says why.
+
+    The protocol's start and end (docs/protocol.md): until the first measurement is accepted
+    the link repeats HIL_CTRL_STATUS READY every :data:`READY_REPEAT_S`; a plant status
+    SAFE_ZERO, SAFE_HOLD or FAULT ends the run (``stop_reason``, ``plant_went_safe``: the
+    controller holds and exits 4); the run also ends when the planned cycles ran: after y(t_N)
+    (N = duration x rate), or when nothing follows the measurement of cycle N-1 within a
+    cycle's timeout -- a plant that sends no FINISHED does not keep the controller waiting.
     """
 
     def __init__(self, cfg: dict, measurement_names: Sequence[str],
@@ -112,18 +125,33 @@ class DbcPlantLink:
         # what was sent, as the plant decoded it: the plant's echo names one of these
         self._sent = CommandRing(self.cmd_names,
                                  self.codec.quantize_command(_initial_command(cfg)))
+        #: N, the cycles of the run (duration x rate): y(t_N) is the last measurement.
+        self.n_cycles = _n_cycles(cfg)
+        #: The plant reported SAFE_ZERO, SAFE_HOLD or FAULT (``stop_reason`` says which, when).
+        self.plant_went_safe = False
+        self._ready_at = 0.0  # monotonic time of the next READY announcement [s]
 
     def open(self) -> None:
         self.transport = open_side_transport(self.cfg, "controller")
 
     def wait_cycle(self, timeout_s: float) -> Cycle | None:
-        if self.stop_reason is not None:
+        if self.stop_reason is not None or self._k >= self.n_cycles:
             raise PlantFinished(max(self._k, 0))
         deadline = time.monotonic() + timeout_s
         while True:
-            remaining = deadline - time.monotonic()
+            now = time.monotonic()
+            remaining = deadline - now
+            if self._k < 0:  # the start handshake: READY until the first measurement
+                if now >= self._ready_at:
+                    self.report("READY", 0)
+                    self._ready_at = now + READY_REPEAT_S
+                remaining = min(remaining, self._ready_at - now)
             msg = self.transport.recv(max(remaining, 0.0))
             if msg is None:
+                if time.monotonic() < deadline:
+                    continue  # only the next READY was due
+                if self._k == self.n_cycles - 1:  # every planned cycle ran; y(t_N) never came
+                    raise PlantFinished(self.n_cycles)
                 return None
             cycle = self._on_frame(msg)
             if cycle is not None:
@@ -168,9 +196,14 @@ class DbcPlantLink:
 
     def _on_status(self, values: dict) -> None:
         state = self.codec.state_name(cc.PLANT_STATUS, values["state"])
-        self.plant_states.append((state, int(values["cycle_index"])))
+        k = int(values["cycle_index"])
+        self.plant_states.append((state, k))
+        if state in PLANT_SAFE_STATES:  # the plant no longer applies our commands: stop
+            self.plant_went_safe = True
+            self.stop_reason = self.stop_reason or f"the plant reported {state} at cycle {k}"
+            raise PlantFinished(k)
         if state == "FINISHED":
-            raise PlantFinished(int(values["cycle_index"]))
+            raise PlantFinished(k)
         return None
 
     def send_command(self, k: int, cmd: Mapping[str, float]) -> None:
@@ -215,3 +248,12 @@ def _initial_command(cfg: dict) -> dict[str, float]:
     from bridge.hil.hil_config import controller_interface
 
     return dict(controller_interface(cfg).initial_command)
+
+
+def _n_cycles(cfg: dict) -> int:
+    """N of the run: run.duration_s x rate (a run.toml, --duration), else the scenario's."""
+    from bridge.hil.hil_config import cycle_count, load_run_scenario
+
+    if "duration_s" in cfg["run"]:
+        return round(cfg["run"]["duration_s"] * cfg["timing"]["rate_hz"])
+    return cycle_count(cfg, load_run_scenario(cfg))

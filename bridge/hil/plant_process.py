@@ -15,6 +15,11 @@ FD: HIL_MEAS_FD); take the command CMD(k); step [t_k, t_k+1) with it.
   was applied (-1: the initial command). The command watchdog arms with the first valid command
   received: start-up of the controller is not a fault.
 
+Start (docs/protocol.md): the plant reports INIT, then publishes nothing until the controller
+announces READY (HIL_CTRL_STATUS, repeated until its first measurement; at most
+``timing.ready_timeout_s``, absent: READY_TIMEOUT_S, else it ends incomplete); only then RUNNING
+and y(t_0). End: after N cycles it publishes y(t_N) and reports FINISHED with cycle_index N.
+
 Safety: a ``[safety]`` table makes the plant check every command it receives with the one
 :class:`bridge.hil.safety.SafetyMonitor`, as a drive checks its limits; a violation, or the
 controller's SAFE_STOP status, latches SAFE_ZERO at once (u = 0). A run in which the plant went
@@ -50,6 +55,11 @@ from smc_hil.paths import prepare_out_dir
 
 #: Delay between opening the bus and the first realtime deadline (peers settle) [s].
 REALTIME_START_DELAY_S = 0.2
+#: Start handshake: how long the plant waits for the controller's READY when
+#: ``timing.ready_timeout_s`` is absent [s] (a controller started by hand), and how often it
+#: re-checks its stop flag meanwhile [s].
+READY_TIMEOUT_S = 60.0
+READY_POLL_S = 0.1
 
 
 class PlantState(enum.Enum):
@@ -119,6 +129,7 @@ class PlantLoop:
         self.late_commands = 0
         self.command_lost = False  # lockstep: this cycle's command came and was rejected
         self.controller_states: list[tuple[str, int]] = []
+        self.controller_ready = False  # the start handshake: READY (or a later state) seen
         self.stop = StopFlag()
         self.rows: RowLog | None = None
         self.k = 0
@@ -177,10 +188,30 @@ class PlantLoop:
 
     def _on_status(self, values: Mapping[str, float]) -> None:
         state = self.codec.state_name(cc.CTRL_STATUS, values["state"])
+        if state == "READY" and self.controller_ready:
+            return  # the handshake's repeats until y(t_0) reached the controller
+        self.controller_ready = True  # READY, or any state of a controller already on the bus
         self.controller_states.append((state, int(values["cycle_index"])))
         self.events.event("controller_state", state=state, k=int(values["cycle_index"]))
         if state == "SAFE_STOP" and self.state.state is S.RUNNING:
             self.go_safe(self.k, "controller stopped for safety", action="zero")
+
+    def await_ready(self) -> bool:
+        """The start handshake (docs/protocol.md): report INIT, then publish nothing until the
+        controller announces itself (HIL_CTRL_STATUS READY, repeated by a controller waiting
+        for its first measurement). False after ``timing.ready_timeout_s`` or a stop signal."""
+        self.report(0)  # INIT: the plant is on the bus
+        timeout = self.cfg["timing"].get("ready_timeout_s", READY_TIMEOUT_S)
+        deadline = time.monotonic() + timeout
+        while not self.controller_ready and not self.stop:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                self.events.event("no_ready", timeout_s=timeout)
+                return False
+            msg = self.bus.recv(min(remaining, READY_POLL_S))
+            if msg is not None and msg.arbitration_id != self.cmd_id:  # no command before y(t_0)
+                self._on_frame(msg, 0)
+        return self.controller_ready
 
     def _checked(self, cmd: dict[str, float], k: int) -> dict[str, float] | None:
         """``cmd`` if within ``[safety]``; else latch SAFE_ZERO and return None."""
@@ -196,19 +227,30 @@ class PlantLoop:
         """Commands for any published cycle after the last accepted one are offered to the
         policy (the controller may skip cycles); nothing newer than y(t_P) can exist."""
         newest = self.published_k if msg.arbitration_id == self.cmd_id else None
-        decoded = self.codec.decode(msg, newest=newest)
+        decoded = self.codec.decode(msg, newest=newest, replace=True)
         if decoded is None:
             return
         name, values = decoded
         if name == cc.COMMAND:
             p = self.published_k
             j = unwrap_latest(self.codec.counter_of(msg), p)
-            self.record_round_trip(j)
             cmd = self._checked({n: float(values[n]) for n in self.cmd_names}, p)
+            if self.codec.receiver.replaced:  # the command accepted for j was a replay
+                self.replace_offer(j, cmd)
+                return
+            self.record_round_trip(j)
             if cmd is not None:
                 self.offer(j, cmd)
         elif name == cc.CTRL_STATUS:
             self._on_status(values)
+
+    def replace_offer(self, j: int, cmd: dict[str, float] | None) -> None:
+        """The genuine command of cycle j came after a replayed copy of an older one with the
+        same counter (E2E ``masquerade``, told apart): it takes the replay's place if that is
+        still pending; once applied at a boundary nothing can be undone."""
+        pending = self.policy.pending
+        if cmd is not None and pending is not None and pending[0] == j:
+            self.policy.pending = (j, dict(cmd))
 
     def offer(self, j: int, cmd: dict[str, float]) -> None:
         """A valid command computed from y(t_j) arrived. It arms the command watchdog even if
@@ -297,8 +339,11 @@ class PlantLoop:
         self.rows = log(self.out_dir / "plant.csv",
                         ["k", "t", *outputs, *(f"{n}_applied" for n in self.cmd_names), "safe",
                          *(["cmd_k"] if self.realtime else [])])
-        self.state.to(S.RUNNING, k=0)
         try:
+            if not self.await_ready():
+                self.state.to(S.FINISHED, k=0, reason="no controller announced READY")
+                return exit_codes.INCOMPLETE
+            self.state.to(S.RUNNING, k=0)
             self._serve(outputs)
         except TransportIOError as exc:
             self.bus_lost(exc)
