@@ -27,7 +27,7 @@ def test_check_accepts_and_converts_int_to_float():
 @pytest.mark.parametrize(
     "patch, message",
     [
-        ({"m1": 0.0}, "f.toml: plant.m1: value 0.0 is below 0.0 (allowed: float > 0.0 [kg])"),
+        ({"m1": 0.0}, "f.toml: plant.m1: value 0.0 is not above 0.0 (allowed: float > 0.0 [kg])"),
         ({"m1": "heavy"}, "f.toml: plant.m1: value 'heavy' is not a float (allowed: float > 0.0 [kg])"),
         ({"m1": float("nan")}, "f.toml: plant.m1: value nan is not finite"),
         ({"steps": 1.5}, "f.toml: plant.steps: value 1.5 is not an int (allowed: int >= 1)"),
