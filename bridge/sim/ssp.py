@@ -435,7 +435,7 @@ def _check_complete(params: dict, md, where: str) -> None:
     for name in need:
         if name not in params:
             raise ConfigError(where, f"ssv:Parameter {name!r}", "missing from the component's "
-                              f"parameter sets", f"sets giving every one of {', '.join(need)}")
+                              "parameter sets", f"sets giving every one of {', '.join(need)}")
 
 
 def _controller_family(params: dict) -> str:
