@@ -403,8 +403,9 @@ def test_config_refuses_a_non_loopback_host_without_allow_non_loopback():
     with pytest.raises(ConfigError, match=r"bus\.host: value '10\.1\.2\.3' is not a loopback "
                                           r"address .*bus\.allow_non_loopback = true"):
         load_hil_config(None, ["bus.host=10.1.2.3"])
+    hub = "bus.embedded_server=hub"  # the default config's bus is the unix bus: no server
     cfg = load_hil_config(None, ["bus.host=10.1.2.3", "bus.allow_non_loopback=true",
-                                 "bus.port=5"])
+                                 "bus.port=5", hub])
     assert embedded_url(cfg["bus"]["host"], 5, cfg["bus"]["allow_non_loopback"]) == "ws://10.1.2.3:5/"
     assert EmbeddedServer.for_bus(cfg["bus"]).hub_args == ("--allow-non-loopback",)
-    assert EmbeddedServer.for_bus(load_hil_config(None)["bus"]).hub_args == ()
+    assert EmbeddedServer.for_bus(load_hil_config(None, [hub])["bus"]).hub_args == ()

@@ -153,7 +153,7 @@ def test_frames_of_two_senders_waiting_for_the_wire_go_by_identifier():
 
 
 def test_emulation_is_off_by_default():
-    cfg = load_hil_config(None)["bus"]
+    cfg = load_hil_config(None, ["bus.embedded_server=hub"])["bus"]
     assert "--emulate-timing" not in EmbeddedServer.for_bus(cfg).hub_args
     with running_hub() as hub:
         assert hub.wire is None
@@ -161,7 +161,8 @@ def test_emulation_is_off_by_default():
 
 def test_config_passes_the_bit_rates_to_the_hub():
     cfg = load_hil_config(None, ["bus.emulate_timing=true", "bus.bitrate=500000",
-                                 "bus.data_bitrate=4000000", "bus.port=5"])["bus"]
+                                 "bus.data_bitrate=4000000", "bus.port=5",
+                                 "bus.embedded_server=hub"])["bus"]
     assert EmbeddedServer.for_bus(cfg).hub_args == ("--emulate-timing", "500000", "4000000")
 
 

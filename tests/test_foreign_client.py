@@ -16,9 +16,11 @@ import time
 from pathlib import Path
 
 import can
+import pytest
 
 from bridge.can import codec as cc
 from bridge.can.e2e import COUNTER_MOD
+from bridge.can.transport import free_port
 from smc_hil import CONFIG_DIR, REPO_ROOT, exit_codes
 
 #: Values no controller of the scenario commands: any row applying them is the attack acting.
@@ -77,10 +79,14 @@ def _inject(url: str, codec: cc.Codec) -> dict[str, int]:
     return sent
 
 
-def test_foreign_frames_with_wrong_e2e_are_rejected_counted_and_never_applied(tmp_path):
+@pytest.mark.parametrize("bus", [
+    ["--set", "bus.embedded_server=hub"],  # a client of the hub
+    ["--set", f"bus.remote_port={free_port()}"]],  # python-can-remote's server on the unix bus
+    ids=["hub", "unix-bus-remote-server"])
+def test_foreign_frames_with_wrong_e2e_are_rejected_counted_and_never_applied(tmp_path, bus):
     out = tmp_path / "run"
     hil = subprocess.Popen([sys.executable, "-m", "smc_hil.cli", "hil", "--duration", "2",
-                            "--out", str(out)], cwd=REPO_ROOT, stdout=subprocess.DEVNULL,
+                            "--out", str(out), *bus], cwd=REPO_ROOT, stdout=subprocess.DEVNULL,
                            stderr=subprocess.PIPE, text=True)
     try:
         codec = cc.Codec(str(CONFIG_DIR / "smc_hil.dbc"), fd=False)

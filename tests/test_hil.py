@@ -17,7 +17,6 @@ import numpy as np
 import pytest
 
 from bridge.can import codec as cc
-from bridge.can.transport import EmbeddedServer
 from smc_hil import exit_codes
 from fixtures_bridge import assert_equals_simulate, rows
 
@@ -111,9 +110,9 @@ def test_sigterm_stops_both_and_flushes_a_decodable_trace(tmp_path):
 
 @pytest.fixture
 def pair(tmp_path):
-    """Embedded server + plant + controller started by hand, so a test can kill one of them."""
-    server = EmbeddedServer().start()
-    args = ["--duration", "1", "--out", str(tmp_path), "--set", f"bus.port={server.port}",
+    """Plant + controller started by hand on the default config's unix bus (a directory, no
+    server), so a test can kill one of them."""
+    args = ["--duration", "1", "--out", str(tmp_path), "--set", f"bus.channel={tmp_path / 'bus'}",
             "--set", "timing.lockstep_timeout_s=0.2", "--set", "watchdog.command_cycles=3",
             "--set", "watchdog.measurement_cycles=3"]
     procs = {}
@@ -127,7 +126,6 @@ def pair(tmp_path):
             if p.poll() is None:
                 p.kill()
             p.wait()
-        server.stop()
 
 
 def events(path: Path) -> list[dict]:

@@ -278,15 +278,9 @@ class FaultyTransport(Transport):
         else:
             self.log("fault", **event)
 
-    # -- the rest of Transport -------------------------------------------------------------
-    def recv(self, timeout_s: float | None) -> can.Message | None:
-        return self.inner.recv(timeout_s)
-
-    def close(self) -> None:
-        if not self.closed:
-            self.closed = True
-            OPEN_TRANSPORTS.discard(self)
-            self.inner.close()
+    # -- the rest of Transport (receiving is its own: the same python-can bus) ---------------
+    def _close_link(self) -> None:
+        self.inner.close()
 
     def stats(self) -> dict:
         """Injected faults by kind, PDUs lost (drops and burst PDUs), babble frames sent, and

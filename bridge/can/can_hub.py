@@ -47,7 +47,7 @@ import can
 from can_remote.websocket import get_accept_key as remote_accept_key
 
 from bridge.can import wire_time
-from bridge.can.virtual_wire import VirtualWire
+from bridge.can.virtual_wire import VirtualWire, arbitration_key_of
 
 BINARY_SUBPROTOCOL, JSON_SUBPROTOCOL = "can.binary+json.v1", "can.json.v1"
 SUBPROTOCOL = BINARY_SUBPROTOCOL
@@ -258,15 +258,10 @@ class WireTiming:
 
 
 def arbitration_key(payload: bytes) -> tuple[int, int, int, int, int]:
-    """Order in which CAN arbitration lets frames win (dominant 0 wins, bit by bit): base ID,
-    then RTR (classic data frame) or SRR (recessive, extended), IDE, the 18 extension bits, RTR.
-    A base data frame beats a base remote frame, which beats every extended frame of the same
-    base ID; FD frames have no remote form (RRS dominant)."""
+    """:func:`bridge.can.virtual_wire.arbitration_key_of` of a binary CAN frame."""
     _kind, _stamp, arb_id, _dlc, flags = HEADER.unpack_from(payload)
-    rtr = 1 if flags & FLAG_REMOTE and not flags & FLAG_FD else 0
-    if flags & FLAG_EXTENDED:
-        return arb_id >> 18, 1, 1, arb_id & 0x3FFFF, rtr
-    return arb_id, rtr, 0, 0, 0
+    return arbitration_key_of(arb_id, bool(flags & FLAG_EXTENDED), bool(flags & FLAG_REMOTE),
+                              bool(flags & FLAG_FD))
 
 
 # -- what a client asked for when it joined --------------------------------------------------

@@ -1,16 +1,20 @@
 """CAN transports, constructed explicitly from the ``[bus]`` table of a config (no hidden lookup).
 
 - ``socketcan`` -- a kernel CAN interface (``vcan0`` in tests, ``can0`` on a rig);
-- ``embedded`` -- python-can ``remote`` clients of a server on 127.0.0.1 started by
+- ``embedded`` -- works without root and across processes: with ``bus.embedded_server =
+  "unix"`` each process is a node of :mod:`bridge.can.unix_bus` (AF_UNIX datagram sockets in the
+  bus directory ``bus.channel``; no server, no port; ``smc-hil hil`` makes the directory and
+  runs the wire node and python-can-remote's server where asked, :class:`~bridge.can.unix_wire.
+  UnixBusHost`); otherwise python-can ``remote`` clients of a server on 127.0.0.1 started by
   ``smc-hil hil`` as a child process (:class:`EmbeddedServer`): the single-threaded hub
-  :mod:`bridge.can.can_hub` (default), or python-can-remote's own server hosting a ``virtual`` bus
-  (``bus.embedded_server = "can-remote"``); works without root and across processes;
+  :mod:`bridge.can.can_hub` (absent or ``"hub"``), or python-can-remote's own server hosting a
+  ``virtual`` bus (``"can-remote"``);
 - ``virtual`` -- python-can's in-process bus, for unit tests only (a child process sees nothing);
 - a python-can real-hardware interface of :data:`HARDWARE` (``pcan``, ``kvaser``, ``ixxat``,
   ``vector``, ``slcan``, ``gs_usb``): the vendor's driver sets the bit rate from the config.
 
-Every transport is a :class:`Transport`: ``send``, ``recv(timeout_s)``, ``close``; python-can
-errors are re-raised as the small tree below.
+Every transport is a :class:`Transport`, itself a python-can bus (``send``, ``recv(timeout)``,
+``shutdown`` or ``close``); python-can errors are re-raised as the small tree below.
 """
 
 from __future__ import annotations
@@ -68,7 +72,12 @@ EMBEDDED_SERVERS = {
     "hub": lambda host, port, channel: ["-m", "bridge.can.can_hub", "-H", host, "-p", str(port)],
     "can-remote": lambda host, port, channel: ["-m", "can_remote", "-i", "virtual", "-c", channel,
                                                "-H", host, "-p", str(port)],
+    # foreign python-can-remote clients on the unix bus in directory ``channel``
+    "can-remote-unix": lambda host, port, channel: ["-m", "can_remote", "-i", UNIX_INTERFACE, "-c",
+                                                    channel, "-H", host, "-p", str(port)],
 }
+#: ``bus.embedded_server`` of the unix bus (bridge/can/unix_bus.py), and its python-can name.
+UNIX, UNIX_INTERFACE = "unix", "unix_dgram"
 
 try:  # python-can-remote's client raises its own exception when the server's socket closes
     from can_remote.websocket import WebsocketClosed
@@ -112,47 +121,70 @@ def shutdown_quietly(bus: can.BusABC) -> None:
         can.BusABC.shutdown(bus)
 
 
-class Transport:
-    """One open CAN bus. Use as a context manager or call :meth:`close`."""
+class Transport(can.BusABC):
+    """One open CAN bus, itself a python-can bus (Notifier, listeners, Logger and canopen's
+    Network take it as they take any other) over the python-can bus ``bus`` it owns: its errors
+    re-raised as the small tree above. Use as a context manager or call :meth:`close`."""
 
     def __init__(self, bus: can.BusABC, kind: str, channel: str) -> None:
         self.bus, self.kind, self.channel = bus, kind, channel
-        self.closed = False
+        self.channel_info = f"{kind} {channel}"
+        self._can_protocol = bus.protocol
+        super().__init__(channel)
         OPEN_TRANSPORTS.add(self)
 
-    def send(self, msg: can.Message, timeout_s: float | None = None) -> None:
-        """Send one frame; raise TransportIOError on failure."""
+    @property
+    def closed(self) -> bool:
+        return self._is_shutdown
+
+    @closed.setter
+    def closed(self, value: bool) -> None:
+        """Mark closed without closing (the bus was shut down by its other owner, canopen)."""
+        self._is_shutdown = value
+        if value:
+            OPEN_TRANSPORTS.discard(self)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Send one frame (``timeout`` [s]); raise TransportIOError on failure."""
         self._check_open()
         try:
-            self.bus.send(msg, timeout=timeout_s)
+            self.bus.send(msg, timeout=timeout)
         except LINK_ERRORS as exc:
             raise TransportIOError(f"{self.kind} {self.channel}: send failed: {_why(exc)}") from exc
 
-    def recv(self, timeout_s: float | None) -> can.Message | None:
-        """Next frame or None after ``timeout_s`` [s]."""
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """Next frame (python-can's filters applied) or None after ``timeout`` [s]."""
         self._check_open()
         try:
-            return self.bus.recv(timeout=timeout_s)
+            return super().recv(timeout)
         except LINK_ERRORS as exc:
             raise TransportIOError(f"{self.kind} {self.channel}: receive failed: {_why(exc)}") \
                 from exc
 
-    def close(self) -> None:
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return self.bus.recv(timeout), False
+
+    def fileno(self) -> int:
+        return self.bus.fileno()
+
+    def shutdown(self) -> None:
         """Shut the bus down (idempotent)."""
-        if not self.closed:
-            self.closed = True
-            OPEN_TRANSPORTS.discard(self)
-            shutdown_quietly(self.bus)
+        if self._is_shutdown:
+            return
+        super().shutdown()  # python-can's periodic tasks of this bus
+        OPEN_TRANSPORTS.discard(self)
+        self._close_link()
+
+    def _close_link(self) -> None:
+        shutdown_quietly(self.bus)
+
+    def close(self) -> None:
+        """The same as :meth:`shutdown` (the name callers of a Transport use)."""
+        self.shutdown()
 
     def _check_open(self) -> None:
-        if self.closed:
+        if self._is_shutdown:
             raise TransportClosedError(f"{self.kind} {self.channel}: transport is closed")
-
-    def __enter__(self) -> "Transport":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 def _why(exc: BaseException) -> str:
@@ -173,6 +205,10 @@ def open_transport(bus_cfg: Mapping) -> Transport:
         if kind == "virtual":
             channel = bus_cfg["channel"]
             bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        elif kind == "embedded" and bus_cfg.get("embedded_server") == UNIX:
+            channel = bus_cfg["channel"]
+            bus = can.Bus(interface=UNIX_INTERFACE, channel=channel, fd=bus_cfg["fd"],
+                          send_timeout=bus_cfg.get("send_timeout_s", 0.0))
         elif kind == "embedded":
             channel = embedded_url(bus_cfg["host"], bus_cfg["port"],
                                    bus_cfg.get("allow_non_loopback", False))
@@ -243,7 +279,8 @@ def check_bus(bus: Mapping, source: str) -> None:
 def check_embedded(bus: Mapping, source: str) -> None:
     """``bus.host`` (where the embedded server listens) is a loopback address unless
     ``bus.allow_non_loopback = true`` (these machines, and a HIL bench, allow no other traffic
-    by default); ``bus.emulate_timing`` only with the embedded hub."""
+    by default); ``bus.emulate_timing`` only with the embedded hub or unix bus;
+    ``bus.remote_port`` only with the unix bus."""
     if bus.get("allow_non_loopback", False):
         try:
             ipaddress.ip_address(bus["host"])
@@ -253,11 +290,15 @@ def check_embedded(bus: Mapping, source: str) -> None:
     elif not is_loopback(bus["host"]):
         raise ConfigError(source, "bus.host", f"value {bus['host']!r} is not a loopback address",
                           f"{LOOPBACK}, or another address with bus.allow_non_loopback = true")
-    if bus.get("emulate_timing", False) and (bus["transport"], bus.get("embedded_server", "hub")) \
-            != ("embedded", "hub"):
+    server = bus.get("embedded_server", "hub")
+    if bus.get("emulate_timing", False) and (bus["transport"] != "embedded" or server == "can-remote"):
         raise ConfigError(source, "bus.emulate_timing", "value True: only the embedded transport's "
-                          "hub emulates wire time", 'false, or bus.transport = "embedded" with '
-                          'the hub (bus.embedded_server absent or "hub")')
+                          "hub and unix bus emulate wire time", 'false, or bus.transport = '
+                          '"embedded" with bus.embedded_server "unix", "hub" or absent')
+    if bus.get("remote_port", 0) and (bus["transport"], server) != ("embedded", UNIX):
+        raise ConfigError(source, "bus.remote_port", f"value {bus['remote_port']}: only the unix "
+                          "bus serves python-can-remote clients besides its nodes",
+                          '0, or bus.transport = "embedded" with bus.embedded_server = "unix"')
 
 
 def _hint(kind: str, exc: Exception) -> str:
@@ -306,8 +347,12 @@ class EmbeddedServer:
         self.proc: subprocess.Popen | None = None
 
     @classmethod
-    def for_bus(cls, bus_cfg: Mapping, log_path: Path | None = None) -> "EmbeddedServer":
-        """The server a checked ``[bus]`` table asks for (host, port, kind, hub options)."""
+    def for_bus(cls, bus_cfg: Mapping, log_path: Path | None = None):
+        """The server a checked ``[bus]`` table asks for (host, port, kind, hub options); the
+        unix bus's :class:`~bridge.can.unix_wire.UnixBusHost` (no server, the same calls)."""
+        if bus_cfg.get("embedded_server") == UNIX:
+            from bridge.can.unix_wire import UnixBusHost
+            return UnixBusHost(bus_cfg, log_path)
         args = ("--allow-non-loopback",) if bus_cfg.get("allow_non_loopback", False) else ()
         if bus_cfg.get("emulate_timing", False):
             args += ("--emulate-timing", str(bus_cfg["bitrate"]), str(bus_cfg["data_bitrate"]))
@@ -345,6 +390,9 @@ class EmbeddedServer:
         self.stop()
         raise TransportOpenError(f"embedded CAN server on port {self.port} did not start "
                                  f"within {SERVER_START_TIMEOUT_S} s")
+
+    def finish(self) -> None:
+        """Nothing to hand over before the run's trace closes (the unix bus's wire has)."""
 
     def stop(self) -> None:
         """Terminate the server (idempotent)."""

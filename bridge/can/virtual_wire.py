@@ -81,3 +81,14 @@ class VirtualWire:
             del self.queues[sender]
         self.free_s = start_s + duration_s
         self.current = (self.free_s, sender, payload)
+
+
+def arbitration_key_of(arb_id: int, extended: bool, remote: bool, fd: bool) -> tuple[int, ...]:
+    """Order in which CAN arbitration lets frames win (dominant 0 wins, bit by bit): base ID,
+    then RTR (classic data frame) or SRR (recessive, extended), IDE, the 18 extension bits, RTR.
+    A base data frame beats a base remote frame, which beats every extended frame of the same
+    base ID; FD frames have no remote form (RRS dominant)."""
+    rtr = 1 if remote and not fd else 0
+    if extended:
+        return arb_id >> 18, 1, 1, arb_id & 0x3FFFF, rtr
+    return arb_id, rtr, 0, 0, 0

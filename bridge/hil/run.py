@@ -197,7 +197,9 @@ class HilRun:
                 self.server = EmbeddedServer.for_bus(self.cfg["bus"], self.out / "can_server.log")
                 self.server.start()
                 self.cfg["bus"]["port"] = self.server.port
-                if self.cfg["timing"]["mode"] == "realtime":  # before any client connects
+                self.cfg["bus"]["channel"] = self.server.channel  # the unix bus: its directory
+                if self.cfg["timing"]["mode"] == "realtime" and self.server.proc:  # before any
+                    # client connects (the unix bus has a process only with emulate_timing)
                     set_realtime_priority(self.cfg["timing"].get("realtime_priority", 0),
                                           self.server.proc.pid)
             # the exact config of the run, once the bus is known: what each child is handed
@@ -236,8 +238,11 @@ class HilRun:
             return self._watch(monitor)
         finally:
             self._stop_children()
-            time.sleep(POLL_S)  # let the last frames reach the monitor
+            if self.server:
+                self.server.finish()  # the unix bus's wire delivers what it holds
+            wait_until_quiet(monitor)  # the last frames reach the trace
             notifier.stop()  # also stops (flushes) the trace writer
+            report_trace_losses(bus.bus)
             bus.close()
             self.bus_cycles = monitor.last_k
 
@@ -314,6 +319,22 @@ class HilRun:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+
+
+def wait_until_quiet(monitor: TraceMonitor, quiet_s: float = POLL_S) -> None:
+    """Return once the trace has received no frame for ``quiet_s`` [s] (the sides are gone)."""
+    frames = -1
+    while frames != monitor.frames:
+        frames = monitor.frames
+        time.sleep(quiet_s)
+
+
+def report_trace_losses(bus: can.BusABC) -> None:
+    """One line if the trace's node of the unix bus missed frames (its queue was full)."""
+    lost = getattr(bus, "stats", lambda: {})().get("rx_lost", 0)
+    if lost:
+        print(f"smc-hil: hil: the trace missed {lost} frames (its receive queue was full: "
+              "the machine stalled the trace's thread)", file=sys.stderr)
 
 
 def watchdog_grace_s(cfg: dict) -> float:
