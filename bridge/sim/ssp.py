@@ -533,9 +533,8 @@ def check_ssv_file(path: str | Path) -> dict[str, float]:
     path = Path(path)
     model = path.stem.rpartition(".")[2]
     md = None
-    from fmu_src import variables as fv
-    known = getattr(fv, "ALL_MODELS", fv.MODELS)
-    if model in known:
+    from fmu_src.variables import ALL_MODELS
+    if model in ALL_MODELS:
         from fmu_src.build import ensure_fmu
         md = _md(ensure_fmu(model, "2.0"))
     return read_ssv(path.read_bytes(), str(path), md)
@@ -640,8 +639,9 @@ run it in libcosim or FMPy (both step plant and controller in parallel: the clos
 --coupling parallel --first-exchange zero):
   smc-hil export-ssp --scenario cartesian --rate 1000 --out cartesian.ssp
   python -c "from libcosimpy.CosimExecution import CosimExecution as E; \\
-      x = E.from_ssp_file('cartesian.ssp', 1000000); x.simulate_until(5e9)"
-  python -c "from bridge.sim.ssp import run_fmpy; print(run_fmpy('cartesian.ssp'))"
+      E.from_ssp_file('cartesian.ssp', 1000000).simulate_until(5e9)"     # step, stop in ns
+  python -c "from bridge.sim.ssp import run_libcosim, run_fmpy; \\
+      print(run_libcosim('cartesian.ssp')['plant.q1'][-1], run_fmpy('cartesian.ssp')['plant.q1'][-1])"
   smc-hil check-config cartesian.ssp      # the archive's wiring and parameter sets checked
 """
 
