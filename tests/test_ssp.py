@@ -269,3 +269,12 @@ def test_not_a_zip_is_one_line(tmp_path) -> None:
     bad.write_text("hello")
     with pytest.raises(ConfigError, match=r"x.ssp: archive: not a zip archive"):
         ssp.check_ssp(bad)
+
+
+def test_a_plant_fmu_scenario_is_refused_in_one_line(tmp_path, capsys) -> None:
+    from smc_hil.paths import config_dir
+    lag = config_dir() / "examples" / "plants" / "cartesian-lag.toml"
+    assert main(["export-ssp", "--scenario", str(lag), "--out", str(tmp_path / "l.ssp")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "[plant_fmu]: export-ssp packs the built-in plant FMUs only" in err[0]
+    assert not (tmp_path / "l.ssp").exists()

@@ -55,7 +55,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
+from typing import Mapping, NamedTuple, Sequence
 
 #: Counter modulus of the cyclic PDUs (the one-byte alive counter of E2E profile 5).
 COUNTER_MOD = 256
@@ -200,10 +200,14 @@ class Echo(enum.StrEnum):
     SAFE_HOLD = "SAFE_HOLD"
 
 
-@dataclass(frozen=True)
-class EchoIdentity:
+# Bound once: an enum member's attribute lookup costs about 0.2 us on Python 3.11, per cycle.
+_COMMAND, _INITIAL = Echo.COMMAND, Echo.INITIAL
+_SAFE_ZERO, _SAFE_HOLD = Echo.SAFE_ZERO, Echo.SAFE_HOLD
+
+
+class EchoIdentity(NamedTuple):
     """The identity the measurement PDU carries: ``code`` and ``counter`` (0 unless COMMAND or
-    SAFE_HOLD)."""
+    SAFE_HOLD). A named tuple: immutable, and cheap enough to build every cycle."""
 
     code: Echo
     counter: int
@@ -215,9 +219,9 @@ def echo_identity(acted_k: int, safe_action: str | None) -> EchoIdentity:
     ``acted_k``: the cycle whose command acted (-1: the initial command); ``safe_action``:
     None while running, ``"zero"`` / ``"hold"`` once the plant latched its safe action.
     """
-    code = (Echo.SAFE_ZERO if safe_action == "zero" else Echo.INITIAL if acted_k < 0
-            else Echo.SAFE_HOLD if safe_action == "hold" else Echo.COMMAND)
-    return EchoIdentity(code, counter_of(max(acted_k, 0)))
+    code = (_SAFE_ZERO if safe_action == "zero" else _INITIAL if acted_k < 0
+            else _SAFE_HOLD if safe_action == "hold" else _COMMAND)
+    return EchoIdentity(code, max(acted_k, 0) % COUNTER_MOD)
 
 
 class CommandRing:
@@ -247,13 +251,13 @@ class CommandRing:
 
     def acted(self, code: str, counter: int) -> Mapping[str, float]:
         """The values of the command the echo (``code``, ``counter``) names."""
-        if code == Echo.SAFE_HOLD:
+        if code == _SAFE_HOLD:
             if self.held is None:
                 self.held = dict(self.slots[int(counter)])
             return self.held
-        if code == Echo.INITIAL:
+        if code == _INITIAL:
             return self.initial
-        if code == Echo.SAFE_ZERO:
+        if code == _SAFE_ZERO:
             return self.zero
         return self.slots[int(counter)]
 
