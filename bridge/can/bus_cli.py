@@ -1,0 +1,107 @@
+"""``smc-hil bus --config FILE``: the embedded CAN bus alone, until Ctrl-C.
+
+``smc-hil hil`` starts the embedded bus for its own run; this starts the same bus
+(:meth:`bridge.can.transport.EmbeddedServer.for_bus`: the unix bus's directory, or the hub) and
+prints how to join it -- the ``--set`` items that make ``smc-hil plant``, ``controller`` and
+``monitor`` use it with the same config, and the python-can arguments of a foreign client -- so
+the processes of a run can be started by hand, or a node written from docs/protocol.md can face
+``smc-hil controller``. It stops on SIGINT/SIGTERM (exit 0) and says so; if the bus's own
+process dies meanwhile it exits 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Mapping
+
+from smc_hil.errors import ConfigError
+
+#: How often the bus's helper process is checked for life while waiting [s].
+POLL_S = 0.5
+
+EPILOG = """\
+examples:
+  smc-hil bus                                     # default.toml: the unix bus in a new 0700 directory
+  smc-hil bus --set bus.channel=/tmp/mybus         # the unix bus at a directory you choose
+  smc-hil bus --set bus.embedded_server=hub        # the WebSocket hub (python-can remote clients)
+  smc-hil bus --set bus.remote_port=8765           # unix bus + python-can-remote server for foreign clients
+then, in other shells, with the --set line it prints:
+  smc-hil controller --set bus.channel=DIR --out runs/c
+  smc-hil plant --set bus.channel=DIR --out runs/p
+  smc-hil monitor --set bus.channel=DIR
+Only bus.transport = "embedded" is started here (a socketcan or hardware bus exists without it).
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.epilog = EPILOG
+    parser.add_argument("--config", default=None, metavar="FILE",
+                        help="HIL config (default hil_configs/default.toml)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config value (repeatable), e.g. bus.channel=/tmp/bus")
+    parser.add_argument("--log", type=Path, default=None, metavar="FILE",
+                        help="the bus's own log (default: discarded)")
+
+
+def join_sets(bus_cfg: Mapping, server) -> list[str]:
+    """The ``--set`` items that make a process of the same config join ``server``'s bus."""
+    if bus_cfg.get("embedded_server") == "unix":
+        return [f"bus.channel={server.channel}"]
+    return [f"bus.port={server.port}"]
+
+
+def foreign_clients(bus_cfg: Mapping, server) -> list[str]:
+    """python-can calls that join the bus from any program (``can.Bus(...)``)."""
+    if bus_cfg.get("embedded_server") == "unix":
+        lines = [f'can.Bus(interface="unix_dgram", channel="{server.channel}")']
+        if getattr(server, "remote", None) is not None:
+            lines.append(f'can.Bus(interface="remote", channel="{server.remote.url}")')
+        return lines
+    return [f'can.Bus(interface="remote", channel="{server.url}")']
+
+
+def instructions(cfg: dict, server) -> str:
+    """What ``smc-hil bus`` prints once the bus is up."""
+    sets = " ".join(f"--set {s}" for s in join_sets(cfg["bus"], server))
+    config = "" if cfg["_source"].endswith("default.toml") else f" --config {cfg['_source']}"
+    kind = cfg["bus"].get("embedded_server", "hub")
+    lines = [f"smc-hil: bus: embedded bus ({kind}) up; Ctrl-C stops it",
+             f"join with: {sets}",
+             f"  smc-hil controller{config} {sets} --out runs/c",
+             f"  smc-hil plant{config} {sets} --out runs/p",
+             f"  smc-hil monitor{config} {sets}",
+             "foreign python-can clients:"]
+    lines += [f"  {c}" for c in foreign_clients(cfg["bus"], server)]
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from bridge.can.transport import EmbeddedServer
+    from bridge.hil.hil_config import load_hil_config
+
+    cfg = load_hil_config(args.config, args.set)
+    if cfg["bus"]["transport"] != "embedded":
+        raise ConfigError(cfg["_source"], "bus.transport",
+                          f"value {cfg['bus']['transport']!r}: there is nothing to start",
+                          '"embedded" (a socketcan or hardware bus exists without smc-hil)')
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    server = EmbeddedServer.for_bus(cfg["bus"], args.log)
+    try:
+        server.start()
+        print(instructions(cfg, server), flush=True)
+        while not stop.wait(POLL_S):
+            if server.proc is not None and server.proc.poll() is not None:
+                print(f"smc-hil: bus: the bus's process exited with {server.proc.returncode}",
+                      file=sys.stderr)
+                return 1
+        print("smc-hil: bus: stopped", file=sys.stderr)
+        return 0
+    finally:
+        server.stop()
+        for s, handler in old.items():
+            signal.signal(s, handler)
