@@ -236,7 +236,8 @@ def cia402_run(tmp_path_factory):
 @pytest.mark.slow
 def test_cia402_trace_decodes_to_what_master_and_drives_logged(cia402_run):
     """A simulated CiA 402 run's trace: the measurements exactly as the master scaled them
-    (controller.csv), u1 as the drives applied it (plant.csv), s1/s2 as the controller's."""
+    (controller.csv), u1 of cycle k as the drives applied it over the next period (plant.csv
+    row k+1: cyclic synchronous, docs/protocol-cia402.md), s1/s2 as the controller's."""
     m = monitor_for("hil_configs/cia402-sim.toml", ["run.duration_s=0.3"])
     m.feed_all(can.BLFReader(str(cia402_run / "trace.blf")))
     rows = {r["k"]: r for r in rows_of(m)}
@@ -245,10 +246,10 @@ def test_cia402_trace_decodes_to_what_master_and_drives_logged(cia402_run):
     with (cia402_run / "plant.csv").open() as fh:
         plant = {int(float(r["k"])): r for r in csv.DictReader(fh)}
     assert set(ctrl) <= set(rows)
-    for k in (1, 150, 299):
+    for k in (1, 150, 298):
         r = rows[k]
         assert (r["q1"], r["lambda"]) == (float(ctrl[k]["q1_meas"]), float(ctrl[k]["lambda_meas"]))
-        assert r["u1"] == pytest.approx(float(plant[k]["u1_applied"]), rel=1e-12)
+        assert r["u1"] == pytest.approx(float(plant[k + 1]["u1_applied"]), rel=1e-12)
         assert (r["s1"], r["s2"]) == (float(ctrl[k]["s1"]), float(ctrl[k]["s2"]))
 
 
