@@ -79,7 +79,8 @@ def test_hil_report_shows_timing_bus_and_state_changes(browser, hil_run, tmp_pat
     timing = page.inner_text("section#timing")
     assert re.search(r"frames in trace\s+\d{4}", timing)
     assert [page.locator(f"section#timing img[alt='{a}']").count()
-            for a in ("SYNC period", "SYNC to command", "bus load")] == [1, 1, 1]
+            for a in ("measurement PDU period", "measurement PDU to command", "bus load")] == [1, 1, 1]
+    assert "SYNC" not in timing  # smc-dbc has no SYNC (issue 22)
     events = page.inner_text("section#events")
     assert re.search(r"plant\s+state\s+INIT\s+RUNNING", events)
     assert re.search(r"controller\s+state\s+RUNNING\s+FINISHED", events)
@@ -98,3 +99,23 @@ def test_readme_screenshot(browser, sim_run, tmp_path):
     if os.environ.get("SMC_HIL_UPDATE_DOCS") == "1":
         shutil.copy(shot, Path(__file__).resolve().parents[1] / "docs/img/report.png")
     page.close()
+
+
+def test_every_figure_has_a_sentence_and_every_metric_a_plain_value(any_run, tmp_path):
+    """Issue 22: a sentence under each figure; metrics with unit and meaning, numbers in 6
+    significant digits (no 1.6839000000000002), the outcome in words, not raw JSON; lockstep's
+    bus load says that the loop is not paced by a bus."""
+    text = report(any_run, tmp_path).read_text()
+    assert text.count("<img") == text.count("<figcaption>") >= 3
+    metrics = text[text.index('<section id="metrics">'):text.index('<section id="figures">')]
+    assert "<th>unit</th><th>meaning</th>" in metrics
+    assert "<td>final_q1</td><td>" in metrics and "<td>m</td><td>q1 at the end</td>" in metrics
+    digits = [re.sub(r"^0+|\.|e.*$", "", re.sub(r"^0\.0*", "", x))
+              for x in re.findall(r"\d+\.\d+(?:e[-+]\d+)?", metrics)]
+    assert max(map(len, digits)) <= 6, digits  # every float through _fmt: 6 significant digits
+    assert "{&quot;" not in metrics and '{"' not in metrics  # no JSON dumped
+    assert "outcome: <b>" in metrics
+    if "bus load mean" in text:  # the hil run (smc-dbc, lockstep): no SYNC, the pace said
+        timing = text[text.index('<section id="timing">'):text.index('<section id="integrity">')]
+        assert 'alt="measurement PDU period"' in timing and "SYNC" not in timing
+        assert "Lockstep runs at its own pace" in timing

@@ -67,3 +67,52 @@ def channel(name: str) -> Channel:
         if base is not None:
             return Channel(base.unit, f"{base.comment}, {how}")
     return UNKNOWN
+
+
+#: Name and unit of every key a figure or a table shows that is not a result.csv column: the
+#: swept config keys (``--set`` keys) and the metrics (``metrics.json``, sweep columns). Sweep
+#: maps, the report's metrics table and their axes take labels from here, and only from here.
+QUANTITIES: dict[str, Channel] = {
+    # swept scenario keys
+    "suboptimal.V_M1": Channel("N/s", "V_M1, sub-optimal gain of channel 1"),
+    "suboptimal.V_M2": Channel("N/s", "V_M2, sub-optimal gain of channel 2"),
+    "scenario.rate_hz": Channel("Hz", "control rate 1/tau"),
+    "plant.m1": Channel("kg", "true mass m1 (along x)"),
+    "plant.m2": Channel("kg", "true mass m2 (along y)"),
+    "plant.mu": Channel("1", "Coulomb friction coefficient mu"),
+    "plant.mu_s": Channel("1", "static friction coefficient mu_s"),
+    "plant_fmu.parameters.tau_u": Channel("s", "actuator lag tau_u"),
+    "surfaces.adaptive": Channel("", "adaptive sliding outputs (16)"),
+    "faults.drop_rate": Channel("1", "frame loss probability"),
+    "faults.latency_cycles": Channel("cycles", "measurement transport delay"),
+    # metrics
+    "converged": Channel("1", "P(converged)"),
+    "reaching_time_s": Channel("s", "reaching time of s1, s2"),
+    "chattering_N_per_s": Channel("N/s", "chattering: total variation of the command per second"),
+    "max_abs_s1_after_1s": Channel("m/s", "max |s1| after 1 s"),
+    "max_abs_s2_after_1s": Channel("N.s", "max |s2| after 1 s"),
+    "max_abs_q1_err_last_1s": Channel("m", "max |q1 - q1d| over the last 1 s"),
+    "max_abs_lambda_err_last_1s": Channel("N", "max |lambda - lambda_d| over the last 1 s"),
+    "max_abs_du1_per_step": Channel("N", "max |u1(k) - u1(k-1)|"),
+    "max_abs_du2_per_step": Channel("N", "max |u2(k) - u2(k-1)|"),
+    "final_q1": Channel("m", "q1 at the end"),
+    "final_q1_ref": Channel("m", "q1d at the end"),
+    "final_lambda": Channel("N", "lambda at the end"),
+    "final_lambda_ref": Channel("N", "lambda_d at the end"),
+    "final_x1": Channel("m", "x1 at the end"),
+    "final_x1_ref": Channel("m", "x1 set point"),
+    "duration_s": Channel("s", "simulated time"),
+    "rate_hz": Channel("Hz", "control rate"),
+    "wall_time_s": Channel("s", "wall time of the run"),
+    "wall_s": Channel("s", "wall time of the run"),
+    "vm_conditions_ok": Channel("", "checker: the V_M conditions hold (sub-optimal law)"),
+}
+
+
+def label(key: str) -> str:
+    """Axis label of ``key``: ``"name [unit]"`` from QUANTITIES or CHANNELS, else the key itself
+    (with the table named, so a missing entry is seen on the figure)."""
+    known = QUANTITIES.get(key) or CHANNELS.get(key)
+    if known is None:
+        return f"{key} (no unit in bridge/analysis/channels.py)"
+    return f"{known.comment} [{known.unit}]" if known.unit else known.comment

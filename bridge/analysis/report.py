@@ -7,10 +7,14 @@ script, no link to anything outside the file -- so it can be mailed or archived 
 - the run's metrics (final values, V_M conditions) and the paper's figures (``DIR/figures``);
 - the resolved scenario and HIL config (resolved again from the files named in metrics.json,
   with the run's overrides);
-- HIL runs: cycle-timing statistics and histograms of the SYNC period and of the time from each
-  SYNC to the controller's command (from the CAN trace), the bus load measured per window
+- HIL runs: cycle-timing statistics and histograms of the cycle period and of the time from
+  each cycle's start to the controller's command (from the CAN trace; the cycle starts with the
+  measurement PDU on smc-dbc, with the SYNC on cia402), the bus load measured per window
   against the bit rate, rejected frames, clamps, and the plant's and controller's state
   changes (``plant_events.jsonl``, ``controller_events.jsonl``).
+
+Every figure has a sentence under it saying what it shows; every metric its unit and meaning
+(:mod:`bridge.analysis.channels`, the one table of names and units).
 """
 
 from __future__ import annotations
@@ -35,6 +39,18 @@ BUS_LOAD_WINDOW_S = 0.01
 #: Histogram bins of the timing figures.
 HIST_BINS = 50
 EVENT_FILES = ("plant_events.jsonl", "controller_events.jsonl")
+#: The sentence under each of a run's own figures (DIR/figures/<stem>.png).
+FIGURE_CAPTIONS = {
+    "q1_lambda": "Position q1 against its reference q1d, and the normal force lambda against "
+                 "lambda_d, over the run (the paper's Figure 1 / 4).",
+    "controls": "The commands u1 (tangential) and u2 (normal) the controller sent, over the run "
+                "(the paper's Figure 2 / 5).",
+    "sliding": "The sliding outputs s1 and s2, which the second-order sliding mode drives to "
+               "zero in finite time (the paper's Figure 3 / 6).",
+}
+#: The start of a cycle on the trace, per protocol: (name for labels, what starts it).
+CYCLE_START = {"smc-dbc": ("measurement PDU", "the plant's measurement PDU of cycle k"),
+               "cia402": ("SYNC", "the master's SYNC")}
 
 CSS = """
 body{font-family:sans-serif;margin:1.5em auto;max-width:1000px;color:#222}
@@ -160,8 +176,10 @@ def table(rows: Iterable[Sequence], header: Sequence[str] | None = None) -> str:
 def _fmt(x) -> str:
     if isinstance(x, float):
         return f"{x:.6g}"
-    if isinstance(x, (list, dict)):
-        return json.dumps(x)
+    if isinstance(x, (list, tuple)):  # each number formatted: no 5.17875000000014
+        return "[" + ", ".join(_fmt(v) for v in x) + "]"
+    if isinstance(x, dict):
+        return ", ".join(f"{k}: {_fmt(v)}" for k, v in x.items())
     return "" if x is None else str(x)
 
 
@@ -201,16 +219,44 @@ def verdict_section(run: Run) -> str:
 
 
 def metrics_section(run: Run) -> str:
-    skip = {"timing", "cia402", "overrides", "config_overrides"}
-    rows = [(k, v) for k, v in run.metrics.items() if k not in skip]
-    extra = "".join(f"<h3>{esc(k)}</h3>" + table(v.items()) for k, v in run.metrics.items()
+    from bridge.analysis.channels import QUANTITIES
+    skip = {"timing", "cia402", "overrides", "config_overrides", "outcome"}
+    rows = []
+    for key, value in _flat(run.metrics, skip):
+        known = QUANTITIES.get(key)
+        rows.append((key, value, known.unit if known else "", known.comment if known else ""))
+    outcome = run.metrics.get("outcome") or {}
+    said = (f"<p>outcome: <b>{esc(outcome.get('status', '?'))}</b> (exit "
+            f"{esc(outcome.get('exit_code', '?'))})" + "".join(
+                f"<br>{esc(r)}" for r in outcome.get("reasons") or []) + "</p>") if outcome else ""
+    extra = "".join(f"<h3>{esc(k)}</h3>" + table(_flat(v)) for k, v in run.metrics.items()
                     if k == "cia402" and isinstance(v, dict))
-    return section("Metrics", table(rows, ("key", "value")) + extra, "metrics")
+    return section("Metrics", said + table(rows, ("key", "value", "unit", "meaning")) + extra,
+                   "metrics")
+
+
+def _flat(d: dict, skip: set = frozenset(), prefix: str = "") -> list[tuple[str, object]]:
+    """Nested dicts as dotted keys, so that every number gets _fmt (no raw JSON)."""
+    rows: list[tuple[str, object]] = []
+    for k, v in d.items():
+        if k in skip:
+            continue
+        if isinstance(v, dict):
+            rows += _flat(v, prefix=f"{prefix}{k}.")
+        else:
+            rows.append((f"{prefix}{k}", v))
+    return rows
 
 
 def figures_section(run: Run) -> str:
-    imgs = [png(p.read_bytes(), p.stem) for p in sorted((run.dir / "figures").glob("*.png"))]
+    imgs = [captioned(png(p.read_bytes(), p.stem), FIGURE_CAPTIONS.get(p.stem, p.stem))
+            for p in sorted((run.dir / "figures").glob("*.png"))]
     return section("Figures", "".join(imgs) or "<p>no figures in this run</p>", "figures")
+
+
+def captioned(img: str, sentence: str) -> str:
+    """A figure with the sentence that says what it shows under it."""
+    return f"<figure>{img}<figcaption>{esc(sentence)}</figcaption></figure>"
 
 
 def config_section(run: Run) -> str:
@@ -255,14 +301,30 @@ def _trace_figures(run: Run) -> str:
     periods, delays = cycle_times_us(times, ids, *protocol_ids(run.cfg))
     bitrate = run.cfg["bus"]["bitrate"]
     edges, load = bus_load(times, np.array([len(m.data) for m in frames]), bitrate)
+    start, what = CYCLE_START[run.cfg["bus"]["protocol"]]
+    lockstep = run.cfg["timing"]["mode"] == "lockstep"
     summary = table([("frames in trace", len(frames)),
                      ("bus load mean [%]", 100 * float(load.mean()) if load.size else None),
                      ("bus load max per window [%]", 100 * float(load.max()) if load.size else None),
                      ("window [s]", BUS_LOAD_WINDOW_S), ("bit rate [bit/s]", bitrate)])
-    return (summary
-            + figure_png(lambda ax: _hist(ax, periods, "SYNC period [us]"), "SYNC period")
-            + figure_png(lambda ax: _hist(ax, delays, "SYNC to command [us]"), "SYNC to command")
-            + figure_png(lambda ax: _load_plot(ax, edges, load), "bus load"))
+    pace = ("Lockstep runs at its own pace, as fast as the processes go, not at the bus's: a load "
+            "above 100 % means the loop ran faster than a real bus at this bit rate could carry "
+            "it (frames time-stamped by the hub, not by a wire)." if lockstep else
+            "Realtime: the cycles follow the wall clock, so this is the load a real bus at this "
+            "bit rate would carry.")
+    return (summary + f"<p>{esc(pace)}</p>"
+            + captioned(figure_png(lambda ax: _hist(ax, periods, f"{start} period [us]"),
+                                   f"{start} period"),
+                        f"Time between the starts of consecutive cycles ({what}), from the trace's "
+                        "time stamps" + (": lockstep has no fixed period." if lockstep else
+                                         f": ideally {1e6 / run.cfg['timing']['rate_hz']:g} us."))
+            + captioned(figure_png(lambda ax: _hist(ax, delays, f"{start} to command [us]"),
+                                   f"{start} to command"),
+                        f"Time from the start of each cycle ({what}) to the controller's first "
+                        "command frame after it: transport, decoding and the control law.")
+            + captioned(figure_png(lambda ax: _load_plot(ax, edges, load), "bus load"),
+                        f"Bus load per {BUS_LOAD_WINDOW_S * 1e3:g} ms window: the frames' bits "
+                        f"(worst-case stuffing) over the window at {bitrate / 1e3:g} kbit/s. " + pace))
 
 
 def _hist(ax, x: np.ndarray, label: str) -> None:

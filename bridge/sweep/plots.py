@@ -25,13 +25,13 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (backend first)
 import numpy as np  # noqa: E402
 
+from bridge.analysis.channels import QUANTITIES, label  # noqa: E402  (names and units: one table)
 from smc_hil.errors import UserError  # noqa: E402
 
 RATE_KEY = "scenario.rate_hz"
 BOUNDARY = "vm_conditions_ok"
 #: Metrics shown by default (if the dataset has them): name -> colour-bar label.
-DEFAULT_MAPS = {"converged": "P(converged) over the draws", "reaching_time_s": "reaching time [s]",
-                "chattering_N_per_s": "chattering [N/s]"}
+DEFAULT_MAPS = ("converged", "reaching_time_s", "chattering_N_per_s")
 ACCURACY_METRIC = "max_abs_s1_after_1s"
 
 
@@ -68,7 +68,8 @@ def grid_mean(df, x: str, y: str, metric: str):
     return table.columns.to_numpy(float), table.index.to_numpy(float), table.to_numpy(float)
 
 
-def heatmap(df, meta: dict, x: str, y: str, metric: str, path: Path, label: str | None = None) -> Path:
+def heatmap(df, meta: dict, x: str, y: str, metric: str, path: Path,
+            colorbar: str | None = None) -> Path:
     """Heatmap of ``metric`` over (x, y), with the vm_conditions_ok boundary if it varies."""
     _column(df, x, "--x"), _column(df, y, "--y"), _column(df, metric, "--metric")
     xs, ys, z = grid_mean(df, x, y, metric)
@@ -77,8 +78,11 @@ def heatmap(df, meta: dict, x: str, y: str, metric: str, path: Path, label: str 
     mesh = ax.pcolormesh(_edges(xs, _log_of(meta, x)), _edges(ys, _log_of(meta, y)),
                          np.ma.masked_invalid(z), shading="flat", cmap="viridis",
                          vmin=0.0 if prob else None, vmax=1.0 if prob else None)
-    fig.colorbar(mesh, ax=ax, label=label or metric)
-    title = f"{metric} over {len(df)} runs ({meta['scenario']})"
+    fig.colorbar(mesh, ax=ax, label=colorbar or _metric_label(df, metric))
+    title = f"{_name(metric)}, mean over the draws: {len(df)} runs ({meta['scenario']})"
+    if np.isnan(z).any():  # masked cells are drawn white: say what they mean
+        fig.text(0.01, 0.01, "white: no run with a finite value there "
+                 "(e.g. reaching time: never reached)", fontsize=8)
     if BOUNDARY in df.columns and metric != BOUNDARY:
         _, _, ok = grid_mean(df, x, y, BOUNDARY)
         if np.nanmin(ok) < 0.5 < np.nanmax(ok):
@@ -103,19 +107,19 @@ def line_plot(df, meta: dict, x: str, metric: str, path: Path, tau: bool = False
         xs = g.index.to_numpy(float)
         xs = 1.0 / xs if accuracy else xs
         ys = g.to_numpy(float)
-        label = str(name)
+        legend = str(name)
         if accuracy:
             slope = fitted_slope(xs, ys)
-            label += f": slope {slope:.2f}" if np.isfinite(slope) else ""
-        ax.plot(xs, ys, "o-", label=label)
+            legend += f": slope {slope:.2f}" if np.isfinite(slope) else ""
+        ax.plot(xs, ys, "o-", label=legend)
     if accuracy:
         ax.set_xscale("log"), ax.set_yscale("log"), ax.set_xlabel("sampling period tau [s]")
     else:
-        ax.set_xlabel(x), ax.set_xscale("log" if _log_of(meta, x) else "linear")
-    ax.set_ylabel(metric)
+        ax.set_xlabel(label(x)), ax.set_xscale("log" if _log_of(meta, x) else "linear")
+    ax.set_ylabel(_metric_label(df, metric))
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
-    ax.set_title(f"{metric} ({meta['scenario']}, {len(df)} runs)", fontsize=9)
+    ax.legend(title="controller", fontsize=8)
+    ax.set_title(f"{_name(metric)} ({meta['scenario']}, {len(df)} runs)", fontsize=9)
     return _save(fig, path)
 
 
@@ -124,17 +128,17 @@ def draw_scatter(df, meta: dict, x: str, y: str, metric: str, by: str | None, pa
     converged), one panel per value of the grid key ``by``, each titled with P(metric)."""
     _column(df, x, "--x"), _column(df, y, "--y"), _column(df, metric, "--metric")
     groups = list(df.groupby(by)) if by else [(None, df)]
-    fig, axes = plt.subplots(1, len(groups), figsize=(5 * len(groups), 4.5), squeeze=False,
+    fig, axes = plt.subplots(1, len(groups), figsize=(5.5 * len(groups), 5), squeeze=False,
                              sharey=True)
     for ax, (value, group) in zip(axes[0], groups):
         v = _numeric(group[metric])
         pts = ax.scatter(group[x], group[y], c=v, cmap="RdYlGn", vmin=0, vmax=1 if
                          group[metric].dtype.kind == "b" else None, s=14)
-        head = f"{by} = {value}: " if by else ""
-        ax.set_title(f"{head}mean {metric} = {np.nanmean(v):.2f} over {len(group)} draws",
+        head = f"{_name(by)}: {value}\n" if by else ""  # two lines: panels side by side
+        ax.set_title(f"{head}mean {_name(metric)} = {np.nanmean(v):.2f} over {len(group)} draws",
                      fontsize=9)
         _axes(ax, meta, x, y)
-    fig.colorbar(pts, ax=axes[0].tolist(), label=metric)
+    fig.colorbar(pts, ax=axes[0].tolist(), label=_metric_label(df, metric))
     return _save(fig, path, tight=False)
 
 
@@ -157,8 +161,21 @@ def _edges(values: np.ndarray, log: bool) -> np.ndarray:
     return 10 ** mid if log else mid
 
 
+def _name(key: str) -> str:
+    """The quantity's name without its unit (for titles)."""
+    known = QUANTITIES.get(key)
+    return known.comment if known else key
+
+
+def _metric_label(df, metric: str) -> str:
+    """A flag's mean over draws is a probability; any other metric keeps its unit."""
+    if df[metric].dtype.kind == "b":
+        return f"P({_name(metric).removeprefix('P(').removesuffix(')')}) over the draws [1]"
+    return label(metric)
+
+
 def _axes(ax, meta: dict, x: str, y: str) -> None:
-    ax.set_xlabel(x), ax.set_ylabel(y)
+    ax.set_xlabel(label(x)), ax.set_ylabel(label(y))
     if _log_of(meta, x):
         ax.set_xscale("log")
     if _log_of(meta, y):
@@ -183,11 +200,11 @@ def default_figures(out: str | Path) -> list[Path]:
             and a["n"] > 1 and a["key"] != "controller"]
     df_ok = df[df["error"].isna()] if "error" in df.columns else df
     paths = []
-    for metric, label in DEFAULT_MAPS.items():
+    for metric in DEFAULT_MAPS:
         if metric not in df.columns:
             continue
         if len(grid) >= 2:
-            paths.append(heatmap(df, meta, grid[0], grid[1], metric, folder / f"{metric}.png", label))
+            paths.append(heatmap(df, meta, grid[0], grid[1], metric, folder / f"{metric}.png"))
         elif grid:
             paths.append(line_plot(df, meta, grid[0], metric, folder / f"{metric}.png"))
     drawn = [a["key"] for a in meta["axes"] if a["kind"] in ("uniform", "normal", "lognormal")]
