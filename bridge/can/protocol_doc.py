@@ -19,6 +19,7 @@ import cantools
 
 from bridge.can import codec as cc
 from bridge.can.e2e import COUNTER_BYTE, data_id_bytes, profile5_crc
+from bridge.core.cycle import counter_of
 
 BEGIN = "<!-- BEGIN GENERATED from hil_configs/smc_hil.dbc by bridge/can/protocol_doc.py -->"
 END = "<!-- END GENERATED -->"
@@ -80,7 +81,7 @@ def worked_example(codec: cc.Codec) -> list[str]:
     u = ", ".join(f"{k} = {v} N" for k, v in EXAMPLE_COMMAND.items())
     return [
         f"`HIL_CMD` answering cycle k = {EXAMPLE_K} ({u}): counter = {EXAMPLE_K} mod 256 = "
-        f"{EXAMPLE_K % 256} (0x{EXAMPLE_K % 256:02X}); u1 raw = {round(EXAMPLE_COMMAND['u1'] / 1e-4)}, "
+        f"{counter_of(EXAMPLE_K)} (0x{counter_of(EXAMPLE_K):02X}); u1 raw = {round(EXAMPLE_COMMAND['u1'] / 1e-4)}, "
         f"u2 raw = {round(EXAMPLE_COMMAND['u2'] / 1e-4)} (20-bit two's complement).",
         "",
         "```",
@@ -96,7 +97,7 @@ def worked_example(codec: cc.Codec) -> list[str]:
 
 #: The measurement of the second worked example (classic layout: HIL_MEAS_EXT + HIL_MEAS).
 EXAMPLE_MEASUREMENT = {"q1": 0.125, "q1_dot": -0.002, "lambda": 6.5, "echo_code": 0,
-                       "echo_counter": (EXAMPLE_K - 1) % 256}
+                       "echo_counter": counter_of(EXAMPLE_K - 1)}
 
 
 def worked_pdu_example(codec: cc.Codec) -> list[str]:
