@@ -1,7 +1,7 @@
 """The project's CiA 402 master (`smc-hil controller`, bus.protocol cia402) facing a strict bench
 written from docs/protocol-cia402.md alone (tests/strict_cia402_drive.py: canopen LocalNodes,
 CiA 301 SDO and PDO-mapping rules enforced, RPDO data latched at SYNC) around the cartesian
-plant FMU, on an in-process virtual bus, lockstep: the set-up passes every rule, the drives
+plant FMU, on an in-process virtual bus, lockstep (and once realtime): the set-up passes every rule, the drives
 reach OPERATION ENABLED, the loop meets the scenario's goals, the stop ramps; a drive fault, an
 EMCY and a lost heartbeat each end in a quick stop and exit 4."""
 
@@ -101,3 +101,15 @@ def test_a_fault_of_the_strict_drive_gives_a_quick_stop_and_exit_4(tmp_path, kin
     y = bench.drives["y"]
     assert (ENABLED, 0x0002, QUICK_STOP) in y.transitions  # quick stop, not a cut
     assert y.state == DISABLED and bench.k < 5000
+
+
+def test_the_strict_bench_converges_in_realtime(tmp_path):
+    # Wall-clock SYNCs at 1 kHz; master and bench share this process (and 2 loaded cores), so
+    # deadline misses are allowed here (the timing figures are the benchmark's): the subject is
+    # that the master's realtime path meets a drive that latches at SYNC (one run here: 1215 of
+    # 2260 deadlines missed, no cycle lost, goals met).
+    status, bench, stats = _run(tmp_path, 1.5, sets=[
+        'timing.mode="realtime"', "timing.max_miss_fraction=1.0", "timing.realtime_priority=0"])
+    assert status == 0, stats["stop_reason"]
+    assert [n.refusals for n in (*bench.drives.values(), bench.sensor)] == [[], [], []]
+    assert stats["cia402"]["cycles"] == 1500
