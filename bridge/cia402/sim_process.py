@@ -109,7 +109,9 @@ def bus_lost(cell: SimCell, exc: BaseException) -> str:
 
 EPILOG = """\
 configs with bus.protocol = "cia402": hil_configs/cia402-sim.toml (embedded bus); the
-[cia402.sim] table injects faults (fault_kind = fault | emcy | heartbeat_loss at fault_at_s).
+[cia402.sim] table injects faults (fault_kind = fault | emcy | heartbeat_loss at fault_at_s)
+and says when a latched torque acts (torque_timing: cyclic_synchronous, the default, latched at
+SYNC k over [t_k, t_k+1) as a CST drive; zero_delay, simulate's convention).
 examples (normally started by `smc-hil hil`, which passes the embedded server's port):
   smc-hil cia402-sim --config hil_configs/cia402-sim.toml --set bus.port=PORT --out runs/c
   smc-hil cia402-sim --config my-vcan.toml --out runs/c      # on vcan0; the master on the same bus
