@@ -6,6 +6,7 @@ resolved to 0.24 us: spacings are compared within 1 us."""
 
 from __future__ import annotations
 
+import json
 import struct
 import subprocess
 import sys
@@ -179,14 +180,19 @@ def test_hub_command_line_refuses_a_zero_bit_rate():
     assert proc.returncode == 2 and "must be > 0" in proc.stderr
 
 
-def test_hil_trace_on_the_emulated_wire_has_no_overlapping_frames(tmp_path):
-    """A lockstep HIL run with bus.emulate_timing: in its CAN trace no frame starts before the
-    previous one ended (spacing >= the later frame's wire time, 1 Mbit/s, worst-case
-    stuffing), and lockstep still equals simulate bit for bit."""
+@pytest.mark.parametrize("server", ["unix", "hub"])
+def test_hil_trace_on_the_emulated_wire_has_no_overlapping_frames(tmp_path, server):
+    """A lockstep HIL run with bus.emulate_timing (the unix bus's wire node, the hub's wire): in
+    its CAN trace no frame starts before the previous one ended (spacing >= the later frame's
+    wire time, 1 Mbit/s, worst-case stuffing), each side's last status frame is on it (issue
+    16 item 6: a side that finishes leaves its last frames on the bus), and lockstep still
+    equals simulate bit for bit."""
+    from bridge.can import codec as cc
     from fixtures_bridge import assert_equals_simulate
 
     proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", "hil", "--out", str(tmp_path),
-                           "--duration", "0.1", "--set", "bus.emulate_timing=true"],
+                           "--duration", "0.1", "--set", "bus.emulate_timing=true",
+                           "--set", f"bus.embedded_server={server}"],
                           capture_output=True, text=True, timeout=600)
     assert "frames rejected 0" in proc.stdout, proc.stderr[-2000:]
     msgs = list(can.BLFReader(str(tmp_path / "trace.blf")))
@@ -194,6 +200,13 @@ def test_hil_trace_on_the_emulated_wire_has_no_overlapping_frames(tmp_path):
     short = [(hex(b.arbitration_id), b.timestamp - a.timestamp) for a, b in zip(msgs, msgs[1:])
              if b.timestamp - a.timestamp < timing.frame_time_s(_payload(b)) - STAMP_TOL_S]
     assert len(msgs) > 300 and short == []
+    codec = cc.Codec()
+    for side, name in (("plant", cc.PLANT_STATUS), ("controller", cc.CTRL_STATUS)):
+        frame_id = codec.frame(name).frame_id
+        last = [m for m in msgs if m.arbitration_id == frame_id][-1]
+        state = str(codec.db.decode_message(frame_id, bytes(last.data))["state"])
+        final = json.loads((tmp_path / f"{side}_stats.json").read_text())["final_state"]
+        assert state == final, (side, state, final)
     assert_equals_simulate(tmp_path, None, 0.1)
 
 

@@ -79,7 +79,8 @@ class WireNode:
                 data = self.bus.recv_datagram(0.0)
                 if data is None:
                     return
-                self._offer(data)
+                self._offer(data, time.monotonic())
+                self.wire.start()
                 continue
             wait = POLL_S if due is None else max(0.0, due - now)
             if wait < POLL_RESOLUTION_S:  # a frame ends sooner than poll() can wake
@@ -88,14 +89,17 @@ class WireNode:
             else:
                 wait -= POLL_RESOLUTION_S  # poll() rounds up to whole milliseconds
             data = self.bus.recv_datagram(wait)
-            if data is not None:
-                self._offer(data)
+            now = time.monotonic()
+            while data is not None:  # every frame already waiting was offered by now:
+                self._offer(data, now)  # an idle wire goes to the one that wins arbitration
+                data = self.bus.recv_datagram(0.0)
+            self.wire.start()
 
-    def _offer(self, data: bytes) -> None:
+    def _offer(self, data: bytes, now_s: float) -> None:
         _stamp, origin, _seq = ub.TRAILER.unpack_from(data, ub.CANFD_FRAME.size)
         if not self.wire.offer(origin, arbitration_key(data),
-                               frame_time_s(data, self.bitrate, self.data_bitrate), data,
-                               time.monotonic()):
+                               frame_time_s(data, self.bitrate, self.data_bitrate), data, now_s,
+                               start=False):
             self.refused += 1  # as a full CAN transmit queue: this frame is not sent
 
     def _forward(self, data: bytes, end_s: float) -> None:

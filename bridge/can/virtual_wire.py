@@ -39,16 +39,22 @@ class VirtualWire:
         self.free_s = float("-inf")  # when the last frame started ends [s]
 
     def offer(self, sender: Hashable, key: tuple, duration_s: float, payload: bytes,
-              now_s: float) -> bool:
+              now_s: float, start: bool = True) -> bool:
         """Queue a frame offered at ``now_s``; False (frame dropped) if the sender's queue is
-        full."""
+        full. ``start=False``: more frames offered at the same instant follow, and an idle wire
+        goes to the winner among them (call :meth:`start`)."""
         queue = self.queues.setdefault(sender, deque())
         if len(queue) >= self.max_queued:
             return False
         queue.append((now_s, key, duration_s, payload))
+        if start:
+            self.start()
+        return True
+
+    def start(self) -> None:
+        """An idle wire takes the frame that can start first (ties: arbitration)."""
         if self.current is None:
             self._start()
-        return True
 
     def due_s(self) -> float | None:
         """When the frame on the wire ends [s], or None if the wire is idle."""
