@@ -59,7 +59,7 @@ SIM = {
     "torque_timing": Field(str, choices=("cyclic_synchronous", "zero_delay"), optional=True,
                            doc="when a latched torque acts: from its SYNC over the next period "
                                "(absent: cyclic_synchronous, as a CST drive), or zero_delay "
-                               "(simulate's convention, to compare cycle for cycle)"),
+                               "(simulate's convention, to measure what the delay costs)"),
 }
 
 CIA402 = {

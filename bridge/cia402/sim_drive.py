@@ -22,7 +22,8 @@ So a command computed from y(t_k) and sent before SYNC k+1 acts over [t_k+1, t_k
 period of transport delay, as in a realtime smc-dbc run. ``torque_timing = "zero_delay"`` is
 the convention of ``simulate`` (u_k over [t_k, t_k+1)): the RPDO is latched at SYNC k+1 and
 the plant then steps over the period that just ended with it -- no real drive can do this; it
-is kept to compare a CiA 402 run with ``simulate`` cycle for cycle.
+is kept only to measure what the delay costs (docs/protocol-cia402.md); no identity test
+needs it.
 
 The nodes honour the SYNC objects the master writes (CiA 301): with 0x1019 > 0 every SYNC
 carries a counter, and a gap in it is a lost SYNC (``SimCell.sync_gaps``); a SYNC is answered
