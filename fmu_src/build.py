@@ -156,3 +156,74 @@ def ensure_fmu(model: str, fmi_version: str) -> Path:
                             "set XDG_CACHE_HOME to a writable folder") from None
         build_fmu(model, fmi_version, CACHE_DIR)
     return target
+
+
+# ---------------------------------------------------------------------------------------------
+# The compiled closed loop (fmu_src/c/loop/, bridge/sim/compiled_loop.py)
+
+LOOP_DIR = C_DIR / "loop"
+#: The side names of fmu_src/c/loop/side.c: the prefix of each side's exported functions.
+LOOP_SIDES = {"plant": None, "ctl": "SmcController"}
+
+
+def loop_library_name(plant_model: str) -> str:
+    """File name of the compiled loop of a plant model, e.g. ``libsmcloop_ConstrainedRobot.so``."""
+    return f"libsmcloop_{plant_model}.so"
+
+
+def _compile_side(side: str, model: str, work: Path) -> Path:
+    """One side of the loop (its model's sources with its own vars.h, plus side.c) as one
+    relocatable object whose only global symbols are the ``side_*`` functions: plant and
+    controller both define the model.h functions, and this keeps each set to itself."""
+    m = ALL_MODELS[model]
+    src = work / side
+    src.mkdir()
+    files = [m.c_source, "cosim.c", *m.support_sources]
+    for name in files + HEADERS[m.family]:
+        shutil.copy2(C_DIR / name, src / name)
+    shutil.copy2(LOOP_DIR / "side.c", src / "side.c")
+    (src / "vars.h").write_text(describe.c_header(m))
+    flags = [f for f in CFLAGS if f != "-shared"]
+    _run(["gcc", *flags, f"-DSIDE_NAME={side}", "-I.", "-c", *files, "side.c"], src, model)
+    objects = [Path(f).with_suffix(".o").name for f in files + ["side.c"]]
+    _run(["ld", "-r", "-o", f"{side}.o", *objects], src, model)
+    _run(["objcopy", "--localize-hidden", f"{side}.o"], src, model)
+    return src / f"{side}.o"
+
+
+def _run(cmd: list[str], cwd: Path, what: str) -> None:
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd)
+    if res.returncode != 0:
+        raise RuntimeError(f"{cmd[0]} failed for the compiled loop of {what}:\n{res.stderr}")
+
+
+def build_loop_library(plant_model: str, out_dir: str | os.PathLike) -> Path:
+    """Compile the closed loop of ``plant_model`` and the SmcController law (fmu_src/c/loop/)
+    into one shared library in ``out_dir`` (atomic rename, as :func:`build_fmu`)."""
+    if plant_model not in MODELS:
+        raise UserError(f"unknown plant model {plant_model!r} (allowed: {', '.join(MODELS)})")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    target = out_dir / loop_library_name(plant_model)
+    with tempfile.TemporaryDirectory(dir=out_dir, prefix=".build-") as tmp:
+        work = Path(tmp)
+        objects = [_compile_side(side, model or plant_model, work)
+                   for side, model in LOOP_SIDES.items()]
+        staged = work / target.name
+        _run(["gcc", *CFLAGS, f"-I{LOOP_DIR}", str(LOOP_DIR / "loop.c"), *map(str, objects),
+              "-o", str(staged), "-lm"], work, plant_model)
+        os.replace(staged, target)
+    return target
+
+
+def ensure_loop_library(plant_model: str) -> Path:
+    """The compiled loop of ``plant_model`` from :data:`CACHE_DIR`, rebuilt if a source is newer."""
+    target = CACHE_DIR / loop_library_name(plant_model)
+    if not target.exists() or target.stat().st_mtime < _newest_source_mtime():
+        try:
+            CACHE_DIR.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UserError(f"FMU cache {CACHE_DIR}: cannot create it ({exc.strerror or exc}); "
+                            "set XDG_CACHE_HOME to a writable folder") from None
+        build_loop_library(plant_model, CACHE_DIR)
+    return target

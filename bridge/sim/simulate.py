@@ -75,6 +75,11 @@ class ClosedLoop:
     first_exchange : ``"outputs"`` (default) or ``"zero"`` (parallel only; module text).
     """
 
+    #: Which loop steps the run (bridge/sim/compiled_loop.py: "compiled"); ``engine_fallback``
+    #: says why a run asked to be compiled runs here.
+    engine = "python"
+    engine_fallback: str | None = None
+
     def __init__(self, scenario, kind: str | None = None, quantize_meas: Hook | None = None,
                  quantize_cmd: Hook | None = None, channel=None, fmu_path=None,
                  coupling: str = "sequential", first_exchange: str = "outputs") -> None:
@@ -201,10 +206,12 @@ class ClosedLoop:
                 "plant_fmu": sc.plant_fmu["path"] if sc.plant_fmu else None, "steps": self.steps,
                 "completed_rows": self.n, "wall_time_s": round(self.wall_time_s, 3),
                 "safety_stop": self.safety_stop, "coupling": self.coupling,
-                "first_exchange": self.first_exchange,
+                "first_exchange": self.first_exchange, "engine": self.engine,
                 "V_M_per_step_bound": _vm_per_step(sc, self.kind, self.dt)}
         meta.update(conditions_summary(sc))
         meta.update(linear_summary(sc, self.kind))
+        if self.engine_fallback is not None:
+            meta["engine_fallback"] = self.engine_fallback
         if self.channel is not None:
             meta["channel"] = self.channel.stats()
         return meta
