@@ -153,6 +153,22 @@ def test_frames_of_two_senders_waiting_for_the_wire_go_by_identifier():
     assert spacing == pytest.approx([wire_time.frame_time_s(1, 10_000)] * 3, abs=STAMP_TOL_S)
 
 
+def test_a_sender_that_leaves_still_has_its_frames_delivered():
+    """Issue 16 item 6: three frames of 71 ms are waiting for the wire when their sender
+    closes its connection; all three still go out."""
+    with running_hub(timing=WireTiming(10_000, 10_000)) as hub:
+        rx = remote_bus(hub.port)
+        try:
+            with RawClient(hub.port) as tx:
+                tx.join()
+                tx.send(b"".join(masked(BINARY, binary_can(0x10 + i, bytes(64), FD))
+                                 for i in range(3)))
+            got = received(rx, 3)
+        finally:
+            rx.shutdown()
+    assert [m.arbitration_id for m in got] == [0x10, 0x11, 0x12]
+
+
 def test_emulation_is_off_by_default():
     cfg = load_hil_config(None, ["bus.embedded_server=hub"])["bus"]
     assert "--emulate-timing" not in EmbeddedServer.for_bus(cfg).hub_args

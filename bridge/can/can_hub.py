@@ -697,10 +697,8 @@ class Hub:
         """The client receives and sends no more frames; its periodic tasks end."""
         for task in client.tasks.values():
             task.active = False
-        client.tasks.clear()
-        if self.wire is not None:
-            self.wire.forget(client)
-        if client.state is State.JOINED:
+        client.tasks.clear()  # the frames it sent still go out (issue 16 item 6: a side that
+        if client.state is State.JOINED:  # finishes leaves its last frames on the bus)
             self.joined.remove(client)
         client.state = State.CLOSING
 
