@@ -22,7 +22,9 @@ import json
 import logging
 import os
 import shutil
+import signal
 import sys
+import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -204,10 +206,34 @@ def local_cluster(workers: int | None = None) -> Iterator:
     import dask
     from dask.distributed import LocalCluster
     n = workers or os.cpu_count() or 1
-    with dask.config.set(local_dask_config()), \
-            LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                         dashboard_address=None, silence_logs=logging.ERROR) as cluster:
-        yield cluster
+    with dask.config.set(local_dask_config()):
+        with _sigint_blocked():  # the worker processes are spawned in here
+            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                   host="127.0.0.1", dashboard_address=None,
+                                   silence_logs=logging.ERROR)
+        with cluster:
+            yield cluster
+
+
+@contextmanager
+def _sigint_blocked() -> Iterator[None]:
+    """SIGINT ignored -- and blocked, so that none is lost -- while the worker processes are
+    spawned: they inherit SIG_IGN through exec (and then neither Python nor asyncio installs a
+    KeyboardInterrupt handler), so Ctrl-C in a terminal, sent to the whole process group,
+    reaches the sweep alone, which says so in one line and stops the cluster, instead of every
+    worker printing its traceback. A Ctrl-C during the spawning stays pending (a blocked signal
+    is kept even while ignored) and reaches the sweep's own handler when this ends. (A worker
+    respawned after a crash is spawned with the normal disposition.)"""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)  # first the handler, then the pending signal
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
 @contextmanager
