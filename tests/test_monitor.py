@@ -346,7 +346,8 @@ def test_store_keeps_the_window():
 # -- user errors ----------------------------------------------------------------------------------
 @pytest.mark.parametrize("argv, message", [
     (["--port", "70000"], "--port 70000: allowed 0 (pick one) to 65535"),
-    ([], "embedded bus port is 0"),
+    ([], "embedded bus channel is empty"),  # the default config's unix bus: hil makes it
+    (["--set", "bus.embedded_server=hub"], "embedded bus port is 0"),
     (["--set", "monitor.refresh_hz=5"], "monitor.refresh_hz"),
 ])
 def test_user_errors_are_one_line(argv, message, capsys):

@@ -163,3 +163,15 @@ def test_wire_command_line_refuses_a_zero_bit_rate(tmp_path):
 def test_remote_port_only_on_the_unix_bus():
     with pytest.raises(ConfigError, match="bus.remote_port: value 5: only the unix bus"):
         load_hil_config(None, ["bus.remote_port=5", "bus.embedded_server=hub"])
+
+
+def test_a_relative_bus_directory_is_refused():
+    with pytest.raises(ConfigError, match="bus.channel: value 'smc_hil' is not an absolute path"):
+        load_hil_config(None, ["bus.channel=smc_hil"])
+
+
+def test_a_node_without_a_directory_is_one_clear_error():
+    from bridge.can.transport import TransportOpenError, open_transport
+    with pytest.raises(TransportOpenError, match="embedded bus channel is empty: 'smc-hil hil' "
+                                                 "makes the unix bus's directory"):
+        open_transport(load_hil_config(None)["bus"])

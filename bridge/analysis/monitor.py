@@ -625,9 +625,10 @@ class MonitorChild:
 EPILOG = """\
 examples:
   smc-hil hil --config hil_configs/realtime.toml --monitor --out runs/rt   # hil starts it
-  smc-hil monitor --config hil_configs/default.toml --set bus.port=PORT    # a running hil's bus
+  smc-hil monitor --config hil_configs/default.toml --set bus.channel=BUSDIR  # a running hil's bus
   smc-hil monitor --config hil_configs/vcan.toml --port 8080                # SocketCAN vcan0
-the embedded bus's PORT of a running hil: DIR/can_server.log ("listening on ws://127.0.0.1:PORT/").
+the embedded bus of a running hil: DIR/can_server.log names it ("unix_dgram bus at BUSDIR"; the
+hub's: "listening on ws://127.0.0.1:PORT/", then --set bus.embedded_server=hub --set bus.port=PORT).
 The page: http://127.0.0.1:PORT/ (loopback only; --port 0 picks one).
 [monitor] in the config (all optional): refresh_hz (20), window_s (10), load_window_s (0.1),
 nice (10).

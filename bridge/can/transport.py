@@ -20,6 +20,7 @@ Every transport is a :class:`Transport`, itself a python-can bus (``send``, ``re
 from __future__ import annotations
 
 import ipaddress
+import os
 import socket
 import subprocess
 import sys
@@ -206,7 +207,7 @@ def open_transport(bus_cfg: Mapping) -> Transport:
             channel = bus_cfg["channel"]
             bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
         elif kind == "embedded" and bus_cfg.get("embedded_server") == UNIX:
-            channel = bus_cfg["channel"]
+            channel = unix_channel(bus_cfg["channel"])
             bus = can.Bus(interface=UNIX_INTERFACE, channel=channel, fd=bus_cfg["fd"],
                           send_timeout=bus_cfg.get("send_timeout_s", 0.0))
         elif kind == "embedded":
@@ -295,6 +296,11 @@ def check_embedded(bus: Mapping, source: str) -> None:
         raise ConfigError(source, "bus.emulate_timing", "value True: only the embedded transport's "
                           "hub and unix bus emulate wire time", 'false, or bus.transport = '
                           '"embedded" with bus.embedded_server "unix", "hub" or absent')
+    if (bus["transport"], server) == ("embedded", UNIX) and bus["channel"] \
+            and not os.path.isabs(bus["channel"]):
+        raise ConfigError(source, "bus.channel", f"value {bus['channel']!r} is not an absolute "
+                          "path: the unix bus's channel is its directory",
+                          '"" (smc-hil hil makes one) or an absolute path, e.g. /tmp/smc-hil-bus')
     if bus.get("remote_port", 0) and (bus["transport"], server) != ("embedded", UNIX):
         raise ConfigError(source, "bus.remote_port", f"value {bus['remote_port']}: only the unix "
                           "bus serves python-can-remote clients besides its nodes",
@@ -318,6 +324,15 @@ def embedded_url(host: str, port: int, allow_non_loopback: bool = False) -> str:
         raise TransportOpenError("embedded bus port is 0: 'smc-hil hil' picks one; "
                                  "run the server yourself and pass --set bus.port=N")
     return f"ws://{host}:{port}/"
+
+
+def unix_channel(channel: str) -> str:
+    """The unix bus's directory, which ``smc-hil hil`` makes when the config leaves it empty."""
+    if not channel:
+        raise TransportOpenError("embedded bus channel is empty: 'smc-hil hil' makes the unix "
+                                 "bus's directory (DIR/can_server.log names it); join it with "
+                                 "--set bus.channel=THAT_DIRECTORY")
+    return channel
 
 
 def free_port(host: str = LOOPBACK) -> int:
