@@ -300,6 +300,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="parallel only: outputs = u(0) and y(t_0) (libcosim, container FMU; "
                         "default); zero = every connected input 0.0 before the first step "
                         "(FMPy's simulate_ssp)")
+    parser.add_argument("--engine", choices=("python", "compiled"), default="python",
+                        help="python: the reference loop (default); compiled: plant and "
+                        "controller stepped in C in one call, equal bit for bit "
+                        "(bridge/sim/compiled_loop.py; [safety] and [plant_fmu] scenarios run "
+                        "the Python loop, and say so)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
@@ -323,7 +328,12 @@ def run(args: argparse.Namespace) -> int:
     if kind not in CONTROLLER_KINDS:
         raise UserError(f"--controller: unknown controller {kind!r} "
                         f"(allowed: {', '.join(CONTROLLER_KINDS)})")
-    loop = ClosedLoop(scenario, kind, coupling=args.coupling, first_exchange=args.first_exchange)
+    from bridge.sim.compiled_loop import make_loop
+    loop = make_loop(scenario, kind, engine=args.engine, coupling=args.coupling,
+                     first_exchange=args.first_exchange)
+    if loop.engine_fallback is not None:
+        print(f"smc-hil: simulate: --engine compiled: {loop.engine_fallback} needs the Python "
+              "loop; running it", file=sys.stderr)
     check_plant(scenario)
     loop.metadata()  # the convergence conditions: contradictory bounds are refused here
     out = prepare_out_dir(args.out)
