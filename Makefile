@@ -5,6 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 OUT    ?= runs/demo
+DEMO_ARGS ?=
 
 .PHONY: demo test bench fmus mutation clean
 
@@ -16,17 +17,20 @@ $(STAMP): pyproject.toml
 
 ## demo: closed-loop HIL run on the embedded CAN transport; plots and metrics in $(OUT)/
 demo: $(STAMP)
-	$(BIN)/smc-hil hil --out $(OUT)
+	$(BIN)/smc-hil hil --out $(OUT) $(DEMO_ARGS)
 	@echo "results: $(OUT)/metrics.json  $(OUT)/figures/  $(OUT)/result.csv"
 
 ## test: the whole test suite (vcan tests run in a QEMU VM where the kernel lacks vcan)
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
-## bench: the benchmarks quoted in the issue notes (not the 30-minute soak: bench_soak.py)
+## bench: every benchmarks/bench_*.py but the 30-minute soak (bench_soak.py), each to the end;
+## exits 1 if any exited non-zero (bench_hil_realtime.py does when it prints a MISSED target)
+BENCHES := $(filter-out benchmarks/bench_soak.py,$(sort $(wildcard benchmarks/bench_*.py)))
 bench: $(STAMP)
-	for b in $(filter-out benchmarks/bench_soak.py,$(wildcard benchmarks/bench_*.py)); do \
-		$(BIN)/python $$b || exit 1; done
+	@failed=""; for b in $(BENCHES); do echo "== $$b"; \
+		$(BIN)/python $$b || failed="$$failed $$b"; done; \
+	if [ -n "$$failed" ]; then echo "bench: failed or missed a target:$$failed"; exit 1; fi
 
 fmus: $(STAMP)
 	$(BIN)/smc-hil build-fmu --out build/fmus

@@ -133,16 +133,18 @@ def main() -> int:
             break
         highest = rate
     print(f"highest rate that holds (smc-dbc classic, embedded): {highest} Hz")
-    _targets(f, results)
+    missed = _targets(f, results)
     print(f"benchmark wall time {time.monotonic() - started:.0f} s")
-    return 0
+    return 1 if missed else 0  # a MISSED target is a failed benchmark (make bench exits 1)
 
 
-def _targets(f: dict, results: dict) -> None:
-    """The issue's targets against what this run measured."""
+def _targets(f: dict, results: dict) -> int:
+    """The issue's targets against what this run measured; returns how many were MISSED
+    (a run that could not measure them counts as one)."""
     c = results.get("smc-dbc classic", {})
     if "error" in c:
-        return
+        print(f"targets: not measured ({c['error']}) MISSED")
+        return 1
     lat, rt = c.get("lateness_us") or {}, c.get("round_trip_us") or {}
     comp = c.get("controller_cycle_cpu_us") or {}
     n = c.get("cycles") or 1
@@ -156,10 +158,13 @@ def _targets(f: dict, results: dict) -> None:
         ("controller cycle CPU p50 <= 40 us", comp.get("p50_us"), 40),
         ("CiA 402 SYNC lateness p99 <= 100 us", _p(cia.get("sync_lateness_us"), "p99_us"), 100),
     ]
+    missed = 0
     for text, value, limit in checks:
         verdict = "n/a" if value is None else ("met" if value <= limit else "MISSED")
+        missed += verdict == "MISSED"
         shown = "-" if value is None else f"{value:.1f}"
         print(f"target {text}: measured {shown} (limit {limit:.1f}) {verdict}")
+    return missed
 
 
 if __name__ == "__main__":
