@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "controller": ("bridge.hil.controller_process", "fixed-rate controller process on a CAN bus"),
     "hil": ("bridge.hil.run", "HIL run: plant and controller as separate processes over CAN"),
     "bus": ("bridge.can.bus_cli", "start the embedded CAN bus alone and print how to join it (until Ctrl-C)"),
+    "conformance": ("bridge.hil.conformance", "test a third-party plant or controller node against docs/protocol.md"),
     "check-config": ("bridge.hil.check_config", "validate a hil_configs/*.toml file and print it resolved"),
     "export-fmus": ("fmu_src.export", "write the FMI cross-check layout with reference results"),
     "export-ssp": ("bridge.sim.ssp", "the closed loop (plant + controller FMU) as an SSP 1.0 archive"),
