@@ -217,6 +217,9 @@ class DriveAxis:
         the drive takes it); a mismatch left is a user error before any torque."""
         want = round(self.cfg["rated_torque_Nm"] / RATED_TORQUE_UNIT_NM)
         key = f"cia402.drives.{self.name}.rated_torque_Nm"
+        if want == 0:
+            raise UserError(f"{key}: value {self.cfg['rated_torque_Nm']:g} N m is below 0x6076's "
+                            "resolution (allowed: at least 0.001 N m, as the drive's 0x6076)")
         if 0x6076 not in self.node.object_dictionary:
             raise UserError(f"{key}: {self.who} (node {self.node.id}) has no 0x6076 (motor rated "
                             "torque) in its dictionary: the per-mille torques cannot be checked")
