@@ -199,16 +199,21 @@ class PlantLoop:
     def await_ready(self) -> bool:
         """The start handshake (docs/protocol.md): report INIT, then publish nothing until the
         controller announces itself (HIL_CTRL_STATUS READY, repeated by a controller waiting
-        for its first measurement). False after ``timing.ready_timeout_s`` or a stop signal."""
-        self.report(0)  # INIT: the plant is on the bus
+        for its first measurement). INIT is repeated every READY_POLL_S meanwhile, so a
+        controller (or a conformance check) that joins later sees it too. False after
+        ``timing.ready_timeout_s`` or a stop signal."""
         timeout = self.cfg["timing"].get("ready_timeout_s", READY_TIMEOUT_S)
         deadline = time.monotonic() + timeout
+        next_init = 0.0
         while not self.controller_ready and not self.stop:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
+            now = time.monotonic()
+            if now >= deadline:
                 self.events.event("no_ready", timeout_s=timeout)
                 return False
-            msg = self.bus.recv(min(remaining, READY_POLL_S))
+            if now >= next_init:
+                self.report(0)  # INIT: the plant is on the bus
+                next_init = now + READY_POLL_S
+            msg = self.bus.recv(max(min(deadline, next_init) - now, 0.0))
             if msg is not None and msg.arbitration_id != self.cmd_id:  # no command before y(t_0)
                 self._on_frame(msg, 0)
         return self.controller_ready
