@@ -26,6 +26,7 @@ Reference maxima are taken on a fine grid over [0, duration].
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from dataclasses import dataclass
@@ -45,8 +46,12 @@ class ChannelBounds:
     G2: float
 
 
+@functools.lru_cache(maxsize=256)
 def ref_maxima(ref, duration: float) -> tuple[float, float]:
-    """(max|q1d''| [m/s^2], max|q1d'''| [m/s^3]) over [0, duration] [s] on a grid."""
+    """(max|q1d''| [m/s^2], max|q1d'''| [m/s^3]) over [0, duration] [s] on a grid.
+
+    Cached (the references are frozen dataclasses): the grid costs more than a compiled run,
+    and every run of a sweep over masses, friction or gains has the same reference."""
     n2 = n3 = 0.0
     for i in range(_GRID):
         _, _, d2, d3 = ref.at(duration * i / (_GRID - 1))

@@ -162,7 +162,11 @@ def payload_of(spec: Spec) -> Payload:
             versions = set(axis.values)
     fmus = {key: path.read_bytes() for key, path in fmu_files(base, versions).items()}
     path = Path(base.source)
-    return Payload(path.stem, path.read_text(), fmus)
+    loop, libraries = spec.engine["loop"], {}
+    if loop == "compiled" and base.plant_fmu is None:   # a [plant_fmu] runs the Python loop
+        from fmu_src.build import ensure_loop_library
+        libraries[base.model] = ensure_loop_library(base.model).read_bytes()
+    return Payload(path.stem, path.read_text(), fmus, loop, libraries)
 
 
 def run_steps(spec: Spec, task: Task, base_run: dict) -> float:
@@ -171,6 +175,12 @@ def run_steps(spec: Spec, task: Task, base_run: dict) -> float:
         name = f"scenario.{key}"
         return float(task.run.values.get(name, spec.fixed.get(name, base_run[key])))
     return value("duration_s") * value("rate_hz")
+
+
+def _step_cost(eng: dict, task: Task) -> float:
+    """Seconds per control step of the task's loop (a [faults] run takes the Python loop)."""
+    compiled = eng["loop"] == "compiled" and task.faults is None
+    return eng["compiled_step_cost_s"] if compiled else eng["step_cost_s"]
 
 
 def batches(spec: Spec, tasks: list[Task], workers: int) -> list[list[Task]]:
@@ -182,7 +192,7 @@ def batches(spec: Spec, tasks: list[Task], workers: int) -> list[list[Task]]:
         n = eng["runs_per_task"]
         return [tasks[i:i + n] for i in range(0, len(tasks), n)]
     base = load_scenario(spec.scenario).run
-    cost = [run_steps(spec, t, base) * eng["step_cost_s"] for t in tasks]
+    cost = [run_steps(spec, t, base) * _step_cost(eng, t) for t in tasks]
     target = eng["task_overhead_s"] / eng["max_overhead"]
     target = min(target, sum(cost) / (eng["min_tasks_per_worker"] * max(workers, 1)))
     out, batch, acc = [], [], 0.0

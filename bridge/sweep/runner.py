@@ -20,7 +20,8 @@ import shutil
 import socket
 import tempfile
 import time
-from dataclasses import dataclass
+import functools
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -30,6 +31,7 @@ from fmpy import extract
 from bridge.can.fault_channel import FaultChannel, Faults
 from bridge.sim.plant_map import fmu_key
 from bridge.analysis.results import SETTLE_S, compute_metrics
+from bridge.sim.compiled_loop import make_loop
 from bridge.sim.simulate import ClosedLoop
 from bridge.sweep.spec import Run
 from controller.scenario import load_scenario
@@ -47,12 +49,23 @@ class Payload:
     scenario_name: str
     scenario_text: str
     fmus: dict[str, bytes]
+    #: The closed loop of the runs (``bridge.sim.compiled_loop.ENGINES``) and, for
+    #: ``"compiled"``, the loop library of each plant model (model name -> bytes of the .so).
+    loop: str = "python"
+    libraries: dict[str, bytes] = field(default_factory=dict)
 
-    def digest(self) -> str:
+    @functools.cached_property
+    def _digest(self) -> str:
         h = hashlib.sha256(self.scenario_text.encode())
         for key in sorted(self.fmus):
             h.update(key.encode() + self.fmus[key])
+        for key in sorted(self.libraries):
+            h.update(key.encode() + self.libraries[key])
         return h.hexdigest()[:16]
+
+    def digest(self) -> str:
+        """Hash of the content (computed once: every task of a worker asks for it)."""
+        return self._digest
 
 
 @dataclass(frozen=True)
@@ -90,10 +103,28 @@ def _materialize(payload: Payload) -> tuple[Path, dict[str, Path]]:
     return _FILES[key]
 
 
+_LIBRARIES: dict[str, dict[str, Path]] = {}
+
+
+def _materialize_libraries(payload: Payload) -> dict[str, Path]:
+    """The payload's loop libraries as files (plant model -> .so), written once per worker
+    process next to its FMUs; each is loaded once (``compiled_loop.load_library``)."""
+    key = payload.digest()
+    if key not in _LIBRARIES:
+        root = _materialize(payload)[0].parent
+        paths = {}
+        for model, blob in payload.libraries.items():
+            paths[model] = root / f"libsmcloop_{model}.so"
+            paths[model].write_bytes(blob)
+        _LIBRARIES[key] = paths
+    return _LIBRARIES[key]
+
+
 def run_batch(payload: Payload, tasks: list[Task], criteria: Mapping[str, Any]) -> list[dict]:
     """Run ``tasks`` one after the other; one row per task (see the module text)."""
     scenario, fmus = _materialize(payload)
-    return [run_one(scenario, fmus, t, criteria) for t in tasks]
+    libraries = _materialize_libraries(payload)
+    return [run_one(scenario, fmus, t, criteria, payload.loop, libraries) for t in tasks]
 
 
 def identity(task: Task, scenario_name: str) -> dict:
@@ -105,16 +136,16 @@ def identity(task: Task, scenario_name: str) -> dict:
 
 
 def run_one(scenario_path: Path, fmus: Mapping[str, Path], task: Task,
-            criteria: Mapping[str, Any]) -> dict:
-    """One run: the closed loop of ``simulate`` (with the fault channel if the task has
-    faults), its metrics and convergence figures."""
+            criteria: Mapping[str, Any], loop_engine: str = "python",
+            libraries: Mapping[str, Path] | None = None) -> dict:
+    """One run: the closed loop of ``simulate`` (``loop_engine`` "compiled": the compiled loop
+    where it applies; with the fault channel, the Python loop, if the task has faults), its
+    metrics and convergence figures."""
     row = identity(task, scenario_path.stem)
     start = time.perf_counter()
     try:
         sc = load_scenario(scenario_path, task.overrides)
-        loop = ClosedLoop(sc, task.controller, fmu_path=fmus[fmu_key(sc)])
-        if task.faults is not None:
-            loop.channel = _channel(task, loop.controller)
+        loop = _loop(sc, task, fmus[fmu_key(sc)], loop_engine, libraries or {})
         loop.run()
         series = loop.valid_series()
         row.update(flatten({**compute_metrics(series), **loop.metadata(),
@@ -126,6 +157,18 @@ def run_one(scenario_path: Path, fmus: Mapping[str, Path], task: Task,
         row["converged"] = False
     row["wall_s"] = time.perf_counter() - start
     return row
+
+
+def _loop(sc, task: Task, fmu_path: Path, loop_engine: str, libraries: Mapping[str, Path]):
+    """The run's loop: a bus channel ([faults]) is the Python loop's, so it runs there."""
+    if task.faults is None:
+        return make_loop(sc, task.controller, loop_engine, libraries.get(sc.model),
+                         fmu_path=fmu_path)
+    loop = ClosedLoop(sc, task.controller, fmu_path=fmu_path)
+    loop.channel = _channel(task, loop.controller)
+    if loop_engine == "compiled":
+        loop.engine_fallback = "a bus channel ([faults])"
+    return loop
 
 
 def _channel(task: Task, controller) -> FaultChannel:

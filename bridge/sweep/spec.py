@@ -74,7 +74,13 @@ ENGINE = {
     "task_overhead_s": Field(float, lo=0.0, lo_open=True, unit="s",
                              doc="Dask cost of one task: scheduling, transfer, Parquet write"),
     "step_cost_s": Field(float, lo=0.0, lo_open=True, unit="s",
-                         doc="cost of one control step of a run (sizes the batches)"),
+                         doc="cost of one control step of a run in the Python loop (sizes the "
+                         "batches)"),
+    "compiled_step_cost_s": Field(float, lo=0.0, lo_open=True, unit="s",
+                                  doc="cost of one control step in the compiled loop"),
+    "loop": Field(str, choices=("compiled", "python"),
+                  doc="closed loop of the runs (bridge/sim/compiled_loop.py; [faults] runs take "
+                  "the Python loop)"),
     "max_overhead": Field(float, lo=0.0, hi=1.0, lo_open=True,
                           doc="task overhead allowed, fraction of a task's run time"),
     "min_tasks_per_worker": Field(int, lo=1, doc="at least this many tasks per worker (balance)"),
