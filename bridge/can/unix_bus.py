@@ -42,6 +42,7 @@ import fcntl
 import mmap
 import os
 import secrets
+import select
 import socket
 import stat
 import struct
@@ -214,6 +215,7 @@ class UnixDatagramBus(can.BusABC):
         self._dir_fd = os.open(self.directory, os.O_PATH | os.O_DIRECTORY | os.O_CLOEXEC)
         self._prefix = f"/proc/self/fd/{self._dir_fd}/"  # short socket paths in any directory
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+        self._sock.setblocking(False)  # waits are select()'s (recv_datagram)
         self._tx = _sender_socket(send_timeout)  # blocking with SO_SNDTIMEO: the kernel waits
         self.send_timeout = send_timeout
         self._lagging: set[str] = set()  # peers that made this node wait in vain
@@ -294,17 +296,23 @@ class UnixDatagramBus(can.BusABC):
                 return msg, False
 
     def recv_datagram(self, timeout: float | None) -> bytes | None:
-        """The next raw datagram, or None after ``timeout`` [s]."""
-        self._sock.settimeout(timeout)
+        """The next raw datagram, or None after ``timeout`` [s]. Waits in select(), whose
+        timeout has microseconds: a socket timeout waits in poll(), rounded up to whole
+        milliseconds -- a realtime cycle waiting for 0.3 ms would sleep 1 ms."""
         try:
-            data = self._sock.recv(DATAGRAM.size + 1)
-        except (TimeoutError, BlockingIOError):
+            try:
+                data = self._sock.recv(DATAGRAM.size + 1)  # non-blocking: often it is there
+            except BlockingIOError:
+                if timeout == 0 or not select.select([self._sock], [], [], timeout)[0]:
+                    return None
+                data = self._sock.recv(DATAGRAM.size + 1)
+        except BlockingIOError:
             return None
-        except OSError as exc:
+        except (OSError, ValueError) as exc:  # ValueError: select() on a closed socket
             if self._is_shutdown:
                 return None
             raise can.CanOperationError(f"unix_dgram bus {self.directory}: {exc}",
-                                        exc.errno) from exc
+                                        getattr(exc, "errno", None)) from exc
         if len(data) != DATAGRAM.size:
             raise can.CanOperationError(f"unix_dgram bus {self.directory}: a datagram of "
                                         f"{len(data)} bytes (not {DATAGRAM.size}): not a bus node")

@@ -29,8 +29,6 @@ from bridge.can.virtual_wire import VirtualWire, arbitration_key_of
 
 #: Longest sleep of the wire's loop [s] (it looks at its stop flag this often).
 POLL_S = 0.1
-#: Resolution of poll(), which a socket's timeout uses [s]: shorter waits sleep instead.
-POLL_RESOLUTION_S = 0.001
 #: Time the wire node and python-can-remote's server get to start, and to stop [s].
 START_TIMEOUT_S, STOP_TIMEOUT_S = 60.0, 10.0
 
@@ -82,13 +80,7 @@ class WireNode:
                 self._offer(data, time.monotonic())
                 self.wire.start()
                 continue
-            wait = POLL_S if due is None else max(0.0, due - now)
-            if wait < POLL_RESOLUTION_S:  # a frame ends sooner than poll() can wake
-                time.sleep(wait)
-                wait = 0.0
-            else:
-                wait -= POLL_RESOLUTION_S  # poll() rounds up to whole milliseconds
-            data = self.bus.recv_datagram(wait)
+            data = self.bus.recv_datagram(POLL_S if due is None else max(0.0, due - now))
             now = time.monotonic()
             while data is not None:  # every frame already waiting was offered by now:
                 self._offer(data, now)  # an idle wire goes to the one that wins arbitration
