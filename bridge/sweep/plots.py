@@ -128,6 +128,7 @@ def draw_scatter(df, meta: dict, x: str, y: str, metric: str, by: str | None, pa
     converged), one panel per value of the grid key ``by``, each titled with P(metric)."""
     _column(df, x, "--x"), _column(df, y, "--y"), _column(df, metric, "--metric")
     groups = list(df.groupby(by)) if by else [(None, df)]
+    flag = df[metric].dtype.kind == "b"
     fig, axes = plt.subplots(1, len(groups), figsize=(5.5 * len(groups), 5), squeeze=False,
                              sharey=True)
     for ax, (value, group) in zip(axes[0], groups):
@@ -135,10 +136,12 @@ def draw_scatter(df, meta: dict, x: str, y: str, metric: str, by: str | None, pa
         pts = ax.scatter(group[x], group[y], c=v, cmap="RdYlGn", vmin=0, vmax=1 if
                          group[metric].dtype.kind == "b" else None, s=14)
         head = f"{_name(by)}: {value}\n" if by else ""  # two lines: panels side by side
-        ax.set_title(f"{head}mean {_name(metric)} = {np.nanmean(v):.2f} over {len(group)} draws",
-                     fontsize=9)
+        what = f"P({metric})" if flag else f"mean {_name(metric)}"
+        ax.set_title(f"{head}{what} = {np.nanmean(v):.2f} over {len(group)} draws", fontsize=9)
         _axes(ax, meta, x, y)
-    fig.colorbar(pts, ax=axes[0].tolist(), label=_metric_label(df, metric))
+    # one point per draw: a flag is 1 or 0 there, not a probability
+    fig.colorbar(pts, ax=axes[0].tolist(), label=f"{metric} (1 yes, 0 no)" if flag
+                 else label(metric))
     return _save(fig, path, tight=False)
 
 
