@@ -12,7 +12,7 @@ Each child process is handed that one file (``--config DIR/run.toml``): it never
 parent's flags and never builds a controller only to learn signal names. The same file makes a
 run reproducible: ``smc-hil hil --config runs/x/run.toml --out runs/y``.
 
-The typed, frozen views (:class:`Timing`, :class:`Watchdog`, :class:`ControllerInterface`,
+The typed, frozen views (:class:`Timing`, :class:`WatchdogConfig`, :class:`ControllerInterface`,
 :class:`RunConfig`) are what code reads instead of string lookups into the checked dict.
 """
 
@@ -72,7 +72,7 @@ class Timing:
 
 
 @dataclass(frozen=True)
-class Watchdog:
+class WatchdogConfig:
     """``[watchdog]``: the plant's command watchdog and the controller's measurement watchdog
     [cycles], and what the plant does when its watchdog trips (``zero`` | ``hold``)."""
 
@@ -81,7 +81,7 @@ class Watchdog:
     measurement_cycles: int
 
     @classmethod
-    def from_table(cls, t: Mapping[str, Any]) -> Watchdog:
+    def from_table(cls, t: Mapping[str, Any]) -> WatchdogConfig:
         return cls(int(t["command_cycles"]), t["safe_action"], int(t["measurement_cycles"]))
 
 
@@ -148,7 +148,7 @@ class RunConfig:
     protocol: str
     transport: str
     timing: Timing
-    watchdog: Watchdog
+    watchdog: WatchdogConfig
     interface: ControllerInterface | None
     duration_s: float | None
 
@@ -158,7 +158,7 @@ class RunConfig:
         return cls(source=cfg["_source"], dbc_path=cfg["_dbc_path"],
                    protocol=cfg["bus"]["protocol"], transport=cfg["bus"]["transport"],
                    timing=Timing.from_table(cfg["timing"]),
-                   watchdog=Watchdog.from_table(cfg["watchdog"]),
+                   watchdog=WatchdogConfig.from_table(cfg["watchdog"]),
                    interface=iface if isinstance(iface, ControllerInterface) else None,
                    duration_s=cfg["run"].get("duration_s"))
 
