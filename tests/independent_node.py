@@ -161,6 +161,8 @@ class PlantNode:
         self.status_counter += 1
 
     def pdu(self, k: int, y: dict, echo: tuple[str, int]) -> list[can.Message]:
+        if "echo" in self.args.broken:  # a deliberately broken node: always "INITIAL"
+            echo = ("INITIAL", 0)
         values = {**y, "echo_code": ECHO[echo[0]], "echo_counter": echo[1] % 256}
         ext, head = pack(HIL_MEAS_EXT, values), pack(HIL_MEAS, values)
         if self.args.fd:
@@ -181,8 +183,10 @@ class PlantNode:
         return (m.data[2], u) if in_range(HIL_CMD, u) else None
 
     def wait_ready(self, timeout_s: float = 60.0) -> None:
+        """INIT every 0.1 s until a valid HIL_CTRL_STATUS arrives (the spec's handshake)."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
+            self.status("INIT", 0)
             m = self.bus.recv(0.1)
             if m is not None and m.arbitration_id == HIL_CTRL_STATUS and len(m.data) == 8 \
                     and crc_ok(HIL_CTRL_STATUS, m.data):
@@ -242,9 +246,9 @@ class PlantNode:
         u, echo = dict(u0), ("INITIAL", 0)
         plant.set_inputs(u)  # y(t_0) with u(0): lambda feeds through u2
         y = plant.outputs()
-        self.status("INIT", 0)
-        self.wait_ready()
-        self.status("RUNNING", 0)
+        if "handshake" not in self.args.broken:  # a broken node starts without INIT and READY
+            self.wait_ready()
+            self.status("RUNNING", 0)
         for k in range(self.n):
             if k in self.faults:
                 self.before(k, y, echo)
@@ -279,7 +283,6 @@ class PlantNode:
         u, echo = dict(u0), ("INITIAL", 0)
         plant.set_inputs(u)
         y = plant.outputs()
-        self.status("INIT", 0)
         self.wait_ready()
         self.status("RUNNING", 0)
         self.newest: tuple[int, dict] | None = None  # (cycle, command) received, not applied
@@ -317,6 +320,8 @@ def main(argv=None) -> int:
     p.add_argument("--max-age", type=int, default=2, help="realtime: cycles a command may be late")
     p.add_argument("--fd", action="store_true")
     p.add_argument("--fault-cycles", type=int, nargs="*", default=[])
+    p.add_argument("--broken", nargs="*", default=[], choices=("handshake", "echo"),
+                   help="break a rule on purpose (for the conformance test)")
     p.add_argument("--rows", required=True)
     p.add_argument("--sent", default=None)
     args = p.parse_args(argv)
