@@ -14,7 +14,14 @@ cores away from one phase more than from another, so the same figures are also p
 CPU time (this process and every cluster process, scheduler and nannies included), which
 others' load barely changes, with the load average before and after.
 
+``--loop`` picks the closed loop of all three (default ``compiled``: bridge/sim/compiled_loop.py;
+``python``: the reference loop); ``--study monte-carlo`` draws masses m1, m2, friction mu (=
+mu_s) and V_M1, V_M2 at random instead of the V_M1 grid; ``--cluster-only`` skips bare and
+serial (a 10 000-run study) and prints the cluster's throughput alone. Every variant prints
+runs per second per worker and the workers' memory (RSS now and peak) after the sweep.
+
 Run: .venv/bin/python benchmarks/bench_sweep.py [--runs 200] [--workers 2] [--duration 2] [--rate 5000]
+     [--loop compiled|python] [--study grid|monte-carlo] [--cluster-only]
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bridge.sim.compiled_loop import make_loop  # noqa: E402
 from bridge.sim.simulate import simulate  # noqa: E402
 from bridge.sweep import runner  # noqa: E402
 from bridge.sweep.engine import batches, open_client, payload_of, run_sweep, tasks_of  # noqa: E402
@@ -39,18 +47,51 @@ SPEC = """
 scenario = "cartesian"
 controller = "suboptimal"
 seed = 1
-draws = 1
+draws = {draws}
 [fixed.scenario]
 duration_s = {duration}
 rate_hz = {rate}
-[axes."suboptimal.V_M1"]
-linspace = [40.0, 120.0, {runs}]
+{axes}
+[engine]
+loop = "{loop}"
 [criteria]
 position_tol_m = 1e-3
 force_tol_N = 0.1
 reach_tol = [1e-2, 1e-2]
 divergence_abs = 100.0
 """
+
+
+GRID = """
+[axes."suboptimal.V_M1"]
+linspace = [40.0, 120.0, {runs}]
+"""
+MONTE_CARLO = """
+[axes."plant.m1"]
+uniform = [1.05, 1.95]
+[axes."plant.m2"]
+uniform = [0.7, 1.3]
+[axes."plant.mu"]
+uniform = [0.05, 0.3]
+also = ["plant.mu_s"]
+[axes."suboptimal.V_M1"]
+uniform = [40.0, 120.0]
+[axes."suboptimal.V_M2"]
+uniform = [10.0, 30.0]
+"""
+
+
+def spec_text(runs: int, duration: float, rate: float, loop: str, study: str) -> str:
+    grid = study == "grid"
+    return SPEC.format(duration=duration, rate=rate, loop=loop, draws=1 if grid else runs,
+                       axes=GRID.format(runs=runs) if grid else MONTE_CARLO)
+
+
+def worker_memory() -> tuple[int, int]:
+    """(RSS now, peak RSS) of this process [bytes] (run in each worker)."""
+    import resource
+    import psutil
+    return psutil.Process().memory_info().rss, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 
 
 def cpu_s() -> float:
@@ -73,12 +114,16 @@ def warm_up() -> None:
 
 
 def bare(spec) -> tuple[float, float]:
+    """The runs as ``simulate`` does them (loop and metadata) with the spec's loop."""
     scenarios = [(load_scenario(spec.scenario, spec.overrides(r)), spec.controller_of(r))
                  for r in spec.runs()]
     warm_up()
+    make_loop(scenarios[0][0], scenarios[0][1], spec.engine["loop"]).run()   # library loaded
     t0, c0 = time.perf_counter(), cpu_s()
     for sc, kind in scenarios:
-        simulate(sc, kind)
+        loop = make_loop(sc, kind, spec.engine["loop"])
+        loop.run()
+        loop.metadata()
     return time.perf_counter() - t0, cpu_s() - c0
 
 
@@ -91,7 +136,7 @@ def serial(spec) -> tuple[float, float]:
     return elapsed, cpu
 
 
-def parallel(spec, workers: int, out: Path) -> tuple[float, float, float, int]:
+def parallel(spec, workers: int, out: Path) -> tuple[float, float, float, int, list]:
     t0 = time.perf_counter()
     with open_client(None, workers) as client:     # the local cluster `smc-hil sweep` starts
         client.wait_for_workers(workers)
@@ -100,8 +145,18 @@ def parallel(spec, workers: int, out: Path) -> tuple[float, float, float, int]:
         t1, c1 = time.perf_counter(), cpu_s()
         summary = run_sweep(spec, out, scheduler=client.scheduler.address, progress=False)
         elapsed, cpu = time.perf_counter() - t1, cpu_s() - c1
+        memory = list(client.run(worker_memory).values())
     assert summary.ran == spec.n_runs and summary.failed == 0
-    return elapsed, cpu, startup, len(batches(spec, tasks_of(spec, set()), workers))
+    return elapsed, cpu, startup, len(batches(spec, tasks_of(spec, set()), workers)), memory
+
+
+def report_cluster(n: int, w: int, t_par: float, startup: float, n_tasks: int, memory: list) -> None:
+    mib = 1024 * 1024
+    print(f"  sweep on the cluster    {t_par:8.2f} s   {w * t_par / n * 1e3:7.1f} ms/run/worker"
+          f"   {n / t_par / w:6.1f} runs/s/worker   (cluster start-up {startup:.1f} s, not "
+          f"counted; {n_tasks} tasks)")
+    print("  worker memory after the sweep: " + ", ".join(
+        f"RSS {now / mib:.0f} MiB (peak {peak / mib:.0f} MiB)" for now, peak in memory))
 
 
 def main() -> None:
@@ -110,22 +165,31 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--duration", type=float, default=2.0, help="simulated seconds per run")
     ap.add_argument("--rate", type=float, default=5000.0, help="control rate [Hz]")
+    ap.add_argument("--loop", choices=("compiled", "python"), default="compiled")
+    ap.add_argument("--study", choices=("grid", "monte-carlo"), default="grid")
+    ap.add_argument("--cluster-only", action="store_true", help="skip bare and serial")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.toml"
-        path.write_text(SPEC.format(duration=args.duration, rate=args.rate, runs=args.runs))
+        path.write_text(spec_text(args.runs, args.duration, args.rate, args.loop, args.study))
         spec = load_spec(path)
         load0 = os.getloadavg()[0]
-        t_bare, c_bare = bare(spec)
-        t_serial, c_serial = serial(spec)
-        t_par, c_par, startup, n_tasks = parallel(spec, args.workers, Path(tmp) / "out")
+        if not args.cluster_only:
+            t_bare, c_bare = bare(spec)
+            t_serial, c_serial = serial(spec)
+        t_par, c_par, startup, n_tasks, memory = parallel(spec, args.workers, Path(tmp) / "out")
         load1 = os.getloadavg()[0]
     n, w = spec.n_runs, args.workers
-    print(f"{n} runs of {args.duration} s at {args.rate:g} Hz, {w} workers, {n_tasks} tasks")
+    print(f"{n} runs ({args.study}) of {args.duration} s at {args.rate:g} Hz, {args.loop} loop, "
+          f"{w} workers, {n_tasks} tasks; load average {load0:.1f} before, {load1:.1f} after, "
+          f"{os.cpu_count()} cores")
+    if args.cluster_only:
+        report_cluster(n, w, t_par, startup, n_tasks, memory)
+        print(f"  wall {t_par:.1f} s = {t_par / 60:.2f} min, cluster CPU {c_par:.1f} s")
+        return
     print(f"  bare simulate, serial   {t_bare:8.2f} s   {t_bare / n * 1e3:7.1f} ms/run")
     print(f"  sweep code, serial      {t_serial:8.2f} s   {t_serial / n * 1e3:7.1f} ms/run")
-    print(f"  sweep on the cluster    {t_par:8.2f} s   {w * t_par / n * 1e3:7.1f} ms/run/worker"
-          f"   (cluster start-up {startup:.1f} s, not counted)")
+    report_cluster(n, w, t_par, startup, n_tasks, memory)
     print(f"parallel efficiency       {t_serial / (w * t_par):8.1%}   (aim >= 90 %)")
     print(f"overhead vs bare simulate {w * t_par / t_bare - 1:8.1%}   (aim < 5 %; sweep code "
           f"alone {t_serial / t_bare - 1:.1%})")

@@ -138,3 +138,46 @@ def test_the_library_exports_the_loop_and_no_model_function(tmp_path):
     sides = {f"{s}_{f}" for s in ("plant", "ctl")
              for f in ("create", "set", "get", "step", "message", "free")}
     assert exported == sides | {"smcLoopRun"}
+
+
+SWEEP = """
+[sweep]
+scenario = "cartesian"
+seed = 3
+draws = 1
+[fixed.scenario]
+duration_s = 0.2
+rate_hz = 2000.0
+[axes."suboptimal.V_M1"]
+values = [50.0, 70.0]
+"""
+
+
+def _sweep_rows(tmp_path: Path, text: str, loop: str) -> list[dict]:
+    from bridge.sweep import runner
+    from bridge.sweep.engine import payload_of, tasks_of
+    from bridge.sweep.spec import load_spec
+    from sweep_specs import CRITERIA
+    path = tmp_path / f"{loop}.toml"
+    path.write_text(text + f'[engine]\nloop = "{loop}"\n' + CRITERIA)
+    spec = load_spec(path)
+    return runner.run_batch(payload_of(spec), tasks_of(spec, set()), spec.criteria)
+
+
+def _figures(row: dict) -> dict:
+    return {k: v for k, v in row.items() if k not in ("wall_s", "wall_time_s", "engine")}
+
+
+def test_sweep_rows_of_the_compiled_loop_equal_the_python_loops(tmp_path):
+    compiled, python = _sweep_rows(tmp_path, SWEEP, "compiled"), _sweep_rows(tmp_path, SWEEP, "python")
+    assert [r["engine"] for r in compiled] == ["compiled"] * 2
+    assert [r["engine"] for r in python] == ["python"] * 2
+    assert [_figures(r) for r in compiled] == [_figures(r) for r in python]
+
+
+def test_sweep_runs_with_faults_fall_back_to_the_python_loop(tmp_path):
+    from sweep_specs import faults_table
+    rows = _sweep_rows(tmp_path, SWEEP + faults_table(loss_probability=0.05), "compiled")
+    assert all(r["error"] is None for r in rows)
+    assert {(r["engine"], r["engine_fallback"]) for r in rows} == {("python", "a bus channel ([faults])")}
+    assert all(r["channel.frames_lost"] > 0 for r in rows)

@@ -88,7 +88,9 @@ def test_smoke_sweep_on_a_local_cluster_equals_simulate_bit_for_bit(tmp_path):
         got = rows[run.run_id]
         assert got["controller"] == spec.controller_of(run)
         assert got["scenario.rate_hz"] == run.values["scenario.rate_hz"]
-        figures = {k: v for k, v in expected.items() if k != "wall_time_s"}
+        # the workers' compiled loop equals the Python loop (the reference) bit for bit
+        assert got["engine"] == "compiled" and expected["engine"] == "python"
+        figures = {k: v for k, v in expected.items() if k not in ("wall_time_s", "engine")}
         assert {k: got[k] for k in figures} == figures
 
 

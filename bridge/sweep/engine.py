@@ -4,10 +4,11 @@ Layout of ``--out DIR``::
 
     DIR/sweep.json               the spec's identity (digest), axes, run count
     DIR/spec.toml                a copy of the spec
-    DIR/results/part-A-B.parquet the rows of runs A..B, one file per completed task
+    DIR/results/part-A-B.parquet rows (run_ids A..B), one file per rows_per_part rows or
+                                 part_interval_s seconds of completed tasks
     DIR/figures/*.png            the default maps (bridge/sweep/plots.py)
 
-Rows are written on the client as each task completes (to a temporary name, then renamed), so
+Rows are written on the client as tasks complete, in batches (to a temporary name, then renamed), so
 an interrupted sweep leaves only whole files: a valid partial dataset (:func:`read_results`
 reads it; at the end the parts get one schema, so any Parquet reader reads DIR/results/). ``--resume`` reads the
 run_ids present and submits only the missing ones. A worker killed mid-task makes Dask retry
@@ -105,7 +106,8 @@ def done_run_ids(out: Path) -> set[int]:
 
 
 def write_part(out: Path, rows: list[dict]) -> Path:
-    """One task's rows as ``results/part-FIRST-LAST.parquet``, atomically."""
+    """Rows as ``results/part-FIRST-LAST.parquet`` (their smallest and largest run_id; the
+    parts' run_ids are disjoint, so the names are unique), atomically."""
     import pyarrow as pa
     import pyarrow.parquet as pq
     columns = list(dict.fromkeys(c for r in rows for c in r))
@@ -116,6 +118,27 @@ def write_part(out: Path, rows: list[dict]) -> Path:
     pq.write_table(table, tmp)
     os.replace(tmp, path)
     return path
+
+
+class PartWriter:
+    """Rows collected on the client and written as one part per ``rows_per_part`` rows or
+    ``interval_s`` seconds, whichever comes first: a part per task would cost a Parquet file
+    (about 5-10 ms of client CPU, on the cores the workers use) for every task."""
+
+    def __init__(self, out: Path, rows_per_part: int, interval_s: float) -> None:
+        self.out, self.rows_per_part, self.interval_s = out, rows_per_part, interval_s
+        self.rows: list[dict] = []
+        self.last = time.monotonic()
+
+    def add(self, rows: list[dict]) -> None:
+        self.rows.extend(rows)
+        if len(self.rows) >= self.rows_per_part or time.monotonic() - self.last >= self.interval_s:
+            self.flush()
+
+    def flush(self) -> None:
+        if self.rows:
+            write_part(self.out, self.rows)
+        self.rows, self.last = [], time.monotonic()
 
 
 def _prepare(spec: Spec, out: Path, resume: bool) -> set[int]:
@@ -305,8 +328,9 @@ def run_sweep(spec: Spec, out: str | Path, scheduler: str | None = None,
               on_batch: Callable[[object, int], None] | None = None) -> Summary:
     """Run every missing run of ``spec`` and write its rows under ``out``.
 
-    ``on_batch(client, rows_written)`` is called after each completed task (tests use it to
-    kill a worker mid-sweep or to interrupt).
+    ``on_batch(client, rows_received)`` is called after each completed task (tests use it to
+    kill a worker mid-sweep or to interrupt; the rows received are written by the end, also
+    of an interrupted sweep).
     """
     out = Path(out)
     present = _prepare(spec, out, resume)
@@ -331,8 +355,6 @@ def run_sweep(spec: Spec, out: str | Path, scheduler: str | None = None,
 
 def _drive(client, spec: Spec, payload: Payload, todo: list[Task], out: Path, summary: Summary,
            bar, on_batch) -> None:
-    from dask.distributed import as_completed
-    from distributed.scheduler import KilledWorker
     shipped = client.scatter(payload, broadcast=True, hash=False)
     criteria = spec.criteria
 
@@ -342,6 +364,17 @@ def _drive(client, spec: Spec, payload: Payload, todo: list[Task], out: Path, su
     pending = {}
     for batch in batches(spec, todo, worker_count(client)):
         pending[submit(batch)] = batch
+    parts = PartWriter(out, spec.engine["rows_per_part"], spec.engine["part_interval_s"])
+    try:
+        _collect(pending, submit, payload, parts, summary, bar, client, on_batch)
+    finally:
+        parts.flush()        # also when interrupted: every row received is on disk
+
+
+def _collect(pending: dict, submit, payload: Payload, parts: "PartWriter", summary: Summary,
+             bar, client, on_batch) -> None:
+    from dask.distributed import as_completed
+    from distributed.scheduler import KilledWorker
     queue = as_completed(list(pending))
     for future in queue:
         batch = pending.pop(future)
@@ -355,7 +388,7 @@ def _drive(client, spec: Spec, payload: Payload, todo: list[Task], out: Path, su
                     queue.add(f)
                 continue
             rows = [_error_row(payload, batch[0], f"worker died running it: {exc}")]
-        write_part(out, rows)
+        parts.add(rows)
         summary.ran += len(rows)
         summary.failed += sum(r["error"] is not None for r in rows)
         bar.update(len(rows))

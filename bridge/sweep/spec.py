@@ -85,6 +85,9 @@ ENGINE = {
                           doc="task overhead allowed, fraction of a task's run time"),
     "min_tasks_per_worker": Field(int, lo=1, doc="at least this many tasks per worker (balance)"),
     "runs_per_task": Field(int, lo=1, optional=True, doc="fixed batch size (default: sized)"),
+    "rows_per_part": Field(int, lo=1, doc="rows per Parquet part written on the client"),
+    "part_interval_s": Field(float, lo=0.0, unit="s",
+                             doc="a part is written at least this often (rows kept fewer)"),
 }
 TOP = ("sweep", "fixed", "axes", "criteria", "faults", "engine")
 
