@@ -156,7 +156,14 @@ class TraceMonitor(can.Listener):
     def last_k(self) -> int:
         return self.view.k
 
+    #: SCHED_FIFO priority the receiving thread takes at its first frame (0: none). The unix
+    #: bus's trace node holds 11 datagrams: in realtime it must be as prompt as the hub was.
+    thread_priority = 0
+
     def on_message_received(self, msg: can.Message) -> None:
+        if self.thread_priority:
+            set_realtime_priority(self.thread_priority)  # 0: the calling thread
+            self.thread_priority = 0
         self.writer(msg)
         self.frames += 1
         self.view.on_frame(msg)
@@ -228,6 +235,9 @@ class HilRun:
     def _run_with_monitor(self) -> int:
         monitor = TraceMonitor(self.out / f"trace.{self.cfg['trace']['format']}", run_view(self.cfg),
                                self.cfg["trace"].get("flush_s", TRACE_FLUSH_S))
+        if self.cfg["timing"]["mode"] == "realtime" and self.cfg["bus"].get("embedded_server") \
+                == "unix":
+            monitor.thread_priority = self.cfg["timing"].get("realtime_priority", 0)
         bus = open_transport(self.cfg["bus"])
         notifier = can.Notifier(bus.bus, [monitor], timeout=0.1)
         try:
