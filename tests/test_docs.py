@@ -29,6 +29,7 @@ flags) with their placeholders filled in (``test_inline_commands_parse``).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -47,19 +48,23 @@ from sybil.parsers.markdown.lexers import FencedCodeBlockLexer
 
 from smc_hil import REPO_ROOT
 
-DOCS = ("README.md", "docs/deploying.md", "docs/interfaces.md", "docs/using-fmus.md")
+#: README.md and every docs/*.md (a new doc is tested from the day it is added).
+DOCS = ("README.md", *sorted(str(p.relative_to(REPO_ROOT)) for p in (REPO_ROOT / "docs").glob("*.md")))
 SHELL_INFO = ("", "sh", "bash", "console", "shell")
 
 
 # -- the documents' commands -------------------------------------------------------------------
 @dataclass(frozen=True)
 class DocCommand:
-    """One shell command of a doc (continuation lines joined, the trailing comment dropped)."""
+    """One shell command of a doc (continuation lines joined, the trailing comment dropped; a
+    here-document's body is part of it: its key ends with the body's hash, so an edit of the
+    body is a changed command)."""
 
     doc: str
     line: int
-    text: str  # normalized: shlex tokens joined by one space
+    text: str  # normalized: shlex tokens joined by one space (+ " #" body hash: here-documents)
     setup: tuple[str, ...]  # the variable assignments before it in its block (D=...)
+    script: str = ""  # what bash runs, when it is not ``text`` (a here-document)
 
 
 def _blocks(doc: str) -> list[tuple[int, str, str]]:
@@ -72,15 +77,25 @@ def _blocks(doc: str) -> list[tuple[int, str, str]]:
 
 def _shell_commands(doc: str, line: int, source: str) -> list[DocCommand]:
     out, setup = [], []
-    joined = source.replace("\\\n", " ")
-    for n, raw in enumerate(joined.splitlines()):
+    lines = source.replace("\\\n", " ").splitlines()
+    n = 0
+    while n < len(lines):
+        raw, n = lines[n], n + 1
         tokens = shlex.split(raw, comments=True)
         if not tokens:
             continue
         if re.fullmatch(r"[A-Z_]+=\S+", tokens[0]) and len(tokens) == 1:
             setup.append(tokens[0])
             continue
-        out.append(DocCommand(doc, line + 1 + n, " ".join(tokens), tuple(setup)))
+        text, script = " ".join(tokens), ""
+        here = next((t[2:].lstrip("-") for t in tokens if t.startswith("<<")), None)
+        if here:  # the body up to its terminator belongs to this command
+            end = lines.index(here, n)
+            body = "\n".join(lines[n:end])
+            text += " #" + hashlib.sha1(body.encode()).hexdigest()[:8]
+            script, n = "\n".join([raw, body, here]), end + 1
+        out.append(DocCommand(doc, line + n - (script.count("\n") + 1) + 1, text, tuple(setup),
+                              script))
     return out
 
 
@@ -204,6 +219,8 @@ SHORT_WHY = "2 s instead of 5 s: the goals' last 0.5 s window is met by then"
 DEMO = "make demo"
 BUILD = "smc-hil build-fmu --out build/fmus"
 XC = "smc-hil export-fmus --out runs/xc"
+SSP = "smc-hil export-ssp --scenario cartesian --rate 1000 --out cartesian.ssp"
+CONTAINER = "smc-hil export-container --scenario cartesian --rate 1000 --out cartesian.fmu"
 PYFMU = ("pythonfmu build -f hil_configs/examples/plants/compliant_robot.py "
          "-d hil_configs/examples/plants")
 
@@ -267,6 +284,17 @@ COMMANDS: dict[str, Run | Skip] = {
         needs=(".venv/bin/" + PYFMU,), extra=("--no-progress",), check=check_lag_tau,
         spec_cut={("axes.plant_fmu.parameters.tau_u", "values"): [0.0, 0.01]},
         why="the table's first and last rows only (2 of 6 runs)"),
+    # README sweeps
+    # README the closed loop in other tools (they write into the working directory: here the
+    # workspace; cartesian.ssp is not ignored by the checkout's .gitignore)
+    SSP: Run(),
+    "smc-hil check-config cartesian.ssp": Run(needs=(SSP,)),
+    ".venv/bin/python - <<PY #67c9e412": Run(needs=(SSP,)),
+    CONTAINER: Run(),
+    (".venv/bin/fmpy simulate cartesian.fmu --output-interval 1e-3 --output-variables plant.q1 "
+     "controller.lambda controller.u1 controller.u2"): Run(needs=(CONTAINER,)),
+    "smc-hil simulate --scenario cartesian --rate 1000 --coupling parallel --out runs/parallel":
+        Run(),
     # README sweeps
     "smc-hil sweep --spec hil_configs/sweeps/smoke.toml --out runs/smoke": Run(
         extra=("--no-progress",), check=check_smoke_slopes),
@@ -359,7 +387,8 @@ def run_command(ws: Path, text: str) -> subprocess.CompletedProcess:
     if entry.spec_cut:
         _cut_spec(ws, text, entry.spec_cut)
     cmd = BY_TEXT[text]
-    script = "; ".join([*cmd.setup, text + "".join(" " + shlex.quote(a) for a in entry.extra)])
+    extra = "".join(" " + shlex.quote(a) for a in entry.extra)
+    script = "\n".join([*cmd.setup, cmd.script or text + extra])
     env = {**os.environ, "PATH": f"{ws / '.venv/bin'}{os.pathsep}{os.environ['PATH']}"}
     t0 = time.monotonic()
     proc = subprocess.run(["bash", "-c", script], cwd=ws, env=env, capture_output=True, text=True,
