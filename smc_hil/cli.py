@@ -40,6 +40,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
                    "simulated CiA 402 drives + force sensor around the plant FMU (used by 'hil')"),
     "sweep": ("bridge.sweep.cli", "robustness sweep on Dask: many closed-loop runs to Parquet"),
     "sweep-plot": ("bridge.sweep.plots", "maps of a sweep: heatmaps, P(converged), accuracy vs tau"),
+    "test": ("smc_hil.acceptance_cli", "the acceptance suite under pytest: JUnit XML, HTML, any bus (-n 2)"),
 }
 
 EPILOG = """\
