@@ -330,7 +330,8 @@ COMMANDS: dict[str, Run | Skip] = {
 }
 
 #: Inline spans: placeholder -> what stands in for it when the CLI parses the span.
-PLACEHOLDERS = {"FILE": "hil_configs/default.toml", "DIR": "runs/x", "my.toml": "my.toml"}
+PLACEHOLDERS = {"FILE": "hil_configs/default.toml", "DIR": "runs/x", "my.toml": "my.toml",
+                "S": "cartesian", "R": "1000"}
 #: Inline spans that are no command line (a name in prose) or a template of many.
 INLINE_NOT_COMMANDS = {"smc-hil <subcommand> --help": "a template: every subcommand's --help"}
 
