@@ -361,9 +361,11 @@ def _drive(client, spec: Spec, payload: Payload, todo: list[Task], out: Path, su
     def submit(batch: list[Task]):
         return client.submit(run_batch, shipped, batch, criteria, pure=False, retries=0)
 
-    pending = {}
-    for batch in batches(spec, todo, worker_count(client)):
-        pending[submit(batch)] = batch
+    # one graph for every batch: a submit per task would cost the client about 1 ms each
+    todo_batches = batches(spec, todo, worker_count(client))
+    futures = client.map(run_batch, [shipped] * len(todo_batches), todo_batches,
+                         [criteria] * len(todo_batches), pure=False, retries=0)
+    pending = dict(zip(futures, todo_batches))
     parts = PartWriter(out, spec.engine["rows_per_part"], spec.engine["part_interval_s"])
     try:
         _collect(pending, submit, payload, parts, summary, bar, client, on_batch)
