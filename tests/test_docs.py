@@ -243,6 +243,20 @@ COMMANDS: dict[str, Run | Skip] = {
     "smc-hil hil --config hil_configs/cia402-sim.toml --out runs/c402": Run(
         extra=("--duration", "1"), status=frozenset({0, 6}),
         why="1 s: the CiA 402 path is the subject, not convergence (6 accepted)"),
+    # README acceptance tests (issue 18; tests/test_acceptance_plugin.py tests the plugin itself)
+    "smc-hil test -k one_dof --junit runs/acceptance.xml --html runs/acceptance.html": Run(),
+    "smc-hil test -m not realtime --junit runs/acceptance.xml": Skip(
+        "the whole suite: 8 HIL runs, about 4 minutes on this machine; its parts run in "
+        "tests/test_acceptance_plugin.py (smc-hil test -k one_dof, the plugin on simulate and "
+        "hil jobs)"),
+    "smc-hil test --hil-bus socketcan:vcan0": Skip(
+        "needs SocketCAN vcan0 (this kernel has none); an absent bus skips with the reason: "
+        "tests/test_acceptance_plugin.py::test_absent_bus_skips_with_the_reason"),
+    "smc-hil test --hil-config rig.toml --hil-bus socketcan:can0 --hil-out runs/rig": Skip(
+        "needs a rig on can0 and its config"),
+    "smc-hil test -n 2 -m not realtime": Skip(
+        "the whole suite on two workers (minutes); tests/test_acceptance_plugin.py runs one "
+        "HIL job on two xdist workers at once"),
     # README adaptive section
     "smc-hil simulate --scenario cartesian-adaptive --set adaptation.gamma_g=0 --out runs/paper-law":
         Run(status=frozenset({6}), check=check_paper_law),
