@@ -7,6 +7,7 @@ from __future__ import annotations
 import mmap
 import os
 import signal
+import socket
 import struct
 import subprocess
 import sys
@@ -198,6 +199,18 @@ def test_a_killed_peer_is_removed_and_the_sender_goes_on(nodes, bus_dir):
     a.send(can.Message(arbitration_id=5, is_extended_id=False))
     assert b.recv(WAIT_S).arbitration_id == 5
     assert sorted(ub.node_names(bus_dir)) == sorted([a.name, b.name])
+
+
+def test_a_stale_socket_file_sorted_first_costs_the_others_nothing(nodes, bus_dir):
+    """A dead node's file ahead of the live ones in the scan: it is removed, and every live node
+    still gets the frame (the send loop must not skip the one after it)."""
+    a, b = nodes(), nodes()
+    stale = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    stale.bind(str(bus_dir / "0-stale.node"))
+    stale.close()  # its file stays: as a SIGKILLed node's
+    a.send(can.Message(arbitration_id=6, is_extended_id=False))
+    assert b.recv(WAIT_S).arbitration_id == 6
+    assert "0-stale.node" not in ub.node_names(bus_dir)
 
 
 def test_a_node_that_left_cleanly_is_forgotten(nodes, bus_dir):

@@ -251,6 +251,7 @@ class UnixDatagramBus(can.BusABC):
         generation = self._generation.value()
         if generation != self._seen_generation:
             self._rescan(generation)
+        dead = None
         for name in self._targets:
             wait = self.send_timeout and name not in self._lagging
             try:
@@ -261,7 +262,9 @@ class UnixDatagramBus(can.BusABC):
                 if self.send_timeout:
                     self._lagging.add(name)
             except (ConnectionRefusedError, FileNotFoundError):
-                self._remove_dead(name)
+                dead = [*(dead or ()), name]  # removed after the loop: the others get it too
+        for name in dead or ():
+            self._remove_dead(name)
 
     def _rescan(self, generation: int) -> None:
         self._seen_generation = generation
