@@ -22,10 +22,11 @@ import socket
 import subprocess
 import sys
 import tomllib
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 from smc_hil import exit_codes
 from smc_hil.errors import UserError
@@ -161,6 +162,7 @@ class Run:
         """trace.blf decoded with the run's DBC (frames the DBC does not know keep no signals)."""
         import can
         import cantools
+
         from smc_hil.paths import config_dir
         path = self.dir / "trace.blf"
         if not path.is_file():
@@ -182,10 +184,11 @@ class Run:
         path = self.dir / "report.html"
         if not path.is_file():
             proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", "report", str(self.dir)],
-                                  capture_output=True, text=True, timeout=DEFAULT_TIMEOUT_S)
+                                  check=False, capture_output=True, text=True,
+                                  timeout=DEFAULT_TIMEOUT_S)
             if proc.returncode != 0:
-                raise RunError(f"smc-hil report {self.dir} exited {proc.returncode}: "
-                               f"{proc.stderr.strip().splitlines()[-1:] or ''}")
+                last = (proc.stderr.strip().splitlines() or [""])[-1]
+                raise RunError(f"smc-hil report {self.dir} exited {proc.returncode}: {last}")
         return path
 
     # -- figures ---------------------------------------------------------------------------------
@@ -321,6 +324,11 @@ def _fmt(x: float) -> str:
     return f"{x:.3g}"
 
 
+def _why(run: Run) -> str:
+    """The run's own verdict, for a failure message: ``exit N: <its one line>``."""
+    return f" [exit {run.exit_code}: {run.reason}]" if run.exit_code else " [exit 0]"
+
+
 def assert_ran(run: Run) -> None:
     """The job ran to a verdict (no crash, no user error): exit status not 1 or 2."""
     assert run.exit_code not in (exit_codes.FAILED, exit_codes.USER_ERROR), \
@@ -334,12 +342,13 @@ def assert_converged(run: Run, within_s: float | None = None) -> None:
     assert_ran(run)
     goals = run.goals
     assert run.converged and goals.converged, \
-        f"{run.name}: did not converge: {'; '.join(goals.reasons)} (exit {run.exit_code})"
+        f"{run.name}: did not converge: {'; '.join(goals.reasons)}{_why(run)}"
     if within_s is not None:
         t_conv = run.convergence_time_s()
         assert t_conv <= within_s, (
             f"{run.name}: convergence time {_fmt(t_conv)} s > {within_s:g} s (every goal of "
-            f"[goals] held from then to the end of the {_fmt(run.series['time'].iloc[-1])} s run)")
+            f"[goals] held from then to the end of the {_fmt(run.series['time'].iloc[-1])} s run)"
+            + _why(run))
 
 
 def assert_tracking(run: Run, q1_tol: float | None = None, lambda_tol: float | None = None,
@@ -365,7 +374,7 @@ def assert_tracking(run: Run, q1_tol: float | None = None, lambda_tol: float | N
             shown = "missing samples" if math.isnan(err) else f"{_fmt(err)} {unit}"
             failed.append(f"max {what} over the last {window:g} s ({_fmt(t_end - window)}-"
                           f"{_fmt(t_end)} s) is {shown} > {key} {tol:g} {unit}")
-    assert not failed, f"{run.name}: " + "; ".join(failed)
+    assert not failed, f"{run.name}: " + "; ".join(failed) + _why(run)
 
 
 def assert_no_safety_stop(run: Run) -> None:
@@ -391,7 +400,7 @@ def assert_trapping_points_at_most(run: Run, n: int = 1) -> None:
     assert_ran(run)
     found = run.trapping_points()
     assert found <= n, (f"{run.name}: {found} trapping points on the way (from the start of "
-                        f"the motion to the first arrival within tolerance) > {n}")
+                        f"the motion to the first arrival within tolerance) > {n}{_why(run)}")
 
 
 def assert_deadlines(run: Run, max_miss_fraction: float | None = None) -> None:
@@ -407,7 +416,7 @@ def assert_deadlines(run: Run, max_miss_fraction: float | None = None) -> None:
     over = [f"{side}: {n} deadline misses in {cycles} cycles = {100 * n / max(cycles, 1):.3g} % "
             f"> {100 * limit:g} % allowed (timing.max_miss_fraction, whole run)"
             for side, (n, cycles) in misses.items() if n > limit * cycles]
-    assert not over, f"{run.name}: " + "; ".join(over)
+    assert not over, f"{run.name}: " + "; ".join(over) + _why(run)
 
 
 def assert_chattering_below(run: Run, s1_max: float | None = None, s2_max: float | None = None,
@@ -431,7 +440,7 @@ def assert_chattering_below(run: Run, s1_max: float | None = None, s2_max: float
                      f"{run.scenario.data['suboptimal'][vm]:g}, tau {run.period_s:g} s)")
         if not peaks[col] <= bound:
             failed.append(f"max |{col}| after {after_s:g} s is {_fmt(peaks[col])} > {which}")
-    assert not failed, f"{run.name}: " + "; ".join(failed)
+    assert not failed, f"{run.name}: " + "; ".join(failed) + _why(run)
 
 
 # -- buses and runners -----------------------------------------------------------------------
@@ -465,7 +474,7 @@ def bus_absent(transport: str, channel: Any) -> str | None:
     import can
     try:
         can.Bus(interface=transport, channel=channel).shutdown()
-    except Exception as exc:  # any driver failure means: no such bus here
+    except (can.CanError, OSError, ValueError, ImportError) as exc:  # no such bus here
         return f"{transport}: cannot open channel {channel!r}: {exc}"
     return None
 
@@ -540,7 +549,8 @@ class Runner:
         label = scenario or (set or {}).get("run.scenario")
         out = self.out / _folder_name(self.kind, config or self.config, label, args)
         command = (sys.executable, "-m", "smc_hil.cli", *args, "--out", str(out))
-        proc = subprocess.run(command, capture_output=True, text=True, timeout=self.timeout_s,
+        proc = subprocess.run(command, check=False, capture_output=True, text=True,
+                              timeout=self.timeout_s,
                               env={**os.environ, "PYTHONUNBUFFERED": "1"})
         tail = "\n".join(proc.stderr.strip().splitlines()[-20:])
         if proc.returncode == exit_codes.USER_ERROR:

@@ -76,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
         if importlib.util.find_spec("pytest_html") is None:
             raise UserError("--html: needs pytest-html (pip install 'smc-hil[acceptance]')")
         argv += [f"--html={args.html}", "--self-contained-html"]
-    status = subprocess.run(argv).returncode
+    status = subprocess.run(argv, check=False).returncode
     if args.junit and not args.junit_native and Path(args.junit).is_file():
         to_suite_properties(Path(args.junit))
     return status
@@ -88,6 +88,8 @@ def _passed(args: argparse.Namespace) -> list[str]:
         value = getattr(args, flags[0].lstrip("-").replace("-", "_"))
         if value is not None:
             argv += [flags[0], value]
+    if args.n is not None:  # a scenario's tests (xdist_group) on one worker: its run made once
+        argv += ["--dist", "loadgroup"]
     return argv
 
 

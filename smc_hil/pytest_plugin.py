@@ -24,8 +24,9 @@ import pytest
 
 pytest.register_assert_rewrite("smc_hil.acceptance")
 
-from smc_hil import acceptance  # noqa: E402  (after register_assert_rewrite, on purpose)
-from smc_hil.errors import UserError  # noqa: E402
+# imported after register_assert_rewrite, on purpose: pytest rewrites the criteria's asserts
+from smc_hil import acceptance
+from smc_hil.errors import UserError
 
 _CACHE_KEY = pytest.StashKey[dict]()
 _FAILED_KEY = pytest.StashKey[bool]()
@@ -54,6 +55,9 @@ def pytest_configure(config: pytest.Config) -> None:
     config.stash[_CACHE_KEY] = {}
     config.addinivalue_line("markers", "realtime: judges wall-clock deadlines (needs an idle "
                                        "machine; deselect with -m 'not realtime')")
+    config.addinivalue_line("markers", "xdist_group(name): tests run on one pytest-xdist worker "
+                                       "under --dist loadgroup (registered here as well, for "
+                                       "runs without xdist)")
     spec = config.getoption("--hil-bus")
     if spec:
         try:

@@ -16,8 +16,8 @@ import tomllib
 from pathlib import Path
 
 import junitparser
-import junitparser.xunit2 as xunit2   # pytest's flavour: <properties> in <testcase> too
 import pytest
+from junitparser import xunit2  # pytest's flavour: <properties> in <testcase> too
 from lxml import etree
 
 from smc_hil.acceptance_cli import to_suite_properties
@@ -117,7 +117,8 @@ def sim_suite(tmp_path_factory):
     proc = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-q",
                            "-o", "junit_family=xunit2", f"--junitxml={junit}",
                            f"--hil-out={out}", str(root / "test_inner_sim.py")],
-                          capture_output=True, text=True, cwd=root, timeout=900)
+                          check=False, capture_output=True, text=True, cwd=root,
+                          timeout=900)
     return proc, junit, out
 
 
@@ -202,7 +203,7 @@ def test_smc_hil_test_runs_the_shipped_suite_with_junit_and_html(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", "test", "--junit", str(junit),
                            "--html", str(html), "-k", "one_dof", "--hil-out",
                            str(tmp_path / "runs"), "--", "-q"],
-                          capture_output=True, text=True, timeout=900)
+                          check=False, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-2000:]
     assert _valid(junit) == (True, "None")
     cases = _cases(junit)
@@ -217,7 +218,7 @@ def test_smc_hil_test_runs_the_shipped_suite_with_junit_and_html(tmp_path):
 
 def test_smc_hil_test_exit_status_is_pytests(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", "test", "-k", "no_such_test"],
-                          capture_output=True, text=True, timeout=300)
+                          check=False, capture_output=True, text=True, timeout=300)
     assert proc.returncode == pytest.ExitCode.NO_TESTS_COLLECTED, proc.stdout[-2000:]
 
 
@@ -233,6 +234,7 @@ def test_two_xdist_workers_run_the_same_hil_job_without_clashing(pytester, tmp_p
     for message in messages:  # the run's one-line reason, not a traceback of the run
         assert "did not converge: run: 0.3 s long, shorter than goals.window_s 0.5 s" \
             in message, message
+        assert "[exit 6: smc-hil: hil: did not converge: " in message  # the job's own line
     runs = sorted(p for p in out.glob("gw*/hil-*") if p.is_dir())
     assert [p.parent.name for p in runs] == ["gw0", "gw1"]
     buses = {tomllib.loads((p / "run.toml").read_text())["bus"]["channel"] for p in runs}

@@ -10,9 +10,13 @@ no frames on smc-dbc) with at most one trapping point.
 
 import pytest
 
-from smc_hil.acceptance import (assert_chattering_below, assert_converged,
-                                assert_no_safety_stop, assert_tracking,
-                                assert_trapping_points_at_most)
+from smc_hil.acceptance import (
+    assert_chattering_below,
+    assert_converged,
+    assert_no_safety_stop,
+    assert_tracking,
+    assert_trapping_points_at_most,
+)
 
 #: Robot scenarios of the paper (section 3.1, 3.2 and 3.2 adaptive) and how long each runs [s]:
 #: they converge within ~0.4 s at 1 kHz; goals.window_s (0.5 s) is judged after 1.0 s.
@@ -27,7 +31,12 @@ MU_HIGH = 0.3
 DECOUPLING_LAMBDA_N = 0.02
 
 
-@pytest.fixture(params=sorted(SCENARIOS))
+#: Under ``-n N`` (smc-hil test: --dist loadgroup) a scenario's tests share one worker, so its
+#: run is made once there.
+PARAMS = [pytest.param(name, marks=pytest.mark.xdist_group(name)) for name in sorted(SCENARIOS)]
+
+
+@pytest.fixture(params=PARAMS)
 def scenario_run(request, hil):
     name = request.param
     return hil.run(set={"run.scenario": name}, duration=SCENARIOS[name])
@@ -49,6 +58,7 @@ def test_no_safety_stop(scenario_run):
     assert_no_safety_stop(scenario_run)
 
 
+@pytest.mark.xdist_group("cartesian")   # its nominal run is test_*[cartesian]'s
 def test_force_tracking_does_not_depend_on_friction(hil):
     """Decoupling (sliding output (15)): s2's dynamics contain no friction, so doubling the
     plant's friction leaves the force error where it was."""

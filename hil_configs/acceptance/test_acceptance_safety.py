@@ -2,7 +2,7 @@
 fault tolerance (frame loss within what the fault campaign showed; README "Bus faults").
 """
 
-from smc_hil.acceptance import (assert_no_safety_stop, assert_tracking, assert_went_safe)
+from smc_hil.acceptance import assert_no_safety_stop, assert_tracking, assert_went_safe
 
 #: A [safety] table whose force limits the cartesian run crosses at once (u1(0) = g*/k = 1.9 N).
 LIMIT_N = 0.5
