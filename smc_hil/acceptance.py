@@ -511,8 +511,8 @@ class Runner:
                 items.insert(0, f"run.scenario={scenario}")
         else:
             if not scenario:
-                raise UserError("sim.run: scenario= is required (a name under "
-                                "hil_configs/scenarios/ or a .toml path)")
+                raise RunError("sim.run: scenario= is required (a name under "
+                               "hil_configs/scenarios/ or a .toml path)")
             args = ["simulate", "--scenario", scenario, "--no-progress"]
             if controller:
                 args += ["--controller", controller]

@@ -239,3 +239,37 @@ def test_two_xdist_workers_run_the_same_hil_job_without_clashing(pytester, tmp_p
     assert [p.parent.name for p in runs] == ["gw0", "gw1"]
     buses = {tomllib.loads((p / "run.toml").read_text())["bus"]["channel"] for p in runs}
     assert len(buses) == 2  # each worker's hil made its own embedded bus
+
+
+# -- the runner's command lines (no job started) -----------------------------------------------
+def test_hil_runs_get_the_options_config_and_bus_before_their_own_sets(tmp_path):
+    from smc_hil.acceptance import Runner, parse_bus
+    runner = Runner("hil", tmp_path, config="hil_configs/vcan.toml",
+                    bus_sets=tuple(parse_bus("socketcan:vcan1")))
+    assert runner.argv(set={"suboptimal.V_M1": 80, "surfaces.decoupling": False},
+                       duration=1.5) == [
+        "hil", "--config", "hil_configs/vcan.toml", "--set", "bus.transport=socketcan",
+        "--set", "bus.channel=vcan1", "--set", "suboptimal.V_M1=80",
+        "--set", "surfaces.decoupling=false", "--duration", "1.5"]
+    assert runner.argv(config="hil_configs/realtime.toml")[:3] == [
+        "hil", "--config", "hil_configs/realtime.toml"]   # a test's own config wins
+
+
+def test_simulate_runs_ignore_the_bus_and_need_a_scenario(tmp_path):
+    from smc_hil.acceptance import RunError, Runner
+    runner = Runner("simulate", tmp_path, bus_sets=("bus.transport=socketcan",))
+    assert runner.argv(scenario="cartesian", controller="smc1", rate=1000, duration=1.5) == [
+        "simulate", "--scenario", "cartesian", "--no-progress", "--controller", "smc1",
+        "--rate", "1000", "--duration", "1.5"]
+    with pytest.raises(RunError, match="sim.run: scenario= is required"):
+        runner.run(duration=1.0)
+
+
+@pytest.mark.parametrize(("spec", "sets"), [
+    ("embedded", ["bus.transport=embedded"]),
+    ("socketcan:can0", ["bus.transport=socketcan", "bus.channel=can0"]),
+    ("pcan:PCAN_USBBUS1", ["bus.transport=pcan", "bus.channel=PCAN_USBBUS1"]),
+])
+def test_bus_specs(spec, sets):
+    from smc_hil.acceptance import parse_bus
+    assert parse_bus(spec) == sets
