@@ -36,7 +36,7 @@ def _examples() -> list[dict[str, str]]:
     """Each ``` block of the worked examples as {label: value}."""
     block = protocol_doc.block_of(TEXT)
     out = []
-    for body in re.findall(r"```\n(.*?)```", block, re.S):
+    for body in re.findall(r"```(?:text)?\n(.*?)```", block, re.S):
         out.append({line.split(":", 1)[0].strip(): line for line in body.strip().splitlines()})
     return out
 

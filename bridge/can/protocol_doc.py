@@ -84,7 +84,7 @@ def worked_example(codec: cc.Codec) -> list[str]:
         f"{counter_of(EXAMPLE_K)} (0x{counter_of(EXAMPLE_K):02X}); u1 raw = {round(EXAMPLE_COMMAND['u1'] / 1e-4)}, "
         f"u2 raw = {round(EXAMPLE_COMMAND['u2'] / 1e-4)} (20-bit two's complement).",
         "",
-        "```",
+        "```text",
         f"frame bytes 2..7        : {_hex(data[COUNTER_BYTE:])}",
         f"data ID 0x{msg.arbitration_id:03X}, low first: {_hex(data_id_bytes(msg.arbitration_id))}",
         f"CRC input               : {_hex(crc_input)}",
@@ -112,7 +112,7 @@ def worked_pdu_example(codec: cc.Codec) -> list[str]:
         f"(0x{head.arbitration_id:03X}) whose CRC covers its own bytes 2..7, then all 8 bytes of "
         "`HIL_MEAS_EXT`, then its data ID.",
         "",
-        "```",
+        "```text",
         f"HIL_MEAS_EXT            : {_hex(e)}",
         f"HIL_MEAS bytes 2..7     : {_hex(h[COUNTER_BYTE:])}",
         f"data ID 0x{head.arbitration_id:03X}, low first: {_hex(data_id_bytes(head.arbitration_id))}",
