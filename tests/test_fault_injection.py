@@ -48,7 +48,8 @@ class Injector:
         """Faults that precede the genuine frame of cycle k (the receiver expects counter k)."""
         *ext, bad = self.frames(name, values, k)
         bad.data[4] ^= 0x10  # a payload bit flipped after the CRC was computed
-        self._send(ext + [bad], "corrupted")
+        if name != cc.COMMAND:  # a lockstep plant takes a corrupted command as CMD(k), lost
+            self._send(ext + [bad], "corrupted")  # (b6c46c4, tests/test_lockstep_lost_pdu.py)
         self._send(self.frames(name, values, k - 3), "stale")
         self._send(self.frames(name, values, k + 5), "out_of_sequence")
         if ext:  # a head whose extension was lost
@@ -108,7 +109,8 @@ def test_faulty_commands_are_rejected_by_reason_and_change_nothing(tmp_path, inj
     assert run_loops_in_process(tmp_path, _config(channel), PlantLoop, InjectingLink) == (0, 0)
     plant = __import__("json").loads((tmp_path / "plant_stats.json").read_text())
     assert plant["frames_rejected"] == injector.sent
-    assert injector.sent == {r: len(FAULT_CYCLES) * (r != "incomplete") for r in injector.sent}
+    assert injector.sent == {r: len(FAULT_CYCLES) * (r not in ("incomplete", "corrupted"))
+                             for r in injector.sent}
     assert_equals_simulate(tmp_path, None, DURATION_S)
 
 
