@@ -74,6 +74,8 @@ def test_short_hil_run(hil):
     run = hil.run(duration=0.3)
     assert run.timing["cycles"] == run.timing["cycles_planned"] == 300, run.reason
     assert run.exit_code == 6, run.reason      # 0.3 s < goals.window_s: cannot converge
+    names = {f.name for f in run.trace}        # trace.blf decoded with the DBC
+    assert {"HIL_MEAS", "HIL_MEAS_EXT", "HIL_CMD"} <= names, names
     assert_converged(run)
 '''
 
