@@ -142,6 +142,9 @@ def test_failure_messages_name_figure_limit_and_window(sim_suite):
     assert "> 4 (F + G2 V_M) tau^2 = " in chatter and "suboptimal.V_M1 60, tau 0.001 s" in chatter
     deadlines = _failure(cases["test_deadlines_of_a_run_without_them_fail"])
     assert "a simulate run has no deadlines to judge" in deadlines
+    # pytest rewrote smc_hil.acceptance's asserts (registered by the plugin): the failing
+    # expression is introspected below the message
+    assert "E       assert not ['max |s1| after 1 s is " in sim_suite[0].stdout
 
 
 def test_a_user_error_fails_the_test_with_its_one_line(sim_suite):
