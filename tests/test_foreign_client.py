@@ -104,11 +104,12 @@ def test_foreign_frames_with_wrong_e2e_are_rejected_counted_and_never_applied(tm
     assert len(foreign) == sum(sent.values()) == 3 * PER_KIND
     # ... rejected by the plant, each by its kind (a replayed counter reads as stale once the
     # plant has moved on to the next cycle, as a masquerade while it is the current one: same
-    # counter, other content), none acted on
+    # counter, other content), none acted on. A bad-CRC frame on the command ID is taken as the
+    # awaited command, lost (b6c46c4): the genuine one it displaced then arrives stale, one each
     rejected = json.loads((out / "plant_stats.json").read_text())["frames_rejected"]
     assert rejected["corrupted"] == sent["bad_crc"]
     assert rejected["stale"] + rejected["repeated"] + rejected["masquerade"] \
-        == sent["stale"] + sent["replay"]
+        == sent["stale"] + sent["replay"] + sent["bad_crc"]
     assert rejected["out_of_sequence"] == 0
     applied = [line.split(",") for line in (out / "plant.csv").read_text().splitlines()]
     header = applied[0]
