@@ -188,3 +188,32 @@ def test_the_plant_publishes_nothing_before_ready_and_ends_incomplete_without_it
     assert seen and set(seen) == {cc.PLANT_STATUS}  # INIT, then FINISHED: no measurement
     events = [json.loads(x) for x in (tmp_path / "plant_events.jsonl").read_text().splitlines()]
     assert any(e["event"] == "no_ready" for e in events)
+
+
+def test_the_realtime_plant_swaps_in_the_genuine_command_after_a_replayed_copy(
+        tmp_path, virtual_bus_cfg):
+    """A command replayed from one wrap (256 cycles) back arrives before the genuine one of the
+    same counter: while it is still pending the genuine one takes its place (masquerade
+    counted), so the boundary applies the genuine values."""
+    from bridge.hil.plant_process import PlantLoop, PlantState
+
+    cfg = _cfg(virtual_bus_cfg["channel"], "timing.mode=realtime",
+               "timing.command_max_age_cycles=2")
+    loop = PlantLoop(cfg, None, None, tmp_path, ("q1", "q1_dot", "lambda", "u2"), ("u1", "u2"),
+                     {"u1": 0.0, "u2": 0.0}, 1000)
+    loop.state.to(PlantState.RUNNING, k=0)
+    controller = cc.Codec()
+    sent = {}
+    for j in range(257):  # cycles 0..256, each command answered and applied
+        loop.published_k = j
+        sent[j] = controller.encode(cc.COMMAND, {"u1": 0.001 * j, "u2": 1.0}, counter=j)
+        if j < 256:
+            loop._on_frame_realtime(sent[j])
+            loop.apply_at_boundary(j + 1)
+    loop._on_frame_realtime(sent[0])  # cycle 0's command again: counter 0 = 256 mod 256
+    assert loop.policy.pending[1]["u1"] == 0.0  # taken as cycle 256's: nothing tells it apart
+    loop._on_frame_realtime(sent[256])  # the genuine command of cycle 256
+    assert loop.codec.rejected()["masquerade"] == 1
+    loop.apply_at_boundary(257)
+    assert loop.applied_k == 256 and loop.applied["u1"] == pytest.approx(0.256)
+    loop.events.close()
