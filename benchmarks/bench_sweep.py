@@ -185,7 +185,10 @@ def main() -> None:
           f"{os.cpu_count()} cores")
     if args.cluster_only:
         report_cluster(n, w, t_par, startup, n_tasks, memory)
-        print(f"  wall {t_par:.1f} s = {t_par / 60:.2f} min, cluster CPU {c_par:.1f} s")
+        # others' load stretches the wall time; the CPU time barely moves with it
+        print(f"  wall {t_par:.1f} s = {t_par / 60:.2f} min; CPU of all processes {c_par:.1f} s "
+              f"= {c_par / n * 1e3:.1f} ms per run; {w} free cores would take "
+              f"{c_par / w:.1f} s = {c_par / w / 60:.2f} min (CPU / workers, a projection)")
         return
     print(f"  bare simulate, serial   {t_bare:8.2f} s   {t_bare / n * 1e3:7.1f} ms/run")
     print(f"  sweep code, serial      {t_serial:8.2f} s   {t_serial / n * 1e3:7.1f} ms/run")
