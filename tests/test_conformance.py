@@ -79,3 +79,12 @@ def test_a_wrong_bus_spec_is_one_line_exit_2():
     proc = subprocess.run([*SMC, "conformance", "--role", "plant", "--bus", "can0"], cwd=REPO,
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "--bus" in proc.stderr
+
+
+def test_a_broken_controller_fails_the_counter_and_fault_checks(tmp_path, bus):
+    broken = [sys.executable, str(REPO / "tests" / "broken_controller.py"), bus, "30"]
+    status, out, verdicts = _conformance("controller", bus, tmp_path / "b.xml", *broken)
+    assert status == 1, out
+    assert verdicts[_name(verdicts, "handshake")], out
+    assert not verdicts[_name(verdicts, "one command per measurement")], out
+    assert not verdicts[_name(verdicts, "no answer to a corrupted")], out  # it checks no CRC
