@@ -21,7 +21,8 @@ serial (a 10 000-run study) and prints the cluster's throughput alone. Every var
 runs per second per worker and the workers' memory (RSS now and peak) after the sweep.
 
 Run: .venv/bin/python benchmarks/bench_sweep.py [--runs 200] [--workers 2] [--duration 2] [--rate 5000]
-     [--loop compiled|python] [--study grid|monte-carlo] [--cluster-only]
+     [--loop compiled|python] [--study grid|monte-carlo] [--cluster-only] [--task-cost N]
+``--task-cost N`` measures Dask's fixed cost per task alone (N tasks of one 10-step run).
 """
 
 from __future__ import annotations
@@ -150,6 +151,51 @@ def parallel(spec, workers: int, out: Path) -> tuple[float, float, float, int, l
     return elapsed, cpu, startup, len(batches(spec, tasks_of(spec, set()), workers)), memory
 
 
+def task_cost(n: int, workers: int) -> None:
+    """Dask's fixed cost per task: ``n`` tasks of one 10-step run each on the local cluster;
+    CPU per task of the client (with the LocalCluster's scheduler and nannies in it) and of the
+    workers, minus the same runs done serially, and the idle cluster's CPU for comparison."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "tasks.toml"
+        text = spec_text(n, 0.002, 5000.0, "compiled", "grid")
+        path.write_text(text.replace("[engine]\n", "[engine]\nruns_per_task = 1\n"))
+        spec = load_spec(path)
+        payload, tasks = payload_of(spec), tasks_of(spec, set())
+        runner.run_batch(payload, tasks[:2], spec.criteria)
+        c0 = cpu_s()
+        runner.run_batch(payload, tasks, spec.criteria)
+        run_cpu = cpu_s() - c0
+        with open_client(None, workers) as client:
+            client.wait_for_workers(workers)
+            client.run(runner.run_batch, payload, tasks[:2], spec.criteria)
+            a, t0 = process_cpu(), time.perf_counter()
+            time.sleep(5.0)
+            idle = (sum(process_cpu().values()) - sum(a.values())) / (time.perf_counter() - t0)
+            a, t0 = process_cpu(), time.perf_counter()
+            run_sweep(spec, Path(tmp) / "out", scheduler=client.scheduler.address, progress=False)
+            wall, b = time.perf_counter() - t0, process_cpu()
+    used = {k: b[k] - a.get(k, 0.0) for k in b}
+    print(f"{n} tasks of one 10-step run, {workers} workers, wall {wall:.1f} s, load average "
+          f"{os.getloadavg()[0]:.1f}; idle cluster {idle * 1e3:.0f} ms CPU per second")
+    print(f"  CPU per task: client and scheduler {used['client'] / n * 1e3:.2f} ms, workers "
+          f"{used['workers'] / n * 1e3:.2f} ms, the run itself {run_cpu / n * 1e3:.2f} ms")
+    print(f"  Dask's fixed cost per task {(sum(used.values()) - run_cpu) / n * 1e3:.2f} ms CPU "
+          f"(aim < 5 ms), of which the idle cluster's {idle * wall / n * 1e3:.2f} ms")
+
+
+def process_cpu() -> dict[str, float]:
+    """CPU [s] of this process (client, LocalCluster scheduler, nannies) and of its children."""
+    import psutil
+    me = psutil.Process()
+    out = {"client": sum(me.cpu_times()[:2]), "workers": 0.0}
+    for child in me.children(recursive=True):
+        try:
+            out["workers"] += sum(child.cpu_times()[:2])
+        except psutil.NoSuchProcess:
+            pass
+    return out
+
+
 def report_cluster(n: int, w: int, t_par: float, startup: float, n_tasks: int, memory: list) -> None:
     mib = 1024 * 1024
     print(f"  sweep on the cluster    {t_par:8.2f} s   {w * t_par / n * 1e3:7.1f} ms/run/worker"
@@ -168,7 +214,12 @@ def main() -> None:
     ap.add_argument("--loop", choices=("compiled", "python"), default="compiled")
     ap.add_argument("--study", choices=("grid", "monte-carlo"), default="grid")
     ap.add_argument("--cluster-only", action="store_true", help="skip bare and serial")
+    ap.add_argument("--task-cost", type=int, metavar="N",
+                    help="only Dask's fixed cost per task, over N one-run tasks")
     args = ap.parse_args()
+    if args.task_cost:
+        task_cost(args.task_cost, args.workers)
+        return
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.toml"
         path.write_text(spec_text(args.runs, args.duration, args.rate, args.loop, args.study))
