@@ -7,7 +7,7 @@ import pytest
 
 from bridge.hil.hil_config import (child_args, controller_interface, derive_interface,
                                    load_hil_config, load_run_scenario)
-from bridge.hil.run_config import (RUN_CONFIG, RUN_SCENARIO, ControllerInterface, RunConfig,
+from bridge.hil.run_config import (RUN_CONFIG, ControllerInterface, RunConfig,
                                    Timing, write_run_files)
 from smc_hil.errors import ConfigError
 
@@ -49,7 +49,7 @@ def _resolved(tmp_path, *overrides):
 
 def test_run_toml_resolves_to_the_same_config_and_scenario(tmp_path):
     cfg, scenario, iface, path = _resolved(tmp_path)
-    assert path == tmp_path / RUN_CONFIG and (tmp_path / RUN_SCENARIO).is_file()
+    assert path == tmp_path / RUN_CONFIG and (tmp_path / "scenario" / "cartesian.toml").is_file()
     again = load_hil_config(path)
     public = {k: v for k, v in cfg.items() if not k.startswith("_") and k != "run"}
     assert {k: again[k] for k in public} == public
@@ -57,6 +57,7 @@ def test_run_toml_resolves_to_the_same_config_and_scenario(tmp_path):
     # the child gets the interface from the file: no controller is built to learn it
     assert controller_interface(again) == iface
     s2 = load_run_scenario(again)
+    assert s2.name == "cartesian"  # its own name, not the file's folder
     assert s2.data == scenario.data
     assert s2.data["suboptimal"]["V_M1"] == 70 and s2.run["rate_hz"] == 500
     assert RunConfig.of(again).n_cycles == 150

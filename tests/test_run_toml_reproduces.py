@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from bridge.hil.run_config import RUN_CONFIG, RUN_SCENARIO
+from bridge.hil.run_config import RUN_CONFIG
 
 
 @pytest.mark.slow
@@ -22,4 +22,4 @@ def test_a_hil_run_is_reproduced_from_its_run_toml(tmp_path):
              "--out", str(second)]
     subprocess.run(rerun, check=False, capture_output=True, timeout=300)
     assert (second / "result.csv").read_bytes() == (first / "result.csv").read_bytes()
-    assert "V_M1 = 70" in (second / RUN_SCENARIO).read_text()
+    assert "V_M1 = 70" in (second / "scenario" / "cartesian.toml").read_text()

@@ -3,8 +3,9 @@
 ``smc-hil hil`` resolves its HIL config (TOML plus ``--set`` and ``--duration``) and the
 scenario once, then writes the exact config of the run into the run folder:
 
-- ``DIR/scenario.toml`` -- the scenario as checked, with every override applied;
-- ``DIR/run.toml`` -- the HIL config as checked, ``run.scenario = "scenario.toml"``,
+- ``DIR/scenario/<name>.toml`` -- the scenario as checked, with every override applied (in a
+  folder of its own, so that it keeps its name);
+- ``DIR/run.toml`` -- the HIL config as checked, ``run.scenario = "scenario/<name>.toml"``,
   ``run.duration_s``, the embedded bus's port, and ``[interface]``: what the controller measures
   and commands and its initial command u(0).
 
@@ -29,9 +30,14 @@ import tomli_w
 from bridge.core import cycle
 from smc_hil.errors import ConfigError
 
-#: File names inside a run folder.
+#: File names inside a run folder: the config, and the folder of the scenario's file.
 RUN_CONFIG = "run.toml"
-RUN_SCENARIO = "scenario.toml"
+RUN_SCENARIO_DIR = "scenario"
+
+
+def scenario_path(name: str) -> str:
+    """Where a run folder holds the scenario ``name`` (relative to the folder)."""
+    return f"{RUN_SCENARIO_DIR}/{name}.toml"
 #: Deadline misses allowed per cycle when ``timing.max_miss_fraction`` is absent.
 DEFAULT_MAX_MISS_FRACTION = 0.001
 #: Tables of the checked dict that are not written to run.toml (resolved elsewhere).
@@ -181,25 +187,29 @@ def scenario_table(scenario: Any) -> dict[str, Any]:
 
 
 def run_tables(cfg: Mapping[str, Any], interface: ControllerInterface,
-               duration_s: float) -> dict[str, Any]:
+               duration_s: float, scenario_name: str) -> dict[str, Any]:
     """The public tables of a resolved config, as written to run.toml."""
     tables = {k: v for k, v in cfg.items()
               if not k.startswith(_PRIVATE_PREFIX) and k != "interface"}
-    tables["run"] = {**tables.get("run", {}), "scenario": RUN_SCENARIO, "duration_s": duration_s}
+    tables["run"] = {**tables.get("run", {}), "scenario": scenario_path(scenario_name),
+                     "duration_s": duration_s}
     tables["interface"] = interface.to_table()
     return tables
 
 
 def write_run_files(cfg: Mapping[str, Any], scenario: Any, interface: ControllerInterface,
                     out: Path) -> Path:
-    """Write DIR/scenario.toml and DIR/run.toml (see the module doc); returns run.toml's path."""
+    """Write DIR/scenario/<name>.toml and DIR/run.toml (see the module doc); returns run.toml's
+    path."""
     header = (f"# The exact config of this run, resolved by smc-hil from {cfg['_source']}\n"
               f"# (overrides: {' '.join(cfg.get('_hil_overrides', []) + cfg.get('_scenario_overrides', [])) or 'none'}).\n"
               "# Rerun it: smc-hil hil --config THIS_FILE --out DIR\n")
-    (out / RUN_SCENARIO).write_text(f"# The scenario of this run, every override applied "
+    scenario_file = out / scenario_path(scenario.name)
+    scenario_file.parent.mkdir(exist_ok=True)
+    scenario_file.write_text(f"# The scenario of this run, every override applied "
                                     f"(from {scenario.source}).\n"
                                     + tomli_w.dumps(scenario_table(scenario)))
     path = out / RUN_CONFIG
-    path.write_text(header + tomli_w.dumps(run_tables(cfg, interface,
-                                                      scenario.run["duration_s"])))
+    path.write_text(header + tomli_w.dumps(run_tables(cfg, interface, scenario.run["duration_s"],
+                                                      scenario.name)))
     return path
