@@ -1,0 +1,1 @@
+"""The smc-dbc protocol (hil_configs/smc_hil.dbc, docs/protocol.md)."""
