@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 OUT    ?= runs/demo
 DEMO_ARGS ?=
 
-.PHONY: demo test bench fmus mutation clean
+.PHONY: demo test test-fast lint bench fmus mutation clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -23,6 +23,16 @@ demo: $(STAMP)
 ## test: the whole test suite (vcan tests run in a QEMU VM where the kernel lacks vcan)
 test: $(STAMP)
 	$(BIN)/python -m pytest
+
+## test-fast: the unit and contract tiers (pure code, in-process protocol and FMU contracts)
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest tests/unit tests/contract
+
+## lint: ruff, the layer contracts (import-linter) and mypy on the public API; CI runs it first
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/lint-imports
+	$(BIN)/mypy
 
 ## bench: every benchmarks/bench_*.py but the 30-minute soak (bench_soak.py), each to the end;
 ## exits 1 if any exited non-zero (bench_hil_realtime.py does when it prints a MISSED target)
@@ -45,25 +55,25 @@ MUT_GROUPS ?= laws suboptimal conditions references linear models sync_policy e2
 # without tests/conftest.py (its fixtures import the whole bridge): 2-3x faster per mutant
 NOCONF := --noconftest
 MUT_PATHS_laws        := controller/laws.py
-MUT_ARGS_laws         := $(NOCONF) tests/test_controller_laws.py tests/test_controller_mutants.py
+MUT_ARGS_laws         := $(NOCONF) tests/unit/test_controller_laws.py tests/unit/test_controller_mutants.py
 MUT_PATHS_suboptimal  := controller/suboptimal.py
-MUT_ARGS_suboptimal   := $(NOCONF) tests/test_controller_suboptimal.py tests/test_controller_mutants.py
+MUT_ARGS_suboptimal   := $(NOCONF) tests/unit/test_controller_suboptimal.py tests/unit/test_controller_mutants.py
 MUT_PATHS_conditions  := controller/conditions.py
-MUT_ARGS_conditions   := $(NOCONF) tests/test_controller_conditions.py tests/test_controller_mutants.py
+MUT_ARGS_conditions   := $(NOCONF) tests/unit/test_controller_conditions.py tests/unit/test_controller_mutants.py
 MUT_PATHS_references  := controller/references.py
-MUT_ARGS_references   := $(NOCONF) tests/test_controller_references.py tests/test_controller_mutants.py
+MUT_ARGS_references   := $(NOCONF) tests/unit/test_controller_references.py tests/unit/test_controller_mutants.py
 MUT_PATHS_linear      := controller/linear.py
-MUT_ARGS_linear       := $(NOCONF) tests/test_controller_linear.py
+MUT_ARGS_linear       := $(NOCONF) tests/unit/test_controller_linear.py
 MUT_PATHS_models      := controller/bounds.py,controller/cartesian.py,controller/friction1d.py
-MUT_ARGS_models       := $(NOCONF) tests/test_scenario_load.py tests/test_controller_mutants.py
-MUT_PATHS_scenario    := controller/scenario.py
-MUT_ARGS_scenario     := $(NOCONF) tests/test_scenario_load.py
-MUT_PATHS_sync_policy := bridge/hil/sync_policy.py
-MUT_ARGS_sync_policy  := $(NOCONF) tests/test_sync_policy.py
+MUT_ARGS_models       := $(NOCONF) tests/unit/test_scenario_load.py tests/unit/test_controller_mutants.py
+MUT_PATHS_scenario    := bridge/config/scenario.py
+MUT_ARGS_scenario     := $(NOCONF) tests/unit/test_scenario_load.py
+MUT_PATHS_sync_policy := bridge/core/sync_policy.py
+MUT_ARGS_sync_policy  := $(NOCONF) tests/unit/test_sync_policy.py
 MUT_PATHS_e2e         := bridge/can/e2e.py
-MUT_ARGS_e2e          := tests/test_e2e.py
+MUT_ARGS_e2e          := tests/unit/test_e2e.py
 MUT_PATHS_codec       := bridge/can/codec.py
-MUT_ARGS_codec        := tests/test_codec.py tests/test_e2e.py tests/test_codec_mutants.py
+MUT_ARGS_codec        := tests/unit/test_codec.py tests/unit/test_e2e.py tests/unit/test_codec_mutants.py
 MUTMUT := $(abspath $(BIN))/mutmut
 # $(1) group. mutmut 2 counts only runner status 1 as "killed": pytest's 2 (a mutant that breaks
 # the import) would pass for a survivor, hence "|| exit 1". mutmut's own exit status is a bit

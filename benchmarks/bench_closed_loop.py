@@ -24,8 +24,8 @@ import numpy as np  # noqa: E402
 from fmpy import extract, read_model_description, simulate_fmu  # noqa: E402
 from fmpy.fmi2 import FMU2Slave  # noqa: E402
 
+from bridge.config.scenario import load_scenario  # noqa: E402
 from bridge.sim.simulate import ClosedLoop  # noqa: E402
-from controller.scenario import load_scenario  # noqa: E402
 from fmu_src.build import ensure_fmu  # noqa: E402
 
 OUTPUTS = ("q1", "q2", "q1_dot", "lambda", "friction", "stuck")

@@ -26,9 +26,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
+from bridge.config.scenario import load_scenario  # noqa: E402
 from bridge.sim.compiled_loop import CompiledLoop  # noqa: E402
 from bridge.sim.simulate import ClosedLoop  # noqa: E402
-from controller.scenario import load_scenario  # noqa: E402
 from fmu_src import build  # noqa: E402
 from fmu_src.variables import MODELS  # noqa: E402
 

@@ -20,8 +20,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bridge.sim.fmu_controller import FmuController  # noqa: E402
-from controller.scenario import load_scenario, make_controller  # noqa: E402
+from bridge.config.scenario import load_scenario, make_controller  # noqa: E402
+from bridge.plant.fmu_controller import FmuController  # noqa: E402
 from fmu_src import build  # noqa: E402
 
 MODEL, DT = "SmcController", 1e-4

@@ -1,8 +1,8 @@
 """Fault campaign (issue 13; not a test): frame loss 0-50 % x measurement delay 0-3 cycles ->
 convergence of real HIL loops, lockstep and realtime.
 
-Each run is both real loops -- :class:`bridge.hil.plant_process.PlantLoop` (the plant FMU) and
-:class:`bridge.hil.controller_process.ControllerLoop` over :class:`bridge.hil.plant_link.DbcPlantLink`
+Each run is both real loops -- :class:`bridge.protocols.smc_dbc.plant_process.PlantLoop` (the plant FMU) and
+:class:`bridge.hil.controller_process.ControllerLoop` over :class:`bridge.protocols.smc_dbc.link.DbcPlantLink`
 -- in one process on a virtual bus (``tests/fixtures_bridge.run_loops_in_process``; ``smc-hil
 hil`` costs 20-30 s of process start-up per run on the shared machine), with ``[faults]``
 (bridge/can/bus_faults.py) on both sides' send paths: ``drop_rate`` = the loss (each PDU, either
@@ -12,7 +12,7 @@ and ``realtime.toml`` (SCHED_FIFO 10, watchdogs 20 cycles, ``command_max_age_cyc
 scenario ``cartesian`` for ``--duration`` s at 1 kHz.
 
 Per run: the status ``smc-hil hil`` would exit with (:func:`bridge.hil.run.run_outcome`) and the
-tracking verdict of :func:`bridge.analysis.goals.evaluate` over the last ``goals.window_s``, with the
+tracking verdict of :func:`bridge.core.goals.evaluate` over the last ``goals.window_s``, with the
 references q1d(t), lambda_d(t) -- functions of time -- filled in where the controller never got
 the cycle (goals.py counts such samples as missing, so any loss in the window would fail it).
 Lockstep: a lost cycle costs ``--lockstep-timeout`` of wall time (a spurious timeout of a
@@ -36,11 +36,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-from bridge.hil.run import DbcRunView, _read_rows, _stats, run_outcome, timing_metrics  # noqa: E402
-from bridge.hil.hil_config import load_hil_config, scenario_overrides  # noqa: E402
-from bridge.hil.plant_link import DbcPlantLink  # noqa: E402
-from bridge.hil.plant_process import PlantLoop  # noqa: E402
 from fixtures_bridge import run_loops_in_process  # noqa: E402
+
+from bridge.config.hil_config import load_hil_config, scenario_overrides  # noqa: E402
+from bridge.hil.run import _read_rows, _stats, run_outcome, timing_metrics
+from bridge.protocols.smc_dbc.link import DbcPlantLink  # noqa: E402
+from bridge.protocols.smc_dbc.plant_process import PlantLoop  # noqa: E402
+from bridge.protocols.smc_dbc.run_view import DbcRunView
 from smc_hil import CONFIG_DIR  # noqa: E402
 
 #: Campaign modes: (base config, extra --set items, title). "lockstep-hold": the same lockstep
@@ -75,8 +77,8 @@ def run_one(mode: str, loss: float, delay: int, seed: int, duration_s: float,
 
 def judge(cfg: dict, out: Path) -> dict:
     """The run's outcome as ``hil`` reports it, and the tracking verdict with filled references."""
-    from bridge.analysis.goals import evaluate
-    from controller.scenario import load_scenario
+    from bridge.config.scenario import load_scenario
+    from bridge.core.goals import evaluate
 
     series = DbcRunView(cfg).series(_read_rows(out / "plant.csv"),
                                     _read_rows(out / "controller.csv"), 1.0 / cfg["timing"]["rate_hz"])

@@ -21,7 +21,7 @@ from fmpy import extract, read_model_description  # noqa: E402
 from fmpy.fmi2 import FMU2Slave  # noqa: E402
 from fmpy.fmi3 import FMU3Slave  # noqa: E402
 
-from bridge.sim.fmu_plant import FmuPlant  # noqa: E402
+from bridge.plant.fmu_plant import FmuPlant  # noqa: E402
 from fmu_src import build  # noqa: E402
 
 MODEL, H, U1, U2 = "ConstrainedRobot", 1e-3, 4.0, 0.0   # u1 = 4 N keeps the robot sliding

@@ -1,7 +1,7 @@
 """Realtime HIL against its floor, in one run (issue 9's benchmark; not a test).
 
 Measured, each ``--duration`` s (default 10) at 1 kHz unless said:
-- the floor: the bare pacing loop of :class:`bridge.hil.cycle_engine.CycleEngine` with the settings
+- the floor: the bare pacing loop of :class:`bridge.core.cycle_engine.CycleEngine` with the settings
   of hil_configs/realtime.toml (same spin, SCHED_FIFO priority), doing nothing in its cycles;
 - smc-dbc realtime over the embedded bus: classic CAN; CAN FD; with ``bus.emulate_timing`` at
   1 Mbit/s classic and 1/5 Mbit/s FD (where the hub has it);
@@ -35,8 +35,8 @@ def floor(duration_s: float, rate_hz: float) -> dict:
     """The bare pacing loop in a child process (so SCHED_FIFO applies to it alone)."""
     code = f"""
 import json, sys
-from bridge.hil.cycle_engine import CycleEngine, RealtimeSettings, apply_settings
-from bridge.hil.hil_config import load_hil_config
+from bridge.core.cycle_engine import CycleEngine, RealtimeSettings, apply_settings
+from bridge.config.hil_config import load_hil_config
 cfg = load_hil_config({str(REALTIME)!r}, ["timing.rate_hz={rate_hz}"])
 apply_settings(RealtimeSettings.from_timing(cfg["timing"]), lambda *a, **k: None)
 n = round({duration_s} * {rate_hz})
@@ -93,7 +93,7 @@ def holds(t: dict, floor_misses_fraction: float) -> bool:
 
 
 def has_key(key: str) -> bool:
-    from bridge.hil.hil_config import SCHEMA
+    from bridge.config.hil_config import SCHEMA
     table, _, name = key.partition(".")
     return name in SCHEMA.get(table, {})
 

@@ -5,7 +5,8 @@ process, measured in one run (ratios, so a shared machine's speed cancels out as
   serial     the same 200 runs through the sweep's run code (``runner.run_batch``: scenario
              with overrides, closed loop, metrics, row), serially in this process
   parallel   ``run_sweep`` on a LocalCluster with ``--workers`` processes (started, and warmed
-             up by one short run in each worker, before the clock starts; printed apart), Parquet parts written as tasks complete
+             up by one short run in each worker, before the clock starts; printed apart), Parquet
+             parts written as tasks complete
 
 Prints, from wall-clock times: parallel efficiency = serial / (workers x parallel) (aim >= 90 %
 on 2 cores), the per-run overhead of the sweep against a bare simulate = workers x parallel /
@@ -36,12 +37,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bridge.config.scenario import load_scenario  # noqa: E402
 from bridge.sim.compiled_loop import make_loop  # noqa: E402
 from bridge.sim.simulate import simulate  # noqa: E402
 from bridge.sweep import runner  # noqa: E402
 from bridge.sweep.engine import batches, open_client, payload_of, run_sweep, tasks_of  # noqa: E402
 from bridge.sweep.spec import load_spec  # noqa: E402
-from controller.scenario import load_scenario  # noqa: E402
 
 SPEC = """
 [sweep]
@@ -91,6 +92,7 @@ def spec_text(runs: int, duration: float, rate: float, loop: str, study: str) ->
 def worker_memory() -> tuple[int, int]:
     """(RSS now, peak RSS) of this process [bytes] (run in each worker)."""
     import resource
+
     import psutil
     return psutil.Process().memory_info().rss, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 

@@ -85,6 +85,7 @@ class Pinger:
             self.wfd, self.rfd = fds
             return
         import can
+
         from bridge.can.transport import open_transport
         if kind == "unix":
             self.bus = can.Bus(interface="unix_dgram", channel=where)
@@ -195,7 +196,8 @@ def main() -> int:
         print(f"ratios ({'unpaced' if period is None else 'paced 1 kHz'}): round trip p50 "
               f"hub/unix {by['hub']['rtt_p50_us'] / by['unix']['rtt_p50_us']:.2f}, "
               f"unix/pipe {by['unix']['rtt_p50_us'] / by['pipe']['rtt_p50_us']:.2f}; CPU per "
-              f"frame (ping side) hub/unix {by['hub']['ping_cpu_per_frame_us'] / by['unix']['ping_cpu_per_frame_us']:.2f}"
+              f"frame (ping side) hub/unix "
+              f"{by['hub']['ping_cpu_per_frame_us'] / by['unix']['ping_cpu_per_frame_us']:.2f}"
               f" (+ hub {by['hub']['hub_cpu_per_frame_us']:.1f} us)")
     if args.hil:
         runs = {"unix": [], "hub": []}

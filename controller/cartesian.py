@@ -28,8 +28,8 @@ Gamma_g = 0 recovers the paper's law.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping
 
 from controller.references import LambdaRef
 
@@ -106,7 +106,7 @@ class CartesianController:
         self.law2.reset(self.u0[1])
         self.mbar_hat, self.gbar_hat = self.model.mbar, self.model.gbar
         self._integral = 0.0
-        self._prev = None  # integrand of s2 at the previous sample (None before the first)
+        self._prev: float | None = None  # integrand of s2 at the previous sample (None first)
         self._sig = {"s1": 0.0, "s2": 0.0, "q1_ref": 0.0, "lambda_ref": 0.0}
 
     def initial_command(self) -> dict[str, float]:
@@ -145,6 +145,7 @@ class CartesianController:
     def _adapt(self, qd2: float, lam_err: float, dt: float) -> None:
         """Theta_hat' = -Gamma X (lambda - lambda_d) with X = [-q1d'', -1] (explicit Euler)."""
         a = self.adaptation
+        assert a is not None  # called only by the adaptive variant
         self.mbar_hat += a.gamma_m * qd2 * lam_err * dt
         self.gbar_hat += a.gamma_g * lam_err * dt
 

@@ -5,7 +5,7 @@ x1' = x2,  x2' = f(x1, x2) + g u - C(x2) sign x2,  sliding output s = x2 + c (x1
 
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 
 class FrictionController:

@@ -14,8 +14,6 @@ import math
 import control
 import numpy as np
 
-from controller.scenario import Scenario, robot_model
-
 
 def manifold_time_constant(c: float) -> float:
     """Time constant [s] of the error dynamics on the sliding manifold s = e' + c e = 0."""
@@ -38,20 +36,3 @@ def pid_margins(kp: float, ki: float, kd: float, num: list[float], den: list[flo
             "closed_loop_stable": bool(np.all(cl_poles.real < 0))}
 
 
-def linear_summary(scenario: Scenario, kind: str) -> dict:
-    """Metrics entries: manifold time constant, and the PID's margins for kind ``"pid"``."""
-    d = scenario.data
-    out: dict = {"manifold_time_constant_s": manifold_time_constant(d["surfaces"]["c"])}
-    if kind != "pid":
-        return out
-    if scenario.family == "robot":
-        model = robot_model(d)
-        num, den = [model.k / model.m_star], [1.0, 0.0, 0.0]
-        p = d["pid"]
-        gains = (p["kp1"], p["ki1"], p["kd1"])
-    else:
-        m, p = d["model"], d["pid"]
-        num, den = [1.0 / m["m"]], [1.0, m["b"] / m["m"], m["k_s"] / m["m"]]
-        gains = (p["kp"], p["ki"], p["kd"])
-    out.update({f"pid_{key}": val for key, val in pid_margins(*gains, num, den).items()})
-    return out

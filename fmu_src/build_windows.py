@@ -4,8 +4,8 @@ The Linux build (:func:`fmu_src.build.build_fmu`) already ships the exact C sour
 FMU's ``sources/`` folder; this module compiles those same files with
 ``x86_64-w64-mingw32-gcc`` and adds ``binaries/win64/<Model>.dll`` (FMI 2) or
 ``binaries/x86_64-windows/<Model>.dll`` (FMI 3). Without the cross compiler (Debian package
-``gcc-mingw-w64-x86-64``) it does nothing. tests/test_interop_windows.py checks the DLLs'
-exports; tests/test_interop_wine.py runs the FMI 2 DLL under wine64 against the Linux binary
+``gcc-mingw-w64-x86-64``) it does nothing. tests/system/test_interop_windows.py checks the DLLs'
+exports; tests/system/test_interop_wine.py runs the FMI 2 DLL under wine64 against the Linux binary
 (no Windows on these machines).
 """
 

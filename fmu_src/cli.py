@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+from fmu_src.build import build_all
+from smc_hil.paths import prepare_out_dir
+
 EPILOG = """\
 builds, with gcc against the FMI headers that the installed FMPy ships:
   DIR/ConstrainedRobot_fmi2.fmu  DIR/ConstrainedRobot_fmi3.fmu   (paper section 3: robot on y = gamma x)
@@ -22,8 +25,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from fmu_src.build import build_all
-    from smc_hil.paths import prepare_out_dir
 
     for path in build_all(prepare_out_dir(args.out)):
         print(path)

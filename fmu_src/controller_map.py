@@ -1,19 +1,20 @@
 """A scenario and a controller kind as the SmcController FMU's parameters, and its wiring.
 
->>> from controller.scenario import load_scenario
+>>> from bridge.config.scenario import load_scenario
 >>> from fmu_src import controller_params
 >>> p = controller_params(load_scenario("cartesian"), "suboptimal")   # doctest: +SKIP
 >>> p["V_M1"], p["controller_kind"]                                    # doctest: +SKIP
 (60.0, 0.0)
 
 Every value comes from the scenario's checked tables, by the same keys
-``controller.scenario.make_controller`` reads, so the FMU runs the law the Python controller
+``bridge.config.scenario.make_controller`` reads, so the FMU runs the law the Python controller
 runs. The drive's one channel is the FMU's channel 1 (``suboptimal.V_M`` -> ``V_M1``, ...).
 """
 
 from __future__ import annotations
 
 from fmu_src.variables import CONTROLLER_ENUMS, SMC_CONTROLLER
+from smc_hil.errors import UserError
 
 MODEL = SMC_CONTROLLER.name
 
@@ -36,7 +37,7 @@ def _channel(d: dict, kind: str, suffix: str, n: int, limits: tuple[str, str]) -
            f"beta{n}": sub[f"beta{suffix}"], f"K{n}": smc1[f"K{suffix}"],
            f"k1_{n}": st[f"k1{sep}{suffix}"], f"k2_{n}": st[f"k2{sep}{suffix}"],
            f"kp{n}": pid[f"kp{suffix}"], f"ki{n}": pid[f"ki{suffix}"],
-           f"kd{n}": pid.get(f"kd{suffix}", 0.0),   # as controller.scenario._law: no kd2 -> 0
+           f"kd{n}": pid.get(f"kd{suffix}", 0.0),   # as bridge.config.scenario._law: no kd2 -> 0
            f"u{n}_min": d["limits"][limits[0]], f"u{n}_max": d["limits"][limits[1]]}
     return out
 
@@ -68,12 +69,11 @@ def _drive(d: dict) -> dict[str, float]:
 
 def controller_params(scenario, kind: str | None = None) -> dict[str, float]:
     """The SmcController parameters (FMU variable name -> value) that make the FMU run the
-    controller ``controller.scenario.make_controller(scenario, kind)`` builds.
+    controller ``bridge.config.scenario.make_controller(scenario, kind)`` builds.
 
-    scenario : a loaded ``controller.scenario.Scenario``; kind : controller kind (``None``: the
+    scenario : a loaded ``bridge.config.scenario.Scenario``; kind : controller kind (``None``: the
     scenario's). Raises ``UserError`` for an unknown kind.
     """
-    from smc_hil.errors import UserError
     kind = kind or scenario.run["controller"]
     kinds = CONTROLLER_ENUMS["controller_kind"]
     if kind not in kinds:

@@ -30,7 +30,7 @@ class Var:
         non-finite) is refused (Discard, state kept), a restored FMU state must satisfy them.
     depends: outputs only -- the inputs it depends on directly (without a doStep in between:
         after setting an input, reading this output already shows the effect). Declared as
-        ModelStructure dependencies; ``tests/test_fmu_feedthrough.py`` probes them.
+        ModelStructure dependencies; ``tests/contract/test_fmu_feedthrough.py`` probes them.
     whole: parameters only -- must be a whole number (a bound on a count, a selector such as
         the controller's ``controller_kind``); ``cosim.c`` checks it when initialization ends.
     """
@@ -74,7 +74,7 @@ class Model:
         return {v.name: v for v in self.variables}
 
 
-P, I, O = "parameter", "input", "output"
+P, I, O = "parameter", "input", "output"  # noqa: E741 (FMI causality, one letter)
 
 # Ranges the models are valid in (SI).  Wide enough for any physical plant of this kind, narrow
 # enough that no product in the equations can overflow a double (|lambda|, accelerations stay
@@ -197,9 +197,11 @@ def _channel(n: int, vr: int, d: dict) -> tuple[Var, ...]:
     """Parameters of channel n (1: u1, position -- also the drive's u; 2: u2, force)."""
     which = "u1 (the drive's u)" if n == 1 else "u2"
     return (
-        Var(f"V_M{n}", vr, P, d["V_M"], "N/s", f"sub-optimal 2-SMC: maximal modulus V_M of du/dt, channel {which} (> 0)",
+        Var(f"V_M{n}", vr, P, d["V_M"], "N/s",
+            f"sub-optimal 2-SMC: maximal modulus V_M of du/dt, channel {which} (> 0)",
             lo=0.0, hi=GAIN_MAX),
-        Var(f"alpha_star{n}", vr + 1, P, 0.5, "1", f"sub-optimal 2-SMC: modulation factor alpha* in (0, 1], channel {which}",
+        Var(f"alpha_star{n}", vr + 1, P, 0.5, "1",
+            f"sub-optimal 2-SMC: modulation factor alpha* in (0, 1], channel {which}",
             lo=0.0, hi=1.0),
         Var(f"beta{n}", vr + 2, P, 0.5, "1", f"sub-optimal 2-SMC: anticipation factor beta in [0, 1), channel {which}",
             lo=0.0, hi=1.0),
@@ -210,7 +212,8 @@ def _channel(n: int, vr: int, d: dict) -> tuple[Var, ...]:
         _gain(f"kp{n}", vr + 6, d["kp"], d["kp_unit"], f"PID proportional gain, channel {which}"),
         _gain(f"ki{n}", vr + 7, d["ki"], d["ki_unit"], f"PID integral gain, channel {which}"),
         _gain(f"kd{n}", vr + 8, d["kd"], d["kd_unit"], f"PID derivative gain, channel {which}"),
-        Var(f"u{n}_min", vr + 9, P, -100.0, "N", f"actuator limit: lowest {which} (< u{n}_max)", lo=-FORCE_N, hi=FORCE_N),
+        Var(f"u{n}_min", vr + 9, P, -100.0, "N", f"actuator limit: lowest {which} (< u{n}_max)",
+            lo=-FORCE_N, hi=FORCE_N),
         Var(f"u{n}_max", vr + 10, P, 100.0, "N", f"actuator limit: highest {which}", lo=-FORCE_N, hi=FORCE_N),
     )
 
@@ -240,7 +243,8 @@ SMC_CONTROLLER = Model(
         Var("q1_dot", 2, I, 0.0, "m/s", "robot: measured velocity of q1", 1.0, lo=-SPEED_M_S, hi=SPEED_M_S),
         Var("lambda", 3, I, 0.0, "N", "robot: measured normal force lambda", 10.0, lo=-FORCE_N, hi=FORCE_N),
         Var("u2_applied", 4, I, 0.0, "N", "robot, adaptive (16): the u2 that acted over the last control "
-            "period (the plant's echo; in a direct loop the controller's own u2 output)", 10.0, lo=-FORCE_N, hi=FORCE_N),
+            "period (the plant's echo; in a direct loop the controller's own u2 output)", 10.0,
+            lo=-FORCE_N, hi=FORCE_N),
         Var("x1", 5, I, 0.0, "m", "drive: measured position x1", 1.0, lo=-POSITION_M, hi=POSITION_M),
         Var("x2", 6, I, 0.0, "m/s", "drive: measured velocity x2", 1.0, lo=-SPEED_M_S, hi=SPEED_M_S),
         # commands and signals (outputs), held from one doStep to the next
@@ -250,7 +254,8 @@ SMC_CONTROLLER = Model(
         Var("s2", 10, O, 0.0, "N.s", "robot: sliding output s2 (15) or (16)", 1.0),
         Var("q1_ref", 11, O, 0.0, "m", "robot: position reference q1d at the last sample", 1.0),
         Var("lambda_ref", 12, O, 0.0, "N", "robot: force reference lambda_d at the last sample", 10.0),
-        Var("mbar_hat", 13, O, 0.0, "kg", "robot: estimate of mbar = gamma (m2 - m1)/k (constant unless adaptive)", 1.0),
+        Var("mbar_hat", 13, O, 0.0, "kg",
+            "robot: estimate of mbar = gamma (m2 - m1)/k (constant unless adaptive)", 1.0),
         Var("gbar_hat", 14, O, 0.0, "N", "robot: estimate of gbar = m2 g/k (constant unless adaptive)", 10.0),
         Var("u", 15, O, 0.0, "N", "drive: actuator force command u", 1.0),
         Var("s", 16, O, 0.0, "m/s", "drive: sliding output s = x2 + c (x1 - x_ref)", 1.0),

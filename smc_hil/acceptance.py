@@ -134,8 +134,8 @@ class Run:
 
     @cached_property
     def scenario(self):
-        """The scenario the run used, every override applied (``controller.scenario.Scenario``)."""
-        from controller.scenario import load_scenario
+        """The scenario the run used, every override applied (``bridge.config.scenario.Scenario``)."""
+        from bridge.config.scenario import load_scenario
         own = self.dir / "scenario.toml"
         if own.is_file():
             return load_scenario(str(own))
@@ -152,9 +152,9 @@ class Run:
 
     @cached_property
     def goals(self):
-        """The scenario's ``[goals]`` judged on the series: ``bridge.analysis.goals.Outcome``
+        """The scenario's ``[goals]`` judged on the series: ``bridge.core.goals.Outcome``
         (``converged``, ``reasons``, ``checks``: name, value, limit, unit, ok, text)."""
-        from bridge.analysis.goals import evaluate
+        from bridge.core.goals import evaluate
         return evaluate(self.series, self.scenario)
 
     @cached_property
@@ -169,6 +169,7 @@ class Run:
             raise RunError(f"{self.dir}: no trace.blf ({self.kind} runs write none)")
         dbc = self.config.get("bus", {}).get("dbc") or self.metrics.get("dbc", "smc_hil.dbc")
         db = cantools.database.load_file(str(config_dir() / dbc))
+        assert isinstance(db, cantools.database.can.Database)
         known = {m.frame_id: m for m in db.messages}
         frames = []
         for msg in can.BLFReader(str(path)):
@@ -176,7 +177,8 @@ class Run:
             signals = (spec.decode(bytes(msg.data), decode_choices=False)
                        if spec is not None and len(msg.data) >= spec.length else {})
             frames.append(DecodedFrame(msg.timestamp, msg.arbitration_id,
-                                       spec.name if spec is not None else None, signals))
+                                       spec.name if spec is not None else None,
+                                       signals))  # type: ignore[arg-type]
         return tuple(frames)
 
     def report(self) -> Path:
@@ -223,6 +225,7 @@ class Run:
             err = (df[col] - (df[ref] if ref else 0.0)).abs()
             within = err <= goals[key]
             ok = within if ok is None else ok & within
+        assert ok is not None
         bad = (~ok).to_numpy().nonzero()[0]
         if bad.size == 0:
             return float(df["time"].iloc[0])
@@ -254,7 +257,7 @@ class Run:
     @property
     def max_miss_fraction(self) -> float:
         """``timing.max_miss_fraction`` of the run's config (default 0.1 %)."""
-        from bridge.hil.run_config import DEFAULT_MAX_MISS_FRACTION
+        from bridge.config.run_config import DEFAULT_MAX_MISS_FRACTION
         return float(self.config.get("timing", {}).get("max_miss_fraction",
                                                        DEFAULT_MAX_MISS_FRACTION))
 
@@ -368,6 +371,7 @@ def assert_tracking(run: Run, q1_tol: float | None = None, lambda_tol: float | N
     for (col, ref, unit), key in zip(TRACKED[run.scenario.family],
                                      _goal_keys(run.scenario.family)):
         tol = goals[key] if given[key] is None else given[key]
+        assert tol is not None
         what = f"|{col} - {ref}|" if ref else f"|{col}|"
         err = errors[col]
         if not err <= tol:
@@ -438,6 +442,7 @@ def assert_chattering_below(run: Run, s1_max: float | None = None, s2_max: float
             which = (f"{factor:g} (F + G2 V_M) tau^2 = {_fmt(bound)} (F {_fmt(run.metrics[ch + '_F'])}, "
                      f"G2 {_fmt(run.metrics[ch + '_G2'])}, suboptimal.{vm} "
                      f"{run.scenario.data['suboptimal'][vm]:g}, tau {run.period_s:g} s)")
+        assert bound is not None
         if not peaks[col] <= bound:
             failed.append(f"max |{col}| after {after_s:g} s is {_fmt(peaks[col])} > {which}")
     assert not failed, f"{run.name}: " + "; ".join(failed) + _why(run)
@@ -529,7 +534,7 @@ class Runner:
         """Why this HIL job cannot run here (its bus is absent), or None."""
         if self.kind != "hil":
             return None
-        from bridge.hil.hil_config import load_hil_config
+        from bridge.config.hil_config import load_hil_config
         items = [*self.bus_sets, *(f"{k}={_toml_value(v)}" for k, v in (set or {}).items())]
         cfg = load_hil_config(config or self.config, items, duration)
         return bus_absent(cfg["bus"]["transport"], cfg["bus"]["channel"])

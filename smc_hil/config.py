@@ -18,9 +18,10 @@ from __future__ import annotations
 import copy
 import math
 import tomllib
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 from smc_hil.errors import ConfigError
 from smc_hil.paths import shipped_path

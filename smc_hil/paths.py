@@ -49,7 +49,7 @@ def fmu_cache_dir() -> Path:
     package's folder may be read-only and is no place for build output in any case."""
     if (PACKAGE_PARENT / "pyproject.toml").is_file() and os.access(PACKAGE_PARENT, os.W_OK):
         return PACKAGE_PARENT / "build" / "fmus"
-    from smc_hil import __version__   # here: smc_hil/__init__ imports this module
+    from smc_hil import __version__  # here: smc_hil/__init__ imports this module
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(base) / "smc-hil" / __version__ / "fmus"
 

@@ -25,8 +25,8 @@ import pytest
 pytest.register_assert_rewrite("smc_hil.acceptance")
 
 # imported after register_assert_rewrite, on purpose: pytest rewrites the criteria's asserts
-from smc_hil import acceptance
-from smc_hil.errors import UserError
+from smc_hil import acceptance  # noqa: E402
+from smc_hil.errors import UserError  # noqa: E402
 
 _CACHE_KEY = pytest.StashKey[dict]()
 _FAILED_KEY = pytest.StashKey[bool]()

@@ -8,9 +8,7 @@ import sys
 import time
 
 import can
-
-from independent_node import (CTRL_STATE, HIL_CMD, HIL_CTRL_STATUS, HIL_MEAS, msg, pack,
-                              protect)
+from independent_node import CTRL_STATE, HIL_CMD, HIL_CTRL_STATUS, HIL_MEAS, msg, pack, protect
 
 
 def main(channel: str, seconds: float) -> int:

@@ -9,8 +9,7 @@ from pathlib import Path
 import can
 import canopen
 
-from bridge.cia402.network import close_network, open_network
-
+from bridge.protocols.cia402.network import close_network, open_network
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM_CONFIG = ROOT / "hil_configs" / "cia402-sim.toml"
@@ -48,7 +47,7 @@ def make_network(channel: str, notifier: bool = True) -> canopen.Network:
 def sim_cell(network, cfg, plant):
     """The simulated cell as `smc-hil cia402-sim` builds it (the master's allocation gamma),
     its loop running in a thread (the network has no notifier: the loop reads the bus)."""
-    from bridge.cia402.sim_process import build_cell
+    from bridge.protocols.cia402.sim_process import build_cell
     cell = build_cell(network, cfg, plant, cfg["cia402"]["allocation"]["gamma"])
     cell.start()
     return cell
@@ -63,7 +62,7 @@ def master_and_cell(cfg, plant=None, period_s=None, master_bus=lambda bus: bus):
     """A simulated cell and a bare Cia402Link master on a fresh in-process virtual bus (the
     master's seen through ``master_bus``, e.g. a test's delaying proxy); yields (cell, link,
     plant) and tears both down, networks last."""
-    from bridge.cia402.master import Cia402Link
+    from bridge.protocols.cia402.master import Cia402Link
     channel = new_channel()
     sim_net = make_network(channel, notifier=False)
     master_net = open_network(master_bus(can.Bus(interface="virtual", channel=channel)))
@@ -81,7 +80,7 @@ def master_and_cell(cfg, plant=None, period_s=None, master_bus=lambda bus: bus):
 
 def hil_cfg(overrides=(), transport=("virtual", None)) -> dict:
     """The resolved cia402-sim config on an in-process virtual bus (or a given socketcan channel)."""
-    from bridge.hil.hil_config import load_hil_config
+    from bridge.config.hil_config import load_hil_config
     kind, channel = transport
     items = [f"bus.transport={kind}", f"bus.channel={channel or new_channel()}", *overrides]
     return load_hil_config(SIM_CONFIG, items)
@@ -90,9 +89,9 @@ def hil_cfg(overrides=(), transport=("virtual", None)) -> dict:
 def run_link(cfg, command=lambda k: {"u1": 2.0, "u2": 3.0}, plant=None, cycles=None):
     """Sim cell + Cia402PlantLink on cfg's bus; drive it like the controller process does.
     Returns (link stats, cell, plant, number of cycles served)."""
-    from bridge.cia402.link import Cia402PlantLink
-    from bridge.hil.plant_link import PlantFinished
     from bridge.can.transport import open_transport
+    from bridge.core.link import PlantFinished
+    from bridge.protocols.cia402.link import Cia402PlantLink
 
     plant = plant or MassOnLine(gamma=cfg["cia402"]["allocation"]["gamma"])
     sim_transport = open_transport(cfg["bus"])  # kept: its bus lives as long as it does

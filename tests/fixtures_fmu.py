@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from bridge.sim.fmu_plant import OPEN_PLANTS, unzip_prefix
+from bridge.plant.fmu_plant import OPEN_PLANTS, unzip_prefix
 from fmu_src.build import ensure_fmu
 
 MODELS = ("ConstrainedRobot", "FrictionDrive1D")

@@ -3,7 +3,7 @@
 Mark such a test ``@pytest.mark.vcan`` and take the ``vcan_channel`` fixture (the interface
 name, ``"vcan0"``). Where the running kernel has no usable vcan (this project's build machines
 and CI), those tests are skipped on the host and run instead inside a QEMU VM with a Debian
-kernel by ``tests/test_vcan_in_vm.py``, which fails if any of them fails there.
+kernel by ``tests/system/test_vcan_in_vm.py``, which fails if any of them fails there.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import pytest
 __all__ = ["VCAN_IFACE", "VM_SKIP_REASON", "host_has_vcan", "vcan_channel", "vcan_marker_gate"]
 
 VCAN_IFACE = "vcan0"
-VM_SKIP_REASON = "runs inside the QEMU VM (tests/test_vcan_in_vm.py)"
+VM_SKIP_REASON = "runs inside the QEMU VM (tests/system/test_vcan_in_vm.py)"
 
 #: ``modprobe`` / ``ip link`` must answer quickly on a healthy host [s].
 _SETUP_TIMEOUT_S = 20.0

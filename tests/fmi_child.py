@@ -1,6 +1,6 @@
 """Run one FMI call sequence against an unzipped plant FMU, in its own process.
 
-Used by ``tests/test_fmu_robustness.py``: a crash or a hang of the FMU then costs this process
+Used by ``tests/contract/test_fmu_robustness.py``: a crash or a hang of the FMU then costs this process
 only, and the test sees it as a return code or a timeout.  Only ctypes and json are imported so
 that a case starts in a few tens of milliseconds.
 
@@ -12,7 +12,8 @@ stdin: JSON ``{"binary": path, "version": "2.0"|"3.0", "token": str, "n_vr": int
 ``setup t0`` (FMI 2 setupExperiment; FMI 3 remembers t0 for enter), ``enter``, ``exit``,
 ``set vr value``, ``get`` (payload: every variable by value reference), ``step h`` from the
 FMU's time as tracked here / ``step_at tc h`` (payload: lastSuccessfulTime and the variables
-after the step, and before it, each None where get did not return OK), ``terminate``, ``reset``, ``save`` (get FMU state), ``restore``
+after the step, and before it, each None where get did not return OK), ``terminate``, ``reset``,
+``save`` (get FMU state), ``restore``
 (set it), ``edit_state index value`` (serialize the saved state, replace the double at index,
 deserialize it: payload the deserialize status; on OK the saved state becomes the edited one).
 """

@@ -18,8 +18,8 @@ normalized J (and the friction magnitude mu |lambda|) that is inconsistent, and
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 from scipy.integrate import solve_ivp

@@ -1,7 +1,7 @@
 """A strict CiA 402 bench written from docs/protocol-cia402.md alone: two torque drives and a
 force sensor as canopen ``LocalNode``s around the plant.
 
-Nothing of the project's bus side is used (no ``bridge.cia402``, ``bridge.can``): the
+Nothing of the project's bus side is used (no ``bridge.protocols.cia402``, ``bridge.can``): the
 dictionaries, the CiA 301 rules on SDO writes, the PDO mapping procedure, the 402 state machine,
 the SYNC latching, the heartbeat consumer and the fault reactions are written here from the
 page. The plant physics is the project's plant FMU (``plant``: any object with ``step(t, h,
@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import can
 import canopen
 from canopen import objectdictionary as odm
-from canopen.objectdictionary import ODRecord, ODVariable, ObjectDictionary
+from canopen.objectdictionary import ObjectDictionary, ODRecord, ODVariable
 from canopen.sdo import SdoAbortedError
 
 # -- CiA 301 constants (the page's "Nodes and bus" and "Set-up") ----------------------------------

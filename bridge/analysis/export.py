@@ -3,7 +3,7 @@
 From a ``simulate`` or ``hil`` run folder it writes into ``DIR/export/`` (or ``--out``):
 
 - ``mf4``: ``result.mf4``, the time series of result.csv as ASAM MDF 4 (one channel group, master
-  = ``time`` [s], every channel with its unit and meaning from :mod:`bridge.analysis.channels`), and, when
+  = ``time`` [s], every channel with its unit and meaning from :mod:`bridge.core.channels`), and, when
   the run has a CAN trace, ``bus.mf4``: every data frame of ``trace.blf``/``trace.asc`` as an MDF 4
   bus-logging file (a ``CAN_DataFrame`` channel group with bus-event flags, the layout python-can's
   MF4Writer and asammdf use) with the run's DBC attached, so asammdf (``MDF.extract_bus_logging``)
@@ -19,13 +19,13 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from hashlib import md5
 from pathlib import Path
 
 import numpy as np
 
-from bridge.analysis.channels import channel
+from bridge.core.channels import channel
 from smc_hil import CONFIG_DIR
 from smc_hil.errors import UserError
 from smc_hil.paths import prepare_out_dir
@@ -113,7 +113,7 @@ def bus_mdf(frames: list, dbc: Path):
         r[: len(m.data)] = np.frombuffer(bytes(m.data), dtype=np.uint8)
     data = dbc.read_bytes()
     mdf = MDF(version="4.10")
-    mdf.header.start_time = datetime.fromtimestamp(t0, timezone.utc)
+    mdf.header.start_time = datetime.fromtimestamp(t0, UTC)
     mdf.append(Signal(name="CAN_DataFrame", samples=rec,
                       timestamps=np.array([m.timestamp - t0 for m in frames]),
                       attachment=(data, dbc.name, md5(data).digest()),

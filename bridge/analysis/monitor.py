@@ -15,13 +15,13 @@ says, as the controller reads them):
   command answering it. Cycle lateness (realtime): the PDU's bus time stamp against the ideal
   grid t_k, anchored at the earliest phase seen; response: command stamp - PDU stamp.
   E2E rejects: the monitor's own profile 5 check (windowed, as the realtime controller).
-- cia402: cycles counted by SYNC as ``hil`` does (:class:`bridge.cia402.run_view.Cia402RunView`);
-  TPDO 1/2 of both drives and the force sensor scaled by ``[cia402]`` (:mod:`bridge.cia402.
+- cia402: cycles counted by SYNC as ``hil`` does (:class:`bridge.protocols.cia402.run_view.Cia402RunView`);
+  TPDO 1/2 of both drives and the force sensor scaled by ``[cia402]`` (:mod:`bridge.protocols.cia402.
   scaling`, the mapping the master configures, objects typed by the generic 402 dictionary),
   u1, u2 from the RPDOs' target torques through the allocation (11). CANopen has no E2E: the
   rejects plotted are short PDOs.
 - Not on the bus: q1_ref, lambda_ref and the sliding outputs s1, s2. They are computed by a
-  shadow copy of the scenario's controller (``controller.scenario.make_controller``) stepped on
+  shadow copy of the scenario's controller (``bridge.config.scenario.make_controller``) stepped on
   the decoded measurements at t_k with the period as dt, as the controller process steps; its
   commands are discarded. With every cycle seen (lockstep, or a realtime run without losses) its
   s1, s2 equal the controller's; a cycle the monitor lost is a gap in s2's integral.
@@ -43,31 +43,29 @@ import math
 import os
 import signal
 import socket
-import struct
 import subprocess
 import sys
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Iterable, Mapping
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
-from typing import Iterable, Mapping
 from urllib.parse import parse_qs, urlparse
 
 import can
 
-from bridge.can import codec as cc
 from bridge.can import wire_time
-from bridge.core.cycle import CommandRing, cycle_time_s, period_s, unwrap_next
+from bridge.can.transport import free_port, open_transport
+from bridge.config.hil_config import child_args, load_hil_config, load_run_scenario
+from bridge.config.protocols import part
+from bridge.protocols.base import CYCLE_COLUMNS
 from smc_hil.errors import UserError
 
 PAGE = Path(__file__).with_name("monitor_page.html")
 LOOPBACK = "127.0.0.1"
 #: ``[monitor]`` keys absent from the config take these values (the schema says so too).
 DEFAULTS = {"refresh_hz": 20.0, "window_s": 10.0, "load_window_s": 0.1, "nice": 10}
-#: One row per cycle, in this order (JSON lists; null = not known).
-CYCLE_COLUMNS = ("k", "t", "q1", "q1_ref", "lambda", "lambda_ref", "u1", "u2", "s1", "s2",
-                 "late_us", "resp_us")
 #: One row per bus-load window: t of the latest cycle [s], load [1], E2E rejects so far.
 WINDOW_COLUMNS = ("t", "bus_load", "rejects")
 #: Rows one poll returns at most (a page opened late gets the newest ones first; they are JSON
@@ -176,236 +174,21 @@ class BusLoad:
         return out
 
 
-# -- signals not on the bus ---------------------------------------------------------------------
-class Shadow:
-    """A copy of the scenario's controller stepped on the decoded measurements: the signals
-    the bus does not carry (s1, s2, q1_ref, lambda_ref); its commands are discarded."""
-
-    def __init__(self, scenario) -> None:
-        from controller.scenario import make_controller
-        self.ctrl = make_controller(scenario)
-        self.names = tuple(self.ctrl.measurement_names)
-        self.initial = self.ctrl.initial_command()
-
-    def step(self, t: float, meas: Mapping[str, float], dt: float) -> dict[str, float]:
-        self.ctrl.step(t, meas, dt)
-        return self.ctrl.signals()
 
 
-def _cycle_row(k: int, t: float, meas: Mapping, sig: Mapping, cmd: Mapping | None,
-               late_us: float | None, resp_us: float | None) -> list:
-    cmd = cmd or {}
-    return [k, t, meas.get("q1"), sig.get("q1_ref"), meas.get("lambda"), sig.get("lambda_ref"),
-            cmd.get("u1"), cmd.get("u2"), sig.get("s1"), sig.get("s2"), late_us, resp_us]
 
 
-class Lateness:
-    """Bus time stamp of cycle k against the ideal grid k * period, anchored at the earliest
-    phase seen (so the figure is >= 0 once the anchor settled) [us]; None in lockstep."""
-
-    def __init__(self, period_s: float, realtime: bool) -> None:
-        self.period_s, self.realtime = period_s, realtime
-        self.anchor = math.inf
-
-    def of(self, k: int, stamp: float) -> float | None:
-        if not self.realtime:
-            return None
-        phase = stamp - cycle_time_s(k, self.period_s)
-        self.anchor = min(self.anchor, phase)
-        return (phase - self.anchor) * 1e6
 
 
-# -- smc-dbc ------------------------------------------------------------------------------------
-class DbcDecoder:
-    """smc-dbc frames to cycle rows (see the module doc). :meth:`on_frame` returns the row of
-    the previous cycle once the next measurement arrives (its command is then known)."""
-
-    def __init__(self, cfg: dict, scenario) -> None:
-        self.codec = cc.Codec(cfg["_dbc_path"], fd=cfg["bus"]["fd"])
-        self.pdu = self.codec.measurement_pdu
-        self.head_id = self.codec.frame(self.pdu).frame_id
-        self.cmd_id = self.codec.frame(cc.COMMAND).frame_id
-        self.period_s = period_s(cfg["timing"]["rate_hz"])
-        self.lateness = Lateness(self.period_s, cfg["timing"]["mode"] == "realtime")
-        self.shadow = Shadow(scenario)
-        carried = set(self.codec.payload_names(self.pdu))
-        self.echoed = tuple(n for n in self.shadow.names if n not in carried)
-        cmd_names = self.codec.payload_names(cc.COMMAND)
-        initial = self.codec.quantize_command(
-            {n: self.shadow.initial.get(n, 0.0) for n in cmd_names})
-        # commands seen, by counter; one not seen is the initial one, so that a monitor
-        # joining late does not poison the shadow's integrals
-        self.sent = CommandRing(cmd_names, initial, unseen=initial)
-        self.k = -1
-        self.k_exact = False  # saw the plant's RUNNING status at cycle 0 before measurements
-        self.k_joined: int | None = None  # not exact: the first (counter-valued) k seen
-        self.pending: list | None = None
-        self.pending_counter = -1  # E2E counter of the pending row's cycle
-        self.pending_stamp = 0.0
-        self._values: dict = {}
-
-    def rejected(self) -> dict[str, int]:
-        return self.codec.rejected()
-
-    def on_frame(self, msg: can.Message, stamp: float) -> list | None:
-        fid = msg.arbitration_id
-        newest = self.codec.counter_of(msg) if fid in (self.head_id, self.cmd_id) else None
-        values = self._values
-        values.clear()
-        name = self.codec.decode_into(msg, values, newest=newest)
-        if name == self.pdu:
-            return self._measurement(values, self.codec.counter_of(msg), stamp)
-        if name == cc.COMMAND:
-            self._command(values, self.codec.counter_of(msg), stamp)
-        elif name == cc.PLANT_STATUS and self.k < 0 and values.get("cycle_index") == 0:
-            self.k_exact = True
-        return None
-
-    def flush(self) -> list | None:
-        """The pending row (no next measurement came: end of the run or a pause)."""
-        row, self.pending = self.pending, None
-        return row
-
-    def _measurement(self, values: dict, counter: int, stamp: float) -> list | None:
-        k = unwrap_next(counter, self.k)  # the first PDU seen (self.k = -1): k = its counter
-        self.k = k
-        meas = {n: float(values[n]) for n in self.shadow.names if n not in self.echoed}
-        if self.echoed:
-            acted = self.sent.acted(self.codec.echo_name(values[cc.ECHO_CODE]),
-                                    int(values[cc.ECHO_COUNTER]))
-            meas.update({n: acted[n] for n in self.echoed})
-        meas.setdefault("lambda", float(values.get("lambda", math.nan)))
-        if self.k_exact:
-            shown_k, t = k, cycle_time_s(k, self.period_s)
-            sig = self.shadow.step(t, meas, self.period_s)
-        else:  # joined late: t_k unknown, so no references and no s (never a wrong value)
-            self.k_joined = k if self.k_joined is None else self.k_joined
-            shown_k, t, sig = None, cycle_time_s(k - self.k_joined, self.period_s), {}
-        row = self.flush()
-        self.pending = _cycle_row(shown_k, t, meas, sig, None,
-                                  self.lateness.of(k, stamp), None)
-        self.pending_counter, self.pending_stamp = counter, stamp
-        return row
-
-    def _command(self, values: dict, counter: int, stamp: float) -> None:
-        cmd = {n: float(v) for n, v in values.items()}
-        self.sent.record(counter, cmd)
-        row = self.pending
-        if row is not None and self.pending_counter == counter and row[6] is None:
-            row[6], row[7] = cmd.get("u1"), cmd.get("u2")
-            row[11] = (stamp - self.pending_stamp) * 1e6
 
 
-# -- cia402 -------------------------------------------------------------------------------------
-class Cia402Decoder:
-    """cia402 frames to cycle rows: one row per SYNC once the drives are enabled, with the
-    TPDOs and RPDOs seen since the previous SYNC (see the module doc)."""
-
-    def __init__(self, cfg: dict, scenario) -> None:
-        from bridge.cia402 import od
-        from bridge.cia402.run_view import Cia402RunView
-        from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
-
-        c = cfg["cia402"]
-        self.view = Cia402RunView(cfg)
-        self.period_s = period_s(cfg["timing"]["rate_hz"])
-        self.lateness = Lateness(self.period_s, cfg["timing"]["mode"] == "realtime")
-        self.shadow = Shadow(scenario)
-        self.allocation = Allocation(c["allocation"]["gamma"])
-        self.measure_map = dict(c["measurements"])
-        self.axes = {n: AxisScaling.from_config(c["drives"][n]) for n in ("x", "y")}
-        self.sensor = SensorScaling(c["sensor"]["counts_per_N"], c["sensor"]["direction"])
-        self.handlers: dict[int, tuple] = {}
-        for name in ("x", "y"):
-            nid = c["drives"][name]["node_id"]
-            layouts = _pdo_layouts(od.drive_od(nid))
-            self.handlers[od.TPDO1_BASE + nid] = (self._tpdo1, name, layouts["tpdo1"])
-            self.handlers[od.TPDO1_BASE + 0x100 + nid] = (self._tpdo2, name, layouts["tpdo2"])
-            self.handlers[od.RPDO1_BASE + nid] = (self._rpdo1, name, layouts["rpdo1"])
-        s = c["sensor"]
-        if s["mode"] == "tpdo":
-            fmt = _struct_of(od.sensor_od(s["node_id"])[s["object_index"]])
-            self.handlers[od.TPDO1_BASE + s["node_id"]] = (self._force, "sensor", fmt)
-        else:
-            self.handlers[s["frame_cob_id"]] = (self._force, "sensor", struct.Struct("<i"))
-        self.sync_id = od.SYNC_COB_ID
-        self.raw: dict[str, float] = {}
-        self.torque_cmd: dict[str, float] = {}
-        self.short_pdos = 0
-        self.sync_stamp: float | None = None
-        self.rpdo_stamp: float | None = None
-        self.k_exact = True  # SYNCs are counted from the drives' enabling on
-
-    def rejected(self) -> dict[str, int]:
-        return {"short_pdo": self.short_pdos}
-
-    def on_frame(self, msg: can.Message, stamp: float) -> list | None:
-        cob = msg.arbitration_id
-        if cob == self.sync_id and not msg.is_remote_frame:
-            was_released, k_before = self.view.released, self.view.k
-            self.view.on_frame(msg)
-            row = self._row(k_before, stamp) if was_released else None
-            self.sync_stamp, self.rpdo_stamp = stamp, None
-            return row
-        self.view.on_frame(msg)
-        handler = self.handlers.get(cob)
-        if handler is not None:
-            fn, name, layout = handler
-            try:
-                fn(name, layout.unpack_from(bytes(msg.data)), stamp)
-            except struct.error:
-                self.short_pdos += 1
-        return None
-
-    def flush(self) -> list | None:
-        return None  # a row is complete only at the next SYNC
-
-    def _tpdo1(self, name: str, raw: tuple, stamp: float) -> None:  # statusword, torque actual
-        self.raw[f"{name}.torque"] = self.axes[name].permille_to_force(raw[1])
-
-    def _tpdo2(self, name: str, raw: tuple, stamp: float) -> None:  # position, velocity actual
-        self.raw[f"{name}.position"] = self.axes[name].counts_to_position(raw[0])
-        self.raw[f"{name}.velocity"] = self.axes[name].units_to_velocity(raw[1])
-
-    def _rpdo1(self, name: str, raw: tuple, stamp: float) -> None:  # controlword, target torque
-        self.torque_cmd[name] = self.axes[name].permille_to_force(raw[1])
-        self.rpdo_stamp = stamp
-
-    def _force(self, name: str, raw: tuple, stamp: float) -> None:
-        self.raw["sensor.force"] = self.sensor.counts_to_force(raw[0])
-
-    def _row(self, k: int, stamp: float) -> list | None:
-        """Cycle k = the SYNC before this one: y(t_k) from its TPDOs, u_k from its RPDOs."""
-        raw = dict(self.raw)
-        if {"x.torque", "y.torque"} <= raw.keys():
-            raw.update({f"allocation.{n}": v for n, v in self.allocation.inputs(
-                {a: raw[f"{a}.torque"] for a in self.axes}).items()})
-        meas = {n: raw[src] for n, src in self.measure_map.items() if src in raw}
-        if not set(self.shadow.names) <= meas.keys():
-            return None  # not every measurement seen yet
-        t = cycle_time_s(k, self.period_s)
-        sig = self.shadow.step(t, meas, self.period_s)
-        cmd = (self.allocation.inputs(self.torque_cmd) if len(self.torque_cmd) == 2 else None)
-        resp = (None if self.rpdo_stamp is None or self.sync_stamp is None
-                else (self.rpdo_stamp - self.sync_stamp) * 1e6)
-        late = self.lateness.of(k, self.sync_stamp) if self.sync_stamp is not None else None
-        return _cycle_row(k, t, meas, sig, cmd, late, resp)
 
 
-def _struct_of(var) -> struct.Struct:
-    from canopen.objectdictionary import ODVariable
-    return struct.Struct("<" + ODVariable.STRUCT_TYPES[var.data_type].format.lstrip("<"))
 
 
-def _pdo_layouts(od_) -> dict[str, struct.Struct]:
-    """The byte layouts of the PDOs the master maps (bridge.cia402.master.DriveAxis.configure)."""
-    maps = {"rpdo1": (0x6040, 0x6071), "tpdo1": (0x6041, 0x6077), "tpdo2": (0x6064, 0x606C)}
-    return {name: struct.Struct("<" + "".join(_struct_of(od_[i]).format.lstrip("<")
-                                              for i in idx)) for name, idx in maps.items()}
 
 
 # -- the monitor ----------------------------------------------------------------------------------
-DECODERS = {"smc-dbc": DbcDecoder, "cia402": Cia402Decoder}
 
 
 class Monitor:
@@ -413,7 +196,7 @@ class Monitor:
 
     def __init__(self, cfg: dict, scenario) -> None:
         settings = monitor_settings(cfg)
-        self.decoder = DECODERS[cfg["bus"]["protocol"]](cfg, scenario)
+        self.decoder = part(cfg["bus"]["protocol"], "decoder")(cfg, scenario)
         bus = cfg["bus"]
         self.load = BusLoad(settings["load_window_s"], bus["bitrate"], bus["fd"],
                             bus["data_bitrate"])
@@ -583,9 +366,7 @@ class MonitorChild:
         self.url = f"http://{LOOPBACK}:{port}/"
 
     @classmethod
-    def start(cls, run_toml: Path, out: Path) -> "MonitorChild":
-        from bridge.hil.hil_config import child_args
-        from bridge.can.transport import free_port
+    def start(cls, run_toml: Path, out: Path) -> MonitorChild:
         port = free_port(LOOPBACK)
         cmd = [sys.executable, "-m", "smc_hil.cli", "monitor", *child_args(run_toml),
                "--port", str(port)]
@@ -646,8 +427,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge.hil.hil_config import load_hil_config, load_run_scenario
-    from bridge.can.transport import open_transport
 
     if not 0 <= args.port <= 65535:
         raise UserError(f"--port {args.port}: allowed 0 (pick one) to 65535")

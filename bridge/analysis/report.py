@@ -3,7 +3,7 @@
 ``DIR/report.html`` (or ``--out FILE``) holds everything inline -- figures as base64 PNG, no
 script, no link to anything outside the file -- so it can be mailed or archived as is:
 
-- the verdict against the scenario's ``[goals]`` (:func:`bridge.analysis.goals.evaluate`) and why;
+- the verdict against the scenario's ``[goals]`` (:func:`bridge.core.goals.evaluate`) and why;
 - the run's metrics (final values, V_M conditions) and the paper's figures (``DIR/figures``);
 - the resolved scenario and HIL config (resolved again from the files named in metrics.json,
   with the run's overrides);
@@ -14,7 +14,7 @@ script, no link to anything outside the file -- so it can be mailed or archived 
   changes (``plant_events.jsonl``, ``controller_events.jsonl``).
 
 Every figure has a sentence under it saying what it shows; every metric its unit and meaning
-(:mod:`bridge.analysis.channels`, the one table of names and units).
+(:mod:`bridge.core.channels`, the one table of names and units).
 """
 
 from __future__ import annotations
@@ -24,14 +24,21 @@ import base64
 import html
 import io
 import json
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Iterable, Sequence
 
 import numpy as np
 
-from bridge.can import codec as cc
 from bridge.analysis.export import read_frames, read_series, run_dir, trace_path
+from bridge.can import codec as cc
+from bridge.config.hil_config import SCHEMA, load_hil_config, load_run_scenario
+from bridge.config.run_config import RUN_CONFIG
+from bridge.config.scenario import load_scenario
+from bridge.core.channels import QUANTITIES
+from bridge.core.goals import evaluate
+from bridge.protocols.cia402.od import RPDO1_BASE, SYNC_COB_ID
 from smc_hil import REPO_ROOT
+from smc_hil.config import describe
 from smc_hil.errors import UserError
 
 #: Window of the measured bus load [s].
@@ -83,9 +90,6 @@ class Run:
         return "config" in self.metrics
 
     def _resolve(self) -> None:
-        from bridge.hil.hil_config import load_hil_config, load_run_scenario
-        from bridge.hil.run_config import RUN_CONFIG
-        from controller.scenario import load_scenario
         m = self.metrics
         if self.is_hil and (self.dir / RUN_CONFIG).is_file():  # the run's exact config
             self.cfg = load_hil_config(self.dir / RUN_CONFIG)
@@ -128,7 +132,6 @@ def read_events(path: Path) -> list[dict]:
 def protocol_ids(cfg: dict) -> tuple[int, set[int]]:
     """(SYNC frame ID, IDs of the controller's command frames) of ``bus.protocol``."""
     if cfg["bus"]["protocol"] == "cia402":
-        from bridge.cia402.od import RPDO1_BASE, SYNC_COB_ID
         return SYNC_COB_ID, set(range(RPDO1_BASE + 1, RPDO1_BASE + 0x80))
     # smc-dbc has no SYNC: the measurement PDU's head frame (counter k mod 256) starts cycle k
     codec = cc.Codec(cfg["_dbc_path"], fd=cfg["bus"]["fd"])
@@ -206,7 +209,6 @@ def section(title: str, body: str, anchor: str) -> str:
 
 # -- sections --------------------------------------------------------------------------------
 def verdict_section(run: Run) -> str:
-    from bridge.analysis.goals import evaluate
     if run.scenario is None:
         return section("Goals", f'<p class="fail">not judged: {esc(run.resolve_error)}</p>', "goals")
     out = evaluate(run.series, run.scenario)
@@ -219,7 +221,6 @@ def verdict_section(run: Run) -> str:
 
 
 def metrics_section(run: Run) -> str:
-    from bridge.analysis.channels import QUANTITIES
     skip = {"timing", "cia402", "overrides", "config_overrides", "outcome"}
     rows = []
     for key, value in _flat(run.metrics, skip):
@@ -260,8 +261,6 @@ def captioned(img: str, sentence: str) -> str:
 
 
 def config_section(run: Run) -> str:
-    from bridge.hil.hil_config import SCHEMA
-    from smc_hil.config import describe
     if run.resolve_error:
         return section("Resolved configuration", f"<p class='fail'>{esc(run.resolve_error)}</p>",
                        "config")

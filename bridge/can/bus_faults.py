@@ -6,7 +6,8 @@ works on the side's cyclic PDUs -- the plant's measurement PDU (classic: HIL_MEA
 HIL_MEAS, FD: HIL_MEAS_FD), the controller's HIL_CMD -- after they were encoded and E2E-protected,
 so the *receiver's* real E2E check sees each fault. Status frames pass untouched (the life cycle
 is not under test). Each PDU of the cycles ``[from_cycle, until_cycle)`` (its cycle k unwrapped
-from its counter by :mod:`bridge.core.cycle`) gets at most one fault, drawn once with the side's seeded generator (one uniform draw
+from its counter by :mod:`bridge.core.cycle`) gets at most one fault, drawn once with the side's
+seeded generator (one uniform draw
 against the cumulative rates; ``guard_cycles`` PDUs after a fault stay clean):
 
 ===========  ======================================  ============================================
@@ -43,16 +44,16 @@ its stats (``faults``), metrics.json ``timing.faults``.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Callable, Mapping
 
 import can
 import numpy as np
 
 from bridge.can import codec as cc
 from bridge.can.e2e import COUNTER_BYTE
-from bridge.core.cycle import HALF_WINDOW, unwrap_next
 from bridge.can.transport import OPEN_TRANSPORTS, Transport, open_transport
+from bridge.core.cycle import HALF_WINDOW, unwrap_next
 from smc_hil.config import Field
 from smc_hil.errors import ConfigError
 
@@ -62,7 +63,7 @@ KINDS = (*PDU_KINDS, "babble")
 SIDES = {"plant": ("plant",), "controller": ("controller",), "both": ("plant", "controller")}
 
 _RATE = dict(lo=0.0, hi=1.0, optional=True)
-#: The ``[faults]`` table of a HIL config (optional as a whole; bridge/hil/hil_config.py SCHEMA).
+#: The ``[faults]`` table of a HIL config (optional as a whole; bridge/config/hil_config.py SCHEMA).
 FAULTS = {
     "seed": Field(int, lo=0, doc="seed of the fault draws (each side its own stream)"),
     "sides": Field(str, choices=tuple(SIDES), doc="whose send path is faulty"),
@@ -109,7 +110,7 @@ class FaultPlan:
     babble_id: int = 0x7FF
 
     @classmethod
-    def from_table(cls, table: Mapping) -> "FaultPlan":
+    def from_table(cls, table: Mapping) -> FaultPlan:
         optional = ("from_cycle", "until_cycle", "guard_cycles", "corrupt_bits", "delay_cycles",
                     "burst_cycles", "latency_cycles", "babble_rate", "babble_frames", "babble_id")
         return cls(table["seed"], SIDES[table["sides"]],

@@ -321,7 +321,7 @@ class PeriodicTask:
     """One ``periodic_start``: ``payload`` sent every ``period_s`` from ``start_s`` (monotonic)
     until ``end_s``; missed deadlines are skipped, never caught up in a burst."""
 
-    owner: "Client"
+    owner: Client
     payload: bytes
     period_s: float
     start_s: float

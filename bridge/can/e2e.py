@@ -28,8 +28,7 @@ import binascii
 from collections import Counter
 
 # The counter's modulus and window are the cycle contract's (re-exported: COUNTER_MOD).
-from bridge.core.cycle import (COUNTER_MOD, OUT_OF_SEQUENCE, counter_of, next_counter,
-                               sequence_verdict, window_verdict)
+from bridge.core.cycle import COUNTER_MOD, OUT_OF_SEQUENCE, counter_of, next_counter, sequence_verdict, window_verdict
 
 #: Every reason a frame can be rejected for (keys of :attr:`E2EReceiver.rejected`).
 REASONS = ("corrupted", "repeated", "masquerade", "stale", "out_of_sequence")

@@ -16,7 +16,7 @@ delays the frames, seeded:
   computes u_k from y(t_k-d) (a transport delay; the E2E check expects the counter k - d, as
   the delayed SYNC of a lockstep bus would announce);
 - ``command_jitter`` -- a command frame misses its boundary with this probability and arrives
-  one cycle later; the plant's :class:`bridge.hil.sync_policy.SyncCommandPolicy` applies it late if
+  one cycle later; the plant's :class:`bridge.core.sync_policy.SyncCommandPolicy` applies it late if
   it is still the newest and young enough, otherwise drops it (the realtime plant's policy).
 
 As on the bus, a cycle without a complete measurement sends no command and counts for the
@@ -29,15 +29,15 @@ delay the loop equals ``simulate`` with the codec's quantization hooks bit for b
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Callable, Mapping
 
 import numpy as np
 
 from bridge.can import codec as cc
 from bridge.can.bus_faults import copy_frame, flip_bits
 from bridge.core.cycle import CommandRing, Watchdog, counter_of, echo_identity, unwrap_latest
-from bridge.hil.sync_policy import SyncCommandPolicy
+from bridge.core.sync_policy import SyncCommandPolicy
 
 Command = dict[str, float]
 

@@ -1,6 +1,6 @@
 """The codec's fast path: one DBC message compiled once into shifts and masks.
 
-cantools stays the reference (``tests/test_frame_codec.py`` proves the fast path byte-identical
+cantools stays the reference (``tests/unit/test_frame_codec.py`` proves the fast path byte-identical
 to it over every signal's full range); this module only makes the per-cycle work small:
 
 - encode: clamp each payload signal to its DBC ``[min, max]`` exactly as
@@ -26,8 +26,8 @@ from __future__ import annotations
 import binascii
 import math
 import struct
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping
 
 import can
 import cantools
@@ -136,7 +136,7 @@ class FrameCodec:
         self.received_extension = bytearray()
         self.extension_fresh = False
 
-    def extend(self, extension: "FrameCodec") -> None:
+    def extend(self, extension: FrameCodec) -> None:
         """Make ``extension`` (a frame without header) part of this frame's E2E PDU."""
         self.extension = extension
         self.received_extension = bytearray(extension.length)
@@ -235,7 +235,8 @@ def compile_message(message: cantools.database.Message, fd: bool,
                     source: str = "DBC") -> FrameCodec | None:
     """The fast codec of ``message``, or None if it has a signal the fast path does not pack.
 
-    Raises ConfigError (naming ``source``, the DBC file) if an E2E header signal is not where :mod:`bridge.can.e2e` writes it, or a
+    Raises ConfigError (naming ``source``, the DBC file) if an E2E header signal is not where
+    :mod:`bridge.can.e2e` writes it, or a
     signal's range does not fit its bits.
     """
     signals = []

@@ -1,7 +1,7 @@
 """The tables of docs/protocol.md, generated from the DBC (the single source of the protocol).
 
 ``python -m bridge.can.protocol_doc --write docs/protocol.md`` rewrites the block between the
-markers :data:`BEGIN` and :data:`END`; ``tests/test_protocol_doc.py`` fails when the document's
+markers :data:`BEGIN` and :data:`END`; ``tests/unit/test_protocol_doc.py`` fails when the document's
 block differs from what this module generates, so the spec cannot drift from the DBC.
 
 The worked E2E example is generated the same way: a command frame encoded by the codec, its CRC

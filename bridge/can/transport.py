@@ -26,9 +26,9 @@ import subprocess
 import sys
 import time
 import weakref
-from pathlib import Path
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping
+from pathlib import Path
 
 import can
 
@@ -89,7 +89,7 @@ except ImportError:  # pragma: no cover -- python-can-remote is a dependency
 LINK_ERRORS = (can.CanError, OSError, WebsocketClosed)
 
 #: Transports not yet closed (the tests' leak fixture checks it is empty after each test).
-OPEN_TRANSPORTS: "weakref.WeakSet[Transport]" = weakref.WeakSet()
+OPEN_TRANSPORTS: weakref.WeakSet[Transport] = weakref.WeakSet()
 
 
 class TransportError(SmcHilError):
@@ -378,7 +378,7 @@ class EmbeddedServer:
     def url(self) -> str:
         return embedded_url(self.host, self.port, allow_non_loopback=True)  # checked at start
 
-    def start(self) -> "EmbeddedServer":
+    def start(self) -> EmbeddedServer:
         """Start the server and wait until it accepts connections."""
         log = open(self.log_path, "wb") if self.log_path else subprocess.DEVNULL
         try:
@@ -420,7 +420,7 @@ class EmbeddedServer:
             self.proc.kill()
             self.proc.wait()
 
-    def __enter__(self) -> "EmbeddedServer":
+    def __enter__(self) -> EmbeddedServer:
         return self.start()
 
     def __exit__(self, *exc) -> None:

@@ -48,9 +48,9 @@ import stat
 import struct
 import time
 from collections import Counter
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
 
 import can
 

@@ -20,8 +20,8 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping
 
 from bridge.can import unix_bus as ub
 from bridge.can import wire_time
@@ -151,7 +151,7 @@ class UnixBusHost:
         self.remote = None  # EmbeddedServer of python-can-remote
         self._made_dir = False
 
-    def start(self) -> "UnixBusHost":
+    def start(self) -> UnixBusHost:
         if not self.channel:
             self.channel, self._made_dir = tempfile.mkdtemp(prefix="smc-hil-bus-"), True
         ub.prepare_directory(self.channel)
@@ -208,7 +208,7 @@ class UnixBusHost:
     def _sibling_log(self, name: str) -> Path | None:
         return self.log_path.with_name(name) if self.log_path else None
 
-    def __enter__(self) -> "UnixBusHost":
+    def __enter__(self) -> UnixBusHost:
         return self.start()
 
     def __exit__(self, *exc) -> None:

@@ -20,7 +20,7 @@ the previous one in virtual time, however late the hub gets to it.
 from __future__ import annotations
 
 from collections import deque
-from typing import Hashable
+from collections.abc import Hashable
 
 #: Frames one sender may have waiting for the wire (a CAN controller's queue is finite).
 MAX_QUEUED_FRAMES = 1024

@@ -6,9 +6,9 @@ SmcController FMU (``[controller] fmu = ...`` of a HIL config).
     fmi_version = "3.0"       # of the built one (absent: 2.0)
     # fmu = "my/SmcController.fmu"   # or an SmcController .fmu, relative to the config file
 
-Without the table the controller process runs ``controller.scenario.make_controller``. With it
-the process steps :class:`bridge.sim.fmu_controller.FmuController` (same interface, same
-numbers: tests/test_controller_fmu.py), parameterized from the scenario; so the C law runs over
+Without the table the controller process runs ``bridge.config.scenario.make_controller``. With it
+the process steps :class:`bridge.plant.fmu_controller.FmuController` (same interface, same
+numbers: tests/system/test_controller_fmu.py), parameterized from the scenario; so the C law runs over
 CAN against the plant, and a lockstep run equals ``simulate``.
 """
 
@@ -17,6 +17,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from bridge.config.scenario import make_controller
+from bridge.plant.fmu_controller import FmuController
 from smc_hil.config import Field, OptionalTable
 from smc_hil.errors import ConfigError
 
@@ -62,9 +64,7 @@ def make_run_controller(cfg: dict, scenario: Any):
     Close it with :func:`close_controller`."""
     table = cfg.get("controller")
     if table is None:
-        from controller.scenario import make_controller
         return make_controller(scenario)
-    from bridge.sim.fmu_controller import FmuController
     if table["fmu"] == BUILT:
         return FmuController(scenario, None, table.get("fmi_version", "2.0"))
     from fmpy import read_model_description

@@ -15,31 +15,24 @@ from __future__ import annotations
 
 import argparse
 import textwrap
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
-from smc_hil import CONFIG_DIR
-from smc_hil.config import (Field, OptionalTable, Schema, apply_overrides, check, check_value,
-                            load_toml, lookup_field)
-from smc_hil.errors import ConfigError
-from bridge.core import cycle
-
-from bridge.cia402.schema import SECTIONS as CIA402_SECTIONS, validate as validate_cia402
-from bridge.can.transport import TRANSPORTS, check_bus
 from bridge.can.bus_faults import FAULTS, check_faults
-from bridge.hil.run_config import ControllerInterface
-from bridge.hil.controller_choice import SCHEMA as CONTROLLER_TABLE, resolve as resolve_controller
+from bridge.can.transport import TRANSPORTS, check_bus
+from bridge.config.controller_choice import SCHEMA as CONTROLLER_TABLE
+from bridge.config.controller_choice import resolve as resolve_controller
+from bridge.config.protocols import PROTOCOLS, schema_tables, validate_all
+from bridge.config.run_config import ControllerInterface
+from bridge.config.scenario import load_scenario, make_controller
+from bridge.core import cycle
+from smc_hil import CONFIG_DIR
+from smc_hil.config import Field, OptionalTable, Schema, apply_overrides, check, check_value, load_toml, lookup_field
+from smc_hil.errors import ConfigError
 
 DEFAULT_CONFIG = CONFIG_DIR / "default.toml"
 
-#: Plant-link backends by ``bus.protocol``: name -> (controller-side link "module:Class",
-#: plant-side process module started by ``hil``, ``hil``'s view of the protocol "module:Class":
-#: the cycle counter of the progress bar and the collection of result.csv, see bridge/hil/run.py).
-PROTOCOLS: dict[str, tuple[str, str, str]] = {
-    "smc-dbc": ("bridge.hil.plant_link:DbcPlantLink", "bridge.hil.plant_process", "bridge.hil.run:DbcRunView"),
-    "cia402": ("bridge.cia402.link:Cia402PlantLink", "bridge.cia402.sim_process",
-               "bridge.cia402.run_view:Cia402RunView"),
-}
 
 SCHEMA: Schema = {
     "bus": {
@@ -90,7 +83,7 @@ SCHEMA: Schema = {
                                    doc="realtime: SCHED_FIFO priority of plant, controller and "
                                        "embedded server (0 or absent: normal scheduling)"),
         "cpu_affinity": Field(list, optional=True, doc="realtime: CPUs each realtime process may "
-                              "run on, e.g. [1] (absent: any; bridge/hil/cycle_engine.py)"),
+                              "run on, e.g. [1] (absent: any; bridge/core/cycle_engine.py)"),
         "lock_memory": Field(bool, optional=True, doc="realtime: mlockall, no page faults in the "
                              "cycle (absent: false; needs CAP_IPC_LOCK or a large RLIMIT_MEMLOCK)"),
         "late_after_s": Field(float, lo=0.0, optional=True, unit="s",
@@ -132,9 +125,9 @@ SCHEMA: Schema = {
 }
 
 
-SCHEMA.update(CIA402_SECTIONS)  # [cia402] and [safety]: optional tables, bridge/cia402/schema.py
+SCHEMA.update(schema_tables())  # each protocol's tables, e.g. [cia402] and [safety]
 SCHEMA["faults"] = OptionalTable(FAULTS)  # faults on a side's send path, bridge/can/bus_faults.py
-SCHEMA["controller"] = CONTROLLER_TABLE  # [controller] fmu: the C law, bridge/hil/controller_choice.py
+SCHEMA["controller"] = CONTROLLER_TABLE  # [controller] fmu: the C law, bridge/config/controller_choice.py
 
 
 def config_index() -> str:
@@ -151,7 +144,8 @@ def config_index() -> str:
 
 def split_overrides(items: Iterable[str]) -> tuple[list[str], list[str]]:
     """Split ``--set`` items into (HIL config items, scenario items) by their first key part."""
-    hil, scenario = [], []
+    hil: list[str] = []
+    scenario: list[str] = []
     for item in items:
         head = item.partition("=")[0].strip().split(".")[0]
         (hil if head in SCHEMA else scenario).append(item)
@@ -168,7 +162,7 @@ def load_hil_config(path: str | Path | None = None, overrides: Iterable[str] = (
     source = str(path or DEFAULT_CONFIG)
     hil_items, scenario_items = split_overrides(overrides)
     raw = load_toml(source)
-    interface = raw.pop("interface", None)  # a run.toml's [interface]: bridge/hil/run_config.py
+    interface = raw.pop("interface", None)  # a run.toml's [interface]: bridge/config/run_config.py
     data = apply_overrides(raw, hil_items, SCHEMA)
     if duration_s is not None:  # checked here so that an error names the flag, not the file
         field = lookup_field(SCHEMA, "run.duration_s")
@@ -176,7 +170,7 @@ def load_hil_config(path: str | Path | None = None, overrides: Iterable[str] = (
                                                                "run.duration_s")
     cfg = check(data, SCHEMA, source)
     check_bus(cfg["bus"], source)  # hardware interfaces: channel kind, FD
-    validate_cia402(cfg, source)  # cross-section rules: [cia402] for protocol cia402, [safety] on real buses
+    validate_all(cfg, source)  # each protocol's cross-table rules ([cia402], [safety] on real buses)
     dbc = CONFIG_DIR / cfg["bus"]["dbc"]
     if not dbc.is_file():
         raise ConfigError(source, "bus.dbc", f"value {cfg['bus']['dbc']!r}: no such file",
@@ -204,7 +198,6 @@ def scenario_ref(cfg: dict) -> str:
 
 def load_run_scenario(cfg: dict):
     """The scenario of a resolved config (rate and duration from the config)."""
-    from controller.scenario import load_scenario
 
     return load_scenario(scenario_ref(cfg), scenario_overrides(cfg))
 
@@ -212,7 +205,6 @@ def load_run_scenario(cfg: dict):
 def derive_interface(cfg: dict, scenario: Any) -> ControllerInterface:
     """The interface of the scenario's controller, built once in the parent; a config that
     states another [interface] (an edited run.toml) is refused, naming both."""
-    from controller.scenario import make_controller
 
     derived = ControllerInterface.of(make_controller(scenario))
     if "interface" in cfg and cfg["interface"] != derived.to_table():
@@ -228,7 +220,6 @@ def controller_interface(cfg: dict, scenario: Any = None,
     if "interface" in cfg:
         return ControllerInterface.from_table(cfg["interface"], cfg["_source"])
     if controller is None:
-        from controller.scenario import make_controller
         controller = make_controller(scenario if scenario is not None else load_run_scenario(cfg))
     return ControllerInterface.of(controller)
 
@@ -250,7 +241,7 @@ def cycle_count(cfg: dict, scenario: Any) -> int:
 
 def child_args(run_toml: str | Path) -> list[str]:
     """Command-line arguments that hand a child process the run's resolved config: the run
-    folder's run.toml, nothing else (bridge/hil/run_config.py)."""
+    folder's run.toml, nothing else (bridge/config/run_config.py)."""
     return ["--config", str(run_toml)]
 
 

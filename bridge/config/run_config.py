@@ -20,10 +20,11 @@ The typed, frozen views (:class:`Timing`, :class:`WatchdogConfig`, :class:`Contr
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Mapping
+from typing import Any
 
 import tomli_w
 
@@ -102,7 +103,7 @@ class ControllerInterface:
 
     @classmethod
     def of(cls, controller: Any) -> ControllerInterface:
-        """The interface of a controller object (``controller.scenario.make_controller``)."""
+        """The interface of a controller object (``bridge.config.scenario.make_controller``)."""
         return cls(tuple(controller.measurement_names), tuple(controller.command_names),
                    MappingProxyType({k: float(v) for k, v in
                                      controller.initial_command().items()}))
@@ -143,7 +144,7 @@ class ControllerInterface:
 
 @dataclass(frozen=True)
 class RunConfig:
-    """The typed view of a resolved HIL config (``bridge.hil.hil_config.load_hil_config``).
+    """The typed view of a resolved HIL config (``bridge.config.hil_config.load_hil_config``).
 
     ``source`` is the file it came from, ``dbc_path`` the DBC resolved under hil_configs/,
     ``duration_s`` [s] the run's duration when the config fixes it (run.toml always does).
@@ -201,8 +202,9 @@ def write_run_files(cfg: Mapping[str, Any], scenario: Any, interface: Controller
                     out: Path) -> Path:
     """Write DIR/scenario/<name>.toml and DIR/run.toml (see the module doc); returns run.toml's
     path."""
+    overrides = cfg.get("_hil_overrides", []) + cfg.get("_scenario_overrides", [])
     header = (f"# The exact config of this run, resolved by smc-hil from {cfg['_source']}\n"
-              f"# (overrides: {' '.join(cfg.get('_hil_overrides', []) + cfg.get('_scenario_overrides', [])) or 'none'}).\n"
+              f"# (overrides: {' '.join(overrides) or 'none'}).\n"
               "# Rerun it: smc-hil hil --config THIS_FILE --out DIR\n")
     scenario_file = out / scenario_path(scenario.name)
     scenario_file.parent.mkdir(exist_ok=True)

@@ -9,32 +9,33 @@ and ``drive`` (FrictionDrive1D: friction-1dof); ``scenario.family`` selects the 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable
-
-from smc_hil import CONFIG_DIR
-from smc_hil.config import Field, OptionalTable, Schema, apply_overrides, check, load_toml
-from smc_hil.errors import ConfigError, UserError
-from smc_hil.limits import SAFETY
-from smc_hil.paths import shipped_path
+from typing import Any
 
 from controller import bounds as _bounds
 from controller.cartesian import Adaptation, CartesianController, RobotModel
 from controller.conditions import ConditionReport, check_conditions
 from controller.friction1d import FrictionController
 from controller.laws import FirstOrderSMC, Limits, PIDLaw, SubOptimalLaw, SuperTwisting
+from controller.linear import manifold_time_constant, pid_margins
 from controller.references import LambdaRef, PointToPoint, Reversing, Setpoint
 from controller.suboptimal import SubOptimalParams
+from smc_hil import CONFIG_DIR
+from smc_hil.config import Field, OptionalTable, Schema, apply_overrides, check, load_toml
+from smc_hil.errors import ConfigError, UserError
+from smc_hil.limits import SAFETY
+from smc_hil.paths import shipped_path
 
 SCENARIO_DIR = CONFIG_DIR / "scenarios"
 CONTROLLER_KINDS = ("suboptimal", "super-twisting", "smc1", "pid")
 FMU_MODEL = {"robot": "ConstrainedRobot", "drive": "FrictionDrive1D"}
 
-POS = dict(lo=0.0, lo_open=True)
-NONNEG = dict(lo=0.0)
-FRACTION = dict(lo=0.0, hi=1.0, lo_open=True)
-BETA = dict(lo=0.0, hi=1.0, hi_open=True)
+POS: dict[str, Any] = dict(lo=0.0, lo_open=True)
+NONNEG: dict[str, Any] = dict(lo=0.0)
+FRACTION: dict[str, Any] = dict(lo=0.0, hi=1.0, lo_open=True)
+BETA: dict[str, Any] = dict(lo=0.0, hi=1.0, hi_open=True)
 
 RUN = {
     "family": Field(str, choices=tuple(FMU_MODEL), doc="which schema and FMU model"),
@@ -106,12 +107,12 @@ ROBOT_SCHEMA: Schema = {
         "mass_uncertainty": Field(float, lo=0.0, hi=0.9, doc="relative, for G1, G2"),
         "lambda_error": Field(float, **NONNEG, unit="N", doc="bound of |lambda - lambda_d| (adaptive F2)"),
     },
-    "goals": {  # convergence of a run: bridge/analysis/goals.py evaluate()
+    "goals": {  # convergence of a run: bridge/core/goals.py evaluate()
         "window_s": Field(float, **POS, unit="s", doc="the goals must hold over the run's last window_s"),
         "q1_tol": Field(float, **POS, unit="m", doc="max |q1 - q1d| over the window"),
         "lambda_tol": Field(float, **POS, unit="N", doc="max |lambda - lambda_d| over the window"),
     },
-    # the machine's limits for the in-process loop (optional; bridge/hil/safety.py): a violation ends
+    # the machine's limits for the in-process loop (optional; bridge/core/safety.py): a violation ends
     # the run at that cycle (exit 4), as a HIL run's [safety] table does on the bus
     "safety": OptionalTable(SAFETY),
 }
@@ -140,7 +141,7 @@ DRIVE_SCHEMA: Schema = {
             "kd": Field(float, **NONNEG, unit="N.s/m")},
     "limits": {"u_min": Field(float, unit="N"), "u_max": Field(float, unit="N")},
     "bounds": {"x2_max": Field(float, **NONNEG, unit="m/s"), "x3_max": Field(float, **NONNEG, unit="m/s2")},
-    "goals": {  # convergence of a run: bridge/analysis/goals.py evaluate()
+    "goals": {  # convergence of a run: bridge/core/goals.py evaluate()
         "window_s": Field(float, **POS, unit="s", doc="the goals must hold over the run's last window_s"),
         "x1_tol": Field(float, **POS, unit="m", doc="max |x1 - x_ref| over the window"),
         "x2_tol": Field(float, **POS, unit="m/s", doc="max |x2| over the window (at rest)"),
@@ -288,7 +289,8 @@ def _check_consistency(d: dict, family: str, source: str) -> None:
     if family != "robot":
         return
     ref = d["reference"]
-    need = ("q_f", "w") if ref["kind"] == "point-to-point" else ("q_0", "amplitude", "frequency")
+    need: tuple[str, ...] = (("q_f", "w") if ref["kind"] == "point-to-point"
+                             else ("q_0", "amplitude", "frequency"))
     _need(ref, need, source, "reference", f"reference.kind = {ref['kind']!r}")
     fr = d["force_reference"]
     need = {"constant": (), "step": ("lambda_end", "t_change"),
@@ -405,4 +407,23 @@ def conditions_summary(scenario: Scenario) -> dict:
                     f"{tag}_conditions": rep.reason or "ok"})
         ok = ok and rep.ok
     out["vm_conditions_ok"] = ok
+    return out
+
+
+def linear_summary(scenario: Scenario, kind: str) -> dict:
+    """Metrics entries: manifold time constant, and the PID's margins for kind ``"pid"``."""
+    d = scenario.data
+    out: dict = {"manifold_time_constant_s": manifold_time_constant(d["surfaces"]["c"])}
+    if kind != "pid":
+        return out
+    if scenario.family == "robot":
+        model = robot_model(d)
+        num, den = [model.k / model.m_star], [1.0, 0.0, 0.0]
+        p = d["pid"]
+        gains = (p["kp1"], p["ki1"], p["kd1"])
+    else:
+        m, p = d["model"], d["pid"]
+        num, den = [1.0 / m["m"]], [1.0, m["b"] / m["m"], m["k_s"] / m["m"]]
+        gains = (p["kp"], p["ki"], p["kd"])
+    out.update({f"pid_{key}": val for key, val in pid_margins(*gains, num, den).items()})
     return out

@@ -51,7 +51,7 @@ def _fmu_channels() -> dict[str, Channel]:
 
 
 CHANNELS: dict[str, Channel] = {**_fmu_channels(), **CONTROLLER_AND_BRIDGE}
-UNKNOWN = Channel("", "no unit declared (bridge/analysis/channels.py)")
+UNKNOWN = Channel("", "no unit declared (bridge/core/channels.py)")
 
 
 #: Column suffixes of the HIL logs: the same quantity as seen by one side.
@@ -114,5 +114,5 @@ def label(key: str) -> str:
     (with the table named, so a missing entry is seen on the figure)."""
     known = QUANTITIES.get(key) or CHANNELS.get(key)
     if known is None:
-        return f"{key} (no unit in bridge/analysis/channels.py)"
+        return f"{key} (no unit in bridge/core/channels.py)"
     return f"{known.comment} [{known.unit}]" if known.unit else known.comment

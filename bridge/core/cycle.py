@@ -54,8 +54,9 @@ Watchdogs
 from __future__ import annotations
 
 import enum
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Mapping, NamedTuple, Sequence
+from typing import NamedTuple
 
 #: Counter modulus of the cyclic PDUs (the one-byte alive counter of E2E profile 5).
 COUNTER_MOD = 256
@@ -102,7 +103,7 @@ class Schedule:
         object.__setattr__(self, "period_s", period_s(self.rate_hz))
 
     @classmethod
-    def of(cls, rate_hz: float, duration_s: float, t0_s: float = 0.0) -> "Schedule":
+    def of(cls, rate_hz: float, duration_s: float, t0_s: float = 0.0) -> Schedule:
         """The schedule of a run of ``duration_s`` [s] at ``rate_hz`` [Hz]."""
         return cls(rate_hz, cycle_count(duration_s, rate_hz), t0_s)
 

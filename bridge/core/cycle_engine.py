@@ -28,13 +28,14 @@ import ctypes
 import gc
 import os
 import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
 from bridge.core.cycle import period_s
+from bridge.core.lifecycle import percentiles_us
 
 #: prctl option to set this thread's timer slack [ns] (Linux); 1 ns makes sleeps wake on time.
 PR_SET_TIMERSLACK = 29
@@ -56,7 +57,7 @@ class RealtimeSettings:
     lock_memory: bool = False  # mlockall(MCL_CURRENT | MCL_FUTURE): no page faults in the cycle
 
     @classmethod
-    def from_timing(cls, timing: Mapping) -> "RealtimeSettings":
+    def from_timing(cls, timing: Mapping) -> RealtimeSettings:
         return cls(int(timing.get("realtime_priority", 0)),
                    tuple(int(c) for c in timing.get("cpu_affinity", ())),
                    bool(timing.get("lock_memory", False)))
@@ -140,7 +141,7 @@ class CycleEngine:
         self._gc_was_enabled = gc.isenabled()
 
     @classmethod
-    def from_config(cls, cfg: Mapping, capacity: int) -> "CycleEngine":
+    def from_config(cls, cfg: Mapping, capacity: int) -> CycleEngine:
         """From the resolved HIL config's ``[timing]``."""
         t = cfg["timing"]
         period = period_s(t["rate_hz"])
@@ -195,7 +196,7 @@ class CycleEngine:
         self.skipped += skipped
         return int(skipped)
 
-    def slack(self, rows: "RowRing | None" = None) -> None:
+    def slack(self, rows: RowRing | None = None) -> None:
         """The cycle's work is sent: now and then collect the young generation; write the
         stored rows once a batch is full (one syscall per batch, not per row)."""
         self.n_slack += 1
@@ -216,7 +217,6 @@ class CycleEngine:
 
     def stats(self) -> dict:
         """Cycle accounting for *_stats.json: counts and lateness percentiles [us]."""
-        from bridge.hil.lifecycle import percentiles_us
         return {"on_time": self.on_time, "late": self.late, "skipped": self.skipped,
                 "deadline_misses": self.missed, "late_after_us": self.late_after_ns / 1e3,
                 "lateness": percentiles_us(self.lateness_ns())}

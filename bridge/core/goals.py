@@ -8,7 +8,7 @@ missing (NaN: a HIL cycle the controller skipped). Pure: series and scenario in,
 (used by ``smc-hil report``; meant for run outcomes and exit codes too).
 
 >>> import numpy as np
->>> from controller.scenario import load_scenario
+>>> from bridge.config.scenario import load_scenario
 >>> sc = load_scenario("friction-1dof")
 >>> t = np.linspace(0.0, 2.0, 2001)
 >>> out = evaluate({"time": t, "x1": np.ones_like(t), "x1_ref": np.ones_like(t),
@@ -19,8 +19,8 @@ missing (NaN: a HIL cycle the controller skipped). Pure: series and scenario in,
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Mapping
 
 import numpy as np
 

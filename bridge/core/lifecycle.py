@@ -1,7 +1,7 @@
 """Shared machinery of the plant and controller processes: explicit life-cycle state tables,
 an append-only event log, stop-on-signal and statistics. Realtime pacing and the OS settings
-of a realtime process are :mod:`bridge.hil.cycle_engine`; what a late *command* does is
-:mod:`bridge.hil.sync_policy`.
+of a realtime process are :mod:`bridge.core.cycle_engine`; what a late *command* does is
+:mod:`bridge.core.sync_policy`.
 """
 
 from __future__ import annotations
@@ -11,12 +11,14 @@ import enum
 import json
 import signal
 import time
+from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import IO, Iterable, Mapping
+from typing import IO
 
 import numpy as np
 
 from smc_hil.errors import SmcHilError
+
 
 class IllegalTransition(SmcHilError):
     """A life-cycle transition that the state table does not allow (a bug)."""
@@ -26,7 +28,7 @@ class Lifecycle:
     """An Enum state plus its allowed transitions; every change is written to the event log."""
 
     def __init__(self, table: Mapping[enum.Enum, Iterable[enum.Enum]], start: enum.Enum,
-                 log: "EventLog") -> None:
+                 log: EventLog) -> None:
         self.table = {s: frozenset(t) for s, t in table.items()}
         self.state, self.log = start, log
 

@@ -1,16 +1,10 @@
-"""Moved from bridge.hil.plant_link (issue 16 layout)."""
+"""Moved from bridge.protocols.smc_dbc.link (issue 16 layout)."""
 
 from __future__ import annotations
-import importlib
-import time
+
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping, Protocol, Sequence
-from bridge.can import codec as cc
-from bridge.core.cycle import CommandRing, cycle_time_s, lockstep_expected, period_s, unwrap_next
-from bridge.hil.hil_config import PROTOCOLS
-from bridge.hil.safety import SafetyMonitor
-from bridge.can.bus_faults import fault_stats, open_side_transport
-from bridge.can.transport import Transport
+from typing import Protocol
 
 
 @dataclass(frozen=True)

@@ -6,17 +6,18 @@ status all come from :func:`judge`, so they never contradict each other.
 Order of precedence (the first that applies is the status, every reason is listed):
 went safe (a ``[safety]`` limit, a watchdog, a drive fault or quick stop) > incomplete (fewer
 cycles than planned) > missed deadlines (realtime: more than ``timing.max_miss_fraction`` of the
-cycles late or skipped, on any side) > did not converge (:func:`bridge.analysis.goals.evaluate` on the
+cycles late or skipped, on any side) > did not converge (:func:`bridge.core.goals.evaluate` on the
 scenario's ``[goals]``) > ok.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
 
 import numpy as np
 
+from bridge.core.goals import evaluate
 from smc_hil import exit_codes
 
 #: Deadline misses allowed per cycle when ``timing.max_miss_fraction`` is absent.
@@ -58,7 +59,6 @@ def judge(series: Mapping[str, np.ndarray], scenario, *, went_safe: Sequence[str
           incomplete: Sequence[str] = (), deadlines: Sequence[Deadlines] = (),
           max_miss_fraction: float = DEFAULT_MAX_MISS_FRACTION) -> RunOutcome:
     """The outcome of one run (see the module text); ``series`` as result.csv, ``time`` [s]."""
-    from bridge.analysis.goals import evaluate
 
     verdict = evaluate(series, scenario) if len(series.get("time", ())) else None
     converged = verdict.converged if verdict is not None else False

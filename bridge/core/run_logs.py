@@ -1,13 +1,12 @@
 """Moved from bridge.analysis.results (issue 16 layout)."""
 
 from __future__ import annotations
-import json
-import math
-from pathlib import Path
-from typing import Mapping, Sequence
-import numpy as np
-from bridge.core.cycle import cycle_time_s
 
+from collections.abc import Sequence
+
+import numpy as np
+
+from bridge.core.cycle import cycle_time_s
 
 Row = dict[str, float]
 

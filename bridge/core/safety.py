@@ -15,7 +15,7 @@ output; a limit here is the machine's, not the controller's).
 
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 from smc_hil.limits import SAFETY  # noqa: F401  (the table's schema, re-exported)
 

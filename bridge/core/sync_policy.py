@@ -18,7 +18,7 @@ command_age_cycles`:
 from __future__ import annotations
 
 from collections import Counter
-from typing import Mapping
+from collections.abc import Mapping
 
 from bridge.core.cycle import command_age_cycles
 

@@ -15,9 +15,11 @@ import argparse
 import signal
 import sys
 import threading
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping
 
+from bridge.can.transport import EmbeddedServer
+from bridge.config.hil_config import load_hil_config
 from smc_hil.errors import ConfigError
 
 #: How often the bus's helper process is checked for life while waiting [s].
@@ -80,8 +82,6 @@ def instructions(cfg: dict, server) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge.can.transport import EmbeddedServer
-    from bridge.hil.hil_config import load_hil_config
 
     cfg = load_hil_config(args.config, args.set)
     if cfg["bus"]["transport"] != "embedded":

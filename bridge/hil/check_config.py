@@ -10,8 +10,15 @@ from __future__ import annotations
 import argparse
 
 from bridge.can import codec as cc
-from bridge.hil.hil_config import SCHEMA, load_hil_config
-from smc_hil.config import describe, load_toml
+from bridge.config.hil_config import SCHEMA, config_index, load_hil_config
+from bridge.config.scenario import conditions_summary, load_scenario
+from bridge.plant.plant_map import check_map
+from bridge.protocols.cia402.bus_load import cycle_frames as cia402_frames
+from bridge.protocols.cia402.bus_load import cycle_time_s
+from bridge.sim.fmu_export import SCHEMA as EXPORT_SCHEMA
+from bridge.sim.fmu_export import load_config
+from bridge.sweep.spec import ENGINE, load_spec
+from smc_hil.config import check, describe, load_toml
 from smc_hil.errors import ConfigError, UserError
 
 #: Frames sent once per cycle by the smc-dbc protocol on a classic bus (the DBC's layout).
@@ -34,12 +41,11 @@ bus.data_bitrate; cia402: SYNC + RPDOs + TPDOs at bus.bitrate; a realtime config
 do not fit one period at those rates with worst-case stuffing is refused),
 for a scenario the conditions on V_M; a bad file, key or value is one line naming it and what is
 allowed (exit 2). The schema:
-bridge/hil/hil_config.py SCHEMA, bridge/cia402/schema.py, docs/deploying.md.
+bridge/config/hil_config.py SCHEMA, bridge/protocols/cia402/schema.py, docs/deploying.md.
 """
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from bridge.hil.hil_config import config_index
     parser.epilog = EPILOG.format(configs=config_index())
     parser.add_argument("file", help="a hil_configs/*.toml file")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
@@ -60,7 +66,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _scenario(args: argparse.Namespace) -> None:
-    from controller.scenario import conditions_summary, load_scenario
     sc = load_scenario(args.file, args.set)
     print(f"# {sc.source} (scenario, resolved)")
     for line in describe(sc.data, sc.schema):
@@ -74,7 +79,6 @@ def _scenario(args: argparse.Namespace) -> None:
 
 def _plant_fmu_note(sc) -> str:
     """The [plant_fmu] map checked against its FMU, or why it cannot be yet (not built)."""
-    from bridge.sim.plant_map import check_map
     path = sc.plant_fmu_file()
     if not path.is_file():
         return f"# plant_fmu: {path} does not exist yet: its map is checked when a run loads it"
@@ -84,7 +88,6 @@ def _plant_fmu_note(sc) -> str:
 
 
 def _export_fmus(args: argparse.Namespace) -> None:
-    from fmu_src.export import SCHEMA as EXPORT_SCHEMA, load_config
     if args.set:
         raise UserError(f"--set: {args.file} is the FMU export experiment; edit the file "
                         "(smc-hil export-fmus reads it as is)")
@@ -96,7 +99,6 @@ def _export_fmus(args: argparse.Namespace) -> None:
 
 def _sweep(args: argparse.Namespace) -> None:
     """A sweep spec: checked as `smc-hil sweep` checks it (axes, draws, corners), not run."""
-    from bridge.sweep.spec import load_spec
     if args.set:
         raise UserError(f"--set: {args.file} is a sweep spec; its axes and [fixed] tables say "
                         "what changes")
@@ -110,8 +112,6 @@ def _sweep(args: argparse.Namespace) -> None:
 
 def _sweep_engine(args: argparse.Namespace) -> None:
     """hil_configs/sweeps/engine.toml: the task sizing every spec starts from."""
-    from bridge.sweep.spec import ENGINE
-    from smc_hil.config import check
     if args.set:
         raise UserError(f"--set: {args.file} holds the sweeps' engine defaults; edit the file")
     raw = load_toml(args.file)
@@ -165,9 +165,8 @@ def bus_load_line(cfg: dict) -> str:
 
 
 def cia402_load_line(cfg: dict) -> str:
-    """The CiA 402 cycle's own load (SYNC, RPDOs, TPDOs: :mod:`bridge.cia402.bus_load`);
+    """The CiA 402 cycle's own load (SYNC, RPDOs, TPDOs: :mod:`bridge.protocols.cia402.bus_load`);
     a realtime config whose frames (worst-case stuffing) do not fit one period is refused."""
-    from bridge.cia402.bus_load import cycle_frames as cia402_frames, cycle_time_s
     bitrate, rate = cfg["bus"]["bitrate"], cfg["timing"]["rate_hz"]
     frames = cia402_frames(cfg["cia402"])
     lo, hi = (cycle_time_s(frames, bitrate, s) for s in (False, True))

@@ -23,7 +23,6 @@ Exit 0 only if every check passed, 1 otherwise; ``--junit FILE`` writes the chec
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
@@ -31,6 +30,8 @@ from pathlib import Path
 
 from bridge.can import codec as cc
 from bridge.can.e2e import COUNTER_MOD, profile5_crc
+from bridge.can.transport import open_transport
+from bridge.config.hil_config import load_hil_config
 from smc_hil.errors import UserError
 
 #: How long the node under test gets to announce itself (READY / INIT) [s].
@@ -65,7 +66,6 @@ class Session:
     """One conformance session: the bus, the project's codec, the checks by name."""
 
     def __init__(self, cfg: dict) -> None:
-        from bridge.can.transport import open_transport
 
         self.cfg = cfg
         self.tx = cc.Codec(cfg["_dbc_path"], fd=cfg["bus"]["fd"])  # what this side sends
@@ -356,7 +356,6 @@ def bus_sets(spec: str | None) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge.hil.hil_config import load_hil_config
 
     if args.cycles <= max(FAULT_CYCLES):
         raise UserError(f"conformance: --cycles {args.cycles}: at least {max(FAULT_CYCLES) + 1} "

@@ -10,7 +10,7 @@ one period in realtime): when it trips the controller stops commanding, calls
 ``controller.hold()`` (integrators frozen), reports HOLD, and resumes if measurements come back.
 After as many cycles again (realtime: at least REALTIME_GIVE_UP_S) it gives up (exit status 3).
 
-Safety: the link applies the one :class:`bridge.hil.safety.SafetyMonitor` of ``[safety]`` (every
+Safety: the link applies the one :class:`bridge.core.safety.SafetyMonitor` of ``[safety]`` (every
 protocol); when the link stopped the run by itself (a limit, a drive fault, a quick stop) the
 controller ends in SAFE_STOP and exits 4 (:mod:`smc_hil.exit_codes`), ``stop_reason`` in
 controller_stats.json.
@@ -28,14 +28,16 @@ import sys
 import time
 from pathlib import Path
 
-from bridge.core.cycle import Watchdog, period_s
-from bridge.hil.hil_config import add_run_arguments, load_run
-from bridge.hil.cycle_engine import CycleEngine, RealtimeSettings, RowRing, apply_settings
-from bridge.hil.lifecycle import (DurationLog, EventLog, Lifecycle, RowLog, StopFlag, percentiles_us,
-                              write_json)
-from bridge.hil.plant_link import PlantFinished, PlantLink, make_plant_link
 from bridge.can.bus_faults import attach_fault_log
 from bridge.can.transport import BUS_LOST_ERRORS
+from bridge.config.controller_choice import close_controller, make_run_controller
+from bridge.config.hil_config import add_run_arguments, load_run
+from bridge.config.protocols import make_plant_link
+from bridge.core.cycle import Watchdog, period_s
+from bridge.core.cycle_engine import CycleEngine, RealtimeSettings, RowRing, apply_settings
+from bridge.core.lifecycle import DurationLog, EventLog, Lifecycle, RowLog, StopFlag, percentiles_us, write_json
+from bridge.core.link import PlantFinished, PlantLink
+from bridge.core.outcome import DEFAULT_MAX_MISS_FRACTION, judge
 from smc_hil import exit_codes
 from smc_hil.paths import prepare_out_dir
 
@@ -73,7 +75,7 @@ class ControllerLoop:
     ----------
     cfg : resolved HIL config
     controller : a controller object (docs/interfaces.md, "Controllers")
-    link : an opened :class:`bridge.hil.plant_link.PlantLink`
+    link : an opened :class:`bridge.protocols.smc_dbc.link.PlantLink`
     out_dir : where controller.csv, controller_events.jsonl and controller_stats.json go
     """
 
@@ -160,13 +162,12 @@ class ControllerLoop:
 
     def judged(self, status: int) -> int:
         """On a link that accounts its own realtime deadlines (``deadlines()``: the cia402
-        master's SYNCs) the exit status follows `hil`'s table (:func:`bridge.hil.outcome.judge`):
+        master's SYNCs) the exit status follows `hil`'s table (:func:`bridge.core.outcome.judge`):
         went safe, incomplete, missed deadlines, then the scenario's goals on what the
         controller measured (``<name>_meas`` against its references); one line says why."""
         deadlines = getattr(self.link, "deadlines", None)
         if deadlines is None or self.scenario is None or status != exit_codes.OK:
             return status
-        from bridge.hil.outcome import DEFAULT_MAX_MISS_FRACTION, judge
         out = judge(measured_series(self.out_dir / "controller.csv"), self.scenario,
                     deadlines=deadlines(), max_miss_fraction=self.cfg["timing"].get(
                         "max_miss_fraction", DEFAULT_MAX_MISS_FRACTION))
@@ -257,7 +258,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge.hil.controller_choice import close_controller, make_run_controller
 
     cfg, scenario = load_run(args)
     ctrl = make_run_controller(cfg, scenario)  # Python's, or the C FMU's with [controller] fmu

@@ -5,7 +5,8 @@ server on a free loopback port), open a monitor bus that writes the CAN trace (D
 .asc) and drives the progress bar from the protocol's cycle frames (the protocol's
 :class:`RunView`, third entry of ``PROTOCOLS``), start the controller, wait until its bus
 is open, start the plant-side process of ``bus.protocol``, wait for both, then collect
-DIR/result.csv (merged by the same RunView), DIR/metrics.json and DIR/figures/. SIGTERM / Ctrl-C: both children get SIGTERM,
+DIR/result.csv (merged by the same RunView), DIR/metrics.json and DIR/figures/. SIGTERM / Ctrl-C:
+both children get SIGTERM,
 finish their current cycle, write their logs and stats; the trace is flushed; results are
 collected from what was run.
 """
@@ -15,7 +16,6 @@ from __future__ import annotations
 import argparse
 import csv
 import enum
-import importlib
 import json
 import signal
 import subprocess
@@ -28,17 +28,32 @@ import can
 import numpy as np
 from tqdm import tqdm
 
-from bridge.can import codec as cc
-from bridge.core.cycle import cycle_time_s, period_s, unwrap_next
-from bridge.hil.hil_config import (PROTOCOLS, add_run_arguments, child_args, controller_interface,
-                                   cycle_count, derive_interface, load_run, load_run_scenario)
-from bridge.hil.run_config import ControllerInterface, write_run_files
-from bridge.hil.cycle_engine import set_realtime_priority
-from bridge.hil.lifecycle import write_json
+from bridge.analysis.monitor import MonitorChild
+from bridge.analysis.results import write_results
 from bridge.can.transport import EmbeddedServer, is_real_bus, open_transport
-from smc_hil.cli import COMMANDS
+from bridge.config.hil_config import (
+    add_run_arguments,
+    child_args,
+    config_index,
+    controller_interface,
+    cycle_count,
+    derive_interface,
+    load_run,
+    load_run_scenario,
+)
+from bridge.config.protocols import PROTOCOLS, part
+from bridge.config.run_config import ControllerInterface, write_run_files
+from bridge.config.scenario import conditions_summary
+from bridge.core.cycle import cycle_time_s, period_s
+from bridge.core.cycle_engine import set_realtime_priority
+from bridge.core.lifecycle import write_json
+from bridge.core.outcome import DEFAULT_MAX_MISS_FRACTION, Deadlines, judge
+from bridge.plant.fmu_plant import sweep_orphans
+from bridge.plant.plant_map import check_plant
 from smc_hil import exit_codes
+from smc_hil.cli import COMMANDS
 from smc_hil.errors import UserError
+from smc_hil.paths import prepare_out_dir
 
 #: The controller must open its bus within this time [s] (imports, slow VMs).
 CHILD_READY_TIMEOUT_S = 300.0
@@ -97,32 +112,9 @@ class RunView(Protocol):
 
 def run_view(cfg: dict) -> RunView:
     """The RunView of ``bus.protocol`` (``PROTOCOLS[name][2]``, "module:Class")."""
-    module, _, cls = PROTOCOLS[cfg["bus"]["protocol"]][2].partition(":")
-    return getattr(importlib.import_module(module), cls)(cfg)
+    return part(cfg["bus"]["protocol"], "run_view")(cfg)
 
 
-class DbcRunView:
-    """smc-dbc: the cycle index k is unwrapped (:mod:`bridge.core.cycle`) from the E2E counter
-    of the measurement PDU's head frame (no SYNC); u_k is what the plant applied (realtime: ``cmd_k`` in
-    plant.csv says which command that was)."""
-
-    def __init__(self, cfg: dict) -> None:
-        self.codec = cc.Codec(cfg["_dbc_path"], fd=cfg["bus"]["fd"])
-        self.head = self.codec.frame(self.codec.measurement_pdu)
-        self.k = 0
-
-    def on_frame(self, msg: can.Message) -> None:
-        if msg.arbitration_id == self.head.frame_id and len(msg.data) == self.head.length:
-            # the first cycle not before the latest seen (the bus shows a PDU more than once)
-            self.k = unwrap_next(self.codec.counter_of(msg), self.k - 1)
-
-    def series(self, plant_rows: list[dict], ctrl_rows: list[dict],
-               dt: float) -> dict[str, np.ndarray]:
-        from bridge.analysis.results import merge_run_logs
-        return merge_run_logs(plant_rows, ctrl_rows, dt)
-
-    def report(self, plant_stats: dict, ctrl_stats: dict) -> dict:
-        return {}  # timing_metrics already has the smc-dbc counters
 
 
 class TraceMonitor(can.Listener):
@@ -212,7 +204,6 @@ class HilRun:
             # the exact config of the run, once the bus is known: what each child is handed
             self.run_toml = write_run_files(self.cfg, self.scenario, self.interface, self.out)
             if self.monitor:  # its own process, a passive listener: `smc-hil monitor`
-                from bridge.analysis.monitor import MonitorChild
                 self.monitor_child = MonitorChild.start(self.run_toml, self.out)
                 print(f"smc-hil: hil: live monitor at {self.monitor_child.url}", file=sys.stderr)
             status = self._run_with_monitor()
@@ -243,7 +234,7 @@ class HilRun:
         try:
             self._start("controller", "bridge.hil.controller_process")
             self._wait_ready()
-            self._start("plant", PROTOCOLS[self.cfg["bus"]["protocol"]][1])
+            self._start("plant", PROTOCOLS[self.cfg["bus"]["protocol"]].plant_process)
             self.state = HilState.RUNNING
             return self._watch(monitor)
         finally:
@@ -378,7 +369,6 @@ def safe_and_serving(events: Path) -> bool:
 
 def _remove_orphan_fmus() -> None:
     """Unzipped FMUs of children that could not clean up (killed with SIGKILL)."""
-    from bridge.sim.fmu_plant import sweep_orphans
     sweep_orphans()
 
 
@@ -397,7 +387,6 @@ def collect(out: Path, cfg: dict, bus_cycles: int | None = None,
     The rows are merged by the protocol's :class:`RunView`; ``bus_cycles`` is the last plant
     cycle the monitor saw on the bus (what the progress bar showed), kept in ``timing``.
     """
-    from bridge.analysis.results import write_results
 
     view = run_view(cfg)
     series = view.series(_read_rows(out / "plant.csv"), _read_rows(out / "controller.csv"),
@@ -420,8 +409,7 @@ def collect(out: Path, cfg: dict, bus_cycles: int | None = None,
 
 
 def run_outcome(series: dict, cfg: dict, plant: dict, ctrl: dict, timing: dict, scenario=None):
-    """The run's :class:`bridge.hil.outcome.RunOutcome` from the children's stats (both protocols)."""
-    from bridge.hil.outcome import DEFAULT_MAX_MISS_FRACTION, Deadlines, judge
+    """The run's :class:`bridge.core.outcome.RunOutcome` from the children's stats (both protocols)."""
 
     if scenario is None:
         scenario = load_run_scenario(cfg)
@@ -527,7 +515,6 @@ error; 3 incomplete; 4 went safe (a [safety] limit, a watchdog, a drive fault or
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from bridge.hil.hil_config import config_index
     parser.epilog = EPILOG.format(configs=config_index())
     add_run_arguments(parser, "output folder: result.csv, metrics.json, figures/, trace, logs")
     parser.add_argument("--monitor", action="store_true",
@@ -535,8 +522,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge.sim.plant_map import check_plant
-    from smc_hil.paths import prepare_out_dir
 
     cfg, scenario = load_run(args)
     if cfg["bus"]["protocol"] == "cia402" and is_real_bus(cfg["bus"]):
@@ -571,7 +556,6 @@ def _check_bus_opens(bus_cfg: dict) -> None:
 
 def scenario_metadata(scenario) -> dict:
     """The run parameters simulate also reports: controller, conditions on V_M, duration."""
-    from controller.scenario import conditions_summary
     return {"controller": scenario.run["controller"], "family": scenario.family,
             "scenario_file": scenario.source, "duration_s": scenario.run["duration_s"],
             **conditions_summary(scenario)}

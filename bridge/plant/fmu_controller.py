@@ -1,23 +1,23 @@
 """The SmcController FMU behind the interface of the Python controllers (docs/interfaces.md,
 "Controllers"): ``measurement_names``, ``command_names``, ``initial_command()``,
 ``step(t, meas, dt)``, ``signals()``, ``hold()`` -- so the loop of ``simulate`` or the HIL
-controller process steps the C law where it would step ``controller.scenario.make_controller``.
+controller process steps the C law where it would step ``bridge.config.scenario.make_controller``.
 
 One ``step`` is one doStep(t, dt) of the FMU: the measurement sampled at t in, the command held
 over [t, t + dt) out. The FMU is loaded and initialized by the constructor (its parameters from
 :func:`fmu_src.controller_params`); ``close()`` frees it.
 
->>> from controller.scenario import load_scenario
+>>> from bridge.config.scenario import load_scenario
 >>> with FmuController(load_scenario("cartesian")) as ctl:          # doctest: +SKIP
 ...     u = ctl.step(0.0, {"q1": 0.0, "q1_dot": 0.0, "lambda": 5.0}, 1e-4)
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping
 
-from bridge.sim.fmu_plant import FmuPlant
+from bridge.plant.fmu_plant import FmuPlant
 from fmu_src.controller_map import MODEL, controller_params, controller_wiring
 
 
@@ -78,7 +78,7 @@ class FmuController:
         """Free the FMU instance."""
         self.fmu.close()
 
-    def __enter__(self) -> "FmuController":
+    def __enter__(self) -> FmuController:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -23,14 +23,20 @@ from pathlib import Path
 from typing import NamedTuple
 
 from fmpy import extract, read_model_description
-from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
-from fmpy.fmi2 import fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
+from fmpy.fmi2 import (
+    FMU2Slave,
+    fmi2CallbackAllocateMemoryTYPE,
+    fmi2CallbackFreeMemoryTYPE,
+    fmi2CallbackFunctions,
+    fmi2CallbackLoggerTYPE,
+)
 from fmpy.fmi3 import FMU3Slave, fmi3LogMessageCallback
 
+from fmu_src.build import ensure_fmu
 from smc_hil.errors import ConfigError, SmcHilError, UserError
 
 #: Every FmuPlant not yet closed (the test suite's leak check reads this).
-OPEN_PLANTS: "weakref.WeakSet[FmuPlant]" = weakref.WeakSet()
+OPEN_PLANTS: weakref.WeakSet[FmuPlant] = weakref.WeakSet()
 #: FMU instances left after a Fatal status (never freed: see FmuPlant.close).
 _ABANDONED: list = []
 
@@ -140,7 +146,6 @@ class FmuPlant:
                  fmu_path: str | Path | None = None, names: Mapping[str, str | None] | None = None,
                  logging_on: bool = False) -> None:
         if fmu_path is None:
-            from fmu_src.build import ensure_fmu
             fmu_path = ensure_fmu(model, fmi_version)
         self.model, self.fmi_version = model, fmi_version
         self.messages: list[str] = []
@@ -401,7 +406,7 @@ class FmuPlant:
             OPEN_PLANTS.discard(self)
             self._remove_unzip()
 
-    def __enter__(self) -> "FmuPlant":
+    def __enter__(self) -> FmuPlant:
         return self
 
     def __exit__(self, *exc) -> None:

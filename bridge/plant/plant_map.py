@@ -10,17 +10,21 @@ lambda, ...), so result.csv does too.
 A map is checked against the FMU's modelDescription before anything runs: the file exists and
 is an FMI 2.0/3.0 co-simulation FMU of the scenario's ``fmi_version``; each mapped variable
 exists, has the causality of its role (input, output, parameter) and a Real/Float64 type; the
-inputs' and outputs' units are the controller's (``bridge.analysis.channels``: u1, u2, lambda N; q1 m;
+inputs' and outputs' units are the controller's (``bridge.core.channels``: u1, u2, lambda N; q1 m;
 q1_dot m/s; ...), compared by name or, for another name, by its SI base units with factor 1
 and offset 0. Any mistake is one :class:`ConfigError` naming the scenario file and the key.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Mapping
 
+from bridge.core.channels import channel
+from bridge.plant.fmu_plant import FmuPlant, check_initializes
+from fmu_src.build import ensure_fmu
+from fmu_src.describe import UNITS
 from smc_hil.errors import ConfigError
 
 #: The causality each part of a [plant_fmu] map needs of its FMU variables.
@@ -30,7 +34,7 @@ REAL_TYPES = ("Real", "Float64")
 
 @dataclass(frozen=True)
 class PlantSpec:
-    """What :class:`bridge.sim.fmu_plant.FmuPlant` needs: the FMU file, its FMI version, the
+    """What :class:`bridge.plant.fmu_plant.FmuPlant` needs: the FMU file, its FMI version, the
     parameters by FMU name and the name map (``None``: the built-in FMU, its own names)."""
 
     model: str
@@ -41,7 +45,6 @@ class PlantSpec:
 
     def open(self):
         """A new, not yet initialized FmuPlant of this spec."""
-        from bridge.sim.fmu_plant import FmuPlant
         return FmuPlant(self.model, self.fmi_version, self.params, self.fmu_path, self.names,
                         logging_on=self.names is not None)
 
@@ -54,7 +57,6 @@ def plant_spec(scenario, fmu_path: str | Path | None = None) -> PlantSpec:
     version = scenario.run["fmi_version"]
     if scenario.plant_fmu is None:
         if fmu_path is None:
-            from fmu_src.build import ensure_fmu
             fmu_path = ensure_fmu(scenario.model, version)
         return PlantSpec(scenario.model, version, Path(fmu_path), scenario.fmu_params(), None)
     path = Path(fmu_path) if fmu_path is not None else scenario.plant_fmu_file()
@@ -70,7 +72,6 @@ def open_plant(scenario, fmu_path: str | Path | None = None):
 def check_plant(scenario, fmu_path: str | Path | None = None) -> None:
     """Check the map and the parameters (a throw-away instance is initialized with them: the
     FMU is the one authority on their ranges); raise ConfigError before anything is written."""
-    from bridge.sim.fmu_plant import check_initializes
     key = "plant_fmu.parameters" if scenario.plant_fmu is not None else "plant"
     check_initializes(plant_spec(scenario, fmu_path).open(), scenario.source, key)
 
@@ -85,7 +86,6 @@ def fmu_files(scenario, versions) -> dict[str, Path]:
     built if needed); a [plant_fmu] has one file, of its own version, and its map is checked."""
     if scenario.plant_fmu is not None:
         return {fmu_key(scenario): plant_spec(scenario).fmu_path}
-    from fmu_src.build import ensure_fmu
     return {f"{scenario.model}/{v}": ensure_fmu(scenario.model, v) for v in sorted(versions)}
 
 
@@ -155,7 +155,6 @@ def _variable(variables: Mapping, name: str, part: str, key: str, source: str, p
 
 def _check_unit(var, ctrl: str, units: Mapping, key: str, source: str) -> None:
     """The FMU variable's unit must be the controller's unit of ``ctrl`` (no conversion)."""
-    from bridge.analysis.channels import channel
     expected = channel(ctrl).unit
     unit = var.unit or (var.declaredType.unit if var.declaredType is not None else None)
     if unit == expected or _same_si(units.get(unit), expected):
@@ -167,7 +166,6 @@ def _check_unit(var, ctrl: str, units: Mapping, key: str, source: str) -> None:
 
 def _same_si(unit, expected: str) -> bool:
     """True if the FMU's unit definition ``unit`` is exactly the SI unit ``expected``."""
-    from fmu_src.describe import UNITS
     base = getattr(unit, "baseUnit", None)
     if base is None or expected not in UNITS:
         return False
@@ -175,3 +173,13 @@ def _same_si(unit, expected: str) -> bool:
     return (all(getattr(base, b, 0) == exponents.get(b, 0)
                 for b in ("kg", "m", "s", "A", "K", "mol", "cd", "rad"))
             and getattr(base, "factor", 1.0) == 1.0 and getattr(base, "offset", 0.0) == 0.0)
+
+
+def make_plant(scenario):
+    """The plant FMU of ``scenario`` (built-in or its [plant_fmu]), initialized (a context
+    manager)."""
+    from bridge.plant.plant_map import open_plant
+
+    plant = open_plant(scenario)
+    plant.initialize(0.0)
+    return plant

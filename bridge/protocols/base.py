@@ -1,28 +1,12 @@
 """Moved from bridge.analysis.monitor (issue 16 layout)."""
 
 from __future__ import annotations
-import argparse
-import json
-import math
-import os
-import signal
-import socket
-import struct
-import subprocess
-import sys
-import threading
-import time
-from collections import Counter, deque
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from pathlib import Path
-from typing import Iterable, Mapping
-from urllib.parse import parse_qs, urlparse
-import can
-from bridge.can import codec as cc
-from bridge.can import wire_time
-from bridge.core.cycle import CommandRing, cycle_time_s, period_s, unwrap_next
-from smc_hil.errors import UserError
 
+import math
+from collections.abc import Mapping
+
+from bridge.config.scenario import make_controller
+from bridge.core.cycle import cycle_time_s
 
 #: One row per cycle, in this order (JSON lists; null = not known).
 CYCLE_COLUMNS = ("k", "t", "q1", "q1_ref", "lambda", "lambda_ref", "u1", "u2", "s1", "s2",
@@ -35,7 +19,6 @@ class Shadow:
     the bus does not carry (s1, s2, q1_ref, lambda_ref); its commands are discarded."""
 
     def __init__(self, scenario) -> None:
-        from controller.scenario import make_controller
         self.ctrl = make_controller(scenario)
         self.names = tuple(self.ctrl.measurement_names)
         self.initial = self.ctrl.initial_command()

@@ -6,7 +6,7 @@ linked into one shared library per plant model (``fmu_src.build.ensure_loop_libr
 fmu_src/c/loop/); one ctypes call runs a whole run and fills preallocated numpy columns.
 :class:`CompiledLoop` is a :class:`bridge.sim.simulate.ClosedLoop` whose ``run`` is that call,
 so metadata, outcome and series are the Python loop's, row for row (the C law equals the
-Python laws bit for bit, tests/test_controller_fmu.py; tests/test_compiled_loop.py proves the
+Python laws bit for bit, tests/system/test_controller_fmu.py; tests/system/test_compiled_loop.py proves the
 two loops equal).
 
 What the compiled loop does not do (:func:`unsupported` names it, :func:`make_loop` then runs
@@ -14,7 +14,7 @@ the Python loop): quantization hooks (the CAN codec's), a bus channel (a sweep's
 a [safety] table, a [plant_fmu] (a foreign FMU has no C sources here), ``first_exchange =
 "zero"``, and a controller whose signals the SmcController does not output.
 
->>> from controller.scenario import load_scenario
+>>> from bridge.config.scenario import load_scenario
 >>> loop = make_loop(load_scenario("cartesian"), engine="compiled")    # doctest: +SKIP
 >>> series = loop.run()                                                 # doctest: +SKIP
 """
@@ -27,7 +27,11 @@ import time
 
 import numpy as np
 
+from bridge.plant.fmu_plant import PlantError
 from bridge.sim.simulate import ClosedLoop
+from fmu_src.build import ensure_loop_library
+from fmu_src.controller_map import WIRING, controller_params
+from fmu_src.variables import MODELS, SMC_CONTROLLER
 from smc_hil.errors import UserError
 
 #: ``simulate --engine``: the Python loop (the reference, default) or this one.
@@ -58,7 +62,7 @@ class _Spec(ctypes.Structure):
                 ("error", ctypes.c_char_p), ("error_size", ctypes.c_size_t)]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def load_library(path: str) -> ctypes.CDLL:
     """The loop library at ``path``, loaded once per process (a sweep worker keeps it warm)."""
     lib = ctypes.CDLL(path)
@@ -69,7 +73,6 @@ def load_library(path: str) -> ctypes.CDLL:
 
 def unsupported(loop: ClosedLoop) -> str | None:
     """Why ``loop`` (a configured Python loop) needs the Python engine; None: it does not."""
-    from fmu_src.controller_map import WIRING
     sc = loop.scenario
     reasons = [(loop.quantize_meas is not None or loop.quantize_cmd is not None,
                 "quantization hooks"),
@@ -111,7 +114,6 @@ class CompiledLoop(ClosedLoop):
     def run(self, progress: bool = False) -> dict[str, np.ndarray]:
         """Run the loop in one C call; return the series (``self.n`` rows valid). A side that
         refuses its parameters or a step raises PlantError with its log line."""
-        from bridge.sim.fmu_plant import PlantError
         start = time.perf_counter()
         names = ("time",) + self.outputs + self.commands + self.signals
         block = np.full((len(names), self.steps + 1), np.nan)
@@ -127,14 +129,11 @@ class CompiledLoop(ClosedLoop):
 
     def _library(self) -> ctypes.CDLL:
         if self.library is None:
-            from fmu_src.build import ensure_loop_library
             self.library = ensure_loop_library(self.scenario.model)
         return load_library(str(self.library))
 
     def _spec(self, block: np.ndarray) -> tuple[_Spec, list]:
         """The LoopSpec of this run and the ctypes arrays it points into (kept alive)."""
-        from fmu_src.controller_map import WIRING, controller_params
-        from fmu_src.variables import MODELS, SMC_CONTROLLER
         sc = self.scenario
         pvr, cvr = MODELS[sc.model].by_name(), SMC_CONTROLLER.by_name()
         meas, cmds, sigs = WIRING[sc.family]

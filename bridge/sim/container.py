@@ -53,8 +53,7 @@ def configuration(system: System):
     """FMPy's container ``Configuration`` of ``system`` (nested FMUs, wiring, variables)."""
     from fmpy import read_model_description
     from fmpy.container_fmu.config import Component, Configuration, Connection
-    from fmpy.model_description import (CoSimulation, DefaultExperiment, ModelDescription,
-                                        ModelVariable, Unknown)
+    from fmpy.model_description import CoSimulation, DefaultExperiment, ModelDescription, ModelVariable, Unknown
     comps, nested, units = {}, {}, {}
     for c in system.components:
         md = read_model_description(str(c.fmu), validate=False)

@@ -10,7 +10,7 @@ For each model and FMI version it writes::
 
 The inputs and the experiment come from ``hil_configs/export-fmus.toml``. The reference is
 produced by running the exported FMU itself with ``fmpy.simulate_fmu``; the tests check it
-against an independent stepping loop (``bridge.sim.fmu_plant.FmuPlant``) and a re-simulation
+against an independent stepping loop (``bridge.plant.fmu_plant.FmuPlant``) and a re-simulation
 from the written ``_in.csv``.
 """
 
@@ -23,11 +23,14 @@ import tempfile
 from importlib.metadata import version as package_version
 from pathlib import Path
 
+from bridge.config.scenario import load_scenario
+from fmu_src import build_windows
 from fmu_src.build import build_fmu
 from fmu_src.variables import ALL_MODELS, FMI_VERSIONS
 from smc_hil import CONFIG_DIR
 from smc_hil.config import Field, check, load_toml
 from smc_hil.errors import ConfigError
+from smc_hil.paths import prepare_out_dir
 
 DEFAULT_CONFIG = CONFIG_DIR / "export-fmus.toml"
 TOOL = "smc-hil"
@@ -114,7 +117,6 @@ def model_dir(out: Path, model: str, fmi_version: str) -> Path:
 
 def export_model(out: Path, model: str, fmi_version: str, cfg: dict, build_dir: Path) -> Path:
     """Build one FMU and write its cross-check folder; return the folder."""
-    from fmu_src import build_windows
 
     fmu = build_fmu(model, fmi_version, build_dir)
     build_windows.add_windows_binaries(fmu, model, fmi_version)  # no-op without mingw-w64
@@ -140,7 +142,6 @@ def export_container(out: Path, cfg: dict) -> Path:
     FMU; no ``_in.csv``: it has no inputs); return its folder."""
     from bridge.sim.container import CONTAINER_FMI, run_fmpy, write_container
     from bridge.sim.ssp import system_of
-    from controller.scenario import load_scenario
     exp = cfg["experiment"]
     length = exp["stop_time_s"] - exp["start_time_s"]
     scenario = load_scenario(CONTAINER_SCENARIO, [f"scenario.rate_hz={1.0 / exp['step_size_s']!r}",
@@ -190,7 +191,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from smc_hil.paths import prepare_out_dir
     for folder in export_all(prepare_out_dir(args.out), args.config):
         print(folder)
     return 0

@@ -27,7 +27,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from typing import Callable, Mapping
+from collections.abc import Callable, Mapping
 
 import numpy as np
 
@@ -62,7 +62,7 @@ class ClosedLoop:
 
     Parameters
     ----------
-    scenario : controller.scenario.Scenario (rate, duration and FMI version are read from it).
+    scenario : bridge.config.scenario.Scenario (rate, duration and FMI version are read from it).
     kind : controller kind (``None``: the scenario's default).
     quantize_meas, quantize_cmd : optional hooks applied to the measurement dict handed to the
         controller and to the command dict before it reaches the plant.
@@ -83,7 +83,7 @@ class ClosedLoop:
     def __init__(self, scenario, kind: str | None = None, quantize_meas: Hook | None = None,
                  quantize_cmd: Hook | None = None, channel=None, fmu_path=None,
                  coupling: str = "sequential", first_exchange: str = "outputs") -> None:
-        from controller.scenario import make_controller
+        from bridge.config.scenario import make_controller
         if coupling not in COUPLINGS:
             raise UserError(f"coupling: {coupling!r} is not allowed (allowed: {', '.join(COUPLINGS)})")
         if first_exchange not in FIRST_EXCHANGES or (first_exchange == "zero" and coupling != "parallel"):
@@ -109,13 +109,13 @@ class ClosedLoop:
                        for name in ("time",) + self.outputs + self.commands + self.signals}
         self.n = 0
         self.wall_time_s = 0.0
-        from bridge.hil.safety import SafetyMonitor
+        from bridge.core.safety import SafetyMonitor
         self.safety = SafetyMonitor(scenario.data.get("safety"), self.dt)
         self.safety_stop: dict | None = None  # {"k", "t_s", "reason"} where [safety] ended the run
 
     def run(self, progress: bool = False) -> dict[str, np.ndarray]:
         """Run the loop; return the series (also on ``self.series``; ``self.n`` rows valid)."""
-        from bridge.sim.plant_map import open_plant
+        from bridge.plant.plant_map import open_plant
         start = time.perf_counter()
         with open_plant(self.scenario, self.fmu_path) as plant, \
                 _progress(self.steps, progress) as bar:
@@ -148,7 +148,7 @@ class ClosedLoop:
             if qm is not None:
                 meas = qm(meas)
             if ch is not None:
-                cmd = ch.exchange(k, meas, lambda m: ctl.step(t, m, dt))
+                cmd = ch.exchange(k, meas, lambda m: ctl.step(t, m, dt))  # noqa: B023 (called now)
             else:
                 cmd = ctl.step(t, meas, dt)
             if qc is not None:
@@ -183,8 +183,8 @@ class ClosedLoop:
         return reason is not None
 
     def outcome(self):
-        """The run's :class:`bridge.hil.outcome.RunOutcome` (went safe, incomplete, converged)."""
-        from bridge.hil.outcome import judge
+        """The run's :class:`bridge.core.outcome.RunOutcome` (went safe, incomplete, converged)."""
+        from bridge.core.outcome import judge
         stop = self.safety_stop
         safe = [f"at t = {stop['t_s']:.6g} s (cycle {stop['k']}): {stop['reason']}"] if stop else []
         short = [f"{self.n} of {self.steps + 1} samples"] if self.n < self.steps + 1 else []
@@ -196,8 +196,7 @@ class ClosedLoop:
 
     def metadata(self) -> dict:
         """Run parameters for metrics.json."""
-        from controller.scenario import conditions_summary
-        from controller.linear import linear_summary
+        from bridge.config.scenario import conditions_summary, linear_summary
         sc = self.scenario
         meta = {"scenario": sc.name, "scenario_file": sc.source, "family": sc.family,
                 "description": sc.run["description"], "controller": self.kind,
@@ -320,9 +319,9 @@ def _overrides(args: argparse.Namespace) -> list:
 
 def run(args: argparse.Namespace) -> int:
     """Validate everything, then run and write DIR/result.csv, metrics.json, figures/."""
-    from bridge.sim.plant_map import check_plant
     from bridge.analysis.results import write_results
-    from controller.scenario import CONTROLLER_KINDS, load_scenario
+    from bridge.config.scenario import CONTROLLER_KINDS, load_scenario
+    from bridge.plant.plant_map import check_plant
     scenario = load_scenario(args.scenario, _overrides(args))
     kind = args.controller or scenario.run["controller"]
     if kind not in CONTROLLER_KINDS:

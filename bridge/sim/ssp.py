@@ -11,7 +11,8 @@ connected FMUs with parameter sets. The archive written here::
 
 Each component binds its own parameter set (names relative to the component, as libcosim
 reads them). The DefaultExperiment carries start and stop time and, as an OSP annotation, the
-fixed communication step (SSP 1.0 has no element for it; libcosim reads this one). The XML uses the literal ``ssd:``/``ssc:``/``ssv:`` prefixes
+fixed communication step (SSP 1.0 has no element for it; libcosim reads this one). The XML uses the
+literal ``ssd:``/``ssc:``/``ssv:`` prefixes
 (libcosim's parser looks elements up by prefixed name) and is validated against the SSP 1.0
 schemas FMPy ships (``fmpy/ssp/schema``) before it is written.
 
@@ -40,6 +41,11 @@ import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from bridge.config.scenario import CONTROLLER_KINDS, load_scenario, make_controller
+from fmu_src import controller_params
+from fmu_src.build import ensure_fmu
+from fmu_src.controller_map import controller_wiring
+from fmu_src.variables import ALL_MODELS, CONTROLLER_ENUMS
 from smc_hil.errors import ConfigError, UserError
 
 NS = {"ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
@@ -77,7 +83,6 @@ def wiring(family: str) -> tuple[tuple[str, str, str, str], ...]:
     on u2 directly, before it sets the next command -- lambda(t_k) under the command that
     acted over [t_k-1, t_k), as simulate measures it.
     """
-    from fmu_src.controller_map import controller_wiring
     meas, commands, _ = controller_wiring(family)
     source_of = {cmd: out for out, cmd in commands.items()}
     wires = [(PLANT, m, CONTROLLER, fmu_in) for m, fmu_in in meas.items() if m not in source_of]
@@ -130,7 +135,6 @@ class System:
 
 def system_of(scenario, kind: str | None = None, fmi_version: str = "2.0") -> System:
     """The closed loop of ``scenario`` with the controller ``kind`` as a :class:`System`."""
-    from fmu_src.build import ensure_fmu
     if scenario.plant_fmu is not None:
         raise UserError(f"{scenario.source}: [plant_fmu]: export-ssp packs the built-in plant "
                         "FMUs only (allowed: a scenario with a [plant] table)")
@@ -138,7 +142,6 @@ def system_of(scenario, kind: str | None = None, fmi_version: str = "2.0") -> Sy
     plant = Component(PLANT, ensure_fmu(scenario.model, fmi_version), scenario.fmu_params())
     ctl = Component(CONTROLLER, ensure_fmu(CONTROLLER_MODEL, fmi_version),
                     controller_parameters(scenario, kind))
-    from controller.scenario import make_controller
     rate = scenario.run["rate_hz"]
     u0 = make_controller(scenario, kind).initial_command()
     return System(scenario.name, scenario.family, (plant, ctl), wiring(scenario.family),
@@ -148,7 +151,6 @@ def system_of(scenario, kind: str | None = None, fmi_version: str = "2.0") -> Sy
 def controller_parameters(scenario, kind: str) -> dict[str, float]:
     """The controller FMU's parameters for ``scenario`` and ``kind`` (the controller FMU's own
     mapping, one place: ``fmu_src.controller_map``)."""
-    from fmu_src import controller_params
     return dict(controller_params(scenario, kind))
 
 
@@ -284,8 +286,8 @@ def write_ssp(system: System, out: str | Path) -> Path:
 
 
 def _schema(xsd: str):
-    from lxml import etree
     import fmpy.ssp
+    from lxml import etree
     return etree.XMLSchema(file=str(Path(fmpy.ssp.__file__).parent / "schema" / xsd))
 
 
@@ -439,7 +441,6 @@ def _check_complete(params: dict, md, where: str) -> None:
 
 
 def _controller_family(params: dict) -> str:
-    from fmu_src.variables import CONTROLLER_ENUMS
     by_value = {v: k for k, v in CONTROLLER_ENUMS["family"].items()}
     return by_value.get(params.get("family"), "robot")
 
@@ -450,9 +451,6 @@ def required_parameters(md, params: dict) -> list[str]:
     if md.coSimulation.modelIdentifier != CONTROLLER_MODEL:
         return [v.name for v in md.modelVariables
                 if v.causality == "parameter" and v.name not in OPTIONAL_PARAMETERS]
-    from controller.scenario import load_scenario
-    from fmu_src import controller_params
-    from fmu_src.variables import CONTROLLER_ENUMS
     kinds = {v: k for k, v in CONTROLLER_ENUMS["controller_kind"].items()}
     family = _controller_family(params)
     base = controller_params(load_scenario(_FAMILY_SCENARIO[family]),
@@ -496,7 +494,6 @@ def _required_inputs(md, params: dict) -> tuple[str, ...]:
     """Inputs that must be driven: the plant's all, the controller's those of its family."""
     if md.coSimulation.modelIdentifier != CONTROLLER_MODEL:
         return tuple(v.name for v in md.modelVariables if v.causality == "input")
-    from fmu_src.controller_map import controller_wiring
     return tuple(controller_wiring(_controller_family(params))[0].values())
 
 
@@ -533,9 +530,7 @@ def check_ssv_file(path: str | Path) -> dict[str, float]:
     path = Path(path)
     model = path.stem.rpartition(".")[2]
     md = None
-    from fmu_src.variables import ALL_MODELS
     if model in ALL_MODELS:
-        from fmu_src.build import ensure_fmu
         md = _md(ensure_fmu(model, "2.0"))
     return read_ssv(path.read_bytes(), str(path), md)
 
@@ -662,7 +657,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _scenario(args: argparse.Namespace):
-    from controller.scenario import CONTROLLER_KINDS, load_scenario
     items: list = list(args.set)
     for flag, key, value in (("--rate", "scenario.rate_hz", args.rate),
                              ("--duration", "scenario.duration_s", args.duration)):

@@ -1,7 +1,7 @@
 """The README figure of "The closed loop in other tools": a scenario's SSP run in libcosim and
 FMPy beside ``simulate --coupling parallel`` and the default sequential loop.
 
-    .venv/bin/python -m bridge.analysis.ssp_figure docs/img/ssp_closed_loop.png [--scenario cartesian] [--rate 1000]
+    .venv/bin/python -m bridge.sim.ssp_figure docs/img/ssp_closed_loop.png [--scenario cartesian] [--rate 1000]
 """
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ import numpy as np
 def runs(scenario_name: str, rate: float) -> dict[str, dict]:
     """Series in simulate's layout: libcosim, FMPy (SSP), simulate parallel (both starts) and
     sequential."""
+    from bridge.config.scenario import load_scenario
     from bridge.sim import ssp
     from bridge.sim.simulate import ClosedLoop
-    from controller.scenario import load_scenario
     sc = load_scenario(scenario_name, [f"scenario.rate_hz={rate}"])
     with tempfile.TemporaryDirectory(prefix="smc_fig_") as tmp:
         path = ssp.write_ssp(ssp.system_of(sc), Path(tmp) / "loop.ssp")

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from bridge.sweep.spec import load_spec
+
 EPILOG = """\
 specs (hil_configs/sweeps/*.toml; the format is in bridge/sweep/spec.py):
   smoke.toml           12 short runs: 3 controllers x 4 rates (under a minute)
@@ -51,7 +53,6 @@ def _positive(text: str) -> int:
 def run(args: argparse.Namespace) -> int:
     """Check the spec (exit 2 on a mistake, nothing started), run, write the default maps."""
     from bridge.sweep.engine import run_sweep
-    from bridge.sweep.spec import load_spec
     spec = load_spec(args.spec)
     summary = run_sweep(spec, args.out, args.scheduler, args.workers, args.resume,
                         progress=not args.no_progress)

@@ -27,15 +27,19 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
 
-from smc_hil.errors import UserError
-
+from bridge.config.scenario import load_scenario
+from bridge.plant.plant_map import fmu_files
 from bridge.sweep.runner import Payload, Task, identity, run_batch
-from bridge.sweep.spec import Spec
+from bridge.sweep.spec import ENGINE_DEFAULTS, Spec
+from fmu_src.build import ensure_loop_library
+from smc_hil.config import load_toml
+from smc_hil.errors import UserError
+from smc_hil.paths import prepare_out_dir
 
 RESULTS = "results"
 META = "sweep.json"
@@ -143,7 +147,6 @@ class PartWriter:
 
 def _prepare(spec: Spec, out: Path, resume: bool) -> set[int]:
     """Check DIR against the spec; write sweep.json and spec.toml; return run_ids present."""
-    from smc_hil.paths import prepare_out_dir
     meta_path = out / META
     if meta_path.is_file():
         meta = json.loads(meta_path.read_text())
@@ -176,8 +179,6 @@ def tasks_of(spec: Spec, skip: set[int]) -> list[Task]:
 
 def payload_of(spec: Spec) -> Payload:
     """Base scenario text and every FMU the runs need (each FMI version an axis may pick)."""
-    from controller.scenario import load_scenario
-    from bridge.sim.plant_map import fmu_files
     base = load_scenario(spec.scenario)
     versions = {base.run["fmi_version"], spec.fixed.get("scenario.fmi_version", base.run["fmi_version"])}
     for axis in spec.axes:
@@ -187,7 +188,6 @@ def payload_of(spec: Spec) -> Payload:
     path = Path(base.source)
     loop, libraries = spec.engine["loop"], {}
     if loop == "compiled" and base.plant_fmu is None:   # a [plant_fmu] runs the Python loop
-        from fmu_src.build import ensure_loop_library
         libraries[base.model] = ensure_loop_library(base.model).read_bytes()
     return Payload(path.stem, path.read_text(), fmus, loop, libraries)
 
@@ -209,7 +209,6 @@ def _step_cost(eng: dict, task: Task) -> float:
 def batches(spec: Spec, tasks: list[Task], workers: int) -> list[list[Task]]:
     """Consecutive runs grouped so that a task's overhead stays below ``max_overhead`` of its
     run time, yet every worker gets ``min_tasks_per_worker`` tasks."""
-    from controller.scenario import load_scenario
     eng = spec.engine
     if "runs_per_task" in eng:
         n = eng["runs_per_task"]
@@ -294,8 +293,6 @@ def open_client(scheduler: str | None, workers: int | None) -> Iterator:
 
 def local_dask_config() -> dict:
     """The [dask] table of hil_configs/sweeps/engine.toml (dask.config keys -> values)."""
-    from smc_hil.config import load_toml
-    from bridge.sweep.spec import ENGINE_DEFAULTS
     table = load_toml(ENGINE_DEFAULTS).get("dask", {})
     for key, value in table.items():
         if not key.startswith("distributed.") or isinstance(value, (dict, list)):
@@ -373,7 +370,7 @@ def _drive(client, spec: Spec, payload: Payload, todo: list[Task], out: Path, su
         parts.flush()        # also when interrupted: every row received is on disk
 
 
-def _collect(pending: dict, submit, payload: Payload, parts: "PartWriter", summary: Summary,
+def _collect(pending: dict, submit, payload: Payload, parts: PartWriter, summary: Summary,
              bar, client, on_batch) -> None:
     from dask.distributed import as_completed
     from distributed.scheduler import KilledWorker

@@ -25,7 +25,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (backend first)
 import numpy as np  # noqa: E402
 
-from bridge.analysis.channels import QUANTITIES, label  # noqa: E402  (names and units: one table)
+from bridge.core.channels import QUANTITIES, label  # noqa: E402  (names and units: one table)
 from smc_hil.errors import UserError  # noqa: E402
 
 RATE_KEY = "scenario.rate_hz"

@@ -14,27 +14,28 @@ fails (FMU error, divergence, any exception) is a row whose ``error`` holds the 
 from __future__ import annotations
 
 import atexit
+import functools
 import hashlib
 import os
 import shutil
 import socket
 import tempfile
 import time
-import functools
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 from fmpy import extract
 
-from bridge.can.fault_channel import FaultChannel, Faults
-from bridge.sim.plant_map import fmu_key
 from bridge.analysis.results import SETTLE_S, compute_metrics
+from bridge.can.fault_channel import FaultChannel, Faults
+from bridge.config.scenario import load_scenario
+from bridge.plant.plant_map import fmu_key
 from bridge.sim.compiled_loop import make_loop
 from bridge.sim.simulate import ClosedLoop
 from bridge.sweep.spec import Run
-from controller.scenario import load_scenario
 
 #: metrics.json entries that describe the base files, the same in every row.
 NOT_FIGURES = ("scenario_file", "description")
@@ -43,7 +44,7 @@ NOT_FIGURES = ("scenario_file", "description")
 @dataclass(frozen=True)
 class Payload:
     """What every worker needs besides the code: base scenario (name, TOML text) and FMUs
-    (``bridge.sim.plant_map.fmu_key`` ``"Model/fmi_version"`` -> bytes of the .fmu: built-in or
+    (``bridge.plant.plant_map.fmu_key`` ``"Model/fmi_version"`` -> bytes of the .fmu: built-in or
     the scenario's [plant_fmu] file)."""
 
     scenario_name: str

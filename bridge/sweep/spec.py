@@ -37,12 +37,15 @@ import itertools
 import json
 import math
 import zlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
+from bridge.config.hil_config import SCHEMA as HIL
+from bridge.config.scenario import CONTROLLER_KINDS, load_scenario
 from smc_hil import CONFIG_DIR
 from smc_hil.config import Field, check, check_value, load_toml, lookup_field
 from smc_hil.errors import ConfigError
@@ -94,7 +97,6 @@ TOP = ("sweep", "fixed", "axes", "criteria", "faults", "engine")
 
 def fault_schema() -> dict[str, Field]:
     """The [faults] table: fault probabilities and the watchdogs of the HIL config's schema."""
-    from bridge.hil.hil_config import SCHEMA as HIL
     prob = dict(lo=0.0, hi=1.0, hi_open=True)
     return {
         "loss_probability": Field(float, **prob, doc="each frame is lost"),
@@ -217,7 +219,6 @@ def set_item(key: str, value: Any) -> str:
 def load_spec(path: str | Path) -> Spec:
     """Read and check a sweep spec; any mistake is one :class:`ConfigError` (file, key, value,
     what is allowed), raised before anything runs."""
-    from controller.scenario import CONTROLLER_KINDS, load_scenario
     source = str(path)
     raw = load_toml(path)
     _no_unknown(raw, TOP, source, "")

@@ -6,9 +6,9 @@ MassOnLine test double (the reactions, not the physics, are under test here)."""
 from __future__ import annotations
 
 import pytest
-
-from bridge.cia402 import state402 as sm
 from cia402_helpers import hil_cfg, master_and_cell, run_link
+
+from bridge.protocols.cia402 import state402 as sm
 
 FAULT_AT = ["cia402.sim.fault_axis=\"x\"", "cia402.sim.fault_at_s=0.1"]
 
@@ -84,7 +84,7 @@ def test_drive_applies_abort_connection_option_when_rpdos_stop(monkeypatch):
     cfg = hil_cfg(["cia402.sim.rpdo_timeout_syncs=5", "cia402.abort_connection_option=3"])
     silent_after = 50
     # The master keeps sending SYNC but no RPDO: the drive sees a lost connection (0x6007 = 3).
-    from bridge.cia402.link import Cia402PlantLink
+    from bridge.protocols.cia402.link import Cia402PlantLink
     original = Cia402PlantLink.send_command
 
     def send_until(self, k, cmd):
@@ -143,7 +143,7 @@ def test_quick_stop_torque_is_a_ramp_that_stops_at_zero():
 
 
 def _axis_forces(cfg, plant):
-    from bridge.cia402.scaling import Allocation
+    from bridge.protocols.cia402.scaling import Allocation
     alloc = Allocation(cfg["cia402"]["allocation"]["gamma"])
     return [alloc.forces(inputs["u1"], inputs["u2"]) for _, inputs in plant.steps]
 
@@ -206,7 +206,7 @@ def test_drives_react_to_a_lost_master_heartbeat_as_0x6007_says(option, state):
         # never early (the report rounds to ms, so 0.300 is a silence just above 300 ms); late
         # only by the 5 ms poll plus scheduling, which a loaded shared machine stretches
         assert all(0.3 <= s < 0.3 + 2.0 for s in silent), silent
-        assert "0x6007 = %d, OPERATION ENABLED -> %s" % (option, state) in cell.reactions[0]
+        assert f"0x6007 = {option:d}, OPERATION ENABLED -> {state}" in cell.reactions[0]
         if option == 1:
             assert cell.drives["x"].get(0x603F) == 0x8130  # EMCY: heartbeat error
 

@@ -10,9 +10,9 @@ import textwrap
 
 import numpy as np
 import pytest
-
-from bridge.sim.fmu_plant import FmuPlant, PlantError
 from fixtures_fmu import INPUTS, MODELS, VERSIONS, RawFmu
+
+from bridge.plant.fmu_plant import FmuPlant, PlantError
 from fmu_src.variables import MODELS as TABLE
 
 ERROR = 3
@@ -63,7 +63,7 @@ def test_any_positive_step_and_no_grid_drift(version):
         b.initialize(0.3)
         for k in range(1000):
             ya = a.step(0.3 + k * 1e-3, 1e-3, {"u": 0.2})
-        t, rng = 0.3, np.random.default_rng(1)
+        rng = np.random.default_rng(1)
         edges = np.sort(np.concatenate([[0.3, 1.3], 0.3 + rng.uniform(0, 1, 57)]))
         for t0, t1 in zip(edges[:-1], edges[1:]):
             if t1 > t0:
@@ -132,7 +132,8 @@ BAD_PARAMS = {
 
 
 @BOTH
-@pytest.mark.parametrize("model,name,value", [(m, n, v) for m, l in BAD_PARAMS.items() for n, v in l])
+@pytest.mark.parametrize("model,name,value",
+                         [(m, n, v) for m, pairs in BAD_PARAMS.items() for n, v in pairs])
 def test_out_of_range_parameter_rejected_at_initialization(model, name, value, version):
     plant = FmuPlant(model, version, {name: value})
     try:

@@ -12,18 +12,18 @@ import zipfile
 from pathlib import Path
 
 import pytest
-
-from bridge.sim.fmu_plant import FmuPlant, PlantError, sweep_orphans, unzip_prefix
 from fixtures_fmu import unzip_dirs
 
-REPO = Path(__file__).resolve().parents[1]
+from bridge.plant.fmu_plant import FmuPlant, PlantError, sweep_orphans, unzip_prefix
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 def run_child(code: str) -> subprocess.Popen:
     """A Python child that builds a plant, prints its unzip dir, then runs ``code``."""
     script = textwrap.dedent("""
         import sys
-        from bridge.sim.fmu_plant import FmuPlant
+        from bridge.plant.fmu_plant import FmuPlant
         plant = FmuPlant("FrictionDrive1D", "2.0")
         plant.initialize()
         print(plant._unzip, flush=True)

@@ -4,10 +4,10 @@ in between), and the ModelStructure dependencies declare exactly which outputs d
 from __future__ import annotations
 
 import pytest
+from fixtures_fmu import MODELS, VERSIONS, RawFmu
 from fmpy import read_model_description
 
-from bridge.sim.fmu_plant import FmuPlant
-from fixtures_fmu import MODELS, VERSIONS, RawFmu
+from bridge.plant.fmu_plant import FmuPlant
 
 CASES = [(m, v) for m in MODELS for v in VERSIONS]
 H_S = 1e-3          # communication step of the warm-up [s]

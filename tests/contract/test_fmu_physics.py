@@ -6,11 +6,11 @@ import math
 
 import numpy as np
 import pytest
-from scipy.optimize import brentq
-
-from bridge.sim.fmu_plant import FmuPlant
 from fixtures_fmu import VERSIONS
 from reference_models import Robot, drive_switch, robot_kkt, robot_slip, robot_switch, simulate_switch
+from scipy.optimize import brentq
+
+from bridge.plant.fmu_plant import FmuPlant
 
 H = 1e-3   # communication step [s]
 
@@ -22,7 +22,8 @@ def run(plant: FmuPlant, inputs, n: int, h: float = H) -> list[dict]:
 
 @pytest.mark.parametrize("sigma", [1, -1])
 @pytest.mark.parametrize("case", [
-    Robot(), Robot(m1=1.0, m2=1.0), Robot(mu_s=0.3, v_s=0.05, b=0.4), Robot(gamma=-0.7, m1=0.5, m2=3.0, mu=0.3, mu_s=0.3),
+    Robot(), Robot(m1=1.0, m2=1.0), Robot(mu_s=0.3, v_s=0.05, b=0.4),
+    Robot(gamma=-0.7, m1=0.5, m2=3.0, mu=0.3, mu_s=0.3),
 ])
 def test_reduced_model_equals_cartesian_kkt(case, sigma):
     """The reduction (14) used as reference agrees with the Cartesian equations (tolerance 1e-12)."""

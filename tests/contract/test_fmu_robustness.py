@@ -17,19 +17,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fixtures_fmu import MODELS, VERSIONS
 from fmpy import extract, read_model_description
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from reference_models import Robot, robot_slip
 from scipy.integrate import solve_ivp
 
-from bridge.sim.fmu_plant import FmuPlant, PlantError
-from fixtures_fmu import MODELS, VERSIONS
+from bridge.plant.fmu_plant import FmuPlant, PlantError
 from fmu_src.build import PLATFORM_DIR
 from fmu_src.variables import MODELS as TABLE
-from reference_models import Robot, robot_slip
 
 OK, DISCARD, ERROR = 0, 2, 3
-CHILD = Path(__file__).with_name("fmi_child.py")
+CHILD = (Path(__file__).parents[1] / "fmi_child.py")
 CASE_TIMEOUT_S = 30.0     # a hang of the FMU fails the case, not the run
 STATE_HEADER, STATE_V = 10, 7   # cosim.c layout: header doubles, index of the velocity
 HUGE = 1.7976931348623157e308

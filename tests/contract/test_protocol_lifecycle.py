@@ -15,11 +15,10 @@ import pytest
 
 from bridge.can import codec as cc
 from bridge.can.transport import open_transport
+from bridge.config.hil_config import load_hil_config, scenario_overrides
+from bridge.config.scenario import load_scenario, make_controller
 from bridge.hil.controller_process import ControllerLoop
-from bridge.hil.hil_config import load_hil_config
-from bridge.hil.plant_link import READY_REPEAT_S, DbcPlantLink
-from controller.scenario import load_scenario, make_controller
-from bridge.hil.hil_config import scenario_overrides
+from bridge.protocols.smc_dbc.link import READY_REPEAT_S, DbcPlantLink
 from smc_hil import exit_codes
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")
@@ -170,7 +169,8 @@ def test_the_controller_stops_after_the_last_sample(pair, tmp_path):
 # -- the plant side ----------------------------------------------------------------------------
 def test_the_plant_publishes_nothing_before_ready_and_ends_incomplete_without_it(
         tmp_path, virtual_bus_cfg):
-    from bridge.hil.plant_process import PlantLoop, make_plant
+    from bridge.plant.plant_map import make_plant
+    from bridge.protocols.smc_dbc.plant_process import PlantLoop
 
     cfg = _cfg(virtual_bus_cfg["channel"], "timing.ready_timeout_s=0.3")
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
@@ -195,7 +195,7 @@ def test_the_realtime_plant_swaps_in_the_genuine_command_after_a_replayed_copy(
     """A command replayed from one wrap (256 cycles) back arrives before the genuine one of the
     same counter: while it is still pending the genuine one takes its place (masquerade
     counted), so the boundary applies the genuine values."""
-    from bridge.hil.plant_process import PlantLoop, PlantState
+    from bridge.protocols.smc_dbc.plant_process import PlantLoop, PlantState
 
     cfg = _cfg(virtual_bus_cfg["channel"], "timing.mode=realtime",
                "timing.command_max_age_cycles=2")

@@ -24,7 +24,7 @@ from smc_hil.acceptance_cli import to_suite_properties
 
 pytest_plugins = ["pytester"]
 
-XSD = Path(__file__).parent / "data" / "jenkins-junit.xsd"
+XSD = Path(__file__).parents[1] / "data" / "jenkins-junit.xsd"
 
 #: An inner suite on simulate runs: passing criteria, failing ones, a user error, the cache.
 SIM_SUITE = '''

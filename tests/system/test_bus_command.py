@@ -15,7 +15,7 @@ import pytest
 
 from bridge.can import codec as cc
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 SMC = [sys.executable, "-m", "smc_hil.cli"]
 
 

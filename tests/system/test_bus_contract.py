@@ -1,7 +1,7 @@
 """python-can's bus contract, one suite subclassed for every transport (issue 21 item 2): each
 is a ``can.BusABC`` that sends and receives classic, FD and extended frames in order, applies
 ``can_filters``, keeps its own frames to itself, times out with None, and carries python-can's
-Notifier, listeners and Logger unchanged. vcan runs in tests/test_transport.py inside the VM."""
+Notifier, listeners and Logger unchanged. vcan runs in tests/system/test_transport.py inside the VM."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import itertools
 import can
 import pytest
 
-from bridge.can.bus_faults import FaultPlan, FaultyTransport, PDU_KINDS
+from bridge.can.bus_faults import PDU_KINDS, FaultPlan, FaultyTransport
 from bridge.can.transport import EmbeddedServer, Transport, open_transport
 from bridge.can.unix_bus import INTERFACE, UnixDatagramBus
 

@@ -13,15 +13,15 @@ from collections import Counter
 
 import numpy as np
 import pytest
+from fixtures_bridge import run_loops_in_process
 
 from bridge.can import codec as cc
 from bridge.can.bus_faults import PDU_KINDS, FaultPlan, FaultyTransport, flip_bits, pdu_ids_of
-from bridge.hil.run import timing_metrics
-from bridge.hil.hil_config import load_hil_config
-from bridge.hil.plant_link import DbcPlantLink
-from bridge.hil.plant_process import PlantLoop
 from bridge.can.transport import open_transport
-from fixtures_bridge import run_loops_in_process
+from bridge.config.hil_config import load_hil_config
+from bridge.hil.run import timing_metrics
+from bridge.protocols.smc_dbc.link import DbcPlantLink
+from bridge.protocols.smc_dbc.plant_process import PlantLoop
 from smc_hil.errors import ConfigError
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")

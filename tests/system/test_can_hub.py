@@ -13,16 +13,27 @@ import threading
 import time
 
 import can
+import can_hub_helpers
 import pytest
+from can_hub_helpers import (
+    BINARY,
+    TEXT,
+    WAIT_S,
+    RawClient,
+    binary_can,
+    bus_cfg,
+    exchange,
+    masked,
+    open_transport,
+    remote_bus,
+    running_hub,
+)
 from can_remote.protocol import RemoteError
 from can_remote.websocket import get_accept_key
 
 from bridge.can.can_hub import INVALID_DATA, POLICY, TOO_BIG, Hub, main
-from bridge.hil.hil_config import load_hil_config
 from bridge.can.transport import EmbeddedServer, TransportOpenError, embedded_url, free_port
-import can_hub_helpers
-from can_hub_helpers import (BINARY, TEXT, WAIT_S, RawClient, binary_can, bus_cfg, exchange,
-                             masked, open_transport, remote_bus, running_hub)
+from bridge.config.hil_config import load_hil_config
 from smc_hil.errors import ConfigError
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")

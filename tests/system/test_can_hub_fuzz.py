@@ -10,10 +10,9 @@ import struct
 
 import can
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
-
-from can_hub_helpers import (WAIT_S, RawClient, binary_can, bus_cfg, masked, open_transport,
-                             running_hub)
+from can_hub_helpers import WAIT_S, RawClient, binary_can, bus_cfg, masked, open_transport, running_hub
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")
 

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import can
 import pytest
+from can_hub_helpers import WAIT_S, RawClient, remote_bus
 from can_remote.protocol import RemoteError
 
 from bridge.can.can_hub import CHANNEL_INFO
 from bridge.can.transport import EmbeddedServer
-from can_hub_helpers import WAIT_S, RawClient, remote_bus
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")
 

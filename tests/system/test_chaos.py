@@ -31,7 +31,7 @@ import pytest
 
 from bridge.can import codec as cc
 from bridge.can.e2e import COUNTER_MOD
-from bridge.sim.fmu_plant import unzip_prefix
+from bridge.plant.fmu_plant import unzip_prefix
 from smc_hil import CONFIG_DIR, REPO_ROOT, exit_codes
 
 SEED = 13

@@ -7,9 +7,9 @@ import sys
 from pathlib import Path
 
 import pytest
-
-from bridge.hil.hil_config import load_hil_config
 from cia402_helpers import ROOT, SIM_CONFIG
+
+from bridge.config.hil_config import load_hil_config
 from smc_hil.errors import ConfigError
 
 TEXT = SIM_CONFIG.read_text()
@@ -127,8 +127,9 @@ def test_check_config_exits_2_with_one_line(tmp_path):
 
 def test_relative_eds_is_resolved_from_the_config_folder(tmp_path, monkeypatch):
     import canopen
-    from bridge.cia402 import od
     from cia402_helpers import run_link
+
+    from bridge.protocols.cia402 import od
     rig = tmp_path / "rig"
     (rig / "drives").mkdir(parents=True)
     canopen.export_od(od.drive_od(1), str(rig / "drives" / "x.eds"), doc_type="eds")
@@ -144,7 +145,7 @@ def test_relative_eds_is_resolved_from_the_config_folder(tmp_path, monkeypatch):
 
 
 def test_missing_eds_is_a_one_line_user_error(tmp_path):
-    from bridge.cia402.link import Cia402PlantLink
+    from bridge.protocols.cia402.link import Cia402PlantLink
     from smc_hil.errors import UserError
     path = variant(tmp_path, ("[cia402.drives.x]\nnode_id = 1\n", '[cia402.drives.x]\nnode_id = 1\neds = "nope.eds"\n'))
     cfg = load_hil_config(path, ["bus.transport=virtual", "bus.channel=eds-missing"])

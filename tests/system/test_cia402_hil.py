@@ -9,7 +9,6 @@ import sys
 
 import can
 import pytest
-
 from cia402_helpers import SIM_CONFIG, hil_cfg, run_link
 
 DURATION_S = 1.5
@@ -78,7 +77,7 @@ def test_progress_counts_the_plant_cycles_seen_on_the_bus(hil_run):
 
 
 def test_result_holds_the_applied_per_mille_torques(hil_run):
-    from bridge.cia402.scaling import Allocation, AxisScaling
+    from bridge.protocols.cia402.scaling import Allocation, AxisScaling
     cfg = hil_cfg()
     result, plant = _csv(hil_run / "result.csv"), _csv(hil_run / "plant.csv")
     ctrl = _csv(hil_run / "controller.csv")
@@ -99,6 +98,7 @@ def test_killed_controller_is_caught_by_the_drives_heartbeat_consumer(tmp_path):
     drives miss its heartbeat for longer than 0x1016, take the 0x6007 reaction (quick stop),
     and the plant side ends on its own and reports it."""
     import time
+
     from bridge.can.transport import EmbeddedServer
     with EmbeddedServer(log_path=tmp_path / "server.log") as server:
         args = ["--config", str(SIM_CONFIG), "--set", f"bus.port={server.port}",

@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bridge.config.scenario import CONTROLLER_KINDS, load_scenario, scenario_names
+from bridge.plant.fmu_plant import PlantError
 from bridge.sim.compiled_loop import CompiledLoop, NeedsPython, make_loop, unsupported
-from bridge.sim.fmu_plant import PlantError
 from bridge.sim.simulate import ClosedLoop
-from controller.scenario import CONTROLLER_KINDS, load_scenario, scenario_names
 from fmu_src.build import build_loop_library
 
 SMC_HIL = [sys.executable, "-m", "smc_hil.cli"]
@@ -154,10 +154,11 @@ values = [50.0, 70.0]
 
 
 def _sweep_rows(tmp_path: Path, text: str, loop: str) -> list[dict]:
+    from sweep_specs import CRITERIA
+
     from bridge.sweep import runner
     from bridge.sweep.engine import payload_of, tasks_of
     from bridge.sweep.spec import load_spec
-    from sweep_specs import CRITERIA
     path = tmp_path / f"{loop}.toml"
     path.write_text(text + f'[engine]\nloop = "{loop}"\n' + CRITERIA)
     spec = load_spec(path)

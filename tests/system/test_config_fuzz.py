@@ -15,7 +15,8 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from smc_hil import CONFIG_DIR
 from smc_hil.cli import main
@@ -148,7 +149,7 @@ def test_arbitrary_text_is_refused_in_one_line(text, tmp_path, capsys):
 
 
 def _schema_keys() -> list[str]:
-    from bridge.hil.hil_config import SCHEMA
+    from bridge.config.hil_config import SCHEMA
 
     def walk(node, prefix=""):
         for k, v in node.items():

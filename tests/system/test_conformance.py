@@ -10,8 +10,8 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
-
 from test_independent_node import NODE, REPO, SCENARIO, SMC, _initial, bus  # noqa: F401 (fixture)
+
 from fmu_src.build import ensure_fmu
 
 FAST = ["--set", "timing.lockstep_timeout_s=0.3"]

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bridge.config.scenario import load_scenario
 from bridge.sim import container
 from bridge.sim.simulate import ClosedLoop
 from bridge.sim.ssp import system_of
-from controller.scenario import load_scenario
 from smc_hil.cli import main
 
 TOL = 1e-9
@@ -128,7 +128,8 @@ def test_cross_check_entry(tmp_path) -> None:
     closed loop of simulate --coupling parallel at the experiment's step."""
     from fmpy.cross_check.validate_vendor_repo import validate_test_fmu
     from fmpy.util import read_csv, read_ref_opt_file
-    from fmu_src import export
+
+    from bridge.sim import fmu_export as export
     cfg = export.load_config()
     cfg["experiment"] = {**cfg["experiment"], "stop_time_s": 0.3}   # short: the claim is the same
     folder = export.export_container(tmp_path, cfg)

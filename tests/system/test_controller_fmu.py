@@ -24,17 +24,18 @@ import tempfile
 from pathlib import Path
 
 import pytest
+from fixtures_fmu import RawFmu
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
 from fmpy.fmi3 import FMU3Slave
 from fmpy.validation import validate_fmu
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
-from bridge.sim.fmu_controller import FmuController
-from bridge.sim.fmu_plant import FmuPlant, PlantError
+from bridge.config.scenario import CONTROLLER_KINDS, Scenario, load_scenario, make_controller, scenario_names
+from bridge.plant.fmu_controller import FmuController
+from bridge.plant.fmu_plant import FmuPlant, PlantError
 from bridge.sim.simulate import ClosedLoop
-from controller.scenario import CONTROLLER_KINDS, Scenario, load_scenario, make_controller, scenario_names
-from fixtures_fmu import RawFmu
 from fmu_src import controller_params
 from fmu_src.build import ensure_fmu
 from fmu_src.controller_map import controller_wiring
@@ -432,7 +433,7 @@ def test_a_corrupt_state_is_refused_and_changes_nothing(version, unzipped, index
 
 
 def test_docs_variable_table_is_the_table():
-    text = (Path(__file__).resolve().parents[1] / "docs" / "controller-fmu.md").read_text()
+    text = (Path(__file__).resolve().parents[2] / "docs" / "controller-fmu.md").read_text()
     section = text.split("### SmcController variables\n", 1)[1].strip().split("\n\n", 1)[0]
     rows = [[c.strip() for c in line.strip("|").split("|")] for line in section.splitlines()[2:]]
 
@@ -461,10 +462,12 @@ def test_value_references_agree_between_c_and_the_xml(version):
 def test_fmi3_binary_exports_every_header_function_and_nothing_else(tmp_path):
     import re
     import subprocess
+
     from fmu_src.build import FMI_HEADERS
     wanted = set(re.findall(r"#define (fmi3\w+)\s+fmi3FullName", (Path(FMI_HEADERS) / "fmi3Functions.h").read_text()))
     extract(str(ensure_fmu("SmcController", "3.0")), str(tmp_path))
-    nm = subprocess.run(["nm", "-D", "--defined-only", str(tmp_path / "binaries" / "x86_64-linux" / "SmcController.so")],
+    library = tmp_path / "binaries" / "x86_64-linux" / "SmcController.so"
+    nm = subprocess.run(["nm", "-D", "--defined-only", str(library)],
                         capture_output=True, text=True, check=True)
     assert set(re.findall(r" T (fmi3\w+)", nm.stdout)) == wanted
 
@@ -474,6 +477,7 @@ def test_fmi3_binary_exports_every_header_function_and_nothing_else(tmp_path):
 def test_fmpy_compile_rebuilds_the_controller_from_its_sources(version, tmp_path):
     """Delete the binary, rebuild it from sources/ with FMPy (cmake): the same commands."""
     import zipfile
+
     from fmpy.build import build_platform_binary
     unzip = tmp_path / "fmu"
     extract(str(ensure_fmu("SmcController", version)), str(unzip))

@@ -10,8 +10,8 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from fixtures_bridge import assert_equals_simulate, rows
+
 from fmu_src.build import ensure_fmu
 from smc_hil import CONFIG_DIR, exit_codes
 

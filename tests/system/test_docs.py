@@ -38,9 +38,9 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import pytest
 from sybil import Document
@@ -236,26 +236,26 @@ COMMANDS: dict[str, Run | Skip] = {
         status=frozenset({6})),
     "smc-hil simulate --scenario cartesian --set suboptimal.V_M1=80 --rate 2000 --out runs/x": Run(),
     "smc-hil hil --config hil_configs/vcan.toml --out runs/vcan": Skip(
-        "needs SocketCAN vcan0 (this kernel has none; tests/test_vcan_in_vm.py runs hil over "
+        "needs SocketCAN vcan0 (this kernel has none; tests/system/test_vcan_in_vm.py runs hil over "
         "vcan0 in a VM)"),
     "smc-hil hil --config hil_configs/realtime.toml --out runs/rt": Run(
         extra=SHORT, status=REALTIME, why=SHORT_WHY),
     "smc-hil hil --config hil_configs/cia402-sim.toml --out runs/c402": Run(
         extra=("--duration", "1"), status=frozenset({0, 6}),
         why="1 s: the CiA 402 path is the subject, not convergence (6 accepted)"),
-    # README acceptance tests (issue 18; tests/test_acceptance_plugin.py tests the plugin itself)
+    # README acceptance tests (issue 18; tests/system/test_acceptance_plugin.py tests the plugin itself)
     "smc-hil test -k one_dof --junit runs/acceptance.xml --html runs/acceptance.html": Run(),
     "smc-hil test -m not realtime --junit runs/acceptance.xml": Skip(
         "the whole suite: 8 HIL runs, about 4 minutes on this machine; its parts run in "
-        "tests/test_acceptance_plugin.py (smc-hil test -k one_dof, the plugin on simulate and "
+        "tests/system/test_acceptance_plugin.py (smc-hil test -k one_dof, the plugin on simulate and "
         "hil jobs)"),
     "smc-hil test --hil-bus socketcan:vcan0": Skip(
         "needs SocketCAN vcan0 (this kernel has none); an absent bus skips with the reason: "
-        "tests/test_acceptance_plugin.py::test_absent_bus_skips_with_the_reason"),
+        "tests/system/test_acceptance_plugin.py::test_absent_bus_skips_with_the_reason"),
     "smc-hil test --hil-config rig.toml --hil-bus socketcan:can0 --hil-out runs/rig": Skip(
         "needs a rig on can0 and its config"),
     "smc-hil test -n 2 -m not realtime": Skip(
-        "the whole suite on two workers (minutes); tests/test_acceptance_plugin.py runs one "
+        "the whole suite on two workers (minutes); tests/system/test_acceptance_plugin.py runs one "
         "HIL job on two xdist workers at once"),
     # README adaptive section
     "smc-hil simulate --scenario cartesian-adaptive --set adaptation.gamma_g=0 --out runs/paper-law":
@@ -268,7 +268,7 @@ COMMANDS: dict[str, Run | Skip] = {
     "smc-hil hil --config hil_configs/realtime.toml --monitor --out runs/rt": Run(
         extra=SHORT, status=REALTIME, check_out=check_monitor_url, why=SHORT_WHY),
     "smc-hil monitor --config hil_configs/default.toml --set bus.port=PORT": Skip(
-        "PORT is a running hil's: tests/test_monitor.py joins a monitor to a running hil"),
+        "PORT is a running hil's: tests/system/test_monitor.py joins a monitor to a running hil"),
     "smc-hil monitor --config hil_configs/vcan.toml --port 8080": Skip("needs SocketCAN vcan0"),
     # README bus faults
     ("smc-hil hil --duration 1 --set faults.seed=3 --set faults.sides=both --set "
@@ -330,7 +330,7 @@ COMMANDS: dict[str, Run | Skip] = {
         needs=("smc-hil sweep --spec hil_configs/sweeps/smoke.toml --out runs/smoke",)),
     "dask scheduler --host 10.0.0.5 --port 8786": Skip(
         "a cluster of other machines at 10.0.0.5 (tests send traffic to loopback only; "
-        "tests/test_sweep.py runs --scheduler against a loopback scheduler)"),
+        "tests/system/test_sweep.py runs --scheduler against a loopback scheduler)"),
     "DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False dask worker tcp://10.0.0.5:8786 --nworkers 8 "
     "--nthreads 1": Skip("a worker of the 10.0.0.5 cluster (see above)"),
     ("smc-hil sweep --spec hil_configs/sweeps/masses-mu.toml --out runs/mc --scheduler "

@@ -12,8 +12,8 @@ import pyarrow.parquet as pq
 import pytest
 from fixtures_runs import any_run, hil_run, sim_run  # noqa: F401  (fixtures)
 
-from bridge.analysis.channels import UNKNOWN, channel
 from bridge.analysis.export import read_series
+from bridge.core.channels import UNKNOWN, channel
 from smc_hil import CONFIG_DIR
 from smc_hil.cli import main
 

@@ -13,14 +13,14 @@ from __future__ import annotations
 
 import can
 import pytest
+from fixtures_bridge import assert_equals_simulate, rows, run_loops_in_process
 
 from bridge.can import codec as cc
 from bridge.can.e2e import profile5_crc
-from bridge.hil.hil_config import load_hil_config
-from bridge.hil.plant_link import DbcPlantLink
-from bridge.hil.plant_process import PlantLoop
 from bridge.can.transport import open_transport
-from fixtures_bridge import assert_equals_simulate, rows, run_loops_in_process
+from bridge.config.hil_config import load_hil_config
+from bridge.protocols.smc_dbc.link import DbcPlantLink
+from bridge.protocols.smc_dbc.plant_process import PlantLoop
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")
 
@@ -49,7 +49,7 @@ class Injector:
         *ext, bad = self.frames(name, values, k)
         bad.data[4] ^= 0x10  # a payload bit flipped after the CRC was computed
         if name != cc.COMMAND:  # a lockstep plant takes a corrupted command as CMD(k), lost
-            self._send(ext + [bad], "corrupted")  # (b6c46c4, tests/test_lockstep_lost_pdu.py)
+            self._send(ext + [bad], "corrupted")  # (b6c46c4, tests/system/test_lockstep_lost_pdu.py)
         self._send(self.frames(name, values, k - 3), "stale")
         self._send(self.frames(name, values, k + 5), "out_of_sequence")
         if ext:  # a head whose extension was lost

@@ -11,14 +11,15 @@ import zipfile
 from pathlib import Path
 
 import pytest
+from fixtures_fmu import MODELS, VERSIONS
 from fmpy import extract
 from fmpy.build import build_platform_binary
 from fmpy.validation import validate_fmu
 
-from bridge.sim.fmu_plant import FmuPlant
-from fixtures_fmu import MODELS, VERSIONS
+from bridge.plant.fmu_plant import FmuPlant
 from fmu_src import build
-from fmu_src.variables import ALL_MODELS, MODELS as TABLE
+from fmu_src.variables import ALL_MODELS
+from fmu_src.variables import MODELS as TABLE
 
 ALL = pytest.mark.parametrize("model,version", [(m, v) for m in MODELS for v in VERSIONS])
 HEADER = Path(build.FMI_HEADERS) / "fmi3Functions.h"

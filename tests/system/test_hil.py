@@ -15,10 +15,10 @@ import can
 import cantools
 import numpy as np
 import pytest
+from fixtures_bridge import assert_equals_simulate, rows
 
 from bridge.can import codec as cc
 from smc_hil import exit_codes
-from fixtures_bridge import assert_equals_simulate, rows
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")
 

@@ -20,14 +20,14 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from fixtures_bridge import rows, run_loops_in_process
 
 from bridge.can import codec as cc
-from bridge.hil.hil_config import load_hil_config, scenario_overrides
-from bridge.hil.plant_link import DbcPlantLink
-from bridge.hil.plant_process import PlantLoop
-from bridge.analysis.results import merge_run_logs
-from bridge.hil.safety import SafetyMonitor
-from fixtures_bridge import rows, run_loops_in_process
+from bridge.config.hil_config import load_hil_config, scenario_overrides
+from bridge.core.run_logs import merge_run_logs
+from bridge.core.safety import SafetyMonitor
+from bridge.protocols.smc_dbc.link import DbcPlantLink
+from bridge.protocols.smc_dbc.plant_process import PlantLoop
 from smc_hil import exit_codes
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")
@@ -154,8 +154,8 @@ class FailingBus:
 
 
 def test_a_failing_last_status_frame_keeps_the_cause_and_the_stats(tmp_path, virtual_bus_cfg):
-    from bridge.hil.plant_process import make_plant
-    from controller.scenario import load_scenario, make_controller
+    from bridge.config.scenario import load_scenario, make_controller
+    from bridge.plant.plant_map import make_plant
 
     cfg = _cfg(virtual_bus_cfg, duration_s=0.01)
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
@@ -196,8 +196,8 @@ def _hil(out: Path, *args: str) -> subprocess.CompletedProcess:
 
 
 def _adaptive_reference(config: str | None, duration_s: float):
+    from bridge.config.scenario import load_scenario
     from bridge.sim.simulate import simulate
-    from controller.scenario import load_scenario
 
     cfg = load_hil_config(config, ["run.scenario=cartesian-adaptive"], duration_s)
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
@@ -207,8 +207,8 @@ def _adaptive_reference(config: str | None, duration_s: float):
     return series, scenario
 
 
-def _converged(out: Path, scenario) -> "object":
-    from bridge.analysis.goals import evaluate
+def _converged(out: Path, scenario) -> object:
+    from bridge.core.goals import evaluate
     result = rows(out / "result.csv")
     return evaluate({k: np.array([r.get(k, np.nan) for r in result]) for k in result[0]}, scenario)
 
@@ -231,9 +231,9 @@ def test_adaptive_scenario_converges_with_realtimes_one_cycle_of_delay():
     is 2 tau instead of tau, so the O(tau^2) accuracy of the sub-optimal algorithm allows about
     4x the sequential loop's lambda error; q1 and lambda still meet the goals. Whether a realtime
     run holds its deadlines on a machine is benchmarks/bench_hil_realtime.py's figure."""
-    from bridge.analysis.goals import evaluate
+    from bridge.config.scenario import load_scenario
+    from bridge.core.goals import evaluate
     from bridge.sim.simulate import simulate
-    from controller.scenario import load_scenario
 
     config = str(Path(cc.DEFAULT_DBC).with_name("realtime.toml"))
     cfg = load_hil_config(config, ["run.scenario=cartesian-adaptive"], 5.0)
@@ -262,7 +262,7 @@ def test_a_short_run_says_it_did_not_converge_in_one_line_and_in_metrics(tmp_pat
 def test_commands_that_always_come_too_late_make_the_plant_go_safe(tmp_path, virtual_bus_cfg):
     """Realtime: every command three cycles old (max age 2) is dropped; after command_cycles
     such boundaries the plant latches SAFE_ZERO instead of holding u(0) for ever."""
-    from bridge.hil.plant_process import PlantState
+    from bridge.protocols.smc_dbc.plant_process import PlantState
     cfg = _cfg(virtual_bus_cfg, "timing.mode=realtime", "timing.command_max_age_cycles=2",
                "watchdog.command_cycles=5")
     loop = PlantLoop(cfg, None, None, tmp_path, ("q1", "q1_dot", "lambda", "u2"), ("u1", "u2"),

@@ -2,7 +2,7 @@
 own CRC and packing, the FMU through FMPy) against ``smc-hil controller`` on a bus started by
 ``smc-hil bus`` (issue 20, item 5): in lockstep the loop converges and equals the project's own
 run (``simulate`` with the codec's quantization, which lockstep ``hil`` equals bit for bit:
-tests/test_hil.py); with every malformed frame the spec names, the controller counts each kind
+tests/system/test_hil.py); with every malformed frame the spec names, the controller counts each kind
 as sent and the loop is unchanged; in realtime it converges where the machine keeps up."""
 
 from __future__ import annotations
@@ -17,14 +17,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from bridge.analysis.goals import evaluate
-from bridge.hil.hil_config import load_hil_config, scenario_overrides
-from controller.scenario import load_scenario, make_controller
 from fixtures_bridge import simulate_quantized
+
+from bridge.config.hil_config import load_hil_config, scenario_overrides
+from bridge.config.scenario import load_scenario, make_controller
+from bridge.core.goals import evaluate
 from fmu_src.build import ensure_fmu
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 SMC = [sys.executable, "-m", "smc_hil.cli"]
 NODE = [sys.executable, str(REPO / "tests" / "independent_node.py")]
 SCENARIO = REPO / "hil_configs" / "scenarios" / "cartesian.toml"

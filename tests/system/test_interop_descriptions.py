@@ -110,7 +110,7 @@ def test_fmpy_validation_and_default_experiment(model, fmi_version) -> None:
 def test_docs_variable_table_matches_the_model(model) -> None:
     from pathlib import Path
 
-    text = (Path(__file__).resolve().parents[1] / "docs" / "using-fmus.md").read_text()
+    text = (Path(__file__).resolve().parents[2] / "docs" / "using-fmus.md").read_text()
     section = text.split(f"### {model}\n", 1)[1].strip().split("\n\n", 1)[0]
     rows = [[c.strip() for c in line.strip("|").split("|")] for line in section.splitlines()[2:]]
     expected = [[f"`{v.name}`", str(v.vr), v.kind, v.unit, v.display or "",

@@ -11,8 +11,8 @@ from fmpy.cross_check import validate_result
 from fmpy.cross_check.validate_vendor_repo import validate_repo, validate_test_fmu
 from fmpy.util import read_csv, read_ref_opt_file
 
-from bridge.sim.fmu_plant import FmuPlant
-from fmu_src import export
+from bridge.plant.fmu_plant import FmuPlant
+from bridge.sim import fmu_export as export
 from fmu_src.variables import ALL_MODELS, FMI_VERSIONS, MODELS
 from smc_hil.cli import main
 from smc_hil.errors import ConfigError
@@ -49,7 +49,7 @@ def test_fmi2_tree_passes_fmpy_vendor_repo_validator(exported) -> None:
     fmu_count, result_count, problems = validate_repo(str(exported))
     assert (fmu_count, problems) == (len(ALL_MODELS) * 2 + 1, [])  # validate_repo walks both
     # versions (+1: the closed-loop container, FMI 3.0) but checks only FMI 1/2 folders; FMI 3
-    # gets the same per-folder check below (the container's: tests/test_container_fmu.py)
+    # gets the same per-folder check below (the container's: tests/system/test_container_fmu.py)
 
 
 @pytest.mark.parametrize("model", list(ALL_MODELS))

@@ -1,6 +1,6 @@
 """The plant FMUs under importers other than our own stepping loop.
 
-Reference for every comparison: ``bridge.sim.fmu_plant.FmuPlant`` stepping the same FMU with the
+Reference for every comparison: ``bridge.plant.fmu_plant.FmuPlant`` stepping the same FMU with the
 same input held over each communication step. Tolerance: the importers compute the
 communication points differently (libcosim from integer nanoseconds, FMPy as t0 + n h), so the
 FMU sees times that differ in the last bits; outputs agree to ATOL.
@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from bridge.sim.fmu_plant import FmuPlant
+from bridge.plant.fmu_plant import FmuPlant
 from fmu_src.build import ensure_fmu
 
 H_S = 1e-3           # communication step [s]

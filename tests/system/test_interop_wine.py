@@ -1,7 +1,7 @@
 """The win64 DLL of an FMU, run: under wine64 by a master cross-compiled with mingw-w64
 (tests/wine/fmi2_master.c), every output after every step is bit-identical to the Linux
 binary's on the same inputs (issue 22, item 18; until then the DLLs were only checked for their
-exports, tests/test_interop_windows.py).
+exports, tests/system/test_interop_windows.py).
 
 Both binaries are compiled from the FMU's own sources/ by gcc (Linux) and mingw-w64 gcc
 (Windows) with the same flags; the inputs are raw doubles in a file, the outputs raw doubles
@@ -24,7 +24,7 @@ import pytest
 from fmu_src import build_windows
 from fmu_src.build import FMI_HEADERS, build_fmu
 
-MASTER_C = Path(__file__).with_name("wine") / "fmi2_master.c"
+MASTER_C = (Path(__file__).parents[1] / "wine") / "fmi2_master.c"
 MODEL = "ConstrainedRobot"
 IN_VR = (1, 2)  # u1, u2 [N]
 OUT_VR = (3, 4, 5, 6, 7, 8)  # q1, q2, q1_dot, lambda, friction, stuck

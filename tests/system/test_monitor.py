@@ -22,14 +22,15 @@ import can
 import pytest
 from fixtures_runs import hil_run  # noqa: F401  (fixture)
 
+from bridge.analysis.monitor import Monitor, Store, make_server, monitor_settings, page_html
 from bridge.can import codec as cc
 from bridge.can import wire_time
-from bridge.cia402 import od
-from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
 from bridge.can.e2e import COUNTER_MOD
-from bridge.hil.hil_config import load_hil_config, scenario_overrides
-from bridge.analysis.monitor import CYCLE_COLUMNS, Monitor, Store, make_server, page_html, monitor_settings
-from controller.scenario import load_scenario
+from bridge.config.hil_config import load_hil_config, scenario_overrides
+from bridge.config.scenario import load_scenario
+from bridge.protocols.base import CYCLE_COLUMNS
+from bridge.protocols.cia402 import od
+from bridge.protocols.cia402.scaling import Allocation, AxisScaling, SensorScaling
 from smc_hil import REPO_ROOT
 from smc_hil.cli import main
 

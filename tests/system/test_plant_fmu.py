@@ -14,17 +14,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fixtures_bridge import assert_equals_simulate, rows
 
 from bridge.analysis.export import read_series
-from bridge.sim.fmu_plant import FmuPlant
-from bridge.analysis.goals import evaluate
-from bridge.sim.plant_map import plant_spec
+from bridge.config.scenario import load_scenario
+from bridge.core.goals import evaluate
+from bridge.plant.fmu_plant import FmuPlant
+from bridge.plant.plant_map import plant_spec
 from bridge.sim.simulate import ClosedLoop
-from controller.scenario import load_scenario
 from smc_hil import CONFIG_DIR, REPO_ROOT, exit_codes
 from smc_hil.cli import main
 from smc_hil.errors import ConfigError
-from fixtures_bridge import assert_equals_simulate, rows
 
 EXAMPLE = CONFIG_DIR / "examples" / "plants" / "cartesian-lag.toml"
 SOURCE = CONFIG_DIR / "examples" / "plants" / "compliant_robot.py"
@@ -146,7 +146,8 @@ def test_a_unit_of_another_name_is_accepted_by_its_si_definition(compliant_fmu, 
                       ('unit="N"', 'unit="kg.m/s2"'))
     assert plant_spec(load_scenario(scenario_file(tmp_path, newton))).names["lambda"] == "F_n"
     mm = doctored(tmp_path, compliant_fmu, "mm.fmu",
-                  ('<Unit name="m">\n\t\t\t<BaseUnit m="1"/>', '<Unit name="mm">\n\t\t\t<BaseUnit m="1" factor="0.001"/>'),
+                  ('<Unit name="m">\n\t\t\t<BaseUnit m="1"/>',
+                   '<Unit name="mm">\n\t\t\t<BaseUnit m="1" factor="0.001"/>'),
                   ('unit="m"', 'unit="mm"'))
     with pytest.raises(ConfigError, match=r"plant_fmu.outputs.q1: FMU variable 'x' has unit 'mm', "
                                           r"q1 is in 'm'"):
@@ -164,8 +165,8 @@ def test_parameters_by_fmu_name_can_be_set_and_unknown_ones_are_refused(complian
 
 FATAL_AGAIN = """
 import gc, sys
-from bridge.sim.plant_map import check_plant, open_plant
-from controller.scenario import load_scenario
+from bridge.plant.plant_map import check_plant, open_plant
+from bridge.config.scenario import load_scenario
 from smc_hil.errors import ConfigError
 bad = load_scenario(sys.argv[1], ["plant_fmu.parameters.mu_s=0.01"])
 for _ in range(10):

@@ -10,12 +10,12 @@ import json
 import sys
 
 import pytest
+from fixtures_bridge import rows, run_loops_in_process
 
 from bridge.can import codec as cc
-from bridge.hil.hil_config import load_hil_config
-from bridge.hil.plant_link import DbcPlantLink
-from bridge.hil.plant_process import PlantLoop
-from fixtures_bridge import rows, run_loops_in_process
+from bridge.config.hil_config import load_hil_config
+from bridge.protocols.smc_dbc.link import DbcPlantLink
+from bridge.protocols.smc_dbc.plant_process import PlantLoop
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")
 

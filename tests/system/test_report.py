@@ -11,8 +11,8 @@ import pytest
 from fixtures_runs import any_run, hil_run, sim_run  # noqa: F401  (fixtures)
 
 from bridge.analysis.export import read_series
-from bridge.analysis.goals import evaluate
-from controller.scenario import load_scenario
+from bridge.config.scenario import load_scenario
+from bridge.core.goals import evaluate
 from smc_hil.cli import main
 
 SECTIONS = ("goals", "metrics", "figures", "timing", "integrity", "events", "config")
@@ -97,7 +97,7 @@ def test_readme_screenshot(browser, sim_run, tmp_path):
     page.screenshot(path=str(shot))
     assert shot.stat().st_size > 10_000
     if os.environ.get("SMC_HIL_UPDATE_DOCS") == "1":
-        shutil.copy(shot, Path(__file__).resolve().parents[1] / "docs/img/report.png")
+        shutil.copy(shot, Path(__file__).resolve().parents[2] / "docs/img/report.png")
     page.close()
 
 

@@ -1,4 +1,4 @@
-"""A hil run is reproduced from its run.toml (bridge/hil/run_config.py): real processes."""
+"""A hil run is reproduced from its run.toml (bridge/config/run_config.py): real processes."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from bridge.hil.run_config import RUN_CONFIG
+from bridge.config.run_config import RUN_CONFIG
 
 
 @pytest.mark.slow

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from bridge.analysis.results import compute_metrics
+from bridge.config.scenario import load_scenario
 from bridge.sim.simulate import simulate
-from controller.scenario import load_scenario
 
 RATES_HZ = (1000.0, 2000.0, 4000.0, 8000.0)
 

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from bridge.analysis.results import compute_metrics
+from bridge.config.scenario import load_scenario, robot_model
 from bridge.sim.simulate import ClosedLoop, simulate
 from controller.cartesian import RobotModel
 from controller.references import PointToPoint, Reversing
-from controller.scenario import load_scenario, robot_model
 
 
 @pytest.fixture(scope="module")

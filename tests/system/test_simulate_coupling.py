@@ -17,9 +17,9 @@ import json
 import numpy as np
 import pytest
 
-from bridge.sim.plant_map import open_plant
+from bridge.config.scenario import load_scenario, make_controller
+from bridge.plant.plant_map import open_plant
 from bridge.sim.simulate import ClosedLoop
-from controller.scenario import load_scenario, make_controller
 from smc_hil.cli import main
 
 SHORT = ["scenario.duration_s=0.3", "scenario.rate_hz=1000"]

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from bridge.analysis.results import compute_metrics, trapping_points
+from bridge.config.scenario import load_scenario
 from bridge.sim.simulate import simulate
-from controller.scenario import load_scenario
 
 
 @pytest.fixture(scope="module")

@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bridge.config.scenario import load_scenario
 from bridge.sim import ssp
 from bridge.sim.simulate import ClosedLoop
-from controller.scenario import load_scenario
 from smc_hil.cli import main
 from smc_hil.errors import ConfigError
 

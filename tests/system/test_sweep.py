@@ -11,17 +11,16 @@ import signal
 from pathlib import Path
 
 import pytest
+from sweep_specs import CRITERIA, faults_table
 
+from bridge.analysis.results import compute_metrics
+from bridge.config.scenario import load_scenario
 from bridge.sim.simulate import ClosedLoop
 from bridge.sweep import runner
-from bridge.sweep.engine import (local_cluster, part_files, payload_of, read_results,
-                                 run_sweep, tasks_of)
+from bridge.sweep.engine import local_cluster, part_files, payload_of, read_results, run_sweep, tasks_of
 from bridge.sweep.spec import SWEEP_DIR, load_spec
-from bridge.analysis.results import compute_metrics
-from controller.scenario import load_scenario
 from smc_hil.cli import main
 from smc_hil.errors import UserError
-from sweep_specs import CRITERIA, faults_table
 
 SMALL = """
 [sweep]

@@ -13,10 +13,10 @@ import time
 from pathlib import Path
 
 import pytest
+from sweep_specs import CRITERIA
 
 from bridge.sweep.engine import read_results, run_sweep
 from bridge.sweep.spec import load_spec
-from sweep_specs import CRITERIA
 
 DASK = [str(Path(sys.executable).with_name("dask")), "scheduler"]   # the CLI of the README
 WORKER = [str(Path(sys.executable).with_name("dask")), "worker"]

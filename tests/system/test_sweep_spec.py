@@ -8,16 +8,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sweep_specs import CRITERIA, FAULTS, faults_table
 
 from bridge.can import codec as cc
 from bridge.can.fault_channel import FaultChannel, Faults
+from bridge.config.scenario import load_scenario
 from bridge.sim.simulate import ClosedLoop
 from bridge.sweep import runner
 from bridge.sweep.engine import payload_of, tasks_of
 from bridge.sweep.spec import load_spec
-from controller.scenario import load_scenario
 from smc_hil.cli import main
-from sweep_specs import CRITERIA, FAULTS, faults_table
 
 pytestmark = pytest.mark.usefixtures("no_open_fmu_plants")
 
@@ -219,7 +219,7 @@ def test_reaching_time_and_chattering_on_known_series():
 
 
 def test_a_worker_unzips_each_fmu_once_and_every_run_loads_it_in_place(tmp_path):
-    from bridge.sim.fmu_plant import FmuPlant, unzip_prefix
+    from bridge.plant.fmu_plant import FmuPlant, unzip_prefix
     spec = load_spec(write(tmp_path, BASE))
     scenario_file, fmus = runner._materialize(payload_of(spec))
     assert runner._materialize(payload_of(spec)) == (scenario_file, fmus)   # once per process

@@ -7,8 +7,7 @@ import time
 import can
 import pytest
 
-from bridge.can.transport import (EmbeddedServer, TransportClosedError, TransportOpenError,
-                              embedded_url, open_transport)
+from bridge.can.transport import EmbeddedServer, TransportClosedError, TransportOpenError, embedded_url, open_transport
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")
 

@@ -1,7 +1,7 @@
 """``bus.emulate_timing`` on the unix bus (issue 21 item 4): the wire node holds each frame for its
 bit time, one at a time, arbitration by identifier, stamps it when it ends; it delivers what it
 holds before it leaves. Stamps are epoch floats (0.24 us resolution at 1.8e9 s): spacings are
-compared within 1 us, as for the hub (tests/test_can_hub_timing.py)."""
+compared within 1 us, as for the hub (tests/system/test_can_hub_timing.py)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from bridge.can import unix_bus as ub
 from bridge.can import wire_time
 from bridge.can.transport import EmbeddedServer
 from bridge.can.unix_wire import UnixBusHost
-from bridge.hil.hil_config import load_hil_config
+from bridge.config.hil_config import load_hil_config
 from smc_hil.errors import ConfigError
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")

@@ -1,6 +1,6 @@
 """python-can over a real SocketCAN vcan0: the kernel features the HIL bridge relies on.
 
-On a host without vcan these run inside the QEMU VM (see tests/test_vcan_in_vm.py).
+On a host without vcan these run inside the QEMU VM (see tests/system/test_vcan_in_vm.py).
 Receives use generous timeouts because the VM's emulated CPU is 20-30x slower than the host;
 a frame that arrives returns at once, so the timeouts never pace a passing test.
 """

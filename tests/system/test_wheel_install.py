@@ -22,14 +22,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-
 from fixtures_fmu import MODELS, VERSIONS
+
 from fmu_src.build import fmu_name
 from fmu_src.variables import ALL_MODELS
 
 pytestmark = pytest.mark.slow   # about 25 s: one wheel build, three runs
 
-CHECKOUT = Path(__file__).resolve().parents[1]
+CHECKOUT = Path(__file__).resolve().parents[2]
 TIMEOUT_S = 300
 # A 0.2 s run is too short for the scenario's [goals] (0.5 s window: exit 6, not converged);
 # these loose goals let it be judged, so exit 0 means every part of the run worked.

@@ -8,8 +8,8 @@ import sys
 import pytest
 
 from bridge.can import wire_time as wt
+from bridge.config.hil_config import load_hil_config
 from bridge.hil.check_config import bus_load_line
-from bridge.hil.hil_config import load_hil_config
 from smc_hil import CONFIG_DIR
 from smc_hil.errors import ConfigError
 
@@ -55,7 +55,7 @@ def test_realtime_config_whose_frames_do_not_fit_is_refused():
     assert "2 frames/cycle" in bus_load_line(_cfg("timing.rate_hz=3000", "bus.fd=true",
                                                   "bus.data_bitrate=5000000"))
     assert "405%" in bus_load_line(_cfg("timing.rate_hz=10000", "timing.mode=lockstep"))
-    # cia402 has its own frames (SYNC + 2 RPDO + 5 TPDO: tests/test_cia402_setup.py)
+    # cia402 has its own frames (SYNC + 2 RPDO + 5 TPDO: tests/system/test_cia402_setup.py)
     cia402 = load_hil_config(str(CONFIG_DIR / "cia402-sim.toml"),
                              ["timing.mode=realtime", "timing.rate_hz=3000"])
     with pytest.raises(ConfigError, match=r"the 8 CiA 402 frames of a cycle"):

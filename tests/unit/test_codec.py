@@ -50,7 +50,7 @@ S1_10KHZ, LAMBDA_ERR_10KHZ = 4.43e-7, 3.19e-3
 def test_quantization_is_far_below_the_accuracy_reached():
     # s1 = e_dot + c e: half a step of q1_dot plus c times half a step of q1, at most 1 % of
     # the s1 band the 10 kHz loop reaches (100x less at 1 kHz); lambda: 1 % of its error.
-    from controller.scenario import load_scenario
+    from bridge.config.scenario import load_scenario
     c = load_scenario("cartesian").data["surfaces"]["c"]
     assert _signal("q1_dot").scale / 2 + c * _signal("q1").scale / 2 <= 0.011 * S1_10KHZ
     assert _signal("lambda").scale / 2 <= 0.01 * LAMBDA_ERR_10KHZ

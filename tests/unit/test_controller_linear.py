@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from controller.linear import linear_summary, manifold_time_constant, pid_margins
-from controller.scenario import load_scenario
+from bridge.config.scenario import linear_summary, load_scenario
+from controller.linear import manifold_time_constant, pid_margins
 
 
 @pytest.mark.parametrize("c", [0.5, 5.0, 20.0])

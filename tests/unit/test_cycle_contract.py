@@ -8,11 +8,12 @@ import ast
 from pathlib import Path
 
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given
+from hypothesis import strategies as st
 
 from bridge.core import cycle as cy
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ks = st.integers(min_value=0, max_value=10**9)
 
 

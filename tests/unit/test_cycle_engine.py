@@ -10,7 +10,7 @@ import types
 
 import pytest
 
-from bridge.hil import cycle_engine as ce
+from bridge.core import cycle_engine as ce
 
 PERIOD_NS = 1_000_000
 SPIN_NS = 200_000

@@ -2,9 +2,10 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from bridge.hil.lifecycle import DurationLog, percentiles_us
+from bridge.core.lifecycle import DurationLog, percentiles_us
 
 #: Half a bin (1/64 octave) relative: the middle of the bin is at most this far from a sample.
 TOLERANCE = 2 ** (1 / 64) - 1

@@ -6,8 +6,8 @@ from __future__ import annotations
 import pytest
 
 from bridge.can import codec as cc
-from bridge.hil.hil_config import load_hil_config
-from bridge.hil.plant_link import DbcPlantLink
+from bridge.config.hil_config import load_hil_config
+from bridge.protocols.smc_dbc.link import DbcPlantLink
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")
 MEAS = ("q1", "q1_dot", "lambda", "u2")  # the adaptive law measures u2

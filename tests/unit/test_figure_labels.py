@@ -1,11 +1,11 @@
 """Every axis of the sweep maps names a quantity and its unit from one table (issue 22, item 11):
-bridge/analysis/channels.py QUANTITIES, through label()."""
+bridge/core/channels.py QUANTITIES, through label()."""
 
 import numpy as np
 import pandas as pd
 import pytest
 
-from bridge.analysis.channels import QUANTITIES, label
+from bridge.core.channels import QUANTITIES, label
 from bridge.sweep import plots
 
 META = {"scenario": "cartesian", "axes": [{"key": "suboptimal.V_M1", "log": False},
@@ -35,7 +35,7 @@ def test_every_quantity_has_a_name_and_the_label_shows_its_unit():
         assert q.comment, key
         assert label(key).endswith(f"[{q.unit}]") if q.unit else label(key) == q.comment
     assert label("suboptimal.V_M1") == "V_M1, sub-optimal gain of channel 1 [N/s]"
-    assert "no unit in bridge/analysis/channels.py" in label("no.such.key")  # seen, not hidden
+    assert "no unit in bridge/core/channels.py" in label("no.such.key")  # seen, not hidden
 
 
 def test_heatmap_axes_and_colour_bar_carry_units_and_white_cells_are_explained(figures, tmp_path):

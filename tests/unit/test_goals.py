@@ -1,10 +1,10 @@
-"""bridge.analysis.goals.evaluate: the convergence decision against a scenario's [goals]."""
+"""bridge.core.goals.evaluate: the convergence decision against a scenario's [goals]."""
 
 import numpy as np
 import pytest
 
-from bridge.analysis.goals import evaluate
-from controller.scenario import load_scenario
+from bridge.config.scenario import load_scenario
+from bridge.core.goals import evaluate
 
 ROBOT = load_scenario("cartesian")  # goals: window_s 0.5, q1_tol 1e-4 m, lambda_tol 0.1 N
 

@@ -1,4 +1,4 @@
-"""The one decision of a run's outcome (bridge/hil/outcome.py): precedence of the statuses, the
+"""The one decision of a run's outcome (bridge/core/outcome.py): precedence of the statuses, the
 deadline allowance, and the reasons that the summary line and metrics.json share."""
 
 from __future__ import annotations
@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bridge.hil.outcome import Deadlines, judge
-from controller.scenario import load_scenario
+from bridge.config.scenario import load_scenario
+from bridge.core.outcome import Deadlines, judge
 from smc_hil import exit_codes
 
 SCENARIO = load_scenario("cartesian")

@@ -13,7 +13,7 @@ from cantools.autosar.end_to_end import compute_profile5_crc
 from bridge.can import protocol_doc
 from bridge.can.e2e import profile5_crc
 
-DOC = Path(__file__).resolve().parents[1] / "docs" / "protocol.md"
+DOC = Path(__file__).resolve().parents[2] / "docs" / "protocol.md"
 TEXT = DOC.read_text()
 
 

@@ -3,8 +3,8 @@ a counter that repeats with different content (a masquerade), kept apart from a 
 
 from __future__ import annotations
 
-import cantools
 import can
+import cantools
 import pytest
 
 from bridge.can import codec as cc

@@ -1,14 +1,18 @@
-"""The resolved run config (bridge/hil/run_config.py): resolved once, written once as run.toml,
+"""The resolved run config (bridge/config/run_config.py): resolved once, written once as run.toml,
 handed to every child as that one file, and a run reproducible from it."""
 
 from __future__ import annotations
 
 import pytest
 
-from bridge.hil.hil_config import (child_args, controller_interface, derive_interface,
-                                   load_hil_config, load_run_scenario)
-from bridge.hil.run_config import (RUN_CONFIG, ControllerInterface, RunConfig,
-                                   Timing, write_run_files)
+from bridge.config.hil_config import (
+    child_args,
+    controller_interface,
+    derive_interface,
+    load_hil_config,
+    load_run_scenario,
+)
+from bridge.config.run_config import RUN_CONFIG, ControllerInterface, RunConfig, Timing, write_run_files
 from smc_hil.errors import ConfigError
 
 GOOD = {"measurement_names": ["q1", "q1_dot", "lambda"], "command_names": ["u1", "u2"],

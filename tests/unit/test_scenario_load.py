@@ -2,8 +2,7 @@
 
 import pytest
 
-from controller.scenario import (CONTROLLER_KINDS, conditions_summary, load_scenario,
-                                 make_controller, scenario_names)
+from bridge.config.scenario import CONTROLLER_KINDS, conditions_summary, load_scenario, make_controller, scenario_names
 from smc_hil.errors import ConfigError, UserError
 
 NAMES = ("cartesian", "cartesian-adaptive", "friction-1dof", "mass")

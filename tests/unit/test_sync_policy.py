@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from bridge.hil.sync_policy import SyncCommandPolicy
+from bridge.core.sync_policy import SyncCommandPolicy
 
 CMD = {"u1": 1.0, "u2": 2.0}
 

@@ -5,20 +5,21 @@ byte), RPDO 1 of each drive (0x6040 controlword, 0x6071 target torque), TPDO 1 (
 statusword, 0x6077 torque actual) and TPDO 2 (0x6064 position, 0x606C velocity) of each drive,
 and the force sensor's TPDO 1 or own frame. The lengths follow from the data types of the
 mapped objects in the nodes' dictionaries (the EDS where configured, else the generic ones of
-:mod:`bridge.cia402.od`, which have CiA 402's types). Heartbeats, EMCY and SDO are not cyclic
+:mod:`bridge.protocols.cia402.od`, which have CiA 402's types). Heartbeats, EMCY and SDO are not cyclic
 and not counted. Pure arithmetic over :func:`bridge.can.wire_time.frame_time_s` (classic CAN:
 the CANopen path does not use CAN FD).
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping
 
 from canopen.objectdictionary import ODVariable
 
 from bridge.can.wire_time import frame_time_s
-from bridge.cia402 import od as odefs
+from bridge.protocols.cia402 import od as odefs
+from bridge.protocols.cia402.master import _load_od
 
 #: The objects each cyclic PDO of a drive carries (the master maps exactly these).
 DRIVE_PDOS = {"RPDO1": (0x6040, 0x6071), "TPDO1": (0x6041, 0x6077), "TPDO2": (0x6064, 0x606C)}
@@ -34,7 +35,6 @@ def _dictionary(table: Mapping, node_id: int, default):
     """The node's dictionary as the master will use it: its EDS, else (none configured, or
     not there yet: the run checks the file) the generic one."""
     if table.get("eds") and Path(table["eds"]).is_file():
-        from bridge.cia402.master import _load_od
         return _load_od(node_id, table["eds"], default, "eds")
     return default(node_id)
 

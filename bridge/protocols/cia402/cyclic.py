@@ -43,15 +43,15 @@ drifts against the ideal grid; ``sync_phase_ns`` records it.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import can
 import canopen
 
-from bridge.cia402.od import SYNC_COB_ID
-from bridge.hil.lifecycle import DurationLog
-from bridge.cia402.pdo import PdoCodec, host_stamp, next_sync_counter, sync_payload
+from bridge.core.lifecycle import DurationLog
+from bridge.protocols.cia402.od import SYNC_COB_ID
+from bridge.protocols.cia402.pdo import PdoCodec, host_stamp, next_sync_counter, sync_payload
 
 Sink = Callable[[tuple], None]
 

@@ -1,29 +1,16 @@
 """Moved from bridge.analysis.monitor (issue 16 layout)."""
 
 from __future__ import annotations
-import argparse
-import json
-import math
-import os
-import signal
-import socket
+
 import struct
-import subprocess
-import sys
-import threading
-import time
-from collections import Counter, deque
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from pathlib import Path
-from typing import Iterable, Mapping
-from urllib.parse import parse_qs, urlparse
+
 import can
-from bridge.can import codec as cc
-from bridge.can import wire_time
-from bridge.core.cycle import CommandRing, cycle_time_s, period_s, unwrap_next
-from smc_hil.errors import UserError
-from bridge.protocols.base import CYCLE_COLUMNS, Lateness, Shadow, _cycle_row
-from bridge.protocols.smc_dbc.decoder import DbcDecoder
+
+from bridge.core.cycle import cycle_time_s, period_s
+from bridge.protocols.base import Lateness, Shadow, _cycle_row
+from bridge.protocols.cia402 import od
+from bridge.protocols.cia402.run_view import Cia402RunView
+from bridge.protocols.cia402.scaling import Allocation, AxisScaling, SensorScaling
 
 
 # -- cia402 -------------------------------------------------------------------------------------
@@ -32,9 +19,6 @@ class Cia402Decoder:
     TPDOs and RPDOs seen since the previous SYNC (see the module doc)."""
 
     def __init__(self, cfg: dict, scenario) -> None:
-        from bridge.cia402 import od
-        from bridge.cia402.run_view import Cia402RunView
-        from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
 
         c = cfg["cia402"]
         self.view = Cia402RunView(cfg)
@@ -128,7 +112,7 @@ def _struct_of(var) -> struct.Struct:
 
 
 def _pdo_layouts(od_) -> dict[str, struct.Struct]:
-    """The byte layouts of the PDOs the master maps (bridge.cia402.master.DriveAxis.configure)."""
+    """The byte layouts of the PDOs the master maps (bridge.protocols.cia402.master.DriveAxis.configure)."""
     maps = {"rpdo1": (0x6040, 0x6071), "tpdo1": (0x6041, 0x6077), "tpdo2": (0x6064, 0x606C)}
     return {name: struct.Struct("<" + "".join(_struct_of(od_[i]).format.lstrip("<")
                                               for i in idx)) for name, idx in maps.items()}

@@ -1,10 +1,10 @@
 """The ``cia402`` plant-link backend: the controller process facing CiA 402 drives.
 
-Registered in :data:`bridge.hil.hil_config.PROTOCOLS`; implements :class:`bridge.hil.plant_link.PlantLink`.
+Registered in :data:`bridge.config.hil_config.PROTOCOLS`; implements :class:`bridge.protocols.smc_dbc.link.PlantLink`.
 The master is the SYNC producer: ``wait_cycle`` sends the SYNC of cycle k and returns the TPDO
 measurement. ``lockstep``: every SYNC goes out at once (paced by the TPDO answers). ``realtime``:
 every SYNC -- bring-up, cycles, quick-stop ramp, shutdown -- goes out at the next absolute
-deadline start + d / rate (:class:`bridge.hil.cycle_engine.CycleEngine`: sleep, then spin
+deadline start + d / rate (:class:`bridge.core.cycle_engine.CycleEngine`: sleep, then spin
 ``timing.spin_s``; with ``cia402.sync_producer = "bcm"`` the kernel sends them instead);
 a SYNC late by whole periods skips those deadlines (counted in ``deadline_misses``, never a
 burst of SYNCs), and the cycle index k counts SYNCs, not deadlines: the simulated plant steps one
@@ -13,7 +13,7 @@ one period, the drive holding its torque);
 ``send_command(k, u_k)`` writes the RPDOs that the drives latch at SYNC k+1 and apply over
 [t_k+1, t_k+2), as cyclic-synchronous drives do (one period of transport delay, as a realtime
 smc-dbc run; docs/protocol-cia402.md). Faults, lost heartbeats, EMCY and safety violations quick-stop
-the drives and end the run with :class:`~bridge.hil.plant_link.PlantFinished`; the reason is in
+the drives and end the run with :class:`~bridge.protocols.smc_dbc.link.PlantFinished`; the reason is in
 ``stats()["cia402"]["stop_reason"]``.
 """
 
@@ -21,18 +21,20 @@ from __future__ import annotations
 
 import logging
 import time
-from typing import Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
-from bridge.cia402.cyclic import CyclicError
-from bridge.cia402.master import FAULT_STATES, Cia402Link, DriveError
-from bridge.cia402.network import close_network, open_network
+from bridge.can.transport import BUS_LOST_ERRORS, open_transport
+from bridge.config.hil_config import cycle_count, load_run_scenario
 from bridge.core.cycle import Watchdog, cycle_time_s, period_s
 from bridge.core.cycle import cycle_count as count_cycles  # hil_config's takes a scenario
-from bridge.hil.safety import SafetyMonitor
-from bridge.hil.cycle_engine import CycleEngine
-from bridge.hil.lifecycle import percentiles_us
-from bridge.hil.plant_link import Cycle, PlantFinished
-from bridge.can.transport import BUS_LOST_ERRORS, open_transport
+from bridge.core.cycle_engine import CycleEngine
+from bridge.core.lifecycle import percentiles_us
+from bridge.core.link import Cycle, PlantFinished
+from bridge.core.outcome import Deadlines
+from bridge.core.safety import SafetyMonitor
+from bridge.protocols.cia402.cyclic import CyclicError
+from bridge.protocols.cia402.master import FAULT_STATES, Cia402Link, DriveError
+from bridge.protocols.cia402.network import close_network, open_network
 from smc_hil.errors import ConfigError, UserError
 
 log = logging.getLogger(__name__)
@@ -42,10 +44,9 @@ SYNC_MARGIN = 2000
 
 
 def n_cycles(cfg: dict) -> int:
-    """Cycles of the run (:func:`bridge.hil.hil_config.cycle_count`): the link is built from
+    """Cycles of the run (:func:`bridge.config.hil_config.cycle_count`): the link is built from
     the config alone (``make_plant_link``); a run.toml fixes run.duration_s, a user's config
     may leave it to the scenario, which is then loaded."""
-    from bridge.hil.hil_config import cycle_count, load_run_scenario
 
     if "duration_s" in cfg["run"]:
         return count_cycles(cfg["run"]["duration_s"], cfg["timing"]["rate_hz"])
@@ -211,8 +212,7 @@ class Cia402PlantLink:
 
     def deadlines(self) -> list:
         """Realtime: the master's SYNC deadlines over the control cycles, for the run's exit
-        status (:func:`bridge.hil.outcome.judge`); lockstep has none."""
-        from bridge.hil.outcome import Deadlines
+        status (:func:`bridge.core.outcome.judge`); lockstep has none."""
         if not self.realtime or self._cycles_from is None:
             return []
         timing = self._sync_timing()

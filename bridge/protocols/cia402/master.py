@@ -8,7 +8,7 @@ machine, so bring-up and shutdown are paced by the protocol and run at any speed
 about 25x slower). canopen's ``BaseNode402`` is the drive proxy (PDO pointers, statusword
 decoding, controlword); the transition table is canopen's ``State402``. The cyclic frames
 themselves (RPDO, SYNC, TPDO) are raw bytes on the master's own loop
-(:mod:`bridge.cia402.cyclic`), packed by codecs compiled from the configured PDO maps.
+(:mod:`bridge.protocols.cia402.cyclic`), packed by codecs compiled from the configured PDO maps.
 """
 
 from __future__ import annotations
@@ -17,19 +17,19 @@ import logging
 import math
 import struct
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Mapping
 
 import canopen
 from canopen.profiles.p402 import BaseNode402, OperationMode, State402
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from bridge.cia402 import od as odefs
-from bridge.cia402.cyclic import CyclicMaster
-from bridge.cia402.pdo import PdoCodec
-from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
-from bridge.cia402.od import HEARTBEAT_BASE
+from bridge.protocols.cia402 import od as odefs
+from bridge.protocols.cia402.cyclic import CyclicMaster
+from bridge.protocols.cia402.od import HEARTBEAT_BASE
+from bridge.protocols.cia402.pdo import PdoCodec
+from bridge.protocols.cia402.scaling import Allocation, AxisScaling, SensorScaling
 from smc_hil.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -429,7 +429,7 @@ class Cia402Link:
         for node in self._nodes():
             while True:
                 try:
-                    node.sdo[0x1000].raw
+                    _ = node.sdo[0x1000].raw  # an SDO read: answers once the node is up
                     break
                 except (SdoCommunicationError, SdoAbortedError) as exc:
                     if time.monotonic() > deadline:

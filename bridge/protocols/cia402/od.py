@@ -9,7 +9,7 @@ EDS instead (config key ``eds``); it must contain at least the objects listed in
 from __future__ import annotations
 
 from canopen import objectdictionary as odm
-from canopen.objectdictionary import ODRecord, ODVariable, ObjectDictionary
+from canopen.objectdictionary import ObjectDictionary, ODRecord, ODVariable
 
 U8, U16, U32 = odm.UNSIGNED8, odm.UNSIGNED16, odm.UNSIGNED32
 I8, I16, I32 = odm.INTEGER8, odm.INTEGER16, odm.INTEGER32

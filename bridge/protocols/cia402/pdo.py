@@ -30,7 +30,7 @@ class PdoCodec:
     layout: struct.Struct
 
     @classmethod
-    def from_map(cls, pdo_map) -> "PdoCodec":
+    def from_map(cls, pdo_map) -> PdoCodec:
         """Compile from a configured canopen ``PdoMap`` (integers of whole bytes only)."""
         formats = []
         for var in pdo_map:

@@ -1,4 +1,4 @@
-"""``hil``'s view of the ``cia402`` protocol (third entry of ``bridge.hil.hil_config.PROTOCOLS``).
+"""``hil``'s view of the ``cia402`` protocol (third entry of ``bridge.config.hil_config.PROTOCOLS``).
 
 - Progress: CANopen SYNC carries no cycle index, so the plant cycle is counted the way the
   simulated cell steps: once every drive's TPDO 1 statusword shows OPERATION ENABLED the plant
@@ -13,8 +13,8 @@ from __future__ import annotations
 import can
 import numpy as np
 
-from bridge.cia402.od import SYNC_COB_ID, TPDO1_BASE
-from bridge.analysis.results import merge_run_logs
+from bridge.core.run_logs import merge_run_logs
+from bridge.protocols.cia402.od import SYNC_COB_ID, TPDO1_BASE
 
 #: Statusword bits 0-3, 5, 6 and the pattern of OPERATION ENABLED (CiA 402 table 30).
 STATE_MASK, ENABLED_PATTERN = 0x6F, 0x27

@@ -9,8 +9,8 @@ the gear and the screw/belt lead: F = T * gear * 2 pi / lead. Pure functions, no
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping
 
 PERMILLE = 1000.0  # 0x6071/0x6077 are in per mille of the rated torque 0x6076
 INT16_MAX = 32767
@@ -34,7 +34,7 @@ class AxisScaling:
     direction: int = 1
 
     @classmethod
-    def from_config(cls, axis: Mapping) -> "AxisScaling":
+    def from_config(cls, axis: Mapping) -> AxisScaling:
         """Build from a checked ``cia402.drives.<axis>`` table."""
         return cls(axis["rated_torque_Nm"], axis["gear_ratio"], axis["lead_m"],
                    axis["counts_per_rev"], axis["velocity_factor"], axis["direction"])

@@ -9,10 +9,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from bridge.can.transport import is_real_bus
 from smc_hil.config import Field, OptionalTable
 from smc_hil.errors import ConfigError
 from smc_hil.limits import SAFETY
-from bridge.can.transport import is_real_bus
 
 SOURCES = ("x.position", "x.velocity", "x.torque", "y.position", "y.velocity", "y.torque",
            "sensor.force", "allocation.u1", "allocation.u2")
@@ -111,7 +111,7 @@ CIA402 = {
 }
 
 
-#: Sections this module adds to the one config schema (bridge.hil.hil_config.SCHEMA); both may be
+#: Sections this module adds to the one config schema (bridge.config.hil_config.SCHEMA); both may be
 #: absent as a whole. [safety] applies to every protocol.
 SECTIONS = {"cia402": OptionalTable(CIA402), "safety": OptionalTable(SAFETY)}
 #: What every node-ID clash is told to use instead.

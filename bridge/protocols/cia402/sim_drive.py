@@ -1,7 +1,7 @@
 """Simulated CiA 402 drives and force sensor: the plant behind canopen ``LocalNode``s.
 
 ``LocalNode`` serves SDO, NMT and heartbeat; this module adds what it lacks: the 402 state
-machine (:mod:`bridge.cia402.state402`), RPDOs stored into the object dictionary, TPDOs sent on
+machine (:mod:`bridge.protocols.cia402.state402`), RPDOs stored into the object dictionary, TPDOs sent on
 SYNC, EMCY on faults, and the plant stepping. One :class:`SimCell` owns the plant and reacts to
 every SYNC the master sends, so the whole cell is paced by the protocol, not by a clock. The
 cell's own loop (:meth:`SimCell.poll`) is the only reader of its bus: SYNC and the RPDOs are raw
@@ -44,20 +44,20 @@ import logging
 import struct
 import threading
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import replace
-from typing import Callable, Mapping, Protocol
+from typing import Protocol
 
+import can
 import canopen
 from canopen.sdo import SdoAbortedError
 
-import can
-
-from bridge.cia402 import od as odefs
-from bridge.cia402 import state402 as sm
-from bridge.cia402.od import HEARTBEAT_BASE, NMT_COB_ID, SYNC_COB_ID
-from bridge.cia402.pdo import PdoCodec, host_stamp, next_sync_counter, sync_counter_of
-from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
 from bridge.core.cycle import cycle_time_s
+from bridge.protocols.cia402 import od as odefs
+from bridge.protocols.cia402 import state402 as sm
+from bridge.protocols.cia402.od import HEARTBEAT_BASE, NMT_COB_ID, SYNC_COB_ID
+from bridge.protocols.cia402.pdo import PdoCodec, host_stamp, next_sync_counter, sync_counter_of
+from bridge.protocols.cia402.scaling import Allocation, AxisScaling, SensorScaling
 
 log = logging.getLogger(__name__)
 
@@ -74,7 +74,7 @@ MAX_BATCH = 64
 
 
 class Plant(Protocol):
-    """What the cell needs of a plant (``bridge.sim.fmu_plant.FmuPlant`` has it)."""
+    """What the cell needs of a plant (``bridge.plant.fmu_plant.FmuPlant`` has it)."""
 
     def step(self, t: float, h: float, inputs: Mapping[str, float]) -> dict[str, float]: ...
     def outputs(self) -> dict[str, float]: ...

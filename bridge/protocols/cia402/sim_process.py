@@ -1,9 +1,10 @@
 """Plant side of ``bus.protocol = "cia402"``: the plant FMU behind two simulated CiA 402 drives
 (axes x, y) and a simulated force sensor, on the configured bus.
 
-Started by ``smc-hil hil`` (:data:`bridge.hil.hil_config.PROTOCOLS`) or by hand with the same
+Started by ``smc-hil hil`` (:data:`bridge.config.hil_config.PROTOCOLS`) or by hand with the same
 arguments as ``smc-hil plant``. The cell is paced by the master's SYNC frames
-(:class:`bridge.cia402.sim_drive.SimCell`, whose loop runs in this process's main thread); it serves until the master stops the nodes (NMT
+(:class:`bridge.protocols.cia402.sim_drive.SimCell`, whose loop runs in this process's main thread);
+it serves until the master stops the nodes (NMT
 pre-operational after the run), SIGTERM/SIGINT, or ``IDLE_TIMEOUT_S`` without any SYNC.
 Writes ``plant.csv`` (k, t, outputs at t_k, u1_applied, u2_applied over [t_k, t_k+1), as the
 smc-dbc plant does) and ``plant_stats.json``.
@@ -15,15 +16,16 @@ import argparse
 import time
 from pathlib import Path
 
-from bridge.cia402.network import close_network, open_network
-from bridge.cia402.scaling import Allocation, AxisScaling, SensorScaling
-from bridge.cia402.sim_drive import HEARTBEAT_POLL_S, SimCell, SimDrive, SimForceSensor
-from bridge.core.cycle import period_s
-from bridge.hil.cycle_engine import DRAIN_ROWS, CycleEngine, RealtimeSettings, apply_settings
-from bridge.hil.hil_config import add_run_arguments, load_run
-from smc_hil.paths import prepare_out_dir
-from bridge.hil.lifecycle import RowLog, StopFlag, write_json
 from bridge.can.transport import BUS_LOST_ERRORS, open_transport
+from bridge.config.hil_config import add_run_arguments, load_run
+from bridge.core.cycle import period_s
+from bridge.core.cycle_engine import DRAIN_ROWS, CycleEngine, RealtimeSettings, apply_settings
+from bridge.core.lifecycle import RowLog, StopFlag, write_json
+from bridge.plant.plant_map import make_plant
+from bridge.protocols.cia402.network import close_network, open_network
+from bridge.protocols.cia402.scaling import Allocation, AxisScaling, SensorScaling
+from bridge.protocols.cia402.sim_drive import HEARTBEAT_POLL_S, SimCell, SimDrive, SimForceSensor
+from smc_hil.paths import prepare_out_dir
 
 #: Without any SYNC for this long after the start, the master is gone [s] (slow VMs: generous).
 IDLE_TIMEOUT_S = 120.0
@@ -128,7 +130,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge.hil.plant_process import make_plant
 
     cfg, scenario = load_run(args)
     out = prepare_out_dir(args.out)
@@ -171,7 +172,7 @@ def _realtime(cfg: dict, cell: SimCell, record: list) -> CycleEngine:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(prog="python -m bridge.cia402.sim_process")
+    parser = argparse.ArgumentParser(prog="python -m bridge.protocols.cia402.sim_process")
     add_arguments(parser)
     return run(parser.parse_args())
 

@@ -1,28 +1,14 @@
 """Moved from bridge.analysis.monitor (issue 16 layout)."""
 
 from __future__ import annotations
-import argparse
-import json
+
 import math
-import os
-import signal
-import socket
-import struct
-import subprocess
-import sys
-import threading
-import time
-from collections import Counter, deque
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from pathlib import Path
-from typing import Iterable, Mapping
-from urllib.parse import parse_qs, urlparse
+
 import can
+
 from bridge.can import codec as cc
-from bridge.can import wire_time
 from bridge.core.cycle import CommandRing, cycle_time_s, period_s, unwrap_next
-from smc_hil.errors import UserError
-from bridge.protocols.base import CYCLE_COLUMNS, Lateness, Shadow, _cycle_row
+from bridge.protocols.base import Lateness, Shadow, _cycle_row
 
 
 # -- smc-dbc ------------------------------------------------------------------------------------

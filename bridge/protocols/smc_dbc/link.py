@@ -1,7 +1,7 @@
 """The controller process's view of the plant side: a small backend interface, one per protocol.
 
 ``bus.protocol`` in the HIL config picks the backend from
-:data:`bridge.hil.hil_config.PROTOCOLS` (``"smc-dbc"`` = :class:`DbcPlantLink`, this module; the
+:data:`bridge.config.hil_config.PROTOCOLS` (``"smc-dbc"`` = :class:`DbcPlantLink`, this module; the
 CiA 402 backend adds ``"cia402"``). The controller process only ever calls the methods of
 :class:`PlantLink`, so the same process can face the simulated plant or real drives.
 
@@ -11,17 +11,16 @@ measurement y(t_k) of cycle k; the controller answers with :meth:`PlantLink.send
 
 from __future__ import annotations
 
-import importlib
 import time
-from dataclasses import dataclass
-from typing import Mapping, Protocol, Sequence
+from collections.abc import Mapping, Sequence
 
 from bridge.can import codec as cc
-from bridge.core.cycle import CommandRing, cycle_time_s, lockstep_expected, period_s, unwrap_next
-from bridge.hil.hil_config import PROTOCOLS
-from bridge.hil.safety import SafetyMonitor
 from bridge.can.bus_faults import fault_stats, open_side_transport
 from bridge.can.transport import Transport
+from bridge.config.hil_config import controller_interface, cycle_count, load_run_scenario
+from bridge.core.cycle import CommandRing, cycle_time_s, lockstep_expected, period_s, unwrap_next
+from bridge.core.link import Cycle, PlantFinished
+from bridge.core.safety import SafetyMonitor
 
 #: Start handshake (docs/protocol.md): the controller repeats HIL_CTRL_STATUS READY this often
 #: until its first measurement is accepted, so a plant that joins later still sees one [s].
@@ -30,54 +29,11 @@ READY_REPEAT_S = 0.1
 PLANT_SAFE_STATES = ("SAFE_ZERO", "SAFE_HOLD", "FAULT")
 
 
-@dataclass(frozen=True)
-class Cycle:
-    """One measurement: cycle index ``k``, sample time ``t_s`` = k / rate [s], values by name,
-    and the monotonic receive time ``received_ns`` [ns] (time.perf_counter_ns)."""
-
-    k: int
-    t_s: float
-    meas: dict[str, float]
-    received_ns: int = 0
 
 
-class PlantFinished(Exception):
-    """The plant side ended the run (raised by :meth:`PlantLink.wait_cycle`)."""
 
 
-class PlantLink(Protocol):
-    """What the controller process needs from the plant side."""
 
-    def open(self) -> None:
-        """Connect (bus, drives); raise a UserError/TransportError if impossible."""
-
-    def wait_cycle(self, timeout_s: float) -> Cycle | None:
-        """The next complete measurement, None after ``timeout_s`` [s]; PlantFinished at the end."""
-
-    def send_command(self, k: int, cmd: Mapping[str, float]) -> None:
-        """Command u_k [N] answering cycle ``k``."""
-
-    def report(self, state: str, k: int) -> None:
-        """Tell the plant side the controller's life-cycle state (RUNNING, HOLD, FINISHED)."""
-
-    def safe_stop(self, reason: str) -> None:
-        """Stop commanding (measurements lost or shutdown); the plant side goes safe."""
-
-    def stats(self) -> dict:
-        """Counters for metrics.json: frames rejected by reason, clamps, plant states seen."""
-
-    def close(self) -> None:
-        """Release the bus (idempotent)."""
-
-    #: Why the link stopped the run by itself (safety limit, drive fault, ...); None: it did not.
-    stop_reason: str | None
-
-
-def make_plant_link(cfg: dict, measurement_names: Sequence[str],
-                    command_names: Sequence[str]) -> PlantLink:
-    """The backend ``cfg['bus']['protocol']`` names, constructed (not yet opened)."""
-    module, _, cls = PROTOCOLS[cfg["bus"]["protocol"]][0].partition(":")
-    return getattr(importlib.import_module(module), cls)(cfg, measurement_names, command_names)
 
 
 class DbcPlantLink:
@@ -89,7 +45,7 @@ class DbcPlantLink:
     :mod:`bridge.core.cycle`. A PDU whose classic extension frame was lost is dropped
     (``incomplete_cycles``).
 
-    ``[safety]`` (:mod:`bridge.hil.safety`): a command or measurement outside the limits is not
+    ``[safety]`` (:mod:`bridge.core.safety`): a command or measurement outside the limits is not
     sent; the link reports SAFE_STOP (the plant latches SAFE_ZERO at once) and ends the run
     (:class:`PlantFinished` on the next :meth:`wait_cycle`), ``stop_reason`` says why.
 
@@ -245,14 +201,12 @@ class DbcPlantLink:
 def _initial_command(cfg: dict) -> dict[str, float]:
     """u(0) of the run's controller: the link is built from the config alone
     (``make_plant_link``): run.toml's [interface], else the scenario's controller."""
-    from bridge.hil.hil_config import controller_interface
 
     return dict(controller_interface(cfg).initial_command)
 
 
 def _n_cycles(cfg: dict) -> int:
     """N of the run: run.duration_s x rate (a run.toml, --duration), else the scenario's."""
-    from bridge.hil.hil_config import cycle_count, load_run_scenario
 
     if "duration_s" in cfg["run"]:
         return round(cfg["run"]["duration_s"] * cfg["timing"]["rate_hz"])

@@ -7,8 +7,8 @@ FD: HIL_MEAS_FD); take the command CMD(k); step [t_k, t_k+1) with it.
 
 - lockstep: wait for CMD(k) up to ``timing.lockstep_timeout_s``; a timeout is one missed cycle
   (the last valid command is held for it);
-- realtime (as synchronous drives, :mod:`bridge.hil.sync_policy`): at the wall-clock boundary t_k
-  (:class:`bridge.hil.cycle_engine.CycleEngine`) the plant applies CMD(k-1) -- or a late older one, at most
+- realtime (as synchronous drives, :mod:`bridge.core.sync_policy`): at the wall-clock boundary t_k
+  (:class:`bridge.core.cycle_engine.CycleEngine`) the plant applies CMD(k-1) -- or a late older one, at most
   ``timing.command_max_age_cycles`` old -- then publishes y(t_k), already computed, then steps
   [t_k, t_k+1) and reads the bus until the next boundary. Whole missed periods are stepped
   without publishing (skipped, counted). plant.csv then has ``cmd_k``, the cycle whose command
@@ -21,7 +21,7 @@ announces READY (HIL_CTRL_STATUS, repeated until its first measurement; at most
 and y(t_0). End: after N cycles it publishes y(t_N) and reports FINISHED with cycle_index N.
 
 Safety: a ``[safety]`` table makes the plant check every command it receives with the one
-:class:`bridge.hil.safety.SafetyMonitor`, as a drive checks its limits; a violation, or the
+:class:`bridge.core.safety.SafetyMonitor`, as a drive checks its limits; a violation, or the
 controller's SAFE_STOP status, latches SAFE_ZERO at once (u = 0). A run in which the plant went
 safe exits 4 (:mod:`smc_hil.exit_codes`), the reason in plant_stats.json's ``safe_reason``.
 
@@ -36,20 +36,28 @@ from __future__ import annotations
 import argparse
 import enum
 import time
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Mapping, Sequence
 
 from bridge.can import codec as cc
-from bridge.hil.hil_config import add_run_arguments, controller_interface, cycle_count, load_run
-from bridge.hil.cycle_engine import CycleEngine, RealtimeSettings, RowRing, apply_settings
-from bridge.hil.lifecycle import (DurationLog, EventLog, Lifecycle, RowLog, StopFlag, percentiles_us,
-                              write_json)
-from bridge.core.cycle import (COUNTER_MOD, Echo, Watchdog, counter_of, cycle_time_s,
-                               echo_identity, period_s, unwrap_latest)
-from bridge.hil.safety import SafetyMonitor
-from bridge.hil.sync_policy import SyncCommandPolicy
 from bridge.can.bus_faults import attach_fault_log, fault_stats, open_side_transport
-from bridge.can.transport import Transport, TransportIOError, open_transport
+from bridge.can.transport import Transport, TransportIOError
+from bridge.config.hil_config import add_run_arguments, controller_interface, cycle_count, load_run
+from bridge.core.cycle import (
+    COUNTER_MOD,
+    Echo,
+    Watchdog,
+    counter_of,
+    cycle_time_s,
+    echo_identity,
+    period_s,
+    unwrap_latest,
+)
+from bridge.core.cycle_engine import CycleEngine, RealtimeSettings, RowRing, apply_settings
+from bridge.core.lifecycle import DurationLog, EventLog, Lifecycle, RowLog, StopFlag, percentiles_us, write_json
+from bridge.core.safety import SafetyMonitor
+from bridge.core.sync_policy import SyncCommandPolicy
+from bridge.plant.plant_map import make_plant
 from smc_hil import exit_codes
 from smc_hil.paths import prepare_out_dir
 
@@ -87,7 +95,7 @@ class PlantLoop:
 
     Parameters
     ----------
-    cfg : resolved HIL config (:func:`bridge.hil.hil_config.load_hil_config`)
+    cfg : resolved HIL config (:func:`bridge.config.hil_config.load_hil_config`)
     plant : object with ``outputs() -> dict`` and ``step(t, h, inputs) -> dict`` (FmuPlant)
     transport : an open :class:`bridge.can.transport.Transport`
     out_dir : where plant.csv, plant_events.jsonl and plant_stats.json are written
@@ -472,11 +480,3 @@ def run(args: argparse.Namespace) -> int:
         return loop.run()
 
 
-def make_plant(scenario):
-    """The plant FMU of ``scenario`` (built-in or its [plant_fmu]), initialized (a context
-    manager)."""
-    from bridge.sim.plant_map import open_plant
-
-    plant = open_plant(scenario)
-    plant.initialize(0.0)
-    return plant

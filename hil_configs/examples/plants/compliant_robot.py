@@ -24,9 +24,9 @@ The state is integrated with classical Runge-Kutta 4 at steps of at most h_inter
 """
 
 import math
+from xml.etree.ElementTree import Element, SubElement
 
 from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Real
-from xml.etree.ElementTree import Element, SubElement
 
 #: unit name -> SI base-unit exponents (FMI 2.0 UnitDefinitions)
 UNITS = {"1": {}, "m": {"m": 1}, "m/s": {"m": 1, "s": -1}, "N": {"kg": 1, "m": 1, "s": -2},
@@ -99,8 +99,8 @@ class CompliantRobot(Fmi2Slave):
                                           causality=Fmi2Causality.output,
                                           variability=Fmi2Variability.continuous))
 
-    def to_xml(self, model_options=dict()) -> Element:
-        root = super().to_xml(model_options)
+    def to_xml(self, model_options=None) -> Element:
+        root = super().to_xml(model_options or {})
         units = Element("UnitDefinitions")
         for name, exponents in UNITS.items():
             SubElement(SubElement(units, "Unit", name=name), "BaseUnit",
