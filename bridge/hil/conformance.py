@@ -29,9 +29,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from bridge.can import codec as cc
-from bridge.can.e2e import COUNTER_MOD, profile5_crc
+from bridge.can.e2e import profile5_crc
 from bridge.can.transport import open_transport
 from bridge.config.hil_config import load_hil_config
+from bridge.core.cycle import counter_of
 from smc_hil.errors import UserError
 
 #: How long the node under test gets to announce itself (READY / INIT) [s].
@@ -176,13 +177,13 @@ def test_controller(s: Session, cycles: int) -> None:
         if not got:
             answers.fail(f"cycle {k}: no command within {s.timeout_s} s")
             return
-        if got[-1].data[2] != k % COUNTER_MOD:
+        if got[-1].data[2] != counter_of(k):
             answers.fail(f"cycle {k}: command counter {got[-1].data[2]}")
         if k in FAULT_CYCLES:
             s.send(s.tx.encode_pdu(pdu, values, k))  # an exact repeat
             if any(n == cc.COMMAND for n, _, _ in s.frames(GRACE_S)):
                 faults.fail(f"cycle {k}: a command answered a repeated measurement")
-        echo = {"echo_code": s.tx.echo_code("COMMAND"), "echo_counter": k % COUNTER_MOD}
+        echo = {"echo_code": s.tx.echo_code("COMMAND"), "echo_counter": counter_of(k)}
     stop = s.check("on the plant's SAFE_ZERO: no command, then HOLD/SAFE_STOP/FINISHED")
     s.send(s.status(cc.PLANT_STATUS, "SAFE_ZERO", cycles))
     safe_echo = {"echo_code": s.tx.echo_code("SAFE_ZERO"), "echo_counter": 0}
@@ -250,9 +251,9 @@ def test_plant(s: Session, cycles: int) -> None:
             return
         v, last = nxt
         k += 1
-        if last.data[2] != k % COUNTER_MOD:
+        if last.data[2] != counter_of(k):
             counters.fail(f"cycle {k}: counter {last.data[2]}")
-        want = ("COMMAND", valid % COUNTER_MOD) if valid is not None else ("INITIAL", 0)
+        want = ("COMMAND", counter_of(valid)) if valid is not None else ("INITIAL", 0)
         got = (s.tx.echo_name(v["echo_code"]), int(v["echo_counter"]))
         if got[0] != want[0] or (want[0] == "COMMAND" and got[1] != want[1]):
             echo.fail(f"y(t_{k}): echo {got}, expected {want}")
@@ -275,7 +276,7 @@ def test_plant(s: Session, cycles: int) -> None:
     end = s.check("FINISHED with cycle_index N (the last measurement's cycle)")
     if finished is None:
         end.fail("no HIL_PLANT_STATUS FINISHED")
-    elif finished % COUNTER_MOD != last.data[2]:
+    elif counter_of(finished) != last.data[2]:
         end.fail(f"FINISHED cycle_index {finished}, last measurement counter {last.data[2]}")
 
 

@@ -294,7 +294,7 @@ def test_the_contract_is_pure():
     tree = ast.parse((ROOT / "bridge/core/cycle.py").read_text())
     imported = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
     imported |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
-    assert imported <= {"__future__", "enum", "dataclasses", "typing"}
+    assert imported <= {"__future__", "enum", "dataclasses", "typing", "collections.abc"}
 
 
 def test_no_module_re_derives_the_counter_unwrap():
