@@ -267,8 +267,8 @@ COMMANDS: dict[str, Run | Skip] = {
     # README live monitor
     "smc-hil hil --config hil_configs/realtime.toml --monitor --out runs/rt": Run(
         extra=SHORT, status=REALTIME, check_out=check_monitor_url, why=SHORT_WHY),
-    "smc-hil monitor --config hil_configs/default.toml --set bus.port=PORT": Skip(
-        "PORT is a running hil's: tests/system/test_monitor.py joins a monitor to a running hil"),
+    "smc-hil monitor --config runs/rt/run.toml": Skip(
+        "joins a running hil's bus: tests/system/test_monitor.py joins a monitor to a running hil"),
     "smc-hil monitor --config hil_configs/vcan.toml --port 8080": Skip("needs SocketCAN vcan0"),
     # README bus faults
     ("smc-hil hil --duration 1 --set faults.seed=3 --set faults.sides=both --set "
