@@ -127,21 +127,25 @@ def write_part(out: Path, rows: list[dict]) -> Path:
 class PartWriter:
     """Rows collected on the client and written as one part per ``rows_per_part`` rows or
     ``interval_s`` seconds, whichever comes first: a part per task would cost a Parquet file
-    (about 5-10 ms of client CPU, on the cores the workers use) for every task."""
+    (about 5-10 ms of client CPU, on the cores the workers use) for every task. The first
+    task's rows are written at once, so the first results are on disk as early as before."""
 
     def __init__(self, out: Path, rows_per_part: int, interval_s: float) -> None:
         self.out, self.rows_per_part, self.interval_s = out, rows_per_part, interval_s
         self.rows: list[dict] = []
         self.last = time.monotonic()
+        self.written = 0
 
     def add(self, rows: list[dict]) -> None:
         self.rows.extend(rows)
-        if len(self.rows) >= self.rows_per_part or time.monotonic() - self.last >= self.interval_s:
+        if (not self.written or len(self.rows) >= self.rows_per_part
+                or time.monotonic() - self.last >= self.interval_s):
             self.flush()
 
     def flush(self) -> None:
         if self.rows:
             write_part(self.out, self.rows)
+            self.written += 1
         self.rows, self.last = [], time.monotonic()
 
 
