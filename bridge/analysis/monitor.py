@@ -208,9 +208,8 @@ class Monitor:
 
     @staticmethod
     def _info(cfg: dict, scenario, settings: dict) -> dict:
-        names = {"smc-dbc": "smc-dbc (hil_configs/" + cfg["bus"]["dbc"] + ")",
-                 "cia402": "cia402 (PDOs scaled by [cia402])"}
-        return {"protocol": names[cfg["bus"]["protocol"]], "mode": cfg["timing"]["mode"],
+        decoder = part(cfg["bus"]["protocol"], "decoder")
+        return {"protocol": decoder.label(cfg), "mode": cfg["timing"]["mode"],
                 "transport": cfg["bus"]["transport"], "rate_hz": cfg["timing"]["rate_hz"],
                 "scenario": scenario.name, "refresh_hz": settings["refresh_hz"],
                 "window_s": settings["window_s"], "load_window_s": settings["load_window_s"],

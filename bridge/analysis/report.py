@@ -32,11 +32,11 @@ import numpy as np
 from bridge.analysis.export import read_frames, read_series, run_dir, trace_path
 from bridge.can import codec as cc
 from bridge.config.hil_config import SCHEMA, load_hil_config, load_run_scenario
+from bridge.config.protocols import PROTOCOLS, part
 from bridge.config.run_config import RUN_CONFIG
 from bridge.config.scenario import load_scenario
 from bridge.core.channels import QUANTITIES
 from bridge.core.goals import evaluate
-from bridge.protocols.cia402.od import RPDO1_BASE, SYNC_COB_ID
 from smc_hil import REPO_ROOT
 from smc_hil.config import describe
 from smc_hil.errors import UserError
@@ -55,10 +55,6 @@ FIGURE_CAPTIONS = {
     "sliding": "The sliding outputs s1 and s2, which the second-order sliding mode drives to "
                "zero in finite time (the paper's Figure 3 / 6).",
 }
-#: The start of a cycle on the trace, per protocol: (name for labels, what starts it).
-CYCLE_START = {"smc-dbc": ("measurement PDU", "the plant's measurement PDU of cycle k"),
-               "cia402": ("SYNC", "the master's SYNC")}
-
 CSS = """
 body{font-family:sans-serif;margin:1.5em auto;max-width:1000px;color:#222}
 h1{font-size:1.5em}h2{font-size:1.2em;border-bottom:1px solid #ccc;margin-top:1.6em}
@@ -130,12 +126,9 @@ def read_events(path: Path) -> list[dict]:
 
 # -- trace analysis --------------------------------------------------------------------------
 def protocol_ids(cfg: dict) -> tuple[int, set[int]]:
-    """(SYNC frame ID, IDs of the controller's command frames) of ``bus.protocol``."""
-    if cfg["bus"]["protocol"] == "cia402":
-        return SYNC_COB_ID, set(range(RPDO1_BASE + 1, RPDO1_BASE + 0x80))
-    # smc-dbc has no SYNC: the measurement PDU's head frame (counter k mod 256) starts cycle k
-    codec = cc.Codec(cfg["_dbc_path"], fd=cfg["bus"]["fd"])
-    return codec.frame(codec.measurement_pdu).frame_id, {codec.frame(cc.COMMAND).frame_id}
+    """(the frame ID that starts a cycle, IDs of the controller's command frames) of
+    ``bus.protocol``: its decoder knows (bridge/config/protocols.py)."""
+    return part(cfg["bus"]["protocol"], "decoder").cycle_ids(cfg)
 
 
 def cycle_times_us(times: np.ndarray, ids: np.ndarray, sync_id: int,
@@ -221,7 +214,8 @@ def verdict_section(run: Run) -> str:
 
 
 def metrics_section(run: Run) -> str:
-    skip = {"timing", "cia402", "overrides", "config_overrides", "outcome"}
+    # a protocol's own table (its run view's report, e.g. "cia402") is shown apart, below
+    skip = {"timing", "overrides", "config_overrides", "outcome", *PROTOCOLS}
     rows = []
     for key, value in _flat(run.metrics, skip):
         known = QUANTITIES.get(key)
@@ -231,7 +225,7 @@ def metrics_section(run: Run) -> str:
             f"{esc(outcome.get('exit_code', '?'))})" + "".join(
                 f"<br>{esc(r)}" for r in outcome.get("reasons") or []) + "</p>") if outcome else ""
     extra = "".join(f"<h3>{esc(k)}</h3>" + table(_flat(v)) for k, v in run.metrics.items()
-                    if k == "cia402" and isinstance(v, dict))
+                    if k in PROTOCOLS and isinstance(v, dict))
     return section("Metrics", said + table(rows, ("key", "value", "unit", "meaning")) + extra,
                    "metrics")
 
@@ -300,7 +294,7 @@ def _trace_figures(run: Run) -> str:
     periods, delays = cycle_times_us(times, ids, *protocol_ids(run.cfg))
     bitrate = run.cfg["bus"]["bitrate"]
     edges, load = bus_load(times, np.array([len(m.data) for m in frames]), bitrate)
-    start, what = CYCLE_START[run.cfg["bus"]["protocol"]]
+    start, what = part(run.cfg["bus"]["protocol"], "decoder").CYCLE_START
     lockstep = run.cfg["timing"]["mode"] == "lockstep"
     summary = table([("frames in trace", len(frames)),
                      ("bus load mean [%]", 100 * float(load.mean()) if load.size else None),

@@ -30,7 +30,7 @@ from tqdm import tqdm
 
 from bridge.analysis.monitor import MonitorChild
 from bridge.analysis.results import write_results
-from bridge.can.transport import EmbeddedServer, is_real_bus, open_transport
+from bridge.can.transport import EmbeddedServer, open_transport
 from bridge.config.hil_config import (
     add_run_arguments,
     child_args,
@@ -109,9 +109,24 @@ class RunView(Protocol):
     def report(self, plant_stats: dict, ctrl_stats: dict) -> dict:
         """Protocol-specific keys for metrics.json (e.g. why the drives stopped)."""
 
+    def refusal(self) -> str | None:
+        """Why ``hil`` cannot run this config (None: it can)."""
+
+    def watchdog_budget_s(self) -> float:
+        """The protocol's own watchdog times beyond the [watchdog] cycles [s]."""
+
+    def control_cycles(self, plant_stats: dict, ctrl_stats: dict) -> int:
+        """The run's control cycles, as the protocol's cycle master counted them."""
+
+    def deadline_sides(self, plant_stats: dict, ctrl_stats: dict) -> tuple[dict, dict]:
+        """({side: deadline misses}, {side: cycles}) of a realtime run."""
+
+    def timing(self, plant_stats: dict, ctrl_stats: dict) -> dict:
+        """Protocol keys of metrics.json's ``timing``."""
+
 
 def run_view(cfg: dict) -> RunView:
-    """The RunView of ``bus.protocol`` (``PROTOCOLS[name][2]``, "module:Class")."""
+    """The RunView of ``bus.protocol`` (bridge/config/protocols.py)."""
     return part(cfg["bus"]["protocol"], "run_view")(cfg)
 
 
@@ -340,16 +355,12 @@ def report_trace_losses(bus: can.BusABC) -> None:
 
 def watchdog_grace_s(cfg: dict) -> float:
     """Longest time a surviving side's watchdog may take to act [s]: its cycles times the wait
-    per cycle (lockstep: ``lockstep_timeout_s``; realtime: one period), the CiA 402 heartbeat
-    and TPDO timeouts, plus :data:`SURVIVOR_MARGIN_S`."""
+    per cycle (lockstep: ``lockstep_timeout_s``; realtime: one period), the protocol's own
+    watchdogs (CiA 402: heartbeat and TPDO timeouts), plus :data:`SURVIVOR_MARGIN_S`."""
     t, w = cfg["timing"], cfg["watchdog"]
     per_cycle = t["lockstep_timeout_s"] if t["mode"] == "lockstep" else period_s(t["rate_hz"])
     budget = max(w["command_cycles"], w["measurement_cycles"]) * per_cycle
-    c = cfg.get("cia402")
-    if cfg["bus"]["protocol"] == "cia402" and c:
-        budget = max(budget, c["heartbeat_timeout_s"], c["master_heartbeat_timeout_ms"] / 1e3,
-                     c["tpdo_timeout_s"] * c["max_missed_cycles"])
-    return budget + SURVIVOR_MARGIN_S
+    return max(budget, run_view(cfg).watchdog_budget_s()) + SURVIVOR_MARGIN_S
 
 
 def safe_and_serving(events: Path) -> bool:
@@ -435,16 +446,19 @@ def timing_metrics(out: Path, cfg: dict) -> dict:
     plant, ctrl = _stats(out / "plant_stats.json"), _stats(out / "controller_stats.json")
     rejected = {f"plant.{k}": v for k, v in plant.get("frames_rejected", {}).items()}
     rejected.update({f"controller.{k}": v for k, v in ctrl.get("frames_rejected", {}).items()})
-    misses, cycles = _deadlines_by_side(cfg, plant, ctrl)
+    view = run_view(cfg)
+    # lockstep has no deadlines; realtime: the protocol's cycle master(s)
+    misses, cycles = (view.deadline_sides(plant, ctrl) if cfg["timing"]["mode"] == "realtime"
+                      else ({}, {}))
     return {"timing": {
         "mode": cfg["timing"]["mode"], "rate_hz": cfg["timing"]["rate_hz"],
-        "transport": cfg["bus"]["transport"],
-        "cycles": plant.get("cycles", 0), "cycles_planned": plant.get("cycles_planned"),
+        "transport": cfg["bus"]["transport"], "protocol": cfg["bus"]["protocol"],
+        "cycles": view.control_cycles(plant, ctrl), "cycles_planned": plant.get("cycles_planned"),
         "deadline_misses": sum(misses.values()),  # every side's late + skipped cycles
         "deadline_misses_by_side": misses, "cycles_by_side": cycles,
         "plant_cycle_accounting": plant.get("cycle_accounting"),
         "lateness_us": plant.get("lateness"), "round_trip_us": plant.get("round_trip"),
-        "cia402_sync": _cia402_sync(ctrl),
+        **view.timing(plant, ctrl),  # e.g. cia402_sync: the master's SYNC loop
         "controller_compute_us": ctrl.get("compute"),  # wall time of law + encode + send
         "controller_cycle_cpu_us": ctrl.get("cycle_cpu"),  # CPU of receive .. send, per cycle
         "late_commands": plant.get("late_commands", 0),
@@ -466,33 +480,6 @@ def _faults_by_side(plant: dict, ctrl: dict) -> dict[str, int]:
         injected = (stats.get("faults") or {}).get("injected", {})
         out.update({f"{side}.{kind}": n for kind, n in injected.items()})
     return out
-
-
-def _deadlines_by_side(cfg: dict, plant: dict, ctrl: dict) -> tuple[dict, dict]:
-    """({side: deadline misses}, {side: cycles}) of a realtime run; lockstep has no deadlines.
-    smc-dbc: the plant is the cycle master; cia402: the master's SYNC loop (controller side)
-    and the simulated drives' loop, where it reports one."""
-    if cfg["timing"]["mode"] != "realtime":
-        return {}, {}
-    misses, cycles = {}, {}
-    if "deadline_misses" in plant:
-        misses["plant"], cycles["plant"] = plant["deadline_misses"], plant.get("cycles", 0)
-    master = ctrl.get("cia402") or {}
-    if "deadline_misses" in master:
-        misses["controller"] = master["deadline_misses"]
-        # the control cycles' deadlines only (not the SYNCs of the bring-up and shutdown walks)
-        cycles["controller"] = master.get("deadlines") or master.get("cycles", 0)
-    return misses, cycles
-
-
-def _cia402_sync(ctrl: dict) -> dict | None:
-    """The CiA 402 master's SYNC timing (None on smc-dbc)."""
-    master = ctrl.get("cia402")
-    if not master:
-        return None
-    keys = ("sync_producer", "deadline_misses", "skipped_cycles", "sync_lateness_us", "syncs",
-            "late_tpdos", "missing_tpdos", "round_trip_us")
-    return {k: master.get(k) for k in keys}
 
 
 # -- command line ----------------------------------------------------------------------------
@@ -524,11 +511,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
 
     cfg, scenario = load_run(args)
-    if cfg["bus"]["protocol"] == "cia402" and is_real_bus(cfg["bus"]):
-        raise UserError(f"{cfg['_source']}: bus: {cfg['bus']['transport']} "
-                        f"{cfg['bus']['channel']!r} is a real bus and `hil` would put simulated "
-                        "drives on it; against real drives run `smc-hil controller --config "
-                        "FILE` (docs/deploying.md)")
+    refusal = run_view(cfg).refusal()
+    if refusal:
+        raise UserError(f"{cfg['_source']}: {refusal}")
     check_plant(scenario)
     n_cycles = cycle_count(cfg, scenario)
     metadata = scenario_metadata(scenario)  # contradictory bounds are refused before any output
@@ -572,10 +557,9 @@ def print_summary(out: Path) -> None:
             "max_abs_s1_after_1s", "max_abs_s2_after_1s")
     if m.get("controller") == "suboptimal":  # the V_M conditions are that algorithm's only
         keys += ("vm_conditions_ok",)
-    sync = t.get("cia402_sync")  # CiA 402: the master's SYNC loop is the cycle's clock
-    # one count of cycles, named: the control cycles; CiA 402's SYNC total (with the state
-    # walks' SYNCs) is named as such
-    walks = f"; {sync['syncs']} SYNCs with the state walks" if sync and sync.get("syncs") else ""
+    # one count of cycles, named: the control cycles; the protocol names its own (CiA 402: the
+    # SYNC total with the state walks' SYNCs) and which lateness and round trip it measures
+    walks, (late_name, late), (trip_name, trip) = part(t["protocol"], "run_view").summary(t)
     lines = [f"wrote {out}/: metrics.json, result.csv, figures/, the CAN trace, process logs",
              "  " + ", ".join(f"{k} {_short(m[k])}" for k in keys if k in m),
              f"  {t.get('cycles')} control cycles ({t.get('mode')}, {t.get('transport')}{walks}), "
@@ -583,13 +567,9 @@ def print_summary(out: Path) -> None:
              f"frames rejected "
              f"{sum((t.get('frames_rejected') or {}).values())}, clamps "
              f"{sum((t.get('clamps') or {}).values())}"]
-    if t.get("mode") == "realtime" and sync:
-        trip = sync.get("round_trip_us")
-        lines.append(f"  SYNC lateness p99 {_us(sync.get('sync_lateness_us'))}, round trip "
-                     f"(SYNC to last TPDO) p50/p99 {_us(trip, 'p50_us')}/{_us(trip)}")
-    elif t.get("mode") == "realtime":
-        lines.append(f"  lateness p99 {_us(t.get('lateness_us'))}, round trip p50/p99 "
-                     f"{_us(t.get('round_trip_us'), 'p50_us')}/{_us(t.get('round_trip_us'))}")
+    if t.get("mode") == "realtime":
+        lines.append(f"  {late_name} p99 {_us(late)}, {trip_name} p50/p99 "
+                     f"{_us(trip, 'p50_us')}/{_us(trip)}")
     o = m.get("outcome", {})
     lines.append(f"  outcome: {o.get('status')}" + (f" ({'; '.join(o['reasons'])})"
                                                      if o.get("reasons") else ""))

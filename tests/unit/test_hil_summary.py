@@ -5,7 +5,7 @@ import json
 from bridge.hil.run import print_summary
 
 CIA402_TIMING = {
-    "mode": "realtime", "transport": "embedded", "cycles": 5001,
+    "mode": "realtime", "transport": "embedded", "protocol": "cia402", "cycles": 5001,
     "deadline_misses_by_side": {"controller": 38}, "cycles_by_side": {"controller": 5012},
     "lateness_us": None, "round_trip_us": None,
     "cia402_sync": {"syncs": 5004, "sync_lateness_us": {"p99_us": 311.2},
@@ -29,7 +29,7 @@ def test_cia402_summary_shows_the_masters_round_trip_and_names_each_count(tmp_pa
 
 
 def test_smc_dbc_summary_keeps_the_plants_lateness_and_round_trip(tmp_path, capsys):
-    timing = {"mode": "realtime", "transport": "embedded", "cycles": 1000,
+    timing = {"mode": "realtime", "transport": "embedded", "protocol": "smc-dbc", "cycles": 1000,
               "deadline_misses_by_side": {"plant": 2}, "cycles_by_side": {"plant": 1000},
               "lateness_us": {"p99_us": 3.04}, "round_trip_us": {"p50_us": 483.0, "p99_us": 653.0}}
     out = _summary(tmp_path, capsys, {"controller": "pid", "vm_conditions_ok": True,

@@ -18,8 +18,20 @@ class Cia402Decoder:
     """cia402 frames to cycle rows: one row per SYNC once the drives are enabled, with the
     TPDOs and RPDOs seen since the previous SYNC (see the module doc)."""
 
-    def __init__(self, cfg: dict, scenario) -> None:
+    #: The start of a cycle on the trace: (name for labels, what starts it).
+    CYCLE_START = ("SYNC", "the master's SYNC")
 
+    @staticmethod
+    def label(cfg: dict) -> str:
+        """The protocol as the monitor page names it."""
+        return "cia402 (PDOs scaled by [cia402])"
+
+    @staticmethod
+    def cycle_ids(cfg: dict) -> tuple[int, set[int]]:
+        """(SYNC frame ID, IDs of the master's RPDOs: the controller's command frames)."""
+        return od.SYNC_COB_ID, set(range(od.RPDO1_BASE + 1, od.RPDO1_BASE + 0x80))
+
+    def __init__(self, cfg: dict, scenario) -> None:
         c = cfg["cia402"]
         self.view = Cia402RunView(cfg)
         self.period_s = period_s(cfg["timing"]["rate_hz"])

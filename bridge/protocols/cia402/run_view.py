@@ -13,6 +13,7 @@ from __future__ import annotations
 import can
 import numpy as np
 
+from bridge.can.transport import is_real_bus
 from bridge.core.run_logs import merge_run_logs
 from bridge.protocols.cia402.od import SYNC_COB_ID, TPDO1_BASE
 
@@ -24,6 +25,7 @@ class Cia402RunView:
     """Cycle counter and result merging of a cia402 run (see the module doc)."""
 
     def __init__(self, cfg: dict) -> None:
+        self.cfg = cfg
         drives = cfg["cia402"]["drives"]
         self.tpdo1 = {TPDO1_BASE + drives[n]["node_id"] for n in ("x", "y")}
         self.enabled: dict[int, bool] = {}
@@ -55,4 +57,55 @@ class Cia402RunView:
             "drives_ended": plant_stats.get("ended"),
             "drive_reactions": plant_stats.get("reactions", []),
         }}
+
+    def refusal(self) -> str | None:
+        """Why ``hil`` cannot run this config: it would put simulated drives on a real bus."""
+        bus = self.cfg["bus"]
+        if not is_real_bus(bus):
+            return None
+        return (f"bus: {bus['transport']} {bus['channel']!r} is a real bus and `hil` would put "
+                "simulated drives on it; against real drives run `smc-hil controller --config "
+                "FILE` (docs/deploying.md)")
+
+    def watchdog_budget_s(self) -> float:
+        """The longest CiA 402 watchdog [s]: heartbeats (drive, master) and the TPDO timeout."""
+        c = self.cfg["cia402"]
+        return max(c["heartbeat_timeout_s"], c["master_heartbeat_timeout_ms"] / 1e3,
+                   c["tpdo_timeout_s"] * c["max_missed_cycles"])
+
+    def control_cycles(self, plant_stats: dict, ctrl_stats: dict) -> int:
+        """The run's control cycles: the master's (the simulated cell also steps during the
+        quick-stop ramp after the last control cycle)."""
+        return (ctrl_stats.get("cia402") or {}).get("cycles", plant_stats.get("cycles", 0))
+
+    def deadline_sides(self, plant_stats: dict, ctrl_stats: dict) -> tuple[dict, dict]:
+        """({side: deadline misses}, {side: cycles}) of a realtime run: the master's SYNC loop
+        (controller side) and the simulated drives' loop, where it reports one."""
+        misses, cycles = {}, {}
+        if "deadline_misses" in plant_stats:
+            misses["plant"], cycles["plant"] = plant_stats["deadline_misses"], plant_stats.get("cycles", 0)
+        master = ctrl_stats.get("cia402") or {}
+        if "deadline_misses" in master:
+            misses["controller"] = master["deadline_misses"]
+            # the control cycles' deadlines only (not the SYNCs of the bring-up and shutdown walks)
+            cycles["controller"] = master.get("deadlines") or master.get("cycles", 0)
+        return misses, cycles
+
+    def timing(self, plant_stats: dict, ctrl_stats: dict) -> dict:
+        """The master's SYNC timing, metrics.json ``timing.cia402_sync``."""
+        master = ctrl_stats.get("cia402")
+        if not master:
+            return {"cia402_sync": None}
+        keys = ("sync_producer", "deadline_misses", "skipped_cycles", "sync_lateness_us", "syncs",
+                "late_tpdos", "missing_tpdos", "round_trip_us")
+        return {"cia402_sync": {k: master.get(k) for k in keys}}
+
+    @staticmethod
+    def summary(timing: dict) -> tuple[str, tuple[str, dict | None], tuple[str, dict | None]]:
+        """What ``hil`` prints: the SYNC total with the state walks named apart from the control
+        cycles; the master's SYNC lateness and its round trip (SYNC to the last TPDO) [us]."""
+        sync = timing.get("cia402_sync") or {}
+        walks = f"; {sync['syncs']} SYNCs with the state walks" if sync.get("syncs") else ""
+        return walks, ("SYNC lateness", sync.get("sync_lateness_us")), \
+            ("round trip (SYNC to last TPDO)", sync.get("round_trip_us"))
 

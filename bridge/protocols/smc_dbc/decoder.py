@@ -16,6 +16,21 @@ class DbcDecoder:
     """smc-dbc frames to cycle rows (see the module doc). :meth:`on_frame` returns the row of
     the previous cycle once the next measurement arrives (its command is then known)."""
 
+    #: The start of a cycle on the trace: (name for labels, what starts it).
+    CYCLE_START = ("measurement PDU", "the plant's measurement PDU of cycle k")
+
+    @staticmethod
+    def label(cfg: dict) -> str:
+        """The protocol as the monitor page names it."""
+        return f"smc-dbc (hil_configs/{cfg['bus']['dbc']})"
+
+    @staticmethod
+    def cycle_ids(cfg: dict) -> tuple[int, set[int]]:
+        """(the frame ID that starts a cycle, IDs of the controller's command frames): smc-dbc
+        has no SYNC, the measurement PDU's head frame (counter k mod 256) starts cycle k."""
+        codec = cc.Codec(cfg["_dbc_path"], fd=cfg["bus"]["fd"])
+        return codec.frame(codec.measurement_pdu).frame_id, {codec.frame(cc.COMMAND).frame_id}
+
     def __init__(self, cfg: dict, scenario) -> None:
         self.codec = cc.Codec(cfg["_dbc_path"], fd=cfg["bus"]["fd"])
         self.pdu = self.codec.measurement_pdu

@@ -1,4 +1,5 @@
-"""Moved from bridge.hil.run (issue 16 layout)."""
+"""``hil``'s view of the ``smc-dbc`` protocol: the progress counter, the merge of result.csv,
+and what the run's metrics and summary say of the protocol (bridge/config/protocols.py)."""
 
 from __future__ import annotations
 
@@ -31,3 +32,31 @@ class DbcRunView:
 
     def report(self, plant_stats: dict, ctrl_stats: dict) -> dict:
         return {}  # timing_metrics already has the smc-dbc counters
+
+    def refusal(self) -> str | None:
+        """Why ``hil`` cannot run this config (None: it can): smc-dbc runs on any bus."""
+        return None
+
+    def watchdog_budget_s(self) -> float:
+        """The protocol's own watchdog times beyond the [watchdog] cycles [s]: none."""
+        return 0.0
+
+    def control_cycles(self, plant_stats: dict, ctrl_stats: dict) -> int:
+        """The run's control cycles: the plant is the cycle master."""
+        return plant_stats.get("cycles", 0)
+
+    def deadline_sides(self, plant_stats: dict, ctrl_stats: dict) -> tuple[dict, dict]:
+        """({side: deadline misses}, {side: cycles}) of a realtime run: the plant's loop."""
+        if "deadline_misses" not in plant_stats:
+            return {}, {}
+        return {"plant": plant_stats["deadline_misses"]}, {"plant": plant_stats.get("cycles", 0)}
+
+    def timing(self, plant_stats: dict, ctrl_stats: dict) -> dict:
+        """Protocol keys of metrics.json's ``timing``: none beyond the plant's own counters."""
+        return {}
+
+    @staticmethod
+    def summary(timing: dict) -> tuple[str, tuple[str, dict | None], tuple[str, dict | None]]:
+        """What ``hil`` prints of a run: (a note on the cycle count, (lateness name, its
+        percentiles [us]), (round-trip name, its percentiles [us]))."""
+        return "", ("lateness", timing.get("lateness_us")), ("round trip", timing.get("round_trip_us"))
