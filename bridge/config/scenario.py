@@ -427,3 +427,12 @@ def linear_summary(scenario: Scenario, kind: str) -> dict:
         gains = (p["kp"], p["ki"], p["kd"])
     out.update({f"pid_{key}": val for key, val in pid_margins(*gains, num, den).items()})
     return out
+
+
+def add_scenario_arguments(parser) -> None:
+    """``--scenario NAME`` and ``--controller KIND``: the options every subcommand that builds a
+    closed loop from a scenario takes (simulate, export-ssp, export-container)."""
+    parser.add_argument("--scenario", required=True, metavar="NAME",
+                        help="scenario name under hil_configs/scenarios/ or a .toml path")
+    parser.add_argument("--controller", metavar="KIND",
+                        help=f"{' | '.join(CONTROLLER_KINDS)} (default: the scenario's)")

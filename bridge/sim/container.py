@@ -36,6 +36,7 @@ import tempfile
 import zipfile
 from pathlib import Path
 
+from bridge.config.scenario import add_scenario_arguments
 from bridge.sim.ssp import CONTROLLER, PLANT, RECORDED, System, system_of
 from smc_hil.errors import UserError
 
@@ -183,10 +184,7 @@ controller.<name> with the scenario's values as start values.
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.epilog = EPILOG
-    parser.add_argument("--scenario", required=True, metavar="NAME",
-                        help="scenario name under hil_configs/scenarios/ or a .toml path")
-    parser.add_argument("--controller", metavar="KIND",
-                        help="suboptimal | super-twisting | smc1 | pid (default: the scenario's)")
+    add_scenario_arguments(parser)
     parser.add_argument("--fmi", default="3.0", choices=("2.0", "3.0"),
                         help="FMI version of the nested FMUs (the container is FMI 3.0)")
     parser.add_argument("--rate", metavar="HZ", help="control rate = the container's fixed step 1/HZ")

@@ -31,6 +31,14 @@ from collections.abc import Callable, Mapping
 
 import numpy as np
 
+from bridge.config.scenario import (
+    CONTROLLER_KINDS,
+    add_scenario_arguments,
+    conditions_summary,
+    linear_summary,
+    load_scenario,
+    make_controller,
+)
 from bridge.core.cycle import cycle_count, cycle_time_s, period_s
 from smc_hil import exit_codes
 from smc_hil.errors import UserError
@@ -83,7 +91,6 @@ class ClosedLoop:
     def __init__(self, scenario, kind: str | None = None, quantize_meas: Hook | None = None,
                  quantize_cmd: Hook | None = None, channel=None, fmu_path=None,
                  coupling: str = "sequential", first_exchange: str = "outputs") -> None:
-        from bridge.config.scenario import make_controller
         if coupling not in COUPLINGS:
             raise UserError(f"coupling: {coupling!r} is not allowed (allowed: {', '.join(COUPLINGS)})")
         if first_exchange not in FIRST_EXCHANGES or (first_exchange == "zero" and coupling != "parallel"):
@@ -196,7 +203,6 @@ class ClosedLoop:
 
     def metadata(self) -> dict:
         """Run parameters for metrics.json."""
-        from bridge.config.scenario import conditions_summary, linear_summary
         sc = self.scenario
         meta = {"scenario": sc.name, "scenario_file": sc.source, "family": sc.family,
                 "description": sc.run["description"], "controller": self.kind,
@@ -280,10 +286,7 @@ add --first-exchange zero).
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``smc-hil simulate``."""
     parser.epilog = EPILOG
-    parser.add_argument("--scenario", required=True, metavar="NAME",
-                        help="scenario name under hil_configs/scenarios/ or a .toml path")
-    parser.add_argument("--controller", metavar="KIND",
-                        help="suboptimal | super-twisting | smc1 | pid (default: the scenario's)")
+    add_scenario_arguments(parser)
     parser.add_argument("--rate", metavar="HZ", help="control rate (= FMU communication rate)")
     parser.add_argument("--duration", metavar="S", help="simulated time [s]")
     parser.add_argument("--fmi", metavar="VERSION", help="FMI version of the plant FMU: 2.0 | 3.0")
@@ -320,7 +323,6 @@ def _overrides(args: argparse.Namespace) -> list:
 def run(args: argparse.Namespace) -> int:
     """Validate everything, then run and write DIR/result.csv, metrics.json, figures/."""
     from bridge.analysis.results import write_results
-    from bridge.config.scenario import CONTROLLER_KINDS, load_scenario
     from bridge.plant.plant_map import check_plant
     scenario = load_scenario(args.scenario, _overrides(args))
     kind = args.controller or scenario.run["controller"]

@@ -41,7 +41,7 @@ import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bridge.config.scenario import CONTROLLER_KINDS, load_scenario, make_controller
+from bridge.config.scenario import CONTROLLER_KINDS, add_scenario_arguments, load_scenario, make_controller
 from fmu_src import controller_params
 from fmu_src.build import ensure_fmu
 from fmu_src.controller_map import controller_wiring
@@ -643,10 +643,7 @@ run it in libcosim or FMPy (both step plant and controller in parallel: the clos
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.epilog = EPILOG
-    parser.add_argument("--scenario", required=True, metavar="NAME",
-                        help="scenario name under hil_configs/scenarios/ or a .toml path")
-    parser.add_argument("--controller", metavar="KIND",
-                        help="suboptimal | super-twisting | smc1 | pid (default: the scenario's)")
+    add_scenario_arguments(parser)
     parser.add_argument("--fmi", default="2.0", choices=("2.0", "3.0"),
                         help="FMI version of both FMUs (default 2.0: libcosim runs FMI 2 only)")
     parser.add_argument("--rate", metavar="HZ", help="control rate = communication step 1/HZ")
