@@ -78,8 +78,8 @@ def test_kernel_choice_needs_vcan_module(tmp_path, monkeypatch) -> None:
 
 def test_guest_script_creates_vcan_and_runs_only_vcan_tests(tmp_path) -> None:
     files = launcher.vcan_test_files()
-    assert launcher.REPO / "tests" / "test_vcan_smoke.py" in files
-    assert launcher.REPO / "tests" / "test_vcan_in_vm.py" not in files  # no recursion
+    assert launcher.REPO / "tests" / "system" / "test_vcan_smoke.py" in files
+    assert launcher.REPO / "tests" / "system" / "test_vcan_in_vm.py" not in files  # no recursion
     script = launcher.guest_script(tmp_path, files, [])
     assert launcher.GUEST_SETUP in script and "SMC_HIL_IN_VM=1" in script
     assert "-m vcan" in script and str(tmp_path / "vcan.xml") in script

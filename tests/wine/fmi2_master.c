@@ -1,5 +1,5 @@
 /* A minimal FMI 2.0 co-simulation master for the win64 DLL of an FMU, run under wine64 by
- * tests/test_interop_wine.py: loads the DLL, instantiates it, and steps it over the input
+ * tests/system/test_interop_wine.py: loads the DLL, instantiates it, and steps it over the input
  * sequence of a binary file, writing every output after every step as raw doubles -- so the
  * test compares the Windows binary's numbers with the Linux binary's bit for bit.
  *
