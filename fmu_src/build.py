@@ -147,14 +147,19 @@ def _newest_source_mtime() -> float:
 def ensure_fmu(model: str, fmi_version: str) -> Path:
     """Return a built FMU from the cache :data:`CACHE_DIR`, rebuilding it if any source is newer."""
     _check(model, fmi_version)
-    target = CACHE_DIR / fmu_name(model, fmi_version)
+    return _cached(fmu_name(model, fmi_version), lambda: build_fmu(model, fmi_version, CACHE_DIR))
+
+
+def _cached(name: str, build) -> Path:
+    """``CACHE_DIR / name``, made by ``build()`` when absent or older than any C source."""
+    target = CACHE_DIR / name
     if not target.exists() or target.stat().st_mtime < _newest_source_mtime():
         try:
             CACHE_DIR.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise UserError(f"FMU cache {CACHE_DIR}: cannot create it ({exc.strerror or exc}); "
                             "set XDG_CACHE_HOME to a writable folder") from None
-        build_fmu(model, fmi_version, CACHE_DIR)
+        build()
     return target
 
 
@@ -218,12 +223,5 @@ def build_loop_library(plant_model: str, out_dir: str | os.PathLike) -> Path:
 
 def ensure_loop_library(plant_model: str) -> Path:
     """The compiled loop of ``plant_model`` from :data:`CACHE_DIR`, rebuilt if a source is newer."""
-    target = CACHE_DIR / loop_library_name(plant_model)
-    if not target.exists() or target.stat().st_mtime < _newest_source_mtime():
-        try:
-            CACHE_DIR.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise UserError(f"FMU cache {CACHE_DIR}: cannot create it ({exc.strerror or exc}); "
-                            "set XDG_CACHE_HOME to a writable folder") from None
-        build_loop_library(plant_model, CACHE_DIR)
-    return target
+    return _cached(loop_library_name(plant_model),
+                   lambda: build_loop_library(plant_model, CACHE_DIR))
