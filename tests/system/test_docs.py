@@ -501,11 +501,19 @@ def test_documented_commands_leave_the_checkout_clean(workspace):
     """After the commands above (defined first, so run first): no file of the checkout was
     written or created by them -- no out.csv or xc/ in the root, no rewritten docs/img/*.png, no
     FMU built next to a config of the checkout. Source files (*.py, *.md, ...) are left out of
-    the comparison: on a shared machine other people edit them meanwhile; no command writes one."""
-    assert _done, "no documented command ran in this session"
+    the comparison: on a shared machine other people edit them meanwhile; no command writes one.
+    Run alone, it first runs the commands that write the most (:data:`WRITERS`)."""
+    for text in () if _done else WRITERS:
+        proc = run_command(workspace, text)
+        assert proc.returncode in COMMANDS[text].status, f"{text}: {proc.stderr[-2000:]}"
     after = _checkout_files()
     written = sorted(p for p, mtime in after.items() if CHECKOUT_BEFORE.get(p) != mtime)
     assert not written, f"documented commands wrote into the checkout: {written}"
+
+
+#: Commands that write files (a run folder, FMUs next to a config, a build folder): what the
+#: clean-checkout test runs when it runs alone.
+WRITERS = (DEMO, BUILD, XC, ".venv/bin/" + PYFMU, SSP)
 
 
 SOURCE_SUFFIXES = (".py", ".md", ".toml", ".c", ".h", ".xml", ".html", ".dbc", ".eds", ".txt",
