@@ -35,7 +35,8 @@ from bridge.config.hil_config import load_hil_config
 from bridge.core.cycle import counter_of
 from smc_hil.errors import UserError
 
-#: How long the node under test gets to announce itself (READY / INIT) [s].
+#: How long the node under test gets, by default, to announce itself and start (READY / INIT,
+#: then its first frame) [s]: ``--announce-timeout``.
 ANNOUNCE_TIMEOUT_S = 30.0
 #: How long a frame that must not come is waited for [s].
 GRACE_S = 0.05
@@ -74,6 +75,7 @@ class Session:
         self.bus = open_transport(cfg["bus"])
         self.timeout_s = cfg["timing"]["lockstep_timeout_s"]
         self.checks: dict[str, Check] = {}
+        self.announce_s = ANNOUNCE_TIMEOUT_S  # --announce-timeout
 
     def check(self, name: str) -> Check:
         return self.checks.setdefault(name, Check(name))
@@ -155,9 +157,9 @@ def test_controller(s: Session, cycles: int) -> None:
     s.send(s.status(cc.PLANT_STATUS, "INIT", 0))
     c = s.check("handshake: READY before the first measurement")
     ready = any(n == cc.CTRL_STATUS and s.rx.state_name(n, v["state"]) == "READY"
-                for n, v, _ in s.frames(ANNOUNCE_TIMEOUT_S, _is_status(s, cc.CTRL_STATUS)))
+                for n, v, _ in s.frames(s.announce_s, _is_status(s, cc.CTRL_STATUS)))
     if not ready:
-        c.fail(f"no HIL_CTRL_STATUS READY within {ANNOUNCE_TIMEOUT_S} s")
+        c.fail(f"no HIL_CTRL_STATUS READY within {s.announce_s} s")
         return
     s.send(s.status(cc.PLANT_STATUS, "RUNNING", 0))
     echo = {"echo_code": s.tx.echo_code("INITIAL"), "echo_counter": 0}
@@ -206,13 +208,15 @@ def test_controller(s: Session, cycles: int) -> None:
 def test_plant(s: Session, cycles: int) -> None:
     c = s.check("handshake: INIT, nothing published before READY, RUNNING, y(t_0)")
     pdu_id = s.tx.frame(s.tx.measurement_pdu).frame_id
-    init = [1 for n, v, _ in s.frames(ANNOUNCE_TIMEOUT_S, _is_state(s, cc.PLANT_STATUS, ("INIT",)))
+    # one announce window for INIT and y(t_0) both: a node that never starts costs it once
+    deadline = time.monotonic() + s.announce_s
+    init = [1 for n, v, _ in s.frames(s.announce_s, _is_state(s, cc.PLANT_STATUS, ("INIT",)))
             if n == cc.PLANT_STATUS]
     if not init:
-        c.fail(f"no HIL_PLANT_STATUS INIT within {ANNOUNCE_TIMEOUT_S} s")
+        c.fail(f"no HIL_PLANT_STATUS INIT within {s.announce_s} s")
     if any(m.arbitration_id == pdu_id for _, _, m in s.frames(NO_START_WINDOW_S)):
         c.fail("a measurement before READY")
-    first, running, deadline = None, False, time.monotonic() + ANNOUNCE_TIMEOUT_S
+    first, running = None, False
     while first is None and time.monotonic() < deadline:
         s.send(s.status(cc.CTRL_STATUS, "READY", 0))
         for n, v, m in s.frames(0.1, lambda n, v: n == s.tx.measurement_pdu):
@@ -344,6 +348,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "test must run at least this + watchdog.command_cycles + 2)")
     parser.add_argument("--junit", type=Path, default=None, metavar="FILE",
                         help="write the checks as JUnit XML")
+    parser.add_argument("--announce-timeout", type=float, default=ANNOUNCE_TIMEOUT_S, metavar="S",
+                        help="how long the node under test gets to announce itself and send its "
+                             f"first frame (default {ANNOUNCE_TIMEOUT_S:g} s; start it within this)")
 
 
 def bus_sets(spec: str | None) -> list[str]:
@@ -365,7 +372,11 @@ def run(args: argparse.Namespace) -> int:
     if cfg["bus"]["protocol"] != "smc-dbc" or cfg["timing"]["mode"] != "lockstep":
         raise UserError("conformance: bus.protocol = \"smc-dbc\" and timing.mode = \"lockstep\" "
                         f"only (got {cfg['bus']['protocol']!r}, {cfg['timing']['mode']!r})")
+    if not args.announce_timeout > 0:
+        raise UserError(f"conformance: --announce-timeout {args.announce_timeout}: a positive "
+                        "number of seconds")
     session = Session(cfg)
+    session.announce_s = args.announce_timeout
     try:
         (test_controller if args.role == "controller" else test_plant)(session, args.cycles)
         session.finish_frame_checks(set())

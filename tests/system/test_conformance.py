@@ -15,13 +15,15 @@ from test_independent_node import NODE, REPO, SCENARIO, SMC, _initial, bus  # no
 from fmu_src.build import ensure_fmu
 
 FAST = ["--set", "timing.lockstep_timeout_s=0.3"]
+#: the node is started right after the check: seconds are plenty (a broken one costs them all)
+ANNOUNCE = ["--announce-timeout", "5"]
 
 
 def _conformance(role: str, channel: str, junit: Path, *node_cmd: str) -> tuple[int, str, dict]:
     """Start the conformance check, then the node under test; the check's status, output and
     JUnit verdicts by check name (True: passed)."""
     check = subprocess.Popen([*SMC, "conformance", "--role", role, "--bus", f"unix:{channel}",
-                              *FAST, "--junit", str(junit)], cwd=REPO, stdout=subprocess.PIPE,
+                              *FAST, *ANNOUNCE, "--junit", str(junit)], cwd=REPO, stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True)
     node = subprocess.Popen(list(node_cmd), cwd=REPO, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
@@ -51,9 +53,9 @@ def test_the_projects_plant_passes_every_check(tmp_path, bus):
     assert len(verdicts) == 8 and all(verdicts.values()), out
 
 
-def _broken_node(tmp_path: Path, channel: str, *broken: str) -> list[str]:
+def _broken_node(tmp_path: Path, channel: str, *broken: str, duration_s: float = 0.1) -> list[str]:
     return [*NODE, "--channel", channel, "--fmu", str(ensure_fmu("ConstrainedRobot", "2.0")),
-            "--scenario", str(SCENARIO), "--initial", _initial(), "--duration", "0.1",
+            "--scenario", str(SCENARIO), "--initial", _initial(), "--duration", str(duration_s),
             "--timeout", "0.3", "--rows", str(tmp_path / "node.csv"), "--broken", *broken]
 
 
@@ -70,7 +72,8 @@ def test_a_plant_with_a_wrong_echo_fails_the_echo_check(tmp_path, bus):
 
 def test_a_plant_that_starts_without_ready_fails_the_handshake(tmp_path, bus):
     status, out, verdicts = _conformance("plant", bus, tmp_path / "h.xml",
-                                         *_broken_node(tmp_path, bus, "handshake"))
+                                         *_broken_node(tmp_path, bus, "handshake", duration_s=0.02))
+    # (20 cycles: the check fails at the handshake; each unanswered cycle costs the node --timeout)
     assert status == 1, out
     assert not verdicts[_name(verdicts, "handshake")], out
 
