@@ -178,8 +178,6 @@ def _same_si(unit, expected: str) -> bool:
 def make_plant(scenario):
     """The plant FMU of ``scenario`` (built-in or its [plant_fmu]), initialized (a context
     manager)."""
-    from bridge.plant.plant_map import open_plant
-
     plant = open_plant(scenario)
     plant.initialize(0.0)
     return plant
