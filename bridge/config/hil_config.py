@@ -24,7 +24,7 @@ from bridge.can.transport import TRANSPORTS, check_bus
 from bridge.config.controller_choice import SCHEMA as CONTROLLER_TABLE
 from bridge.config.controller_choice import resolve as resolve_controller
 from bridge.config.protocols import PROTOCOLS, schema_tables, validate_all
-from bridge.config.run_config import ControllerInterface
+from bridge.config.run_config import ControllerInterface, check_actuation_phase
 from bridge.config.scenario import load_scenario, make_controller
 from bridge.core import cycle
 from smc_hil import CONFIG_DIR
@@ -92,6 +92,10 @@ SCHEMA: Schema = {
         "ready_timeout_s": Field(float, lo=0.0, lo_open=True, optional=True, unit="s",
                                  doc="smc-dbc plant: wait this long for the controller's READY "
                                      "before y(t_0) (absent: 60)"),
+        "actuation_phase": Field(float, lo=0.0, hi=1.0, optional=True, unit="period",
+                                 doc="smc-dbc: u_k acts from t_k + actuation_phase * period on "
+                                     "(bridge/core/cycle.py; lockstep < 1; absent: lockstep 0, "
+                                     "realtime 1 = the next boundary)"),
         "max_miss_fraction": Field(float, lo=0.0, hi=1.0, optional=True,
                                    doc="realtime: deadline misses (late + skipped cycles) "
                                        "allowed per cycle before the run exits 5 (absent: 0.001)"),
@@ -170,6 +174,7 @@ def load_hil_config(path: str | Path | None = None, overrides: Iterable[str] = (
                                                                "run.duration_s")
     cfg = check(data, SCHEMA, source)
     check_bus(cfg["bus"], source)  # hardware interfaces: channel kind, FD
+    check_actuation_phase(cfg, source)
     validate_all(cfg, source)  # each protocol's cross-table rules ([cia402], [safety] on real buses)
     dbc = CONFIG_DIR / cfg["bus"]["dbc"]
     if not dbc.is_file():

@@ -57,6 +57,13 @@ class Timing:
     realtime_priority: int = 0
     late_after_s: float | None = None
     max_miss_fraction: float = DEFAULT_MAX_MISS_FRACTION
+    actuation_phase: float | None = None
+
+    @property
+    def phase(self) -> float:
+        """Where u_k starts to act, a fraction of the period after t_k (bridge/core/cycle.py,
+        "Actuation phase"); absent: the mode's own (lockstep 0, realtime 1: the next boundary)."""
+        return actuation_phase({"mode": self.mode, "actuation_phase": self.actuation_phase})
 
     @property
     def period_s(self) -> float:
@@ -75,7 +82,32 @@ class Timing:
                    realtime_priority=int(t.get("realtime_priority", 0)),
                    late_after_s=t.get("late_after_s"),
                    max_miss_fraction=float(t.get("max_miss_fraction",
-                                                 DEFAULT_MAX_MISS_FRACTION)))
+                                                 DEFAULT_MAX_MISS_FRACTION)),
+                   actuation_phase=t.get("actuation_phase"))
+
+
+def actuation_phase(timing: Mapping[str, Any]) -> float:
+    """``timing.actuation_phase`` of a checked ``[timing]`` table, or the mode's default when
+    it is absent: lockstep 0 (u_k acts at t_k), realtime 1 (u_k acts at t_k+1)."""
+    phase = timing.get("actuation_phase")
+    if phase is not None:
+        return float(phase)
+    return cycle.PHASE_NEXT_BOUNDARY if timing["mode"] == "realtime" else cycle.PHASE_AT_SAMPLE
+
+
+def check_actuation_phase(cfg: Mapping[str, Any], source: str) -> None:
+    """Lockstep takes a phase below 1 only: its plant waits for u_k within cycle k, so a
+    command acting a whole period later is realtime's (or ``simulate --coupling parallel``).
+    CiA 402 drives apply their RPDO at SYNC, as the standard says: no phase there."""
+    timing = cfg["timing"]
+    phase = timing.get("actuation_phase")
+    if phase is not None and cfg["bus"]["protocol"] != "smc-dbc":
+        raise ConfigError(source, "timing.actuation_phase", f"value {phase!r} is not allowed with "
+                          f"bus.protocol {cfg['bus']['protocol']!r}", "smc-dbc only (CiA 402 "
+                          "drives apply their RPDO at SYNC)")
+    if phase is not None and timing["mode"] == "lockstep" and phase >= cycle.PHASE_NEXT_BOUNDARY:
+        raise ConfigError(source, "timing.actuation_phase", f"value {phase!r} is not allowed "
+                          "in lockstep", "0 <= actuation_phase < 1 in lockstep (1: realtime only)")
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,19 @@ Schedule
     (:data:`TRANSPORT_DELAY_CYCLES`), so the command applied at boundary k is
     :func:`command_age_cycles` old.
 
+Actuation phase
+    ``phase`` (``timing.actuation_phase``, ``simulate --actuation-phase``), a fraction of the
+    period, 0 <= phase <= 1, puts the instant where u_k starts to act at a_k = t_k + phase *
+    period (:func:`actuation_time_s`). The plant steps [t_k, a_k) with the command in force
+    (u_k-1 when every command came in time) and [a_k, t_k+1) with u_k (:func:`sub_steps`).
+    phase 0 is ``simulate``'s sequential loop and lockstep as they were (one step, u_k over
+    [t_k, t_k+1)); phase 1 is realtime as it was and ``simulate --coupling parallel`` (one
+    step with u_k-1; a_k = t_k+1: :func:`actuation_delay_cycles` = 1). Realtime with
+    0 < phase < 1: the command of cycle k must arrive before the wall-clock instant a_k; one that
+    arrives later is late (counted) and acts from the next instant a_k+1 if it is still the
+    newest then (a command of k+1 that made a_k+1 supersedes it) and young enough
+    (``timing.command_max_age_cycles``), as :mod:`bridge.core.sync_policy` decides.
+
 Counter
     Every cyclic PDU carries k mod 256 (:data:`COUNTER_MOD`, the E2E profile 5 alive counter),
     never k. A receiver turns it back into k from the cycle it last knew: :func:`unwrap_next`
@@ -64,6 +77,9 @@ COUNTER_MOD = 256
 HALF_WINDOW = COUNTER_MOD // 2
 #: Realtime: the command answering cycle k acts from boundary k + this on [cycles].
 TRANSPORT_DELAY_CYCLES = 1
+#: Actuation phases of the loops as they were: u_k acts at t_k (sequential, lockstep) or a
+#: whole period later, at t_k+1 (realtime, ``--coupling parallel``) [fraction of the period].
+PHASE_AT_SAMPLE, PHASE_NEXT_BOUNDARY = 0.0, 1.0
 
 REPEATED, STALE, OUT_OF_SEQUENCE = "repeated", "stale", "out_of_sequence"
 #: Every reason the sequence rules reject a frame for.
@@ -122,6 +138,55 @@ def command_age_cycles(boundary_k: int, j: int,
     """Age at boundary t_k of the command answering cycle j [cycles]: 0 = on time (it acts
     from boundary j + ``delay_cycles`` on), > 0 late."""
     return boundary_k - delay_cycles - j
+
+
+# -- actuation phase ----------------------------------------------------------------------------
+class SubStep(NamedTuple):
+    """One plant step of a cycle: from ``t_s`` [s] for ``h_s`` [s], with the cycle's new
+    command (``new``: u_k) or the one in force before it (u_k-1)."""
+
+    t_s: float
+    h_s: float
+    new: bool
+
+
+def check_phase(phase: float) -> float:
+    """``phase`` as a float if 0 <= phase <= 1, else ValueError (the caller names the key)."""
+    phase = float(phase)
+    if not 0.0 <= phase <= 1.0:
+        raise ValueError(f"actuation phase must be within [0, 1], got {phase!r}")
+    return phase
+
+
+def actuation_delay_cycles(phase: float) -> int:
+    """Whole periods between y(t_k) and the boundary that opens the interval of the cycle
+    where u_k first acts: 1 at phase 1 (a_k = t_k+1), else 0 (a_k within [t_k, t_k+1))."""
+    return TRANSPORT_DELAY_CYCLES if phase >= PHASE_NEXT_BOUNDARY else 0
+
+
+def actuation_time_s(k: int, period: float, phase: float, t0_s: float = 0.0) -> float:
+    """a_k = t_k + phase * period [s], the instant from which the command of cycle k acts
+    (phase 1: t_k+1 itself, from k + 1, as every t_k)."""
+    if phase >= PHASE_NEXT_BOUNDARY:
+        return cycle_time_s(k + 1, period, t0_s)
+    return cycle_time_s(k, period, t0_s) + phase * period
+
+
+def sub_steps(k: int, period: float, phase: float, t0_s: float = 0.0) -> tuple[SubStep, ...]:
+    """The plant steps of cycle k over [t_k, t_k+1): phase 0 one step with u_k, phase 1 one
+    step with the command in force, else [t_k, a_k) with that and [a_k, t_k+1) with u_k.
+
+    The first step is ``phase * period`` long from t_k, so it ends on a_k as the FMU adds
+    them; the second ends on t_k+1 up to rounding (the FMU's time tolerance takes it).
+    """
+    t = cycle_time_s(k, period, t0_s)
+    if phase <= PHASE_AT_SAMPLE:
+        return (SubStep(t, period, True),)
+    if phase >= PHASE_NEXT_BOUNDARY:
+        return (SubStep(t, period, False),)
+    h = phase * period
+    a = t + h
+    return SubStep(t, h, False), SubStep(a, cycle_time_s(k + 1, period, t0_s) - a, True)
 
 
 # -- counter ----------------------------------------------------------------------------------

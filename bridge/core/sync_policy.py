@@ -13,6 +13,12 @@ command_age_cycles`:
   older than ``max_age_cycles`` when its boundary came. The previous command is held and the
   cycle counts for the plant's command watchdog (hold / safe action);
 - ``ignored_safe`` -- arrived while the plant is latched safe (never applied).
+
+With an actuation phase below 1 (:mod:`bridge.core.cycle`, "Actuation phase") the instants
+are a_k = t_k + phase * period and CMD(k) is wanted at a_k itself (``delay_cycles`` = 0): the
+same rules, one instant earlier. Whatever the phase, a command that arrives after the instant
+it was meant for has passed is counted in :attr:`SyncCommandPolicy.late_arrivals` (it then ends
+as ``late_applied`` or ``dropped_stale`` like any other).
 """
 
 from __future__ import annotations
@@ -20,7 +26,7 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Mapping
 
-from bridge.core.cycle import command_age_cycles
+from bridge.core.cycle import TRANSPORT_DELAY_CYCLES, command_age_cycles
 
 #: Every way a received command ends (keys of :attr:`SyncCommandPolicy.counts`).
 OUTCOMES = ("on_time", "late_applied", "dropped_stale", "ignored_safe")
@@ -32,25 +38,34 @@ class SyncCommandPolicy:
     Parameters
     ----------
     max_age_cycles : oldest a late command may be when applied [cycles]; 0 = never apply late
+    delay_cycles : instant k wants CMD(k - delay_cycles): 1 at the boundaries (phase 1), 0 at
+        the instants t_k + phase * period of a phase below 1
     """
 
-    def __init__(self, max_age_cycles: int) -> None:
+    def __init__(self, max_age_cycles: int, delay_cycles: int = TRANSPORT_DELAY_CYCLES) -> None:
         self.max_age_cycles = max_age_cycles
+        self.delay_cycles = delay_cycles
         self.pending: tuple[int, dict[str, float]] | None = None
         self.counts: Counter[str] = Counter({o: 0 for o in OUTCOMES})
+        self.late_arrivals = 0  # commands that came after the instant meant for them
+        self.last_instant = -1  # the last instant k selected at
 
     def offer(self, j: int, cmd: Mapping[str, float]) -> None:
         """A valid command computed from y(t_j) arrived (E2E-checked: newer than any before)."""
+        if j + self.delay_cycles <= self.last_instant:
+            self.late_arrivals += 1  # its instant has passed: it can act from a later one only
         if self.pending is not None:
             self.counts["dropped_stale"] += 1  # superseded before its boundary
         self.pending = (j, dict(cmd))
 
     def select(self, k: int) -> tuple[int, dict[str, float]] | None:
-        """At boundary t_k: (j, command) to apply from now on, or None (hold / watchdog)."""
+        """At instant k (boundary t_k, or a_k below phase 1): (j, command) to apply from now
+        on, or None (hold / watchdog)."""
+        self.last_instant = max(self.last_instant, k)
         if self.pending is None:
             return None
         (j, cmd), self.pending = self.pending, None
-        age = command_age_cycles(k, j)
+        age = command_age_cycles(k, j, self.delay_cycles)
         if age <= 0:
             self.counts["on_time"] += 1
             return j, cmd
@@ -60,8 +75,9 @@ class SyncCommandPolicy:
         self.counts["dropped_stale"] += 1
         return None
 
-    def discard(self) -> None:
-        """At a boundary while latched safe: the pending command is not applied."""
+    def discard(self, k: int = -1) -> None:
+        """At instant k while latched safe: the pending command is not applied."""
+        self.last_instant = max(self.last_instant, k)
         if self.pending is not None:
             self.counts["ignored_safe"] += 1
             self.pending = None

@@ -12,7 +12,8 @@ two loops equal).
 What the compiled loop does not do (:func:`unsupported` names it, :func:`make_loop` then runs
 the Python loop): quantization hooks (the CAN codec's), a bus channel (a sweep's [faults]),
 a [safety] table, a [plant_fmu] (a foreign FMU has no C sources here), ``first_exchange =
-"zero"``, and a controller whose signals the SmcController does not output.
+"zero"``, an actuation phase above 0 (the C loop steps whole periods), and a controller whose
+signals the SmcController does not output.
 
 >>> from bridge.config.scenario import load_scenario
 >>> loop = make_loop(load_scenario("cartesian"), engine="compiled")    # doctest: +SKIP
@@ -79,7 +80,8 @@ def unsupported(loop: ClosedLoop) -> str | None:
                (loop.channel is not None, "a bus channel ([faults])"),
                (bool(loop.safety), "a [safety] table"),
                (sc.plant_fmu is not None, "a [plant_fmu]"),
-               (loop.first_exchange != "outputs", f"first exchange {loop.first_exchange!r}")]
+               (loop.first_exchange != "outputs", f"first exchange {loop.first_exchange!r}"),
+               (loop.actuation_phase != 0.0, f"actuation phase {loop.actuation_phase!r}")]
     sigs = set(WIRING[sc.family][2].values())
     missing = [s for s in loop.signals if s not in sigs]
     reasons.append((bool(missing), f"controller signals {', '.join(missing)}"))

@@ -20,6 +20,13 @@ one period newer than the u2 that acted. ``first_exchange = "zero"`` (parallel o
 the loop as FMPy's ``simulate_ssp`` does, which sets every connected input to 0.0 before the
 first step: the plant applies 0 over [t_0, t_1) and the controller's first measurement is all
 zeros (default ``"outputs"``: u(0) and y(t_0), as libcosim and the container FMU pass them).
+
+Actuation phase (``actuation_phase``, ``--actuation-phase``; sequential only): u_k acts from
+a_k = t_k + phase * period on (:func:`bridge.core.cycle.sub_steps`): the plant steps [t_k, a_k)
+with u_k-1 and [a_k, t_k+1) with u_k -- the timing of a realtime HIL run at that phase without
+jitter, and what a lockstep run at that phase equals bit for bit. Row k then holds u_k (acting
+from a_k); the measured command is the one in force at t_k, u_k-1. Phase 0 (the default) is the
+sequential loop unchanged; a whole period (phase 1) is ``--coupling parallel``.
 """
 
 from __future__ import annotations
@@ -39,7 +46,7 @@ from bridge.config.scenario import (
     load_scenario,
     make_controller,
 )
-from bridge.core.cycle import cycle_count, cycle_time_s, period_s
+from bridge.core.cycle import PHASE_AT_SAMPLE, PHASE_NEXT_BOUNDARY, cycle_count, cycle_time_s, period_s, sub_steps
 from smc_hil import exit_codes
 from smc_hil.errors import UserError
 from smc_hil.paths import prepare_out_dir
@@ -81,6 +88,8 @@ class ClosedLoop:
     fmu_path : the plant ``.fmu`` to load (default: the cached build of ``fmu_src.build``).
     coupling : ``"sequential"`` (default) or ``"parallel"`` (``COUPLINGS``, module text).
     first_exchange : ``"outputs"`` (default) or ``"zero"`` (parallel only; module text).
+    actuation_phase : 0 <= phase < 1, u_k acts from t_k + phase * period (sequential only;
+        module text; default 0).
     """
 
     #: Which loop steps the run (bridge/sim/compiled_loop.py: "compiled"); ``engine_fallback``
@@ -90,7 +99,9 @@ class ClosedLoop:
 
     def __init__(self, scenario, kind: str | None = None, quantize_meas: Hook | None = None,
                  quantize_cmd: Hook | None = None, channel=None, fmu_path=None,
-                 coupling: str = "sequential", first_exchange: str = "outputs") -> None:
+                 coupling: str = "sequential", first_exchange: str = "outputs",
+                 actuation_phase: float = PHASE_AT_SAMPLE) -> None:
+        self.actuation_phase = check_simulate_phase(actuation_phase, coupling)
         if coupling not in COUPLINGS:
             raise UserError(f"coupling: {coupling!r} is not allowed (allowed: {', '.join(COUPLINGS)})")
         if first_exchange not in FIRST_EXCHANGES or (first_exchange == "zero" and coupling != "parallel"):
@@ -146,6 +157,7 @@ class ClosedLoop:
         plant.set_inputs(applied)            # u(0-) acts at t0: y(t0) reflects it (feedthrough)
         y = plant.outputs()
         parallel = self.coupling == "parallel"
+        split = self.actuation_phase > PHASE_AT_SAMPLE   # two plant steps per cycle
         pending = dict(applied)              # parallel: the command of the last exchange
         echo = pending if parallel else applied   # the measured command (module text)
         for k in range(n_steps + 1):
@@ -166,6 +178,7 @@ class ClosedLoop:
                 acting = dict(pending)
                 pending.update(cmd)              # the echo of the next cycle (module text)
                 cmd = acting
+            held = dict(applied) if split else applied   # in force over [t_k, a_k)
             applied.update(cmd)
             sig = ctl.signals()
             col_t[k] = t
@@ -176,7 +189,10 @@ class ClosedLoop:
             for arr, c in cols_sig:
                 arr[k] = sig[c]
             self.n = k + 1
-            if k < n_steps:
+            if k < n_steps and split:
+                for st in sub_steps(k, dt, self.actuation_phase):
+                    y = plant.step(st.t_s, st.h_s, cmd if st.new else held)
+            elif k < n_steps:
                 y = plant.step(t, dt, cmd)
             if bar is not None and k % _PROGRESS_EVERY == 0:
                 bar.update(min(_PROGRESS_EVERY, n_steps - bar.n))
@@ -212,6 +228,8 @@ class ClosedLoop:
                 "completed_rows": self.n, "wall_time_s": round(self.wall_time_s, 3),
                 "safety_stop": self.safety_stop, "coupling": self.coupling,
                 "first_exchange": self.first_exchange, "engine": self.engine,
+                "actuation_phase": (PHASE_NEXT_BOUNDARY if self.coupling == "parallel"
+                                    else self.actuation_phase),
                 "V_M_per_step_bound": _vm_per_step(sc, self.kind, self.dt)}
         meta.update(conditions_summary(sc))
         meta.update(linear_summary(sc, self.kind))
@@ -220,6 +238,22 @@ class ClosedLoop:
         if self.channel is not None:
             meta["channel"] = self.channel.stats()
         return meta
+
+
+def check_simulate_phase(phase: float, coupling: str, flag: str = "--actuation-phase") -> float:
+    """The actuation phase of a ``simulate`` loop: 0 <= phase < 1, above 0 with sequential
+    coupling only (parallel is a whole period already); else a UserError naming ``flag``."""
+    try:
+        phase = float(phase)
+    except (TypeError, ValueError):
+        phase = float("nan")
+    if not PHASE_AT_SAMPLE <= phase < PHASE_NEXT_BOUNDARY:
+        raise UserError(f"{flag}: value {phase!r} is not allowed (allowed: 0 <= phase < 1, a "
+                        "fraction of the period; a whole period: --coupling parallel)")
+    if phase > PHASE_AT_SAMPLE and coupling != "sequential":
+        raise UserError(f"{flag}: value {phase!r} is not allowed with coupling {coupling!r} "
+                        "(allowed: 0 with parallel, which acts a whole period later)")
+    return phase
 
 
 class _NoBar:
@@ -250,9 +284,11 @@ def _vm_per_step(scenario, kind: str, dt: float) -> dict | None:
 
 def simulate(scenario, kind: str | None = None, quantize_meas: Hook | None = None,
              quantize_cmd: Hook | None = None, progress: bool = False,
-             coupling: str = "sequential") -> tuple[dict, dict]:
+             coupling: str = "sequential",
+             actuation_phase: float = PHASE_AT_SAMPLE) -> tuple[dict, dict]:
     """Run the closed loop of ``scenario``; return (series dict of numpy arrays, metadata)."""
-    loop = ClosedLoop(scenario, kind, quantize_meas, quantize_cmd, coupling=coupling)
+    loop = ClosedLoop(scenario, kind, quantize_meas, quantize_cmd, coupling=coupling,
+                      actuation_phase=actuation_phase)
     loop.run(progress)
     return loop.valid_series(), loop.metadata()
 
@@ -302,6 +338,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="parallel only: outputs = u(0) and y(t_0) (libcosim, container FMU; "
                         "default); zero = every connected input 0.0 before the first step "
                         "(FMPy's simulate_ssp)")
+    parser.add_argument("--actuation-phase", type=float, default=PHASE_AT_SAMPLE, metavar="P",
+                        help="sequential only: u_k acts from t_k + P * period (0 <= P < 1; the "
+                        "plant steps [t_k, t_k + P T) with u_k-1): a realtime HIL run's "
+                        "timing.actuation_phase without jitter (default 0)")
     parser.add_argument("--engine", choices=("python", "compiled"), default="python",
                         help="python: the reference loop (default); compiled: plant and "
                         "controller stepped in C in one call, equal bit for bit "
@@ -331,7 +371,7 @@ def run(args: argparse.Namespace) -> int:
                         f"(allowed: {', '.join(CONTROLLER_KINDS)})")
     from bridge.sim.compiled_loop import make_loop
     loop = make_loop(scenario, kind, engine=args.engine, coupling=args.coupling,
-                     first_exchange=args.first_exchange)
+                     first_exchange=args.first_exchange, actuation_phase=args.actuation_phase)
     if loop.engine_fallback is not None:
         print(f"smc-hil: simulate: --engine compiled: {loop.engine_fallback} needs the Python "
               "loop; running it", file=sys.stderr)
