@@ -162,17 +162,22 @@ class CycleEngine:
             gc.enable()
 
     # -- pacing ----------------------------------------------------------------------------
-    def deadline_ns(self, k: int) -> int:
-        return self.start_ns + k * self.period_ns
+    def deadline_ns(self, k: int, phase: float = 0.0) -> int:
+        """Deadline k, or the instant ``phase`` of a period after it (an actuation phase)."""
+        return self.start_ns + k * self.period_ns + round(phase * self.period_ns)
 
-    def remaining_s(self, k: int) -> float:
-        """Time left until deadline k, minus the spin [s] (>= 0)."""
-        return max(self.deadline_ns(k) - self.spin_ns - time.perf_counter_ns(), 0) / 1e9
+    def remaining_s(self, k: int, phase: float = 0.0) -> float:
+        """Time left until deadline k (+ ``phase`` periods), minus the spin [s] (>= 0)."""
+        return max(self.deadline_ns(k, phase) - self.spin_ns - time.perf_counter_ns(), 0) / 1e9
 
     def wait(self, k: int, poll: Callable[[], object] | None = None) -> int:
         """Sleep then spin until deadline k; account the wake-up; return how many whole later
         periods were already missed (the caller skips those cycles)."""
-        target = self.deadline_ns(k)
+        return self.account(self.sleep_until(self.deadline_ns(k), poll))
+
+    def sleep_until(self, target: int, poll: Callable[[], object] | None = None) -> int:
+        """Sleep then spin until ``target`` [ns, perf_counter]; return how late it woke [ns]
+        (not accounted: an instant inside a cycle, e.g. the actuation phase)."""
         coarse = target - self.spin_ns - time.perf_counter_ns()
         if coarse > 0:
             time.sleep(coarse / 1e9)
@@ -181,7 +186,7 @@ class CycleEngine:
             if poll is not None:
                 poll()
             now = time.perf_counter_ns()
-        return self.account(now - target)
+        return now - target
 
     def account(self, late_ns: int) -> int:
         """Book one wake-up ``late_ns`` after its deadline; returns whole periods missed."""

@@ -14,6 +14,14 @@ FD: HIL_MEAS_FD); take the command CMD(k); step [t_k, t_k+1) with it.
   without publishing (skipped, counted). plant.csv then has ``cmd_k``, the cycle whose command
   was applied (-1: the initial command). The command watchdog arms with the first valid command
   received: start-up of the controller is not a fault.
+- actuation phase (``timing.actuation_phase`` below 1, :mod:`bridge.core.cycle`): u_k acts from
+  a_k = t_k + phase * period. Lockstep: publish y(t_k), step [t_k, a_k) with the command in
+  force, wait for CMD(k), step [a_k, t_k+1) with it (bit for bit ``simulate --actuation-phase``).
+  Realtime: at the boundary t_k publish y(t_k) and step [t_k, a_k) with the command in force; at
+  the wall-clock instant a_k apply the newest command for cycle k (the policy with no transport
+  delay; an older one, late, within ``timing.command_max_age_cycles``), step [a_k, t_k+1). A
+  command that arrives after its instant is counted (``late_commands``; with a phase below 1
+  also a deadline side, ``commands``, of the run) and acts from a later instant at best.
 
 Start (docs/protocol.md): the plant reports INIT, then publishes nothing until the controller
 announces READY (HIL_CTRL_STATUS, repeated until its first measurement; at most
@@ -43,14 +51,19 @@ from bridge.can import codec as cc
 from bridge.can.bus_faults import attach_fault_log, fault_stats, open_side_transport
 from bridge.can.transport import Transport, TransportIOError
 from bridge.config.hil_config import add_run_arguments, controller_interface, cycle_count, load_run
+from bridge.config.run_config import actuation_phase
 from bridge.core.cycle import (
     COUNTER_MOD,
+    PHASE_AT_SAMPLE,
+    PHASE_NEXT_BOUNDARY,
     Echo,
     Watchdog,
+    actuation_delay_cycles,
     counter_of,
     cycle_time_s,
     echo_identity,
     period_s,
+    sub_steps,
     unwrap_latest,
 )
 from bridge.core.cycle_engine import CycleEngine, RealtimeSettings, RowRing, apply_settings
@@ -131,7 +144,11 @@ class PlantLoop:
         self.sent_ns_by_counter = [0] * COUNTER_MOD  # publish time of cycle k at k mod 256 [ns]
         self.published_k = -1
         self.applied_k = -1
-        self.policy = SyncCommandPolicy(cfg["timing"].get("command_max_age_cycles", 0))
+        self.phase = actuation_phase(cfg["timing"])
+        # two plant steps per cycle, [t_k, a_k) and [a_k, t_k+1) (phase 0 and 1: one step)
+        self.split = PHASE_AT_SAMPLE < self.phase < PHASE_NEXT_BOUNDARY
+        self.policy = SyncCommandPolicy(cfg["timing"].get("command_max_age_cycles", 0),
+                                        actuation_delay_cycles(self.phase))
         self.cmd_id = self.codec.frame(cc.COMMAND).frame_id
         self.round_trip_ns = DurationLog()  # [ns] constant memory over hours of cycles
         self.late_commands = 0
@@ -286,9 +303,10 @@ class PlantLoop:
                 self._on_frame_realtime(msg)
 
     def apply_at_boundary(self, k: int) -> None:
-        """Boundary t_k: the policy's command, or a cycle without one (watchdog)."""
+        """Instant k (boundary t_k; below phase 1 a_k): the policy's command, or a cycle
+        without one (watchdog)."""
         if self.state.state is not S.RUNNING:
-            self.policy.discard()
+            self.policy.discard(k)
             return
         chosen = self.policy.select(k)
         if chosen is not None:
@@ -325,14 +343,24 @@ class PlantLoop:
         if report:
             self.report(k)
 
+    def step_before_phase(self, k: int) -> None:
+        """Below phase 1: step [t_k, a_k) with the command in force (before u_k can act)."""
+        if self.split:
+            first = sub_steps(k, self.period_s, self.phase)[0]
+            self.plant.step(first.t_s, first.h_s, self.applied)
+
     def step(self, k: int, outputs: Mapping[str, float]) -> dict[str, float]:
-        """Log y(t_k) with u_k and step [t_k, t_k+1)."""
+        """Log y(t_k) with u_k and step [t_k, t_k+1) (split: the rest, [a_k, t_k+1))."""
         t = cycle_time_s(k, self.period_s)
         self.rows.row({"k": k, "t": t, **outputs,
                        **{f"{n}_applied": v for n, v in self.applied.items()},
                        "safe": float(self.state.state in (S.SAFE_ZERO, S.SAFE_HOLD)),
                        "cmd_k": self.applied_k})
-        outputs = self.plant.step(t, self.period_s, self.applied)
+        if self.split:
+            rest = sub_steps(k, self.period_s, self.phase)[1]
+            outputs = self.plant.step(rest.t_s, rest.h_s, self.applied)
+        else:
+            outputs = self.plant.step(t, self.period_s, self.applied)
         self.echo = self.echo_identity()  # what acted over [t_k, t_k+1): echoed with y(t_k+1)
         return outputs
 
@@ -400,6 +428,7 @@ class PlantLoop:
         timeout = self.cfg["timing"]["lockstep_timeout_s"]
         while self.k < self.n_cycles and not self.stop:
             self.publish(self.k, outputs)
+            self.step_before_phase(self.k)
             if self.state.state is S.RUNNING:
                 self.receive(self.k, timeout)
             self.take_command(self.k)
@@ -416,11 +445,15 @@ class PlantLoop:
             while self.k < self.n_cycles and not self.stop:
                 self.receive_until(engine, self.k)
                 skipped = engine.wait(self.k, self.poll)
-                self.apply_at_boundary(self.k)
-                self.publish(self.k, outputs)  # y(t_k), computed in the previous cycle
-                outputs = self.step(self.k, outputs)
+                if self.split:
+                    outputs = self._phase_cycle(engine, outputs)
+                else:
+                    self.apply_at_boundary(self.k)
+                    self.publish(self.k, outputs)  # y(t_k), computed in the previous cycle
+                    outputs = self.step(self.k, outputs)
                 self.k += 1
                 for _ in range(min(skipped, self.n_cycles - self.k)):  # skip, never burst
+                    self.step_before_phase(self.k)
                     self.apply_at_boundary(self.k)
                     outputs = self.step(self.k, outputs)
                     self.k += 1
@@ -431,6 +464,20 @@ class PlantLoop:
         finally:
             engine.stop()
         return outputs
+
+    def _phase_cycle(self, engine: CycleEngine, outputs):
+        """One realtime cycle below phase 1: y(t_k) out, [t_k, a_k) stepped with the command
+        in force, the newest command for cycle k applied at the wall-clock instant a_k (frames
+        are read meanwhile), [a_k, t_k+1) stepped with it."""
+        self.publish(self.k, outputs)  # y(t_k), computed in the previous cycle
+        self.step_before_phase(self.k)
+        while (remaining := engine.remaining_s(self.k, self.phase)) > 0:
+            msg = self.bus.recv(remaining)
+            if msg is not None:
+                self._on_frame_realtime(msg)
+        engine.sleep_until(engine.deadline_ns(self.k, self.phase), self.poll)
+        self.apply_at_boundary(self.k)
+        return self.step(self.k, outputs)
 
     def finish(self) -> None:
         pacer = getattr(self, "pacer", None)
@@ -444,7 +491,8 @@ class PlantLoop:
             "lateness": percentiles_us(pacer.lateness_ns() if pacer else []),
             "cycle_accounting": pacer.stats() if pacer else None,
             "round_trip": percentiles_us(self.round_trip_ns),
-            "late_commands": self.late_commands,
+            "late_commands": self.late_commands + self.policy.late_arrivals,
+            "actuation_phase": self.phase,
             "commands": dict(self.policy.counts) if self.realtime else None,
             "frames_rejected": self.codec.rejected(), "clamps": dict(self.codec.clamps),
             "faults": fault_stats(self.bus),

@@ -7,7 +7,7 @@ import can
 import numpy as np
 
 from bridge.can import codec as cc
-from bridge.core.cycle import unwrap_next
+from bridge.core.cycle import PHASE_NEXT_BOUNDARY, unwrap_next
 from bridge.core.run_logs import merge_run_logs
 
 
@@ -46,10 +46,16 @@ class DbcRunView:
         return plant_stats.get("cycles", 0)
 
     def deadline_sides(self, plant_stats: dict, ctrl_stats: dict) -> tuple[dict, dict]:
-        """({side: deadline misses}, {side: cycles}) of a realtime run: the plant's loop."""
+        """({side: deadline misses}, {side: cycles}) of a realtime run: the plant's loop, and
+        below actuation phase 1 the commands that missed their instant t_k + phase * period
+        (``commands``: a late command costs accuracy as a late cycle does)."""
         if "deadline_misses" not in plant_stats:
             return {}, {}
-        return {"plant": plant_stats["deadline_misses"]}, {"plant": plant_stats.get("cycles", 0)}
+        cycles = plant_stats.get("cycles", 0)
+        misses, by_side = {"plant": plant_stats["deadline_misses"]}, {"plant": cycles}
+        if plant_stats.get("actuation_phase", PHASE_NEXT_BOUNDARY) < PHASE_NEXT_BOUNDARY:
+            misses["commands"], by_side["commands"] = plant_stats.get("late_commands", 0), cycles
+        return misses, by_side
 
     def timing(self, plant_stats: dict, ctrl_stats: dict) -> dict:
         """Protocol keys of metrics.json's ``timing``: none beyond the plant's own counters."""
