@@ -11,6 +11,7 @@ import argparse
 
 from bridge.can import codec as cc
 from bridge.config.hil_config import SCHEMA, config_index, load_hil_config
+from bridge.config.run_config import actuation_phase
 from bridge.config.scenario import conditions_summary, load_scenario
 from bridge.plant.plant_map import check_map
 from bridge.protocols.cia402.bus_load import cycle_frames as cia402_frames
@@ -159,6 +160,13 @@ def bus_load_line(cfg: dict) -> str:
                           f"{lo * 1e6:.0f}-{hi * 1e6:.0f} us at {rates}, more than the "
                           f"{1e6 / rate:.0f} us period", f"at most {1.0 / hi:.0f} Hz, or a "
                           "faster bus.bitrate / bus.data_bitrate")
+    phase = actuation_phase(cfg["timing"])
+    if realtime_dbc and phase < 1.0 and hi * rate > phase:  # y(t_k) and u_k on the wire by a_k
+        raise ConfigError(cfg["_source"], "timing.actuation_phase",
+                          f"value {phase:g}: the {len(frames)} frames of a cycle need "
+                          f"{lo * 1e6:.0f}-{hi * 1e6:.0f} us at {rates}, more than the "
+                          f"{phase * 1e6 / rate:.0f} us from t_k to a_k",
+                          f"{hi * rate:.2f} <= actuation_phase <= 1 at {rate:g} Hz")
     return (f"# bus load of {len(frames)} frames/cycle ({', '.join(frames)}) at {rate:g} Hz, "
             f"{rates}: {lo * 1e6:.0f}-{hi * 1e6:.0f} us = {lo * rate:.0%} (no stuffing) .. "
             f"{hi * rate:.0%} (worst-case stuffing)")
