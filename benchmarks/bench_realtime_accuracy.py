@@ -2,8 +2,9 @@
 
 For each rate (default 1, 2 and 5 kHz), ``--duration`` s (default 3) of the cartesian scenario:
 - realtime HIL (``hil_configs/realtime.toml``, the embedded unix bus, ``bus.fd`` unless
-  ``--classic``) at ``timing.actuation_phase`` = ``--phase`` (default: the config's), and at
-  phase 1 (u_k from t_k+1, the realtime timing before the phase) unless ``--no-phase-1``;
+  ``--classic``; FD at 1/5 Mbit/s, whose frames fit 5 kHz) at ``timing.actuation_phase`` =
+  ``--phase`` (default: the config's), and at phase 1 (u_k from t_k+1, the realtime timing
+  before the phase) unless ``--no-phase-1``;
 - its exact prediction on the simulated clock: ``simulate`` with the codec's quantization at
   the same rate and phase (lockstep HIL equals it bit for bit,
   tests/system/test_actuation_phase_hil.py), and ``--coupling parallel`` for phase 1.
@@ -143,7 +144,7 @@ def main() -> int:
         rt_s1, pred_s1 = [], []
         for rate in args.rates:
             sets = [f"timing.rate_hz={rate:g}", f"timing.actuation_phase={p:g}",
-                    f"bus.fd={str(fd).lower()}"]
+                    f"bus.fd={str(fd).lower()}"] + (["bus.data_bitrate=5000000"] if fd else [])
             rt = hil(args.duration, sets)
             pred = predicted(rate, args.duration, p, fd)
             lines.append(row(rate, p, rt, pred))

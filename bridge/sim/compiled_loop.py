@@ -12,8 +12,8 @@ two loops equal).
 What the compiled loop does not do (:func:`unsupported` names it, :func:`make_loop` then runs
 the Python loop): quantization hooks (the CAN codec's), a bus channel (a sweep's [faults]),
 a [safety] table, a [plant_fmu] (a foreign FMU has no C sources here), ``first_exchange =
-"zero"``, an actuation phase above 0 (the C loop steps whole periods), and a controller whose
-signals the SmcController does not output.
+"zero"``, and a controller whose signals the SmcController does not output. An actuation
+phase (``actuation_phase``) is stepped in C as in the Python loop (LoopSpec ``phase``).
 
 >>> from bridge.config.scenario import load_scenario
 >>> loop = make_loop(load_scenario("cartesian"), engine="compiled")    # doctest: +SKIP
@@ -60,7 +60,8 @@ class _Spec(ctypes.Structure):
     _fields_ = [("plant", _Side), ("ctl", _Side), ("ctl_in_src", ctypes.POINTER(ctypes.c_int)),
                 ("n_cmd", ctypes.c_size_t), ("n_steps", ctypes.c_long), ("dt", ctypes.c_double),
                 ("parallel", ctypes.c_int), ("series", ctypes.POINTER(ctypes.c_double)),
-                ("error", ctypes.c_char_p), ("error_size", ctypes.c_size_t)]
+                ("error", ctypes.c_char_p), ("error_size", ctypes.c_size_t),
+                ("phase", ctypes.c_double)]
 
 
 @functools.cache
@@ -80,8 +81,7 @@ def unsupported(loop: ClosedLoop) -> str | None:
                (loop.channel is not None, "a bus channel ([faults])"),
                (bool(loop.safety), "a [safety] table"),
                (sc.plant_fmu is not None, "a [plant_fmu]"),
-               (loop.first_exchange != "outputs", f"first exchange {loop.first_exchange!r}"),
-               (loop.actuation_phase != 0.0, f"actuation phase {loop.actuation_phase!r}")]
+               (loop.first_exchange != "outputs", f"first exchange {loop.first_exchange!r}")]
     sigs = set(WIRING[sc.family][2].values())
     missing = [s for s in loop.signals if s not in sigs]
     reasons.append((bool(missing), f"controller signals {', '.join(missing)}"))
@@ -159,7 +159,7 @@ class CompiledLoop(ClosedLoop):
         spec = _Spec(plant, ctl, keep[8], len(self.commands), self.steps, self.dt,
                      int(self.coupling == "parallel"),
                      block.ctypes.data_as(ctypes.POINTER(ctypes.c_double)),
-                     ctypes.cast(keep[9], ctypes.c_char_p), _ERROR_SIZE)
+                     ctypes.cast(keep[9], ctypes.c_char_p), _ERROR_SIZE, self.actuation_phase)
         return spec, keep
 
 

@@ -44,9 +44,28 @@ static void gather(const LoopSpec *s, const double *y, const double *echo, doubl
     }
 }
 
+/* The plant's steps of cycle k (bridge/core/cycle.py sub_steps): one of dt with `acting`, or
+ * at a phase [t_k, a_k) with `held` then [a_k, t_k+1) with `acting`, a_k = t_k + phase dt. */
+static int step_plant(const LoopSpec *s, void *plant, long k, double t, const double *held,
+                      const double *acting) {
+    size_t nc = s->n_cmd;
+    if (s->phase > 0.0 && !s->parallel) {
+        double h = s->phase * s->dt, a = t + h;
+        if (plant_set(plant, s->plant.in_vr, nc, held) > ST_WARNING ||
+            plant_step(plant, t, h) > ST_WARNING)
+            return 0;
+        t = a;
+        h = (double)(k + 1) * s->dt - a;
+        return plant_set(plant, s->plant.in_vr, nc, acting) <= ST_WARNING &&
+               plant_step(plant, t, h) <= ST_WARNING;
+    }
+    return plant_set(plant, s->plant.in_vr, nc, acting) <= ST_WARNING &&
+           plant_step(plant, t, s->dt) <= ST_WARNING;
+}
+
 static long run(const LoopSpec *s, void *plant, void *ctl) {
     double y[MAX_SIGNALS], cout[MAX_SIGNALS], in[MAX_SIGNALS];
-    double applied[MAX_SIGNALS], pending[MAX_SIGNALS];
+    double applied[MAX_SIGNALS], pending[MAX_SIGNALS], held[MAX_SIGNALS];
     size_t nc = s->n_cmd;
     /* u(0): the controller's outputs before its first step act at t0 (lambda feeds through) */
     if (ctl_get(ctl, s->ctl.out_vr, nc, applied) > ST_WARNING) {
@@ -70,6 +89,7 @@ static long run(const LoopSpec *s, void *plant, void *ctl) {
             return k;
         }
         const double *acting = cout;
+        memcpy(held, applied, nc * sizeof *applied);   /* in force over [t_k, a_k) */
         if (s->parallel) {                       /* u_k acts one period later (Jacobi step) */
             memcpy(applied, pending, nc * sizeof *applied);
             memcpy(pending, cout, nc * sizeof *cout);
@@ -79,8 +99,7 @@ static long run(const LoopSpec *s, void *plant, void *ctl) {
         }
         record(s, k, t, y, acting, cout);
         if (k == s->n_steps) break;
-        if (plant_set(plant, s->plant.in_vr, nc, acting) > ST_WARNING ||
-            plant_step(plant, t, s->dt) > ST_WARNING ||
+        if (!step_plant(s, plant, k, t, held, acting) ||
             plant_get(plant, s->plant.out_vr, s->plant.n_out, y) > ST_WARNING) {
             fail(s, "plant", "doStep", k, plant_message(plant));
             return k + 1;

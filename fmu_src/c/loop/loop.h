@@ -34,6 +34,9 @@ typedef struct {
     double *series;                /* (1 + plant n_out + ctl n_out) columns of n_steps + 1 rows */
     char *error;                   /* why the run stopped early ("" after a full run) */
     size_t error_size;
+    /* Actuation phase, sequential only (bridge/core/cycle.py sub_steps): 0 < phase < 1 steps
+     * [t_k, t_k + phase dt) with the previous command and the rest with u_k; 0: one step. */
+    double phase;
 } LoopSpec;
 
 /* Run the loop; returns the number of complete rows (n_steps + 1 after a full run, fewer with
