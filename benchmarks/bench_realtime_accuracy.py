@@ -14,7 +14,8 @@ commands, deadline misses, round trip and the exit status of each HIL run; the l
 before each run. A rate whose run cannot hold (deadline misses, late commands) is reported as
 measured. Writes ``--out``/accuracy.md (the table) and accuracy.png (the plot).
 
-Run: .venv/bin/python benchmarks/bench_realtime_accuracy.py [--duration 3] [--out runs/accuracy]
+Run: .venv/bin/python benchmarks/bench_realtime_accuracy.py [--duration 3] [--phase P ...]
+[--out runs/accuracy]
 """
 
 from __future__ import annotations
@@ -113,7 +114,8 @@ def plot(path: Path, rates: list[float], series: dict[str, list[float | None]]) 
     for name, values in series.items():
         pts = [(t, v) for t, v in zip(tau_ms, values) if v]
         if pts:
-            ax.loglog(*zip(*pts), "o-" if "realtime" in name else "s--", label=name)
+            style = "o-" if "realtime" in name else "k:" if "phase 0 " in name else "s--"
+            ax.loglog(*zip(*pts), style, label=name)
     ax.set_xlabel("tau = control period [ms]")
     ax.set_ylabel("max |s1| after 1 s [m/s]")
     ax.set_title("cartesian over CAN: realtime HIL against its exact prediction")
@@ -128,21 +130,26 @@ def main() -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument("--duration", type=float, default=3.0, help="seconds per run")
     parser.add_argument("--rates", type=float, nargs="+", default=list(RATES_HZ), metavar="HZ")
-    parser.add_argument("--phase", type=float, default=None,
-                        help="timing.actuation_phase (default: realtime.toml's)")
+    parser.add_argument("--phase", type=float, nargs="+", default=None, metavar="P",
+                        help="timing.actuation_phase: one for every rate, or one per rate "
+                             "(default: realtime.toml's)")
     parser.add_argument("--classic", action="store_true", help="classic CAN frames (default FD)")
     parser.add_argument("--no-phase-1", action="store_true", help="skip the phase-1 runs")
     parser.add_argument("--out", default="runs/accuracy", help="folder for accuracy.md/.png")
     args = parser.parse_args()
     started = time.monotonic()
     fd = not args.classic
-    phase = args.phase if args.phase is not None else actuation_phase(
-        load_hil_config(REALTIME)["timing"])
-    phases = [phase] + ([] if args.no_phase_1 or phase >= 1.0 else [1.0])
+    chosen = args.phase or [actuation_phase(load_hil_config(REALTIME)["timing"])]
+    if len(chosen) not in (1, len(args.rates)):
+        parser.error("--phase: one value, or one per rate")
+    chosen = chosen * len(args.rates) if len(chosen) == 1 else chosen
+    runs = [tuple(chosen)] + ([] if args.no_phase_1 or min(chosen) >= 1.0
+                              else [(1.0,) * len(args.rates)])
     lines, series, ratios = [HEADER], {}, []
-    for p in phases:
+    for per_rate in runs:
         rt_s1, pred_s1 = [], []
-        for rate in args.rates:
+        label = "/".join(f"{p:g}" for p in dict.fromkeys(per_rate))
+        for rate, p in zip(args.rates, per_rate):
             sets = [f"timing.rate_hz={rate:g}", f"timing.actuation_phase={p:g}",
                     f"bus.fd={str(fd).lower()}"] + (["bus.data_bitrate=5000000"] if fd else [])
             rt = hil(args.duration, sets)
@@ -151,13 +158,18 @@ def main() -> int:
             print(lines[-1], flush=True)
             rt_s1.append(rt.get("s1"))
             pred_s1.append(pred)
-            if p == phase and rt.get("s1"):
+            if per_rate is runs[0] and rt.get("s1"):
                 ratios.append(rt["s1"] / pred)
-        series[f"realtime, phase {p:g}"] = rt_s1
-        series[f"simulate, phase {p:g}" + (" (parallel)" if p >= 1.0 else "")] = pred_s1
-        lines.append(f"| slope vs tau, phase {p:g} | | {fmt(slope(args.rates, rt_s1), '.2f')} | "
+        series[f"realtime, phase {label}"] = rt_s1
+        series[f"simulate, phase {label}" + (" (parallel)" if label == "1" else "")] = pred_s1
+        lines.append(f"| slope vs tau, phase {label} | | {fmt(slope(args.rates, rt_s1), '.2f')} | "
                      f"{fmt(slope(args.rates, pred_s1), '.2f')} | | | | | | |")
         print(lines[-1], flush=True)
+    at_zero = [predicted(rate, args.duration, 0.0, fd) for rate in args.rates]
+    series["simulate, phase 0 (lockstep before the phase)"] = at_zero
+    lines.append("| simulate, phase 0 | 0 | - | " + " / ".join(fmt(v) for v in at_zero)
+                 + f" (slope {fmt(slope(args.rates, at_zero), '.2f')}) | | | | | | |")
+    print(lines[-1], flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "accuracy.md").write_text("\n".join(lines) + "\n")
@@ -165,7 +177,8 @@ def main() -> int:
     worst = max(ratios) if ratios else None
     ok = worst is not None and worst <= TARGET_RATIO and len(ratios) == len(args.rates)
     print(f"target: realtime max |s1| after 1 s within {TARGET_RATIO:g}x of its prediction at "
-          f"phase {phase:g} at every rate: worst {fmt(worst, '.2f')} -> {'met' if ok else 'MISSED'}")
+          f"phase {'/'.join(f'{p:g}' for p in chosen)} at every rate: worst {fmt(worst, '.2f')} "
+          f"-> {'met' if ok else 'MISSED'}")
     print(f"wrote {out}/accuracy.md, accuracy.png; benchmark wall time "
           f"{time.monotonic() - started:.0f} s")
     return 0 if ok else 1

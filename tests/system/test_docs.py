@@ -275,6 +275,9 @@ COMMANDS: dict[str, Run | Skip] = {
      "faults.duplicate_rate=0.05 --set faults.corrupt_rate=0.002 --set faults.babble_rate=0.1 "
      "--set timing.lockstep_timeout_s=0.2 --out runs/faulty"): Run(status=frozenset({6}),
                                                                  check=check_faulty),
+    ".venv/bin/python benchmarks/bench_realtime_accuracy.py --duration 3 --out runs/accuracy": Skip(
+        "a 5-minute benchmark (9 realtime HIL runs and their predictions); `make bench` runs it"),
+    "smc-hil simulate --scenario cartesian --rate 1000 --actuation-phase 0.7 --out runs/phase": Run(),
     ".venv/bin/python benchmarks/bench_fault_campaign.py --figure runs/fault_campaign.png": Skip(
         "a 2.5-minute benchmark (72 runs); `make bench` runs it"),
     # README using the FMUs (and docs/using-fmus.md)
