@@ -315,7 +315,8 @@ and the command applied over [t_k, t_k+1): u_k with --coupling sequential (the d
 controller, then the plant), u_{k-1} with --coupling parallel (the Jacobi step of co-simulation
 masters such as libcosim and FMPy's SSP simulation: one control period more delay; it equals
 `smc-hil export-ssp` run in libcosim; FMPy's simulate_ssp starts the connected inputs at 0.0:
-add --first-exchange zero).
+add --first-exchange zero). --actuation-phase P: u_k acts from t_k + P * period (u_k-1 before),
+the timing of a realtime HIL run at timing.actuation_phase = P; row k holds u_k.
 """
 
 

@@ -67,9 +67,11 @@ def _run(tmp_path, channel: str, mode: str, duration_s: float, rates: list[str],
 MAX_LAG_MS = 50.0
 
 
-@pytest.fixture(scope="module")
-def realtime_run(tmp_path_factory, fine_switching):
-    run = _run(tmp_path_factory.mktemp("rt"), "faults_rt", "realtime", 3.0, REALTIME_RATES)
+@pytest.fixture(scope="module", params=[1.0, 0.7], ids=["phase1", "phase0.7"])
+def realtime_run(request, tmp_path_factory, fine_switching):
+    """Realtime with u_k from t_k+1 and from t_k + 0.7 T (timing.actuation_phase)."""
+    run = _run(tmp_path_factory.mktemp("rt"), f"faults_rt{request.param}", "realtime", 3.0,
+               [*REALTIME_RATES, f"timing.actuation_phase={request.param}"])
     plant = run["stats"]["plant"]
     lag_ms = max(plant["round_trip"]["max_us"] or 0.0, plant["lateness"]["max_us"] or 0.0) / 1e3
     if lag_ms > MAX_LAG_MS:

@@ -508,7 +508,8 @@ realtime.toml (wall-clock paced), vcan.toml (SocketCAN vcan0).
 examples (normally started by `smc-hil hil`, which passes the embedded server's port):
   smc-hil plant --config hil_configs/vcan.toml --out runs/p      # then: smc-hil controller ...
   smc-hil plant --config hil_configs/default.toml --set bus.port=PORT --duration 2 --out runs/p
-writes DIR/plant.csv (row k: y(t_k), u_applied over [t_k, t_k+1), safe; realtime: cmd_k),
+writes DIR/plant.csv (row k: y(t_k), u_applied over [t_k, t_k+1) -- from a_k at an actuation
+phase --, safe; realtime: cmd_k),
 DIR/plant_events.jsonl and DIR/plant_stats.json (cycles, deadline misses, lateness, commands).
 """
 
