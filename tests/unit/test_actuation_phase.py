@@ -155,3 +155,20 @@ def test_simulate_refuses_a_phase_it_cannot_run_naming_the_flag(phase, coupling)
 def test_simulate_takes_phase_0_with_parallel_and_a_fraction_with_sequential():
     assert check_simulate_phase(0.0, "parallel") == 0.0
     assert check_simulate_phase(0.45, "sequential") == 0.45
+
+
+@pytest.mark.parametrize("sets, refused", [
+    (["timing.actuation_phase=0.3"], True),    # classic 1 kHz: 333-405 us of frames > 300 us
+    (["timing.actuation_phase=0.45"], False),
+    (["timing.actuation_phase=0.3", "bus.fd=true", "bus.data_bitrate=5000000"], False),  # 128 us
+    (["timing.actuation_phase=0.5", "timing.rate_hz=2000", "bus.fd=true"], False),  # 220 <= 250 us
+    (["timing.actuation_phase=0.4", "timing.rate_hz=2000", "bus.fd=true"], True),   # 220 > 200 us
+])
+def test_check_config_refuses_a_phase_shorter_than_the_cycles_frames(sets, refused):
+    from bridge.hil.check_config import bus_load_line
+    cfg = load_hil_config(CONFIG_DIR / "realtime.toml", sets)
+    if refused:
+        with pytest.raises(ConfigError, match=r"timing\.actuation_phase: value .* us from t_k to a_k"):
+            bus_load_line(cfg)
+    else:
+        assert "frames/cycle" in bus_load_line(cfg)
