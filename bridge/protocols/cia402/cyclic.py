@@ -6,6 +6,13 @@ notifier): it sends the RPDOs and the SYNC, reads the TPDOs itself and hands eve
 (heartbeat, EMCY, SDO) to canopen's listeners (``network.notify``) in the same thread. No
 python-can Notifier thread and no canopen SYNC thread compete with the cycle.
 
+The cycle's frames go through the raw-frame path of the network's bus
+(:func:`bridge.can.raw_frames.raw_path`): identifier and bytes, no ``can.Message`` per frame
+where the transport has it (the embedded unix bus, SocketCAN), python-can's ``Message`` at the
+edge everywhere else. canopen keeps SDO, NMT, heartbeat and EMCY: its sends go through the bus
+as ever, and what this loop receives for it is passed on by identifier. Remote and error frames
+never reach the loop (the raw path passes over them; CANopen's cycle has none).
+
 Cycle identity. A TPDO carries no cycle number, so a late one could pass for the next SYNC's.
 Each SYNC opens an arrival window that closes ``window_s`` later or when the next SYNC goes out;
 a TPDO is accepted only for the SYNC it answers: its bus time stamp (the transport's receive
@@ -49,6 +56,7 @@ from dataclasses import dataclass, field
 import can
 import canopen
 
+from bridge.can.raw_frames import RawFrame, raw_path
 from bridge.core.lifecycle import DurationLog
 from bridge.protocols.cia402.od import SYNC_COB_ID
 from bridge.protocols.cia402.pdo import PdoCodec, host_stamp, next_sync_counter, sync_payload
@@ -80,12 +88,13 @@ class CyclicMaster:
     def __init__(self, network: canopen.Network, window_s: float, counter_overflow: int,
                  period_s: float | None = None) -> None:
         self.network = network
+        self.frames = raw_path(network.bus)  # the cycle's frames as bytes (module doc)
         self.window_s = window_s
         self.counter_overflow = counter_overflow
         self.producer, self.period_s = "loop", period_s
         self._bcm_task = None
         self._bcm_origin: float | None = None
-        self._waiting: list[can.Message] = []  # bcm: SYNCs read while a window was open
+        self._waiting: list[RawFrame] = []  # bcm: SYNCs read while a window was open
         self.counter = 0
         self.stats = CyclicStats()
         self._tpdos: dict[int, tuple[PdoCodec, Sink]] = {}
@@ -121,7 +130,8 @@ class CyclicMaster:
 
     # -- one cycle -----------------------------------------------------------------------------
     def send(self, cob_id: int, data: bytes) -> None:
-        self.network.bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
+        """One classic 11-bit data frame of the cycle (SYNC, RPDO) on the raw path."""
+        self.frames.send_raw(cob_id, data, is_fd=False, is_extended_id=False)
 
     def sync(self, window_s: float | None = None) -> None:
         """Send one SYNC (with the next counter value) -- or, bcm, wait for the kernel's next
@@ -177,7 +187,7 @@ class CyclicMaster:
             self._bcm_sync_seen(host_stamp(msg.timestamp), window_s)
         self._waiting.clear()
         while True:
-            msg = self.network.bus.recv(0 if seen else max(0.0, give_up - time.monotonic()))
+            msg = self.frames.recv_raw(0 if seen else max(0.0, give_up - time.monotonic()))
             if msg is None:
                 if seen:
                     return
@@ -185,7 +195,7 @@ class CyclicMaster:
                     raise CyclicError("no SYNC from the kernel's broadcast manager within "
                                       f"{wait_s:.3g} s")
                 continue
-            if msg.arbitration_id != SYNC_COB_ID or msg.is_remote_frame:
+            if msg.arbitration_id != SYNC_COB_ID or msg.is_extended_id:
                 self._dispatch(msg)
                 continue
             self.stats.passed_over += seen  # a newer SYNC waits: the loop was late for this one
@@ -208,7 +218,7 @@ class CyclicMaster:
             remaining = self._closes_at - time.monotonic()
             if remaining <= 0:
                 break
-            msg = self.network.bus.recv(remaining)
+            msg = self.frames.recv_raw(remaining)
             if msg is not None:
                 self._dispatch(msg)
         self._open = False
@@ -221,10 +231,11 @@ class CyclicMaster:
             self.stats.round_trip_ns.append(time.perf_counter_ns() - self._sent_ns)
         return missing == 0
 
-    def _dispatch(self, msg: can.Message) -> None:
+    def _dispatch(self, msg: RawFrame) -> None:
         cob = msg.arbitration_id
-        entry = self._tpdos.get(cob)
-        if cob == SYNC_COB_ID and self.producer == "bcm" and not msg.is_remote_frame:
+        # A 29-bit frame is never CANopen's: canopen gets it (as its own listener would)
+        entry = None if msg.is_extended_id else self._tpdos.get(cob)
+        if cob == SYNC_COB_ID and self.producer == "bcm" and not msg.is_extended_id:
             self._waiting.append(msg)  # the next SYNC closes this window
             self._open = False
             return
@@ -262,7 +273,7 @@ class CyclicMaster:
             if cob in self._held:
                 self._take(cob, self._held.pop(cob))
 
-    def _answers_open_sync(self, msg: can.Message) -> bool:
+    def _answers_open_sync(self, msg: RawFrame) -> bool:
         """The frame was on the bus inside the open window (module doc)."""
         if not self._open or time.monotonic() > self._closes_at:
             return False

@@ -15,6 +15,12 @@ one period, the drive holding its torque);
 smc-dbc run; docs/protocol-cia402.md). Faults, lost heartbeats, EMCY and safety violations quick-stop
 the drives and end the run with :class:`~bridge.protocols.smc_dbc.link.PlantFinished`; the reason is in
 ``stats()["cia402"]["stop_reason"]``.
+
+Master cycle CPU (``stats()["cia402"]["master_cycle_cpu_us"]``): the thread's CPU time of one
+control cycle, from ``wait_cycle`` (SYNC, TPDOs, supervision, measurement) through the law to
+``send_command`` (allocation, RPDOs), without the pacing wait before the SYNC deadline (the
+cycle engine's sleep and spin, ``sync_pacing_cpu_us``: the floor's own cost, not the cycle's).
+The controller's ``cycle_cpu`` counts the spin as well.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ from bridge.config.hil_config import cycle_count, load_run_scenario
 from bridge.core.cycle import Watchdog, cycle_time_s, period_s
 from bridge.core.cycle import cycle_count as count_cycles  # hil_config's takes a scenario
 from bridge.core.cycle_engine import CycleEngine
-from bridge.core.lifecycle import percentiles_us
+from bridge.core.lifecycle import DurationLog, percentiles_us
 from bridge.core.link import Cycle, PlantFinished
 from bridge.core.outcome import Deadlines
 from bridge.core.safety import SafetyMonitor
@@ -83,6 +89,10 @@ class Cia402PlantLink:
         self._cycles_from: tuple[int, ...] | None = None
         self._cycles_to: tuple[int, ...] | None = None
         self._deadline = 0
+        self.master_cpu_ns = DurationLog()  # per control cycle, pacing excluded (module doc)
+        self.pacing_cpu_ns = DurationLog()  # the pacing wait's CPU per SYNC (the spin)
+        self._cycle_cpu0: int | None = None  # thread CPU at the start of the open cycle [ns]
+        self._paced_ns = 0  # pacing CPU inside the open cycle [ns]
 
     # -- PlantLink ---------------------------------------------------------------------------
     def open(self) -> None:
@@ -96,7 +106,11 @@ class Cia402PlantLink:
         if self.engine is None:  # the first SYNC (after the SDO configuration) is deadline 0
             self.engine = CycleEngine.from_config(self.cfg, self.n_cycles + SYNC_MARGIN)
             self.engine.start()
+        cpu0 = time.thread_time_ns()
         self._deadline += 1 + self.engine.wait(self._deadline)
+        paced = time.thread_time_ns() - cpu0
+        self._paced_ns += paced
+        self.pacing_cpu_ns.append(paced)
 
     def _bring_up(self, timeout_s: float) -> None:
         """First cycle: wait for the nodes, configure them, enable (or, dry run, only read)."""
@@ -131,6 +145,7 @@ class Cia402PlantLink:
             raise PlantFinished(self.k)
         if self.c["dry_run"]:
             return self._dry_cycle()
+        self._cycle_cpu0, self._paced_ns = time.thread_time_ns(), 0
         syncs_before = self.link.cyclic.stats.syncs
         try:
             complete = self.link.sync_wait()
@@ -164,6 +179,9 @@ class Cia402PlantLink:
             self._halt(reason)
             return
         self.link.command(cmd)
+        if self._cycle_cpu0 is not None:  # a control cycle ends with its RPDOs sent
+            self.master_cpu_ns.append(time.thread_time_ns() - self._cycle_cpu0 - self._paced_ns)
+            self._cycle_cpu0 = None
 
     def _dry_cycle(self) -> Cycle:
         self.k += 1
@@ -208,6 +226,8 @@ class Cia402PlantLink:
             "late_tpdos": self.link.cyclic.stats.late_tpdos if self.link else 0,
             "missing_tpdos": self.link.cyclic.stats.missing_tpdos if self.link else 0,
             "round_trip_us": percentiles_us(self.link.cyclic.stats.round_trip_ns) if self.link else None,
+            "master_cycle_cpu_us": percentiles_us(self.master_cpu_ns),
+            "sync_pacing_cpu_us": percentiles_us(self.pacing_cpu_ns),
         }}
 
     def deadlines(self) -> list:

@@ -97,7 +97,8 @@ class Cia402RunView:
         if not master:
             return {"cia402_sync": None}
         keys = ("sync_producer", "deadline_misses", "skipped_cycles", "sync_lateness_us", "syncs",
-                "late_tpdos", "missing_tpdos", "round_trip_us")
+                "late_tpdos", "missing_tpdos", "round_trip_us", "master_cycle_cpu_us",
+                "sync_pacing_cpu_us")
         return {"cia402_sync": {k: master.get(k) for k in keys}}
 
     @staticmethod

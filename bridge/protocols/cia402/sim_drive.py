@@ -4,11 +4,14 @@
 machine (:mod:`bridge.protocols.cia402.state402`), RPDOs stored into the object dictionary, TPDOs sent on
 SYNC, EMCY on faults, and the plant stepping. One :class:`SimCell` owns the plant and reacts to
 every SYNC the master sends, so the whole cell is paced by the protocol, not by a clock. The
-cell's own loop (:meth:`SimCell.poll`) is the only reader of its bus: SYNC and the RPDOs are raw
-frames (codecs compiled from the dictionary's PDO maps at the NMT start), everything else (SDO,
-NMT, the master's heartbeat) goes to canopen's listeners in the same thread -- no notifier
-thread, no PDO callbacks. Per SYNC k+1 (time t_k+1), as a cyclic-synchronous drive does
-(``torque_timing = "cyclic_synchronous"``, the default; docs/protocol-cia402.md):
+cell's own loop (:meth:`SimCell.poll`) is the only reader of its bus: SYNC, the RPDOs and the
+TPDOs are raw frames on the bus's raw-frame path (:func:`bridge.can.raw_frames.raw_path`:
+identifier and bytes, no ``can.Message`` where the transport has it; codecs compiled from the
+dictionary's PDO maps at the NMT start), everything else (SDO, NMT, the master's heartbeat)
+goes to canopen's listeners in the same thread -- no notifier thread, no PDO callbacks;
+canopen's own sends (SDO answers, heartbeat, EMCY) go through the bus as ever. Per SYNC k+1
+(time t_k+1), as a cyclic-synchronous drive does (``torque_timing = "cyclic_synchronous"``,
+the default; docs/protocol-cia402.md):
 
 1. if the brakes are released, step the plant over [t_k, t_k+1) with the torque each drive
    latched at SYNC k (the RPDO data in force since then);
@@ -48,10 +51,10 @@ from collections.abc import Callable, Mapping
 from dataclasses import replace
 from typing import Protocol
 
-import can
 import canopen
 from canopen.sdo import SdoAbortedError
 
+from bridge.can.raw_frames import RawFrame, raw_path
 from bridge.core.cycle import cycle_time_s
 from bridge.protocols.cia402 import od as odefs
 from bridge.protocols.cia402 import state402 as sm
@@ -359,7 +362,8 @@ class SimCell:
         self._next_check = 0.0
         self._closed = threading.Event()
         self._thread: threading.Thread | None = None
-        self._backlog: list[can.Message] = []  # frames read while answering, handled next
+        self.frames = raw_path(network.bus)  # the cell's cyclic frames as bytes (module doc)
+        self._backlog: list[RawFrame] = []  # frames read while answering, handled next
         #: called once the SYNCs of a batch are answered (realtime: the cycle engine's slack)
         self.slack: Callable[[], None] | None = None
 
@@ -367,13 +371,13 @@ class SimCell:
     def poll(self, timeout_s: float) -> None:
         """One turn of the loop: wait up to ``timeout_s`` [s] for a frame, take what else is
         waiting, handle it all in bus order; check the master's heartbeat."""
-        bus = self.network.bus
+        frames = self.frames
         batch, self._backlog = self._backlog, []
-        msg = bus.recv(0 if batch else timeout_s)
+        msg = frames.recv_raw(0 if batch else timeout_s)
         while msg is not None:
             batch.append(msg)
-            msg = bus.recv(0) if len(batch) < MAX_BATCH else None
-        syncs = [i for i, m in enumerate(batch) if m.arbitration_id == SYNC_COB_ID]
+            msg = frames.recv_raw(0) if len(batch) < MAX_BATCH else None
+        syncs = [i for i, m in enumerate(batch) if _is_sync(m)]
         for i, m in enumerate(batch):
             self._dispatch(m, newest=bool(syncs) and i == syncs[-1])
         if syncs and self.slack is not None:
@@ -383,14 +387,13 @@ class SimCell:
             self._next_check = now + HEARTBEAT_POLL_S
             self._check_master(now)
 
-    def _dispatch(self, msg: can.Message, newest: bool) -> None:
+    def _dispatch(self, msg: RawFrame, newest: bool) -> None:
         cob = msg.arbitration_id
-        if cob == SYNC_COB_ID:
-            if not msg.is_remote_frame:
-                self._on_sync(msg, newest)
+        if _is_sync(msg):
+            self._on_sync(msg, newest)
             return
         for drive in self.drives.values():
-            codec = drive.rpdos.get(cob)
+            codec = None if msg.is_extended_id else drive.rpdos.get(cob)
             if codec is not None:
                 drive.store_rpdo(codec, msg.data)
                 return
@@ -432,12 +435,12 @@ class SimCell:
             self.sync_gaps += 1
         self._counter = counter
 
-    def _in_window(self, sync: can.Message) -> bool:
+    def _in_window(self, sync: RawFrame) -> bool:
         """0x1007 honoured: is it still within the synchronous window after the SYNC?"""
         window_us = self.drives["x"].window_us
         return not window_us or (time.time() - host_stamp(sync.timestamp)) * 1e6 <= window_us
 
-    def _on_sync(self, sync: can.Message, newest: bool) -> None:
+    def _on_sync(self, sync: RawFrame, newest: bool) -> None:
         self.syncs += 1
         self._count_sync(sync_counter_of(sync.data))
         if self.torque_timing == "zero_delay":
@@ -507,12 +510,16 @@ class SimCell:
             if self._newer_sync_waiting():  # the rest would pass for the newer SYNC's answer
                 self.withheld += 1
                 return
-            self.network.bus.send(can.Message(arbitration_id=cob_id, data=data,
-                                              is_extended_id=False))
+            self.frames.send_raw(cob_id, data, is_fd=False, is_extended_id=False)
 
     def _newer_sync_waiting(self) -> bool:
         """Take what has arrived since the batch (handled next, in order): a SYNC among it?"""
-        bus, backlog = self.network.bus, self._backlog
-        while len(backlog) < MAX_BATCH and (msg := bus.recv(0)) is not None:
+        frames, backlog = self.frames, self._backlog
+        while len(backlog) < MAX_BATCH and (msg := frames.recv_raw(0)) is not None:
             backlog.append(msg)
-        return any(m.arbitration_id == SYNC_COB_ID for m in backlog)
+        return any(_is_sync(m) for m in backlog)
+
+
+def _is_sync(frame: RawFrame) -> bool:
+    """The SYNC (11-bit 0x080); the raw path hands over data frames only (no remote SYNC)."""
+    return frame.arbitration_id == SYNC_COB_ID and not frame.is_extended_id
