@@ -58,13 +58,14 @@ def new_channel() -> str:
 
 
 @contextmanager
-def master_and_cell(cfg, plant=None, period_s=None, master_bus=lambda bus: bus):
-    """A simulated cell and a bare Cia402Link master on a fresh in-process virtual bus (the
-    master's seen through ``master_bus``, e.g. a test's delaying proxy); yields (cell, link,
-    plant) and tears both down, networks last."""
+def master_and_cell(cfg, plant=None, period_s=None, master_bus=lambda bus: bus,
+                    cell_bus=lambda bus: bus, channel=None):
+    """A simulated cell and a bare Cia402Link master on a fresh in-process virtual bus (or
+    ``channel``; the master's seen through ``master_bus``, e.g. a test's delaying proxy, the
+    cell's through ``cell_bus``); yields (cell, link, plant) and tears both down, networks last."""
     from bridge.protocols.cia402.master import Cia402Link
-    channel = new_channel()
-    sim_net = make_network(channel, notifier=False)
+    channel = channel or new_channel()
+    sim_net = open_network(cell_bus(can.Bus(interface="virtual", channel=channel)), False)
     master_net = open_network(master_bus(can.Bus(interface="virtual", channel=channel)))
     plant = plant or MassOnLine(gamma=cfg["cia402"]["allocation"]["gamma"])
     cell = sim_cell(sim_net, cfg, plant)
