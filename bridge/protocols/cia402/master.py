@@ -139,6 +139,11 @@ def guard_sdo(node, who: str) -> None:
     sdo.upload, sdo.download = guarded_upload, guarded_download
 
 
+#: Measurement sources of the allocation's inverse: u1, u2 [N] of the drives' torques.
+ALLOCATION_SOURCES = {"u1": "allocation.u1", "u2": "allocation.u2"}
+#: Statusword -> canopen's 402 state name (a pure function of the word: filled as words come).
+_STATE_OF_STATUSWORD: dict[int, str] = {}
+
 #: 0x6076 (motor rated torque) is in mN m (CiA 402).
 RATED_TORQUE_UNIT_NM = 1e-3
 
@@ -176,7 +181,10 @@ class DriveAxis:
         self.node = BaseNode402(cfg["node_id"], od)
         network.add_node(self.node)
         self.who = f"drive {name}"
+        #: measurement names, made once (the cycle builds the measurement every SYNC)
+        self.names = (f"{name}.position", f"{name}.velocity", f"{name}.torque")
         self.rpdo: PdoCodec | None = None
+        self._rpdo_is_controlword: tuple[bool, ...] = ()
         self.tpdos: list[PdoCodec] = []
         self.statusword_seen = False  # a TPDO with 0x6041 came: ``state`` is the drive's
 
@@ -206,6 +214,7 @@ class DriveAxis:
                     pdo_map.enabled = False
                     pdo_map.save()
         self.rpdo = PdoCodec.from_map(node.rpdo[1])
+        self._rpdo_is_controlword = tuple(i == 0x6040 for i in self.rpdo.indices)
         self.tpdos = [PdoCodec.from_map(node.tpdo[n]) for n in (1, 2)]
         for codec in self.tpdos:  # as canopen's setup_pdos: 0 until the first TPDO
             node.tpdo_values.update(dict.fromkeys(codec.indices, 0))
@@ -255,7 +264,7 @@ class DriveAxis:
 
     def rpdo_frame(self, controlword: int, permille: int) -> bytes:
         """RPDO 1's data: controlword 0x6040 and target torque 0x6071 [per mille]."""
-        return self.rpdo.pack(*(controlword if i == 0x6040 else permille for i in self.rpdo.indices))
+        return self.rpdo.pack(*[controlword if cw else permille for cw in self._rpdo_is_controlword])
 
     def store(self, codec: PdoCodec):
         """Sink of one TPDO: its values into ``tpdo_values``, where canopen's ``BaseNode402``
@@ -271,7 +280,15 @@ class DriveAxis:
 
     @property
     def state(self) -> str:
-        return self.node.state
+        """canopen's decoding of the last statusword (``BaseNode402.state``), remembered per
+        statusword value: the cycle asks several times per SYNC."""
+        word = self.node.tpdo_values.get(0x6041)
+        if word is None:  # before the first TPDO configuration: canopen's own way (SDO)
+            return self.node.state
+        state = _STATE_OF_STATUSWORD.get(word)
+        if state is None:
+            state = _STATE_OF_STATUSWORD[word] = self.node.state
+        return state
 
     @property
     def reported_state(self) -> str | None:
@@ -296,10 +313,10 @@ class DriveAxis:
         return self.node.tpdo_values[0x6077]
 
     def measurement(self) -> dict[str, float]:
-        v = self.node.tpdo_values
-        return {f"{self.name}.position": self.scaling.counts_to_position(v[0x6064]),
-                f"{self.name}.velocity": self.scaling.units_to_velocity(v[0x606C]),
-                f"{self.name}.torque": self.scaling.permille_to_force(v[0x6077])}
+        v, s, (position, velocity, torque) = self.node.tpdo_values, self.scaling, self.names
+        return {position: s.counts_to_position(v[0x6064]),
+                velocity: s.units_to_velocity(v[0x606C]),
+                torque: s.permille_to_force(v[0x6077])}
 
 
 class ForceSensor:
@@ -554,8 +571,9 @@ class Cia402Link:
         for drive in self.drives.values():
             raw.update(drive.measurement())
         raw.update(self.sensor.measurement())
-        raw.update({f"allocation.{k}": v for k, v in self.allocation.inputs(
-            {n: raw[f"{n}.torque"] for n in self.drives}).items()})
+        tau = {n: raw[d.names[2]] for n, d in self.drives.items()}  # the axis torques [N]
+        for k, v in self.allocation.inputs(tau).items():
+            raw[ALLOCATION_SOURCES[k]] = v
         return {name: raw[source] for name, source in self.measure_map.items()}
 
     # -- supervision ---------------------------------------------------------------------------

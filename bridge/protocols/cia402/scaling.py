@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
+from functools import cached_property
 
 PERMILLE = 1000.0  # 0x6071/0x6077 are in per mille of the rated torque 0x6076
 INT16_MAX = 32767
@@ -39,12 +40,12 @@ class AxisScaling:
         return cls(axis["rated_torque_Nm"], axis["gear_ratio"], axis["lead_m"],
                    axis["counts_per_rev"], axis["velocity_factor"], axis["direction"])
 
-    @property
+    @cached_property  # per SYNC several times: computed once (the dataclass is frozen)
     def rated_force_N(self) -> float:
         """Axis force at the rated motor torque [N]."""
         return self.rated_torque_Nm * self.gear_ratio * 2.0 * math.pi / self.lead_m
 
-    @property
+    @cached_property
     def m_per_count(self) -> float:
         """Axis travel per position increment [m]."""
         return self.lead_m / (self.counts_per_rev * self.gear_ratio)
