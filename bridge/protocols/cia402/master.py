@@ -382,6 +382,8 @@ class HeartbeatWatch:
         """(name, silence [s]) of every node not heard for longer than ``timeout_s``, each
         reported once."""
         now = time.monotonic()
+        if now - min(self.last.values(), default=now) <= timeout_s:  # every SYNC: all heard lately
+            return []
         out = [(who, now - t) for who, t in self.last.items()
                if now - t > timeout_s and who not in self._reported]
         self._reported.update(who for who, _ in out)
