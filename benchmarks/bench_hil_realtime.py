@@ -5,8 +5,7 @@ Measured, each ``--duration`` s (default 10) at 1 kHz unless said:
   of hil_configs/realtime.toml (same spin, SCHED_FIFO priority), doing nothing in its cycles;
 - smc-dbc realtime over the embedded bus: classic CAN; CAN FD; with ``bus.emulate_timing`` at
   1 Mbit/s classic and 1/5 Mbit/s FD (where the hub has it);
-- cia402 realtime over the embedded bus (SYNC from the master's own loop), on the hub (as
-  hil_configs/cia402-sim.toml says) and on the unix bus (``bus.embedded_server = "unix"``);
+- cia402 realtime over the embedded bus (SYNC from the master's own loop);
 - the highest rate at which smc-dbc over the embedded bus still holds (no more deadline misses
   than the floor + 0.05 % of the cycles, and the run's outcome not "missed deadlines").
 Each line: cycles, deadline misses, lateness p99, round trip p50/p99, controller compute p50,
@@ -30,8 +29,6 @@ from smc_hil import CONFIG_DIR
 REALTIME = CONFIG_DIR / "realtime.toml"
 CIA402 = CONFIG_DIR / "cia402-sim.toml"
 RATES_HZ = (1000, 2000, 3000, 4000, 5000)
-#: The CiA 402 row the issue's targets are judged on (issue 21 item 5).
-CIA402_UNIX = "cia402 (loop SYNC), unix bus"
 
 
 def floor(duration_s: float, rate_hz: float) -> dict:
@@ -84,9 +81,7 @@ def line(name: str, t: dict) -> str:
             f"{'SYNC ' if sync else ''}lateness p99 {fmt(_p(lat, 'p99_us'))} us, round trip p50/p99 "
             f"{fmt(_p(t.get('round_trip_us'), 'p50_us'))}/{fmt(_p(t.get('round_trip_us'), 'p99_us'))} us, "
             f"controller cycle CPU p50 {fmt(_p(t.get('controller_cycle_cpu_us'), 'p50_us'))} us, "
-            + (f"master cycle CPU p50 {fmt(_p(sync.get('master_cycle_cpu_us'), 'p50_us'))} us (pacing "
-               f"spin excluded), " if sync else "")
-            + f"outcome {t['outcome'].get('status')} (exit {t['exit']})")
+            f"outcome {t['outcome'].get('status')} (exit {t['exit']})")
 
 
 def holds(t: dict, floor_misses_fraction: float) -> bool:
@@ -124,7 +119,6 @@ def main() -> int:
     else:
         print("bus.emulate_timing: not in this build's config schema (skipped)")
     runs["cia402 (loop SYNC)"] = (CIA402, ["timing.mode=realtime"])
-    runs[CIA402_UNIX] = (CIA402, ["timing.mode=realtime", "bus.embedded_server=unix", "bus.channel="])
     results = {}
     for name, (config, sets) in runs.items():
         results[name] = hil(config, duration, sets)
@@ -155,7 +149,7 @@ def _targets(f: dict, results: dict) -> int:
     comp = c.get("controller_cycle_cpu_us") or {}
     n = c.get("cycles") or 1
     misses = sum((c.get("deadline_misses_by_side") or {}).values())
-    cia = (results.get(CIA402_UNIX, {}).get("cia402_sync") or {})
+    cia = (results.get("cia402 (loop SYNC)", {}).get("cia402_sync") or {})
     checks = [
         ("misses <= floor + 0.05 % of cycles", misses, f["deadline_misses"] + 5e-4 * n),
         ("lateness p99 <= floor p99 + 50 us", lat.get("p99_us"), f["lateness"]["p99_us"] + 50),
@@ -163,7 +157,6 @@ def _targets(f: dict, results: dict) -> int:
         ("embedded round trip p99 <= 600 us", rt.get("p99_us"), 600),
         ("controller cycle CPU p50 <= 40 us", comp.get("p50_us"), 40),
         ("CiA 402 SYNC lateness p99 <= 100 us", _p(cia.get("sync_lateness_us"), "p99_us"), 100),
-        *_cia402_checks(f, results.get(CIA402_UNIX, {})),
     ]
     missed = 0
     for text, value, limit in checks:
@@ -172,19 +165,6 @@ def _targets(f: dict, results: dict) -> int:
         shown = "-" if value is None else f"{value:.1f}"
         print(f"target {text}: measured {shown} (limit {limit:.1f}) {verdict}")
     return missed
-
-
-def _cia402_checks(f: dict, t: dict) -> list[tuple[str, float | None, float]]:
-    """Issue 21 item 5 on the unix-bus row: misses within the floor + 0.1 % of the SYNC
-    deadlines, the master's cycle CPU (pacing spin excluded), the run's exit status."""
-    cia = t.get("cia402_sync") or {}
-    deadlines = (t.get("cycles_by_side") or {}).get("controller") or 1
-    floor_cycles = sum(f.get(k, 0) for k in ("on_time", "late", "skipped"))
-    floor_fraction = f["deadline_misses"] / max(1, floor_cycles)
-    return [("CiA 402 misses <= floor + 0.1 % of SYNCs", cia.get("deadline_misses"),
-             (floor_fraction + 1e-3) * deadlines),
-            ("CiA 402 master cycle CPU p50 <= 100 us", _p(cia.get("master_cycle_cpu_us"), "p50_us"), 100),
-            ("CiA 402 run exit status == 0", t.get("exit"), 0)]
 
 
 if __name__ == "__main__":

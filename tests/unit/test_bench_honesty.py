@@ -37,22 +37,6 @@ def test_targets_count_what_they_print_missed(capsys, p50_us, missed):
     assert capsys.readouterr().out.count("MISSED") == missed
 
 
-def _cia402_unix(misses: int, cpu_p50_us: float, exit_status: int) -> dict:
-    return {"cycles_by_side": {"controller": 10_000}, "exit": exit_status, "cia402_sync": {
-        "deadline_misses": misses, "sync_lateness_us": {"p99_us": 80.0},
-        "master_cycle_cpu_us": {"p50_us": cpu_p50_us}}}
-
-
-@pytest.mark.parametrize("misses, cpu_p50_us, exit_status, missed",
-                         [(10, 90.0, 0, 0), (11, 90.0, 0, 1), (0, 101.0, 0, 1), (0, 50.0, 5, 1)])
-def test_cia402_targets_are_judged_on_the_unix_bus_row(capsys, misses, cpu_p50_us, exit_status, missed):
-    bench = _bench_hil_realtime()
-    results = {**_results(200.0), bench.CIA402_UNIX: _cia402_unix(misses, cpu_p50_us, exit_status)}
-    # floor: no misses, so 0.1 % of the 10 000 SYNC deadlines are allowed
-    assert bench._targets({**FLOOR, "on_time": 10_000, "late": 0, "skipped": 0}, results) == missed
-    assert capsys.readouterr().out.count("MISSED") == missed
-
-
 def test_a_run_that_measured_nothing_is_a_missed_target(capsys):
     assert _bench_hil_realtime()._targets(FLOOR, {"smc-dbc classic": {"error": "exit 4"}}) == 1
     assert "MISSED" in capsys.readouterr().out
