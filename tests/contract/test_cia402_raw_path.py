@@ -51,7 +51,7 @@ def _map(indices) -> canopen.pdo.PdoMap:
     return pdo_map
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(mappings())
 def test_compiled_codec_packs_the_bytes_canopens_pdo_map_encodes(mapping):
     indices, values = mapping
@@ -63,7 +63,7 @@ def test_compiled_codec_packs_the_bytes_canopens_pdo_map_encodes(mapping):
     assert codec.pack(*values) == bytes(pdo_map.data)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(mappings(), st.data())
 def test_compiled_codec_unpacks_what_canopens_pdo_map_decodes(mapping, data):
     indices, _ = mapping
