@@ -51,6 +51,7 @@ import can
 import numpy as np
 
 from bridge.can import codec as cc
+from bridge.can.bus_config import BusConfig
 from bridge.can.e2e import COUNTER_BYTE
 from bridge.can.transport import OPEN_TRANSPORTS, Transport, open_transport
 from bridge.core.cycle import HALF_WINDOW, unwrap_next
@@ -118,15 +119,15 @@ class FaultPlan:
                    **{k: table[k] for k in optional if k in table})
 
 
-def check_faults(cfg: Mapping, source: str) -> None:
-    """Rules of ``[faults]`` beyond the schema: smc-dbc only, the PDU rates are probabilities of
-    disjoint outcomes (sum <= 1), a babbling node's ID is foreign to the DBC."""
-    table = cfg.get("faults")
+def check_faults(table: Mapping | None, bus: BusConfig, source: str) -> None:
+    """Rules of ``[faults]`` (``table``, None: absent) beyond the schema: smc-dbc only, the PDU
+    rates are probabilities of disjoint outcomes (sum <= 1), a babbling node's ID is foreign to
+    the DBC."""
     if table is None:
         return
-    if cfg["bus"]["protocol"] != "smc-dbc":
+    if bus.protocol != "smc-dbc":
         raise ConfigError(source, "faults", f"a [faults] table with bus.protocol = "
-                          f"{cfg['bus']['protocol']!r}", 'bus.protocol = "smc-dbc"')
+                          f"{bus.protocol!r}", 'bus.protocol = "smc-dbc"')
     total = sum(table.get(f"{k}_rate", 0.0) for k in PDU_KINDS)
     if total > 1.0:
         raise ConfigError(source, "faults", f"the rates of {', '.join(PDU_KINDS)} add up to "
@@ -136,7 +137,7 @@ def check_faults(cfg: Mapping, source: str) -> None:
                           f"with faults.sides = {table['sides']!r}: it delays measurements",
                           'faults.sides = "plant" or "both" (or latency_cycles = 0)')
     babble_id = table.get("babble_id", 0x7FF)
-    if babble_id in {m.frame_id for m in cc.Codec(cfg["_dbc_path"]).db.messages}:
+    if babble_id in {m.frame_id for m in cc.Codec(bus.dbc_path).db.messages}:
         raise ConfigError(source, "faults.babble_id", f"value {babble_id:#x} is a frame of the "
                           "DBC", "an ID the DBC does not define (e.g. 0x7FF)")
 
@@ -298,15 +299,22 @@ def pdu_ids_of(codec: cc.Codec, side: str) -> tuple[int, ...]:
     return tuple(codec.frame(n).frame_id for n in codec.pdu_frames(head))
 
 
-def open_side_transport(cfg: Mapping, side: str) -> Transport:
-    """The transport of ``side`` ("plant" or "controller"): the ``[bus]`` one, behind a
-    :class:`FaultyTransport` when ``[faults]`` names this side."""
-    transport = open_transport(cfg["bus"])
-    table = cfg.get("faults")
-    if table is None or side not in SIDES[table["sides"]]:
+def open_side(bus: BusConfig, plan: FaultPlan | None, side: str) -> Transport:
+    """The transport of ``side`` ("plant" or "controller"): ``bus``'s, behind a
+    :class:`FaultyTransport` when the fault plan (``[faults]``, None: absent) names this side."""
+    transport = open_transport(bus)
+    if plan is None or side not in plan.sides:
         return transport
-    codec = cc.Codec(cfg["_dbc_path"], fd=cfg["bus"]["fd"])
-    return FaultyTransport(transport, FaultPlan.from_table(table), side, pdu_ids_of(codec, side))
+    codec = cc.Codec(bus.dbc_path, fd=bus.fd)
+    return FaultyTransport(transport, plan, side, pdu_ids_of(codec, side))
+
+
+def open_side_transport(cfg: Mapping, side: str) -> Transport:
+    """:func:`open_side` from the checked dict, for the callers not yet converted to the typed
+    run config (the smc-dbc plant and link; issue 16 item 2 follow-up)."""
+    table = cfg.get("faults")
+    return open_side(BusConfig.from_table(cfg["bus"]),
+                     None if table is None else FaultPlan.from_table(table), side)
 
 
 def attach_fault_log(transport, log: Callable[..., None]) -> None:

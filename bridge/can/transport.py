@@ -32,6 +32,8 @@ from pathlib import Path
 
 import can
 
+from bridge.can import bus_config
+from bridge.can.bus_config import BusConfig
 from bridge.can.can_hub import is_loopback
 from smc_hil.errors import ConfigError, SmcHilError, UserError
 
@@ -40,7 +42,7 @@ SERVER_START_TIMEOUT_S = 30.0
 #: Time the embedded server gets to exit after SIGTERM before it is killed [s].
 SERVER_STOP_TIMEOUT_S = 5.0
 #: Loopback only: these machines allow no other traffic.
-LOOPBACK = "127.0.0.1"
+LOOPBACK = bus_config.LOOPBACK
 
 
 @dataclass(frozen=True)
@@ -194,37 +196,38 @@ def _why(exc: BaseException) -> str:
     return f"{type(exc).__name__}{': ' + text if text else ''}"
 
 
-def open_transport(bus_cfg: Mapping) -> Transport:
-    """Open the transport a checked ``[bus]`` table describes.
+def open_transport(bus_cfg: BusConfig | Mapping) -> Transport:
+    """Open the transport a checked ``[bus]`` describes (:class:`BusConfig`; the table itself
+    from callers not yet converted).
 
-    Keys used: ``transport``, ``channel`` (socketcan/virtual), ``host`` and ``port``
+    Used: ``transport``, ``channel`` (socketcan/virtual), ``host`` and ``port``
     (embedded; port > 0), ``fd``, ``bitrate`` and ``data_bitrate`` (socketcan ignores bit
     rates: they are set on the interface with ``ip link``).
     """
-    kind = bus_cfg["transport"]
+    bus_ = BusConfig.coerce(bus_cfg)
+    kind = bus_.transport
     try:
         if kind == "virtual":
-            channel = bus_cfg["channel"]
+            channel = bus_.channel
             bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-        elif kind == "embedded" and bus_cfg.get("embedded_server") == UNIX:
-            channel = unix_channel(bus_cfg["channel"])
-            bus = can.Bus(interface=UNIX_INTERFACE, channel=channel, fd=bus_cfg["fd"],
-                          send_timeout=bus_cfg.get("send_timeout_s", 0.0))
+        elif kind == "embedded" and bus_.embedded_server == UNIX:
+            channel = unix_channel(bus_.channel)
+            bus = can.Bus(interface=UNIX_INTERFACE, channel=channel, fd=bus_.fd,
+                          send_timeout=bus_.send_timeout_s)
         elif kind == "embedded":
-            channel = embedded_url(bus_cfg["host"], bus_cfg["port"],
-                                   bus_cfg.get("allow_non_loopback", False))
+            channel = embedded_url(bus_.host, bus_.port, bus_.allow_non_loopback)
             bus = _join_embedded(channel)
         elif kind == "socketcan":
-            channel = bus_cfg["channel"]
-            bus = can.Bus(interface="socketcan", channel=channel, fd=bus_cfg["fd"])
+            channel = bus_.channel
+            bus = can.Bus(interface="socketcan", channel=channel, fd=bus_.fd)
         elif kind in HARDWARE:
-            channel = bus_cfg["channel"]
-            bus = _open_hardware(kind, bus_cfg)
+            channel = bus_.channel
+            bus = _open_hardware(kind, bus_)
         else:
             raise TransportOpenError(f"unknown transport {kind!r} (allowed: {', '.join(TRANSPORTS)})")
     except (can.CanError, OSError, ValueError) as exc:
-        where = bus_cfg.get("channel", "")
-        raise TransportOpenError(f"cannot open {kind} bus {where}: {exc}{_hint(kind, exc)}") from exc
+        raise TransportOpenError(f"cannot open {kind} bus {bus_.channel}: {exc}{_hint(kind, exc)}") \
+            from exc
     return Transport(bus, kind, channel)
 
 
@@ -240,69 +243,68 @@ def _join_embedded(url: str) -> can.BusABC:
                                  f"{': ' + text if text else ''}") from None
 
 
-def hardware_kwargs(kind: str, bus_cfg: Mapping) -> dict:
+def hardware_kwargs(kind: str, bus: BusConfig) -> dict:
     """``can.Bus`` keyword arguments of hardware interface ``kind`` from a checked ``[bus]``."""
     hw = HARDWARE[kind]
-    kwargs = {"interface": kind, "channel": hw.channel_kind(bus_cfg["channel"]),
-              "bitrate": bus_cfg["bitrate"]}
-    if bus_cfg["fd"]:
-        kwargs.update(fd=True, data_bitrate=bus_cfg["data_bitrate"])
+    kwargs = {"interface": kind, "channel": hw.channel_kind(bus.channel), "bitrate": bus.bitrate}
+    if bus.fd:
+        kwargs.update(fd=True, data_bitrate=bus.data_bitrate)
     return kwargs
 
 
-def _open_hardware(kind: str, bus_cfg: Mapping) -> can.BusABC:
+def _open_hardware(kind: str, bus_cfg: BusConfig) -> can.BusABC:
     try:
         return can.Bus(**hardware_kwargs(kind, bus_cfg))
     except Exception as exc:  # absent drivers fail as OSError, NameError, ImportError, CanError...
         text = " ".join(str(exc).split()) or type(exc).__name__
-        raise TransportOpenError(f"cannot open {kind} bus {bus_cfg['channel']}: {text} "
+        raise TransportOpenError(f"cannot open {kind} bus {bus_cfg.channel}: {text} "
                                  f"(install {HARDWARE[kind].install})") from None
 
 
-def check_bus(bus: Mapping, source: str) -> None:
+def check_bus(bus: BusConfig, source: str) -> None:
     """Rules of ``[bus]`` beyond the schema: a loopback host unless allowed otherwise, a hardware
     channel of the right kind, FD only where the table passes it on."""
     check_embedded(bus, source)
-    kind = bus["transport"]
+    kind = bus.transport
     if kind not in HARDWARE:
         return
     hw = HARDWARE[kind]
     try:
-        hw.channel_kind(bus["channel"])
+        hw.channel_kind(bus.channel)
     except ValueError:
-        raise ConfigError(source, "bus.channel", f"value {bus['channel']!r} is not a channel "
+        raise ConfigError(source, "bus.channel", f"value {bus.channel!r} is not a channel "
                           f"index of {kind}", 'an integer in a string, e.g. "0"') from None
-    if bus["fd"] and not hw.fd:
+    if bus.fd and not hw.fd:
         raise ConfigError(source, "bus.fd", f"value True: CAN FD over {kind} is not supported here",
                           "false, or one of " + ", ".join(n for n, h in HARDWARE.items() if h.fd))
 
 
-def check_embedded(bus: Mapping, source: str) -> None:
+def check_embedded(bus: BusConfig, source: str) -> None:
     """``bus.host`` (where the embedded server listens) is a loopback address unless
     ``bus.allow_non_loopback = true`` (these machines, and a HIL bench, allow no other traffic
     by default); ``bus.emulate_timing`` only with the embedded hub or unix bus;
     ``bus.remote_port`` only with the unix bus."""
-    if bus.get("allow_non_loopback", False):
+    if bus.allow_non_loopback:
         try:
-            ipaddress.ip_address(bus["host"])
+            ipaddress.ip_address(bus.host)
         except ValueError:
-            raise ConfigError(source, "bus.host", f"value {bus['host']!r} is not an IP address",
+            raise ConfigError(source, "bus.host", f"value {bus.host!r} is not an IP address",
                               "an IPv4 or IPv6 address, e.g. 127.0.0.1") from None
-    elif not is_loopback(bus["host"]):
-        raise ConfigError(source, "bus.host", f"value {bus['host']!r} is not a loopback address",
+    elif not is_loopback(bus.host):
+        raise ConfigError(source, "bus.host", f"value {bus.host!r} is not a loopback address",
                           f"{LOOPBACK}, or another address with bus.allow_non_loopback = true")
-    server = bus.get("embedded_server", "hub")
-    if bus.get("emulate_timing", False) and (bus["transport"] != "embedded" or server == "can-remote"):
+    server = bus.server_kind
+    if bus.emulate_timing and (bus.transport != "embedded" or server == "can-remote"):
         raise ConfigError(source, "bus.emulate_timing", "value True: only the embedded transport's "
                           "hub and unix bus emulate wire time", 'false, or bus.transport = '
                           '"embedded" with bus.embedded_server "unix", "hub" or absent')
-    if (bus["transport"], server) == ("embedded", UNIX) and bus["channel"] \
-            and not os.path.isabs(bus["channel"]):
-        raise ConfigError(source, "bus.channel", f"value {bus['channel']!r} is not an absolute "
+    if (bus.transport, server) == ("embedded", UNIX) and bus.channel \
+            and not os.path.isabs(bus.channel):
+        raise ConfigError(source, "bus.channel", f"value {bus.channel!r} is not an absolute "
                           "path: the unix bus's channel is its directory",
                           '"" (smc-hil hil makes one) or an absolute path, e.g. /tmp/smc-hil-bus')
-    if bus.get("remote_port", 0) and (bus["transport"], server) != ("embedded", UNIX):
-        raise ConfigError(source, "bus.remote_port", f"value {bus['remote_port']}: only the unix "
+    if bus.remote_port and (bus.transport, server) != ("embedded", UNIX):
+        raise ConfigError(source, "bus.remote_port", f"value {bus.remote_port}: only the unix "
                           "bus serves python-can-remote clients besides its nodes",
                           '0, or bus.transport = "embedded" with bus.embedded_server = "unix"')
 
@@ -362,17 +364,17 @@ class EmbeddedServer:
         self.proc: subprocess.Popen | None = None
 
     @classmethod
-    def for_bus(cls, bus_cfg: Mapping, log_path: Path | None = None):
-        """The server a checked ``[bus]`` table asks for (host, port, kind, hub options); the
+    def for_bus(cls, bus_cfg: BusConfig | Mapping, log_path: Path | None = None):
+        """The server a checked ``[bus]`` asks for (host, port, kind, hub options); the
         unix bus's :class:`~bridge.can.unix_wire.UnixBusHost` (no server, the same calls)."""
-        if bus_cfg.get("embedded_server") == UNIX:
+        bus = BusConfig.coerce(bus_cfg)
+        if bus.embedded_server == UNIX:
             from bridge.can.unix_wire import UnixBusHost
-            return UnixBusHost(bus_cfg, log_path)
-        args = ("--allow-non-loopback",) if bus_cfg.get("allow_non_loopback", False) else ()
-        if bus_cfg.get("emulate_timing", False):
-            args += ("--emulate-timing", str(bus_cfg["bitrate"]), str(bus_cfg["data_bitrate"]))
-        return cls(bus_cfg["port"], log_path, bus_cfg.get("channel", "smc_hil"),
-                   bus_cfg.get("embedded_server", "hub"), bus_cfg["host"], args)
+            return UnixBusHost(bus, log_path)
+        args = ("--allow-non-loopback",) if bus.allow_non_loopback else ()
+        if bus.emulate_timing:
+            args += ("--emulate-timing", str(bus.bitrate), str(bus.data_bitrate))
+        return cls(bus.port, log_path, bus.channel, bus.server_kind, bus.host, args)
 
     @property
     def url(self) -> str:
@@ -431,9 +433,10 @@ class EmbeddedServer:
 VIRTUAL_CHANNEL_PREFIXES = ("vcan",)
 
 
-def is_real_bus(bus: Mapping) -> bool:
+def is_real_bus(bus_cfg: BusConfig | Mapping) -> bool:
     """True for a bus that may carry physical nodes: SocketCAN other than vcan*, and every
     python-can hardware interface (pcan, kvaser, ...: :data:`HARDWARE`)."""
-    if bus["transport"] in HARDWARE:
+    bus = BusConfig.coerce(bus_cfg)
+    if bus.transport in HARDWARE:
         return True
-    return bus["transport"] == "socketcan" and not bus["channel"].startswith(VIRTUAL_CHANNEL_PREFIXES)
+    return bus.transport == "socketcan" and not bus.channel.startswith(VIRTUAL_CHANNEL_PREFIXES)

@@ -20,10 +20,10 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Mapping
 from pathlib import Path
 
 from bridge.can import unix_bus as ub
+from bridge.can.bus_config import BusConfig
 from bridge.can import wire_time
 from bridge.can.virtual_wire import VirtualWire, arbitration_key_of
 
@@ -143,10 +143,10 @@ class UnixBusHost:
     EmbeddedServer` is: ``start``, ``port``, ``channel``, ``proc`` (the wire: it must not die),
     ``finish`` (the wire delivers what it holds), ``stop``."""
 
-    def __init__(self, bus_cfg: Mapping, log_path: Path | None = None) -> None:
-        self.bus_cfg, self.log_path = dict(bus_cfg), log_path
-        self.channel = bus_cfg["channel"]
-        self.port = bus_cfg.get("remote_port", 0)
+    def __init__(self, bus: BusConfig, log_path: Path | None = None) -> None:
+        self.bus, self.log_path = bus, log_path
+        self.channel = bus.channel
+        self.port = bus.remote_port
         self.proc: subprocess.Popen | None = None
         self.remote = None  # EmbeddedServer of python-can-remote
         self._made_dir = False
@@ -156,12 +156,12 @@ class UnixBusHost:
             self.channel, self._made_dir = tempfile.mkdtemp(prefix="smc-hil-bus-"), True
         ub.prepare_directory(self.channel)
         self._log(f"unix_dgram bus at {self.channel}\n")
-        if self.bus_cfg.get("emulate_timing", False):
+        if self.bus.emulate_timing:
             self._start_wire()
         if self.port:
             from bridge.can.transport import EmbeddedServer
             self.remote = EmbeddedServer(self.port, self._sibling_log("can_remote.log"),
-                                         self.channel, "can-remote-unix", self.bus_cfg["host"])
+                                         self.channel, "can-remote-unix", self.bus.host)
             self.remote.start()
             self._log(f"python-can-remote server on {self.remote.url} (interface "
                       f"{ub.INTERFACE}, channel {self.channel})\n")
@@ -169,8 +169,8 @@ class UnixBusHost:
 
     def _start_wire(self) -> None:
         cmd = [sys.executable, "-m", "bridge.can.unix_wire", self.channel, "--emulate-timing",
-               str(self.bus_cfg["bitrate"]), str(self.bus_cfg["data_bitrate"]),
-               "--send-timeout", str(self.bus_cfg.get("send_timeout_s", 0.0))]
+               str(self.bus.bitrate), str(self.bus.data_bitrate),
+               "--send-timeout", str(self.bus.send_timeout_s)]
         with open(self.log_path, "ab") if self.log_path else open("/dev/null", "wb") as log:
             self.proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
                                          stdin=subprocess.DEVNULL)

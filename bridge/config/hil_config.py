@@ -19,6 +19,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+from bridge.can.bus_config import BusConfig
 from bridge.can.bus_faults import FAULTS, check_faults
 from bridge.can.transport import TRANSPORTS, check_bus
 from bridge.config.controller_choice import SCHEMA as CONTROLLER_TABLE
@@ -169,14 +170,15 @@ def load_hil_config(path: str | Path | None = None, overrides: Iterable[str] = (
         data.setdefault("run", {})["duration_s"] = check_value(duration_s, field, "--duration",
                                                                "run.duration_s")
     cfg = check(data, SCHEMA, source)
-    check_bus(cfg["bus"], source)  # hardware interfaces: channel kind, FD
+    bus = BusConfig.from_table(cfg["bus"])
+    check_bus(bus, source)  # hardware interfaces: channel kind, FD
     validate_all(cfg, source)  # each protocol's cross-table rules ([cia402], [safety] on real buses)
     dbc = CONFIG_DIR / cfg["bus"]["dbc"]
     if not dbc.is_file():
         raise ConfigError(source, "bus.dbc", f"value {cfg['bus']['dbc']!r}: no such file",
                           "a DBC file under hil_configs/")
     cfg["_dbc_path"] = str(dbc)
-    check_faults(cfg, source)
+    check_faults(cfg.get("faults"), bus, source)
     resolve_controller(cfg, source)
     cfg["_source"] = source
     cfg["_scenario_overrides"] = scenario_items

@@ -13,7 +13,9 @@ here. Each protocol package provides:
   metrics keys): ``Class(cfg)``;
 - ``decoder`` -- the monitor's and report's decoder of its frames: ``Class(cfg, scenario)``;
 - ``schema`` / ``validate`` (optional) -- config tables it adds to the HIL schema and its
-  cross-table check ``validate(cfg, source)``.
+  cross-table check ``validate(cfg, source)``;
+- ``settings`` (optional) -- ``settings(cfg)``: the typed, frozen view of its tables, which
+  :class:`bridge.config.run_config.RunConfig` carries, opaque, as ``protocol_settings``.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ class ProtocolEntry:
     decoder: str
     schema: str | None = None
     validate: str | None = None
+    settings: str | None = None
 
 
 PROTOCOLS: dict[str, ProtocolEntry] = {
@@ -48,7 +51,8 @@ PROTOCOLS: dict[str, ProtocolEntry] = {
         run_view="bridge.protocols.cia402.run_view:Cia402RunView",
         decoder="bridge.protocols.cia402.decoder:Cia402Decoder",
         schema="bridge.protocols.cia402.schema:SECTIONS",
-        validate="bridge.protocols.cia402.schema:validate"),
+        validate="bridge.protocols.cia402.schema:validate",
+        settings="bridge.protocols.cia402.schema:settings"),
 }
 
 
@@ -78,6 +82,12 @@ def validate_all(cfg: dict, source: str) -> None:
     for entry in PROTOCOLS.values():
         if entry.validate:
             load(entry.validate)(cfg, source)
+
+
+def protocol_settings(cfg: dict) -> Any:
+    """The typed settings of ``bus.protocol`` from a checked config (None: it has none)."""
+    entry = PROTOCOLS[cfg["bus"]["protocol"]]
+    return load(entry.settings)(cfg) if entry.settings else None
 
 
 def make_plant_link(cfg: dict, measurement_names: Sequence[str],

@@ -13,22 +13,30 @@ Each child process is handed that one file (``--config DIR/run.toml``): it never
 parent's flags and never builds a controller only to learn signal names. The same file makes a
 run reproducible: ``smc-hil hil --config runs/x/run.toml --out runs/y``.
 
-The typed, frozen views (:class:`Timing`, :class:`WatchdogConfig`, :class:`ControllerInterface`,
-:class:`RunConfig`) are what code reads instead of string lookups into the checked dict.
+The typed, frozen views (:class:`RunConfig` and its parts: :class:`~bridge.can.bus_config.
+BusConfig`, :class:`Timing`, :class:`WatchdogConfig`, :class:`TraceConfig`, :class:`MonitorSettings`,
+:class:`RunTable`, :class:`SafetyLimits`, the fault plan, the protocol's own settings and
+:class:`ControllerInterface`) are what code reads instead of string lookups into the checked
+dict; :meth:`RunConfig.of` builds them all once. The private keys of the checked dict
+(``_source``, ``_dbc_path``, ``_*_overrides``) are read here and in ``hil_config`` only.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
 import tomli_w
 
+from bridge.can.bus_config import BusConfig
+from bridge.can.bus_faults import FaultPlan
+from bridge.config.protocols import protocol_settings
 from bridge.core import cycle
+from bridge.core.cycle_engine import RealtimeSettings
 from smc_hil.errors import ConfigError
 
 #: File names inside a run folder: the config, and the folder of the scenario's file.
@@ -55,8 +63,11 @@ class Timing:
     spin_s: float
     command_max_age_cycles: int = 0
     realtime_priority: int = 0
-    late_after_s: float | None = None
+    late_after_s: float | None = None  # None: half a period (bridge/core/cycle_engine.py)
     max_miss_fraction: float = DEFAULT_MAX_MISS_FRACTION
+    cpu_affinity: tuple[int, ...] = ()
+    lock_memory: bool = False
+    ready_timeout_s: float | None = None  # None: the smc-dbc plant's own default (60 s)
 
     @property
     def period_s(self) -> float:
@@ -75,7 +86,14 @@ class Timing:
                    realtime_priority=int(t.get("realtime_priority", 0)),
                    late_after_s=t.get("late_after_s"),
                    max_miss_fraction=float(t.get("max_miss_fraction",
-                                                 DEFAULT_MAX_MISS_FRACTION)))
+                                                 DEFAULT_MAX_MISS_FRACTION)),
+                   cpu_affinity=tuple(int(c) for c in t.get("cpu_affinity", ())),
+                   lock_memory=bool(t.get("lock_memory", False)),
+                   ready_timeout_s=t.get("ready_timeout_s"))
+
+    def realtime_settings(self) -> RealtimeSettings:
+        """What a realtime process asks of the OS: SCHED_FIFO priority, CPUs, mlockall."""
+        return RealtimeSettings(self.realtime_priority, self.cpu_affinity, self.lock_memory)
 
 
 @dataclass(frozen=True)
@@ -90,6 +108,67 @@ class WatchdogConfig:
     @classmethod
     def from_table(cls, t: Mapping[str, Any]) -> WatchdogConfig:
         return cls(int(t["command_cycles"]), t["safe_action"], int(t["measurement_cycles"]))
+
+
+@dataclass(frozen=True)
+class TraceConfig:
+    """``[trace]``: the CAN trace ``hil`` writes (``blf`` | ``asc``), flushed every ``flush_s`` [s]."""
+
+    format: str
+    flush_s: float = 0.5
+
+    @classmethod
+    def from_table(cls, t: Mapping[str, Any]) -> TraceConfig:
+        return cls(t["format"], float(t.get("flush_s", 0.5)))
+
+
+@dataclass(frozen=True)
+class MonitorSettings:
+    """``[monitor]`` (every key optional): page updates [Hz], the plots' window of simulated
+    time [s], the bus-load window [s] and the monitor process's nice increment."""
+
+    refresh_hz: float = 20.0
+    window_s: float = 10.0
+    load_window_s: float = 0.1
+    nice: int = 10
+
+    @classmethod
+    def from_table(cls, t: Mapping[str, Any] | None) -> MonitorSettings:
+        return cls(**(t or {}))
+
+
+@dataclass(frozen=True)
+class RunTable:
+    """``[run]``: the scenario (a name under hil_configs/scenarios/ or a path) and, when the
+    config fixes it, the duration [s] (run.toml always does)."""
+
+    scenario: str
+    duration_s: float | None = None
+
+    @classmethod
+    def from_table(cls, t: Mapping[str, Any]) -> RunTable:
+        return cls(t["scenario"], t.get("duration_s"))
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """``[safety]`` (smc_hil/limits.py SAFETY): bounds on u [N], on its rate [N/s] and the
+    position window of q1 [m]."""
+
+    max_abs_u1_N: float
+    max_abs_u2_N: float
+    max_rate_u1_N_per_s: float
+    max_rate_u2_N_per_s: float
+    q1_min_m: float
+    q1_max_m: float
+
+    @classmethod
+    def from_table(cls, t: Mapping[str, Any] | None) -> SafetyLimits | None:
+        return None if t is None else cls(**t)
+
+    def limits(self) -> dict[str, float]:
+        """The table, as :class:`bridge.core.safety.SafetyMonitor` takes it."""
+        return dict(self.__dict__)
 
 
 @dataclass(frozen=True)
@@ -146,28 +225,79 @@ class ControllerInterface:
 class RunConfig:
     """The typed view of a resolved HIL config (``bridge.config.hil_config.load_hil_config``).
 
-    ``source`` is the file it came from, ``dbc_path`` the DBC resolved under hil_configs/,
-    ``duration_s`` [s] the run's duration when the config fixes it (run.toml always does).
+    ``source`` is the file it came from; ``hil_overrides`` / ``scenario_overrides`` the
+    ``--set`` items it was resolved with (for the config, for the scenario);
+    ``protocol_settings`` the protocol's own typed tables (opaque here: built by the
+    protocol's ``settings`` entry in ``bridge.config.protocols.PROTOCOLS``; cia402:
+    :class:`bridge.protocols.cia402.schema.Cia402Settings`; smc-dbc: None); ``tables`` the
+    checked dict itself, for the code not yet converted (issue 16 item 2 follow-up) and for
+    writing run.toml.
     """
 
     source: str
-    dbc_path: str
-    protocol: str
-    transport: str
+    bus: BusConfig
     timing: Timing
     watchdog: WatchdogConfig
+    trace: TraceConfig
+    monitor: MonitorSettings
+    run: RunTable
+    safety: SafetyLimits | None
+    faults: FaultPlan | None
+    protocol_settings: Any
     interface: ControllerInterface | None
-    duration_s: float | None
+    hil_overrides: tuple[str, ...] = ()
+    scenario_overrides: tuple[str, ...] = ()
+    tables: Mapping[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
     @classmethod
-    def of(cls, cfg: Mapping[str, Any]) -> RunConfig:
+    def of(cls, cfg: RunConfig | Mapping[str, Any]) -> RunConfig:
+        """Every view of a checked config, built once (a RunConfig is returned as it is)."""
+        if isinstance(cfg, RunConfig):
+            return cfg
+        source = cfg["_source"]
         iface = cfg.get("interface")
-        return cls(source=cfg["_source"], dbc_path=cfg["_dbc_path"],
-                   protocol=cfg["bus"]["protocol"], transport=cfg["bus"]["transport"],
+        faults = cfg.get("faults")
+        return cls(source=source, bus=BusConfig.from_table(cfg["bus"]),
                    timing=Timing.from_table(cfg["timing"]),
                    watchdog=WatchdogConfig.from_table(cfg["watchdog"]),
-                   interface=iface if isinstance(iface, ControllerInterface) else None,
-                   duration_s=cfg["run"].get("duration_s"))
+                   trace=TraceConfig.from_table(cfg["trace"]),
+                   monitor=MonitorSettings.from_table(cfg.get("monitor")),
+                   run=RunTable.from_table(cfg["run"]),
+                   safety=SafetyLimits.from_table(cfg.get("safety")),
+                   faults=None if faults is None else FaultPlan.from_table(faults),
+                   protocol_settings=protocol_settings(cfg),
+                   interface=None if iface is None else ControllerInterface.from_table(iface, source),
+                   hil_overrides=tuple(cfg.get("_hil_overrides", ())),
+                   scenario_overrides=tuple(cfg.get("_scenario_overrides", ())),
+                   tables=cfg)
+
+    @property
+    def protocol(self) -> str:
+        return self.bus.protocol
+
+    @property
+    def transport(self) -> str:
+        return self.bus.transport
+
+    @property
+    def dbc_path(self) -> str:
+        """The DBC resolved under hil_configs/."""
+        return self.bus.dbc_path
+
+    @property
+    def duration_s(self) -> float | None:
+        return self.run.duration_s
+
+    @property
+    def overrides(self) -> list[str]:
+        """Every ``--set`` item of the run, the config's first (metrics.json config_overrides)."""
+        return [*self.hil_overrides, *self.scenario_overrides]
+
+    def joined(self, port: int, channel: str) -> RunConfig:
+        """The config once ``hil`` has started the bus: its port and channel (the unix bus's
+        directory) in the view and in the tables written to run.toml."""
+        tables = {**self.tables, "bus": {**self.tables["bus"], "port": port, "channel": channel}}
+        return replace(self, bus=self.bus.joined(port, channel), tables=tables)
 
     @property
     def n_cycles(self) -> int:

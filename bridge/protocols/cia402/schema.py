@@ -7,7 +7,11 @@ meaning of every key. Cross-field rules (a real bus needs ``[safety]``) are in
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
 from pathlib import Path
+from types import MappingProxyType
+from typing import Any
 
 from bridge.can.transport import is_real_bus
 from smc_hil.config import Field, OptionalTable
@@ -181,3 +185,109 @@ def _resolve_eds(c: dict, source: str) -> None:
     for table in (c["drives"]["x"], c["drives"]["y"], c["sensor"]):
         if table.get("eds"):
             table["eds"] = str(base / Path(table["eds"]).expanduser())
+
+
+# -- the typed view (issue 16 item 2): RunConfig.protocol_settings of a cia402 run -------------
+def _of(cls: type, table: Mapping[str, Any]) -> Any:
+    """A frozen view of a checked table: its keys as fields (optional keys absent: the field's
+    default, the "absent: ..." of the schema's doc)."""
+    names = {f.name for f in fields(cls)}
+    return cls(**{k: v for k, v in table.items() if k in names})
+
+
+@dataclass(frozen=True)
+class AxisSettings:
+    """``[cia402.drives.x]`` / ``.y``: one drive's node and its scaling (units as in :data:`AXIS`)."""
+
+    node_id: int
+    rated_torque_Nm: float
+    gear_ratio: float
+    lead_m: float
+    counts_per_rev: float
+    velocity_factor: float
+    direction: int
+    eds: str | None = None  # resolved against the config file's folder (:func:`validate`)
+    write_rated_torque: bool = False
+
+
+@dataclass(frozen=True)
+class SensorSettings:
+    """``[cia402.sensor]``: the force sensor, a CANopen TPDO 1 or an own frame."""
+
+    mode: str
+    node_id: int
+    object_index: int
+    frame_cob_id: int
+    counts_per_N: float
+    direction: int
+    eds: str | None = None
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    """``[cia402.sim]``: the simulated drives' watchdog and the fault they inject."""
+
+    rpdo_timeout_syncs: int
+    fault_kind: str
+    fault_axis: str
+    fault_at_s: float
+    emcy_code: int
+    torque_timing: str = "cyclic_synchronous"
+
+
+@dataclass(frozen=True)
+class Cia402Settings:
+    """``[cia402]`` of a checked config, typed (keys, units and meaning: :data:`CIA402`).
+
+    ``table`` is the checked table itself, for the parts that still read it (the master, the
+    simulated cell and the scalings; issue 16 item 2 follow-up).
+    """
+
+    mode: str
+    abort_connection_option: int
+    quick_stop_option_code: int
+    quick_stop_deceleration: int
+    master_node_id: int
+    master_heartbeat_ms: int
+    master_heartbeat_timeout_ms: int
+    heartbeat_ms: int
+    heartbeat_timeout_s: float
+    tpdo_timeout_s: float
+    max_missed_cycles: int
+    max_state_syncs: int
+    on_emcy: str
+    on_fault: str
+    fault_reset_attempts: int
+    dry_run: bool
+    dry_run_cycles: int
+    gamma: float
+    drives: Mapping[str, AxisSettings]
+    sensor: SensorSettings
+    measurements: Mapping[str, str]
+    sim: SimSettings
+    table: Mapping[str, Any] = field(repr=False, compare=False)
+    tpdo_window_s: float | None = None
+    sync_producer: str = "loop"
+    sync_counter_overflow: int = 0
+
+    @classmethod
+    def from_table(cls, c: Mapping[str, Any]) -> Cia402Settings:
+        scalars = {k: v for k, v in c.items()
+                   if k not in ("allocation", "drives", "sensor", "measurements", "sim")}
+        return cls(**scalars, gamma=c["allocation"]["gamma"],
+                   drives=MappingProxyType({n: _of(AxisSettings, c["drives"][n]) for n in ("x", "y")}),
+                   sensor=_of(SensorSettings, c["sensor"]),
+                   measurements=MappingProxyType(dict(c["measurements"])),
+                   sim=_of(SimSettings, c["sim"]), table=c)
+
+    @property
+    def node_ids(self) -> tuple[int, int]:
+        """The drives' node-IDs, (x, y)."""
+        return self.drives["x"].node_id, self.drives["y"].node_id
+
+
+def settings(cfg: Mapping[str, Any]) -> Cia402Settings | None:
+    """The typed ``[cia402]`` of a checked config (None: no such table), built once by
+    ``bridge.config.run_config.RunConfig.of`` (entry ``settings`` of the protocols' table)."""
+    table = cfg.get("cia402")
+    return None if table is None else Cia402Settings.from_table(table)
