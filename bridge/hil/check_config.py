@@ -11,10 +11,10 @@ import argparse
 
 from bridge.can import codec as cc
 from bridge.config.hil_config import SCHEMA, config_index, load_hil_config
+from bridge.config.protocols import part
+from bridge.config.run_config import RunConfig
 from bridge.config.scenario import conditions_summary, load_scenario
 from bridge.plant.plant_map import check_map
-from bridge.protocols.cia402.bus_load import cycle_frames as cia402_frames
-from bridge.protocols.cia402.bus_load import cycle_time_s
 from bridge.sim.fmu_export import SCHEMA as EXPORT_SCHEMA
 from bridge.sim.fmu_export import load_config
 from bridge.sweep.spec import ENGINE, load_spec
@@ -125,12 +125,13 @@ def _sweep_engine(args: argparse.Namespace) -> None:
 
 def _hil(args: argparse.Namespace) -> None:
     cfg = load_hil_config(args.file, args.set)
-    print(f"# {cfg['_source']} (resolved)")
+    run = RunConfig.of(cfg)
+    print(f"# {run.source} (resolved)")
     for line in describe(cfg, SCHEMA):
         print(line)
-    if cfg["_scenario_overrides"]:
-        print(f"# scenario overrides: {' '.join(cfg['_scenario_overrides'])}")
-    print(bus_load_line(cfg))
+    if run.scenario_overrides:
+        print(f"# scenario overrides: {' '.join(run.scenario_overrides)}")
+    print(bus_load_line(run))
 
 
 def cycle_frames(codec: cc.Codec) -> tuple[str, ...]:
@@ -138,48 +139,12 @@ def cycle_frames(codec: cc.Codec) -> tuple[str, ...]:
     return codec.cycle_frames()
 
 
-def bus_load_line(cfg: dict) -> str:
-    """One line: frames per cycle and their share of the period at the configured bit rates.
-
-    Raises ConfigError for a realtime smc-dbc config whose frames (worst-case stuffing) do not
-    fit the period: the bus could not carry them, whatever the transport.
-    """
-    bus, rate = cfg["bus"], cfg["timing"]["rate_hz"]
-    if bus["protocol"] == "cia402":
-        return cia402_load_line(cfg)
-    codec = cc.Codec(cfg["_dbc_path"], fd=bus["fd"])
-    frames = cycle_frames(codec)
-    data_rate = bus["data_bitrate"] if bus["fd"] else 0
-    lo, hi = (cc.cycle_time_s(codec, frames, bus["bitrate"], data_rate, s) for s in (False, True))
-    rates = f"{bus['bitrate']}/{data_rate} bit/s FD" if bus["fd"] else f"{bus['bitrate']} bit/s"
-    realtime_dbc = cfg["timing"]["mode"] == "realtime" and bus["protocol"] == "smc-dbc"
-    if realtime_dbc and hi * rate > 1.0:
-        raise ConfigError(cfg["_source"], "timing.rate_hz",
-                          f"{rate:g} Hz: the {len(frames)} frames of a cycle need "
-                          f"{lo * 1e6:.0f}-{hi * 1e6:.0f} us at {rates}, more than the "
-                          f"{1e6 / rate:.0f} us period", f"at most {1.0 / hi:.0f} Hz, or a "
-                          "faster bus.bitrate / bus.data_bitrate")
-    return (f"# bus load of {len(frames)} frames/cycle ({', '.join(frames)}) at {rate:g} Hz, "
-            f"{rates}: {lo * 1e6:.0f}-{hi * 1e6:.0f} us = {lo * rate:.0%} (no stuffing) .. "
-            f"{hi * rate:.0%} (worst-case stuffing)")
-
-
-def cia402_load_line(cfg: dict) -> str:
-    """The CiA 402 cycle's own load (SYNC, RPDOs, TPDOs: :mod:`bridge.protocols.cia402.bus_load`);
-    a realtime config whose frames (worst-case stuffing) do not fit one period is refused."""
-    bitrate, rate = cfg["bus"]["bitrate"], cfg["timing"]["rate_hz"]
-    frames = cia402_frames(cfg["cia402"])
-    lo, hi = (cycle_time_s(frames, bitrate, s) for s in (False, True))
-    if cfg["timing"]["mode"] == "realtime" and hi * rate > 1.0:
-        raise ConfigError(cfg["_source"], "timing.rate_hz",
-                          f"{rate:g} Hz: the {len(frames)} CiA 402 frames of a cycle (SYNC, "
-                          f"RPDOs, TPDOs) need {lo * 1e6:.0f}-{hi * 1e6:.0f} us at {bitrate} "
-                          f"bit/s, more than the {1e6 / rate:.0f} us period",
-                          f"at most {1.0 / hi:.0f} Hz, or a faster bus.bitrate")
-    names = ", ".join(f"{n} {b} B" for n, b in frames)
-    return (f"# CiA 402 bus load of {len(frames)} frames/cycle ({names}) at {rate:g} Hz, "
-            f"{bitrate} bit/s: {lo * 1e6:.0f}-{hi * 1e6:.0f} us = {lo * rate:.0%} (no stuffing) "
-            f".. {hi * rate:.0%} (worst-case stuffing); heartbeats, EMCY, SDO not counted")
+def bus_load_line(cfg: RunConfig | dict) -> str:
+    """One line: frames per cycle and their share of the period at the configured bit rates,
+    as the protocol's run view counts them (``bus_load_line``). Raises ConfigError for a
+    realtime config whose frames (worst-case stuffing) do not fit the period."""
+    run = RunConfig.of(cfg)
+    return part(run.protocol, "run_view")(run).bus_load_line()
 
 
 #: Config kinds by a top-level table only that kind has -> its checker (prints the resolved

@@ -12,7 +12,6 @@ the CANopen path does not use CAN FD).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from pathlib import Path
 
 from canopen.objectdictionary import ODVariable
@@ -20,6 +19,7 @@ from canopen.objectdictionary import ODVariable
 from bridge.can.wire_time import frame_time_s
 from bridge.protocols.cia402 import od as odefs
 from bridge.protocols.cia402.master import _load_od
+from bridge.protocols.cia402.schema import Cia402Settings
 
 #: The objects each cyclic PDO of a drive carries (the master maps exactly these).
 DRIVE_PDOS = {"RPDO1": (0x6040, 0x6071), "TPDO1": (0x6041, 0x6077), "TPDO2": (0x6064, 0x606C)}
@@ -31,26 +31,26 @@ def _size(od, index: int) -> int:
     return ODVariable.STRUCT_TYPES[var.data_type].size
 
 
-def _dictionary(table: Mapping, node_id: int, default):
+def _dictionary(eds: str | None, node_id: int, default):
     """The node's dictionary as the master will use it: its EDS, else (none configured, or
     not there yet: the run checks the file) the generic one."""
-    if table.get("eds") and Path(table["eds"]).is_file():
-        return _load_od(node_id, table["eds"], default, "eds")
+    if eds and Path(eds).is_file():
+        return _load_od(node_id, eds, default, "eds")
     return default(node_id)
 
 
-def cycle_frames(c: Mapping) -> list[tuple[str, int]]:
-    """(name, data bytes) of every frame of one cycle of the ``[cia402]`` table ``c``."""
-    frames = [("SYNC", 1 if c.get("sync_counter_overflow") else 0)]
+def cycle_frames(c: Cia402Settings) -> list[tuple[str, int]]:
+    """(name, data bytes) of every frame of one cycle of the ``[cia402]`` settings ``c``."""
+    frames = [("SYNC", 1 if c.sync_counter_overflow else 0)]
     for axis in ("x", "y"):
-        drive = c["drives"][axis]
-        od = _dictionary(drive, drive["node_id"], odefs.drive_od)
+        drive = c.drives[axis]
+        od = _dictionary(drive.eds, drive.node_id, odefs.drive_od)
         for pdo, indices in DRIVE_PDOS.items():
             frames.append((f"{pdo}.{axis}", sum(_size(od, i) for i in indices)))
-    s = c["sensor"]
-    if s["mode"] == "tpdo":
-        od = _dictionary(s, s["node_id"], odefs.sensor_od)
-        frames.append(("TPDO1.sensor", _size(od, s["object_index"])))
+    s = c.sensor
+    if s.mode == "tpdo":
+        od = _dictionary(s.eds, s.node_id, odefs.sensor_od)
+        frames.append(("TPDO1.sensor", _size(od, s.object_index)))
     else:
         frames.append(("sensor frame", 4))  # INTEGER32 in bytes 0-3
     return frames

@@ -14,8 +14,12 @@ import can
 import numpy as np
 
 from bridge.can.transport import is_real_bus
+from bridge.config.run_config import RunConfig
 from bridge.core.run_logs import merge_run_logs
+from bridge.protocols.cia402.bus_load import cycle_frames, cycle_time_s
 from bridge.protocols.cia402.od import SYNC_COB_ID, TPDO1_BASE
+from bridge.protocols.cia402.schema import Cia402Settings
+from smc_hil.errors import ConfigError
 
 #: Statusword bits 0-3, 5, 6 and the pattern of OPERATION ENABLED (CiA 402 table 30).
 STATE_MASK, ENABLED_PATTERN = 0x6F, 0x27
@@ -24,10 +28,10 @@ STATE_MASK, ENABLED_PATTERN = 0x6F, 0x27
 class Cia402RunView:
     """Cycle counter and result merging of a cia402 run (see the module doc)."""
 
-    def __init__(self, cfg: dict) -> None:
-        self.cfg = cfg
-        drives = cfg["cia402"]["drives"]
-        self.tpdo1 = {TPDO1_BASE + drives[n]["node_id"] for n in ("x", "y")}
+    def __init__(self, cfg: RunConfig | dict) -> None:
+        self.run = RunConfig.of(cfg)
+        self.c: Cia402Settings = self.run.protocol_settings
+        self.tpdo1 = {TPDO1_BASE + node_id for node_id in self.c.node_ids}
         self.enabled: dict[int, bool] = {}
         self.released = False
         self.k = 0
@@ -60,18 +64,36 @@ class Cia402RunView:
 
     def refusal(self) -> str | None:
         """Why ``hil`` cannot run this config: it would put simulated drives on a real bus."""
-        bus = self.cfg["bus"]
+        bus = self.run.bus
         if not is_real_bus(bus):
             return None
-        return (f"bus: {bus['transport']} {bus['channel']!r} is a real bus and `hil` would put "
+        return (f"bus: {bus.transport} {bus.channel!r} is a real bus and `hil` would put "
                 "simulated drives on it; against real drives run `smc-hil controller --config "
                 "FILE` (docs/deploying.md)")
 
     def watchdog_budget_s(self) -> float:
         """The longest CiA 402 watchdog [s]: heartbeats (drive, master) and the TPDO timeout."""
-        c = self.cfg["cia402"]
-        return max(c["heartbeat_timeout_s"], c["master_heartbeat_timeout_ms"] / 1e3,
-                   c["tpdo_timeout_s"] * c["max_missed_cycles"])
+        c = self.c
+        return max(c.heartbeat_timeout_s, c.master_heartbeat_timeout_ms / 1e3,
+                   c.tpdo_timeout_s * c.max_missed_cycles)
+
+    def bus_load_line(self) -> str:
+        """``check-config``'s line: the CiA 402 cycle's own load (SYNC, RPDOs, TPDOs:
+        :mod:`bridge.protocols.cia402.bus_load`); a realtime config whose frames (worst-case
+        stuffing) do not fit one period is refused (ConfigError)."""
+        bitrate, rate = self.run.bus.bitrate, self.run.timing.rate_hz
+        frames = cycle_frames(self.c)
+        lo, hi = (cycle_time_s(frames, bitrate, s) for s in (False, True))
+        if self.run.timing.realtime and hi * rate > 1.0:
+            raise ConfigError(self.run.source, "timing.rate_hz",
+                              f"{rate:g} Hz: the {len(frames)} CiA 402 frames of a cycle (SYNC, "
+                              f"RPDOs, TPDOs) need {lo * 1e6:.0f}-{hi * 1e6:.0f} us at {bitrate} "
+                              f"bit/s, more than the {1e6 / rate:.0f} us period",
+                              f"at most {1.0 / hi:.0f} Hz, or a faster bus.bitrate")
+        names = ", ".join(f"{n} {b} B" for n, b in frames)
+        return (f"# CiA 402 bus load of {len(frames)} frames/cycle ({names}) at {rate:g} Hz, "
+                f"{bitrate} bit/s: {lo * 1e6:.0f}-{hi * 1e6:.0f} us = {lo * rate:.0%} (no stuffing) "
+                f".. {hi * rate:.0%} (worst-case stuffing); heartbeats, EMCY, SDO not counted")
 
     def control_cycles(self, plant_stats: dict, ctrl_stats: dict) -> int:
         """The run's control cycles: the master's (the simulated cell also steps during the

@@ -7,8 +7,10 @@ import can
 import numpy as np
 
 from bridge.can import codec as cc
+from bridge.config.run_config import RunConfig
 from bridge.core.cycle import unwrap_next
 from bridge.core.run_logs import merge_run_logs
+from smc_hil.errors import ConfigError
 
 
 class DbcRunView:
@@ -16,8 +18,9 @@ class DbcRunView:
     of the measurement PDU's head frame (no SYNC); u_k is what the plant applied (realtime: ``cmd_k`` in
     plant.csv says which command that was)."""
 
-    def __init__(self, cfg: dict) -> None:
-        self.codec = cc.Codec(cfg["_dbc_path"], fd=cfg["bus"]["fd"])
+    def __init__(self, cfg: RunConfig | dict) -> None:
+        self.run = RunConfig.of(cfg)
+        self.codec = cc.Codec(self.run.dbc_path, fd=self.run.bus.fd)
         self.head = self.codec.frame(self.codec.measurement_pdu)
         self.k = 0
 
@@ -40,6 +43,27 @@ class DbcRunView:
     def watchdog_budget_s(self) -> float:
         """The protocol's own watchdog times beyond the [watchdog] cycles [s]: none."""
         return 0.0
+
+    def bus_load_line(self) -> str:
+        """``check-config``'s line: frames per cycle (the DBC's layout, classic or FD) and their
+        share of the period at the configured bit rates. A realtime config whose frames
+        (worst-case stuffing) do not fit the period is refused (ConfigError): the bus could not
+        carry them, whatever the transport."""
+        bus, rate = self.run.bus, self.run.timing.rate_hz
+        frames = self.codec.cycle_frames()
+        data_rate = bus.data_bitrate if bus.fd else 0
+        lo, hi = (cc.cycle_time_s(self.codec, frames, bus.bitrate, data_rate, s)
+                  for s in (False, True))
+        rates = f"{bus.bitrate}/{data_rate} bit/s FD" if bus.fd else f"{bus.bitrate} bit/s"
+        if self.run.timing.realtime and hi * rate > 1.0:
+            raise ConfigError(self.run.source, "timing.rate_hz",
+                              f"{rate:g} Hz: the {len(frames)} frames of a cycle need "
+                              f"{lo * 1e6:.0f}-{hi * 1e6:.0f} us at {rates}, more than the "
+                              f"{1e6 / rate:.0f} us period", f"at most {1.0 / hi:.0f} Hz, or a "
+                              "faster bus.bitrate / bus.data_bitrate")
+        return (f"# bus load of {len(frames)} frames/cycle ({', '.join(frames)}) at {rate:g} Hz, "
+                f"{rates}: {lo * 1e6:.0f}-{hi * 1e6:.0f} us = {lo * rate:.0%} (no stuffing) .. "
+                f"{hi * rate:.0%} (worst-case stuffing)")
 
     def control_cycles(self, plant_stats: dict, ctrl_stats: dict) -> int:
         """The run's control cycles: the plant is the cycle master."""
