@@ -23,8 +23,8 @@ import time
 from pathlib import Path
 
 from bridge.can import unix_bus as ub
-from bridge.can.bus_config import BusConfig
 from bridge.can import wire_time
+from bridge.can.bus_config import BusConfig
 from bridge.can.virtual_wire import VirtualWire, arbitration_key_of
 
 #: Longest sleep of the wire's loop [s] (it looks at its stop flag this often).

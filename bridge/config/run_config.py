@@ -37,6 +37,7 @@ from bridge.can.bus_faults import FaultPlan
 from bridge.config.protocols import protocol_settings
 from bridge.core import cycle
 from bridge.core.cycle_engine import RealtimeSettings
+from bridge.core.outcome import DEFAULT_MAX_MISS_FRACTION  # when timing.max_miss_fraction is absent
 from smc_hil.errors import ConfigError
 
 #: File names inside a run folder: the config, and the folder of the scenario's file.
@@ -47,8 +48,6 @@ RUN_SCENARIO_DIR = "scenario"
 def scenario_path(name: str) -> str:
     """Where a run folder holds the scenario ``name`` (relative to the folder)."""
     return f"{RUN_SCENARIO_DIR}/{name}.toml"
-#: Deadline misses allowed per cycle when ``timing.max_miss_fraction`` is absent.
-DEFAULT_MAX_MISS_FRACTION = 0.001
 #: Tables of the checked dict that are not written to run.toml (resolved elsewhere).
 _PRIVATE_PREFIX = "_"
 

@@ -19,7 +19,7 @@ from bridge.sim.fmu_export import SCHEMA as EXPORT_SCHEMA
 from bridge.sim.fmu_export import load_config
 from bridge.sweep.spec import ENGINE, load_spec
 from smc_hil.config import check, describe, load_toml
-from smc_hil.errors import ConfigError, UserError
+from smc_hil.errors import UserError
 
 #: Frames sent once per cycle by the smc-dbc protocol on a classic bus (the DBC's layout).
 CYCLE_FRAMES = cc.Codec().cycle_frames()

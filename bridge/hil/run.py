@@ -30,6 +30,7 @@ from tqdm import tqdm
 
 from bridge.analysis.monitor import MonitorChild
 from bridge.analysis.results import write_results
+from bridge.can.bus_config import BusConfig
 from bridge.can.transport import EmbeddedServer, open_transport
 from bridge.config.hil_config import (
     add_run_arguments,
@@ -42,12 +43,12 @@ from bridge.config.hil_config import (
     load_run_scenario,
 )
 from bridge.config.protocols import PROTOCOLS, part
-from bridge.config.run_config import ControllerInterface, write_run_files
+from bridge.config.run_config import ControllerInterface, RunConfig, write_run_files
 from bridge.config.scenario import conditions_summary
-from bridge.core.cycle import cycle_time_s, period_s
+from bridge.core.cycle import cycle_time_s
 from bridge.core.cycle_engine import set_realtime_priority
 from bridge.core.lifecycle import write_json
-from bridge.core.outcome import DEFAULT_MAX_MISS_FRACTION, Deadlines, judge
+from bridge.core.outcome import Deadlines, judge
 from bridge.plant.fmu_plant import sweep_orphans
 from bridge.plant.plant_map import check_plant
 from smc_hil import exit_codes
@@ -125,9 +126,10 @@ class RunView(Protocol):
         """Protocol keys of metrics.json's ``timing``."""
 
 
-def run_view(cfg: dict) -> RunView:
+def run_view(cfg: RunConfig | dict) -> RunView:
     """The RunView of ``bus.protocol`` (bridge/config/protocols.py)."""
-    return part(cfg["bus"]["protocol"], "run_view")(cfg)
+    run = RunConfig.of(cfg)
+    return part(run.protocol, "run_view")(run)
 
 
 
@@ -184,12 +186,12 @@ class TraceMonitor(can.Listener):
 class HilRun:
     """One HIL run into ``out``; :meth:`run` returns the exit status."""
 
-    def __init__(self, cfg: dict, out: Path, n_cycles: int, metadata: dict | None = None,
-                 monitor: bool = False, scenario=None,
+    def __init__(self, cfg: RunConfig | dict, out: Path, n_cycles: int,
+                 metadata: dict | None = None, monitor: bool = False, scenario=None,
                  interface: ControllerInterface | None = None) -> None:
-        self.cfg, self.out, self.n_cycles = cfg, out, n_cycles
-        self.scenario = scenario if scenario is not None else load_run_scenario(cfg)
-        self.interface = interface or controller_interface(cfg, self.scenario)
+        self.config, self.out, self.n_cycles = RunConfig.of(cfg), out, n_cycles
+        self.scenario = scenario if scenario is not None else load_run_scenario(self.config.tables)
+        self.interface = interface or controller_interface(self.config.tables, self.scenario)
         self.run_toml: Path | None = None  # DIR/run.toml, every child's one config file
         self.metadata = metadata or {}
         self.state = HilState.INIT
@@ -207,17 +209,18 @@ class HilRun:
         old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
         try:
             self.state = HilState.STARTING
-            if self.cfg["bus"]["transport"] == "embedded":
-                self.server = EmbeddedServer.for_bus(self.cfg["bus"], self.out / "can_server.log")
+            if self.config.transport == "embedded":
+                self.server = EmbeddedServer.for_bus(self.config.bus, self.out / "can_server.log")
                 self.server.start()
-                self.cfg["bus"]["port"] = self.server.port
-                self.cfg["bus"]["channel"] = self.server.channel  # the unix bus: its directory
-                if self.cfg["timing"]["mode"] == "realtime" and self.server.proc:  # before any
-                    # client connects (the unix bus has a process only with emulate_timing)
-                    set_realtime_priority(self.cfg["timing"].get("realtime_priority", 0),
+                # the unix bus's channel: its directory
+                self.config = self.config.joined(self.server.port, self.server.channel)
+                if self.config.timing.realtime and self.server.proc:  # before any client
+                    # connects (the unix bus has a process only with emulate_timing)
+                    set_realtime_priority(self.config.timing.realtime_priority,
                                           self.server.proc.pid)
             # the exact config of the run, once the bus is known: what each child is handed
-            self.run_toml = write_run_files(self.cfg, self.scenario, self.interface, self.out)
+            self.run_toml = write_run_files(self.config.tables, self.scenario, self.interface,
+                                            self.out)
             if self.monitor:  # its own process, a passive listener: `smc-hil monitor`
                 self.monitor_child = MonitorChild.start(self.run_toml, self.out)
                 print(f"smc-hil: hil: live monitor at {self.monitor_child.url}", file=sys.stderr)
@@ -232,24 +235,24 @@ class HilRun:
                 signal.signal(s, handler)
             _remove_orphan_fmus()
         self.state = HilState.COLLECTING
-        metrics = collect(self.out, self.cfg, self.bus_cycles, self.metadata, self.scenario)
+        metrics = collect(self.out, self.config, self.bus_cycles, self.metadata, self.scenario)
         self.state = HilState.DONE
         if self.signalled:
             return 128 + signal.Signals[self.signalled].value
         return exit_codes.worst(status, metrics["outcome"]["exit_code"])
 
     def _run_with_monitor(self) -> int:
-        monitor = TraceMonitor(self.out / f"trace.{self.cfg['trace']['format']}", run_view(self.cfg),
-                               self.cfg["trace"].get("flush_s", TRACE_FLUSH_S))
-        if self.cfg["timing"]["mode"] == "realtime" and self.cfg["bus"].get("embedded_server") \
-                == "unix":
-            monitor.thread_priority = self.cfg["timing"].get("realtime_priority", 0)
-        bus = open_transport(self.cfg["bus"])
+        config = self.config
+        monitor = TraceMonitor(self.out / f"trace.{config.trace.format}", run_view(config),
+                               config.trace.flush_s)
+        if config.timing.realtime and config.bus.embedded_server == "unix":
+            monitor.thread_priority = config.timing.realtime_priority
+        bus = open_transport(config.bus)
         notifier = can.Notifier(bus.bus, [monitor], timeout=0.1)
         try:
             self._start("controller", "bridge.hil.controller_process")
             self._wait_ready()
-            self._start("plant", PROTOCOLS[self.cfg["bus"]["protocol"]].plant_process)
+            self._start("plant", PROTOCOLS[config.protocol].plant_process)
             self.state = HilState.RUNNING
             return self._watch(monitor)
         finally:
@@ -282,7 +285,7 @@ class HilRun:
             raise UserError(f"controller not ready within {CHILD_READY_TIMEOUT_S} s")
 
     def _watch(self, monitor: TraceMonitor) -> int:
-        dt = period_s(self.cfg["timing"]["rate_hz"])
+        dt = self.config.timing.period_s
         total = cycle_time_s(self.n_cycles, dt)
         with tqdm(total=round(total, 6), unit="s sim", file=sys.stderr, leave=False,
                   bar_format="{l_bar}{bar}| {n:.3f}/{total:.3f} s simulated [{elapsed}]") as bar:
@@ -318,7 +321,7 @@ class HilRun:
     def _let_survivors_go_safe(self) -> None:
         """A process died: each side still running gets its watchdog's time
         (:func:`watchdog_grace_s`) to reach its safe state or end by itself."""
-        deadline = time.monotonic() + watchdog_grace_s(self.cfg)
+        deadline = time.monotonic() + watchdog_grace_s(self.config)
         while time.monotonic() < deadline and not self.signalled:
             alive = [r for r, p in self.children.items() if p.poll() is None]
             if all(safe_and_serving(self.out / f"{r}_events.jsonl") for r in alive):
@@ -353,14 +356,15 @@ def report_trace_losses(bus: can.BusABC) -> None:
               "the machine stalled the trace's thread)", file=sys.stderr)
 
 
-def watchdog_grace_s(cfg: dict) -> float:
+def watchdog_grace_s(cfg: RunConfig | dict) -> float:
     """Longest time a surviving side's watchdog may take to act [s]: its cycles times the wait
     per cycle (lockstep: ``lockstep_timeout_s``; realtime: one period), the protocol's own
     watchdogs (CiA 402: heartbeat and TPDO timeouts), plus :data:`SURVIVOR_MARGIN_S`."""
-    t, w = cfg["timing"], cfg["watchdog"]
-    per_cycle = t["lockstep_timeout_s"] if t["mode"] == "lockstep" else period_s(t["rate_hz"])
-    budget = max(w["command_cycles"], w["measurement_cycles"]) * per_cycle
-    return max(budget, run_view(cfg).watchdog_budget_s()) + SURVIVOR_MARGIN_S
+    run = RunConfig.of(cfg)
+    t, w = run.timing, run.watchdog
+    per_cycle = t.period_s if t.realtime else t.lockstep_timeout_s
+    budget = max(w.command_cycles, w.measurement_cycles) * per_cycle
+    return max(budget, run_view(run).watchdog_budget_s()) + SURVIVOR_MARGIN_S
 
 
 def safe_and_serving(events: Path) -> bool:
@@ -391,7 +395,7 @@ def _read_rows(path: Path) -> list[dict[str, float]]:
         return [{k: float(v) for k, v in row.items() if v != ""} for row in csv.DictReader(fh)]
 
 
-def collect(out: Path, cfg: dict, bus_cycles: int | None = None,
+def collect(out: Path, cfg: RunConfig | dict, bus_cycles: int | None = None,
             run_metadata: dict | None = None, scenario=None) -> dict:
     """Write DIR/result.csv, DIR/metrics.json (simulate's keys plus ``timing``), DIR/figures/.
 
@@ -399,19 +403,19 @@ def collect(out: Path, cfg: dict, bus_cycles: int | None = None,
     cycle the monitor saw on the bus (what the progress bar showed), kept in ``timing``.
     """
 
-    view = run_view(cfg)
+    run = RunConfig.of(cfg)
+    view = run_view(run)
     series = view.series(_read_rows(out / "plant.csv"), _read_rows(out / "controller.csv"),
-                         period_s(cfg["timing"]["rate_hz"]))
-    metadata = {**timing_metrics(out, cfg), "scenario": cfg["run"]["scenario"],
-                "config": cfg["_source"], "rate_hz": cfg["timing"]["rate_hz"],
+                         run.timing.period_s)
+    metadata = {**timing_metrics(out, run), "scenario": run.run.scenario,
+                "config": run.source, "rate_hz": run.timing.rate_hz,
                 # what `smc-hil report` needs to resolve the config again and decode the trace
-                "config_overrides": cfg["_hil_overrides"] + cfg["_scenario_overrides"],
-                "dbc": cfg["bus"]["dbc"],
+                "config_overrides": run.overrides, "dbc": run.bus.dbc,
                 **(run_metadata or {})}
     metadata["timing"]["bus_cycles"] = bus_cycles
     plant, ctrl = _stats(out / "plant_stats.json"), _stats(out / "controller_stats.json")
     metadata.update(view.report(plant, ctrl))
-    metadata["outcome"] = run_outcome(series, cfg, plant, ctrl, metadata["timing"],
+    metadata["outcome"] = run_outcome(series, run, plant, ctrl, metadata["timing"],
                                       scenario).as_dict()
     if "time" not in series:
         write_json(out / "metrics.json", metadata)
@@ -419,11 +423,13 @@ def collect(out: Path, cfg: dict, bus_cycles: int | None = None,
     return write_results(out, series, metadata, columns=["time"])
 
 
-def run_outcome(series: dict, cfg: dict, plant: dict, ctrl: dict, timing: dict, scenario=None):
+def run_outcome(series: dict, cfg: RunConfig | dict, plant: dict, ctrl: dict, timing: dict,
+                scenario=None):
     """The run's :class:`bridge.core.outcome.RunOutcome` from the children's stats (both protocols)."""
 
+    run = RunConfig.of(cfg)
     if scenario is None:
-        scenario = load_run_scenario(cfg)
+        scenario = load_run_scenario(run.tables)
     safe = [f"{side}: {why}" for side, why in (("controller", ctrl.get("stop_reason")),
                                                ("plant", plant.get("safe_reason"))) if why]
     planned, ran = plant.get("cycles_planned"), plant.get("cycles")
@@ -432,7 +438,7 @@ def run_outcome(series: dict, cfg: dict, plant: dict, ctrl: dict, timing: dict, 
         short.append(f"controller ended {ctrl['final_state']}")
     deadlines = [Deadlines(side, n, timing["cycles_by_side"][side])
                  for side, n in timing["deadline_misses_by_side"].items()]
-    allowed = cfg["timing"].get("max_miss_fraction", DEFAULT_MAX_MISS_FRACTION)
+    allowed = run.timing.max_miss_fraction
     return judge(series, scenario, went_safe=safe, incomplete=short, deadlines=deadlines,
                  max_miss_fraction=allowed)
 
@@ -441,18 +447,18 @@ def _stats(path: Path) -> dict:
     return json.loads(path.read_text()) if path.is_file() else {}
 
 
-def timing_metrics(out: Path, cfg: dict) -> dict:
+def timing_metrics(out: Path, cfg: RunConfig | dict) -> dict:
     """Timing and bus-integrity figures of the run (from the children's stats files)."""
+    run = RunConfig.of(cfg)
     plant, ctrl = _stats(out / "plant_stats.json"), _stats(out / "controller_stats.json")
     rejected = {f"plant.{k}": v for k, v in plant.get("frames_rejected", {}).items()}
     rejected.update({f"controller.{k}": v for k, v in ctrl.get("frames_rejected", {}).items()})
-    view = run_view(cfg)
+    view = run_view(run)
     # lockstep has no deadlines; realtime: the protocol's cycle master(s)
-    misses, cycles = (view.deadline_sides(plant, ctrl) if cfg["timing"]["mode"] == "realtime"
-                      else ({}, {}))
+    misses, cycles = view.deadline_sides(plant, ctrl) if run.timing.realtime else ({}, {})
     return {"timing": {
-        "mode": cfg["timing"]["mode"], "rate_hz": cfg["timing"]["rate_hz"],
-        "transport": cfg["bus"]["transport"], "protocol": cfg["bus"]["protocol"],
+        "mode": run.timing.mode, "rate_hz": run.timing.rate_hz,
+        "transport": run.transport, "protocol": run.protocol,
         "cycles": view.control_cycles(plant, ctrl), "cycles_planned": plant.get("cycles_planned"),
         "deadline_misses": sum(misses.values()),  # every side's late + skipped cycles
         "deadline_misses_by_side": misses, "cycles_by_side": cycles,
@@ -511,15 +517,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
 
     cfg, scenario = load_run(args)
-    refusal = run_view(cfg).refusal()
+    config = RunConfig.of(cfg)
+    refusal = run_view(config).refusal()
     if refusal:
-        raise UserError(f"{cfg['_source']}: {refusal}")
+        raise UserError(f"{config.source}: {refusal}")
     check_plant(scenario)
     n_cycles = cycle_count(cfg, scenario)
     metadata = scenario_metadata(scenario)  # contradictory bounds are refused before any output
-    _check_bus_opens(cfg["bus"])
+    _check_bus_opens(config.bus)
     out = prepare_out_dir(args.out)
-    run_ = HilRun(cfg, out, n_cycles, metadata, monitor=args.monitor, scenario=scenario,
+    run_ = HilRun(config, out, n_cycles, metadata, monitor=args.monitor, scenario=scenario,
                   interface=derive_interface(cfg, scenario))
     status = run_.run()
     report_failures(out)
@@ -531,12 +538,12 @@ def run(args: argparse.Namespace) -> int:
     return status
 
 
-def _check_bus_opens(bus_cfg: dict) -> None:
+def _check_bus_opens(bus: BusConfig) -> None:
     """Open and close a bus that exists without ``hil`` (socketcan, hardware) once before
     anything is written: a missing vcan0 or driver is a user error with nothing on disk (the
     trace file is created before the run opens its own bus). The embedded bus is ``hil``'s own."""
-    if bus_cfg["transport"] != "embedded":
-        open_transport(bus_cfg).close()
+    if bus.transport != "embedded":
+        open_transport(bus).close()
 
 
 def scenario_metadata(scenario) -> dict:
