@@ -90,7 +90,10 @@ def protocol_settings(cfg: dict) -> Any:
     return load(entry.settings)(cfg) if entry.settings else None
 
 
-def make_plant_link(cfg: dict, measurement_names: Sequence[str],
+def make_plant_link(run: Any, measurement_names: Sequence[str],
                     command_names: Sequence[str]) -> Any:
-    """The controller-side link of ``bus.protocol``, constructed (not yet opened)."""
-    return part(cfg["bus"]["protocol"], "link")(cfg, measurement_names, command_names)
+    """The controller-side link of ``run.protocol`` (``run``: a
+    :class:`bridge.config.run_config.RunConfig`), constructed (not yet opened). The links are
+    still built from the checked dict (``run.tables``) until the smc-dbc link reads the typed
+    config (issue 16 item 2 follow-up)."""
+    return part(run.protocol, "link")(run.tables, measurement_names, command_names)

@@ -36,7 +36,7 @@ from bridge.can.bus_config import BusConfig
 from bridge.can.bus_faults import FaultPlan
 from bridge.config.protocols import protocol_settings
 from bridge.core import cycle
-from bridge.core.cycle_engine import RealtimeSettings
+from bridge.core.cycle_engine import CycleEngine, RealtimeSettings
 from bridge.core.outcome import DEFAULT_MAX_MISS_FRACTION  # when timing.max_miss_fraction is absent
 from smc_hil.errors import ConfigError
 
@@ -89,6 +89,10 @@ class Timing:
                    cpu_affinity=tuple(int(c) for c in t.get("cpu_affinity", ())),
                    lock_memory=bool(t.get("lock_memory", False)),
                    ready_timeout_s=t.get("ready_timeout_s"))
+
+    def cycle_engine(self, capacity: int) -> CycleEngine:
+        """The realtime cycle engine of this timing, ``capacity`` cycles of lateness kept."""
+        return CycleEngine.paced(self.period_s, self.spin_s, self.late_after_s, capacity)
 
     def realtime_settings(self) -> RealtimeSettings:
         """What a realtime process asks of the OS: SCHED_FIFO priority, CPUs, mlockall."""

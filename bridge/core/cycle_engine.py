@@ -144,8 +144,13 @@ class CycleEngine:
     def from_config(cls, cfg: Mapping, capacity: int) -> CycleEngine:
         """From the resolved HIL config's ``[timing]``."""
         t = cfg["timing"]
-        period = period_s(t["rate_hz"])
-        return cls(period, t["spin_s"], t.get("late_after_s", period / 2), capacity)
+        return cls.paced(period_s(t["rate_hz"]), t["spin_s"], t.get("late_after_s"), capacity)
+
+    @classmethod
+    def paced(cls, period: float, spin_s: float, late_after_s: float | None,
+              capacity: int) -> CycleEngine:
+        """An engine of ``period`` [s]; ``late_after_s`` None: a cycle is late after half a period."""
+        return cls(period, spin_s, period / 2 if late_after_s is None else late_after_s, capacity)
 
     # -- life cycle ----------------------------------------------------------------------------
     def start(self, start_ns: int | None = None) -> None:

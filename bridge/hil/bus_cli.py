@@ -15,11 +15,12 @@ import argparse
 import signal
 import sys
 import threading
-from collections.abc import Mapping
 from pathlib import Path
 
+from bridge.can.bus_config import BusConfig
 from bridge.can.transport import EmbeddedServer
 from bridge.config.hil_config import load_hil_config
+from bridge.config.run_config import RunConfig
 from smc_hil.errors import ConfigError
 
 #: How often the bus's helper process is checked for life while waiting [s].
@@ -49,16 +50,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the bus's own log (default: discarded)")
 
 
-def join_sets(bus_cfg: Mapping, server) -> list[str]:
+def join_sets(bus: BusConfig, server) -> list[str]:
     """The ``--set`` items that make a process of the same config join ``server``'s bus."""
-    if bus_cfg.get("embedded_server") == "unix":
+    if bus.embedded_server == "unix":
         return [f"bus.channel={server.channel}"]
     return [f"bus.port={server.port}"]
 
 
-def foreign_clients(bus_cfg: Mapping, server) -> list[str]:
+def foreign_clients(bus: BusConfig, server) -> list[str]:
     """python-can calls that join the bus from any program (``can.Bus(...)``)."""
-    if bus_cfg.get("embedded_server") == "unix":
+    if bus.embedded_server == "unix":
         lines = [f'can.Bus(interface="unix_dgram", channel="{server.channel}")']
         if getattr(server, "remote", None) is not None:
             lines.append(f'can.Bus(interface="remote", channel="{server.remote.url}")')
@@ -66,34 +67,35 @@ def foreign_clients(bus_cfg: Mapping, server) -> list[str]:
     return [f'can.Bus(interface="remote", channel="{server.url}")']
 
 
-def instructions(cfg: dict, server) -> str:
+def instructions(cfg: RunConfig | dict, server) -> str:
     """What ``smc-hil bus`` prints once the bus is up."""
-    sets = " ".join(f"--set {s}" for s in join_sets(cfg["bus"], server))
-    config = "" if cfg["_source"].endswith("default.toml") else f" --config {cfg['_source']}"
-    kind = cfg["bus"].get("embedded_server", "hub")
+    run = RunConfig.of(cfg)
+    sets = " ".join(f"--set {s}" for s in join_sets(run.bus, server))
+    config = "" if run.source.endswith("default.toml") else f" --config {run.source}"
+    kind = run.bus.server_kind
     lines = [f"smc-hil: bus: embedded bus ({kind}) up; Ctrl-C stops it",
              f"join with: {sets}",
              f"  smc-hil controller{config} {sets} --out runs/c",
              f"  smc-hil plant{config} {sets} --out runs/p",
              f"  smc-hil monitor{config} {sets}",
              "foreign python-can clients:"]
-    lines += [f"  {c}" for c in foreign_clients(cfg["bus"], server)]
+    lines += [f"  {c}" for c in foreign_clients(run.bus, server)]
     return "\n".join(lines)
 
 
 def run(args: argparse.Namespace) -> int:
 
-    cfg = load_hil_config(args.config, args.set)
-    if cfg["bus"]["transport"] != "embedded":
-        raise ConfigError(cfg["_source"], "bus.transport",
-                          f"value {cfg['bus']['transport']!r}: there is nothing to start",
+    run = RunConfig.of(load_hil_config(args.config, args.set))
+    if run.transport != "embedded":
+        raise ConfigError(run.source, "bus.transport",
+                          f"value {run.transport!r}: there is nothing to start",
                           '"embedded" (a socketcan or hardware bus exists without smc-hil)')
     stop = threading.Event()
     old = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
-    server = EmbeddedServer.for_bus(cfg["bus"], args.log)
+    server = EmbeddedServer.for_bus(run.bus, args.log)
     try:
         server.start()
-        print(instructions(cfg, server), flush=True)
+        print(instructions(run, server), flush=True)
         while not stop.wait(POLL_S):
             if server.proc is not None and server.proc.poll() is not None:
                 print(f"smc-hil: bus: the bus's process exited with {server.proc.returncode}",

@@ -32,6 +32,7 @@ from bridge.can import codec as cc
 from bridge.can.e2e import profile5_crc
 from bridge.can.transport import open_transport
 from bridge.config.hil_config import load_hil_config
+from bridge.config.run_config import RunConfig
 from bridge.core.cycle import counter_of
 from smc_hil.errors import UserError
 
@@ -66,13 +67,14 @@ class Check:
 class Session:
     """One conformance session: the bus, the project's codec, the checks by name."""
 
-    def __init__(self, cfg: dict) -> None:
+    def __init__(self, cfg: RunConfig | dict) -> None:
 
-        self.cfg = cfg
-        self.tx = cc.Codec(cfg["_dbc_path"], fd=cfg["bus"]["fd"])  # what this side sends
-        self.rx = cc.Codec(cfg["_dbc_path"], fd=cfg["bus"]["fd"])  # what the node sends
-        self.bus = open_transport(cfg["bus"])
-        self.timeout_s = cfg["timing"]["lockstep_timeout_s"]
+        self.config = RunConfig.of(cfg)
+        bus = self.config.bus
+        self.tx = cc.Codec(bus.dbc_path, fd=bus.fd)  # what this side sends
+        self.rx = cc.Codec(bus.dbc_path, fd=bus.fd)  # what the node sends
+        self.bus = open_transport(bus)
+        self.timeout_s = self.config.timing.lockstep_timeout_s
         self.checks: dict[str, Check] = {}
 
     def check(self, name: str) -> Check:
@@ -258,7 +260,7 @@ def test_plant(s: Session, cycles: int) -> None:
         if got[0] != want[0] or (want[0] == "COMMAND" and got[1] != want[1]):
             echo.fail(f"y(t_{k}): echo {got}, expected {want}")
     watchdog = s.check("command watchdog: safe within watchdog.command_cycles + 1 cycles")
-    limit = s.cfg["watchdog"]["command_cycles"] + 1
+    limit = s.config.watchdog.command_cycles + 1
     silent, safe, finished = 0, False, None
     deadline = time.monotonic() + (limit + 2) * s.timeout_s + 5.0
     while time.monotonic() < deadline and finished is None:
@@ -361,11 +363,11 @@ def run(args: argparse.Namespace) -> int:
     if args.cycles <= max(FAULT_CYCLES):
         raise UserError(f"conformance: --cycles {args.cycles}: at least {max(FAULT_CYCLES) + 1} "
                         "(faults are injected at cycles " + ", ".join(map(str, FAULT_CYCLES)) + ")")
-    cfg = load_hil_config(args.config, [*bus_sets(args.bus), *args.set])
-    if cfg["bus"]["protocol"] != "smc-dbc" or cfg["timing"]["mode"] != "lockstep":
+    config = RunConfig.of(load_hil_config(args.config, [*bus_sets(args.bus), *args.set]))
+    if config.protocol != "smc-dbc" or config.timing.mode != "lockstep":
         raise UserError("conformance: bus.protocol = \"smc-dbc\" and timing.mode = \"lockstep\" "
-                        f"only (got {cfg['bus']['protocol']!r}, {cfg['timing']['mode']!r})")
-    session = Session(cfg)
+                        f"only (got {config.protocol!r}, {config.timing.mode!r})")
+    session = Session(config)
     try:
         (test_controller if args.role == "controller" else test_plant)(session, args.cycles)
         session.finish_frame_checks(set())

@@ -33,11 +33,12 @@ from bridge.can.transport import BUS_LOST_ERRORS
 from bridge.config.controller_choice import close_controller, make_run_controller
 from bridge.config.hil_config import add_run_arguments, load_run
 from bridge.config.protocols import make_plant_link
-from bridge.core.cycle import Watchdog, period_s
-from bridge.core.cycle_engine import CycleEngine, RealtimeSettings, RowRing, apply_settings
+from bridge.config.run_config import RunConfig
+from bridge.core.cycle import Watchdog
+from bridge.core.cycle_engine import CycleEngine, RowRing, apply_settings
 from bridge.core.lifecycle import DurationLog, EventLog, Lifecycle, RowLog, StopFlag, percentiles_us, write_json
 from bridge.core.link import PlantFinished, PlantLink
-from bridge.core.outcome import DEFAULT_MAX_MISS_FRACTION, judge
+from bridge.core.outcome import judge
 from smc_hil import exit_codes
 from smc_hil.paths import prepare_out_dir
 
@@ -79,13 +80,14 @@ class ControllerLoop:
     out_dir : where controller.csv, controller_events.jsonl and controller_stats.json go
     """
 
-    def __init__(self, cfg: dict, controller, link: PlantLink, out_dir: Path,
+    def __init__(self, cfg: RunConfig | dict, controller, link: PlantLink, out_dir: Path,
                  scenario=None) -> None:
-        self.cfg, self.ctrl, self.link = cfg, controller, link
+        self.config, self.ctrl, self.link = RunConfig.of(cfg), controller, link
         self.scenario = scenario  # for the goals of judged(); None: not judged
-        self.period_s = period_s(cfg["timing"]["rate_hz"])
-        self.realtime = cfg["timing"]["mode"] == "realtime"
-        self.watchdog = Watchdog(cfg["watchdog"]["measurement_cycles"])
+        self.timing = self.config.timing
+        self.period_s = self.timing.period_s
+        self.realtime = self.timing.realtime
+        self.watchdog = Watchdog(self.config.watchdog.measurement_cycles)
         out_dir.mkdir(parents=True, exist_ok=True)
         self.out_dir = out_dir
         self.events = EventLog(out_dir / "controller_events.jsonl")
@@ -102,7 +104,7 @@ class ControllerLoop:
     def cycle_timeout_s(self) -> float:
         if self.state.state is C.INIT:
             return FIRST_CYCLE_TIMEOUT_S
-        return self.period_s if self.realtime else self.cfg["timing"]["lockstep_timeout_s"]
+        return self.period_s if self.realtime else self.timing.lockstep_timeout_s
 
     def give_up_cycles(self, limit: int) -> int:
         if not self.realtime:
@@ -114,8 +116,8 @@ class ControllerLoop:
         status = 0
         if self.realtime:  # paced by the plant's frames; the engine gives the process its
             # realtime settings and keeps the collector out of the cycle
-            apply_settings(RealtimeSettings.from_timing(self.cfg["timing"]), self.events.event)
-            self.engine = CycleEngine.from_config(self.cfg, 1)
+            apply_settings(self.timing.realtime_settings(), self.events.event)
+            self.engine = self.timing.cycle_engine(1)
             self.engine.start()
         self.events.event("ready")  # bus open: `hil` starts the plant only after this line
         give_up = self.give_up_cycles(self.watchdog.limit_cycles)
@@ -169,8 +171,7 @@ class ControllerLoop:
         if deadlines is None or self.scenario is None or status != exit_codes.OK:
             return status
         out = judge(measured_series(self.out_dir / "controller.csv"), self.scenario,
-                    deadlines=deadlines(), max_miss_fraction=self.cfg["timing"].get(
-                        "max_miss_fraction", DEFAULT_MAX_MISS_FRACTION))
+                    deadlines=deadlines(), max_miss_fraction=self.timing.max_miss_fraction)
         if out.code != exit_codes.OK:
             print(out.line("controller"), file=sys.stderr)
         return out.code
@@ -260,12 +261,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
 
     cfg, scenario = load_run(args)
+    config = RunConfig.of(cfg)
     ctrl = make_run_controller(cfg, scenario)  # Python's, or the C FMU's with [controller] fmu
     try:
-        link = make_plant_link(cfg, ctrl.measurement_names, ctrl.command_names)
+        link = make_plant_link(config, ctrl.measurement_names, ctrl.command_names)
         link.open()
         try:
-            return ControllerLoop(cfg, ctrl, link, prepare_out_dir(args.out), scenario).run()
+            return ControllerLoop(config, ctrl, link, prepare_out_dir(args.out), scenario).run()
         finally:
             link.close()
     finally:
