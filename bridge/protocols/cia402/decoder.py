@@ -6,11 +6,13 @@ import struct
 
 import can
 
-from bridge.core.cycle import cycle_time_s, period_s
+from bridge.config.run_config import RunConfig
+from bridge.core.cycle import cycle_time_s
 from bridge.protocols.base import Lateness, Shadow, _cycle_row
 from bridge.protocols.cia402 import od
 from bridge.protocols.cia402.run_view import Cia402RunView
 from bridge.protocols.cia402.scaling import Allocation, AxisScaling, SensorScaling
+from bridge.protocols.cia402.schema import Cia402Settings
 
 
 # -- cia402 -------------------------------------------------------------------------------------
@@ -22,38 +24,39 @@ class Cia402Decoder:
     CYCLE_START = ("SYNC", "the master's SYNC")
 
     @staticmethod
-    def label(cfg: dict) -> str:
+    def label(cfg: RunConfig) -> str:
         """The protocol as the monitor page names it."""
         return "cia402 (PDOs scaled by [cia402])"
 
     @staticmethod
-    def cycle_ids(cfg: dict) -> tuple[int, set[int]]:
+    def cycle_ids(cfg: RunConfig) -> tuple[int, set[int]]:
         """(SYNC frame ID, IDs of the master's RPDOs: the controller's command frames)."""
         return od.SYNC_COB_ID, set(range(od.RPDO1_BASE + 1, od.RPDO1_BASE + 0x80))
 
-    def __init__(self, cfg: dict, scenario) -> None:
-        c = cfg["cia402"]
-        self.view = Cia402RunView(cfg)
-        self.period_s = period_s(cfg["timing"]["rate_hz"])
-        self.lateness = Lateness(self.period_s, cfg["timing"]["mode"] == "realtime")
+    def __init__(self, cfg: RunConfig | dict, scenario) -> None:
+        run = RunConfig.of(cfg)
+        c: Cia402Settings = run.protocol_settings
+        self.view = Cia402RunView(run)
+        self.period_s = run.timing.period_s
+        self.lateness = Lateness(self.period_s, run.timing.realtime)
         self.shadow = Shadow(scenario)
-        self.allocation = Allocation(c["allocation"]["gamma"])
-        self.measure_map = dict(c["measurements"])
-        self.axes = {n: AxisScaling.from_config(c["drives"][n]) for n in ("x", "y")}
-        self.sensor = SensorScaling(c["sensor"]["counts_per_N"], c["sensor"]["direction"])
+        self.allocation = Allocation(c.gamma)
+        self.measure_map = dict(c.measurements)
+        self.axes = {n: AxisScaling.from_config(c.drives[n]) for n in ("x", "y")}
+        self.sensor = SensorScaling(c.sensor.counts_per_N, c.sensor.direction)
         self.handlers: dict[int, tuple] = {}
         for name in ("x", "y"):
-            nid = c["drives"][name]["node_id"]
+            nid = c.drives[name].node_id
             layouts = _pdo_layouts(od.drive_od(nid))
             self.handlers[od.TPDO1_BASE + nid] = (self._tpdo1, name, layouts["tpdo1"])
             self.handlers[od.TPDO1_BASE + 0x100 + nid] = (self._tpdo2, name, layouts["tpdo2"])
             self.handlers[od.RPDO1_BASE + nid] = (self._rpdo1, name, layouts["rpdo1"])
-        s = c["sensor"]
-        if s["mode"] == "tpdo":
-            fmt = _struct_of(od.sensor_od(s["node_id"])[s["object_index"]])
-            self.handlers[od.TPDO1_BASE + s["node_id"]] = (self._force, "sensor", fmt)
+        s = c.sensor
+        if s.mode == "tpdo":
+            fmt = _struct_of(od.sensor_od(s.node_id)[s.object_index])
+            self.handlers[od.TPDO1_BASE + s.node_id] = (self._force, "sensor", fmt)
         else:
-            self.handlers[s["frame_cob_id"]] = (self._force, "sensor", struct.Struct("<i"))
+            self.handlers[s.frame_cob_id] = (self._force, "sensor", struct.Struct("<i"))
         self.sync_id = od.SYNC_COB_ID
         self.raw: dict[str, float] = {}
         self.torque_cmd: dict[str, float] = {}

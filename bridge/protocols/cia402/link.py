@@ -25,8 +25,8 @@ from collections.abc import Mapping, Sequence
 
 from bridge.can.transport import BUS_LOST_ERRORS, open_transport
 from bridge.config.hil_config import cycle_count, load_run_scenario
-from bridge.core.cycle import Watchdog, cycle_time_s, period_s
-from bridge.core.cycle import cycle_count as count_cycles  # hil_config's takes a scenario
+from bridge.config.run_config import RunConfig
+from bridge.core.cycle import Watchdog, cycle_time_s
 from bridge.core.cycle_engine import CycleEngine
 from bridge.core.lifecycle import percentiles_us
 from bridge.core.link import Cycle, PlantFinished
@@ -35,6 +35,7 @@ from bridge.core.safety import SafetyMonitor
 from bridge.protocols.cia402.cyclic import CyclicError
 from bridge.protocols.cia402.master import FAULT_STATES, Cia402Link, DriveError
 from bridge.protocols.cia402.network import close_network, open_network
+from bridge.protocols.cia402.schema import Cia402Settings
 from smc_hil.errors import ConfigError, UserError
 
 log = logging.getLogger(__name__)
@@ -43,14 +44,14 @@ log = logging.getLogger(__name__)
 SYNC_MARGIN = 2000
 
 
-def n_cycles(cfg: dict) -> int:
+def n_cycles(run: RunConfig) -> int:
     """Cycles of the run (:func:`bridge.config.hil_config.cycle_count`): the link is built from
     the config alone (``make_plant_link``); a run.toml fixes run.duration_s, a user's config
     may leave it to the scenario, which is then loaded."""
 
-    if "duration_s" in cfg["run"]:
-        return count_cycles(cfg["run"]["duration_s"], cfg["timing"]["rate_hz"])
-    return cycle_count(cfg, load_run_scenario(cfg))
+    if run.duration_s is not None:
+        return run.n_cycles
+    return cycle_count(run.tables, load_run_scenario(run.tables))
 
 
 class Cia402PlantLink:
@@ -58,27 +59,29 @@ class Cia402PlantLink:
 
     def __init__(self, cfg: dict, measurement_names: Sequence[str],
                  command_names: Sequence[str]) -> None:
-        self.cfg, self.c = cfg, cfg["cia402"]
-        source = cfg.get("_source", "config")
+        # built from the checked dict as every link is (make_plant_link); typed from here on
+        self.config = RunConfig.of(cfg)
+        self.c: Cia402Settings = self.config.protocol_settings
+        source = self.config.source
         for name in measurement_names:
-            if name not in self.c["measurements"]:
+            if name not in self.c.measurements:
                 raise ConfigError(source, f"cia402.measurements.{name}", "missing key: the "
                                   "controller measures it", "a source such as x.position")
         if tuple(command_names) != ("u1", "u2"):
             raise UserError(f"{source}: bus.protocol cia402 drives u1, u2; this controller "
                             f"commands {', '.join(command_names)}")
-        self.period_s = period_s(cfg["timing"]["rate_hz"])
-        self.realtime = cfg["timing"]["mode"] == "realtime"
-        self.bcm = self.c.get("sync_producer", "loop") == "bcm"  # the kernel paces the SYNCs
-        self.safety = SafetyMonitor(cfg.get("safety"), self.period_s)
+        self.period_s = self.config.timing.period_s
+        self.realtime = self.config.timing.realtime
+        self.bcm = self.c.sync_producer == "bcm"  # the kernel paces the SYNCs
+        self.safety = SafetyMonitor(self.config.safety and self.config.safety.limits(), self.period_s)
         self.transport = self.network = self.link = None
         self.k = 0
         self._pending: Cycle | None = None
-        self.tpdo_watchdog = Watchdog(self.c["max_missed_cycles"])  # the master's measurements
+        self.tpdo_watchdog = Watchdog(self.c.max_missed_cycles)  # the master's measurements
         self.stop_reason: str | None = None
         self.recoveries: list[str] = []
         self.enabled = self._started = False
-        self.n_cycles = n_cycles(cfg)
+        self.n_cycles = n_cycles(self.config)
         self.engine: CycleEngine | None = None  # realtime, loop producer: the SYNC deadlines
         self._cycles_from: tuple[int, ...] | None = None
         self._cycles_to: tuple[int, ...] | None = None
@@ -86,15 +89,15 @@ class Cia402PlantLink:
 
     # -- PlantLink ---------------------------------------------------------------------------
     def open(self) -> None:
-        self.transport = open_transport(self.cfg["bus"])
+        self.transport = open_transport(self.config.bus)
         self.network = open_network(self.transport.bus)
-        self.link = Cia402Link(self.network, self.c, self.period_s,
+        self.link = Cia402Link(self.network, self.c.table, self.period_s,
                                self._pace if self.realtime and not self.bcm else None)
 
     def _pace(self) -> None:
         """Realtime: wait for the next SYNC deadline; skip those already missed (module doc)."""
         if self.engine is None:  # the first SYNC (after the SDO configuration) is deadline 0
-            self.engine = CycleEngine.from_config(self.cfg, self.n_cycles + SYNC_MARGIN)
+            self.engine = self.config.timing.cycle_engine(self.n_cycles + SYNC_MARGIN)
             self.engine.start()
         self._deadline += 1 + self.engine.wait(self._deadline)
 
@@ -103,16 +106,16 @@ class Cia402PlantLink:
         self._started = True
         try:
             self.link.wait_for_nodes(timeout_s)
-            if self.c["dry_run"]:
+            if self.c.dry_run:
                 self.link.configure()
-                self.n_cycles = min(self.n_cycles, self.c["dry_run_cycles"])
+                self.n_cycles = min(self.n_cycles, self.c.dry_run_cycles)
                 meas = self.link.read_only()
             else:
                 meas = self.link.start()
                 self.enabled = True
         except UserError as exc:  # a node refused the configuration (SdoRefused) or 0x6076
             self.stop_reason = f"set-up refused: {exc}"
-            raise UserError(f"{self.cfg.get('_source', 'config')}: {exc}") from None
+            raise UserError(f"{self.config.source}: {exc}") from None
         except (DriveError, CyclicError) as exc:
             self.stop_reason = f"bring-up failed: {exc}"
             raise UserError(f"CiA 402 bring-up failed: {exc}") from None
@@ -129,7 +132,7 @@ class Cia402PlantLink:
             return self._checked(cycle)
         if self.k >= self.n_cycles:
             raise PlantFinished(self.k)
-        if self.c["dry_run"]:
+        if self.c.dry_run:
             return self._dry_cycle()
         syncs_before = self.link.cyclic.stats.syncs
         try:
@@ -157,7 +160,7 @@ class Cia402PlantLink:
         if self.stop_reason is not None:
             return
         reason = self.safety.check_command(cmd)
-        if self.c["dry_run"]:
+        if self.c.dry_run:
             self._print_dry(k, cmd, reason)
             return
         if reason is not None:
@@ -291,9 +294,9 @@ class Cia402PlantLink:
     def _recovered(self, problem: str) -> bool:
         """on_fault = "reset": fault reset and re-enable, as often as fault_reset_attempts allows."""
         faulted = any(d.state in FAULT_STATES for d in self.link.drives.values())
-        if not faulted or self.c["on_fault"] != "reset":
+        if not faulted or self.c.on_fault != "reset":
             return False
-        if self.link.events.fault_resets >= self.c["fault_reset_attempts"]:
+        if self.link.events.fault_resets >= self.c.fault_reset_attempts:
             return False
         log.warning("%s: fault reset", problem)
         syncs_before = self.link.cyclic.stats.syncs

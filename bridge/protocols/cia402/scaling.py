@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 PERMILLE = 1000.0  # 0x6071/0x6077 are in per mille of the rated torque 0x6076
 INT16_MAX = 32767
@@ -34,8 +35,10 @@ class AxisScaling:
     direction: int = 1
 
     @classmethod
-    def from_config(cls, axis: Mapping) -> AxisScaling:
-        """Build from a checked ``cia402.drives.<axis>`` table."""
+    def from_config(cls, axis: Any) -> AxisScaling:
+        """Build from a checked ``cia402.drives.<axis>`` table, or its typed view
+        (:class:`bridge.protocols.cia402.schema.AxisSettings`)."""
+        axis = axis if isinstance(axis, Mapping) else vars(axis)
         return cls(axis["rated_torque_Nm"], axis["gear_ratio"], axis["lead_m"],
                    axis["counts_per_rev"], axis["velocity_factor"], axis["direction"])
 

@@ -7,7 +7,8 @@ import math
 import can
 
 from bridge.can import codec as cc
-from bridge.core.cycle import CommandRing, cycle_time_s, period_s, unwrap_next
+from bridge.config.run_config import RunConfig
+from bridge.core.cycle import CommandRing, cycle_time_s, unwrap_next
 from bridge.protocols.base import Lateness, Shadow, _cycle_row
 
 
@@ -20,24 +21,25 @@ class DbcDecoder:
     CYCLE_START = ("measurement PDU", "the plant's measurement PDU of cycle k")
 
     @staticmethod
-    def label(cfg: dict) -> str:
+    def label(cfg: RunConfig) -> str:
         """The protocol as the monitor page names it."""
-        return f"smc-dbc (hil_configs/{cfg['bus']['dbc']})"
+        return f"smc-dbc (hil_configs/{cfg.bus.dbc})"
 
     @staticmethod
-    def cycle_ids(cfg: dict) -> tuple[int, set[int]]:
+    def cycle_ids(cfg: RunConfig) -> tuple[int, set[int]]:
         """(the frame ID that starts a cycle, IDs of the controller's command frames): smc-dbc
         has no SYNC, the measurement PDU's head frame (counter k mod 256) starts cycle k."""
-        codec = cc.Codec(cfg["_dbc_path"], fd=cfg["bus"]["fd"])
+        codec = cc.Codec(cfg.dbc_path, fd=cfg.bus.fd)
         return codec.frame(codec.measurement_pdu).frame_id, {codec.frame(cc.COMMAND).frame_id}
 
-    def __init__(self, cfg: dict, scenario) -> None:
-        self.codec = cc.Codec(cfg["_dbc_path"], fd=cfg["bus"]["fd"])
+    def __init__(self, cfg: RunConfig | dict, scenario) -> None:
+        run = RunConfig.of(cfg)
+        self.codec = cc.Codec(run.dbc_path, fd=run.bus.fd)
         self.pdu = self.codec.measurement_pdu
         self.head_id = self.codec.frame(self.pdu).frame_id
         self.cmd_id = self.codec.frame(cc.COMMAND).frame_id
-        self.period_s = period_s(cfg["timing"]["rate_hz"])
-        self.lateness = Lateness(self.period_s, cfg["timing"]["mode"] == "realtime")
+        self.period_s = run.timing.period_s
+        self.lateness = Lateness(self.period_s, run.timing.realtime)
         self.shadow = Shadow(scenario)
         carried = set(self.codec.payload_names(self.pdu))
         self.echoed = tuple(n for n in self.shadow.names if n not in carried)
