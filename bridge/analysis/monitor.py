@@ -49,6 +49,7 @@ import threading
 import time
 from collections import Counter, deque
 from collections.abc import Iterable, Mapping
+from dataclasses import asdict
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from urllib.parse import parse_qs, urlparse
@@ -59,13 +60,14 @@ from bridge.can import wire_time
 from bridge.can.transport import free_port, open_transport
 from bridge.config.hil_config import child_args, load_hil_config, load_run_scenario
 from bridge.config.protocols import part
+from bridge.config.run_config import MonitorSettings, RunConfig
 from bridge.protocols.base import CYCLE_COLUMNS
 from smc_hil.errors import UserError
 
 PAGE = Path(__file__).with_name("monitor_page.html")
 LOOPBACK = "127.0.0.1"
 #: ``[monitor]`` keys absent from the config take these values (the schema says so too).
-DEFAULTS = {"refresh_hz": 20.0, "window_s": 10.0, "load_window_s": 0.1, "nice": 10}
+DEFAULTS = asdict(MonitorSettings())
 #: One row per bus-load window: t of the latest cycle [s], load [1], E2E rejects so far.
 WINDOW_COLUMNS = ("t", "bus_load", "rejects")
 #: Rows one poll returns at most (a page opened late gets the newest ones first; they are JSON
@@ -79,9 +81,10 @@ CHILD_START_TIMEOUT_S = 60.0
 CHILD_STOP_TIMEOUT_S = 5.0
 
 
-def monitor_settings(cfg: Mapping) -> dict:
-    """``[monitor]`` of a checked config with the defaults of absent keys."""
-    return {**DEFAULTS, **(cfg.get("monitor") or {})}
+def monitor_settings(cfg: RunConfig | Mapping) -> dict:
+    """``[monitor]`` of a checked config with the defaults of absent keys (page_html's keys)."""
+    settings = cfg.monitor if isinstance(cfg, RunConfig) else MonitorSettings.from_table(cfg.get("monitor"))
+    return asdict(settings)
 
 
 # -- what the page reads -----------------------------------------------------------------------
@@ -194,26 +197,25 @@ class BusLoad:
 class Monitor:
     """Frames in (from the bus or any iterable), rows into a :class:`Store`."""
 
-    def __init__(self, cfg: dict, scenario) -> None:
-        settings = monitor_settings(cfg)
-        self.decoder = part(cfg["bus"]["protocol"], "decoder")(cfg, scenario)
-        bus = cfg["bus"]
-        self.load = BusLoad(settings["load_window_s"], bus["bitrate"], bus["fd"],
-                            bus["data_bitrate"])
-        rate = cfg["timing"]["rate_hz"]
-        keep = max(1, math.ceil(settings["window_s"] * rate))
-        windows = max(1, math.ceil(settings["window_s"] / settings["load_window_s"]) + 1)
-        self.store = Store(keep, windows, self._info(cfg, scenario, settings))
+    def __init__(self, cfg: RunConfig | dict, scenario) -> None:
+        run = RunConfig.of(cfg)
+        settings = run.monitor
+        self.decoder = part(run.protocol, "decoder")(run, scenario)
+        bus = run.bus
+        self.load = BusLoad(settings.load_window_s, bus.bitrate, bus.fd, bus.data_bitrate)
+        keep = max(1, math.ceil(settings.window_s * run.timing.rate_hz))
+        windows = max(1, math.ceil(settings.window_s / settings.load_window_s) + 1)
+        self.store = Store(keep, windows, self._info(run, scenario, settings))
         self.last_t = 0.0
 
     @staticmethod
-    def _info(cfg: dict, scenario, settings: dict) -> dict:
-        decoder = part(cfg["bus"]["protocol"], "decoder")
-        return {"protocol": decoder.label(cfg), "mode": cfg["timing"]["mode"],
-                "transport": cfg["bus"]["transport"], "rate_hz": cfg["timing"]["rate_hz"],
-                "scenario": scenario.name, "refresh_hz": settings["refresh_hz"],
-                "window_s": settings["window_s"], "load_window_s": settings["load_window_s"],
-                "bitrate": cfg["bus"]["bitrate"], "cycle_columns": CYCLE_COLUMNS,
+    def _info(run: RunConfig, scenario, settings: MonitorSettings) -> dict:
+        decoder = part(run.protocol, "decoder")
+        return {"protocol": decoder.label(run), "mode": run.timing.mode,
+                "transport": run.transport, "rate_hz": run.timing.rate_hz,
+                "scenario": scenario.name, "refresh_hz": settings.refresh_hz,
+                "window_s": settings.window_s, "load_window_s": settings.load_window_s,
+                "bitrate": run.bus.bitrate, "cycle_columns": CYCLE_COLUMNS,
                 "window_columns": WINDOW_COLUMNS,
                 "notes": ["q1_ref, lambda_ref, s1, s2 are not on the bus: a shadow copy of the "
                           "scenario's controller computes them from the decoded measurements",
@@ -431,13 +433,13 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--port {args.port}: allowed 0 (pick one) to 65535")
     cfg = load_hil_config(args.config, args.set)
     scenario = load_run_scenario(cfg)
-    settings = monitor_settings(cfg)
-    monitor = Monitor(cfg, scenario)
+    run = RunConfig.of(cfg)
+    monitor = Monitor(run, scenario)
     stop = threading.Event()
-    server = make_server(monitor.store, page_html(settings), args.port, settings["refresh_hz"],
-                         stop)
-    transport = open_transport(cfg["bus"])
-    _lower_priority(settings["nice"])
+    server = make_server(monitor.store, page_html(monitor_settings(run)), args.port,
+                         run.monitor.refresh_hz, stop)
+    transport = open_transport(run.bus)
+    _lower_priority(run.monitor.nice)
     return _serve(monitor, server, transport, stop)
 
 

@@ -33,7 +33,7 @@ from bridge.analysis.export import read_frames, read_series, run_dir, trace_path
 from bridge.can import codec as cc
 from bridge.config.hil_config import SCHEMA, load_hil_config, load_run_scenario
 from bridge.config.protocols import PROTOCOLS, part
-from bridge.config.run_config import RUN_CONFIG
+from bridge.config.run_config import RUN_CONFIG, RunConfig
 from bridge.config.scenario import load_scenario
 from bridge.core.channels import QUANTITIES
 from bridge.core.goals import evaluate
@@ -76,6 +76,7 @@ class Run:
         self.series = read_series(self.dir / "result.csv")
         self.trace = trace_path(self.dir)
         self.cfg, self.scenario, self.resolve_error = None, None, None
+        self.config: RunConfig | None = None  # the typed view of cfg (a HIL run)
         try:
             self._resolve()
         except UserError as exc:  # a file changed or vanished since the run: say so, go on
@@ -98,6 +99,8 @@ class Run:
             self.scenario = load_scenario(_existing(m["scenario_file"]), m.get("overrides", []))
         else:
             raise UserError(f"{self.dir / 'metrics.json'}: names no scenario_file")
+        if self.cfg is not None:
+            self.config = RunConfig.of(self.cfg)
 
 
 def _existing(path: str) -> str:
@@ -125,10 +128,11 @@ def read_events(path: Path) -> list[dict]:
 
 
 # -- trace analysis --------------------------------------------------------------------------
-def protocol_ids(cfg: dict) -> tuple[int, set[int]]:
+def protocol_ids(cfg: RunConfig | dict) -> tuple[int, set[int]]:
     """(the frame ID that starts a cycle, IDs of the controller's command frames) of
     ``bus.protocol``: its decoder knows (bridge/config/protocols.py)."""
-    return part(cfg["bus"]["protocol"], "decoder").cycle_ids(cfg)
+    run = RunConfig.of(cfg)
+    return part(run.protocol, "decoder").cycle_ids(run)
 
 
 def cycle_times_us(times: np.ndarray, ids: np.ndarray, sync_id: int,
@@ -259,8 +263,8 @@ def config_section(run: Run) -> str:
         return section("Resolved configuration", f"<p class='fail'>{esc(run.resolve_error)}</p>",
                        "config")
     parts = []
-    if run.cfg is not None:
-        parts.append(f"<h3>HIL config {esc(run.cfg['_source'])}</h3><pre>"
+    if run.config is not None:
+        parts.append(f"<h3>HIL config {esc(run.config.source)}</h3><pre>"
                      + esc("\n".join(describe(run.cfg, SCHEMA))) + "</pre>")
     sc = run.scenario
     parts.append(f"<h3>scenario {esc(sc.source)}</h3><pre>"
@@ -286,16 +290,16 @@ def timing_section(run: Run) -> str:
 
 
 def _trace_figures(run: Run) -> str:
-    if run.trace is None or run.cfg is None:
+    if run.trace is None or run.config is None:
         return "<p>no CAN trace</p>"
     frames = read_frames(run.trace)
     times = np.array([m.timestamp for m in frames])
     ids = np.array([m.arbitration_id for m in frames])
-    periods, delays = cycle_times_us(times, ids, *protocol_ids(run.cfg))
-    bitrate = run.cfg["bus"]["bitrate"]
+    periods, delays = cycle_times_us(times, ids, *protocol_ids(run.config))
+    bitrate = run.config.bus.bitrate
     edges, load = bus_load(times, np.array([len(m.data) for m in frames]), bitrate)
-    start, what = part(run.cfg["bus"]["protocol"], "decoder").CYCLE_START
-    lockstep = run.cfg["timing"]["mode"] == "lockstep"
+    start, what = part(run.config.protocol, "decoder").CYCLE_START
+    lockstep = not run.config.timing.realtime
     summary = table([("frames in trace", len(frames)),
                      ("bus load mean [%]", 100 * float(load.mean()) if load.size else None),
                      ("bus load max per window [%]", 100 * float(load.max()) if load.size else None),
@@ -310,7 +314,7 @@ def _trace_figures(run: Run) -> str:
                                    f"{start} period"),
                         f"Time between the starts of consecutive cycles ({what}), from the trace's "
                         "time stamps" + (": lockstep has no fixed period." if lockstep else
-                                         f": ideally {1e6 / run.cfg['timing']['rate_hz']:g} us."))
+                                         f": ideally {1e6 / run.config.timing.rate_hz:g} us."))
             + captioned(figure_png(lambda ax: _hist(ax, delays, f"{start} to command [us]"),
                                    f"{start} to command"),
                         f"Time from the start of each cycle ({what}) to the controller's first "
