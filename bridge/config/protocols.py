@@ -21,7 +21,7 @@ here. Each protocol package provides:
 from __future__ import annotations
 
 import importlib
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -84,7 +84,7 @@ def validate_all(cfg: dict, source: str) -> None:
             load(entry.validate)(cfg, source)
 
 
-def protocol_settings(cfg: dict) -> Any:
+def protocol_settings(cfg: Mapping[str, Any]) -> Any:
     """The typed settings of ``bus.protocol`` from a checked config (None: it has none)."""
     entry = PROTOCOLS[cfg["bus"]["protocol"]]
     return load(entry.settings)(cfg) if entry.settings else None
