@@ -17,6 +17,7 @@ from bridge.can import codec as cc
 from bridge.can.codec import Codec
 from bridge.can.transport import OPEN_TRANSPORTS, EmbeddedServer
 from bridge.config.hil_config import cycle_count, load_hil_config, scenario_overrides
+from bridge.config.run_config import RunConfig
 
 __all__ = ["fine_thread_switching", "bridge_leak_check", "codec", "embedded_server", "child_pids", "virtual_bus_cfg"]
 
@@ -95,7 +96,7 @@ def simulate_quantized(config: str | None, duration_s: float) -> dict[str, np.nd
 
     cfg = load_hil_config(config, (), duration_s)
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
-    codec = cc.Codec(cfg["_dbc_path"])
+    codec = cc.Codec(RunConfig.of(cfg).dbc_path)
     series, _meta = simulate(scenario, quantize_meas=codec.quantize_measurement,
                              quantize_cmd=codec.quantize_command)
     return series

@@ -243,9 +243,9 @@ def _join_embedded(url: str) -> can.BusABC:
                                  f"{': ' + text if text else ''}") from None
 
 
-def hardware_kwargs(kind: str, bus: BusConfig) -> dict:
+def hardware_kwargs(kind: str, bus_cfg: BusConfig | Mapping) -> dict:
     """``can.Bus`` keyword arguments of hardware interface ``kind`` from a checked ``[bus]``."""
-    hw = HARDWARE[kind]
+    hw, bus = HARDWARE[kind], BusConfig.coerce(bus_cfg)
     kwargs = {"interface": kind, "channel": hw.channel_kind(bus.channel), "bitrate": bus.bitrate}
     if bus.fd:
         kwargs.update(fd=True, data_bitrate=bus.data_bitrate)

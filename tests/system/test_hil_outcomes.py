@@ -24,6 +24,7 @@ from fixtures_bridge import rows, run_loops_in_process
 
 from bridge.can import codec as cc
 from bridge.config.hil_config import load_hil_config, scenario_overrides
+from bridge.config.run_config import RunConfig
 from bridge.core.run_logs import merge_run_logs
 from bridge.core.safety import SafetyMonitor
 from bridge.protocols.smc_dbc.link import DbcPlantLink
@@ -201,7 +202,7 @@ def _adaptive_reference(config: str | None, duration_s: float):
 
     cfg = load_hil_config(config, ["run.scenario=cartesian-adaptive"], duration_s)
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
-    codec = cc.Codec(cfg["_dbc_path"])
+    codec = cc.Codec(RunConfig.of(cfg).dbc_path)
     series, _ = simulate(scenario, quantize_meas=codec.quantize_measurement,
                          quantize_cmd=codec.quantize_command)
     return series, scenario
