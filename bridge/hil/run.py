@@ -125,6 +125,10 @@ class RunView(Protocol):
     def timing(self, plant_stats: dict, ctrl_stats: dict) -> dict:
         """Protocol keys of metrics.json's ``timing``."""
 
+    def bus_load_line(self) -> str:
+        """``check-config``'s line on the load of one cycle; raises ConfigError for a realtime
+        config whose frames do not fit one period."""
+
 
 def run_view(cfg: RunConfig | dict) -> RunView:
     """The RunView of ``bus.protocol`` (bridge/config/protocols.py)."""

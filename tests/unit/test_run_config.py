@@ -5,14 +5,28 @@ from __future__ import annotations
 
 import pytest
 
+from bridge.can.bus_config import BusConfig
 from bridge.config.hil_config import (
+    SCHEMA,
     child_args,
     controller_interface,
     derive_interface,
     load_hil_config,
     load_run_scenario,
 )
-from bridge.config.run_config import RUN_CONFIG, ControllerInterface, RunConfig, Timing, write_run_files
+from bridge.config.run_config import (
+    RUN_CONFIG,
+    ControllerInterface,
+    MonitorSettings,
+    RunConfig,
+    SafetyLimits,
+    Timing,
+    TraceConfig,
+    write_run_files,
+)
+from bridge.core.cycle_engine import RealtimeSettings
+from bridge.protocols.cia402.schema import CIA402, AxisSettings, Cia402Settings, SensorSettings, SimSettings
+from smc_hil import CONFIG_DIR
 from smc_hil.errors import ConfigError
 
 GOOD = {"measurement_names": ["q1", "q1_dot", "lambda"], "command_names": ["u1", "u2"],
@@ -78,3 +92,95 @@ def test_an_edited_interface_in_run_toml_is_refused(tmp_path):
 
 def test_a_child_is_handed_the_one_file(tmp_path):
     assert child_args(tmp_path / RUN_CONFIG) == ["--config", str(tmp_path / RUN_CONFIG)]
+
+
+# -- the typed views: every key of the schema, its default when absent ---------------------------
+
+CIA402_SIM = str(CONFIG_DIR / "cia402-sim.toml")
+
+
+@pytest.mark.parametrize("table, view", [
+    ("bus", BusConfig), ("timing", Timing), ("trace", TraceConfig), ("monitor", MonitorSettings),
+    ("safety", SafetyLimits)])
+def test_every_key_of_a_table_is_a_field_of_its_view(table, view):
+    keys = set(SCHEMA[table].fields if hasattr(SCHEMA[table], "fields") else SCHEMA[table])
+    assert keys == {f for f in view.__dataclass_fields__}
+
+
+@pytest.mark.parametrize("table, view", [
+    (CIA402["drives"]["x"], AxisSettings), (CIA402["sensor"], SensorSettings),
+    (CIA402["sim"], SimSettings)])
+def test_every_cia402_key_is_a_field_of_its_view(table, view):
+    assert set(table) == set(view.__dataclass_fields__)
+
+
+def test_every_cia402_scalar_is_a_field_and_the_tables_are_typed():
+    scalars = {k for k, v in CIA402.items() if not isinstance(v, dict)}
+    fields = set(Cia402Settings.__dataclass_fields__)
+    assert scalars <= fields
+    assert fields - scalars == {"gamma", "drives", "sensor", "measurements", "sim", "table"}
+
+
+def test_the_bus_view_reads_the_table_and_resolves_the_dbc():
+    cfg = load_hil_config(None, ["bus.bitrate=500000", "bus.fd=true"])
+    run = RunConfig.of(cfg)
+    assert run.bus == BusConfig(transport="embedded", channel="", protocol="smc-dbc",
+                                host="127.0.0.1", port=0, bitrate=500_000, data_bitrate=2_000_000,
+                                fd=True, dbc="smc_hil.dbc", embedded_server="unix",
+                                remote_port=0, send_timeout_s=1.0)
+    assert run.dbc_path == cfg["_dbc_path"] and run.protocol == "smc-dbc"
+
+
+def test_absent_optional_keys_take_the_schemas_defaults():
+    run = RunConfig.of(load_hil_config(CIA402_SIM))  # no embedded_server, send_timeout_s, ...
+    assert (run.bus.embedded_server, run.bus.server_kind) == (None, "hub")
+    assert (run.bus.send_timeout_s, run.bus.emulate_timing, run.bus.remote_port) == (0.0, False, 0)
+    assert run.trace.flush_s == 0.5 and run.monitor == MonitorSettings(20.0, 10.0, 0.1, 10)
+    assert run.timing.late_after_s is None and run.timing.cpu_affinity == ()
+    assert run.protocol_settings.sim.torque_timing == "cyclic_synchronous"
+
+
+def test_set_items_reach_the_typed_views():
+    run = RunConfig.of(load_hil_config(CIA402_SIM, [
+        "monitor.window_s=2", "trace.flush_s=0.25", "timing.cpu_affinity=[1]",
+        "cia402.drives.y.node_id=5", "cia402.sim.torque_timing=zero_delay", "suboptimal.V_M1=80"]))
+    c = run.protocol_settings
+    assert isinstance(c, Cia402Settings) and c.node_ids == (1, 5)
+    assert c.sim.torque_timing == "zero_delay" and c.gamma == c.table["allocation"]["gamma"]
+    assert run.monitor.window_s == 2.0 and run.trace.flush_s == 0.25
+    assert run.timing.realtime_settings() == RealtimeSettings.from_timing(run.tables["timing"])
+    assert run.timing.realtime_settings().cpu_affinity == (1,)
+    assert run.scenario_overrides == ("suboptimal.V_M1=80",) and run.overrides[-1] == "suboptimal.V_M1=80"
+    assert run.safety is not None and run.safety.limits() == run.tables["safety"]
+
+
+def test_smc_dbc_has_no_protocol_settings_and_a_fault_plan_when_asked():
+    assert RunConfig.of(load_hil_config(None)).protocol_settings is None
+    run = RunConfig.of(load_hil_config(None, ["faults.seed=3", "faults.sides=plant",
+                                             "faults.drop_rate=0.5"]))
+    assert run.faults is not None and run.faults.sides == ("plant",) and run.faults.seed == 3
+
+
+def test_of_is_idempotent_and_joined_leaves_the_original_alone():
+    cfg = load_hil_config(None)
+    run = RunConfig.of(cfg)
+    assert RunConfig.of(run) is run
+    joined = run.joined(4242, "/tmp/bus-dir")
+    assert (joined.bus.port, joined.bus.channel) == (4242, "/tmp/bus-dir")
+    assert joined.tables["bus"]["port"] == 4242 and list(joined.tables["bus"]) == list(cfg["bus"])
+    assert (run.bus.port, cfg["bus"]["port"], cfg["bus"]["channel"]) == (0, 0, "")
+
+
+def test_a_bus_built_in_code_needs_only_what_its_transport_reads():
+    assert BusConfig.coerce({"transport": "virtual", "channel": "ch"}) == BusConfig("virtual", "ch")
+    bus = BusConfig("virtual", "ch")
+    assert BusConfig.coerce(bus) is bus
+
+
+@pytest.mark.parametrize("items, late_ns", [((), 250_000),  # absent: half the 500 us period
+                                            (("timing.late_after_s=0.0003",), 300_000)])
+def test_the_timing_builds_the_cycle_engine(items, late_ns):
+    run = RunConfig.of(load_hil_config(None, ["timing.rate_hz=2000", *items]))
+    engine = run.timing.cycle_engine(7)
+    assert (engine.period_ns, engine.spin_ns, engine.late_after_ns) == (500_000, 200_000, late_ns)
+    assert len(engine.lateness) == 7
