@@ -15,6 +15,7 @@ import pytest
 
 from bridge.can import unix_bus as ub
 from bridge.can import wire_time
+from bridge.can.bus_config import BusConfig
 from bridge.can.transport import EmbeddedServer
 from bridge.can.unix_wire import UnixBusHost
 from bridge.config.hil_config import load_hil_config
@@ -25,9 +26,9 @@ WAIT_S = 10.0
 STAMP_TOL_S = 1e-6
 
 
-def wire_cfg(directory, bitrate: int, data_bitrate: int) -> dict:
-    return {"channel": str(directory), "emulate_timing": True, "bitrate": bitrate,
-            "data_bitrate": data_bitrate, "host": "127.0.0.1"}
+def wire_cfg(directory, bitrate: int, data_bitrate: int) -> BusConfig:
+    return BusConfig("embedded", str(directory), embedded_server="unix", emulate_timing=True,
+                     bitrate=bitrate, data_bitrate=data_bitrate)
 
 
 def expected_s(msg: can.Message, bitrate: float, data_bitrate: float) -> float:
