@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -184,11 +185,13 @@ def test_hardware_bus_errors_name_key_and_value(tmp_path, replacements, message)
 
 
 def test_hardware_kwargs_come_from_the_config():
+    from bridge.can.bus_config import BusConfig
     from bridge.can.transport import hardware_kwargs
-    bus = {"channel": "1", "bitrate": 500_000, "data_bitrate": 2_000_000, "fd": True}
+    bus = BusConfig("kvaser", "1", bitrate=500_000, data_bitrate=2_000_000, fd=True)
     assert hardware_kwargs("kvaser", bus) == {"interface": "kvaser", "channel": 1, "bitrate": 500_000,
                                               "fd": True, "data_bitrate": 2_000_000}
-    assert hardware_kwargs("pcan", {**bus, "channel": "PCAN_USBBUS1", "fd": False}) == \
+    assert hardware_kwargs("pcan", replace(bus, transport="pcan", channel="PCAN_USBBUS1",
+                                           fd=False)) == \
         {"interface": "pcan", "channel": "PCAN_USBBUS1", "bitrate": 500_000}
 
 
