@@ -13,6 +13,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+from bridge.can.bus_config import BusConfig
 from bridge.can.transport import is_real_bus
 from smc_hil.config import Field, OptionalTable
 from smc_hil.errors import ConfigError
@@ -124,57 +125,57 @@ UNIQUE_NODE_ID = "a node-ID different from every other node"
 
 def validate(cfg: dict, source: str) -> None:
     """Rules across sections of a checked config (raise ConfigError naming key and value)."""
-    bus = cfg["bus"]
+    bus = BusConfig.from_table(cfg["bus"])
     if is_real_bus(bus) and "safety" not in cfg:
-        raise ConfigError(source, "safety", f"missing table: bus {bus['transport']} "
-                          f"{bus['channel']!r} is a real bus, explicit limits are required",
+        raise ConfigError(source, "safety", f"missing table: bus {bus.transport} "
+                          f"{bus.channel!r} is a real bus, explicit limits are required",
                           ", ".join(SAFETY))
-    if bus["protocol"] == "cia402":
+    if bus.protocol == "cia402":
         if "cia402" not in cfg:
             raise ConfigError(source, "cia402", "missing table: bus.protocol is 'cia402'",
                               ", ".join(CIA402))
-        _cross_checks(cfg["cia402"], source)
-        _check_producer(cfg, source)
-        _resolve_eds(cfg["cia402"], source)
-    if "safety" in cfg and cfg["safety"]["q1_min_m"] >= cfg["safety"]["q1_max_m"]:
+        c = Cia402Settings.from_table(cfg["cia402"])
+        _cross_checks(c, source)
+        _check_producer(c, bus, cfg["timing"]["mode"], source)
+        _resolve_eds(cfg["cia402"], source)  # the table: what run.toml and the master get
+    safety = cfg.get("safety")
+    if safety is not None and safety["q1_min_m"] >= safety["q1_max_m"]:
         raise ConfigError(source, "safety.q1_max_m",
-                          f"value {cfg['safety']['q1_max_m']!r} is not above q1_min_m",
+                          f"value {safety['q1_max_m']!r} is not above q1_min_m",
                           "q1_max_m > q1_min_m")
 
 
-def _check_producer(cfg: dict, source: str) -> None:
+def _check_producer(c: Cia402Settings, bus: BusConfig, mode: str, source: str) -> None:
     """The kernel's broadcast manager exists on socketcan only, and paces a realtime run."""
-    bus, c = cfg["bus"], cfg["cia402"]
-    if c.get("sync_producer") == "bcm" and (bus["transport"] != "socketcan"
-                                            or cfg["timing"]["mode"] != "realtime"):
+    if c.sync_producer == "bcm" and (bus.transport != "socketcan" or mode != "realtime"):
         raise ConfigError(source, "cia402.sync_producer", "value 'bcm' needs bus.transport = "
                           "\"socketcan\" and timing.mode = \"realtime\" (the kernel's broadcast "
                           "manager paces the SYNCs)", "loop, or bcm on a realtime socketcan bus")
 
 
-def _cross_checks(c: dict, source: str) -> None:
-    x, y = c["drives"]["x"]["node_id"], c["drives"]["y"]["node_id"]
+def _cross_checks(c: Cia402Settings, source: str) -> None:
+    x, y = c.node_ids
     if x == y:
         raise ConfigError(source, "cia402.drives.y.node_id", f"value {y} is also drives.x.node_id",
                           UNIQUE_NODE_ID)
-    s = c["sensor"]
-    if s["mode"] == "tpdo" and s["node_id"] in (x, y):
-        raise ConfigError(source, "cia402.sensor.node_id", f"value {s['node_id']} is a drive's node-ID",
+    s = c.sensor
+    if s.mode == "tpdo" and s.node_id in (x, y):
+        raise ConfigError(source, "cia402.sensor.node_id", f"value {s.node_id} is a drive's node-ID",
                           UNIQUE_NODE_ID)
-    ids = {x, y} | ({s["node_id"]} if s["mode"] == "tpdo" else set())
-    if c["master_node_id"] in ids:
-        raise ConfigError(source, "cia402.master_node_id", f"value {c['master_node_id']} is "
+    ids = {x, y} | ({s.node_id} if s.mode == "tpdo" else set())
+    if c.master_node_id in ids:
+        raise ConfigError(source, "cia402.master_node_id", f"value {c.master_node_id} is "
                           "also a drive's or the sensor's node-ID", UNIQUE_NODE_ID)
-    if c.get("sync_counter_overflow") == 1:
+    if c.sync_counter_overflow == 1:
         raise ConfigError(source, "cia402.sync_counter_overflow", "value 1 is reserved (CiA 301)",
                           "0 (no counter) or 2..240")
-    if c["master_heartbeat_ms"] >= c["master_heartbeat_timeout_ms"]:
+    if c.master_heartbeat_ms >= c.master_heartbeat_timeout_ms:
         raise ConfigError(source, "cia402.master_heartbeat_timeout_ms",
-                          f"value {c['master_heartbeat_timeout_ms']!r} is not above master_heartbeat_ms",
+                          f"value {c.master_heartbeat_timeout_ms!r} is not above master_heartbeat_ms",
                           "a timeout longer than the heartbeat period")
-    if c["heartbeat_ms"] / 1000 >= c["heartbeat_timeout_s"]:
+    if c.heartbeat_ms / 1000 >= c.heartbeat_timeout_s:
         raise ConfigError(source, "cia402.heartbeat_timeout_s",
-                          f"value {c['heartbeat_timeout_s']!r} is not above heartbeat_ms",
+                          f"value {c.heartbeat_timeout_s!r} is not above heartbeat_ms",
                           "a timeout longer than the heartbeat period")
 
 
