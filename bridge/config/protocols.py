@@ -13,13 +13,15 @@ here. Each protocol package provides:
   metrics keys): ``Class(cfg)``;
 - ``decoder`` -- the monitor's and report's decoder of its frames: ``Class(cfg, scenario)``;
 - ``schema`` / ``validate`` (optional) -- config tables it adds to the HIL schema and its
-  cross-table check ``validate(cfg, source)``.
+  cross-table check ``validate(cfg, source)``;
+- ``settings`` (optional) -- ``settings(cfg)``: the typed, frozen view of its tables, which
+  :class:`bridge.config.run_config.RunConfig` carries, opaque, as ``protocol_settings``.
 """
 
 from __future__ import annotations
 
 import importlib
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -34,6 +36,7 @@ class ProtocolEntry:
     decoder: str
     schema: str | None = None
     validate: str | None = None
+    settings: str | None = None
 
 
 PROTOCOLS: dict[str, ProtocolEntry] = {
@@ -48,7 +51,8 @@ PROTOCOLS: dict[str, ProtocolEntry] = {
         run_view="bridge.protocols.cia402.run_view:Cia402RunView",
         decoder="bridge.protocols.cia402.decoder:Cia402Decoder",
         schema="bridge.protocols.cia402.schema:SECTIONS",
-        validate="bridge.protocols.cia402.schema:validate"),
+        validate="bridge.protocols.cia402.schema:validate",
+        settings="bridge.protocols.cia402.schema:settings"),
 }
 
 
@@ -80,7 +84,16 @@ def validate_all(cfg: dict, source: str) -> None:
             load(entry.validate)(cfg, source)
 
 
-def make_plant_link(cfg: dict, measurement_names: Sequence[str],
+def protocol_settings(cfg: Mapping[str, Any]) -> Any:
+    """The typed settings of ``bus.protocol`` from a checked config (None: it has none)."""
+    entry = PROTOCOLS[cfg["bus"]["protocol"]]
+    return load(entry.settings)(cfg) if entry.settings else None
+
+
+def make_plant_link(run: Any, measurement_names: Sequence[str],
                     command_names: Sequence[str]) -> Any:
-    """The controller-side link of ``bus.protocol``, constructed (not yet opened)."""
-    return part(cfg["bus"]["protocol"], "link")(cfg, measurement_names, command_names)
+    """The controller-side link of ``run.protocol`` (``run``: a
+    :class:`bridge.config.run_config.RunConfig`), constructed (not yet opened). The links are
+    still built from the checked dict (``run.tables``) until the smc-dbc link reads the typed
+    config (issue 16 item 2 follow-up)."""
+    return part(run.protocol, "link")(run.tables, measurement_names, command_names)
