@@ -9,6 +9,11 @@ so metadata, outcome and series are the Python loop's, row for row (the C law eq
 Python laws bit for bit, tests/system/test_controller_fmu.py; tests/system/test_compiled_loop.py proves the
 two loops equal).
 
+A progress bar (``run(progress=True)``, ``simulate --engine compiled``) costs the loop nothing:
+the C call runs in a thread of its own (ctypes lets go of the GIL), and this thread reads how
+far it got from the series itself -- the time column is NaN until the C loop writes row k, in
+order -- every ``PROGRESS_POLL_S``. The C loop is never interrupted for it.
+
 What the compiled loop does not do (:func:`unsupported` names it, :func:`make_loop` then runs
 the Python loop): quantization hooks (the CAN codec's), a bus channel (a sweep's [faults]),
 a [safety] table, a [plant_fmu] (a foreign FMU has no C sources here), ``first_exchange =
@@ -23,12 +28,15 @@ from __future__ import annotations
 
 import ctypes
 import functools
+import math
 import time
+from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import wait as wait_for
 
 import numpy as np
 
 from bridge.plant.fmu_plant import PlantError
-from bridge.sim.simulate import ClosedLoop
+from bridge.sim.simulate import ClosedLoop, progress_bar
 from fmu_src.build import ensure_loop_library
 from fmu_src.controller_map import WIRING, controller_params
 from fmu_src.variables import MODELS, SMC_CONTROLLER
@@ -37,6 +45,8 @@ from smc_hil.errors import UserError
 #: ``simulate --engine``: the Python loop (the reference, default) or this one.
 ENGINES = ("python", "compiled")
 _ERROR_SIZE = 2048
+#: How often the progress bar reads how far the C loop got [s] (module text).
+PROGRESS_POLL_S = 0.1
 
 
 class NeedsPython(UserError):
@@ -119,13 +129,33 @@ class CompiledLoop(ClosedLoop):
         block = np.full((len(names), self.steps + 1), np.nan)
         self.series = dict(zip(names, block))
         spec, keep = self._spec(block)
-        self.n = int(self._library().smcLoopRun(ctypes.byref(spec)))
+        if progress:
+            self._run_with_bar(spec, block[0])
+        else:
+            self.n = self._call(spec)
         self.wall_time_s = time.perf_counter() - start
         error = spec.error.decode(errors="replace")
         del keep
         if error:
             raise PlantError(f"compiled loop ({self.scenario.model}): {error}")
         return self.series
+
+    def _call(self, spec: _Spec) -> int:
+        return int(self._library().smcLoopRun(ctypes.byref(spec)))
+
+    def _run_with_bar(self, spec: _Spec, times: np.ndarray) -> None:
+        """The C call in a thread while this one moves the bar to the rows written so far.
+        Ctrl-C cannot stop the C call: the run is then waited for, its rows kept (``self.n``),
+        and the KeyboardInterrupt raised."""
+        with ThreadPoolExecutor(1, thread_name_prefix="compiled-loop") as pool, \
+                progress_bar(self.steps + 1, True) as bar:
+            call = pool.submit(self._call, spec)
+            try:
+                while wait_for([call], PROGRESS_POLL_S).not_done:
+                    bar.update(rows_written(times) - bar.n)
+            finally:
+                self.n = call.result()
+            bar.update(self.n - bar.n)
 
     def _library(self) -> ctypes.CDLL:
         if self.library is None:
@@ -159,6 +189,19 @@ class CompiledLoop(ClosedLoop):
                      block.ctypes.data_as(ctypes.POINTER(ctypes.c_double)),
                      ctypes.cast(keep[9], ctypes.c_char_p), _ERROR_SIZE)
         return spec, keep
+
+
+def rows_written(times: np.ndarray) -> int:
+    """How many leading entries of ``times`` are written (not NaN): the rows a running C loop
+    has recorded, found by bisection (a bar reads it often; the column is long)."""
+    lo, hi = 0, len(times)          # times[:lo] written, times[hi:] not
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if math.isnan(times[mid]):
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
 
 
 def make_loop(scenario, kind: str | None = None, engine: str = "python", library=None,

@@ -125,7 +125,7 @@ class ClosedLoop:
         from bridge.plant.plant_map import open_plant
         start = time.perf_counter()
         with open_plant(self.scenario, self.fmu_path) as plant, \
-                _progress(self.steps, progress) as bar:
+                progress_bar(self.steps, progress) as bar:
             plant.initialize(0.0)
             self._loop(plant, bar)
         self.wall_time_s = time.perf_counter() - start
@@ -230,7 +230,8 @@ class _NoBar:
         return False
 
 
-def _progress(total: int, enabled: bool):
+def progress_bar(total: int, enabled: bool):
+    """The bar of a run on stderr, ``total`` steps (a disabled one is None)."""
     if not enabled:
         return _NoBar()
     from tqdm import tqdm

@@ -102,6 +102,33 @@ def test_simulate_engine_compiled_writes_what_the_python_engine_writes(tmp_path)
     assert runs["compiled"][2]["engine"] == "compiled"
 
 
+def test_a_compiled_run_with_its_progress_bar_equals_one_without():
+    sc = load_scenario("cartesian-adaptive", SHORT)
+    with_bar, without = CompiledLoop(sc, None), CompiledLoop(sc, None)
+    with_bar.run(progress=True)
+    without.run()
+    _assert_bit_equal(without, with_bar)
+
+
+def test_simulate_engine_compiled_shows_a_progress_bar_unless_no_progress(tmp_path, monkeypatch):
+    from bridge.sim import compiled_loop
+    from bridge.sim.simulate import progress_bar
+    from smc_hil.cli import main
+    asked = []
+
+    def recording_bar(total, enabled):
+        asked.append((total, enabled))
+        return progress_bar(total, enabled)
+    monkeypatch.setattr(compiled_loop, "progress_bar", recording_bar)
+    base = ["simulate", "--scenario", "mass", "--duration", "0.2", "--engine", "compiled"]
+    code = main([*base, "--out", str(tmp_path / "bar")])   # 6: too short to judge convergence
+    assert asked == [(2001, True)]                 # 0.2 s at the scenario's 10 kHz: 2001 rows
+    assert main([*base, "--no-progress", "--out", str(tmp_path / "quiet")]) == code
+    assert asked == [(2001, True)]                 # no bar asked for
+    assert (tmp_path / "bar" / "result.csv").read_bytes() == \
+        (tmp_path / "quiet" / "result.csv").read_bytes()
+
+
 def test_simulate_engine_compiled_says_when_it_runs_the_python_loop(tmp_path):
     proc = subprocess.run([*SMC_HIL, "simulate", "--scenario", str(_safety_scenario(tmp_path)),
                            "--duration", "0.2", "--engine", "compiled", "--no-progress",
