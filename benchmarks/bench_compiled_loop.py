@@ -5,9 +5,13 @@
              loop's commands replayed), timed inside the C program;
   compiled   bridge.sim.compiled_loop.CompiledLoop.run(): plant and SmcController law in C, one
              ctypes call, series into numpy (set-up of the call included);
+  compiled+bar  the same with its progress bar (``run(progress=True)``: the C call in a thread,
+             the bar reading the rows written every 0.1 s), what ``simulate --engine compiled``
+             does (the bar itself is drawn on stderr once the run has taken a second);
   python     bridge.sim.simulate.ClosedLoop.run(): FMPy-loaded FMU and the Python controller.
 Prints microseconds per control step (best of ``--repeat``), the ratio compiled / bare-c
-(aim <= 1.5) and python / compiled, and checks that both loops gave the same series.
+(aim <= 1.5), python / compiled and the bar's cost, and checks that the loops gave the same
+series.
 
 Run: .venv/bin/python benchmarks/bench_compiled_loop.py [--scenario NAME] [--rate HZ] [--repeat N]
 """
@@ -55,9 +59,9 @@ def bare_c(scenario, series: dict, tmp: Path) -> float:
     return float(out.stdout.split()[0]) * 1e-9
 
 
-def timed(loop) -> tuple[float, dict]:
+def timed(loop, progress: bool = False) -> tuple[float, dict]:
     t0 = time.perf_counter()
-    loop.run()
+    loop.run(progress)
     return time.perf_counter() - t0, loop.valid_series()
 
 
@@ -70,15 +74,18 @@ def main() -> int:
     sets = [f"scenario.rate_hz={args.rate}"] if args.rate else []
     sc = load_scenario(args.scenario, sets)
     CompiledLoop(sc).run()                       # build and load the library outside the clock
-    best = {"bare-c": np.inf, "compiled": np.inf, "python": np.inf}
+    best = {"bare-c": np.inf, "compiled": np.inf, "compiled+bar": np.inf, "python": np.inf}
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.repeat):
             wall, series = timed(CompiledLoop(sc))
             steps = len(series["time"]) - 1
             best["compiled"] = min(best["compiled"], wall / steps)
+            bar_wall, bar_series = timed(CompiledLoop(sc), progress=True)
+            best["compiled+bar"] = min(best["compiled+bar"], bar_wall / steps)
             py_wall, py_series = timed(ClosedLoop(sc))
             best["python"] = min(best["python"], py_wall / steps)
-            if any(not np.array_equal(series[k], py_series[k]) for k in series):
+            if any(not np.array_equal(series[k], other[k]) for k in series
+                   for other in (py_series, bar_series)):
                 print("the two loops differ", file=sys.stderr)
                 return 1
             best["bare-c"] = min(best["bare-c"], bare_c(sc, series, Path(tmp) / str(i)))
@@ -90,6 +97,7 @@ def main() -> int:
         print(f"{name:10s} {1e6 * per:8.3f}")
     print(f"ratio compiled / bare-c = {best['compiled'] / best['bare-c']:.2f} (aim <= 1.5)   "
           f"python / compiled = {best['python'] / best['compiled']:.1f}   series equal: yes")
+    print(f"progress bar: compiled+bar / compiled = {best['compiled+bar'] / best['compiled']:.3f}")
     return 0
 
 

@@ -41,7 +41,14 @@ from bridge.config.scenario import load_scenario  # noqa: E402
 from bridge.sim.compiled_loop import make_loop  # noqa: E402
 from bridge.sim.simulate import simulate  # noqa: E402
 from bridge.sweep import runner  # noqa: E402
-from bridge.sweep.engine import batches, open_client, payload_of, run_sweep, tasks_of  # noqa: E402
+from bridge.sweep.engine import (  # noqa: E402
+    batches,
+    open_client,
+    payload_of,
+    read_results,
+    run_sweep,
+    tasks_of,
+)
 from bridge.sweep.spec import load_spec  # noqa: E402
 
 SPEC = """
@@ -130,16 +137,20 @@ def bare(spec) -> tuple[float, float]:
     return time.perf_counter() - t0, cpu_s() - c0
 
 
-def serial(spec) -> tuple[float, float]:
+def serial(spec) -> tuple[float, float, float]:
+    """(wall, CPU, mean wall of one run [s]) of the runs through the sweep's run code."""
     payload, tasks = payload_of(spec), tasks_of(spec, set())
     t0, c0 = time.perf_counter(), cpu_s()
     rows = runner.run_batch(payload, tasks, spec.criteria)
     elapsed, cpu = time.perf_counter() - t0, cpu_s() - c0
     assert not [r["error"] for r in rows if r["error"]]
-    return elapsed, cpu
+    return elapsed, cpu, sum(r["wall_s"] for r in rows) / len(rows)
 
 
-def parallel(spec, workers: int, out: Path) -> tuple[float, float, float, int, list]:
+def parallel(spec, workers: int, out: Path) -> tuple[float, float, float, int, list, float, float]:
+    """The sweep on a new local cluster: wall, CPU, start-up, tasks, worker memory, and from the
+    rows' own wall_s the fraction of the sweep's wall time the workers spent in runs (the rest
+    is Dask's and the client's) and the mean wall time of one run on the cluster [s]."""
     t0 = time.perf_counter()
     with open_client(None, workers) as client:     # the local cluster `smc-hil sweep` starts
         client.wait_for_workers(workers)
@@ -150,7 +161,10 @@ def parallel(spec, workers: int, out: Path) -> tuple[float, float, float, int, l
         elapsed, cpu = time.perf_counter() - t1, cpu_s() - c1
         memory = list(client.run(worker_memory).values())
     assert summary.ran == spec.n_runs and summary.failed == 0
-    return elapsed, cpu, startup, len(batches(spec, tasks_of(spec, set()), workers)), memory
+    run_walls = read_results(out).column("wall_s").to_pylist()
+    busy = sum(run_walls) / (workers * elapsed)
+    n_tasks = len(batches(spec, tasks_of(spec, set()), workers))
+    return elapsed, cpu, startup, n_tasks, memory, busy, sum(run_walls) / len(run_walls)
 
 
 def task_cost(n: int, workers: int) -> None:
@@ -229,8 +243,9 @@ def main() -> None:
         load0 = os.getloadavg()[0]
         if not args.cluster_only:
             t_bare, c_bare = bare(spec)
-            t_serial, c_serial = serial(spec)
-        t_par, c_par, startup, n_tasks, memory = parallel(spec, args.workers, Path(tmp) / "out")
+            t_serial, c_serial, run_serial = serial(spec)
+        t_par, c_par, startup, n_tasks, memory, busy, run_par = parallel(spec, args.workers,
+                                                                          Path(tmp) / "out")
         load1 = os.getloadavg()[0]
     n, w = spec.n_runs, args.workers
     print(f"{n} runs ({args.study}) of {args.duration} s at {args.rate:g} Hz, {args.loop} loop, "
@@ -238,6 +253,7 @@ def main() -> None:
           f"{os.cpu_count()} cores")
     if args.cluster_only:
         report_cluster(n, w, t_par, startup, n_tasks, memory)
+        print(f"  workers busy with runs {busy:.1%} of the wall time; one run {run_par * 1e3:.1f} ms")
         # others' load stretches the wall time; the CPU time barely moves with it
         print(f"  wall {t_par:.1f} s = {t_par / 60:.2f} min; CPU of all processes {c_par:.1f} s "
               f"= {c_par / n * 1e3:.1f} ms per run; {w} free cores would take "
@@ -250,6 +266,11 @@ def main() -> None:
     print(f"overhead vs bare simulate {w * t_par / t_bare - 1:8.1%}   (aim < 5 %; sweep code "
           f"alone {t_serial / t_bare - 1:.1%})")
     print(f"Dask cost per task        {(w * t_par - t_serial) / n_tasks * 1e3:8.1f} ms")
+    # where the wall time went: idle workers are Dask's (and the client's) doing; runs that
+    # take longer on the cluster than serially are the cores' (shared, or taken by others)
+    print(f"  workers busy with runs  {busy:8.1%} of the sweep's wall time (the rest: Dask and "
+          f"the client); one run {run_par * 1e3:.1f} ms on the cluster against "
+          f"{run_serial * 1e3:.1f} ms serially ({run_par / run_serial:.2f}x: the cores)")
     print(f"CPU time: bare {c_bare:.2f} s, sweep code {c_serial:.2f} s, cluster sweep {c_par:.2f} s"
           f" (all processes); load average {load0:.1f} before, {load1:.1f} after, "
           f"{os.cpu_count()} cores")

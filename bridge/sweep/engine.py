@@ -45,6 +45,10 @@ RESULTS = "results"
 META = "sweep.json"
 #: Seconds to wait for a running scheduler at --scheduler before giving up.
 CONNECT_TIMEOUT_S = 10.0
+#: The local scheduler without a dashboard; its HTTP server (health checks) still starts, on a
+#: free loopback port: the default 8787 may be taken (another sweep, another cluster), and
+#: Dask would then print a warning into the sweep's one progress line.
+NO_DASHBOARD = {"dashboard": False, "dashboard_address": "127.0.0.1:0"}
 
 
 @dataclass
@@ -246,7 +250,7 @@ def local_cluster(workers: int | None = None) -> Iterator:
         with _sigint_blocked():  # the worker processes are spawned in here
             cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                    host="127.0.0.1", dashboard_address=None,
-                                   silence_logs=logging.ERROR)
+                                   scheduler_kwargs=NO_DASHBOARD, silence_logs=logging.ERROR)
         with cluster:
             yield cluster
 
@@ -278,14 +282,15 @@ def open_client(scheduler: str | None, workers: int | None) -> Iterator:
     ``scheduler``."""
     from dask.distributed import Client
     if scheduler is None:
-        with local_cluster(workers) as cluster, Client(cluster) as client:
+        with local_cluster(workers) as cluster, Client(cluster, direct_to_workers=True) as client:
             yield client
         return
     if workers is not None:
         raise UserError("--workers: applies to the local cluster only; a running cluster at "
                         "--scheduler has its own workers")
     try:
-        client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
+        client = Client(scheduler, timeout=CONNECT_TIMEOUT_S,
+                        direct_to_workers=_on_loopback(scheduler))
     except (OSError, TimeoutError, ValueError) as exc:
         raise UserError(f"--scheduler: cannot connect to {scheduler}: {exc}") from None
     try:
@@ -293,6 +298,16 @@ def open_client(scheduler: str | None, workers: int | None) -> Iterator:
         yield client
     finally:
         client.close()
+
+
+def _on_loopback(address: str) -> bool:
+    """Whether the scheduler listens on this machine's loopback, so that its workers do too
+    and the client can fetch results from them directly: through the scheduler each result is
+    relayed once more. A remote cluster's workers may be out of the client's reach (Dask's own
+    default), so there results go through the scheduler."""
+    from urllib.parse import urlsplit
+    host = urlsplit(address if "://" in address else f"tcp://{address}").hostname or ""
+    return host == "localhost" or host.startswith("127.") or host == "::1"
 
 
 def local_dask_config() -> dict:
@@ -376,27 +391,41 @@ def _drive(client, spec: Spec, payload: Payload, todo: list[Task], out: Path, su
 
 def _collect(pending: dict, submit, payload: Payload, parts: PartWriter, summary: Summary,
              bar, client, on_batch) -> None:
+    """Rows of the tasks as they complete: the tasks finished since the last look are gathered
+    in one request (a request per task would cost a round trip each)."""
     from dask.distributed import as_completed
-    from distributed.scheduler import KilledWorker
     queue = as_completed(list(pending))
-    for future in queue:
-        batch = pending.pop(future)
-        try:
-            rows = future.result()
-        except KilledWorker as exc:
-            if len(batch) > 1:       # find the run that kills its worker: one task per run
-                for task in batch:
-                    f = submit([task])
-                    pending[f] = [task]
-                    queue.add(f)
+    for done in queue.batches():
+        finished = [f for f in done if f.status == "finished"]
+        results = dict(zip(finished, client.gather(finished))) if finished else {}
+        for future in done:
+            rows = _rows_of(future, results, pending.pop(future), pending, submit, queue, payload)
+            if rows is None:
                 continue
-            rows = [_error_row(payload, batch[0], f"worker died running it: {exc}")]
-        parts.add(rows)
-        summary.ran += len(rows)
-        summary.failed += sum(r["error"] is not None for r in rows)
-        bar.update(len(rows))
-        if on_batch is not None:
-            on_batch(client, summary.ran)
+            parts.add(rows)
+            summary.ran += len(rows)
+            summary.failed += sum(r["error"] is not None for r in rows)
+            bar.update(len(rows))
+            if on_batch is not None:
+                on_batch(client, summary.ran)
+
+
+def _rows_of(future, results: dict, batch: list[Task], pending: dict, submit, queue,
+             payload: Payload) -> list[dict] | None:
+    """The rows of a completed task; None if its runs were submitted again one by one."""
+    from distributed.scheduler import KilledWorker
+    if future in results:
+        return results[future]
+    try:
+        return future.result()      # raises the task's error
+    except KilledWorker as exc:
+        if len(batch) > 1:       # find the run that kills its worker: one task per run
+            for task in batch:
+                f = submit([task])
+                pending[f] = [task]
+                queue.add(f)
+            return None
+        return [_error_row(payload, batch[0], f"worker died running it: {exc}")]
 
 
 def _error_row(payload: Payload, task: Task, error: str) -> dict:

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -19,6 +21,7 @@ from bridge.sim.simulate import ClosedLoop
 from bridge.sweep import runner
 from bridge.sweep.engine import local_cluster, part_files, payload_of, read_results, run_sweep, tasks_of
 from bridge.sweep.spec import SWEEP_DIR, load_spec
+from smc_hil import REPO_ROOT
 from smc_hil.cli import main
 from smc_hil.errors import UserError
 
@@ -91,6 +94,21 @@ def test_smoke_sweep_on_a_local_cluster_equals_simulate_bit_for_bit(tmp_path):
         assert got["engine"] == "compiled" and expected["engine"] == "python"
         figures = {k: v for k, v in expected.items() if k not in ("wall_time_s", "engine")}
         assert {k: got[k] for k in figures} == figures
+
+
+def test_the_sweeps_progress_is_one_updating_line_on_stderr(tmp_path):
+    """The bar of the sweep alone: no worker's run shows a bar of its own (the workers' stderr
+    is the terminal's too) and Dask logs nothing on the way."""
+    spec = spec_file(tmp_path, SMALL.format(draws=1, duration=0.3, n=4))
+    proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", "sweep", "--spec", str(spec),
+                           "--out", str(tmp_path / "out"), "--workers", "2", "--no-figures"],
+                          capture_output=True, timeout=600, cwd=REPO_ROOT)
+    err = proc.stderr.decode()                      # bytes: text mode would turn \r into \n
+    assert proc.returncode == 0, err
+    assert err.endswith("\n") and err.count("\n") == 1, repr(err)
+    updates = err.strip("\n").split("\r")           # tqdm redraws the line after a \r
+    assert "4/4 [" in updates[-1], repr(err)
+    assert all("runs" in u for u in updates if u), repr(err)
 
 
 def test_faulted_runs_are_the_same_on_the_cluster_and_in_process(tmp_path, cluster):
