@@ -246,16 +246,19 @@ def _resolve(name_or_path: str | Path) -> Path:
     return candidate
 
 
-def load_scenario(name_or_path: str | Path, overrides: Iterable[str] = ()) -> Scenario:
+def load_scenario(name_or_path: str | Path, overrides: Iterable[str] = (),
+                  raw: dict | None = None) -> Scenario:
     """Load, override and check a scenario.
 
     ``overrides`` are ``"key=value"`` items (reported as ``--set``) or ``(flag, "key=value")``
-    pairs reported under their own flag (``--rate`` etc.).
+    pairs reported under their own flag (``--rate`` etc.). ``raw``: the file's parsed TOML if
+    the caller has it already (a sweep worker parses its base scenario once, not per run: 0.7
+    of the 1.4 ms a load takes); it is read, never changed.
 
     Raises ``ConfigError`` naming the file, key, value and what is allowed.
     """
     path = _resolve(name_or_path)
-    raw = load_toml(path)
+    raw = load_toml(path) if raw is None else raw
     family = raw.get("scenario", {}).get("family") if isinstance(raw.get("scenario"), dict) else None
     if not isinstance(family, str) or family not in SCHEMAS:
         raise ConfigError(str(path), "scenario.family", f"value {family!r} is not allowed",

@@ -28,7 +28,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -283,7 +283,10 @@ def open_client(scheduler: str | None, workers: int | None) -> Iterator:
     from dask.distributed import Client
     if scheduler is None:
         with local_cluster(workers) as cluster, Client(cluster, direct_to_workers=True) as client:
-            yield client
+            try:
+                yield client
+            finally:
+                _quiet_before_closing(client)
         return
     if workers is not None:
         raise UserError("--workers: applies to the local cluster only; a running cluster at "
@@ -298,6 +301,19 @@ def open_client(scheduler: str | None, workers: int | None) -> Iterator:
         yield client
     finally:
         client.close()
+
+
+def _quiet_before_closing(client) -> None:
+    """Only critical Dask log lines from the local workers from here on: while the cluster
+    closes, a worker's heartbeat can meet the closed scheduler and log an error with its
+    traceback (seen at load 10), under the sweep's one progress line. The runs are over then;
+    a failed run is a row, a lost worker an error row, neither a log line."""
+    with suppress(Exception):       # a cluster that cannot be reached any more: nothing to quiet
+        client.run(_only_critical_logs)
+
+
+def _only_critical_logs() -> None:
+    logging.getLogger("distributed").setLevel(logging.CRITICAL)
 
 
 def _on_loopback(address: str) -> bool:

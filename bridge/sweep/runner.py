@@ -36,6 +36,7 @@ from bridge.plant.plant_map import fmu_key
 from bridge.sim.compiled_loop import make_loop
 from bridge.sim.simulate import ClosedLoop
 from bridge.sweep.spec import Run
+from smc_hil.config import load_toml
 
 #: metrics.json entries that describe the base files, the same in every row.
 NOT_FIGURES = ("scenario_file", "description")
@@ -85,6 +86,8 @@ class Diverged(Exception):
 
 
 _FILES: dict[str, tuple[Path, dict[str, Path]]] = {}
+#: The base scenario's parsed TOML by (file, mtime, size) (a run only adds overrides).
+_BASE_RAW: dict[tuple[Path, int, int], dict] = {}
 
 
 def _materialize(payload: Payload) -> tuple[Path, dict[str, Path]]:
@@ -145,7 +148,7 @@ def run_one(scenario_path: Path, fmus: Mapping[str, Path], task: Task,
     row = identity(task, scenario_path.stem)
     start = time.perf_counter()
     try:
-        sc = load_scenario(scenario_path, task.overrides)
+        sc = load_scenario(scenario_path, task.overrides, raw=_base_raw(scenario_path))
         loop = _loop(sc, task, fmus[fmu_key(sc)], loop_engine, libraries or {})
         loop.run()
         series = loop.valid_series()
@@ -158,6 +161,16 @@ def run_one(scenario_path: Path, fmus: Mapping[str, Path], task: Task,
         row["converged"] = False
     row["wall_s"] = time.perf_counter() - start
     return row
+
+
+def _base_raw(scenario_path: Path) -> dict:
+    """The scenario file's TOML, parsed once per worker process (a payload's file is written
+    once; a file changed in place is parsed again). ``load_scenario`` only reads it."""
+    st = Path(scenario_path).stat()
+    key = (Path(scenario_path), st.st_mtime_ns, st.st_size)
+    if key not in _BASE_RAW:
+        _BASE_RAW[key] = load_toml(scenario_path)
+    return _BASE_RAW[key]
 
 
 def _loop(sc, task: Task, fmu_path: Path, loop_engine: str, libraries: Mapping[str, Path]):

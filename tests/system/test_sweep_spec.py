@@ -3,6 +3,7 @@ tests are in test_sweep.py)."""
 
 from __future__ import annotations
 
+import json
 import tempfile
 from pathlib import Path
 
@@ -231,3 +232,19 @@ def test_a_worker_unzips_each_fmu_once_and_every_run_loads_it_in_place(tmp_path)
         assert plant.step(0.0, 1e-2, {"u1": 20.0, "u2": 0.0})["q1"] > 0
     assert set(Path(tempfile.gettempdir()).glob(unzip_prefix() + "*")) == before   # no new copy
     assert (unzipped / "modelDescription.xml").is_file()                         # and kept
+
+
+def test_a_worker_parses_the_base_scenario_once_and_again_when_it_changes(tmp_path):
+    from bridge.config.scenario import SCENARIO_DIR
+    path = tmp_path / "cartesian.toml"
+    text = (SCENARIO_DIR / "cartesian.toml").read_text()
+    path.write_text(text)
+    raw = runner._base_raw(path)
+    assert runner._base_raw(path) is raw                              # parsed once
+    items = ["suboptimal.V_M1=77.0", "scenario.rate_hz=2000.0"]
+    copy = json.loads(json.dumps(raw))
+    assert load_scenario(path, items, raw=raw) == load_scenario(path, items)
+    assert raw == copy                                                # read, never changed
+    path.write_text(text.replace("V_M1 = ", "V_M1 = 1") + "\n# edited\n")
+    assert runner._base_raw(path) is not raw                          # a changed file: again
+    assert load_scenario(path, raw=runner._base_raw(path)) == load_scenario(path)
