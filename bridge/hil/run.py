@@ -200,6 +200,7 @@ class HilRun:
         self.metadata = metadata or {}
         self.state = HilState.INIT
         self.children: dict[str, subprocess.Popen] = {}
+        self.stopped: set[str] = set()  # roles _stop_children ended (report_failures skips them)
         self.server: EmbeddedServer | None = None
         self.signalled: str | None = None
         self.bus_cycles: int | None = None
@@ -307,6 +308,7 @@ class HilRun:
         if self._server_died():
             codes[SERVER_ROLE] = self.server.proc.returncode
         (self.out / "exit_codes.json").write_text(json.dumps(codes) + "\n")
+        (self.out / STOPPED_FILE).write_text(json.dumps(sorted(self.stopped)) + "\n")
         return exit_codes.worst(*codes.values(), *([exit_codes.FAILED] if self._server_died() else []))
 
     def _server_died(self) -> bool:
@@ -333,8 +335,11 @@ class HilRun:
             time.sleep(POLL_S)
 
     def _stop_children(self) -> None:
-        for proc in self.children.values():
+        """SIGTERM every child still running (SIGKILL after CHILD_STOP_TIMEOUT_S); they are
+        recorded as stopped by ``hil``, so that a failure report names only the causes."""
+        for role, proc in self.children.items():
             if proc.poll() is None:
+                self.stopped.add(role)
                 proc.terminate()
         for proc in self.children.values():
             try:
@@ -603,6 +608,8 @@ def _short(value) -> str:
     return f"{value:.6g}" if isinstance(value, float) else str(value)
 
 
+#: The roles ``hil`` stopped itself (SIGTERM, then SIGKILL), beside exit_codes.json.
+STOPPED_FILE = "stopped_by_hil.json"
 #: How report_failures names a process that is not a side of the loop.
 PROCESS_NAMES = {SERVER_ROLE: "embedded CAN bus (bridge.can.can_hub)"}
 
@@ -610,9 +617,12 @@ PROCESS_NAMES = {SERVER_ROLE: "embedded CAN bus (bridge.can.can_hub)"}
 def report_failures(out: Path) -> None:
     """One line per process that failed (a child with an error status, the embedded bus's server
     that exited mid-run), with the signal that killed it or the last line of its log."""
-    path = out / "exit_codes.json"
+    path, stopped_path = out / "exit_codes.json", out / STOPPED_FILE
     codes = json.loads(path.read_text()) if path.is_file() else {}
+    stopped = set(json.loads(stopped_path.read_text())) if stopped_path.is_file() else set()
     for role, code in codes.items():
+        if role in stopped:  # hil ended it (after another's failure or a signal): not a cause
+            continue
         if role == SERVER_ROLE or code not in (None, *exit_codes.OUTCOMES):  # an outcome gets
             log = out / f"{role}.log"  # its own line (the outcome's reasons)
             lines = log.read_text(errors="replace").strip().splitlines() if log.is_file() else []
