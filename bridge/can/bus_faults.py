@@ -192,6 +192,14 @@ class FaultyTransport(Transport):
             self._on_pdu(frames, timeout_s)
             self.index += 1
 
+    def send_raw(self, arbitration_id: int, data: bytes | bytearray | memoryview, *,
+                 is_fd: bool, is_extended_id: bool, bitrate_switch: bool = False) -> None:
+        """The raw path goes through :meth:`send` (faults work on frames as messages: a held
+        or duplicated frame needs one of its own anyway)."""
+        self.send(can.Message(arbitration_id=arbitration_id, data=bytearray(data), is_fd=is_fd,
+                              is_extended_id=is_extended_id, bitrate_switch=bitrate_switch,
+                              check=False))
+
     def _on_pdu(self, frames: list[can.Message], timeout_s: float | None) -> None:
         i = self.index
         counter = frames[-1].data[COUNTER_BYTE]

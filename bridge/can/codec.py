@@ -299,11 +299,21 @@ class Codec:
                     newest: int | None = None, replace: bool = False) -> str | None:
         """As :meth:`decode`, writing the payload values into ``out``; returns the frame name
         (None: rejected and counted, ``out`` untouched)."""
-        fid = message.arbitration_id
-        fc = self.fast.get(fid)
-        if fc is None or message.is_error_frame or message.is_remote_frame:
+        if message.is_error_frame or message.is_remote_frame:
             return self._decode_slow(message, out, expected, newest, replace)
-        data = message.data
+        return self.decode_raw_into(message.arbitration_id, message.data, out, expected, newest,
+                                    replace)
+
+    def decode_raw_into(self, frame_id: int, data, out: dict, expected: int | None = None,
+                        newest: int | None = None, replace: bool = False) -> str | None:
+        """:meth:`decode_into` of a data frame given as identifier and bytes (the raw-frame
+        path, :mod:`bridge.can.raw_frames`): the same checks, counts and values; a Message is
+        built only for a frame the compiled codec does not know (cantools decodes it)."""
+        fid = frame_id
+        fc = self.fast.get(fid)
+        if fc is None:
+            return self._decode_slow(self._message(fid, bytes(data)), out, expected, newest,
+                                     replace)
         if len(data) != fc.length:
             self.receiver.rejected["corrupted"] += 1
             return None

@@ -7,6 +7,16 @@ python-can bus (PCAN, Kvaser, virtual, the fault-injecting transport) is reached
 :class:`MessageFrames`, which converts at the edge. A cycle calls :func:`raw_path` once and
 then only ``send_raw``/``recv_raw``: one codec, two paths, the same bytes on the wire.
 
+Over SocketCAN (``interface="socketcan"``) the raw path is :class:`SocketcanRawFrames`: the
+python-can bus's own ``CAN_RAW`` socket, read and written as ``struct can_frame`` (16 bytes,
+classic) / ``struct canfd_frame`` (72 bytes, FD) -- python-can opened and bound it
+(``CAN_RAW_FD_FRAMES`` with ``fd=True``, error frames on, ``SO_TIMESTAMPNS`` on); a receive is
+``select`` (microsecond timeouts), then ``recvmsg`` with room for the kernel's stamp. The
+python-can bus stays usable as such, but a cycle reads through one or the other, not both.
+
+Error and remote frames carry no cycle data: every path passes over them and counts them in its
+``skipped_frames`` (:func:`skipped_frames`), so a receiver can still report them.
+
 What the raw path does *not* do: python-can's ``can_filters`` are not applied (the cycle
 dispatches by identifier itself) and no listener or ``Notifier`` sees the frames (a trace is
 written by a passive node of its own, never by the cycle's node).
@@ -14,9 +24,18 @@ written by a passive node of its own, never by the cycle's node).
 
 from __future__ import annotations
 
+import select
+import socket
+import struct
+import time
 from typing import NamedTuple, Protocol, runtime_checkable
 
 import can
+
+try:  # python-can's socketcan module imports only where Python has AF_CAN (Linux)
+    from can.interfaces.socketcan import SocketcanBus
+except ImportError:  # pragma: no cover
+    SocketcanBus = None
 
 
 class RawFrame(NamedTuple):
@@ -48,6 +67,8 @@ class MessageFrames:
 
     def __init__(self, bus: can.BusABC) -> None:
         self.bus = bus
+        #: Error and remote frames received and passed over.
+        self.skipped_frames = 0
 
     def send_raw(self, arbitration_id: int, data: bytes | bytearray | memoryview, *,
                  is_fd: bool, is_extended_id: bool, bitrate_switch: bool = False) -> None:
@@ -63,12 +84,109 @@ class MessageFrames:
             if not (msg.is_error_frame or msg.is_remote_frame):
                 return RawFrame(msg.arbitration_id, bytes(msg.data), msg.is_fd,
                                 msg.is_extended_id, msg.timestamp)
+            self.skipped_frames += 1
             # error and remote frames carry no cycle data: wait on (timeout restarts; a cycle
             # always passes its own short timeout)
 
 
+# -- SocketCAN ---------------------------------------------------------------------------------
+CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
+CAN_EFF_MASK, CAN_SFF_MASK = 0x1FFFFFFF, 0x7FF
+CANFD_BRS, CANFD_FDF = 0x01, 0x04
+#: ``struct can_frame`` (16 bytes, CAN_MTU) and ``struct canfd_frame`` (72 bytes, CANFD_MTU).
+CAN_FRAME = struct.Struct("=IBBBB8s")
+CANFD_FRAME = struct.Struct("=IBBBB64s")
+#: ``struct timespec`` of SO_TIMESTAMPNS (two longs).
+TIMESPEC = struct.Struct("@ll")
+#: ``CMSG_SPACE(sizeof(struct timespec))``: room for the one control message asked for.
+ANCILLARY_BYTES = socket.CMSG_SPACE(TIMESPEC.size)
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+
+
+def pack_can_frame(arbitration_id: int, data: bytes, is_fd: bool, is_extended_id: bool,
+                   bitrate_switch: bool) -> bytes:
+    """The bytes the kernel takes for one data frame (CAN_MTU classic, CANFD_MTU FD)."""
+    can_id = (arbitration_id & CAN_EFF_MASK) | CAN_EFF_FLAG if is_extended_id else arbitration_id
+    if is_fd:
+        flags = CANFD_FDF | (CANFD_BRS if bitrate_switch else 0)
+        return CANFD_FRAME.pack(can_id, len(data), flags, 0, 0, data)
+    return CAN_FRAME.pack(can_id, len(data), 0, 0, 0, data)
+
+
+def unpack_can_frame(frame: bytes, stamp: float) -> RawFrame | None:
+    """The data frame in ``frame`` (16 or 72 bytes), or None for an error or remote frame."""
+    can_id, length, flags, _r0, _r1, payload = (CANFD_FRAME if len(frame) == CANFD_FRAME.size
+                                                 else CAN_FRAME).unpack(frame)
+    if can_id & (CAN_RTR_FLAG | CAN_ERR_FLAG):
+        return None
+    extended = bool(can_id & CAN_EFF_FLAG)
+    return RawFrame(can_id & (CAN_EFF_MASK if extended else CAN_SFF_MASK), payload[:length],
+                    len(frame) == CANFD_FRAME.size, extended, stamp)
+
+
+def kernel_stamp(ancillary: list) -> float:
+    """The SO_TIMESTAMPNS stamp of one ``recvmsg`` [s, epoch]; the time of reading if the
+    kernel gave none."""
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= TIMESPEC.size:
+            seconds, nanoseconds = TIMESPEC.unpack_from(data)
+            return seconds + nanoseconds * 1e-9
+    return time.time()
+
+
+class SocketcanRawFrames:
+    """:class:`RawFrameBus` over the socket of ``bus`` (python-can's
+    ``SocketcanBus``, or anything with a bound ``CAN_RAW`` ``socket`` attribute)."""
+
+    def __init__(self, bus: can.BusABC) -> None:
+        self.bus = bus
+        self.socket: socket.socket = bus.socket
+        #: Error and remote frames received and passed over.
+        self.skipped_frames = 0
+
+    def send_raw(self, arbitration_id: int, data: bytes | bytearray | memoryview, *,
+                 is_fd: bool, is_extended_id: bool, bitrate_switch: bool = False) -> None:
+        frame = pack_can_frame(arbitration_id, data if type(data) is bytes else bytes(data),
+                               is_fd, is_extended_id, bitrate_switch)
+        try:
+            self.socket.send(frame)
+        except OSError as exc:
+            raise can.CanOperationError(f"socketcan {self.bus.channel_info}: send failed: {exc}",
+                                        exc.errno) from exc
+
+    def recv_raw(self, timeout: float | None) -> RawFrame | None:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        wait = timeout
+        while True:
+            try:
+                if not select.select([self.socket], [], [], wait)[0]:
+                    return None
+                frame, ancillary, _flags, _addr = self.socket.recvmsg(CANFD_FRAME.size,
+                                                                      ANCILLARY_BYTES)
+            except (OSError, ValueError) as exc:  # ValueError: select() on a closed socket
+                raise can.CanOperationError(f"socketcan {self.bus.channel_info}: receive "
+                                            f"failed: {exc}", getattr(exc, "errno", None)) from exc
+            got = unpack_can_frame(frame, kernel_stamp(ancillary))
+            if got is not None:
+                return got
+            self.skipped_frames += 1
+            if deadline is not None:
+                wait = max(0.0, deadline - time.monotonic())
+
+    def fileno(self) -> int:
+        return self.socket.fileno()
+
+
 def raw_path(bus: can.BusABC) -> RawFrameBus:
-    """The bus itself where it implements the raw path, else :class:`MessageFrames` over it."""
+    """The bus itself where it implements the raw path; python-can's socketcan bus through
+    :class:`SocketcanRawFrames`; else :class:`MessageFrames` over it."""
     if isinstance(bus, RawFrameBus):
         return bus
+    if SocketcanBus is not None and isinstance(bus, SocketcanBus):
+        return SocketcanRawFrames(bus)
     return MessageFrames(bus)
+
+
+def skipped_frames(path: RawFrameBus) -> int:
+    """Error and remote frames ``path`` passed over (0 where it does not count them)."""
+    return getattr(path, "skipped_frames", 0)

@@ -33,6 +33,7 @@ from pathlib import Path
 import can
 
 from bridge.can.can_hub import is_loopback
+from bridge.can.raw_frames import RawFrame, raw_path, skipped_frames
 from smc_hil.errors import ConfigError, SmcHilError, UserError
 
 #: Time the embedded server gets to accept connections [s] (generous: slow VMs).
@@ -131,6 +132,8 @@ class Transport(can.BusABC):
         self.bus, self.kind, self.channel = bus, kind, channel
         self.channel_info = f"{kind} {channel}"
         self._can_protocol = bus.protocol
+        #: The raw-frame path of ``bus`` (bridge/can/raw_frames.py): its own, or can.Message.
+        self._raw = raw_path(bus)
         super().__init__(channel)
         OPEN_TRANSPORTS.add(self)
 
@@ -164,6 +167,31 @@ class Transport(can.BusABC):
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         return self.bus.recv(timeout), False
+
+    # -- the raw-frame path (bridge/can/raw_frames.py RawFrameBus), with the same errors ------
+    def send_raw(self, arbitration_id: int, data: bytes | bytearray | memoryview, *,
+                 is_fd: bool, is_extended_id: bool, bitrate_switch: bool = False) -> None:
+        """Send one data frame as bytes (the bus's raw path); raise TransportIOError."""
+        try:
+            self._raw.send_raw(arbitration_id, data, is_fd=is_fd, is_extended_id=is_extended_id,
+                               bitrate_switch=bitrate_switch)
+        except LINK_ERRORS as exc:
+            self._check_open()
+            raise TransportIOError(f"{self.kind} {self.channel}: send failed: {_why(exc)}") from exc
+
+    def recv_raw(self, timeout: float | None) -> RawFrame | None:
+        """Next data frame as bytes (no can_filters), or None after ``timeout`` [s]."""
+        try:
+            return self._raw.recv_raw(timeout)
+        except LINK_ERRORS as exc:
+            self._check_open()
+            raise TransportIOError(f"{self.kind} {self.channel}: receive failed: {_why(exc)}") \
+                from exc
+
+    @property
+    def skipped_frames(self) -> int:
+        """Error and remote frames the raw path passed over."""
+        return skipped_frames(self._raw)
 
     def fileno(self) -> int:
         return self.bus.fileno()

@@ -54,6 +54,8 @@ from pathlib import Path
 
 import can
 
+from bridge.can.raw_frames import RawFrame
+
 #: python-can interface name (pyproject.toml ``[project.entry-points."can.interface"]``).
 INTERFACE = "unix_dgram"
 CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
@@ -235,6 +237,8 @@ class UnixDatagramBus(can.BusABC):
         self.tx_dropped: Counter[str] = Counter()
         #: Frames this node missed, by sender node id (gaps in its sequence numbers).
         self.rx_lost: Counter[int] = Counter()
+        #: Error and remote frames :meth:`recv_raw` passed over (they carry no cycle data).
+        self.skipped_frames = 0
         self.channel_info = f"unix_dgram {self.directory}"
         self._can_protocol = can.CanProtocol.CAN_FD if fd else can.CanProtocol.CAN_20
         super().__init__(channel, can_filters, **kwargs)
@@ -297,6 +301,41 @@ class UnixDatagramBus(can.BusABC):
             if origin != self.node_id or self.receive_own_messages:
                 msg.channel = self.channel
                 return msg, False
+
+    # -- the raw-frame path (bridge/can/raw_frames.py): no can.Message --------------------------
+    def send_raw(self, arbitration_id: int, data: bytes | bytearray | memoryview, *,
+                 is_fd: bool, is_extended_id: bool, bitrate_switch: bool = False) -> None:
+        """One data frame as :meth:`send` puts it on the bus, packed straight from its bytes
+        (the datagram is byte for byte the one :meth:`send` makes of the same frame)."""
+        self._seq = (self._seq + 1) & 0xFFFFFFFF
+        can_id = (arbitration_id & CAN_EFF_MASK) | CAN_EFF_FLAG if is_extended_id \
+            else arbitration_id
+        flags = (CANFD_FDF if is_fd else 0) | (CANFD_BRS if bitrate_switch else 0)
+        payload = data if type(data) is bytes else bytes(data)  # struct's "s" takes bytes only
+        self.send_datagram(DATAGRAM.pack(can_id, len(payload), flags, 0, 0, payload, time.time(),
+                                         self.node_id, self._seq))
+
+    def recv_raw(self, timeout: float | None) -> RawFrame | None:
+        """The next data frame of another node (own frames only with ``receive_own_messages``)
+        as :class:`~bridge.can.raw_frames.RawFrame`, or None after ``timeout`` [s]. Sequence
+        gaps are counted as :meth:`recv` counts them; error and remote frames carry no cycle
+        data: counted in :attr:`skipped_frames` and passed over. No ``can_filters``."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        wait = timeout
+        while True:
+            data = self.recv_datagram(wait)
+            if data is None:
+                return None
+            can_id, length, flags, _r0, _r1, payload, stamp, origin, seq = DATAGRAM.unpack(data)
+            self._count_gap(origin, seq)
+            if origin != self.node_id or self.receive_own_messages:
+                if not can_id & (CAN_RTR_FLAG | CAN_ERR_FLAG):
+                    extended = bool(can_id & CAN_EFF_FLAG)
+                    return RawFrame(can_id & (CAN_EFF_MASK if extended else CAN_SFF_MASK),
+                                    payload[:length], bool(flags & CANFD_FDF), extended, stamp)
+                self.skipped_frames += 1
+            if deadline is not None:
+                wait = max(0.0, deadline - time.monotonic())
 
     def recv_datagram(self, timeout: float | None) -> bytes | None:
         """The next raw datagram, or None after ``timeout`` [s]. Waits in select(), whose

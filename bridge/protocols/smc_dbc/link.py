@@ -16,6 +16,7 @@ from collections.abc import Mapping, Sequence
 
 from bridge.can import codec as cc
 from bridge.can.bus_faults import fault_stats, open_side_transport
+from bridge.can.raw_frames import RawFrame, RawFrameBus, raw_path, skipped_frames
 from bridge.can.transport import Transport
 from bridge.config.hil_config import controller_interface, cycle_count, load_run_scenario
 from bridge.core.cycle import CommandRing, cycle_time_s, lockstep_expected, period_s, unwrap_next
@@ -72,6 +73,8 @@ class DbcPlantLink:
         self.realtime = cfg["timing"]["mode"] == "realtime"
         self.pdu_id = self.codec.frame(self.pdu).frame_id
         self.transport: Transport | None = None
+        #: The transport's raw-frame path: frames as bytes into the compiled codec and back.
+        self.frames: RawFrameBus | None = None
         self.plant_states: list[tuple[str, int]] = []
         self.safety = SafetyMonitor(cfg.get("safety"), self.period_s)
         self.stop_reason: str | None = None
@@ -89,6 +92,7 @@ class DbcPlantLink:
 
     def open(self) -> None:
         self.transport = open_side_transport(self.cfg, "controller")
+        self.frames = raw_path(self.transport)
 
     def wait_cycle(self, timeout_s: float) -> Cycle | None:
         if self.stop_reason is not None or self._k >= self.n_cycles:
@@ -102,7 +106,7 @@ class DbcPlantLink:
                     self.report("READY", 0)
                     self._ready_at = now + READY_REPEAT_S
                 remaining = min(remaining, self._ready_at - now)
-            msg = self.transport.recv(max(remaining, 0.0))
+            msg = self.frames.recv_raw(max(remaining, 0.0))
             if msg is None:
                 if time.monotonic() < deadline:
                     continue  # only the next READY was due
@@ -113,7 +117,7 @@ class DbcPlantLink:
             if cycle is not None:
                 return cycle
 
-    def _on_frame(self, msg) -> Cycle | None:
+    def _on_frame(self, msg: RawFrame) -> Cycle | None:
         # Realtime: the plant skips cycles it missed, so the counter may jump ahead (any after
         # the last is accepted; repeated and stale ones are still rejected).
         # Lockstep: the next cycle must come next (a frame ahead of it is out of sequence).
@@ -124,7 +128,7 @@ class DbcPlantLink:
             else:
                 expected = self._lockstep_expected(self.codec.counter_of(msg))
         values = self._values
-        name = self.codec.decode_into(msg, values, expected, newest)
+        name = self.codec.decode_raw_into(msg.arbitration_id, msg.data, values, expected, newest)
         if name == self.pdu:
             return self._on_measurement(values, self.codec.counter_of(msg))
         if name == cc.PLANT_STATUS:
@@ -171,7 +175,12 @@ class DbcPlantLink:
             return
         msg = self.codec.encode_into(cc.COMMAND, cmd, counter=k)
         self.codec.fast[msg.arbitration_id].decode_into(msg.data, self._sent.slot(k))
-        self.transport.send(msg)
+        self._send(msg)
+
+    def _send(self, msg) -> None:
+        """A frame of the codec's reused Message, by its bytes (the raw path)."""
+        self.frames.send_raw(msg.arbitration_id, msg.data, is_fd=msg.is_fd, is_extended_id=False,
+                             bitrate_switch=msg.bitrate_switch)
 
     def _halt(self, reason: str) -> None:
         """Stop commanding for good and tell the plant (it latches SAFE_ZERO)."""
@@ -179,7 +188,7 @@ class DbcPlantLink:
         self.report("SAFE_STOP", max(self._k, 0))
 
     def report(self, state: str, k: int) -> None:
-        self.transport.send(self.codec.encode(cc.CTRL_STATUS, {
+        self._send(self.codec.encode_into(cc.CTRL_STATUS, {
             "state": self.codec.state_code(cc.CTRL_STATUS, state), "cycle_index": k}))
 
     def safe_stop(self, reason: str) -> None:
@@ -187,7 +196,9 @@ class DbcPlantLink:
         self.report("HOLD", max(self._k, 0))
 
     def stats(self) -> dict:
-        return {"frames_rejected": self.codec.rejected(), "clamps": dict(self.codec.clamps),
+        rejected = self.codec.rejected()
+        rejected["unknown"] += skipped_frames(self.frames)  # error/remote frames the path skipped
+        return {"frames_rejected": rejected, "clamps": dict(self.codec.clamps),
                 "stop_reason": self.stop_reason,
                 "incomplete_cycles": self.codec.incomplete_pdus,
                 "cycles_missing": self.cycles_missing, "faults": fault_stats(self.transport),

@@ -41,6 +41,7 @@ from pathlib import Path
 
 from bridge.can import codec as cc
 from bridge.can.bus_faults import attach_fault_log, fault_stats, open_side_transport
+from bridge.can.raw_frames import raw_path, skipped_frames
 from bridge.can.transport import Transport, TransportIOError
 from bridge.config.hil_config import add_run_arguments, controller_interface, cycle_count, load_run
 from bridge.core.cycle import (
@@ -108,6 +109,9 @@ class PlantLoop:
                  measurement_names: Sequence[str], command_names: Sequence[str],
                  initial_command: Mapping[str, float], n_cycles: int) -> None:
         self.cfg, self.plant, self.bus = cfg, plant, transport
+        # frames as bytes into the compiled codec and back (bridge/can/raw_frames.py)
+        self.frames = raw_path(transport) if transport is not None else None
+        self._values: dict = {}  # decoded payloads, reused frame after frame
         self.codec = cc.Codec(cfg["_dbc_path"], fd=cfg["bus"]["fd"])
         self.meas_names, self.cmd_names = tuple(measurement_names), tuple(command_names)
         self.codec.data_frames(cc.PLANT, self.meas_names)  # fails early if not carried
@@ -150,10 +154,15 @@ class PlantLoop:
         self.sent_ns_by_counter[counter_of(k)] = time.perf_counter_ns()
         self.published_k = k
         for msg in self.codec.encode_pdu(self.pdu, values, counter=k):
-            self.bus.send(msg)
+            self._send(msg)
+
+    def _send(self, msg) -> None:
+        """A frame of the codec's reused Message, by its bytes (the raw path)."""
+        self.frames.send_raw(msg.arbitration_id, msg.data, is_fd=msg.is_fd, is_extended_id=False,
+                             bitrate_switch=msg.bitrate_switch)
 
     def report(self, k: int) -> None:
-        self.bus.send(self.codec.encode(cc.PLANT_STATUS, {
+        self._send(self.codec.encode_into(cc.PLANT_STATUS, {
             "state": self.codec.state_code(cc.PLANT_STATUS, self.state.state.name),
             "cycle_index": k}))
 
@@ -162,7 +171,7 @@ class PlantLoop:
         deadline = time.monotonic() + timeout_s
         self.command_lost = False
         while self.fresh is None and self.state.state is S.RUNNING:
-            msg = self.bus.recv(max(deadline - time.monotonic(), 0.0))
+            msg = self.frames.recv_raw(max(deadline - time.monotonic(), 0.0))
             if msg is None:
                 return False
             self._on_frame(msg, k)
@@ -173,8 +182,10 @@ class PlantLoop:
     def _on_frame(self, msg, k: int) -> None:
         is_cmd = msg.arbitration_id == self.cmd_id
         corrupted = self.codec.receiver.rejected["corrupted"]
-        decoded = self.codec.decode(msg, k if is_cmd else None)
-        if decoded is None:
+        values = self._values
+        name = self.codec.decode_raw_into(msg.arbitration_id, msg.data, values,
+                                          k if is_cmd else None)
+        if name is None:
             if is_cmd and self.codec.receiver.last_reason == "stale":
                 self.late_commands += 1
             elif is_cmd and self.codec.receiver.rejected["corrupted"] > corrupted:
@@ -183,12 +194,17 @@ class PlantLoop:
                 # valid CRC: stale or repeated)
                 self.command_lost = not self.realtime
             return
-        name, values = decoded
         if name == cc.COMMAND:
             self.record_round_trip(k)
             self.fresh = self._checked({n: float(values[n]) for n in self.cmd_names}, k)
         elif name == cc.CTRL_STATUS:
             self._on_status(values)
+
+    def _rejected(self) -> dict[str, int]:
+        """The codec's rejects; error and remote frames (skipped by the raw path) as unknown."""
+        rejected = self.codec.rejected()
+        rejected["unknown"] += skipped_frames(self.frames)
+        return rejected
 
     def record_round_trip(self, j: int) -> None:
         """A command for cycle j arrived: time since y(t_j) was published [ns]."""
@@ -221,7 +237,7 @@ class PlantLoop:
             if now >= next_init:
                 self.report(0)  # INIT: the plant is on the bus
                 next_init = now + READY_POLL_S
-            msg = self.bus.recv(max(min(deadline, next_init) - now, 0.0))
+            msg = self.frames.recv_raw(max(min(deadline, next_init) - now, 0.0))
             if msg is not None and msg.arbitration_id != self.cmd_id:  # no command before y(t_0)
                 self._on_frame(msg, 0)
         return self.controller_ready
@@ -240,10 +256,11 @@ class PlantLoop:
         """Commands for any published cycle after the last accepted one are offered to the
         policy (the controller may skip cycles); nothing newer than y(t_P) can exist."""
         newest = self.published_k if msg.arbitration_id == self.cmd_id else None
-        decoded = self.codec.decode(msg, newest=newest, replace=True)
-        if decoded is None:
+        values = self._values
+        name = self.codec.decode_raw_into(msg.arbitration_id, msg.data, values, newest=newest,
+                                          replace=True)
+        if name is None:
             return
-        name, values = decoded
         if name == cc.COMMAND:
             p = self.published_k
             j = unwrap_latest(self.codec.counter_of(msg), p)
@@ -274,14 +291,14 @@ class PlantLoop:
 
     def poll(self) -> None:
         """Handle one frame if one is waiting (non-blocking; the pacer's spin calls it)."""
-        msg = self.bus.recv(0.0)
+        msg = self.frames.recv_raw(0.0)
         if msg is not None:
             self._on_frame_realtime(msg)
 
     def receive_until(self, pacer: CycleEngine, k: int) -> None:
         """Handle frames until ``spin_s`` before boundary k (the pacer polls the rest)."""
         while (remaining := pacer.remaining_s(k)) > 0:
-            msg = self.bus.recv(remaining)
+            msg = self.frames.recv_raw(remaining)
             if msg is not None:
                 self._on_frame_realtime(msg)
 
@@ -446,7 +463,7 @@ class PlantLoop:
             "round_trip": percentiles_us(self.round_trip_ns),
             "late_commands": self.late_commands,
             "commands": dict(self.policy.counts) if self.realtime else None,
-            "frames_rejected": self.codec.rejected(), "clamps": dict(self.codec.clamps),
+            "frames_rejected": self._rejected(), "clamps": dict(self.codec.clamps),
             "faults": fault_stats(self.bus),
             "controller_states": [list(s) for s in self.controller_states],
             "stopped_by": self.stop.reason})
