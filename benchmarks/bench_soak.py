@@ -1,8 +1,10 @@
 """Soak (issue 13, not in CI): one realtime HIL run of N minutes at 1 kHz (default 30).
 
 Reports deadline misses per hour (each side), the worst wake-up lateness, the resident memory
-(VmRSS) of the plant, the controller and the embedded hub over time, and the trace's size per
-hour. Memory is sampled from /proc/PID/status every ``--sample-s`` seconds. The bound: after
+(VmRSS) of the plant, the controller and the bus's own process, where it has one (the hub,
+python-can-remote's server or the unix bus's wire node; the default unix bus has none: "no such
+process"), over time, and the trace's size per hour. Memory is sampled from /proc/PID/status
+every ``--sample-s`` seconds. The bound: after
 the warm-up (the first ``--warmup-s`` seconds: imports, FMU load, first allocations) a process's
 RSS grows by at most ``--rss-bound-mb-per-hour`` (least-squares slope of its samples). Default
 35 MB/h: the plant's cycle engine keeps every cycle's wake-up lateness (8 B per cycle, 28.8 MB
@@ -29,8 +31,11 @@ import numpy as np
 from smc_hil import CONFIG_DIR
 
 REALTIME = CONFIG_DIR / "realtime.toml"
-#: Processes sampled: role -> the argv element that marks it among hil's children.
-ROLES = {"plant": b"plant", "controller": b"controller", "hub": b"bridge.can.can_hub"}
+#: Processes sampled: role -> the argv elements that mark it among hil's children.
+ROLES = {"plant": (b"plant",), "controller": (b"controller",),
+         "bus server": (b"bridge.can.can_hub", b"can_remote", b"bridge.can.unix_wire")}
+#: The roles every run has (the bus server only some buses).
+SIDES = ("plant", "controller")
 
 
 def children(pid: int) -> dict[str, int]:
@@ -45,7 +50,8 @@ def children(pid: int) -> dict[str, int]:
         except OSError:
             continue
         if ppid == pid:
-            found.update({role: int(entry.name) for role, mark in ROLES.items() if mark in argv})
+            found.update({role: int(entry.name) for role, marks in ROLES.items()
+                          if any(mark in argv for mark in marks)})
     return found
 
 
@@ -70,7 +76,7 @@ def soak(minutes: float, out: Path, sample_s: float, sets: list[str]) -> list[di
     try:
         while hil.poll() is None:
             time.sleep(sample_s)
-            pids = pids if len(pids) == len(ROLES) else children(hil.pid)
+            pids = pids if all(side in pids for side in SIDES) else children(hil.pid)
             trace = out / "trace.blf"
             row = {"t_s": round(time.monotonic() - t0, 1),
                    "trace_bytes": trace.stat().st_size if trace.is_file() else 0}
@@ -109,7 +115,8 @@ def report(out: Path, samples: list[dict], warmup_s: float, bound_mb: float) -> 
     for role in ROLES:
         values = [s[role] for s in after if s.get(role) is not None]
         if not values:
-            lines.append(f"  {role}: no RSS samples")
+            lines.append(f"  {role}: no RSS samples" if role in SIDES
+                         else f"  {role}: no such process (this bus has no server)")
             continue
         times = [s["t_s"] for s in after if s.get(role) is not None]
         per_hour = float(np.polyfit(times, values, 1)[0]) * 3600 if len(values) > 1 else 0.0

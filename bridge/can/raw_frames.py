@@ -105,12 +105,12 @@ SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 
 def pack_can_frame(arbitration_id: int, data: bytes, is_fd: bool, is_extended_id: bool,
                    bitrate_switch: bool) -> bytes:
-    """The bytes the kernel takes for one data frame (CAN_MTU classic, CANFD_MTU FD)."""
+    """The bytes the kernel takes for one data frame (CAN_MTU classic, CANFD_MTU FD), byte for
+    byte what python-can's socketcan ``send`` writes for the same frame (it puts the length in
+    the last header byte too: ``len8_dlc``, meaningful to the kernel only for 9..15)."""
     can_id = (arbitration_id & CAN_EFF_MASK) | CAN_EFF_FLAG if is_extended_id else arbitration_id
-    if is_fd:
-        flags = CANFD_FDF | (CANFD_BRS if bitrate_switch else 0)
-        return CANFD_FRAME.pack(can_id, len(data), flags, 0, 0, data)
-    return CAN_FRAME.pack(can_id, len(data), 0, 0, 0, data)
+    flags = (CANFD_FDF if is_fd else 0) | (CANFD_BRS if bitrate_switch else 0)
+    return (CANFD_FRAME if is_fd else CAN_FRAME).pack(can_id, len(data), flags, 0, len(data), data)
 
 
 def unpack_can_frame(frame: bytes, stamp: float) -> RawFrame | None:

@@ -293,8 +293,9 @@ class HilRun:
                 if self.signalled or failed:
                     self._stop_children()  # a crashed side must not leave the other waiting
                     break
-                bar.n = round(min(cycle_time_s(monitor.last_k, dt), total), 6)
-                bar.refresh()
+                simulated = round(min(cycle_time_s(monitor.last_k, dt), total), 6)
+                if simulated > bar.n:  # one line that updates: nothing drawn while starting
+                    bar.update(simulated - bar.n)
                 time.sleep(POLL_S)
         codes = {r: p.wait() for r, p in self.children.items()}
         if self._server_died():

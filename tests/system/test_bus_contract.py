@@ -11,6 +11,7 @@ import can
 import pytest
 
 from bridge.can.bus_faults import PDU_KINDS, FaultPlan, FaultyTransport
+from bridge.can.raw_frames import raw_path
 from bridge.can.transport import EmbeddedServer, Transport, open_transport
 from bridge.can.unix_bus import INTERFACE, UnixDatagramBus
 
@@ -79,6 +80,26 @@ class BusContract:
             notifier.stop()
         assert [m.arbitration_id for m in got] == [0x10 + i for i in range(5)]
         assert [m.arbitration_id for m in can.ASCReader(str(path))] == [0x10 + i for i in range(5)]
+
+    @pytest.mark.parametrize("frame", [(0x1ABCDEF, b"\x01\x02", False, True, False),
+                                       (0x123, bytes(range(64)), True, False, True),
+                                       (0x7FF, b"", False, False, False)],
+                             ids=["extended", "fd-brs", "empty"])
+    def test_the_raw_path_carries_the_frame_its_message_would(self, pair, frame):
+        """raw out, message in; message out, raw in (bridge/can/raw_frames.py)."""
+        a, b = pair
+        ident, data, fd, extended, brs = frame
+        raw_path(a).send_raw(ident, bytearray(data), is_fd=fd, is_extended_id=extended,
+                             bitrate_switch=brs)
+        assert b.recv(WAIT_S).equals(can.Message(arbitration_id=ident, data=data, is_fd=fd,
+                                                 is_extended_id=extended, bitrate_switch=brs),
+                                     timestamp_delta=None, check_channel=False,
+                                     check_direction=False)
+        a.send(can.Message(arbitration_id=ident, data=data, is_fd=fd, is_extended_id=extended,
+                           bitrate_switch=brs))
+        got = raw_path(b).recv_raw(WAIT_S)
+        assert got[:4] == (ident, data, fd, extended) and got.timestamp > 0
+        assert raw_path(b).recv_raw(0.02) is None and raw_path(a).recv_raw(0.02) is None
 
     def test_shutdown_is_idempotent(self, make_bus):
         bus = make_bus()

@@ -7,6 +7,7 @@ import time
 import can
 import pytest
 
+from bridge.can.raw_frames import raw_path
 from bridge.can.transport import EmbeddedServer, TransportClosedError, TransportOpenError, embedded_url, open_transport
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")
@@ -34,6 +35,24 @@ class TransportContract:
             a.send(can.Message(arbitration_id=1, data=b"\x01", is_extended_id=False))
             assert b.recv(5.0) is not None
             assert a.recv(0.05) is None
+
+    def test_the_raw_path_carries_frames_both_ways_with_the_receive_stamp(self, bus_cfg):
+        """socketcan (in the VM): python-can's CAN_RAW socket read with recvmsg, its
+        SO_TIMESTAMPNS stamp; elsewhere the bus's own raw path or the Message adapter."""
+        a, b = self._pair(bus_cfg)
+        with a, b:
+            before = time.time()
+            raw_path(a).send_raw(0x18FF0102, bytearray(b"\x0a\x0b"), is_fd=False,
+                                 is_extended_id=True)
+            a.send(can.Message(arbitration_id=0x0F0, data=bytes(range(8)), is_extended_id=False))
+            first, second = raw_path(b).recv_raw(5.0), raw_path(b).recv_raw(5.0)
+            raw_path(b).send_raw(0x0F1, b"\x01", is_fd=False, is_extended_id=False)
+            back = a.recv(5.0)
+            after = time.time()
+        assert first[:4] == (0x18FF0102, b"\x0a\x0b", False, True)
+        assert second[:4] == (0x0F0, bytes(range(8)), False, False)
+        assert before - 0.01 <= first.timestamp <= second.timestamp <= after + 0.01
+        assert (back.arbitration_id, bytes(back.data), back.is_extended_id) == (0x0F1, b"\x01", False)
 
     def test_recv_times_out_with_none(self, bus_cfg):
         with open_transport(bus_cfg) as a:
@@ -119,6 +138,21 @@ class TestSocketcan(TransportContract):
     def bus_cfg(self, vcan_channel):
         return {"transport": "socketcan", "channel": vcan_channel, "fd": False,
                 "host": "127.0.0.1", "port": 0}
+
+    def test_the_raw_path_is_the_kernel_socket_and_carries_fd(self, bus_cfg):
+        from bridge.can.raw_frames import SocketcanRawFrames
+
+        cfg = {**bus_cfg, "fd": True}
+        a, b = self._pair(cfg)
+        with a, b:
+            assert isinstance(a._raw, SocketcanRawFrames)
+            a.send_raw(0x123, bytes(range(24)), is_fd=True, is_extended_id=False,
+                       bitrate_switch=True)
+            msg = b.recv(5.0)
+            a.send_raw(0x124, bytes(range(64)), is_fd=True, is_extended_id=False)
+            raw = b.recv_raw(5.0)
+        assert (msg.is_fd, msg.bitrate_switch, bytes(msg.data)) == (True, True, bytes(range(24)))
+        assert raw[:4] == (0x124, bytes(range(64)), True, False)
 
 
 def test_embedded_refuses_non_loopback_host():

@@ -1,0 +1,229 @@
+"""One codec, two paths (issue 21 item 4): the raw-frame path (bytes straight into the compiled
+codec and back, bridge/can/raw_frames.py) and the python-can Message path put the same bytes on
+the bus and decode the same values, with the same rejects.
+
+Randomized (hypothesis) over frames (11/29-bit identifiers, every classic and FD length, bit-rate
+switch) and over the protocol's PDUs (every payload signal in, beyond and outside its range, a
+random bit flipped or not), on the embedded unix bus; the SocketCAN packing against python-can's
+own ``build_can_frame`` over a socket pair (the kernel path itself runs in the VM:
+tests/system/test_socketcan_raw.py).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import socket
+
+import can
+import pytest
+from can.interfaces.socketcan.socketcan import build_can_frame
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from bridge.can import codec as cc
+from bridge.can import raw_frames as rf
+from bridge.can import unix_bus as ub
+
+SETTINGS = settings(max_examples=80, deadline=None,
+                    suppress_health_check=[HealthCheck.function_scoped_fixture])
+CLASSIC_LENGTHS = tuple(range(9))
+FD_LENGTHS = (*range(9), 12, 16, 20, 24, 32, 48, 64)
+WAIT_S = 5.0
+
+
+@st.composite
+def frames(draw) -> tuple[int, bytes, bool, bool, bool]:
+    """(identifier, payload, is_fd, is_extended_id, bitrate_switch) of one data frame."""
+    extended = draw(st.booleans())
+    fd = draw(st.booleans())
+    ident = draw(st.integers(0, ub.CAN_EFF_MASK if extended else ub.CAN_SFF_MASK))
+    data = draw(st.binary(min_size=0, max_size=64).map(
+        lambda b, fd=fd: b[:max(n for n in (FD_LENGTHS if fd else CLASSIC_LENGTHS) if n <= len(b))]))
+    return ident, data, fd, extended, fd and draw(st.booleans())
+
+
+@pytest.fixture(scope="module")
+def trio(tmp_path_factory):
+    """A sender, a listener reading whole datagrams and a receiver, on one unix bus."""
+    channel = str(tmp_path_factory.mktemp("raw-paths") / "bus")
+    made = [can.Bus(interface=ub.INTERFACE, channel=channel) for _ in range(3)]
+    yield made
+    for node in made:
+        node.shutdown()
+
+
+def _message(ident, data, fd, extended, brs) -> can.Message:
+    return can.Message(arbitration_id=ident, data=data, is_fd=fd, is_extended_id=extended,
+                       bitrate_switch=brs, check=False)
+
+
+@SETTINGS
+@given(frame=frames())
+def test_a_raw_frame_is_the_datagram_of_its_message_and_reads_back_as_one(trio, frame):
+    tx, listener, rx = trio
+    ident, data, fd, extended, brs = frame
+    tx.send(_message(*frame))
+    tx.send_raw(ident, bytearray(data), is_fd=fd, is_extended_id=extended, bitrate_switch=brs)
+    by_message, by_raw = listener.recv_datagram(WAIT_S), listener.recv_datagram(WAIT_S)
+    assert by_raw[:ub.CANFD_FRAME.size] == by_message[:ub.CANFD_FRAME.size]
+    msg, raw = rx.recv(WAIT_S), rx.recv_raw(WAIT_S)
+    assert (msg.arbitration_id, bytes(msg.data), msg.is_fd, msg.is_extended_id) == raw[:4] \
+        == (ident, data, fd, extended)
+    assert raw.timestamp >= msg.timestamp  # the sender's stamp, sent after the message
+    assert rx.rx_lost == listener.rx_lost == {} and rx.recv_raw(0.0) is None
+
+
+def test_raw_reception_skips_error_and_remote_frames_and_counts_them(trio):
+    tx, listener, rx = trio
+    tx.send(can.Message(arbitration_id=0x10, is_error_frame=True, data=bytes(8),
+                        is_extended_id=False))
+    tx.send(can.Message(arbitration_id=0x11, is_remote_frame=True, dlc=8, is_extended_id=False))
+    tx.send_raw(0x12, b"\x07", is_fd=False, is_extended_id=False)
+    before = rx.skipped_frames
+    got = rx.recv_raw(WAIT_S)
+    assert got[:2] == (0x12, b"\x07") and rx.skipped_frames == before + 2
+    while listener.recv_datagram(0.0) is not None:
+        pass
+
+
+def test_raw_reception_counts_the_gaps_in_a_senders_sequence(trio):
+    tx, listener, rx = trio
+    tx.send_raw(0x20, b"", is_fd=False, is_extended_id=False)
+    tx._seq += 3  # three frames this receiver never got
+    tx.send_raw(0x21, b"", is_fd=False, is_extended_id=False)
+    assert rx.recv_raw(WAIT_S).arbitration_id == 0x20
+    assert rx.recv_raw(WAIT_S).arbitration_id == 0x21
+    assert rx.rx_lost[tx.node_id] == 3
+    rx.rx_lost.clear()
+    for _ in range(2):
+        listener.recv_datagram(WAIT_S)
+    listener.rx_lost.clear()
+
+
+def test_own_frames_come_back_only_when_asked_for(tmp_path):
+    own = can.Bus(interface=ub.INTERFACE, channel=str(tmp_path / "bus"), receive_own_messages=True)
+    quiet = can.Bus(interface=ub.INTERFACE, channel=str(tmp_path / "bus"))
+    try:
+        own.send_raw(0x30, b"\x01", is_fd=False, is_extended_id=False)
+        quiet.send_raw(0x31, b"\x02", is_fd=False, is_extended_id=False)
+        assert own.recv_raw(WAIT_S).arbitration_id == 0x30
+        assert own.recv_raw(WAIT_S).arbitration_id == 0x31
+        assert quiet.recv_raw(WAIT_S).arbitration_id == 0x30 and quiet.recv_raw(0.0) is None
+    finally:
+        own.shutdown()
+        quiet.shutdown()
+
+
+# -- the protocol's PDUs: the same bytes, values and rejects on both paths ---------------------
+CODECS = {fd: {path: (cc.Codec(fd=fd), cc.Codec(fd=fd)) for path in ("raw", "message")}
+          for fd in (False, True)}
+COUNTER = itertools.count()
+
+
+def _physical(sig) -> st.SearchStrategy:
+    span = sig.maximum - sig.minimum
+    return st.one_of(st.floats(sig.minimum - span, sig.maximum + span),
+                     st.sampled_from([sig.minimum, sig.maximum, math.nan, math.inf]))
+
+
+def _values(codec: cc.Codec, names) -> st.SearchStrategy:
+    sigs = {s.name: s for n in names for s in codec.frame(n).signals if s.name not in cc.HEADER}
+    return st.fixed_dictionaries({name: _physical(sig) for name, sig in sigs.items()})
+
+
+def _exchange(path: str, fd: bool, tx, listener, rx, head: str, values: dict, k: int,
+              flip: int | None) -> tuple[list[bytes], list[tuple[str | None, dict]], dict]:
+    """Send the PDU of ``head`` on ``path``; the datagrams, what the receiver decoded, its rejects."""
+    sender, receiver = CODECS[fd][path]
+    wire, decoded = [], []
+    pdu = sender.encode_pdu(head, values, counter=k)
+    for i, msg in enumerate(pdu):
+        data = bytearray(msg.data)
+        if flip is not None and i == len(pdu) - 1:  # a bit of the head frame flipped
+            bit = flip % (8 * len(data))
+            data[bit // 8] ^= 1 << (bit % 8)
+        if path == "raw":
+            tx.send_raw(msg.arbitration_id, data, is_fd=msg.is_fd, is_extended_id=False,
+                        bitrate_switch=msg.bitrate_switch)
+        else:
+            tx.send(can.Message(arbitration_id=msg.arbitration_id, data=data, is_fd=msg.is_fd,
+                                is_extended_id=False, bitrate_switch=msg.bitrate_switch))
+        wire.append(listener.recv_datagram(WAIT_S)[:ub.CANFD_FRAME.size])
+        out: dict = {}
+        if path == "raw":
+            got = rx.recv_raw(WAIT_S)
+            name = receiver.decode_raw_into(got.arbitration_id, got.data, out)
+        else:
+            name = receiver.decode_into(rx.recv(WAIT_S), out)
+        decoded.append((name, out))
+    return wire, decoded, receiver.rejected()
+
+
+@SETTINGS
+@given(data=st.data(), fd=st.booleans(), flip=st.none() | st.integers(0, 8 * 64 - 1))
+def test_both_paths_put_the_same_bytes_on_the_bus_and_decode_the_same_values(trio, data, fd,
+                                                                             flip):
+    codec = CODECS[fd]["raw"][0]
+    head = data.draw(st.sampled_from([codec.measurement_pdu, cc.COMMAND]))
+    values = data.draw(_values(codec, codec.pdu_frames(head)))
+    k = next(COUNTER)
+    raw = _exchange("raw", fd, *trio, head, values, k, flip)
+    message = _exchange("message", fd, *trio, head, values, k, flip)
+    assert raw[0] == message[0]  # the datagrams' canfd_frame: the bytes on the bus
+    assert repr(raw[1]) == repr(message[1])  # names and values (NaN-safe, bit for bit)
+    assert raw[2] == message[2]  # rejects by reason
+    assert CODECS[fd]["raw"][0].clamps == CODECS[fd]["message"][0].clamps
+
+
+# -- SocketCAN: python-can's own packing is the reference ---------------------------------------
+class _SocketPairBus:
+    """What :class:`SocketcanRawFrames` needs of python-can's bus: its socket (one end of a
+    datagram socket pair here) and a name."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.socket, self.channel_info = sock, "socketpair"
+
+
+@pytest.fixture
+def pair():
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+    yield rf.SocketcanRawFrames(_SocketPairBus(a)), b
+    a.close()
+    b.close()
+
+
+@SETTINGS
+@given(frame=frames())
+def test_socketcan_raw_frames_are_the_bytes_python_can_writes(pair, frame):
+    path, kernel = pair
+    ident, data, fd, extended, brs = frame
+    path.send_raw(ident, memoryview(data), is_fd=fd, is_extended_id=extended, bitrate_switch=brs)
+    assert kernel.recv(100) == build_can_frame(_message(*frame))
+
+
+@SETTINGS
+@given(frame=frames())
+def test_socketcan_raw_reception_reads_what_python_can_writes(pair, frame):
+    path, kernel = pair
+    kernel.send(build_can_frame(_message(*frame)))
+    got = path.recv_raw(WAIT_S)
+    ident, data, fd, extended, _brs = frame
+    assert got[:4] == (ident, data, fd, extended)
+
+
+def test_socketcan_raw_reception_skips_error_and_remote_frames(pair):
+    path, kernel = pair
+    kernel.send(build_can_frame(can.Message(arbitration_id=0x4, is_error_frame=True,
+                                            data=bytes(8), is_extended_id=False)))
+    kernel.send(build_can_frame(can.Message(arbitration_id=0x5, is_remote_frame=True, dlc=2,
+                                            is_extended_id=False)))
+    kernel.send(build_can_frame(can.Message(arbitration_id=0x6, data=b"\x09",
+                                            is_extended_id=False)))
+    assert path.recv_raw(WAIT_S)[:2] == (0x6, b"\x09") and path.skipped_frames == 2
+    assert path.recv_raw(0.0) is None
+
+
+def test_the_kernel_stamp_is_read_from_so_timestampns():
+    stamp = rf.TIMESPEC.pack(1_700_000_000, 250_000_000)
+    assert rf.kernel_stamp([(socket.SOL_SOCKET, rf.SO_TIMESTAMPNS, stamp)]) == 1_700_000_000.25
