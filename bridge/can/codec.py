@@ -332,7 +332,7 @@ class Codec:
                 return None
         elif self._refused(fc.out_of_range(data)):
             return None
-        fc.decode_into(data, out)
+        fc.take_checked(out)  # out_of_range(data) above decoded every value
         fc.extension_fresh = False
         return fc.name
 

@@ -217,6 +217,14 @@ class FrameCodec:
                 return f"{self.name}.{name}"
         return None
 
+    def take_checked(self, out: dict) -> dict:
+        """The values :meth:`out_of_range` just decoded and found in range (the extension's,
+        then this frame's) into ``out``: a received frame is unpacked once, not twice."""
+        if self.extension is not None:
+            out.update(self.extension._scratch)
+        out.update(self._scratch)
+        return out
+
     def _unpack(self, whole: int, out: dict) -> dict:
         for name, start, mask, sign_bit, span, scale, offset, identity in self._dec:
             raw = (whole >> start) & mask

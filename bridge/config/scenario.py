@@ -19,7 +19,6 @@ from controller.cartesian import Adaptation, CartesianController, RobotModel
 from controller.conditions import ConditionReport, check_conditions
 from controller.friction1d import FrictionController
 from controller.laws import FirstOrderSMC, Limits, PIDLaw, SubOptimalLaw, SuperTwisting
-from controller.linear import manifold_time_constant, pid_margins
 from controller.references import LambdaRef, PointToPoint, Reversing, Setpoint
 from controller.suboptimal import SubOptimalParams
 from smc_hil import CONFIG_DIR
@@ -412,6 +411,11 @@ def conditions_summary(scenario: Scenario) -> dict:
 
 def linear_summary(scenario: Scenario, kind: str) -> dict:
     """Metrics entries: manifold time constant, and the PID's margins for kind ``"pid"``."""
+    # Imported here, not at the top: python-control (and scipy.signal behind it) is seconds of
+    # start-up and tens of MB in every process that loads a scenario -- the plant and the
+    # controller of each hil run among them -- and only the metrics need it (issue 21).
+    from controller.linear import manifold_time_constant, pid_margins
+
     d = scenario.data
     out: dict = {"manifold_time_constant_s": manifold_time_constant(d["surfaces"]["c"])}
     if kind != "pid":

@@ -46,6 +46,8 @@ DRAIN_ROWS = 64
 #: Rows kept before a slack point writes them (one write and flush per this many cycles; a
 #: crash loses at most these) and cycles between two young-generation collections.
 DRAIN_BATCH, GC_EVERY = 16, 64
+#: A column a row does not have (written empty).
+NAN = float("nan")
 
 
 @dataclass(frozen=True)
@@ -245,13 +247,8 @@ class RowRing:
 
     def row(self, values: Mapping[str, float]) -> None:
         """Store one row (missing columns NaN, written empty); no I/O."""
-        slot = self.data[self.stored % len(self.data)]
-        slot.fill(np.nan)
-        index = self.index
-        for name, value in values.items():
-            i = index.get(name)
-            if i is not None:
-                slot[i] = value
+        get = values.get  # one list into the slot: a numpy item assignment per column cost more
+        self.data[self.stored % len(self.data)] = [get(c, NAN) for c in self.columns]
         self.stored += 1
         if self.stored - self.written > len(self.data):
             self.written += 1
@@ -266,9 +263,12 @@ class RowRing:
         n = self.stored - self.written
         if max_rows is not None:
             n = min(n, max_rows)
+        size, write = len(self.data), self.fh.write
         for j in range(self.written, self.written + n):
-            self.writer.writerow(["" if v != v else repr(float(v))
-                                  for v in self.data[j % len(self.data)]])
+            # the csv module's bytes without its per-field quoting test: a float's repr never
+            # needs quotes; tolist gives Python floats, whose repr is fast
+            write(",".join(["" if v != v else repr(v) for v in self.data[j % size].tolist()])
+                  + "\r\n")
         self.written += n
         if n:
             self.fh.flush()
