@@ -231,6 +231,7 @@ class UnixDatagramBus(can.BusABC):
         self._generation.bump()
         self._seen_generation = -1
         self._targets: list[str] = []
+        self._addresses: list[tuple[str, bytes]] = []  # (name, socket path), made per rescan
         self._seq = 0
         self._last_seq: dict[int, int] = {}
         #: Frames a full peer queue refused, by peer file name.
@@ -256,10 +257,10 @@ class UnixDatagramBus(can.BusABC):
         if generation != self._seen_generation:
             self._rescan(generation)
         dead = None
-        for name in self._targets:
+        for name, address in self._addresses:
             wait = self.send_timeout and name not in self._lagging
             try:
-                self._tx.sendto(data, 0 if wait else socket.MSG_DONTWAIT, self._prefix + name)
+                self._tx.sendto(data, 0 if wait else socket.MSG_DONTWAIT, address)
                 self._lagging.discard(name)
             except BlockingIOError:  # its queue stayed full (send_timeout) or was full
                 self.tx_dropped[name] += 1
@@ -279,10 +280,16 @@ class UnixDatagramBus(can.BusABC):
             self._targets = [n for n in names if n != WIRE_NODE]
         else:
             self._targets = [n for n in names if n != self.name or self.receive_own_messages]
+        self._address_targets()
+
+    def _address_targets(self) -> None:
+        """The socket path of every target, encoded once (not per frame)."""
+        self._addresses = [(n, os.fsencode(self._prefix + n)) for n in self._targets]
 
     def _remove_dead(self, name: str) -> None:
         """A peer that refused (died without unlinking) or vanished: no more frames to it."""
         self._targets.remove(name)
+        self._address_targets()
         try:
             os.unlink(name, dir_fd=self._dir_fd)
         except FileNotFoundError:

@@ -31,7 +31,7 @@ def _results(round_trip_p50_us: float) -> dict:
         "cia402 (loop SYNC)": {"cia402_sync": {"sync_lateness_us": {"p99_us": 50.0}}}}
 
 
-@pytest.mark.parametrize("p50_us, missed", [(200.0, 0), (480.0, 1)])
+@pytest.mark.parametrize("p50_us, missed", [(120.0, 0), (480.0, 1)])
 def test_targets_count_what_they_print_missed(capsys, p50_us, missed):
     assert _bench_hil_realtime()._targets(FLOOR, _results(p50_us)) == missed
     assert capsys.readouterr().out.count("MISSED") == missed
