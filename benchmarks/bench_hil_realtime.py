@@ -142,8 +142,12 @@ def _vm_hwm_mib(pid: int) -> float | None:
 
 
 def _first_cycle(out: Path) -> float:
-    """Wall time [s, epoch] the plant entered RUNNING (its cycle 0 follows)."""
-    for text in (out / "plant_events.jsonl").read_text().splitlines():
+    """Wall time [s, epoch] the plant entered RUNNING (its cycle 0 follows); NaN without a
+    plant of this protocol (cia402: simulated drives)."""
+    events = out / "plant_events.jsonl"
+    if not events.is_file():
+        return float("nan")
+    for text in events.read_text().splitlines():
         event = json.loads(text)
         if event.get("event") == "state" and event.get("new") == "RUNNING":
             return event["t_wall"]
