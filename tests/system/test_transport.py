@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import can
 import pytest
@@ -142,6 +143,9 @@ class TestSocketcan(TransportContract):
     def test_the_raw_path_is_the_kernel_socket_and_carries_fd(self, bus_cfg):
         from bridge.can.raw_frames import SocketcanRawFrames
 
+        mtu = Path(f"/sys/class/net/{bus_cfg['channel']}/mtu")
+        if mtu.is_file() and int(mtu.read_text()) < 72:  # CANFD_MTU
+            pytest.skip(f"{bus_cfg['channel']} has MTU {mtu.read_text().strip()}: no CAN FD")
         cfg = {**bus_cfg, "fd": True}
         a, b = self._pair(cfg)
         with a, b:
