@@ -9,6 +9,7 @@ from pathlib import Path
 import can
 import canopen
 
+from bridge.config.run_config import RunConfig
 from bridge.protocols.cia402.network import close_network, open_network
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,7 +49,8 @@ def sim_cell(network, cfg, plant):
     """The simulated cell as `smc-hil cia402-sim` builds it (the master's allocation gamma),
     its loop running in a thread (the network has no notifier: the loop reads the bus)."""
     from bridge.protocols.cia402.sim_process import build_cell
-    cell = build_cell(network, cfg, plant, cfg["cia402"]["allocation"]["gamma"])
+    run = RunConfig.of(cfg)
+    cell = build_cell(network, run, plant, run.protocol_settings.gamma)
     cell.start()
     return cell
 
@@ -69,7 +71,7 @@ def master_and_cell(cfg, plant=None, period_s=None, master_bus=lambda bus: bus,
     master_net = open_network(master_bus(can.Bus(interface="virtual", channel=channel)))
     plant = plant or MassOnLine(gamma=cfg["cia402"]["allocation"]["gamma"])
     cell = sim_cell(sim_net, cfg, plant)
-    link = Cia402Link(master_net, cfg["cia402"], period_s)
+    link = Cia402Link(master_net, RunConfig.of(cfg).protocol_settings, period_s)
     try:
         yield cell, link, plant
     finally:

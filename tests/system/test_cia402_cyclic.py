@@ -8,6 +8,8 @@ import can
 import pytest
 from cia402_helpers import hil_cfg, master_and_cell, run_link
 
+from bridge.config.run_config import RunConfig
+
 TPDO1_X = 0x181  # drive x's TPDO 1: statusword 0x6041, torque actual 0x6077
 
 
@@ -159,7 +161,7 @@ def test_the_simulated_cell_answers_only_the_newest_sync_and_counts_a_counter_ga
     syncs = [can.Message(arbitration_id=0x80, data=bytes([c]), is_extended_id=False)
              for c in (1, 2, 4)]
     network = open_network(ScriptedBus(syncs), notifier=False)
-    cell = build_cell(network, cfg, MassOnLine(), 0.2)
+    cell = build_cell(network, RunConfig.of(cfg), MassOnLine(), 0.2)
     for drive in cell.drives.values():
         drive.put(0x1019, 240)
         drive.take_sync_objects()  # as at the NMT start

@@ -20,6 +20,7 @@ from canopen.sdo import SdoAbortedError
 from cia402_helpers import SIM_CONFIG, MassOnLine, hil_cfg, master_and_cell, new_channel, sim_cell
 
 from bridge.config.hil_config import load_hil_config
+from bridge.config.run_config import RunConfig
 from bridge.protocols.cia402 import state402 as sm
 from bridge.protocols.cia402.network import close_network, open_network
 from bridge.protocols.cia402.scaling import Allocation
@@ -147,7 +148,7 @@ def test_the_rated_torque_is_written_where_the_config_asks():
     master_net = open_network(can.Bus(interface="virtual", channel=channel))
     plant = MassOnLine()
     cell = sim_cell(sim_net, cell_cfg, plant)
-    link = Cia402Link(master_net, master_cfg["cia402"])
+    link = Cia402Link(master_net, RunConfig.of(master_cfg).protocol_settings)
     try:
         assert cell.drives["x"].get(0x6076) == 64
         link.start()

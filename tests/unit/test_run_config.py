@@ -118,7 +118,7 @@ def test_every_cia402_scalar_is_a_field_and_the_tables_are_typed():
     scalars = {k for k, v in CIA402.items() if not isinstance(v, dict)}
     fields = set(Cia402Settings.__dataclass_fields__)
     assert scalars <= fields
-    assert fields - scalars == {"gamma", "drives", "sensor", "measurements", "sim", "table"}
+    assert fields - scalars == {"gamma", "drives", "sensor", "measurements", "sim"}
 
 
 def test_the_bus_view_reads_the_table_and_resolves_the_dbc():
@@ -146,7 +146,7 @@ def test_set_items_reach_the_typed_views():
         "cia402.drives.y.node_id=5", "cia402.sim.torque_timing=zero_delay", "suboptimal.V_M1=80"]))
     c = run.protocol_settings
     assert isinstance(c, Cia402Settings) and c.node_ids == (1, 5)
-    assert c.sim.torque_timing == "zero_delay" and c.gamma == c.table["allocation"]["gamma"]
+    assert c.sim.torque_timing == "zero_delay" and c.gamma == run.tables["cia402"]["allocation"]["gamma"]
     assert run.monitor.window_s == 2.0 and run.trace.flush_s == 0.25
     assert run.timing.realtime_settings() == RealtimeSettings.from_timing(run.tables["timing"])
     assert run.timing.realtime_settings().cpu_affinity == (1,)

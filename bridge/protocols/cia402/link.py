@@ -101,7 +101,7 @@ class Cia402PlantLink:
     def open(self) -> None:
         self.transport = open_transport(self.config.bus)
         self.network = open_network(self.transport.bus)
-        self.link = Cia402Link(self.network, self.c.table, self.period_s,
+        self.link = Cia402Link(self.network, self.c, self.period_s,
                                self._pace if self.realtime and not self.bcm else None)
 
     def _pace(self) -> None:

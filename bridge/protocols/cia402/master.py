@@ -30,6 +30,7 @@ from bridge.protocols.cia402.cyclic import CyclicMaster
 from bridge.protocols.cia402.od import HEARTBEAT_BASE
 from bridge.protocols.cia402.pdo import PdoCodec
 from bridge.protocols.cia402.scaling import Allocation, AxisScaling, SensorScaling
+from bridge.protocols.cia402.schema import AxisSettings, Cia402Settings, SensorSettings
 from smc_hil.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -56,12 +57,12 @@ class SyncTiming:
     counter_overflow: int
 
 
-def sync_window_s(c: Mapping, period_s: float | None, realtime: bool) -> float:
+def sync_window_s(c: Cia402Settings, period_s: float | None, realtime: bool) -> float:
     """How long after a SYNC its TPDOs are accepted [s]. Lockstep has no clock: the wait bound
     ``tpdo_timeout_s``; realtime: ``tpdo_window_s``, absent: one period (the next SYNC)."""
     if not realtime or period_s is None:
-        return c["tpdo_timeout_s"]
-    return c.get("tpdo_window_s") or min(period_s, c["tpdo_timeout_s"])
+        return c.tpdo_timeout_s
+    return c.tpdo_window_s or min(period_s, c.tpdo_timeout_s)
 
 
 def write_sync_objects(node, timing: SyncTiming, who: str) -> None:
@@ -158,7 +159,7 @@ class LinkEvents:
     fault_resets: int = 0
 
 
-def _load_od(node_id: int, eds: str, default, key: str):
+def _load_od(node_id: int, eds: str | None, default, key: str):
     """The node's dictionary: its EDS (resolved from the config's folder at load) or ``default``."""
     if not eds:
         return default(node_id)
@@ -174,11 +175,11 @@ def _load_od(node_id: int, eds: str, default, key: str):
 class DriveAxis:
     """One CiA 402 drive of axis ``name`` (x or y), configured from ``cia402.drives.<name>``."""
 
-    def __init__(self, network: canopen.Network, name: str, cfg: Mapping) -> None:
-        self.name, self.cfg = name, cfg
-        self.scaling = AxisScaling.from_config(cfg)
-        od = _load_od(cfg["node_id"], cfg.get("eds", ""), odefs.drive_od, f"cia402.drives.{name}.eds")
-        self.node = BaseNode402(cfg["node_id"], od)
+    def __init__(self, network: canopen.Network, name: str, axis: AxisSettings) -> None:
+        self.name, self.axis = name, axis
+        self.scaling = AxisScaling.from_config(axis)
+        od = _load_od(axis.node_id, axis.eds, odefs.drive_od, f"cia402.drives.{name}.eds")
+        self.node = BaseNode402(axis.node_id, od)
         network.add_node(self.node)
         self.who = f"drive {name}"
         #: measurement names, made once (the cycle builds the measurement every SYNC)
@@ -188,8 +189,8 @@ class DriveAxis:
         self.tpdos: list[PdoCodec] = []
         self.statusword_seen = False  # a TPDO with 0x6041 came: ``state`` is the drive's
 
-    def configure(self, c: Mapping, timing: SyncTiming) -> None:
-        """NMT pre-operational, then by SDO (values from the ``[cia402]`` table ``c``): 0x6007,
+    def configure(self, c: Cia402Settings, timing: SyncTiming) -> None:
+        """NMT pre-operational, then by SDO (values from the ``[cia402]`` settings ``c``): 0x6007,
         0x605A, 0x6085, 0x1017, 0x1006/0x1007/0x1019, PDO mapping, mode of operation; the raw
         codecs of RPDO 1 and TPDO 1-2 are compiled from the saved maps."""
         node = self.node
@@ -197,12 +198,12 @@ class DriveAxis:
         node.nmt.state = "PRE-OPERATIONAL"
         write_sync_objects(node, timing, self.who)
         self.check_rated_torque()
-        node.sdo[0x6007].raw = c["abort_connection_option"]
-        node.sdo[0x605A].raw = c["quick_stop_option_code"]
-        node.sdo[0x6085].raw = c["quick_stop_deceleration"]
-        node.sdo[0x1017].raw = c["heartbeat_ms"]
+        node.sdo[0x6007].raw = c.abort_connection_option
+        node.sdo[0x605A].raw = c.quick_stop_option_code
+        node.sdo[0x6085].raw = c.quick_stop_deceleration
+        node.sdo[0x1017].raw = c.heartbeat_ms
         # Consumer heartbeat time: the drive watches the master (node-ID << 16 | time in ms).
-        node.sdo[0x1016][1].raw = (c["master_node_id"] << 16) | c["master_heartbeat_timeout_ms"]
+        node.sdo[0x1016][1].raw = (c.master_node_id << 16) | c.master_heartbeat_timeout_ms
         node.tpdo.read()
         node.rpdo.read()
         self._map(node.rpdo, 1, (0x6040, 0x6071))
@@ -218,26 +219,26 @@ class DriveAxis:
         self.tpdos = [PdoCodec.from_map(node.tpdo[n]) for n in (1, 2)]
         for codec in self.tpdos:  # as canopen's setup_pdos: 0 until the first TPDO
             node.tpdo_values.update(dict.fromkeys(codec.indices, 0))
-        self._set_mode(MODES[c["mode"]])
+        self._set_mode(MODES[c.mode])
 
     def check_rated_torque(self) -> None:
         """0x6076 [mN m] against ``rated_torque_Nm``: 0x6071 and 0x6077 are per mille of it, so
         a mismatch scales every force. Written first where ``write_rated_torque`` says so (and
         the drive takes it); a mismatch left is a user error before any torque."""
-        want = round(self.cfg["rated_torque_Nm"] / RATED_TORQUE_UNIT_NM)
+        want = round(self.axis.rated_torque_Nm / RATED_TORQUE_UNIT_NM)
         key = f"cia402.drives.{self.name}.rated_torque_Nm"
         if want == 0:
-            raise UserError(f"{key}: value {self.cfg['rated_torque_Nm']:g} N m is below 0x6076's "
+            raise UserError(f"{key}: value {self.axis.rated_torque_Nm:g} N m is below 0x6076's "
                             "resolution (allowed: at least 0.001 N m, as the drive's 0x6076)")
         if 0x6076 not in self.node.object_dictionary:
             raise UserError(f"{key}: {self.who} (node {self.node.id}) has no 0x6076 (motor rated "
                             "torque) in its dictionary: the per-mille torques cannot be checked")
-        if self.cfg.get("write_rated_torque") and self.node.sdo[0x6076].raw != want:
+        if self.axis.write_rated_torque and self.node.sdo[0x6076].raw != want:
             self.node.sdo[0x6076].raw = want
         have = self.node.sdo[0x6076].raw
         if have != want:
             raise UserError(
-                f"{key}: value {self.cfg['rated_torque_Nm']:g} N m, but {self.who} (node "
+                f"{key}: value {self.axis.rated_torque_Nm:g} N m, but {self.who} (node "
                 f"{self.node.id}) has 0x6076 (motor rated torque) = {have} mN m: every torque "
                 f"would be off by {have / want:.3g}x (allowed: {have * RATED_TORQUE_UNIT_NM:g}, "
                 f"or cia402.drives.{self.name}.write_rated_torque = true where the drive "
@@ -322,17 +323,17 @@ class DriveAxis:
 class ForceSensor:
     """The force sensor: counts at 0x2000 by TPDO 1 (``mode = "tpdo"``) or a raw frame."""
 
-    def __init__(self, network: canopen.Network, cfg: Mapping) -> None:
-        self.cfg = cfg
-        self.scaling = SensorScaling(cfg["counts_per_N"], cfg["direction"])
+    def __init__(self, network: canopen.Network, sensor: SensorSettings) -> None:
+        self.settings = sensor
+        self.scaling = SensorScaling(sensor.counts_per_N, sensor.direction)
         self.counts = 0
         self.network = network
         self.node = None
         #: frame mode: INTEGER32 little endian in bytes 0-3; tpdo mode: compiled at configure
-        self.codec = PdoCodec(cfg["frame_cob_id"], ((odefs.FORCE_OBJECT, 0),), struct.Struct("<i"))
-        if cfg["mode"] == "tpdo":
-            self.node = canopen.RemoteNode(cfg["node_id"],
-                                           _load_od(cfg["node_id"], cfg.get("eds", ""),
+        self.codec = PdoCodec(sensor.frame_cob_id, ((odefs.FORCE_OBJECT, 0),), struct.Struct("<i"))
+        if sensor.mode == "tpdo":
+            self.node = canopen.RemoteNode(sensor.node_id,
+                                           _load_od(sensor.node_id, sensor.eds,
                                                     odefs.sensor_od, "cia402.sensor.eds"))
             network.add_node(self.node)
 
@@ -347,7 +348,7 @@ class ForceSensor:
         write_sync_objects(self.node, timing, self.who)
         self.node.sdo[0x1017].raw = heartbeat_ms
         self.node.tpdo.read()
-        DriveAxis._map(self.node.tpdo, 1, (self.cfg["object_index"],))
+        DriveAxis._map(self.node.tpdo, 1, (self.settings.object_index,))
         self.codec = PdoCodec.from_map(self.node.tpdo[1])
 
     def store(self, raw: tuple) -> None:
@@ -396,32 +397,32 @@ class Cia402Link:
     ``start()`` brings the drives to OPERATION ENABLED and returns the measurement at t0;
     ``exchange(u)`` commands u1, u2 [N] and returns the measurement one SYNC later;
     ``stop()`` quick-stops (if asked) and brings the drives down to SWITCH ON DISABLED.
+    Configured from the typed ``[cia402]`` settings ``c`` (``RunConfig.protocol_settings``).
     """
 
-    def __init__(self, network: canopen.Network, cfg: Mapping, period_s: float | None = None,
+    def __init__(self, network: canopen.Network, c: Cia402Settings, period_s: float | None = None,
                  pace: Callable[[], None] | None = None) -> None:
-        self.network, self.cfg, self.period_s = network, cfg, period_s
+        self.network, self.c, self.period_s = network, c, period_s
         self.pace = pace  # realtime: waits for the next SYNC deadline (None: SYNC at once)
-        self.allocation = Allocation(cfg["allocation"]["gamma"])
-        self.drives = {name: DriveAxis(network, name, cfg["drives"][name]) for name in ("x", "y")}
-        self.sensor = ForceSensor(network, cfg["sensor"])
-        self.measure_map = dict(cfg["measurements"])
+        self.allocation = Allocation(c.gamma)
+        self.drives = {name: DriveAxis(network, name, c.drives[name]) for name in ("x", "y")}
+        self.sensor = ForceSensor(network, c.sensor)
+        self.measure_map = dict(c.measurements)
         self.events = LinkEvents()
         self.clamps = 0
         self.controlword = State402.CW_DISABLE_VOLTAGE
-        self.bcm = cfg.get("sync_producer", "loop") == "bcm"
+        self.bcm = c.sync_producer == "bcm"
         realtime = pace is not None or self.bcm
-        window_s = sync_window_s(cfg, period_s, realtime)
+        window_s = sync_window_s(c, period_s, realtime)
         # 0x1007 only when the window is configured: a node's own window would also bind the
         # state walks, which tolerate slow answers (below).
-        told_us = round(cfg["tpdo_window_s"] * 1e6) if realtime and cfg.get("tpdo_window_s") else 0
+        told_us = round(c.tpdo_window_s * 1e6) if realtime and c.tpdo_window_s else 0
         self.timing = SyncTiming(round(period_s * 1e6) if period_s else 0, told_us,
-                                 cfg.get("sync_counter_overflow", 0))
+                                 c.sync_counter_overflow)
         #: State walks (bring-up, fault reset, shutdown) wait for their answers as in lockstep:
         #: a late statusword there only slows the walk, it is never a plant period's measurement.
-        self.state_window_s = cfg["tpdo_timeout_s"]
-        self.cyclic = CyclicMaster(network, window_s, cfg.get("sync_counter_overflow", 0),
-                                   period_s)
+        self.state_window_s = c.tpdo_timeout_s
+        self.cyclic = CyclicMaster(network, window_s, c.sync_counter_overflow, period_s)
         self._last_permille = self._each(0)
         self._heartbeat = None
         self.heartbeats = HeartbeatWatch({d.who: d.node for d in self.drives.values()}
@@ -457,10 +458,9 @@ class Cia402Link:
 
     def configure(self) -> None:
         """SDO configuration of every node and NMT start; no torque yet."""
-        c = self.cfg
         for drive in self.drives.values():
-            drive.configure(c, self.timing)
-        self.sensor.configure(self.timing, c["heartbeat_ms"])
+            drive.configure(self.c, self.timing)
+        self.sensor.configure(self.timing, self.c.heartbeat_ms)
         self._start_heartbeat()
         self._watch_tpdos()
         self.cyclic.attach()  # SDO done: from here the master's loop alone reads the bus
@@ -472,8 +472,8 @@ class Cia402Link:
         what the drives' 0x1016 consumes, so a dead master is detected the standard way."""
         if self._heartbeat is None:
             self._heartbeat = self.network.send_periodic(
-                HEARTBEAT_BASE + self.cfg["master_node_id"], bytes([0x05]),
-                self.cfg["master_heartbeat_ms"] / 1000)
+                HEARTBEAT_BASE + self.c.master_node_id, bytes([0x05]),
+                self.c.master_heartbeat_ms / 1000)
 
     def stop_heartbeat(self) -> None:
         if self._heartbeat is not None:
@@ -521,7 +521,7 @@ class Cia402Link:
     def transition(self, target: str, reset_faults: bool = False) -> int:
         """Walk every drive to ``target``, one SYNC per step (canopen's State402 table);
         returns the number of SYNCs sent."""
-        for n_syncs in range(self.cfg["max_state_syncs"]):
+        for n_syncs in range(self.c.max_state_syncs):
             cws = {n: d.next_controlword(target, reset_faults) for n, d in self.drives.items()}
             if all(cw is None for cw in cws.values()):
                 return n_syncs
@@ -529,7 +529,7 @@ class Cia402Link:
             self.sync(cws, self._each(0), self.state_window_s)
         states = ", ".join(f"{n}: {d.state}" for n, d in self.drives.items())
         raise DriveError(f"drives did not reach {target} within "
-                         f"{self.cfg['max_state_syncs']} SYNCs ({states})")
+                         f"{self.c.max_state_syncs} SYNCs ({states})")
 
     def start(self) -> dict[str, float]:
         """Bring the drives to OPERATION ENABLED; the last SYNC samples the plant at t0."""
@@ -587,11 +587,11 @@ class Cia402Link:
                 return f"drive {name} in FAULT (last EMCY: {last})"
             if drive.state != "OPERATION ENABLED":
                 return f"drive {name} left OPERATION ENABLED (now {drive.state})"
-        for who, silent in self.heartbeats.silent(self.cfg["heartbeat_timeout_s"]):
+        for who, silent in self.heartbeats.silent(self.c.heartbeat_timeout_s):
             text = f"{who}: no heartbeat for {silent:.3f} s"
             self.events.heartbeat_lost.append(text)
             return text
-        if self.events.emcy and self.cfg["on_emcy"] == "quick_stop":
+        if self.events.emcy and self.c.on_emcy == "quick_stop":
             return self.events.emcy[-1]
         return None
 
@@ -627,9 +627,9 @@ class Cia402Link:
     def _ramp_syncs(self) -> int:
         """Bound of the ramp: rated torque down to zero at 0x6085 [per mille/s], plus margin."""
         if self.period_s is None:
-            return self.cfg["max_state_syncs"]
-        ramp_s = 1000.0 / self.cfg["quick_stop_deceleration"]
-        return math.ceil(ramp_s / self.period_s) + self.cfg["max_state_syncs"]
+            return self.c.max_state_syncs
+        ramp_s = 1000.0 / self.c.quick_stop_deceleration
+        return math.ceil(ramp_s / self.period_s) + self.c.max_state_syncs
 
     def stop(self) -> None:
         """A normal stop: quick stop (the torque ramps down as 0x605A/0x6085 say, never cut

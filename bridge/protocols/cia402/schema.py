@@ -8,7 +8,7 @@ meaning of every key. Cross-field rules (a real bus needs ``[safety]``) are in
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -238,10 +238,9 @@ class SimSettings:
 
 @dataclass(frozen=True)
 class Cia402Settings:
-    """``[cia402]`` of a checked config, typed (keys, units and meaning: :data:`CIA402`).
-
-    ``table`` is the checked table itself, for the parts that still read it (the master, the
-    simulated cell and the scalings; issue 16 item 2 follow-up).
+    """``[cia402]`` of a checked config, typed (keys, units and meaning: :data:`CIA402`): what
+    the master (:mod:`bridge.protocols.cia402.master`) and the simulated cell
+    (:mod:`bridge.protocols.cia402.sim_process`) read.
     """
 
     mode: str
@@ -266,7 +265,6 @@ class Cia402Settings:
     sensor: SensorSettings
     measurements: Mapping[str, str]
     sim: SimSettings
-    table: Mapping[str, Any] = field(repr=False, compare=False)
     tpdo_window_s: float | None = None
     sync_producer: str = "loop"
     sync_counter_overflow: int = 0
@@ -279,7 +277,7 @@ class Cia402Settings:
                    drives=MappingProxyType({n: _of(AxisSettings, c["drives"][n]) for n in ("x", "y")}),
                    sensor=_of(SensorSettings, c["sensor"]),
                    measurements=MappingProxyType(dict(c["measurements"])),
-                   sim=_of(SimSettings, c["sim"]), table=c)
+                   sim=_of(SimSettings, c["sim"]))
 
     @property
     def node_ids(self) -> tuple[int, int]:

@@ -18,12 +18,13 @@ from pathlib import Path
 
 from bridge.can.transport import BUS_LOST_ERRORS, open_transport
 from bridge.config.hil_config import add_run_arguments, load_run
-from bridge.core.cycle import period_s
-from bridge.core.cycle_engine import DRAIN_ROWS, CycleEngine, RealtimeSettings, apply_settings
+from bridge.config.run_config import RunConfig
+from bridge.core.cycle_engine import DRAIN_ROWS, CycleEngine, apply_settings
 from bridge.core.lifecycle import RowLog, StopFlag, write_json
 from bridge.plant.plant_map import make_plant
 from bridge.protocols.cia402.network import close_network, open_network
 from bridge.protocols.cia402.scaling import Allocation, AxisScaling, SensorScaling
+from bridge.protocols.cia402.schema import Cia402Settings
 from bridge.protocols.cia402.sim_drive import HEARTBEAT_POLL_S, SimCell, SimDrive, SimForceSensor
 from smc_hil.paths import prepare_out_dir
 
@@ -32,21 +33,21 @@ IDLE_TIMEOUT_S = 120.0
 POLL_S = 0.05
 
 
-def build_cell(network, cfg: dict, plant, gamma: float) -> SimCell:
-    """Two drives, the force sensor and the plant on ``network``, as ``cfg['cia402']`` says."""
-    c = cfg["cia402"]
-    drives = {n: SimDrive(network, c["drives"][n]["node_id"], AxisScaling.from_config(c["drives"][n]),
-                          c["sim"]["rpdo_timeout_syncs"]) for n in ("x", "y")}
-    s = c["sensor"]
-    sensor = SimForceSensor(network, s["node_id"], SensorScaling(s["counts_per_N"], s["direction"]),
-                            None if s["mode"] == "tpdo" else s["frame_cob_id"])
-    faults = {"kind": c["sim"]["fault_kind"], "axis": c["sim"]["fault_axis"],
-              "at_s": c["sim"]["fault_at_s"], "emcy_code": c["sim"]["emcy_code"]}
-    dt_s = period_s(cfg["timing"]["rate_hz"])
+def build_cell(network, run: RunConfig, plant, gamma: float) -> SimCell:
+    """Two drives, the force sensor and the plant on ``network``, as the run's ``[cia402]``
+    settings say (``run.protocol_settings``: drives, sensor, sim)."""
+    c: Cia402Settings = run.protocol_settings
+    drives = {n: SimDrive(network, axis.node_id, AxisScaling.from_config(axis), c.sim.rpdo_timeout_syncs)
+              for n, axis in c.drives.items()}
+    s = c.sensor
+    sensor = SimForceSensor(network, s.node_id, SensorScaling(s.counts_per_N, s.direction),
+                            None if s.mode == "tpdo" else s.frame_cob_id)
+    faults = {"kind": c.sim.fault_kind, "axis": c.sim.fault_axis,
+              "at_s": c.sim.fault_at_s, "emcy_code": c.sim.emcy_code}
     # The plant's own constraint line inverts the drives' Cartesian forces (the truth, not the
     # master's allocation.gamma, which may be wrong on purpose).
-    return SimCell(network, plant, Allocation(gamma), drives, sensor, dt_s, faults,
-                   c["sim"].get("torque_timing", "cyclic_synchronous"))
+    return SimCell(network, plant, Allocation(gamma), drives, sensor, run.timing.period_s, faults,
+                   c.sim.torque_timing)
 
 
 class PlantRows:
@@ -132,16 +133,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
 
     cfg, scenario = load_run(args)
+    config = RunConfig.of(cfg)
     out = prepare_out_dir(args.out)
     stop = StopFlag()
     with make_plant(scenario) as plant:
-        transport = open_transport(cfg["bus"])  # kept: its bus lives as long as it does
+        transport = open_transport(config.bus)  # kept: its bus lives as long as it does
         network = open_network(transport.bus, notifier=False)
         cell, engine, realtime = None, None, []
         try:
-            cell = build_cell(network, cfg, plant, scenario.fmu_params()["gamma"])
-            if cfg["timing"]["mode"] == "realtime":
-                engine = _realtime(cfg, cell, realtime)
+            cell = build_cell(network, config, plant, scenario.fmu_params()["gamma"])
+            if config.timing.realtime:
+                engine = _realtime(config, cell, realtime)
             why = serve(cell, stop, rows := PlantRows(out / "plant.csv"))
         finally:
             if engine is not None:
@@ -159,13 +161,13 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _realtime(cfg: dict, cell: SimCell, record: list) -> CycleEngine:
+def _realtime(config: RunConfig, cell: SimCell, record: list) -> CycleEngine:
     """Realtime: the process's settings from ``[timing]`` (SCHED_FIFO, mlockall, affinity; each
     falls back with an entry in ``record``) and the cycle engine's collector policy: frozen
     after set-up, off in the loop, the young generation collected once a SYNC is answered."""
-    apply_settings(RealtimeSettings.from_timing(cfg["timing"]),
+    apply_settings(config.timing.realtime_settings(),
                    lambda kind, **data: record.append({"event": kind, **data}))
-    engine = CycleEngine.from_config(cfg, 1)  # paced by SYNC: only the collector policy
+    engine = config.timing.cycle_engine(1)  # paced by SYNC: only the collector policy
     engine.start()
     cell.slack = engine.slack
     return engine
