@@ -33,10 +33,10 @@ IDLE_TIMEOUT_S = 120.0
 POLL_S = 0.05
 
 
-def build_cell(network, run: RunConfig, plant, gamma: float) -> SimCell:
+def build_cell(network, config: RunConfig, plant, gamma: float) -> SimCell:
     """Two drives, the force sensor and the plant on ``network``, as the run's ``[cia402]``
-    settings say (``run.protocol_settings``: drives, sensor, sim)."""
-    c: Cia402Settings = run.protocol_settings
+    settings say (``config.protocol_settings``: drives, sensor, sim)."""
+    c: Cia402Settings = config.protocol_settings
     drives = {n: SimDrive(network, axis.node_id, AxisScaling.from_config(axis), c.sim.rpdo_timeout_syncs)
               for n, axis in c.drives.items()}
     s = c.sensor
@@ -46,7 +46,7 @@ def build_cell(network, run: RunConfig, plant, gamma: float) -> SimCell:
               "at_s": c.sim.fault_at_s, "emcy_code": c.sim.emcy_code}
     # The plant's own constraint line inverts the drives' Cartesian forces (the truth, not the
     # master's allocation.gamma, which may be wrong on purpose).
-    return SimCell(network, plant, Allocation(gamma), drives, sensor, run.timing.period_s, faults,
+    return SimCell(network, plant, Allocation(gamma), drives, sensor, config.timing.period_s, faults,
                    c.sim.torque_timing)
 
 
