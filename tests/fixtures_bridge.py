@@ -121,7 +121,7 @@ def run_loops_in_process(tmp_path: Path, cfg: dict, plant_cls, link_cls) -> tupl
     (``plant_cls``, e.g. PlantLoop) in this -- the main -- thread, the ControllerLoop over a
     ``link_cls`` (e.g. DbcPlantLink) in a worker thread; both StopFlags are made here, because
     only the main thread may install signal handlers. Returns both exit statuses."""
-    from bridge.can.bus_faults import open_side_transport
+    from bridge.can.bus_faults import open_side
     from bridge.config.scenario import load_scenario, make_controller
     from bridge.hil.controller_process import ControllerLoop
     from bridge.plant.plant_map import make_plant
@@ -129,11 +129,12 @@ def run_loops_in_process(tmp_path: Path, cfg: dict, plant_cls, link_cls) -> tupl
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
     ctrl = make_controller(scenario)
     n_cycles = cycle_count(cfg, scenario)
-    link = link_cls(cfg, ctrl.measurement_names, ctrl.command_names)
+    run = RunConfig.of(cfg)
+    link = link_cls(run, ctrl.measurement_names, ctrl.command_names)
     link.open()
     result: dict = {}
     try:
-        controller = ControllerLoop(cfg, ctrl, link, tmp_path)
+        controller = ControllerLoop(run, ctrl, link, tmp_path)
 
         def serve():
             try:
@@ -141,8 +142,8 @@ def run_loops_in_process(tmp_path: Path, cfg: dict, plant_cls, link_cls) -> tupl
             except BaseException as exc:  # re-raised in the main thread
                 result["error"] = exc
 
-        with make_plant(scenario) as plant, open_side_transport(cfg, "plant") as bus:
-            plant_loop = plant_cls(cfg, plant, bus, tmp_path, ctrl.measurement_names,
+        with make_plant(scenario) as plant, open_side(run.bus, run.faults, "plant") as bus:
+            plant_loop = plant_cls(run, plant, bus, tmp_path, ctrl.measurement_names,
                                    ctrl.command_names, ctrl.initial_command(), n_cycles)
             worker = threading.Thread(target=serve)
             worker.start()

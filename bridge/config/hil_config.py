@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import argparse
 import textwrap
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +25,7 @@ from bridge.can.transport import TRANSPORTS, check_bus
 from bridge.config.controller_choice import SCHEMA as CONTROLLER_TABLE
 from bridge.config.controller_choice import resolve as resolve_controller
 from bridge.config.protocols import PROTOCOLS, schema_tables, validate_all
-from bridge.config.run_config import ControllerInterface, check_actuation_phase
+from bridge.config.run_config import ControllerInterface, RunConfig, check_actuation_phase
 from bridge.config.scenario import load_scenario, make_controller
 from bridge.core import cycle
 from smc_hil import CONFIG_DIR
@@ -193,7 +193,7 @@ def load_hil_config(path: str | Path | None = None, overrides: Iterable[str] = (
     return cfg
 
 
-def scenario_ref(cfg: dict) -> str:
+def scenario_ref(cfg: Mapping[str, Any]) -> str:
     """``run.scenario`` resolved: a relative ``.toml`` path next to the config file (a run
     folder's scenario.toml) is taken from there; anything else as given (a name or a path)."""
     ref = cfg["run"]["scenario"]
@@ -203,7 +203,7 @@ def scenario_ref(cfg: dict) -> str:
     return ref
 
 
-def load_run_scenario(cfg: dict):
+def load_run_scenario(cfg: Mapping[str, Any]):
     """The scenario of a resolved config (rate and duration from the config)."""
 
     return load_scenario(scenario_ref(cfg), scenario_overrides(cfg))
@@ -220,7 +220,7 @@ def derive_interface(cfg: dict, scenario: Any) -> ControllerInterface:
     return derived
 
 
-def controller_interface(cfg: dict, scenario: Any = None,
+def controller_interface(cfg: Mapping[str, Any], scenario: Any = None,
                          controller: Any = None) -> ControllerInterface:
     """What the run's controller measures and commands and its u(0): from the config's
     [interface] (a run.toml), else from ``controller``, else from a controller of ``scenario``."""
@@ -231,7 +231,7 @@ def controller_interface(cfg: dict, scenario: Any = None,
     return ControllerInterface.of(controller)
 
 
-def scenario_overrides(cfg: dict) -> list[str]:
+def scenario_overrides(cfg: Mapping[str, Any]) -> list[str]:
     """``--set`` items for ``load_scenario``: the user's, then rate (and duration) from the HIL
     config, which win because the bus fixes the control rate."""
     items = list(cfg["_scenario_overrides"]) + [f"scenario.rate_hz={cfg['timing']['rate_hz']!r}"]
@@ -240,10 +240,24 @@ def scenario_overrides(cfg: dict) -> list[str]:
     return items
 
 
-def cycle_count(cfg: dict, scenario: Any) -> int:
+def cycle_count(cfg: Mapping[str, Any], scenario: Any) -> int:
     """Cycles of the run: the scenario's duration [s] (set from run.duration_s) times
     timing.rate_hz [Hz]."""
     return cycle.cycle_count(scenario.run["duration_s"], cfg["timing"]["rate_hz"])
+
+
+def run_interface(run: RunConfig) -> ControllerInterface:
+    """:func:`controller_interface` of a typed run config: its [interface] (a run.toml), else
+    the interface of a controller of its scenario."""
+    return run.interface if run.interface is not None else controller_interface(run.tables)
+
+
+def run_cycle_count(run: RunConfig) -> int:
+    """N of a typed run config: run.duration_s x rate (a run.toml, --duration), else the
+    scenario's duration, the scenario then loaded."""
+    if run.duration_s is not None:
+        return run.n_cycles
+    return cycle_count(run.tables, load_run_scenario(run.tables))
 
 
 def child_args(run_toml: str | Path) -> list[str]:

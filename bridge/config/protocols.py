@@ -6,7 +6,7 @@ a protocol, and a third protocol is one new package under ``bridge/protocols/`` 
 here. Each protocol package provides:
 
 - ``link`` -- the controller side: a :class:`bridge.core.link.PlantLink` class built as
-  ``Class(cfg, measurement_names, command_names)``;
+  ``Class(run, measurement_names, command_names)`` (``run``: the typed RunConfig);
 - ``plant_process`` -- the module of the plant-side process ``hil`` starts (a subcommand
   module: ``add_arguments(parser)``, ``run(args)``);
 - ``run_view`` -- ``hil``'s view of the protocol (progress counter, the merge of result.csv,
@@ -93,7 +93,5 @@ def protocol_settings(cfg: Mapping[str, Any]) -> Any:
 def make_plant_link(run: Any, measurement_names: Sequence[str],
                     command_names: Sequence[str]) -> Any:
     """The controller-side link of ``run.protocol`` (``run``: a
-    :class:`bridge.config.run_config.RunConfig`), constructed (not yet opened). The links are
-    still built from the checked dict (``run.tables``) until the smc-dbc link reads the typed
-    config (issue 16 item 2 follow-up)."""
-    return part(run.protocol, "link")(run.tables, measurement_names, command_names)
+    :class:`bridge.config.run_config.RunConfig`), constructed (not yet opened)."""
+    return part(run.protocol, "link")(run, measurement_names, command_names)

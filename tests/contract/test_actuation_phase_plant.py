@@ -14,6 +14,7 @@ import pytest
 
 from bridge.can import codec as cc
 from bridge.config.hil_config import load_hil_config
+from bridge.config.run_config import RunConfig, Timing
 from bridge.core import cycle as cy
 from bridge.core.cycle_engine import RowRing
 from bridge.core.outcome import Deadlines, judge
@@ -116,10 +117,10 @@ def run_realtime(tmp_path: Path, monkeypatch, delay_ns, *sets: str):
                                  f"timing.actuation_phase={PHASE}", "timing.spin_s=0",
                                  "timing.command_max_age_cycles=2", *sets], N / RATE_HZ)
     clock = Clock()
-    monkeypatch.setattr(pp.CycleEngine, "from_config", lambda cfg, n: FakeEngine(clock))
+    monkeypatch.setattr(Timing, "cycle_engine", lambda timing, n: FakeEngine(clock))
     monkeypatch.setattr(pp, "apply_settings", lambda settings, event: {})
     plant, bus = RecordingPlant(), ScriptedController(clock, cfg, delay_ns)
-    loop = pp.PlantLoop(cfg, plant, bus, tmp_path, MEAS, CMDS, {"u1": -1.0, "u2": 0.0}, N)
+    loop = pp.PlantLoop(RunConfig.of(cfg), plant, bus, tmp_path, MEAS, CMDS, {"u1": -1.0, "u2": 0.0}, N)
     loop.state.to(pp.PlantState.RUNNING, k=0)
     loop.rows = RowRing(tmp_path / "plant.csv", ["k", "t", *MEAS, "u1_applied", "u2_applied",
                                                  "safe", "cmd_k"])

@@ -16,6 +16,7 @@ import pytest
 from bridge.can import codec as cc
 from bridge.can.transport import open_transport
 from bridge.config.hil_config import load_hil_config, scenario_overrides
+from bridge.config.run_config import RunConfig
 from bridge.config.scenario import load_scenario, make_controller
 from bridge.hil.controller_process import ControllerLoop
 from bridge.protocols.smc_dbc.link import READY_REPEAT_S, DbcPlantLink
@@ -36,7 +37,7 @@ class Controller:
     def __init__(self, cfg: dict, out) -> None:
         scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
         ctrl = make_controller(scenario)
-        self.link = DbcPlantLink(cfg, ctrl.measurement_names, ctrl.command_names)
+        self.link = DbcPlantLink(RunConfig.of(cfg), ctrl.measurement_names, ctrl.command_names)
         self.link.open()
         self.loop = ControllerLoop(cfg, ctrl, self.link, out)
         self.status: int | None = None
@@ -179,7 +180,7 @@ def test_the_plant_publishes_nothing_before_ready_and_ends_incomplete_without_it
     try:
         with make_plant(scenario) as plant, \
                 open_transport({"transport": "virtual", "channel": virtual_bus_cfg["channel"]}) as bus:
-            loop = PlantLoop(cfg, plant, bus, tmp_path, ctrl.measurement_names,
+            loop = PlantLoop(RunConfig.of(cfg), plant, bus, tmp_path, ctrl.measurement_names,
                              ctrl.command_names, ctrl.initial_command(), 10)
             assert loop.run() == exit_codes.INCOMPLETE
         seen = [name for name, _ in listener.frames(0.05)]
@@ -199,7 +200,7 @@ def test_the_realtime_plant_swaps_in_the_genuine_command_after_a_replayed_copy(
 
     cfg = _cfg(virtual_bus_cfg["channel"], "timing.mode=realtime",
                "timing.command_max_age_cycles=2")
-    loop = PlantLoop(cfg, None, None, tmp_path, ("q1", "q1_dot", "lambda", "u2"), ("u1", "u2"),
+    loop = PlantLoop(RunConfig.of(cfg), None, None, tmp_path, ("q1", "q1_dot", "lambda", "u2"), ("u1", "u2"),
                      {"u1": 0.0, "u2": 0.0}, 1000)
     loop.state.to(PlantState.RUNNING, k=0)
     controller = cc.Codec()

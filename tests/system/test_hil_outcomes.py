@@ -162,7 +162,7 @@ def test_a_failing_last_status_frame_keeps_the_cause_and_the_stats(tmp_path, vir
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
     ctrl = make_controller(scenario)
     with make_plant(scenario) as plant:
-        loop = PlantLoop(cfg, plant, FailingBus(), tmp_path, ctrl.measurement_names,
+        loop = PlantLoop(RunConfig.of(cfg), plant, FailingBus(), tmp_path, ctrl.measurement_names,
                          ctrl.command_names, ctrl.initial_command(), 10)
         with pytest.raises(OSError, match=r"send #1 failed"):
             loop.run()
@@ -266,7 +266,7 @@ def test_commands_that_always_come_too_late_make_the_plant_go_safe(tmp_path, vir
     from bridge.protocols.smc_dbc.plant_process import PlantState
     cfg = _cfg(virtual_bus_cfg, "timing.mode=realtime", "timing.command_max_age_cycles=2",
                "watchdog.command_cycles=5")
-    loop = PlantLoop(cfg, None, None, tmp_path, ("q1", "q1_dot", "lambda", "u2"), ("u1", "u2"),
+    loop = PlantLoop(RunConfig.of(cfg), None, None, tmp_path, ("q1", "q1_dot", "lambda", "u2"), ("u1", "u2"),
                      {"u1": 0.0, "u2": 0.0}, 100)
     loop.state.to(PlantState.RUNNING, k=0)
     loop.report = lambda k: None  # no bus in this test

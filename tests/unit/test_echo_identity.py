@@ -7,6 +7,7 @@ import pytest
 
 from bridge.can import codec as cc
 from bridge.config.hil_config import load_hil_config
+from bridge.config.run_config import RunConfig
 from bridge.protocols.smc_dbc.link import DbcPlantLink
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")
@@ -18,7 +19,7 @@ def link(virtual_bus_cfg):
     cfg = load_hil_config(None, ["bus.transport=virtual",
                                  f"bus.channel={virtual_bus_cfg['channel']}",
                                  "run.scenario=cartesian-adaptive", "initial.u2=1.23456"], 0.1)
-    link = DbcPlantLink(cfg, MEAS, ("u1", "u2"))
+    link = DbcPlantLink(RunConfig.of(cfg), MEAS, ("u1", "u2"))
     link.open()
     yield link
     link.close()

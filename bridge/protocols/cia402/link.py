@@ -30,7 +30,7 @@ import time
 from collections.abc import Mapping, Sequence
 
 from bridge.can.transport import BUS_LOST_ERRORS, open_transport
-from bridge.config.hil_config import cycle_count, load_run_scenario
+from bridge.config.hil_config import run_cycle_count
 from bridge.config.run_config import RunConfig
 from bridge.core.cycle import Watchdog, cycle_time_s
 from bridge.core.cycle_engine import CycleEngine
@@ -55,9 +55,7 @@ def n_cycles(run: RunConfig) -> int:
     the config alone (``make_plant_link``); a run.toml fixes run.duration_s, a user's config
     may leave it to the scenario, which is then loaded."""
 
-    if run.duration_s is not None:
-        return run.n_cycles
-    return cycle_count(run.tables, load_run_scenario(run.tables))
+    return run_cycle_count(run)
 
 
 class Cia402PlantLink:

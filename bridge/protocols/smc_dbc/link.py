@@ -15,11 +15,12 @@ import time
 from collections.abc import Mapping, Sequence
 
 from bridge.can import codec as cc
-from bridge.can.bus_faults import fault_stats, open_side_transport
+from bridge.can.bus_faults import fault_stats, open_side
 from bridge.can.raw_frames import RawFrame, RawFrameBus, raw_path, skipped_frames
 from bridge.can.transport import Transport
-from bridge.config.hil_config import controller_interface, cycle_count, load_run_scenario
-from bridge.core.cycle import CommandRing, cycle_time_s, lockstep_expected, period_s, unwrap_next
+from bridge.config.hil_config import run_cycle_count, run_interface
+from bridge.config.run_config import RunConfig
+from bridge.core.cycle import CommandRing, cycle_time_s, lockstep_expected, unwrap_next
 from bridge.core.link import Cycle, PlantFinished
 from bridge.core.safety import SafetyMonitor
 
@@ -58,10 +59,10 @@ class DbcPlantLink:
     cycle's timeout -- a plant that sends no FINISHED does not keep the controller waiting.
     """
 
-    def __init__(self, cfg: dict, measurement_names: Sequence[str],
+    def __init__(self, config: RunConfig, measurement_names: Sequence[str],
                  command_names: Sequence[str]) -> None:
-        self.cfg = cfg
-        self.codec = cc.Codec(cfg["_dbc_path"], fd=cfg["bus"]["fd"])
+        self.config = config
+        self.codec = cc.Codec(config.dbc_path, fd=config.bus.fd)
         self.meas_names = tuple(measurement_names)
         self.cmd_names = tuple(command_names)
         self.codec.data_frames(cc.PLANT, self.meas_names)  # fail early if not carried
@@ -69,29 +70,29 @@ class DbcPlantLink:
         self.pdu = self.codec.measurement_pdu
         carried = set(self.codec.payload_names(self.pdu))
         self.echoed = tuple(n for n in self.meas_names if n not in carried)  # by identity
-        self.period_s = period_s(cfg["timing"]["rate_hz"])
-        self.realtime = cfg["timing"]["mode"] == "realtime"
+        self.period_s = config.timing.period_s
+        self.realtime = config.timing.realtime
         self.pdu_id = self.codec.frame(self.pdu).frame_id
         self.transport: Transport | None = None
         #: The transport's raw-frame path: frames as bytes into the compiled codec and back.
         self.frames: RawFrameBus | None = None
         self.plant_states: list[tuple[str, int]] = []
-        self.safety = SafetyMonitor(cfg.get("safety"), self.period_s)
+        self.safety = SafetyMonitor(config.safety and config.safety.limits(), self.period_s)
         self.stop_reason: str | None = None
         self._k = -1  # the last cycle received
         self.cycles_missing = 0  # cycles between received ones that never arrived intact
         self._values: dict = {}
         # what was sent, as the plant decoded it: the plant's echo names one of these
         self._sent = CommandRing(self.cmd_names,
-                                 self.codec.quantize_command(_initial_command(cfg)))
+                                 self.codec.quantize_command(_initial_command(config)))
         #: N, the cycles of the run (duration x rate): y(t_N) is the last measurement.
-        self.n_cycles = _n_cycles(cfg)
+        self.n_cycles = run_cycle_count(config)
         #: The plant reported SAFE_ZERO, SAFE_HOLD or FAULT (``stop_reason`` says which, when).
         self.plant_went_safe = False
         self._ready_at = 0.0  # monotonic time of the next READY announcement [s]
 
     def open(self) -> None:
-        self.transport = open_side_transport(self.cfg, "controller")
+        self.transport = open_side(self.config.bus, self.config.faults, "controller")
         self.frames = raw_path(self.transport)
 
     def wait_cycle(self, timeout_s: float) -> Cycle | None:
@@ -209,16 +210,8 @@ class DbcPlantLink:
             self.transport.close()
 
 
-def _initial_command(cfg: dict) -> dict[str, float]:
+def _initial_command(config: RunConfig) -> dict[str, float]:
     """u(0) of the run's controller: the link is built from the config alone
     (``make_plant_link``): run.toml's [interface], else the scenario's controller."""
 
-    return dict(controller_interface(cfg).initial_command)
-
-
-def _n_cycles(cfg: dict) -> int:
-    """N of the run: run.duration_s x rate (a run.toml, --duration), else the scenario's."""
-
-    if "duration_s" in cfg["run"]:
-        return round(cfg["run"]["duration_s"] * cfg["timing"]["rate_hz"])
-    return cycle_count(cfg, load_run_scenario(cfg))
+    return dict(run_interface(config).initial_command)

@@ -48,11 +48,11 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from bridge.can import codec as cc
-from bridge.can.bus_faults import attach_fault_log, fault_stats, open_side_transport
+from bridge.can.bus_faults import attach_fault_log, fault_stats, open_side
 from bridge.can.raw_frames import raw_path, skipped_frames
 from bridge.can.transport import Transport, TransportIOError
 from bridge.config.hil_config import add_run_arguments, controller_interface, cycle_count, load_run
-from bridge.config.run_config import actuation_phase
+from bridge.config.run_config import RunConfig
 from bridge.core.cycle import (
     COUNTER_MOD,
     PHASE_AT_SAMPLE,
@@ -63,11 +63,10 @@ from bridge.core.cycle import (
     counter_of,
     cycle_time_s,
     echo_identity,
-    period_s,
     sub_steps,
     unwrap_latest,
 )
-from bridge.core.cycle_engine import CycleEngine, RealtimeSettings, RowRing, apply_settings
+from bridge.core.cycle_engine import CycleEngine, RowRing, apply_settings
 from bridge.core.lifecycle import DurationLog, EventLog, Lifecycle, RowLog, StopFlag, percentiles_us, write_json
 from bridge.core.safety import SafetyMonitor
 from bridge.core.sync_policy import SyncCommandPolicy
@@ -109,7 +108,7 @@ class PlantLoop:
 
     Parameters
     ----------
-    cfg : resolved HIL config (:func:`bridge.config.hil_config.load_hil_config`)
+    config : the typed run config (:class:`bridge.config.run_config.RunConfig`)
     plant : object with ``outputs() -> dict`` and ``step(t, h, inputs) -> dict`` (FmuPlant)
     transport : an open :class:`bridge.can.transport.Transport`
     out_dir : where plant.csv, plant_events.jsonl and plant_stats.json are written
@@ -118,20 +117,20 @@ class PlantLoop:
     n_cycles : cycles to run (duration * rate)
     """
 
-    def __init__(self, cfg: dict, plant, transport: Transport, out_dir: Path,
+    def __init__(self, config: RunConfig, plant, transport: Transport, out_dir: Path,
                  measurement_names: Sequence[str], command_names: Sequence[str],
                  initial_command: Mapping[str, float], n_cycles: int) -> None:
-        self.cfg, self.plant, self.bus = cfg, plant, transport
+        self.config, self.plant, self.bus = config, plant, transport
         # frames as bytes into the compiled codec and back (bridge/can/raw_frames.py)
         self.frames = raw_path(transport) if transport is not None else None
         self._values: dict = {}  # decoded payloads, reused frame after frame
-        self.codec = cc.Codec(cfg["_dbc_path"], fd=cfg["bus"]["fd"])
+        self.codec = cc.Codec(config.dbc_path, fd=config.bus.fd)
         self.meas_names, self.cmd_names = tuple(measurement_names), tuple(command_names)
         self.codec.data_frames(cc.PLANT, self.meas_names)  # fails early if not carried
         self.pdu = self.codec.measurement_pdu
-        self.period_s = period_s(cfg["timing"]["rate_hz"])
+        self.period_s = config.timing.period_s
         self.n_cycles = n_cycles
-        self.realtime = cfg["timing"]["mode"] == "realtime"
+        self.realtime = config.timing.realtime
         out_dir.mkdir(parents=True, exist_ok=True)
         self.out_dir = out_dir
         self.events = EventLog(out_dir / "plant_events.jsonl")
@@ -140,18 +139,18 @@ class PlantLoop:
         self.applied = {n: float(initial_command.get(n, 0.0)) for n in self.cmd_names}
         # the command that acted over [t_k-1, t_k), by identity (echo_code, echo_counter)
         self.echo = {cc.ECHO_CODE: self.codec.echo_code(Echo.INITIAL), cc.ECHO_COUNTER: 0}
-        self.safety = SafetyMonitor(cfg.get("safety"), self.period_s)
+        self.safety = SafetyMonitor(config.safety and config.safety.limits(), self.period_s)
         self.safe_reason: str | None = None
         self.fresh: dict[str, float] | None = None
         # realtime: armed by the first valid command received; lockstep: from the start
-        self.watchdog = Watchdog(cfg["watchdog"]["command_cycles"], armed=not self.realtime)
+        self.watchdog = Watchdog(config.watchdog.command_cycles, armed=not self.realtime)
         self.sent_ns_by_counter = [0] * COUNTER_MOD  # publish time of cycle k at k mod 256 [ns]
         self.published_k = -1
         self.applied_k = -1
-        self.phase = actuation_phase(cfg["timing"])
+        self.phase = config.timing.phase
         # two plant steps per cycle, [t_k, a_k) and [a_k, t_k+1) (phase 0 and 1: one step)
         self.split = PHASE_AT_SAMPLE < self.phase < PHASE_NEXT_BOUNDARY
-        self.policy = SyncCommandPolicy(cfg["timing"].get("command_max_age_cycles", 0),
+        self.policy = SyncCommandPolicy(config.timing.command_max_age_cycles,
                                         actuation_delay_cycles(self.phase))
         self.cmd_id = self.codec.frame(cc.COMMAND).frame_id
         self.round_trip_ns = DurationLog()  # [ns] constant memory over hours of cycles
@@ -243,7 +242,9 @@ class PlantLoop:
         for its first measurement). INIT is repeated every READY_POLL_S meanwhile, so a
         controller (or a conformance check) that joins later sees it too. False after
         ``timing.ready_timeout_s`` or a stop signal."""
-        timeout = self.cfg["timing"].get("ready_timeout_s", READY_TIMEOUT_S)
+        timeout = self.config.timing.ready_timeout_s
+        if timeout is None:
+            timeout = READY_TIMEOUT_S
         deadline = time.monotonic() + timeout
         next_init = 0.0
         while not self.controller_ready and not self.stop:
@@ -351,7 +352,7 @@ class PlantLoop:
                 report: bool = True) -> None:
         """Latch a safe action (zero: u = 0, no controller command acts; hold: the last valid
         one; default the watchdog's ``safe_action``) and report it (unless the bus is gone)."""
-        action = action or self.cfg["watchdog"]["safe_action"]
+        action = action or self.config.watchdog.safe_action
         if action == "zero":
             self.applied = {n: 0.0 for n in self.cmd_names}
             self.applied_k = -1
@@ -442,7 +443,7 @@ class PlantLoop:
             self.events.event("report_failed", error=repr(exc))
 
     def _lockstep(self, outputs):
-        timeout = self.cfg["timing"]["lockstep_timeout_s"]
+        timeout = self.config.timing.lockstep_timeout_s
         while self.k < self.n_cycles and not self.stop:
             self.publish(self.k, outputs)
             self.step_before_phase(self.k)
@@ -455,8 +456,8 @@ class PlantLoop:
 
     def _realtime(self, outputs):
         """The cycle engine paces; whole missed periods are stepped without publishing."""
-        apply_settings(RealtimeSettings.from_timing(self.cfg["timing"]), self.events.event)
-        engine = self.pacer = CycleEngine.from_config(self.cfg, self.n_cycles + 1)
+        apply_settings(self.config.timing.realtime_settings(), self.events.event)
+        engine = self.pacer = self.config.timing.cycle_engine(self.n_cycles + 1)
         engine.start(time.perf_counter_ns() + round(REALTIME_START_DELAY_S * 1e9))
         try:
             while self.k < self.n_cycles and not self.stop:
@@ -502,7 +503,7 @@ class PlantLoop:
             self.rows.close()  # first: a realtime ring drains its last rows
         write_json(self.out_dir / "plant_stats.json", {
             "cycles": self.k, "cycles_planned": self.n_cycles,
-            "mode": self.cfg["timing"]["mode"], "final_state": self.state.state.name,
+            "mode": self.config.timing.mode, "final_state": self.state.state.name,
             "safe_reason": self.safe_reason,
             "deadline_misses": pacer.missed if pacer else 0,
             "lateness": percentiles_us(pacer.lateness_ns() if pacer else []),
@@ -540,8 +541,9 @@ def run(args: argparse.Namespace) -> int:
     cfg, scenario = load_run(args)
     iface = controller_interface(cfg, scenario)  # run.toml's [interface]: no controller built
     n_cycles = cycle_count(cfg, scenario)
-    with make_plant(scenario) as plant, open_side_transport(cfg, "plant") as bus:
-        loop = PlantLoop(cfg, plant, bus, prepare_out_dir(args.out), iface.measurement_names,
+    config = RunConfig.of(cfg)
+    with make_plant(scenario) as plant, open_side(config.bus, config.faults, "plant") as bus:
+        loop = PlantLoop(config, plant, bus, prepare_out_dir(args.out), iface.measurement_names,
                          iface.command_names, dict(iface.initial_command), n_cycles)
         return loop.run()
 
