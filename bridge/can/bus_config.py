@@ -61,8 +61,8 @@ class BusConfig:
 
     @classmethod
     def coerce(cls, bus: BusConfig | Mapping[str, Any]) -> BusConfig:
-        """``bus`` as a BusConfig: callers not yet converted from the checked dict (issue 16
-        item 2 follow-up) pass the ``[bus]`` table, tests and benchmarks a few keys of it."""
+        """``bus`` as a BusConfig for :func:`~bridge.can.transport.open_transport`: the code
+        passes a BusConfig; tests and benchmarks may pass a ``[bus]`` table or a few keys of it."""
         if isinstance(bus, BusConfig):
             return bus
         names = {f.name for f in fields(cls)}

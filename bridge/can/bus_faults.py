@@ -317,14 +317,6 @@ def open_side(bus: BusConfig, plan: FaultPlan | None, side: str) -> Transport:
     return FaultyTransport(transport, plan, side, pdu_ids_of(codec, side))
 
 
-def open_side_transport(cfg: Mapping, side: str) -> Transport:
-    """:func:`open_side` from the checked dict, for the callers not yet converted to the typed
-    run config (the smc-dbc plant and link; issue 16 item 2 follow-up)."""
-    table = cfg.get("faults")
-    return open_side(BusConfig.from_table(cfg["bus"]),
-                     None if table is None else FaultPlan.from_table(table), side)
-
-
 def attach_fault_log(transport, log: Callable[..., None]) -> None:
     """Send the fault events of ``transport`` (if it is faulty) to ``log`` from now on."""
     if isinstance(transport, FaultyTransport):

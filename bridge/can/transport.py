@@ -225,8 +225,8 @@ def _why(exc: BaseException) -> str:
 
 
 def open_transport(bus_cfg: BusConfig | Mapping) -> Transport:
-    """Open the transport a checked ``[bus]`` describes (:class:`BusConfig`; the table itself
-    from callers not yet converted).
+    """Open the transport a checked ``[bus]`` describes (:class:`BusConfig`; tests and
+    benchmarks may pass the table, or a few keys of it).
 
     Used: ``transport``, ``channel`` (socketcan/virtual), ``host`` and ``port``
     (embedded; port > 0), ``fd``, ``bitrate`` and ``data_bitrate`` (socketcan ignores bit
@@ -271,9 +271,9 @@ def _join_embedded(url: str) -> can.BusABC:
                                  f"{': ' + text if text else ''}") from None
 
 
-def hardware_kwargs(kind: str, bus_cfg: BusConfig | Mapping) -> dict:
-    """``can.Bus`` keyword arguments of hardware interface ``kind`` from a checked ``[bus]``."""
-    hw, bus = HARDWARE[kind], BusConfig.coerce(bus_cfg)
+def hardware_kwargs(kind: str, bus: BusConfig) -> dict:
+    """``can.Bus`` keyword arguments of hardware interface ``kind`` from the run's bus."""
+    hw = HARDWARE[kind]
     kwargs = {"interface": kind, "channel": hw.channel_kind(bus.channel), "bitrate": bus.bitrate}
     if bus.fd:
         kwargs.update(fd=True, data_bitrate=bus.data_bitrate)
@@ -392,10 +392,9 @@ class EmbeddedServer:
         self.proc: subprocess.Popen | None = None
 
     @classmethod
-    def for_bus(cls, bus_cfg: BusConfig | Mapping, log_path: Path | None = None):
-        """The server a checked ``[bus]`` asks for (host, port, kind, hub options); the
+    def for_bus(cls, bus: BusConfig, log_path: Path | None = None):
+        """The server the run's bus asks for (host, port, kind, hub options); the
         unix bus's :class:`~bridge.can.unix_wire.UnixBusHost` (no server, the same calls)."""
-        bus = BusConfig.coerce(bus_cfg)
         if bus.embedded_server == UNIX:
             from bridge.can.unix_wire import UnixBusHost
             return UnixBusHost(bus, log_path)
@@ -461,10 +460,9 @@ class EmbeddedServer:
 VIRTUAL_CHANNEL_PREFIXES = ("vcan",)
 
 
-def is_real_bus(bus_cfg: BusConfig | Mapping) -> bool:
+def is_real_bus(bus: BusConfig) -> bool:
     """True for a bus that may carry physical nodes: SocketCAN other than vcan*, and every
     python-can hardware interface (pcan, kvaser, ...: :data:`HARDWARE`)."""
-    bus = BusConfig.coerce(bus_cfg)
     if bus.transport in HARDWARE:
         return True
     return bus.transport == "socketcan" and not bus.channel.startswith(VIRTUAL_CHANNEL_PREFIXES)

@@ -20,7 +20,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Mapping
 from pathlib import Path
 
 from bridge.can import unix_bus as ub
@@ -144,9 +143,8 @@ class UnixBusHost:
     EmbeddedServer` is: ``start``, ``port``, ``channel``, ``proc`` (the wire: it must not die),
     ``finish`` (the wire delivers what it holds), ``stop``."""
 
-    def __init__(self, bus: BusConfig | Mapping, log_path: Path | None = None) -> None:
-        self.bus, self.log_path = BusConfig.coerce(bus), log_path
-        bus = self.bus
+    def __init__(self, bus: BusConfig, log_path: Path | None = None) -> None:
+        self.bus, self.log_path = bus, log_path
         self.channel = bus.channel
         self.port = bus.remote_port
         self.proc: subprocess.Popen | None = None

@@ -246,10 +246,15 @@ def cycle_count(cfg: Mapping[str, Any], scenario: Any) -> int:
     return cycle.cycle_count(scenario.run["duration_s"], cfg["timing"]["rate_hz"])
 
 
-def run_interface(run: RunConfig) -> ControllerInterface:
+def run_scenario(run: RunConfig):
+    """:func:`load_run_scenario` of a typed run config."""
+    return load_run_scenario(run.tables)
+
+
+def run_interface(run: RunConfig, scenario: Any = None) -> ControllerInterface:
     """:func:`controller_interface` of a typed run config: its [interface] (a run.toml), else
-    the interface of a controller of its scenario."""
-    return run.interface if run.interface is not None else controller_interface(run.tables)
+    the interface of a controller of ``scenario`` (None: of its own scenario, loaded)."""
+    return run.interface if run.interface is not None else controller_interface(run.tables, scenario)
 
 
 def run_cycle_count(run: RunConfig) -> int:
@@ -257,7 +262,7 @@ def run_cycle_count(run: RunConfig) -> int:
     scenario's duration, the scenario then loaded."""
     if run.duration_s is not None:
         return run.n_cycles
-    return cycle_count(run.tables, load_run_scenario(run.tables))
+    return cycle_count(run.tables, run_scenario(run))
 
 
 def child_args(run_toml: str | Path) -> list[str]:

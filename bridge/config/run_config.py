@@ -363,13 +363,12 @@ def run_tables(cfg: Mapping[str, Any], interface: ControllerInterface,
     return tables
 
 
-def write_run_files(cfg: Mapping[str, Any], scenario: Any, interface: ControllerInterface,
+def write_run_files(config: RunConfig, scenario: Any, interface: ControllerInterface,
                     out: Path) -> Path:
     """Write DIR/scenario/<name>.toml and DIR/run.toml (see the module doc); returns run.toml's
     path."""
-    overrides = cfg.get("_hil_overrides", []) + cfg.get("_scenario_overrides", [])
-    header = (f"# The exact config of this run, resolved by smc-hil from {cfg['_source']}\n"
-              f"# (overrides: {' '.join(overrides) or 'none'}).\n"
+    header = (f"# The exact config of this run, resolved by smc-hil from {config.source}\n"
+              f"# (overrides: {' '.join(config.overrides) or 'none'}).\n"
               "# Rerun it: smc-hil hil --config THIS_FILE --out DIR\n")
     scenario_file = out / scenario_path(scenario.name)
     scenario_file.parent.mkdir(exist_ok=True)
@@ -377,6 +376,6 @@ def write_run_files(cfg: Mapping[str, Any], scenario: Any, interface: Controller
                                     f"(from {scenario.source}).\n"
                                     + tomli_w.dumps(scenario_table(scenario)))
     path = out / RUN_CONFIG
-    path.write_text(header + tomli_w.dumps(run_tables(cfg, interface, scenario.run["duration_s"],
+    path.write_text(header + tomli_w.dumps(run_tables(config.tables, interface, scenario.run["duration_s"],
                                                       scenario.name)))
     return path

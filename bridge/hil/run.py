@@ -36,11 +36,11 @@ from bridge.config.hil_config import (
     add_run_arguments,
     child_args,
     config_index,
-    controller_interface,
     cycle_count,
     derive_interface,
     load_run,
-    load_run_scenario,
+    run_interface,
+    run_scenario,
 )
 from bridge.config.protocols import PROTOCOLS, part
 from bridge.config.run_config import ControllerInterface, RunConfig, write_run_files
@@ -194,8 +194,8 @@ class HilRun:
                  metadata: dict | None = None, monitor: bool = False, scenario=None,
                  interface: ControllerInterface | None = None) -> None:
         self.config, self.out, self.n_cycles = RunConfig.of(cfg), out, n_cycles
-        self.scenario = scenario if scenario is not None else load_run_scenario(self.config.tables)
-        self.interface = interface or controller_interface(self.config.tables, self.scenario)
+        self.scenario = scenario if scenario is not None else run_scenario(self.config)
+        self.interface = interface or run_interface(self.config, self.scenario)
         self.run_toml: Path | None = None  # DIR/run.toml, every child's one config file
         self.metadata = metadata or {}
         self.state = HilState.INIT
@@ -224,7 +224,7 @@ class HilRun:
                     set_realtime_priority(self.config.timing.realtime_priority,
                                           self.server.proc.pid)
             # the exact config of the run, once the bus is known: what each child is handed
-            self.run_toml = write_run_files(self.config.tables, self.scenario, self.interface,
+            self.run_toml = write_run_files(self.config, self.scenario, self.interface,
                                             self.out)
             if self.monitor:  # its own process, a passive listener: `smc-hil monitor`
                 self.monitor_child = MonitorChild.start(self.run_toml, self.out)
@@ -439,7 +439,7 @@ def run_outcome(series: dict, cfg: RunConfig | dict, plant: dict, ctrl: dict, ti
 
     run = RunConfig.of(cfg)
     if scenario is None:
-        scenario = load_run_scenario(run.tables)
+        scenario = run_scenario(run)
     safe = [f"{side}: {why}" for side, why in (("controller", ctrl.get("stop_reason")),
                                                ("plant", plant.get("safe_reason"))) if why]
     planned, ran = plant.get("cycles_planned"), plant.get("cycles")

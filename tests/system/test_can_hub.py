@@ -31,6 +31,7 @@ from can_hub_helpers import (
 from can_remote.protocol import RemoteError
 from can_remote.websocket import get_accept_key
 
+from bridge.can.bus_config import BusConfig
 from bridge.can.can_hub import INVALID_DATA, POLICY, TOO_BIG, Hub, main
 from bridge.can.transport import EmbeddedServer, TransportOpenError, embedded_url, free_port
 from bridge.config.hil_config import load_hil_config
@@ -418,5 +419,5 @@ def test_config_refuses_a_non_loopback_host_without_allow_non_loopback():
     cfg = load_hil_config(None, ["bus.host=10.1.2.3", "bus.allow_non_loopback=true",
                                  "bus.port=5", hub])
     assert embedded_url(cfg["bus"]["host"], 5, cfg["bus"]["allow_non_loopback"]) == "ws://10.1.2.3:5/"
-    assert EmbeddedServer.for_bus(cfg["bus"]).hub_args == ("--allow-non-loopback",)
-    assert EmbeddedServer.for_bus(load_hil_config(None, [hub])["bus"]).hub_args == ()
+    assert EmbeddedServer.for_bus(BusConfig.from_table(cfg["bus"])).hub_args == ("--allow-non-loopback",)
+    assert EmbeddedServer.for_bus(BusConfig.from_table(load_hil_config(None, [hub])["bus"])).hub_args == ()

@@ -16,6 +16,7 @@ import pytest
 from can_hub_helpers import BINARY, WAIT_S, RawClient, binary_can, masked, remote_bus, running_hub
 
 from bridge.can import wire_time
+from bridge.can.bus_config import BusConfig
 from bridge.can.can_hub import WireTiming, arbitration_key
 from bridge.can.transport import EmbeddedServer
 from bridge.can.virtual_wire import VirtualWire
@@ -171,7 +172,7 @@ def test_a_sender_that_leaves_still_has_its_frames_delivered():
 
 def test_emulation_is_off_by_default():
     cfg = load_hil_config(None, ["bus.embedded_server=hub"])["bus"]
-    assert "--emulate-timing" not in EmbeddedServer.for_bus(cfg).hub_args
+    assert "--emulate-timing" not in EmbeddedServer.for_bus(BusConfig.from_table(cfg)).hub_args
     with running_hub() as hub:
         assert hub.wire is None
 
@@ -180,7 +181,7 @@ def test_config_passes_the_bit_rates_to_the_hub():
     cfg = load_hil_config(None, ["bus.emulate_timing=true", "bus.bitrate=500000",
                                  "bus.data_bitrate=4000000", "bus.port=5",
                                  "bus.embedded_server=hub"])["bus"]
-    assert EmbeddedServer.for_bus(cfg).hub_args == ("--emulate-timing", "500000", "4000000")
+    assert EmbeddedServer.for_bus(BusConfig.from_table(cfg)).hub_args == ("--emulate-timing", "500000", "4000000")
 
 
 @pytest.mark.parametrize("items", [["bus.transport=virtual"],

@@ -112,9 +112,10 @@ def test_vcan_is_not_a_real_bus(tmp_path):
 
 @pytest.mark.parametrize("example", sorted((ROOT / "hil_configs" / "examples").glob("*.toml")))
 def test_examples_load(example):
+    from bridge.can.bus_config import BusConfig
     from bridge.can.transport import is_real_bus
     cfg = load_hil_config(example)
-    assert is_real_bus(cfg["bus"])  # every example is a rig: explicit limits
+    assert is_real_bus(BusConfig.from_table(cfg["bus"]))  # every example is a rig: explicit limits
     assert set(cfg["safety"]) >= {"max_abs_u1_N", "q1_max_m"}
 
 

@@ -136,11 +136,11 @@ def test_the_wire_delivers_what_it_holds_before_it_leaves(tmp_path):
 
 
 def test_config_starts_the_wire_only_with_emulate_timing(tmp_path):
-    plain = load_hil_config(None, [f"bus.channel={tmp_path / 'a'}"])["bus"]
+    plain = BusConfig.from_table(load_hil_config(None, [f"bus.channel={tmp_path / 'a'}"])["bus"])
     with EmbeddedServer.for_bus(plain) as host:
         assert isinstance(host, UnixBusHost) and host.proc is None
     timed = load_hil_config(None, [f"bus.channel={tmp_path / 'b'}", "bus.emulate_timing=true"])
-    with EmbeddedServer.for_bus(timed["bus"]) as host:
+    with EmbeddedServer.for_bus(BusConfig.from_table(timed["bus"])) as host:
         assert ub.WIRE_NODE in ub.node_names(host.channel) and host.proc.poll() is None
     assert ub.node_names(tmp_path / "b") == []
 
@@ -148,7 +148,7 @@ def test_config_starts_the_wire_only_with_emulate_timing(tmp_path):
 def test_hil_makes_and_removes_a_bus_directory_of_its_own():
     cfg = load_hil_config(None)["bus"]
     assert cfg["channel"] == ""
-    with EmbeddedServer.for_bus(cfg) as host:
+    with EmbeddedServer.for_bus(BusConfig.from_table(cfg)) as host:
         directory = host.channel
         assert ub.prepare_directory(directory).stat().st_mode & 0o777 == 0o700
     assert not __import__("os").path.exists(directory)

@@ -62,7 +62,7 @@ def _resolved(tmp_path, *overrides):
     cfg = load_hil_config(None, ["suboptimal.V_M1=70", "timing.rate_hz=500", *overrides], 0.3)
     scenario = load_run_scenario(cfg)
     iface = derive_interface(cfg, scenario)
-    return cfg, scenario, iface, write_run_files(cfg, scenario, iface, tmp_path)
+    return cfg, scenario, iface, write_run_files(RunConfig.of(cfg), scenario, iface, tmp_path)
 
 
 def test_run_toml_resolves_to_the_same_config_and_scenario(tmp_path):
