@@ -34,7 +34,7 @@ import numpy as np
 from bridge.analysis.results import compute_metrics
 from bridge.can import codec as cc
 from bridge.config.hil_config import load_hil_config, scenario_overrides
-from bridge.config.run_config import actuation_phase
+from bridge.config.run_config import RunConfig, actuation_phase
 from bridge.config.scenario import load_scenario
 from bridge.sim.simulate import simulate
 from smc_hil import CONFIG_DIR
@@ -71,7 +71,7 @@ def predicted(rate_hz: float, duration_s: float, phase: float, fd: bool) -> floa
     sets = [f"timing.rate_hz={rate_hz}", f"bus.fd={str(fd).lower()}"]
     cfg = load_hil_config(REALTIME, sets, duration_s)
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
-    codec = cc.Codec(cfg["_dbc_path"], fd=fd)
+    codec = cc.Codec(RunConfig.of(cfg).dbc_path, fd=fd)
     kwargs = {"coupling": "parallel"} if phase >= 1.0 else {"actuation_phase": phase}
     series, _ = simulate(scenario, quantize_meas=codec.quantize_measurement,
                          quantize_cmd=codec.quantize_command, **kwargs)

@@ -76,7 +76,8 @@ class ScriptedController:
 
     def __init__(self, clock: Clock, cfg: dict, delay_ns) -> None:
         self.clock, self.delay_ns = clock, delay_ns
-        self.codec = cc.Codec(cfg["_dbc_path"], fd=cfg["bus"]["fd"])
+        run = RunConfig.of(cfg)
+        self.codec = cc.Codec(run.dbc_path, fd=run.bus.fd)
         self.head = self.codec.frame(self.codec.measurement_pdu).frame_id
         self.queue: list[tuple[int, int, can.Message]] = []
 

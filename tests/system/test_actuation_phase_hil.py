@@ -14,6 +14,7 @@ from fixtures_bridge import rows
 
 from bridge.can import codec as cc
 from bridge.config.hil_config import load_hil_config, scenario_overrides
+from bridge.config.run_config import RunConfig
 from bridge.config.scenario import load_scenario
 from bridge.sim.simulate import simulate
 from smc_hil import exit_codes
@@ -30,7 +31,7 @@ def run_hil(out: Path, *args: str) -> subprocess.CompletedProcess:
 def simulate_at_phase(phase: float, *sets: str) -> dict[str, np.ndarray]:
     cfg = load_hil_config(None, sets, DURATION_S)
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
-    codec = cc.Codec(cfg["_dbc_path"])
+    codec = cc.Codec(RunConfig.of(cfg).dbc_path)
     series, meta = simulate(scenario, quantize_meas=codec.quantize_measurement,
                             quantize_cmd=codec.quantize_command, actuation_phase=phase)
     assert meta["actuation_phase"] == phase
