@@ -265,8 +265,8 @@ class RunConfig:
     ``protocol_settings`` the protocol's own typed tables (opaque here: built by the
     protocol's ``settings`` entry in ``bridge.config.protocols.PROTOCOLS``; cia402:
     :class:`bridge.protocols.cia402.schema.Cia402Settings`; smc-dbc: None); ``tables`` the
-    checked dict itself, for the code not yet converted (issue 16 item 2 follow-up) and for
-    writing run.toml.
+    checked dict itself, read inside ``bridge/config`` only (loading the scenario, writing
+    run.toml: :func:`bridge.config.hil_config.run_scenario`, :func:`write_run_files`).
     """
 
     source: str
