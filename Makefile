@@ -20,9 +20,12 @@ demo: $(STAMP)
 	$(BIN)/smc-hil hil --out $(OUT) $(DEMO_ARGS)
 	@echo "results: $(OUT)/metrics.json  $(OUT)/figures/  $(OUT)/result.csv"
 
-## test: the whole test suite (vcan tests run in a QEMU VM where the kernel lacks vcan)
+## test: the whole test suite (vcan tests run in a QEMU VM where the kernel lacks vcan), on
+## TEST_WORKERS pytest-xdist workers, a test file each at a time (module fixtures stay whole);
+## the VM's file is collected first, so one worker boots it while the other runs the rest
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 ## test-fast: the unit and contract tiers (pure code, in-process protocol and FMU contracts)
 test-fast: $(STAMP)

@@ -17,7 +17,6 @@ with the reason; the same job asked twice in a session runs once.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
@@ -109,7 +108,9 @@ def _out_dir(config: pytest.Config, tmp_path_factory: pytest.TempPathFactory) ->
     chosen = config.getoption("--hil-out")
     if not chosen:
         return tmp_path_factory.getbasetemp() / "hil-runs"  # per xdist worker already
-    worker = os.environ.get("PYTEST_XDIST_WORKER")  # gw0, gw1, ...: one folder each
+    # gw0, gw1, ...: one folder each. This session's own xdist worker id, not the environment's
+    # PYTEST_XDIST_WORKER: a plain session started from inside a worker inherits that variable
+    worker = getattr(config, "workerinput", {}).get("workerid")
     return Path(chosen) / worker if worker else Path(chosen)
 
 
