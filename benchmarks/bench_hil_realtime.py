@@ -33,6 +33,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from hil_children import children
+
 from smc_hil import CONFIG_DIR
 
 REALTIME = CONFIG_DIR / "realtime.toml"
@@ -50,7 +52,7 @@ ROWS = {
 #: Deadline misses allowed beyond the floor's, as a fraction of the cycles: 1 kHz rows, faster.
 MISS_ALLOWANCE, FAST_MISS_ALLOWANCE = 5e-4, 1e-3
 #: /proc/PID/cmdline elements that name hil's children.
-ROLES = {"plant": b"plant", "controller": b"controller"}
+ROLES = {"plant": (b"plant",), "controller": (b"controller",)}
 POLL_S = 0.2
 
 
@@ -117,18 +119,7 @@ def _watch_rss(proc: subprocess.Popen) -> dict[str, float]:
 
 
 def _children(pid: int) -> dict[str, int]:
-    found = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            argv = (entry / "cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if ppid == pid:
-            found.update({role: int(entry.name) for role, mark in ROLES.items() if mark in argv})
-    return found
+    return children(pid, ROLES)
 
 
 def _vm_hwm_mib(pid: int) -> float | None:

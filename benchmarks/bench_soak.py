@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from hil_children import children
 
 from smc_hil import CONFIG_DIR
 
@@ -36,23 +37,6 @@ ROLES = {"plant": (b"plant",), "controller": (b"controller",),
          "bus server": (b"bridge.can.can_hub", b"can_remote", b"bridge.can.unix_wire")}
 #: The roles every run has (the bus server only some buses).
 SIDES = ("plant", "controller")
-
-
-def children(pid: int) -> dict[str, int]:
-    """{role: pid} of hil's children (by their argv)."""
-    found = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            argv = (entry / "cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if ppid == pid:
-            found.update({role: int(entry.name) for role, marks in ROLES.items()
-                          if any(mark in argv for mark in marks)})
-    return found
 
 
 def rss_mb(pid: int) -> float | None:
@@ -76,7 +60,7 @@ def soak(minutes: float, out: Path, sample_s: float, sets: list[str]) -> list[di
     try:
         while hil.poll() is None:
             time.sleep(sample_s)
-            pids = pids if all(side in pids for side in SIDES) else children(hil.pid)
+            pids = pids if all(side in pids for side in SIDES) else children(hil.pid, ROLES)
             trace = out / "trace.blf"
             row = {"t_s": round(time.monotonic() - t0, 1),
                    "trace_bytes": trace.stat().st_size if trace.is_file() else 0}

@@ -5,6 +5,7 @@ them all."""
 import importlib.util
 import shutil
 import subprocess
+import sys
 
 import pytest
 
@@ -12,10 +13,14 @@ from smc_hil import REPO_ROOT
 
 
 def _bench_hil_realtime():
-    spec = importlib.util.spec_from_file_location(
-        "bench_hil_realtime", REPO_ROOT / "benchmarks" / "bench_hil_realtime.py")
+    folder = str(REPO_ROOT / "benchmarks")  # a script: its own folder is on its path
+    spec = importlib.util.spec_from_file_location("bench_hil_realtime", f"{folder}/bench_hil_realtime.py")
     module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    sys.path.insert(0, folder)
+    try:
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(folder)
     return module
 
 
