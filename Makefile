@@ -22,10 +22,12 @@ demo: $(STAMP)
 
 ## test: the whole test suite (vcan tests run in a QEMU VM where the kernel lacks vcan), on
 ## TEST_WORKERS pytest-xdist workers, a test file each at a time (module fixtures stay whole);
-## the VM's file is collected first, so one worker boots it while the other runs the rest
+## the VM's file is collected first, so one worker boots it while the other runs the rest. The
+## files marked serial (wall-clock waits, kills mid-run) run after that, alone.
 TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile -m "not serial"
+	$(BIN)/python -m pytest -m serial
 
 ## test-fast: the unit and contract tiers (pure code, in-process protocol and FMU contracts)
 test-fast: $(STAMP)

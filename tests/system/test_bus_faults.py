@@ -24,7 +24,8 @@ from bridge.protocols.smc_dbc.link import DbcPlantLink
 from bridge.protocols.smc_dbc.plant_process import PlantLoop
 from smc_hil.errors import ConfigError
 
-pytestmark = pytest.mark.usefixtures("bridge_leak_check")
+#: serial: timing-sensitive, `make test` runs it after the parallel phase, alone
+pytestmark = [pytest.mark.usefixtures("bridge_leak_check"), pytest.mark.serial]
 
 #: Faults on both sides; the window leaves the first and last PDUs clean (the receivers are
 #: listening), the guard keeps faults apart (a held PDU is sent after an intact one).

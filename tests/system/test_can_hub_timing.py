@@ -23,7 +23,8 @@ from bridge.can.virtual_wire import VirtualWire
 from bridge.config.hil_config import load_hil_config
 from smc_hil.errors import ConfigError
 
-pytestmark = pytest.mark.usefixtures("bridge_leak_check")
+#: serial: timing-sensitive, `make test` runs it after the parallel phase, alone
+pytestmark = [pytest.mark.usefixtures("bridge_leak_check"), pytest.mark.serial]
 
 #: Float resolution of an epoch stamp, and then some [s].
 STAMP_TOL_S = 1e-6

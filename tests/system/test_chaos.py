@@ -34,6 +34,10 @@ from bridge.can.e2e import COUNTER_MOD
 from bridge.plant.fmu_plant import unzip_prefix
 from smc_hil import CONFIG_DIR, REPO_ROOT, exit_codes
 
+#: timing-sensitive (wall-clock waits, kills mid-run): `make test` runs it after the parallel
+#: phase, alone (pyproject.toml markers)
+pytestmark = pytest.mark.serial
+
 SEED = 13
 #: Lockstep wait per cycle [s] and watchdog cycles of every chaos run (3 runs at a time on
 #: the shared machine stall for a few 100 ms now and then: shorter ones trip before the kill).

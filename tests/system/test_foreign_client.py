@@ -23,6 +23,10 @@ from bridge.can.e2e import COUNTER_MOD
 from bridge.can.transport import free_port
 from smc_hil import CONFIG_DIR, REPO_ROOT, exit_codes
 
+#: timing-sensitive (wall-clock waits, kills mid-run): `make test` runs it after the parallel
+#: phase, alone (pyproject.toml markers)
+pytestmark = pytest.mark.serial
+
 #: Values no controller of the scenario commands: any row applying them is the attack acting.
 INJECTED = {"u1": 37.0, "u2": -41.0}
 #: Frames of each kind, one per observed cycle, every ``EVERY`` cycles.

@@ -34,6 +34,10 @@ from bridge.protocols.cia402.scaling import Allocation, AxisScaling, SensorScali
 from smc_hil import REPO_ROOT
 from smc_hil.cli import main
 
+#: timing-sensitive (wall-clock waits, kills mid-run): `make test` runs it after the parallel
+#: phase, alone (pyproject.toml markers)
+pytestmark = pytest.mark.serial
+
 PERIOD_S = 1e-3
 #: Half a step of the DBC's resolutions: a decoded value is the plant's within this.
 HALF_STEP = {"q1": 0.5e-9, "lambda": 1e-7, "u1": 0.5e-4, "u2": 0.5e-4}
