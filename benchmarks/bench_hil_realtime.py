@@ -33,7 +33,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from hil_children import children
+from hil_children import children, status_mib
 
 from smc_hil import CONFIG_DIR
 
@@ -123,12 +123,7 @@ def _children(pid: int) -> dict[str, int]:
 
 
 def _vm_hwm_mib(pid: int) -> float | None:
-    try:
-        for text in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if text.startswith("VmHWM:"):
-                return int(text.split()[1]) / 1024
-    except OSError:
-        return None
+    return status_mib(pid, "VmHWM")
     return None
 
 

@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from hil_children import children
+from hil_children import children, status_mib
 
 from smc_hil import CONFIG_DIR
 
@@ -41,12 +41,7 @@ SIDES = ("plant", "controller")
 
 def rss_mb(pid: int) -> float | None:
     """VmRSS of ``pid`` [MB], None once it is gone."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        return None
+    return status_mib(pid, "VmRSS")
     return None
 
 

@@ -23,3 +23,15 @@ def children(pid: int, roles: Mapping[str, tuple[bytes, ...]]) -> dict[str, int]
             found.update({role: int(entry.name) for role, marks in roles.items()
                           if any(mark in argv for mark in marks)})
     return found
+
+
+def status_mib(pid: int, field: str) -> float | None:
+    """A kB field of ``/proc/<pid>/status`` (``VmRSS``, ``VmHWM``, ...) [MiB]; None once the
+    process is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        return None
+    return None
