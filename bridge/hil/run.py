@@ -298,7 +298,7 @@ class HilRun:
                 failed = self._failed_child()
                 if failed:  # the survivors' own watchdogs act first, then they are stopped
                     self._let_survivors_go_safe()
-                if self.signalled or failed:
+                if self.signalled or failed or self._ended_safe():
                     self._stop_children()  # a crashed side must not leave the other waiting
                     break
                 simulated = round(min(cycle_time_s(monitor.last_k, dt), total), 6)
@@ -324,6 +324,16 @@ class HilRun:
             return SERVER_ROLE
         return next((r for r, p in self.children.items()
                      if p.poll() not in (None, *exit_codes.OUTCOMES)), None)
+
+    def _ended_safe(self) -> bool:
+        """A side ended its run early (went safe, or lost the other side for good) and every side
+        still running holds a safe state: nothing can happen any more, so the run ends now rather
+        than at ``--duration`` (a soak that went safe after 16 s must not sit there for 30 min)."""
+        early = any(p.poll() in (exit_codes.WENT_SAFE, exit_codes.INCOMPLETE)
+                    for p in self.children.values())
+        alive = [r for r, p in self.children.items() if p.poll() is None]
+        return early and bool(alive) and all(
+            safe_and_serving(self.out / f"{r}_events.jsonl") for r in alive)
 
     def _let_survivors_go_safe(self) -> None:
         """A process died: each side still running gets its watchdog's time

@@ -75,6 +75,22 @@ def test_hil_with_safety_never_commands_beyond_it_and_exits_went_safe(tmp_path):
     assert all(abs(r["u1_applied"]) <= LIMIT_N and abs(r["u2_applied"]) <= LIMIT_N for r in applied)
 
 
+def test_a_run_that_went_safe_ends_when_every_side_holds_safe(tmp_path):
+    """Realtime, 30 s asked: the controller trips [safety] in its first cycles and the plant
+    follows into SAFE_ZERO; ``hil`` then ends the run (it stops the plant that holds safe)
+    instead of pacing a safe plant to the end of --duration."""
+    out = tmp_path / "run"
+    proc = subprocess.run([*SMC_HIL, "hil", "--config", str(_safety_config(tmp_path)),
+                           "--duration", "30", "--out", str(out), "--set", "timing.mode=realtime"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == exit_codes.WENT_SAFE, proc.stderr[-2000:]
+    assert proc.stderr.strip().splitlines()[-1].startswith("smc-hil: hil: went safe: controller: safety:")
+    assert json.loads((out / "stopped_by_hil.json").read_text()) == ["plant"]
+    assert json.loads((out / "plant_stats.json").read_text())["safe_reason"] == "controller stopped for safety"
+    last_k = max(int(r["k"]) for r in rows(out / "plant.csv"))
+    assert last_k < 15000  # of 30 000 cycles: it did not run to the end
+
+
 class UncheckedLink(DbcPlantLink):
     """A controller side that does not check [safety] (a foreign node on the bus)."""
 
