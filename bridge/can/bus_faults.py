@@ -201,6 +201,12 @@ class FaultyTransport(Transport):
                               is_extended_id=is_extended_id, bitrate_switch=bitrate_switch,
                               check=False))
 
+    def send_raw_frames(self, frames) -> None:
+        """Frame by frame through :meth:`send_raw` (a fault acts on the PDU's frames)."""
+        for arbitration_id, data, is_fd, bitrate_switch in frames:
+            self.send_raw(arbitration_id, data, is_fd=is_fd, is_extended_id=False,
+                          bitrate_switch=bitrate_switch)
+
     def _on_pdu(self, frames: list[can.Message], timeout_s: float | None) -> None:
         i = self.index
         counter = frames[-1].data[COUNTER_BYTE]

@@ -187,6 +187,19 @@ def raw_path(bus: can.BusABC) -> RawFrameBus:
     return MessageFrames(bus)
 
 
+def send_frames(path: RawFrameBus, frames) -> None:
+    """Data frames ``(arbitration_id, data, is_fd, bitrate_switch)`` (11-bit identifiers) in
+    order: in one go where ``path`` can (``send_raw_frames``: the unix bus puts them into one
+    datagram per peer), else one :meth:`~RawFrameBus.send_raw` each."""
+    send_all = getattr(path, "send_raw_frames", None)
+    if send_all is not None and len(frames) > 1:
+        send_all(frames)
+        return
+    for arbitration_id, data, is_fd, bitrate_switch in frames:
+        path.send_raw(arbitration_id, data, is_fd=is_fd, is_extended_id=False,
+                      bitrate_switch=bitrate_switch)
+
+
 def skipped_frames(path: RawFrameBus) -> int:
     """Error and remote frames ``path`` passed over (0 where it does not count them)."""
     return getattr(path, "skipped_frames", 0)

@@ -35,7 +35,7 @@ import can
 from bridge.can import bus_config
 from bridge.can.bus_config import BusConfig
 from bridge.can.can_hub import is_loopback
-from bridge.can.raw_frames import RawFrame, raw_path, skipped_frames
+from bridge.can.raw_frames import RawFrame, raw_path, send_frames, skipped_frames
 from smc_hil.errors import ConfigError, SmcHilError, UserError
 
 #: Time the embedded server gets to accept connections [s] (generous: slow VMs).
@@ -177,6 +177,15 @@ class Transport(can.BusABC):
         try:
             self._raw.send_raw(arbitration_id, data, is_fd=is_fd, is_extended_id=is_extended_id,
                                bitrate_switch=bitrate_switch)
+        except LINK_ERRORS as exc:
+            self._check_open()
+            raise TransportIOError(f"{self.kind} {self.channel}: send failed: {_why(exc)}") from exc
+
+    def send_raw_frames(self, frames) -> None:
+        """Several data frames in order, in one go where the bus can
+        (:func:`bridge.can.raw_frames.send_frames`); raise TransportIOError."""
+        try:
+            send_frames(self._raw, frames)
         except LINK_ERRORS as exc:
             self._check_open()
             raise TransportIOError(f"{self.kind} {self.channel}: send failed: {_why(exc)}") from exc

@@ -12,7 +12,10 @@ process one *node* of the bus whose channel is the directory DIR:
   bytes, ``can_id`` with ``CAN_EFF_FLAG``/``CAN_RTR_FLAG``/``CAN_ERR_FLAG`` as SocketCAN encodes
   them, ``len``, ``flags`` ``CANFD_BRS``/``CANFD_ESI``/``CANFD_FDF``, classic frames in the same
   layout without ``CANFD_FDF``) followed by the sender's stamp (epoch seconds, as SocketCAN's
-  software stamps), its node id and its frame sequence number;
+  software stamps), its node id and its frame sequence number; a node may also put several
+  frames, in order, into one datagram (:data:`MAX_BATCH_FRAMES` datagrams back to back,
+  :meth:`UnixDatagramBus.send_raw_frames`: one send per peer for a PDU of two classic frames),
+  which every receiver takes apart and hands over one frame at a time, as if sent apart;
 - joining without a race: a node binds its socket *first*, then bumps the bus's generation
   counter (8 bytes of ``DIR/.generation``, shared by ``mmap``); a sender compares the counter
   with the one it last saw before every frame (a memory read, no system call) and rescans DIR
@@ -48,7 +51,7 @@ import stat
 import struct
 import time
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -70,6 +73,10 @@ NODE_SUFFIX = ".node"
 WIRE_NODE = "wire" + NODE_SUFFIX
 GENERATION_FILE = ".generation"
 _GENERATION = struct.Struct("=Q")
+#: Frames one datagram may carry (send_raw_frames); a receiver takes them one by one.
+MAX_BATCH_FRAMES = 8
+#: One receive's buffer: a full batch and one byte more (a longer datagram is refused).
+_RECV_BYTES = MAX_BATCH_FRAMES * DATAGRAM.size + 1
 #: Send buffer of a node [bytes]: the frames it has queued at its peers are charged to it.
 SEND_BUFFER_BYTES = 1 << 20
 
@@ -234,6 +241,7 @@ class UnixDatagramBus(can.BusABC):
         self._addresses: list[tuple[str, bytes]] = []  # (name, socket path), made per rescan
         self._seq = 0
         self._last_seq: dict[int, int] = {}
+        self._batched: list[bytes] = []  # frames of a received batch not handed over yet
         #: Frames a full peer queue refused, by peer file name.
         self.tx_dropped: Counter[str] = Counter()
         #: Frames this node missed, by sender node id (gaps in its sequence numbers).
@@ -322,6 +330,24 @@ class UnixDatagramBus(can.BusABC):
         self.send_datagram(DATAGRAM.pack(can_id, len(payload), flags, 0, 0, payload, time.time(),
                                          self.node_id, self._seq))
 
+    def send_raw_frames(self, frames: Sequence[tuple[int, bytes, bool, bool]]) -> None:
+        """Data frames ``(arbitration_id, data, is_fd, bitrate_switch)`` (11-bit identifiers),
+        in order, as one datagram per peer (at most :data:`MAX_BATCH_FRAMES`): each frame
+        byte for byte the datagram :meth:`send_raw` makes of it, with its own sequence number;
+        one stamp for all (they leave together). A realtime sender of a two-frame PDU pays one
+        send -- one wake-up of each peer -- instead of two."""
+        if not 0 < len(frames) <= MAX_BATCH_FRAMES:
+            raise ValueError(f"unix_dgram bus: {len(frames)} frames in one datagram "
+                             f"(1..{MAX_BATCH_FRAMES} allowed)")
+        stamp, pack, parts = time.time(), DATAGRAM.pack, []
+        for arbitration_id, data, is_fd, bitrate_switch in frames:
+            self._seq = (self._seq + 1) & 0xFFFFFFFF
+            payload = data if type(data) is bytes else bytes(data)
+            flags = (CANFD_FDF if is_fd else 0) | (CANFD_BRS if bitrate_switch else 0)
+            parts.append(pack(arbitration_id, len(payload), flags, 0, 0, payload, stamp,
+                              self.node_id, self._seq))
+        self.send_datagram(b"".join(parts))
+
     def recv_raw(self, timeout: float | None) -> RawFrame | None:
         """The next data frame of another node (own frames only with ``receive_own_messages``)
         as :class:`~bridge.can.raw_frames.RawFrame`, or None after ``timeout`` [s]. Sequence
@@ -347,14 +373,17 @@ class UnixDatagramBus(can.BusABC):
     def recv_datagram(self, timeout: float | None) -> bytes | None:
         """The next raw datagram, or None after ``timeout`` [s]. Waits in select(), whose
         timeout has microseconds: a socket timeout waits in poll(), rounded up to whole
-        milliseconds -- a realtime cycle waiting for 0.3 ms would sleep 1 ms."""
+        milliseconds -- a realtime cycle waiting for 0.3 ms would sleep 1 ms. A datagram of
+        several frames (:meth:`send_raw_frames`) is handed over one frame per call."""
+        if self._batched:
+            return self._batched.pop()
         try:
             try:
-                data = self._sock.recv(DATAGRAM.size + 1)  # non-blocking: often it is there
+                data = self._sock.recv(_RECV_BYTES)  # non-blocking: often it is there
             except BlockingIOError:
                 if timeout == 0 or not select.select([self._sock], [], [], timeout)[0]:
                     return None
-                data = self._sock.recv(DATAGRAM.size + 1)
+                data = self._sock.recv(_RECV_BYTES)
         except BlockingIOError:
             return None
         except (OSError, ValueError) as exc:  # ValueError: select() on a closed socket
@@ -363,9 +392,18 @@ class UnixDatagramBus(can.BusABC):
             raise can.CanOperationError(f"unix_dgram bus {self.directory}: {exc}",
                                         getattr(exc, "errno", None)) from exc
         if len(data) != DATAGRAM.size:
-            raise can.CanOperationError(f"unix_dgram bus {self.directory}: a datagram of "
-                                        f"{len(data)} bytes (not {DATAGRAM.size}): not a bus node")
+            return self._unbatch(data)
         return data
+
+    def _unbatch(self, data: bytes) -> bytes:
+        """The first frame of a datagram of several; the others wait in ``_batched``."""
+        size, n = DATAGRAM.size, len(data) // DATAGRAM.size
+        if len(data) % size or not 1 < n <= MAX_BATCH_FRAMES:
+            raise can.CanOperationError(
+                f"unix_dgram bus {self.directory}: a datagram of {len(data)} bytes (not 1 to "
+                f"{MAX_BATCH_FRAMES} frames of {size}): not a bus node")
+        self._batched = [data[i * size:(i + 1) * size] for i in range(n - 1, 0, -1)]
+        return data[:size]
 
     def _count_gap(self, origin: int, seq: int) -> None:
         last = self._last_seq.get(origin)

@@ -264,6 +264,15 @@ class RowRing:
             self.written += 1
             self.overwritten += 1
 
+    def row_values(self, values: Sequence[float | None]) -> None:
+        """Store one row given in column order (None: written empty); no I/O. For a loop that
+        knows its columns: no mapping built and looked up per row."""
+        self.data[self.stored % len(self.data)] = values  # numpy takes None as NaN
+        self.stored += 1
+        if self.stored - self.written > len(self.data):
+            self.written += 1
+            self.overwritten += 1
+
     def pending(self) -> int:
         """Rows stored and not yet written."""
         return self.stored - self.written

@@ -93,7 +93,8 @@ class ControllerLoop:
         self.events = EventLog(out_dir / "controller_events.jsonl")
         self.state = Lifecycle(TRANSITIONS, C.INIT, self.events)
         attach_fault_log(getattr(link, "transport", None), self.events.event)  # [faults]
-        self.rows: RowLog | None = None
+        self.rows: RowLog | RowRing | None = None
+        self._row_names: tuple[tuple[str, ...], ...] = ((), (), ())  # meas, cmd, signals
         self.compute_ns = DurationLog()  # [ns]; constant memory over hours of cycles
         self.cycle_cpu_ns = DurationLog()  # CPU of a whole cycle: receive, decode, law, encode, send
         self.cycles = 0
@@ -122,9 +123,11 @@ class ControllerLoop:
         self.events.event("ready")  # bus open: `hil` starts the plant only after this line
         give_up = self.give_up_cycles(self.watchdog.limit_cycles)
         try:
+            # one CPU-clock reading per cycle (a system call): the end of a cycle is the start
+            # of the next one's wait
+            cpu0 = time.thread_time_ns()
             while not self.stop:
                 try:
-                    cpu0 = time.thread_time_ns()
                     cycle = self.link.wait_cycle(self.cycle_timeout_s())
                 except PlantFinished:
                     break
@@ -135,10 +138,13 @@ class ControllerLoop:
                         self.events.event("gave_up", k=self.k, silent_cycles=self.watchdog.missed)
                         status = 3
                         break
+                    cpu0 = time.thread_time_ns()
                     continue
                 self.watchdog.valid()
                 self.serve(cycle)
-                self.cycle_cpu_ns.append(time.thread_time_ns() - cpu0)
+                cpu1 = time.thread_time_ns()
+                self.cycle_cpu_ns.append(cpu1 - cpu0)
+                cpu0 = cpu1
             reason = getattr(self.link, "stop_reason", None)
             if reason is not None and getattr(self.link, "plant_went_safe", False):
                 self.ctrl.hold()  # the plant no longer applies commands: hold, command nothing
@@ -184,14 +190,26 @@ class ControllerLoop:
         cmd = self.ctrl.step(cycle.t_s, cycle.meas, self.period_s)
         self.link.send_command(cycle.k, cmd)
         self.compute_ns.append(time.perf_counter_ns() - t0)
-        row = {"k": cycle.k, "t": cycle.t_s, **{f"{n}_meas": v for n, v in cycle.meas.items()},
-               **{f"{n}_cmd": v for n, v in cmd.items()}, **self.ctrl.signals()}
-        if self.rows is None:  # realtime: rows stored in the cycle, written in its slack
-            self.rows = (RowRing if self.realtime else RowLog)(self.out_dir / "controller.csv", row)
-        self.rows.row(row)
+        self.log_row(cycle, cmd, self.ctrl.signals())
         if self.engine is not None:
             self.engine.slack(self.rows)
         self.k, self.cycles = cycle.k, self.cycles + 1
+
+    def log_row(self, cycle, cmd: dict, signals: dict) -> None:
+        """One controller.csv row: ``k, t``, ``<name>_meas``, ``<name>_cmd``, the signals.
+        The first row names the columns; realtime rows after it are stored by those names in
+        column order (no per-cycle dict of formatted names; a name gone is written empty)."""
+        if self.rows is not None and self.realtime:
+            meas, cmds, sigs = self._row_names
+            self.rows.row_values([cycle.k, cycle.t_s, *map(cycle.meas.get, meas),
+                                  *map(cmd.get, cmds), *map(signals.get, sigs)])
+            return
+        row = {"k": cycle.k, "t": cycle.t_s, **{f"{n}_meas": v for n, v in cycle.meas.items()},
+               **{f"{n}_cmd": v for n, v in cmd.items()}, **signals}
+        if self.rows is None:  # realtime: rows stored in the cycle, written in its slack
+            self._row_names = (tuple(cycle.meas), tuple(cmd), tuple(signals))
+            self.rows = (RowRing if self.realtime else RowLog)(self.out_dir / "controller.csv", row)
+        self.rows.row(row)
 
     def hold(self, silent: int) -> None:
         self.ctrl.hold()

@@ -101,6 +101,50 @@ def test_raw_reception_counts_the_gaps_in_a_senders_sequence(trio):
     listener.rx_lost.clear()
 
 
+@SETTINGS
+@given(batch=st.lists(frames().filter(lambda f: not f[3]), min_size=2, max_size=ub.MAX_BATCH_FRAMES))
+def test_frames_sent_in_one_datagram_arrive_one_by_one_as_if_sent_apart(trio, batch):
+    """send_raw_frames: one datagram per peer; every receive path (raw, Message, the datagrams
+    the wire node and a passive node read) hands the frames over one at a time, in order, each
+    byte for byte the datagram send_raw makes of it, with its own sequence number."""
+    tx, listener, rx = trio
+    tx.send_raw_frames([(ident, data, fd, brs) for ident, data, fd, _ext, brs in batch])
+    datagrams = [listener.recv_datagram(WAIT_S) for _ in batch]
+    got = [rx.recv_raw(WAIT_S) if i % 2 else rx.recv(WAIT_S) for i in range(len(batch))]
+    assert listener.recv_datagram(0.0) is None and rx.recv_raw(0.0) is None
+    seqs = [ub.DATAGRAM.unpack(d)[-1] for d in datagrams]
+    assert seqs == list(range(seqs[0], seqs[0] + len(batch)))
+    for (ident, data, fd, _ext, brs), datagram, frame in zip(batch, datagrams, got, strict=True):
+        assert datagram[:ub.CANFD_FRAME.size] == ub.pack_frame(_message(ident, data, fd, False, brs))
+        assert (frame.arbitration_id, bytes(frame.data), frame.is_fd) == (ident, data, fd)
+    assert rx.rx_lost == listener.rx_lost == {}
+
+
+@pytest.mark.parametrize("n", [0, ub.MAX_BATCH_FRAMES + 1])
+def test_a_batch_of_no_frames_or_too_many_is_refused(trio, n):
+    with pytest.raises(ValueError, match=f"{n} frames in one datagram"):
+        trio[0].send_raw_frames([(0x40, b"", False, False)] * n)
+
+
+def test_a_datagram_that_is_not_whole_frames_is_refused(trio, tmp_path):
+    _tx, _listener, rx = trio
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as stray:
+        stray.sendto(bytes(ub.DATAGRAM.size + 3), f"{rx.directory}/{rx.name}")
+    with pytest.raises(can.CanOperationError, match="not a bus node"):
+        rx.recv_raw(WAIT_S)
+
+
+def test_send_frames_falls_back_to_one_send_each_where_a_path_has_no_batch():
+    sent = []
+
+    class OneByOne:
+        def send_raw(self, arbitration_id, data, *, is_fd, is_extended_id, bitrate_switch=False):
+            sent.append((arbitration_id, bytes(data), is_fd, is_extended_id, bitrate_switch))
+
+    rf.send_frames(OneByOne(), [(0x1, b"\x01", False, False), (0x2, b"\x02" * 12, True, True)])
+    assert sent == [(0x1, b"\x01", False, False, False), (0x2, b"\x02" * 12, True, False, True)]
+
+
 def test_own_frames_come_back_only_when_asked_for(tmp_path):
     own = can.Bus(interface=ub.INTERFACE, channel=str(tmp_path / "bus"), receive_own_messages=True)
     quiet = can.Bus(interface=ub.INTERFACE, channel=str(tmp_path / "bus"))

@@ -175,7 +175,8 @@ class DbcPlantLink:
             self._halt(reason)
             return
         msg = self.codec.encode_into(cc.COMMAND, cmd, counter=k)
-        self.codec.fast[msg.arbitration_id].decode_into(msg.data, self._sent.slot(k))
+        if self.echoed:  # kept only for a measured command's echo (u2 of the adaptive law)
+            self.codec.fast[msg.arbitration_id].decode_into(msg.data, self._sent.slot(k))
         self._send(msg)
 
     def _send(self, msg) -> None:

@@ -49,7 +49,7 @@ from pathlib import Path
 
 from bridge.can import codec as cc
 from bridge.can.bus_faults import attach_fault_log, fault_stats, open_side
-from bridge.can.raw_frames import raw_path, skipped_frames
+from bridge.can.raw_frames import raw_path, send_frames, skipped_frames
 from bridge.can.transport import Transport, TransportIOError
 from bridge.config.hil_config import add_run_arguments, controller_interface, cycle_count, load_run
 from bridge.config.run_config import RunConfig
@@ -169,8 +169,9 @@ class PlantLoop:
         values = {**outputs, **self.echo}
         self.sent_ns_by_counter[counter_of(k)] = time.perf_counter_ns()
         self.published_k = k
-        for msg in self.codec.encode_pdu(self.pdu, values, counter=k):
-            self._send(msg)
+        # the PDU's frames in one go (the unix bus: one datagram, one wake-up per peer)
+        send_frames(self.frames, [(m.arbitration_id, m.data, m.is_fd, m.bitrate_switch)
+                                  for m in self.codec.encode_pdu(self.pdu, values, counter=k)])
 
     def _send(self, msg) -> None:
         """A frame of the codec's reused Message, by its bytes (the raw path)."""
@@ -490,7 +491,7 @@ class PlantLoop:
         self.publish(self.k, outputs)  # y(t_k), computed in the previous cycle
         self.step_before_phase(self.k)
         while (remaining := engine.remaining_s(self.k, self.phase)) > 0:
-            msg = self.bus.recv(remaining)
+            msg = self.frames.recv_raw(remaining)  # bytes, no can.Message (raw path)
             if msg is not None:
                 self._on_frame_realtime(msg)
         engine.sleep_until(engine.deadline_ns(self.k, self.phase), self.poll)
