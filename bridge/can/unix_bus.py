@@ -7,8 +7,11 @@ process one *node* of the bus whose channel is the directory DIR:
 - DIR is created 0700 if absent and refused if anybody but its owner may enter it: a path socket
   in it is reachable by its owner only (an abstract-namespace socket would be reachable by every
   local process);
-- each node binds one ``SOCK_DGRAM`` socket ``DIR/<pid>-<random>.node`` and sends every frame to
-  every other node, one datagram each (:data:`DATAGRAM`): a Linux ``struct canfd_frame`` (72
+- each node binds one ``SOCK_DGRAM`` socket ``DIR/<pid>-<node id, 8 hex digits>.node`` and sends
+  every frame to every other node -- first to the nodes it has received frames from (its cycle
+  partners), then to the silent ones (a trace, a monitor): waking a peer costs the sender tens
+  of microseconds of a realtime cycle, and a listener must not delay a partner by that --,
+  one datagram each (:data:`DATAGRAM`): a Linux ``struct canfd_frame`` (72
   bytes, ``can_id`` with ``CAN_EFF_FLAG``/``CAN_RTR_FLAG``/``CAN_ERR_FLAG`` as SocketCAN encodes
   them, ``len``, ``flags`` ``CANFD_BRS``/``CANFD_ESI``/``CANFD_FDF``, classic frames in the same
   layout without ``CANFD_FDF``) followed by the sender's stamp (epoch seconds, as SocketCAN's
@@ -207,7 +210,7 @@ class UnixDatagramBus(can.BusABC):
     can_filters : python-can filters (applied by :class:`can.BusABC`)
     receive_own_messages : also receive this node's own frames
     fd : report the CAN FD protocol (frames of both kinds pass either way)
-    node_name : file name of this node's socket (default ``<pid>-<random>.node``;
+    node_name : file name of this node's socket (default ``<pid>-<node id in hex>.node``;
         :data:`WIRE_NODE` for the wire)
     send_timeout : longest wait for a peer whose receive queue is full [s] (0: none)
     """
@@ -219,7 +222,7 @@ class UnixDatagramBus(can.BusABC):
         self.directory = self.channel = str(directory.resolve())
         self.receive_own_messages = receive_own_messages
         self.node_id = secrets.randbits(32)
-        self.name = node_name or f"{os.getpid()}-{secrets.token_hex(4)}{NODE_SUFFIX}"
+        self.name = node_name or f"{os.getpid()}-{self.node_id:08x}{NODE_SUFFIX}"
         self.is_wire = self.name == WIRE_NODE
         self._dir_fd = os.open(self.directory, os.O_PATH | os.O_DIRECTORY | os.O_CLOEXEC)
         self._prefix = f"/proc/self/fd/{self._dir_fd}/"  # short socket paths in any directory
@@ -291,8 +294,11 @@ class UnixDatagramBus(can.BusABC):
         self._address_targets()
 
     def _address_targets(self) -> None:
-        """The socket path of every target, encoded once (not per frame)."""
-        self._addresses = [(n, os.fsencode(self._prefix + n)) for n in self._targets]
+        """The socket path of every target, encoded once (not per frame); the nodes heard
+        from first (the module text), each group in name order."""
+        heard = self._last_seq
+        order = sorted(self._targets, key=lambda n: _node_id_of(n) not in heard)
+        self._addresses = [(n, os.fsencode(self._prefix + n)) for n in order]
 
     def _remove_dead(self, name: str) -> None:
         """A peer that refused (died without unlinking) or vanished: no more frames to it."""
@@ -407,11 +413,13 @@ class UnixDatagramBus(can.BusABC):
 
     def _count_gap(self, origin: int, seq: int) -> None:
         last = self._last_seq.get(origin)
+        self._last_seq[origin] = seq
         if last is not None:
             gap = (seq - last - 1) & 0xFFFFFFFF
             if 0 < gap < 0x80000000:
                 self.rx_lost[origin] += gap
-        self._last_seq[origin] = seq
+        elif origin != self.node_id:
+            self._address_targets()  # a node first heard from: it is sent to first now
 
     def fileno(self) -> int:
         return self._sock.fileno()
@@ -439,6 +447,14 @@ class UnixDatagramBus(can.BusABC):
         """What this node lost: frames peers refused (full queue) and frames it missed."""
         return {"tx_dropped": sum(self.tx_dropped.values()),
                 "rx_lost": sum(self.rx_lost.values())}
+
+
+def _node_id_of(name: str) -> int | None:
+    """The node id in a default socket file name (``<pid>-<id hex>.node``), else None."""
+    try:
+        return int(name.removesuffix(NODE_SUFFIX).rpartition("-")[2], 16)
+    except ValueError:
+        return None
 
 
 def node_names(directory: str | os.PathLike) -> list[str]:

@@ -103,6 +103,18 @@ def test_row_ring_writes_in_the_slack_and_keeps_every_row(tmp_path):
     assert lines == ["k,x,y"] + [f"{float(k)!r},{k / 10!r}," for k in range(5)]
 
 
+def test_a_row_in_column_order_is_written_as_the_same_row_by_name(tmp_path):
+    by_name = ce.RowRing(tmp_path / "by_name.csv", ["k", "x", "y"], capacity=2)
+    in_order = ce.RowRing(tmp_path / "in_order.csv", ["k", "x", "y"], capacity=2)
+    for k in range(5):  # wraps the ring: overwritten rows are counted alike
+        by_name.row({"k": k, "x": k / 10})
+        in_order.row_values([k, k / 10, None])
+    by_name.close(), in_order.close()
+    assert in_order.overwritten == by_name.overwritten == 3
+    assert (tmp_path / "in_order.csv").read_text() == (tmp_path / "by_name.csv").read_text()
+    assert (tmp_path / "in_order.csv").read_text().splitlines()[1:] == ["3.0,0.3,", "4.0,0.4,"]
+
+
 def test_row_ring_counts_rows_it_had_to_overwrite(tmp_path):
     ring = ce.RowRing(tmp_path / "rows.csv", ["k"], capacity=4)
     for k in range(6):
