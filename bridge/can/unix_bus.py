@@ -7,12 +7,18 @@ process one *node* of the bus whose channel is the directory DIR:
 - DIR is created 0700 if absent and refused if anybody but its owner may enter it: a path socket
   in it is reachable by its owner only (an abstract-namespace socket would be reachable by every
   local process);
-- each node binds one ``SOCK_DGRAM`` socket ``DIR/<pid>-<random>.node`` and sends every frame to
-  every other node, one datagram each (:data:`DATAGRAM`): a Linux ``struct canfd_frame`` (72
+- each node binds one ``SOCK_DGRAM`` socket ``DIR/<pid>-<node id, 8 hex digits>.node`` and sends
+  every frame to every other node -- first to the nodes it has received frames from (its cycle
+  partners), then to the silent ones (a trace, a monitor): waking a peer costs the sender tens
+  of microseconds of a realtime cycle, and a listener must not delay a partner by that --,
+  one datagram each (:data:`DATAGRAM`): a Linux ``struct canfd_frame`` (72
   bytes, ``can_id`` with ``CAN_EFF_FLAG``/``CAN_RTR_FLAG``/``CAN_ERR_FLAG`` as SocketCAN encodes
   them, ``len``, ``flags`` ``CANFD_BRS``/``CANFD_ESI``/``CANFD_FDF``, classic frames in the same
   layout without ``CANFD_FDF``) followed by the sender's stamp (epoch seconds, as SocketCAN's
-  software stamps), its node id and its frame sequence number;
+  software stamps), its node id and its frame sequence number; a node may also put several
+  frames, in order, into one datagram (:data:`MAX_BATCH_FRAMES` datagrams back to back,
+  :meth:`UnixDatagramBus.send_raw_frames`: one send per peer for a PDU of two classic frames),
+  which every receiver takes apart and hands over one frame at a time, as if sent apart;
 - joining without a race: a node binds its socket *first*, then bumps the bus's generation
   counter (8 bytes of ``DIR/.generation``, shared by ``mmap``); a sender compares the counter
   with the one it last saw before every frame (a memory read, no system call) and rescans DIR
@@ -48,7 +54,7 @@ import stat
 import struct
 import time
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -70,6 +76,10 @@ NODE_SUFFIX = ".node"
 WIRE_NODE = "wire" + NODE_SUFFIX
 GENERATION_FILE = ".generation"
 _GENERATION = struct.Struct("=Q")
+#: Frames one datagram may carry (send_raw_frames); a receiver takes them one by one.
+MAX_BATCH_FRAMES = 8
+#: One receive's buffer: a full batch and one byte more (a longer datagram is refused).
+_RECV_BYTES = MAX_BATCH_FRAMES * DATAGRAM.size + 1
 #: Send buffer of a node [bytes]: the frames it has queued at its peers are charged to it.
 SEND_BUFFER_BYTES = 1 << 20
 
@@ -200,7 +210,7 @@ class UnixDatagramBus(can.BusABC):
     can_filters : python-can filters (applied by :class:`can.BusABC`)
     receive_own_messages : also receive this node's own frames
     fd : report the CAN FD protocol (frames of both kinds pass either way)
-    node_name : file name of this node's socket (default ``<pid>-<random>.node``;
+    node_name : file name of this node's socket (default ``<pid>-<node id in hex>.node``;
         :data:`WIRE_NODE` for the wire)
     send_timeout : longest wait for a peer whose receive queue is full [s] (0: none)
     """
@@ -212,7 +222,7 @@ class UnixDatagramBus(can.BusABC):
         self.directory = self.channel = str(directory.resolve())
         self.receive_own_messages = receive_own_messages
         self.node_id = secrets.randbits(32)
-        self.name = node_name or f"{os.getpid()}-{secrets.token_hex(4)}{NODE_SUFFIX}"
+        self.name = node_name or f"{os.getpid()}-{self.node_id:08x}{NODE_SUFFIX}"
         self.is_wire = self.name == WIRE_NODE
         self._dir_fd = os.open(self.directory, os.O_PATH | os.O_DIRECTORY | os.O_CLOEXEC)
         self._prefix = f"/proc/self/fd/{self._dir_fd}/"  # short socket paths in any directory
@@ -234,6 +244,7 @@ class UnixDatagramBus(can.BusABC):
         self._addresses: list[tuple[str, bytes]] = []  # (name, socket path), made per rescan
         self._seq = 0
         self._last_seq: dict[int, int] = {}
+        self._batched: list[bytes] = []  # frames of a received batch not handed over yet
         #: Frames a full peer queue refused, by peer file name.
         self.tx_dropped: Counter[str] = Counter()
         #: Frames this node missed, by sender node id (gaps in its sequence numbers).
@@ -283,8 +294,11 @@ class UnixDatagramBus(can.BusABC):
         self._address_targets()
 
     def _address_targets(self) -> None:
-        """The socket path of every target, encoded once (not per frame)."""
-        self._addresses = [(n, os.fsencode(self._prefix + n)) for n in self._targets]
+        """The socket path of every target, encoded once (not per frame); the nodes heard
+        from first (the module text), each group in name order."""
+        heard = self._last_seq
+        order = sorted(self._targets, key=lambda n: _node_id_of(n) not in heard)
+        self._addresses = [(n, os.fsencode(self._prefix + n)) for n in order]
 
     def _remove_dead(self, name: str) -> None:
         """A peer that refused (died without unlinking) or vanished: no more frames to it."""
@@ -322,6 +336,24 @@ class UnixDatagramBus(can.BusABC):
         self.send_datagram(DATAGRAM.pack(can_id, len(payload), flags, 0, 0, payload, time.time(),
                                          self.node_id, self._seq))
 
+    def send_raw_frames(self, frames: Sequence[tuple[int, bytes, bool, bool]]) -> None:
+        """Data frames ``(arbitration_id, data, is_fd, bitrate_switch)`` (11-bit identifiers),
+        in order, as one datagram per peer (at most :data:`MAX_BATCH_FRAMES`): each frame
+        byte for byte the datagram :meth:`send_raw` makes of it, with its own sequence number;
+        one stamp for all (they leave together). A realtime sender of a two-frame PDU pays one
+        send -- one wake-up of each peer -- instead of two."""
+        if not 0 < len(frames) <= MAX_BATCH_FRAMES:
+            raise ValueError(f"unix_dgram bus: {len(frames)} frames in one datagram "
+                             f"(1..{MAX_BATCH_FRAMES} allowed)")
+        stamp, pack, parts = time.time(), DATAGRAM.pack, []
+        for arbitration_id, data, is_fd, bitrate_switch in frames:
+            self._seq = (self._seq + 1) & 0xFFFFFFFF
+            payload = data if type(data) is bytes else bytes(data)
+            flags = (CANFD_FDF if is_fd else 0) | (CANFD_BRS if bitrate_switch else 0)
+            parts.append(pack(arbitration_id, len(payload), flags, 0, 0, payload, stamp,
+                              self.node_id, self._seq))
+        self.send_datagram(b"".join(parts))
+
     def recv_raw(self, timeout: float | None) -> RawFrame | None:
         """The next data frame of another node (own frames only with ``receive_own_messages``)
         as :class:`~bridge.can.raw_frames.RawFrame`, or None after ``timeout`` [s]. Sequence
@@ -347,14 +379,17 @@ class UnixDatagramBus(can.BusABC):
     def recv_datagram(self, timeout: float | None) -> bytes | None:
         """The next raw datagram, or None after ``timeout`` [s]. Waits in select(), whose
         timeout has microseconds: a socket timeout waits in poll(), rounded up to whole
-        milliseconds -- a realtime cycle waiting for 0.3 ms would sleep 1 ms."""
+        milliseconds -- a realtime cycle waiting for 0.3 ms would sleep 1 ms. A datagram of
+        several frames (:meth:`send_raw_frames`) is handed over one frame per call."""
+        if self._batched:
+            return self._batched.pop()
         try:
             try:
-                data = self._sock.recv(DATAGRAM.size + 1)  # non-blocking: often it is there
+                data = self._sock.recv(_RECV_BYTES)  # non-blocking: often it is there
             except BlockingIOError:
                 if timeout == 0 or not select.select([self._sock], [], [], timeout)[0]:
                     return None
-                data = self._sock.recv(DATAGRAM.size + 1)
+                data = self._sock.recv(_RECV_BYTES)
         except BlockingIOError:
             return None
         except (OSError, ValueError) as exc:  # ValueError: select() on a closed socket
@@ -363,17 +398,28 @@ class UnixDatagramBus(can.BusABC):
             raise can.CanOperationError(f"unix_dgram bus {self.directory}: {exc}",
                                         getattr(exc, "errno", None)) from exc
         if len(data) != DATAGRAM.size:
-            raise can.CanOperationError(f"unix_dgram bus {self.directory}: a datagram of "
-                                        f"{len(data)} bytes (not {DATAGRAM.size}): not a bus node")
+            return self._unbatch(data)
         return data
+
+    def _unbatch(self, data: bytes) -> bytes:
+        """The first frame of a datagram of several; the others wait in ``_batched``."""
+        size, n = DATAGRAM.size, len(data) // DATAGRAM.size
+        if len(data) % size or not 1 < n <= MAX_BATCH_FRAMES:
+            raise can.CanOperationError(
+                f"unix_dgram bus {self.directory}: a datagram of {len(data)} bytes (not 1 to "
+                f"{MAX_BATCH_FRAMES} frames of {size}): not a bus node")
+        self._batched = [data[i * size:(i + 1) * size] for i in range(n - 1, 0, -1)]
+        return data[:size]
 
     def _count_gap(self, origin: int, seq: int) -> None:
         last = self._last_seq.get(origin)
+        self._last_seq[origin] = seq
         if last is not None:
             gap = (seq - last - 1) & 0xFFFFFFFF
             if 0 < gap < 0x80000000:
                 self.rx_lost[origin] += gap
-        self._last_seq[origin] = seq
+        elif origin != self.node_id:
+            self._address_targets()  # a node first heard from: it is sent to first now
 
     def fileno(self) -> int:
         return self._sock.fileno()
@@ -401,6 +447,14 @@ class UnixDatagramBus(can.BusABC):
         """What this node lost: frames peers refused (full queue) and frames it missed."""
         return {"tx_dropped": sum(self.tx_dropped.values()),
                 "rx_lost": sum(self.rx_lost.values())}
+
+
+def _node_id_of(name: str) -> int | None:
+    """The node id in a default socket file name (``<pid>-<id hex>.node``), else None."""
+    try:
+        return int(name.removesuffix(NODE_SUFFIX).rpartition("-")[2], 16)
+    except ValueError:
+        return None
 
 
 def node_names(directory: str | os.PathLike) -> list[str]:
