@@ -218,7 +218,9 @@ class UnixDatagramBus(can.BusABC):
         self._prefix = f"/proc/self/fd/{self._dir_fd}/"  # short socket paths in any directory
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
         self._sock.setblocking(False)  # waits are select()'s (recv_datagram)
-        self._tx = _sender_socket(send_timeout)  # blocking with SO_SNDTIMEO: the kernel waits
+        #: (name, socket connected to it) per target, blocking with SO_SNDTIMEO (the kernel
+        #: waits); made per rescan (:meth:`_address_targets`): no path lookup per frame
+        self._peers: list[tuple[str, socket.socket]] = []
         self.send_timeout = send_timeout
         self._lagging: set[str] = set()  # peers that made this node wait in vain
         try:
@@ -257,10 +259,10 @@ class UnixDatagramBus(can.BusABC):
         if generation != self._seen_generation:
             self._rescan(generation)
         dead = None
-        for name, address in self._addresses:
+        for name, peer in self._peers:
             wait = self.send_timeout and name not in self._lagging
             try:
-                self._tx.sendto(data, 0 if wait else socket.MSG_DONTWAIT, address)
+                peer.send(data, 0 if wait else socket.MSG_DONTWAIT)
                 self._lagging.discard(name)
             except BlockingIOError:  # its queue stayed full (send_timeout) or was full
                 self.tx_dropped[name] += 1
@@ -283,8 +285,28 @@ class UnixDatagramBus(can.BusABC):
         self._address_targets()
 
     def _address_targets(self) -> None:
-        """The socket path of every target, encoded once (not per frame)."""
+        """The socket path of every target, encoded once (not per frame), and a sending socket
+        connected to each: ``sendto`` resolves the path (through /proc/self/fd) on every frame,
+        a connected ``send`` does not (about 5 us of CPU less per frame and peer here). A target
+        that refuses the connection (died, its file gone) is removed as dead."""
         self._addresses = [(n, os.fsencode(self._prefix + n)) for n in self._targets]
+        kept = dict(self._peers)
+        self._peers, dead = [], []
+        for name, address in self._addresses:
+            peer = kept.pop(name, None)
+            if peer is None:
+                peer = _sender_socket(self.send_timeout)
+                try:
+                    peer.connect(address)
+                except (ConnectionRefusedError, FileNotFoundError):
+                    peer.close()
+                    dead.append(name)
+                    continue
+            self._peers.append((name, peer))
+        for peer in kept.values():  # targets that left
+            peer.close()
+        for name in dead:
+            self._remove_dead(name)
 
     def _remove_dead(self, name: str) -> None:
         """A peer that refused (died without unlinking) or vanished: no more frames to it."""
@@ -394,7 +416,9 @@ class UnixDatagramBus(can.BusABC):
 
     def _close_fds(self) -> None:
         self._sock.close()
-        self._tx.close()
+        for _name, peer in self._peers:
+            peer.close()
+        self._peers = []
         os.close(self._dir_fd)
 
     def stats(self) -> dict:

@@ -201,6 +201,48 @@ def test_a_killed_peer_is_removed_and_the_sender_goes_on(nodes, bus_dir):
     assert sorted(ub.node_names(bus_dir)) == sorted([a.name, b.name])
 
 
+def test_a_peer_killed_after_the_sender_connected_to_it_is_removed(nodes, bus_dir):
+    """The sender keeps a socket connected to each peer (no path lookup per frame): a peer
+    that dies after it was connected to refuses the next send and is removed, as a stale file."""
+    a, b = nodes(), nodes()
+    proc = child(JOIN_AND_WAIT, str(bus_dir))
+    assert proc.stdout.readline() == "joined\n"
+    a.send(can.Message(arbitration_id=4, is_extended_id=False))  # a connects to both peers
+    assert b.recv(WAIT_S).arbitration_id == 4
+    assert proc.stdout.readline() == "4\n"  # the child got it, then left: its file is gone
+    proc.communicate(timeout=60)
+    late = child(JOIN_AND_WAIT, str(bus_dir))
+    assert late.stdout.readline() == "joined\n"
+    a.send(can.Message(arbitration_id=5, is_extended_id=False))  # rescan: connects to it
+    assert late.stdout.readline() == "5\n"
+    late.communicate(timeout=60)
+    killed = child(JOIN_AND_WAIT.replace("msg = bus.recv(30)", "import time; time.sleep(60)"),
+                   str(bus_dir))
+    assert killed.stdout.readline() == "joined\n"
+    a.send(can.Message(arbitration_id=6, is_extended_id=False))  # connected to the sleeper
+    killed.send_signal(signal.SIGKILL)
+    killed.wait(WAIT_S)
+    killed.stdout.close(), killed.stderr.close()
+    a.send(can.Message(arbitration_id=7, is_extended_id=False))  # refused: removed, b still gets it
+    assert [b.recv(WAIT_S).arbitration_id for _ in range(3)] == [5, 6, 7]
+    assert sorted(ub.node_names(bus_dir)) == sorted([a.name, b.name])
+    assert sorted(name for name, _ in a._peers) == sorted([b.name])
+
+
+def test_the_socket_to_a_peer_that_left_is_closed(nodes):
+    """One sending socket per peer: made when the peer is first sent to, closed when it has
+    left (no descriptor kept per node that ever joined)."""
+    a = nodes()
+    before = len(os.listdir("/proc/self/fd"))
+    for _ in range(5):
+        b = can.Bus(interface=ub.INTERFACE, channel=a.channel)
+        a.send(can.Message(arbitration_id=1, is_extended_id=False))
+        assert b.recv(WAIT_S).arbitration_id == 1
+        b.shutdown()
+    a.send(can.Message(arbitration_id=2, is_extended_id=False))  # rescan: b's socket closed
+    assert a._peers == [] and len(os.listdir("/proc/self/fd")) == before
+
+
 def test_a_stale_socket_file_sorted_first_costs_the_others_nothing(nodes, bus_dir):
     """A dead node's file ahead of the live ones in the scan: it is removed, and every live node
     still gets the frame (the send loop must not skip the one after it)."""
