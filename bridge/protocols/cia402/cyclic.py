@@ -106,6 +106,8 @@ class CyclicMaster:
         self._closes_at = 0.0          # monotonic end of the window [s]
         self._attached = False
         self._sent_ns = 0
+        #: SYNC data per counter value, made once (not a bytes object per SYNC)
+        self._sync_data = [sync_payload(c) for c in range(counter_overflow + 1)]
 
     # -- set-up ------------------------------------------------------------------------------
     def add_tpdo(self, codec: PdoCodec, sink: Sink) -> None:
@@ -141,9 +143,20 @@ class CyclicMaster:
             self._await_bcm_sync(window)
             return
         self.counter = next_sync_counter(self.counter, self.counter_overflow)
-        self._open_window(time.time(), window)
-        self.send(SYNC_COB_ID, sync_payload(self.counter))
+        self._open_window_now(window)
+        self.frames.send_raw(SYNC_COB_ID, self._sync_data[self.counter], is_fd=False,
+                             is_extended_id=False)
         self.stats.syncs += 1
+
+    def _open_window_now(self, window_s: float) -> None:
+        """The window of the SYNC this loop sends next (:meth:`_open_window` at age 0: the
+        clocks read once each, just before the send)."""
+        self._fresh.clear()
+        self._held.clear()
+        self._opened_at = time.time()
+        self._closes_at = time.monotonic() + window_s
+        self._sent_ns = time.perf_counter_ns()
+        self._open = True
 
     def _open_window(self, stamp: float, window_s: float) -> None:
         """The window of the SYNC put on the bus at host time ``stamp`` [s]."""
@@ -213,46 +226,50 @@ class CyclicMaster:
     def collect(self) -> bool:
         """Read the bus until every expected TPDO of this SYNC is in or the window closes;
         False (and the missing ones counted) if one did not come."""
-        expected = self._tpdos.keys()
-        while self._open and len(self._fresh) < len(expected):
-            remaining = self._closes_at - time.monotonic()
+        n_expected, fresh = len(self._tpdos), self._fresh
+        recv, dispatch, monotonic = self.frames.recv_raw, self._dispatch, time.monotonic
+        while self._open and len(fresh) < n_expected:
+            remaining = self._closes_at - monotonic()
             if remaining <= 0:
                 break
-            msg = self.frames.recv_raw(remaining)
+            msg = recv(remaining)
             if msg is not None:
-                self._dispatch(msg)
+                dispatch(msg)
         self._open = False
-        for cob in list(self._held):  # a lone frame of an owed COB-ID (module doc)
-            self._take(cob, self._held.pop(cob))
-        self._owed = set(expected) - self._fresh
-        missing = len(expected) - len(self._fresh)
-        self.stats.missing_tpdos += missing
+        if self._held:  # a lone frame of an owed COB-ID (module doc)
+            for cob in list(self._held):
+                self._take(cob, self._held.pop(cob))
+        missing = n_expected - len(fresh)
         if not missing:
+            self._owed.clear()  # the same set, emptied: nothing owed after a complete window
             self.stats.round_trip_ns.append(time.perf_counter_ns() - self._sent_ns)
-        return missing == 0
+            return True
+        self._owed = set(self._tpdos) - fresh
+        self.stats.missing_tpdos += missing
+        return False
 
     def _dispatch(self, msg: RawFrame) -> None:
         cob = msg.arbitration_id
         # A 29-bit frame is never CANopen's: canopen gets it (as its own listener would)
         entry = None if msg.is_extended_id else self._tpdos.get(cob)
-        if cob == SYNC_COB_ID and self.producer == "bcm" and not msg.is_extended_id:
-            self._waiting.append(msg)  # the next SYNC closes this window
-            self._open = False
-            return
         if entry is None:
+            if cob == SYNC_COB_ID and self.producer == "bcm" and not msg.is_extended_id:
+                self._waiting.append(msg)  # the next SYNC closes this window
+                self._open = False
+                return
             self.network.notify(cob, msg.data, msg.timestamp)
             return
-        if not self._answers_open_sync(msg) or cob in self._fresh:
+        if cob in self._fresh or not self._answers_open_sync(msg):
             self.stats.late_tpdos += 1
             self._settled(cob)
             return
         codec, sink = entry
         try:
-            values = codec.unpack(msg.data)
+            values = codec.layout.unpack_from(msg.data)  # codec.unpack without its call
         except Exception:  # a short frame is no answer; struct.error
             self.stats.late_tpdos += 1
             return
-        if cob in self._owed:
+        if self._owed and cob in self._owed:
             if cob not in self._held:  # the stale answer or the fresh one: wait and see
                 self._held[cob] = values
                 return
@@ -262,7 +279,8 @@ class CyclicMaster:
 
     def _take(self, cob: int, values: tuple) -> None:
         """The answer of ``cob`` to the open SYNC: into its sink."""
-        self._owed.discard(cob)
+        if self._owed:
+            self._owed.discard(cob)
         self._fresh.add(cob)
         self._tpdos[cob][1](values)
 

@@ -140,8 +140,6 @@ def guard_sdo(node, who: str) -> None:
     sdo.upload, sdo.download = guarded_upload, guarded_download
 
 
-#: Measurement sources of the allocation's inverse: u1, u2 [N] of the drives' torques.
-ALLOCATION_SOURCES = {"u1": "allocation.u1", "u2": "allocation.u2"}
 #: Statusword -> canopen's 402 state name (a pure function of the word: filled as words come).
 _STATE_OF_STATUSWORD: dict[int, str] = {}
 
@@ -186,6 +184,7 @@ class DriveAxis:
         self.names = (f"{name}.position", f"{name}.velocity", f"{name}.torque")
         self.rpdo: PdoCodec | None = None
         self._rpdo_is_controlword: tuple[bool, ...] = ()
+        self._rpdo_pack: Callable[..., bytes] | None = None
         self.tpdos: list[PdoCodec] = []
         self.statusword_seen = False  # a TPDO with 0x6041 came: ``state`` is the drive's
 
@@ -216,6 +215,8 @@ class DriveAxis:
                     pdo_map.save()
         self.rpdo = PdoCodec.from_map(node.rpdo[1])
         self._rpdo_is_controlword = tuple(i == 0x6040 for i in self.rpdo.indices)
+        #: the map written above (controlword, target torque): one pack, no list per SYNC
+        self._rpdo_pack = self.rpdo.layout.pack if self.rpdo.indices == (0x6040, 0x6071) else None
         self.tpdos = [PdoCodec.from_map(node.tpdo[n]) for n in (1, 2)]
         for codec in self.tpdos:  # as canopen's setup_pdos: 0 until the first TPDO
             node.tpdo_values.update(dict.fromkeys(codec.indices, 0))
@@ -265,6 +266,8 @@ class DriveAxis:
 
     def rpdo_frame(self, controlword: int, permille: int) -> bytes:
         """RPDO 1's data: controlword 0x6040 and target torque 0x6071 [per mille]."""
+        if self._rpdo_pack is not None:
+            return self._rpdo_pack(controlword, permille)
         return self.rpdo.pack(*[controlword if cw else permille for cw in self._rpdo_is_controlword])
 
     def store(self, codec: PdoCodec):
@@ -274,9 +277,9 @@ class DriveAxis:
         has_status = 0x6041 in indices
 
         def sink(raw: tuple) -> None:
-            for index, value in zip(indices, raw):
-                values[index] = value
-            self.statusword_seen |= has_status
+            values.update(zip(indices, raw))
+            if has_status:
+                self.statusword_seen = True
         return sink
 
     @property
@@ -312,6 +315,14 @@ class DriveAxis:
     def torque_actual(self) -> int:
         """0x6077 of the last TPDO [per mille]."""
         return self.node.tpdo_values[0x6077]
+
+    def reader(self, quantity: str) -> Callable[[], float]:
+        """The reader of ``quantity`` (position [m], velocity [m/s] or torque [N]) from the last
+        TPDO values, made once: the same scaling as :meth:`measurement`, no dict per SYNC."""
+        v, s = self.node.tpdo_values, self.scaling
+        return {"position": lambda: s.counts_to_position(v[0x6064]),
+                "velocity": lambda: s.units_to_velocity(v[0x606C]),
+                "torque": lambda: s.permille_to_force(v[0x6077])}[quantity]
 
     def measurement(self) -> dict[str, float]:
         v, s, (position, velocity, torque) = self.node.tpdo_values, self.scaling, self.names
@@ -408,6 +419,8 @@ class Cia402Link:
         self.drives = {name: DriveAxis(network, name, c.drives[name]) for name in ("x", "y")}
         self.sensor = ForceSensor(network, c.sensor)
         self.measure_map = dict(c.measurements)
+        #: (name, reader) per measurement, bound once (:meth:`measurement` runs every SYNC)
+        self._readers = [(name, self._reader(source)) for name, source in self.measure_map.items()]
         self.events = LinkEvents()
         self.clamps = 0
         self.controlword = State402.CW_DISABLE_VOLTAGE
@@ -560,8 +573,10 @@ class Cia402Link:
 
     def command(self, command: Mapping[str, float]) -> None:
         """u1, u2 [N] to the drives' RPDOs, applied over the period that starts at the next SYNC."""
-        self._last_permille = self.axis_commands(command)
-        self.send_rpdos(self._each(self.controlword), self._last_permille)
+        permille = self._last_permille = self.axis_commands(command)
+        controlword, send = self.controlword, self.cyclic.send
+        for name, drive in self.drives.items():  # send_rpdos with one controlword for all
+            send(drive.rpdo.cob_id, drive.rpdo_frame(controlword, permille[name]))
 
     def exchange(self, command: Mapping[str, float]) -> dict[str, float] | None:
         """Apply u1, u2 [N] over the next period; the measurement one SYNC later (None: lost)."""
@@ -569,24 +584,34 @@ class Cia402Link:
         return self.measurement() if self.sync_wait() else None
 
     def measurement(self) -> dict[str, float]:
-        raw: dict[str, float] = {}
-        for drive in self.drives.values():
-            raw.update(drive.measurement())
-        raw.update(self.sensor.measurement())
-        tau = {n: raw[d.names[2]] for n, d in self.drives.items()}  # the axis torques [N]
-        for k, v in self.allocation.inputs(tau).items():
-            raw[ALLOCATION_SOURCES[k]] = v
-        return {name: raw[source] for name, source in self.measure_map.items()}
+        """The controller's measurement from the last TPDOs: ``cia402.measurements`` name ->
+        its source's value, read by the readers bound once (:meth:`_reader`)."""
+        return {name: read() for name, read in self._readers}
+
+    def _reader(self, source: str) -> Callable[[], float]:
+        """The reader of one source (``schema.SOURCES``): a drive's position, velocity or
+        torque, the sensor's force, or u1/u2 of the allocation's inverse of the axis torques."""
+        owner, quantity = source.split(".")
+        if owner == "sensor":
+            sensor = self.sensor
+            return lambda: sensor.scaling.counts_to_force(sensor.counts)
+        if owner == "allocation":
+            torques = {n: d.reader("torque") for n, d in self.drives.items()}
+            inputs = self.allocation.inputs
+            return lambda: inputs({n: read() for n, read in torques.items()})[quantity]
+        return self.drives[owner].reader(quantity)
 
     # -- supervision ---------------------------------------------------------------------------
     def problem(self) -> str | None:
         """First reason to stop: a drive in FAULT or QUICK STOP, a lost heartbeat, an EMCY."""
         for name, drive in self.drives.items():
-            if drive.state in FAULT_STATES:
+            state = drive.state  # one decoding per drive and SYNC
+            if state == "OPERATION ENABLED":
+                continue
+            if state in FAULT_STATES:
                 last = self.events.emcy[-1] if self.events.emcy else "no EMCY received"
                 return f"drive {name} in FAULT (last EMCY: {last})"
-            if drive.state != "OPERATION ENABLED":
-                return f"drive {name} left OPERATION ENABLED (now {drive.state})"
+            return f"drive {name} left OPERATION ENABLED (now {state})"
         for who, silent in self.heartbeats.silent(self.c.heartbeat_timeout_s):
             text = f"{who}: no heartbeat for {silent:.3f} s"
             self.events.heartbeat_lost.append(text)

@@ -86,13 +86,13 @@ class Allocation:
 
     gamma: float
 
-    @property
+    @cached_property  # twice per SYNC (command and measurement): computed once (frozen)
     def tangent(self) -> tuple[float, float]:
         """H / k: unit vector along the line."""
         k = math.hypot(1.0, self.gamma)
         return 1.0 / k, self.gamma / k
 
-    @property
+    @cached_property
     def normal(self) -> tuple[float, float]:
         """J': unit normal of the line."""
         k = math.hypot(1.0, self.gamma)

@@ -1,0 +1,178 @@
+"""Where the CiA 402 master's cycle spends its CPU (issue 21: master cycle CPU; a measurement
+tool, not a test).
+
+Runs ``smc-hil hil`` with hil_configs/cia402-sim.toml in realtime on the unix bus, ``--duration``
+s, on source tree ``--tree`` (default this one), with a ``sitecustomize`` on ``PYTHONPATH`` that
+wraps the parts of the master's cycle in the controller process (and of the simulated cell in
+the cia402-sim process) in thread-CPU brackets (``time.thread_time_ns``): each bracket's calls
+and its inclusive CPU per call and per control cycle. Brackets nest (``collect`` holds
+``_dispatch``, which holds ``notify``); a bracket costs two ``thread_time_ns`` calls of its own
+(``bracket_cost_ns`` in the output: measured in the process, subtract it per nested bracket).
+``--cprofile``: cProfile over the controller process instead (function totals, top 40; it
+slows the cycle several-fold, so only the proportions mean anything).
+
+Run: .venv/bin/python benchmarks/profile_cia402_cycle.py [--duration S] [--tree DIR] [--cprofile]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import textwrap
+from pathlib import Path
+
+from smc_hil import CONFIG_DIR, REPO_ROOT
+
+#: Brackets per process: (module, class, method) -> label. A missing one is reported and skipped
+#: (a tree without it).
+MASTER = {
+    ("bridge.protocols.cia402.link", "Cia402PlantLink", "_pace"): "pacing wait (excluded)",
+    ("bridge.protocols.cia402.link", "Cia402PlantLink", "wait_cycle"): "wait_cycle (all)",
+    ("bridge.protocols.cia402.cyclic", "CyclicMaster", "sync"): "SYNC send",
+    ("bridge.protocols.cia402.cyclic", "CyclicMaster", "collect"): "TPDO receive+decode",
+    ("bridge.protocols.cia402.cyclic", "CyclicMaster", "_dispatch"): "  _dispatch per frame",
+    ("canopen.network", "Network", "notify"): "  canopen notify (non-cycle)",
+    ("bridge.protocols.cia402.master", "Cia402Link", "problem"): "supervision",
+    ("bridge.protocols.cia402.master", "Cia402Link", "measurement"): "measurement scaling",
+    ("bridge.protocols.cia402.link", "Cia402PlantLink", "_checked"): "safety on measurement",
+    ("bridge.hil.controller_process", "ControllerLoop", "serve"): "serve (law..rows)",
+    ("controller.cartesian", "CartesianController", "step"): "  control law step",
+    ("controller.cartesian", "CartesianController", "signals"): "  law signals (rows)",
+    ("bridge.protocols.cia402.link", "Cia402PlantLink", "send_command"): "  send_command",
+    ("bridge.core.safety", "SafetyMonitor", "check_command"): "    safety on command",
+    ("bridge.protocols.cia402.master", "Cia402Link", "axis_commands"): "    allocation+scaling",
+    ("bridge.protocols.cia402.master", "Cia402Link", "send_rpdos"): "    RPDO encode+send",
+    ("bridge.core.cycle_engine", "RowRing", "row"): "  row into ring",
+    ("bridge.core.cycle_engine", "CycleEngine", "slack"): "  slack (rows, gc)",
+    ("bridge.can.unix_bus", "UnixDatagramBus", "send_raw"): "bus send_raw (each frame)",
+    ("bridge.can.unix_bus", "UnixDatagramBus", "recv_raw"): "bus recv_raw (each call)",
+}
+CELL = {
+    ("bridge.protocols.cia402.sim_drive", "SimCell", "poll"): "cell poll (all)",
+    ("bridge.protocols.cia402.sim_drive", "SimCell", "_on_sync"): "  on SYNC",
+    ("bridge.protocols.cia402.sim_drive", "SimCell", "_step"): "    plant step",
+    ("bridge.protocols.cia402.sim_drive", "SimCell", "_publish"): "    publish+send TPDOs",
+    ("bridge.protocols.cia402.sim_drive", "SimCell", "_newer_sync_waiting"): "      newer SYNC?",
+    ("bridge.protocols.cia402.sim_drive", "SimDrive", "store_rpdo"): "  RPDO store",
+    ("canopen.network", "Network", "notify"): "  canopen notify (non-cycle)",
+    ("bridge.can.unix_bus", "UnixDatagramBus", "send_raw"): "bus send_raw (each frame)",
+    ("bridge.can.unix_bus", "UnixDatagramBus", "recv_raw"): "bus recv_raw (each call)",
+    ("bridge.protocols.cia402.sim_process", "PlantRows", "drain"): "plant rows drain",
+}
+
+#: The sitecustomize each child runs first: brackets (or cProfile) by the role in its argv.
+SITECUSTOMIZE = textwrap.dedent('''
+    import atexit, importlib, json, os, sys, time
+    _out = os.environ.get("C402_PROFILE_OUT")
+    _role = next((r for r in ("controller", "cia402-sim") if r in sys.argv), None)
+    if _out and _role:
+        _spec = json.loads(os.environ["C402_PROFILE_SPEC"])[_role]
+        _acc = {}
+        _clock = time.thread_time_ns
+
+        def _cost():
+            n, t0 = 2000, _clock()
+            for _ in range(n):
+                _clock(); _clock()
+            return (_clock() - t0) / n
+
+        def _wrap(label, fn):
+            slot = _acc.setdefault(label, [0, 0])
+            def wrapped(*a, **k):
+                t0 = _clock()
+                try:
+                    return fn(*a, **k)
+                finally:
+                    slot[0] += 1
+                    slot[1] += _clock() - t0
+            return wrapped
+
+        _missing = []
+        def _install():
+            for key, label in _spec:
+                mod, cls, meth = key
+                try:
+                    owner = getattr(importlib.import_module(mod), cls)
+                    setattr(owner, meth, _wrap(label, getattr(owner, meth)))
+                except (ImportError, AttributeError):
+                    _missing.append(".".join(key))
+
+        def _dump():
+            path = os.path.join(_out, _role + ".json")
+            with open(path, "w") as f:
+                json.dump({"brackets": _acc, "missing": _missing, "bracket_cost_ns": _cost()}, f)
+
+        if os.environ.get("C402_PROFILE_CPROFILE") and _role == "controller":
+            import cProfile, pstats
+            _prof = cProfile.Profile()
+            _prof.enable()
+            def _dump():  # noqa: F811
+                _prof.disable()
+                with open(os.path.join(_out, "cprofile.txt"), "w") as f:
+                    pstats.Stats(_prof, stream=f).sort_stats("tottime").print_stats(40)
+        else:
+            _install()
+        atexit.register(_dump)
+''')
+
+
+def run(tree: Path, duration_s: float, cprofile: bool, out: Path) -> int:
+    site = out / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(SITECUSTOMIZE)
+    spec = {"controller": list(MASTER.items()), "cia402-sim": list(CELL.items())}
+    env = {**os.environ, "PYTHONPATH": f"{site}{os.pathsep}{tree}", "C402_PROFILE_OUT": str(out),
+           "C402_PROFILE_SPEC": json.dumps(spec), **({"C402_PROFILE_CPROFILE": "1"} if cprofile else {})}
+    config = tree / CONFIG_DIR.relative_to(REPO_ROOT) / "cia402-sim.toml"
+    proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", "hil", "--config", str(config),
+                           "--duration", str(duration_s), "--out", str(out / "run"),
+                           "--set", "timing.mode=realtime", "--set", "bus.embedded_server=unix",
+                           "--set", "bus.channel="], capture_output=True, text=True, env=env, cwd=tree)
+    return proc.returncode
+
+
+def report(out: Path) -> None:
+    metrics = json.loads((out / "run" / "metrics.json").read_text())
+    sync = metrics["timing"].get("cia402_sync") or {}
+    cycles = max(1, (metrics["timing"].get("cycles_by_side") or {}).get("controller") or 1)
+    print(f"control cycles {cycles}; master cycle CPU p50 "
+          f"{(sync.get('master_cycle_cpu_us') or {}).get('p50_us')} us; misses "
+          f"{sync.get('deadline_misses')}")
+    for role in ("controller", "cia402-sim"):
+        path = out / f"{role}.json"
+        if not path.is_file():
+            continue
+        data = json.loads(path.read_text())
+        print(f"-- {role}: bracket cost {data['bracket_cost_ns'] / 1e3:.2f} us "
+              f"(missing: {', '.join(data['missing']) or 'none'})")
+        for label, (calls, ns) in data["brackets"].items():
+            if calls:
+                print(f"{label:34s} calls {calls:7d}  {ns / calls / 1e3:8.2f} us/call  "
+                      f"{ns / cycles / 1e3:8.2f} us/cycle")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--duration", type=float, default=10.0, help="seconds of the run")
+    parser.add_argument("--tree", type=Path, default=REPO_ROOT, help="source tree to run")
+    parser.add_argument("--cprofile", action="store_true", help="cProfile the controller process")
+    args = parser.parse_args()
+    print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp)
+        status = run(args.tree.resolve(), args.duration, args.cprofile, out)
+        print(f"hil exit {status}")
+        if args.cprofile and (out / "cprofile.txt").is_file():
+            print((out / "cprofile.txt").read_text())
+        elif (out / "run" / "metrics.json").is_file():
+            report(out)
+    print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
