@@ -36,6 +36,7 @@ from bridge.can import bus_config
 from bridge.can.bus_config import BusConfig
 from bridge.can.can_hub import is_loopback
 from bridge.can.raw_frames import RawFrame, raw_path, skipped_frames
+from bridge.can.unix_wire import UnixBusHost
 from smc_hil.errors import ConfigError, SmcHilError, UserError
 
 #: Time the embedded server gets to accept connections [s] (generous: slow VMs).
@@ -396,8 +397,7 @@ class EmbeddedServer:
         """The server the run's bus asks for (host, port, kind, hub options); the
         unix bus's :class:`~bridge.can.unix_wire.UnixBusHost` (no server, the same calls)."""
         if bus.embedded_server == UNIX:
-            from bridge.can.unix_wire import UnixBusHost
-            return UnixBusHost(bus, log_path)
+            return UnixBusHost(bus, log_path, remote_server=cls)
         args = ("--allow-non-loopback",) if bus.allow_non_loopback else ()
         if bus.emulate_timing:
             args += ("--emulate-timing", str(bus.bitrate), str(bus.data_bitrate))

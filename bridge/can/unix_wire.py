@@ -20,7 +20,9 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from bridge.can import unix_bus as ub
 from bridge.can import wire_time
@@ -141,10 +143,17 @@ class UnixBusHost:
     python-can-remote's own server on this bus for foreign clients (``bus.remote_port`` > 0;
     loopback unless ``bus.allow_non_loopback``). Used as :class:`~bridge.can.transport.
     EmbeddedServer` is: ``start``, ``port``, ``channel``, ``proc`` (the wire: it must not die),
-    ``finish`` (the wire delivers what it holds), ``stop``."""
+    ``finish`` (the wire delivers what it holds), ``stop``.
 
-    def __init__(self, bus: BusConfig, log_path: Path | None = None) -> None:
-        self.bus, self.log_path = bus, log_path
+    ``remote_server`` builds python-can-remote's server (``EmbeddedServer``'s signature:
+    port, log path, channel, kind, host), passed in by ``EmbeddedServer.for_bus``: the
+    transports' module sits above this one, so this one never imports it."""
+
+    def __init__(self, bus: BusConfig, log_path: Path | None = None,
+                 remote_server: Callable[..., Any] | None = None) -> None:
+        if bus.remote_port and remote_server is None:
+            raise ValueError("bus.remote_port > 0 needs remote_server (EmbeddedServer.for_bus passes it)")
+        self.bus, self.log_path, self.remote_server = bus, log_path, remote_server
         self.channel = bus.channel
         self.port = bus.remote_port
         self.proc: subprocess.Popen | None = None
@@ -159,9 +168,8 @@ class UnixBusHost:
         if self.bus.emulate_timing:
             self._start_wire()
         if self.port:
-            from bridge.can.transport import EmbeddedServer
-            self.remote = EmbeddedServer(self.port, self._sibling_log("can_remote.log"),
-                                         self.channel, "can-remote-unix", self.bus.host)
+            self.remote = self.remote_server(self.port, self._sibling_log("can_remote.log"),
+                                             self.channel, "can-remote-unix", self.bus.host)
             self.remote.start()
             self._log(f"python-can-remote server on {self.remote.url} (interface "
                       f"{ub.INTERFACE}, channel {self.channel})\n")

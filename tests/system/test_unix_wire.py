@@ -16,7 +16,7 @@ import pytest
 from bridge.can import unix_bus as ub
 from bridge.can import wire_time
 from bridge.can.bus_config import BusConfig
-from bridge.can.transport import EmbeddedServer
+from bridge.can.transport import EmbeddedServer, TransportOpenError, free_port, open_transport
 from bridge.can.unix_wire import UnixBusHost
 from bridge.config.hil_config import load_hil_config
 from smc_hil.errors import ConfigError
@@ -145,6 +145,17 @@ def test_config_starts_the_wire_only_with_emulate_timing(tmp_path):
     assert ub.node_names(tmp_path / "b") == []
 
 
+def test_the_hosts_remote_server_is_the_one_for_bus_passes_in(tmp_path):
+    bus = BusConfig("embedded", str(tmp_path / "bus"), embedded_server="unix", remote_port=free_port())
+    with EmbeddedServer.for_bus(bus) as host:
+        assert isinstance(host.remote, EmbeddedServer) and host.remote.kind == "can-remote-unix"
+        assert (host.remote.port, host.remote.channel) == (bus.remote_port, bus.channel)
+        assert host.remote.proc.poll() is None
+    assert host.remote.proc.poll() is not None
+    with pytest.raises(ValueError, match="remote_port > 0 needs remote_server"):
+        UnixBusHost(bus)
+
+
 def test_hil_makes_and_removes_a_bus_directory_of_its_own():
     cfg = load_hil_config(None)["bus"]
     assert cfg["channel"] == ""
@@ -172,7 +183,6 @@ def test_a_relative_bus_directory_is_refused():
 
 
 def test_a_node_without_a_directory_is_one_clear_error():
-    from bridge.can.transport import TransportOpenError, open_transport
     with pytest.raises(TransportOpenError, match="embedded bus channel is empty: 'smc-hil hil' "
                                                  "makes the unix bus's directory"):
-        open_transport(load_hil_config(None)["bus"])
+        open_transport(BusConfig.from_table(load_hil_config(None)["bus"]))
