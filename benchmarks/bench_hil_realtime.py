@@ -35,6 +35,7 @@ from pathlib import Path
 
 from hil_children import children, status_mib
 
+from bridge.config.hil_config import SCHEMA
 from smc_hil import CONFIG_DIR
 
 REALTIME = CONFIG_DIR / "realtime.toml"
@@ -60,12 +61,13 @@ def floor(duration_s: float, rate_hz: float) -> dict:
     """The bare pacing loop in a child process (so SCHED_FIFO applies to it alone)."""
     code = f"""
 import json, sys
-from bridge.core.cycle_engine import CycleEngine, RealtimeSettings, apply_settings
+from bridge.core.cycle_engine import apply_settings
 from bridge.config.hil_config import load_hil_config
-cfg = load_hil_config({str(REALTIME)!r}, ["timing.rate_hz={rate_hz}"])
-apply_settings(RealtimeSettings.from_timing(cfg["timing"]), lambda *a, **k: None)
+from bridge.config.run_config import RunConfig
+timing = RunConfig.of(load_hil_config({str(REALTIME)!r}, ["timing.rate_hz={rate_hz}"])).timing
+apply_settings(timing.realtime_settings(), lambda *a, **k: None)
 n = round({duration_s} * {rate_hz})
-e = CycleEngine.from_config(cfg, n)
+e = timing.cycle_engine(n)
 e.start()
 k = 0
 while k < n:
@@ -202,7 +204,6 @@ def holds(t: dict, floor_misses_fraction: float, allowance: float = FAST_MISS_AL
 
 
 def has_key(key: str) -> bool:
-    from bridge.config.hil_config import SCHEMA
     table, _, name = key.partition(".")
     return name in SCHEMA.get(table, {})
 

@@ -30,6 +30,10 @@ import textwrap
 import time
 from pathlib import Path
 
+import can
+
+from bridge.can.bus_config import BusConfig
+from bridge.can.transport import EmbeddedServer, open_transport
 from smc_hil import CONFIG_DIR
 
 REALTIME = CONFIG_DIR / "realtime.toml"
@@ -51,12 +55,12 @@ if kind == "pipe":
         os.write(wfd, a); n += 1
 else:
     import can
+    from bridge.can.bus_config import BusConfig
     from bridge.can.transport import open_transport
     if kind == "unix":
         bus = can.Bus(interface="unix_dgram", channel=where)
     else:
-        bus = open_transport({"transport": "embedded", "host": "127.0.0.1", "port": int(where),
-                              "fd": False})
+        bus = open_transport(BusConfig("embedded", port=int(where)))
     print("ready", flush=True)
     reply = can.Message(arbitration_id=0x200, data=bytes(8), is_extended_id=False)
     t0, n = time.process_time(), 0
@@ -84,14 +88,10 @@ class Pinger:
         if kind == "pipe":
             self.wfd, self.rfd = fds
             return
-        import can
-
-        from bridge.can.transport import open_transport
         if kind == "unix":
             self.bus = can.Bus(interface="unix_dgram", channel=where)
         else:
-            self.bus = open_transport({"transport": "embedded", "host": "127.0.0.1",
-                                       "port": int(where), "fd": False})
+            self.bus = open_transport(BusConfig("embedded", port=int(where)))
         self.msgs = [can.Message(arbitration_id=0x100 + i, data=bytes(8), is_extended_id=False)
                      for i in range(2)]
         self.stop_msg = can.Message(arbitration_id=0x7FF, data=bytes(8), is_extended_id=False)
@@ -184,7 +184,6 @@ def main() -> int:
     parser.add_argument("--duration", type=float, default=5.0, help="s per hil run")
     parser.add_argument("--repeats", type=int, default=1, help="interleaved hil runs each")
     args = parser.parse_args()
-    from bridge.can.transport import EmbeddedServer
     rows = []
     with EmbeddedServer(kind="hub") as hub:
         for period in (None, 1e-3):

@@ -15,6 +15,7 @@ from contextlib import contextmanager
 
 import can
 
+from bridge.can.bus_config import BusConfig
 from bridge.can.can_hub import BINARY, CLOSE, TEXT, Hub
 from bridge.can.transport import open_transport
 
@@ -52,9 +53,9 @@ def _serve(hub: Hub) -> None:
         raise
 
 
-def bus_cfg(port: int) -> dict:
-    """The ``[bus]`` table of the embedded transport on ``port``."""
-    return {"transport": "embedded", "host": "127.0.0.1", "port": port, "fd": False}
+def bus_cfg(port: int) -> BusConfig:
+    """The bus of the embedded transport on ``port`` (the hub on 127.0.0.1, classic CAN)."""
+    return BusConfig("embedded", port=port)
 
 
 def remote_bus(port: int, **config) -> can.BusABC:

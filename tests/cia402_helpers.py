@@ -9,6 +9,7 @@ from pathlib import Path
 import can
 import canopen
 
+from bridge.can.bus_config import BusConfig
 from bridge.config.run_config import RunConfig
 from bridge.protocols.cia402.network import close_network, open_network
 
@@ -97,7 +98,7 @@ def run_link(cfg, command=lambda k: {"u1": 2.0, "u2": 3.0}, plant=None, cycles=N
     from bridge.protocols.cia402.link import Cia402PlantLink
 
     plant = plant or MassOnLine(gamma=cfg["cia402"]["allocation"]["gamma"])
-    sim_transport = open_transport(cfg["bus"])  # kept: its bus lives as long as it does
+    sim_transport = open_transport(BusConfig.from_table(cfg["bus"]))  # kept: its bus lives as long as it does
     sim_net = open_network(sim_transport.bus, notifier=False)
     cell = sim_cell(sim_net, cfg, plant)
     link = Cia402PlantLink(cfg, ("q1", "q1_dot", "lambda", "u2"), ("u1", "u2"))

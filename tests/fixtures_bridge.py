@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from bridge.can import codec as cc
+from bridge.can.bus_config import BusConfig
 from bridge.can.codec import Codec
 from bridge.can.transport import OPEN_TRANSPORTS, EmbeddedServer
 from bridge.config.hil_config import cycle_count, load_hil_config, scenario_overrides
@@ -69,10 +70,9 @@ def codec() -> Codec:
 
 
 @pytest.fixture
-def virtual_bus_cfg() -> dict:
-    """A ``[bus]`` table for a fresh in-process virtual channel."""
-    return {"transport": "virtual", "channel": f"test{next(_channel_ids)}", "fd": False,
-            "host": "127.0.0.1", "port": 0}
+def virtual_bus_cfg() -> BusConfig:
+    """The bus of a fresh in-process virtual channel."""
+    return BusConfig("virtual", f"test{next(_channel_ids)}")
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ The defaults below are the ones the schema's docs state for optional keys ("abse
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 from smc_hil import CONFIG_DIR
@@ -58,15 +58,6 @@ class BusConfig:
                    emulate_timing=bool(t.get("emulate_timing", False)),
                    remote_port=int(t.get("remote_port", 0)),
                    send_timeout_s=float(t.get("send_timeout_s", 0.0)))
-
-    @classmethod
-    def coerce(cls, bus: BusConfig | Mapping[str, Any]) -> BusConfig:
-        """``bus`` as a BusConfig for :func:`~bridge.can.transport.open_transport`: the code
-        passes a BusConfig; tests and benchmarks may pass a ``[bus]`` table or a few keys of it."""
-        if isinstance(bus, BusConfig):
-            return bus
-        names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in bus.items() if k in names})
 
     @property
     def server_kind(self) -> str:

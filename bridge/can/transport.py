@@ -26,7 +26,6 @@ import subprocess
 import sys
 import time
 import weakref
-from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -225,15 +224,14 @@ def _why(exc: BaseException) -> str:
     return f"{type(exc).__name__}{': ' + text if text else ''}"
 
 
-def open_transport(bus_cfg: BusConfig | Mapping) -> Transport:
-    """Open the transport a checked ``[bus]`` describes (:class:`BusConfig`; tests and
-    benchmarks may pass the table, or a few keys of it).
+def open_transport(bus_: BusConfig) -> Transport:
+    """Open the transport a checked ``[bus]`` describes (``BusConfig.from_table``; a test builds
+    one in code, ``BusConfig("virtual", "ch")``).
 
     Used: ``transport``, ``channel`` (socketcan/virtual), ``host`` and ``port``
     (embedded; port > 0), ``fd``, ``bitrate`` and ``data_bitrate`` (socketcan ignores bit
     rates: they are set on the interface with ``ip link``).
     """
-    bus_ = BusConfig.coerce(bus_cfg)
     kind = bus_.transport
     try:
         if kind == "virtual":

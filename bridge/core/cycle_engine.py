@@ -34,7 +34,6 @@ from pathlib import Path
 
 import numpy as np
 
-from bridge.core.cycle import period_s
 from bridge.core.lifecycle import percentiles_us
 
 #: prctl option to set this thread's timer slack [ns] (Linux); 1 ns makes sleeps wake on time.
@@ -57,12 +56,6 @@ class RealtimeSettings:
     priority: int = 0  # SCHED_FIFO priority 1-99; 0: the normal scheduler
     cpu_affinity: tuple[int, ...] = ()  # CPUs the process may run on; (): any
     lock_memory: bool = False  # mlockall(MCL_CURRENT | MCL_FUTURE): no page faults in the cycle
-
-    @classmethod
-    def from_timing(cls, timing: Mapping) -> RealtimeSettings:
-        return cls(int(timing.get("realtime_priority", 0)),
-                   tuple(int(c) for c in timing.get("cpu_affinity", ())),
-                   bool(timing.get("lock_memory", False)))
 
 
 def apply_settings(settings: RealtimeSettings, event: Callable[..., None]) -> dict[str, bool]:
@@ -141,12 +134,6 @@ class CycleEngine:
         self.n_slack = 0
         self.on_time = self.late = self.skipped = 0
         self._gc_was_enabled = gc.isenabled()
-
-    @classmethod
-    def from_config(cls, cfg: Mapping, capacity: int) -> CycleEngine:
-        """From the resolved HIL config's ``[timing]``."""
-        t = cfg["timing"]
-        return cls.paced(period_s(t["rate_hz"]), t["spin_s"], t.get("late_after_s"), capacity)
 
     @classmethod
     def paced(cls, period: float, spin_s: float, late_after_s: float | None,

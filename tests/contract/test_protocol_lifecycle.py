@@ -14,6 +14,7 @@ import time
 import pytest
 
 from bridge.can import codec as cc
+from bridge.can.bus_config import BusConfig
 from bridge.can.transport import open_transport
 from bridge.config.hil_config import load_hil_config, scenario_overrides
 from bridge.config.run_config import RunConfig
@@ -58,7 +59,7 @@ class ScriptedPlant:
     """The plant side by hand: its own transport and codec on the controller's channel."""
 
     def __init__(self, channel: str) -> None:
-        self.bus = open_transport({"transport": "virtual", "channel": channel})
+        self.bus = open_transport(BusConfig("virtual", channel))
         self.codec = cc.Codec()
 
     def frames(self, timeout_s: float, name: str | None = None):
@@ -97,8 +98,8 @@ def pair(virtual_bus_cfg, tmp_path):
     made = []
 
     def start(*items: str, duration_s: float = 0.01):
-        plant = ScriptedPlant(virtual_bus_cfg["channel"])
-        ctrl = Controller(_cfg(virtual_bus_cfg["channel"], *items, duration_s=duration_s),
+        plant = ScriptedPlant(virtual_bus_cfg.channel)
+        ctrl = Controller(_cfg(virtual_bus_cfg.channel, *items, duration_s=duration_s),
                           tmp_path)
         made.append((plant, ctrl))
         return plant, ctrl
@@ -173,13 +174,13 @@ def test_the_plant_publishes_nothing_before_ready_and_ends_incomplete_without_it
     from bridge.plant.plant_map import make_plant
     from bridge.protocols.smc_dbc.plant_process import PlantLoop
 
-    cfg = _cfg(virtual_bus_cfg["channel"], "timing.ready_timeout_s=0.3")
+    cfg = _cfg(virtual_bus_cfg.channel, "timing.ready_timeout_s=0.3")
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
     ctrl = make_controller(scenario)
-    listener = ScriptedPlant(virtual_bus_cfg["channel"])  # here: a passive listener
+    listener = ScriptedPlant(virtual_bus_cfg.channel)  # here: a passive listener
     try:
         with make_plant(scenario) as plant, \
-                open_transport({"transport": "virtual", "channel": virtual_bus_cfg["channel"]}) as bus:
+                open_transport(virtual_bus_cfg) as bus:
             loop = PlantLoop(RunConfig.of(cfg), plant, bus, tmp_path, ctrl.measurement_names,
                              ctrl.command_names, ctrl.initial_command(), 10)
             assert loop.run() == exit_codes.INCOMPLETE
@@ -198,7 +199,7 @@ def test_the_realtime_plant_swaps_in_the_genuine_command_after_a_replayed_copy(
     counted), so the boundary applies the genuine values."""
     from bridge.protocols.smc_dbc.plant_process import PlantLoop, PlantState
 
-    cfg = _cfg(virtual_bus_cfg["channel"], "timing.mode=realtime",
+    cfg = _cfg(virtual_bus_cfg.channel, "timing.mode=realtime",
                "timing.command_max_age_cycles=2")
     loop = PlantLoop(RunConfig.of(cfg), None, None, tmp_path, ("q1", "q1_dot", "lambda", "u2"), ("u1", "u2"),
                      {"u1": 0.0, "u2": 0.0}, 1000)

@@ -10,6 +10,7 @@ import itertools
 import can
 import pytest
 
+from bridge.can.bus_config import BusConfig
 from bridge.can.bus_faults import PDU_KINDS, FaultPlan, FaultyTransport
 from bridge.can.raw_frames import raw_path
 from bridge.can.transport import EmbeddedServer, Transport, open_transport
@@ -126,9 +127,8 @@ class TestEmbeddedUnix(BusContract):
 
     @pytest.fixture
     def make_bus(self, tmp_path):
-        cfg = {"transport": "embedded", "embedded_server": "unix", "channel": str(tmp_path / "b"),
-               "fd": True, "host": "127.0.0.1", "port": 0}
-        return lambda: open_transport(cfg)
+        bus = BusConfig("embedded", str(tmp_path / "b"), fd=True, embedded_server="unix")
+        return lambda: open_transport(bus)
 
     def test_it_is_a_transport_over_the_unix_bus(self, pair):
         assert isinstance(pair[0], Transport) and isinstance(pair[0].bus, UnixDatagramBus)
@@ -137,9 +137,8 @@ class TestEmbeddedUnix(BusContract):
 class TestEmbeddedHub(BusContract):
     @pytest.fixture
     def make_bus(self, embedded_server):
-        cfg = {"transport": "embedded", "host": "127.0.0.1", "port": embedded_server.port,
-               "fd": True, "channel": "smc_hil"}
-        return lambda: open_transport(cfg)
+        bus = BusConfig("embedded", "smc_hil", port=embedded_server.port, fd=True)
+        return lambda: open_transport(bus)
 
 
 @pytest.fixture(scope="module")
@@ -156,9 +155,8 @@ class TestRemoteClientsOfTheUnixBus(BusContract):
 
     @pytest.fixture
     def make_bus(self, remote_on_unix):
-        cfg = {"transport": "embedded", "host": "127.0.0.1", "port": remote_on_unix.port,
-               "fd": True, "channel": "x"}
-        return lambda: open_transport(cfg)
+        bus = BusConfig("embedded", "x", port=remote_on_unix.port, fd=True)
+        return lambda: open_transport(bus)
 
     def test_a_remote_client_and_a_unix_node_share_the_bus(self, make_bus, remote_on_unix):
         node = can.Bus(interface=INTERFACE, channel=remote_on_unix.channel)

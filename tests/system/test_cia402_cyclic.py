@@ -8,6 +8,7 @@ import can
 import pytest
 from cia402_helpers import hil_cfg, master_and_cell, run_link
 
+from bridge.can.bus_config import BusConfig
 from bridge.config.run_config import RunConfig
 
 TPDO1_X = 0x181  # drive x's TPDO 1: statusword 0x6041, torque actual 0x6077
@@ -186,7 +187,7 @@ def _serve_recording(cfg, cycles, monkeypatch, master_bus=None):
         channel = cfg["bus"]["channel"]
         monkeypatch.setattr(link_module, "open_transport",
                             lambda bus: Transport(master_bus(channel), "virtual", channel))
-    sim_transport = open_transport(cfg["bus"])  # kept: its bus lives as long as it does
+    sim_transport = open_transport(BusConfig.from_table(cfg["bus"]))  # kept: its bus lives as long as it does
     sim_net = open_network(sim_transport.bus, notifier=False)
     cell = sim_cell(sim_net, cfg, MassOnLine(gamma=cfg["cia402"]["allocation"]["gamma"]))
     link = link_module.Cia402PlantLink(cfg, ("q1", "q1_dot", "lambda", "u2"), ("u1", "u2"))

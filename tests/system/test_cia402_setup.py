@@ -19,6 +19,7 @@ import pytest
 from canopen.sdo import SdoAbortedError
 from cia402_helpers import SIM_CONFIG, MassOnLine, hil_cfg, master_and_cell, new_channel, sim_cell
 
+from bridge.can.bus_config import BusConfig
 from bridge.config.hil_config import load_hil_config
 from bridge.config.run_config import RunConfig
 from bridge.protocols.cia402 import state402 as sm
@@ -87,7 +88,7 @@ def cell_behind_a_hub(cell_overrides=()):
     from bridge.can.transport import open_transport
     with running_hub() as hub:
         cfg = load_hil_config(SIM_CONFIG, [f"bus.port={hub.port}", *cell_overrides])
-        transport = open_transport(cfg["bus"])
+        transport = open_transport(BusConfig.from_table(cfg["bus"]))
         network = open_network(transport.bus, notifier=False)
         cell = sim_cell(network, cfg, MassOnLine(gamma=cfg["cia402"]["allocation"]["gamma"]))
         try:

@@ -91,7 +91,7 @@ def _config(channel: str) -> dict:
 @pytest.fixture
 def injector_bus(virtual_bus_cfg):
     with open_transport(virtual_bus_cfg) as bus:
-        yield virtual_bus_cfg["channel"], bus
+        yield virtual_bus_cfg.channel, bus
 
 
 def test_faulty_commands_are_rejected_by_reason_and_change_nothing(tmp_path, injector_bus):

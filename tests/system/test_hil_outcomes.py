@@ -23,6 +23,7 @@ import pytest
 from fixtures_bridge import rows, run_loops_in_process
 
 from bridge.can import codec as cc
+from bridge.can.bus_config import BusConfig
 from bridge.config.hil_config import load_hil_config, scenario_overrides
 from bridge.config.run_config import RunConfig
 from bridge.core.run_logs import merge_run_logs
@@ -42,9 +43,9 @@ SAFETY_SETS = [f"safety.{k}={v!r}" for k, v in SAFETY.items()]
 
 
 
-def _cfg(virtual_bus_cfg: dict, *items: str, duration_s: float = 0.2) -> dict:
+def _cfg(virtual_bus_cfg: BusConfig, *items: str, duration_s: float = 0.2) -> dict:
     return load_hil_config(None, ["bus.transport=virtual",
-                                  f"bus.channel={virtual_bus_cfg['channel']}", *items], duration_s)
+                                  f"bus.channel={virtual_bus_cfg.channel}", *items], duration_s)
 
 
 def _safety_config(tmp_path: Path) -> Path:

@@ -27,7 +27,7 @@ MAX_AGE = 2
 @pytest.fixture
 def realtime_run(tmp_path, virtual_bus_cfg, fine_thread_switching):
     cfg = load_hil_config(None, [
-        "bus.transport=virtual", f"bus.channel={virtual_bus_cfg['channel']}",
+        "bus.transport=virtual", f"bus.channel={virtual_bus_cfg.channel}",
         "timing.mode=realtime", f"timing.command_max_age_cycles={MAX_AGE}",
         "watchdog.command_cycles=100000", "watchdog.measurement_cycles=100000"], 0.2)
     assert run_loops_in_process(tmp_path, cfg, PlantLoop, DbcPlantLink) == (0, 0)

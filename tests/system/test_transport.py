@@ -3,13 +3,23 @@
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import can
 import pytest
 
-from bridge.can.raw_frames import raw_path
-from bridge.can.transport import EmbeddedServer, TransportClosedError, TransportOpenError, embedded_url, open_transport
+from bridge.can.bus_config import BusConfig
+from bridge.can.can_hub import BINARY, parse_frame
+from bridge.can.raw_frames import SocketcanRawFrames, raw_path
+from bridge.can.transport import (
+    EmbeddedServer,
+    TransportClosedError,
+    TransportOpenError,
+    embedded_url,
+    free_port,
+    open_transport,
+)
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")
 
@@ -76,8 +86,7 @@ class TestVirtual(TransportContract):
 class TestEmbedded(TransportContract):
     @pytest.fixture
     def bus_cfg(self, embedded_server):
-        return {"transport": "embedded", "host": "127.0.0.1", "port": embedded_server.port,
-                "fd": False, "channel": "smc_hil"}
+        return BusConfig("embedded", "smc_hil", port=embedded_server.port)
 
 
 @pytest.fixture(scope="module")
@@ -91,12 +100,11 @@ class TestEmbeddedCanRemote(TransportContract):
 
     @pytest.fixture
     def bus_cfg(self, can_remote_server):
-        return {"transport": "embedded", "host": "127.0.0.1", "port": can_remote_server.port,
-                "fd": False, "channel": "smc_hil"}
+        return BusConfig("embedded", "smc_hil", port=can_remote_server.port)
 
 
 def test_hub_forwards_to_every_other_client_with_a_timestamp(embedded_server):
-    cfg = {"transport": "embedded", "host": "127.0.0.1", "port": embedded_server.port}
+    cfg = BusConfig("embedded", port=embedded_server.port)
     a, b, c = (open_transport(cfg) for _ in range(3))
     with a, b, c:
         before = time.time()
@@ -110,7 +118,7 @@ def test_hub_forwards_to_every_other_client_with_a_timestamp(embedded_server):
 def test_hub_answers_a_bad_event_with_an_error_and_keeps_serving(embedded_server):
     from can_remote.protocol import RemoteError
 
-    cfg = {"transport": "embedded", "host": "127.0.0.1", "port": embedded_server.port}
+    cfg = BusConfig("embedded", port=embedded_server.port)
     with open_transport(cfg) as a, open_transport(cfg) as b:
         a.bus.remote_protocol._ws.send("not json")
         with pytest.raises(RemoteError, match="not supported"):
@@ -121,8 +129,6 @@ def test_hub_answers_a_bad_event_with_an_error_and_keeps_serving(embedded_server
 
 @pytest.mark.parametrize("size", [0, 5, 125, 126, 300])
 def test_hub_parses_masked_frames_only_when_complete(size):
-    from bridge.can.can_hub import BINARY, parse_frame
-
     payload, mask = bytes(range(256)) * 2, b"\x12\x34\x56\x78"
     payload = payload[:size]
     masked = bytes(p ^ mask[i % 4] for i, p in enumerate(payload))
@@ -137,16 +143,13 @@ def test_hub_parses_masked_frames_only_when_complete(size):
 class TestSocketcan(TransportContract):
     @pytest.fixture
     def bus_cfg(self, vcan_channel):
-        return {"transport": "socketcan", "channel": vcan_channel, "fd": False,
-                "host": "127.0.0.1", "port": 0}
+        return BusConfig("socketcan", vcan_channel)
 
     def test_the_raw_path_is_the_kernel_socket_and_carries_fd(self, bus_cfg):
-        from bridge.can.raw_frames import SocketcanRawFrames
-
-        mtu = Path(f"/sys/class/net/{bus_cfg['channel']}/mtu")
+        mtu = Path(f"/sys/class/net/{bus_cfg.channel}/mtu")
         if mtu.is_file() and int(mtu.read_text()) < 72:  # CANFD_MTU
-            pytest.skip(f"{bus_cfg['channel']} has MTU {mtu.read_text().strip()}: no CAN FD")
-        cfg = {**bus_cfg, "fd": True}
+            pytest.skip(f"{bus_cfg.channel} has MTU {mtu.read_text().strip()}: no CAN FD")
+        cfg = replace(bus_cfg, fd=True)
         a, b = self._pair(cfg)
         with a, b:
             assert isinstance(a._raw, SocketcanRawFrames)
@@ -166,14 +169,12 @@ def test_embedded_refuses_non_loopback_host():
 
 def test_embedded_without_port_says_what_to_do():
     with pytest.raises(TransportOpenError, match="picks one"):
-        open_transport({"transport": "embedded", "host": "127.0.0.1", "port": 0, "fd": False})
+        open_transport(BusConfig("embedded", port=0))
 
 
 def test_unreachable_embedded_server_is_an_open_error():
-    from bridge.can.transport import free_port
     with pytest.raises(TransportOpenError):
-        open_transport({"transport": "embedded", "host": "127.0.0.1", "port": free_port(),
-                        "fd": False})
+        open_transport(BusConfig("embedded", port=free_port()))
 
 
 def test_embedded_server_stops_cleanly():

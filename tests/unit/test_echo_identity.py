@@ -17,7 +17,7 @@ MEAS = ("q1", "q1_dot", "lambda", "u2")  # the adaptive law measures u2
 @pytest.fixture
 def link(virtual_bus_cfg):
     cfg = load_hil_config(None, ["bus.transport=virtual",
-                                 f"bus.channel={virtual_bus_cfg['channel']}",
+                                 f"bus.channel={virtual_bus_cfg.channel}",
                                  "run.scenario=cartesian-adaptive", "initial.u2=1.23456"], 0.1)
     link = DbcPlantLink(RunConfig.of(cfg), MEAS, ("u1", "u2"))
     link.open()

@@ -3,6 +3,8 @@ handed to every child as that one file, and a run reproducible from it."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 
 from bridge.can.bus_config import BusConfig
@@ -148,8 +150,7 @@ def test_set_items_reach_the_typed_views():
     assert isinstance(c, Cia402Settings) and c.node_ids == (1, 5)
     assert c.sim.torque_timing == "zero_delay" and c.gamma == run.tables["cia402"]["allocation"]["gamma"]
     assert run.monitor.window_s == 2.0 and run.trace.flush_s == 0.25
-    assert run.timing.realtime_settings() == RealtimeSettings.from_timing(run.tables["timing"])
-    assert run.timing.realtime_settings().cpu_affinity == (1,)
+    assert run.timing.realtime_settings() == RealtimeSettings(priority=10, cpu_affinity=(1,), lock_memory=False)
     assert run.scenario_overrides == ("suboptimal.V_M1=80",) and run.overrides[-1] == "suboptimal.V_M1=80"
     assert run.safety is not None and run.safety.limits() == run.tables["safety"]
 
@@ -171,10 +172,11 @@ def test_of_is_idempotent_and_joined_leaves_the_original_alone():
     assert (run.bus.port, cfg["bus"]["port"], cfg["bus"]["channel"]) == (0, 0, "")
 
 
-def test_a_bus_built_in_code_needs_only_what_its_transport_reads():
-    assert BusConfig.coerce({"transport": "virtual", "channel": "ch"}) == BusConfig("virtual", "ch")
-    bus = BusConfig("virtual", "ch")
-    assert BusConfig.coerce(bus) is bus
+def test_a_bus_built_in_code_has_default_toml_values_but_the_unix_server_and_its_send_timeout():
+    table = load_hil_config(None, ["bus.transport=virtual", "bus.channel=ch"])["bus"]
+    from_toml = BusConfig.from_table(table)
+    assert (from_toml.embedded_server, from_toml.send_timeout_s) == ("unix", 1.0)
+    assert replace(from_toml, embedded_server=None, send_timeout_s=0.0) == BusConfig("virtual", "ch")
 
 
 @pytest.mark.parametrize("items, late_ns", [((), 250_000),  # absent: half the 500 us period
