@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.installed
 OUT    ?= runs/demo
 DEMO_ARGS ?=
 
-.PHONY: demo test test-fast lint bench fmus mutation clean
+.PHONY: demo test test-fast test-random lint bench fmus mutation clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +32,18 @@ test: $(STAMP)
 ## test-fast: the unit and contract tiers (pure code, in-process protocol and FMU contracts)
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest tests/unit tests/contract
+
+## test-random: `make test` in a random order that SEED=N repeats (pytest-random-order, one global
+## bucket; --dist loadfile then keeps a file's tests on one worker, in their shuffled order, and
+## --no-loadscope-reorder hands out the files in the order their first test drew, not largest
+## first). TESTS narrows it (tests/system).
+SEED  ?= 1
+TESTS ?= tests
+RANDOM_ORDER = -p random_order --random-order-bucket=global --random-order-seed=$(SEED)
+test-random: $(STAMP)
+	$(BIN)/python -m pytest $(TESTS) $(RANDOM_ORDER) -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder \
+		-m "not serial" || [ $$? -eq 5 ]  # 5: pytest found no such test under $(TESTS)
+	$(BIN)/python -m pytest $(TESTS) $(RANDOM_ORDER) -m serial || [ $$? -eq 5 ]
 
 ## lint: ruff, the layer contracts (import-linter) and mypy on the public API; CI runs it first
 lint: $(STAMP)
