@@ -26,7 +26,6 @@ import subprocess
 import sys
 import time
 import weakref
-from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,6 +35,7 @@ from bridge.can import bus_config
 from bridge.can.bus_config import BusConfig
 from bridge.can.can_hub import is_loopback
 from bridge.can.raw_frames import RawFrame, raw_path, send_frames, skipped_frames
+from bridge.can.unix_wire import UnixBusHost
 from smc_hil.errors import ConfigError, SmcHilError, UserError
 
 #: Time the embedded server gets to accept connections [s] (generous: slow VMs).
@@ -233,15 +233,14 @@ def _why(exc: BaseException) -> str:
     return f"{type(exc).__name__}{': ' + text if text else ''}"
 
 
-def open_transport(bus_cfg: BusConfig | Mapping) -> Transport:
-    """Open the transport a checked ``[bus]`` describes (:class:`BusConfig`; tests and
-    benchmarks may pass the table, or a few keys of it).
+def open_transport(bus_: BusConfig) -> Transport:
+    """Open the transport a checked ``[bus]`` describes (``BusConfig.from_table``; a test builds
+    one in code, ``BusConfig("virtual", "ch")``).
 
     Used: ``transport``, ``channel`` (socketcan/virtual), ``host`` and ``port``
     (embedded; port > 0), ``fd``, ``bitrate`` and ``data_bitrate`` (socketcan ignores bit
     rates: they are set on the interface with ``ip link``).
     """
-    bus_ = BusConfig.coerce(bus_cfg)
     kind = bus_.transport
     try:
         if kind == "virtual":
@@ -405,8 +404,7 @@ class EmbeddedServer:
         """The server the run's bus asks for (host, port, kind, hub options); the
         unix bus's :class:`~bridge.can.unix_wire.UnixBusHost` (no server, the same calls)."""
         if bus.embedded_server == UNIX:
-            from bridge.can.unix_wire import UnixBusHost
-            return UnixBusHost(bus, log_path)
+            return UnixBusHost(bus, log_path, remote_server=cls)
         args = ("--allow-non-loopback",) if bus.allow_non_loopback else ()
         if bus.emulate_timing:
             args += ("--emulate-timing", str(bus.bitrate), str(bus.data_bitrate))
