@@ -4,13 +4,20 @@ process, measured in one run (ratios, so a shared machine's speed cancels out as
   bare       200 x ``bridge.sim.simulate.simulate`` of the same points, serially in this process
   serial     the same 200 runs through the sweep's run code (``runner.run_batch``: scenario
              with overrides, closed loop, metrics, row), serially in this process
+  floor      the machine's own parallel floor: ``--workers`` plain processes (multiprocessing,
+             no Dask) each running its share of the bare runs at once (shared L3 cache, memory
+             bus, the hypervisor): a run's slowdown there is the cores', not Dask's
   parallel   ``run_sweep`` on a LocalCluster with ``--workers`` processes (started, and warmed
              up by one short run in each worker, before the clock starts; printed apart), Parquet
              parts written as tasks complete
 
 Prints, from wall-clock times: parallel efficiency = serial / (workers x parallel) (aim >= 90 %
 on 2 cores), the per-run overhead of the sweep against a bare simulate = workers x parallel /
-bare - 1 (aim < 5 %) and the Dask cost per task. On a shared machine other processes take
+bare - 1 (aim < 5 %) and the Dask cost per task, each also against the floor of the plain
+processes (efficiency / the floor's efficiency; the cluster's wall time / the floor's). Where the
+cluster's time goes: the workers' idle time at the end (the tail: first worker done to last), and
+Dask's CPU apart from the runs' (the rows' ``cpu_s``, the run thread's CPU time, subtracted from
+the cluster's CPU: a run slowed by a shared core also takes more CPU). On a shared machine other processes take
 cores away from one phase more than from another, so the same figures are also printed from
 CPU time (this process and every cluster process, scheduler and nannies included), which
 others' load barely changes, with the load average before and after.
@@ -29,10 +36,12 @@ Run: .venv/bin/python benchmarks/bench_sweep.py [--runs 200] [--workers 2] [--du
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -137,34 +146,105 @@ def bare(spec) -> tuple[float, float]:
     return time.perf_counter() - t0, cpu_s() - c0
 
 
-def serial(spec) -> tuple[float, float, float]:
-    """(wall, CPU, mean wall of one run [s]) of the runs through the sweep's run code."""
+def floor(spec_path: Path, procs: int) -> tuple[float, float, float]:
+    """(wall, CPU, mean wall of one run [s]) of ``procs`` plain processes each doing every
+    ``procs``-th bare run, started together at a barrier after each one's warm-up."""
+    ctx = multiprocessing.get_context("spawn")     # fresh interpreters, as Dask's workers are
+    barrier, results = ctx.Barrier(procs + 1), ctx.Queue()
+    workers = [ctx.Process(target=_floor_share, args=(str(spec_path), i, procs, barrier, results))
+               for i in range(procs)]
+    for w in workers:
+        w.start()
+    barrier.wait()
+    t0 = time.perf_counter()
+    shares = [results.get() for _ in workers]
+    elapsed = time.perf_counter() - t0
+    for w in workers:
+        w.join()
+    runs = [r for _, share in shares for r in share]
+    return elapsed, sum(c for c, _ in shares), sum(runs) / len(runs)
+
+
+def _floor_share(spec_path: str, index: int, procs: int, barrier, results) -> None:
+    """One floor process: its share of the bare runs, timed from the barrier; puts (CPU [s],
+    wall of each run [s])."""
+    spec = load_spec(spec_path)
+    share = [(load_scenario(spec.scenario, spec.overrides(r)), spec.controller_of(r))
+             for r in list(spec.runs())[index::procs]]
+    warm_up()
+    make_loop(share[0][0], share[0][1], spec.engine["loop"]).run()   # library loaded
+    barrier.wait()
+    c0, walls = time.process_time(), []
+    for sc, kind in share:
+        t0 = time.perf_counter()
+        loop = make_loop(sc, kind, spec.engine["loop"])
+        loop.run()
+        loop.metadata()
+        walls.append(time.perf_counter() - t0)
+    results.put((time.process_time() - c0, walls))
+
+
+def serial(spec) -> tuple[float, float, float, float]:
+    """(wall, CPU, mean wall of one run [s], the runs' own CPU [s]) of the runs through the
+    sweep's run code."""
     payload, tasks = payload_of(spec), tasks_of(spec, set())
     t0, c0 = time.perf_counter(), cpu_s()
     rows = runner.run_batch(payload, tasks, spec.criteria)
     elapsed, cpu = time.perf_counter() - t0, cpu_s() - c0
     assert not [r["error"] for r in rows if r["error"]]
-    return elapsed, cpu, sum(r["wall_s"] for r in rows) / len(rows)
+    return elapsed, cpu, sum(r["wall_s"] for r in rows) / len(rows), sum(r["cpu_s"] for r in rows)
 
 
-def parallel(spec, workers: int, out: Path) -> tuple[float, float, float, int, list, float, float]:
-    """The sweep on a new local cluster: wall, CPU, start-up, tasks, worker memory, and from the
-    rows' own wall_s the fraction of the sweep's wall time the workers spent in runs (the rest
-    is Dask's and the client's) and the mean wall time of one run on the cluster [s]."""
+@dataclass
+class Parallel:
+    """The sweep on the cluster: wall, CPU of all processes, start-up [s], tasks, worker
+    memory, the fraction of the sweep's wall time the workers spent in runs (the rows' wall_s;
+    the rest is Dask's and the client's), the mean wall time of one run [s], the runs' own CPU
+    [s] (the rows' cpu_s) and the tail [s]: the first worker's last task ended this long before
+    the last one's (Dask's task stream)."""
+
+    wall: float
+    cpu: float
+    startup: float
+    n_tasks: int
+    memory: list
+    busy: float
+    run_wall: float
+    run_cpu: float
+    tail: float
+
+
+def parallel(spec, workers: int, out: Path) -> Parallel:
+    """The sweep on a new local cluster, the one `smc-hil sweep` starts."""
+    from dask.distributed import get_task_stream
     t0 = time.perf_counter()
-    with open_client(None, workers) as client:     # the local cluster `smc-hil sweep` starts
+    with open_client(None, workers) as client:
         client.wait_for_workers(workers)
         client.run(warm_up)
         startup = time.perf_counter() - t0
-        t1, c1 = time.perf_counter(), cpu_s()
-        summary = run_sweep(spec, out, scheduler=client.scheduler.address, progress=False)
-        elapsed, cpu = time.perf_counter() - t1, cpu_s() - c1
+        with get_task_stream(client) as stream:
+            t1, c1 = time.perf_counter(), cpu_s()
+            summary = run_sweep(spec, out, scheduler=client.scheduler.address, progress=False)
+            elapsed, cpu = time.perf_counter() - t1, cpu_s() - c1
         memory = list(client.run(worker_memory).values())
     assert summary.ran == spec.n_runs and summary.failed == 0
-    run_walls = read_results(out).column("wall_s").to_pylist()
-    busy = sum(run_walls) / (workers * elapsed)
-    n_tasks = len(batches(spec, tasks_of(spec, set()), workers))
-    return elapsed, cpu, startup, n_tasks, memory, busy, sum(run_walls) / len(run_walls)
+    rows = read_results(out)
+    run_walls = rows.column("wall_s").to_pylist()
+    return Parallel(elapsed, cpu, startup, len(batches(spec, tasks_of(spec, set()), workers)),
+                    memory, sum(run_walls) / (workers * elapsed), sum(run_walls) / len(run_walls),
+                    sum(rows.column("cpu_s").to_pylist()), tail_s(stream.data, workers))
+
+
+def tail_s(records: list[dict], workers: int) -> float:
+    """Seconds from the first worker's last task's end to the last worker's (task stream); a
+    worker that got no task waited all the time from the first task's start."""
+    last: dict[str, float] = {}
+    for rec in records:
+        end = max(ss["stop"] for ss in rec["startstops"])
+        last[rec["worker"]] = max(last.get(rec["worker"], 0.0), end)
+    if len(last) < workers:
+        return max(last.values()) - min(ss["start"] for r in records for ss in r["startstops"])
+    return max(last.values()) - min(last.values())
 
 
 def task_cost(n: int, workers: int) -> None:
@@ -212,13 +292,26 @@ def process_cpu() -> dict[str, float]:
     return out
 
 
-def report_cluster(n: int, w: int, t_par: float, startup: float, n_tasks: int, memory: list) -> None:
+def report_cluster(n: int, w: int, par: Parallel) -> None:
     mib = 1024 * 1024
-    print(f"  sweep on the cluster    {t_par:8.2f} s   {w * t_par / n * 1e3:7.1f} ms/run/worker"
-          f"   {n / t_par / w:6.1f} runs/s/worker   (cluster start-up {startup:.1f} s, not "
-          f"counted; {n_tasks} tasks)")
+    print(f"  sweep on the cluster    {par.wall:8.2f} s   {w * par.wall / n * 1e3:7.1f} ms/run/worker"
+          f"   {n / par.wall / w:6.1f} runs/s/worker   (cluster start-up {par.startup:.1f} s, not "
+          f"counted; {par.n_tasks} tasks)")
     print("  worker memory after the sweep: " + ", ".join(
-        f"RSS {now / mib:.0f} MiB (peak {peak / mib:.0f} MiB)" for now, peak in memory))
+        f"RSS {now / mib:.0f} MiB (peak {peak / mib:.0f} MiB)" for now, peak in par.memory))
+
+
+def report_where(par: Parallel, run_serial: float, c_runs_serial: float) -> None:
+    """Where the cluster's wall and CPU time went."""
+    print(f"  workers busy with runs  {par.busy:8.1%} of the sweep's wall time (the rest: Dask and "
+          f"the client); the tail {par.tail * 1e3:.0f} ms (first worker done to last); one run "
+          f"{par.run_wall * 1e3:.1f} ms on the cluster against {run_serial * 1e3:.1f} ms serially "
+          f"({par.run_wall / run_serial:.2f}x: the cores)")
+    dask_cpu = par.cpu - par.run_cpu
+    print(f"  the runs' own CPU (rows' cpu_s) {par.run_cpu:.2f} s on the cluster against "
+          f"{c_runs_serial:.2f} s serially ({par.run_cpu / c_runs_serial:.3f}x); the rest of the "
+          f"cluster's CPU {dask_cpu:.2f} s = {dask_cpu / par.n_tasks * 1e3:.1f} ms per task "
+          f"(Dask, client, Parquet; aim < 5 ms)")
 
 
 def main() -> None:
@@ -229,7 +322,7 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=5000.0, help="control rate [Hz]")
     ap.add_argument("--loop", choices=("compiled", "python"), default="compiled")
     ap.add_argument("--study", choices=("grid", "monte-carlo"), default="grid")
-    ap.add_argument("--cluster-only", action="store_true", help="skip bare and serial")
+    ap.add_argument("--cluster-only", action="store_true", help="skip bare, floor and serial")
     ap.add_argument("--task-cost", type=int, metavar="N",
                     help="only Dask's fixed cost per task, over N one-run tasks")
     args = ap.parse_args()
@@ -243,41 +336,50 @@ def main() -> None:
         load0 = os.getloadavg()[0]
         if not args.cluster_only:
             t_bare, c_bare = bare(spec)
-            t_serial, c_serial, run_serial = serial(spec)
-        t_par, c_par, startup, n_tasks, memory, busy, run_par = parallel(spec, args.workers,
-                                                                          Path(tmp) / "out")
+            t_floor, c_floor, run_floor = floor(path, args.workers)
+            t_serial, c_serial, run_serial, c_runs_serial = serial(spec)
+        par = parallel(spec, args.workers, Path(tmp) / "out")
         load1 = os.getloadavg()[0]
     n, w = spec.n_runs, args.workers
     print(f"{n} runs ({args.study}) of {args.duration} s at {args.rate:g} Hz, {args.loop} loop, "
-          f"{w} workers, {n_tasks} tasks; load average {load0:.1f} before, {load1:.1f} after, "
+          f"{w} workers, {par.n_tasks} tasks; load average {load0:.1f} before, {load1:.1f} after, "
           f"{os.cpu_count()} cores")
     if args.cluster_only:
-        report_cluster(n, w, t_par, startup, n_tasks, memory)
-        print(f"  workers busy with runs {busy:.1%} of the wall time; one run {run_par * 1e3:.1f} ms")
+        report_cluster(n, w, par)
+        print(f"  workers busy with runs {par.busy:.1%} of the wall time; one run "
+              f"{par.run_wall * 1e3:.1f} ms; the tail {par.tail * 1e3:.0f} ms")
         # others' load stretches the wall time; the CPU time barely moves with it
-        print(f"  wall {t_par:.1f} s = {t_par / 60:.2f} min; CPU of all processes {c_par:.1f} s "
-              f"= {c_par / n * 1e3:.1f} ms per run; {w} free cores would take "
-              f"{c_par / w:.1f} s = {c_par / w / 60:.2f} min (CPU / workers, a projection)")
+        print(f"  wall {par.wall:.1f} s = {par.wall / 60:.2f} min; CPU of all processes {par.cpu:.1f} s "
+              f"= {par.cpu / n * 1e3:.1f} ms per run; {w} free cores would take "
+              f"{par.cpu / w:.1f} s = {par.cpu / w / 60:.2f} min (CPU / workers, a projection)")
         return
+    t_par = par.wall
+    eff, eff_floor = t_serial / (w * t_par), t_bare / (w * t_floor)
     print(f"  bare simulate, serial   {t_bare:8.2f} s   {t_bare / n * 1e3:7.1f} ms/run")
+    print(f"  two bare processes      {t_floor:8.2f} s   {w * t_floor / n * 1e3:7.1f} ms/run/worker"
+          f"   ({w} plain processes, no Dask, each every {w}th run at once: one run "
+          f"{run_floor * 1e3:.1f} ms against {t_bare / n * 1e3:.1f} serially, "
+          f"{run_floor / (t_bare / n):.2f}x)")
     print(f"  sweep code, serial      {t_serial:8.2f} s   {t_serial / n * 1e3:7.1f} ms/run")
-    report_cluster(n, w, t_par, startup, n_tasks, memory)
-    print(f"parallel efficiency       {t_serial / (w * t_par):8.1%}   (aim >= 90 %)")
+    report_cluster(n, w, par)
+    print(f"floor: efficiency of the plain processes {eff_floor:8.1%}   (the machine's own: "
+          f"bare serial / ({w} x two bare processes))")
+    print(f"parallel efficiency       {eff:8.1%}   (aim >= 90 %); against the floor "
+          f"{eff / eff_floor:.1%}")
     print(f"overhead vs bare simulate {w * t_par / t_bare - 1:8.1%}   (aim < 5 %; sweep code "
-          f"alone {t_serial / t_bare - 1:.1%})")
-    print(f"Dask cost per task        {(w * t_par - t_serial) / n_tasks * 1e3:8.1f} ms")
-    # where the wall time went: idle workers are Dask's (and the client's) doing; runs that
-    # take longer on the cluster than serially are the cores' (shared, or taken by others)
-    print(f"  workers busy with runs  {busy:8.1%} of the sweep's wall time (the rest: Dask and "
-          f"the client); one run {run_par * 1e3:.1f} ms on the cluster against "
-          f"{run_serial * 1e3:.1f} ms serially ({run_par / run_serial:.2f}x: the cores)")
-    print(f"CPU time: bare {c_bare:.2f} s, sweep code {c_serial:.2f} s, cluster sweep {c_par:.2f} s"
-          f" (all processes); load average {load0:.1f} before, {load1:.1f} after, "
-          f"{os.cpu_count()} cores")
-    print(f"  CPU overhead vs bare simulate {c_par / c_bare - 1:8.1%}   (sweep code alone "
-          f"{c_serial / c_bare - 1:.1%})")
-    print(f"  CPU efficiency (run work / cluster CPU) {c_serial / c_par:8.1%}   Dask CPU per task "
-          f"{(c_par - c_serial) / n_tasks * 1e3:.1f} ms")
+          f"alone {t_serial / t_bare - 1:.1%}); the cluster against the plain processes "
+          f"{t_par / t_floor - 1:+.1%} (wall)")
+    print(f"Dask cost per task        {(w * t_par - t_serial) / par.n_tasks * 1e3:8.1f} ms (wall x "
+          f"workers); against the floor {(t_par - t_floor) * w / par.n_tasks * 1e3:.1f} ms")
+    report_where(par, run_serial, c_runs_serial)
+    print(f"CPU time: bare {c_bare:.2f} s, plain processes {c_floor:.2f} s, sweep code {c_serial:.2f} s,"
+          f" cluster sweep {par.cpu:.2f} s (all processes); load average {load0:.1f} before, "
+          f"{load1:.1f} after, {os.cpu_count()} cores")
+    print(f"  CPU overhead vs bare simulate {par.cpu / c_bare - 1:8.1%}   (sweep code alone "
+          f"{c_serial / c_bare - 1:.1%}; plain processes {c_floor / c_bare - 1:.1%})")
+    print(f"  CPU efficiency (run work / cluster CPU) {c_serial / par.cpu:8.1%}   Dask CPU per task "
+          f"{(par.cpu - c_serial) / par.n_tasks * 1e3:.1f} ms (of which the runs' own, slower on "
+          f"shared cores: {(par.run_cpu - c_runs_serial) / par.n_tasks * 1e3:.1f} ms)")
 
 
 if __name__ == "__main__":

@@ -215,24 +215,44 @@ def _step_cost(eng: dict, task: Task) -> float:
 
 
 def batches(spec: Spec, tasks: list[Task], workers: int) -> list[list[Task]]:
-    """Consecutive runs grouped so that a task's overhead stays below ``max_overhead`` of its
-    run time, yet every worker gets ``min_tasks_per_worker`` tasks."""
+    """Consecutive runs grouped by guided self-scheduling: each task takes ``1 / (guided_split
+    x workers)`` of the estimated run time not yet grouped, clamped to [``task_overhead_s`` /
+    ``max_overhead``, ``max_task_s``]. Dask starts the tasks in this order on whichever worker
+    is free, so the first, large tasks keep the count of tasks (and their fixed cost) low and
+    the last, small ones bound the tail, in which one worker still runs while the others wait,
+    to about the smallest task -- also where the cost estimate is off or one worker is slowed.
+    (Equal tasks left a whole task's tail: 19 tasks on 2 workers, one idle for the last.)"""
     eng = spec.engine
     if "runs_per_task" in eng:
         n = eng["runs_per_task"]
         return [tasks[i:i + n] for i in range(0, len(tasks), n)]
     base = load_scenario(spec.scenario).run
     cost = [run_steps(spec, t, base) * _step_cost(eng, t) for t in tasks]
-    target = eng["task_overhead_s"] / eng["max_overhead"]
-    target = min(target, sum(cost) / (eng["min_tasks_per_worker"] * max(workers, 1)))
-    out, batch, acc = [], [], 0.0
-    for task, c in zip(tasks, cost):
-        batch.append(task)
+    return [tasks[a:b] for a, b in guided_bounds(cost, workers, eng["guided_split"],
+                                                 eng["task_overhead_s"] / eng["max_overhead"],
+                                                 eng["max_task_s"])]
+
+
+def guided_bounds(cost: list[float], workers: int, split: int, min_s: float,
+                  max_s: float) -> list[tuple[int, int]]:
+    """(start, stop) of each batch of runs of estimated ``cost`` [s]: a batch is closed once it
+    holds ``remaining / (split x workers)`` clamped to [min_s, max_s], remaining being the cost
+    not yet grouped when the batch opened."""
+    remaining = sum(cost)
+    out, start, acc = [], 0, 0.0
+    target = _guided_target(remaining, workers, split, min_s, max_s)
+    for i, c in enumerate(cost):
         acc += c
-        if acc >= target:
-            out.append(batch)
-            batch, acc = [], 0.0
-    return out + ([batch] if batch else [])
+        if acc >= target * (1 - 1e-9):      # 50 x 0.05 s is 2.4999... s: a whole 2.5 s task
+            out.append((start, i + 1))
+            remaining -= acc
+            start, acc = i + 1, 0.0
+            target = _guided_target(remaining, workers, split, min_s, max_s)
+    return out + ([(start, len(cost))] if start < len(cost) else [])
+
+
+def _guided_target(remaining: float, workers: int, split: int, min_s: float, max_s: float) -> float:
+    return min(max(remaining / (split * max(workers, 1)), min_s), max_s)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -446,7 +466,7 @@ def _rows_of(future, results: dict, batch: list[Task], pending: dict, submit, qu
 
 def _error_row(payload: Payload, task: Task, error: str) -> dict:
     row = identity(task, payload.scenario_name)
-    row.update({"error": error, "wall_s": None, "worker": None})
+    row.update({"error": error, "wall_s": None, "cpu_s": None, "worker": None})
     return row
 
 

@@ -7,7 +7,8 @@ process: FMPy's loader changes the working directory.
 
 A row holds the run's identity and swept values, every figure of ``metrics.json`` under its
 name (nested dicts flattened with dots: ``channel.frames_lost``), and ``converged``,
-``reaching_time_s``, ``chattering_*_N_per_s``, ``wall_s``, ``worker``, ``error``. A run that
+``reaching_time_s``, ``chattering_*_N_per_s``, ``wall_s``, ``cpu_s`` (CPU time of the run's
+thread: what the run cost, apart from the worker's Dask threads), ``worker``, ``error``. A run that
 fails (FMU error, divergence, any exception) is a row whose ``error`` holds the text.
 """
 
@@ -146,7 +147,7 @@ def run_one(scenario_path: Path, fmus: Mapping[str, Path], task: Task,
     where it applies; with the fault channel, the Python loop, if the task has faults), its
     metrics and convergence figures."""
     row = identity(task, scenario_path.stem)
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.thread_time()
     try:
         sc = load_scenario(scenario_path, task.overrides, raw=_base_raw(scenario_path))
         loop = _loop(sc, task, fmus[fmu_key(sc)], loop_engine, libraries or {})
@@ -160,6 +161,7 @@ def run_one(scenario_path: Path, fmus: Mapping[str, Path], task: Task,
         row["error"] = f"{type(exc).__name__}: {exc}"
         row["converged"] = False
     row["wall_s"] = time.perf_counter() - start
+    row["cpu_s"] = time.thread_time() - cpu_start
     return row
 
 

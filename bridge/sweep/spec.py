@@ -85,8 +85,12 @@ ENGINE = {
                   doc="closed loop of the runs (bridge/sim/compiled_loop.py; [faults] runs take "
                   "the Python loop)"),
     "max_overhead": Field(float, lo=0.0, hi=1.0, lo_open=True,
-                          doc="task overhead allowed, fraction of a task's run time"),
-    "min_tasks_per_worker": Field(int, lo=1, doc="at least this many tasks per worker (balance)"),
+                          doc="task overhead allowed, fraction of a task's run time (sizes "
+                          "the smallest task: task_overhead_s / max_overhead)"),
+    "guided_split": Field(int, lo=1, doc="a task takes 1 / (guided_split x workers) of the "
+                          "run time not yet in a task (the tail shrinks with the tasks)"),
+    "max_task_s": Field(float, lo=0.0, lo_open=True, unit="s",
+                        doc="largest task (progress, Ctrl-C and a lost worker lose less)"),
     "runs_per_task": Field(int, lo=1, optional=True, doc="fixed batch size (default: sized)"),
     "rows_per_part": Field(int, lo=1, doc="rows per Parquet part written on the client"),
     "part_interval_s": Field(float, lo=0.0, unit="s",

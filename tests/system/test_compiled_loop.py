@@ -193,7 +193,7 @@ def _sweep_rows(tmp_path: Path, text: str, loop: str) -> list[dict]:
 
 
 def _figures(row: dict) -> dict:
-    return {k: v for k, v in row.items() if k not in ("wall_s", "wall_time_s", "engine")}
+    return {k: v for k, v in row.items() if k not in ("wall_s", "cpu_s", "wall_time_s", "engine")}
 
 
 def test_sweep_rows_of_the_compiled_loop_equal_the_python_loops(tmp_path):

@@ -122,7 +122,7 @@ def test_faulted_runs_are_the_same_on_the_cluster_and_in_process(tmp_path, clust
     for row in local:
         got = rows[row["run_id"]]
         assert got["channel.frames_lost"] > 0 or got["channel.frames_corrupted"] > 0
-        same = {k: v for k, v in row.items() if k not in ("wall_s", "wall_time_s", "worker")}
+        same = {k: v for k, v in row.items() if k not in ("wall_s", "cpu_s", "wall_time_s", "worker")}
         assert {k: got[k] for k in same} == same
 
 

@@ -23,7 +23,7 @@ WORKER = [str(Path(sys.executable).with_name("dask")), "worker"]
 #: Seconds for the scheduler to write its file and for the workers to join (a loaded machine).
 START_TIMEOUT_S = 120.0
 #: Columns that say where and how fast a run ran, not what it computed.
-WHERE = ("wall_s", "wall_time_s", "worker")
+WHERE = ("wall_s", "cpu_s", "wall_time_s", "worker")
 SPEC = """
 [sweep]
 scenario = "cartesian"
