@@ -156,14 +156,25 @@ date +%s.%N > "$OUT/done"
 
 def guest_script(out_dir: Path, files: list[Path], pytest_args: list[str]) -> str:
     """The shell script run as root in the guest: create vcan0, run pytest, record results."""
-    q = shlex.quote
-    venv = REPO / ".venv"
-    python = str(venv / "bin/python") if (venv / "bin/python").exists() else sys.executable
-    pytest_cmd = [python, "-m", "pytest", "-m", "vcan", "-p", "no:cacheprovider",
+    pytest_cmd = [guest_python(), "-m", "pytest", "-m", "vcan", "-p", "no:cacheprovider",
                   f"--junitxml={out_dir / 'vcan.xml'}", "-v", *map(str, files), *pytest_args]
+    return command_script(out_dir, pytest_cmd)
+
+
+def guest_python() -> str:
+    """The interpreter the guest runs: the checkout's virtualenv (this one if it has none)."""
+    python = REPO / ".venv" / "bin/python"
+    return str(python) if python.exists() else sys.executable
+
+
+def command_script(out_dir: Path, argv: list[str]) -> str:
+    """The shell script run as root in the guest: create vcan0, run ``argv`` in the checkout
+    (``SMC_HIL_IN_VM=1`` set), record its exit status in ``inner.rc`` and its output in
+    ``inner.log``."""
+    q = shlex.quote
     inner = (f"cd {q(str(REPO))} && exec env SMC_HIL_IN_VM=1 PYTHONUNBUFFERED=1 "
-             f"PYTHONDONTWRITEBYTECODE=1 {' '.join(map(q, pytest_cmd))}")
-    return _GUEST_SH.format(out=q(str(out_dir)), repo=q(str(REPO)), venv=q(str(venv)),
+             f"PYTHONDONTWRITEBYTECODE=1 {' '.join(map(q, argv))}")
+    return _GUEST_SH.format(out=q(str(out_dir)), repo=q(str(REPO)), venv=q(str(REPO / ".venv")),
                             setup=GUEST_SETUP, tag=CACHED_ROOT_TAG, inner=q(inner))
 
 
@@ -174,12 +185,28 @@ def run_in_vm(out_dir: Path, pytest_args: list[str] | None = None,
     Raises VmUnavailable if the VM cannot be started and TimeoutError (after killing the VM)
     if it does not finish within ``timeout_s``.
     """
+    out_dir = out_dir.resolve()
+    return boot(out_dir, guest_script(out_dir, vcan_test_files(), pytest_args or []), timeout_s)
+
+
+def run_command_in_vm(out_dir: Path, argv: list[str], timeout_s: float = VM_TIMEOUT_S) -> InnerResult:
+    """Boot the VM once and run ``argv`` (a command of this checkout, e.g. a benchmark) inside,
+    with vcan0 up; ``argv`` writes its results under ``out_dir`` (shared with the guest).
+
+    Raises as :func:`run_in_vm`.
+    """
+    out_dir = out_dir.resolve()
+    return boot(out_dir, command_script(out_dir, argv), timeout_s)
+
+
+def boot(out_dir: Path, script_text: str, timeout_s: float) -> InnerResult:
+    """Write ``script_text`` as ``out_dir/guest.sh``, boot the VM running it as root, wait up
+    to ``timeout_s`` [s] and read what it recorded."""
     kernel = check_available()
     out_dir = out_dir.resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
-    files = vcan_test_files()
     script = out_dir / "guest.sh"
-    script.write_text(guest_script(out_dir, files, pytest_args or []))
+    script.write_text(script_text)
     cmd = ["vng", "--disable-kvm", "--rw", "--memory", VM_MEMORY, "--user", "root",
            *_shared_dirs(out_dir, REPO), f"--qemu-opts={QEMU_CACHED_ROOT}",
            "--run", str(kernel), "--exec", f"sh {shlex.quote(str(script))}"]
