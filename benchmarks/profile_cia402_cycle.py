@@ -8,10 +8,11 @@ the cia402-sim process) in thread-CPU brackets (``time.thread_time_ns``): each b
 and its inclusive CPU per call and per control cycle. Brackets nest (``collect`` holds
 ``_dispatch``, which holds ``notify``); a bracket costs two ``thread_time_ns`` calls of its own
 (``bracket_cost_ns`` in the output: measured in the process, subtract it per nested bracket).
-``--cprofile``: cProfile over the controller process instead (function totals, top 40; it
-slows the cycle several-fold, so only the proportions mean anything).
+``--cprofile ROLE``: cProfile over that process (``controller`` or ``cia402-sim``) instead
+(function totals, top 40; it slows the cycle several-fold, so only the proportions mean
+anything).
 
-Run: .venv/bin/python benchmarks/profile_cia402_cycle.py [--duration S] [--tree DIR] [--cprofile]
+Run: .venv/bin/python benchmarks/profile_cia402_cycle.py [--duration S] [--tree DIR] [--cprofile controller|cia402-sim]
 """
 
 from __future__ import annotations
@@ -106,7 +107,7 @@ SITECUSTOMIZE = textwrap.dedent('''
             with open(path, "w") as f:
                 json.dump({"brackets": _acc, "missing": _missing, "bracket_cost_ns": _cost()}, f)
 
-        if os.environ.get("C402_PROFILE_CPROFILE") and _role == "controller":
+        if os.environ.get("C402_PROFILE_CPROFILE") == _role:
             import cProfile, pstats
             _prof = cProfile.Profile()
             _prof.enable()
@@ -120,13 +121,13 @@ SITECUSTOMIZE = textwrap.dedent('''
 ''')
 
 
-def run(tree: Path, duration_s: float, cprofile: bool, out: Path) -> int:
+def run(tree: Path, duration_s: float, cprofile: str | None, out: Path) -> int:
     site = out / "site"
     site.mkdir()
     (site / "sitecustomize.py").write_text(SITECUSTOMIZE)
     spec = {"controller": list(MASTER.items()), "cia402-sim": list(CELL.items())}
     env = {**os.environ, "PYTHONPATH": f"{site}{os.pathsep}{tree}", "C402_PROFILE_OUT": str(out),
-           "C402_PROFILE_SPEC": json.dumps(spec), **({"C402_PROFILE_CPROFILE": "1"} if cprofile else {})}
+           "C402_PROFILE_SPEC": json.dumps(spec), **({"C402_PROFILE_CPROFILE": cprofile} if cprofile else {})}
     config = tree / CONFIG_DIR.relative_to(REPO_ROOT) / "cia402-sim.toml"
     proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", "hil", "--config", str(config),
                            "--duration", str(duration_s), "--out", str(out / "run"),
@@ -159,7 +160,8 @@ def main() -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument("--duration", type=float, default=10.0, help="seconds of the run")
     parser.add_argument("--tree", type=Path, default=REPO_ROOT, help="source tree to run")
-    parser.add_argument("--cprofile", action="store_true", help="cProfile the controller process")
+    parser.add_argument("--cprofile", choices=("controller", "cia402-sim"),
+                        help="cProfile this process instead of the brackets")
     args = parser.parse_args()
     print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     with tempfile.TemporaryDirectory() as tmp:

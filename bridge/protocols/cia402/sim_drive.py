@@ -354,6 +354,7 @@ class SimCell:
         self.syncs = 0
         self.rows: list[dict[str, float]] = []
         self.applied = {"u1": 0.0, "u2": 0.0}
+        self._y: dict[str, float] | None = None  # the plant's outputs now (:meth:`_outputs`)
         self._fault_done = self._heartbeat_done = False
         self.reactions: list[str] = []
         self.sync_gaps = 0   # SYNCs lost on the way (a jump of the 0x1019 counter)
@@ -464,8 +465,15 @@ class SimCell:
         tau = {axis: d.scaling.permille_to_force(torque[axis]) for axis, d in self.drives.items()}
         self.applied = self.allocation.inputs(tau)
         self.rows.append(self._row())
-        self.plant.step(self.t, self.dt_s, self.applied)
+        self._y = self.plant.step(self.t, self.dt_s, self.applied)  # y(t_k+1), as step returns it
         self.k += 1
+
+    def _outputs(self) -> dict[str, float]:
+        """The plant's outputs now: those its last step returned (nothing touches the plant
+        between a step and the next one), read from the plant before the first step."""
+        if self._y is None:
+            self._y = self.plant.outputs()
+        return self._y
 
     def _apply_controlwords(self) -> None:
         for d in self.drives.values():
@@ -474,7 +482,7 @@ class SimCell:
 
     def _row(self) -> dict[str, float]:
         """Row k as in every plant.csv: y(t_k) and the u1, u2 [N] that act over [t_k, t_k+1)."""
-        return {"k": self.k, "t": self.t, **self.plant.outputs(),
+        return {"k": self.k, "t": self.t, **self._outputs(),
                 **{f"{n}_applied": v for n, v in self.applied.items()}}
 
     def final_row(self) -> dict[str, float] | None:
@@ -498,7 +506,7 @@ class SimCell:
 
     def _publish(self, torque: Mapping[str, int], answer: bool) -> None:
         # Torque actual 0x6077 is what the drive applied over the step that just ended.
-        y = self.plant.outputs()
+        y = self._outputs()
         gamma = self.allocation.gamma
         frames = [*self.drives["x"].publish(y["q1"], y["q1_dot"], torque["x"]),
                   *self.drives["y"].publish(y["q2"], gamma * y["q1_dot"], torque["y"]),
