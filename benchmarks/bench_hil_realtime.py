@@ -78,23 +78,29 @@ print(json.dumps(e.stats()))
     return json.loads(out.stdout)
 
 
-def hil(config: Path, duration_s: float, sets: list[str], source: Path | None = None) -> dict:
+def hil(config: Path, duration_s: float, sets: list[str], source: Path | None = None,
+        timeout_s: float | None = None) -> dict:
     """One `smc-hil hil` run (on the source tree ``source`` if given): its metrics.json (timing,
     outcome), the exit status, the start-up (command to the plant's first cycle) [s] and the
-    peak RSS (VmHWM) of each child process [MiB]."""
+    peak RSS (VmHWM) of each child process [MiB]. A run still going after ``timeout_s`` [s] is
+    stopped with SIGTERM (hil then stops its children and writes what it has)."""
     env = dict(os.environ)
     if source is not None:
         env["PYTHONPATH"] = str(source)
     with tempfile.TemporaryDirectory() as out:
         args = [a for s in sets for a in ("--set", s)]
         started = time.time()
-        proc = subprocess.Popen([sys.executable, "-m", "smc_hil.cli", "hil", "--config",
-                                 str(config), "--duration", str(duration_s), "--out", out, *args],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                                cwd=source or None, env=env)
-        peaks = _watch_rss(proc)
-        stderr = proc.stderr.read()
-        proc.wait()
+        # stderr into a file, not a pipe: a pipe nobody reads until the end blocks a run that
+        # writes more than its buffer (a slow guest's warnings)
+        with open(Path(out) / "hil.stderr", "w+") as err:
+            proc = subprocess.Popen([sys.executable, "-m", "smc_hil.cli", "hil", "--config",
+                                     str(config), "--duration", str(duration_s), "--out", out, *args],
+                                    stdout=subprocess.DEVNULL, stderr=err, text=True,
+                                    cwd=source or None, env=env)
+            peaks = _watch_rss(proc, timeout_s)
+            proc.wait()
+            err.seek(0)
+            stderr = err.read()
         path = Path(out) / "metrics.json"
         if not path.is_file():
             return {"error": stderr.strip().splitlines()[-1:], "exit": proc.returncode}
@@ -103,11 +109,16 @@ def hil(config: Path, duration_s: float, sets: list[str], source: Path | None = 
                 "startup_s": _first_cycle(Path(out)) - started, "rss_mib": peaks}
 
 
-def _watch_rss(proc: subprocess.Popen) -> dict[str, float]:
-    """Peak RSS (VmHWM) [MiB] of ``proc``'s plant and controller children, polled until it ends."""
+def _watch_rss(proc: subprocess.Popen, timeout_s: float | None = None) -> dict[str, float]:
+    """Peak RSS (VmHWM) [MiB] of ``proc``'s plant and controller children, polled until it ends
+    (SIGTERM once after ``timeout_s`` [s])."""
     pids: dict[str, int] = {}
     peaks: dict[str, float] = {}
+    deadline = None if timeout_s is None else time.monotonic() + timeout_s
     while proc.poll() is None:
+        if deadline is not None and time.monotonic() > deadline:
+            proc.terminate()
+            deadline = None
         if len(pids) < len(ROLES):
             pids = _children(proc.pid)
         for role, pid in pids.items():

@@ -13,7 +13,7 @@ Python under TCG is 20-30x slower than on the host, so the rows run at a rate TC
   bridge/can/raw_frames.py, recvmsg with the kernel stamp -- and over the embedded unix_dgram bus,
   ``--repeats`` (default 3) interleaved runs of ``--duration`` s (default 10), medians;
 - CiA 402 realtime (cia402-sim.toml, SYNC from the master's loop) over vcan0 and over the
-  embedded bus as configured, one run each (``--no-cia402`` leaves them out);
+  embedded bus as configured, one run each (``--cia402 vcan``: over vcan0 only; ``none``);
 - lockstep over socketcan vcan0 (vcan.toml at the rate, ``--lockstep-s`` s of simulated time)
   compared with ``simulate`` (the codec's quantization) sample by sample, bit for bit.
 The guest writes everything to DIR/rows.json as it goes (DIR: ``--out``, default build/vm-bench),
@@ -21,7 +21,7 @@ the host prints the table with the host's load average over the VM's life. Exit 
 produced no metrics, lockstep differs from simulate, or the VM did not finish.
 
 Run: .venv/bin/python benchmarks/bench_vm_realtime.py [--rate HZ] [--duration S] [--repeats N]
-     [--lockstep-s S] [--no-cia402] [--out DIR] [--vm-timeout S]
+     [--lockstep-s S] [--cia402 both|vcan|none] [--out DIR] [--vm-timeout S]
 """
 
 from __future__ import annotations
@@ -69,6 +69,8 @@ LADDER_RUN_S = 5.0
 #: Exit statuses of a run that kept its rate: ok, deadlines missed (judged here against the
 #: floor), goals not met.
 OK_EXITS = (0, 5, 6)
+#: The guest's clock at import: its progress lines count from here [s].
+GUEST_T0 = time.monotonic()
 #: Host load average sampling period while the VM runs [s].
 LOAD_SAMPLE_S = 5.0
 #: Columns compared bit for bit in the lockstep check: plant.csv, controller.csv.
@@ -82,12 +84,15 @@ def smc_rows(rate_hz: float) -> dict[str, tuple[Path, list[str]]]:
             "smc-dbc classic, embedded unix_dgram": (REALTIME, at_rate)}
 
 
-def cia402_rows(rate_hz: float) -> dict[str, tuple[Path, list[str]]]:
-    """CiA 402 rows, one run each; the TPDO window is the period (the config's 50 ms is longer
-    than a period at these rates)."""
+def cia402_rows(rate_hz: float, embedded: bool) -> dict[str, tuple[Path, list[str]]]:
+    """CiA 402 rows, one run each: over vcan0 and (``embedded``) over the embedded bus as
+    configured; the TPDO window is the period (the config's 50 ms is longer than a period at
+    these rates)."""
     at_rate = [f"timing.rate_hz={rate_hz:g}", f"cia402.tpdo_window_s={1 / rate_hz:g}", *CIA402_VM]
-    return {"cia402 (loop SYNC), socketcan vcan0": (CIA402, [*at_rate, *SOCKETCAN]),
-            "cia402 (loop SYNC), embedded (as configured)": (CIA402, at_rate)}
+    rows = {"cia402 (loop SYNC), socketcan vcan0": (CIA402, [*at_rate, *SOCKETCAN])}
+    if embedded:
+        rows["cia402 (loop SYNC), embedded (as configured)"] = (CIA402, at_rate)
+    return rows
 
 
 # ------------------------------------------------------------------- inside the guest
@@ -105,22 +110,25 @@ def inside(args: argparse.Namespace) -> int:
     runs: dict[str, list[dict]] = {name: [] for name in rows}
     n = round(args.duration * args.rate)
     for _ in range(args.repeats):  # interleaved: each repeat runs every row once
+        say("floor: pacing loop, os.pipe ping-pong")
         floors.append(floor(args.duration, args.rate))
         pipes.append(ping_pong("pipe", n, 1 / args.rate))
-        for name, (config, sets) in rows.items():
-            runs[name].append(hil(config, args.duration, sets))
-            loads.append(os.getloadavg()[0])
         out["floor"], out["pipe"] = _median_floor(floors), _median_pipe(pipes)
-        out["runs"] = runs
-        out["rows"] = {name: median_run(rs) for name, rs in runs.items()}
-        save()
-    if args.cia402:
-        for name, (config, sets) in cia402_rows(args.rate).items():
-            out["rows"][name] = hil(config, args.duration, sets)
-            save()
-    out["lockstep"] = lockstep(args.rate, args.lockstep_s)
+        for name, (config, sets) in rows.items():
+            runs[name].append(run_row(name, config, args.duration, sets, args.run_timeout))
+            loads.append(os.getloadavg()[0])
+            out["runs"] = runs
+            out["rows"] = {row: median_run(rs) for row, rs in runs.items() if rs}
+            save()  # a VM killed at its time limit still leaves the rows it ran
+    say(f"lockstep over vcan0, {args.lockstep_s:g} s at {args.rate:g} Hz")
+    out["lockstep"] = lockstep(args.rate, args.lockstep_s, args.run_timeout)
+    say(f"lockstep: {json.dumps(out['lockstep'])}")
     save()
-    out["ladder"] = ladder(args.ladder, min(args.duration, LADDER_RUN_S), save, out)
+    if args.cia402 != "none":
+        for name, (config, sets) in cia402_rows(args.rate, args.cia402 == "both").items():
+            out["rows"][name] = run_row(name, config, args.duration, sets, args.run_timeout)
+            save()
+    out["ladder"] = ladder(args.ladder, min(args.duration, LADDER_RUN_S), save, out, args.run_timeout)
     out["guest_load"] = loads
     out["guest_wall_s"] = time.monotonic() - started
     save()
@@ -128,19 +136,32 @@ def inside(args: argparse.Namespace) -> int:
     return 1 if failed or not out["lockstep"].get("identical") else 0
 
 
-def ladder(rates_hz: list[float], run_s: float, save, out: dict) -> list[dict]:
+def ladder(rates_hz: list[float], run_s: float, save, out: dict, timeout_s: float) -> list[dict]:
     """smc-dbc classic over vcan0 at each rate in order, one run each beside a floor run at that
     rate, until one does not hold."""
     steps = out.setdefault("ladder", [])
     for rate in rates_hz:
         fl = floor(run_s, rate)
-        t = hil(REALTIME, run_s, [f"timing.rate_hz={rate:g}", *SOCKETCAN])
+        t = run_row(f"ladder @ {rate:g} Hz", REALTIME, run_s, [f"timing.rate_hz={rate:g}", *SOCKETCAN], timeout_s)
         steps.append({"rate_hz": rate, "run_s": run_s, "floor": fl, "row": t,
                       "holds": deadlines_hold(t, fl["deadline_misses"] / round(run_s * rate))})
         save()
         if not steps[-1]["holds"]:
             break
     return steps
+
+
+def run_row(name: str, config: Path, duration_s: float, sets: list[str], timeout_s: float) -> dict:
+    """One hil run of a row, its start and end logged (the guest's inner.log shows progress)."""
+    say(f"{name}: start")
+    t = hil(config, duration_s, sets, timeout_s=timeout_s)
+    say(f"{name}: exit {t.get('exit')}{', ' + str(t['error']) if 'error' in t else ''}"
+        f", start-up {t.get('startup_s', float('nan')):.0f} s")
+    return t
+
+
+def say(text: str) -> None:
+    print(f"[guest {time.monotonic() - GUEST_T0:6.0f} s] {text}", flush=True)
 
 
 def _median_floor(runs: list[dict]) -> dict:
@@ -154,17 +175,21 @@ def _median_pipe(runs: list[dict]) -> dict:
     return {k: statistics.median(r[k] for r in runs) for k in keys}
 
 
-def lockstep(rate_hz: float, duration_s: float) -> dict:
+def lockstep(rate_hz: float, duration_s: float, timeout_s: float) -> dict:
     """``hil`` with vcan.toml at ``rate_hz`` for ``duration_s`` (socketcan, the raw path)
     against ``simulate`` with the codec's quantization: samples compared bit for bit."""
     sets = [f"timing.rate_hz={rate_hz:g}", f"bus.channel={VCAN}"]
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = Path(tmp)
         started = time.monotonic()
-        proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", "hil", "--config", str(VCAN_CONFIG),
-                               "--duration", str(duration_s), "--out", str(run_dir),
-                               *[a for s in sets for a in ("--set", s)]],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", "hil", "--config", str(VCAN_CONFIG),
+                                   "--duration", str(duration_s), "--out", str(run_dir),
+                                   *[a for s in sets for a in ("--set", s)]],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            return {"rate_hz": rate_hz, "duration_s": duration_s, "exit": None, "wall_s": timeout_s,
+                    "identical": False, "error": f"not finished within {timeout_s:g} s"}
         wall_s = time.monotonic() - started
         result = {"rate_hz": rate_hz, "duration_s": duration_s, "exit": proc.returncode,
                   "wall_s": wall_s}
@@ -210,8 +235,8 @@ def on_host(args: argparse.Namespace) -> int:
     rows_json.unlink(missing_ok=True)
     argv = [launcher.guest_python(), str(Path(__file__).resolve()), "--inside", "--out", str(rows_json),
             "--rate", str(args.rate), "--duration", str(args.duration), "--repeats", str(args.repeats),
-            "--lockstep-s", str(args.lockstep_s),
-            "--ladder", ",".join(f"{r:g}" for r in args.ladder), *([] if args.cia402 else ["--no-cia402"])]
+            "--lockstep-s", str(args.lockstep_s), "--run-timeout", str(args.run_timeout),
+            "--ladder", ",".join(f"{r:g}" for r in args.ladder), "--cia402", args.cia402]
     loads, stop = [os.getloadavg()[0]], threading.Event()
     sampler = threading.Thread(target=_sample_load, args=(loads, stop), daemon=True)
     sampler.start()
@@ -354,8 +379,11 @@ def main() -> int:
     parser.add_argument("--ladder", type=lambda text: [float(r) for r in text.split(",") if r], default=[],
                         help="rates [Hz], e.g. 100,150,200,250: smc-dbc over vcan0 at each, one run, until one "
                              "does not hold")
-    parser.add_argument("--no-cia402", dest="cia402", action="store_false", help="leave the CiA 402 rows out")
+    parser.add_argument("--cia402", choices=("both", "vcan", "none"), default="both",
+                        help="CiA 402 rows: over vcan0 and embedded, over vcan0 only, none")
     parser.add_argument("--out", type=Path, default=REPO_ROOT / "build" / "vm-bench", help="results directory")
+    parser.add_argument("--run-timeout", type=float, default=600.0,
+                        help="bound on one hil run in the guest [s] (then SIGTERM)")
     parser.add_argument("--vm-timeout", type=float, default=1800.0, help="bound on the VM's whole life [s]")
     parser.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)  # the guest's half
     args = parser.parse_args()

@@ -85,6 +85,14 @@ def test_guest_script_creates_vcan_and_runs_only_vcan_tests(tmp_path) -> None:
     assert "-m vcan" in script and str(tmp_path / "vcan.xml") in script
 
 
+def test_guest_script_runs_a_command_in_the_checkout_with_vcan(tmp_path) -> None:
+    script = launcher.command_script(tmp_path, ["python", "bench it.py", "--inside"])
+    assert launcher.GUEST_SETUP in script and "SMC_HIL_IN_VM=1" in script
+    assert "'bench it.py'" in script and "-m vcan" not in script  # quoted, and no pytest
+    assert f"cd {launcher.REPO} " in script and f"OUT={tmp_path}\n" in script.replace(";", "\n")
+    assert 'echo $? > "$OUT/inner.rc"' in script  # the command's exit status, read by the host
+
+
 def test_results_dir_under_guest_tmpfs_is_shared(tmp_path) -> None:
     assert launcher._shared_dirs(Path("/tmp/x"), Path("/work/repo")) == ["--rwdir=/tmp/x"]
 

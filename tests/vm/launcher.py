@@ -15,6 +15,9 @@ plain root if that mount fails; ``root-mode`` records which was used).
 Run by hand (prints the inner pytest's summary, exit status as pytest's)::
 
     .venv/bin/python tests/vm/launcher.py [extra pytest args]
+
+Any other command of the checkout runs in the same guest with :func:`run_command_in_vm`
+(``benchmarks/bench_vm_realtime.py`` boots it once for all its rows).
 """
 
 from __future__ import annotations
