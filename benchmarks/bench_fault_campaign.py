@@ -39,6 +39,8 @@ sys.path.insert(0, str(ROOT / "tests"))
 from fixtures_bridge import run_loops_in_process  # noqa: E402
 
 from bridge.config.hil_config import load_hil_config, scenario_overrides  # noqa: E402
+from bridge.config.scenario import load_scenario
+from bridge.core.goals import evaluate
 from bridge.hil.run import _read_rows, _stats, run_outcome, timing_metrics
 from bridge.protocols.smc_dbc.link import DbcPlantLink  # noqa: E402
 from bridge.protocols.smc_dbc.plant_process import PlantLoop  # noqa: E402
@@ -77,9 +79,6 @@ def run_one(mode: str, loss: float, delay: int, seed: int, duration_s: float,
 
 def judge(cfg: dict, out: Path) -> dict:
     """The run's outcome as ``hil`` reports it, and the tracking verdict with filled references."""
-    from bridge.config.scenario import load_scenario
-    from bridge.core.goals import evaluate
-
     series = DbcRunView(cfg).series(_read_rows(out / "plant.csv"),
                                     _read_rows(out / "controller.csv"), 1.0 / cfg["timing"]["rate_hz"])
     plant, ctrl = _stats(out / "plant_stats.json"), _stats(out / "controller_stats.json")

@@ -53,7 +53,7 @@ if kind == "pipe":
         if a[0] == 0xFF:
             break
         os.write(wfd, a); n += 1
-else:
+else:  # here, not above: the pipe floor loads no CAN library
     import can
     from bridge.can.bus_config import BusConfig
     from bridge.can.transport import open_transport

@@ -28,8 +28,10 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
+from bridge.config.scenario import load_scenario
 from smc_hil import exit_codes
 from smc_hil.errors import UserError
+from smc_hil.paths import config_dir
 
 #: Transports that need no hardware: the jobs bring their own bus (hil makes the embedded one).
 OWN_BUS = ("embedded", "virtual")
@@ -135,7 +137,6 @@ class Run:
     @cached_property
     def scenario(self):
         """The scenario the run used, every override applied (``bridge.config.scenario.Scenario``)."""
-        from bridge.config.scenario import load_scenario
         own = self.dir / "scenario.toml"
         if own.is_file():
             return load_scenario(str(own))
@@ -154,6 +155,7 @@ class Run:
     def goals(self):
         """The scenario's ``[goals]`` judged on the series: ``bridge.core.goals.Outcome``
         (``converged``, ``reasons``, ``checks``: name, value, limit, unit, ok, text)."""
+        # deferred: every pytest session loads this plugin (pytest11); numpy only when goals are judged
         from bridge.core.goals import evaluate
         return evaluate(self.series, self.scenario)
 
@@ -162,8 +164,6 @@ class Run:
         """trace.blf decoded with the run's DBC (frames the DBC does not know keep no signals)."""
         import can
         import cantools
-
-        from smc_hil.paths import config_dir
         path = self.dir / "trace.blf"
         if not path.is_file():
             raise RunError(f"{self.dir}: no trace.blf ({self.kind} runs write none)")
@@ -257,6 +257,7 @@ class Run:
     @property
     def max_miss_fraction(self) -> float:
         """``timing.max_miss_fraction`` of the run's config (default 0.1 %)."""
+        # deferred: every pytest session loads this plugin (pytest11); python-can, cantools only when asked
         from bridge.config.run_config import DEFAULT_MAX_MISS_FRACTION
         return float(self.config.get("timing", {}).get("max_miss_fraction",
                                                        DEFAULT_MAX_MISS_FRACTION))
@@ -453,6 +454,7 @@ def parse_bus(spec: str) -> list[str]:
     """``--hil-bus`` as ``--set`` items: ``embedded``, ``socketcan:vcan0``, ``pcan:PCAN_USBBUS1``
     (transport[:channel]) -> ``bus.transport=...``, ``bus.channel=...``."""
     transport, _, channel = spec.partition(":")
+    # deferred: every pytest session loads this plugin (pytest11); python-can, cantools only when asked
     from bridge.can.transport import TRANSPORTS
     if transport not in TRANSPORTS:
         raise UserError(f"--hil-bus: value {spec!r}: unknown transport {transport!r} "
@@ -534,6 +536,7 @@ class Runner:
         """Why this HIL job cannot run here (its bus is absent), or None."""
         if self.kind != "hil":
             return None
+        # deferred: every pytest session loads this plugin (pytest11); python-can, cantools, FMPy only when asked
         from bridge.config.hil_config import load_hil_config
         items = [*self.bus_sets, *(f"{k}={_toml_value(v)}" for k, v in (set or {}).items())]
         cfg = load_hil_config(config or self.config, items, duration)

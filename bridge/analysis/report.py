@@ -189,7 +189,7 @@ def png(data: bytes, alt: str) -> str:
 
 def figure_png(draw, alt: str, size=(8, 2.8)) -> str:
     """``draw(ax)`` on a new matplotlib figure, embedded as base64 PNG."""
-    from bridge.analysis.figures import plt
+    from bridge.analysis.figures import plt  # here: matplotlib only for a report with figures
     fig, ax = plt.subplots(figsize=size)
     draw(ax)
     ax.grid(True, alpha=0.3)

@@ -81,7 +81,7 @@ def write_results(out: str | Path, series: Mapping[str, np.ndarray], metadata: M
     metrics = {**compute_metrics(series), **metadata} if len(series["time"]) else dict(metadata)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json_default) + "\n")
     if len(series["time"]) > 1:
-        from bridge.analysis.figures import plot_all
+        from bridge.analysis.figures import plot_all  # here: matplotlib only when there is a plot
         plot_all(out / "figures", series, metadata)
     return metrics
 

@@ -17,6 +17,7 @@ from bridge.config.scenario import conditions_summary, load_scenario
 from bridge.plant.plant_map import check_map
 from bridge.sim.fmu_export import SCHEMA as EXPORT_SCHEMA
 from bridge.sim.fmu_export import load_config
+from bridge.sim.ssp import check_cli
 from bridge.sweep.spec import ENGINE, load_spec
 from smc_hil.config import check, describe, load_toml
 from smc_hil.errors import UserError
@@ -59,7 +60,6 @@ def file_kind(path: str) -> str:
 
 def run(args: argparse.Namespace) -> int:
     if args.file.endswith((".ssp", ".ssv")):   # an SSP archive or parameter set (export-ssp)
-        from bridge.sim.ssp import check_cli
         return check_cli(args.file)
     KINDS[file_kind(args.file)](args)
     return 0

@@ -37,7 +37,7 @@ import zipfile
 from pathlib import Path
 
 from bridge.config.scenario import add_scenario_arguments
-from bridge.sim.ssp import CONTROLLER, PLANT, RECORDED, System, system_of
+from bridge.sim.ssp import CONTROLLER, PLANT, RECORDED, System, _scenario, system_of
 from smc_hil.errors import UserError
 
 CONTAINER_FMI = "3.0"   # FMI 2 containers turn a nested Discard into Error (FMPy 0.3.32)
@@ -195,7 +195,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from bridge.sim.ssp import _scenario
     out = Path(args.out)
     if out.suffix != ".fmu":
         raise UserError(f"--out: {args.out!r} does not end in .fmu (allowed: FILE.fmu)")

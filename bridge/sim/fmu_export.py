@@ -24,6 +24,8 @@ from importlib.metadata import version as package_version
 from pathlib import Path
 
 from bridge.config.scenario import load_scenario
+from bridge.sim.container import CONTAINER_FMI, run_fmpy, write_container
+from bridge.sim.ssp import system_of
 from fmu_src import build_windows
 from fmu_src.build import build_fmu
 from fmu_src.variables import ALL_MODELS, FMI_VERSIONS
@@ -140,8 +142,6 @@ def export_container(out: Path, cfg: dict) -> Path:
     plant and controller FMU inside, FMI 3.0) at the experiment's step, from t = 0 over the
     experiment's length, with its reference results (FMPy's ``simulate_fmu`` of the written
     FMU; no ``_in.csv``: it has no inputs); return its folder."""
-    from bridge.sim.container import CONTAINER_FMI, run_fmpy, write_container
-    from bridge.sim.ssp import system_of
     exp = cfg["experiment"]
     length = exp["stop_time_s"] - exp["start_time_s"]
     scenario = load_scenario(CONTAINER_SCENARIO, [f"scenario.rate_hz={1.0 / exp['step_size_s']!r}",

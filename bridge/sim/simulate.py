@@ -38,6 +38,7 @@ from collections.abc import Callable, Mapping
 
 import numpy as np
 
+from bridge.analysis.results import write_results
 from bridge.config.scenario import (
     CONTROLLER_KINDS,
     add_scenario_arguments,
@@ -47,6 +48,9 @@ from bridge.config.scenario import (
     make_controller,
 )
 from bridge.core.cycle import PHASE_AT_SAMPLE, PHASE_NEXT_BOUNDARY, cycle_count, cycle_time_s, period_s, sub_steps
+from bridge.core.outcome import judge
+from bridge.core.safety import SafetyMonitor
+from bridge.plant.plant_map import check_plant, open_plant
 from smc_hil import exit_codes
 from smc_hil.errors import UserError
 from smc_hil.paths import prepare_out_dir
@@ -127,13 +131,11 @@ class ClosedLoop:
                        for name in ("time",) + self.outputs + self.commands + self.signals}
         self.n = 0
         self.wall_time_s = 0.0
-        from bridge.core.safety import SafetyMonitor
         self.safety = SafetyMonitor(scenario.data.get("safety"), self.dt)
         self.safety_stop: dict | None = None  # {"k", "t_s", "reason"} where [safety] ended the run
 
     def run(self, progress: bool = False) -> dict[str, np.ndarray]:
         """Run the loop; return the series (also on ``self.series``; ``self.n`` rows valid)."""
-        from bridge.plant.plant_map import open_plant
         start = time.perf_counter()
         with open_plant(self.scenario, self.fmu_path) as plant, \
                 progress_bar(self.steps, progress) as bar:
@@ -207,7 +209,6 @@ class ClosedLoop:
 
     def outcome(self):
         """The run's :class:`bridge.core.outcome.RunOutcome` (went safe, incomplete, converged)."""
-        from bridge.core.outcome import judge
         stop = self.safety_stop
         safe = [f"at t = {stop['t_s']:.6g} s (cycle {stop['k']}): {stop['reason']}"] if stop else []
         short = [f"{self.n} of {self.steps + 1} samples"] if self.n < self.steps + 1 else []
@@ -364,14 +365,12 @@ def _overrides(args: argparse.Namespace) -> list:
 
 def run(args: argparse.Namespace) -> int:
     """Validate everything, then run and write DIR/result.csv, metrics.json, figures/."""
-    from bridge.analysis.results import write_results
-    from bridge.plant.plant_map import check_plant
     scenario = load_scenario(args.scenario, _overrides(args))
     kind = args.controller or scenario.run["controller"]
     if kind not in CONTROLLER_KINDS:
         raise UserError(f"--controller: unknown controller {kind!r} "
                         f"(allowed: {', '.join(CONTROLLER_KINDS)})")
-    from bridge.sim.compiled_loop import make_loop
+    from bridge.sim.compiled_loop import make_loop  # not at the top: compiled_loop subclasses ClosedLoop here
     loop = make_loop(scenario, kind, engine=args.engine, coupling=args.coupling,
                      first_exchange=args.first_exchange, actuation_phase=args.actuation_phase)
     if loop.engine_fallback is not None:

@@ -12,13 +12,14 @@ from pathlib import Path
 
 import numpy as np
 
+from bridge.config.scenario import load_scenario
+from bridge.sim import ssp
+from bridge.sim.simulate import ClosedLoop
+
 
 def runs(scenario_name: str, rate: float) -> dict[str, dict]:
     """Series in simulate's layout: libcosim, FMPy (SSP), simulate parallel (both starts) and
     sequential."""
-    from bridge.config.scenario import load_scenario
-    from bridge.sim import ssp
-    from bridge.sim.simulate import ClosedLoop
     sc = load_scenario(scenario_name, [f"scenario.rate_hz={rate}"])
     with tempfile.TemporaryDirectory(prefix="smc_fig_") as tmp:
         path = ssp.write_ssp(ssp.system_of(sc), Path(tmp) / "loop.ssp")

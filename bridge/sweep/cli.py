@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from bridge.sweep.engine import run_sweep
 from bridge.sweep.spec import load_spec
 
 EPILOG = """\
@@ -52,13 +53,12 @@ def _positive(text: str) -> int:
 
 def run(args: argparse.Namespace) -> int:
     """Check the spec (exit 2 on a mistake, nothing started), run, write the default maps."""
-    from bridge.sweep.engine import run_sweep
     spec = load_spec(args.spec)
     summary = run_sweep(spec, args.out, args.scheduler, args.workers, args.resume,
                         progress=not args.no_progress)
     figures = []
     if not args.no_figures:
-        from bridge.sweep.plots import default_figures
+        from bridge.sweep.plots import default_figures  # here: matplotlib only when figures are drawn
         figures = default_figures(args.out)
     print(f"wrote {args.out}/results/: {summary.ran} runs now ({summary.failed} failed), "
           f"{summary.present} already there, {summary.total} in the spec; "

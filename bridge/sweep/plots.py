@@ -26,6 +26,7 @@ import matplotlib.pyplot as plt  # noqa: E402  (backend first)
 import numpy as np  # noqa: E402
 
 from bridge.core.channels import QUANTITIES, label  # noqa: E402  (names and units: one table)
+from bridge.sweep.engine import META, read_results  # noqa: E402
 from smc_hil.errors import UserError  # noqa: E402
 
 RATE_KEY = "scenario.rate_hz"
@@ -37,7 +38,6 @@ ACCURACY_METRIC = "max_abs_s1_after_1s"
 
 def load_frame(out: str | Path):
     """(every row as a pandas DataFrame, the sweep's sweep.json)."""
-    from bridge.sweep.engine import META, read_results
     out = Path(out)
     if not (out / META).is_file():
         raise UserError(f"{out}: no sweep here ({META} missing; run smc-hil sweep --out {out})")
