@@ -57,6 +57,7 @@ from urllib.parse import parse_qs, urlparse
 import can
 
 from bridge.can import wire_time
+from bridge.can.drain import DrainedBus
 from bridge.can.transport import free_port, open_transport
 from bridge.config.hil_config import child_args, load_hil_config, load_run_scenario
 from bridge.config.protocols import part
@@ -252,11 +253,21 @@ class Monitor:
         self.idle()
 
     def read(self, transport, stop: threading.Event) -> None:
-        """Reader thread: frames from ``transport`` until ``stop`` or the bus closes."""
-        self.store.set_status(bus="listening")
+        """Decoding thread: frames from ``transport`` (a :class:`~bridge.can.drain.DrainedBus`
+        in ``smc-hil monitor``) until ``stop`` or the bus closes. Frames the bus or the buffer
+        lost are counted on the page (``lost``) and told to the decoder before the next frame
+        (a long gap may hide a turn of the cycle counter)."""
+        self.store.set_status(bus="listening", lost=0)
+        lost_of = getattr(transport, "lost", lambda: 0)
+        lost = 0
         try:
             while not stop.is_set():
                 msg = transport.recv(RECV_TIMEOUT_S)
+                now_lost = lost_of()
+                if now_lost != lost:
+                    getattr(self.decoder, "lost_frames", lambda n: None)(now_lost - lost)
+                    lost = now_lost
+                    self.store.set_status(lost=lost)
                 if msg is None:
                     self.idle()
                 else:
@@ -439,8 +450,18 @@ def run(args: argparse.Namespace) -> int:
     server = make_server(monitor.store, page_html(monitor_settings(run)), args.port,
                          run.monitor.refresh_hz, stop)
     transport = open_transport(run.bus)
+    # the unix bus's node holds 10 datagrams: its relay process takes them off at once (in
+    # realtime as promptly as the loops run: one recv per frame, no decoding); the decoding
+    # and the page run at the nice increment and read the relay's buffer
+    priority = run.timing.realtime_priority if run.timing.realtime else 0
+    drained = DrainedBus(transport.bus, run.monitor.buffer_frames, priority)
     _lower_priority(run.monitor.nice)
-    return _serve(monitor, server, transport, stop)
+    try:
+        return _serve(monitor, server, drained, stop)
+    finally:
+        drained.shutdown()
+        transport.close()
+        print(f"smc-hil monitor: {drained.stats()}", flush=True)
 
 
 def _lower_priority(nice: int) -> None:
@@ -460,14 +481,13 @@ def _serve(monitor: Monitor, server: ThreadingHTTPServer, transport,
     reader.start()
     web.start()
     print(f"smc-hil monitor: http://{LOOPBACK}:{server.server_address[1]}/ "
-          f"({transport.kind} {transport.channel}; Ctrl-C stops)", flush=True)
+          f"({transport.channel_info}; Ctrl-C stops)", flush=True)
     try:
         while not stop.wait(0.2):
             pass
     finally:
         stop.set()
         reader.join()
-        transport.close()
         server.shutdown()
         server.server_close()
         for s, handler in old.items():

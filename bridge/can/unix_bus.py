@@ -303,11 +303,21 @@ class UnixDatagramBus(can.BusABC):
                                       else max(0.0, deadline - time.monotonic()))
             if data is None:
                 return None, False
-            msg, origin, seq = unpack_datagram(data)
-            self._count_gap(origin, seq)
-            if origin != self.node_id or self.receive_own_messages:
-                msg.channel = self.channel
+            msg = self.message_of(data)
+            if msg is not None:
                 return msg, False
+
+    def message_of(self, data: bytes) -> can.Message | None:
+        """The message of a datagram :meth:`recv_datagram` returned, its sequence gap counted
+        (:attr:`rx_lost`); None for this node's own frame (unless ``receive_own_messages``).
+        A reader that drains the socket in one thread and decodes in another calls this in
+        order (bridge/can/drain.py)."""
+        msg, origin, seq = unpack_datagram(data)
+        self._count_gap(origin, seq)
+        if origin != self.node_id or self.receive_own_messages:
+            msg.channel = self.channel
+            return msg
+        return None
 
     # -- the raw-frame path (bridge/can/raw_frames.py): no can.Message --------------------------
     def send_raw(self, arbitration_id: int, data: bytes | bytearray | memoryview, *,

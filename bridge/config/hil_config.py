@@ -111,6 +111,9 @@ SCHEMA: Schema = {
         "flush_s": Field(float, lo=0.0, lo_open=True, optional=True, unit="s",
                          doc="hil writes the trace to disk at least this often (whole objects: "
                              "a trace cut short stays readable; absent: 0.5)"),
+        "buffer_frames": Field(int, lo=1000, hi=10_000_000, optional=True, unit="frames",
+                               doc="frames hil's trace node holds between its bus reader and the "
+                                   "writer; more are dropped, counted (absent: 100000)"),
     },
     "monitor": {  # smc-hil monitor / hil --monitor (bridge/analysis/monitor.py): every key optional
         "refresh_hz": Field(float, lo=10.0, hi=60.0, optional=True, unit="Hz",
@@ -121,6 +124,9 @@ SCHEMA: Schema = {
                                doc="bus load measured per window (absent: 0.1)"),
         "nice": Field(int, lo=0, hi=19, optional=True,
                       doc="nice increment of the monitor process (absent: 10)"),
+        "buffer_frames": Field(int, lo=1000, hi=10_000_000, optional=True, unit="frames",
+                               doc="frames the monitor holds between its bus reader and the "
+                                   "decoder; more are dropped, counted (absent: 100000)"),
     },
     "run": {
         "scenario": Field(str, doc="scenario name (hil_configs/scenarios/) or path"),

@@ -34,6 +34,7 @@ import tomli_w
 
 from bridge.can.bus_config import BusConfig
 from bridge.can.bus_faults import FaultPlan
+from bridge.can.drain import DEFAULT_BUFFER_FRAMES
 from bridge.config.protocols import protocol_settings
 from bridge.core import cycle
 from bridge.core.cycle_engine import CycleEngine, RealtimeSettings
@@ -147,25 +148,30 @@ class WatchdogConfig:
 
 @dataclass(frozen=True)
 class TraceConfig:
-    """``[trace]``: the CAN trace ``hil`` writes (``blf`` | ``asc``), flushed every ``flush_s`` [s]."""
+    """``[trace]``: the CAN trace ``hil`` writes (``blf`` | ``asc``), flushed every ``flush_s`` [s];
+    its node buffers up to ``buffer_frames`` frames between reader and writer (bridge/can/drain.py)."""
 
     format: str
     flush_s: float = 0.5
+    buffer_frames: int = DEFAULT_BUFFER_FRAMES
 
     @classmethod
     def from_table(cls, t: Mapping[str, Any]) -> TraceConfig:
-        return cls(t["format"], float(t.get("flush_s", 0.5)))
+        return cls(t["format"], float(t.get("flush_s", 0.5)),
+                   int(t.get("buffer_frames", DEFAULT_BUFFER_FRAMES)))
 
 
 @dataclass(frozen=True)
 class MonitorSettings:
     """``[monitor]`` (every key optional): page updates [Hz], the plots' window of simulated
-    time [s], the bus-load window [s] and the monitor process's nice increment."""
+    time [s], the bus-load window [s], the monitor process's nice increment and the frames it
+    buffers between its bus reader and its decoder (bridge/can/drain.py)."""
 
     refresh_hz: float = 20.0
     window_s: float = 10.0
     load_window_s: float = 0.1
     nice: int = 10
+    buffer_frames: int = DEFAULT_BUFFER_FRAMES
 
     @classmethod
     def from_table(cls, t: Mapping[str, Any] | None) -> MonitorSettings:

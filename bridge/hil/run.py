@@ -31,6 +31,7 @@ from tqdm import tqdm
 from bridge.analysis.monitor import MonitorChild
 from bridge.analysis.results import write_results
 from bridge.can.bus_config import BusConfig
+from bridge.can.drain import DrainedBus
 from bridge.can.transport import EmbeddedServer, open_transport
 from bridge.config.hil_config import (
     add_run_arguments,
@@ -169,14 +170,7 @@ class TraceMonitor(can.Listener):
     def last_k(self) -> int:
         return self.view.k
 
-    #: SCHED_FIFO priority the receiving thread takes at its first frame (0: none). The unix
-    #: bus's trace node holds 11 datagrams: in realtime it must be as prompt as the hub was.
-    thread_priority = 0
-
     def on_message_received(self, msg: can.Message) -> None:
-        if self.thread_priority:
-            set_realtime_priority(self.thread_priority)  # 0: the calling thread
-            self.thread_priority = 0
         self.writer(msg)
         self.frames += 1
         self.view.on_frame(msg)
@@ -250,10 +244,12 @@ class HilRun:
         config = self.config
         monitor = TraceMonitor(self.out / f"trace.{config.trace.format}", run_view(config),
                                config.trace.flush_s)
-        if config.timing.realtime and config.bus.embedded_server == "unix":
-            monitor.thread_priority = config.timing.realtime_priority
         bus = open_transport(config.bus)
-        notifier = can.Notifier(bus.bus, [monitor], timeout=0.1)
+        # the unix bus's node holds 10 datagrams: its relay process takes them off at once (in
+        # realtime as promptly as the loops run), the writer reads them from its buffer
+        priority = config.timing.realtime_priority if config.timing.realtime else 0
+        drained = DrainedBus(bus.bus, config.trace.buffer_frames, priority)
+        notifier = can.Notifier(drained, [monitor], timeout=0.1)
         try:
             self._start("controller", "bridge.hil.controller_process")
             self._wait_ready()
@@ -264,9 +260,11 @@ class HilRun:
             self._stop_children()
             if self.server:
                 self.server.finish()  # the unix bus's wire delivers what it holds
-            wait_until_quiet(monitor)  # the last frames reach the trace
+            wait_until_quiet(monitor)  # the last frames reach the trace's node
+            drained.finish()  # ... and the trace: the relay delivers what it holds
             notifier.stop()  # also stops (flushes) the trace writer
-            report_trace_losses(bus.bus)
+            drained.shutdown()
+            write_trace_stats(self.out, monitor.frames, drained)
             bus.close()
             self.bus_cycles = monitor.last_k
 
@@ -358,12 +356,21 @@ def wait_until_quiet(monitor: TraceMonitor, quiet_s: float = POLL_S) -> None:
         time.sleep(quiet_s)
 
 
-def report_trace_losses(bus: can.BusABC) -> None:
-    """One line if the trace's node of the unix bus missed frames (its queue was full)."""
-    lost = getattr(bus, "stats", lambda: {})().get("rx_lost", 0)
-    if lost:
-        print(f"smc-hil: hil: the trace missed {lost} frames (its receive queue was full: "
-              "the machine stalled the trace's thread)", file=sys.stderr)
+#: The trace node's counts (frames written, lost by the bus, dropped by a full buffer): DIR/<this>.
+TRACE_STATS_FILE = "trace_stats.json"
+
+
+def write_trace_stats(out: Path, frames: int, drained: DrainedBus) -> None:
+    """DIR/trace_stats.json (metrics.json's ``timing.trace``), and one line on stderr if the
+    trace missed frames (the bus's ``rx_lost``: gaps in the senders' sequence numbers), of them
+    ``buffer_dropped`` with the relay's buffer full (the writer fell behind), the others with
+    the node's receive queue full (the relay was stalled)."""
+    stats = {"frames": frames, "rx_lost": 0, "buffer_dropped": 0, **drained.stats()}
+    write_json(out / TRACE_STATS_FILE, stats)
+    if stats["rx_lost"]:
+        print(f"smc-hil: hil: the trace missed {stats['rx_lost']} frames ("
+              f"{stats['buffer_dropped']} with its buffer of {drained.max_frames} full, the "
+              "others with its receive queue full: its relay was stalled)", file=sys.stderr)
 
 
 def watchdog_grace_s(cfg: RunConfig | dict) -> float:
@@ -486,7 +493,8 @@ def timing_metrics(out: Path, cfg: RunConfig | dict) -> dict:
         "controller_stop_reason": ctrl.get("stop_reason"),
         "plant_final_state": plant.get("final_state"),
         "controller_final_state": ctrl.get("final_state"),
-        "stopped_by": plant.get("stopped_by") or ctrl.get("stopped_by")}}
+        "stopped_by": plant.get("stopped_by") or ctrl.get("stopped_by"),
+        "trace": _stats(out / TRACE_STATS_FILE) or None}}
 
 
 def _faults_by_side(plant: dict, ctrl: dict) -> dict[str, int]:

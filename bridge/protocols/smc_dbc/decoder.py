@@ -8,7 +8,7 @@ import can
 
 from bridge.can import codec as cc
 from bridge.config.run_config import RunConfig
-from bridge.core.cycle import CommandRing, cycle_time_s, unwrap_next
+from bridge.core.cycle import COUNTER_MOD, HALF_WINDOW, CommandRing, cycle_time_s, unwrap_next
 from bridge.protocols.base import Lateness, Shadow, _cycle_row
 
 
@@ -55,6 +55,7 @@ class DbcDecoder:
         self.pending: list | None = None
         self.pending_counter = -1  # E2E counter of the pending row's cycle
         self.pending_stamp = 0.0
+        self.last_stamp = 0.0  # bus time of the latest measurement [s]
         self._values: dict = {}
 
     def rejected(self) -> dict[str, int]:
@@ -79,9 +80,28 @@ class DbcDecoder:
         row, self.pending = self.pending, None
         return row
 
-    def _measurement(self, values: dict, counter: int, stamp: float) -> list | None:
+    def lost_frames(self, n: int) -> None:
+        """The bus says ``n`` frames were lost before the next one. In lockstep (no time grid)
+        256 or more may hide a whole turn of the counter: k is unknown from then on (shown as
+        null, never wrong); realtime finds k from the bus time (:meth:`_unwrap`)."""
+        if n >= COUNTER_MOD and not self.lateness.realtime and self.k_exact:
+            self.k_exact, self.k_joined = False, self.k
+
+    def _unwrap(self, counter: int, stamp: float) -> int:
+        """Cycle k of a measurement with ``counter`` at bus time ``stamp`` [s]. The counter
+        alone repeats every 256 cycles: a monitor stalled that long (its receive queue full,
+        issue 21) would take cycle k + 256 for k. In realtime cycles are ``period`` apart on
+        the bus, so the time since the previous measurement says which turn it is."""
         k = unwrap_next(counter, self.k)  # the first PDU seen (self.k = -1): k = its counter
-        self.k = k
+        if not self.lateness.realtime or self.k < 0:
+            return k
+        guess = self.k + round((stamp - self.last_stamp) / self.period_s)
+        nearest = guess + (counter - guess + HALF_WINDOW) % COUNTER_MOD - HALF_WINDOW
+        return nearest if nearest > self.k else k
+
+    def _measurement(self, values: dict, counter: int, stamp: float) -> list | None:
+        k = self.k = self._unwrap(counter, stamp)
+        self.last_stamp = stamp
         meas = {n: float(values[n]) for n in self.shadow.names if n not in self.echoed}
         if self.echoed:
             acted = self.sent.acted(self.codec.echo_name(values[cc.ECHO_CODE]),
