@@ -212,6 +212,13 @@ def unwrap_latest(counter: int, newest_k: int) -> int:
     return newest_k - (newest_k - counter) % COUNTER_MOD
 
 
+
+def unwrap_nearest(counter: int, guess_k: int) -> int:
+    """The cycle carrying ``counter`` nearest to ``guess_k`` (ties: the earlier one), for a
+    receiver that knows the cycle roughly from elsewhere -- realtime bus time -- and may have
+    missed 256 cycles or more (the counter alone would take a whole turn for none)."""
+    return guess_k + (counter - guess_k + HALF_WINDOW) % COUNTER_MOD - HALF_WINDOW
+
 # -- sequence rules of the receivers ------------------------------------------------------------
 def sequence_verdict(counter: int, last: int | None, expected: int | None) -> str | None:
     """Lockstep: None if a frame with ``counter`` may be acted on, else why not.

@@ -110,6 +110,18 @@ def test_unwrap_latest_recovers_k_up_to_255_cycles_behind(k, behind):
     assert cy.unwrap_latest(cy.counter_of(k), k + behind) == k
 
 
+@given(k=ks, off=st.integers(min_value=-cy.HALF_WINDOW + 1, max_value=cy.HALF_WINDOW))
+def test_unwrap_nearest_recovers_k_from_a_guess_within_half_a_turn(k, off):
+    """A guess off by up to 127 cycles either way -- far behind a missed turn or more -- is enough."""
+    assert cy.unwrap_nearest(cy.counter_of(k), k + off) == k
+
+
+@pytest.mark.parametrize("counter, guess_k, k", [
+    (0, 0, 0), (0, 600, 512), (255, 0, -1), (10, 700, 778), (128, 0, -128)])  # the tie: earlier
+def test_unwrap_nearest_takes_the_nearest_turn(counter, guess_k, k):
+    assert cy.unwrap_nearest(counter, guess_k) == k
+
+
 @given(k=ks, last=ks)
 def test_unwraps_carry_the_counter_and_stay_in_their_window(k, last):
     c = cy.counter_of(k)

@@ -8,7 +8,7 @@ import can
 
 from bridge.can import codec as cc
 from bridge.config.run_config import RunConfig
-from bridge.core.cycle import COUNTER_MOD, HALF_WINDOW, CommandRing, cycle_time_s, unwrap_next
+from bridge.core.cycle import COUNTER_MOD, CommandRing, cycle_time_s, unwrap_nearest, unwrap_next
 from bridge.protocols.base import Lateness, Shadow, _cycle_row
 
 
@@ -96,7 +96,7 @@ class DbcDecoder:
         if not self.lateness.realtime or self.k < 0:
             return k
         guess = self.k + round((stamp - self.last_stamp) / self.period_s)
-        nearest = guess + (counter - guess + HALF_WINDOW) % COUNTER_MOD - HALF_WINDOW
+        nearest = unwrap_nearest(counter, guess)
         return nearest if nearest > self.k else k
 
     def _measurement(self, values: dict, counter: int, stamp: float) -> list | None:
