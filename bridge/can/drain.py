@@ -40,7 +40,7 @@ from collections import deque
 
 import can
 
-from bridge.can.unix_bus import DATAGRAM
+from bridge.can.unix_bus import DATAGRAM, RECV_BYTES, frames_of_datagram
 from bridge.core.cycle_engine import set_realtime_priority
 
 #: Frames a passive node buffers when its config says nothing (about 33 s of a 1 kHz smc-dbc
@@ -198,18 +198,18 @@ class _Buffer:
         self.max_frames, self.dropped, self.high_water = max_frames, 0, 0
 
     def take(self, sock: socket.socket) -> None:
-        """Every datagram the socket holds (a wrong-sized one is no bus node's: dropped)."""
+        """Every frame the socket holds, a datagram of several frames taken apart (a datagram
+        that is no bus node's is dropped)."""
         while True:
             try:
-                data = sock.recv(DATAGRAM.size + 1)
+                data = sock.recv(RECV_BYTES)
             except (BlockingIOError, InterruptedError):
                 return
-            if len(data) != DATAGRAM.size:
-                continue
-            if len(self.frames) >= self.max_frames:
-                self.dropped += 1
-                continue
-            self.frames.append(data)
+            for frame in frames_of_datagram(data) or ():
+                if len(self.frames) >= self.max_frames:
+                    self.dropped += 1
+                    continue
+                self.frames.append(frame)
             self.high_water = max(self.high_water, len(self.frames))
 
     def give(self, pipe_fd: int) -> None:

@@ -79,10 +79,21 @@ _GENERATION = struct.Struct("=Q")
 #: Frames one datagram may carry (send_raw_frames); a receiver takes them one by one.
 MAX_BATCH_FRAMES = 8
 #: One receive's buffer: a full batch and one byte more (a longer datagram is refused).
-_RECV_BYTES = MAX_BATCH_FRAMES * DATAGRAM.size + 1
+RECV_BYTES = MAX_BATCH_FRAMES * DATAGRAM.size + 1
 #: Send buffer of a node [bytes]: the frames it has queued at its peers are charged to it.
 SEND_BUFFER_BYTES = 1 << 20
 
+
+
+def frames_of_datagram(data: bytes) -> list[bytes] | None:
+    """The frames (:data:`DATAGRAM` each) of one received datagram, in order: one, or up to
+    :data:`MAX_BATCH_FRAMES` of :meth:`UnixDatagramBus.send_raw_frames`; None if it is no bus
+    node's (a size that is no whole number of frames, or too many)."""
+    size = DATAGRAM.size
+    n, rest = divmod(len(data), size)
+    if rest or not 0 < n <= MAX_BATCH_FRAMES:
+        return None
+    return [data] if n == 1 else [data[i * size:(i + 1) * size] for i in range(n)]
 
 def _sender_socket(send_timeout: float) -> socket.socket:
     """The unbound socket a node sends from (its frames name their sender themselves)."""
@@ -417,11 +428,11 @@ class UnixDatagramBus(can.BusABC):
             return self._batched.pop()
         try:
             try:
-                data = self._sock.recv(_RECV_BYTES)  # non-blocking: often it is there
+                data = self._sock.recv(RECV_BYTES)  # non-blocking: often it is there
             except BlockingIOError:
                 if timeout == 0 or not select.select([self._sock], [], [], timeout)[0]:
                     return None
-                data = self._sock.recv(_RECV_BYTES)
+                data = self._sock.recv(RECV_BYTES)
         except BlockingIOError:
             return None
         except (OSError, ValueError) as exc:  # ValueError: select() on a closed socket
@@ -435,13 +446,13 @@ class UnixDatagramBus(can.BusABC):
 
     def _unbatch(self, data: bytes) -> bytes:
         """The first frame of a datagram of several; the others wait in ``_batched``."""
-        size, n = DATAGRAM.size, len(data) // DATAGRAM.size
-        if len(data) % size or not 1 < n <= MAX_BATCH_FRAMES:
+        frames = frames_of_datagram(data)
+        if frames is None:
             raise can.CanOperationError(
                 f"unix_dgram bus {self.directory}: a datagram of {len(data)} bytes (not 1 to "
-                f"{MAX_BATCH_FRAMES} frames of {size}): not a bus node")
-        self._batched = [data[i * size:(i + 1) * size] for i in range(n - 1, 0, -1)]
-        return data[:size]
+                f"{MAX_BATCH_FRAMES} frames of {DATAGRAM.size}): not a bus node")
+        self._batched = frames[:0:-1]
+        return frames[0]
 
     def _count_gap(self, origin: int, seq: int) -> None:
         last = self._last_seq.get(origin)

@@ -20,6 +20,7 @@ import can
 import pytest
 
 from bridge.can import unix_bus as ub
+from bridge.can.drain import DrainedBus
 
 WAIT_S = 10.0
 
@@ -394,3 +395,19 @@ def test_canopen_sdo_with_a_local_node_in_another_process(bus_dir):
             proc.kill()
             proc.communicate()
     assert (out, proc.returncode) == ("4711\n", 0), err
+
+
+def test_a_passive_node_behind_its_relay_takes_a_batch_apart(nodes):
+    """The relay of a passive node (bridge/can/drain.py) takes a datagram of several frames
+    (send_raw_frames: the plant's PDU) apart, in order, and loses none."""
+    a, b = nodes(), nodes()
+    drained = DrainedBus(b, max_frames=64)
+    try:
+        a.send_raw_frames([(0x10 + i, bytes([i]), False, False) for i in range(3)])
+        a.send_raw(0x20, b"\x07", is_fd=False, is_extended_id=False)
+        got = [drained.recv(5.0) for _ in range(4)]
+        assert [(m.arbitration_id, bytes(m.data)) for m in got] == [
+            (0x10, b"\x00"), (0x11, b"\x01"), (0x12, b"\x02"), (0x20, b"\x07")]
+        assert drained.lost() == 0
+    finally:
+        drained.shutdown()
