@@ -92,11 +92,20 @@ class DrainedBus(can.BusABC):
             if msg is not None:  # None: the node's own frame, passed over
                 return msg, False
 
-    def finish(self, timeout_s: float = FINISH_TIMEOUT_S) -> None:
-        """Have the relay deliver every frame it holds and the socket has, then wait (up to
-        ``timeout_s``) until they were read (the reader met the end of the pipe)."""
+    def finish(self) -> None:
+        """Have the relay deliver every frame it holds and the socket has, then end its pipe
+        (returns at once; the reader meets the end after the last frame: :meth:`done`)."""
         if self._relay is not None:
-            self._relay.finish(timeout_s)
+            self._relay.finish()
+
+    def done(self) -> bool:
+        """True once the reader has read every frame the relay delivered after :meth:`finish`
+        (a bus without relay: at once)."""
+        return self._relay is None or self._relay.ended.is_set()
+
+    def wait_done(self, timeout_s: float = FINISH_TIMEOUT_S) -> bool:
+        """Wait (up to ``timeout_s``) until another thread read everything (:meth:`done`)."""
+        return self._relay is None or self._relay.ended.wait(timeout_s)
 
     def stats(self) -> dict:
         """The inner bus's counts (the unix bus: ``tx_dropped``, ``rx_lost``: every frame
@@ -163,12 +172,16 @@ class Relay:
         del self._buf[:size]
         return data
 
-    def finish(self, timeout_s: float) -> None:
+    def finish(self) -> None:
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
-        self.ended.wait(timeout_s)
 
     def stats(self) -> dict:
+        if not self._final and self.ended.is_set():  # its counts follow the end of the pipe
+            try:
+                self.proc.wait(FINISH_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                pass
         if not self._final and self.proc.poll() is not None:
             line = self.proc.stdout.read().strip().splitlines()
             self._final = json.loads(line[-1]) if line else {"relay_exit": self.proc.returncode}

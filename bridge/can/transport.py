@@ -76,9 +76,10 @@ EMBEDDED_SERVERS = {
     "hub": lambda host, port, channel: ["-m", "bridge.can.can_hub", "-H", host, "-p", str(port)],
     "can-remote": lambda host, port, channel: ["-m", "can_remote", "-i", "virtual", "-c", channel,
                                                "-H", host, "-p", str(port)],
-    # foreign python-can-remote clients on the unix bus in directory ``channel``
-    "can-remote-unix": lambda host, port, channel: ["-m", "can_remote", "-i", UNIX_INTERFACE, "-c",
-                                                    channel, "-H", host, "-p", str(port)],
+    # foreign python-can-remote clients on the unix bus in directory ``channel`` (its options:
+    # the nodes' send timeout, bridge/can/unix_remote.py)
+    "can-remote-unix": lambda host, port, channel: ["-m", "bridge.can.unix_remote", "-c", channel,
+                                                    "-H", host, "-p", str(port)],
 }
 #: ``bus.embedded_server`` of the unix bus (bridge/can/unix_bus.py), and its python-can name.
 UNIX, UNIX_INTERFACE = "unix", "unix_dgram"
@@ -388,7 +389,7 @@ class EmbeddedServer:
             raise UserError(f"embedded server {kind!r} (allowed: {', '.join(EMBEDDED_SERVERS)})")
         self.host, self.port = host, port or free_port(host)
         self.channel, self.log_path, self.kind = channel, log_path, kind
-        self.hub_args = hub_args if kind == "hub" else ()
+        self.hub_args = hub_args if kind in ("hub", "can-remote-unix") else ()
         self.proc: subprocess.Popen | None = None
 
     @classmethod

@@ -161,7 +161,8 @@ class UnixBusHost:
         if self.port:
             from bridge.can.transport import EmbeddedServer
             self.remote = EmbeddedServer(self.port, self._sibling_log("can_remote.log"),
-                                         self.channel, "can-remote-unix", self.bus.host)
+                                         self.channel, "can-remote-unix", self.bus.host,
+                                         ("--send-timeout", str(self.bus.send_timeout_s)))
             self.remote.start()
             self._log(f"python-can-remote server on {self.remote.url} (interface "
                       f"{ub.INTERFACE}, channel {self.channel})\n")

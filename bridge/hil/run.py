@@ -262,6 +262,7 @@ class HilRun:
                 self.server.finish()  # the unix bus's wire delivers what it holds
             wait_until_quiet(monitor)  # the last frames reach the trace's node
             drained.finish()  # ... and the trace: the relay delivers what it holds
+            drained.wait_done()
             notifier.stop()  # also stops (flushes) the trace writer
             drained.shutdown()
             write_trace_stats(self.out, monitor.frames, drained)
@@ -362,15 +363,16 @@ TRACE_STATS_FILE = "trace_stats.json"
 
 def write_trace_stats(out: Path, frames: int, drained: DrainedBus) -> None:
     """DIR/trace_stats.json (metrics.json's ``timing.trace``), and one line on stderr if the
-    trace missed frames (the bus's ``rx_lost``: gaps in the senders' sequence numbers), of them
-    ``buffer_dropped`` with the relay's buffer full (the writer fell behind), the others with
-    the node's receive queue full (the relay was stalled)."""
+    trace missed frames: ``rx_lost``, the gaps in the senders' sequence numbers (a receive
+    queue full: the relay was stalled; or the relay's buffer full), and ``buffer_dropped``, the
+    frames the full buffer dropped (the writer fell behind; in ``rx_lost`` too unless no frame
+    of their sender came after them)."""
     stats = {"frames": frames, "rx_lost": 0, "buffer_dropped": 0, **drained.stats()}
     write_json(out / TRACE_STATS_FILE, stats)
-    if stats["rx_lost"]:
-        print(f"smc-hil: hil: the trace missed {stats['rx_lost']} frames ("
-              f"{stats['buffer_dropped']} with its buffer of {drained.max_frames} full, the "
-              "others with its receive queue full: its relay was stalled)", file=sys.stderr)
+    if stats["rx_lost"] or stats["buffer_dropped"]:
+        print(f"smc-hil: hil: the trace missed frames: {stats['rx_lost']} gaps in the senders' "
+              f"sequences, {stats['buffer_dropped']} dropped by its full buffer of "
+              f"{drained.max_frames} (DIR/{TRACE_STATS_FILE})", file=sys.stderr)
 
 
 def watchdog_grace_s(cfg: RunConfig | dict) -> float:

@@ -11,6 +11,7 @@ import can
 import pytest
 
 from bridge.can.bus_faults import PDU_KINDS, FaultPlan, FaultyTransport
+from bridge.can.drain import DrainedBus
 from bridge.can.raw_frames import raw_path
 from bridge.can.transport import EmbeddedServer, Transport, open_transport
 from bridge.can.unix_bus import INTERFACE, UnixDatagramBus
@@ -132,6 +133,23 @@ class TestEmbeddedUnix(BusContract):
 
     def test_it_is_a_transport_over_the_unix_bus(self, pair):
         assert isinstance(pair[0], Transport) and isinstance(pair[0].bus, UnixDatagramBus)
+
+
+class _OwnDrained(DrainedBus):
+    """A drained node that also closes its inner bus (hil and the monitor close theirs)."""
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self.bus.shutdown()
+
+
+class TestDrainedUnixBus(BusContract):
+    """A passive node's unix bus read through its relay process (bridge/can/drain.py)."""
+
+    @pytest.fixture
+    def make_bus(self, tmp_path):
+        return lambda: _OwnDrained(can.Bus(interface=INTERFACE, channel=str(tmp_path / "bus")),
+                                   max_frames=100)
 
 
 class TestEmbeddedHub(BusContract):

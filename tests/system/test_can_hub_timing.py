@@ -7,9 +7,12 @@ resolved to 0.24 us: spacings are compared within 1 us."""
 from __future__ import annotations
 
 import json
+import math
 import struct
 import subprocess
 import sys
+import threading
+import time
 
 import can
 import pytest
@@ -135,18 +138,55 @@ def HEADER_ID(payload: bytes) -> int:  # noqa: N802 -- reads like the field it i
     return struct.unpack_from(">I", payload, 9)[0]
 
 
+class HeldWire(VirtualWire):
+    """The hub's wire on a clock the test holds: every frame is offered at t = 0 s and none
+    ends until :attr:`released` is set; then every frame ends in wire order (their times are
+    the wire's, from t = 0). So the frames are all waiting, whatever the machine's load."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.released = threading.Event()
+
+    def offer(self, sender, key, duration_s, payload, now_s, start=True) -> bool:
+        return super().offer(sender, key, duration_s, payload, 0.0, start)
+
+    def due_s(self) -> float | None:  # held: the hub looks again in a while, not at once
+        due = super().due_s()
+        return due if due is None or self.released.is_set() else time.monotonic() + 0.01
+
+    def pop_due(self, now_s: float):
+        return super().pop_due(math.inf) if self.released.is_set() else []
+
+    def waiting(self) -> int:
+        return sum(len(q) for q in self.queues.values())
+
+
+def wait_until(condition, what: str) -> None:
+    deadline = time.monotonic() + WAIT_S
+    while not condition():
+        assert time.monotonic() < deadline, what
+        time.sleep(0.005)
+
+
 def test_frames_of_two_senders_waiting_for_the_wire_go_by_identifier():
-    """At 10 kbit/s a 64-byte FD frame without bit-rate switch holds the wire 71 ms: both
-    senders' frames are waiting when it ends."""
+    """a's 0x700 holds the wire; a's 0x500 and b's 0x100, 0x050 are offered while it does (the
+    hub's wire is held until all three wait: the precondition by construction, not by a 71 ms
+    frame outlasting the machine's stalls); then the lowest waiting identifier wins each time,
+    each sender's frames in their order, back to back."""
     timing = WireTiming(10_000, 10_000)
     with running_hub(timing=timing) as hub:
+        hub.wire = wire = HeldWire()
         rx = remote_bus(hub.port)
         try:
             with RawClient(hub.port) as a, RawClient(hub.port) as b:
                 a.join(), b.join()
                 a.send(masked(BINARY, binary_can(0x700, bytes(64), FD))
                        + masked(BINARY, binary_can(0x500, b"a")))
+                wait_until(lambda: wire.current is not None and wire.waiting() == 1,
+                           "a's frames did not reach the hub's wire")
                 b.send(masked(BINARY, binary_can(0x100, b"b")) + masked(BINARY, binary_can(0x050, b"b")))
+                wait_until(lambda: wire.waiting() == 3, "b's frames did not reach the hub's wire")
+                wire.released.set()
                 got = received(rx, 4)
         finally:
             rx.shutdown()
