@@ -169,7 +169,8 @@ class UnixBusHost:
             self._start_wire()
         if self.port:
             self.remote = self.remote_server(self.port, self._sibling_log("can_remote.log"),
-                                             self.channel, "can-remote-unix", self.bus.host)
+                                             self.channel, "can-remote-unix", self.bus.host,
+                                             ("--send-timeout", str(self.bus.send_timeout_s)))
             self.remote.start()
             self._log(f"python-can-remote server on {self.remote.url} (interface "
                       f"{ub.INTERFACE}, channel {self.channel})\n")
