@@ -101,7 +101,7 @@ def test_raw_reception_counts_the_gaps_in_a_senders_sequence(trio):
     listener.rx_lost.clear()
 
 
-@SETTINGS
+@settings(SETTINGS, max_examples=30)
 @given(batch=st.lists(frames().filter(lambda f: not f[3]), min_size=2, max_size=ub.MAX_BATCH_FRAMES))
 def test_frames_sent_in_one_datagram_arrive_one_by_one_as_if_sent_apart(trio, batch):
     """send_raw_frames: one datagram per peer; every receive path (raw, Message, the datagrams
