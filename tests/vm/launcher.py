@@ -202,10 +202,25 @@ def run_command_in_vm(out_dir: Path, argv: list[str], timeout_s: float = VM_TIME
     return boot(out_dir, command_script(out_dir, argv), timeout_s)
 
 
+#: The checkout's packages compiled to bytecode on the host before a boot.
+CHECKOUT_PACKAGES = ("bridge", "controller", "smc_hil", "benchmarks", "tests")
+
+
+def compile_checkout() -> None:
+    """Write the checkout's ``__pycache__`` on the host (seconds here): the guest never writes
+    bytecode, and where the host does not either (``PYTHONDONTWRITEBYTECODE``) every guest
+    process compiled the project's modules from source under TCG -- minutes of start-up per
+    process, enough for hil's 300 s wait for its controller to expire under load."""
+    subprocess.run([guest_python(), "-m", "compileall", "-q", "-j", "0",
+                    *[str(REPO / p) for p in CHECKOUT_PACKAGES if (REPO / p).is_dir()]],
+                   cwd=REPO, stdout=subprocess.DEVNULL, check=False)
+
+
 def boot(out_dir: Path, script_text: str, timeout_s: float) -> InnerResult:
     """Write ``script_text`` as ``out_dir/guest.sh``, boot the VM running it as root, wait up
     to ``timeout_s`` [s] and read what it recorded."""
     kernel = check_available()
+    compile_checkout()
     out_dir = out_dir.resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     script = out_dir / "guest.sh"
