@@ -201,7 +201,9 @@ class Parallel:
     memory, the fraction of the sweep's wall time the workers spent in runs (the rows' wall_s;
     the rest is Dask's and the client's), the mean wall time of one run [s], the runs' own CPU
     [s] (the rows' cpu_s) and the tail [s]: the first worker's last task ended this long before
-    the last one's (Dask's task stream)."""
+    the last one's (Dask's task stream), and the idle cluster's CPU per second of wall time
+(heartbeats, monitors: a cost per second, not per task, which a loaded machine's longer
+wall time inflates)."""
 
     wall: float
     cpu: float
@@ -212,6 +214,7 @@ class Parallel:
     run_wall: float
     run_cpu: float
     tail: float
+    idle_cpu_per_s: float
 
 
 def parallel(spec, workers: int, out: Path) -> Parallel:
@@ -222,6 +225,7 @@ def parallel(spec, workers: int, out: Path) -> Parallel:
         client.wait_for_workers(workers)
         client.run(warm_up)
         startup = time.perf_counter() - t0
+        idle = idle_cpu_per_s(IDLE_S)
         with get_task_stream(client) as stream:
             t1, c1 = time.perf_counter(), cpu_s()
             summary = run_sweep(spec, out, scheduler=client.scheduler.address, progress=False)
@@ -232,7 +236,18 @@ def parallel(spec, workers: int, out: Path) -> Parallel:
     run_walls = rows.column("wall_s").to_pylist()
     return Parallel(elapsed, cpu, startup, len(batches(spec, tasks_of(spec, set()), workers)),
                     memory, sum(run_walls) / (workers * elapsed), sum(run_walls) / len(run_walls),
-                    sum(rows.column("cpu_s").to_pylist()), tail_s(stream.data, workers))
+                    sum(rows.column("cpu_s").to_pylist()), tail_s(stream.data, workers), idle)
+
+
+#: Seconds the cluster is watched idle before the sweep.
+IDLE_S = 3.0
+
+
+def idle_cpu_per_s(seconds: float) -> float:
+    """CPU [s] per second of wall time of this process and the cluster's, doing nothing."""
+    c0, t0 = cpu_s(), time.perf_counter()
+    time.sleep(seconds)
+    return (cpu_s() - c0) / (time.perf_counter() - t0)
 
 
 def tail_s(records: list[dict], workers: int) -> float:
@@ -308,10 +323,14 @@ def report_where(par: Parallel, run_serial: float, c_runs_serial: float) -> None
           f"{par.run_wall * 1e3:.1f} ms on the cluster against {run_serial * 1e3:.1f} ms serially "
           f"({par.run_wall / run_serial:.2f}x: the cores)")
     dask_cpu = par.cpu - par.run_cpu
+    background = par.idle_cpu_per_s * par.wall
     print(f"  the runs' own CPU (rows' cpu_s) {par.run_cpu:.2f} s on the cluster against "
           f"{c_runs_serial:.2f} s serially ({par.run_cpu / c_runs_serial:.3f}x); the rest of the "
           f"cluster's CPU {dask_cpu:.2f} s = {dask_cpu / par.n_tasks * 1e3:.1f} ms per task "
           f"(Dask, client, Parquet; aim < 5 ms)")
+    print(f"    of which the idle cluster's background {par.idle_cpu_per_s * 1e3:.1f} ms CPU per "
+          f"second x {par.wall:.1f} s = {background:.2f} s; without it "
+          f"{(dask_cpu - background) / par.n_tasks * 1e3:.1f} ms per task")
 
 
 def main() -> None:
