@@ -47,9 +47,11 @@ MASTER = {
     ("bridge.core.safety", "SafetyMonitor", "check_command"): "    safety on command",
     ("bridge.protocols.cia402.master", "Cia402Link", "axis_commands"): "    allocation+scaling",
     ("bridge.protocols.cia402.master", "Cia402Link", "send_rpdos"): "    RPDO encode+send",
+    ("bridge.protocols.cia402.master", "Cia402Link", "command"): "    RPDOs encode+send (cycle)",
     ("bridge.core.cycle_engine", "RowRing", "row"): "  row into ring",
     ("bridge.core.cycle_engine", "CycleEngine", "slack"): "  slack (rows, gc)",
     ("bridge.can.unix_bus", "UnixDatagramBus", "send_raw"): "bus send_raw (each frame)",
+    ("bridge.can.unix_bus", "UnixDatagramBus", "send_raw_frames"): "bus send_raw_frames (each batch)",
     ("bridge.can.unix_bus", "UnixDatagramBus", "recv_raw"): "bus recv_raw (each call)",
 }
 CELL = {
@@ -61,6 +63,7 @@ CELL = {
     ("bridge.protocols.cia402.sim_drive", "SimDrive", "store_rpdo"): "  RPDO store",
     ("canopen.network", "Network", "notify"): "  canopen notify (non-cycle)",
     ("bridge.can.unix_bus", "UnixDatagramBus", "send_raw"): "bus send_raw (each frame)",
+    ("bridge.can.unix_bus", "UnixDatagramBus", "send_raw_frames"): "bus send_raw_frames (each batch)",
     ("bridge.can.unix_bus", "UnixDatagramBus", "recv_raw"): "bus recv_raw (each call)",
     ("bridge.protocols.cia402.sim_process", "PlantRows", "drain"): "plant rows drain",
 }

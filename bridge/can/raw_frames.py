@@ -187,13 +187,20 @@ def raw_path(bus: can.BusABC) -> RawFrameBus:
     return MessageFrames(bus)
 
 
+#: Frames one ``send_raw_frames`` call takes at most: the unix bus's ``MAX_BATCH_FRAMES`` (it
+#: imports this module, so it cannot be imported here; a contract test holds the two equal).
+BATCH_FRAMES = 8
+
+
 def send_frames(path: RawFrameBus, frames) -> None:
     """Data frames ``(arbitration_id, data, is_fd, bitrate_switch)`` (11-bit identifiers) in
     order: in one go where ``path`` can (``send_raw_frames``: the unix bus puts them into one
-    datagram per peer), else one :meth:`~RawFrameBus.send_raw` each."""
+    datagram per peer; more than :data:`BATCH_FRAMES` go in as many datagrams as it takes),
+    else one :meth:`~RawFrameBus.send_raw` each."""
     send_all = getattr(path, "send_raw_frames", None)
     if send_all is not None and len(frames) > 1:
-        send_all(frames)
+        for first in range(0, len(frames), BATCH_FRAMES):
+            send_all(frames[first:first + BATCH_FRAMES])
         return
     for arbitration_id, data, is_fd, bitrate_switch in frames:
         path.send_raw(arbitration_id, data, is_fd=is_fd, is_extended_id=False,

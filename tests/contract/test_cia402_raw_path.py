@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 from bridge.can.raw_frames import MessageFrames, RawFrame, raw_path
 from bridge.protocols.cia402 import od as odefs
 from bridge.protocols.cia402.pdo import PdoCodec
+from bridge.protocols.cia402.sim_drive import SimCell
 
 #: (min, max) of canopen's integer data types whose PDO layout is whole bytes.
 RANGES = {odefs.U8: (0, 2**8 - 1), odefs.U16: (0, 2**16 - 1), odefs.U32: (0, 2**32 - 1),
@@ -166,3 +167,59 @@ def test_cycle_on_a_raw_bus_puts_the_frames_of_the_message_path_on_the_wire():
     assert not CYCLE_IDS & set(master_bus.message_sent + cell_bus.message_sent)
     assert 0x000 in master_bus.message_sent  # NMT start and stop
     assert master_bus.raw_received and cell_bus.raw_received
+
+
+# ---- the cycle's frames in one go (issue 21: fewer syscalls per SYNC) ----------------------
+class BatchDouble(RawDouble):
+    """:class:`RawDouble` that also takes frames in one go (as the unix bus's
+    ``send_raw_frames``): each call's identifiers recorded, the frames put on the bus in order."""
+
+    def __init__(self, bus: can.BusABC) -> None:
+        super().__init__(bus)
+        self.batches: list[list[int]] = []
+
+    def send_raw_frames(self, frames) -> None:
+        self.batches.append([arbitration_id for arbitration_id, *_ in frames])
+        for arbitration_id, data, is_fd, bitrate_switch in frames:
+            self.bus.send(can.Message(arbitration_id=arbitration_id, data=bytes(data),
+                                      is_fd=is_fd, is_extended_id=False,
+                                      bitrate_switch=bitrate_switch))
+
+
+def test_a_bus_with_batches_carries_the_same_frames_in_one_go_per_sender_and_sync():
+    message_frames, message_meas, _ = _run(lambda bus: bus)
+    frames, measured, (cell_bus, master_bus) = _run(BatchDouble)
+    assert frames == message_frames and measured == message_meas
+    # the master: both RPDOs in one go, the SYNC apart (paced to its deadline)
+    assert master_bus.batches and all(b == [0x201, 0x202] for b in master_bus.batches)
+    assert set(master_bus.raw_sent) == {0x080}
+    # the cell: the whole answer to a SYNC in one go, in the order of the frames on the wire
+    assert cell_bus.batches and all(b == [0x181, 0x281, 0x182, 0x282, 0x183]
+                                    for b in cell_bus.batches)
+    assert cell_bus.raw_sent == []
+
+
+def test_the_cell_looks_for_a_newer_sync_once_per_answer(monkeypatch):
+    looks = []
+    newer = SimCell._newer_sync_waiting
+    monkeypatch.setattr(SimCell, "_newer_sync_waiting",
+                        lambda self: looks.append(1) or newer(self))
+    _frames, _measured, (cell_bus, _master_bus) = _run(BatchDouble)
+    assert len(looks) == len(cell_bus.batches) > 31
+
+
+def test_an_answer_is_withheld_whole_when_a_newer_sync_waits():
+    channel = new_channel()
+    cfg = hil_cfg([f"bus.channel={channel}"])
+    with master_and_cell(cfg, master_bus=lambda b: b, cell_bus=BatchDouble, channel=channel) as \
+            (cell, link, plant):
+        link.start()
+        cell.close()  # its loop stopped: the test's calls are the cell's only ones
+        cell_bus = cell.frames
+        sent, withheld = len(cell_bus.batches), cell.withheld
+        cell._backlog.append(RawFrame(odefs.SYNC_COB_ID, b"\x05", False, False, 0.0))
+        cell._publish({"x": 0, "y": 0}, answer=True)
+        assert (len(cell_bus.batches), cell.withheld) == (sent, withheld + 1)
+        cell._backlog.clear()
+        cell._publish({"x": 0, "y": 0}, answer=True)
+        assert (len(cell_bus.batches), cell.withheld) == (sent + 1, withheld + 1)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import select
 import socket
 
 import can
@@ -143,6 +144,30 @@ def test_send_frames_falls_back_to_one_send_each_where_a_path_has_no_batch():
 
     rf.send_frames(OneByOne(), [(0x1, b"\x01", False, False), (0x2, b"\x02" * 12, True, True)])
     assert sent == [(0x1, b"\x01", False, False, False), (0x2, b"\x02" * 12, True, False, True)]
+
+
+def test_send_frames_takes_at_most_what_the_unix_bus_puts_into_one_datagram():
+    assert rf.BATCH_FRAMES == ub.MAX_BATCH_FRAMES
+
+
+@pytest.mark.parametrize("n", [2, ub.MAX_BATCH_FRAMES, ub.MAX_BATCH_FRAMES + 1,
+                               2 * ub.MAX_BATCH_FRAMES + 3])
+def test_send_frames_splits_more_than_a_datagram_holds_keeping_the_order(trio, n):
+    tx, listener, rx = trio
+    sent = [(0x100 + i, bytes([i]), False, False) for i in range(n)]
+    rf.send_frames(tx, sent)
+    expected = [min(ub.MAX_BATCH_FRAMES, n - i) for i in range(0, n, ub.MAX_BATCH_FRAMES)]
+    datagrams = [len(ub.frames_of_datagram(_datagram(listener, WAIT_S))) for _ in expected]
+    assert datagrams == expected and _datagram(listener, 0) is None  # and no more
+    got = [rx.recv_raw(WAIT_S) for _ in range(n)]
+    assert [(f.arbitration_id, f.data) for f in got] == [(i, d) for i, d, _fd, _brs in sent]
+
+
+def _datagram(node, timeout_s: float) -> bytes | None:
+    """The next whole datagram on ``node``'s socket (None after ``timeout_s``)."""
+    if not select.select([node._sock], [], [], timeout_s)[0]:
+        return None
+    return node._sock.recv(ub.RECV_BYTES)
 
 
 def test_frames_go_to_the_nodes_heard_from_first_then_to_the_silent_ones(tmp_path, monkeypatch):

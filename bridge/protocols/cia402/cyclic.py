@@ -56,7 +56,7 @@ from dataclasses import dataclass, field
 import can
 import canopen
 
-from bridge.can.raw_frames import RawFrame, raw_path
+from bridge.can.raw_frames import RawFrame, raw_path, send_frames
 from bridge.core.lifecycle import DurationLog
 from bridge.protocols.cia402.od import SYNC_COB_ID
 from bridge.protocols.cia402.pdo import PdoCodec, host_stamp, next_sync_counter, sync_payload
@@ -134,6 +134,12 @@ class CyclicMaster:
     def send(self, cob_id: int, data: bytes) -> None:
         """One classic 11-bit data frame of the cycle (SYNC, RPDO) on the raw path."""
         self.frames.send_raw(cob_id, data, is_fd=False, is_extended_id=False)
+
+    def send_all(self, frames: list[tuple[int, bytes]]) -> None:
+        """Classic 11-bit data frames ``(cob_id, data)`` of the cycle, in order, in one go where
+        the bus can (the unix bus: one datagram per peer, one wake-up of each), else one
+        :meth:`send` each (:func:`bridge.can.raw_frames.send_frames`)."""
+        send_frames(self.frames, [(cob_id, data, False, False) for cob_id, data in frames])
 
     def sync(self, window_s: float | None = None) -> None:
         """Send one SYNC (with the next counter value) -- or, bcm, wait for the kernel's next

@@ -516,9 +516,11 @@ class Cia402Link:
         return self.sync_wait(window_s)
 
     def send_rpdos(self, controlwords: Mapping[str, int], permille: Mapping[str, int]) -> None:
-        """RPDO 1 of every drive: applied by the drive on the next SYNC."""
-        for name, drive in self.drives.items():
-            self.cyclic.send(drive.rpdo.cob_id, drive.rpdo_frame(controlwords[name], permille[name]))
+        """RPDO 1 of every drive, all in one go (:meth:`CyclicMaster.send_all`): applied by the
+        drives on the next SYNC, which goes out apart (paced: the RPDOs leave as soon as the law
+        has computed them, the SYNC at its deadline)."""
+        self.cyclic.send_all([(drive.rpdo.cob_id, drive.rpdo_frame(controlwords[name], permille[name]))
+                              for name, drive in self.drives.items()])
 
     def sync_wait(self, window_s: float | None = None) -> bool:
         """One SYNC; every TPDO it triggers, within its window (``window_s``, default the
@@ -574,9 +576,9 @@ class Cia402Link:
     def command(self, command: Mapping[str, float]) -> None:
         """u1, u2 [N] to the drives' RPDOs, applied over the period that starts at the next SYNC."""
         permille = self._last_permille = self.axis_commands(command)
-        controlword, send = self.controlword, self.cyclic.send
-        for name, drive in self.drives.items():  # send_rpdos with one controlword for all
-            send(drive.rpdo.cob_id, drive.rpdo_frame(controlword, permille[name]))
+        controlword = self.controlword  # send_rpdos with one controlword for all
+        self.cyclic.send_all([(drive.rpdo.cob_id, drive.rpdo_frame(controlword, permille[name]))
+                              for name, drive in self.drives.items()])
 
     def exchange(self, command: Mapping[str, float]) -> dict[str, float] | None:
         """Apply u1, u2 [N] over the next period; the measurement one SYNC later (None: lost)."""

@@ -54,7 +54,7 @@ from typing import Protocol
 import canopen
 from canopen.sdo import SdoAbortedError
 
-from bridge.can.raw_frames import RawFrame, raw_path
+from bridge.can.raw_frames import RawFrame, raw_path, send_frames
 from bridge.core.cycle import cycle_time_s
 from bridge.protocols.cia402 import od as odefs
 from bridge.protocols.cia402 import state402 as sm
@@ -511,14 +511,13 @@ class SimCell:
         frames = [*self.drives["x"].publish(y["q1"], y["q1_dot"], torque["x"]),
                   *self.drives["y"].publish(y["q2"], gamma * y["q1_dot"], torque["y"]),
                   *self.sensor.publish(y["lambda"])]
-        if not answer:
+        # One look for a newer SYNC before the answer, not one per frame: the answer then goes
+        # out whole, in one go where the bus can (the unix bus: one datagram per peer), so it
+        # never passes, in part, for the newer SYNC's.
+        if not answer or (frames and self._newer_sync_waiting()):
             self.withheld += 1
             return
-        for cob_id, data in frames:
-            if self._newer_sync_waiting():  # the rest would pass for the newer SYNC's answer
-                self.withheld += 1
-                return
-            self.frames.send_raw(cob_id, data, is_fd=False, is_extended_id=False)
+        send_frames(self.frames, [(cob_id, data, False, False) for cob_id, data in frames])
 
     def _newer_sync_waiting(self) -> bool:
         """Take what has arrived since the batch (handled next, in order): a SYNC among it?"""
