@@ -242,6 +242,7 @@ def load_spec(path: str | Path) -> Spec:
         raise ConfigError(source, "criteria.reach_tol", f"value {criteria['reach_tol']} has "
                           f"{len(criteria['reach_tol'])} entries",
                           f"{n_sliding} (one per sliding output of a {base.family} scenario)")
+    _no_renamed(raw.get("engine", {}), source, "engine.")
     engine = check({**load_toml(ENGINE_DEFAULTS).get("engine", {}), **raw.get("engine", {})},
                    ENGINE, source, "engine.")
     spec = Spec(source, sweep["scenario"], base.family, controller, sweep["seed"], sweep["draws"],
@@ -249,6 +250,17 @@ def load_spec(path: str | Path) -> Spec:
     _check_random(spec, source)
     _check_corners(spec, load_scenario, source)
     return spec
+
+
+#: Keys of ``[engine]`` that are gone, and what took their place.
+RENAMED_ENGINE_KEYS = {"min_tasks_per_worker": "engine.guided_split and engine.max_task_s (tasks "
+                                               "shrink from the first to the last; hil_configs/sweeps/engine.toml)"}
+
+
+def _no_renamed(table: dict, source: str, prefix: str) -> None:
+    for old, new in RENAMED_ENGINE_KEYS.items():
+        if isinstance(table, dict) and old in table:
+            raise ConfigError(source, prefix + old, f"this key was replaced by {new}")
 
 
 def _no_unknown(table: dict, allowed: tuple, source: str, prefix: str) -> None:

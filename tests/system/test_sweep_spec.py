@@ -89,6 +89,8 @@ duration_s = 0.2
     ('[axes."controller"]\nvalues = ["bang-bang"]', "'bang-bang' is not allowed"),
     ('[axes."plant.m1"]\nvalues = [1.0]\nsteps = 3', "axes.plant.m1.steps: unknown key"),
     ('[plots]\nx = 1', "plots: unknown key"),
+    ('[engine]\nmin_tasks_per_worker = 4', "engine.min_tasks_per_worker: this key was replaced by "
+                                           "engine.guided_split and engine.max_task_s"),
 ])
 def test_bad_spec_is_one_line_exit_2_nothing_written(tmp_path, capsys, extra, expected):
     spec = write(tmp_path, BASE + extra)
