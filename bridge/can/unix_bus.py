@@ -8,10 +8,11 @@ process one *node* of the bus whose channel is the directory DIR:
   in it is reachable by its owner only (an abstract-namespace socket would be reachable by every
   local process);
 - each node binds one ``SOCK_DGRAM`` socket ``DIR/<pid>-<node id, 8 hex digits>.node`` and sends
-  every frame to every other node -- first to the nodes it has received frames from (its cycle
-  partners), then to the silent ones (a trace, a monitor): waking a peer costs the sender tens
-  of microseconds of a realtime cycle, and a listener must not delay a partner by that --,
-  one datagram each (:data:`DATAGRAM`): a Linux ``struct canfd_frame`` (72
+  every frame to every other node -- first to the silent ones (a trace, a monitor: nodes it has
+  never received a frame from), then to those it has heard from (its cycle partners): a partner
+  that answers at once cannot overtake the frame it answers at a listener, so a listener sees
+  the frames in the order a CAN bus would give them (the partner's wait for the listener's
+  wake-up is the price) --, one datagram each (:data:`DATAGRAM`): a Linux ``struct canfd_frame`` (72
   bytes, ``can_id`` with ``CAN_EFF_FLAG``/``CAN_RTR_FLAG``/``CAN_ERR_FLAG`` as SocketCAN encodes
   them, ``len``, ``flags`` ``CANFD_BRS``/``CANFD_ESI``/``CANFD_FDF``, classic frames in the same
   layout without ``CANFD_FDF``) followed by the sender's stamp (epoch seconds, as SocketCAN's
@@ -294,10 +295,10 @@ class UnixDatagramBus(can.BusABC):
         self._address_targets()
 
     def _address_targets(self) -> None:
-        """The socket path of every target, encoded once (not per frame); the nodes heard
-        from first (the module text), each group in name order."""
+        """The socket path of every target, encoded once (not per frame); the silent nodes
+        first, then the nodes heard from (the module text), each group in name order."""
         heard = self._last_seq
-        order = sorted(self._targets, key=lambda n: _node_id_of(n) not in heard)
+        order = sorted(self._targets, key=lambda n: _node_id_of(n) in heard)
         self._addresses = [(n, os.fsencode(self._prefix + n)) for n in order]
 
     def _remove_dead(self, name: str) -> None:
@@ -419,7 +420,7 @@ class UnixDatagramBus(can.BusABC):
             if 0 < gap < 0x80000000:
                 self.rx_lost[origin] += gap
         elif origin != self.node_id:
-            self._address_targets()  # a node first heard from: it is sent to first now
+            self._address_targets()  # a node first heard from: sent to after the silent ones
 
     def fileno(self) -> int:
         return self._sock.fileno()

@@ -145,19 +145,20 @@ def test_send_frames_falls_back_to_one_send_each_where_a_path_has_no_batch():
     assert sent == [(0x1, b"\x01", False, False, False), (0x2, b"\x02" * 12, True, False, True)]
 
 
-def test_frames_go_to_the_nodes_heard_from_first_then_to_the_silent_ones(tmp_path, monkeypatch):
-    """A listener (a trace) must not delay a cycle partner by its wake-up: the talker's name
-    sorts after the listener's, yet once heard from it is sent to first."""
-    ids = iter([0xFFFFFFF0, 0x00000001, 0x00000002])  # talker, listener, sender
+def test_frames_go_to_the_silent_nodes_first_then_to_the_nodes_heard_from(tmp_path, monkeypatch):
+    """A listener (a trace) gets a frame before the partner that may answer it, so the answer
+    cannot overtake it there (a CAN bus's order): the talker's name sorts before the
+    listener's, yet once heard from it is sent to after it."""
+    ids = iter([0x00000001, 0xFFFFFFF0, 0x00000002])  # talker, listener, sender
     monkeypatch.setattr(ub.secrets, "randbits", lambda _bits: next(ids))
     channel = str(tmp_path / "bus")
     talker, listener, sender = (can.Bus(interface=ub.INTERFACE, channel=channel) for _ in range(3))
     try:
         sender.send_raw(0x50, b"", is_fd=False, is_extended_id=False)
-        assert [n for n, _a in sender._addresses] == [listener.name, talker.name]  # name order
+        assert [n for n, _a in sender._addresses] == [talker.name, listener.name]  # name order
         talker.send_raw(0x51, b"", is_fd=False, is_extended_id=False)
         assert sender.recv_raw(WAIT_S).arbitration_id == 0x51
-        assert [n for n, _a in sender._addresses] == [talker.name, listener.name]
+        assert [n for n, _a in sender._addresses] == [listener.name, talker.name]
     finally:
         for node in (talker, listener, sender):
             node.shutdown()
