@@ -206,6 +206,12 @@ def unwrap_next(counter: int, last_k: int) -> int:
     return last_k + 1 + (counter - last_k - 1) % COUNTER_MOD
 
 
+def unwrap_nearest(counter: int, guess_k: int) -> int:
+    """The cycle that carries ``counter`` nearest to ``guess_k`` (within half a counter turn):
+    a cycle whose index is known roughly otherwise, e.g. from the bus time."""
+    return guess_k + (counter - guess_k + HALF_WINDOW) % COUNTER_MOD - HALF_WINDOW
+
+
 def unwrap_latest(counter: int, newest_k: int) -> int:
     """The last cycle not after ``newest_k`` that carries ``counter``: a reply to a cycle
     already published, at most 255 cycles old."""

@@ -8,7 +8,7 @@ import can
 
 from bridge.can import codec as cc
 from bridge.config.run_config import RunConfig
-from bridge.core.cycle import COUNTER_MOD, HALF_WINDOW, CommandRing, cycle_time_s, unwrap_next
+from bridge.core.cycle import COUNTER_MOD, CommandRing, cycle_time_s, unwrap_nearest, unwrap_next
 from bridge.protocols.base import Lateness, Shadow, _cycle_row
 
 
@@ -95,8 +95,7 @@ class DbcDecoder:
         k = unwrap_next(counter, self.k)  # the first PDU seen (self.k = -1): k = its counter
         if not self.lateness.realtime or self.k < 0:
             return k
-        guess = self.k + round((stamp - self.last_stamp) / self.period_s)
-        nearest = guess + (counter - guess + HALF_WINDOW) % COUNTER_MOD - HALF_WINDOW
+        nearest = unwrap_nearest(counter, self.k + round((stamp - self.last_stamp) / self.period_s))
         return nearest if nearest > self.k else k
 
     def _measurement(self, values: dict, counter: int, stamp: float) -> list | None:
