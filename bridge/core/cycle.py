@@ -219,6 +219,7 @@ def unwrap_nearest(counter: int, guess_k: int) -> int:
     missed 256 cycles or more (the counter alone would take a whole turn for none)."""
     return guess_k + (counter - guess_k + HALF_WINDOW) % COUNTER_MOD - HALF_WINDOW
 
+
 # -- sequence rules of the receivers ------------------------------------------------------------
 def sequence_verdict(counter: int, last: int | None, expected: int | None) -> str | None:
     """Lockstep: None if a frame with ``counter`` may be acted on, else why not.
