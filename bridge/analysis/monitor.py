@@ -450,11 +450,10 @@ def run(args: argparse.Namespace) -> int:
     server = make_server(monitor.store, page_html(monitor_settings(run)), args.port,
                          run.monitor.refresh_hz, stop)
     transport = open_transport(run.bus)
-    # the unix bus's node holds 10 datagrams: its relay process takes them off at once (in
-    # realtime as promptly as the loops run: one recv per frame, no decoding); the decoding
-    # and the page run at the nice increment and read the relay's buffer
-    priority = run.timing.realtime_priority if run.timing.realtime else 0
-    drained = DrainedBus(transport.bus, run.monitor.buffer_frames, priority)
+    # the unix bus's node holds 10 datagrams: its relay process takes them off (in realtime
+    # once a period, at the loops' priority, no decoding); the decoding and the page run at
+    # the nice increment and read the relay's buffer
+    drained = DrainedBus(transport.bus, run.monitor.buffer_frames, *run.timing.passive_reader())
     _lower_priority(run.monitor.nice)
     try:
         return _serve(monitor, server, drained, stop)

@@ -61,11 +61,15 @@ FINISH_TIMEOUT_S = 30.0
 class DrainedBus(can.BusABC):
     """``bus`` read through a relay process (the unix bus; see the module doc) with a buffer of
     ``max_frames``; any other bus is read directly. ``priority``: SCHED_FIFO priority of the
-    relay (0: the normal scheduler). The inner bus stays its owner's: :meth:`shutdown` ends
-    the relay only."""
+    relay (0: the normal scheduler). ``wake_s`` [s]: 0, the relay waits on the socket and is
+    woken by every datagram (lockstep: the loops run as fast as they can); above 0, it empties
+    the socket on a timer of that period (realtime: one control period) -- a reader asleep on
+    the socket costs each sender the wake-up, some 20 us of its cycle per datagram here, a
+    reader on a timer costs it nothing, and a cycle's few datagrams fit the queue of 10. The
+    inner bus stays its owner's: :meth:`shutdown` ends the relay only."""
 
     def __init__(self, bus: can.BusABC, max_frames: int = DEFAULT_BUFFER_FRAMES,
-                 priority: int = 0) -> None:
+                 priority: int = 0, wake_s: float = 0.0) -> None:
         if max_frames < 1:
             raise ValueError(f"max_frames {max_frames}: at least 1")
         self.bus, self.max_frames = bus, max_frames
@@ -73,7 +77,7 @@ class DrainedBus(can.BusABC):
         self._can_protocol = bus.protocol
         self._relay: Relay | None = None
         if hasattr(bus, "recv_datagram") and hasattr(bus, "message_of"):
-            self._relay = Relay(bus.fileno(), max_frames, priority)
+            self._relay = Relay(bus.fileno(), max_frames, priority, wake_s)
         super().__init__(getattr(bus, "channel", None))
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -133,7 +137,7 @@ class DrainedBus(can.BusABC):
 class Relay:
     """The parent's side of ``python -m bridge.can.drain``: the child reads socket ``fd``."""
 
-    def __init__(self, fd: int, max_frames: int, priority: int) -> None:
+    def __init__(self, fd: int, max_frames: int, priority: int, wake_s: float = 0.0) -> None:
         read_fd, write_fd = os.pipe()
         try:
             fcntl.fcntl(write_fd, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
@@ -141,7 +145,7 @@ class Relay:
             pass
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "bridge.can.drain", str(fd), str(write_fd), str(max_frames),
-             str(priority)], pass_fds=(fd, write_fd), stdin=subprocess.DEVNULL,
+             str(priority), repr(float(wake_s))], pass_fds=(fd, write_fd), stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE, text=True)
         os.close(write_fd)
         self._fd, self._buf, self._final = read_fd, bytearray(), {}
@@ -237,8 +241,9 @@ class _Buffer:
                 self.frames.popleft()
 
 
-def relay(sock_fd: int, pipe_fd: int, max_frames: int, priority: int) -> dict:
-    """Move datagrams from ``sock_fd`` to ``pipe_fd`` until SIGTERM, then deliver the rest."""
+def relay(sock_fd: int, pipe_fd: int, max_frames: int, priority: int, wake_s: float = 0.0) -> dict:
+    """Move datagrams from ``sock_fd`` to ``pipe_fd`` until SIGTERM, then deliver the rest;
+    ``wake_s`` > 0: on a timer of that period [s] instead of on every datagram (DrainedBus)."""
     set_realtime_priority(priority)
     stopping = []
     signal.signal(signal.SIGTERM, lambda *_: stopping.append(True))
@@ -249,6 +254,11 @@ def relay(sock_fd: int, pipe_fd: int, max_frames: int, priority: int) -> dict:
     buffer = _Buffer(max_frames)
     print("ready", flush=True)
     while not stopping:
+        if wake_s > 0:
+            time.sleep(wake_s)
+            buffer.take(sock)
+            buffer.give(pipe_fd)  # what the pipe takes now; the rest at the next tick
+            continue
         readable, writable, _ = select.select([sock], [pipe_fd] if buffer.frames else [], [],
                                               POLL_S)
         if readable:
@@ -271,8 +281,9 @@ def main(argv: list[str] | None = None) -> int:
                                                  "module doc of bridge/can/drain.py)")
     for name in ("sock_fd", "pipe_fd", "max_frames", "priority"):
         parser.add_argument(name, type=int)
+    parser.add_argument("wake_s", type=float, nargs="?", default=0.0)
     args = parser.parse_args(argv)
-    stats = relay(args.sock_fd, args.pipe_fd, args.max_frames, args.priority)
+    stats = relay(args.sock_fd, args.pipe_fd, args.max_frames, args.priority, args.wake_s)
     print(json.dumps(stats), flush=True)
     return 0
 

@@ -103,6 +103,12 @@ class Timing:
         """The realtime cycle engine of this timing, ``capacity`` cycles of lateness kept."""
         return CycleEngine.paced(self.period_s, self.spin_s, self.late_after_s, capacity)
 
+    def passive_reader(self) -> tuple[int, float]:
+        """How a passive node's relay (bridge/can/drain.py: the trace, the monitor) reads: its
+        SCHED_FIFO priority and its wake period [s] -- realtime: the loops' priority, once a
+        control period; lockstep: the normal scheduler, on every datagram (0)."""
+        return (self.realtime_priority, self.period_s) if self.realtime else (0, 0.0)
+
     def realtime_settings(self) -> RealtimeSettings:
         """What a realtime process asks of the OS: SCHED_FIFO priority, CPUs, mlockall."""
         return RealtimeSettings(self.realtime_priority, self.cpu_affinity, self.lock_memory)

@@ -245,10 +245,9 @@ class HilRun:
         monitor = TraceMonitor(self.out / f"trace.{config.trace.format}", run_view(config),
                                config.trace.flush_s)
         bus = open_transport(config.bus)
-        # the unix bus's node holds 10 datagrams: its relay process takes them off at once (in
-        # realtime as promptly as the loops run), the writer reads them from its buffer
-        priority = config.timing.realtime_priority if config.timing.realtime else 0
-        drained = DrainedBus(bus.bus, config.trace.buffer_frames, priority)
+        # the unix bus's node holds 10 datagrams: its relay process takes them off (in realtime
+        # once a period, at the loops' priority), the writer reads them from its buffer
+        drained = DrainedBus(bus.bus, config.trace.buffer_frames, *config.timing.passive_reader())
         notifier = can.Notifier(drained, [monitor], timeout=0.1)
         try:
             self._start("controller", "bridge.hil.controller_process")

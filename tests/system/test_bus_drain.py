@@ -26,6 +26,12 @@ def nodes(tmp_path):
     tx.shutdown(), rx.shutdown()
 
 
+@pytest.fixture(params=[0.0, 0.001], ids=["woken-by-every-datagram", "on-a-1ms-timer"])
+def wake_s(request) -> float:
+    """The relay's two ways to read: lockstep's (waits on the socket), realtime's (a timer)."""
+    return request.param
+
+
 def frame(i: int) -> can.Message:
     return can.Message(arbitration_id=i & 0x7FF, data=i.to_bytes(4, "little"), is_extended_id=False)
 
@@ -40,9 +46,9 @@ def read_to_the_end(drained: DrainedBus) -> list[int]:
     return got
 
 
-def test_a_reader_that_does_not_read_loses_nothing_within_the_buffer(nodes):
+def test_a_reader_that_does_not_read_loses_nothing_within_the_buffer(nodes, wake_s):
     tx, rx = nodes
-    drained = DrainedBus(rx, max_frames=5000)
+    drained = DrainedBus(rx, max_frames=5000, wake_s=wake_s)
     try:
         for i in range(3000):  # 300 times the socket's queue, none read meanwhile
             tx.send(frame(i))
@@ -55,12 +61,12 @@ def test_a_reader_that_does_not_read_loses_nothing_within_the_buffer(nodes):
     assert drained.stats()["buffer_dropped"] == 0
 
 
-def test_a_full_buffer_drops_and_counts_what_does_not_fit(nodes):
+def test_a_full_buffer_drops_and_counts_what_does_not_fit(nodes, wake_s):
     """The pipe to the reader holds what it holds (about 1 MiB); beyond it and the buffer's
     100 frames every frame is dropped and counted by the relay; the reader gets the others in
     order (a drop before a frame it got is a gap it counts: ``rx_lost``)."""
     tx, rx = nodes
-    drained = DrainedBus(rx, max_frames=100)
+    drained = DrainedBus(rx, max_frames=100, wake_s=wake_s)
     n = 20_000  # more than a 1 MiB pipe (11915 datagrams) and the buffer hold
     try:
         for i in range(n):
@@ -77,9 +83,9 @@ def test_a_full_buffer_drops_and_counts_what_does_not_fit(nodes):
     assert stats["rx_lost"] == gaps + got[0]
 
 
-def test_finish_delivers_what_the_socket_still_holds(nodes):
+def test_finish_delivers_what_the_socket_still_holds(nodes, wake_s):
     tx, rx = nodes
-    drained = DrainedBus(rx, max_frames=1000)
+    drained = DrainedBus(rx, max_frames=1000, wake_s=wake_s)
     try:
         for i in range(8):
             tx.send(frame(i))
