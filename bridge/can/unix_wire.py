@@ -200,6 +200,8 @@ class UnixBusHost:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
+                # a killed wire cannot unlink its node, and every node would go on sending to it
+                (Path(self.channel) / ub.WIRE_NODE).unlink(missing_ok=True)
 
     def stop(self) -> None:
         self.finish()

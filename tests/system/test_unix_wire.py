@@ -14,7 +14,7 @@ import can
 import pytest
 
 from bridge.can import unix_bus as ub
-from bridge.can import wire_time
+from bridge.can import unix_wire, wire_time
 from bridge.can.bus_config import BusConfig
 from bridge.can.transport import EmbeddedServer, TransportOpenError, free_port, open_transport
 from bridge.can.unix_wire import UnixBusHost
@@ -154,6 +154,15 @@ def test_the_hosts_remote_server_is_the_one_for_bus_passes_in(tmp_path):
     assert host.remote.proc.poll() is not None
     with pytest.raises(ValueError, match="remote_port > 0 needs remote_server"):
         UnixBusHost(bus)
+
+
+def test_a_wire_killed_at_the_stop_timeout_leaves_no_node_behind(tmp_path, monkeypatch):
+    monkeypatch.setattr(unix_wire, "STOP_TIMEOUT_S", 0.5)  # the SIGTERM below cannot be handled
+    with UnixBusHost(wire_cfg(tmp_path / "bus", 1_000_000, 2_000_000)) as host:
+        host.proc.send_signal(signal.SIGSTOP)
+        host.finish()
+        assert host.proc.returncode == -signal.SIGKILL
+    assert ub.node_names(tmp_path / "bus") == []
 
 
 def test_hil_makes_and_removes_a_bus_directory_of_its_own():
