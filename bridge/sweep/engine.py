@@ -296,6 +296,35 @@ def _sigint_blocked() -> Iterator[None]:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
+class _CtrlC:
+    """Remembers a Ctrl-C while the sweep runs. Python raises KeyboardInterrupt wherever the
+    main thread is, and inside a callback the interpreter calls for itself -- distributed's
+    GC diagnosis is a gc callback -- it is printed as "Exception ignored" and lost: the sweep
+    ran on to its end and exited 0. The flag keeps it; the sweep looks after each batch of
+    results (:meth:`check`)."""
+
+    def __init__(self) -> None:
+        self.pressed, self._old = False, None
+
+    def __enter__(self) -> _CtrlC:
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._on_sigint)
+        return self
+
+    def _on_sigint(self, _signum, _frame) -> None:
+        self.pressed = True
+        raise KeyboardInterrupt
+
+    def check(self) -> None:
+        """Raise KeyboardInterrupt if Ctrl-C was pressed (also when its first one was lost)."""
+        if self.pressed:
+            raise KeyboardInterrupt
+
+    def __exit__(self, *_exc) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+
+
 @contextmanager
 def open_client(scheduler: str | None, workers: int | None) -> Iterator:
     """A Dask client: of a new :func:`local_cluster`, or of the running scheduler at
@@ -392,9 +421,10 @@ def run_sweep(spec: Spec, out: str | Path, scheduler: str | None = None,
         return summary
     payload = payload_of(spec)
     start = time.perf_counter()
-    with open_client(scheduler, workers) as client, _bar(len(todo), progress) as bar:
+    with open_client(scheduler, workers) as client, _bar(len(todo), progress) as bar, \
+            _CtrlC() as ctrl_c:
         try:
-            _drive(client, spec, payload, todo, out, summary, bar, on_batch)
+            _drive(client, spec, payload, todo, out, summary, bar, on_batch, ctrl_c)
         except KeyboardInterrupt:
             print(f"smc-hil: sweep interrupted: {summary.present + summary.ran} of "
                   f"{summary.total} runs are in {out}; --resume continues", file=sys.stderr)
@@ -406,7 +436,7 @@ def run_sweep(spec: Spec, out: str | Path, scheduler: str | None = None,
 
 
 def _drive(client, spec: Spec, payload: Payload, todo: list[Task], out: Path, summary: Summary,
-           bar, on_batch) -> None:
+           bar, on_batch, ctrl_c: _CtrlC) -> None:
     shipped = client.scatter(payload, broadcast=True, hash=False)
     criteria = spec.criteria
 
@@ -420,13 +450,13 @@ def _drive(client, spec: Spec, payload: Payload, todo: list[Task], out: Path, su
     pending = dict(zip(futures, todo_batches))
     parts = PartWriter(out, spec.engine["rows_per_part"], spec.engine["part_interval_s"])
     try:
-        _collect(pending, submit, payload, parts, summary, bar, client, on_batch)
+        _collect(pending, submit, payload, parts, summary, bar, client, on_batch, ctrl_c)
     finally:
         parts.flush()        # also when interrupted: every row received is on disk
 
 
 def _collect(pending: dict, submit, payload: Payload, parts: PartWriter, summary: Summary,
-             bar, client, on_batch) -> None:
+             bar, client, on_batch, ctrl_c: _CtrlC) -> None:
     """Rows of the tasks as they complete: the tasks finished since the last look are gathered
     in one request (a request per task would cost a round trip each)."""
     from dask.distributed import as_completed
@@ -444,6 +474,8 @@ def _collect(pending: dict, submit, payload: Payload, parts: PartWriter, summary
             bar.update(len(rows))
             if on_batch is not None:
                 on_batch(client, summary.ran)
+        ctrl_c.check()
+    ctrl_c.check()
 
 
 def _rows_of(future, results: dict, batch: list[Task], pending: dict, submit, queue,

@@ -280,6 +280,9 @@ COMMANDS: dict[str, Run | Skip] = {
     "smc-hil simulate --scenario cartesian --rate 1000 --actuation-phase 0.7 --out runs/phase": Run(),
     ".venv/bin/python benchmarks/bench_fault_campaign.py --figure runs/fault_campaign.png": Skip(
         "a 2.5-minute benchmark (72 runs); `make bench` runs it"),
+    (".venv/bin/python benchmarks/bench_vm_realtime.py --rate 100 --duration 5 --repeats 1 "
+     "--lockstep-s 0.2 --cia402 vcan"): Skip(
+        "boots the QEMU VM for tens of minutes (a benchmark); test_vcan_in_vm.py boots it for the suite"),
     # README using the FMUs (and docs/using-fmus.md)
     BUILD: Run(),
     XC: Run(),
