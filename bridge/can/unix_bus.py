@@ -372,13 +372,18 @@ class UnixDatagramBus(can.BusABC):
                  is_fd: bool, is_extended_id: bool, bitrate_switch: bool = False) -> None:
         """One data frame as :meth:`send` puts it on the bus, packed straight from its bytes
         (the datagram is byte for byte the one :meth:`send` makes of the same frame)."""
-        self._seq = (self._seq + 1) & 0xFFFFFFFF
         can_id = (arbitration_id & CAN_EFF_MASK) | CAN_EFF_FLAG if is_extended_id \
             else arbitration_id
+        self.send_datagram(self._raw_datagram(can_id, data, is_fd, bitrate_switch, time.time()))
+
+    def _raw_datagram(self, can_id: int, data: bytes | bytearray | memoryview, is_fd: bool,
+                      bitrate_switch: bool, stamp: float) -> bytes:
+        """One data frame's datagram, with this node's next sequence number."""
+        self._seq = (self._seq + 1) & 0xFFFFFFFF
         flags = (CANFD_FDF if is_fd else 0) | (CANFD_BRS if bitrate_switch else 0)
         payload = data if type(data) is bytes else bytes(data)  # struct's "s" takes bytes only
-        self.send_datagram(DATAGRAM.pack(can_id, len(payload), flags, 0, 0, payload, time.time(),
-                                         self.node_id, self._seq))
+        return DATAGRAM.pack(can_id, len(payload), flags, 0, 0, payload, stamp, self.node_id,
+                             self._seq)
 
     def send_raw_frames(self, frames: Sequence[tuple[int, bytes, bool, bool]]) -> None:
         """Data frames ``(arbitration_id, data, is_fd, bitrate_switch)`` (11-bit identifiers),
@@ -389,14 +394,9 @@ class UnixDatagramBus(can.BusABC):
         if not 0 < len(frames) <= MAX_BATCH_FRAMES:
             raise ValueError(f"unix_dgram bus: {len(frames)} frames in one datagram "
                              f"(1..{MAX_BATCH_FRAMES} allowed)")
-        stamp, pack, parts = time.time(), DATAGRAM.pack, []
-        for arbitration_id, data, is_fd, bitrate_switch in frames:
-            self._seq = (self._seq + 1) & 0xFFFFFFFF
-            payload = data if type(data) is bytes else bytes(data)
-            flags = (CANFD_FDF if is_fd else 0) | (CANFD_BRS if bitrate_switch else 0)
-            parts.append(pack(arbitration_id, len(payload), flags, 0, 0, payload, stamp,
-                              self.node_id, self._seq))
-        self.send_datagram(b"".join(parts))
+        stamp = time.time()
+        self.send_datagram(b"".join(self._raw_datagram(arbitration_id, data, is_fd, brs, stamp)
+                                    for arbitration_id, data, is_fd, brs in frames))
 
     def recv_raw(self, timeout: float | None) -> RawFrame | None:
         """The next data frame of another node (own frames only with ``receive_own_messages``)
