@@ -259,6 +259,7 @@ class UnixDatagramBus(can.BusABC):
         self._seq = 0
         self._last_seq: dict[int, int] = {}
         self._batched: list[bytes] = []  # frames of a received batch not handed over yet
+        self._rx_buffer = bytearray(RECV_BYTES)  # recv_raw_frames receives into it
         #: Frames a full peer queue refused, by peer file name.
         self.tx_dropped: Counter[str] = Counter()
         #: Frames this node missed, by sender node id (gaps in its sequence numbers).
@@ -419,6 +420,51 @@ class UnixDatagramBus(can.BusABC):
                 self.skipped_frames += 1
             if deadline is not None:
                 wait = max(0.0, deadline - time.monotonic())
+
+    def recv_raw_frames(self, timeout: float | None) -> list[RawFrame]:
+        """Every data frame of the next datagram of another node, in order, as :meth:`recv_raw`
+        hands them over one by one (a batch of :meth:`send_raw_frames` whole; what is left of
+        a datagram :meth:`recv_raw` began comes first), or [] after ``timeout`` [s]. Waits in
+        select() *before* receiving, into a buffer made once: a reader that has just sent
+        what the answer needs (the CiA 402 master its SYNC) would only fail a non-blocking
+        receive first -- one wait and one receive per datagram, no bytes object per frame."""
+        if self._batched:
+            left, self._batched = self._batched[::-1], []
+            return [f for f in (self._raw_frame(DATAGRAM.unpack(d)) for d in left) if f is not None]
+        buf, sock = self._rx_buffer, self._sock
+        try:
+            if not select.select([sock], [], [], timeout)[0]:
+                return []
+            size = sock.recv_into(buf)
+        except BlockingIOError:
+            return []
+        except (OSError, ValueError) as exc:  # ValueError: select() on a closed socket
+            if self._is_shutdown:
+                return []
+            raise can.CanOperationError(f"unix_dgram bus {self.directory}: {exc}",
+                                        getattr(exc, "errno", None)) from exc
+        n, rest = divmod(size, DATAGRAM.size)
+        if rest or not 0 < n <= MAX_BATCH_FRAMES:
+            raise can.CanOperationError(
+                f"unix_dgram bus {self.directory}: a datagram of {size} bytes (not 1 to "
+                f"{MAX_BATCH_FRAMES} frames of {DATAGRAM.size}): not a bus node")
+        frames = (self._raw_frame(DATAGRAM.unpack_from(buf, i * DATAGRAM.size)) for i in range(n))
+        return [f for f in frames if f is not None]
+
+    def _raw_frame(self, fields: tuple) -> RawFrame | None:
+        """The data frame of one datagram's fields (:data:`DATAGRAM`), as :meth:`recv_raw`
+        takes it: the sequence gap counted; None for an own frame (unless
+        ``receive_own_messages``) or an error/remote frame (counted in skipped_frames)."""
+        can_id, length, flags, _r0, _r1, payload, stamp, origin, seq = fields
+        self._count_gap(origin, seq)
+        if origin == self.node_id and not self.receive_own_messages:
+            return None
+        if can_id & (CAN_RTR_FLAG | CAN_ERR_FLAG):
+            self.skipped_frames += 1
+            return None
+        extended = bool(can_id & CAN_EFF_FLAG)
+        return RawFrame(can_id & (CAN_EFF_MASK if extended else CAN_SFF_MASK), payload[:length],
+                        bool(flags & CANFD_FDF), extended, stamp)
 
     def recv_datagram(self, timeout: float | None) -> bytes | None:
         """The next raw datagram, or None after ``timeout`` [s]. Waits in select(), whose

@@ -190,9 +190,10 @@ def test_a_bus_with_batches_carries_the_same_frames_in_one_go_per_sender_and_syn
     message_frames, message_meas, _ = _run(lambda bus: bus)
     frames, measured, (cell_bus, master_bus) = _run(BatchDouble)
     assert frames == message_frames and measured == message_meas
-    # the master: both RPDOs in one go, the SYNC apart (paced to its deadline)
-    assert master_bus.batches and all(b == [0x201, 0x202] for b in master_bus.batches)
-    assert set(master_bus.raw_sent) == {0x080}
+    # the master: both RPDOs wait for the SYNC and leave with it, in one go (one wake-up of
+    # the drives per cycle), RPDOs first as on a CAN bus
+    assert master_bus.batches and all(b == [0x201, 0x202, 0x080] for b in master_bus.batches)
+    assert master_bus.raw_sent == []
     # the cell: the whole answer to a SYNC in one go, in the order of the frames on the wire
     assert cell_bus.batches and all(b == [0x181, 0x281, 0x182, 0x282, 0x183]
                                     for b in cell_bus.batches)
@@ -223,3 +224,47 @@ def test_an_answer_is_withheld_whole_when_a_newer_sync_waits():
         cell._backlog.clear()
         cell._publish({"x": 0, "y": 0}, answer=True)
         assert (len(cell_bus.batches), cell.withheld) == (sent + 1, withheld + 1)
+
+
+class DatagramDouble(BatchDouble):
+    """:class:`BatchDouble` that also hands over what has arrived in one call (as the unix
+    bus's ``recv_raw_frames`` hands over a datagram): the first frame within the timeout, then
+    every frame already waiting."""
+
+    def __init__(self, bus: can.BusABC) -> None:
+        super().__init__(bus)
+        self.whole_receives = 0
+
+    def recv_raw_frames(self, timeout):
+        first = self.recv_raw(timeout)
+        if first is None:
+            return []
+        self.whole_receives += 1
+        got = [first]
+        while (more := self.recv_raw(0)) is not None:
+            got.append(more)
+        return got
+
+
+def test_the_master_reads_whole_datagrams_where_the_bus_hands_them_over():
+    message_frames, message_meas, _ = _run(lambda bus: bus)
+    frames, measured, (_cell_bus, master_bus) = _run(DatagramDouble)
+    assert frames == message_frames and measured == message_meas
+    # the master read through recv_raw_frames (the cell's answers come in one go each)
+    assert master_bus.whole_receives > 31
+
+
+def test_rpdos_waiting_for_the_sync_go_out_at_once_when_the_kernel_takes_the_syncs():
+    channel = new_channel()
+    cfg = hil_cfg([f"bus.channel={channel}"])
+    with master_and_cell(cfg, master_bus=BatchDouble, channel=channel) as (cell, link, plant):
+        link.start()
+        master_bus = link.cyclic.frames
+        before = len(master_bus.batches)
+        link.command({"u1": 1.0, "u2": 0.5})
+        assert len(master_bus.batches) == before  # waiting for the SYNC
+        link.cyclic.use_bcm()
+        assert master_bus.batches[before:] == [[0x201, 0x202]]
+        link.cyclic.send_all([(0x201, bytes(4))])  # from now on at once
+        assert master_bus.raw_sent[-1:] == [0x201]
+        link.cyclic.stop_producer()

@@ -135,6 +135,86 @@ def test_a_datagram_that_is_not_whole_frames_is_refused(trio, tmp_path):
         rx.recv_raw(WAIT_S)
 
 
+# ---- recv_raw_frames: a datagram whole (the CiA 402 master reads the drives' answer so) -------
+def _drain(node) -> None:
+    while _datagram(node, 0.0) is not None:
+        pass
+
+
+@settings(SETTINGS, max_examples=30)
+@given(batch=st.lists(frames().filter(lambda f: not f[3]), min_size=1, max_size=ub.MAX_BATCH_FRAMES))
+def test_a_datagram_is_handed_over_whole_as_recv_raw_hands_it_over_frame_by_frame(trio, batch):
+    tx, listener, rx = trio
+    sent = [(ident, data, fd, brs) for ident, data, fd, _ext, brs in batch]
+    tx.send_raw_frames(sent)
+    tx.send_raw_frames(sent)
+    one_by_one = [rx.recv_raw(WAIT_S) for _ in batch]
+    whole = rx.recv_raw_frames(WAIT_S)
+    assert [f[:4] for f in whole] == [f[:4] for f in one_by_one] \
+        == [(ident, data, fd, False) for ident, data, fd, _brs in sent]
+    assert rx.recv_raw_frames(0.0) == [] and rx.rx_lost == {}
+    _drain(listener)
+
+
+def test_what_is_left_of_a_datagram_recv_raw_began_comes_first(trio):
+    tx, listener, rx = trio
+    tx.send_raw_frames([(0x60 + i, bytes([i]), False, False) for i in range(3)])
+    tx.send_raw(0x70, b"", is_fd=False, is_extended_id=False)
+    assert rx.recv_raw(WAIT_S).arbitration_id == 0x60
+    assert [f.arbitration_id for f in rx.recv_raw_frames(WAIT_S)] == [0x61, 0x62]
+    assert [f.arbitration_id for f in rx.recv_raw_frames(WAIT_S)] == [0x70]
+    _drain(listener)
+
+
+def test_whole_reception_skips_error_and_remote_frames_and_counts_them_and_the_gaps(trio):
+    tx, listener, rx = trio
+    tx.send(can.Message(arbitration_id=0x10, is_error_frame=True, data=bytes(8),
+                        is_extended_id=False))
+    tx.send(can.Message(arbitration_id=0x11, is_remote_frame=True, dlc=8, is_extended_id=False))
+    tx._seq += 2  # two frames this receiver never got
+    tx.send_raw(0x12, b"\x07", is_fd=False, is_extended_id=False)
+    before = rx.skipped_frames
+    got = [rx.recv_raw_frames(WAIT_S) for _ in range(3)]
+    assert got[:2] == [[], []] and got[2][0][:2] == (0x12, b"\x07")
+    assert rx.skipped_frames == before + 2 and rx.rx_lost[tx.node_id] == 2
+    rx.rx_lost.clear()
+    _drain(listener)
+    listener.rx_lost.clear()
+
+
+class CountingSocket:
+    """A node's socket seen through its receives (select() still waits on the real one)."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock, self.receives = sock, 0
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def recv_into(self, buf) -> int:
+        self.receives += 1
+        return self.sock.recv_into(buf)
+
+
+def test_whole_reception_waits_first_then_receives_once_a_datagram(trio, monkeypatch):
+    tx, listener, rx = trio
+    counting = CountingSocket(rx._sock)
+    monkeypatch.setattr(rx, "_sock", counting)
+    assert rx.recv_raw_frames(0.01) == [] and counting.receives == 0  # nothing came: no receive
+    tx.send_raw_frames([(0x80 + i, bytes(8), False, False) for i in range(5)])
+    assert [f.arbitration_id for f in rx.recv_raw_frames(WAIT_S)] == [0x80 + i for i in range(5)]
+    assert counting.receives == 1
+    _drain(listener)
+
+
+def test_whole_reception_refuses_a_datagram_that_is_not_whole_frames(trio):
+    _tx, _listener, rx = trio
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as stray:
+        stray.sendto(bytes(2 * ub.DATAGRAM.size + 3), f"{rx.directory}/{rx.name}")
+    with pytest.raises(can.CanOperationError, match="not a bus node"):
+        rx.recv_raw_frames(WAIT_S)
+
+
 def test_send_frames_falls_back_to_one_send_each_where_a_path_has_no_batch():
     sent = []
 

@@ -36,6 +36,14 @@ told the same window
 answer it could not send in time (see docs/deploying.md). One handler per COB-ID: the force
 sensor's own frame is a TPDO like the drives', decoded and counted in one place.
 
+One datagram a cycle. On a bus that takes several frames in one go (the unix bus's
+``send_raw_frames``) the RPDOs wait for the next SYNC of this loop and leave with it, RPDOs
+first (the order of a CAN bus): the drives, which latch an RPDO only at the SYNC anyway, are
+woken once a cycle instead of twice, and the master pays one send per peer. The answer is read
+the same way (``recv_raw_frames``): one wait in select() and one receive for the datagram of
+the drives' TPDOs, no failed non-blocking receive before it. Elsewhere (SocketCAN, python-can
+buses, the BCM producer) the RPDOs go out at once and frames are read one by one.
+
 SYNC producer. ``"loop"``: this loop sends every SYNC (paced by the caller). ``"bcm"``
 (socketcan), from :meth:`CyclicMaster.use_bcm` on (the control cycles; the state walks keep
 loop SYNCs, so that the SYNC that enabled the drives -- t0 -- is known exactly): the kernel's
@@ -89,6 +97,15 @@ class CyclicMaster:
                  period_s: float | None = None) -> None:
         self.network = network
         self.frames = raw_path(network.bus)  # the cycle's frames as bytes (module doc)
+        #: A bus that takes frames in one go (the unix bus): the RPDOs wait for the SYNC and
+        #: leave with it, one datagram per peer -- one wake-up of the drives per cycle, not two
+        #: (module doc, "One datagram a cycle").
+        self._rpdos_with_sync = hasattr(self.frames, "send_raw_frames")
+        self._queued: list[tuple[int, bytes, bool, bool]] = []  # RPDOs waiting for the SYNC
+        #: Where the bus hands over a whole datagram per call (the unix bus: ``recv_raw_frames``,
+        #: a wait in select() first, one receive): its frames not handled yet, last first.
+        self._recv_frames = getattr(self.frames, "recv_raw_frames", None)
+        self._inbox: list[RawFrame] = []
         self.window_s = window_s
         self.counter_overflow = counter_overflow
         self.producer, self.period_s = "loop", period_s
@@ -136,10 +153,22 @@ class CyclicMaster:
         self.frames.send_raw(cob_id, data, is_fd=False, is_extended_id=False)
 
     def send_all(self, frames: list[tuple[int, bytes]]) -> None:
-        """Classic 11-bit data frames ``(cob_id, data)`` of the cycle, in order, in one go where
-        the bus can (the unix bus: one datagram per peer, one wake-up of each), else one
-        :meth:`send` each (:func:`bridge.can.raw_frames.send_frames`)."""
-        send_frames(self.frames, [(cob_id, data, False, False) for cob_id, data in frames])
+        """Classic 11-bit data frames ``(cob_id, data)`` of the cycle (the RPDOs), in order: on a
+        bus that takes frames in one go (the unix bus) they wait for the next :meth:`sync` of
+        this loop and go out with it, before the SYNC, in one datagram per peer; else (and
+        while the kernel sends the SYNCs) at once, one :meth:`send` each
+        (:func:`bridge.can.raw_frames.send_frames`)."""
+        queued = [(cob_id, data, False, False) for cob_id, data in frames]
+        if self._rpdos_with_sync and self.producer == "loop":
+            self._queued.extend(queued)
+            return
+        send_frames(self.frames, queued)
+
+    def flush(self) -> None:
+        """Send the RPDOs waiting for a SYNC now (the kernel takes over the SYNCs)."""
+        if self._queued:
+            queued, self._queued = self._queued, []
+            send_frames(self.frames, queued)
 
     def sync(self, window_s: float | None = None) -> None:
         """Send one SYNC (with the next counter value) -- or, bcm, wait for the kernel's next
@@ -150,8 +179,13 @@ class CyclicMaster:
             return
         self.counter = next_sync_counter(self.counter, self.counter_overflow)
         self._open_window_now(window)
-        self.frames.send_raw(SYNC_COB_ID, self._sync_data[self.counter], is_fd=False,
-                             is_extended_id=False)
+        if self._queued:  # the RPDOs first, then the SYNC: the order on a CAN bus
+            frames, self._queued = self._queued, []
+            frames.append((SYNC_COB_ID, self._sync_data[self.counter], False, False))
+            send_frames(self.frames, frames)
+        else:
+            self.frames.send_raw(SYNC_COB_ID, self._sync_data[self.counter], is_fd=False,
+                                 is_extended_id=False)
         self.stats.syncs += 1
 
     def _open_window_now(self, window_s: float) -> None:
@@ -183,6 +217,7 @@ class CyclicMaster:
 
     def use_bcm(self) -> None:
         """From the next SYNC on, the kernel's broadcast manager sends them (module doc)."""
+        self.flush()
         self.producer = "bcm"
 
     def stop_producer(self) -> None:
@@ -206,7 +241,7 @@ class CyclicMaster:
             self._bcm_sync_seen(host_stamp(msg.timestamp), window_s)
         self._waiting.clear()
         while True:
-            msg = self.frames.recv_raw(0 if seen else max(0.0, give_up - time.monotonic()))
+            msg = self._next_frame(0 if seen else max(0.0, give_up - time.monotonic()))
             if msg is None:
                 if seen:
                     return
@@ -233,7 +268,7 @@ class CyclicMaster:
         """Read the bus until every expected TPDO of this SYNC is in or the window closes;
         False (and the missing ones counted) if one did not come."""
         n_expected, fresh = len(self._tpdos), self._fresh
-        recv, dispatch, monotonic = self.frames.recv_raw, self._dispatch, time.monotonic
+        recv, dispatch, monotonic = self._next_frame, self._dispatch, time.monotonic
         while self._open and len(fresh) < n_expected:
             remaining = self._closes_at - monotonic()
             if remaining <= 0:
@@ -253,6 +288,20 @@ class CyclicMaster:
         self._owed = set(self._tpdos) - fresh
         self.stats.missing_tpdos += missing
         return False
+
+    def _next_frame(self, timeout_s: float) -> RawFrame | None:
+        """The next frame of the bus within ``timeout_s`` [s], one at a time: a frame of a
+        datagram already received first; else, where the bus has it, every frame of the next
+        datagram in one call (one wait, one receive: the drives' answer to a SYNC), else
+        ``recv_raw``."""
+        inbox = self._inbox
+        if not inbox:
+            if self._recv_frames is None:
+                return self.frames.recv_raw(timeout_s)
+            inbox.extend(reversed(self._recv_frames(timeout_s)))
+            if not inbox:
+                return None
+        return inbox.pop()
 
     def _dispatch(self, msg: RawFrame) -> None:
         cob = msg.arbitration_id

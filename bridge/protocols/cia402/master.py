@@ -517,8 +517,8 @@ class Cia402Link:
 
     def send_rpdos(self, controlwords: Mapping[str, int], permille: Mapping[str, int]) -> None:
         """RPDO 1 of every drive, all in one go (:meth:`CyclicMaster.send_all`): applied by the
-        drives on the next SYNC, which goes out apart (paced: the RPDOs leave as soon as the law
-        has computed them, the SYNC at its deadline)."""
+        drives on the next SYNC. On the unix bus they leave with that SYNC, at its deadline, in
+        one datagram; elsewhere as soon as the law has computed them, the SYNC apart."""
         self.cyclic.send_all([(drive.rpdo.cob_id, drive.rpdo_frame(controlwords[name], permille[name]))
                               for name, drive in self.drives.items()])
 
