@@ -13,8 +13,12 @@ medians printed beside the floor of the same sitting and the load average:
 Each line: SYNC deadlines, misses (late + skipped), SYNC lateness p99, round trip (SYNC to the
 last TPDO) p50/p99, master cycle CPU p50 (SYNC to RPDOs sent, the pacing spin excluded; absent
 in a tree without it), the pacing's CPU p50, the controller's cycle CPU p50 (spin included),
-exit statuses. Then the targets of item 5 on this tree's unix-bus row: SYNC lateness p99 <= 100
-us, misses <= floor + 0.1 % of the SYNC deadlines, master cycle CPU p50 <= 100 us, exit 0.
+the simulated drives' loop CPU per SYNC p50 and their process's CPU per SYNC (every thread;
+absent in a tree without them), the misses split into late and skipped SYNCs, the TPDOs
+missing and late, the misses by cause (controller_stats.json ``cia402.miss_causes``: the
+TPDO wait ran past the deadline, the master's own work did, or it woke late), exit statuses.
+Then the targets of item 5 on this tree's unix-bus row: SYNC lateness p99 <= 100 us, misses <=
+floor + 0.1 % of the SYNC deadlines, master cycle CPU p50 <= 100 us, exit 0.
 
 Run: .venv/bin/python benchmarks/bench_cia402_realtime.py [--duration S] [--repeats N]
      [--tree LABEL=DIR ...]
@@ -60,9 +64,16 @@ def hil(tree: Path, duration_s: float, sets: list[str]) -> dict:
             return {"error": proc.stderr.strip().splitlines()[-1:], "exit": proc.returncode}
         timing = json.loads(path.read_text())["timing"]
     sync = timing.get("cia402_sync") or {}
+    cell = timing.get("cia402_cell") or {}
     p = lambda key, q="p50_us": (sync.get(key) or {}).get(q)  # noqa: E731
     return {"exit": proc.returncode, "deadlines": (timing.get("cycles_by_side") or {}).get("controller"),
-            "misses": sync.get("deadline_misses"), "lateness_p99_us": p("sync_lateness_us", "p99_us"),
+            "misses": sync.get("deadline_misses"), "sync_late": sync.get("sync_late"),
+            "skipped": sync.get("skipped_cycles"), "missing_tpdos": sync.get("missing_tpdos"),
+            "late_tpdos": sync.get("late_tpdos"),
+            **{f"miss {cause}": n for cause, n in (sync.get("miss_causes") or {}).items()},
+            "cell_cpu_p50_us": (cell.get("cell_cycle_cpu_us") or {}).get("p50_us"),
+            "cell_process_cpu_us": cell.get("process_cpu_per_sync_us"),
+            "lateness_p99_us": p("sync_lateness_us", "p99_us"),
             "round_trip_p50_us": p("round_trip_us"), "round_trip_p99_us": p("round_trip_us", "p99_us"),
             "master_cpu_p50_us": p("master_cycle_cpu_us"), "pacing_cpu_p50_us": p("sync_pacing_cpu_us"),
             "controller_cpu_p50_us": (timing.get("controller_cycle_cpu_us") or {}).get("p50_us")}
@@ -82,8 +93,13 @@ def line(name: str, m: dict) -> str:
             f"SYNC lateness p99 {fmt(m.get('lateness_p99_us'))} us, round trip p50/p99 "
             f"{fmt(m.get('round_trip_p50_us'))}/{fmt(m.get('round_trip_p99_us'))} us, master cycle "
             f"CPU p50 {fmt(m.get('master_cpu_p50_us'))} us (pacing {fmt(m.get('pacing_cpu_p50_us'))} "
-            f"us apart), controller cycle CPU p50 {fmt(m.get('controller_cpu_p50_us'))} us, exits "
-            f"{m['exits']}")
+            f"us apart), controller cycle CPU p50 {fmt(m.get('controller_cpu_p50_us'))} us, drives' "
+            f"cell loop CPU p50 {fmt(m.get('cell_cpu_p50_us'))} us per SYNC (its process "
+            f"{fmt(m.get('cell_process_cpu_us'))} us), misses late/skipped {fmt(m.get('sync_late'))}/"
+            f"{fmt(m.get('skipped'))}, TPDOs missing/late {fmt(m.get('missing_tpdos'))}/"
+            f"{fmt(m.get('late_tpdos'))}, misses by cause "
+            f"{', '.join(f'{k[5:]} {fmt(v)}' for k, v in m.items() if k.startswith('miss ')) or '-'}, "
+            f"exits {m['exits']}")
 
 
 def targets(floor_fraction: float, m: dict) -> int:

@@ -53,6 +53,7 @@ MASTER = {
     ("bridge.can.unix_bus", "UnixDatagramBus", "send_raw"): "bus send_raw (each frame)",
     ("bridge.can.unix_bus", "UnixDatagramBus", "send_raw_frames"): "bus send_raw_frames (each batch)",
     ("bridge.can.unix_bus", "UnixDatagramBus", "recv_raw"): "bus recv_raw (each call)",
+    ("bridge.can.unix_bus", "UnixDatagramBus", "recv_raw_frames"): "bus recv_raw_frames (each call)",
 }
 CELL = {
     ("bridge.protocols.cia402.sim_drive", "SimCell", "poll"): "cell poll (all)",
@@ -65,6 +66,7 @@ CELL = {
     ("bridge.can.unix_bus", "UnixDatagramBus", "send_raw"): "bus send_raw (each frame)",
     ("bridge.can.unix_bus", "UnixDatagramBus", "send_raw_frames"): "bus send_raw_frames (each batch)",
     ("bridge.can.unix_bus", "UnixDatagramBus", "recv_raw"): "bus recv_raw (each call)",
+    ("bridge.can.unix_bus", "UnixDatagramBus", "recv_raw_frames"): "bus recv_raw_frames (each call)",
     ("bridge.protocols.cia402.sim_process", "PlantRows", "drain"): "plant rows drain",
 }
 

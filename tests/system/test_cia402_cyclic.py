@@ -294,3 +294,40 @@ def test_bcm_sync_producer_over_vcan(vcan_channel, monkeypatch):
     assert stats["stop_reason"] is None and stats["sync_producer"] == "bcm"
     assert measured == pytest.approx(_plant_q1(cell, measured), abs=1e-7)
     assert stats["syncs"] <= cell.syncs
+
+
+def test_each_missed_sync_deadline_is_put_down_to_its_cause(monkeypatch):
+    # Realtime at 200 Hz: once the cell stalls 3 periods before it answers (the master waits
+    # for the TPDOs past the next deadline: "tpdos"), once the master's own RPDO step stalls
+    # 3 periods ("cycle"). Whatever else a loaded machine adds, each injected stall is counted
+    # under its own cause (issue 21 item 5: which deadline a run missed, and why).
+    import time
+
+    from bridge.protocols.cia402 import master
+    from bridge.protocols.cia402.sim_drive import SimCell
+
+    cfg = hil_cfg(["timing.mode=\"realtime\"", "timing.rate_hz=200.0", "timing.realtime_priority=0",
+                   "cia402.tpdo_window_s=0.1", "cia402.sim.rpdo_timeout_syncs=1000",
+                   "cia402.max_missed_cycles=1000"])
+    stall_s = 3 / 200
+    step, command = SimCell._step, master.Cia402Link.command
+    commands = []
+
+    def stalling_step(self, torque):
+        if self.released and self.k == 20:
+            time.sleep(stall_s)
+        step(self, torque)
+
+    def stalling_command(self, cmd):
+        commands.append(1)
+        if len(commands) == 40:
+            time.sleep(stall_s)
+        command(self, cmd)
+
+    monkeypatch.setattr(SimCell, "_step", stalling_step)
+    monkeypatch.setattr(master.Cia402Link, "command", stalling_command)
+    stats, _cell, _measured = _serve_recording(cfg, 60, monkeypatch)
+    causes = stats["miss_causes"]
+    assert set(causes) == {"tpdos", "cycle", "wake-up"}
+    assert causes["tpdos"] >= 1 and causes["cycle"] >= 1
+    assert sum(causes.values()) == stats["deadline_misses"]

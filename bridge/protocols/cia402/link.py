@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import Counter
 from collections.abc import Mapping, Sequence
 
 from bridge.can.transport import BUS_LOST_ERRORS, open_transport
@@ -48,6 +49,22 @@ log = logging.getLogger(__name__)
 
 #: SYNCs beyond the run's cycles whose lateness is kept: bring-up, quick-stop ramp, shutdown.
 SYNC_MARGIN = 2000
+#: Why a SYNC missed its deadline (:func:`miss_cause`), as controller_stats.json counts them.
+MISS_CAUSES = ("tpdos", "cycle", "wake-up")
+
+
+def miss_cause(now_ns: int, deadline_ns: int, late_after_ns: int, tpdos_done_ns: int) -> str:
+    """Why the SYNC of ``deadline_ns`` would miss it, as seen when its pacing begins at
+    ``now_ns`` (perf_counter [ns]; a miss is a wake-up more than ``late_after_ns`` late):
+    ``"tpdos"`` -- the last cycle was still waiting for its TPDOs past that point (the drives
+    answered late or not at all and the window ran on, ``tpdos_done_ns``); ``"cycle"`` -- the
+    TPDOs were in, the master's own work (supervision, law, RPDOs, rows, or the master
+    preempted in it) ran past it; ``"wake-up"`` -- the master was waiting in time and woke
+    late (the scheduler)."""
+    limit = deadline_ns + late_after_ns
+    if now_ns <= limit:
+        return "wake-up"
+    return "tpdos" if tpdos_done_ns > limit else "cycle"
 
 
 def n_cycles(run: RunConfig) -> int:
@@ -94,6 +111,9 @@ class Cia402PlantLink:
         self.pacing_cpu_ns = DurationLog()  # the pacing wait's CPU per SYNC (the spin)
         self._cycle_cpu0: int | None = None  # thread CPU at the start of the open cycle [ns]
         self._paced_ns = 0  # pacing CPU inside the open cycle [ns]
+        self._tpdos_done_ns = 0  # perf_counter when the last cycle's TPDO wait ended [ns]
+        #: the control cycles' deadline misses by cause (:func:`miss_cause`)
+        self.miss_causes: Counter[str] = Counter()
 
     # -- PlantLink ---------------------------------------------------------------------------
     def open(self) -> None:
@@ -108,7 +128,12 @@ class Cia402PlantLink:
             self.engine = self.config.timing.cycle_engine(self.n_cycles + SYNC_MARGIN)
             self.engine.start()
         cpu0 = time.thread_time_ns()
-        self._deadline += 1 + self.engine.wait(self._deadline)
+        engine, missed = self.engine, self.engine.missed
+        cause = miss_cause(time.perf_counter_ns(), engine.deadline_ns(self._deadline),
+                           engine.late_after_ns, self._tpdos_done_ns)
+        self._deadline += 1 + engine.wait(self._deadline)
+        if engine.missed > missed and self._cycles_from is not None and self._cycles_to is None:
+            self.miss_causes[cause] += engine.missed - missed  # a control cycle's miss: why
         paced = time.thread_time_ns() - cpu0
         self._paced_ns += paced
         self.pacing_cpu_ns.append(paced)
@@ -132,6 +157,7 @@ class Cia402PlantLink:
             self.stop_reason = f"bring-up failed: {exc}"
             raise UserError(f"CiA 402 bring-up failed: {exc}") from None
         self._pending = Cycle(0, 0.0, meas, time.perf_counter_ns())
+        self._tpdos_done_ns = self._pending.received_ns
         self._cycles_from = self._counts()  # the timing report covers the control cycles only
 
     def wait_cycle(self, timeout_s: float) -> Cycle | None:
@@ -153,6 +179,7 @@ class Cia402PlantLink:
         except CyclicError as exc:
             self._halt(str(exc))
             raise PlantFinished(self.k) from None
+        self._tpdos_done_ns = time.perf_counter_ns()  # the TPDO wait is over (miss_cause)
         # Every SYNC is a plant period, answered or not (bcm: also those the loop passed over):
         # t_k stays the plant's time.
         self.k += self.link.cyclic.stats.syncs - syncs_before
@@ -229,6 +256,7 @@ class Cia402PlantLink:
             "round_trip_us": percentiles_us(self.link.cyclic.stats.round_trip_ns) if self.link else None,
             "master_cycle_cpu_us": percentiles_us(self.master_cpu_ns),
             "sync_pacing_cpu_us": percentiles_us(self.pacing_cpu_ns),
+            "miss_causes": {cause: self.miss_causes[cause] for cause in MISS_CAUSES},
         }}
 
     def deadlines(self) -> list:

@@ -114,14 +114,17 @@ class Cia402RunView:
         return misses, cycles
 
     def timing(self, plant_stats: dict, ctrl_stats: dict) -> dict:
-        """The master's SYNC timing, metrics.json ``timing.cia402_sync``."""
+        """The master's SYNC timing, metrics.json ``timing.cia402_sync``, and the simulated
+        cell's CPU (``timing.cia402_cell``: its loop per SYNC, its process per SYNC)."""
         master = ctrl_stats.get("cia402")
+        cell = {k: plant_stats.get(k) for k in ("cell_cycle_cpu_us", "process_cpu_per_sync_us")}
+        cell_timing = {"cia402_cell": cell if any(v is not None for v in cell.values()) else None}
         if not master:
-            return {"cia402_sync": None}
+            return {"cia402_sync": None, **cell_timing}
         keys = ("sync_producer", "deadline_misses", "skipped_cycles", "sync_lateness_us", "syncs",
                 "late_tpdos", "missing_tpdos", "round_trip_us", "master_cycle_cpu_us",
-                "sync_pacing_cpu_us")
-        return {"cia402_sync": {k: master.get(k) for k in keys}}
+                "sync_pacing_cpu_us", "sync_late", "miss_causes")
+        return {"cia402_sync": {k: master.get(k) for k in keys}, **cell_timing}
 
     @staticmethod
     def summary(timing: dict) -> tuple[str, tuple[str, dict | None], tuple[str, dict | None]]:

@@ -56,6 +56,7 @@ from canopen.sdo import SdoAbortedError
 
 from bridge.can.raw_frames import RawFrame, raw_path, send_frames
 from bridge.core.cycle import cycle_time_s
+from bridge.core.lifecycle import DurationLog
 from bridge.protocols.cia402 import od as odefs
 from bridge.protocols.cia402 import state402 as sm
 from bridge.protocols.cia402.od import HEARTBEAT_BASE, NMT_COB_ID, SYNC_COB_ID
@@ -364,29 +365,47 @@ class SimCell:
         self._closed = threading.Event()
         self._thread: threading.Thread | None = None
         self.frames = raw_path(network.bus)  # the cell's cyclic frames as bytes (module doc)
+        self._recv_frames = getattr(self.frames, "recv_raw_frames", None)  # :meth:`_read`
         self._backlog: list[RawFrame] = []  # frames read while answering, handled next
         #: called once the SYNCs of a batch are answered (realtime: the cycle engine's slack)
         self.slack: Callable[[], None] | None = None
+        #: the loop's thread CPU per turn that handled a SYNC: the wake-up, the frames, the
+        #: plant step, the answer [ns] (plant_stats.json ``cell_cycle_cpu_us``)
+        self.cycle_cpu_ns = DurationLog()
 
     # -- the cell's loop ---------------------------------------------------------------------
     def poll(self, timeout_s: float) -> None:
         """One turn of the loop: wait up to ``timeout_s`` [s] for a frame, take what else is
         waiting, handle it all in bus order; check the master's heartbeat."""
-        frames = self.frames
         batch, self._backlog = self._backlog, []
-        msg = frames.recv_raw(0 if batch else timeout_s)
-        while msg is not None:
-            batch.append(msg)
-            msg = frames.recv_raw(0) if len(batch) < MAX_BATCH else None
+        cpu0 = time.thread_time_ns()
+        self._read(batch, 0 if batch else timeout_s)
         syncs = [i for i, m in enumerate(batch) if _is_sync(m)]
         for i, m in enumerate(batch):
             self._dispatch(m, newest=bool(syncs) and i == syncs[-1])
-        if syncs and self.slack is not None:
-            self.slack()
+        if syncs:
+            self.cycle_cpu_ns.append(time.thread_time_ns() - cpu0)
+            if self.slack is not None:
+                self.slack()
         now = time.monotonic()
         if now >= self._next_check:
             self._next_check = now + HEARTBEAT_POLL_S
             self._check_master(now)
+
+    def _read(self, into: list[RawFrame], timeout_s: float) -> None:
+        """Frames of the bus into ``into``, in order: the first within ``timeout_s`` [s], then
+        those already waiting, while ``into`` holds fewer than :data:`MAX_BATCH`. Where the bus
+        hands over a datagram whole (the unix bus's ``recv_raw_frames``: the master's RPDOs and
+        SYNC come in one), one wait and one receive a datagram; else ``recv_raw`` frame by frame."""
+        wait, recv_frames = timeout_s, self._recv_frames
+        if recv_frames is not None:
+            while len(into) < MAX_BATCH and (got := recv_frames(wait)):
+                into.extend(got)
+                wait = 0
+            return
+        while len(into) < MAX_BATCH and (msg := self.frames.recv_raw(wait)) is not None:
+            into.append(msg)
+            wait = 0
 
     def _dispatch(self, msg: RawFrame, newest: bool) -> None:
         cob = msg.arbitration_id
@@ -521,9 +540,8 @@ class SimCell:
 
     def _newer_sync_waiting(self) -> bool:
         """Take what has arrived since the batch (handled next, in order): a SYNC among it?"""
-        frames, backlog = self.frames, self._backlog
-        while len(backlog) < MAX_BATCH and (msg := frames.recv_raw(0)) is not None:
-            backlog.append(msg)
+        backlog = self._backlog
+        self._read(backlog, 0)
         return any(_is_sync(m) for m in backlog)
 
 

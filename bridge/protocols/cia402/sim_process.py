@@ -20,7 +20,7 @@ from bridge.can.transport import BUS_LOST_ERRORS, open_transport
 from bridge.config.hil_config import add_run_arguments, load_run
 from bridge.config.run_config import RunConfig
 from bridge.core.cycle_engine import DRAIN_ROWS, CycleEngine, apply_settings
-from bridge.core.lifecycle import RowLog, StopFlag, write_json
+from bridge.core.lifecycle import RowLog, StopFlag, percentiles_us, write_json
 from bridge.plant.plant_map import make_plant
 from bridge.protocols.cia402.network import close_network, open_network
 from bridge.protocols.cia402.scaling import Allocation, AxisScaling, SensorScaling
@@ -144,7 +144,9 @@ def run(args: argparse.Namespace) -> int:
             cell = build_cell(network, config, plant, scenario.fmu_params()["gamma"])
             if config.timing.realtime:
                 engine = _realtime(config, cell, realtime)
+            cpu0 = time.process_time()
             why = serve(cell, stop, rows := PlantRows(out / "plant.csv"))
+            cpu_s = time.process_time() - cpu0  # every thread: the loop and canopen's heartbeats
         finally:
             if engine is not None:
                 engine.stop()
@@ -157,7 +159,9 @@ def run(args: argparse.Namespace) -> int:
         "cycles": cell.k, "syncs": cell.syncs, "ended": why,
         "sync_gaps": cell.sync_gaps, "tpdos_withheld": cell.withheld, "realtime": realtime,
         "drive_states": {n: d.machine.state for n, d in cell.drives.items()},
-        "reactions": cell.reactions})
+        "reactions": cell.reactions,
+        "cell_cycle_cpu_us": percentiles_us(cell.cycle_cpu_ns),
+        "process_cpu_per_sync_us": round(cpu_s / cell.syncs * 1e6, 1) if cell.syncs else None})
     return 0
 
 
