@@ -134,14 +134,20 @@ def test_killed_controller_is_caught_by_the_drives_heartbeat_consumer(tmp_path):
                for r in stats["reactions"])
 
 
-def test_realtime_over_the_embedded_transport(tmp_path):
+#: --set values that put the run on the hub-less unix bus instead of the config's hub.
+UNIX_BUS = ["--set", "bus.embedded_server=unix", "--set", "bus.channel="]
+
+
+@pytest.mark.parametrize("bus", [[], UNIX_BUS], ids=["hub", "unix bus"])
+def test_realtime_over_the_embedded_transport(tmp_path, bus):
     """timing.mode = realtime: every SYNC at an absolute deadline (late ones skip deadlines,
     never a burst). Loose checks only: the loop converges and the counts add up. Any share of
     missed deadlines is allowed here (a shared 2-core machine misses many; hil would exit 5):
-    the timing figures belong to the benchmark, not to a test."""
+    the timing figures belong to the benchmark, not to a test. On the unix bus the RPDOs
+    leave with the SYNC and both sides read whole datagrams."""
     proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", "hil", "--config", str(SIM_CONFIG),
                            "--set", 'timing.mode="realtime"', "--set", "timing.max_miss_fraction=1.0",
-                           "--duration", str(DURATION_S), "--out", str(tmp_path)],
+                           *bus, "--duration", str(DURATION_S), "--out", str(tmp_path)],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     m = json.loads((tmp_path / "metrics.json").read_text())
@@ -160,3 +166,17 @@ def test_realtime_over_the_embedded_transport(tmp_path):
     assert stats["missing_tpdos"] >= stats["missed_cycles"]
     assert abs(m["final_q1"] - m["final_q1_ref"]) < 1e-3
     assert abs(m["final_lambda"] - 6.0) < 0.1
+    assert sum(stats["miss_causes"].values()) == stats["deadline_misses"]
+    assert plant["cell_cycle_cpu_us"]["p50_us"] > 0 and plant["process_cpu_per_sync_us"] > 0
+
+
+def test_lockstep_on_the_unix_bus_writes_the_csvs_of_the_hub_run(hil_run, tmp_path):
+    """The unix bus carries the RPDOs with the SYNC and hands datagrams over whole: the same
+    run, sample for sample, byte for byte."""
+    proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", "hil", "--config", str(SIM_CONFIG),
+                           *UNIX_BUS, "--duration", str(DURATION_S), "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    for name in ("controller.csv", "plant.csv"):
+        assert (tmp_path / name).read_bytes() == (hil_run / name).read_bytes(), name
+
