@@ -80,6 +80,14 @@ CASES = {
                           "cia402.sync_producer: value 'bcm' needs bus.transport = \"socketcan\" and "
                           "timing.mode = \"realtime\" (the kernel's broadcast manager paces the "
                           "SYNCs) (allowed: loop, or bcm on a realtime socketcan bus)"),
+    "tpdo read before a kernel's SYNC": ((*REAL_BUS, ('mode = "lockstep"', 'mode = "realtime"'),
+                                         ("max_missed_cycles = 3\n", 'max_missed_cycles = 3\n'
+                                          'sync_producer = "bcm"\ntpdo_read = "before_sync"\n')),
+                                        "cia402.tpdo_read: value 'before_sync' needs the SYNCs from "
+                                        "the master's loop (sync_producer = \"bcm\": the kernel sends "
+                                        "them) (allowed: on_arrival with bcm)"),
+    "tpdo read": ((("max_missed_cycles = 3\n", 'max_missed_cycles = 3\ntpdo_read = "late"\n'),),
+                  "cia402.tpdo_read: value 'late' is not allowed (allowed: on_arrival, before_sync)"),
     "sync counter 1": ((("sync_counter_overflow = 240", "sync_counter_overflow = 1"),),
                        "cia402.sync_counter_overflow: value 1 is reserved (CiA 301) "
                        "(allowed: 0 (no counter) or 2..240)"),

@@ -331,3 +331,25 @@ def test_each_missed_sync_deadline_is_put_down_to_its_cause(monkeypatch):
     assert set(causes) == {"tpdos", "cycle", "wake-up"}
     assert causes["tpdos"] >= 1 and causes["cycle"] >= 1
     assert sum(causes.values()) == stats["deadline_misses"]
+
+
+def test_tpdos_read_before_the_next_sync_still_measure_each_cycle_at_its_t_k(monkeypatch):
+    # cia402.tpdo_read = "before_sync": the SYNC of cycle k+1 goes out with u_k's RPDOs at the
+    # end of send_command, its TPDOs are read spin_s before the deadline after it. Whatever
+    # the SYNCs skipped on a loaded machine, the measurement of cycle k is the plant at t_k,
+    # and the round trip (bus stamps) stays within the period.
+    cfg = hil_cfg(["timing.mode=\"realtime\"", "timing.rate_hz=200.0", "timing.realtime_priority=0",
+                   "cia402.tpdo_read=\"before_sync\"", "cia402.sim.rpdo_timeout_syncs=1000",
+                   "cia402.max_missed_cycles=1000"])
+    from bridge.protocols.cia402.link import Cia402PlantLink
+    reads = []
+    read_point = Cia402PlantLink._wait_read_point
+    monkeypatch.setattr(Cia402PlantLink, "_wait_read_point",
+                        lambda self: reads.append(1) or read_point(self))
+    stats, cell, measured = _serve_recording(cfg, 100, monkeypatch)
+    assert stats["stop_reason"] is None
+    assert len(reads) >= len(measured) - 1 - stats["missed_cycles"]  # all but cycle 0's, lost ones
+    assert len(measured) + stats["deadline_misses"] + stats["missed_cycles"] >= 100
+    assert measured == pytest.approx(_plant_q1(cell, measured), abs=1e-7)  # 20-bit counts
+    assert 0 < stats["round_trip_us"]["p50_us"] < 1e6 / 200
+    assert stats["master_cycle_cpu_us"]["p50_us"] is not None

@@ -123,6 +123,11 @@ class CyclicMaster:
         self._closes_at = 0.0          # monotonic end of the window [s]
         self._attached = False
         self._sent_ns = 0
+        #: The TPDOs are read only before the next SYNC (``cia402.tpdo_read = "before_sync"``):
+        #: the round trip is then the last answer's bus stamp minus the SYNC's, not the time
+        #: it was read.
+        self.read_before_sync = False
+        self._last_stamp = 0.0  # bus stamp of the last TPDO taken or held [s, host clock]
         #: SYNC data per counter value, made once (not a bytes object per SYNC)
         self._sync_data = [sync_payload(c) for c in range(counter_overflow + 1)]
 
@@ -283,7 +288,11 @@ class CyclicMaster:
         missing = n_expected - len(fresh)
         if not missing:
             self._owed.clear()  # the same set, emptied: nothing owed after a complete window
-            self.stats.round_trip_ns.append(time.perf_counter_ns() - self._sent_ns)
+            if self.read_before_sync:
+                answered_s = host_stamp(self._last_stamp) - self._opened_at
+                self.stats.round_trip_ns.append(max(0, round(answered_s * 1e9)))
+            else:
+                self.stats.round_trip_ns.append(time.perf_counter_ns() - self._sent_ns)
             return True
         self._owed = set(self._tpdos) - fresh
         self.stats.missing_tpdos += missing
@@ -324,6 +333,7 @@ class CyclicMaster:
         except Exception:  # a short frame is no answer; struct.error
             self.stats.late_tpdos += 1
             return
+        self._last_stamp = msg.timestamp
         if self._owed and cob in self._owed:
             if cob not in self._held:  # the stale answer or the fresh one: wait and see
                 self._held[cob] = values

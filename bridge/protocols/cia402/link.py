@@ -16,10 +16,25 @@ smc-dbc run; docs/protocol-cia402.md). Faults, lost heartbeats, EMCY and safety 
 the drives and end the run with :class:`~bridge.protocols.smc_dbc.link.PlantFinished`; the reason is in
 ``stats()["cia402"]["stop_reason"]``.
 
+When the TPDOs are read (``cia402.tpdo_read``). ``"on_arrival"`` (absent): ``wait_cycle`` paces,
+sends SYNC k (the RPDOs of u_k-1 with it on the unix bus) and waits in the socket for its
+TPDOs: the master wakes twice a cycle, at the deadline and at the answer. ``"before_sync"``
+(realtime, loop SYNCs): ``send_command(k, u_k)`` paces and sends SYNC k+1 with u_k's RPDOs;
+``wait_cycle`` sleeps until ``timing.spin_s`` before the deadline after it -- where the engine
+would begin to spin -- and reads the TPDOs of SYNC k+1, waiting in the socket by then: one
+wake-up a cycle, then receive, compute, send (the order of ros2_control and SOEM), the law's
+time taken from the spin. The same SYNCs, the same RPDO latched at the same SYNC, the same
+measurements (the drives latch at SYNC); the TPDOs must be in by the read point (else it waits
+for them as ever) and the law must finish within the spin (else that SYNC is late: its
+lateness). The round trip is then the last TPDO's bus stamp minus the SYNC's. A cycle without
+a command (lost TPDOs) falls back to one ``on_arrival`` cycle.
+
 Master cycle CPU (``stats()["cia402"]["master_cycle_cpu_us"]``): the thread's CPU time of one
 control cycle, from ``wait_cycle`` (SYNC, TPDOs, supervision, measurement) through the law to
 ``send_command`` (allocation, RPDOs), without the pacing wait before the SYNC deadline (the
-cycle engine's sleep and spin, ``sync_pacing_cpu_us``: the floor's own cost, not the cycle's).
+cycle engine's sleep and spin, ``sync_pacing_cpu_us``: the floor's own cost, not the cycle's;
+before_sync: from the read point through the SYNC sent, the spin before it excluded, the
+sleep to the read point booked with the pacing).
 The controller's ``cycle_cpu`` counts the spin as well.
 """
 
@@ -112,6 +127,12 @@ class Cia402PlantLink:
         self._cycle_cpu0: int | None = None  # thread CPU at the start of the open cycle [ns]
         self._paced_ns = 0  # pacing CPU inside the open cycle [ns]
         self._tpdos_done_ns = 0  # perf_counter when the last cycle's TPDO wait ended [ns]
+        #: cia402.tpdo_read = "before_sync" (realtime, loop SYNCs): send_command sends the next
+        #: SYNC, wait_cycle reads its TPDOs spin_s before the deadline after (module doc)
+        self.read_before_sync = (self.realtime and not self.bcm
+                                 and self.c.tpdo_read == "before_sync")
+        self._sync_out: int | None = None  # SYNCs before the one send_command sent, if it did
+        self._read_wait_ns = 0  # CPU of the wait for the read point, booked with the pacing [ns]
         #: the control cycles' deadline misses by cause (:func:`miss_cause`)
         self.miss_causes: Counter[str] = Counter()
 
@@ -121,6 +142,7 @@ class Cia402PlantLink:
         self.network = open_network(self.transport.bus)
         self.link = Cia402Link(self.network, self.c, self.period_s,
                                self._pace if self.realtime and not self.bcm else None)
+        self.link.cyclic.read_before_sync = self.read_before_sync
 
     def _pace(self) -> None:
         """Realtime: wait for the next SYNC deadline; skip those already missed (module doc)."""
@@ -136,7 +158,21 @@ class Cia402PlantLink:
             self.miss_causes[cause] += engine.missed - missed  # a control cycle's miss: why
         paced = time.thread_time_ns() - cpu0
         self._paced_ns += paced
-        self.pacing_cpu_ns.append(paced)
+        self.pacing_cpu_ns.append(paced + self._read_wait_ns)
+        self._read_wait_ns = 0
+
+    def _wait_read_point(self) -> int:
+        """before_sync: sleep until ``timing.spin_s`` before the next SYNC deadline (where the
+        engine would start to spin), the last SYNC's TPDOs waiting in the socket by then; its
+        CPU is the pacing's. Returns the thread CPU after it [ns]: the cycle's start."""
+        cpu0 = time.thread_time_ns()
+        engine = self.engine
+        wait_ns = engine.deadline_ns(self._deadline) - engine.spin_ns - time.perf_counter_ns()
+        if wait_ns > 0:
+            time.sleep(wait_ns / 1e9)
+        cpu1 = time.thread_time_ns()
+        self._read_wait_ns = cpu1 - cpu0
+        return cpu1
 
     def _bring_up(self, timeout_s: float) -> None:
         """First cycle: wait for the nodes, configure them, enable (or, dry run, only read)."""
@@ -172,13 +208,18 @@ class Cia402PlantLink:
             raise PlantFinished(self.k)
         if self.c.dry_run:
             return self._dry_cycle()
-        self._cycle_cpu0, self._paced_ns = time.thread_time_ns(), 0
-        syncs_before = self.link.cyclic.stats.syncs
-        try:
-            complete = self.link.sync_wait()
-        except CyclicError as exc:
-            self._halt(str(exc))
-            raise PlantFinished(self.k) from None
+        if self._sync_out is not None:  # before_sync: this cycle's SYNC went out with u_k-1
+            syncs_before, self._sync_out = self._sync_out, None
+            self._cycle_cpu0, self._paced_ns = self._wait_read_point(), 0
+            complete = self.link.collect()
+        else:
+            self._cycle_cpu0, self._paced_ns = time.thread_time_ns(), 0
+            syncs_before = self.link.cyclic.stats.syncs
+            try:
+                complete = self.link.sync_wait()
+            except CyclicError as exc:
+                self._halt(str(exc))
+                raise PlantFinished(self.k) from None
         self._tpdos_done_ns = time.perf_counter_ns()  # the TPDO wait is over (miss_cause)
         # Every SYNC is a plant period, answered or not (bcm: also those the loop passed over):
         # t_k stays the plant's time.
@@ -207,6 +248,9 @@ class Cia402PlantLink:
             self._halt(reason)
             return
         self.link.command(cmd)
+        if self.read_before_sync and self._cycle_cpu0 is not None:
+            self._sync_out = self.link.cyclic.stats.syncs
+            self.link.send_sync()  # at its deadline, the RPDOs with it; TPDOs read next cycle
         if self._cycle_cpu0 is not None:  # a control cycle ends with its RPDOs sent
             self.master_cpu_ns.append(time.thread_time_ns() - self._cycle_cpu0 - self._paced_ns)
             self._cycle_cpu0 = None

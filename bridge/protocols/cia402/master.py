@@ -525,9 +525,18 @@ class Cia402Link:
     def sync_wait(self, window_s: float | None = None) -> bool:
         """One SYNC; every TPDO it triggers, within its window (``window_s``, default the
         cycle's). False if one did not come."""
+        self.send_sync(window_s)
+        return self.collect()
+
+    def send_sync(self, window_s: float | None = None) -> None:
+        """One SYNC at its deadline (paced), with the RPDOs waiting for it; the TPDOs it
+        triggers are read by :meth:`collect`."""
         if self.pace is not None:
             self.pace()
         self.cyclic.sync(window_s)
+
+    def collect(self) -> bool:
+        """Every TPDO of the last SYNC, within its window; False (counted) if one did not come."""
         complete = self.cyclic.collect()
         if not complete:
             self.events.missed_cycles += 1

@@ -97,6 +97,12 @@ CIA402 = {
     "sync_producer": Field(str, choices=("loop", "bcm"), optional=True,
                            doc="who sends SYNC in realtime: the master's loop (absent) or, on "
                                "socketcan, the kernel's broadcast manager"),
+    "tpdo_read": Field(str, choices=("on_arrival", "before_sync"), optional=True,
+                       doc="realtime, SYNC from the master's loop: when the master reads a SYNC's "
+                           "TPDOs -- on_arrival (absent): right after the SYNC, woken by them; "
+                           "before_sync: timing.spin_s before the next SYNC's deadline, where "
+                           "they wait in the socket, then it computes and sends RPDOs and SYNC "
+                           "(one wake-up a cycle: receive, compute, send)"),
     "sync_counter_overflow": Field(int, lo=0, hi=240, optional=True,
                                    doc="0x1019: SYNC carries a counter 1..value (0 or absent: "
                                        "none; 1 is reserved)"),
@@ -151,6 +157,10 @@ def _check_producer(c: Cia402Settings, bus: BusConfig, mode: str, source: str) -
         raise ConfigError(source, "cia402.sync_producer", "value 'bcm' needs bus.transport = "
                           "\"socketcan\" and timing.mode = \"realtime\" (the kernel's broadcast "
                           "manager paces the SYNCs)", "loop, or bcm on a realtime socketcan bus")
+    if c.tpdo_read == "before_sync" and c.sync_producer == "bcm":
+        raise ConfigError(source, "cia402.tpdo_read", "value 'before_sync' needs the SYNCs "
+                          "from the master's loop (sync_producer = \"bcm\": the kernel sends "
+                          "them)", "on_arrival with bcm")
 
 
 def _cross_checks(c: Cia402Settings, source: str) -> None:
@@ -267,6 +277,7 @@ class Cia402Settings:
     sim: SimSettings
     tpdo_window_s: float | None = None
     sync_producer: str = "loop"
+    tpdo_read: str = "on_arrival"
     sync_counter_overflow: int = 0
 
     @classmethod
