@@ -8,6 +8,7 @@ medians printed beside the floor of the same sitting and the load average:
 - ``smc-hil hil`` with hil_configs/cia402-sim.toml in realtime: two simulated drives and the
   force sensor, SYNC from the master's own loop, on the embedded hub (as the config says) and
   on the unix bus (``bus.embedded_server = "unix"``, the default embedded transport);
+- the unix-bus row with ``cia402.tpdo_read = "before_sync"`` (the master wakes once a cycle);
 - with ``--tree LABEL=DIR`` (repeatable) the same rows on the source tree DIR (e.g. ``git
   archive BASE | tar -x -C DIR``: the code before a change), interleaved with this tree's.
 Each line: SYNC deadlines, misses (late + skipped), SYNC lateness p99, round trip (SYNC to the
@@ -42,7 +43,11 @@ from smc_hil import CONFIG_DIR, REPO_ROOT
 
 #: Rows: name -> --set values on hil_configs/cia402-sim.toml.
 ROWS = {"cia402 hub": ["timing.mode=realtime"],
-        "cia402 unix bus": ["timing.mode=realtime", "bus.embedded_server=unix", "bus.channel="]}
+        "cia402 unix bus": ["timing.mode=realtime", "bus.embedded_server=unix", "bus.channel="],
+        # the TPDOs read in the pacing of the next SYNC: one wake-up a cycle (a tree without
+        # cia402.tpdo_read refuses the key: its row reports the error and exit 2)
+        "cia402 unix bus, TPDOs read before SYNC": ["timing.mode=realtime", "bus.embedded_server=unix",
+                                                    "bus.channel=", "cia402.tpdo_read=before_sync"]}
 #: The row the targets are judged on.
 TARGET_ROW = "cia402 unix bus"
 #: Deadline misses allowed beyond the floor's, as a fraction of the SYNC deadlines.
