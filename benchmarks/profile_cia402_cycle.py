@@ -13,6 +13,7 @@ and its inclusive CPU per call and per control cycle. Brackets nest (``collect``
 anything).
 
 Run: .venv/bin/python benchmarks/profile_cia402_cycle.py [--duration S] [--tree DIR] [--cprofile controller|cia402-sim]
+     [--set KEY=VALUE ...]
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from smc_hil import CONFIG_DIR, REPO_ROOT
 MASTER = {
     ("bridge.protocols.cia402.link", "Cia402PlantLink", "_pace"): "pacing wait (excluded)",
     ("bridge.protocols.cia402.link", "Cia402PlantLink", "wait_cycle"): "wait_cycle (all)",
+    ("bridge.protocols.cia402.link", "Cia402PlantLink", "_wait_read_point"): "read-point wait (excluded)",
     ("bridge.protocols.cia402.cyclic", "CyclicMaster", "sync"): "SYNC send",
     ("bridge.protocols.cia402.cyclic", "CyclicMaster", "collect"): "TPDO receive+decode",
     ("bridge.protocols.cia402.cyclic", "CyclicMaster", "_dispatch"): "  _dispatch per frame",
@@ -126,7 +128,7 @@ SITECUSTOMIZE = textwrap.dedent('''
 ''')
 
 
-def run(tree: Path, duration_s: float, cprofile: str | None, out: Path) -> int:
+def run(tree: Path, duration_s: float, cprofile: str | None, out: Path, sets: list[str]) -> int:
     site = out / "site"
     site.mkdir()
     (site / "sitecustomize.py").write_text(SITECUSTOMIZE)
@@ -134,10 +136,11 @@ def run(tree: Path, duration_s: float, cprofile: str | None, out: Path) -> int:
     env = {**os.environ, "PYTHONPATH": f"{site}{os.pathsep}{tree}", "C402_PROFILE_OUT": str(out),
            "C402_PROFILE_SPEC": json.dumps(spec), **({"C402_PROFILE_CPROFILE": cprofile} if cprofile else {})}
     config = tree / CONFIG_DIR.relative_to(REPO_ROOT) / "cia402-sim.toml"
+    extra = [a for value in sets for a in ("--set", value)]
     proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", "hil", "--config", str(config),
                            "--duration", str(duration_s), "--out", str(out / "run"),
                            "--set", "timing.mode=realtime", "--set", "bus.embedded_server=unix",
-                           "--set", "bus.channel="], capture_output=True, text=True, env=env, cwd=tree)
+                           "--set", "bus.channel=", *extra], capture_output=True, text=True, env=env, cwd=tree)
     return proc.returncode
 
 
@@ -167,11 +170,13 @@ def main() -> int:
     parser.add_argument("--tree", type=Path, default=REPO_ROOT, help="source tree to run")
     parser.add_argument("--cprofile", choices=("controller", "cia402-sim"),
                         help="cProfile this process instead of the brackets")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="more --set values for the run (e.g. cia402.tpdo_read=before_sync)")
     args = parser.parse_args()
     print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
-        status = run(args.tree.resolve(), args.duration, args.cprofile, out)
+        status = run(args.tree.resolve(), args.duration, args.cprofile, out, args.set)
         print(f"hil exit {status}")
         if args.cprofile and (out / "cprofile.txt").is_file():
             print((out / "cprofile.txt").read_text())
