@@ -16,10 +16,25 @@ smc-dbc run; docs/protocol-cia402.md). Faults, lost heartbeats, EMCY and safety 
 the drives and end the run with :class:`~bridge.protocols.smc_dbc.link.PlantFinished`; the reason is in
 ``stats()["cia402"]["stop_reason"]``.
 
+When the TPDOs are read (``cia402.tpdo_read``). ``"on_arrival"`` (absent): ``wait_cycle`` paces,
+sends SYNC k (the RPDOs of u_k-1 with it on the unix bus) and waits in the socket for its
+TPDOs: the master wakes twice a cycle, at the deadline and at the answer. ``"before_sync"``
+(realtime, loop SYNCs): ``send_command(k, u_k)`` paces and sends SYNC k+1 with u_k's RPDOs;
+``wait_cycle`` sleeps until ``timing.spin_s`` before the deadline after it -- where the engine
+would begin to spin -- and reads the TPDOs of SYNC k+1, waiting in the socket by then: one
+wake-up a cycle, then receive, compute, send (the order of ros2_control and SOEM), the law's
+time taken from the spin. The same SYNCs, the same RPDO latched at the same SYNC, the same
+measurements (the drives latch at SYNC); the TPDOs must be in by the read point (else it waits
+for them as ever) and the law must finish within the spin (else that SYNC is late: its
+lateness). The round trip is then the last TPDO's bus stamp minus the SYNC's. A cycle without
+a command (lost TPDOs) falls back to one ``on_arrival`` cycle.
+
 Master cycle CPU (``stats()["cia402"]["master_cycle_cpu_us"]``): the thread's CPU time of one
 control cycle, from ``wait_cycle`` (SYNC, TPDOs, supervision, measurement) through the law to
 ``send_command`` (allocation, RPDOs), without the pacing wait before the SYNC deadline (the
-cycle engine's sleep and spin, ``sync_pacing_cpu_us``: the floor's own cost, not the cycle's).
+cycle engine's sleep and spin, ``sync_pacing_cpu_us``: the floor's own cost, not the cycle's;
+before_sync: from the read point through the SYNC sent, the spin before it excluded, the
+sleep to the read point booked with the pacing).
 The controller's ``cycle_cpu`` counts the spin as well.
 """
 
@@ -27,6 +42,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import Counter
 from collections.abc import Mapping, Sequence
 
 from bridge.can.transport import BUS_LOST_ERRORS, open_transport
@@ -48,6 +64,22 @@ log = logging.getLogger(__name__)
 
 #: SYNCs beyond the run's cycles whose lateness is kept: bring-up, quick-stop ramp, shutdown.
 SYNC_MARGIN = 2000
+#: Why a SYNC missed its deadline (:func:`miss_cause`), as controller_stats.json counts them.
+MISS_CAUSES = ("tpdos", "cycle", "wake-up")
+
+
+def miss_cause(now_ns: int, deadline_ns: int, late_after_ns: int, tpdos_done_ns: int) -> str:
+    """Why the SYNC of ``deadline_ns`` would miss it, as seen when its pacing begins at
+    ``now_ns`` (perf_counter [ns]; a miss is a wake-up more than ``late_after_ns`` late):
+    ``"tpdos"`` -- the last cycle was still waiting for its TPDOs past that point (the drives
+    answered late or not at all and the window ran on, ``tpdos_done_ns``); ``"cycle"`` -- the
+    TPDOs were in, the master's own work (supervision, law, RPDOs, rows, or the master
+    preempted in it) ran past it; ``"wake-up"`` -- the master was waiting in time and woke
+    late (the scheduler)."""
+    limit = deadline_ns + late_after_ns
+    if now_ns <= limit:
+        return "wake-up"
+    return "tpdos" if tpdos_done_ns > limit else "cycle"
 
 
 def n_cycles(run: RunConfig) -> int:
@@ -94,6 +126,15 @@ class Cia402PlantLink:
         self.pacing_cpu_ns = DurationLog()  # the pacing wait's CPU per SYNC (the spin)
         self._cycle_cpu0: int | None = None  # thread CPU at the start of the open cycle [ns]
         self._paced_ns = 0  # pacing CPU inside the open cycle [ns]
+        self._tpdos_done_ns = 0  # perf_counter when the last cycle's TPDO wait ended [ns]
+        #: cia402.tpdo_read = "before_sync" (realtime, loop SYNCs): send_command sends the next
+        #: SYNC, wait_cycle reads its TPDOs spin_s before the deadline after (module doc)
+        self.read_before_sync = (self.realtime and not self.bcm
+                                 and self.c.tpdo_read == "before_sync")
+        self._sync_out: int | None = None  # SYNCs before the one send_command sent, if it did
+        self._read_wait_ns = 0  # CPU of the wait for the read point, booked with the pacing [ns]
+        #: the control cycles' deadline misses by cause (:func:`miss_cause`)
+        self.miss_causes: Counter[str] = Counter()
 
     # -- PlantLink ---------------------------------------------------------------------------
     def open(self) -> None:
@@ -101,6 +142,7 @@ class Cia402PlantLink:
         self.network = open_network(self.transport.bus)
         self.link = Cia402Link(self.network, self.c, self.period_s,
                                self._pace if self.realtime and not self.bcm else None)
+        self.link.cyclic.read_before_sync = self.read_before_sync
 
     def _pace(self) -> None:
         """Realtime: wait for the next SYNC deadline; skip those already missed (module doc)."""
@@ -108,10 +150,29 @@ class Cia402PlantLink:
             self.engine = self.config.timing.cycle_engine(self.n_cycles + SYNC_MARGIN)
             self.engine.start()
         cpu0 = time.thread_time_ns()
-        self._deadline += 1 + self.engine.wait(self._deadline)
+        engine, missed = self.engine, self.engine.missed
+        cause = miss_cause(time.perf_counter_ns(), engine.deadline_ns(self._deadline),
+                           engine.late_after_ns, self._tpdos_done_ns)
+        self._deadline += 1 + engine.wait(self._deadline)
+        if engine.missed > missed and self._cycles_from is not None and self._cycles_to is None:
+            self.miss_causes[cause] += engine.missed - missed  # a control cycle's miss: why
         paced = time.thread_time_ns() - cpu0
         self._paced_ns += paced
-        self.pacing_cpu_ns.append(paced)
+        self.pacing_cpu_ns.append(paced + self._read_wait_ns)
+        self._read_wait_ns = 0
+
+    def _wait_read_point(self) -> int:
+        """before_sync: sleep until ``timing.spin_s`` before the next SYNC deadline (where the
+        engine would start to spin), the last SYNC's TPDOs waiting in the socket by then; its
+        CPU is the pacing's. Returns the thread CPU after it [ns]: the cycle's start."""
+        cpu0 = time.thread_time_ns()
+        engine = self.engine
+        wait_ns = engine.deadline_ns(self._deadline) - engine.spin_ns - time.perf_counter_ns()
+        if wait_ns > 0:
+            time.sleep(wait_ns / 1e9)
+        cpu1 = time.thread_time_ns()
+        self._read_wait_ns = cpu1 - cpu0
+        return cpu1
 
     def _bring_up(self, timeout_s: float) -> None:
         """First cycle: wait for the nodes, configure them, enable (or, dry run, only read)."""
@@ -132,6 +193,7 @@ class Cia402PlantLink:
             self.stop_reason = f"bring-up failed: {exc}"
             raise UserError(f"CiA 402 bring-up failed: {exc}") from None
         self._pending = Cycle(0, 0.0, meas, time.perf_counter_ns())
+        self._tpdos_done_ns = self._pending.received_ns
         self._cycles_from = self._counts()  # the timing report covers the control cycles only
 
     def wait_cycle(self, timeout_s: float) -> Cycle | None:
@@ -146,13 +208,19 @@ class Cia402PlantLink:
             raise PlantFinished(self.k)
         if self.c.dry_run:
             return self._dry_cycle()
-        self._cycle_cpu0, self._paced_ns = time.thread_time_ns(), 0
-        syncs_before = self.link.cyclic.stats.syncs
-        try:
-            complete = self.link.sync_wait()
-        except CyclicError as exc:
-            self._halt(str(exc))
-            raise PlantFinished(self.k) from None
+        if self._sync_out is not None:  # before_sync: this cycle's SYNC went out with u_k-1
+            syncs_before, self._sync_out = self._sync_out, None
+            self._cycle_cpu0, self._paced_ns = self._wait_read_point(), 0
+            complete = self.link.collect()
+        else:
+            self._cycle_cpu0, self._paced_ns = time.thread_time_ns(), 0
+            syncs_before = self.link.cyclic.stats.syncs
+            try:
+                complete = self.link.sync_wait()
+            except CyclicError as exc:
+                self._halt(str(exc))
+                raise PlantFinished(self.k) from None
+        self._tpdos_done_ns = time.perf_counter_ns()  # the TPDO wait is over (miss_cause)
         # Every SYNC is a plant period, answered or not (bcm: also those the loop passed over):
         # t_k stays the plant's time.
         self.k += self.link.cyclic.stats.syncs - syncs_before
@@ -180,6 +248,9 @@ class Cia402PlantLink:
             self._halt(reason)
             return
         self.link.command(cmd)
+        if self.read_before_sync and self._cycle_cpu0 is not None:
+            self._sync_out = self.link.cyclic.stats.syncs
+            self.link.send_sync()  # at its deadline, the RPDOs with it; TPDOs read next cycle
         if self._cycle_cpu0 is not None:  # a control cycle ends with its RPDOs sent
             self.master_cpu_ns.append(time.thread_time_ns() - self._cycle_cpu0 - self._paced_ns)
             self._cycle_cpu0 = None
@@ -229,6 +300,7 @@ class Cia402PlantLink:
             "round_trip_us": percentiles_us(self.link.cyclic.stats.round_trip_ns) if self.link else None,
             "master_cycle_cpu_us": percentiles_us(self.master_cpu_ns),
             "sync_pacing_cpu_us": percentiles_us(self.pacing_cpu_ns),
+            "miss_causes": {cause: self.miss_causes[cause] for cause in MISS_CAUSES},
         }}
 
     def deadlines(self) -> list:

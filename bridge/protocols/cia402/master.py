@@ -517,17 +517,26 @@ class Cia402Link:
 
     def send_rpdos(self, controlwords: Mapping[str, int], permille: Mapping[str, int]) -> None:
         """RPDO 1 of every drive, all in one go (:meth:`CyclicMaster.send_all`): applied by the
-        drives on the next SYNC, which goes out apart (paced: the RPDOs leave as soon as the law
-        has computed them, the SYNC at its deadline)."""
+        drives on the next SYNC. On the unix bus they leave with that SYNC, at its deadline, in
+        one datagram; elsewhere as soon as the law has computed them, the SYNC apart."""
         self.cyclic.send_all([(drive.rpdo.cob_id, drive.rpdo_frame(controlwords[name], permille[name]))
                               for name, drive in self.drives.items()])
 
     def sync_wait(self, window_s: float | None = None) -> bool:
         """One SYNC; every TPDO it triggers, within its window (``window_s``, default the
         cycle's). False if one did not come."""
+        self.send_sync(window_s)
+        return self.collect()
+
+    def send_sync(self, window_s: float | None = None) -> None:
+        """One SYNC at its deadline (paced), with the RPDOs waiting for it; the TPDOs it
+        triggers are read by :meth:`collect`."""
         if self.pace is not None:
             self.pace()
         self.cyclic.sync(window_s)
+
+    def collect(self) -> bool:
+        """Every TPDO of the last SYNC, within its window; False (counted) if one did not come."""
         complete = self.cyclic.collect()
         if not complete:
             self.events.missed_cycles += 1
