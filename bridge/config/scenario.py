@@ -8,6 +8,7 @@ and ``drive`` (FrictionDrive1D: friction-1dof); ``scenario.family`` selects the 
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -22,7 +23,17 @@ from controller.laws import FirstOrderSMC, Limits, PIDLaw, SubOptimalLaw, SuperT
 from controller.references import LambdaRef, PointToPoint, Reversing, Setpoint
 from controller.suboptimal import SubOptimalParams
 from smc_hil import CONFIG_DIR
-from smc_hil.config import Field, OptionalTable, Schema, apply_overrides, check, load_toml
+from smc_hil.config import (
+    Field,
+    OptionalTable,
+    Schema,
+    apply_overrides,
+    check,
+    load_toml,
+    lookup_field,
+    parse_override,
+    parse_raw,
+)
 from smc_hil.errors import ConfigError, UserError
 from smc_hil.limits import SAFETY
 from smc_hil.paths import shipped_path
@@ -273,6 +284,40 @@ def load_scenario(name_or_path: str | Path, overrides: Iterable[str] = (),
     data = check(raw, schema, str(path))
     _check_consistency(data, family, str(path))
     return Scenario(path.stem, str(path), family, data, schema)
+
+
+def override_keys(overrides: Iterable[str | tuple[str, str]]) -> tuple[str, ...]:
+    """The dotted keys of ``load_scenario`` override items, in order (a template's identity
+    for :func:`patch_scenario`)."""
+    return tuple(parse_override(i[1] if isinstance(i, tuple) else i)[0] for i in overrides)
+
+
+def patch_scenario(template: Scenario, overrides: Iterable[str | tuple[str, str]]) -> Scenario:
+    """``load_scenario(template.source, overrides)`` without parsing and checking the whole
+    file again. ``template`` is that file loaded with overrides of the same keys in the same
+    order (:func:`override_keys`; only their values differ), so every other value is checked
+    already: each new value is checked against its field, then the cross-key rules. Equal to
+    ``load_scenario``, errors included (a sweep's points: 0.7 ms a load, tens of microseconds
+    a patch). Not for ``scenario.family``, which picks the schema: load that."""
+    overrides = list(overrides)
+    if "scenario.family" in override_keys(overrides):
+        raise ValueError("patch_scenario: scenario.family picks the schema; use load_scenario")
+    data = dict(template.data)
+    copied: set[str] = set()
+    for item in overrides:
+        source, text = item if isinstance(item, tuple) else ("--set", item)
+        key, raw = parse_override(text)
+        field = lookup_field(template.schema, key, source)
+        top, *parents, leaf = key.split(".")
+        if top not in copied:       # copied once; the template's tables are never changed
+            data[top] = copy.deepcopy(data.get(top, {}))
+            copied.add(top)
+        node = data[top]
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = parse_raw(raw, field, source, key)   # the template has the key: same place
+    _check_consistency(data, template.family, template.source)
+    return Scenario(template.name, template.source, template.family, data, template.schema)
 
 
 def _need(table: dict, keys: tuple[str, ...], source: str, where: str, why: str) -> None:

@@ -32,7 +32,7 @@ from fmpy import extract
 
 from bridge.analysis.results import SETTLE_S, compute_metrics
 from bridge.can.fault_channel import FaultChannel, Faults
-from bridge.config.scenario import load_scenario
+from bridge.config.scenario import Scenario, load_scenario, override_keys, patch_scenario
 from bridge.plant.plant_map import fmu_key
 from bridge.sim.compiled_loop import make_loop
 from bridge.sim.simulate import ClosedLoop
@@ -89,6 +89,12 @@ class Diverged(Exception):
 _FILES: dict[str, tuple[Path, dict[str, Path]]] = {}
 #: The base scenario's parsed TOML by (file, mtime, size) (a run only adds overrides).
 _BASE_RAW: dict[tuple[Path, int, int], dict] = {}
+#: The base scenario loaded with each set of override keys, by (file, mtime, size, keys): the
+#: template every later point of the same keys is patched from (``patch_scenario``).
+_TEMPLATES: dict[tuple, Scenario] = {}
+#: Templates kept per process at most (a spec has one set of keys; a long-lived worker of a
+#: remote cluster sees many specs).
+MAX_TEMPLATES = 64
 
 
 def _materialize(payload: Payload) -> tuple[Path, dict[str, Path]]:
@@ -137,7 +143,13 @@ def identity(task: Task, scenario_name: str) -> dict:
     run = task.run
     return {"run_id": run.run_id, "scenario": scenario_name, "controller": task.controller,
             "seed": run.seed, "draw": run.draw, **run.values, "error": None,
-            "converged": False, "worker": f"{socket.gethostname()}:{os.getpid()}"}
+            "converged": False, "worker": _worker_name(os.getpid())}
+
+
+@functools.cache
+def _worker_name(pid: int) -> str:
+    """host:pid of this process (by pid: a forked child asks again)."""
+    return f"{socket.gethostname()}:{pid}"
 
 
 def run_one(scenario_path: Path, fmus: Mapping[str, Path], task: Task,
@@ -149,7 +161,7 @@ def run_one(scenario_path: Path, fmus: Mapping[str, Path], task: Task,
     row = identity(task, scenario_path.stem)
     start, cpu_start = time.perf_counter(), time.thread_time()
     try:
-        sc = load_scenario(scenario_path, task.overrides, raw=_base_raw(scenario_path))
+        sc = scenario_of(scenario_path, task.overrides)
         loop = _loop(sc, task, fmus[fmu_key(sc)], loop_engine, libraries or {})
         loop.run()
         series = loop.valid_series()
@@ -165,14 +177,34 @@ def run_one(scenario_path: Path, fmus: Mapping[str, Path], task: Task,
     return row
 
 
+def _file_key(scenario_path: Path) -> tuple[Path, int, int]:
+    st = Path(scenario_path).stat()
+    return Path(scenario_path), st.st_mtime_ns, st.st_size
+
+
 def _base_raw(scenario_path: Path) -> dict:
     """The scenario file's TOML, parsed once per worker process (a payload's file is written
     once; a file changed in place is parsed again). ``load_scenario`` only reads it."""
-    st = Path(scenario_path).stat()
-    key = (Path(scenario_path), st.st_mtime_ns, st.st_size)
+    key = _file_key(scenario_path)
     if key not in _BASE_RAW:
         _BASE_RAW[key] = load_toml(scenario_path)
     return _BASE_RAW[key]
+
+
+def scenario_of(scenario_path: Path, overrides: tuple[str, ...]) -> Scenario:
+    """``load_scenario(scenario_path, overrides)``: loaded for the first point of a set of
+    override keys in this process, patched from it for every later one (``patch_scenario``:
+    only the tables the keys touch are checked again; equal, errors included)."""
+    keys = override_keys(overrides)
+    key = (*_file_key(scenario_path), keys)
+    template = _TEMPLATES.get(key)
+    if template is not None and "scenario.family" not in keys:
+        return patch_scenario(template, overrides)
+    sc = load_scenario(scenario_path, overrides, raw=_base_raw(scenario_path))
+    if len(_TEMPLATES) >= MAX_TEMPLATES:
+        _TEMPLATES.clear()
+    _TEMPLATES[key] = sc        # a point that fails to load is no template
+    return sc
 
 
 def _loop(sc, task: Task, fmu_path: Path, loop_engine: str, libraries: Mapping[str, Path]):
@@ -211,13 +243,14 @@ def _position(series: Mapping[str, np.ndarray]) -> str:
 def check_divergence(series: Mapping[str, np.ndarray], criteria: Mapping[str, Any]) -> None:
     """Raise :class:`Diverged` if the position is not finite or leaves +-divergence_abs."""
     pos = _position(series)
-    x, t = np.asarray(series[pos]), np.asarray(series["time"])
-    limit = criteria["divergence_abs"]
-    bad = np.flatnonzero(~np.isfinite(x) | (np.abs(x) > limit))
-    if bad.size:
-        i = bad[0]
-        raise Diverged(f"|{pos}| = {abs(x[i]):.6g} m > criteria.divergence_abs = {limit} m "
-                       f"at t = {t[i]:.6g} s")
+    x, limit = np.asarray(series[pos]), criteria["divergence_abs"]
+    inside = np.abs(x) <= limit             # NaN and inf count as outside
+    if inside.all():                        # the usual case: two passes, no index search
+        return
+    i = int(np.argmin(inside))              # the first sample outside
+    t = np.asarray(series["time"])
+    raise Diverged(f"|{pos}| = {abs(x[i]):.6g} m > criteria.divergence_abs = {limit} m "
+                   f"at t = {t[i]:.6g} s")
 
 
 def convergence(series: Mapping[str, np.ndarray], metrics: Mapping[str, Any],
@@ -238,14 +271,22 @@ def reaching_time(series: Mapping[str, np.ndarray], tolerances) -> float | None:
     sample is outside (not reached)."""
     names = ("s1", "s2") if "s1" in series else ("s",)
     t = np.asarray(series["time"])
-    bad = np.zeros(t.size, dtype=bool)
-    for name, tol in zip(names, tolerances):
-        s = np.asarray(series[name])
-        bad |= ~(np.abs(s) <= tol)          # NaN counts as outside
-    if not t.size or bad[-1]:
+    if not t.size:
         return None
-    outside = np.flatnonzero(bad)
-    return float(t[outside[-1] + 1]) if outside.size else float(t[0])
+    last_out = -1                           # the last sample outside any tolerance
+    for name, tol in zip(names, tolerances):
+        inside = np.abs(np.asarray(series[name])) <= tol    # NaN counts as outside
+        if not inside.all():
+            last_out = max(last_out, t.size - 1 - int(np.argmin(inside[::-1])))
+    if last_out == t.size - 1:
+        return None
+    return float(t[last_out + 1])
+
+
+def last_window(t: np.ndarray, seconds: float) -> int:
+    """Index of the first sample of the last ``seconds`` of ``t`` (ascending: a loop's rows):
+    ``t[i:]`` is ``t[t >= t[-1] - seconds]`` without a mask or a copy."""
+    return int(np.searchsorted(t, t[-1] - seconds, side="left")) if t.size else 0
 
 
 def chattering(series: Mapping[str, np.ndarray]) -> dict[str, float | None]:
@@ -253,12 +294,12 @@ def chattering(series: Mapping[str, np.ndarray]) -> dict[str, float | None]:
     smooth command of a second-order law stays small; a first-order law's switching does
     not), and their maximum."""
     t = np.asarray(series["time"])
-    last = t >= t[-1] - SETTLE_S if t.size else t.astype(bool)
-    span = float(t[last][-1] - t[last][0]) if np.count_nonzero(last) > 1 else 0.0
+    i = last_window(t, SETTLE_S)
+    span = float(t[-1] - t[i]) if t.size - i > 1 else 0.0
     cmds = ("u1", "u2") if "u1" in series else ("u",)
     out: dict[str, float | None] = {}
     for u in cmds:
-        tv = float(np.sum(np.abs(np.diff(np.asarray(series[u])[last]))))
+        tv = float(np.sum(np.abs(np.diff(np.asarray(series[u])[i:]))))
         out[f"chattering_{u}_N_per_s"] = tv / span if span > 0 else None
     values = [v for v in out.values() if v is not None]
     out["chattering_N_per_s"] = max(values) if values else None
