@@ -29,8 +29,13 @@ def trapping_points(stuck: np.ndarray) -> int:
 
 
 def _max_abs(x: np.ndarray) -> float | None:
-    x = x[np.isfinite(x)]
-    return float(np.max(np.abs(x))) if x.size else None
+    """max |x| over the finite values (None: none), without a copy when all are finite (a
+    whole run: a sweep computes this for every run)."""
+    m = np.abs(x)
+    if m.size and math.isfinite(worst := m.max()):
+        return float(worst)
+    m = m[np.isfinite(m)]
+    return float(np.max(m)) if m.size else None
 
 
 def _last(x: np.ndarray) -> float | None:

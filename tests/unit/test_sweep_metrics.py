@@ -90,3 +90,14 @@ def test_divergence_names_the_first_sample_outside(bad):
     series["q1"][[700, 900]] = bad
     with pytest.raises(runner.Diverged, match=r"criteria.divergence_abs = 1.0 m at t = 0.7 s"):
         runner.check_divergence(series, CRITERIA)
+
+
+@pytest.mark.parametrize("x", [
+    [0.5, -2.0, 1.0], [-0.0], [], [np.nan], [1.0, np.nan, -3.0], [np.inf, -1.0],
+    [-np.inf, np.nan], [2.0, -np.inf, -4.0],
+])
+def test_max_abs_of_the_metrics_is_over_the_finite_values(x):
+    from bridge.analysis.results import _max_abs
+    x = np.asarray(x, dtype=float)
+    finite = x[np.isfinite(x)]
+    assert _max_abs(x) == (float(np.max(np.abs(finite))) if finite.size else None)
