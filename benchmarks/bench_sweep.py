@@ -28,6 +28,13 @@ mu_s) and V_M1, V_M2 at random instead of the V_M1 grid; ``--cluster-only`` skip
 serial (a 10 000-run study) and prints the cluster's throughput alone. Every variant prints
 runs per second per worker and the workers' memory (RSS now and peak) after the sweep.
 
+The aims of issue 19 close the output, each as met or MISSED (the exit status is 1 if any is
+missed): parallel efficiency >= 90 %; the overhead < 5 % three ways -- wall time against bare
+``simulate`` serially (the issue's "against the same runs serial": it includes the 2-core floor,
+which no scheduler can beat), wall time against the two plain processes (what Dask and the
+sweep's code add to the machine's floor) and the CPU time of all processes against bare; with
+``--task-cost``, Dask's fixed cost per task < 5 ms CPU.
+
 Run: .venv/bin/python benchmarks/bench_sweep.py [--runs 200] [--workers 2] [--duration 2] [--rate 5000]
      [--loop compiled|python] [--study grid|monte-carlo] [--cluster-only] [--task-cost N]
 ``--task-cost N`` measures Dask's fixed cost per task alone (N tasks of one 10-step run).
@@ -262,7 +269,7 @@ def tail_s(records: list[dict], workers: int) -> float:
     return max(last.values()) - min(last.values())
 
 
-def task_cost(n: int, workers: int) -> None:
+def task_cost(n: int, workers: int) -> int:
     """Dask's fixed cost per task: ``n`` tasks of one 10-step run each on the local cluster;
     CPU per task of the client (with the LocalCluster's scheduler and nannies in it) and of the
     workers, minus the same runs done serially, and the idle cluster's CPU for comparison."""
@@ -290,8 +297,10 @@ def task_cost(n: int, workers: int) -> None:
           f"{os.getloadavg()[0]:.1f}; idle cluster {idle * 1e3:.0f} ms CPU per second")
     print(f"  CPU per task: client and scheduler {used['client'] / n * 1e3:.2f} ms, workers "
           f"{used['workers'] / n * 1e3:.2f} ms, the run itself {run_cpu / n * 1e3:.2f} ms")
-    print(f"  Dask's fixed cost per task {(sum(used.values()) - run_cpu) / n * 1e3:.2f} ms CPU "
-          f"(aim < 5 ms), of which the idle cluster's {idle * wall / n * 1e3:.2f} ms")
+    fixed = (sum(used.values()) - run_cpu) / n
+    print(f"  Dask's fixed cost per task {fixed * 1e3:.2f} ms CPU, of which the idle cluster's "
+          f"{idle * wall / n * 1e3:.2f} ms")
+    return aims([Aim("Dask's fixed cost per task, CPU of all processes", fixed, "<", 0.005, "ms")])
 
 
 def process_cpu() -> dict[str, float]:
@@ -333,7 +342,7 @@ def report_where(par: Parallel, run_serial: float, c_runs_serial: float) -> None
           f"{(dask_cpu - background) / par.n_tasks * 1e3:.1f} ms per task")
 
 
-def main() -> None:
+def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=200)
     ap.add_argument("--workers", type=int, default=2)
@@ -346,8 +355,7 @@ def main() -> None:
                     help="only Dask's fixed cost per task, over N one-run tasks")
     args = ap.parse_args()
     if args.task_cost:
-        task_cost(args.task_cost, args.workers)
-        return
+        return task_cost(args.task_cost, args.workers)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.toml"
         path.write_text(spec_text(args.runs, args.duration, args.rate, args.loop, args.study))
@@ -371,7 +379,7 @@ def main() -> None:
         print(f"  wall {par.wall:.1f} s = {par.wall / 60:.2f} min; CPU of all processes {par.cpu:.1f} s "
               f"= {par.cpu / n * 1e3:.1f} ms per run; {w} free cores would take "
               f"{par.cpu / w:.1f} s = {par.cpu / w / 60:.2f} min (CPU / workers, a projection)")
-        return
+        return 0
     t_par = par.wall
     eff, eff_floor = t_serial / (w * t_par), t_bare / (w * t_floor)
     print(f"  bare simulate, serial   {t_bare:8.2f} s   {t_bare / n * 1e3:7.1f} ms/run")
@@ -399,7 +407,45 @@ def main() -> None:
     print(f"  CPU efficiency (run work / cluster CPU) {c_serial / par.cpu:8.1%}   Dask CPU per task "
           f"{(par.cpu - c_serial) / par.n_tasks * 1e3:.1f} ms (of which the runs' own, slower on "
           f"shared cores: {(par.run_cpu - c_runs_serial) / par.n_tasks * 1e3:.1f} ms)")
+    floor_over = w * t_floor / t_bare - 1
+    return aims([
+        Aim("parallel efficiency (serial sweep code / workers x cluster)", eff, ">=", 0.90),
+        Aim("overhead, wall, against bare simulate serially", w * t_par / t_bare - 1, "<", 0.05,
+            note=f"the machine's floor alone, two plain processes: {floor_over:+.1%}"),
+        Aim("overhead, wall, against the two plain processes", t_par / t_floor - 1, "<", 0.05,
+            note="what Dask and the sweep's code add to the machine's floor"),
+        Aim("overhead, CPU of all processes, against bare simulate", par.cpu / c_bare - 1, "<",
+            0.05, note=f"the plain processes' own: {c_floor / c_bare - 1:+.1%}"),
+    ])
+
+
+@dataclass(frozen=True)
+class Aim:
+    """One aim of issue 19: ``what``, the ``measured`` figure, ``op`` (">=" or "<"), the
+    ``limit``, in ``unit`` ("%": a fraction; "ms": seconds), and a note."""
+
+    what: str
+    measured: float
+    op: str
+    limit: float
+    unit: str = "%"
+    note: str = ""
+
+    def met(self) -> bool:
+        return self.measured >= self.limit if self.op == ">=" else self.measured < self.limit
+
+    def show(self, x: float) -> str:
+        return f"{x * 100:+.1f} %" if self.unit == "%" else f"{x * 1e3:.2f} ms"
+
+
+def aims(rows: list[Aim]) -> int:
+    """Print each aim as met or MISSED; 1 if any was missed (the benchmark's exit status)."""
+    print("aims (issue 19), each against the figures above:")
+    for a in rows:
+        print(f"  {a.what:<54} {a.show(a.measured):>9}  aim {a.op} {a.show(a.limit).lstrip('+')}: "
+              f"{'met' if a.met() else 'MISSED'}" + (f"  ({a.note})" if a.note else ""))
+    return 0 if all(a.met() for a in rows) else 1
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
