@@ -292,15 +292,39 @@ def task_cost(n: int, workers: int) -> int:
             a, t0 = process_cpu(), time.perf_counter()
             run_sweep(spec, Path(tmp) / "out", scheduler=client.scheduler.address, progress=False)
             wall, b = time.perf_counter() - t0, process_cpu()
+            floors = {what: noop_cost(client, n, payload if what == "with" else None)
+                      for what in ("with", "without")}
     used = {k: b[k] - a.get(k, 0.0) for k in b}
     print(f"{n} tasks of one 10-step run, {workers} workers, wall {wall:.1f} s, load average "
           f"{os.getloadavg()[0]:.1f}; idle cluster {idle * 1e3:.0f} ms CPU per second")
     print(f"  CPU per task: client and scheduler {used['client'] / n * 1e3:.2f} ms, workers "
           f"{used['workers'] / n * 1e3:.2f} ms, the run itself {run_cpu / n * 1e3:.2f} ms")
     fixed = (sum(used.values()) - run_cpu) / n
+    for what, (cpu, cpu_wall) in floors.items():
+        print(f"  Dask's own floor: {n} no-op tasks {what} the payload as a dependency, mapped and "
+              f"gathered as the sweep does: {cpu / n * 1e3:.2f} ms CPU per task (wall {cpu_wall:.1f} s)")
     print(f"  Dask's fixed cost per task {fixed * 1e3:.2f} ms CPU, of which the idle cluster's "
           f"{idle * wall / n * 1e3:.2f} ms")
     return aims([Aim("Dask's fixed cost per task, CPU of all processes", fixed, "<", 0.005, "ms")])
+
+
+def _noop(*_args) -> None:
+    return None
+
+
+def noop_cost(client, n: int, payload) -> tuple[float, float]:
+    """(CPU of all processes [s], wall [s]) of ``n`` tasks that do nothing, submitted in one
+    map and gathered as they complete, as the sweep does its tasks (the payload, if given,
+    scattered to every worker and passed to each task, as the sweep passes its own): Dask's
+    floor per task, what no change in the sweep's code can go below."""
+    from dask.distributed import as_completed
+    args = [[client.scatter(payload, broadcast=True, hash=False)] * n] if payload is not None else []
+    a, t0 = process_cpu(), time.perf_counter()
+    futures = client.map(_noop, *args, range(n), pure=False)
+    for done in as_completed(futures).batches():
+        client.gather(done)
+    b = process_cpu()
+    return sum(b.values()) - sum(a.values()), time.perf_counter() - t0
 
 
 def process_cpu() -> dict[str, float]:

@@ -2,8 +2,10 @@
 
 The client ships a :class:`Payload` (the base scenario's text and the plant FMUs as bytes) to
 every worker once; :func:`run_batch` writes it to files and unzips the FMUs the first time a
-worker process sees it, and every later run loads the unzipped FMU in place. One thread per worker
-process: FMPy's loader changes the working directory.
+worker process sees it, and every later run loads the unzipped FMU in place. A run's scenario
+is patched from the first point of the same override keys the process loaded
+(:func:`scenario_of`), not parsed and checked whole again. One thread per worker process:
+FMPy's loader changes the working directory.
 
 A row holds the run's identity and swept values, every figure of ``metrics.json`` under its
 name (nested dicts flattened with dots: ``channel.frames_lost``), and ``converged``,
@@ -194,7 +196,8 @@ def _base_raw(scenario_path: Path) -> dict:
 def scenario_of(scenario_path: Path, overrides: tuple[str, ...]) -> Scenario:
     """``load_scenario(scenario_path, overrides)``: loaded for the first point of a set of
     override keys in this process, patched from it for every later one (``patch_scenario``:
-    only the tables the keys touch are checked again; equal, errors included)."""
+    each new value checked against its field, then the cross-key rules; equal to the load,
+    errors included)."""
     keys = override_keys(overrides)
     key = (*_file_key(scenario_path), keys)
     template = _TEMPLATES.get(key)
