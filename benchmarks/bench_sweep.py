@@ -37,7 +37,9 @@ sweep's code add to the machine's floor) and the CPU time of all processes again
 
 Run: .venv/bin/python benchmarks/bench_sweep.py [--runs 200] [--workers 2] [--duration 2] [--rate 5000]
      [--loop compiled|python] [--study grid|monte-carlo] [--cluster-only] [--task-cost N]
-``--task-cost N`` measures Dask's fixed cost per task alone (N tasks of one 10-step run).
+     [--tree DIR]
+``--task-cost N [--repeat R]`` measures Dask's fixed cost per task alone (N tasks of one 10-step
+run, R rounds on one cluster, medians), beside Dask's own floor (N no-op tasks).
 """
 
 from __future__ import annotations
@@ -45,13 +47,24 @@ from __future__ import annotations
 import argparse
 import multiprocessing
 import os
+import statistics
 import sys
 import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+def _tree() -> Path:
+    """The source tree whose code is measured: ``--tree DIR`` (e.g. the code before a change,
+    ``git archive BASE | tar -x -C DIR``), else this one. Read before the imports below; the
+    worker processes (spawned) inherit this process's ``sys.path``."""
+    argv = sys.argv[1:]
+    return Path(argv[argv.index("--tree") + 1]).resolve() if "--tree" in argv[:-1] else \
+        Path(__file__).resolve().parents[1]
+
+
+sys.path.insert(0, str(_tree()))
 
 from bridge.config.scenario import load_scenario  # noqa: E402
 from bridge.sim.compiled_loop import make_loop  # noqa: E402
@@ -269,10 +282,12 @@ def tail_s(records: list[dict], workers: int) -> float:
     return max(last.values()) - min(last.values())
 
 
-def task_cost(n: int, workers: int) -> int:
-    """Dask's fixed cost per task: ``n`` tasks of one 10-step run each on the local cluster;
-    CPU per task of the client (with the LocalCluster's scheduler and nannies in it) and of the
-    workers, minus the same runs done serially, and the idle cluster's CPU for comparison."""
+def task_cost(n: int, workers: int, repeat: int) -> int:
+    """Dask's fixed cost per task: ``n`` tasks of one 10-step run each on the local cluster,
+    ``repeat`` times (medians: a shared machine's load moves a single figure by 50 %); CPU per
+    task of the client (with the LocalCluster's scheduler and nannies in it) and of the workers,
+    minus the same runs done serially in this thread just before; Dask's own floor, ``n`` no-op
+    tasks mapped and gathered alike; the idle cluster's CPU for comparison."""
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "tasks.toml"
         text = spec_text(n, 0.002, 5000.0, "compiled", "grid")
@@ -280,32 +295,44 @@ def task_cost(n: int, workers: int) -> int:
         spec = load_spec(path)
         payload, tasks = payload_of(spec), tasks_of(spec, set())
         runner.run_batch(payload, tasks[:2], spec.criteria)
-        c0 = cpu_s()
-        runner.run_batch(payload, tasks, spec.criteria)
-        run_cpu = cpu_s() - c0
         with open_client(None, workers) as client:
             client.wait_for_workers(workers)
             client.run(runner.run_batch, payload, tasks[:2], spec.criteria)
             a, t0 = process_cpu(), time.perf_counter()
             time.sleep(5.0)
             idle = (sum(process_cpu().values()) - sum(a.values())) / (time.perf_counter() - t0)
-            a, t0 = process_cpu(), time.perf_counter()
-            run_sweep(spec, Path(tmp) / "out", scheduler=client.scheduler.address, progress=False)
-            wall, b = time.perf_counter() - t0, process_cpu()
-            floors = {what: noop_cost(client, n, payload if what == "with" else None)
-                      for what in ("with", "without")}
+            reps = [_task_cost_once(client, spec, payload, tasks, Path(tmp) / f"out{i}")
+                    for i in range(repeat)]
+    print(f"{n} tasks of one 10-step run, {workers} workers, {repeat} times; load average "
+          f"{os.getloadavg()[0]:.1f} after; idle cluster {idle * 1e3:.0f} ms CPU per second")
+    for r in reps:
+        print(f"  wall {r['wall']:.2f} s, load {r['load']:.1f}: per task client and scheduler "
+              f"{r['client'] / n * 1e3:.2f} ms, workers {r['workers'] / n * 1e3:.2f} ms, the run "
+              f"itself {r['run'] / n * 1e3:.2f} ms -> fixed cost {r['fixed'] / n * 1e3:.2f} ms; "
+              f"Dask's floor (no-op tasks) {r['noop'] / n * 1e3:.2f} ms")
+    med = {k: statistics.median(r[k] for r in reps) / n for k in ("fixed", "noop", "wall")}
+    print(f"  medians per task: Dask's fixed cost {med['fixed'] * 1e3:.2f} ms CPU (min "
+          f"{min(r['fixed'] for r in reps) / n * 1e3:.2f}, max {max(r['fixed'] for r in reps) / n * 1e3:.2f}); "
+          f"Dask's own floor, {n} no-op tasks with the payload as a dependency, mapped and "
+          f"gathered as the sweep does, {med['noop'] * 1e3:.2f} ms; the idle cluster's share "
+          f"{idle * med['wall'] * 1e3:.2f} ms")
+    return aims([Aim("Dask's fixed cost per task, CPU of all processes (median)", med["fixed"], "<",
+                     0.005, "ms")])
+
+
+def _task_cost_once(client, spec, payload, tasks, out: Path) -> dict[str, float]:
+    """One round of :func:`task_cost`: the runs serially in this thread, then on the cluster,
+    then as many no-op tasks (CPU [s] of each, wall [s] of the sweep, the load average)."""
+    c0 = time.thread_time()
+    runner.run_batch(payload, tasks, spec.criteria)
+    run = time.thread_time() - c0
+    a, t0 = process_cpu(), time.perf_counter()
+    run_sweep(spec, out, scheduler=client.scheduler.address, progress=False)
+    wall, b = time.perf_counter() - t0, process_cpu()
     used = {k: b[k] - a.get(k, 0.0) for k in b}
-    print(f"{n} tasks of one 10-step run, {workers} workers, wall {wall:.1f} s, load average "
-          f"{os.getloadavg()[0]:.1f}; idle cluster {idle * 1e3:.0f} ms CPU per second")
-    print(f"  CPU per task: client and scheduler {used['client'] / n * 1e3:.2f} ms, workers "
-          f"{used['workers'] / n * 1e3:.2f} ms, the run itself {run_cpu / n * 1e3:.2f} ms")
-    fixed = (sum(used.values()) - run_cpu) / n
-    for what, (cpu, cpu_wall) in floors.items():
-        print(f"  Dask's own floor: {n} no-op tasks {what} the payload as a dependency, mapped and "
-              f"gathered as the sweep does: {cpu / n * 1e3:.2f} ms CPU per task (wall {cpu_wall:.1f} s)")
-    print(f"  Dask's fixed cost per task {fixed * 1e3:.2f} ms CPU, of which the idle cluster's "
-          f"{idle * wall / n * 1e3:.2f} ms")
-    return aims([Aim("Dask's fixed cost per task, CPU of all processes", fixed, "<", 0.005, "ms")])
+    noop = noop_cost(client, len(tasks), payload)[0]
+    return {"client": used["client"], "workers": used["workers"], "run": run, "wall": wall,
+            "fixed": sum(used.values()) - run, "noop": noop, "load": os.getloadavg()[0]}
 
 
 def _noop(*_args) -> None:
@@ -377,9 +404,13 @@ def main() -> int:
     ap.add_argument("--cluster-only", action="store_true", help="skip bare, floor and serial")
     ap.add_argument("--task-cost", type=int, metavar="N",
                     help="only Dask's fixed cost per task, over N one-run tasks")
+    ap.add_argument("--tree", type=Path, metavar="DIR", help="measure the code of this source tree")
+    ap.add_argument("--repeat", type=int, default=5, metavar="R",
+                    help="--task-cost: rounds on one cluster (medians printed; default 5)")
     args = ap.parse_args()
+    print(f"code measured: {Path(runner.__file__).resolve().parents[2]}")
     if args.task_cost:
-        return task_cost(args.task_cost, args.workers)
+        return task_cost(args.task_cost, args.workers, args.repeat)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.toml"
         path.write_text(spec_text(args.runs, args.duration, args.rate, args.loop, args.study))
