@@ -313,7 +313,7 @@ def task_cost(n: int, workers: int, repeat: int) -> int:
     med = {k: statistics.median(r[k] for r in reps) / n for k in ("fixed", "noop", "wall")}
     print(f"  medians per task: Dask's fixed cost {med['fixed'] * 1e3:.2f} ms CPU (min "
           f"{min(r['fixed'] for r in reps) / n * 1e3:.2f}, max {max(r['fixed'] for r in reps) / n * 1e3:.2f}); "
-          f"Dask's own floor, {n} no-op tasks with the payload as a dependency, mapped and "
+          f"Dask's own floor, {n} no-op tasks with the sweep's arguments, mapped and "
           f"gathered as the sweep does, {med['noop'] * 1e3:.2f} ms; the idle cluster's share "
           f"{idle * med['wall'] * 1e3:.2f} ms")
     return aims([Aim("Dask's fixed cost per task, CPU of all processes (median)", med["fixed"], "<",
@@ -330,7 +330,7 @@ def _task_cost_once(client, spec, payload, tasks, out: Path) -> dict[str, float]
     run_sweep(spec, out, scheduler=client.scheduler.address, progress=False)
     wall, b = time.perf_counter() - t0, process_cpu()
     used = {k: b[k] - a.get(k, 0.0) for k in b}
-    noop = noop_cost(client, len(tasks), payload)[0]
+    noop = noop_cost(client, payload, tasks, spec.criteria)[0]
     return {"client": used["client"], "workers": used["workers"], "run": run, "wall": wall,
             "fixed": sum(used.values()) - run, "noop": noop, "load": os.getloadavg()[0]}
 
@@ -339,15 +339,16 @@ def _noop(*_args) -> None:
     return None
 
 
-def noop_cost(client, n: int, payload) -> tuple[float, float]:
+def noop_cost(client, payload, tasks: list, criteria: dict) -> tuple[float, float]:
     """(CPU of all processes [s], wall [s]) of ``n`` tasks that do nothing, submitted in one
-    map and gathered as they complete, as the sweep does its tasks (the payload, if given,
-    scattered to every worker and passed to each task, as the sweep passes its own): Dask's
-    floor per task, what no change in the sweep's code can go below."""
+    map and gathered as they complete, with the arguments the sweep's tasks have (the
+    payload's digest, a batch of one run, the criteria): Dask's floor per task, what no change
+    in the sweep's code can go below."""
     from dask.distributed import as_completed
-    args = [[client.scatter(payload, broadcast=True, hash=False)] * n] if payload is not None else []
+    n = len(tasks)
     a, t0 = process_cpu(), time.perf_counter()
-    futures = client.map(_noop, *args, range(n), pure=False)
+    futures = client.map(_noop, [payload.digest()] * n, [[t] for t in tasks], [criteria] * n,
+                         pure=False)
     for done in as_completed(futures).batches():
         client.gather(done)
     b = process_cpu()

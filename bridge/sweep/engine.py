@@ -19,6 +19,7 @@ becomes an error row.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import logging
 import os
@@ -34,7 +35,7 @@ from pathlib import Path
 
 from bridge.config.scenario import load_scenario
 from bridge.plant.plant_map import fmu_files
-from bridge.sweep.runner import Payload, Task, identity, run_batch
+from bridge.sweep.runner import Payload, Task, identity, run_installed
 from bridge.sweep.spec import ENGINE_DEFAULTS, Spec
 from fmu_src.build import ensure_loop_library
 from smc_hil.config import load_toml
@@ -49,6 +50,8 @@ CONNECT_TIMEOUT_S = 10.0
 #: free loopback port: the default 8787 may be taken (another sweep, another cluster), and
 #: Dask would then print a warning into the sweep's one progress line.
 NO_DASHBOARD = {"dashboard": False, "dashboard_address": "127.0.0.1:0"}
+#: The dask.config key of the processes' event loop ([dask] in engine.toml).
+EVENT_LOOP = "distributed.admin.event-loop"
 
 
 @dataclass
@@ -376,12 +379,15 @@ def _on_loopback(address: str) -> bool:
 
 
 def local_dask_config() -> dict:
-    """The [dask] table of hil_configs/sweeps/engine.toml (dask.config keys -> values)."""
+    """The [dask] table of hil_configs/sweeps/engine.toml (dask.config keys -> values); its
+    uvloop event loop only where uvloop is installed (not on Windows: asyncio's own then)."""
     table = load_toml(ENGINE_DEFAULTS).get("dask", {})
     for key, value in table.items():
         if not key.startswith("distributed.") or isinstance(value, (dict, list)):
             raise UserError(f"{ENGINE_DEFAULTS}: dask.{key}: expected a distributed.* key with "
                             "a plain value")
+    if table.get(EVENT_LOOP) == "uvloop" and importlib.util.find_spec("uvloop") is None:
+        del table[EVENT_LOOP]
     return table
 
 
@@ -437,22 +443,37 @@ def run_sweep(spec: Spec, out: str | Path, scheduler: str | None = None,
 
 def _drive(client, spec: Spec, payload: Payload, todo: list[Task], out: Path, summary: Summary,
            bar, on_batch, ctrl_c: _CtrlC) -> None:
-    shipped = client.scatter(payload, broadcast=True, hash=False)
-    criteria = spec.criteria
+    with _installed(client, payload) as digest:
+        criteria = spec.criteria
 
-    def submit(batch: list[Task]):
-        return client.submit(run_batch, shipped, batch, criteria, pure=False, retries=0)
+        def submit(batch: list[Task]):
+            return client.submit(run_installed, digest, batch, criteria, pure=False, retries=0)
 
-    # one graph for every batch: a submit per task would cost the client about 1 ms each
-    todo_batches = batches(spec, todo, worker_count(client))
-    futures = client.map(run_batch, [shipped] * len(todo_batches), todo_batches,
-                         [criteria] * len(todo_batches), pure=False, retries=0)
-    pending = dict(zip(futures, todo_batches))
-    parts = PartWriter(out, spec.engine["rows_per_part"], spec.engine["part_interval_s"])
+        # one graph for every batch: a submit per task would cost the client about 1 ms each
+        todo_batches = batches(spec, todo, worker_count(client))
+        futures = client.map(run_installed, [digest] * len(todo_batches), todo_batches,
+                             [criteria] * len(todo_batches), pure=False, retries=0)
+        pending = dict(zip(futures, todo_batches))
+        parts = PartWriter(out, spec.engine["rows_per_part"], spec.engine["part_interval_s"])
+        try:
+            _collect(pending, submit, payload, parts, summary, bar, client, on_batch, ctrl_c)
+        finally:
+            parts.flush()        # also when interrupted: every row received is on disk
+
+
+@contextmanager
+def _installed(client, payload: Payload) -> Iterator[str]:
+    """The payload installed on every worker of ``client``'s cluster, and on every worker that
+    joins while the sweep runs (``bridge.sweep.plugin``); yields its digest, which the tasks
+    name it by; uninstalled at the end (the scheduler keeps a plugin until then)."""
+    from bridge.sweep.plugin import PayloadPlugin
+    plugin = PayloadPlugin(payload)
+    client.register_plugin(plugin)
     try:
-        _collect(pending, submit, payload, parts, summary, bar, client, on_batch, ctrl_c)
+        yield payload.digest()
     finally:
-        parts.flush()        # also when interrupted: every row received is on disk
+        with suppress(Exception):   # a cluster lost or closing: nothing left to uninstall
+            client.unregister_worker_plugin(plugin.name)
 
 
 def _collect(pending: dict, submit, payload: Payload, parts: PartWriter, summary: Summary,

@@ -133,6 +133,33 @@ def _materialize_libraries(payload: Payload) -> dict[str, Path]:
     return _LIBRARIES[key]
 
 
+#: Payloads installed in this process by digest (``bridge.sweep.plugin.PayloadPlugin``).
+_INSTALLED: dict[str, Payload] = {}
+
+
+def install(payload: Payload) -> None:
+    """Make ``payload`` this worker process's, ready to run: its files written, FMUs unzipped,
+    loop libraries written (a worker plugin calls this once per worker process, also on a
+    worker that joins or restarts later; tasks then name it by :meth:`Payload.digest`)."""
+    _materialize(payload)
+    _materialize_libraries(payload)
+    _INSTALLED[payload.digest()] = payload
+
+
+def uninstall(digest: str) -> None:
+    """Forget an installed payload (its bytes; the files stay until the process exits)."""
+    _INSTALLED.pop(digest, None)
+
+
+def run_installed(digest: str, tasks: list[Task], criteria: Mapping[str, Any]) -> list[dict]:
+    """:func:`run_batch` of the payload installed under ``digest`` (:func:`install`)."""
+    payload = _INSTALLED.get(digest)
+    if payload is None:
+        raise LookupError(f"sweep payload {digest} is not installed in worker process "
+                          f"{os.getpid()} (bridge.sweep.plugin.PayloadPlugin)")
+    return run_batch(payload, tasks, criteria)
+
+
 def run_batch(payload: Payload, tasks: list[Task], criteria: Mapping[str, Any]) -> list[dict]:
     """Run ``tasks`` one after the other; one row per task (see the module text)."""
     scenario, fmus = _materialize(payload)
