@@ -35,7 +35,7 @@ from pathlib import Path
 
 from bridge.config.scenario import load_scenario
 from bridge.plant.plant_map import fmu_files
-from bridge.sweep.runner import Payload, Task, identity, run_installed
+from bridge.sweep.runner import Payload, Task, identity, run_installed, unpack_rows
 from bridge.sweep.spec import ENGINE_DEFAULTS, Spec
 from fmu_src.build import ensure_loop_library
 from smc_hil.config import load_toml
@@ -504,9 +504,9 @@ def _rows_of(future, results: dict, batch: list[Task], pending: dict, submit, qu
     """The rows of a completed task; None if its runs were submitted again one by one."""
     from distributed.scheduler import KilledWorker
     if future in results:
-        return results[future]
+        return unpack_rows(results[future])
     try:
-        return future.result()      # raises the task's error
+        return unpack_rows(future.result())      # raises the task's error
     except KilledWorker as exc:
         if len(batch) > 1:       # find the run that kills its worker: one task per run
             for task in batch:

@@ -20,6 +20,7 @@ import atexit
 import functools
 import hashlib
 import os
+import pickle
 import shutil
 import socket
 import tempfile
@@ -151,13 +152,26 @@ def uninstall(digest: str) -> None:
     _INSTALLED.pop(digest, None)
 
 
-def run_installed(digest: str, tasks: list[Task], criteria: Mapping[str, Any]) -> list[dict]:
-    """:func:`run_batch` of the payload installed under ``digest`` (:func:`install`)."""
+def run_installed(digest: str, tasks: list[Task], criteria: Mapping[str, Any]) -> bytes:
+    """:func:`run_batch` of the payload installed under ``digest`` (:func:`install`), its rows
+    packed (:func:`pack_rows`)."""
     payload = _INSTALLED.get(digest)
     if payload is None:
         raise LookupError(f"sweep payload {digest} is not installed in worker process "
                           f"{os.getpid()} (bridge.sweep.plugin.PayloadPlugin)")
-    return run_batch(payload, tasks, criteria)
+    return pack_rows(run_batch(payload, tasks, criteria))
+
+
+def pack_rows(rows: list[dict]) -> bytes:
+    """A task's rows as one pickled blob, the result Dask carries to the client: a list of
+    dicts it would size, check and serialize entry by entry (0.6 ms of CPU per task for one
+    62-column row, measured with no-op tasks; as bytes 0.1 ms)."""
+    return pickle.dumps(rows, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def unpack_rows(blob: bytes) -> list[dict]:
+    """The rows of :func:`pack_rows` (on the client)."""
+    return pickle.loads(blob)
 
 
 def run_batch(payload: Payload, tasks: list[Task], criteria: Mapping[str, Any]) -> list[dict]:
