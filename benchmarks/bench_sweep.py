@@ -310,12 +310,14 @@ def task_cost(n: int, workers: int, repeat: int) -> int:
               f"{r['client'] / n * 1e3:.2f} ms, workers {r['workers'] / n * 1e3:.2f} ms, the run "
               f"itself {r['run'] / n * 1e3:.2f} ms -> fixed cost {r['fixed'] / n * 1e3:.2f} ms; "
               f"Dask's floor (no-op tasks) {r['noop'] / n * 1e3:.2f} ms")
-    med = {k: statistics.median(r[k] for r in reps) / n for k in ("fixed", "noop", "wall")}
+    med = {k: statistics.median(r[k] for r in reps) / n for k in ("fixed", "noop", "wall", "fixed_rows")}
     print(f"  medians per task: Dask's fixed cost {med['fixed'] * 1e3:.2f} ms CPU (min "
           f"{min(r['fixed'] for r in reps) / n * 1e3:.2f}, max {max(r['fixed'] for r in reps) / n * 1e3:.2f}); "
           f"Dask's own floor, {n} no-op tasks with the sweep's arguments, mapped and "
           f"gathered as the sweep does, {med['noop'] * 1e3:.2f} ms; the idle cluster's share "
           f"{idle * med['wall'] * 1e3:.2f} ms")
+    print(f"  the same less the runs' own CPU on the cluster (the rows' cpu_s: a run in a worker "
+          f"also pays for Dask's use of its caches) instead of serially: {med['fixed_rows'] * 1e3:.2f} ms")
     return aims([Aim("Dask's fixed cost per task, CPU of all processes (median)", med["fixed"], "<",
                      0.005, "ms")])
 
@@ -331,8 +333,10 @@ def _task_cost_once(client, spec, payload, tasks, out: Path) -> dict[str, float]
     wall, b = time.perf_counter() - t0, process_cpu()
     used = {k: b[k] - a.get(k, 0.0) for k in b}
     noop = noop_cost(client, payload, tasks, spec.criteria)[0]
+    on_cluster = sum(read_results(out).column("cpu_s").to_pylist())   # the rows' own
     return {"client": used["client"], "workers": used["workers"], "run": run, "wall": wall,
-            "fixed": sum(used.values()) - run, "noop": noop, "load": os.getloadavg()[0]}
+            "fixed": sum(used.values()) - run, "noop": noop, "load": os.getloadavg()[0],
+            "fixed_rows": sum(used.values()) - on_cluster}
 
 
 def _noop(*_args) -> None:
