@@ -51,6 +51,8 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -152,18 +154,45 @@ def warm_up() -> None:
     simulate(load_scenario("cartesian", ["scenario.duration_s=0.05"]))
 
 
-def bare(spec) -> tuple[float, float]:
-    """The runs as ``simulate`` does them (loop and metadata) with the spec's loop."""
+@contextmanager
+def around_the_c_loop(out: list[float]) -> Iterator[None]:
+    """Appends to ``out`` the thread CPU [s] of the block less that of its compiled-loop calls:
+    the Python code around the C loop alone (others' load moves the loop's own time by more
+    than that code costs)."""
+    from bridge.sim import compiled_loop
+    original, inner = compiled_loop.CompiledLoop._call, [0.0]
+
+    def timed(self, spec):
+        c = time.thread_time()
+        try:
+            return original(self, spec)
+        finally:
+            inner[0] += time.thread_time() - c
+
+    compiled_loop.CompiledLoop._call = timed
+    c0 = time.thread_time()
+    try:
+        yield
+    finally:
+        compiled_loop.CompiledLoop._call = original
+        out.append(time.thread_time() - c0 - inner[0])
+
+
+def bare(spec) -> tuple[float, float, float]:
+    """The runs as ``simulate`` does them (loop and metadata) with the spec's loop: (wall,
+    CPU, thread CPU around the C loop [s])."""
     scenarios = [(load_scenario(spec.scenario, spec.overrides(r)), spec.controller_of(r))
                  for r in spec.runs()]
     warm_up()
     make_loop(scenarios[0][0], scenarios[0][1], spec.engine["loop"]).run()   # library loaded
+    around: list[float] = []
     t0, c0 = time.perf_counter(), cpu_s()
-    for sc, kind in scenarios:
-        loop = make_loop(sc, kind, spec.engine["loop"])
-        loop.run()
-        loop.metadata()
-    return time.perf_counter() - t0, cpu_s() - c0
+    with around_the_c_loop(around):
+        for sc, kind in scenarios:
+            loop = make_loop(sc, kind, spec.engine["loop"])
+            loop.run()
+            loop.metadata()
+    return time.perf_counter() - t0, cpu_s() - c0, around[0]
 
 
 def floor(spec_path: Path, procs: int) -> tuple[float, float, float]:
@@ -204,15 +233,19 @@ def _floor_share(spec_path: str, index: int, procs: int, barrier, results) -> No
     results.put((time.process_time() - c0, walls))
 
 
-def serial(spec) -> tuple[float, float, float, float]:
-    """(wall, CPU, mean wall of one run [s], the runs' own CPU [s]) of the runs through the
-    sweep's run code."""
+def serial(spec) -> tuple[float, float, float, float, float]:
+    """(wall, CPU, mean wall of one run [s], the runs' own CPU [s], thread CPU around the C
+    loop [s]) of the runs through the sweep's run code."""
     payload, tasks = payload_of(spec), tasks_of(spec, set())
+    runner.run_batch(payload, tasks[:1], spec.criteria)      # files written, library loaded
+    around: list[float] = []
     t0, c0 = time.perf_counter(), cpu_s()
-    rows = runner.run_batch(payload, tasks, spec.criteria)
+    with around_the_c_loop(around):
+        rows = runner.run_batch(payload, tasks, spec.criteria)
     elapsed, cpu = time.perf_counter() - t0, cpu_s() - c0
     assert not [r["error"] for r in rows if r["error"]]
-    return elapsed, cpu, sum(r["wall_s"] for r in rows) / len(rows), sum(r["cpu_s"] for r in rows)
+    return (elapsed, cpu, sum(r["wall_s"] for r in rows) / len(rows),
+            sum(r["cpu_s"] for r in rows), around[0])
 
 
 @dataclass
@@ -422,9 +455,9 @@ def main() -> int:
         spec = load_spec(path)
         load0 = os.getloadavg()[0]
         if not args.cluster_only:
-            t_bare, c_bare = bare(spec)
+            t_bare, c_bare, around_bare = bare(spec)
             t_floor, c_floor, run_floor = floor(path, args.workers)
-            t_serial, c_serial, run_serial, c_runs_serial = serial(spec)
+            t_serial, c_serial, run_serial, c_runs_serial, around_serial = serial(spec)
         par = parallel(spec, args.workers, Path(tmp) / "out")
         load1 = os.getloadavg()[0]
     n, w = spec.n_runs, args.workers
@@ -467,8 +500,14 @@ def main() -> int:
     print(f"  CPU efficiency (run work / cluster CPU) {c_serial / par.cpu:8.1%}   Dask CPU per task "
           f"{(par.cpu - c_serial) / par.n_tasks * 1e3:.1f} ms (of which the runs' own, slower on "
           f"shared cores: {(par.run_cpu - c_runs_serial) / par.n_tasks * 1e3:.1f} ms)")
+    own = (around_serial - around_bare) / n
+    print(f"the Python code around the C loop, thread CPU per run: bare simulate "
+          f"{around_bare / n * 1e3:.3f} ms, the sweep's run code {around_serial / n * 1e3:.3f} ms: the "
+          f"sweep's own {own * 1e3:.3f} ms per run (bare looks its loop library up each run)")
     floor_over = w * t_floor / t_bare - 1
     return aims([
+        Aim("the sweep's own run code per run (thread CPU around the C loop)", own, "<", 0.001,
+            "ms"),
         Aim("parallel efficiency (serial sweep code / workers x cluster)", eff, ">=", 0.90),
         Aim("overhead, wall, against bare simulate serially", w * t_par / t_bare - 1, "<", 0.05,
             note=f"the machine's floor alone, two plain processes: {floor_over:+.1%}"),
