@@ -28,9 +28,18 @@ mu_s) and V_M1, V_M2 at random instead of the V_M1 grid; ``--cluster-only`` skip
 serial (a 10 000-run study) and prints the cluster's throughput alone. Every variant prints
 runs per second per worker and the workers' memory (RSS now and peak) after the sweep.
 
+The aims of issue 19 close the output, each as met or MISSED (the exit status is 1 if any is
+missed): parallel efficiency >= 90 %; the overhead < 5 % three ways -- wall time against bare
+``simulate`` serially (the issue's "against the same runs serial": it includes the 2-core floor,
+which no scheduler can beat), wall time against the two plain processes (what Dask and the
+sweep's code add to the machine's floor) and the CPU time of all processes against bare; with
+``--task-cost``, Dask's fixed cost per task < 5 ms CPU.
+
 Run: .venv/bin/python benchmarks/bench_sweep.py [--runs 200] [--workers 2] [--duration 2] [--rate 5000]
      [--loop compiled|python] [--study grid|monte-carlo] [--cluster-only] [--task-cost N]
-``--task-cost N`` measures Dask's fixed cost per task alone (N tasks of one 10-step run).
+     [--tree DIR]
+``--task-cost N [--repeat R]`` measures Dask's fixed cost per task alone (N tasks of one 10-step
+run, R rounds on one cluster, medians), beside Dask's own floor (N no-op tasks).
 """
 
 from __future__ import annotations
@@ -38,13 +47,26 @@ from __future__ import annotations
 import argparse
 import multiprocessing
 import os
+import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+def _tree() -> Path:
+    """The source tree whose code is measured: ``--tree DIR`` (e.g. the code before a change,
+    ``git archive BASE | tar -x -C DIR``), else this one. Read before the imports below; the
+    worker processes (spawned) inherit this process's ``sys.path``."""
+    argv = sys.argv[1:]
+    return Path(argv[argv.index("--tree") + 1]).resolve() if "--tree" in argv[:-1] else \
+        Path(__file__).resolve().parents[1]
+
+
+sys.path.insert(0, str(_tree()))
 
 from bridge.config.scenario import load_scenario  # noqa: E402
 from bridge.sim.compiled_loop import make_loop  # noqa: E402
@@ -132,18 +154,45 @@ def warm_up() -> None:
     simulate(load_scenario("cartesian", ["scenario.duration_s=0.05"]))
 
 
-def bare(spec) -> tuple[float, float]:
-    """The runs as ``simulate`` does them (loop and metadata) with the spec's loop."""
+@contextmanager
+def around_the_c_loop(out: list[float]) -> Iterator[None]:
+    """Appends to ``out`` the thread CPU [s] of the block less that of its compiled-loop calls:
+    the Python code around the C loop alone (others' load moves the loop's own time by more
+    than that code costs)."""
+    from bridge.sim import compiled_loop
+    original, inner = compiled_loop.CompiledLoop._call, [0.0]
+
+    def timed(self, spec):
+        c = time.thread_time()
+        try:
+            return original(self, spec)
+        finally:
+            inner[0] += time.thread_time() - c
+
+    compiled_loop.CompiledLoop._call = timed
+    c0 = time.thread_time()
+    try:
+        yield
+    finally:
+        compiled_loop.CompiledLoop._call = original
+        out.append(time.thread_time() - c0 - inner[0])
+
+
+def bare(spec) -> tuple[float, float, float]:
+    """The runs as ``simulate`` does them (loop and metadata) with the spec's loop: (wall,
+    CPU, thread CPU around the C loop [s])."""
     scenarios = [(load_scenario(spec.scenario, spec.overrides(r)), spec.controller_of(r))
                  for r in spec.runs()]
     warm_up()
     make_loop(scenarios[0][0], scenarios[0][1], spec.engine["loop"]).run()   # library loaded
+    around: list[float] = []
     t0, c0 = time.perf_counter(), cpu_s()
-    for sc, kind in scenarios:
-        loop = make_loop(sc, kind, spec.engine["loop"])
-        loop.run()
-        loop.metadata()
-    return time.perf_counter() - t0, cpu_s() - c0
+    with around_the_c_loop(around):
+        for sc, kind in scenarios:
+            loop = make_loop(sc, kind, spec.engine["loop"])
+            loop.run()
+            loop.metadata()
+    return time.perf_counter() - t0, cpu_s() - c0, around[0]
 
 
 def floor(spec_path: Path, procs: int) -> tuple[float, float, float]:
@@ -184,15 +233,19 @@ def _floor_share(spec_path: str, index: int, procs: int, barrier, results) -> No
     results.put((time.process_time() - c0, walls))
 
 
-def serial(spec) -> tuple[float, float, float, float]:
-    """(wall, CPU, mean wall of one run [s], the runs' own CPU [s]) of the runs through the
-    sweep's run code."""
+def serial(spec) -> tuple[float, float, float, float, float]:
+    """(wall, CPU, mean wall of one run [s], the runs' own CPU [s], thread CPU around the C
+    loop [s]) of the runs through the sweep's run code."""
     payload, tasks = payload_of(spec), tasks_of(spec, set())
+    runner.run_batch(payload, tasks[:1], spec.criteria)      # files written, library loaded
+    around: list[float] = []
     t0, c0 = time.perf_counter(), cpu_s()
-    rows = runner.run_batch(payload, tasks, spec.criteria)
+    with around_the_c_loop(around):
+        rows = runner.run_batch(payload, tasks, spec.criteria)
     elapsed, cpu = time.perf_counter() - t0, cpu_s() - c0
     assert not [r["error"] for r in rows if r["error"]]
-    return elapsed, cpu, sum(r["wall_s"] for r in rows) / len(rows), sum(r["cpu_s"] for r in rows)
+    return (elapsed, cpu, sum(r["wall_s"] for r in rows) / len(rows),
+            sum(r["cpu_s"] for r in rows), around[0])
 
 
 @dataclass
@@ -262,10 +315,12 @@ def tail_s(records: list[dict], workers: int) -> float:
     return max(last.values()) - min(last.values())
 
 
-def task_cost(n: int, workers: int) -> None:
-    """Dask's fixed cost per task: ``n`` tasks of one 10-step run each on the local cluster;
-    CPU per task of the client (with the LocalCluster's scheduler and nannies in it) and of the
-    workers, minus the same runs done serially, and the idle cluster's CPU for comparison."""
+def task_cost(n: int, workers: int, repeat: int) -> int:
+    """Dask's fixed cost per task: ``n`` tasks of one 10-step run each on the local cluster,
+    ``repeat`` times (medians: a shared machine's load moves a single figure by 50 %); CPU per
+    task of the client (with the LocalCluster's scheduler and nannies in it) and of the workers,
+    minus the same runs done serially in this thread just before; Dask's own floor, ``n`` no-op
+    tasks mapped and gathered alike; the idle cluster's CPU for comparison."""
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "tasks.toml"
         text = spec_text(n, 0.002, 5000.0, "compiled", "grid")
@@ -273,25 +328,68 @@ def task_cost(n: int, workers: int) -> None:
         spec = load_spec(path)
         payload, tasks = payload_of(spec), tasks_of(spec, set())
         runner.run_batch(payload, tasks[:2], spec.criteria)
-        c0 = cpu_s()
-        runner.run_batch(payload, tasks, spec.criteria)
-        run_cpu = cpu_s() - c0
         with open_client(None, workers) as client:
             client.wait_for_workers(workers)
             client.run(runner.run_batch, payload, tasks[:2], spec.criteria)
             a, t0 = process_cpu(), time.perf_counter()
             time.sleep(5.0)
             idle = (sum(process_cpu().values()) - sum(a.values())) / (time.perf_counter() - t0)
-            a, t0 = process_cpu(), time.perf_counter()
-            run_sweep(spec, Path(tmp) / "out", scheduler=client.scheduler.address, progress=False)
-            wall, b = time.perf_counter() - t0, process_cpu()
+            reps = [_task_cost_once(client, spec, payload, tasks, Path(tmp) / f"out{i}")
+                    for i in range(repeat)]
+    print(f"{n} tasks of one 10-step run, {workers} workers, {repeat} times; load average "
+          f"{os.getloadavg()[0]:.1f} after; idle cluster {idle * 1e3:.0f} ms CPU per second")
+    for r in reps:
+        print(f"  wall {r['wall']:.2f} s, load {r['load']:.1f}: per task client and scheduler "
+              f"{r['client'] / n * 1e3:.2f} ms, workers {r['workers'] / n * 1e3:.2f} ms, the run "
+              f"itself {r['run'] / n * 1e3:.2f} ms -> fixed cost {r['fixed'] / n * 1e3:.2f} ms; "
+              f"Dask's floor (no-op tasks) {r['noop'] / n * 1e3:.2f} ms")
+    med = {k: statistics.median(r[k] for r in reps) / n for k in ("fixed", "noop", "wall", "fixed_rows")}
+    print(f"  medians per task: Dask's fixed cost {med['fixed'] * 1e3:.2f} ms CPU (min "
+          f"{min(r['fixed'] for r in reps) / n * 1e3:.2f}, max {max(r['fixed'] for r in reps) / n * 1e3:.2f}); "
+          f"Dask's own floor, {n} no-op tasks with the sweep's arguments, mapped and "
+          f"gathered as the sweep does, {med['noop'] * 1e3:.2f} ms; the idle cluster's share "
+          f"{idle * med['wall'] * 1e3:.2f} ms")
+    print(f"  the same less the runs' own CPU on the cluster (the rows' cpu_s: a run in a worker "
+          f"also pays for Dask's use of its caches) instead of serially: {med['fixed_rows'] * 1e3:.2f} ms")
+    return aims([Aim("Dask's fixed cost per task, CPU of all processes (median)", med["fixed"], "<",
+                     0.005, "ms")])
+
+
+def _task_cost_once(client, spec, payload, tasks, out: Path) -> dict[str, float]:
+    """One round of :func:`task_cost`: the runs serially in this thread, then on the cluster,
+    then as many no-op tasks (CPU [s] of each, wall [s] of the sweep, the load average)."""
+    c0 = time.thread_time()
+    runner.run_batch(payload, tasks, spec.criteria)
+    run = time.thread_time() - c0
+    a, t0 = process_cpu(), time.perf_counter()
+    run_sweep(spec, out, scheduler=client.scheduler.address, progress=False)
+    wall, b = time.perf_counter() - t0, process_cpu()
     used = {k: b[k] - a.get(k, 0.0) for k in b}
-    print(f"{n} tasks of one 10-step run, {workers} workers, wall {wall:.1f} s, load average "
-          f"{os.getloadavg()[0]:.1f}; idle cluster {idle * 1e3:.0f} ms CPU per second")
-    print(f"  CPU per task: client and scheduler {used['client'] / n * 1e3:.2f} ms, workers "
-          f"{used['workers'] / n * 1e3:.2f} ms, the run itself {run_cpu / n * 1e3:.2f} ms")
-    print(f"  Dask's fixed cost per task {(sum(used.values()) - run_cpu) / n * 1e3:.2f} ms CPU "
-          f"(aim < 5 ms), of which the idle cluster's {idle * wall / n * 1e3:.2f} ms")
+    noop = noop_cost(client, payload, tasks, spec.criteria)[0]
+    on_cluster = sum(read_results(out).column("cpu_s").to_pylist())   # the rows' own
+    return {"client": used["client"], "workers": used["workers"], "run": run, "wall": wall,
+            "fixed": sum(used.values()) - run, "noop": noop, "load": os.getloadavg()[0],
+            "fixed_rows": sum(used.values()) - on_cluster}
+
+
+def _noop(*_args) -> None:
+    return None
+
+
+def noop_cost(client, payload, tasks: list, criteria: dict) -> tuple[float, float]:
+    """(CPU of all processes [s], wall [s]) of ``n`` tasks that do nothing, submitted in one
+    map and gathered as they complete, with the arguments the sweep's tasks have (the
+    payload's digest, a batch of one run, the criteria): Dask's floor per task, what no change
+    in the sweep's code can go below."""
+    from dask.distributed import as_completed
+    n = len(tasks)
+    a, t0 = process_cpu(), time.perf_counter()
+    futures = client.map(_noop, [payload.digest()] * n, [[t] for t in tasks], [criteria] * n,
+                         pure=False)
+    for done in as_completed(futures).batches():
+        client.gather(done)
+    b = process_cpu()
+    return sum(b.values()) - sum(a.values()), time.perf_counter() - t0
 
 
 def process_cpu() -> dict[str, float]:
@@ -333,7 +431,7 @@ def report_where(par: Parallel, run_serial: float, c_runs_serial: float) -> None
           f"{(dask_cpu - background) / par.n_tasks * 1e3:.1f} ms per task")
 
 
-def main() -> None:
+def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=200)
     ap.add_argument("--workers", type=int, default=2)
@@ -344,19 +442,22 @@ def main() -> None:
     ap.add_argument("--cluster-only", action="store_true", help="skip bare, floor and serial")
     ap.add_argument("--task-cost", type=int, metavar="N",
                     help="only Dask's fixed cost per task, over N one-run tasks")
+    ap.add_argument("--tree", type=Path, metavar="DIR", help="measure the code of this source tree")
+    ap.add_argument("--repeat", type=int, default=5, metavar="R",
+                    help="--task-cost: rounds on one cluster (medians printed; default 5)")
     args = ap.parse_args()
+    print(f"code measured: {Path(runner.__file__).resolve().parents[2]}")
     if args.task_cost:
-        task_cost(args.task_cost, args.workers)
-        return
+        return task_cost(args.task_cost, args.workers, args.repeat)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.toml"
         path.write_text(spec_text(args.runs, args.duration, args.rate, args.loop, args.study))
         spec = load_spec(path)
         load0 = os.getloadavg()[0]
         if not args.cluster_only:
-            t_bare, c_bare = bare(spec)
+            t_bare, c_bare, around_bare = bare(spec)
             t_floor, c_floor, run_floor = floor(path, args.workers)
-            t_serial, c_serial, run_serial, c_runs_serial = serial(spec)
+            t_serial, c_serial, run_serial, c_runs_serial, around_serial = serial(spec)
         par = parallel(spec, args.workers, Path(tmp) / "out")
         load1 = os.getloadavg()[0]
     n, w = spec.n_runs, args.workers
@@ -371,7 +472,7 @@ def main() -> None:
         print(f"  wall {par.wall:.1f} s = {par.wall / 60:.2f} min; CPU of all processes {par.cpu:.1f} s "
               f"= {par.cpu / n * 1e3:.1f} ms per run; {w} free cores would take "
               f"{par.cpu / w:.1f} s = {par.cpu / w / 60:.2f} min (CPU / workers, a projection)")
-        return
+        return 0
     t_par = par.wall
     eff, eff_floor = t_serial / (w * t_par), t_bare / (w * t_floor)
     print(f"  bare simulate, serial   {t_bare:8.2f} s   {t_bare / n * 1e3:7.1f} ms/run")
@@ -399,7 +500,51 @@ def main() -> None:
     print(f"  CPU efficiency (run work / cluster CPU) {c_serial / par.cpu:8.1%}   Dask CPU per task "
           f"{(par.cpu - c_serial) / par.n_tasks * 1e3:.1f} ms (of which the runs' own, slower on "
           f"shared cores: {(par.run_cpu - c_runs_serial) / par.n_tasks * 1e3:.1f} ms)")
+    own = (around_serial - around_bare) / n
+    print(f"the Python code around the C loop, thread CPU per run: bare simulate "
+          f"{around_bare / n * 1e3:.3f} ms, the sweep's run code {around_serial / n * 1e3:.3f} ms: the "
+          f"sweep's own {own * 1e3:.3f} ms per run (bare looks its loop library up each run)")
+    floor_over = w * t_floor / t_bare - 1
+    return aims([
+        Aim("the sweep's own run code per run (thread CPU around the C loop)", own, "<", 0.001,
+            "ms"),
+        Aim("parallel efficiency (serial sweep code / workers x cluster)", eff, ">=", 0.90),
+        Aim("overhead, wall, against bare simulate serially", w * t_par / t_bare - 1, "<", 0.05,
+            note=f"the machine's floor alone, two plain processes: {floor_over:+.1%}"),
+        Aim("overhead, wall, against the two plain processes", t_par / t_floor - 1, "<", 0.05,
+            note="what Dask and the sweep's code add to the machine's floor"),
+        Aim("overhead, CPU of all processes, against bare simulate", par.cpu / c_bare - 1, "<",
+            0.05, note=f"the plain processes' own: {c_floor / c_bare - 1:+.1%}"),
+    ])
+
+
+@dataclass(frozen=True)
+class Aim:
+    """One aim of issue 19: ``what``, the ``measured`` figure, ``op`` (">=" or "<"), the
+    ``limit``, in ``unit`` ("%": a fraction; "ms": seconds), and a note."""
+
+    what: str
+    measured: float
+    op: str
+    limit: float
+    unit: str = "%"
+    note: str = ""
+
+    def met(self) -> bool:
+        return self.measured >= self.limit if self.op == ">=" else self.measured < self.limit
+
+    def show(self, x: float) -> str:
+        return f"{x * 100:+.1f} %" if self.unit == "%" else f"{x * 1e3:.2f} ms"
+
+
+def aims(rows: list[Aim]) -> int:
+    """Print each aim as met or MISSED; 1 if any was missed (the benchmark's exit status)."""
+    print("aims (issue 19), each against the figures above:")
+    for a in rows:
+        print(f"  {a.what:<54} {a.show(a.measured):>9}  aim {a.op} {a.show(a.limit).lstrip('+')}: "
+              f"{'met' if a.met() else 'MISSED'}" + (f"  ({a.note})" if a.note else ""))
+    return 0 if all(a.met() for a in rows) else 1
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
