@@ -14,7 +14,15 @@ Then, with ``--hil``, ``smc-hil hil --config hil_configs/realtime.toml --duratio
 bus and on the hub, interleaved (``--repeats``): deadline misses, round trip p50/p99, controller
 cycle CPU p50, outcome; and the ratios hub / unix.
 
+``--floor``: only the wake-up floor of a realtime cycle (issue 21): two SCHED_FIFO processes
+(realtime.toml's priority) over an AF_UNIX datagram socket pair, one paced at absolute
+deadlines sending a 2-frame datagram, the other woken by it (select() + recv(), or a
+non-blocking recv() first, as the unix bus does) answering with one frame: the thread CPU of
+one cycle per side (what the controller's ``cycle_cpu`` counts, with no Python work in it)
+and the round trip, at 1, 2 and 5 kHz.
+
 Run: .venv/bin/python benchmarks/bench_transport.py [--n 3000] [--hil] [--duration 5] [--repeats 1]
+     [--floor]
 """
 
 from __future__ import annotations
@@ -22,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import socket
 import statistics
 import subprocess
 import sys
@@ -34,6 +43,8 @@ import can
 
 from bridge.can.bus_config import BusConfig
 from bridge.can.transport import EmbeddedServer, open_transport
+from bridge.config.hil_config import load_hil_config
+from bridge.config.run_config import RunConfig
 from smc_hil import CONFIG_DIR
 
 REALTIME = CONFIG_DIR / "realtime.toml"
@@ -72,6 +83,94 @@ else:  # here, not above: the pipe floor loads no CAN library
     bus.shutdown()
 print(time.process_time() - t0, n, flush=True)
 """
+
+
+#: The wake-up floor (issue 21): the two sides of one smc-dbc cycle with nothing but the system
+#: calls. argv: role (pacer|echo), socket fd, SCHED_FIFO priority, cycles, period [ns], mode
+#: (select: select() then recv(); try: a non-blocking recv() first, select() on EAGAIN, as the
+#: unix bus's recv_datagram). The pacer sends a 2-frame datagram at absolute deadlines and
+#: waits for the 1-frame answer; the echo answers each; both print thread CPU per cycle [ns]
+#: (end of one cycle's send to the end of the next: the controller's cycle_cpu) and the pacer
+#: the round trip [ns], as JSON.
+WAKEUP = """
+import json, os, select, socket, sys, time
+role, fd, prio, n, period, mode = sys.argv[1], *map(int, sys.argv[2:6]), sys.argv[6]
+s = socket.socket(fileno=fd)
+s.setblocking(False)
+if prio > 0:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+    except OSError:
+        pass
+out, pdu, answer, clock = bytearray(4096), bytes(176), bytes(88), time.thread_time_ns
+
+def receive():
+    if mode == "try":
+        try:
+            return s.recv_into(out)
+        except BlockingIOError:
+            pass
+    select.select([s], [], [], 1.0)
+    return s.recv_into(out)
+
+cpu, rtt = [], []
+print("ready", flush=True)
+if role == "echo":
+    c0 = clock()
+    for _ in range(n + 50):
+        receive()
+        s.send(answer)
+        c1 = clock()
+        cpu.append(c1 - c0)
+        c0 = c1
+else:
+    start = time.perf_counter_ns() + 50_000_000
+    c0 = clock()
+    for k in range(n + 50):
+        delay = start + k * period - time.perf_counter_ns()
+        if delay > 0:
+            time.sleep(delay / 1e9)
+        t0 = time.perf_counter_ns()
+        s.send(pdu)
+        receive()
+        rtt.append(time.perf_counter_ns() - t0)
+        c1 = clock()
+        cpu.append(c1 - c0)
+        c0 = c1
+print(json.dumps({"cpu": cpu[50:], "rtt": rtt[50:]}), flush=True)
+"""
+
+
+def _q(values: list[int], q: float) -> float:
+    """Quantile ``q`` (0-1) of ``values`` [ns] in us."""
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, int(q * len(ordered)))] / 1e3 if ordered else float("nan")
+
+
+def wakeup_floor(n: int, rate_hz: float, mode: str, priority: int) -> dict:
+    """The bare wake-up + recv + send of one cycle at ``rate_hz`` between two SCHED_FIFO
+    processes over an AF_UNIX datagram socket pair (the unix bus's kind of socket)."""
+    pair = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+    procs = {}
+    try:
+        for role, sock in (("echo", pair[1]), ("pacer", pair[0])):
+            procs[role] = subprocess.Popen(
+                [sys.executable, "-c", WAKEUP, role, str(sock.fileno()), str(priority), str(n),
+                 str(round(1e9 / rate_hz)), mode], stdout=subprocess.PIPE, text=True,
+                pass_fds=(sock.fileno(),))
+            assert procs[role].stdout.readline() == "ready\n"
+        got = {role: json.loads(p.communicate(timeout=60 + 2 * n / rate_hz)[0])
+               for role, p in procs.items()}
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+        for sock in pair:
+            sock.close()
+    return {"floor": f"wake-up {mode}", "rate_hz": rate_hz,
+            "echo_cpu_p50_us": _q(got["echo"]["cpu"], 0.5), "echo_cpu_p99_us": _q(got["echo"]["cpu"], 0.99),
+            "pacer_cpu_p50_us": _q(got["pacer"]["cpu"], 0.5),
+            "rtt_p50_us": _q(got["pacer"]["rtt"], 0.5), "rtt_p99_us": _q(got["pacer"]["rtt"], 0.99)}
 
 
 def proc_cpu_s(pid: int) -> float:
@@ -114,7 +213,11 @@ class Pinger:
 
 def ping_pong(kind: str, n: int, period_s: float | None, hub=None) -> dict:
     """n round trips over ``kind``; paced every ``period_s`` [s] if given."""
-    tmp = tempfile.mkdtemp(prefix="bench-bus-")
+    with tempfile.TemporaryDirectory(prefix="bench-bus-") as tmp:  # the unix bus's directory
+        return _ping_pong(kind, n, period_s, hub, tmp)
+
+
+def _ping_pong(kind: str, n: int, period_s: float | None, hub, tmp: str) -> dict:
     fds, pass_fds = None, ()
     if kind == "pipe":
         to_pong, from_pong = os.pipe(), os.pipe()
@@ -183,7 +286,17 @@ def main() -> int:
     parser.add_argument("--hil", action="store_true", help="also realtime hil runs")
     parser.add_argument("--duration", type=float, default=5.0, help="s per hil run")
     parser.add_argument("--repeats", type=int, default=1, help="interleaved hil runs each")
+    parser.add_argument("--floor", action="store_true",
+                        help="only the wake-up floor: select+recv+send between two SCHED_FIFO "
+                             "processes, paced at 1, 2 and 5 kHz")
     args = parser.parse_args()
+    if args.floor:
+        priority = RunConfig.of(load_hil_config(str(REALTIME), [])).timing.realtime_priority
+        for rate in (1000.0, 2000.0, 5000.0):
+            for mode in ("select", "try"):
+                print(_fmt(wakeup_floor(args.n, rate, mode, priority)), flush=True)
+        print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+        return 0
     rows = []
     with EmbeddedServer(kind="hub") as hub:
         for period in (None, 1e-3):

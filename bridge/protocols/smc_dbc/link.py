@@ -31,13 +31,6 @@ READY_REPEAT_S = 0.1
 PLANT_SAFE_STATES = ("SAFE_ZERO", "SAFE_HOLD", "FAULT")
 
 
-
-
-
-
-
-
-
 class DbcPlantLink:
     """The smc-dbc protocol: the measurement PDU of cycle k (E2E-checked, no SYNC frame)
     starts the controller's cycle k.

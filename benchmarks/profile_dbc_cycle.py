@@ -1,0 +1,230 @@
+"""Where the smc-dbc controller's and plant's realtime cycles spend their CPU (issue 21: the
+controller cycle's CPU; a measurement tool, not a test).
+
+Runs ``smc-hil hil`` with hil_configs/realtime.toml (``--set`` more) for ``--duration`` s on
+source tree ``--tree`` (default this one), with a ``sitecustomize`` on ``PYTHONPATH`` that wraps
+the parts of the controller process's cycle (and of the plant process's) in thread-CPU brackets
+(``time.thread_time_ns``): each bracket's calls, its inclusive CPU per call and per control
+cycle. Brackets nest (``serve`` holds ``send_command``, which holds the bus send); each costs
+two ``thread_time_ns`` calls and a Python call of its own (``bracket_cost_ns`` in the output,
+measured in the process: subtract it once per nested bracket call). ``--group`` picks a set:
+``coarse`` (the loop's parts only: least distortion), ``fine`` (everything), ``bus`` (the unix
+bus only). ``--cprofile ROLE``: cProfile over that process instead (function totals, top 40;
+it slows the cycle several-fold, so only the proportions mean anything).
+
+Run: .venv/bin/python benchmarks/profile_dbc_cycle.py [--duration S] [--tree DIR] [--group G]
+     [--set KEY=VALUE ...] [--cprofile controller|plant]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import textwrap
+from pathlib import Path
+
+from smc_hil import CONFIG_DIR, REPO_ROOT
+
+UB, LINK = "bridge.can.unix_bus", "bridge.protocols.smc_dbc.link"
+CP, PP, CE = "bridge.hil.controller_process", "bridge.protocols.smc_dbc.plant_process", \
+    "bridge.core.cycle_engine"
+#: Brackets per group and process: (module, class or "" for a module function, name) -> label.
+#: A missing one is reported and skipped (a tree without it).
+CONTROLLER = {
+    "coarse": {
+        (CP, "ControllerLoop", "run"): "run (whole loop, set-up included)",
+        (LINK, "DbcPlantLink", "wait_cycle"): "wait_cycle (all)",
+        (CP, "ControllerLoop", "serve"): "serve (law..slack)",
+    },
+    "fine": {
+        (CP, "ControllerLoop", "run"): "run (whole loop, set-up included)",
+        (LINK, "DbcPlantLink", "wait_cycle"): "wait_cycle (all)",
+        (UB, "UnixDatagramBus", "recv_raw"): "  bus recv_raw (each call)",
+        (UB, "UnixDatagramBus", "recv_datagram"): "    recv_datagram",
+        ("select", "", "select"): "      select() (the wait)",
+        (LINK, "DbcPlantLink", "_on_frame"): "  _on_frame (each frame)",
+        ("bridge.can.codec", "Codec", "decode_raw_into"): "    decode_raw_into",
+        (LINK, "DbcPlantLink", "_on_measurement"): "    _on_measurement",
+        (CP, "ControllerLoop", "serve"): "serve (law..slack)",
+        ("controller.cartesian", "CartesianController", "step"): "  law step",
+        (LINK, "DbcPlantLink", "send_command"): "  send_command",
+        ("bridge.can.codec", "Codec", "encode_into"): "    encode_into",
+        (UB, "UnixDatagramBus", "send_datagram"): "    bus send_datagram",
+        (CP, "ControllerLoop", "log_row"): "  log_row",
+        ("controller.cartesian", "CartesianController", "signals"): "    law signals",
+        (CE, "RowRing", "row_values"): "    RowRing.row_values",
+        (CE, "CycleEngine", "slack"): "  slack (gc, rows)",
+        (CE, "RowRing", "drain"): "    RowRing.drain",
+    },
+    "bus": {
+        (UB, "UnixDatagramBus", "recv_raw"): "bus recv_raw (each call)",
+        (UB, "UnixDatagramBus", "recv_datagram"): "  recv_datagram",
+        ("select", "", "select"): "    select() (the wait)",
+        (UB, "UnixDatagramBus", "send_datagram"): "bus send_datagram",
+    },
+}
+PLANT = {
+    "coarse": {
+        (PP, "PlantLoop", "_realtime"): "_realtime (whole loop)",
+        (PP, "PlantLoop", "receive_until"): "receive_until (select wait)",
+        (CE, "CycleEngine", "sleep_until"): "sleep_until (sleep + spin)",
+        (PP, "PlantLoop", "poll"): "  poll (each spin poll)",
+        (PP, "PlantLoop", "publish"): "publish",
+        (PP, "PlantLoop", "step_before_phase"): "step [t_k, a_k)",
+        (PP, "PlantLoop", "step"): "step [a_k, t_k+1) + row",
+        (CE, "CycleEngine", "slack"): "slack (gc, rows)",
+    },
+    "fine": {
+        (PP, "PlantLoop", "_realtime"): "_realtime (whole loop)",
+        (PP, "PlantLoop", "receive_until"): "receive_until (select wait)",
+        (CE, "CycleEngine", "sleep_until"): "sleep_until (sleep + spin)",
+        (PP, "PlantLoop", "poll"): "  poll (each spin poll)",
+        (PP, "PlantLoop", "_on_frame_realtime"): "  _on_frame_realtime",
+        (PP, "PlantLoop", "publish"): "publish",
+        ("bridge.can.codec", "Codec", "encode_pdu"): "  encode_pdu",
+        (UB, "UnixDatagramBus", "send_datagram"): "  bus send_datagram",
+        (PP, "PlantLoop", "step_before_phase"): "step [t_k, a_k)",
+        (PP, "PlantLoop", "step"): "step [a_k, t_k+1) + row",
+        ("bridge.plant.fmu_plant", "FmuPlant", "step"): "  FMU step",
+        (CE, "RowRing", "row"): "  RowRing.row",
+        (CE, "CycleEngine", "slack"): "slack (gc, rows)",
+        (CE, "RowRing", "drain"): "  RowRing.drain",
+    },
+    "bus": {
+        (UB, "UnixDatagramBus", "recv_raw"): "bus recv_raw (each call)",
+        (UB, "UnixDatagramBus", "recv_datagram"): "  recv_datagram",
+        ("select", "", "select"): "    select() (the wait)",
+        (UB, "UnixDatagramBus", "send_datagram"): "bus send_datagram",
+    },
+}
+
+#: The sitecustomize each child runs first: brackets (or cProfile) by the role in its argv.
+SITECUSTOMIZE = textwrap.dedent('''
+    import atexit, importlib, json, os, sys, time
+    _out = os.environ.get("DBC_PROFILE_OUT")
+    _role = next((r for r in ("controller", "plant") if r in sys.argv[1:3]), None)
+    if _out and _role:
+        _spec = json.loads(os.environ["DBC_PROFILE_SPEC"])[_role]
+        _acc = {}
+        _clock = time.thread_time_ns
+
+        def _cost():
+            def f():
+                return None
+            w = _wrap("_cost", f)
+            n, t0 = 2000, _clock()
+            for _ in range(n):
+                w()
+            cost = (_clock() - t0) / n
+            _acc.pop("_cost")
+            return cost
+
+        def _wrap(label, fn):
+            slot = _acc.setdefault(label, [0, 0])
+            def wrapped(*a, **k):
+                t0 = _clock()
+                try:
+                    return fn(*a, **k)
+                finally:
+                    slot[0] += 1
+                    slot[1] += _clock() - t0
+            return wrapped
+
+        _missing = []
+        def _install():
+            for key, label in _spec:
+                mod, cls, name = key
+                try:
+                    owner = importlib.import_module(mod)
+                    owner = getattr(owner, cls) if cls else owner
+                    setattr(owner, name, _wrap(label, getattr(owner, name)))
+                except (ImportError, AttributeError):
+                    _missing.append(".".join(k for k in key if k))
+
+        def _dump():
+            with open(os.path.join(_out, _role + ".json"), "w") as f:
+                json.dump({"brackets": _acc, "missing": _missing, "bracket_cost_ns": _cost()}, f)
+
+        if os.environ.get("DBC_PROFILE_CPROFILE") == _role:
+            import cProfile, pstats
+            _prof = cProfile.Profile()
+            _prof.enable()
+            def _dump():  # noqa: F811
+                _prof.disable()
+                with open(os.path.join(_out, "cprofile.txt"), "w") as f:
+                    pstats.Stats(_prof, stream=f).sort_stats("tottime").print_stats(40)
+        else:
+            _install()
+        atexit.register(_dump)
+''')
+
+
+def run(tree: Path, duration_s: float, group: str, sets: list[str], cprofile: str | None,
+        out: Path) -> int:
+    site = out / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(SITECUSTOMIZE)
+    spec = {"controller": list(CONTROLLER[group].items()), "plant": list(PLANT[group].items())}
+    env = {**os.environ, "PYTHONPATH": f"{site}{os.pathsep}{tree}", "DBC_PROFILE_OUT": str(out),
+           "DBC_PROFILE_SPEC": json.dumps(spec),
+           **({"DBC_PROFILE_CPROFILE": cprofile} if cprofile else {})}
+    config = tree / CONFIG_DIR.relative_to(REPO_ROOT) / "realtime.toml"
+    args = [a for s in sets for a in ("--set", s)]
+    proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", "hil", "--config", str(config),
+                           "--duration", str(duration_s), "--out", str(out / "run"), *args],
+                          capture_output=True, text=True, env=env, cwd=tree)
+    if proc.returncode:
+        print(proc.stderr.strip()[-2000:])
+    return proc.returncode
+
+
+def report(out: Path) -> None:
+    timing = json.loads((out / "run" / "metrics.json").read_text())["timing"]
+    cycles = (timing.get("cycles_by_side") or {}).get("controller") or timing.get("cycles") or 1
+    pct = lambda d: "-" if not d else f"{d.get('p50_us'):.0f}/{d.get('p99_us'):.0f}"  # noqa: E731
+    print(f"control cycles {cycles}; controller cycle CPU p50/p99 "
+          f"{pct(timing.get('controller_cycle_cpu_us'))} us; round trip p50/p99 "
+          f"{pct(timing.get('round_trip_us'))} us; misses {timing.get('deadline_misses_by_side')}")
+    for role in ("controller", "plant"):
+        path = out / f"{role}.json"
+        if not path.is_file():
+            continue
+        data = json.loads(path.read_text())
+        print(f"-- {role}: bracket cost {data['bracket_cost_ns'] / 1e3:.2f} us "
+              f"(missing: {', '.join(data['missing']) or 'none'})")
+        for label, (calls, ns) in data["brackets"].items():
+            if calls:
+                print(f"{label:36s} calls {calls:7d}  {ns / calls / 1e3:8.2f} us/call  "
+                      f"{ns / cycles / 1e3:8.2f} us/cycle")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--duration", type=float, default=10.0, help="seconds of the run")
+    parser.add_argument("--tree", type=Path, default=REPO_ROOT, help="source tree to run")
+    parser.add_argument("--group", choices=sorted(CONTROLLER), default="fine",
+                        help="which brackets (coarse: least distortion)")
+    parser.add_argument("--set", dest="sets", action="append", default=[],
+                        help="KEY=VALUE passed to hil (e.g. timing.rate_hz=2000)")
+    parser.add_argument("--cprofile", choices=("controller", "plant"),
+                        help="cProfile this process instead of the brackets")
+    args = parser.parse_args()
+    print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp)
+        status = run(args.tree.resolve(), args.duration, args.group, args.sets, args.cprofile, out)
+        print(f"hil exit {status}")
+        if args.cprofile and (out / "cprofile.txt").is_file():
+            print((out / "cprofile.txt").read_text())
+        elif (out / "run" / "metrics.json").is_file():
+            report(out)
+    print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
