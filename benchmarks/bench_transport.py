@@ -86,14 +86,18 @@ print(time.process_time() - t0, n, flush=True)
 
 
 #: The wake-up floor (issue 21): the two sides of one smc-dbc cycle with nothing but the system
-#: calls. argv: role (pacer|echo), socket fd, SCHED_FIFO priority, cycles, period [ns], mode
-#: (select: select() then recv(); try: a non-blocking recv() first, select() on EAGAIN, as the
-#: unix bus's recv_datagram). The pacer sends a 2-frame datagram at absolute deadlines and
-#: waits for the 1-frame answer; the echo answers each; both print thread CPU per cycle [ns]
-#: (end of one cycle's send to the end of the next: the controller's cycle_cpu) and the pacer
-#: the round trip [ns], as JSON.
+#: calls. argv: role (pacer|echo), socket fd, SCHED_FIFO priority, cycles, period [ns], mode:
+#: ``select`` (the echo waits in select() then recv(); the pacer waits for the answer in
+#: select(), so the echo's send wakes it), ``try`` (the echo tries a non-blocking recv() first
+#: and selects on EAGAIN, as the unix bus's recv_datagram), ``timer`` (as select, but the
+#: pacer sleeps to 0.7 of the period and then reads: the echo's send wakes nobody). The pacer
+#: sends a 2-frame datagram (176 bytes) at absolute deadlines; the echo answers each with one
+#: frame (88 bytes) stamped with its send time (CLOCK_MONOTONIC, one clock for both). Both
+#: print, as JSON, their thread CPU per cycle [ns] (end of one cycle to the end of the next:
+#: what the controller's cycle_cpu counts) and the pacer the round trip to the answer's send
+#: stamp and to its own receive [ns].
 WAKEUP = """
-import json, os, select, socket, sys, time
+import json, os, select, socket, struct, sys, time
 role, fd, prio, n, period, mode = sys.argv[1], *map(int, sys.argv[2:6]), sys.argv[6]
 s = socket.socket(fileno=fd)
 s.setblocking(False)
@@ -102,42 +106,54 @@ if prio > 0:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
     except OSError:
         pass
-out, pdu, answer, clock = bytearray(4096), bytes(176), bytes(88), time.thread_time_ns
+out, pdu, answer, clock, now = bytearray(4096), bytes(176), bytearray(88), time.thread_time_ns, time.perf_counter_ns
+stamp = struct.Struct("=q")
 
-def receive():
+def receive(timeout):
     if mode == "try":
         try:
             return s.recv_into(out)
         except BlockingIOError:
             pass
-    select.select([s], [], [], 1.0)
+    select.select([s], [], [], timeout)
     return s.recv_into(out)
 
-cpu, rtt = [], []
+cpu, rtt, sent = [], [], []
 print("ready", flush=True)
 if role == "echo":
     c0 = clock()
     for _ in range(n + 50):
-        receive()
+        receive(1.0)
+        stamp.pack_into(answer, 0, now())
         s.send(answer)
         c1 = clock()
         cpu.append(c1 - c0)
         c0 = c1
 else:
-    start = time.perf_counter_ns() + 50_000_000
+    start = now() + 50_000_000
     c0 = clock()
     for k in range(n + 50):
-        delay = start + k * period - time.perf_counter_ns()
+        delay = start + k * period - now()
         if delay > 0:
             time.sleep(delay / 1e9)
-        t0 = time.perf_counter_ns()
+        t0 = now()
         s.send(pdu)
-        receive()
-        rtt.append(time.perf_counter_ns() - t0)
+        if mode == "timer":
+            delay = t0 + round(0.7 * period) - now()
+            if delay > 0:
+                time.sleep(delay / 1e9)
+            try:
+                s.recv_into(out)
+            except BlockingIOError:
+                receive(1.0)
+        else:
+            receive(1.0)
+        rtt.append(now() - t0)
+        sent.append(stamp.unpack_from(out)[0] - t0)
         c1 = clock()
         cpu.append(c1 - c0)
         c0 = c1
-print(json.dumps({"cpu": cpu[50:], "rtt": rtt[50:]}), flush=True)
+print(json.dumps({"cpu": cpu[50:], "rtt": rtt[50:], "sent": sent[50:]}), flush=True)
 """
 
 
@@ -170,6 +186,8 @@ def wakeup_floor(n: int, rate_hz: float, mode: str, priority: int) -> dict:
     return {"floor": f"wake-up {mode}", "rate_hz": rate_hz,
             "echo_cpu_p50_us": _q(got["echo"]["cpu"], 0.5), "echo_cpu_p99_us": _q(got["echo"]["cpu"], 0.99),
             "pacer_cpu_p50_us": _q(got["pacer"]["cpu"], 0.5),
+            "answer_sent_p50_us": _q(got["pacer"]["sent"], 0.5),
+            "answer_sent_p99_us": _q(got["pacer"]["sent"], 0.99),
             "rtt_p50_us": _q(got["pacer"]["rtt"], 0.5), "rtt_p99_us": _q(got["pacer"]["rtt"], 0.99)}
 
 
@@ -293,7 +311,7 @@ def main() -> int:
     if args.floor:
         priority = RunConfig.of(load_hil_config(str(REALTIME), [])).timing.realtime_priority
         for rate in (1000.0, 2000.0, 5000.0):
-            for mode in ("select", "try"):
+            for mode in ("select", "try", "timer"):
                 print(_fmt(wakeup_floor(args.n, rate, mode, priority)), flush=True)
         print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
         return 0

@@ -156,7 +156,7 @@ SITECUSTOMIZE = textwrap.dedent('''
             def _dump():  # noqa: F811
                 _prof.disable()
                 with open(os.path.join(_out, "cprofile.txt"), "w") as f:
-                    pstats.Stats(_prof, stream=f).sort_stats("tottime").print_stats(40)
+                    pstats.Stats(_prof, stream=f).sort_stats("tottime").print_stats(90)
         else:
             _install()
         atexit.register(_dump)

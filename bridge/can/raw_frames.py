@@ -207,6 +207,17 @@ def send_frames(path: RawFrameBus, frames) -> None:
                       bitrate_switch=bitrate_switch)
 
 
+def recv_frames(path: RawFrameBus, timeout: float | None) -> list[RawFrame] | None:
+    """The frames of the next datagram in order where ``path`` can hand them over in one go
+    (``recv_raw_batch``: the unix bus; the list may be empty when it held none for this node),
+    else the next frame as a list of one; None after ``timeout`` [s]."""
+    batch = getattr(path, "recv_raw_batch", None)
+    if batch is not None:
+        return batch(timeout)
+    frame = path.recv_raw(timeout)
+    return None if frame is None else [frame]
+
+
 def skipped_frames(path: RawFrameBus) -> int:
     """Error and remote frames ``path`` passed over (0 where it does not count them)."""
     return getattr(path, "skipped_frames", 0)

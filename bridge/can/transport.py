@@ -34,7 +34,7 @@ import can
 from bridge.can import bus_config
 from bridge.can.bus_config import BusConfig
 from bridge.can.can_hub import is_loopback
-from bridge.can.raw_frames import RawFrame, raw_path, send_frames, skipped_frames
+from bridge.can.raw_frames import RawFrame, raw_path, recv_frames, send_frames, skipped_frames
 from bridge.can.unix_wire import UnixBusHost
 from smc_hil.errors import ConfigError, SmcHilError, UserError
 
@@ -195,6 +195,16 @@ class Transport(can.BusABC):
         """Next data frame as bytes (no can_filters), or None after ``timeout`` [s]."""
         try:
             return self._raw.recv_raw(timeout)
+        except LINK_ERRORS as exc:
+            self._check_open()
+            raise TransportIOError(f"{self.kind} {self.channel}: receive failed: {_why(exc)}") \
+                from exc
+
+    def recv_raw_batch(self, timeout: float | None) -> list[RawFrame] | None:
+        """The frames of the next datagram (:func:`bridge.can.raw_frames.recv_frames`: in one
+        go where the bus can, else one), or None after ``timeout`` [s]; raise TransportIOError."""
+        try:
+            return recv_frames(self._raw, timeout)
         except LINK_ERRORS as exc:
             self._check_open()
             raise TransportIOError(f"{self.kind} {self.channel}: receive failed: {_why(exc)}") \

@@ -259,6 +259,7 @@ class UnixDatagramBus(can.BusABC):
         self._seq = 0
         self._last_seq: dict[int, int] = {}
         self._batched: list[bytes] = []  # frames of a received batch not handed over yet
+        self._rx = bytearray(RECV_BYTES)  # recv_raw_batch reads into this
         #: Frames a full peer queue refused, by peer file name.
         self.tx_dropped: Counter[str] = Counter()
         #: Frames this node missed, by sender node id (gaps in its sequence numbers).
@@ -409,16 +410,54 @@ class UnixDatagramBus(can.BusABC):
             data = self.recv_datagram(wait)
             if data is None:
                 return None
-            can_id, length, flags, _r0, _r1, payload, stamp, origin, seq = DATAGRAM.unpack(data)
-            self._count_gap(origin, seq)
-            if origin != self.node_id or self.receive_own_messages:
-                if not can_id & (CAN_RTR_FLAG | CAN_ERR_FLAG):
-                    extended = bool(can_id & CAN_EFF_FLAG)
-                    return RawFrame(can_id & (CAN_EFF_MASK if extended else CAN_SFF_MASK),
-                                    payload[:length], bool(flags & CANFD_FDF), extended, stamp)
-                self.skipped_frames += 1
+            frame = self._raw_frame(DATAGRAM.unpack(data))
+            if frame is not None:
+                return frame
             if deadline is not None:
                 wait = max(0.0, deadline - time.monotonic())
+
+    def _raw_frame(self, fields: tuple) -> RawFrame | None:
+        """The frame of one datagram's unpacked :data:`DATAGRAM` fields, its sequence gap
+        counted; None for an error or remote frame (counted in :attr:`skipped_frames`) and
+        for this node's own frame (unless ``receive_own_messages``)."""
+        can_id, length, flags, _r0, _r1, payload, stamp, origin, seq = fields
+        self._count_gap(origin, seq)
+        if origin != self.node_id or self.receive_own_messages:
+            if not can_id & (CAN_RTR_FLAG | CAN_ERR_FLAG):
+                extended = bool(can_id & CAN_EFF_FLAG)
+                return RawFrame(can_id & (CAN_EFF_MASK if extended else CAN_SFF_MASK),
+                                payload[:length], bool(flags & CANFD_FDF), extended, stamp)
+            self.skipped_frames += 1
+        return None
+
+    def recv_raw_batch(self, timeout: float | None) -> list[RawFrame] | None:
+        """The data frames of the next datagram, in order (one, or a batch of
+        :meth:`send_raw_frames`), counted and passed over as :meth:`recv_raw` counts and
+        passes them one by one (so the list may be empty), or None after ``timeout`` [s].
+
+        For a cycle that takes a PDU of two frames in one go: one call, and it waits in
+        select() first (a cycle's first receive is nearly always a wait: no failed
+        non-blocking recv and its exception) and reads into one buffer, unpacked in place."""
+        if self._batched:  # frames of a datagram recv_raw began to hand over
+            pending, self._batched = self._batched[::-1], []
+            return [f for f in (self._raw_frame(DATAGRAM.unpack(d)) for d in pending) if f]
+        try:
+            if timeout != 0 and not select.select([self._sock], [], [], timeout)[0]:
+                return None
+            size = self._sock.recv_into(self._rx)
+        except BlockingIOError:
+            return None
+        except (OSError, ValueError) as exc:  # ValueError: select() on a closed socket
+            if self._is_shutdown:
+                return None
+            raise can.CanOperationError(f"unix_dgram bus {self.directory}: {exc}",
+                                        getattr(exc, "errno", None)) from exc
+        n, rest = divmod(size, DATAGRAM.size)
+        if rest or not 0 < n <= MAX_BATCH_FRAMES:
+            raise self._foreign(size)
+        frames = [self._raw_frame(DATAGRAM.unpack_from(self._rx, i * DATAGRAM.size))
+                  for i in range(n)]
+        return [f for f in frames if f is not None]
 
     def recv_datagram(self, timeout: float | None) -> bytes | None:
         """The next raw datagram, or None after ``timeout`` [s]. Waits in select(), whose
@@ -449,11 +488,15 @@ class UnixDatagramBus(can.BusABC):
         """The first frame of a datagram of several; the others wait in ``_batched``."""
         frames = frames_of_datagram(data)
         if frames is None:
-            raise can.CanOperationError(
-                f"unix_dgram bus {self.directory}: a datagram of {len(data)} bytes (not 1 to "
-                f"{MAX_BATCH_FRAMES} frames of {DATAGRAM.size}): not a bus node")
+            raise self._foreign(len(data))
         self._batched = frames[:0:-1]
         return frames[0]
+
+    def _foreign(self, size: int) -> can.CanOperationError:
+        """The error of a received datagram of ``size`` bytes that no bus node sent."""
+        return can.CanOperationError(
+            f"unix_dgram bus {self.directory}: a datagram of {size} bytes (not 1 to "
+            f"{MAX_BATCH_FRAMES} frames of {DATAGRAM.size}): not a bus node")
 
     def _count_gap(self, origin: int, seq: int) -> None:
         last = self._last_seq.get(origin)

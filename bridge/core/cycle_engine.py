@@ -2,8 +2,9 @@
 master and the simulated drives (what ros2_control, SOEM and lely-core do, for one Python loop).
 
 - **Absolute deadlines** ``start + k period`` on the monotonic clock (``time.perf_counter_ns``):
-  sleep until ``spin_s`` before the deadline (Python >= 3.11 sleeps with
-  ``clock_nanosleep(TIMER_ABSTIME)``), then spin, polling the bus if asked.
+  sleep until ``spin_s`` (at most :data:`MAX_SPIN_FRACTION` of the period) before the deadline
+  (Python >= 3.11 sleeps with ``clock_nanosleep(TIMER_ABSTIME)``), then spin, polling the bus
+  if asked.
 - **Set-up** (:meth:`CycleEngine.setup`, from ``[timing]``): SCHED_FIFO at
   ``realtime_priority``, ``mlockall`` (``lock_memory``), CPU affinity (``cpu_affinity``), timer
   slack 1 ns. Each falls back where it is not permitted, with an event in the process's log.
@@ -47,6 +48,10 @@ DRAIN_ROWS = 64
 DRAIN_BATCH, GC_EVERY = 16, 64
 #: A column a row does not have (written empty).
 NAN = float("nan")
+#: The spin before a deadline is at most this fraction of the period: ``spin_s`` is set for
+#: 1 kHz (0.2 ms there); at 5 kHz the same spin would be the whole 0.2 ms period, a loop that
+#: never sleeps and holds a core the other loops need (2 cores here).
+MAX_SPIN_FRACTION = 0.25
 
 
 @dataclass(frozen=True)
@@ -119,14 +124,15 @@ class CycleEngine:
     Parameters
     ----------
     period_s : cycle period [s]
-    spin_s : busy-wait this long before each deadline [s]
+    spin_s : busy-wait this long before each deadline [s] (at most :data:`MAX_SPIN_FRACTION`
+        of the period)
     late_after_s : a cycle that wakes later than this after its deadline is ``late`` [s]
     capacity : cycles the lateness array holds (the run's cycle count; more are not recorded)
     """
 
     def __init__(self, period_s: float, spin_s: float, late_after_s: float, capacity: int) -> None:
         self.period_ns = round(period_s * 1e9)
-        self.spin_ns = round(spin_s * 1e9)
+        self.spin_ns = min(round(spin_s * 1e9), round(MAX_SPIN_FRACTION * self.period_ns))
         self.late_after_ns = round(late_after_s * 1e9)
         self.start_ns = 0
         self.lateness = np.zeros(max(capacity, 1), dtype=np.int64)  # [ns], cycles that ran
@@ -160,9 +166,11 @@ class CycleEngine:
         """Deadline k, or the instant ``phase`` of a period after it (an actuation phase)."""
         return self.start_ns + k * self.period_ns + round(phase * self.period_ns)
 
-    def remaining_s(self, k: int, phase: float = 0.0) -> float:
-        """Time left until deadline k (+ ``phase`` periods), minus the spin [s] (>= 0)."""
-        return max(self.deadline_ns(k, phase) - self.spin_ns - time.perf_counter_ns(), 0) / 1e9
+    def remaining_s(self, k: int, phase: float = 0.0, spin: bool = True) -> float:
+        """Time left until deadline k (+ ``phase`` periods), minus the spin unless ``spin`` is
+        False [s] (>= 0)."""
+        spin_ns = self.spin_ns if spin else 0
+        return max(self.deadline_ns(k, phase) - spin_ns - time.perf_counter_ns(), 0) / 1e9
 
     def wait(self, k: int, poll: Callable[[], object] | None = None) -> int:
         """Sleep then spin until deadline k; account the wake-up; return how many whole later
@@ -241,6 +249,9 @@ class RowRing:
         self.writer = csv.writer(self.fh)
         self.writer.writerow(self.columns)
         self.fh.flush()
+        #: One row's text: every value by its repr (a float's never needs quotes), formatted
+        #: by one ``%`` per row in C, not by a Python loop per value.
+        self._line = ",".join(["%r"] * len(self.columns)) + "\r\n"
 
     def row(self, values: Mapping[str, float]) -> None:
         """Store one row (missing columns NaN, written empty); no I/O."""
@@ -269,12 +280,14 @@ class RowRing:
         n = self.stored - self.written
         if max_rows is not None:
             n = min(n, max_rows)
-        size, write = len(self.data), self.fh.write
-        for j in range(self.written, self.written + n):
-            # the csv module's bytes without its per-field quoting test: a float's repr never
-            # needs quotes; tolist gives Python floats, whose repr is fast
-            write(",".join(["" if v != v else repr(v) for v in self.data[j % size].tolist()])
-                  + "\r\n")
+        size, line = len(self.data), self._line
+        first = self.written % size
+        rows = self.data[first:first + n].tolist()  # Python floats: their repr is fast
+        if first + n > size:  # the ring wrapped
+            rows += self.data[:first + n - size].tolist()
+        # the csv module's bytes without its per-field quoting test; NaN (a column the row
+        # did not have) is written empty: "nan" is no part of any other float's repr
+        self.fh.write("".join([line % tuple(row) for row in rows]).replace("nan", ""))
         self.written += n
         if n:
             self.fh.flush()

@@ -133,3 +133,43 @@ def test_settings_fall_back_with_an_event(monkeypatch):
     assert done["sched_fifo"] is False and done["mlockall"] is False
     assert ("realtime_fallback", "sched_fifo") in events
     assert ("realtime_fallback", "mlockall") in events
+
+
+@pytest.mark.parametrize(("period_s", "spin_s", "spin_ns"), [
+    (1e-3, 2e-4, 200_000),  # 1 kHz: the configured spin
+    (5e-4, 2e-4, 125_000),  # 2 kHz: a quarter of the period
+    (2e-4, 2e-4, 50_000),  # 5 kHz: the same spin would be the whole period
+    (2e-4, 0.0, 0),
+])
+def test_the_spin_is_at_most_a_quarter_of_the_period(period_s, spin_s, spin_ns):
+    assert ce.CycleEngine(period_s, spin_s, 1e-4, 1).spin_ns == spin_ns == min(
+        round(spin_s * 1e9), round(ce.MAX_SPIN_FRACTION * period_s * 1e9))
+
+
+def test_the_time_left_to_an_instant_leaves_the_spin_out_only_when_asked(clock):
+    engine = ce.CycleEngine(PERIOD_NS / 1e9, SPIN_NS / 1e9, 1e-4, 1)
+    engine.start(start_ns=0)
+    clock.now_ns = 100_000 - 1_000  # the clock read itself costs 1 us
+    assert engine.remaining_s(1, 0.5) == pytest.approx((1_500_000 - SPIN_NS - 100_000) / 1e9)
+    clock.now_ns = 100_000 - 1_000
+    assert engine.remaining_s(1, 0.5, spin=False) == pytest.approx((1_500_000 - 100_000) / 1e9)
+
+
+def _reference_line(values: list[float]) -> str:
+    """A row as RowRing wrote it before the one-format-per-row drain."""
+    return ",".join(["" if v != v else repr(v) for v in values]) + "\r\n"
+
+
+@pytest.mark.parametrize("drains", [[3, 2, 4, 1], [4, 0, 4, 2], [1] * 10])
+def test_a_drain_writes_each_value_by_its_repr_and_nan_empty_across_the_wrap(tmp_path, drains):
+    values = [[k, -k / 7, float("nan"), 1e-300 * k, float("inf"), -0.0] for k in range(10)]
+    ring = ce.RowRing(tmp_path / "rows.csv", list("abcdef"), capacity=4)
+    rows = iter(values)
+    for n in drains:  # store n rows (at most the ring's 4: it wraps, nothing lost), write them
+        for _ in range(n):
+            ring.row_values(next(rows))
+        assert ring.drain() == n
+    ring.close()
+    text = (tmp_path / "rows.csv").read_bytes().decode()
+    assert text == "a,b,c,d,e,f\r\n" + "".join(_reference_line([float(v) for v in row])
+                                                for row in values)
