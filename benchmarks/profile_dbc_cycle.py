@@ -45,6 +45,7 @@ CONTROLLER = {
         (LINK, "DbcPlantLink", "wait_cycle"): "wait_cycle (all)",
         (UB, "UnixDatagramBus", "recv_raw"): "  bus recv_raw (each call)",
         (UB, "UnixDatagramBus", "recv_datagram"): "    recv_datagram",
+        (UB, "UnixDatagramBus", "recv_raw_batch"): "  bus recv_raw_batch (each datagram)",
         ("select", "", "select"): "      select() (the wait)",
         (LINK, "DbcPlantLink", "_on_frame"): "  _on_frame (each frame)",
         ("bridge.can.codec", "Codec", "decode_raw_into"): "    decode_raw_into",
@@ -63,6 +64,7 @@ CONTROLLER = {
     "bus": {
         (UB, "UnixDatagramBus", "recv_raw"): "bus recv_raw (each call)",
         (UB, "UnixDatagramBus", "recv_datagram"): "  recv_datagram",
+        (UB, "UnixDatagramBus", "recv_raw_batch"): "bus recv_raw_batch (each datagram)",
         ("select", "", "select"): "    select() (the wait)",
         (UB, "UnixDatagramBus", "send_datagram"): "bus send_datagram",
     },

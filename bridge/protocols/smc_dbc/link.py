@@ -63,6 +63,7 @@ class DbcPlantLink:
         self.pdu = self.codec.measurement_pdu
         carried = set(self.codec.payload_names(self.pdu))
         self.echoed = tuple(n for n in self.meas_names if n not in carried)  # by identity
+        self._carried = tuple(n for n in self.meas_names if n not in self.echoed)
         self.period_s = config.timing.period_s
         self.realtime = config.timing.realtime
         self.pdu_id = self.codec.frame(self.pdu).frame_id
@@ -141,12 +142,12 @@ class DbcPlantLink:
         k = unwrap_next(counter, self._k)
         self.cycles_missing += k - self._k - 1
         self._k = k
-        meas = {n: float(values[n]) for n in self.meas_names if n not in self.echoed}
+        meas = {n: float(values[n]) for n in self._carried}
         if self.echoed:
             acted = self._sent.acted(self.codec.echo_name(values[cc.ECHO_CODE]),
                                      int(values[cc.ECHO_COUNTER]))
             meas.update({n: acted[n] for n in self.echoed})
-        reason = self.safety.check_measurement(meas)
+        reason = self.safety.check_measurement(meas) if self.safety.limits else None  # none: no call
         if reason is not None:
             self._halt(reason)
             raise PlantFinished(k)
@@ -167,7 +168,7 @@ class DbcPlantLink:
     def send_command(self, k: int, cmd: Mapping[str, float]) -> None:
         if self.stop_reason is not None:
             return
-        reason = self.safety.check_command(cmd)
+        reason = self.safety.check_command(cmd) if self.safety.limits else None  # none: no call
         if reason is not None:
             self._halt(reason)
             return
