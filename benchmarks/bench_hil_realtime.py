@@ -4,7 +4,9 @@ Measured, ``--repeats`` (default 3) interleaved runs of ``--duration`` s (defaul
 medians printed, every row beside the floor of the same sitting and the load average:
 - the floor: the bare pacing loop of :class:`bridge.core.cycle_engine.CycleEngine` with the settings
   of hil_configs/realtime.toml (same spin, SCHED_FIFO priority), doing nothing in its cycles, at
-  each rate measured below;
+  each rate measured below; and the wake-up floor of a cycle at 1 kHz (bench_transport.py
+  ``--floor``: select + recv + send between two SCHED_FIFO processes, nothing else): the thread
+  CPU of its woken side, what the controller's cycle CPU is compared with, and its round trip;
 - smc-dbc realtime over the embedded (unix) bus, the raw-frame cycle: classic CAN and CAN FD at
   1 kHz; classic at 2 kHz; FD at 5 kHz (period 200 us) with ``bus.emulate_timing`` at 1/5 Mbit/s
   (the FD wire takes 110-128 us of it);
@@ -33,9 +35,11 @@ import tempfile
 import time
 from pathlib import Path
 
+from bench_transport import wakeup_floor
 from hil_children import children, status_mib
 
-from bridge.config.hil_config import SCHEMA
+from bridge.config.hil_config import SCHEMA, load_hil_config
+from bridge.config.run_config import RunConfig
 from smc_hil import CONFIG_DIR
 
 REALTIME = CONFIG_DIR / "realtime.toml"
@@ -235,10 +239,11 @@ def main() -> int:
     rates = sorted({rate for _c, _s, rate in rows.values()})
     floors: dict[int, list[dict]] = {rate: [] for rate in rates}
     runs: dict[str, list[dict]] = {name: [] for name in rows}
-    loads = []
+    loads, wakeups = [], []
     for _ in range(repeats):  # interleaved: each repeat runs every row once
         for rate in rates:
             floors[rate].append(floor(duration, rate))
+        wakeups.append(wakeup_floor(round(duration * 1000), 1000.0, "select", _priority()))
         for name, (config, sets, _rate) in rows.items():
             source = args.before if name.startswith("before:") else None
             runs[name].append(hil(config, duration, sets, source))
@@ -248,6 +253,11 @@ def main() -> int:
         print(f"floor (bare pacing loop, realtime.toml settings, {rate} Hz, median of {repeats}): "
               f"misses {fl['deadline_misses']} of {round(duration * rate)}, lateness p50/p99 "
               f"{fl['lateness']['p50_us']:.1f}/{fl['lateness']['p99_us']:.1f} us")
+    wake = {k: statistics.median(w[k] for w in wakeups)
+            for k in ("echo_cpu_p50_us", "rtt_p50_us", "rtt_p99_us")}
+    print(f"wake-up floor (select + recv + send, SCHED_FIFO, 1 kHz, median of {repeats}): thread "
+          f"CPU of the woken side p50 {wake['echo_cpu_p50_us']:.1f} us, round trip p50/p99 "
+          f"{wake['rtt_p50_us']:.0f}/{wake['rtt_p99_us']:.0f} us")
     results = {name: median_run(rs) for name, rs in runs.items()}
     for name, (_config, _sets, rate) in rows.items():
         t = results[name]
@@ -263,7 +273,7 @@ def main() -> int:
     print(line("cia402 (loop SYNC)", results["cia402 (loop SYNC)"]), flush=True)
     print(f"highest rate that holds (smc-dbc classic, embedded): {_ladder(args, duration)} Hz")
     print(f"load average now {os.getloadavg()[0]:.1f}")
-    missed = _targets(f[1000], results)
+    missed = _targets(f[1000], results, wake["echo_cpu_p50_us"])
     print(f"benchmark wall time {time.monotonic() - started:.0f} s")
     return 1 if missed else 0  # a MISSED target is a failed benchmark (make bench exits 1)
 
@@ -290,9 +300,15 @@ def _ladder(args, duration: float) -> int | None:
     return highest
 
 
-def _targets(f: dict, results: dict) -> int:
+def _priority() -> int:
+    """realtime.toml's SCHED_FIFO priority (the wake-up floor runs at it)."""
+    return RunConfig.of(load_hil_config(str(REALTIME), [])).timing.realtime_priority
+
+
+def _targets(f: dict, results: dict, wake_cpu_us: float | None = None) -> int:
     """The issue's targets against what this run measured; returns how many were MISSED
-    (a run that could not measure them counts as one)."""
+    (a run that could not measure them counts as one). ``wake_cpu_us``: the wake-up floor's
+    thread CPU per cycle [us], printed beside the controller's."""
     c = results.get("smc-dbc classic", {})
     if "error" in c:
         print(f"targets: not measured ({c['error']}) MISSED")
@@ -317,6 +333,9 @@ def _targets(f: dict, results: dict) -> int:
         missed += verdict == "MISSED"
         shown = "-" if value is None else f"{value:.1f}"
         print(f"target {text}: measured {shown} (limit {limit:.1f}) {verdict}")
+    if wake_cpu_us and comp.get("p50_us"):
+        print(f"controller cycle CPU p50 {comp['p50_us']:.0f} us = {comp['p50_us'] / wake_cpu_us:.1f}"
+              f" x the wake-up floor's {wake_cpu_us:.1f} us (same sitting)")
     return missed
 
 

@@ -76,7 +76,8 @@ SCHEMA: Schema = {
         "lockstep_timeout_s": Field(float, lo=0.0, lo_open=True, unit="s",
                                     doc="lockstep: wait per cycle before a watchdog cycle"),
         "spin_s": Field(float, lo=0.0, hi=0.01, unit="s",
-                        doc="realtime: busy-wait this long before each deadline"),
+                        doc="realtime: busy-wait this long before each deadline "
+                            "(at most a quarter of the period)"),
         "command_max_age_cycles": Field(int, lo=0, hi=100, optional=True, unit="cycles",
                                         doc="realtime: a command that missed its boundary is "
                                             "applied up to this many cycles late (absent: 0)"),

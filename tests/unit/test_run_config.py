@@ -184,5 +184,6 @@ def test_a_bus_built_in_code_has_default_toml_values_but_the_unix_server_and_its
 def test_the_timing_builds_the_cycle_engine(items, late_ns):
     run = RunConfig.of(load_hil_config(None, ["timing.rate_hz=2000", *items]))
     engine = run.timing.cycle_engine(7)
-    assert (engine.period_ns, engine.spin_ns, engine.late_after_ns) == (500_000, 200_000, late_ns)
+    # spin_s 0.2 ms (default) at most a quarter of the period (cycle_engine.MAX_SPIN_FRACTION)
+    assert (engine.period_ns, engine.spin_ns, engine.late_after_ns) == (500_000, 125_000, late_ns)
     assert len(engine.lateness) == 7
