@@ -166,11 +166,9 @@ class CycleEngine:
         """Deadline k, or the instant ``phase`` of a period after it (an actuation phase)."""
         return self.start_ns + k * self.period_ns + round(phase * self.period_ns)
 
-    def remaining_s(self, k: int, phase: float = 0.0, spin: bool = True) -> float:
-        """Time left until deadline k (+ ``phase`` periods), minus the spin unless ``spin`` is
-        False [s] (>= 0)."""
-        spin_ns = self.spin_ns if spin else 0
-        return max(self.deadline_ns(k, phase) - spin_ns - time.perf_counter_ns(), 0) / 1e9
+    def remaining_s(self, k: int, phase: float = 0.0) -> float:
+        """Time left until deadline k (+ ``phase`` periods), minus the spin [s] (>= 0)."""
+        return max(self.deadline_ns(k, phase) - self.spin_ns - time.perf_counter_ns(), 0) / 1e9
 
     def wait(self, k: int, poll: Callable[[], object] | None = None) -> int:
         """Sleep then spin until deadline k; account the wake-up; return how many whole later

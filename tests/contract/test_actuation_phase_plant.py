@@ -49,7 +49,7 @@ class FakeEngine:
     def deadline_ns(self, k: int, phase: float = 0.0) -> int:
         return self.start_ns + k * PERIOD_NS + round(phase * PERIOD_NS)
 
-    def remaining_s(self, k: int, phase: float = 0.0, spin: bool = True) -> float:
+    def remaining_s(self, k: int, phase: float = 0.0) -> float:
         return max(self.deadline_ns(k, phase) - self.clock.now_ns, 0) / 1e9
 
     def sleep_until(self, target: int, poll=None) -> int:

@@ -146,15 +146,6 @@ def test_the_spin_is_at_most_a_quarter_of_the_period(period_s, spin_s, spin_ns):
         round(spin_s * 1e9), round(ce.MAX_SPIN_FRACTION * period_s * 1e9))
 
 
-def test_the_time_left_to_an_instant_leaves_the_spin_out_only_when_asked(clock):
-    engine = ce.CycleEngine(PERIOD_NS / 1e9, SPIN_NS / 1e9, 1e-4, 1)
-    engine.start(start_ns=0)
-    clock.now_ns = 100_000 - 1_000  # the clock read itself costs 1 us
-    assert engine.remaining_s(1, 0.5) == pytest.approx((1_500_000 - SPIN_NS - 100_000) / 1e9)
-    clock.now_ns = 100_000 - 1_000
-    assert engine.remaining_s(1, 0.5, spin=False) == pytest.approx((1_500_000 - 100_000) / 1e9)
-
-
 def _reference_line(values: list[float]) -> str:
     """A row as RowRing wrote it before the one-format-per-row drain."""
     return ",".join(["" if v != v else repr(v) for v in values]) + "\r\n"

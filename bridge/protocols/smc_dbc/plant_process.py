@@ -487,17 +487,14 @@ class PlantLoop:
     def _phase_cycle(self, engine: CycleEngine, outputs):
         """One realtime cycle below phase 1: y(t_k) out, [t_k, a_k) stepped with the command
         in force, the newest command for cycle k applied at the wall-clock instant a_k (frames
-        are read meanwhile, until a_k itself), [a_k, t_k+1) stepped with it.
-
-        No spin before a_k: nothing is sampled or sent there, the instant only closes the
-        window for u_k (a command read within the wake-up latency after a_k still counts), and
-        a spin before it cost 0.2 ms of CPU per 1 ms cycle (benchmarks/profile_dbc_cycle.py)."""
+        are read meanwhile), [a_k, t_k+1) stepped with it."""
         self.publish(self.k, outputs)  # y(t_k), computed in the previous cycle
         self.step_before_phase(self.k)
-        while (remaining := engine.remaining_s(self.k, self.phase, spin=False)) > 0:
+        while (remaining := engine.remaining_s(self.k, self.phase)) > 0:
             msg = self.frames.recv_raw(remaining)  # bytes, no can.Message (raw path)
             if msg is not None:
                 self._on_frame_realtime(msg)
+        engine.sleep_until(engine.deadline_ns(self.k, self.phase), self.poll)
         self.apply_at_boundary(self.k)
         return self.step(self.k, outputs)
 
