@@ -228,14 +228,14 @@ def test_an_answer_is_withheld_whole_when_a_newer_sync_waits():
 
 class DatagramDouble(BatchDouble):
     """:class:`BatchDouble` that also hands over what has arrived in one call (as the unix
-    bus's ``recv_raw_frames`` hands over a datagram): the first frame within the timeout, then
+    bus's ``recv_raw_batch`` hands over a datagram): the first frame within the timeout, then
     every frame already waiting."""
 
     def __init__(self, bus: can.BusABC) -> None:
         super().__init__(bus)
         self.whole_receives = 0
 
-    def recv_raw_frames(self, timeout):
+    def recv_raw_batch(self, timeout):
         first = self.recv_raw(timeout)
         if first is None:
             return []
@@ -250,7 +250,7 @@ def test_the_master_reads_whole_datagrams_where_the_bus_hands_them_over():
     message_frames, message_meas, _ = _run(lambda bus: bus)
     frames, measured, (_cell_bus, master_bus) = _run(DatagramDouble)
     assert frames == message_frames and measured == message_meas
-    # the master read through recv_raw_frames (the cell's answers come in one go each)
+    # the master read through recv_raw_batch (the cell's answers come in one go each)
     assert master_bus.whole_receives > 31
 
 

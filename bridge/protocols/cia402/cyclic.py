@@ -40,7 +40,7 @@ One datagram a cycle. On a bus that takes several frames in one go (the unix bus
 ``send_raw_frames``) the RPDOs wait for the next SYNC of this loop and leave with it, RPDOs
 first (the order of a CAN bus): the drives, which latch an RPDO only at the SYNC anyway, are
 woken once a cycle instead of twice, and the master pays one send per peer. The answer is read
-the same way (``recv_raw_frames``): one wait in select() and one receive for the datagram of
+the same way (``recv_raw_batch``): one wait in select() and one receive for the datagram of
 the drives' TPDOs, no failed non-blocking receive before it. Elsewhere (SocketCAN, python-can
 buses, the BCM producer) the RPDOs go out at once and frames are read one by one.
 
@@ -102,9 +102,9 @@ class CyclicMaster:
         #: (module doc, "One datagram a cycle").
         self._rpdos_with_sync = hasattr(self.frames, "send_raw_frames")
         self._queued: list[tuple[int, bytes, bool, bool]] = []  # RPDOs waiting for the SYNC
-        #: Where the bus hands over a whole datagram per call (the unix bus: ``recv_raw_frames``,
+        #: Where the bus hands over a whole datagram per call (the unix bus: ``recv_raw_batch``,
         #: a wait in select() first, one receive): its frames not handled yet, last first.
-        self._recv_frames = getattr(self.frames, "recv_raw_frames", None)
+        self._recv_frames = getattr(self.frames, "recv_raw_batch", None)
         self._inbox: list[RawFrame] = []
         self.window_s = window_s
         self.counter_overflow = counter_overflow
@@ -307,7 +307,7 @@ class CyclicMaster:
         if not inbox:
             if self._recv_frames is None:
                 return self.frames.recv_raw(timeout_s)
-            inbox.extend(reversed(self._recv_frames(timeout_s)))
+            inbox.extend(reversed(self._recv_frames(timeout_s) or ()))  # None: timed out
             if not inbox:
                 return None
         return inbox.pop()

@@ -365,7 +365,7 @@ class SimCell:
         self._closed = threading.Event()
         self._thread: threading.Thread | None = None
         self.frames = raw_path(network.bus)  # the cell's cyclic frames as bytes (module doc)
-        self._recv_frames = getattr(self.frames, "recv_raw_frames", None)  # :meth:`_read`
+        self._recv_frames = getattr(self.frames, "recv_raw_batch", None)  # :meth:`_read`
         self._backlog: list[RawFrame] = []  # frames read while answering, handled next
         #: called once the SYNCs of a batch are answered (realtime: the cycle engine's slack)
         self.slack: Callable[[], None] | None = None
@@ -395,7 +395,7 @@ class SimCell:
     def _read(self, into: list[RawFrame], timeout_s: float) -> None:
         """Frames of the bus into ``into``, in order: the first within ``timeout_s`` [s], then
         those already waiting, while ``into`` holds fewer than :data:`MAX_BATCH`. Where the bus
-        hands over a datagram whole (the unix bus's ``recv_raw_frames``: the master's RPDOs and
+        hands over a datagram whole (the unix bus's ``recv_raw_batch``: the master's RPDOs and
         SYNC come in one), one wait and one receive a datagram; else ``recv_raw`` frame by frame."""
         wait, recv_frames = timeout_s, self._recv_frames
         if recv_frames is not None:
