@@ -10,8 +10,14 @@ import can
 import canopen
 
 from bridge.can.bus_config import BusConfig
+from bridge.can.transport import open_transport
+from bridge.config.hil_config import load_hil_config
 from bridge.config.run_config import RunConfig
+from bridge.core.link import PlantFinished
+from bridge.protocols.cia402.link import Cia402PlantLink
+from bridge.protocols.cia402.master import Cia402Link
 from bridge.protocols.cia402.network import close_network, open_network
+from bridge.protocols.cia402.sim_process import build_cell
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM_CONFIG = ROOT / "hil_configs" / "cia402-sim.toml"
@@ -49,7 +55,6 @@ def make_network(channel: str, notifier: bool = True) -> canopen.Network:
 def sim_cell(network, cfg, plant):
     """The simulated cell as `smc-hil cia402-sim` builds it (the master's allocation gamma),
     its loop running in a thread (the network has no notifier: the loop reads the bus)."""
-    from bridge.protocols.cia402.sim_process import build_cell
     run = RunConfig.of(cfg)
     cell = build_cell(network, run, plant, run.protocol_settings.gamma)
     cell.start()
@@ -66,7 +71,6 @@ def master_and_cell(cfg, plant=None, period_s=None, master_bus=lambda bus: bus,
     """A simulated cell and a bare Cia402Link master on a fresh in-process virtual bus (or
     ``channel``; the master's seen through ``master_bus``, e.g. a test's delaying proxy, the
     cell's through ``cell_bus``); yields (cell, link, plant) and tears both down, networks last."""
-    from bridge.protocols.cia402.master import Cia402Link
     channel = channel or new_channel()
     sim_net = open_network(cell_bus(can.Bus(interface="virtual", channel=channel)), False)
     master_net = open_network(master_bus(can.Bus(interface="virtual", channel=channel)))
@@ -84,7 +88,6 @@ def master_and_cell(cfg, plant=None, period_s=None, master_bus=lambda bus: bus,
 
 def hil_cfg(overrides=(), transport=("virtual", None)) -> dict:
     """The resolved cia402-sim config on an in-process virtual bus (or a given socketcan channel)."""
-    from bridge.config.hil_config import load_hil_config
     kind, channel = transport
     items = [f"bus.transport={kind}", f"bus.channel={channel or new_channel()}", *overrides]
     return load_hil_config(SIM_CONFIG, items)
@@ -93,10 +96,6 @@ def hil_cfg(overrides=(), transport=("virtual", None)) -> dict:
 def run_link(cfg, command=lambda k: {"u1": 2.0, "u2": 3.0}, plant=None, cycles=None):
     """Sim cell + Cia402PlantLink on cfg's bus; drive it like the controller process does.
     Returns (link stats, cell, plant, number of cycles served)."""
-    from bridge.can.transport import open_transport
-    from bridge.core.link import PlantFinished
-    from bridge.protocols.cia402.link import Cia402PlantLink
-
     plant = plant or MassOnLine(gamma=cfg["cia402"]["allocation"]["gamma"])
     sim_transport = open_transport(BusConfig.from_table(cfg["bus"]))  # kept: its bus lives as long as it does
     sim_net = open_network(sim_transport.bus, notifier=False)

@@ -15,10 +15,15 @@ import pytest
 
 from bridge.can import codec as cc
 from bridge.can.bus_config import BusConfig
+from bridge.can.bus_faults import open_side
 from bridge.can.codec import Codec
 from bridge.can.transport import OPEN_TRANSPORTS, EmbeddedServer
 from bridge.config.hil_config import cycle_count, load_hil_config, scenario_overrides
 from bridge.config.run_config import RunConfig
+from bridge.config.scenario import load_scenario, make_controller
+from bridge.hil.controller_process import ControllerLoop
+from bridge.plant.plant_map import make_plant
+from bridge.sim.simulate import simulate
 
 __all__ = ["fine_thread_switching", "bridge_leak_check", "codec", "embedded_server", "child_pids", "virtual_bus_cfg"]
 
@@ -91,9 +96,6 @@ def rows(path: Path) -> list[dict[str, float]]:
 def simulate_quantized(config: str | None, duration_s: float) -> dict[str, np.ndarray]:
     """``smc-hil simulate`` on the same scenario, rate and duration, with the codec's
     quantization hooks."""
-    from bridge.config.scenario import load_scenario
-    from bridge.sim.simulate import simulate
-
     cfg = load_hil_config(config, (), duration_s)
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
     codec = cc.Codec(RunConfig.of(cfg).dbc_path)
@@ -121,11 +123,6 @@ def run_loops_in_process(tmp_path: Path, cfg: dict, plant_cls, link_cls) -> tupl
     (``plant_cls``, e.g. PlantLoop) in this -- the main -- thread, the ControllerLoop over a
     ``link_cls`` (e.g. DbcPlantLink) in a worker thread; both StopFlags are made here, because
     only the main thread may install signal handlers. Returns both exit statuses."""
-    from bridge.can.bus_faults import open_side
-    from bridge.config.scenario import load_scenario, make_controller
-    from bridge.hil.controller_process import ControllerLoop
-    from bridge.plant.plant_map import make_plant
-
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
     ctrl = make_controller(scenario)
     n_cycles = cycle_count(cfg, scenario)

@@ -23,6 +23,7 @@ def browser():
         if os.environ.get("CI") == "true":
             pytest.fail(f"{CHROMIUM} missing under CI (.ci/run installs chromium)")
         pytest.skip(f"{CHROMIUM} missing: apt-get install chromium")
+    # deferred: playwright (a browser driver) only for the report's browser tests
     from playwright.sync_api import sync_playwright
     with sync_playwright() as p:
         b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)

@@ -31,6 +31,8 @@ import tomllib
 from collections import Counter
 
 import can
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave
 
 # -- the spec's tables (docs/protocol.md, "Frames, signals and codes") -------------------------
 HIL_CMD, HIL_MEAS_EXT, HIL_MEAS, HIL_MEAS_FD = 0x100, 0x181, 0x182, 0x190
@@ -113,9 +115,6 @@ class FmuPlant:
     OUTPUTS = ("q1", "q1_dot", "lambda")
 
     def __init__(self, path: str, params: dict) -> None:
-        from fmpy import extract, read_model_description
-        from fmpy.fmi2 import FMU2Slave
-
         md = read_model_description(path)
         self.vr = {v.name: v.valueReference for v in md.modelVariables}
         self.fmu = FMU2Slave(guid=md.guid, unzipDirectory=extract(path),

@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import math
 
+import can
 import pytest
 from cia402_helpers import hil_cfg, master_and_cell
 
 from bridge.protocols.cia402 import state402 as sm
+from bridge.protocols.cia402.run_view import Cia402RunView
 from bridge.protocols.cia402.scaling import Allocation, AxisScaling
 
 
@@ -138,9 +140,6 @@ def test_force_sensor_in_frame_mode_measures_lambda_every_cycle():
 
 
 def test_run_view_counts_syncs_once_both_drives_are_enabled():
-    import can
-
-    from bridge.protocols.cia402.run_view import Cia402RunView
     view = Cia402RunView(hil_cfg())
     sync = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)
 

@@ -5,10 +5,14 @@ MassOnLine test double (the reactions, not the physics, are under test here)."""
 
 from __future__ import annotations
 
+import time
+
 import pytest
 from cia402_helpers import hil_cfg, master_and_cell, run_link
 
 from bridge.protocols.cia402 import state402 as sm
+from bridge.protocols.cia402.link import Cia402PlantLink
+from bridge.protocols.cia402.scaling import Allocation
 
 FAULT_AT = ["cia402.sim.fault_axis=\"x\"", "cia402.sim.fault_at_s=0.1"]
 
@@ -84,7 +88,6 @@ def test_drive_applies_abort_connection_option_when_rpdos_stop(monkeypatch):
     cfg = hil_cfg(["cia402.sim.rpdo_timeout_syncs=5", "cia402.abort_connection_option=3"])
     silent_after = 50
     # The master keeps sending SYNC but no RPDO: the drive sees a lost connection (0x6007 = 3).
-    from bridge.protocols.cia402.link import Cia402PlantLink
     original = Cia402PlantLink.send_command
 
     def send_until(self, k, cmd):
@@ -143,7 +146,6 @@ def test_quick_stop_torque_is_a_ramp_that_stops_at_zero():
 
 
 def _axis_forces(cfg, plant):
-    from bridge.protocols.cia402.scaling import Allocation
     alloc = Allocation(cfg["cia402"]["allocation"]["gamma"])
     return [alloc.forces(inputs["u1"], inputs["u2"]) for _, inputs in plant.steps]
 
@@ -182,7 +184,6 @@ def _heartbeat_cfg(overrides):
 
 
 def _wait_for(predicate, timeout_s=3.0):
-    import time
     deadline = time.monotonic() + timeout_s
     while not predicate() and time.monotonic() < deadline:
         time.sleep(0.005)
@@ -212,7 +213,6 @@ def test_drives_react_to_a_lost_master_heartbeat_as_0x6007_says(option, state):
 
 
 def test_an_orderly_stop_is_no_lost_master():
-    import time
     cfg = _heartbeat_cfg([])
     consumer_s = cfg["cia402"]["master_heartbeat_timeout_ms"] / 1000
     with master_and_cell(cfg, period_s=1e-3) as (cell, link, _):

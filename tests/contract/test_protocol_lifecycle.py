@@ -20,7 +20,9 @@ from bridge.config.hil_config import load_hil_config, scenario_overrides
 from bridge.config.run_config import RunConfig
 from bridge.config.scenario import load_scenario, make_controller
 from bridge.hil.controller_process import ControllerLoop
+from bridge.plant.plant_map import make_plant
 from bridge.protocols.smc_dbc.link import READY_REPEAT_S, DbcPlantLink
+from bridge.protocols.smc_dbc.plant_process import PlantLoop, PlantState
 from smc_hil import exit_codes
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")
@@ -171,9 +173,6 @@ def test_the_controller_stops_after_the_last_sample(pair, tmp_path):
 # -- the plant side ----------------------------------------------------------------------------
 def test_the_plant_publishes_nothing_before_ready_and_ends_incomplete_without_it(
         tmp_path, virtual_bus_cfg):
-    from bridge.plant.plant_map import make_plant
-    from bridge.protocols.smc_dbc.plant_process import PlantLoop
-
     cfg = _cfg(virtual_bus_cfg.channel, "timing.ready_timeout_s=0.3")
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
     ctrl = make_controller(scenario)
@@ -197,8 +196,6 @@ def test_the_realtime_plant_swaps_in_the_genuine_command_after_a_replayed_copy(
     """A command replayed from one wrap (256 cycles) back arrives before the genuine one of the
     same counter: while it is still pending the genuine one takes its place (masquerade
     counted), so the boundary applies the genuine values."""
-    from bridge.protocols.smc_dbc.plant_process import PlantLoop, PlantState
-
     cfg = _cfg(virtual_bus_cfg.channel, "timing.mode=realtime",
                "timing.command_max_age_cycles=2")
     loop = PlantLoop(RunConfig.of(cfg), None, None, tmp_path, ("q1", "q1_dot", "lambda", "u2"), ("u1", "u2"),

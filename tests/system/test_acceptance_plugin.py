@@ -20,6 +20,7 @@ import pytest
 from junitparser import xunit2  # pytest's flavour: <properties> in <testcase> too
 from lxml import etree
 
+from smc_hil.acceptance import RunError, Runner, parse_bus
 from smc_hil.acceptance_cli import to_suite_properties
 
 pytest_plugins = ["pytester"]
@@ -248,7 +249,6 @@ def test_two_xdist_workers_run_the_same_hil_job_without_clashing(pytester, tmp_p
 
 # -- the runner's command lines (no job started) -----------------------------------------------
 def test_hil_runs_get_the_options_config_and_bus_before_their_own_sets(tmp_path):
-    from smc_hil.acceptance import Runner, parse_bus
     runner = Runner("hil", tmp_path, config="hil_configs/vcan.toml",
                     bus_sets=tuple(parse_bus("socketcan:vcan1")))
     assert runner.argv(set={"suboptimal.V_M1": 80, "surfaces.decoupling": False},
@@ -261,7 +261,6 @@ def test_hil_runs_get_the_options_config_and_bus_before_their_own_sets(tmp_path)
 
 
 def test_simulate_runs_ignore_the_bus_and_need_a_scenario(tmp_path):
-    from smc_hil.acceptance import RunError, Runner
     runner = Runner("simulate", tmp_path, bus_sets=("bus.transport=socketcan",))
     assert runner.argv(scenario="cartesian", controller="smc1", rate=1000, duration=1.5) == [
         "simulate", "--scenario", "cartesian", "--no-progress", "--controller", "smc1",
@@ -276,5 +275,4 @@ def test_simulate_runs_ignore_the_bus_and_need_a_scenario(tmp_path):
     ("pcan:PCAN_USBBUS1", ["bus.transport=pcan", "bus.channel=PCAN_USBBUS1"]),
 ])
 def test_bus_specs(spec, sets):
-    from smc_hil.acceptance import parse_bus
     assert parse_bus(spec) == sets

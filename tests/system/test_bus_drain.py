@@ -10,6 +10,7 @@ import can
 import pytest
 
 from bridge.can.drain import DrainedBus
+from bridge.can.transport import open_transport
 from bridge.can.unix_bus import INTERFACE
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")
@@ -97,8 +98,6 @@ def test_finish_delivers_what_the_socket_still_holds(nodes, wake_s):
 
 
 def test_another_bus_is_read_directly(virtual_bus_cfg):
-    from bridge.can.transport import open_transport
-
     a, b = open_transport(virtual_bus_cfg), open_transport(virtual_bus_cfg)
     drained = DrainedBus(b.bus)
     try:

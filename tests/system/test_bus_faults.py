@@ -22,6 +22,7 @@ from bridge.config.hil_config import load_hil_config
 from bridge.hil.run import timing_metrics
 from bridge.protocols.smc_dbc.link import DbcPlantLink
 from bridge.protocols.smc_dbc.plant_process import PlantLoop
+from smc_hil import CONFIG_DIR
 from smc_hil.errors import ConfigError
 
 #: serial: timing-sensitive, `make test` runs it after the parallel phase, alone
@@ -273,7 +274,6 @@ def test_config_mistakes_are_one_line(items, match):
 
 
 def test_faults_need_the_smc_dbc_protocol():
-    from smc_hil import CONFIG_DIR
     with pytest.raises(ConfigError, match=r"faults: a \[faults\] table with bus.protocol = "
                                           r"'cia402'.*smc-dbc"):
         load_hil_config(CONFIG_DIR / "cia402-sim.toml", ["faults.seed=1", "faults.sides=both"])

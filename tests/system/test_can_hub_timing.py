@@ -17,7 +17,9 @@ import time
 import can
 import pytest
 from can_hub_helpers import BINARY, WAIT_S, RawClient, binary_can, masked, remote_bus, running_hub
+from fixtures_bridge import assert_equals_simulate
 
+from bridge.can import codec as cc
 from bridge.can import wire_time
 from bridge.can.bus_config import BusConfig
 from bridge.can.can_hub import WireTiming, arbitration_key
@@ -245,10 +247,6 @@ def test_hil_trace_on_the_emulated_wire_has_no_overlapping_frames(tmp_path, serv
     wire time, 1 Mbit/s, worst-case stuffing), each side's last status frame is on it (issue
     16 item 6: a side that finishes leaves its last frames on the bus), and lockstep still
     equals simulate bit for bit."""
-    from fixtures_bridge import assert_equals_simulate
-
-    from bridge.can import codec as cc
-
     proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", "hil", "--out", str(tmp_path),
                            "--duration", "0.1", "--set", "bus.emulate_timing=true",
                            "--set", f"bus.embedded_server={server}"],

@@ -31,6 +31,7 @@ import pytest
 
 from bridge.can import codec as cc
 from bridge.can.e2e import COUNTER_MOD
+from bridge.hil.run import TraceMonitor
 from bridge.plant.fmu_plant import unzip_prefix
 from smc_hil import CONFIG_DIR, REPO_ROOT, exit_codes
 
@@ -318,8 +319,6 @@ def test_trace_on_disk_is_readable_up_to_its_last_flush(tmp_path):
     """A kill of hil leaves trace.blf as the OS has it: after every frame, the bytes on disk
     are a BLF file that python-can's BLFReader reads without error, holding every frame up to
     the last flush (flush_s = 0: every frame)."""
-    from bridge.hil.run import TraceMonitor
-
     path, copy = tmp_path / "trace.blf", tmp_path / "on_disk.blf"
     monitor = TraceMonitor(path, _NoView(), flush_s=0.0)
     sent = [can.Message(timestamp=1000.0 + i * 1e-3, arbitration_id=0x100 + i % 3,

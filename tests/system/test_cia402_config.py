@@ -7,11 +7,16 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import canopen
 import pytest
-from cia402_helpers import ROOT, SIM_CONFIG
+from cia402_helpers import ROOT, SIM_CONFIG, run_link
 
+from bridge.can.bus_config import BusConfig
+from bridge.can.transport import hardware_kwargs, is_real_bus
 from bridge.config.hil_config import load_hil_config
-from smc_hil.errors import ConfigError
+from bridge.protocols.cia402 import od
+from bridge.protocols.cia402.link import Cia402PlantLink
+from smc_hil.errors import ConfigError, UserError
 
 TEXT = SIM_CONFIG.read_text()
 REAL_BUS = ('transport = "embedded"', 'transport = "socketcan"'), \
@@ -112,8 +117,6 @@ def test_vcan_is_not_a_real_bus(tmp_path):
 
 @pytest.mark.parametrize("example", sorted((ROOT / "hil_configs" / "examples").glob("*.toml")))
 def test_examples_load(example):
-    from bridge.can.bus_config import BusConfig
-    from bridge.can.transport import is_real_bus
     cfg = load_hil_config(example)
     assert is_real_bus(BusConfig.from_table(cfg["bus"]))  # every example is a rig: explicit limits
     assert set(cfg["safety"]) >= {"max_abs_u1_N", "q1_max_m"}
@@ -128,10 +131,6 @@ def test_check_config_exits_2_with_one_line(tmp_path):
 
 
 def test_relative_eds_is_resolved_from_the_config_folder(tmp_path, monkeypatch):
-    import canopen
-    from cia402_helpers import run_link
-
-    from bridge.protocols.cia402 import od
     rig = tmp_path / "rig"
     (rig / "drives").mkdir(parents=True)
     canopen.export_od(od.drive_od(1), str(rig / "drives" / "x.eds"), doc_type="eds")
@@ -147,8 +146,6 @@ def test_relative_eds_is_resolved_from_the_config_folder(tmp_path, monkeypatch):
 
 
 def test_missing_eds_is_a_one_line_user_error(tmp_path):
-    from bridge.protocols.cia402.link import Cia402PlantLink
-    from smc_hil.errors import UserError
     path = variant(tmp_path, ("[cia402.drives.x]\nnode_id = 1\n", '[cia402.drives.x]\nnode_id = 1\neds = "nope.eds"\n'))
     cfg = load_hil_config(path, ["bus.transport=virtual", "bus.channel=eds-missing"])
     link = Cia402PlantLink(cfg, ("q1", "q1_dot", "lambda", "u2"), ("u1", "u2"))
@@ -186,8 +183,6 @@ def test_hardware_bus_errors_name_key_and_value(tmp_path, replacements, message)
 
 
 def test_hardware_kwargs_come_from_the_config():
-    from bridge.can.bus_config import BusConfig
-    from bridge.can.transport import hardware_kwargs
     bus = BusConfig("kvaser", "1", bitrate=500_000, data_bitrate=2_000_000, fd=True)
     assert hardware_kwargs("kvaser", bus) == {"interface": "kvaser", "channel": 1, "bitrate": 500_000,
                                               "fd": True, "data_bitrate": 2_000_000}

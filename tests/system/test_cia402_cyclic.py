@@ -6,10 +6,17 @@ from __future__ import annotations
 
 import can
 import pytest
-from cia402_helpers import hil_cfg, master_and_cell, run_link
+from cia402_helpers import MassOnLine, hil_cfg, master_and_cell, run_link, sim_cell
 
 from bridge.can.bus_config import BusConfig
+from bridge.can.transport import Transport, open_transport
 from bridge.config.run_config import RunConfig
+from bridge.core.link import PlantFinished
+from bridge.protocols.cia402 import link as link_module
+from bridge.protocols.cia402 import master
+from bridge.protocols.cia402.network import close_network, open_network
+from bridge.protocols.cia402.pdo import next_sync_counter, sync_counter_of, sync_payload
+from bridge.protocols.cia402.sim_process import build_cell
 
 TPDO1_X = 0x181  # drive x's TPDO 1: statusword 0x6041, torque actual 0x6077
 
@@ -113,7 +120,6 @@ def test_pdo_codecs_pack_as_canopen_encodes_the_configured_maps():
 
 
 def test_sync_counter_counts_one_to_the_overflow_value_and_around():
-    from bridge.protocols.cia402.pdo import next_sync_counter, sync_counter_of, sync_payload
     counters, c = [], 0
     for _ in range(5):
         c = next_sync_counter(c, 3)
@@ -153,11 +159,6 @@ def test_the_simulated_cell_answers_only_the_newest_sync_and_counts_a_counter_ga
     # Three SYNCs found waiting at once (counters 1, 2, then 4: SYNC 3 was lost): the plant
     # steps for each, only the last is answered (an answer to 1 or 2 would pass for a later
     # SYNC's), and the jump from 2 to 4 is a gap.
-    from cia402_helpers import MassOnLine
-
-    from bridge.protocols.cia402.network import close_network, open_network
-    from bridge.protocols.cia402.sim_process import build_cell
-
     cfg = hil_cfg()
     syncs = [can.Message(arbitration_id=0x80, data=bytes([c]), is_extended_id=False)
              for c in (1, 2, 4)]
@@ -176,13 +177,6 @@ def _serve_recording(cfg, cycles, monkeypatch, master_bus=None):
     """Sim cell + Cia402PlantLink as the controller process drives them; returns (stats,
     cell, {k: measured q1}). ``master_bus(channel)`` builds the master's bus instead of the
     config's (a test's proxy)."""
-    from cia402_helpers import MassOnLine, sim_cell
-
-    from bridge.can.transport import Transport, open_transport
-    from bridge.core.link import PlantFinished
-    from bridge.protocols.cia402 import link as link_module
-    from bridge.protocols.cia402.network import close_network, open_network
-
     if master_bus is not None:
         channel = cfg["bus"]["channel"]
         monkeypatch.setattr(link_module, "open_transport",
@@ -270,7 +264,6 @@ def test_lost_cycles_are_counted_and_k_stays_the_plants_time(monkeypatch):
                                   drop=(20, 21, 40)))
         return proxies[-1]
 
-    from bridge.protocols.cia402 import master
     original = master.Cia402Link.start
     monkeypatch.setattr(master.Cia402Link, "start",
                         lambda self: (original(self), setattr(proxies[0], "armed", True))[0])

@@ -3,13 +3,18 @@ simulated force sensor on the embedded transport, and converges like `simulate`.
 
 from __future__ import annotations
 
+import csv
 import json
 import subprocess
 import sys
+import time
 
 import can
 import pytest
 from cia402_helpers import SIM_CONFIG, hil_cfg, run_link
+
+from bridge.can.transport import EmbeddedServer
+from bridge.protocols.cia402.scaling import Allocation, AxisScaling
 
 DURATION_S = 1.5
 
@@ -63,7 +68,6 @@ def test_cia402_over_vcan(vcan_channel):
 
 
 def _csv(path):
-    import csv
     with path.open(newline="") as fh:
         return [{k: float(v) for k, v in r.items() if v != ""} for r in csv.DictReader(fh)]
 
@@ -77,7 +81,6 @@ def test_progress_counts_the_plant_cycles_seen_on_the_bus(hil_run):
 
 
 def test_result_holds_the_applied_per_mille_torques(hil_run):
-    from bridge.protocols.cia402.scaling import Allocation, AxisScaling
     cfg = hil_cfg()
     result, plant = _csv(hil_run / "result.csv"), _csv(hil_run / "plant.csv")
     ctrl = _csv(hil_run / "controller.csv")
@@ -97,9 +100,6 @@ def test_killed_controller_is_caught_by_the_drives_heartbeat_consumer(tmp_path):
     """The master process dies mid-run (SIGKILL: no NMT stop, no quick stop): the simulated
     drives miss its heartbeat for longer than 0x1016, take the 0x6007 reaction (quick stop),
     and the plant side ends on its own and reports it."""
-    import time
-
-    from bridge.can.transport import EmbeddedServer
     with EmbeddedServer(log_path=tmp_path / "server.log") as server:
         args = ["--config", str(SIM_CONFIG), "--set", f"bus.port={server.port}",
                 "--set", "cia402.master_heartbeat_timeout_ms=200", "--duration", "60"]

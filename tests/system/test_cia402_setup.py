@@ -15,16 +15,26 @@ import time
 from contextlib import contextmanager
 
 import can
+import canopen
 import pytest
+from can_hub_helpers import running_hub
 from canopen.sdo import SdoAbortedError
 from cia402_helpers import SIM_CONFIG, MassOnLine, hil_cfg, master_and_cell, new_channel, sim_cell
 
 from bridge.can.bus_config import BusConfig
+from bridge.can.transport import open_transport
 from bridge.config.hil_config import load_hil_config
 from bridge.config.run_config import RunConfig
+from bridge.core.link import PlantFinished
+from bridge.core.outcome import Deadlines
+from bridge.protocols.cia402 import link as link_module
+from bridge.protocols.cia402 import od as odefs
 from bridge.protocols.cia402 import state402 as sm
+from bridge.protocols.cia402.link import Cia402PlantLink
+from bridge.protocols.cia402.master import Cia402Link
 from bridge.protocols.cia402.network import close_network, open_network
 from bridge.protocols.cia402.scaling import Allocation
+from smc_hil.cli import main
 
 TPDO1_X = 0x181
 CONTROLLER_TIMEOUT_S = 240  # a child process on a loaded 2-core machine
@@ -39,9 +49,6 @@ def _forces(cfg, plant, start=0):
 # -- CiA 301 write order -------------------------------------------------------------------------
 def test_the_simulated_drive_refuses_0x1019_while_0x1006_is_set():
     # The test drive enforces the rule (else the order test below could not fail).
-    import canopen
-
-    from bridge.protocols.cia402 import od as odefs
     cfg = hil_cfg()
     channel = cfg["bus"]["channel"]
     sim_net = open_network(can.Bus(interface="virtual", channel=channel), notifier=False)
@@ -83,9 +90,6 @@ def test_sync_objects_are_written_in_the_cia301_order_and_the_drives_take_them()
 @contextmanager
 def cell_behind_a_hub(cell_overrides=()):
     """The simulated cell on an in-process embedded hub; yields (cell, port)."""
-    from can_hub_helpers import running_hub
-
-    from bridge.can.transport import open_transport
     with running_hub() as hub:
         cfg = load_hil_config(SIM_CONFIG, [f"bus.port={hub.port}", *cell_overrides])
         transport = open_transport(BusConfig.from_table(cfg["bus"]))
@@ -143,7 +147,6 @@ def test_the_rated_torque_is_written_where_the_config_asks():
     cell_cfg = load_hil_config(SIM_CONFIG, ["bus.transport=virtual",
                                             f"bus.channel={master_cfg['bus']['channel']}",
                                             "cia402.drives.x.rated_torque_Nm=0.064"])
-    from bridge.protocols.cia402.master import Cia402Link
     channel = master_cfg["bus"]["channel"]
     sim_net = open_network(can.Bus(interface="virtual", channel=channel), notifier=False)
     master_net = open_network(can.Bus(interface="virtual", channel=channel))
@@ -209,8 +212,6 @@ def test_a_normal_stop_ramps_the_torque_down_before_disable_voltage():
 
 # -- heartbeat of every node -----------------------------------------------------------------------
 def test_the_force_sensor_gets_0x1017_and_its_heartbeat_is_watched():
-    from bridge.core.link import PlantFinished
-    from bridge.protocols.cia402.link import Cia402PlantLink
     cfg = hil_cfg(["cia402.heartbeat_ms=20", "cia402.heartbeat_timeout_s=0.3"])
     sim_net = open_network(can.Bus(interface="virtual", channel=cfg["bus"]["channel"]),
                            notifier=False)
@@ -296,7 +297,6 @@ def test_a_tpdo_answered_after_the_next_sync_is_late_and_not_the_next_measuremen
 
 # -- the cycle's own bus load -----------------------------------------------------------------------
 def test_check_config_computes_the_cia402_cycle_and_refuses_one_that_cannot_fit(capsys):
-    from smc_hil.cli import main
     assert main(["check-config", str(SIM_CONFIG)]) == 0
     last = capsys.readouterr().out.strip().splitlines()[-1]
     # SYNC 1 B (counter), 2 x RPDO 4 B, 2 x TPDO1 4 B, 2 x TPDO2 8 B, sensor TPDO 4 B at 1 Mbit/s:
@@ -315,8 +315,6 @@ def test_check_config_computes_the_cia402_cycle_and_refuses_one_that_cannot_fit(
 def _standalone_controller(tmp_path, monkeypatch, deadlines=None):
     """`smc-hil controller` in process against the simulated cell (MassOnLine: the goals of the
     cartesian scenario are not met), optionally with the master's deadline count replaced."""
-    from bridge.protocols.cia402 import link as link_module
-    from smc_hil.cli import main
     if deadlines is not None:
         monkeypatch.setattr(link_module.Cia402PlantLink, "deadlines", lambda self: deadlines)
     channel = new_channel()
@@ -333,7 +331,6 @@ def _standalone_controller(tmp_path, monkeypatch, deadlines=None):
 
 
 def test_standalone_controller_exits_as_hil_on_missed_deadlines(tmp_path, monkeypatch, capsys):
-    from bridge.core.outcome import Deadlines
     status = _standalone_controller(tmp_path, monkeypatch,
                                     [Deadlines("controller (SYNC)", 48, 600)])  # 8 %
     assert status == 5

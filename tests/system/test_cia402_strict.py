@@ -15,15 +15,16 @@ import pytest
 from cia402_helpers import SIM_CONFIG, hil_cfg, new_channel
 from strict_cia402_drive import DISABLED, ENABLED, QUICK_STOP, Axis, StrictBench
 
+from bridge.config.scenario import load_scenario
+from bridge.plant.plant_map import make_plant
+from smc_hil.cli import main
+
 AXIS = Axis(rated_torque_mNm=32, gear_ratio=1.0, lead_m=0.02, counts_per_rev=1048576)
 
 
 def _run(tmp_path, duration_s, at_sync=None, sets=()):
     """`smc-hil controller` in this process against the strict bench; (exit status, bench,
     controller_stats.json)."""
-    from bridge.config.scenario import load_scenario
-    from bridge.plant.plant_map import make_plant
-    from smc_hil.cli import main
     channel = new_channel()
     scenario = load_scenario("cartesian")
     with make_plant(scenario) as plant:

@@ -2,6 +2,7 @@
 
 import pytest
 
+from smc_hil import REPO_ROOT
 from smc_hil.cli import main
 
 CASES = {
@@ -55,7 +56,6 @@ CASES = {
 @pytest.mark.parametrize("argv, message", CASES.values(), ids=CASES.keys())
 def test_user_mistake_is_one_line_exit_2_and_writes_nothing(argv, message, tmp_path, capsys,
                                                             monkeypatch):
-    from smc_hil import REPO_ROOT
     monkeypatch.chdir(REPO_ROOT)
     out = tmp_path / "out"
     extra = [] if argv[0] == "check-config" else ["--out", str(out)]

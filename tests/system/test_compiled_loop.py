@@ -11,12 +11,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sweep_specs import CRITERIA, faults_table
 
+from bridge.can.codec import quantize_command, quantize_measurement
 from bridge.config.scenario import CONTROLLER_KINDS, load_scenario, scenario_names
 from bridge.plant.fmu_plant import PlantError
+from bridge.sim import compiled_loop
 from bridge.sim.compiled_loop import CompiledLoop, NeedsPython, make_loop, unsupported
-from bridge.sim.simulate import ClosedLoop
+from bridge.sim.simulate import ClosedLoop, progress_bar
+from bridge.sweep import runner
+from bridge.sweep.engine import payload_of, tasks_of
+from bridge.sweep.spec import load_spec
 from fmu_src.build import build_loop_library
+from smc_hil.cli import main
 
 SMC_HIL = [sys.executable, "-m", "smc_hil.cli"]
 #: Long enough for every law to switch many times, reach and chatter (0.3 s = 3000 cycles).
@@ -72,7 +79,6 @@ def _safety_scenario(tmp_path: Path) -> Path:
 
 
 def test_features_of_the_python_loop_only_fall_back_to_it(tmp_path):
-    from bridge.can.codec import quantize_command, quantize_measurement
     sc = load_scenario("cartesian", SHORT)
     quantized = make_loop(sc, engine="compiled", quantize_meas=quantize_measurement,
                           quantize_cmd=quantize_command)
@@ -111,9 +117,6 @@ def test_a_compiled_run_with_its_progress_bar_equals_one_without():
 
 
 def test_simulate_engine_compiled_shows_a_progress_bar_unless_no_progress(tmp_path, monkeypatch):
-    from bridge.sim import compiled_loop
-    from bridge.sim.simulate import progress_bar
-    from smc_hil.cli import main
     asked = []
 
     def recording_bar(total, enabled):
@@ -181,11 +184,6 @@ values = [50.0, 70.0]
 
 
 def _sweep_rows(tmp_path: Path, text: str, loop: str) -> list[dict]:
-    from sweep_specs import CRITERIA
-
-    from bridge.sweep import runner
-    from bridge.sweep.engine import payload_of, tasks_of
-    from bridge.sweep.spec import load_spec
     path = tmp_path / f"{loop}.toml"
     path.write_text(text + f'[engine]\nloop = "{loop}"\n' + CRITERIA)
     spec = load_spec(path)
@@ -204,7 +202,6 @@ def test_sweep_rows_of_the_compiled_loop_equal_the_python_loops(tmp_path):
 
 
 def test_sweep_runs_with_faults_fall_back_to_the_python_loop(tmp_path):
-    from sweep_specs import faults_table
     rows = _sweep_rows(tmp_path, SWEEP + faults_table(loss_probability=0.05), "compiled")
     assert all(r["error"] is None for r in rows)
     assert {(r["engine"], r["engine_fallback"]) for r in rows} == {("python", "a bus channel ([faults])")}

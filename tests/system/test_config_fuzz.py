@@ -11,6 +11,7 @@ exception fails the test with its traceback.
 from __future__ import annotations
 
 import math
+import tempfile
 import tomllib
 from pathlib import Path
 
@@ -18,6 +19,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from bridge.config.hil_config import SCHEMA
 from smc_hil import CONFIG_DIR
 from smc_hil.cli import main
 
@@ -105,7 +107,6 @@ def run_cli(argv_template: list[str], file: Path, out: Path, capsys,
 
 def fresh(tmp_path: Path) -> Path:
     """An output folder no example has used (hypothesis reuses one tmp_path for all)."""
-    import tempfile
     return Path(tempfile.mkdtemp(dir=tmp_path)) / "out"
 
 
@@ -149,8 +150,6 @@ def test_arbitrary_text_is_refused_in_one_line(text, tmp_path, capsys):
 
 
 def _schema_keys() -> list[str]:
-    from bridge.config.hil_config import SCHEMA
-
     def walk(node, prefix=""):
         for k, v in node.items():
             yield from (walk(v, f"{prefix}{k}.") if isinstance(v, dict) else [f"{prefix}{k}"])

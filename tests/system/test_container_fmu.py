@@ -12,9 +12,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fmpy import read_model_description, simulate_fmu
+from fmpy.cross_check.validate_vendor_repo import validate_test_fmu
+from fmpy.util import read_csv, read_ref_opt_file
+from fmpy.validation import validate_fmu
 
 from bridge.config.scenario import load_scenario
 from bridge.sim import container
+from bridge.sim import fmu_export as export
 from bridge.sim.simulate import ClosedLoop
 from bridge.sim.ssp import system_of
 from smc_hil.cli import main
@@ -44,8 +49,6 @@ def cartesian(tmp_path_factory):
 
 
 def test_container_validates_and_has_no_stray_zip(cartesian) -> None:
-    from fmpy import read_model_description
-    from fmpy.validation import validate_fmu
     path, _, _ = cartesian
     assert validate_fmu(str(path)) == []
     md = read_model_description(str(path))
@@ -77,7 +80,6 @@ def test_container_at_10khz(tmp_path) -> None:
 def test_start_values_reach_the_nested_controller(tmp_path) -> None:
     """A parameter set on the container (simulate_fmu start_values) is the nested FMU's:
     the run equals simulate with the same scenario value."""
-    from fmpy import simulate_fmu
     path, system, _ = build(tmp_path, "cartesian", 1000.0, 0.3)
     result = simulate_fmu(str(path), start_time=0.0, stop_time=0.3, output_interval=1e-3,
                           start_values={"controller.V_M1": 80.0},
@@ -126,10 +128,6 @@ def test_cli_export_container(tmp_path, capsys) -> None:
 def test_cross_check_entry(tmp_path) -> None:
     """export-fmus's container folder passes FMPy's per-folder check, and its _ref.csv is the
     closed loop of simulate --coupling parallel at the experiment's step."""
-    from fmpy.cross_check.validate_vendor_repo import validate_test_fmu
-    from fmpy.util import read_csv, read_ref_opt_file
-
-    from bridge.sim import fmu_export as export
     cfg = export.load_config()
     cfg["experiment"] = {**cfg["experiment"], "stop_time_s": 0.3}   # short: the claim is the same
     folder = export.export_container(tmp_path, cfg)

@@ -19,13 +19,19 @@ from __future__ import annotations
 import copy
 import ctypes
 import math
+import random
+import re
 import shutil
+import subprocess
 import tempfile
+import xml.etree.ElementTree as ET
+import zipfile
 from pathlib import Path
 
 import pytest
 from fixtures_fmu import RawFmu
 from fmpy import extract, read_model_description
+from fmpy.build import build_platform_binary
 from fmpy.fmi2 import FMU2Slave
 from fmpy.fmi3 import FMU3Slave
 from fmpy.validation import validate_fmu
@@ -37,7 +43,7 @@ from bridge.plant.fmu_controller import FmuController
 from bridge.plant.fmu_plant import FmuPlant, PlantError
 from bridge.sim.simulate import ClosedLoop
 from fmu_src import controller_params
-from fmu_src.build import ensure_fmu
+from fmu_src.build import FMI_HEADERS, ensure_fmu
 from fmu_src.controller_map import controller_wiring
 from fmu_src.variables import CONTROLLER_ENUMS, SMC_CONTROLLER
 
@@ -83,7 +89,6 @@ def run_both(scenario, kind, version, unzip_dir, samples, dt):
 def random_samples(names, n, seed):
     """n measurements: values of a few newtons/metres, every fourth sample repeating the last
     (a stuck mass: flat stretches the extremum detector must skip)."""
-    import random
     rng = random.Random(seed)
     out, last = [], None
     for k in range(n):
@@ -446,9 +451,6 @@ def test_docs_variable_table_is_the_table():
 
 @pytest.mark.parametrize("version", VERSIONS)
 def test_value_references_agree_between_c_and_the_xml(version):
-    import re
-    import xml.etree.ElementTree as ET
-    import zipfile
     with zipfile.ZipFile(ensure_fmu("SmcController", version)) as zf:
         enum = dict(re.findall(r"vr_(\w+) = (\d+),", zf.read("sources/vars.h").decode()))
         xml = ET.fromstring(zf.read("modelDescription.xml"))
@@ -460,10 +462,6 @@ def test_value_references_agree_between_c_and_the_xml(version):
 
 
 def test_fmi3_binary_exports_every_header_function_and_nothing_else(tmp_path):
-    import re
-    import subprocess
-
-    from fmu_src.build import FMI_HEADERS
     wanted = set(re.findall(r"#define (fmi3\w+)\s+fmi3FullName", (Path(FMI_HEADERS) / "fmi3Functions.h").read_text()))
     extract(str(ensure_fmu("SmcController", "3.0")), str(tmp_path))
     library = tmp_path / "binaries" / "x86_64-linux" / "SmcController.so"
@@ -476,9 +474,6 @@ def test_fmi3_binary_exports_every_header_function_and_nothing_else(tmp_path):
 @pytest.mark.parametrize("version", VERSIONS)
 def test_fmpy_compile_rebuilds_the_controller_from_its_sources(version, tmp_path):
     """Delete the binary, rebuild it from sources/ with FMPy (cmake): the same commands."""
-    import zipfile
-
-    from fmpy.build import build_platform_binary
     unzip = tmp_path / "fmu"
     extract(str(ensure_fmu("SmcController", version)), str(unzip))
     shutil.rmtree(unzip / "binaries")

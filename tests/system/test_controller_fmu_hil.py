@@ -4,6 +4,7 @@ in process) sample by sample, bit for bit. Each run starts real OS processes (ke
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 import sys
@@ -63,7 +64,6 @@ def test_lockstep_hil_with_the_controller_fmu_equals_simulate(tmp_path, scenario
     ('fmu = "SmcController"\nfmi_version = "4.0"', r"controller.fmi_version: value '4.0'"),
 ])
 def test_a_wrong_controller_table_is_one_line_and_exit_2(tmp_path, controller, message):
-    import re
     shutil.copy(ensure_fmu("ConstrainedRobot", "2.0"), tmp_path / "plant.fmu")
     config = config_with(tmp_path, "cartesian", controller)
     proc = subprocess.run([*SMC_HIL, "check-config", str(config)], capture_output=True,

@@ -38,15 +38,19 @@ import shutil
 import subprocess
 import sys
 import time
+import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import pytest
+import tomli_w
 from sybil import Document
 from sybil.parsers.markdown.lexers import FencedCodeBlockLexer
 
 from smc_hil import REPO_ROOT
+from smc_hil.cli import build_parser
 
 #: README.md and every docs/*.md (a new doc is tested from the day it is added).
 DOCS = ("README.md", *sorted(str(p.relative_to(REPO_ROOT)) for p in (REPO_ROOT / "docs").glob("*.md")))
@@ -156,8 +160,7 @@ def check_bus_load(out: str) -> None:
 
 def check_smoke_slopes(ws: Path) -> None:
     # README sweeps: fitted slopes 1.00 smc1, 1.99 suboptimal, 1.99 super-twisting (+-0.01)
-    import numpy as np
-    import pandas as pd
+    import pandas as pd  # deferred: pandas (the acceptance extra) only where a table is read
     df = pd.read_parquet(ws / "runs/smoke/results")
     for kind, slope in (("smc1", 1.00), ("suboptimal", 1.99), ("super-twisting", 1.99)):
         rows = df[df["controller"] == kind].sort_values("scenario.rate_hz")
@@ -167,7 +170,7 @@ def check_smoke_slopes(ws: Path) -> None:
 
 def check_lag_tau(ws: Path) -> None:
     # README table, rows tau_u = 0 and 10 ms: max |q1 - q1d|, max |lambda - lambda_d|, max |s1|
-    import pandas as pd
+    import pandas as pd  # deferred: pandas (the acceptance extra) only where a table is read
     df = pd.read_parquet(ws / "runs/lag-tau/results").set_index("plant_fmu.parameters.tau_u")
     for tau, q1_err, lam_err, s1 in ((0.0, 0.8e-6, 0.044, 4.5e-5), (0.01, 128e-6, 0.201, 7.9e-3)):
         _close(df.loc[tau, "max_abs_q1_err_last_1s"], q1_err, 0.07)
@@ -375,7 +378,6 @@ BY_TEXT = {c.text: c for c in doc_commands()}
 
 def _cut_spec(ws: Path, command: str, cuts: dict) -> None:
     """Rewrite the workspace copy of the command's --spec with ``cuts`` (tomli_w or by hand)."""
-    import tomllib
     spec = ws / command.split("--spec ")[1].split()[0]
     data = tomllib.loads(spec.read_text())
     for (table, key), value in cuts.items():
@@ -392,7 +394,6 @@ def _table_path(table: str) -> list[str]:
 
 
 def _dump_toml(data: dict, prefix: str = "") -> str:
-    import tomli_w
     return tomli_w.dumps(data)
 
 
@@ -492,7 +493,6 @@ def _inline():
 def test_inline_commands_parse(doc: str, span: str):
     """Prose commands (`smc-hil ...`) are accepted by the CLI as written: options exist, every
     required flag is there (placeholders filled in from PLACEHOLDERS; ``[--x]`` is optional)."""
-    from smc_hil.cli import build_parser
     if span in INLINE_NOT_COMMANDS:
         pytest.skip(INLINE_NOT_COMMANDS[span])
     argv = [PLACEHOLDERS.get(t, t) for t in shlex.split(span.replace("[", "").replace("]", ""))[1:]]

@@ -20,6 +20,7 @@ from bridge.plant.fmu_plant import FmuPlant
 from fmu_src import build
 from fmu_src.variables import ALL_MODELS
 from fmu_src.variables import MODELS as TABLE
+from smc_hil.errors import UserError
 
 ALL = pytest.mark.parametrize("model,version", [(m, v) for m in MODELS for v in VERSIONS])
 HEADER = Path(build.FMI_HEADERS) / "fmi3Functions.h"
@@ -112,6 +113,5 @@ def test_build_fmu_command_prints_six_paths(tmp_path):
 
 
 def test_unknown_model_is_a_user_error():
-    from smc_hil.errors import UserError
     with pytest.raises(UserError, match="unknown model 'Pendulum'"):
         build.ensure_fmu("Pendulum", "2.0")

@@ -26,10 +26,14 @@ from bridge.can import codec as cc
 from bridge.can.bus_config import BusConfig
 from bridge.config.hil_config import load_hil_config, scenario_overrides
 from bridge.config.run_config import RunConfig
+from bridge.config.scenario import load_scenario, make_controller
+from bridge.core.goals import evaluate
 from bridge.core.run_logs import merge_run_logs
 from bridge.core.safety import SafetyMonitor
+from bridge.plant.plant_map import make_plant
 from bridge.protocols.smc_dbc.link import DbcPlantLink
-from bridge.protocols.smc_dbc.plant_process import PlantLoop
+from bridge.protocols.smc_dbc.plant_process import PlantLoop, PlantState
+from bridge.sim.simulate import simulate
 from smc_hil import exit_codes
 
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")
@@ -172,9 +176,6 @@ class FailingBus:
 
 
 def test_a_failing_last_status_frame_keeps_the_cause_and_the_stats(tmp_path, virtual_bus_cfg):
-    from bridge.config.scenario import load_scenario, make_controller
-    from bridge.plant.plant_map import make_plant
-
     cfg = _cfg(virtual_bus_cfg, duration_s=0.01)
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
     ctrl = make_controller(scenario)
@@ -214,9 +215,6 @@ def _hil(out: Path, *args: str) -> subprocess.CompletedProcess:
 
 
 def _adaptive_reference(config: str | None, duration_s: float):
-    from bridge.config.scenario import load_scenario
-    from bridge.sim.simulate import simulate
-
     cfg = load_hil_config(config, ["run.scenario=cartesian-adaptive"], duration_s)
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
     codec = cc.Codec(RunConfig.of(cfg).dbc_path)
@@ -226,7 +224,6 @@ def _adaptive_reference(config: str | None, duration_s: float):
 
 
 def _converged(out: Path, scenario) -> object:
-    from bridge.core.goals import evaluate
     result = rows(out / "result.csv")
     return evaluate({k: np.array([r.get(k, np.nan) for r in result]) for k in result[0]}, scenario)
 
@@ -249,10 +246,6 @@ def test_adaptive_scenario_converges_with_realtimes_one_cycle_of_delay():
     is 2 tau instead of tau, so the O(tau^2) accuracy of the sub-optimal algorithm allows about
     4x the sequential loop's lambda error; q1 and lambda still meet the goals. Whether a realtime
     run holds its deadlines on a machine is benchmarks/bench_hil_realtime.py's figure."""
-    from bridge.config.scenario import load_scenario
-    from bridge.core.goals import evaluate
-    from bridge.sim.simulate import simulate
-
     config = str(Path(cc.DEFAULT_DBC).with_name("realtime.toml"))
     cfg = load_hil_config(config, ["run.scenario=cartesian-adaptive"], 5.0)
     scenario = load_scenario(cfg["run"]["scenario"], scenario_overrides(cfg))
@@ -280,7 +273,6 @@ def test_a_short_run_says_it_did_not_converge_in_one_line_and_in_metrics(tmp_pat
 def test_commands_that_always_come_too_late_make_the_plant_go_safe(tmp_path, virtual_bus_cfg):
     """Realtime: every command three cycles old (max age 2) is dropped; after command_cycles
     such boundaries the plant latches SAFE_ZERO instead of holding u(0) for ever."""
-    from bridge.protocols.smc_dbc.plant_process import PlantState
     cfg = _cfg(virtual_bus_cfg, "timing.mode=realtime", "timing.command_max_age_cycles=2",
                "watchdog.command_cycles=5")
     loop = PlantLoop(RunConfig.of(cfg), None, None, tmp_path, ("q1", "q1_dot", "lambda", "u2"), ("u1", "u2"),

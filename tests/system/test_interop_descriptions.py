@@ -3,6 +3,8 @@ must describe the same variables the same way, and pass FMPy's validation."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 from fmpy import read_model_description
 from fmpy.util import fmu_info
@@ -108,8 +110,6 @@ def test_fmpy_validation_and_default_experiment(model, fmi_version) -> None:
 
 @pytest.mark.parametrize("model", list(MODELS))
 def test_docs_variable_table_matches_the_model(model) -> None:
-    from pathlib import Path
-
     text = (Path(__file__).resolve().parents[2] / "docs" / "using-fmus.md").read_text()
     section = text.split(f"### {model}\n", 1)[1].strip().split("\n\n", 1)[0]
     rows = [[c.strip() for c in line.strip("|").split("|")] for line in section.splitlines()[2:]]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 
+import fmpy
 import numpy as np
 import pytest
 
@@ -51,6 +52,7 @@ def test_reference_exercises_stick_and_slip(robot_reference) -> None:
 
 
 def libcosim_run(fmu: str, inputs, n: int) -> np.ndarray:
+    # deferred: libcosimpy (libcosim's native library) only for its own runs
     from libcosimpy.CosimExecution import CosimExecution
     from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
     from libcosimpy.CosimManipulator import CosimManipulator
@@ -82,8 +84,6 @@ def test_libcosim_fmi2_equals_fmpy(robot_reference) -> None:
 
 @pytest.mark.parametrize("fmi_version", ["2.0", "3.0"])
 def test_simulate_fmu_with_input_equals_stepping(fmi_version, robot_reference) -> None:
-    import fmpy
-
     times = np.arange(N_STEPS + 1) * H_S
     signal = np.array([(t, *robot_inputs(k).values()) for k, t in enumerate(times)],
                       dtype=[("time", float), ("u1", float), ("u2", float)])

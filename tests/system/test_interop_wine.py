@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave
 
 from fmu_src import build_windows
 from fmu_src.build import FMI_HEADERS, build_fmu
@@ -45,8 +47,6 @@ def _inputs() -> np.ndarray:
 
 
 def _linux_outputs(fmu: Path, inputs: np.ndarray, tmp: Path) -> np.ndarray:
-    from fmpy import extract, read_model_description
-    from fmpy.fmi2 import FMU2Slave
     md = read_model_description(str(fmu))
     unzipped = extract(str(fmu), unzipdir=str(tmp / "linux"))
     slave = FMU2Slave(guid=md.guid, unzipDirectory=unzipped,
@@ -75,7 +75,6 @@ def test_win64_dll_under_wine_gives_the_linux_binarys_outputs_bit_for_bit(tmp_pa
             pytest.fail("CI installs gcc-mingw-w64-x86-64 and wine64 (.ci/run) but one is missing")
         pytest.skip("needs x86_64-w64-mingw32-gcc and wine64 "
                     "(apt-get install gcc-mingw-w64-x86-64 wine64)")
-    from fmpy import read_model_description
     fmu = build_fmu(MODEL, "2.0", tmp_path)
     assert build_windows.add_windows_binaries(fmu, MODEL, "2.0")
     with zipfile.ZipFile(fmu) as zf:

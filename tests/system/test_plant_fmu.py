@@ -17,11 +17,15 @@ import pytest
 from fixtures_bridge import assert_equals_simulate, rows
 
 from bridge.analysis.export import read_series
+from bridge.analysis.results import compute_metrics
 from bridge.config.scenario import load_scenario
 from bridge.core.goals import evaluate
 from bridge.plant.fmu_plant import FmuPlant
 from bridge.plant.plant_map import plant_spec
 from bridge.sim.simulate import ClosedLoop
+from bridge.sweep.engine import read_results
+from bridge.sweep.runner import flatten
+from fmu_src.build import ensure_fmu
 from smc_hil import CONFIG_DIR, REPO_ROOT, exit_codes
 from smc_hil.cli import main
 from smc_hil.errors import ConfigError
@@ -220,7 +224,6 @@ def test_simulate_writes_the_controllers_names_with_the_fmus_values(compliant_fm
 def test_the_built_in_fmu_behind_plant_fmu_runs_bit_for_bit_as_built_in(version, tmp_path):
     """The map layer is transparent: ConstrainedRobot named by [plant_fmu] (identity map, its
     parameters by name) gives the built-in scenario's run exactly, FMI 2.0 and 3.0."""
-    from fmu_src.build import ensure_fmu
     text = (CONFIG_DIR / "scenarios" / "cartesian.toml").read_text()
     table = (f'[plant_fmu]\npath = "{ensure_fmu("ConstrainedRobot", version)}"\n'
              'inputs = {u1 = "u1", u2 = "u2"}\n'
@@ -285,9 +288,6 @@ def test_lockstep_hil_with_the_pythonfmu_plant_equals_simulate(compliant_fmu, tm
 
 @pytest.mark.slow
 def test_a_sweep_over_the_lag_runs_the_pythonfmu_plant_on_dask_workers(compliant_fmu, tmp_path):
-    from bridge.analysis.results import compute_metrics
-    from bridge.sweep.engine import read_results
-    from bridge.sweep.runner import flatten
     scenario = scenario_file(tmp_path, compliant_fmu)
     spec = tmp_path / "spec.toml"
     spec.write_text(f"""

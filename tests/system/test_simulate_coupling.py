@@ -21,6 +21,7 @@ from bridge.config.scenario import load_scenario, make_controller
 from bridge.plant.plant_map import open_plant
 from bridge.sim.simulate import ClosedLoop
 from smc_hil.cli import main
+from smc_hil.errors import UserError
 
 SHORT = ["scenario.duration_s=0.3", "scenario.rate_hz=1000"]
 
@@ -77,7 +78,6 @@ def test_zero_first_exchange_equals_the_definition(name: str) -> None:
 
 
 def test_zero_first_exchange_needs_parallel() -> None:
-    from smc_hil.errors import UserError
     with pytest.raises(UserError, match="zero with parallel only"):
         ClosedLoop(load_scenario("cartesian", SHORT), first_exchange="zero")
 
@@ -95,7 +95,6 @@ def test_parallel_acts_one_period_later() -> None:
 
 
 def test_parallel_refuses_a_bus_channel() -> None:
-    from smc_hil.errors import UserError
     with pytest.raises(UserError, match="parallel"):
         ClosedLoop(load_scenario("cartesian", SHORT), coupling="parallel", channel=object())
 

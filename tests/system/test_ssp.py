@@ -15,12 +15,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fmpy import read_model_description
+from fmpy.ssp.ssd import read_ssd, read_ssv
 
 from bridge.config.scenario import load_scenario
 from bridge.sim import ssp
 from bridge.sim.simulate import ClosedLoop
+from fmu_src import controller_params
 from smc_hil.cli import main
 from smc_hil.errors import ConfigError
+from smc_hil.paths import config_dir
 
 TOL = 1e-9
 COMPARED = {"robot": ("q1", "lambda", "u1", "u2"), "drive": ("x1", "x2", "u")}
@@ -50,7 +54,6 @@ def max_diff(rows: dict, series: dict, family: str) -> dict[str, float]:
 
 
 def test_every_xml_validates_with_fmpys_own_reader(cartesian_ssp) -> None:
-    from fmpy.ssp.ssd import read_ssd, read_ssv
     ssd = read_ssd(str(cartesian_ssp), validate=True)          # raises on a schema problem
     assert [c.name for c in ssd.system.elements] == ["plant", "controller"]
     with zipfile.ZipFile(cartesian_ssp) as zf:
@@ -66,7 +69,6 @@ def test_every_xml_validates_with_fmpys_own_reader(cartesian_ssp) -> None:
 
 
 def test_wiring_and_parameters_are_the_scenarios(cartesian_ssp) -> None:
-    from fmu_src import controller_params
     c = ssp.check_ssp(cartesian_ssp)
     assert set(c.wires) == {("plant", "q1", "controller", "q1"),
                             ("plant", "q1_dot", "controller", "q1_dot"),
@@ -229,7 +231,6 @@ def test_checker_names_file_element_and_allowed(cartesian_ssp, tmp_path, case: s
 
 def test_range_bound_in_the_message_is_the_fmus() -> None:
     """The out-of-range case above quotes the plant FMU's declared min/max for m1."""
-    from fmpy import read_model_description
     md = read_model_description(str(ssp.system_of(load_scenario("cartesian")).components[0].fmu))
     m1 = next(v for v in md.modelVariables if v.name == "m1")
     assert (float(m1.min), float(m1.max)) == (1e-6, 1e6)
@@ -272,7 +273,6 @@ def test_not_a_zip_is_one_line(tmp_path) -> None:
 
 
 def test_a_plant_fmu_scenario_is_refused_in_one_line(tmp_path, capsys) -> None:
-    from smc_hil.paths import config_dir
     lag = config_dir() / "examples" / "plants" / "cartesian-lag.toml"
     assert main(["export-ssp", "--scenario", str(lag), "--out", str(tmp_path / "l.ssp")]) == 2
     err = capsys.readouterr().err.strip().splitlines()

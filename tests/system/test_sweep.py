@@ -53,7 +53,7 @@ def cluster():
 
 
 def wait_for_two_workers(address: str) -> None:
-    from dask.distributed import Client
+    from dask.distributed import Client  # deferred: dask.distributed only where a cluster runs
     with Client(address) as client:
         client.wait_for_workers(2, timeout=60)
 
@@ -181,7 +181,7 @@ def test_resume_runs_only_what_an_interrupted_sweep_left(tmp_path, cluster):
 
 
 def read_ids(paths) -> list[int]:
-    import pyarrow.parquet as pq
+    import pyarrow.parquet as pq  # deferred: pyarrow only where parquet is read
     return [i for p in paths for i in pq.read_table(p, columns=["run_id"]).column("run_id").to_pylist()]
 
 
@@ -208,7 +208,7 @@ def test_sweep_plot_draws_a_heatmap_with_log_axes(tmp_path, cluster):
 
 
 def test_failed_runs_are_rows_and_any_parquet_reader_reads_the_dataset(tmp_path, cluster):
-    import pandas as pd
+    import pandas as pd  # deferred: pandas (the acceptance extra) only where a table is read
     address = cluster
     text = SMALL.format(draws=1, duration=0.1, n=1) + '[axes."plant.mu"]\nvalues = [0.3, 0.1]\n'
     summary = run_sweep(load_spec(spec_file(tmp_path, text)), tmp_path / "o", scheduler=address,

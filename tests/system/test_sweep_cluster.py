@@ -67,7 +67,7 @@ def cli_cluster(tmp_path):
                 [*WORKER, address, "--host", "127.0.0.1", "--nthreads", "1", "--nworkers", "1",
                  "--no-dashboard", "--name", f"cli-{i}"], env=env,
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-        from dask.distributed import Client
+        from dask.distributed import Client  # deferred: dask.distributed only where a cluster runs
         with Client(address, timeout=START_TIMEOUT_S) as client:
             client.wait_for_workers(2, timeout=START_TIMEOUT_S)
             hosts = [w["host"] for w in client.scheduler_info()["workers"].values()]

@@ -13,7 +13,8 @@ from sweep_specs import CRITERIA, FAULTS, faults_table
 
 from bridge.can import codec as cc
 from bridge.can.fault_channel import FaultChannel, Faults
-from bridge.config.scenario import load_scenario
+from bridge.config.scenario import SCENARIO_DIR, load_scenario
+from bridge.plant.fmu_plant import FmuPlant, unzip_prefix
 from bridge.sim.simulate import ClosedLoop
 from bridge.sweep import runner
 from bridge.sweep.engine import payload_of, tasks_of
@@ -222,7 +223,6 @@ def test_reaching_time_and_chattering_on_known_series():
 
 
 def test_a_worker_unzips_each_fmu_once_and_every_run_loads_it_in_place(tmp_path):
-    from bridge.plant.fmu_plant import FmuPlant, unzip_prefix
     spec = load_spec(write(tmp_path, BASE))
     scenario_file, fmus = runner._materialize(payload_of(spec))
     assert runner._materialize(payload_of(spec)) == (scenario_file, fmus)   # once per process
@@ -237,7 +237,6 @@ def test_a_worker_unzips_each_fmu_once_and_every_run_loads_it_in_place(tmp_path)
 
 
 def test_a_worker_parses_the_base_scenario_once_and_again_when_it_changes(tmp_path):
-    from bridge.config.scenario import SCENARIO_DIR
     path = tmp_path / "cartesian.toml"
     text = (SCENARIO_DIR / "cartesian.toml").read_text()
     path.write_text(text)

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import can
 import pytest
+from can_remote.protocol import RemoteError
 
 from bridge.can.bus_config import BusConfig
 from bridge.can.can_hub import BINARY, parse_frame
@@ -116,8 +117,6 @@ def test_hub_forwards_to_every_other_client_with_a_timestamp(embedded_server):
 
 
 def test_hub_answers_a_bad_event_with_an_error_and_keeps_serving(embedded_server):
-    from can_remote.protocol import RemoteError
-
     cfg = BusConfig("embedded", port=embedded_server.port)
     with open_transport(cfg) as a, open_transport(cfg) as b:
         a.bus.remote_protocol._ws.send("not json")

@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import can
+import canopen
 import pytest
 
 from bridge.can import unix_bus as ub
@@ -372,8 +373,6 @@ SDO_SERVER = """
 
 
 def test_canopen_sdo_with_a_local_node_in_another_process(bus_dir):
-    import canopen
-
     proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(SDO_SERVER), str(bus_dir)],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)

@@ -10,6 +10,7 @@ from bridge.config.hil_config import load_hil_config
 from bridge.config.run_config import Timing, actuation_phase
 from bridge.core import cycle as cy
 from bridge.core.sync_policy import SyncCommandPolicy
+from bridge.hil.check_config import bus_load_line
 from bridge.sim.simulate import check_simulate_phase
 from smc_hil import CONFIG_DIR
 from smc_hil.errors import ConfigError, UserError
@@ -165,7 +166,6 @@ def test_simulate_takes_phase_0_with_parallel_and_a_fraction_with_sequential():
     (["timing.actuation_phase=0.4", "timing.rate_hz=2000", "bus.fd=true"], True),   # 220 > 200 us
 ])
 def test_check_config_refuses_a_phase_shorter_than_the_cycles_frames(sets, refused):
-    from bridge.hil.check_config import bus_load_line
     cfg = load_hil_config(CONFIG_DIR / "realtime.toml", sets)
     if refused:
         with pytest.raises(ConfigError, match=r"timing\.actuation_phase: value .* us from t_k to a_k"):

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import can
 import cantools
 import pytest
 
 from bridge.can import codec as cc
 from bridge.can.codec import Codec, cycle_load, frame_bits
+from bridge.config.scenario import load_scenario
+from smc_hil.errors import ConfigError
 
 DB = cantools.database.load_file(str(cc.DEFAULT_DBC))
 FRAMES = [m.name for m in DB.messages]
@@ -50,7 +53,6 @@ S1_10KHZ, LAMBDA_ERR_10KHZ = 4.43e-7, 3.19e-3
 def test_quantization_is_far_below_the_accuracy_reached():
     # s1 = e_dot + c e: half a step of q1_dot plus c times half a step of q1, at most 1 % of
     # the s1 band the 10 kHz loop reaches (100x less at 1 kHz); lambda: 1 % of its error.
-    from bridge.config.scenario import load_scenario
     c = load_scenario("cartesian").data["surfaces"]["c"]
     assert _signal("q1_dot").scale / 2 + c * _signal("q1").scale / 2 <= 0.011 * S1_10KHZ
     assert _signal("lambda").scale / 2 <= 0.01 * LAMBDA_ERR_10KHZ
@@ -113,13 +115,11 @@ def test_fd_pdu_is_the_classic_pair_byte_for_byte():
 
 
 def test_unknown_measurement_name_is_a_config_error(codec):
-    from smc_hil.errors import ConfigError
     with pytest.raises(ConfigError, match="no frame carries"):
         codec.data_frames(cc.PLANT, ["x1"])
 
 
 def test_unknown_name_error_names_the_dbc_in_use(tmp_path):
-    from smc_hil.errors import ConfigError
     other = tmp_path / "rig.dbc"
     other.write_text(cc.DEFAULT_DBC.read_text())
     with pytest.raises(ConfigError, match=r"^rig\.dbc: PLANT: no frame carries \['x1'\]"):
@@ -127,7 +127,6 @@ def test_unknown_name_error_names_the_dbc_in_use(tmp_path):
 
 
 def test_unknown_frame_is_counted_not_decoded(codec):
-    import can
     assert codec.decode(can.Message(arbitration_id=0x7FF, data=bytes(8))) is None
     assert codec.rejected()["unknown"] == 1
 
@@ -156,6 +155,5 @@ def test_state_names_round_trip(codec):
 
 
 def test_missing_dbc_is_a_config_error(tmp_path):
-    from smc_hil.errors import ConfigError
     with pytest.raises(ConfigError, match="cannot load DBC"):
         Codec(tmp_path / "none.dbc")

@@ -11,6 +11,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from bridge.can import codec as cc
 from bridge.core import cycle as cy
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -207,7 +208,6 @@ def test_echo_identity_of_each_code(acted_k, safe, code, counter):
 
 
 def test_echo_codes_are_the_dbc_choices():
-    from bridge.can import codec as cc
     codec = cc.Codec(cc.DEFAULT_DBC)
     assert {codec.echo_name(codec.echo_code(e)) for e in cy.Echo} == {e.value for e in cy.Echo}
 

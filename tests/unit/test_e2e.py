@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+from cantools.autosar.end_to_end import check_profile5_crc, compute_profile5_crc
 
 from bridge.can import codec as cc
 from bridge.can.e2e import E2EReceiver, E2ESender, profile5_crc
@@ -82,8 +83,6 @@ def test_short_frame_is_corrupted(codec):
 
 @pytest.mark.parametrize("fid", [m.frame_id for m in cc.Codec().db.messages])
 def test_crc_equals_cantools_profile5(fid):
-    from cantools.autosar.end_to_end import compute_profile5_crc
-
     rng = __import__("random").Random(fid)
     for length in (4, 7, 8):
         payload = bytes(rng.randrange(256) for _ in range(length))
@@ -91,8 +90,6 @@ def test_crc_equals_cantools_profile5(fid):
 
 
 def test_protected_frame_passes_cantools_check():
-    from cantools.autosar.end_to_end import check_profile5_crc
-
     assert check_profile5_crc(bytes(_frame(200)), FID)
 
 

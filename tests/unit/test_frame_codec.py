@@ -12,6 +12,7 @@ import math
 import can
 import cantools
 import pytest
+from cantools.autosar.end_to_end import check_profile5_crc
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -147,7 +148,6 @@ def test_encode_into_reuses_one_message_per_frame(codec):
 
 
 def test_fast_frames_pass_cantools_profile5_check(codec):
-    from cantools.autosar.end_to_end import check_profile5_crc
     heads = [fc for fc in codec.fast.values() if fc.has_header]
     assert len(heads) == 5
     for fc in heads:

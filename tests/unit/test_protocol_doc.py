@@ -10,7 +10,9 @@ from pathlib import Path
 import pytest
 from cantools.autosar.end_to_end import compute_profile5_crc
 
+from bridge.can import codec as cc
 from bridge.can import protocol_doc
+from bridge.can.codec import Codec
 from bridge.can.e2e import profile5_crc
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "protocol.md"
@@ -75,16 +77,12 @@ def test_the_crc_lands_low_byte_first_in_bytes_0_and_1():
 
 
 def test_every_reject_kind_the_receivers_count_is_specified():
-    from bridge.can.codec import Codec
-
     kinds = set(Codec().rejected())
     table = TEXT[TEXT.index("## Receivers"):TEXT.index("## Limits")]
     assert kinds == set(re.findall(r"^\| `(\w+)` \|", table, re.M))
 
 
 def test_every_state_and_echo_code_has_a_row():
-    from bridge.can import codec as cc
-
     codec = cc.Codec()
     for frame in (cc.PLANT_STATUS, cc.CTRL_STATUS):
         for code, name in codec.frame(frame).get_signal_by_name("state").choices.items():

@@ -25,6 +25,7 @@ from __future__ import annotations
 import os
 import re
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -95,8 +96,6 @@ def _tool_path() -> str:
 
 def check_available() -> Path:
     """Return the kernel image to boot, or raise VmUnavailable saying what is missing."""
-    import shutil
-
     path = _tool_path()
     for tool, what in (("vng", "pip install virtme-ng (the project's [vm] extra)"),
                        ("qemu-system-x86_64", INSTALL_HINT), ("busybox", INSTALL_HINT)):
