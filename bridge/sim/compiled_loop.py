@@ -4,7 +4,7 @@ sweep workers.
 Plant model and SmcController law (the C code inside both FMUs, without the FMI shims) are
 linked into one shared library per plant model (``fmu_src.build.ensure_loop_library``,
 fmu_src/c/loop/); one ctypes call runs a whole run and fills preallocated numpy columns.
-:class:`CompiledLoop` is a :class:`bridge.sim.simulate.ClosedLoop` whose ``run`` is that call,
+:class:`CompiledLoop` is a :class:`bridge.sim.closed_loop.ClosedLoop` whose ``run`` is that call,
 so metadata, outcome and series are the Python loop's, row for row (the C law equals the
 Python laws bit for bit, tests/system/test_controller_fmu.py; tests/system/test_compiled_loop.py proves the
 two loops equal).
@@ -37,7 +37,7 @@ from concurrent.futures import wait as wait_for
 import numpy as np
 
 from bridge.plant.fmu_plant import PlantError
-from bridge.sim.simulate import ClosedLoop, progress_bar
+from bridge.sim.closed_loop import ClosedLoop, progress_bar
 from fmu_src.build import ensure_loop_library
 from fmu_src.controller_map import WIRING, controller_params
 from fmu_src.variables import MODELS, SMC_CONTROLLER

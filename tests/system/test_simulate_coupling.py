@@ -1,5 +1,5 @@
 """``simulate --coupling``: the controller-then-plant step and the Jacobi step of co-simulation
-masters, each against a plain restatement of its timing (module text of bridge/sim/simulate.py).
+masters, each against a plain restatement of its timing (module text of bridge/sim/closed_loop.py).
 
 The reference loop below is written from the definitions, not from ClosedLoop: y(t_k) is
 measured, u_k computed; sequential applies u_k over [t_k, t_k+1), parallel applies u_{k-1}
