@@ -31,7 +31,9 @@ process one *node* of the bus whose channel is the directory DIR:
   every frame); then that peer misses the frame, counted in
   :attr:`UnixDatagramBus.tx_dropped`, and is sent to without waiting until it takes a frame
   again. A receiver counts the frames it missed from the gaps in each sender's sequence
-  (:attr:`UnixDatagramBus.rx_lost`);
+  (:attr:`UnixDatagramBus.rx_lost`); a node numbers and sends each frame under one lock, so
+  that the frames of its threads (canopen's heartbeat tasks beside a cyclic loop) reach every
+  peer in the order of their numbers -- else a frame that overtook another would count as a gap;
 - a peer that died (its socket refuses, ``ECONNREFUSED``, or its file is gone, ``ENOENT``) is
   removed and its stale file unlinked; a node that shuts down unlinks its own and bumps the
   counter;
@@ -53,6 +55,7 @@ import select
 import socket
 import stat
 import struct
+import threading
 import time
 from collections import Counter
 from collections.abc import Iterator, Sequence
@@ -257,6 +260,7 @@ class UnixDatagramBus(can.BusABC):
         self._targets: list[str] = []
         self._addresses: list[tuple[str, bytes]] = []  # (name, socket path), made per rescan
         self._seq = 0
+        self._send_lock = threading.Lock()  # a frame's number and its sends: one step (module text)
         self._last_seq: dict[int, int] = {}
         self._batched: list[bytes] = []  # frames of a received batch not handed over yet
         #: Frames a full peer queue refused, by peer file name.
@@ -273,8 +277,10 @@ class UnixDatagramBus(can.BusABC):
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Put ``msg`` on the bus: one datagram to every other node (or to the wire node);
         never blocks (``timeout`` is accepted and unused: a full peer misses the frame)."""
-        self._seq = (self._seq + 1) & 0xFFFFFFFF
-        self.send_datagram(pack_frame(msg) + TRAILER.pack(time.time(), self.node_id, self._seq))
+        frame = pack_frame(msg)
+        with self._send_lock:
+            self._seq = (self._seq + 1) & 0xFFFFFFFF
+            self.send_datagram(frame + TRAILER.pack(time.time(), self.node_id, self._seq))
 
     def send_datagram(self, data: bytes) -> None:
         """Send one ready datagram to the current targets (the wire node's: every other node)."""
@@ -374,11 +380,13 @@ class UnixDatagramBus(can.BusABC):
         (the datagram is byte for byte the one :meth:`send` makes of the same frame)."""
         can_id = (arbitration_id & CAN_EFF_MASK) | CAN_EFF_FLAG if is_extended_id \
             else arbitration_id
-        self.send_datagram(self._raw_datagram(can_id, data, is_fd, bitrate_switch, time.time()))
+        with self._send_lock:
+            self.send_datagram(self._raw_datagram(can_id, data, is_fd, bitrate_switch, time.time()))
 
     def _raw_datagram(self, can_id: int, data: bytes | bytearray | memoryview, is_fd: bool,
                       bitrate_switch: bool, stamp: float) -> bytes:
-        """One data frame's datagram, with this node's next sequence number."""
+        """One data frame's datagram, with this node's next sequence number (the caller
+        holds ``_send_lock`` until it is sent)."""
         self._seq = (self._seq + 1) & 0xFFFFFFFF
         flags = (CANFD_FDF if is_fd else 0) | (CANFD_BRS if bitrate_switch else 0)
         payload = data if type(data) is bytes else bytes(data)  # struct's "s" takes bytes only
@@ -395,8 +403,9 @@ class UnixDatagramBus(can.BusABC):
             raise ValueError(f"unix_dgram bus: {len(frames)} frames in one datagram "
                              f"(1..{MAX_BATCH_FRAMES} allowed)")
         stamp = time.time()
-        self.send_datagram(b"".join(self._raw_datagram(arbitration_id, data, is_fd, brs, stamp)
-                                    for arbitration_id, data, is_fd, brs in frames))
+        with self._send_lock:
+            self.send_datagram(b"".join(self._raw_datagram(arbitration_id, data, is_fd, brs, stamp)
+                                        for arbitration_id, data, is_fd, brs in frames))
 
     def recv_raw(self, timeout: float | None) -> RawFrame | None:
         """The next data frame of another node (own frames only with ``receive_own_messages``)
