@@ -37,6 +37,7 @@ import sys
 import threading
 import time
 from collections import deque
+from pathlib import Path
 
 import can
 
@@ -56,6 +57,13 @@ PIPE_BYTES = 1 << 20
 START_TIMEOUT_S = 60.0
 #: :meth:`DrainedBus.finish` waits this long for the relay's last frames [s].
 FINISH_TIMEOUT_S = 30.0
+#: The socket's receive queue [datagrams] where /proc does not say (Linux's default).
+DEFAULT_QUEUE_DATAGRAMS = 10
+#: On a timer, the relay wakes more often once a tick finds more than this share of the queue
+#: filled: the rest is its slack for a late tick (CiA 402 puts 8-9 datagrams into 1 ms, 10 fit).
+QUEUE_SHARE = 0.5
+#: The shortest wake period it shortens to [s].
+MIN_WAKE_S = 0.0001
 
 
 class DrainedBus(can.BusABC):
@@ -65,8 +73,9 @@ class DrainedBus(can.BusABC):
     woken by every datagram (lockstep: the loops run as fast as they can); above 0, it empties
     the socket on a timer of that period (realtime: one control period) -- a reader asleep on
     the socket costs each sender the wake-up, some 20 us of its cycle per datagram here, a
-    reader on a timer costs it nothing, and a cycle's few datagrams fit the queue of 10. The
-    inner bus stays its owner's: :meth:`shutdown` ends the relay only."""
+    reader on a timer costs it nothing, and a cycle's few datagrams fit the queue of 10 (a
+    tick that finds more than :data:`QUEUE_SHARE` of it filled shortens the period:
+    :func:`next_wake_s`). The inner bus stays its owner's: :meth:`shutdown` ends the relay only."""
 
     def __init__(self, bus: can.BusABC, max_frames: int = DEFAULT_BUFFER_FRAMES,
                  priority: int = 0, wake_s: float = 0.0) -> None:
@@ -114,7 +123,8 @@ class DrainedBus(can.BusABC):
     def stats(self) -> dict:
         """The inner bus's counts (the unix bus: ``tx_dropped``, ``rx_lost``: every frame
         this node missed) and the relay's: ``buffer_dropped`` (its buffer was full, also in
-        ``rx_lost``), ``buffer_high_water``."""
+        ``rx_lost``), ``buffer_high_water``, and on a timer ``shortest_wake_s`` (its shortest
+        period [s]) and ``tick_high_water`` (most datagrams one tick found)."""
         inner = getattr(self.bus, "stats", dict)()
         return {**inner, **(self._relay.stats() if self._relay else {})}
 
@@ -214,14 +224,14 @@ class _Buffer:
         self.frames: deque[bytes] = deque()
         self.max_frames, self.dropped, self.high_water = max_frames, 0, 0
 
-    def take(self, sock: socket.socket) -> None:
+    def take(self, sock: socket.socket) -> int:
         """Every frame the socket holds, a datagram of several frames taken apart (a datagram
-        that is no bus node's is dropped)."""
-        while True:
+        that is no bus node's is dropped); returns the datagrams taken."""
+        for taken in itertools.count():
             try:
                 data = sock.recv(RECV_BYTES)
             except (BlockingIOError, InterruptedError):
-                return
+                return taken
             for frame in frames_of_datagram(data) or ():
                 if len(self.frames) >= self.max_frames:
                     self.dropped += 1
@@ -241,6 +251,25 @@ class _Buffer:
                 self.frames.popleft()
 
 
+def queue_datagrams() -> int:
+    """Datagrams a unix socket's receive queue holds: ``net.unix.max_dgram_qlen``."""
+    try:
+        return int(Path("/proc/sys/net/unix/max_dgram_qlen").read_text())
+    except (OSError, ValueError):
+        return DEFAULT_QUEUE_DATAGRAMS
+
+
+def next_wake_s(base_s: float, elapsed_s: float, taken: int, queue: int) -> float:
+    """The relay's next period [s] on a timer: the ``taken`` datagrams that came in the
+    ``elapsed_s`` since the last tick, at that rate, fill :data:`QUEUE_SHARE` of a queue of
+    ``queue`` (the rest is slack for a late tick); at most ``base_s`` (the configured period:
+    sparse traffic keeps it), at least :data:`MIN_WAKE_S`. A late tick measures the same rate,
+    so one stall does not shorten the period for good."""
+    if taken <= 0:
+        return base_s
+    return max(MIN_WAKE_S, min(base_s, queue * QUEUE_SHARE * elapsed_s / taken))
+
+
 def relay(sock_fd: int, pipe_fd: int, max_frames: int, priority: int, wake_s: float = 0.0) -> dict:
     """Move datagrams from ``sock_fd`` to ``pipe_fd`` until SIGTERM, then deliver the rest;
     ``wake_s`` > 0: on a timer of that period [s] instead of on every datagram (DrainedBus)."""
@@ -252,11 +281,16 @@ def relay(sock_fd: int, pipe_fd: int, max_frames: int, priority: int, wake_s: fl
     sock.setblocking(False)
     os.set_blocking(pipe_fd, False)
     buffer = _Buffer(max_frames)
+    queue, tick_high_water, period_s, last = queue_datagrams(), 0, wake_s, time.monotonic()
+    shortest_s = period_s
     print("ready", flush=True)
     while not stopping:
         if wake_s > 0:
-            time.sleep(wake_s)
-            buffer.take(sock)
+            time.sleep(period_s)
+            taken, now = buffer.take(sock), time.monotonic()
+            tick_high_water = max(tick_high_water, taken)
+            period_s, last = next_wake_s(wake_s, now - last, taken, queue), now
+            shortest_s = min(shortest_s, period_s)
             buffer.give(pipe_fd)  # what the pipe takes now; the rest at the next tick
             continue
         readable, writable, _ = select.select([sock], [pipe_fd] if buffer.frames else [], [],
@@ -272,7 +306,8 @@ def relay(sock_fd: int, pipe_fd: int, max_frames: int, priority: int, wake_s: fl
     except BrokenPipeError:  # the parent stopped reading
         pass
     os.close(pipe_fd)
-    return {"buffer_dropped": buffer.dropped, "buffer_high_water": buffer.high_water}
+    timer = {"shortest_wake_s": shortest_s, "tick_high_water": tick_high_water} if wake_s > 0 else {}
+    return {"buffer_dropped": buffer.dropped, "buffer_high_water": buffer.high_water, **timer}
 
 
 def main(argv: list[str] | None = None) -> int:

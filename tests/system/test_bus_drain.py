@@ -9,7 +9,7 @@ from __future__ import annotations
 import can
 import pytest
 
-from bridge.can.drain import DrainedBus
+from bridge.can.drain import MIN_WAKE_S, QUEUE_SHARE, DrainedBus, queue_datagrams
 from bridge.can.transport import open_transport
 from bridge.can.unix_bus import INTERFACE
 
@@ -106,3 +106,22 @@ def test_another_bus_is_read_directly(virtual_bus_cfg):
         assert drained.stats() == {} and drained.lost() == 0
     finally:
         drained.shutdown(), a.close(), b.close()
+
+
+def test_a_relay_on_a_timer_wakes_more_often_when_its_ticks_fill_the_queue(nodes):
+    """Traffic denser than the period allows (the sender waits for each full queue): the relay
+    shortens its period to MIN_WAKE_S and says so (issue 16, item 6: a CiA 402 bus fills 8-9
+    of the queue's 10 datagrams in each 1 ms tick)."""
+    tx, rx = nodes
+    drained = DrainedBus(rx, max_frames=5000, wake_s=0.001)
+    try:
+        for i in range(3000):
+            tx.send(frame(i))
+        got = [drained.recv(WAIT_S) for _ in range(3000)]
+        drained.finish()
+        read_to_the_end(drained)
+        stats = drained.stats()
+    finally:
+        drained.shutdown()
+    assert [int.from_bytes(m.data, "little") for m in got] == list(range(3000))
+    assert stats["shortest_wake_s"] == MIN_WAKE_S and stats["tick_high_water"] > queue_datagrams() * QUEUE_SHARE
