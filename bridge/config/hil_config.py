@@ -66,9 +66,9 @@ SCHEMA: Schema = {
                              doc="unix bus: python-can-remote's server for foreign clients on "
                                  "this TCP port of bus.host (0 or absent: none)"),
         "send_timeout_s": Field(float, lo=0.0, hi=10.0, optional=True, unit="s",
-                                doc="unix bus: a sender waits this long for a node whose receive "
-                                    "queue is full, then that node misses the frame (absent: 0, "
-                                    "never waits: realtime)"),
+                                doc="unix bus, lockstep: a sender waits this long for a node whose "
+                                    "receive queue is full, then that node misses the frame "
+                                    "(absent: 0, never waits; realtime never waits)"),
     },
     "timing": {
         "mode": Field(str, choices=("lockstep", "realtime")),

@@ -114,6 +114,14 @@ class Timing:
         return RealtimeSettings(self.realtime_priority, self.cpu_affinity, self.lock_memory)
 
 
+def _bus_of(table: Mapping[str, Any], timing: Timing) -> BusConfig:
+    """The run's bus; ``bus.send_timeout_s`` holds in lockstep only: a realtime cycle never
+    waits for a slow listener (measured on cia402-sim.toml at load 9-12: senders waiting for
+    the trace's relay, 12, 10 and 0 missed deadlines in 5000 cycles against 1, 1 and 2)."""
+    bus = BusConfig.from_table(table)
+    return replace(bus, send_timeout_s=0.0) if timing.realtime else bus
+
+
 def actuation_phase(timing: Mapping[str, Any]) -> float:
     """``timing.actuation_phase`` of a checked ``[timing]`` table, or the mode's default when
     it is absent: lockstep 0 (u_k acts at t_k), realtime 1 (u_k acts at t_k+1)."""
@@ -304,8 +312,9 @@ class RunConfig:
         source = cfg["_source"]
         iface = cfg.get("interface")
         faults = cfg.get("faults")
-        return cls(source=source, bus=BusConfig.from_table(cfg["bus"]),
-                   timing=Timing.from_table(cfg["timing"]),
+        timing = Timing.from_table(cfg["timing"])
+        return cls(source=source, bus=_bus_of(cfg["bus"], timing),
+                   timing=timing,
                    watchdog=WatchdogConfig.from_table(cfg["watchdog"]),
                    trace=TraceConfig.from_table(cfg["trace"]),
                    monitor=MonitorSettings.from_table(cfg.get("monitor")),

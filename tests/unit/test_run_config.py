@@ -142,6 +142,14 @@ def test_absent_optional_keys_take_the_schemas_defaults():
     assert run.protocol_settings.sim.torque_timing == "cyclic_synchronous"
 
 
+@pytest.mark.parametrize(("mode", "send_timeout_s"), [("lockstep", 1.0), ("realtime", 0.0)])
+def test_the_send_timeout_holds_in_lockstep_only(mode, send_timeout_s):
+    """default.toml's 1 s: lockstep senders wait for a slow listener (the trace keeps every
+    frame); a realtime cycle never waits, whatever the file says (issue 16, item 6)."""
+    run = RunConfig.of(load_hil_config(None, [f"timing.mode={mode}"]))
+    assert (run.bus.server_kind, run.bus.send_timeout_s) == ("unix", send_timeout_s)
+
+
 def test_set_items_reach_the_typed_views():
     run = RunConfig.of(load_hil_config(CIA402_SIM, [
         "monitor.window_s=2", "trace.flush_s=0.25", "timing.cpu_affinity=[1]",
