@@ -127,8 +127,8 @@ def _rows(path: Path) -> int:
 def _chaos_run(kill: Kill, root: Path) -> Outcome:
     out = root / kill.name
     args = [*COMMON, *(CIA402 if kill.protocol == "cia402" else [])]
-    if kill.victim == "hub" and kill.protocol == "smc-dbc":  # the default config's unix bus
-        args += ["--set", "bus.embedded_server=hub"]  # has no process to kill: the hub has
+    if kill.victim == "hub":  # the shipped configs' unix bus has no process to kill: the
+        args += ["--set", "bus.embedded_server=hub"]  # hub has
     hil = subprocess.Popen([sys.executable, "-m", "smc_hil.cli", "hil", *args, "--out", str(out)],
                            cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                            text=True)

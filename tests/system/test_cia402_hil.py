@@ -101,7 +101,8 @@ def test_killed_controller_is_caught_by_the_drives_heartbeat_consumer(tmp_path):
     drives miss its heartbeat for longer than 0x1016, take the 0x6007 reaction (quick stop),
     and the plant side ends on its own and reports it."""
     with EmbeddedServer(log_path=tmp_path / "server.log") as server:
-        args = ["--config", str(SIM_CONFIG), "--set", f"bus.port={server.port}",
+        args = ["--config", str(SIM_CONFIG), "--set", "bus.embedded_server=hub",
+                "--set", f"bus.port={server.port}",
                 "--set", "cia402.master_heartbeat_timeout_ms=200", "--duration", "60"]
         cli = [sys.executable, "-m", "smc_hil.cli"]
         with open(tmp_path / "plant.log", "wb") as plant_log, \

@@ -91,7 +91,8 @@ def test_sync_objects_are_written_in_the_cia301_order_and_the_drives_take_them()
 def cell_behind_a_hub(cell_overrides=()):
     """The simulated cell on an in-process embedded hub; yields (cell, port)."""
     with running_hub() as hub:
-        cfg = load_hil_config(SIM_CONFIG, [f"bus.port={hub.port}", *cell_overrides])
+        cfg = load_hil_config(SIM_CONFIG, ["bus.embedded_server=hub", f"bus.port={hub.port}",
+                                           *cell_overrides])
         transport = open_transport(BusConfig.from_table(cfg["bus"]))
         network = open_network(transport.bus, notifier=False)
         cell = sim_cell(network, cfg, MassOnLine(gamma=cfg["cia402"]["allocation"]["gamma"]))
@@ -105,7 +106,8 @@ def cell_behind_a_hub(cell_overrides=()):
 
 def _controller(port, out, *sets, duration_s=0.2):
     args = [sys.executable, "-m", "smc_hil.cli", "controller", "--config", str(SIM_CONFIG),
-            "--set", f"bus.port={port}", "--duration", str(duration_s), "--out", str(out)]
+            "--set", "bus.embedded_server=hub", "--set", f"bus.port={port}",
+            "--duration", str(duration_s), "--out", str(out)]
     for item in sets:
         args += ["--set", item]
     return subprocess.run(args, capture_output=True, text=True, timeout=CONTROLLER_TIMEOUT_S)

@@ -134,7 +134,8 @@ def test_the_bus_view_reads_the_table_and_resolves_the_dbc():
 
 
 def test_absent_optional_keys_take_the_schemas_defaults():
-    run = RunConfig.of(load_hil_config(CIA402_SIM))  # no embedded_server, send_timeout_s, ...
+    # no embedded_server, send_timeout_s, ...
+    run = RunConfig.of(load_hil_config(CONFIG_DIR / "examples" / "cia402-two-drives.toml"))
     assert (run.bus.embedded_server, run.bus.server_kind) == (None, "hub")
     assert (run.bus.send_timeout_s, run.bus.emulate_timing, run.bus.remote_port) == (0.0, False, 0)
     assert run.trace.flush_s == 0.5 and run.monitor == MonitorSettings(20.0, 10.0, 0.1, 10)
