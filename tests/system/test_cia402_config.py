@@ -20,7 +20,7 @@ from smc_hil.errors import ConfigError, UserError
 
 TEXT = SIM_CONFIG.read_text()
 REAL_BUS = ('transport = "embedded"', 'transport = "socketcan"'), \
-           ('channel = "smc_hil"', 'channel = "can0"')
+           ('channel = ""', 'channel = "can0"')
 SAFETY = TEXT[TEXT.index("\n[safety]\n"):]
 NODE_RULE = "(allowed: a node-ID different from every other node)"
 
@@ -111,7 +111,7 @@ def test_protocol_cia402_needs_its_table(tmp_path):
 
 
 def test_vcan_is_not_a_real_bus(tmp_path):
-    path = variant(tmp_path, REAL_BUS[0], ('channel = "smc_hil"', 'channel = "vcan0"'), (SAFETY, ""))
+    path = variant(tmp_path, REAL_BUS[0], ('channel = ""', 'channel = "vcan0"'), (SAFETY, ""))
     assert "safety" not in load_hil_config(path)
 
 
@@ -156,7 +156,7 @@ def test_missing_eds_is_a_one_line_user_error(tmp_path):
                               "(a relative path is taken from the config file's folder)")
 
 
-HARDWARE_BUS = ('transport = "embedded"', 'transport = "pcan"'), ('channel = "smc_hil"', 'channel = "PCAN_USBBUS1"')
+HARDWARE_BUS = ('transport = "embedded"', 'transport = "pcan"'), ('channel = ""', 'channel = "PCAN_USBBUS1"')
 
 
 def test_a_hardware_interface_is_a_real_bus(tmp_path):
@@ -167,7 +167,7 @@ def test_a_hardware_interface_is_a_real_bus(tmp_path):
 
 
 @pytest.mark.parametrize("replacements,message", [
-    ((('transport = "embedded"', 'transport = "kvaser"'),),
+    ((('transport = "embedded"', 'transport = "kvaser"'), ('channel = ""', 'channel = "smc_hil"')),
      "bus.channel: value 'smc_hil' is not a channel index of kvaser (allowed: an integer in a string, e.g. \"0\")"),
     ((*HARDWARE_BUS, ("fd = false", "fd = true")),
      "bus.fd: value True: CAN FD over pcan is not supported here (allowed: false, or one of kvaser, ixxat, vector)"),
