@@ -59,8 +59,8 @@ START_TIMEOUT_S = 60.0
 FINISH_TIMEOUT_S = 30.0
 #: The socket's receive queue [datagrams] where /proc does not say (Linux's default).
 DEFAULT_QUEUE_DATAGRAMS = 10
-#: On a timer, the relay wakes more often once a tick finds more than this share of the queue
-#: filled: the rest is its slack for a late tick (CiA 402 puts 8-9 datagrams into 1 ms, 10 fit).
+#: On a timer, the relay's next tick is timed to find this share of the queue filled at the
+#: rate it measured: the rest is its slack for a late tick (CiA 402: 8-9 datagrams a ms, 10 fit).
 QUEUE_SHARE = 0.5
 #: The shortest wake period it shortens to [s].
 MIN_WAKE_S = 0.0001
@@ -73,8 +73,8 @@ class DrainedBus(can.BusABC):
     woken by every datagram (lockstep: the loops run as fast as they can); above 0, it empties
     the socket on a timer of that period (realtime: one control period) -- a reader asleep on
     the socket costs each sender the wake-up, some 20 us of its cycle per datagram here, a
-    reader on a timer costs it nothing, and a cycle's few datagrams fit the queue of 10 (a
-    tick that finds more than :data:`QUEUE_SHARE` of it filled shortens the period:
+    reader on a timer costs it nothing, and a cycle's few datagrams fit the queue of 10 (denser
+    traffic shortens the period, so that a tick finds :data:`QUEUE_SHARE` of it filled:
     :func:`next_wake_s`). The inner bus stays its owner's: :meth:`shutdown` ends the relay only."""
 
     def __init__(self, bus: can.BusABC, max_frames: int = DEFAULT_BUFFER_FRAMES,
