@@ -7,15 +7,20 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import canopen
 import pytest
-from cia402_helpers import ROOT, SIM_CONFIG
+from cia402_helpers import ROOT, SIM_CONFIG, run_link
 
+from bridge.can.bus_config import BusConfig
+from bridge.can.transport import hardware_kwargs, is_real_bus
 from bridge.config.hil_config import load_hil_config
-from smc_hil.errors import ConfigError
+from bridge.protocols.cia402 import od
+from bridge.protocols.cia402.link import Cia402PlantLink
+from smc_hil.errors import ConfigError, UserError
 
 TEXT = SIM_CONFIG.read_text()
 REAL_BUS = ('transport = "embedded"', 'transport = "socketcan"'), \
-           ('channel = "smc_hil"', 'channel = "can0"')
+           ('channel = ""', 'channel = "can0"')
 SAFETY = TEXT[TEXT.index("\n[safety]\n"):]
 NODE_RULE = "(allowed: a node-ID different from every other node)"
 
@@ -114,14 +119,12 @@ def test_protocol_cia402_needs_its_table(tmp_path):
 
 
 def test_vcan_is_not_a_real_bus(tmp_path):
-    path = variant(tmp_path, REAL_BUS[0], ('channel = "smc_hil"', 'channel = "vcan0"'), (SAFETY, ""))
+    path = variant(tmp_path, REAL_BUS[0], ('channel = ""', 'channel = "vcan0"'), (SAFETY, ""))
     assert "safety" not in load_hil_config(path)
 
 
 @pytest.mark.parametrize("example", sorted((ROOT / "hil_configs" / "examples").glob("*.toml")))
 def test_examples_load(example):
-    from bridge.can.bus_config import BusConfig
-    from bridge.can.transport import is_real_bus
     cfg = load_hil_config(example)
     assert is_real_bus(BusConfig.from_table(cfg["bus"]))  # every example is a rig: explicit limits
     assert set(cfg["safety"]) >= {"max_abs_u1_N", "q1_max_m"}
@@ -136,10 +139,6 @@ def test_check_config_exits_2_with_one_line(tmp_path):
 
 
 def test_relative_eds_is_resolved_from_the_config_folder(tmp_path, monkeypatch):
-    import canopen
-    from cia402_helpers import run_link
-
-    from bridge.protocols.cia402 import od
     rig = tmp_path / "rig"
     (rig / "drives").mkdir(parents=True)
     canopen.export_od(od.drive_od(1), str(rig / "drives" / "x.eds"), doc_type="eds")
@@ -155,8 +154,6 @@ def test_relative_eds_is_resolved_from_the_config_folder(tmp_path, monkeypatch):
 
 
 def test_missing_eds_is_a_one_line_user_error(tmp_path):
-    from bridge.protocols.cia402.link import Cia402PlantLink
-    from smc_hil.errors import UserError
     path = variant(tmp_path, ("[cia402.drives.x]\nnode_id = 1\n", '[cia402.drives.x]\nnode_id = 1\neds = "nope.eds"\n'))
     cfg = load_hil_config(path, ["bus.transport=virtual", "bus.channel=eds-missing"])
     link = Cia402PlantLink(cfg, ("q1", "q1_dot", "lambda", "u2"), ("u1", "u2"))
@@ -167,7 +164,7 @@ def test_missing_eds_is_a_one_line_user_error(tmp_path):
                               "(a relative path is taken from the config file's folder)")
 
 
-HARDWARE_BUS = ('transport = "embedded"', 'transport = "pcan"'), ('channel = "smc_hil"', 'channel = "PCAN_USBBUS1"')
+HARDWARE_BUS = ('transport = "embedded"', 'transport = "pcan"'), ('channel = ""', 'channel = "PCAN_USBBUS1"')
 
 
 def test_a_hardware_interface_is_a_real_bus(tmp_path):
@@ -178,7 +175,7 @@ def test_a_hardware_interface_is_a_real_bus(tmp_path):
 
 
 @pytest.mark.parametrize("replacements,message", [
-    ((('transport = "embedded"', 'transport = "kvaser"'),),
+    ((('transport = "embedded"', 'transport = "kvaser"'), ('channel = ""', 'channel = "smc_hil"')),
      "bus.channel: value 'smc_hil' is not a channel index of kvaser (allowed: an integer in a string, e.g. \"0\")"),
     ((*HARDWARE_BUS, ("fd = false", "fd = true")),
      "bus.fd: value True: CAN FD over pcan is not supported here (allowed: false, or one of kvaser, ixxat, vector)"),
@@ -194,8 +191,6 @@ def test_hardware_bus_errors_name_key_and_value(tmp_path, replacements, message)
 
 
 def test_hardware_kwargs_come_from_the_config():
-    from bridge.can.bus_config import BusConfig
-    from bridge.can.transport import hardware_kwargs
     bus = BusConfig("kvaser", "1", bitrate=500_000, data_bitrate=2_000_000, fd=True)
     assert hardware_kwargs("kvaser", bus) == {"interface": "kvaser", "channel": 1, "bitrate": 500_000,
                                               "fd": True, "data_bitrate": 2_000_000}

@@ -134,12 +134,21 @@ def test_the_bus_view_reads_the_table_and_resolves_the_dbc():
 
 
 def test_absent_optional_keys_take_the_schemas_defaults():
-    run = RunConfig.of(load_hil_config(CIA402_SIM))  # no embedded_server, send_timeout_s, ...
+    # no embedded_server, send_timeout_s, ...
+    run = RunConfig.of(load_hil_config(CONFIG_DIR / "examples" / "cia402-two-drives.toml"))
     assert (run.bus.embedded_server, run.bus.server_kind) == (None, "hub")
     assert (run.bus.send_timeout_s, run.bus.emulate_timing, run.bus.remote_port) == (0.0, False, 0)
     assert run.trace.flush_s == 0.5 and run.monitor == MonitorSettings(20.0, 10.0, 0.1, 10)
     assert run.timing.late_after_s is None and run.timing.cpu_affinity == ()
     assert run.protocol_settings.sim.torque_timing == "cyclic_synchronous"
+
+
+@pytest.mark.parametrize(("mode", "send_timeout_s"), [("lockstep", 1.0), ("realtime", 0.0)])
+def test_the_send_timeout_holds_in_lockstep_only(mode, send_timeout_s):
+    """default.toml's 1 s: lockstep senders wait for a slow listener (the trace keeps every
+    frame); a realtime cycle never waits, whatever the file says (issue 16, item 6)."""
+    run = RunConfig.of(load_hil_config(None, [f"timing.mode={mode}"]))
+    assert (run.bus.server_kind, run.bus.send_timeout_s) == ("unix", send_timeout_s)
 
 
 def test_set_items_reach_the_typed_views():
