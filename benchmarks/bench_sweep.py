@@ -69,6 +69,7 @@ def _tree() -> Path:
 sys.path.insert(0, str(_tree()))
 
 from bridge.config.scenario import load_scenario  # noqa: E402
+from bridge.sim import compiled_loop  # noqa: E402
 from bridge.sim.compiled_loop import make_loop  # noqa: E402
 from bridge.sim.simulate import simulate  # noqa: E402
 from bridge.sweep import runner  # noqa: E402
@@ -159,7 +160,6 @@ def around_the_c_loop(out: list[float]) -> Iterator[None]:
     """Appends to ``out`` the thread CPU [s] of the block less that of its compiled-loop calls:
     the Python code around the C loop alone (others' load moves the loop's own time by more
     than that code costs)."""
-    from bridge.sim import compiled_loop
     original, inner = compiled_loop.CompiledLoop._call, [0.0]
 
     def timed(self, spec):

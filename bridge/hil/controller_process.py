@@ -28,6 +28,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from bridge.can.bus_faults import attach_fault_log
 from bridge.can.transport import BUS_LOST_ERRORS
 from bridge.config.controller_choice import close_controller, make_run_controller
@@ -244,7 +246,6 @@ class ControllerLoop:
 def measured_series(path: Path) -> dict:
     """controller.csv as the series the goals read: ``time``, each ``<name>_meas`` as
     ``<name>`` and the controller's signals (references) as they are."""
-    import numpy as np
     if not path.is_file():
         return {}
     data = np.genfromtxt(path, delimiter=",", names=True)

@@ -35,6 +35,7 @@ from pathlib import Path
 
 from bridge.config.scenario import load_scenario
 from bridge.plant.plant_map import fmu_files
+from bridge.sweep.plugin import PayloadPlugin
 from bridge.sweep.runner import Payload, Task, identity, run_installed, unpack_rows
 from bridge.sweep.spec import ENGINE_DEFAULTS, Spec
 from fmu_src.build import ensure_loop_library
@@ -466,7 +467,6 @@ def _installed(client, payload: Payload) -> Iterator[str]:
     """The payload installed on every worker of ``client``'s cluster, and on every worker that
     joins while the sweep runs (``bridge.sweep.plugin``); yields its digest, which the tasks
     name it by; uninstalled at the end (the scheduler keeps a plugin until then)."""
-    from bridge.sweep.plugin import PayloadPlugin
     plugin = PayloadPlugin(payload)
     client.register_plugin(plugin)
     try:

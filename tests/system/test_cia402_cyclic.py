@@ -4,6 +4,8 @@ per COB-ID. In-process virtual bus, the MassOnLine test double as the plant."""
 
 from __future__ import annotations
 
+import time
+
 import can
 import pytest
 from cia402_helpers import MassOnLine, hil_cfg, master_and_cell, run_link, sim_cell
@@ -14,8 +16,10 @@ from bridge.config.run_config import RunConfig
 from bridge.core.link import PlantFinished
 from bridge.protocols.cia402 import link as link_module
 from bridge.protocols.cia402 import master
+from bridge.protocols.cia402.link import Cia402PlantLink
 from bridge.protocols.cia402.network import close_network, open_network
 from bridge.protocols.cia402.pdo import next_sync_counter, sync_counter_of, sync_payload
+from bridge.protocols.cia402.sim_drive import SimCell
 from bridge.protocols.cia402.sim_process import build_cell
 
 TPDO1_X = 0x181  # drive x's TPDO 1: statusword 0x6041, torque actual 0x6077
@@ -294,10 +298,6 @@ def test_each_missed_sync_deadline_is_put_down_to_its_cause(monkeypatch):
     # for the TPDOs past the next deadline: "tpdos"), once the master's own RPDO step stalls
     # 3 periods ("cycle"). Whatever else a loaded machine adds, each injected stall is counted
     # under its own cause (issue 21 item 5: which deadline a run missed, and why).
-    import time
-
-    from bridge.protocols.cia402 import master
-    from bridge.protocols.cia402.sim_drive import SimCell
 
     cfg = hil_cfg(["timing.mode=\"realtime\"", "timing.rate_hz=200.0", "timing.realtime_priority=0",
                    "cia402.tpdo_window_s=0.1", "cia402.sim.rpdo_timeout_syncs=1000",
@@ -334,7 +334,6 @@ def test_tpdos_read_before_the_next_sync_still_measure_each_cycle_at_its_t_k(mon
     cfg = hil_cfg(["timing.mode=\"realtime\"", "timing.rate_hz=200.0", "timing.realtime_priority=0",
                    "cia402.tpdo_read=\"before_sync\"", "cia402.sim.rpdo_timeout_syncs=1000",
                    "cia402.max_missed_cycles=1000"])
-    from bridge.protocols.cia402.link import Cia402PlantLink
     reads = []
     read_point = Cia402PlantLink._wait_read_point
     monkeypatch.setattr(Cia402PlantLink, "_wait_read_point",

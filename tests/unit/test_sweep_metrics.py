@@ -4,7 +4,7 @@ with masks over the whole series: reaching time, chattering over the last second
 import numpy as np
 import pytest
 
-from bridge.analysis.results import SETTLE_S
+from bridge.analysis.results import SETTLE_S, _max_abs
 from bridge.sweep import runner
 
 CRITERIA = {"divergence_abs": 1.0}
@@ -97,7 +97,6 @@ def test_divergence_names_the_first_sample_outside(bad):
     [-np.inf, np.nan], [2.0, -np.inf, -4.0],
 ])
 def test_max_abs_of_the_metrics_is_over_the_finite_values(x):
-    from bridge.analysis.results import _max_abs
     x = np.asarray(x, dtype=float)
     finite = x[np.isfinite(x)]
     assert _max_abs(x) == (float(np.max(np.abs(finite))) if finite.size else None)
