@@ -457,16 +457,21 @@ class UnixDatagramBus(can.BusABC):
         except BlockingIOError:
             return None
         except (OSError, ValueError) as exc:  # ValueError: select() on a closed socket
-            if self._is_shutdown:
-                return None
-            raise can.CanOperationError(f"unix_dgram bus {self.directory}: {exc}",
-                                        getattr(exc, "errno", None)) from exc
+            self._receive_failed(exc)
+            return None
         n, rest = divmod(size, DATAGRAM.size)
         if rest or not 0 < n <= MAX_BATCH_FRAMES:
             raise self._foreign(size)
         frames = [self._raw_frame(DATAGRAM.unpack_from(self._rx, i * DATAGRAM.size))
                   for i in range(n)]
         return [f for f in frames if f is not None]
+
+    def _receive_failed(self, exc: OSError | ValueError) -> None:
+        """A receive that failed: nothing to hand over on a bus shut down meanwhile (another
+        thread closed it), else the bus's error."""
+        if not self._is_shutdown:
+            raise can.CanOperationError(f"unix_dgram bus {self.directory}: {exc}",
+                                        getattr(exc, "errno", None)) from exc
 
     def recv_datagram(self, timeout: float | None) -> bytes | None:
         """The next raw datagram, or None after ``timeout`` [s]. Waits in select(), whose
@@ -485,10 +490,8 @@ class UnixDatagramBus(can.BusABC):
         except BlockingIOError:
             return None
         except (OSError, ValueError) as exc:  # ValueError: select() on a closed socket
-            if self._is_shutdown:
-                return None
-            raise can.CanOperationError(f"unix_dgram bus {self.directory}: {exc}",
-                                        getattr(exc, "errno", None)) from exc
+            self._receive_failed(exc)
+            return None
         if len(data) != DATAGRAM.size:
             return self._unbatch(data)
         return data
