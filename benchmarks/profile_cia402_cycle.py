@@ -20,12 +20,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import tempfile
-import textwrap
 from pathlib import Path
+
+from cycle_brackets import load_average, print_brackets, run_hil
 
 from smc_hil import CONFIG_DIR, REPO_ROOT
 
@@ -72,76 +71,12 @@ CELL = {
     ("bridge.protocols.cia402.sim_process", "PlantRows", "drain"): "plant rows drain",
 }
 
-#: The sitecustomize each child runs first: brackets (or cProfile) by the role in its argv.
-SITECUSTOMIZE = textwrap.dedent('''
-    import atexit, importlib, json, os, sys, time
-    _out = os.environ.get("C402_PROFILE_OUT")
-    _role = next((r for r in ("controller", "cia402-sim") if r in sys.argv), None)
-    if _out and _role:
-        _spec = json.loads(os.environ["C402_PROFILE_SPEC"])[_role]
-        _acc = {}
-        _clock = time.thread_time_ns
-
-        def _cost():
-            n, t0 = 2000, _clock()
-            for _ in range(n):
-                _clock(); _clock()
-            return (_clock() - t0) / n
-
-        def _wrap(label, fn):
-            slot = _acc.setdefault(label, [0, 0])
-            def wrapped(*a, **k):
-                t0 = _clock()
-                try:
-                    return fn(*a, **k)
-                finally:
-                    slot[0] += 1
-                    slot[1] += _clock() - t0
-            return wrapped
-
-        _missing = []
-        def _install():
-            for key, label in _spec:
-                mod, cls, meth = key
-                try:
-                    owner = getattr(importlib.import_module(mod), cls)
-                    setattr(owner, meth, _wrap(label, getattr(owner, meth)))
-                except (ImportError, AttributeError):
-                    _missing.append(".".join(key))
-
-        def _dump():
-            path = os.path.join(_out, _role + ".json")
-            with open(path, "w") as f:
-                json.dump({"brackets": _acc, "missing": _missing, "bracket_cost_ns": _cost()}, f)
-
-        if os.environ.get("C402_PROFILE_CPROFILE") == _role:
-            import cProfile, pstats
-            _prof = cProfile.Profile()
-            _prof.enable()
-            def _dump():  # noqa: F811
-                _prof.disable()
-                with open(os.path.join(_out, "cprofile.txt"), "w") as f:
-                    pstats.Stats(_prof, stream=f).sort_stats("tottime").print_stats(40)
-        else:
-            _install()
-        atexit.register(_dump)
-''')
-
-
 def run(tree: Path, duration_s: float, cprofile: str | None, out: Path, sets: list[str]) -> int:
-    site = out / "site"
-    site.mkdir()
-    (site / "sitecustomize.py").write_text(SITECUSTOMIZE)
-    spec = {"controller": list(MASTER.items()), "cia402-sim": list(CELL.items())}
-    env = {**os.environ, "PYTHONPATH": f"{site}{os.pathsep}{tree}", "C402_PROFILE_OUT": str(out),
-           "C402_PROFILE_SPEC": json.dumps(spec), **({"C402_PROFILE_CPROFILE": cprofile} if cprofile else {})}
-    config = tree / CONFIG_DIR.relative_to(REPO_ROOT) / "cia402-sim.toml"
     extra = [a for value in sets for a in ("--set", value)]
-    proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", "hil", "--config", str(config),
-                           "--duration", str(duration_s), "--out", str(out / "run"),
-                           "--set", "timing.mode=realtime", "--set", "bus.embedded_server=unix",
-                           "--set", "bus.channel=", *extra], capture_output=True, text=True, env=env, cwd=tree)
-    return proc.returncode
+    return run_hil(tree, tree / CONFIG_DIR.relative_to(REPO_ROOT) / "cia402-sim.toml",
+                   {"controller": MASTER, "cia402-sim": CELL}, out, duration_s,
+                   ["--set", "timing.mode=realtime", "--set", "bus.embedded_server=unix",
+                    "--set", "bus.channel=", *extra], cprofile).returncode
 
 
 def report(out: Path) -> None:
@@ -151,17 +86,7 @@ def report(out: Path) -> None:
     print(f"control cycles {cycles}; master cycle CPU p50 "
           f"{(sync.get('master_cycle_cpu_us') or {}).get('p50_us')} us; misses "
           f"{sync.get('deadline_misses')}")
-    for role in ("controller", "cia402-sim"):
-        path = out / f"{role}.json"
-        if not path.is_file():
-            continue
-        data = json.loads(path.read_text())
-        print(f"-- {role}: bracket cost {data['bracket_cost_ns'] / 1e3:.2f} us "
-              f"(missing: {', '.join(data['missing']) or 'none'})")
-        for label, (calls, ns) in data["brackets"].items():
-            if calls:
-                print(f"{label:34s} calls {calls:7d}  {ns / calls / 1e3:8.2f} us/call  "
-                      f"{ns / cycles / 1e3:8.2f} us/cycle")
+    print_brackets(out, ("controller", "cia402-sim"), cycles)
 
 
 def main() -> int:
@@ -173,7 +98,7 @@ def main() -> int:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="more --set values for the run (e.g. cia402.tpdo_read=before_sync)")
     args = parser.parse_args()
-    print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print(load_average())
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
         status = run(args.tree.resolve(), args.duration, args.cprofile, out, args.set)
@@ -182,7 +107,7 @@ def main() -> int:
             print((out / "cprofile.txt").read_text())
         elif (out / "run" / "metrics.json").is_file():
             report(out)
-    print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print(load_average())
     return 0
 
 

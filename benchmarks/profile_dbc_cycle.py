@@ -20,12 +20,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import tempfile
-import textwrap
 from pathlib import Path
+
+from cycle_brackets import load_average, print_brackets, run_hil
 
 from smc_hil import CONFIG_DIR, REPO_ROOT
 
@@ -104,81 +103,12 @@ PLANT = {
     },
 }
 
-#: The sitecustomize each child runs first: brackets (or cProfile) by the role in its argv.
-SITECUSTOMIZE = textwrap.dedent('''
-    import atexit, importlib, json, os, sys, time
-    _out = os.environ.get("DBC_PROFILE_OUT")
-    _role = next((r for r in ("controller", "plant") if r in sys.argv[1:3]), None)
-    if _out and _role:
-        _spec = json.loads(os.environ["DBC_PROFILE_SPEC"])[_role]
-        _acc = {}
-        _clock = time.thread_time_ns
-
-        def _cost():
-            def f():
-                return None
-            w = _wrap("_cost", f)
-            n, t0 = 2000, _clock()
-            for _ in range(n):
-                w()
-            cost = (_clock() - t0) / n
-            _acc.pop("_cost")
-            return cost
-
-        def _wrap(label, fn):
-            slot = _acc.setdefault(label, [0, 0])
-            def wrapped(*a, **k):
-                t0 = _clock()
-                try:
-                    return fn(*a, **k)
-                finally:
-                    slot[0] += 1
-                    slot[1] += _clock() - t0
-            return wrapped
-
-        _missing = []
-        def _install():
-            for key, label in _spec:
-                mod, cls, name = key
-                try:
-                    owner = importlib.import_module(mod)
-                    owner = getattr(owner, cls) if cls else owner
-                    setattr(owner, name, _wrap(label, getattr(owner, name)))
-                except (ImportError, AttributeError):
-                    _missing.append(".".join(k for k in key if k))
-
-        def _dump():
-            with open(os.path.join(_out, _role + ".json"), "w") as f:
-                json.dump({"brackets": _acc, "missing": _missing, "bracket_cost_ns": _cost()}, f)
-
-        if os.environ.get("DBC_PROFILE_CPROFILE") == _role:
-            import cProfile, pstats
-            _prof = cProfile.Profile()
-            _prof.enable()
-            def _dump():  # noqa: F811
-                _prof.disable()
-                with open(os.path.join(_out, "cprofile.txt"), "w") as f:
-                    pstats.Stats(_prof, stream=f).sort_stats("tottime").print_stats(90)
-        else:
-            _install()
-        atexit.register(_dump)
-''')
-
-
 def run(tree: Path, duration_s: float, group: str, sets: list[str], cprofile: str | None,
         out: Path) -> int:
-    site = out / "site"
-    site.mkdir()
-    (site / "sitecustomize.py").write_text(SITECUSTOMIZE)
-    spec = {"controller": list(CONTROLLER[group].items()), "plant": list(PLANT[group].items())}
-    env = {**os.environ, "PYTHONPATH": f"{site}{os.pathsep}{tree}", "DBC_PROFILE_OUT": str(out),
-           "DBC_PROFILE_SPEC": json.dumps(spec),
-           **({"DBC_PROFILE_CPROFILE": cprofile} if cprofile else {})}
-    config = tree / CONFIG_DIR.relative_to(REPO_ROOT) / "realtime.toml"
+    brackets = {"controller": CONTROLLER[group], "plant": PLANT[group]}
     args = [a for s in sets for a in ("--set", s)]
-    proc = subprocess.run([sys.executable, "-m", "smc_hil.cli", "hil", "--config", str(config),
-                           "--duration", str(duration_s), "--out", str(out / "run"), *args],
-                          capture_output=True, text=True, env=env, cwd=tree)
+    proc = run_hil(tree, tree / CONFIG_DIR.relative_to(REPO_ROOT) / "realtime.toml", brackets, out,
+                   duration_s, args, cprofile)
     if proc.returncode:
         print(proc.stderr.strip()[-2000:])
     return proc.returncode
@@ -191,17 +121,7 @@ def report(out: Path) -> None:
     print(f"control cycles {cycles}; controller cycle CPU p50/p99 "
           f"{pct(timing.get('controller_cycle_cpu_us'))} us; round trip p50/p99 "
           f"{pct(timing.get('round_trip_us'))} us; misses {timing.get('deadline_misses_by_side')}")
-    for role in ("controller", "plant"):
-        path = out / f"{role}.json"
-        if not path.is_file():
-            continue
-        data = json.loads(path.read_text())
-        print(f"-- {role}: bracket cost {data['bracket_cost_ns'] / 1e3:.2f} us "
-              f"(missing: {', '.join(data['missing']) or 'none'})")
-        for label, (calls, ns) in data["brackets"].items():
-            if calls:
-                print(f"{label:36s} calls {calls:7d}  {ns / calls / 1e3:8.2f} us/call  "
-                      f"{ns / cycles / 1e3:8.2f} us/cycle")
+    print_brackets(out, ("controller", "plant"), cycles)
 
 
 def main() -> int:
@@ -215,7 +135,7 @@ def main() -> int:
     parser.add_argument("--cprofile", choices=("controller", "plant"),
                         help="cProfile this process instead of the brackets")
     args = parser.parse_args()
-    print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print(load_average())
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
         status = run(args.tree.resolve(), args.duration, args.group, args.sets, args.cprofile, out)
@@ -224,7 +144,7 @@ def main() -> int:
             print((out / "cprofile.txt").read_text())
         elif (out / "run" / "metrics.json").is_file():
             report(out)
-    print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print(load_average())
     return 0
 
 
