@@ -20,8 +20,10 @@ from bridge.protocols.smc_dbc.plant_process import PlantLoop
 pytestmark = pytest.mark.usefixtures("bridge_leak_check")
 
 MAX_AGE = 2
-
-
+#: Run length [s]: the assertions need commands that were applied; a loaded machine that
+#: stalls this process past MAX_AGE drops every command of a short run (0.2 s: 1 of 4 runs on a loaded
+#: machine applied none), so the run gives them 1000 cycles to land in.
+DURATION_S = 1.0
 
 
 @pytest.fixture
@@ -29,7 +31,7 @@ def realtime_run(tmp_path, virtual_bus_cfg, fine_thread_switching):
     cfg = load_hil_config(None, [
         "bus.transport=virtual", f"bus.channel={virtual_bus_cfg.channel}",
         "timing.mode=realtime", f"timing.command_max_age_cycles={MAX_AGE}",
-        "watchdog.command_cycles=100000", "watchdog.measurement_cycles=100000"], 0.2)
+        "watchdog.command_cycles=100000", "watchdog.measurement_cycles=100000"], DURATION_S)
     assert run_loops_in_process(tmp_path, cfg, PlantLoop, DbcPlantLink) == (0, 0)
     stats = json.loads((tmp_path / "plant_stats.json").read_text())
     return rows(tmp_path / "plant.csv")[:-1], rows(tmp_path / "controller.csv"), stats
