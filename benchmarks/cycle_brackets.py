@@ -19,7 +19,9 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import textwrap
+from collections.abc import Callable
 from pathlib import Path
 
 #: (module, class or "", name) -> label, per role.
@@ -116,3 +118,18 @@ def print_brackets(out: Path, roles: tuple[str, ...], cycles: int) -> None:
 
 def load_average() -> str:
     return "load average " + " ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def run_and_report(run: Callable[[Path], int], report: Callable[[Path], None]) -> int:
+    """``run(OUT)`` in a temporary folder, then cProfile's table or ``report(OUT)`` (the
+    brackets), between the load average before and after."""
+    print(load_average())
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp)
+        print(f"hil exit {run(out)}")
+        if (out / "cprofile.txt").is_file():
+            print((out / "cprofile.txt").read_text())
+        elif (out / "run" / "metrics.json").is_file():
+            report(out)
+    print(load_average())
+    return 0

@@ -21,10 +21,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 from pathlib import Path
 
-from cycle_brackets import load_average, print_brackets, run_hil
+from cycle_brackets import print_brackets, run_and_report, run_hil
 
 from smc_hil import CONFIG_DIR, REPO_ROOT
 
@@ -98,17 +97,7 @@ def main() -> int:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="more --set values for the run (e.g. cia402.tpdo_read=before_sync)")
     args = parser.parse_args()
-    print(load_average())
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp)
-        status = run(args.tree.resolve(), args.duration, args.cprofile, out, args.set)
-        print(f"hil exit {status}")
-        if args.cprofile and (out / "cprofile.txt").is_file():
-            print((out / "cprofile.txt").read_text())
-        elif (out / "run" / "metrics.json").is_file():
-            report(out)
-    print(load_average())
-    return 0
+    return run_and_report(lambda out: run(args.tree.resolve(), args.duration, args.cprofile, out, args.set), report)
 
 
 if __name__ == "__main__":

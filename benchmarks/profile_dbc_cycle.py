@@ -21,10 +21,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 from pathlib import Path
 
-from cycle_brackets import load_average, print_brackets, run_hil
+from cycle_brackets import print_brackets, run_and_report, run_hil
 
 from smc_hil import CONFIG_DIR, REPO_ROOT
 
@@ -135,17 +134,9 @@ def main() -> int:
     parser.add_argument("--cprofile", choices=("controller", "plant"),
                         help="cProfile this process instead of the brackets")
     args = parser.parse_args()
-    print(load_average())
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp)
-        status = run(args.tree.resolve(), args.duration, args.group, args.sets, args.cprofile, out)
-        print(f"hil exit {status}")
-        if args.cprofile and (out / "cprofile.txt").is_file():
-            print((out / "cprofile.txt").read_text())
-        elif (out / "run" / "metrics.json").is_file():
-            report(out)
-    print(load_average())
-    return 0
+    tree = args.tree.resolve()
+    return run_and_report(lambda out: run(tree, args.duration, args.group, args.sets, args.cprofile, out),
+                          report)
 
 
 if __name__ == "__main__":
