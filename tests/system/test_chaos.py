@@ -248,7 +248,12 @@ def _plant_watchdog(r: Outcome) -> None:
     print(f"plant safe {first_safe - last_cmd:.0f} cycles after the last command "
           f"(watchdog {WATCHDOG_CYCLES}), {_cycles_since_kill(r, 'plant', 'SAFE_ZERO'):.1f} "
           f"lockstep timeouts after the kill")
-    assert first_safe - last_cmd == WATCHDOG_CYCLES
+    # A command on the trace that the controller never logged was being sent as the kill
+    # landed: a node sends to the silent trace first, then to the plant, so the plant may
+    # never have got it (seen once: trace 405, controller.csv 404, safe at 407).
+    in_flight = last_cmd > max(row["k"] for row in _csv_rows(r.out / "controller.csv"))
+    assert first_safe - last_cmd in ({WATCHDOG_CYCLES, WATCHDOG_CYCLES - 1} if in_flight
+                                     else {WATCHDOG_CYCLES})
     assert [s["new"] for s in _states(r.out / "plant_events.jsonl")][:2] == ["RUNNING", "SAFE_ZERO"]
 
 
