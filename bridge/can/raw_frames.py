@@ -218,6 +218,27 @@ def recv_frames(path: RawFrameBus, timeout: float | None) -> list[RawFrame] | No
     return None if frame is None else [frame]
 
 
+class FrameReader:
+    """The frames of ``path`` one at a time, each datagram's taken in one receive where the
+    path can (:func:`recv_frames`: the unix bus); the frames of a datagram not handed over yet
+    wait here (a PDU's frames, the drives' answer to a SYNC)."""
+
+    def __init__(self, path: RawFrameBus) -> None:
+        self.path = path
+        self._inbox: list[RawFrame] = []  # last first
+
+    def next(self, timeout: float | None) -> RawFrame | None:
+        """The next frame within ``timeout`` [s], or None (also for a datagram that held no
+        frame for this node: the caller's wait loop asks again)."""
+        inbox = self._inbox
+        if not inbox:
+            frames = recv_frames(self.path, timeout)
+            if not frames:
+                return None
+            inbox.extend(reversed(frames))
+        return inbox.pop()
+
+
 def skipped_frames(path: RawFrameBus) -> int:
     """Error and remote frames ``path`` passed over (0 where it does not count them)."""
     return getattr(path, "skipped_frames", 0)

@@ -159,6 +159,7 @@ def test_the_link_handles_frames_behind_its_pdu_in_the_next_wait():
     finished = _raw([plant.encode_into(cc.PLANT_STATUS, {
         "state": plant.state_code(cc.PLANT_STATUS, "FINISHED"), "cycle_index": 1})])
     link.frames = _Batches([pdu + finished])  # one datagram: the PDU, then a status frame
+    link._reader = rf.FrameReader(link.frames)  # as open() pairs them
     cycle = link.wait_cycle(1.0)
     assert (cycle.k, cycle.meas["q1"]) == (0, 0.5)
     with pytest.raises(PlantFinished):  # the status frame behind the PDU, not lost

@@ -64,7 +64,7 @@ from dataclasses import dataclass, field
 import can
 import canopen
 
-from bridge.can.raw_frames import RawFrame, raw_path, send_frames
+from bridge.can.raw_frames import FrameReader, RawFrame, raw_path, send_frames
 from bridge.core.lifecycle import DurationLog
 from bridge.protocols.cia402.od import SYNC_COB_ID
 from bridge.protocols.cia402.pdo import PdoCodec, host_stamp, next_sync_counter, sync_payload
@@ -102,10 +102,9 @@ class CyclicMaster:
         #: (module doc, "One datagram a cycle").
         self._rpdos_with_sync = hasattr(self.frames, "send_raw_frames")
         self._queued: list[tuple[int, bytes, bool, bool]] = []  # RPDOs waiting for the SYNC
-        #: Where the bus hands over a whole datagram per call (the unix bus: ``recv_raw_batch``,
-        #: a wait in select() first, one receive): its frames not handled yet, last first.
-        self._recv_frames = getattr(self.frames, "recv_raw_batch", None)
-        self._inbox: list[RawFrame] = []
+        #: The frames one at a time; where the bus hands over a whole datagram per call (the
+        #: unix bus: ``recv_raw_batch``, a wait in select() first, one receive) in one go.
+        self._reader = FrameReader(self.frames)
         self.window_s = window_s
         self.counter_overflow = counter_overflow
         self.producer, self.period_s = "loop", period_s
@@ -299,18 +298,9 @@ class CyclicMaster:
         return False
 
     def _next_frame(self, timeout_s: float) -> RawFrame | None:
-        """The next frame of the bus within ``timeout_s`` [s], one at a time: a frame of a
-        datagram already received first; else, where the bus has it, every frame of the next
-        datagram in one call (one wait, one receive: the drives' answer to a SYNC), else
-        ``recv_raw``."""
-        inbox = self._inbox
-        if not inbox:
-            if self._recv_frames is None:
-                return self.frames.recv_raw(timeout_s)
-            inbox.extend(reversed(self._recv_frames(timeout_s) or ()))  # None: timed out
-            if not inbox:
-                return None
-        return inbox.pop()
+        """The next frame of the bus within ``timeout_s`` [s], one at a time; where the bus
+        has it, every frame of the next datagram in one receive (the drives' answer to a SYNC)."""
+        return self._reader.next(timeout_s)
 
     def _dispatch(self, msg: RawFrame) -> None:
         cob = msg.arbitration_id

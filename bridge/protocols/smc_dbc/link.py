@@ -16,7 +16,7 @@ from collections.abc import Mapping, Sequence
 
 from bridge.can import codec as cc
 from bridge.can.bus_faults import fault_stats, open_side
-from bridge.can.raw_frames import RawFrame, RawFrameBus, raw_path, recv_frames, skipped_frames
+from bridge.can.raw_frames import FrameReader, RawFrame, RawFrameBus, raw_path, skipped_frames
 from bridge.can.transport import Transport
 from bridge.config.hil_config import run_cycle_count, run_interface
 from bridge.config.run_config import RunConfig
@@ -76,7 +76,6 @@ class DbcPlantLink:
         self._k = -1  # the last cycle received
         self.cycles_missing = 0  # cycles between received ones that never arrived intact
         self._values: dict = {}
-        self._held: list[RawFrame] = []  # received frames not handled yet (wait_cycle)
         # what was sent, as the plant decoded it: the plant's echo names one of these
         self._sent = CommandRing(self.cmd_names,
                                  self.codec.quantize_command(_initial_command(config)))
@@ -89,6 +88,7 @@ class DbcPlantLink:
     def open(self) -> None:
         self.transport = open_side(self.config.bus, self.config.faults, "controller")
         self.frames = raw_path(self.transport)
+        self._reader = FrameReader(self.frames)  # a classic PDU's two frames in one receive
 
     def wait_cycle(self, timeout_s: float) -> Cycle | None:
         if self.stop_reason is not None or self._k >= self.n_cycles:
@@ -102,19 +102,16 @@ class DbcPlantLink:
                     self.report("READY", 0)
                     self._ready_at = now + READY_REPEAT_S
                 remaining = min(remaining, self._ready_at - now)
-            # a datagram's frames in one go (the unix bus: a classic PDU's two frames)
-            frames, self._held = self._held or recv_frames(self.frames, max(remaining, 0.0)), []
-            if frames is None:
+            msg = self._reader.next(max(remaining, 0.0))
+            if msg is None:
                 if time.monotonic() < deadline:
                     continue  # only the next READY was due
                 if self._k == self.n_cycles - 1:  # every planned cycle ran; y(t_N) never came
                     raise PlantFinished(self.n_cycles)
                 return None
-            for i, msg in enumerate(frames):
-                cycle = self._on_frame(msg)
-                if cycle is not None:
-                    self._held = frames[i + 1:]  # frames behind the PDU: the next call's
-                    return cycle
+            cycle = self._on_frame(msg)
+            if cycle is not None:
+                return cycle
 
     def _on_frame(self, msg: RawFrame) -> Cycle | None:
         # Realtime: the plant skips cycles it missed, so the counter may jump ahead (any after
