@@ -178,23 +178,7 @@ class BusLoad:
         return out
 
 
-
-
-
-
-
-
-
-
-
-
-
-
-
-
 # -- the monitor ----------------------------------------------------------------------------------
-
-
 class Monitor:
     """Frames in (from the bus or any iterable), rows into a :class:`Store`."""
 

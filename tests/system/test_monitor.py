@@ -394,6 +394,17 @@ def trace_values(trace: Path, k_wanted: int) -> dict:
     return out
 
 
+def assert_stream_resumed(stream_log: list, monitor_log: Path) -> None:
+    """The event stream broke at most once, the server logged no exception, and the browser was
+    reconnecting (readyState 0, CONNECTING), not given up (2, CLOSED): the page's contract is
+    that it reconnects on its own and resumes after the last message it got (Last-Event-ID)."""
+    if not stream_log:
+        return
+    served = monitor_log.read_text(errors="replace")
+    assert "Traceback" not in served and "Exception" not in served, served[-4000:]
+    assert len(stream_log) == 1 and stream_log[0]["ready_state"] == 0, (stream_log, served[-2000:])
+
+
 @pytest.mark.slow
 def test_page_shows_the_running_hil(browser, tmp_path, bridge_leak_check):
     out, err = tmp_path / "run", tmp_path / "hil.err"
@@ -415,12 +426,15 @@ def test_page_shows_the_running_hil(browser, tmp_path, bridge_leak_check):
         before = page.evaluate("window.monitorUpdates")
         page.wait_for_timeout(2000)
         updates = page.evaluate("window.monitorUpdates") - before
-        stream_errors = page.evaluate("window.monitorStreamErrors")
+        stream_log = page.evaluate("window.monitorStreamLog")
+        page_ks = page.evaluate("cycles.map(r => r[0]).filter(k => k !== null)")
         shown = page.evaluate("Object.fromEntries(['k', 'q1', 'u1'].map(n => [n,"
                               " document.getElementById('v-' + n).dataset.value || null]))")
         page.screenshot(path=str(tmp_path / "monitor.png"), full_page=True)
         page.close()
-        assert errors == [] and stream_errors == 0
+        assert errors == []
+        assert_stream_resumed(stream_log, out / "monitor.log")
+        assert all(a < b for a, b in zip(page_ks, page_ks[1:])), "a cycle shown twice or out of order"
         assert {r.split("/events")[0].rstrip("/") for r in requests} == {url.rstrip("/")}
         assert updates >= 20, f"{updates} page updates in 2 s"  # >= 10 Hz
     finally:
