@@ -225,3 +225,32 @@ def ensure_loop_library(plant_model: str) -> Path:
     """The compiled loop of ``plant_model`` from :data:`CACHE_DIR`, rebuilt if a source is newer."""
     return _cached(loop_library_name(plant_model),
                    lambda: build_loop_library(plant_model, CACHE_DIR))
+
+
+# ---------------------------------------------------------------------------------------------
+# The smc-dbc controller's compiled cycle (fmu_src/c/cycle/, bridge/protocols/smc_dbc/cycle_kernel.py)
+
+CYCLE_DIR = C_DIR / "cycle"
+CYCLE_LIBRARY = "libsmccycle.so"
+
+
+def build_cycle_library(out_dir: str | os.PathLike) -> Path:
+    """Compile the cycle kernel and the SmcController law (its side object, as the compiled
+    loop's) into one shared library in ``out_dir`` (atomic rename, as :func:`build_fmu`)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    target = out_dir / CYCLE_LIBRARY
+    with tempfile.TemporaryDirectory(dir=out_dir, prefix=".build-") as tmp:
+        work = Path(tmp)
+        law = _compile_side("ctl", LOOP_SIDES["ctl"], work)
+        staged = work / target.name
+        # no fused multiply-add: the decode's raw * scale + offset must round as Python's does
+        _run(["gcc", *CFLAGS, "-ffp-contract=off", f"-I{CYCLE_DIR}", str(CYCLE_DIR / "cycle.c"),
+              str(law), "-o", str(staged), "-lm"], work, "the smc-dbc cycle")
+        os.replace(staged, target)
+    return target
+
+
+def ensure_cycle_library() -> Path:
+    """The compiled cycle from :data:`CACHE_DIR`, rebuilt if a source is newer."""
+    return _cached(CYCLE_LIBRARY, lambda: build_cycle_library(CACHE_DIR))

@@ -466,6 +466,34 @@ class UnixDatagramBus(can.BusABC):
                   for i in range(n)]
         return [f for f in frames if f is not None]
 
+    # -- a compiled cycle's access (bridge/protocols/smc_dbc/cycle_kernel.py) ------------------
+    def raw_frames_in(self, buffer, size: int) -> list[RawFrame]:
+        """The data frames of a datagram of ``size`` bytes a caller received into ``buffer``
+        from this node's socket (a dup of :meth:`fileno`), counted and passed over exactly as
+        :meth:`recv_raw_batch` does with the datagrams it receives itself."""
+        n, rest = divmod(size, DATAGRAM.size)
+        if rest or not 0 < n <= MAX_BATCH_FRAMES:
+            raise self._foreign(size)
+        frames = [self._raw_frame(DATAGRAM.unpack_from(buffer, i * DATAGRAM.size)) for i in range(n)]
+        return [f for f in frames if f is not None]
+
+    def last_sequence(self, origin: int) -> int | None:
+        """The last sequence number received from node ``origin`` (None: never heard)."""
+        return self._last_seq.get(origin)
+
+    def resume_sequence(self, origin: int, seq: int) -> None:
+        """Frames of ``origin`` up to ``seq`` were taken by the caller, in sequence."""
+        self._last_seq[origin] = seq
+
+    def send_frame_datagram(self, datagram) -> None:
+        """Send one data frame's :data:`DATAGRAM` whose ``struct canfd_frame`` a caller wrote
+        (its first 72 bytes); the trailer -- stamp, node id, next sequence number -- is
+        written here, into ``datagram`` (a writable buffer of DATAGRAM.size bytes)."""
+        with self._send_lock:
+            self._seq = (self._seq + 1) & 0xFFFFFFFF
+            TRAILER.pack_into(datagram, CANFD_FRAME.size, time.time(), self.node_id, self._seq)
+            self.send_datagram(datagram)
+
     def _receive_failed(self, exc: OSError | ValueError) -> None:
         """A receive that failed: nothing to hand over on a bus shut down meanwhile (another
         thread closed it), else the bus's error."""

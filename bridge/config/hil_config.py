@@ -98,6 +98,10 @@ SCHEMA: Schema = {
                                  doc="smc-dbc: u_k acts from t_k + actuation_phase * period on "
                                      "(bridge/core/cycle.py; lockstep < 1; absent: lockstep 0, "
                                      "realtime 1 = the next boundary)"),
+        "controller_cycle": Field(str, choices=("auto", "python"), optional=True,
+                                  doc="smc-dbc controller: auto = the compiled cycle where it "
+                                      "can serve (bridge/protocols/smc_dbc/cycle_kernel.py), "
+                                      "python = the Python path always (absent: auto)"),
         "max_miss_fraction": Field(float, lo=0.0, hi=1.0, optional=True,
                                    doc="realtime: deadline misses (late + skipped cycles) "
                                        "allowed per cycle before the run exits 5 (absent: 0.001)"),

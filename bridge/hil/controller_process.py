@@ -103,6 +103,10 @@ class ControllerLoop:
         self.k = 0
         self.stop = StopFlag()
         self.engine: CycleEngine | None = None
+        # the compiled cycle (bridge/protocols/smc_dbc/cycle_kernel.py): receive, decode, the C
+        # law, encode and send in one C call; False: this loop steps ``controller`` itself
+        compile_cycle = getattr(link, "compile_cycle", None)
+        self.compiled = bool(compile_cycle and compile_cycle(controller, scenario))
 
     def cycle_timeout_s(self) -> float:
         if self.state.state is C.INIT:
@@ -188,11 +192,34 @@ class ControllerLoop:
         if self.state.state is not C.RUNNING:
             self.state.to(C.RUNNING, k=cycle.k)
             self.link.report("RUNNING", cycle.k)
+        if self.compiled:
+            self.serve_compiled(cycle)
+            return
         t0 = time.perf_counter_ns()
         cmd = self.ctrl.step(cycle.t_s, cycle.meas, self.period_s)
         self.link.send_command(cycle.k, cmd)
         self.compute_ns.append(time.perf_counter_ns() - t0)
         self.log_row(cycle, cmd, self.ctrl.signals())
+        if self.engine is not None:
+            self.engine.slack(self.rows)
+        self.k, self.cycles = cycle.k, self.cycles + 1
+
+    def serve_compiled(self, cycle) -> None:
+        """A cycle of the compiled kernel: served in the receive already (``cycle.served``),
+        else served now; its row is the kernel's (the columns of :meth:`log_row`)."""
+        if not getattr(cycle, "served", False):  # a Cycle of the Python path has none
+            t0 = time.perf_counter_ns()
+            self.link.serve_compiled(cycle)
+            self.compute_ns.append(time.perf_counter_ns() - t0)
+            self.link.set_serving(True)
+        row = self.link.kernel.row
+        if self.rows is not None and self.realtime:
+            self.rows.row_values(row)
+        else:
+            values = dict(zip(self.link.kernel.columns, [cycle.k, cycle.t_s, *row[2:].tolist()]))
+            if self.rows is None:
+                self.rows = (RowRing if self.realtime else RowLog)(self.out_dir / "controller.csv", values)
+            self.rows.row(values)
         if self.engine is not None:
             self.engine.slack(self.rows)
         self.k, self.cycles = cycle.k, self.cycles + 1
@@ -215,6 +242,8 @@ class ControllerLoop:
 
     def hold(self, silent: int) -> None:
         self.ctrl.hold()
+        if self.compiled:  # the next measurement is served after HOLD -> RUNNING is reported
+            self.link.set_serving(False)
         self.state.to(C.HOLD, k=self.k, reason=f"no measurement for {silent} cycles")
         self.link.safe_stop("measurements lost")
 

@@ -11,18 +11,22 @@ measurement y(t_k) of cycle k; the controller answers with :meth:`PlantLink.send
 
 from __future__ import annotations
 
+import functools
+import select
+import sys
 import time
 from collections.abc import Mapping, Sequence
 
 from bridge.can import codec as cc
 from bridge.can.bus_faults import fault_stats, open_side
 from bridge.can.raw_frames import FrameReader, RawFrame, RawFrameBus, raw_path, skipped_frames
-from bridge.can.transport import Transport
+from bridge.can.transport import Transport, TransportIOError
 from bridge.config.hil_config import run_cycle_count, run_interface
 from bridge.config.run_config import RunConfig
 from bridge.core.cycle import CommandRing, cycle_time_s, lockstep_expected, unwrap_next
 from bridge.core.link import Cycle, PlantFinished
 from bridge.core.safety import SafetyMonitor
+from bridge.protocols.smc_dbc.cycle_kernel import LAW_FAILED, NONE, CycleKernel, KernelCycle, NotCompiled, why_python
 
 #: Start handshake (docs/protocol.md): the controller repeats HIL_CTRL_STATUS READY this often
 #: until its first measurement is accepted, so a plant that joins later still sees one [s].
@@ -84,6 +88,124 @@ class DbcPlantLink:
         #: The plant reported SAFE_ZERO, SAFE_HOLD or FAULT (``stop_reason`` says which, when).
         self.plant_went_safe = False
         self._ready_at = 0.0  # monotonic time of the next READY announcement [s]
+        #: The compiled cycle (:mod:`bridge.protocols.smc_dbc.cycle_kernel`), None: Python's.
+        self.kernel: CycleKernel | None = None
+        self.controller_path = "python: not compiled (compile_cycle not called)"
+        self._held: list[RawFrame] = []  # frames of a datagram after its measurement
+        self._serving = False
+
+    # -- the compiled cycle ----------------------------------------------------------------
+    def compile_cycle(self, controller, scenario) -> bool:
+        """Serve the cycles with the compiled kernel where it can (after :meth:`open`);
+        otherwise say once why not (stderr, ``controller_path`` in the stats). True: compiled."""
+        mode = self.config.tables.get("timing", {}).get("controller_cycle", "auto")
+        why = "no scenario" if scenario is None else why_python(self, controller, mode)
+        if why is None:
+            try:
+                self.kernel = CycleKernel(self, controller, scenario)
+            except NotCompiled as exc:
+                why = str(exc)
+        if why is not None:
+            self.controller_path = f"python: {why}"
+            print(f"smc-hil: controller: cycle in Python: {why}", file=sys.stderr)
+            return False
+        self.controller_path = "compiled"
+        self.kernel.from_python(self)
+        self._cycle = KernelCycle()
+        self._rlist = [self.kernel.sock]
+        return True
+
+    def set_serving(self, on: bool) -> None:
+        """Whether the kernel steps the law and sends at once on a measurement (the
+        controller RUNNING) or decodes only (it reports RUNNING first, then
+        :meth:`serve_compiled`)."""
+        if on != self._serving:
+            self._serving = on
+            self.kernel.cyc.serving = int(on)
+
+    def serve_compiled(self, cycle) -> None:
+        """The law, the command and the row of a cycle the kernel did not serve."""
+        kern = self.kernel
+        if cycle.meas is not None:  # decoded by the Python path
+            kern.set_inputs(cycle.meas)
+        kern.cyc.k = cycle.k
+        if kern.serve(kern.ref) != 0:
+            raise RuntimeError(f"compiled cycle: the law refused cycle {cycle.k}: {kern.law_message()}")
+        kern.send()
+
+    def _wait_compiled(self, timeout_s: float):
+        """:meth:`wait_cycle` on the compiled path: each datagram into the kernel; what it
+        does not take goes through the Python path (:meth:`_slow`)."""
+        if self.stop_reason is not None or self._k >= self.n_cycles:
+            raise PlantFinished(max(self._k, 0))
+        if self._held:
+            cycle = self._slow(self._take_held)
+            if cycle is not None:
+                return cycle
+        kern, ref, rx = self.kernel, self.kernel.ref, self.kernel.rx
+        deadline = time.monotonic() + timeout_s
+        while True:
+            now = time.monotonic()
+            remaining = deadline - now
+            if self._k < 0:  # the start handshake: READY until the first measurement
+                if now >= self._ready_at:
+                    self.report("READY", 0)
+                    self._ready_at = now + READY_REPEAT_S
+                remaining = min(remaining, self._ready_at - now)
+            size = self._receive(max(remaining, 0.0))
+            if size is None:
+                if time.monotonic() < deadline:
+                    continue
+                if self._k == self.n_cycles - 1:
+                    raise PlantFinished(self.n_cycles)
+                return None
+            k = kern.receive(ref, size)
+            if k >= 0:
+                self.cycles_missing += k - self._k - 1
+                self._k, cycle = k, self._cycle
+                cycle.k, cycle.t_s, cycle.served = k, cycle_time_s(k, self.period_s), self._serving
+                if self._serving:
+                    kern.send()
+                return cycle
+            if k == NONE:
+                continue
+            if k == LAW_FAILED:
+                raise RuntimeError(f"compiled cycle: the law refused a step: {kern.law_message()}")
+            cycle = self._slow(functools.partial(kern.bus.raw_frames_in, rx, size), size)
+            if cycle is not None:
+                return cycle
+
+    def _receive(self, timeout_s: float) -> int | None:
+        """One datagram into the kernel's buffer (its size), None after ``timeout_s``."""
+        try:
+            if timeout_s != 0 and not select.select(self._rlist, (), (), timeout_s)[0]:
+                return None
+            return self.kernel.sock.recv_into(self.kernel.rx)
+        except BlockingIOError:
+            return None
+        except (OSError, ValueError) as exc:
+            raise TransportIOError(f"compiled cycle: receive failed: {exc}") from exc
+
+    def _take_held(self) -> list[RawFrame]:
+        frames, self._held = self._held, []
+        return frames
+
+    def _slow(self, frames_of, size: int = 0):
+        """Frames through the Python path (:meth:`_on_frame`), the kernel's state copied
+        into it before and back after; the frames after a measurement wait in ``_held``."""
+        kern = self.kernel
+        kern.to_python(self)
+        cycle = None
+        try:
+            frames = frames_of()
+            for i, frame in enumerate(frames):
+                cycle = self._on_frame(frame)
+                if cycle is not None:
+                    self._held = frames[i + 1:]
+                    return cycle
+            return None
+        finally:
+            kern.from_python(self, size if cycle is not None else 0)
 
     def open(self) -> None:
         self.transport = open_side(self.config.bus, self.config.faults, "controller")
@@ -91,6 +213,8 @@ class DbcPlantLink:
         self._reader = FrameReader(self.frames)  # a classic PDU's two frames in one receive
 
     def wait_cycle(self, timeout_s: float) -> Cycle | None:
+        if self.kernel is not None:
+            return self._wait_compiled(timeout_s)
         if self.stop_reason is not None or self._k >= self.n_cycles:
             raise PlantFinished(max(self._k, 0))
         deadline = time.monotonic() + timeout_s
@@ -193,15 +317,20 @@ class DbcPlantLink:
         self.report("HOLD", max(self._k, 0))
 
     def stats(self) -> dict:
+        if self.kernel is not None:
+            self.kernel.take_clamps(self.codec.clamps)
         rejected = self.codec.rejected()
         rejected["unknown"] += skipped_frames(self.frames)  # error/remote frames the path skipped
         return {"frames_rejected": rejected, "clamps": dict(self.codec.clamps),
                 "stop_reason": self.stop_reason,
                 "incomplete_cycles": self.codec.incomplete_pdus,
                 "cycles_missing": self.cycles_missing, "faults": fault_stats(self.transport),
-                "plant_states": [list(s) for s in self.plant_states]}
+                "plant_states": [list(s) for s in self.plant_states],
+                "controller_path": self.controller_path}
 
     def close(self) -> None:
+        if self.kernel is not None:
+            self.kernel.close()
         if self.transport is not None:
             self.transport.close()
 
