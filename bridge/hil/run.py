@@ -496,6 +496,7 @@ def timing_metrics(out: Path, cfg: RunConfig | dict) -> dict:
         "controller_compute_us": ctrl.get("compute"),  # wall time of law + encode + send
         "controller_cycle_cpu_us": ctrl.get("cycle_cpu"),  # CPU of receive .. send, per cycle
         "controller_path": ctrl.get("controller_path"),  # "compiled" | "python: <why>"
+        "controller_path_cycles": ctrl.get("controller_path_cycles"),  # compiled: kernel/python
         "late_commands": plant.get("late_commands", 0),
         "commands": plant.get("commands"),  # realtime: on_time, late_applied, dropped_stale
         "frames_rejected": rejected,

@@ -40,11 +40,27 @@ def assert_converging(out: Path) -> None:
     assert abs(result[-1]["q1"] - result[-1]["q1_ref"]) < 1e-3
 
 
-def test_lockstep_over_embedded_equals_in_process_loop(tmp_path):
-    proc = run_hil(tmp_path, "--duration", "0.5")
+#: timing.controller_cycle -> the controller_path metrics.json reports (issue 21: the compiled
+#: cycle of bridge/protocols/smc_dbc/cycle_kernel.py, and the Python path it falls back to)
+CONTROLLER_PATHS = {"auto": "compiled", "python": 'python: timing.controller_cycle = "python"'}
+
+
+def assert_path(out: Path, cycle: str, n: int) -> None:
+    """The run took the path of ``cycle``; compiled: every measurement after the first (the
+    start handshake's, decoded in Python) taken by the kernel."""
+    timing = json.loads((out / "metrics.json").read_text())["timing"]
+    assert timing["controller_path"] == CONTROLLER_PATHS[cycle]
+    if cycle == "auto":
+        assert timing["controller_path_cycles"] == {"kernel": n - 1, "python": 1}
+
+
+@pytest.mark.parametrize("cycle", sorted(CONTROLLER_PATHS))
+def test_lockstep_over_embedded_equals_in_process_loop(tmp_path, cycle):
+    proc = run_hil(tmp_path, "--duration", "0.5", "--set", f"timing.controller_cycle={cycle}")
     # 0.5 s is all transient: the run says so (exit 6), the lockstep equality is the subject
     assert proc.returncode == exit_codes.NOT_CONVERGED, proc.stderr[-2000:]
     assert_equals_simulate(tmp_path, None, 0.5)
+    assert_path(tmp_path, cycle, 501)
     assert_converging(tmp_path)
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["timing"]["cycles"] == 500 and metrics["timing"]["deadline_misses"] == 0
@@ -52,12 +68,15 @@ def test_lockstep_over_embedded_equals_in_process_loop(tmp_path):
     assert metrics["timing"]["round_trip_us"]["p50_us"] > 0
 
 
-def test_lockstep_with_can_fd_over_embedded_equals_in_process_loop(tmp_path):
+@pytest.mark.parametrize("cycle", sorted(CONTROLLER_PATHS))
+def test_lockstep_with_can_fd_over_embedded_equals_in_process_loop(tmp_path, cycle):
     """``bus.fd = true``: the DBC's frames go as CAN FD with bit-rate switch (the hub forwards
     the FD flags), and the run still equals simulate bit for bit."""
-    proc = run_hil(tmp_path, "--duration", "0.2", "--set", "bus.fd=true")
+    proc = run_hil(tmp_path, "--duration", "0.2", "--set", "bus.fd=true",
+                   "--set", f"timing.controller_cycle={cycle}")
     assert proc.returncode == exit_codes.NOT_CONVERGED, proc.stderr[-2000:]
     assert_equals_simulate(tmp_path, None, 0.2)
+    assert_path(tmp_path, cycle, 201)
     frames = list(can.BLFReader(str(tmp_path / "trace.blf")))
     assert all(m.is_fd and m.bitrate_switch for m in frames)
     codec = cc.Codec(fd=True)

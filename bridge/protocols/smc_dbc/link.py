@@ -93,6 +93,8 @@ class DbcPlantLink:
         self.controller_path = "python: not compiled (compile_cycle not called)"
         self._held: list[RawFrame] = []  # frames of a datagram after its measurement
         self._serving = False
+        #: Measurements taken on the compiled path: by the kernel, and by the Python path.
+        self.path_cycles = {"kernel": 0, "python": 0}
 
     # -- the compiled cycle ----------------------------------------------------------------
     def compile_cycle(self, controller, scenario) -> bool:
@@ -163,6 +165,7 @@ class DbcPlantLink:
             if k >= 0:
                 self.cycles_missing += k - self._k - 1
                 self._k, cycle = k, self._cycle
+                self.path_cycles["kernel"] += 1
                 cycle.k, cycle.t_s, cycle.served = k, cycle_time_s(k, self.period_s), self._serving
                 if self._serving:
                     kern.send()
@@ -202,6 +205,7 @@ class DbcPlantLink:
                 cycle = self._on_frame(frame)
                 if cycle is not None:
                     self._held = frames[i + 1:]
+                    self.path_cycles["python"] += 1
                     return cycle
             return None
         finally:
@@ -326,7 +330,8 @@ class DbcPlantLink:
                 "incomplete_cycles": self.codec.incomplete_pdus,
                 "cycles_missing": self.cycles_missing, "faults": fault_stats(self.transport),
                 "plant_states": [list(s) for s in self.plant_states],
-                "controller_path": self.controller_path}
+                "controller_path": self.controller_path,
+                "controller_path_cycles": self.path_cycles if self.kernel is not None else None}
 
     def close(self) -> None:
         if self.kernel is not None:
