@@ -92,6 +92,8 @@ def load_library() -> ctypes.CDLL:
     lib.cycReceive.restype = ctypes.c_long
     lib.cycServe.argtypes = [ctypes.POINTER(Cyc)]
     lib.cycServe.restype = ctypes.c_long
+    lib.cycEncode.argtypes = [ctypes.POINTER(Cyc)]
+    lib.cycEncode.restype = None
     lib.cycCrc.argtypes = [ctypes.c_char_p, ctypes.c_long, ctypes.c_uint]
     lib.cycCrc.restype = ctypes.c_uint
     lib.ctl_create.argtypes = [ctypes.POINTER(ctypes.c_uint), ctypes.c_size_t,

@@ -164,8 +164,9 @@ CYC_API long cycReceive(Cyc *c, long size) {
 
 /* ---- the law and the command ----------------------------------------------------------- */
 
-/* FrameCodec.raw_payload + write of the command frame, counter k mod 256. */
-static void encodeCommand(Cyc *c) {
+/* FrameCodec.raw_payload + write of the command frame, counter k mod 256, from the law's
+ * outputs in values[OUT0..] (exported for the contract test). */
+CYC_API void cycEncode(Cyc *c) {
     const CycFrame *f = &c->cmd;
     uint8_t *d = c->tx + 8;
     uint32_t id = f->frame_id;
@@ -201,7 +202,7 @@ CYC_API long cycServe(Cyc *c) {
         ctl_step(c->law, t, c->period) > ST_WARNING ||
         ctl_get(c->law, c->out_vr, (size_t)c->n_out, c->values + OUT0) > ST_WARNING)
         return CYC_LAW_FAILED;
-    encodeCommand(c);
+    cycEncode(c);
     c->row[0] = (double)c->k;
     c->row[1] = t;
     for (int i = 0; i < c->n_row; i++) c->row[2 + i] = c->values[c->row_src[i]];

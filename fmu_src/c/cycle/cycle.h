@@ -81,6 +81,8 @@ long cycReceive(Cyc *c, long size);
 /* The law's step for cycle c->k on c->values, the command into c->tx, the row: 0, or
  * CYC_LAW_FAILED. */
 long cycServe(Cyc *c);
+/* The command of c->k from the law's outputs in c->values (cycServe's encode). */
+void cycEncode(Cyc *c);
 /* CRC-16/CCITT-FALSE of binascii.crc_hqx, for the contract test. */
 unsigned cycCrc(const uint8_t *data, long n, unsigned crc);
 long cycSize(void);
