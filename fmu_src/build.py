@@ -176,10 +176,11 @@ def loop_library_name(plant_model: str) -> str:
     return f"libsmcloop_{plant_model}.so"
 
 
-def _compile_side(side: str, model: str, work: Path) -> Path:
+def _compile_side(side: str, model: str, work: Path, extra: tuple[Path, ...] = ()) -> Path:
     """One side of the loop (its model's sources with its own vars.h, plus side.c) as one
     relocatable object whose only global symbols are the ``side_*`` functions: plant and
-    controller both define the model.h functions, and this keeps each set to itself."""
+    controller both define the model.h functions, and this keeps each set to itself.
+    ``extra``: more C files compiled into the side (with its vars.h; the cycle library's)."""
     m = ALL_MODELS[model]
     src = work / side
     src.mkdir()
@@ -187,10 +188,13 @@ def _compile_side(side: str, model: str, work: Path) -> Path:
     for name in files + HEADERS[m.family]:
         shutil.copy2(C_DIR / name, src / name)
     shutil.copy2(LOOP_DIR / "side.c", src / "side.c")
+    for path in extra:
+        shutil.copy2(path, src / path.name)
     (src / "vars.h").write_text(describe.c_header(m))
     flags = [f for f in CFLAGS if f != "-shared"]
-    _run(["gcc", *flags, f"-DSIDE_NAME={side}", "-I.", "-c", *files, "side.c"], src, model)
-    objects = [Path(f).with_suffix(".o").name for f in files + ["side.c"]]
+    own = ["side.c", *(p.name for p in extra)]
+    _run(["gcc", *flags, f"-DSIDE_NAME={side}", "-I.", "-c", *files, *own], src, model)
+    objects = [Path(f).with_suffix(".o").name for f in files + own]
     _run(["ld", "-r", "-o", f"{side}.o", *objects], src, model)
     _run(["objcopy", "--localize-hidden", f"{side}.o"], src, model)
     return src / f"{side}.o"
@@ -242,7 +246,7 @@ def build_cycle_library(out_dir: str | os.PathLike) -> Path:
     target = out_dir / CYCLE_LIBRARY
     with tempfile.TemporaryDirectory(dir=out_dir, prefix=".build-") as tmp:
         work = Path(tmp)
-        law = _compile_side("ctl", LOOP_SIDES["ctl"], work)
+        law = _compile_side("ctl", LOOP_SIDES["ctl"], work, (CYCLE_DIR / "law_clock.c",))
         staged = work / target.name
         # no fused multiply-add: the decode's raw * scale + offset must round as Python's does
         _run(["gcc", *CFLAGS, "-ffp-contract=off", f"-I{CYCLE_DIR}", str(CYCLE_DIR / "cycle.c"),

@@ -23,6 +23,8 @@ CASES = {
     "hil: transport not allowed": (["hil", "--set", "bus.transport=udp_multicast"],
                                    "--set: bus.transport: value 'udp_multicast' is not allowed"),
     "hil: zero rate": (["hil", "--set", "timing.rate_hz=0"], "--set: timing.rate_hz: value 0.0"),
+    "hil: controller cycle not allowed": (["hil", "--set", "timing.controller_cycle=fast"],
+                                          "--set: timing.controller_cycle: value 'fast' is not allowed"),
     # an open bound is named as such ("not above"), and the flag, not the config file, is blamed
     "zero duration": (["simulate", "--scenario", "cartesian", "--duration", "0"],
                       "--duration: scenario.duration_s: value 0.0 is not above 0.0 (allowed: float > 0.0"),

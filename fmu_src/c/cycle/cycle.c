@@ -21,6 +21,7 @@ void *ctl_create(const unsigned int *vr, size_t n, const double *values, int *st
 int ctl_set(void *h, const unsigned int *vr, size_t n, const double *values);
 int ctl_get(void *h, const unsigned int *vr, size_t n, double *values);
 int ctl_step(void *h, double t, double dt);
+void ctl_move_to(void *h, double t);   /* law_clock.c */
 enum { ST_WARNING = 1 };
 
 /* ---- CRC-16/CCITT-FALSE (binascii.crc_hqx), E2E profile 5 (bridge/can/e2e.py) ---------- */
@@ -198,6 +199,7 @@ CYC_API long cycServe(Cyc *c) {
     double in[CYC_MAX_IO];
     double t = 0.0 + (double)c->k * c->period;   /* cycle_time_s */
     for (int i = 0; i < c->n_in; i++) in[i] = c->values[c->in_src[i]];
+    ctl_move_to(c->law, t);   /* after skipped cycles (realtime): the law is stepped at t_k */
     if (ctl_set(c->law, c->in_vr, (size_t)c->n_in, in) > ST_WARNING ||
         ctl_step(c->law, t, c->period) > ST_WARNING ||
         ctl_get(c->law, c->out_vr, (size_t)c->n_out, c->values + OUT0) > ST_WARNING)
