@@ -28,6 +28,7 @@ from cycle_brackets import print_brackets, run_and_report, run_hil
 from smc_hil import CONFIG_DIR, REPO_ROOT
 
 UB, LINK = "bridge.can.unix_bus", "bridge.protocols.smc_dbc.link"
+CK = "bridge.protocols.smc_dbc.cycle_kernel"
 CP, PP, CE = "bridge.hil.controller_process", "bridge.protocols.smc_dbc.plant_process", \
     "bridge.core.cycle_engine"
 #: Brackets per group and process: (module, class or "" for a module function, name) -> label.
@@ -58,6 +59,11 @@ CONTROLLER = {
         (CE, "RowRing", "row_values"): "    RowRing.row_values",
         (CE, "CycleEngine", "slack"): "  slack (gc, rows)",
         (CE, "RowRing", "drain"): "    RowRing.drain",
+        # the compiled cycle (issue 21): the kernel's C call is wait_cycle less these
+        (LINK, "DbcPlantLink", "_receive"): "  compiled: select + recv_into",
+        (LINK, "DbcPlantLink", "_slow"): "  compiled: the Python path's datagrams",
+        (CK, "CycleKernel", "send"): "  compiled: send (in wait_cycle)",
+        (CP, "ControllerLoop", "serve_compiled"): "  compiled: serve (row, slack)",
     },
     "bus": {
         (UB, "UnixDatagramBus", "recv_raw"): "bus recv_raw (each call)",

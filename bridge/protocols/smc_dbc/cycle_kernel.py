@@ -42,7 +42,7 @@ MAX_SIGNALS, MAX_IO, MAX_FRAMES = 16, 16, 8
 NONE, SLOW, LAW_FAILED = -1, -2, -3
 #: ``timing.controller_cycle``: the compiled cycle where it can serve, or the Python path always.
 CYCLE_CHOICES = ("auto", "python")
-_ORIGIN = struct.Struct("=I")
+_ORIGIN = _CAN_ID = struct.Struct("=I")
 #: Offset of the sender's node id in a frame's datagram (after canfd_frame and the stamp).
 _ORIGIN_AT = 80
 
@@ -165,6 +165,7 @@ class CycleKernel:
         self.ref = ctypes.byref(c)
         codec, pdu = link.codec, link.codec.fast[link.pdu_id]
         self.head, self.pdu_id = pdu, link.pdu_id
+        self.pdu_ids = {pdu.frame_id, *((pdu.extension.frame_id,) if pdu.extension else ())}
         self.cmd_fc = codec._fast_by_name[cc.COMMAND]
         specs = [frame_spec(pdu.extension), frame_spec(pdu), frame_spec(self.cmd_fc)]
         why = next((w for _, w in specs if w), None)
@@ -231,9 +232,22 @@ class CycleKernel:
         return (self.lib.ctl_message(self.cyc.law) or b"").decode(errors="replace")
 
     # -- state shared with the Python path -------------------------------------------------
-    def to_python(self, link) -> None:
-        """The kernel's share of the state into the Python path (before it takes a datagram)."""
-        c, receiver, head = self.cyc, link.codec.receiver, self.head
+    def holds_pdu(self, size: int) -> bool:
+        """Whether the datagram of ``size`` bytes in ``rx`` has a frame of the measurement PDU
+        (else the Python path touches none of the PDU's state: only the sequence is copied --
+        the wire node's echo of this node's own command, a status frame)."""
+        return any(_CAN_ID.unpack_from(self.rx, i)[0] in self.pdu_ids
+                   for i in range(0, size - size % DATAGRAM.size, DATAGRAM.size))
+
+    def to_python(self, link, pdu: bool = True) -> None:
+        """The kernel's share of the state into the Python path (before it takes a datagram;
+        ``pdu`` False: one without a PDU frame, :meth:`holds_pdu`)."""
+        c = self.cyc
+        if c.origin_known:
+            self.bus.resume_sequence(c.origin, c.seq_last)
+        if not pdu:
+            return
+        receiver, head = link.codec.receiver, self.head
         link._k = c.last_k
         if c.e2e_last >= 0:
             receiver.last[self.pdu_id] = c.e2e_last
@@ -242,12 +256,18 @@ class CycleKernel:
         if head.extension is not None:
             head.received_extension[:] = bytes(c.ext_data[:head.extension.length])
             head.extension_fresh = bool(c.ext_fresh)
-        if c.origin_known:
-            self.bus.resume_sequence(c.origin, c.seq_last)
 
-    def from_python(self, link, size: int = 0) -> None:
+    def from_python(self, link, size: int = 0, pdu: bool = True) -> None:
         """The Python path's state back into the kernel (after it took a datagram of ``size``
         bytes in ``rx``: a measurement in it names the plant's node)."""
+        c = self.cyc
+        if pdu:
+            self._pdu_from_python(link, size)
+        if c.origin_known:
+            seq = self.bus.last_sequence(c.origin)
+            c.origin_known, c.seq_last = int(seq is not None), seq or 0
+
+    def _pdu_from_python(self, link, size: int) -> None:
         c, receiver, head = self.cyc, link.codec.receiver, self.head
         c.last_k = link._k
         last = receiver.last.get(self.pdu_id)
@@ -261,9 +281,6 @@ class CycleKernel:
         if size and link._k >= 0 and not c.origin_known:
             c.origin = _ORIGIN.unpack_from(self.rx, size - DATAGRAM.size + _ORIGIN_AT)[0]
             c.origin_known = 1
-        if c.origin_known:
-            seq = self.bus.last_sequence(c.origin)
-            c.origin_known, c.seq_last = int(seq is not None), seq or 0
 
     def send(self) -> None:
         """The command datagram in ``tx`` to the bus's peers."""

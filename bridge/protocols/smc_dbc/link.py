@@ -174,7 +174,8 @@ class DbcPlantLink:
                 continue
             if k == LAW_FAILED:
                 raise RuntimeError(f"compiled cycle: the law refused a step: {kern.law_message()}")
-            cycle = self._slow(functools.partial(kern.bus.raw_frames_in, rx, size), size)
+            cycle = self._slow(functools.partial(kern.bus.raw_frames_in, rx, size), size,
+                               kern.holds_pdu(size))
             if cycle is not None:
                 return cycle
 
@@ -193,11 +194,12 @@ class DbcPlantLink:
         frames, self._held = self._held, []
         return frames
 
-    def _slow(self, frames_of, size: int = 0):
+    def _slow(self, frames_of, size: int = 0, pdu: bool = True):
         """Frames through the Python path (:meth:`_on_frame`), the kernel's state copied
-        into it before and back after; the frames after a measurement wait in ``_held``."""
+        into it before and back after (``pdu`` False: a datagram without a PDU frame, only the
+        sequence); the frames after a measurement wait in ``_held``."""
         kern = self.kernel
-        kern.to_python(self)
+        kern.to_python(self, pdu)
         cycle = None
         try:
             frames = frames_of()
@@ -209,7 +211,7 @@ class DbcPlantLink:
                     return cycle
             return None
         finally:
-            kern.from_python(self, size if cycle is not None else 0)
+            kern.from_python(self, size if cycle is not None else 0, pdu)
 
     def open(self) -> None:
         self.transport = open_side(self.config.bus, self.config.faults, "controller")
