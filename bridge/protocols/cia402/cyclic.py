@@ -67,7 +67,7 @@ import canopen
 from bridge.can.raw_frames import FrameReader, RawFrame, raw_path, send_frames
 from bridge.core.lifecycle import DurationLog
 from bridge.protocols.cia402.od import SYNC_COB_ID
-from bridge.protocols.cia402.pdo import PdoCodec, host_stamp, next_sync_counter, sync_payload
+from bridge.protocols.cia402.pdo import STAMP_TRUST_S, PdoCodec, host_stamp, next_sync_counter, sync_payload
 
 Sink = Callable[[tuple], None]
 
@@ -105,6 +105,9 @@ class CyclicMaster:
         #: The frames one at a time; where the bus hands over a whole datagram per call (the
         #: unix bus: ``recv_raw_batch``, a wait in select() first, one receive) in one go.
         self._reader = FrameReader(self.frames)
+        #: The unix bus: :meth:`collect` takes the drives' answer datagram whole and handles its
+        #: frames in one pass (:meth:`_dispatch_all`), no per-frame reader call.
+        self._recv_batch = getattr(self.frames, "recv_raw_batch", None)
         self.window_s = window_s
         self.counter_overflow = counter_overflow
         self.producer, self.period_s = "loop", period_s
@@ -271,15 +274,25 @@ class CyclicMaster:
     def collect(self) -> bool:
         """Read the bus until every expected TPDO of this SYNC is in or the window closes;
         False (and the missing ones counted) if one did not come."""
-        n_expected, fresh = len(self._tpdos), self._fresh
-        recv, dispatch, monotonic = self._next_frame, self._dispatch, time.monotonic
-        while self._open and len(fresh) < n_expected:
-            remaining = self._closes_at - monotonic()
-            if remaining <= 0:
-                break
-            msg = recv(remaining)
-            if msg is not None:
-                dispatch(msg)
+        n_expected, fresh, monotonic = len(self._tpdos), self._fresh, time.monotonic
+        if self._recv_batch is not None:  # a datagram at a time (module doc)
+            recv_batch, dispatch_all = self._recv_batch, self._dispatch_all
+            while self._open and len(fresh) < n_expected:
+                remaining = self._closes_at - monotonic()
+                if remaining <= 0:
+                    break
+                frames = recv_batch(remaining)
+                if frames:
+                    dispatch_all(frames)
+        else:
+            recv, dispatch = self._next_frame, self._dispatch
+            while self._open and len(fresh) < n_expected:
+                remaining = self._closes_at - monotonic()
+                if remaining <= 0:
+                    break
+                msg = recv(remaining)
+                if msg is not None:
+                    dispatch(msg)
         self._open = False
         if self._held:  # a lone frame of an owed COB-ID (module doc)
             for cob in list(self._held):
@@ -301,6 +314,30 @@ class CyclicMaster:
         """The next frame of the bus within ``timeout_s`` [s], one at a time; where the bus
         has it, every frame of the next datagram in one receive (the drives' answer to a SYNC)."""
         return self._reader.next(timeout_s)
+
+    def _dispatch_all(self, frames: list[RawFrame]) -> None:
+        """The frames of one datagram, in order, as :meth:`_dispatch` handles them one by one;
+        the window and the host clock are read once for all (the frames arrived together, one
+        stamp). The common frame -- the first answer of a COB-ID nothing is owed on, on the
+        bus inside the open window -- is taken here; every other goes to :meth:`_dispatch`."""
+        tpdos, fresh, owed, opened_at = self._tpdos, self._fresh, self._owed, self._opened_at
+        in_window = self._open and time.monotonic() <= self._closes_at
+        now = time.time()
+        for msg in frames:
+            entry = None if msg.is_extended_id else tpdos.get(msg.arbitration_id)
+            stamp = msg.timestamp
+            if (entry is None or not in_window or owed or msg.arbitration_id in fresh
+                    or (stamp if abs(stamp - now) < STAMP_TRUST_S else now) < opened_at):
+                self._dispatch(msg)
+                continue
+            try:
+                values = entry[0].layout.unpack_from(msg.data)
+            except Exception:  # a short frame: counted where every frame is (struct.error)
+                self._dispatch(msg)
+                continue
+            self._last_stamp = stamp
+            fresh.add(msg.arbitration_id)
+            entry[1](values)
 
     def _dispatch(self, msg: RawFrame) -> None:
         cob = msg.arbitration_id

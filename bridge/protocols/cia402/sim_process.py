@@ -51,23 +51,34 @@ def build_cell(network, config: RunConfig, plant, gamma: float) -> SimCell:
 
 
 class PlantRows:
-    """plant.csv, written while the cell runs (every ``DRAIN_ROWS`` rows, in the loop's own
-    thread, between polls): a cell killed mid-run leaves the rows of all but its last cycles."""
+    """plant.csv, written while the cell runs, in the loop's own thread between polls: each
+    poll writes the rows of the SYNCs it handled (one, mostly) into the file's buffer, and the
+    file is flushed every ``flush_rows`` rows (one write), so a cell killed mid-run leaves the
+    rows of all but its last cycles. Rows are never formatted in a burst: 64 rows at once (one
+    write each) held the loop about 1.5 ms every 64 SYNCs, and the SYNC that came meanwhile
+    was answered that much later (``profile_cia402_cycle.py``: plant rows drain)."""
 
-    def __init__(self, path: Path) -> None:
-        self.path, self.log, self.written = path, None, 0
+    def __init__(self, path: Path, flush_rows: int = DRAIN_ROWS) -> None:
+        self.path, self.written = path, 0
+        self.log: RowLog | None = None
+        self.flush_rows, self._flushed = flush_rows, 0
 
-    def drain(self, rows: list[dict], at_least: int = DRAIN_ROWS) -> None:
+    def drain(self, rows: list[dict], at_least: int = 1) -> None:
         if len(rows) - self.written < at_least:
             return
+        log = self.log
+        if log is None:
+            log = self.log = RowLog(self.path, list(rows[self.written]))  # the header, flushed
+            log.fh.reconfigure(line_buffering=False)  # rows: flushed by count, below
         for row in rows[self.written:]:
-            if self.log is None:
-                self.log = RowLog(self.path, list(row))
-            self.log.row(row)
+            log.row(row)
         self.written = len(rows)
+        if self.written - self._flushed >= self.flush_rows:
+            log.fh.flush()
+            self._flushed = self.written
 
     def close(self, rows: list[dict]) -> None:
-        self.drain(rows, at_least=1)
+        self.drain(rows)
         if self.log is not None:
             self.log.close()
 
