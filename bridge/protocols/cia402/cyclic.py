@@ -64,7 +64,7 @@ from dataclasses import dataclass, field
 import can
 import canopen
 
-from bridge.can.raw_frames import FrameReader, RawFrame, raw_path, send_frames
+from bridge.can.raw_frames import BATCH_FRAMES, FrameReader, RawFrame, raw_path, send_frames
 from bridge.core.lifecycle import DurationLog
 from bridge.protocols.cia402.od import SYNC_COB_ID
 from bridge.protocols.cia402.pdo import STAMP_TRUST_S, PdoCodec, host_stamp, next_sync_counter, sync_payload
@@ -189,7 +189,10 @@ class CyclicMaster:
         if self._queued:  # the RPDOs first, then the SYNC: the order on a CAN bus
             frames, self._queued = self._queued, []
             frames.append((SYNC_COB_ID, self._sync_data[self.counter], False, False))
-            send_frames(self.frames, frames)
+            if len(frames) <= BATCH_FRAMES:  # one datagram (the cycle's 2 RPDOs and the SYNC)
+                self.frames.send_raw_frames(frames)  # type: ignore[attr-defined]
+            else:
+                send_frames(self.frames, frames)
         else:
             self.frames.send_raw(SYNC_COB_ID, self._sync_data[self.counter], is_fd=False,
                                  is_extended_id=False)

@@ -606,10 +606,10 @@ class Cia402Link:
         if owner == "sensor":
             sensor = self.sensor
             return lambda: sensor.scaling.counts_to_force(sensor.counts)
-        if owner == "allocation":
-            torques = {n: d.reader("torque") for n, d in self.drives.items()}
-            inputs = self.allocation.inputs
-            return lambda: inputs({n: read() for n, read in torques.items()})[quantity]
+        if owner == "allocation":  # Allocation.inputs' one row, no dict per SYNC
+            (wx, wy), fx, fy = (self.allocation.input_weights(quantity),
+                                self.drives["x"].reader("torque"), self.drives["y"].reader("torque"))
+            return lambda: wx * fx() + wy * fy()
         return self.drives[owner].reader(quantity)
 
     # -- supervision ---------------------------------------------------------------------------

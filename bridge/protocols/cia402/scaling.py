@@ -108,6 +108,11 @@ class Allocation:
         (tx, ty), (nx, ny) = self.tangent, self.normal
         return {"u1": tx * tau["x"] + ty * tau["y"], "u2": nx * tau["x"] + ny * tau["y"]}
 
+    def input_weights(self, name: str) -> tuple[float, float]:
+        """(w_x, w_y) of :meth:`inputs`' ``name`` (u1 or u2) = w_x tau_x + w_y tau_y, the same
+        products in the same order (for a reader that forms one input without the dicts)."""
+        return self.tangent if name == "u1" else self.normal
+
 
 @dataclass(frozen=True)
 class SensorScaling:
