@@ -324,6 +324,13 @@ def test_each_missed_sync_deadline_is_put_down_to_its_cause(monkeypatch):
     assert set(causes) == {"tpdos", "cycle", "wake-up"}
     assert causes["tpdos"] >= 1 and causes["cycle"] >= 1
     assert sum(causes.values()) == stats["deadline_misses"]
+    # each miss one by one (a SYNC late by whole periods is one record of several misses),
+    # where its time went: the cell's stall in the answer, the master's in its own work (lower
+    # bounds: each stall slept at least stall_s)
+    log = stats["miss_log"]
+    assert 2 <= len(log) <= min(sum(causes.values()), link_module.MISS_LOG_MAX)
+    assert any(m["cause"] == "tpdos" and m["answer_us"] >= stall_s * 1e6 for m in log)
+    assert any(m["cause"] == "cycle" and m["work_us"] >= stall_s * 1e6 for m in log)
 
 
 def test_tpdos_read_before_the_next_sync_still_measure_each_cycle_at_its_t_k(monkeypatch):

@@ -141,6 +141,11 @@ class CyclicMaster:
         self._tpdos[codec.cob_id] = (codec, sink)
 
     @property
+    def sent_ns(self) -> int:
+        """perf_counter [ns] when the last SYNC went on the bus."""
+        return self._sent_ns
+
+    @property
     def expected(self) -> set[int]:
         return set(self._tpdos)
 

@@ -82,6 +82,22 @@ def miss_cause(now_ns: int, deadline_ns: int, late_after_ns: int, tpdos_done_ns:
     return "tpdos" if tpdos_done_ns > limit else "cycle"
 
 
+#: Control-cycle misses described one by one in controller_stats.json ``miss_log`` (the first).
+MISS_LOG_MAX = 200
+
+
+def miss_record(k: int, cause: str, sync_sent_ns: int, tpdos_done_ns: int, paced_ns: int,
+                late_ns: int) -> dict:
+    """One miss as ``miss_log`` keeps it: cycle ``k`` (the last measured), its :func:`miss_cause`,
+    and where the time went [us] -- ``answer_us`` the last SYNC sent to the end of its TPDO wait
+    (the drives' answer), ``work_us`` from there to the pacing of the missed SYNC (the master's
+    own work, or the master preempted in it), ``late_us`` how late that SYNC went out (all on
+    perf_counter [ns]). A stall of the drives shows in answer_us, one of the master in work_us,
+    the scheduler's in late_us alone."""
+    return {"k": k, "cause": cause, "answer_us": round((tpdos_done_ns - sync_sent_ns) / 1e3, 1),
+            "work_us": round((paced_ns - tpdos_done_ns) / 1e3, 1), "late_us": round(late_ns / 1e3, 1)}
+
+
 def n_cycles(run: RunConfig) -> int:
     """Cycles of the run (:func:`bridge.config.hil_config.cycle_count`): the link is built from
     the config alone (``make_plant_link``); a run.toml fixes run.duration_s, a user's config
@@ -135,6 +151,7 @@ class Cia402PlantLink:
         self._read_wait_ns = 0  # CPU of the wait for the read point, booked with the pacing [ns]
         #: the control cycles' deadline misses by cause (:func:`miss_cause`)
         self.miss_causes: Counter[str] = Counter()
+        self.miss_log: list[dict] = []  # the first MISS_LOG_MAX of them, one by one (miss_record)
 
     # -- PlantLink ---------------------------------------------------------------------------
     def open(self) -> None:
@@ -149,13 +166,18 @@ class Cia402PlantLink:
         if self.engine is None:  # the first SYNC (after the SDO configuration) is deadline 0
             self.engine = self.config.timing.cycle_engine(self.n_cycles + SYNC_MARGIN)
             self.engine.start()
-        cpu0 = time.thread_time_ns()
+        cpu0, now_ns = time.thread_time_ns(), time.perf_counter_ns()
         engine, missed = self.engine, self.engine.missed
-        cause = miss_cause(time.perf_counter_ns(), engine.deadline_ns(self._deadline),
-                           engine.late_after_ns, self._tpdos_done_ns)
+        cause = miss_cause(now_ns, engine.deadline_ns(self._deadline), engine.late_after_ns,
+                           self._tpdos_done_ns)
+        deadline_ns = engine.deadline_ns(self._deadline)
         self._deadline += 1 + engine.wait(self._deadline)
         if engine.missed > missed and self._cycles_from is not None and self._cycles_to is None:
             self.miss_causes[cause] += engine.missed - missed  # a control cycle's miss: why
+            if len(self.miss_log) < MISS_LOG_MAX:
+                late_ns = time.perf_counter_ns() - deadline_ns
+                self.miss_log.append(miss_record(self.k, cause, self.link.cyclic.sent_ns,
+                                                 self._tpdos_done_ns, now_ns, late_ns))
         paced = time.thread_time_ns() - cpu0
         self._paced_ns += paced
         self.pacing_cpu_ns.append(paced + self._read_wait_ns)
@@ -301,6 +323,7 @@ class Cia402PlantLink:
             "master_cycle_cpu_us": percentiles_us(self.master_cpu_ns),
             "sync_pacing_cpu_us": percentiles_us(self.pacing_cpu_ns),
             "miss_causes": {cause: self.miss_causes[cause] for cause in MISS_CAUSES},
+            "miss_log": list(self.miss_log),
         }}
 
     def deadlines(self) -> list:

@@ -123,7 +123,7 @@ class Cia402RunView:
             return {"cia402_sync": None, **cell_timing}
         keys = ("sync_producer", "deadline_misses", "skipped_cycles", "sync_lateness_us", "syncs",
                 "late_tpdos", "missing_tpdos", "round_trip_us", "master_cycle_cpu_us",
-                "sync_pacing_cpu_us", "sync_late", "miss_causes")
+                "sync_pacing_cpu_us", "sync_late", "miss_causes", "miss_log")
         return {"cia402_sync": {k: master.get(k) for k in keys}, **cell_timing}
 
     @staticmethod
