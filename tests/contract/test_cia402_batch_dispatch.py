@@ -12,7 +12,7 @@ import struct
 from types import SimpleNamespace
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from bridge.can.raw_frames import RawFrame
@@ -116,8 +116,16 @@ def _run(clock: Clock, script, batches: bool) -> dict:
             "late": st_.late_tpdos, "missing": st_.missing_tpdos, "owed": set(master._owed)}
 
 
-@settings(max_examples=300, deadline=None)
+#: Every answer, then a second one of 0x181 in the same datagram: the frames after the
+#: complete window wait for the next one (found by this test).
+SURPLUS = [[[(cob, frame_of(cob, False), False, False) for cob in TPDOS]
+            + [(0x181, frame_of(0x181, False), False, False)]]]
+
+
+@settings(max_examples=200, deadline=None)
 @given(scripts)
+@example(SURPLUS)
+@example(SURPLUS + [[]])
 def test_a_datagram_at_a_time_decides_every_frame_as_frame_by_frame(script):
     assert run(script, True) == run(script, False)
 

@@ -108,6 +108,7 @@ class CyclicMaster:
         #: The unix bus: :meth:`collect` takes the drives' answer datagram whole and handles its
         #: frames in one pass (:meth:`_dispatch_all`), no per-frame reader call.
         self._recv_batch = getattr(self.frames, "recv_raw_batch", None)
+        self._left: list[RawFrame] = []  # frames of a datagram after the window was complete
         self.window_s = window_s
         self.counter_overflow = counter_overflow
         self.producer, self.period_s = "loop", period_s
@@ -289,9 +290,12 @@ class CyclicMaster:
                 remaining = self._closes_at - monotonic()
                 if remaining <= 0:
                     break
-                frames = recv_batch(remaining)
+                if self._left:  # handed over next, as the frame-by-frame reader would
+                    frames, self._left = self._left, []
+                else:
+                    frames = recv_batch(remaining)
                 if frames:
-                    dispatch_all(frames)
+                    dispatch_all(frames, n_expected)
         else:
             recv, dispatch = self._next_frame, self._dispatch
             while self._open and len(fresh) < n_expected:
@@ -323,15 +327,20 @@ class CyclicMaster:
         has it, every frame of the next datagram in one receive (the drives' answer to a SYNC)."""
         return self._reader.next(timeout_s)
 
-    def _dispatch_all(self, frames: list[RawFrame]) -> None:
+    def _dispatch_all(self, frames: list[RawFrame], n_expected: int) -> None:
         """The frames of one datagram, in order, as :meth:`_dispatch` handles them one by one;
         the window and the host clock are read once for all (the frames arrived together, one
         stamp). The common frame -- the first answer of a COB-ID nothing is owed on, on the
-        bus inside the open window -- is taken here; every other goes to :meth:`_dispatch`."""
+        bus inside the open window -- is taken here; every other goes to :meth:`_dispatch`.
+        Once the window is complete (``n_expected`` answers) or closed, the frames left wait
+        for the next :meth:`collect`, as they would in the frame-by-frame reader."""
         tpdos, fresh, owed, opened_at = self._tpdos, self._fresh, self._owed, self._opened_at
         in_window = self._open and time.monotonic() <= self._closes_at
         now = time.time()
-        for msg in frames:
+        for i, msg in enumerate(frames):
+            if len(fresh) >= n_expected or not self._open:
+                self._left = frames[i:]
+                return
             entry = None if msg.is_extended_id else tpdos.get(msg.arbitration_id)
             stamp = msg.timestamp
             if (entry is None or not in_window or owed or msg.arbitration_id in fresh
