@@ -60,7 +60,6 @@ CONTROLLER = {
         (CE, "CycleEngine", "slack"): "  slack (gc, rows)",
         (CE, "RowRing", "drain"): "    RowRing.drain",
         # the compiled cycle (issue 21): the kernel's C call is wait_cycle less these
-        (LINK, "DbcPlantLink", "_receive"): "  compiled: select + recv_into",
         (LINK, "DbcPlantLink", "_slow"): "  compiled: the Python path's datagrams",
         (CK, "CycleKernel", "send"): "  compiled: send (in wait_cycle)",
         (CP, "ControllerLoop", "serve_compiled"): "  compiled: serve (row, slack)",

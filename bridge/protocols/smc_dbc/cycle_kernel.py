@@ -39,7 +39,7 @@ from fmu_src.variables import SMC_CONTROLLER
 
 MAX_SIGNALS, MAX_IO, MAX_FRAMES = 16, 16, 8
 #: cycReceive's codes besides k >= 0 (fmu_src/c/cycle/cycle.h).
-NONE, SLOW, LAW_FAILED = -1, -2, -3
+NONE, SLOW, LAW_FAILED, TIMEOUT, RECV_FAILED = -1, -2, -3, -4, -5
 #: ``timing.controller_cycle``: the compiled cycle where it can serve, or the Python path always.
 CYCLE_CHOICES = ("auto", "python")
 _ORIGIN = _CAN_ID = struct.Struct("=I")
@@ -74,7 +74,8 @@ class Cyc(ctypes.Structure):
                 ("k", ctypes.c_int64), ("values", ctypes.c_double * (2 * MAX_SIGNALS + MAX_IO)),
                 ("row", ctypes.c_double * (2 * MAX_IO + 2)), ("clamps", ctypes.c_int64 * MAX_SIGNALS),
                 ("tx", ctypes.c_uint8 * DATAGRAM.size),
-                ("rx", ctypes.c_uint8 * (MAX_FRAMES * DATAGRAM.size + 1))]
+                ("rx", ctypes.c_uint8 * (MAX_FRAMES * DATAGRAM.size + 1)), ("rx_size", ctypes.c_int64),
+                ("error", ctypes.c_int32)]
 
 
 #: Index of the law's first output in ``Cyc.values`` (cycle.c OUT0).
@@ -90,6 +91,8 @@ def load_library() -> ctypes.CDLL:
                            f"{ctypes.sizeof(Cyc)}: the two layouts differ")
     lib.cycReceive.argtypes = [ctypes.POINTER(Cyc), ctypes.c_long]
     lib.cycReceive.restype = ctypes.c_long
+    lib.cycWait.argtypes = [ctypes.POINTER(Cyc), ctypes.c_int, ctypes.c_double]
+    lib.cycWait.restype = ctypes.c_long
     lib.cycServe.argtypes = [ctypes.POINTER(Cyc)]
     lib.cycServe.restype = ctypes.c_long
     lib.cycEncode.argtypes = [ctypes.POINTER(Cyc)]
@@ -211,7 +214,8 @@ class CycleKernel:
         self.bus: UnixDatagramBus = bus_of(link.transport)
         self.sock = socket.socket(fileno=socket.dup(self.bus.fileno()))
         self.sock.setblocking(False)
-        self.receive = self.lib.cycReceive
+        self.receive, self.wait = self.lib.cycReceive, self.lib.cycWait
+        self.fd = self.sock.fileno()
         self.serve = self.lib.cycServe
 
     def _open_law(self, params: dict[str, float]) -> None:

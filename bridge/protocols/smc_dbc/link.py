@@ -12,7 +12,7 @@ measurement y(t_k) of cycle k; the controller answers with :meth:`PlantLink.send
 from __future__ import annotations
 
 import functools
-import select
+import os
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -26,7 +26,16 @@ from bridge.config.run_config import RunConfig
 from bridge.core.cycle import CommandRing, cycle_time_s, lockstep_expected, unwrap_next
 from bridge.core.link import Cycle, PlantFinished
 from bridge.core.safety import SafetyMonitor
-from bridge.protocols.smc_dbc.cycle_kernel import LAW_FAILED, NONE, CycleKernel, KernelCycle, NotCompiled, why_python
+from bridge.protocols.smc_dbc.cycle_kernel import (
+    LAW_FAILED,
+    NONE,
+    RECV_FAILED,
+    TIMEOUT,
+    CycleKernel,
+    KernelCycle,
+    NotCompiled,
+    why_python,
+)
 
 #: Start handshake (docs/protocol.md): the controller repeats HIL_CTRL_STATUS READY this often
 #: until its first measurement is accepted, so a plant that joins later still sees one [s].
@@ -114,7 +123,6 @@ class DbcPlantLink:
         self.controller_path = "compiled"
         self.kernel.from_python(self)
         self._cycle = KernelCycle()
-        self._rlist = [self.kernel.sock]
         return True
 
     def set_serving(self, on: bool) -> None:
@@ -144,7 +152,7 @@ class DbcPlantLink:
             cycle = self._slow(self._take_held)
             if cycle is not None:
                 return cycle
-        kern, ref, rx = self.kernel, self.kernel.ref, self.kernel.rx
+        kern, ref, rx, fd = self.kernel, self.kernel.ref, self.kernel.rx, self.kernel.fd
         deadline = time.monotonic() + timeout_s
         while True:
             now = time.monotonic()
@@ -154,14 +162,7 @@ class DbcPlantLink:
                     self.report("READY", 0)
                     self._ready_at = now + READY_REPEAT_S
                 remaining = min(remaining, self._ready_at - now)
-            size = self._receive(max(remaining, 0.0))
-            if size is None:
-                if time.monotonic() < deadline:
-                    continue
-                if self._k == self.n_cycles - 1:
-                    raise PlantFinished(self.n_cycles)
-                return None
-            k = kern.receive(ref, size)
+            k = kern.wait(ref, fd, max(remaining, 0.0))  # wait, receive, take: one C call
             if k >= 0:
                 self.cycles_missing += k - self._k - 1
                 self._k, cycle = k, self._cycle
@@ -172,23 +173,21 @@ class DbcPlantLink:
                 return cycle
             if k == NONE:
                 continue
+            if k == TIMEOUT:
+                if time.monotonic() < deadline:
+                    continue  # only the next READY was due
+                if self._k == self.n_cycles - 1:  # every planned cycle ran; y(t_N) never came
+                    raise PlantFinished(self.n_cycles)
+                return None
+            if k == RECV_FAILED:
+                raise TransportIOError(f"compiled cycle: receive failed: {os.strerror(kern.cyc.error)}")
             if k == LAW_FAILED:
                 raise RuntimeError(f"compiled cycle: the law refused a step: {kern.law_message()}")
+            size = kern.cyc.rx_size
             cycle = self._slow(functools.partial(kern.bus.raw_frames_in, rx, size), size,
                                kern.holds_pdu(size))
             if cycle is not None:
                 return cycle
-
-    def _receive(self, timeout_s: float) -> int | None:
-        """One datagram into the kernel's buffer (its size), None after ``timeout_s``."""
-        try:
-            if timeout_s != 0 and not select.select(self._rlist, (), (), timeout_s)[0]:
-                return None
-            return self.kernel.sock.recv_into(self.kernel.rx)
-        except BlockingIOError:
-            return None
-        except (OSError, ValueError) as exc:
-            raise TransportIOError(f"compiled cycle: receive failed: {exc}") from exc
 
     def _take_held(self) -> list[RawFrame]:
         frames, self._held = self._held, []

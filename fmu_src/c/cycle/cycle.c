@@ -2,8 +2,12 @@
  * law, one call per cycle.  Each function names the Python it mirrors; every double is
  * computed by the same expression in the same order (built with -ffp-contract=off: no fused
  * multiply-add where Python rounds twice). */
+#define _GNU_SOURCE   /* ppoll */
+#include <errno.h>
 #include <math.h>
+#include <poll.h>
 #include <string.h>
+#include <sys/socket.h>
 #include <time.h>
 #include "cycle.h"
 
@@ -161,6 +165,26 @@ CYC_API long cycReceive(Cyc *c, long size) {
     c->last_k = c->k;
     if (c->serving && cycServe(c) != 0) return CYC_LAW_FAILED;
     return (long)c->k;
+}
+
+CYC_API long cycWait(Cyc *c, int fd, double timeout_s) {
+    struct pollfd p = {fd, POLLIN, 0};
+    if (timeout_s > 0.0) {
+        struct timespec ts;
+        ts.tv_sec = (time_t)timeout_s;
+        ts.tv_nsec = (long)((timeout_s - (double)ts.tv_sec) * 1e9);
+        int n = ppoll(&p, 1, &ts, NULL);
+        if (n < 0 && errno != EINTR) { c->error = errno; return CYC_RECV_FAILED; }
+        if (n <= 0) return CYC_TIMEOUT;
+    }
+    ssize_t size = recv(fd, c->rx, sizeof c->rx, MSG_DONTWAIT);
+    if (size < 0) {
+        if (errno == EAGAIN || errno == EWOULDBLOCK || errno == EINTR) return CYC_TIMEOUT;
+        c->error = errno;
+        return CYC_RECV_FAILED;
+    }
+    c->rx_size = size;
+    return cycReceive(c, (long)size);
 }
 
 /* ---- the law and the command ----------------------------------------------------------- */

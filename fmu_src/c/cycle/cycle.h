@@ -30,6 +30,8 @@
 #define CYC_NONE (-1)            /* taken, no measurement yet (an extension frame held) */
 #define CYC_SLOW (-2)            /* not taken: the Python path handles the datagram */
 #define CYC_LAW_FAILED (-3)      /* the law refused a step (ctl_message says why) */
+#define CYC_TIMEOUT (-4)         /* cycWait: nothing within the timeout */
+#define CYC_RECV_FAILED (-5)     /* cycWait: the wait or the receive failed (errno in c->error) */
 
 /* One little-endian integer payload signal (frame_codec.SignalCodec). */
 typedef struct {
@@ -74,10 +76,16 @@ typedef struct {
     int64_t clamps[CYC_MAX_SIGNALS];   /* per command signal */
     uint8_t tx[CYC_DATAGRAM];      /* the command's datagram (trailer written by the bus) */
     uint8_t rx[CYC_MAX_FRAMES * CYC_DATAGRAM + 1];
+    int64_t rx_size;               /* cycWait: the bytes of the datagram in rx */
+    int32_t error;                 /* cycWait: errno of CYC_RECV_FAILED */
 } Cyc;
 
 /* Take the datagram of `size` bytes in c->rx (module text); k >= 0 or a CYC_ code. */
 long cycReceive(Cyc *c, long size);
+/* Wait up to timeout_s [s] (0: do not wait) for a datagram on the socket fd, receive it into
+ * c->rx (c->rx_size) and take it (cycReceive); CYC_TIMEOUT, CYC_RECV_FAILED.  The wait is
+ * ppoll's (nanoseconds: a socket timeout's poll would round up to whole milliseconds). */
+long cycWait(Cyc *c, int fd, double timeout_s);
 /* The law's step for cycle c->k on c->values, the command into c->tx, the row: 0, or
  * CYC_LAW_FAILED. */
 long cycServe(Cyc *c);
