@@ -69,6 +69,8 @@ class Timing:
     lock_memory: bool = False
     ready_timeout_s: float | None = None  # None: the smc-dbc plant's own default (60 s)
     actuation_phase: float | None = None
+    #: smc-dbc controller: "auto" (the compiled cycle where it can serve) or "python".
+    controller_cycle: str = "auto"
 
     @property
     def phase(self) -> float:
@@ -97,7 +99,8 @@ class Timing:
                    cpu_affinity=tuple(int(c) for c in t.get("cpu_affinity", ())),
                    lock_memory=bool(t.get("lock_memory", False)),
                    ready_timeout_s=t.get("ready_timeout_s"),
-                   actuation_phase=t.get("actuation_phase"))
+                   actuation_phase=t.get("actuation_phase"),
+                   controller_cycle=t.get("controller_cycle", "auto"))
 
     def cycle_engine(self, capacity: int) -> CycleEngine:
         """The realtime cycle engine of this timing, ``capacity`` cycles of lateness kept."""

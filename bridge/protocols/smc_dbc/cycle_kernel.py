@@ -33,6 +33,8 @@ from bridge.can import codec as cc
 from bridge.can.frame_codec import FrameCodec
 from bridge.can.transport import TransportIOError
 from bridge.can.unix_bus import DATAGRAM, UnixDatagramBus
+from controller.cartesian import CartesianController  # the laws law.c mirrors
+from controller.friction1d import FrictionController
 from fmu_src.build import ensure_cycle_library
 from fmu_src.controller_map import WIRING, controller_params
 from fmu_src.variables import SMC_CONTROLLER
@@ -128,8 +130,6 @@ def frame_spec(fc: FrameCodec | None) -> tuple[_Frame, str | None]:
 def why_python(link, controller, mode: str) -> str | None:
     """Why the cycle of ``link`` (a :class:`DbcPlantLink`, opened) with ``controller`` needs the
     Python path; None: the kernel serves it."""
-    from controller.cartesian import CartesianController  # the laws law.c mirrors
-    from controller.friction1d import FrictionController
     cfg = link.config
     reasons = [
         (mode == "python", "timing.controller_cycle = \"python\""),

@@ -109,7 +109,7 @@ class DbcPlantLink:
     def compile_cycle(self, controller, scenario) -> bool:
         """Serve the cycles with the compiled kernel where it can (after :meth:`open`);
         otherwise say once why not (stderr, ``controller_path`` in the stats). True: compiled."""
-        mode = self.config.tables.get("timing", {}).get("controller_cycle", "auto")
+        mode = self.config.timing.controller_cycle
         why = "no scenario" if scenario is None else why_python(self, controller, mode)
         if why is None:
             try:
