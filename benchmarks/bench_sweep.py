@@ -365,7 +365,8 @@ def _task_cost_once(client, spec, payload, tasks, out: Path) -> dict[str, float]
     run_sweep(spec, out, scheduler=client.scheduler.address, progress=False)
     wall, b = time.perf_counter() - t0, process_cpu()
     used = {k: b[k] - a.get(k, 0.0) for k in b}
-    noop = noop_cost(client, payload, tasks, spec.criteria)[0]
+    noop = noop_cost(client, payload, tasks, spec.criteria,
+                     spec.engine.get("collect_interval_s", 0.0))[0]
     on_cluster = sum(read_results(out).column("cpu_s").to_pylist())   # the rows' own
     return {"client": used["client"], "workers": used["workers"], "run": run, "wall": wall,
             "fixed": sum(used.values()) - run, "noop": noop, "load": os.getloadavg()[0],
@@ -376,18 +377,23 @@ def _noop(*_args) -> None:
     return None
 
 
-def noop_cost(client, payload, tasks: list, criteria: dict) -> tuple[float, float]:
+def noop_cost(client, payload, tasks: list, criteria: dict,
+              collect_interval_s: float = 0.0) -> tuple[float, float]:
     """(CPU of all processes [s], wall [s]) of ``n`` tasks that do nothing, submitted in one
-    map and gathered as they complete, with the arguments the sweep's tasks have (the
-    payload's digest, a batch of one run, the criteria): Dask's floor per task, what no change
-    in the sweep's code can go below."""
+    map and gathered as they complete, at most every ``collect_interval_s`` while more tasks
+    are left than workers (the sweep's ``[engine]`` of the tree measured; 0: at once), with
+    the arguments the sweep's tasks have (the payload's digest, a batch of one run, the
+    criteria): Dask's floor per task, what no change in the sweep's code can go below."""
     from dask.distributed import as_completed
-    n = len(tasks)
+    n, workers = len(tasks), len(client.scheduler_info()["workers"])
     a, t0 = process_cpu(), time.perf_counter()
     futures = client.map(_noop, [payload.digest()] * n, [[t] for t in tasks], [criteria] * n,
                          pure=False)
-    for done in as_completed(futures).batches():
+    queue = as_completed(futures)
+    for done in queue.batches():
         client.gather(done)
+        if collect_interval_s > 0 and queue.count() > workers:
+            time.sleep(collect_interval_s)
     b = process_cpu()
     return sum(b.values()) - sum(a.values()), time.perf_counter() - t0
 

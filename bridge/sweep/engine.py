@@ -456,8 +456,9 @@ def _drive(client, spec: Spec, payload: Payload, todo: list[Task], out: Path, su
                              [criteria] * len(todo_batches), pure=False, retries=0)
         pending = dict(zip(futures, todo_batches))
         parts = PartWriter(out, spec.engine["rows_per_part"], spec.engine["part_interval_s"])
+        pause = _Pause(spec.engine["collect_interval_s"], worker_count(client))
         try:
-            _collect(pending, submit, payload, parts, summary, bar, client, on_batch, ctrl_c)
+            _collect(pending, submit, payload, parts, summary, bar, client, on_batch, ctrl_c, pause)
         finally:
             parts.flush()        # also when interrupted: every row received is on disk
 
@@ -476,27 +477,53 @@ def _installed(client, payload: Payload) -> Iterator[str]:
             client.unregister_worker_plugin(plugin.name)
 
 
+@dataclass(frozen=True)
+class _Pause:
+    """How long the client lets results pile up between two gathers: ``interval_s`` [s] while
+    more tasks are left than ``workers``, else none. Each look costs a gather (a request, the
+    rows and an acknowledgement per worker that holds some); tasks that finish within one
+    interval share it, and the workers run on meanwhile (the scheduler hands out the next task, not the
+    client). With more tasks left than workers at least one has not started, so a sized
+    sweep's last task (no shorter than task_overhead_s / max_overhead, 0.1 s) ends after the
+    pause: its end is not delayed."""
+
+    interval_s: float
+    workers: int
+
+    def __call__(self, queue) -> None:
+        if self.interval_s > 0 and queue.count() > self.workers:
+            time.sleep(self.interval_s)
+
+
 def _collect(pending: dict, submit, payload: Payload, parts: PartWriter, summary: Summary,
-             bar, client, on_batch, ctrl_c: _CtrlC) -> None:
+             bar, client, on_batch, ctrl_c: _CtrlC, pause: _Pause) -> None:
     """Rows of the tasks as they complete: the tasks finished since the last look are gathered
-    in one request (a request per task would cost a round trip each)."""
+    in one request (a request per task would cost a round trip each), and the client looks
+    at most every ``pause.interval_s`` while tasks are queued (:class:`_Pause`)."""
     from dask.distributed import as_completed
     queue = as_completed(list(pending))
     for done in queue.batches():
-        finished = [f for f in done if f.status == "finished"]
-        results = dict(zip(finished, client.gather(finished))) if finished else {}
-        for future in done:
-            rows = _rows_of(future, results, pending.pop(future), pending, submit, queue, payload)
-            if rows is None:
-                continue
-            parts.add(rows)
-            summary.ran += len(rows)
-            summary.failed += sum(r["error"] is not None for r in rows)
-            bar.update(len(rows))
-            if on_batch is not None:
-                on_batch(client, summary.ran)
+        _take(done, pending, submit, queue, payload, parts, summary, bar, client, on_batch)
         ctrl_c.check()
+        pause(queue)
     ctrl_c.check()
+
+
+def _take(done: list, pending: dict, submit, queue, payload: Payload, parts: PartWriter,
+          summary: Summary, bar, client, on_batch) -> None:
+    """The rows of a batch of completed tasks, gathered in one request."""
+    finished = [f for f in done if f.status == "finished"]
+    results = dict(zip(finished, client.gather(finished))) if finished else {}
+    for future in done:
+        rows = _rows_of(future, results, pending.pop(future), pending, submit, queue, payload)
+        if rows is None:
+            continue
+        parts.add(rows)
+        summary.ran += len(rows)
+        summary.failed += sum(r["error"] is not None for r in rows)
+        bar.update(len(rows))
+        if on_batch is not None:
+            on_batch(client, summary.ran)
 
 
 def _rows_of(future, results: dict, batch: list[Task], pending: dict, submit, queue,

@@ -95,6 +95,9 @@ ENGINE = {
     "rows_per_part": Field(int, lo=1, doc="rows per Parquet part written on the client"),
     "part_interval_s": Field(float, lo=0.0, unit="s",
                              doc="a part is written at least this often (rows kept fewer)"),
+    "collect_interval_s": Field(float, lo=0.0, unit="s",
+                                doc="the client gathers finished tasks at most this often while "
+                                "more tasks are left than workers (0: at once)"),
 }
 TOP = ("sweep", "fixed", "axes", "criteria", "faults", "engine")
 
