@@ -40,6 +40,8 @@ Run: .venv/bin/python benchmarks/bench_sweep.py [--runs 200] [--workers 2] [--du
      [--tree DIR]
 ``--task-cost N [--repeat R]`` measures Dask's fixed cost per task alone (N tasks of one 10-step
 run, R rounds on one cluster, medians), beside Dask's own floor (N no-op tasks).
+``--task-cost N --collect-ab [--repeat R]`` sweeps N such tasks on one cluster with the client's
+gather interval (``collect_interval_s``) 0 and engine.toml's, alternated R times.
 """
 
 from __future__ import annotations
@@ -81,7 +83,8 @@ from bridge.sweep.engine import (  # noqa: E402
     run_sweep,
     tasks_of,
 )
-from bridge.sweep.spec import load_spec  # noqa: E402
+from bridge.sweep.spec import ENGINE_DEFAULTS, load_spec  # noqa: E402
+from smc_hil.config import load_toml  # noqa: E402
 
 SPEC = """
 [sweep]
@@ -373,6 +376,39 @@ def _task_cost_once(client, spec, payload, tasks, out: Path) -> dict[str, float]
             "fixed_rows": sum(used.values()) - on_cluster}
 
 
+def collect_ab(n: int, workers: int, repeat: int) -> int:
+    """The client's gather interval alone: ``n`` one-run tasks swept on one cluster with
+    ``collect_interval_s`` 0 (a gather per look, the code before it) and engine.toml's value,
+    alternated ``repeat`` times (the pair's order swapped each round, so that a change in
+    others' load hits both alike); CPU of all processes per task, the runs included."""
+    interval = load_toml(ENGINE_DEFAULTS)["engine"]["collect_interval_s"]
+    with tempfile.TemporaryDirectory() as tmp:
+        specs = {}
+        for iv in (0.0, interval):
+            path = Path(tmp) / f"collect{iv}.toml"
+            path.write_text(spec_text(n, 0.002, 5000.0, "compiled", "grid").replace(
+                "[engine]\n", f"[engine]\nruns_per_task = 1\ncollect_interval_s = {iv}\n"))
+            specs[iv] = load_spec(path)
+        cpu: dict[float, list[float]] = {iv: [] for iv in specs}
+        with open_client(None, workers) as client:
+            client.wait_for_workers(workers)
+            first = specs[0.0]
+            client.run(runner.run_batch, payload_of(first), tasks_of(first, set())[:2], first.criteria)
+            for r in range(repeat):
+                for iv in sorted(specs, reverse=bool(r % 2)):
+                    c0 = cpu_s()
+                    run_sweep(specs[iv], Path(tmp) / f"out{iv}-{r}", scheduler=client.scheduler.address,
+                              progress=False)
+                    cpu[iv].append((cpu_s() - c0) / n)
+    print(f"{n} one-run tasks, {workers} workers, {repeat} rounds; load average {os.getloadavg()[0]:.1f} after")
+    for iv, values in cpu.items():
+        print(f"  collect_interval_s = {iv:g}: CPU of all processes per task {statistics.median(values) * 1e3:.2f} "
+              f"ms (median; rounds {', '.join(f'{v * 1e3:.2f}' for v in values)})")
+    lower = sum(a < b for a, b in zip(cpu[interval], cpu[0.0]))
+    print(f"  lower with {interval:g} s in {lower} of {repeat} rounds")
+    return 0
+
+
 def _noop(*_args) -> None:
     return None
 
@@ -451,8 +487,12 @@ def main() -> int:
     ap.add_argument("--tree", type=Path, metavar="DIR", help="measure the code of this source tree")
     ap.add_argument("--repeat", type=int, default=5, metavar="R",
                     help="--task-cost: rounds on one cluster (medians printed; default 5)")
+    ap.add_argument("--collect-ab", action="store_true",
+                    help="with --task-cost N: collect_interval_s 0 against engine.toml's, alternated R times")
     args = ap.parse_args()
     print(f"code measured: {Path(runner.__file__).resolve().parents[2]}")
+    if args.task_cost and args.collect_ab:
+        return collect_ab(args.task_cost, args.workers, args.repeat)
     if args.task_cost:
         return task_cost(args.task_cost, args.workers, args.repeat)
     with tempfile.TemporaryDirectory() as tmp:
