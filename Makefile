@@ -29,9 +29,10 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile -m "not serial"
 	$(BIN)/python -m pytest -m serial
 
-## test-fast: the unit and contract tiers (pure code, in-process protocol and FMU contracts)
+## test-fast: the unit and contract tiers (pure code, in-process protocol and FMU contracts), on
+## TEST_WORKERS pytest-xdist workers (as make test; TEST_WORKERS=1 for one)
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest tests/unit tests/contract
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) tests/unit tests/contract
 
 ## test-random: `make test` in a random order that SEED=N repeats (pytest-random-order, one global
 ## bucket; --dist loadfile then keeps a file's tests on one worker, in their shuffled order, and
