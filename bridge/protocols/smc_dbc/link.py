@@ -155,14 +155,7 @@ class DbcPlantLink:
         kern, ref, rx, fd = self.kernel, self.kernel.ref, self.kernel.rx, self.kernel.fd
         deadline = time.monotonic() + timeout_s
         while True:
-            now = time.monotonic()
-            remaining = deadline - now
-            if self._k < 0:  # the start handshake: READY until the first measurement
-                if now >= self._ready_at:
-                    self.report("READY", 0)
-                    self._ready_at = now + READY_REPEAT_S
-                remaining = min(remaining, self._ready_at - now)
-            k = kern.wait(ref, fd, max(remaining, 0.0))  # wait, receive, take: one C call
+            k = kern.wait(ref, fd, self._wait_s(deadline))  # wait, receive, take: one C call
             if k >= 0:
                 self.cycles_missing += k - self._k - 1
                 self._k, cycle = k, self._cycle
@@ -174,10 +167,8 @@ class DbcPlantLink:
             if k == NONE:
                 continue
             if k == TIMEOUT:
-                if time.monotonic() < deadline:
-                    continue  # only the next READY was due
-                if self._k == self.n_cycles - 1:  # every planned cycle ran; y(t_N) never came
-                    raise PlantFinished(self.n_cycles)
+                if self._wait_on(deadline):
+                    continue
                 return None
             if k == RECV_FAILED:
                 raise TransportIOError(f"compiled cycle: receive failed: {os.strerror(kern.cyc.error)}")
@@ -224,23 +215,36 @@ class DbcPlantLink:
             raise PlantFinished(max(self._k, 0))
         deadline = time.monotonic() + timeout_s
         while True:
-            now = time.monotonic()
-            remaining = deadline - now
-            if self._k < 0:  # the start handshake: READY until the first measurement
-                if now >= self._ready_at:
-                    self.report("READY", 0)
-                    self._ready_at = now + READY_REPEAT_S
-                remaining = min(remaining, self._ready_at - now)
-            msg = self._reader.next(max(remaining, 0.0))
+            msg = self._reader.next(self._wait_s(deadline))
             if msg is None:
-                if time.monotonic() < deadline:
-                    continue  # only the next READY was due
-                if self._k == self.n_cycles - 1:  # every planned cycle ran; y(t_N) never came
-                    raise PlantFinished(self.n_cycles)
+                if self._wait_on(deadline):
+                    continue
                 return None
             cycle = self._on_frame(msg)
             if cycle is not None:
                 return cycle
+
+    def _wait_s(self, deadline: float) -> float:
+        """How long the next receive may wait [s]: to ``deadline`` (monotonic), and during the
+        start handshake to the next READY, which is sent here when it is due (READY until the
+        first measurement)."""
+        now = time.monotonic()
+        remaining = deadline - now
+        if self._k < 0:
+            if now >= self._ready_at:
+                self.report("READY", 0)
+                self._ready_at = now + READY_REPEAT_S
+            remaining = min(remaining, self._ready_at - now)
+        return max(remaining, 0.0)
+
+    def _wait_on(self, deadline: float) -> bool:
+        """A receive came back empty: True if only the next READY was due (wait on), False at
+        ``deadline``; :class:`PlantFinished` when every planned cycle ran and y(t_N) never came."""
+        if time.monotonic() < deadline:
+            return True
+        if self._k == self.n_cycles - 1:
+            raise PlantFinished(self.n_cycles)
+        return False
 
     def _on_frame(self, msg: RawFrame) -> Cycle | None:
         # Realtime: the plant skips cycles it missed, so the counter may jump ahead (any after
