@@ -40,7 +40,7 @@ from hil_children import children, status_mib
 
 from bridge.config.hil_config import SCHEMA, load_hil_config
 from bridge.config.run_config import RunConfig
-from smc_hil import CONFIG_DIR
+from smc_hil import CONFIG_DIR, REPO_ROOT
 
 REALTIME = CONFIG_DIR / "realtime.toml"
 CIA402 = CONFIG_DIR / "cia402-sim.toml"
@@ -93,6 +93,8 @@ def hil(config: Path, duration_s: float, sets: list[str], source: Path | None = 
     env = dict(os.environ)
     if source is not None:
         env["PYTHONPATH"] = str(source)
+        # the older tree's own config: this tree's may carry keys the older code refuses
+        config = source / Path(config).relative_to(REPO_ROOT)
     with tempfile.TemporaryDirectory() as out:
         args = [a for s in sets for a in ("--set", s)]
         started = time.time()
