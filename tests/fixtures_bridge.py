@@ -10,10 +10,12 @@ import sys
 import threading
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 
 from bridge.can import codec as cc
+from bridge.can import unix_bus as ub
 from bridge.can.bus_config import BusConfig
 from bridge.can.bus_faults import open_side
 from bridge.can.codec import Codec
@@ -25,7 +27,8 @@ from bridge.hil.controller_process import ControllerLoop
 from bridge.plant.plant_map import make_plant
 from bridge.sim.simulate import simulate
 
-__all__ = ["fine_thread_switching", "bridge_leak_check", "codec", "embedded_server", "child_pids", "virtual_bus_cfg"]
+__all__ = ["fine_thread_switching", "bridge_leak_check", "codec", "embedded_server", "child_pids", "virtual_bus_cfg",
+           "unix_bus_trio"]
 
 _channel_ids = itertools.count()
 
@@ -88,6 +91,17 @@ def embedded_server():
 
 
 # -- a HIL run compared with the in-process loop (not fixtures: plain helpers) -------------
+@pytest.fixture(scope="module")
+def unix_bus_trio(tmp_path_factory):
+    """Three nodes on one fresh unix bus, shared by a test module (each module names their
+    roles: a sender and two receivers); shut down after it."""
+    channel = str(tmp_path_factory.mktemp("unix-bus") / "bus")
+    made = [can.Bus(interface=ub.INTERFACE, channel=channel) for _ in range(3)]
+    yield made
+    for node in made:
+        node.shutdown()
+
+
 def rows(path: Path) -> list[dict[str, float]]:
     with path.open(newline="") as fh:
         return [{k: float(v) for k, v in r.items() if v != ""} for r in csv.DictReader(fh)]

@@ -25,16 +25,6 @@ SETTINGS = settings(max_examples=40, deadline=None,
                     suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 
-@pytest.fixture(scope="module")
-def trio(tmp_path_factory):
-    """A sender and two receivers (one reads frame by frame, one datagram by datagram)."""
-    channel = str(tmp_path_factory.mktemp("raw-batch") / "bus")
-    made = [can.Bus(interface=ub.INTERFACE, channel=channel) for _ in range(3)]
-    yield made
-    for node in made:
-        node.shutdown()
-
-
 def _frames():
     length = st.integers(0, 8)
     return st.lists(st.tuples(st.integers(0, ub.CAN_SFF_MASK), length.flatmap(
@@ -43,8 +33,8 @@ def _frames():
 
 @SETTINGS
 @given(batch=_frames())
-def test_a_batch_arrives_in_one_receive_as_recv_raw_hands_it_over_frame_by_frame(trio, batch):
-    tx, one_by_one, whole = trio
+def test_a_batch_arrives_in_one_receive_as_recv_raw_hands_it_over_frame_by_frame(unix_bus_trio, batch):
+    tx, one_by_one, whole = unix_bus_trio
     tx.send_raw_frames([(ident, data, False, False) for ident, data in batch])
     singles = [one_by_one.recv_raw(WAIT_S) for _ in batch]
     got = whole.recv_raw_batch(WAIT_S)
@@ -55,8 +45,8 @@ def test_a_batch_arrives_in_one_receive_as_recv_raw_hands_it_over_frame_by_frame
     assert whole.rx_lost == one_by_one.rx_lost == {}
 
 
-def test_error_and_remote_frames_are_passed_over_and_counted(trio):
-    tx, other, rx = trio
+def test_error_and_remote_frames_are_passed_over_and_counted(unix_bus_trio):
+    tx, other, rx = unix_bus_trio
     tx.send(can.Message(arbitration_id=0x10, is_error_frame=True, data=bytes(8),
                         is_extended_id=False))
     tx.send(can.Message(arbitration_id=0x11, is_remote_frame=True, dlc=8, is_extended_id=False))
@@ -69,8 +59,8 @@ def test_error_and_remote_frames_are_passed_over_and_counted(trio):
         pass
 
 
-def test_sequence_gaps_are_counted_as_recv_raw_counts_them(trio):
-    tx, other, rx = trio
+def test_sequence_gaps_are_counted_as_recv_raw_counts_them(unix_bus_trio):
+    tx, other, rx = unix_bus_trio
     tx.send_raw(0x20, b"", is_fd=False, is_extended_id=False)
     tx._seq += 3  # three frames the receivers never got
     tx.send_raw_frames([(0x21, b"", False, False), (0x22, b"", False, False)])
@@ -81,8 +71,8 @@ def test_sequence_gaps_are_counted_as_recv_raw_counts_them(trio):
     rx.rx_lost.clear(), other.rx_lost.clear()
 
 
-def test_the_rest_of_a_batch_recv_raw_began_comes_next(trio):
-    tx, other, rx = trio
+def test_the_rest_of_a_batch_recv_raw_began_comes_next(unix_bus_trio):
+    tx, other, rx = unix_bus_trio
     tx.send_raw_frames([(0x30 + i, bytes([i]), False, False) for i in range(3)])
     tx.send_raw(0x40, b"", is_fd=False, is_extended_id=False)
     assert rx.recv_raw(WAIT_S).arbitration_id == 0x30
@@ -90,14 +80,6 @@ def test_the_rest_of_a_batch_recv_raw_began_comes_next(trio):
     assert [f.arbitration_id for f in rx.recv_raw_batch(WAIT_S)] == [0x40]
     while other.recv_raw_batch(0.0) is not None:  # counted, as the others
         pass
-
-
-def test_a_datagram_that_is_not_whole_frames_is_refused(trio):
-    rx = trio[2]
-    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as stray:
-        stray.sendto(bytes(ub.DATAGRAM.size + 3), f"{rx.directory}/{rx.name}")
-    with pytest.raises(can.CanOperationError, match="not a bus node"):
-        rx.recv_raw_batch(WAIT_S)
 
 
 def test_own_frames_come_back_only_when_asked_for(tmp_path):

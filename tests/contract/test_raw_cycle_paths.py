@@ -44,16 +44,6 @@ def frames(draw) -> tuple[int, bytes, bool, bool, bool]:
     return ident, data, fd, extended, fd and draw(st.booleans())
 
 
-@pytest.fixture(scope="module")
-def trio(tmp_path_factory):
-    """A sender, a listener reading whole datagrams and a receiver, on one unix bus."""
-    channel = str(tmp_path_factory.mktemp("raw-paths") / "bus")
-    made = [can.Bus(interface=ub.INTERFACE, channel=channel) for _ in range(3)]
-    yield made
-    for node in made:
-        node.shutdown()
-
-
 def _message(ident, data, fd, extended, brs) -> can.Message:
     return can.Message(arbitration_id=ident, data=data, is_fd=fd, is_extended_id=extended,
                        bitrate_switch=brs, check=False)
@@ -61,8 +51,8 @@ def _message(ident, data, fd, extended, brs) -> can.Message:
 
 @SETTINGS
 @given(frame=frames())
-def test_a_raw_frame_is_the_datagram_of_its_message_and_reads_back_as_one(trio, frame):
-    tx, listener, rx = trio
+def test_a_raw_frame_is_the_datagram_of_its_message_and_reads_back_as_one(unix_bus_trio, frame):
+    tx, listener, rx = unix_bus_trio
     ident, data, fd, extended, brs = frame
     tx.send(_message(*frame))
     tx.send_raw(ident, bytearray(data), is_fd=fd, is_extended_id=extended, bitrate_switch=brs)
@@ -75,8 +65,8 @@ def test_a_raw_frame_is_the_datagram_of_its_message_and_reads_back_as_one(trio, 
     assert rx.rx_lost == listener.rx_lost == {} and rx.recv_raw(0.0) is None
 
 
-def test_raw_reception_skips_error_and_remote_frames_and_counts_them(trio):
-    tx, listener, rx = trio
+def test_raw_reception_skips_error_and_remote_frames_and_counts_them(unix_bus_trio):
+    tx, listener, rx = unix_bus_trio
     tx.send(can.Message(arbitration_id=0x10, is_error_frame=True, data=bytes(8),
                         is_extended_id=False))
     tx.send(can.Message(arbitration_id=0x11, is_remote_frame=True, dlc=8, is_extended_id=False))
@@ -88,8 +78,8 @@ def test_raw_reception_skips_error_and_remote_frames_and_counts_them(trio):
         pass
 
 
-def test_raw_reception_counts_the_gaps_in_a_senders_sequence(trio):
-    tx, listener, rx = trio
+def test_raw_reception_counts_the_gaps_in_a_senders_sequence(unix_bus_trio):
+    tx, listener, rx = unix_bus_trio
     tx.send_raw(0x20, b"", is_fd=False, is_extended_id=False)
     tx._seq += 3  # three frames this receiver never got
     tx.send_raw(0x21, b"", is_fd=False, is_extended_id=False)
@@ -104,11 +94,11 @@ def test_raw_reception_counts_the_gaps_in_a_senders_sequence(trio):
 
 @settings(SETTINGS, max_examples=30)
 @given(batch=st.lists(frames().filter(lambda f: not f[3]), min_size=2, max_size=ub.MAX_BATCH_FRAMES))
-def test_frames_sent_in_one_datagram_arrive_one_by_one_as_if_sent_apart(trio, batch):
+def test_frames_sent_in_one_datagram_arrive_one_by_one_as_if_sent_apart(unix_bus_trio, batch):
     """send_raw_frames: one datagram per peer; every receive path (raw, Message, the datagrams
     the wire node and a passive node read) hands the frames over one at a time, in order, each
     byte for byte the datagram send_raw makes of it, with its own sequence number."""
-    tx, listener, rx = trio
+    tx, listener, rx = unix_bus_trio
     tx.send_raw_frames([(ident, data, fd, brs) for ident, data, fd, _ext, brs in batch])
     datagrams = [listener.recv_datagram(WAIT_S) for _ in batch]
     got = [rx.recv_raw(WAIT_S) if i % 2 else rx.recv(WAIT_S) for i in range(len(batch))]
@@ -122,17 +112,18 @@ def test_frames_sent_in_one_datagram_arrive_one_by_one_as_if_sent_apart(trio, ba
 
 
 @pytest.mark.parametrize("n", [0, ub.MAX_BATCH_FRAMES + 1])
-def test_a_batch_of_no_frames_or_too_many_is_refused(trio, n):
+def test_a_batch_of_no_frames_or_too_many_is_refused(unix_bus_trio, n):
     with pytest.raises(ValueError, match=f"{n} frames in one datagram"):
-        trio[0].send_raw_frames([(0x40, b"", False, False)] * n)
+        unix_bus_trio[0].send_raw_frames([(0x40, b"", False, False)] * n)
 
 
-def test_a_datagram_that_is_not_whole_frames_is_refused(trio, tmp_path):
-    _tx, _listener, rx = trio
+@pytest.mark.parametrize("receive", ["recv_raw", "recv_raw_batch"])
+def test_a_datagram_that_is_not_whole_frames_is_refused(unix_bus_trio, receive):
+    _tx, _listener, rx = unix_bus_trio
     with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as stray:
         stray.sendto(bytes(ub.DATAGRAM.size + 3), f"{rx.directory}/{rx.name}")
     with pytest.raises(can.CanOperationError, match="not a bus node"):
-        rx.recv_raw(WAIT_S)
+        getattr(rx, receive)(WAIT_S)
 
 
 # ---- recv_raw_batch waits first (its frames, counts and skips: test_raw_batch_reception.py) ----
@@ -155,8 +146,8 @@ class CountingSocket:
         return self.sock.recv_into(buf)
 
 
-def test_whole_reception_waits_first_then_receives_once_a_datagram(trio, monkeypatch):
-    tx, listener, rx = trio
+def test_whole_reception_waits_first_then_receives_once_a_datagram(unix_bus_trio, monkeypatch):
+    tx, listener, rx = unix_bus_trio
     counting = CountingSocket(rx._sock)
     monkeypatch.setattr(rx, "_sock", counting)
     assert rx.recv_raw_batch(0.01) is None and counting.receives == 0  # nothing came: no receive
@@ -183,8 +174,8 @@ def test_send_frames_takes_at_most_what_the_unix_bus_puts_into_one_datagram():
 
 @pytest.mark.parametrize("n", [2, ub.MAX_BATCH_FRAMES, ub.MAX_BATCH_FRAMES + 1,
                                2 * ub.MAX_BATCH_FRAMES + 3])
-def test_send_frames_splits_more_than_a_datagram_holds_keeping_the_order(trio, n):
-    tx, listener, rx = trio
+def test_send_frames_splits_more_than_a_datagram_holds_keeping_the_order(unix_bus_trio, n):
+    tx, listener, rx = unix_bus_trio
     sent = [(0x100 + i, bytes([i]), False, False) for i in range(n)]
     rf.send_frames(tx, sent)
     expected = [min(ub.MAX_BATCH_FRAMES, n - i) for i in range(0, n, ub.MAX_BATCH_FRAMES)]
@@ -281,14 +272,14 @@ def _exchange(path: str, fd: bool, tx, listener, rx, head: str, values: dict, k:
 
 @SETTINGS
 @given(data=st.data(), fd=st.booleans(), flip=st.none() | st.integers(0, 8 * 64 - 1))
-def test_both_paths_put_the_same_bytes_on_the_bus_and_decode_the_same_values(trio, data, fd,
+def test_both_paths_put_the_same_bytes_on_the_bus_and_decode_the_same_values(unix_bus_trio, data, fd,
                                                                              flip):
     codec = CODECS[fd]["raw"][0]
     head = data.draw(st.sampled_from([codec.measurement_pdu, cc.COMMAND]))
     values = data.draw(_values(codec, codec.pdu_frames(head)))
     k = next(COUNTER)
-    raw = _exchange("raw", fd, *trio, head, values, k, flip)
-    message = _exchange("message", fd, *trio, head, values, k, flip)
+    raw = _exchange("raw", fd, *unix_bus_trio, head, values, k, flip)
+    message = _exchange("message", fd, *unix_bus_trio, head, values, k, flip)
     assert raw[0] == message[0]  # the datagrams' canfd_frame: the bytes on the bus
     assert repr(raw[1]) == repr(message[1])  # names and values (NaN-safe, bit for bit)
     assert raw[2] == message[2]  # rejects by reason
