@@ -62,7 +62,7 @@ CONTROLLER = {
         # the compiled cycle (issue 21): the kernel's C call is wait_cycle less these
         (LINK, "DbcPlantLink", "_slow"): "  compiled: the Python path's datagrams",
         (CK, "CycleKernel", "send"): "  compiled: send (in wait_cycle)",
-        (CP, "ControllerLoop", "serve_compiled"): "  compiled: serve (row, slack)",
+        (CP, "ControllerLoop", "serve_compiled"): "  compiled: serve (row)",
     },
     "bus": {
         (UB, "UnixDatagramBus", "recv_raw"): "bus recv_raw (each call)",

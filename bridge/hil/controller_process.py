@@ -194,19 +194,20 @@ class ControllerLoop:
             self.link.report("RUNNING", cycle.k)
         if self.compiled:
             self.serve_compiled(cycle)
-            return
-        t0 = time.perf_counter_ns()
-        cmd = self.ctrl.step(cycle.t_s, cycle.meas, self.period_s)
-        self.link.send_command(cycle.k, cmd)
-        self.compute_ns.append(time.perf_counter_ns() - t0)
-        self.log_row(cycle, cmd, self.ctrl.signals())
+        else:
+            t0 = time.perf_counter_ns()
+            cmd = self.ctrl.step(cycle.t_s, cycle.meas, self.period_s)
+            self.link.send_command(cycle.k, cmd)
+            self.compute_ns.append(time.perf_counter_ns() - t0)
+            self.log_row(cycle, cmd, self.ctrl.signals())
         if self.engine is not None:
             self.engine.slack(self.rows)
         self.k, self.cycles = cycle.k, self.cycles + 1
 
     def serve_compiled(self, cycle) -> None:
-        """A cycle of the compiled kernel: served in the receive already (``cycle.served``),
-        else served now; its row is the kernel's (the columns of :meth:`log_row`)."""
+        """The law, command and row of a cycle of the compiled kernel: served in the receive
+        already (``cycle.served``), else served now; its row is the kernel's (the columns of
+        :meth:`log_row`)."""
         if not getattr(cycle, "served", False):  # a Cycle of the Python path has none
             t0 = time.perf_counter_ns()
             self.link.serve_compiled(cycle)
@@ -218,11 +219,8 @@ class ControllerLoop:
         else:
             values = dict(zip(self.link.kernel.columns, [cycle.k, cycle.t_s, *row[2:].tolist()]))
             if self.rows is None:
-                self.rows = (RowRing if self.realtime else RowLog)(self.out_dir / "controller.csv", values)
+                self.rows = self._open_rows(values)
             self.rows.row(values)
-        if self.engine is not None:
-            self.engine.slack(self.rows)
-        self.k, self.cycles = cycle.k, self.cycles + 1
 
     def log_row(self, cycle, cmd: dict, signals: dict) -> None:
         """One controller.csv row: ``k, t``, ``<name>_meas``, ``<name>_cmd``, the signals.
@@ -235,10 +233,15 @@ class ControllerLoop:
             return
         row = {"k": cycle.k, "t": cycle.t_s, **{f"{n}_meas": v for n, v in cycle.meas.items()},
                **{f"{n}_cmd": v for n, v in cmd.items()}, **signals}
-        if self.rows is None:  # realtime: rows stored in the cycle, written in its slack
+        if self.rows is None:
             self._row_names = (tuple(cycle.meas), tuple(cmd), tuple(signals))
-            self.rows = (RowRing if self.realtime else RowLog)(self.out_dir / "controller.csv", row)
+            self.rows = self._open_rows(row)
         self.rows.row(row)
+
+    def _open_rows(self, first: dict):
+        """controller.csv, its columns named by the ``first`` row: realtime rows stored in the
+        cycle and written in its slack (:class:`RowRing`), lockstep rows written at once."""
+        return (RowRing if self.realtime else RowLog)(self.out_dir / "controller.csv", first)
 
     def hold(self, silent: int) -> None:
         self.ctrl.hold()
